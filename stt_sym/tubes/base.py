@@ -79,6 +79,24 @@ class Tube(ABC):
     def _lower(self, t: ca.SX, z: ca.SX) -> ca.SX:
         """γ_L(t, z) as an (n, 1) expression."""
 
+    def _upper(self, t: ca.SX, z: ca.SX) -> ca.SX:
+        """γ_U(t, z); γ_L + w (paper eq. (gamma_add)) unless a variant lets the width vary in time."""
+        return self._lower(t, z) + ca.DM(self.width)
+
+    def feature_times(self) -> np.ndarray:
+        """Sorted times in [0, t_c] at which the tube changes shape (detour transitions, t_c).
+
+        The certifier starts its cells there; soundness does not depend on them (every cell is
+        bounded over its whole extent), only the work needed to decide the cells does.
+        """
+        o = self.plan.spec.tube
+        times = [0.0, self.t_c]
+        for d in self.plan.detours:
+            for s in (d.t1, d.t_on, d.t_off, d.t2):
+                times.extend((s - o.delta_t, s, s + o.delta_t))
+        times = np.asarray(times, dtype=float)
+        return np.unique(np.clip(times, 0.0, self.t_c))
+
     def _rhs(self, t: ca.SX, z: ca.SX) -> ca.SX:
         """ż(t, z) as an (nz, 1) expression."""
         return ca.SX.zeros(self.nz, 1)
@@ -89,7 +107,7 @@ class Tube(ABC):
         return self._lower(t, z)
 
     def upper_expr(self, t: ca.SX, z: ca.SX) -> ca.SX:
-        return self._lower(t, z) + ca.DM(self.width)
+        return self._upper(t, z)
 
     def rhs_expr(self, t: ca.SX, z: ca.SX) -> ca.SX:
         return self._rhs(t, z)
@@ -111,7 +129,7 @@ class Tube(ABC):
         return ca.Function(
             "tube_bounds",
             [self._t, self._z],
-            [lo, lo + ca.DM(self.width)],
+            [lo, self._upper(self._t, self._z)],
             ["t", "z"],
             ["gamma_l", "gamma_u"],
         )
@@ -192,4 +210,5 @@ class Tube(ABC):
         zs = self.integrate_z(ts)
         f = self.derivatives.map(ts.size)
         lo, dlo, ddlo = (np.asarray(a.full()).T for a in f(ts[None, :], zs.T))
-        return TubeSamples(ts, zs, lo, lo + self.width, dlo, ddlo)
+        up = np.asarray(self.bounds.map(ts.size)(ts[None, :], zs.T)[1].full()).T
+        return TubeSamples(ts, zs, lo, up, dlo, ddlo)
