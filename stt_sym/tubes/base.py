@@ -7,6 +7,7 @@ derivatives along the tube's own flow, the sampling and the CasADi Functions are
 
 from __future__ import annotations
 
+import itertools
 from abc import ABC, abstractmethod
 from dataclasses import dataclass
 from functools import cached_property
@@ -188,21 +189,47 @@ class Tube(ABC):
     # --- numerics -----------------------------------------------------------------------------
 
     def integrate_z(self, ts: np.ndarray, *, rtol: float = 1e-10, atol: float = 1e-12) -> np.ndarray:
-        """z(t) on the grid ``ts`` (starting at ts[0] = 0 from z0), shape (N, nz)."""
+        """z(t) on the sorted grid ``ts`` (starting at ts[0] = 0 from z0), shape (N, nz).
+
+        The α ramps are a few v wide and sit at the feature times: there the step is bounded by
+        v/2 so that CVODES cannot jump over one unseen; between feature windows the ODE is ż = ρ̇
+        and the step is free. So the work grows with the number of features, not with t_c / v.
+
+        Raises
+        ------
+        RuntimeError
+            When CVODES gives up (its message, one line).
+        """
         ts = np.asarray(ts, dtype=float)
         if self.nz == 0:
             return np.zeros((ts.size, 0))
-        dae = {"x": self._z, "t": self._t, "ode": self._exprs[1]}
-        # Features (α ramps) are a few v wide; a bounded step cannot jump over one unseen.
-        opts = {
-            "reltol": rtol,
-            "abstol": atol,
-            "max_num_steps": 200000,
-            "max_step_size": 0.5 * self.plan.spec.tube.v,
-        }
-        integ = ca.integrator("tube_flow", "cvodes", dae, float(ts[0]), ts[1:].tolist(), opts)
-        zs = integ(x0=self.z0)["xf"].full().T
-        return np.vstack([self.z0[None, :], zs])
+        o = self.plan.spec.tube
+        pad = 40 * o.v + o.delta_t
+        windows = _merge([(f - pad, f + pad) for f in self.feature_times()])
+        cuts = sorted({x for w in windows for x in w if ts[0] < x < ts[-1]})
+        bounds = [ts[0], *cuts, ts[-1]]
+        out = [self.z0.astype(float)]
+        z = self.z0.astype(float)
+        for lo, hi in itertools.pairwise(bounds):
+            if hi <= lo:
+                continue
+            inside = ts[(ts > lo) & (ts <= hi)]
+            grid = inside.tolist() if inside.size and inside[-1] == hi else [*inside.tolist(), hi]
+            stiff = any(a <= 0.5 * (lo + hi) <= b for a, b in windows)
+            opts = {"reltol": rtol, "abstol": atol, "max_num_steps": 100000}
+            if stiff:
+                opts["max_step_size"] = 0.5 * o.v
+            dae = {"x": self._z, "t": self._t, "ode": self._exprs[1]}
+            integ = ca.integrator("tube_flow", "cvodes", dae, float(lo), grid, opts)
+            try:
+                zs = integ(x0=z)["xf"].full().T
+            except RuntimeError as exc:
+                raise RuntimeError(
+                    f"tube ODE integration failed on [{lo:.6g}, {hi:.6g}] s: {_first_line(exc)}"
+                ) from None
+            out.extend(zs[: inside.size])
+            z = zs[-1]
+        return np.array(out[: ts.size])
 
     def sample(self, ts: np.ndarray) -> TubeSamples:
         """Evaluate γ_L, γ_U, γ̇_L, γ̈_L on a grid (integrating z for adaptive tubes)."""
@@ -212,3 +239,20 @@ class Tube(ABC):
         lo, dlo, ddlo = (np.asarray(a.full()).T for a in f(ts[None, :], zs.T))
         up = np.asarray(self.bounds.map(ts.size)(ts[None, :], zs.T)[1].full()).T
         return TubeSamples(ts, zs, lo, up, dlo, ddlo)
+
+
+def _merge(intervals):
+    """Union of closed intervals, as a sorted list of disjoint ones."""
+    out: list[list[float]] = []
+    for a, b in sorted(intervals):
+        if out and a <= out[-1][1]:
+            out[-1][1] = max(out[-1][1], b)
+        else:
+            out.append([a, b])
+    return [tuple(w) for w in out]
+
+
+def _first_line(exc: BaseException) -> str:
+    lines = [ln for ln in str(exc).splitlines() if ln.strip()]
+    tail = [ln for ln in lines if "CV_" in ln or "returned" in ln]
+    return (tail[-1] if tail else lines[-1] if lines else type(exc).__name__).strip()
