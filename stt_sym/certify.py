@@ -29,7 +29,7 @@ from dataclasses import dataclass, field
 import casadi as ca
 import numpy as np
 
-from stt_sym.intervals import IntervalFunction, hull, widen
+from stt_sym.intervals import IntervalFunction, hull, mul_rows, picard, widen
 from stt_sym.plan import signed_gap
 from stt_sym.systems import ControlAffineSystem, system_for
 from stt_sym.tubes.base import Tube
@@ -204,33 +204,11 @@ class _Enclosures:
             zs = self.z_at(times)
             za, zm, zb = (zs[:, np.searchsorted(times, x)] for x in (a, m, b))
             za_box = widen(za - Z_TOLERANCE * (1 + np.abs(za)), za + Z_TOLERANCE * (1 + np.abs(za)))
-            box = hull(hull(za_box, (zm, zm)), (zb, zb))
-            width = box[1] - box[0] + Z_TOLERANCE * (1 + np.abs(box[0]))
-            box = (box[0] - width, box[1] + width)
-            ok = np.zeros(N, dtype=bool)
-            enclosure = (np.full_like(box[0], -np.inf), np.full_like(box[1], np.inf))
-            step = (np.zeros_like(h), h)
-            for _ in range(_PICARD_ITERATIONS):
-                (dz,) = self.rhs(t_box, box)
-                inc = _mul_rows(dz, step)
-                new = widen(za_box[0] + inc[0], za_box[1] + inc[1])
-                inside = np.all((new[0] >= box[0]) & (new[1] <= box[1]), axis=0) & np.all(
-                    np.isfinite(new[0]) & np.isfinite(new[1]), axis=0
-                )
-                closed = inside & ~ok
-                enclosure = (
-                    np.where(closed, new[0], enclosure[0]),
-                    np.where(closed, new[1], enclosure[1]),
-                )
-                ok |= inside
-                if ok.all():
-                    break
-                grow = new[1] - new[0]
-                grown = hull(box, new)
-                box = (
-                    np.where(ok, box[0], grown[0] - grow),
-                    np.where(ok, box[1], grown[1] + grow),
-                )
+            guess = hull(hull(za_box, (zm, zm)), (zb, zb))
+            pad = Z_TOLERANCE * (1 + np.abs(guess[0]))
+            enclosure, ok = picard(
+                self.rhs, a, b, za_box, (guess[0] - pad, guess[1] + pad), iterations=_PICARD_ITERATIONS
+            )
             z_box = enclosure
             z_mid = zm
         else:
@@ -240,21 +218,13 @@ class _Enclosures:
         mid_lo, mid_up, mid_dd = (np.asarray(v.full()) for v in self.point.map(N)(m[None, :], z_mid))
         if not tube.nz:  # mean-value form, intersected with the natural extension
             half = (-0.5 * h, 0.5 * h)
-            lo_c = _mul_rows(dlo, half)
-            up_c = _mul_rows(dup, half)
+            lo_c = mul_rows(dlo, half)
+            up_c = mul_rows(dup, half)
             lo_m = widen(mid_lo + lo_c[0], mid_lo + lo_c[1], 2)
             up_m = widen(mid_up + up_c[0], mid_up + up_c[1], 2)
             lo_n = (np.maximum(lo_n[0], lo_m[0]), np.minimum(lo_n[1], lo_m[1]))
             up_n = (np.maximum(up_n[0], up_m[0]), np.minimum(up_n[1], up_m[1]))
         return lo_n, up_n, dlo, mid_lo, mid_up, mid_dd, ok
-
-
-def _mul_rows(a, s):
-    """Interval product of rows a = (lo, hi) (k, N) with the scalar intervals s = (lo, hi) (N,)."""
-    with np.errstate(invalid="ignore", over="ignore"):
-        c = np.stack([a[0] * s[0], a[0] * s[1], a[1] * s[0], a[1] * s[1]])
-    c = np.where(np.isnan(c), 0.0, c)  # 0 · ±inf: real factors, product 0
-    return widen(c.min(0), c.max(0))
 
 
 @dataclass

@@ -25,7 +25,7 @@ from collections.abc import Sequence
 import casadi as ca
 import numpy as np
 
-__all__ = ["Interval", "IntervalFunction", "hull", "widen"]
+__all__ = ["Interval", "IntervalFunction", "hull", "mul_rows", "picard", "widen"]
 
 Interval = tuple[np.ndarray, np.ndarray]
 
@@ -388,3 +388,58 @@ def point(values: Sequence[float] | np.ndarray) -> Interval:
     """A degenerate interval [v, v]."""
     v = np.asarray(values, dtype=float)
     return v, v
+
+
+def mul_rows(a: Interval, s: Interval) -> Interval:
+    """Interval product of rows a = (lo, hi), shape (k, N), with scalar intervals s, shape (N,)."""
+    with np.errstate(invalid="ignore", over="ignore"):
+        c = np.stack([a[0] * s[0], a[0] * s[1], a[1] * s[0], a[1] * s[1]])
+    c = np.where(np.isnan(c), 0.0, c)  # 0 · ±inf: real factors, product 0
+    return widen(c.min(0), c.max(0))
+
+
+def picard(rhs: IntervalFunction, a, b, start: Interval, guess: Interval, *extra, iterations: int = 3):
+    """Enclosures of the solutions of ẏ = F(t, y, *extra) over [a, b] from y(a) ∈ ``start``.
+
+    The a-priori enclosure theorem (Picard–Lindelöf): if ``start`` + [0, h]·F([a, b], B) ⊆ B for
+    a box B, every solution from ``start`` stays in B on [a, b], hence in that image. B starts as
+    ``guess`` (e.g. the hull of the computed solution's values) and is grown a few times.
+
+    Parameters
+    ----------
+    rhs : IntervalFunction
+        Inputs (t, y, *extra); output ẏ.
+    a, b : (N,) arrays
+        Cell ends.
+    start, guess : (lo, hi) pairs of shape (m, N)
+
+    Returns
+    -------
+    enclosure : (lo, hi) of shape (m, N), the whole line where ``ok`` is False
+    ok : (N,) bool
+    """
+    h = b - a
+    t_box = widen(a, b)
+    box = guess
+    width = box[1] - box[0]
+    box = (box[0] - width, box[1] + width)
+    n = h.size
+    ok = np.zeros(n, dtype=bool)
+    out = (np.full_like(box[0], -np.inf), np.full_like(box[1], np.inf))
+    step = (np.zeros_like(h), h)
+    for _ in range(iterations):
+        (dy,) = rhs(t_box, box, *extra)
+        inc = mul_rows(dy, step)
+        new = widen(start[0] + inc[0], start[1] + inc[1])
+        inside = np.all((new[0] >= box[0]) & (new[1] <= box[1]), axis=0) & np.all(
+            np.isfinite(new[0]) & np.isfinite(new[1]), axis=0
+        )
+        closed = inside & ~ok
+        out = (np.where(closed, new[0], out[0]), np.where(closed, new[1], out[1]))
+        ok |= inside
+        if ok.all():
+            break
+        grow = new[1] - new[0]
+        grown = hull(box, new)
+        box = (np.where(ok, box[0], grown[0] - grow), np.where(ok, box[1], grown[1] + grow))
+    return out, ok

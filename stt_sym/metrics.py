@@ -22,6 +22,11 @@ class Metrics:
     disturbance may push x out of T again before t_c while the tube still allows it).
     ``min_clearance`` is the signed L∞ distance to the nearest obstacle (negative: inside one).
     ``effort_l2`` = ∫_0^{t_c} ‖u‖² dt (trapezoidal rule on the output grid).
+    ``between_samples``: "proven" when the run was shown free of collisions and tube exits over
+    every output interval (:mod:`stt_sym.intersample`), "violated" when a point between samples
+    collides or leaves the tube, "undecided" when refinement could not decide some interval; a
+    run is satisfied only when it is "proven". Collisions, clearance and max |e| include the
+    points re-simulated between samples.
     """
 
     satisfied: bool
@@ -37,15 +42,26 @@ class Metrics:
     peak_u: float
     finite: bool
     step_time_us: dict
+    between_samples: str = "not checked"
 
     def to_dict(self) -> dict:
         return asdict(self)
 
 
 def evaluate(
-    spec: Spec, t: np.ndarray, x: np.ndarray, u: np.ndarray, e: np.ndarray | None, step_times: np.ndarray
+    spec: Spec,
+    t: np.ndarray,
+    x: np.ndarray,
+    u: np.ndarray,
+    e: np.ndarray | None,
+    step_times: np.ndarray,
+    *,
+    between=None,
 ) -> Metrics:
-    """Metrics of a trajectory sampled at times ``t`` (N,), states ``x`` and inputs ``u`` (N, n)."""
+    """Metrics of a trajectory sampled at times ``t`` (N,), states ``x`` and inputs ``u`` (N, n).
+
+    ``between`` (an :class:`stt_sym.intersample.InterSample`) adds what happens between samples.
+    """
     finite = bool(np.all(np.isfinite(x)) and np.all(np.isfinite(u)))
     in_t = np.all((x >= spec.target.lo_array) & (x <= spec.target.hi_array), axis=1)
     t_c = spec.t_c
@@ -74,7 +90,24 @@ def evaluate(
         if st.size
         else {"median": None, "p99": None}
     )
+    verdict = "not checked"
+    if between is not None:
+        collided = collided or between.collided
+        if finite:
+            min_clear = min(min_clear, between.min_clearance)
+        if between.max_abs_e is not None and max_e is not None and finite:
+            max_e = max(max_e, between.max_abs_e)
+            inside = bool(max_e < 1) and not between.left_tube
+        verdict = (
+            "proven"
+            if between.proven
+            else "violated"
+            if (between.collided or between.left_tube)
+            else "undecided"
+        )
     satisfied = bool(reached and stayed and not collided and finite and (inside is not False))
+    if between is not None:
+        satisfied = satisfied and verdict == "proven"
     return Metrics(
         satisfied,
         reached,
@@ -89,4 +122,5 @@ def evaluate(
         peak,
         finite,
         steps,
+        verdict,
     )

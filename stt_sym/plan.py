@@ -386,14 +386,31 @@ def plan_for(spec: Spec, *, rule: str | None = None) -> Plan:
                 gap, bad = _clearance(candidate, spec, _grid(spec, detours))
                 candidate = dataclasses.replace(candidate, clearance=gap)
                 best_gap = max(best_gap, gap)
-                if rule == "paper" or not bad:
+                if rule == "paper":
                     return candidate
+                if not bad:
+                    # The search grid can step over a fast bend: the sound certifier decides.
+                    bad = _uncertified_obstacles(candidate, system)
+                    if not bad:
+                        return candidate
                 last_failure = PlanError(
                     "no combination of detours keeps the tube clear of "
                     + ", ".join(f"unsafe[{j}]" for j in bad)
                     + f" (best clearance {best_gap:.3g}); expected obstacles the tube can pass one at a time"
                 )
     raise last_failure or PlanError("no avoidance plan found")  # every path above records a reason
+
+
+def _uncertified_obstacles(plan: Plan, system) -> list[int]:
+    """Obstacles the combined closed-form tube of ``plan`` is not proven to avoid ([] if none)."""
+    from stt_sym.certify import certify
+    from stt_sym.tubes import build_tube
+
+    cert = certify(build_tube(plan, "closed-form"), system=system)
+    if cert.certified:
+        return []
+    hit = [int(k[1:]) - 1 for k in cert.extras.get("intersected", {})]
+    return hit or list(range(len(plan.spec.unsafe)))
 
 
 def _ranked_product(options, limit: int = 4096):

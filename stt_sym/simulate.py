@@ -12,6 +12,7 @@ Controller compute time per step is measured on the same calls in both paths.
 
 from __future__ import annotations
 
+import itertools
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -22,11 +23,13 @@ import numpy as np
 
 from stt_sym.control import STTController
 from stt_sym.disturbances import Disturbance, disturbance_for
+from stt_sym.errors import SpecError
+from stt_sym.intersample import check_between_samples
 from stt_sym.metrics import Metrics, evaluate
 from stt_sym.spec import Spec
 from stt_sym.systems import ControlAffineSystem, system_for
 
-__all__ = ["SimulationResult", "Trajectory", "simulate"]
+__all__ = ["MAX_SAMPLES", "SimulationResult", "Trajectory", "check_sample_count", "simulate"]
 
 
 @dataclass(frozen=True)
@@ -102,6 +105,7 @@ def simulate(
     t_end = t_end if t_end is not None else spec.simulation.horizon * spec.t_c
     dt = dt or spec.simulation.dt
     n_steps = max(1, round(t_end / dt))
+    check_sample_count(t_end, dt)
     ts = np.linspace(0.0, n_steps * dt, n_steps + 1)
     is_stt = isinstance(controller, STTController)
     use_sampled = (not is_stt) if sampled is None else sampled
@@ -113,9 +117,27 @@ def simulate(
     else:
         traj, step_times, notes = _continuous(spec, controller, system, disturbance, ts, progress, rtol, atol)
         path = "continuous (CVODES)"
+    between = check_between_samples(spec, system, disturbance, controller, traj, sampled=use_sampled)
+    if between.undecided is not None:
+        a, b = between.undecided
+        notes.append(f"between samples: undecided on t ∈ [{a:.6g}, {b:.6g}] s (refinement budget exhausted)")
     wall = time.perf_counter() - t0
-    metrics = evaluate(spec, traj.t, traj.x, traj.u, traj.e, step_times)
+    metrics = evaluate(spec, traj.t, traj.x, traj.u, traj.e, step_times, between=between)
     return SimulationResult(name, traj, metrics, wall, path, tuple(notes))
+
+
+#: Largest number of output samples of one run (memory: ~(3n + nz) · 8 bytes each, plus the tube).
+MAX_SAMPLES = 2_000_000
+
+
+def check_sample_count(t_end: float, dt: float) -> None:
+    """Refuse, before allocating anything, a run with more than :data:`MAX_SAMPLES` samples."""
+    count = t_end / dt
+    if not np.isfinite(count) or count > MAX_SAMPLES:
+        raise SpecError(
+            f"simulation: {t_end:.6g} s / dt={dt:.6g} s = {count:.3g} samples exceeds the cap of "
+            f"{MAX_SAMPLES:.0e}; expected a larger simulation.dt or a shorter simulation.horizon"
+        )
 
 
 def _tube_fields(controller: STTController, ts, zs):
@@ -131,35 +153,43 @@ def _continuous(spec, ctrl: STTController, system, dist, ts, progress, rtol, ato
     zdot = tube.rhs_expr(t, z)
     X = ca.vertcat(x, z)
     dae = {"x": X, "t": t, "ode": ca.vertcat(xdot, zdot)}
-    opts = {"reltol": rtol, "abstol": atol, "max_num_steps": 500000, "max_step_size": 0.5 * spec.tube.v}
     X0 = np.concatenate([spec.x0_array, tube.z0])
     n = spec.n
     notes = []
-    # Integrate in chunks so a progress bar can advance; CVODES restarts at chunk ends only.
-    chunks = np.array_split(np.arange(1, ts.size), 20)
-    out = [X0]
+    # Segments: 20 for the progress bar, cut again at the tube's feature windows. Inside a window
+    # the step is bounded by v/2 (a tanh ramp cannot be stepped over); outside it is free.
+    o = spec.tube
+    pad = 40 * o.v + o.delta_t
+    windows = [(f - pad, f + pad) for f in tube.feature_times()]
+    cuts = {float(ts[c[-1]]) for c in np.array_split(np.arange(1, ts.size), 20) if c.size}
+    cuts |= {w for win in windows for w in win if ts[0] < w < ts[-1]}
+    edges = sorted(cuts | {float(ts[0]), float(ts[-1])})
+    out = np.full((ts.size, X0.size), np.nan)
+    out[0] = X0
     cur = X0
-    t_prev = ts[0]
-    for chunk in chunks:
-        if chunk.size == 0:
-            continue
-        grid = ts[chunk]
-        integ = ca.integrator("closed_loop", "cvodes", dae, float(t_prev), grid.tolist(), opts)
+    for lo, hi in itertools.pairwise(edges):
+        idx = np.flatnonzero((ts > lo) & (ts <= hi))
+        grid = ts[idx].tolist()
+        if not grid or grid[-1] < hi:
+            grid.append(hi)
+        stiff = any(a <= 0.5 * (lo + hi) <= b for a, b in windows)
+        opts = {"reltol": rtol, "abstol": atol, "max_num_steps": 500000}
+        if stiff:
+            opts["max_step_size"] = 0.5 * o.v
+        integ = ca.integrator("closed_loop", "cvodes", dae, float(lo), grid, opts)
         try:
             res = integ(x0=cur)["xf"].full().T
-        except RuntimeError as exc:  # the integrator gave up: record, pad with NaN, report
-            notes.append(f"integrator failed after t={t_prev:.3f} s: {str(exc).splitlines()[0]}")
-            res = np.full((grid.size, X0.size), np.nan)
-            out.extend(res)
-            for c in chunks[len(out) :]:
-                out.extend(np.full((c.size, X0.size), np.nan))
+        except RuntimeError as exc:  # the integrator gave up: record it; the rest stays NaN
+            notes.append(f"integration failed after t={lo:.6g} s: {_first_line(exc)}")
             break
-        out.extend(res)
-        cur, t_prev = res[-1], grid[-1]
+        if not np.all(np.isfinite(res)):
+            notes.append(f"integration produced non-finite states after t={lo:.6g} s")
+            break
+        out[idx] = res[: idx.size]
+        cur = res[-1]
         if progress:
-            progress(t_prev / ts[-1])
-    Xs = np.array(out[: ts.size])
-    xs, zs = Xs[:, :n], Xs[:, n:]
+            progress(hi / ts[-1])
+    xs, zs = out[:, :n], out[:, n:]
     F = ctrl.function
     us, es, times = np.zeros_like(xs), np.zeros_like(xs), np.zeros(ts.size)
     for k in range(ts.size):
@@ -167,8 +197,17 @@ def _continuous(spec, ctrl: STTController, system, dist, ts, progress, rtol, ato
         r = F(ts[k], xs[k], zs[k])
         times[k] = time.perf_counter() - c0
         us[k], es[k] = r[0].full().ravel(), r[1].full().ravel()
-    lo, up = _tube_fields(ctrl, ts, zs)
+    bad = ~np.all(np.isfinite(xs), axis=1)
+    us[bad] = np.nan
+    es[bad] = np.nan
+    lo, up = _tube_fields(ctrl, ts, np.where(np.isfinite(zs), zs, 0.0))
     return Trajectory(ts, xs, us, lo, up, es, zs), times, notes
+
+
+def _first_line(exc: BaseException) -> str:
+    lines = [ln.strip() for ln in str(exc).splitlines() if ln.strip()]
+    tail = [ln for ln in lines if "CV_" in ln or "returned" in ln]
+    return (tail[-1] if tail else lines[-1] if lines else type(exc).__name__)[:200]
 
 
 def _sampled(spec, ctrl, system, dist, ts, progress):
