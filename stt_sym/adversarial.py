@@ -28,7 +28,7 @@ def adversarial_spec(seed: int) -> Spec:
     unsafe: list[Box] = []
 
     def add(lo, hi):
-        box = Box(tuple(lo), tuple(hi), name=f"unsafe[{len(unsafe)}]")
+        box = Box(tuple(lo), tuple(hi), name=f"U{len(unsafe) + 1}")
         if not (box.intersects(initial) or box.intersects(target)):
             unsafe.append(box)
 

@@ -1,7 +1,8 @@
 """Command-line interface: ``stt-sym check | run | demo | codegen | derivatives | specs``.
 
-Exit codes: 0 success (plan certified / task satisfied), 1 valid input but the tube is not
-certified or the task not satisfied, 2 invalid input (one-line error on stderr, nothing written).
+Exit codes: 0 success (tube certified and, for ``run``, task satisfied); 1 valid input but no
+certified plan, the tube not certified (or undecided), the integration failed or the task not
+met; 2 invalid input. Every failure is one line on stderr, and nothing is written.
 A SPEC argument is a TOML file or the name of a built-in task (``stt-sym specs`` lists them).
 """
 
@@ -17,7 +18,7 @@ import tempfile
 from contextlib import contextmanager
 from pathlib import Path
 
-from stt_sym.errors import SpecError
+from stt_sym.errors import PlanError, SpecError
 from stt_sym.spec import (
     SMOOTH_MODES,
     TUBE_KINDS,
@@ -68,23 +69,23 @@ def write_json(path: Path, data) -> None:
 def staged_output(out: Path):
     """Write into a temporary folder and move the files into ``out`` only when all succeeded."""
     out = Path(out)
+    if out.exists() and not out.is_dir():
+        raise SpecError(f"--out={out}: exists and is not a folder; expected a folder to write into")
     parent = out.resolve().parent
     parent.mkdir(parents=True, exist_ok=True)
     tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.", dir=parent))
     try:
         yield tmp
-    except BaseException:
+        out.mkdir(parents=True, exist_ok=True)
+        for item in tmp.iterdir():
+            dest = out / item.name
+            if dest.is_dir():
+                shutil.rmtree(dest)
+            elif dest.exists():
+                dest.unlink()
+            shutil.move(str(item), str(dest))
+    finally:
         shutil.rmtree(tmp, ignore_errors=True)
-        raise
-    out.mkdir(parents=True, exist_ok=True)
-    for item in tmp.iterdir():
-        dest = out / item.name
-        if dest.is_dir():
-            shutil.rmtree(dest)
-        elif dest.exists():
-            dest.unlink()
-        shutil.move(str(item), str(dest))
-    tmp.rmdir()
 
 
 def _progress_bar(total_label: str, enabled: bool):
@@ -154,20 +155,53 @@ def cmd_check(args) -> int:
     cert = certify(build_tube(plan, kind, mode=args.mode))
     print()
     print(cert.summary())
+    if not cert.certified:
+        print(f"stt-sym: not certified: {cert.reason}", file=sys.stderr)
     return EXIT_OK if cert.certified else EXIT_FAILED
 
 
 def cmd_run(args) -> int:
+    from stt_sym.simulate import check_sample_count
+
     spec = resolve_spec(args.spec)
     if args.rule:
         spec = spec.with_options(rule=args.rule)
+    check_sample_count(spec.simulation.horizon * spec.t_c, spec.simulation.dt)
+    _check_out(Path(args.out))
     syn, result = _run_one(spec, args.tube, args.mode, show_progress=not args.quiet)
     with staged_output(Path(args.out)) as tmp:
         data = _result_dict(spec, syn, result)
         write_json(tmp / "result.json", data)
         _figures(spec, [result], tmp)
     _print_rows([data])
-    return EXIT_OK if result.satisfied else EXIT_FAILED
+    if not syn.certificate.certified:
+        print(f"stt-sym: tube not certified: {syn.certificate.reason}", file=sys.stderr)
+    elif not result.satisfied:
+        print(f"stt-sym: task not met: {_why_not(result)}", file=sys.stderr)
+    return EXIT_OK if result.satisfied and syn.certificate.certified else EXIT_FAILED
+
+
+def _check_out(out: Path) -> None:
+    if out.exists() and not out.is_dir():
+        raise SpecError(f"--out={out}: exists and is not a folder; expected a folder to write into")
+
+
+def _why_not(result) -> str:
+    m = result.metrics
+    if not m.finite:
+        return "; ".join(result.notes) or "the state became non-finite"
+    reasons = []
+    if m.collided:
+        reasons.append(f"collided (clearance {m.min_clearance:.3g})")
+    if m.inside_tube is False:
+        reasons.append(f"left the tube (max|e| = {m.max_abs_e:.3g})")
+    if not m.reached:
+        reasons.append("did not reach T by t_c")
+    elif not m.stayed:
+        reasons.append("did not stay in T")
+    if m.between_samples == "undecided":
+        reasons.append("undecided between samples")
+    return ", ".join(reasons + list(result.notes)) or "not satisfied"
 
 
 def _print_rows(rows) -> None:
@@ -411,6 +445,9 @@ def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     try:
         return args.func(args)
+    except PlanError as exc:  # valid input, but no certified plan exists
+        print(f"stt-sym: no certified plan: {exc}", file=sys.stderr)
+        return EXIT_FAILED
     except SpecError as exc:
         print(f"stt-sym: error: {exc}", file=sys.stderr)
         return EXIT_INVALID

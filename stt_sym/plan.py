@@ -219,11 +219,8 @@ class Plan:
 def _analyse(spec: Spec, j: int, s_lo, t_lo, w, d_u, delta) -> ObstacleAnalysis:
     u = spec.unsafe[j]
     n, t_c = spec.n, spec.t_c
-    inflate = [0.0 if np.isinf(u.lo[i]) else d_u for i in range(n)]
-    ivs = tuple(
-        overlap_interval(s_lo[i], t_lo[i], w[i], u.lo[i] - inflate[i], u.hi[i] + inflate[i], t_c)
-        for i in range(n)
-    )
+    # d_U inflates every finite face; an infinite one stays infinite (a half-space keeps its face).
+    ivs = tuple(overlap_interval(s_lo[i], t_lo[i], w[i], u.lo[i] - d_u, u.hi[i] + d_u, t_c) for i in range(n))
     window = _intersect(ivs)
     holds: list[Interval | None] = []
     eligible = []
@@ -354,7 +351,7 @@ def plan_for(spec: Spec, *, rule: str | None = None) -> Plan:
             ]
             if not cands:
                 last_failure = PlanError(
-                    f"unsafe[{a.index}]: no dimension can hold the tube clear of it with Δ={delta:g} s "
+                    f"U{a.index + 1}: no dimension can hold the tube clear of it with Δ={delta:g} s "
                     f"(every other dimension overlaps it during the hold window, or the window leaves "
                     f"no room Δ inside (0, t_c)); expected a dimension in which it can be passed"
                 )
@@ -370,7 +367,7 @@ def plan_for(spec: Spec, *, rule: str | None = None) -> Plan:
                 if detours is None:
                     a, b, k = conflict
                     last_failure = PlanError(
-                        f"unsafe[{a[0]}] and unsafe[{b[0]}]: detours in dimension {k} overlap in time "
+                        f"U{a[0] + 1} and U{b[0] + 1}: detours in x{k + 1} overlap in time "
                         f"on opposite sides and cannot be merged; expected holds separated by 2Δ="
                         f"{2 * delta:g} s"
                     )
@@ -395,7 +392,7 @@ def plan_for(spec: Spec, *, rule: str | None = None) -> Plan:
                         return candidate
                 last_failure = PlanError(
                     "no combination of detours keeps the tube clear of "
-                    + ", ".join(f"unsafe[{j}]" for j in bad)
+                    + ", ".join(f"U{j + 1}" for j in bad)
                     + f" (best clearance {best_gap:.3g}); expected obstacles the tube can pass one at a time"
                 )
     raise last_failure or PlanError("no avoidance plan found")  # every path above records a reason

@@ -35,6 +35,16 @@ __all__ = [
 ]
 
 TUBE_KINDS = ("smooth", "closed-form", "circumvent")
+#: Largest |coordinate| of a finite set bound (beyond it a tube's width has too few bits).
+MAX_COORDINATE = 1e12
+#: Deadlines outside this range [s] are refused (subnormal or astronomically long).
+MIN_T_C, MAX_T_C = 1e-6, 1e9
+#: A tube narrower than this times (1 + the largest |coordinate| of S, T) is numerically meaningless.
+MIN_RELATIVE_WIDTH = 1e-9
+#: Tube time scales (v, δt, Δ) below this times t_c have no distinct floating-point times.
+MIN_RELATIVE_TIME = 1e-12
+#: Largest gain κ: beyond it u = -κ ξ ε overflows near the tube's boundary.
+MAX_KAPPA = 1e6
 SMOOTH_MODES = ("guarded", "paper")
 DIMENSION_RULES = ("safe", "paper")
 SIDES = ("auto", "L", "U")
@@ -47,12 +57,17 @@ def _vector(name: str, value: Any, *, allow_inf: bool) -> tuple[float, ...]:
     out = []
     for i, v in enumerate(value):
         if isinstance(v, bool) or not isinstance(v, (int, float, np.integer, np.floating)):
-            raise SpecError(f"{name}[{i}]: expected a number, got {v!r}")
+            raise SpecError(f"{name} (x{i + 1}): expected a number, got {v!r}")
         v = float(v)
         if math.isnan(v):
-            raise SpecError(f"{name}[{i}]: NaN is not a valid bound")
+            raise SpecError(f"{name} (x{i + 1}): NaN is not a valid bound")
         if math.isinf(v) and not allow_inf:
-            raise SpecError(f"{name}[{i}]={v}: expected a finite number")
+            raise SpecError(f"{name} (x{i + 1})={v}: expected a finite number")
+        if math.isfinite(v) and abs(v) > MAX_COORDINATE:
+            raise SpecError(
+                f"{name} (x{i + 1})={v:g}: expected |value| <= {MAX_COORDINATE:g} (beyond it doubles lose "
+                f"the resolution a tube needs)"
+            )
         out.append(v)
     if not out:
         raise SpecError(f"{name}: expected at least one entry, got an empty list")
@@ -99,9 +114,9 @@ class Box:
             )
         for i, (a, b) in enumerate(zip(lo, hi)):
             if a > b:
-                raise SpecError(f"{self.name}: lo[{i}]={a:g} > hi[{i}]={b:g}")
+                raise SpecError(f"{self.name}: lo={a:g} > hi={b:g} in x{i + 1}")
             if a == b:
-                raise SpecError(f"{self.name}: lo[{i}]=hi[{i}]={a:g} is a degenerate (empty) box")
+                raise SpecError(f"{self.name}: lo=hi={a:g} in x{i + 1} is a degenerate (empty) box")
         object.__setattr__(self, "lo", lo)
         object.__setattr__(self, "hi", hi)
 
@@ -209,6 +224,10 @@ class ControllerSettings:
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "kappa", _positive("controller.kappa", self.kappa))
+        if self.kappa > MAX_KAPPA:
+            raise SpecError(
+                f"controller.kappa={self.kappa:g}: expected a gain <= {MAX_KAPPA:g} (u overflows beyond)"
+            )
         e = _positive("controller.e_max", self.e_max)
         if e >= 1:
             raise SpecError(f"controller.e_max={e!r}: expected a value in (0, 1)")
@@ -285,7 +304,7 @@ class Spec:
         unsafe = tuple(self.unsafe)
         for j, u in enumerate(unsafe):
             if u.n != n:
-                raise SpecError(f"unsafe[{j}]: has {u.n} dimensions, initial has {n}")
+                raise SpecError(f"U{j + 1}: has {u.n} dimensions, initial has {n}")
         object.__setattr__(self, "unsafe", unsafe)
         if self.x0 is None:
             object.__setattr__(self, "x0", tuple(self.initial.center.tolist()))
@@ -295,12 +314,14 @@ class Spec:
         object.__setattr__(self, "x0", x0)
         for i, (a, v, b) in enumerate(zip(self.initial.lo, x0, self.initial.hi)):
             if not a < v < b:
-                raise SpecError(f"x0[{i}]={v:g}: expected a value strictly inside initial ({a:g}, {b:g})")
+                raise SpecError(
+                    f"x0 (x{i + 1})={v:g}: expected a value strictly inside initial ({a:g}, {b:g})"
+                )
         for j, u in enumerate(unsafe):
             if self.initial.intersects(u):
-                raise SpecError(f"unsafe[{j}]: meets the initial set; expected S and U disjoint")
+                raise SpecError(f"U{j + 1}: meets the initial set; expected S and U disjoint")
             if self.target.intersects(u):
-                raise SpecError(f"unsafe[{j}]: meets the target set; expected T and U disjoint")
+                raise SpecError(f"U{j + 1}: meets the target set; expected T and U disjoint")
         if self.tube.sides and len(self.tube.sides) != len(unsafe):
             raise SpecError(
                 f"tube.sides: has {len(self.tube.sides)} entries, expected one per obstacle ({len(unsafe)})"
@@ -314,9 +335,42 @@ class Spec:
             w = 2 * min(d_s[i], d_t[i])
             if not d_s[i] < w:
                 raise SpecError(
-                    f"x0[{i}]={x0[i]:g}: lies on the boundary of the tube at t=0 (d_S={d_s[i]:g} >= "
+                    f"x0 (x{i + 1})={x0[i]:g}: lies on the boundary of the tube at t=0 (d_S={d_s[i]:g} >= "
                     f"width {w:g}); expected x0 closer to the centre of initial or a larger target"
                 )
+        self._check_numerics()
+
+    def _check_numerics(self) -> None:
+        """Refuse parameters whose ratios leave the tube without meaning in double precision."""
+        t_c, o = self.t_c, self.tube
+        if not MIN_T_C <= t_c <= MAX_T_C:
+            raise SpecError(f"t_c={t_c:g}: expected a deadline in [{MIN_T_C:g}, {MAX_T_C:g}] s")
+        scale = 1.0 + max(
+            float(np.max(np.abs(np.concatenate([b.lo_array, b.hi_array]))))
+            for b in (self.initial, self.target)
+        )
+        w = self.width
+        for i in range(self.n):
+            if w[i] < MIN_RELATIVE_WIDTH * scale:
+                raise SpecError(
+                    f"x0 (x{i + 1})={self.x0[i]:g}: the tube would be {w[i]:.3g} wide in x{i + 1} (twice the "
+                    f"distance of x0 to the edge of initial or half the width of target), expected at least "
+                    f"{MIN_RELATIVE_WIDTH:g} × (1 + largest |coordinate|) = {MIN_RELATIVE_WIDTH * scale:.3g}"
+                )
+        for name in ("v", "delta_t", "delta"):
+            value = getattr(o, name)
+            if value < MIN_RELATIVE_TIME * t_c:
+                raise SpecError(
+                    f"tube.{name}={value:g}: expected at least {MIN_RELATIVE_TIME:g} × t_c = "
+                    f"{MIN_RELATIVE_TIME * t_c:.3g} s (a shorter ramp has no distinct times at this t_c)"
+                )
+        if self.unsafe and 2 * o.delta >= t_c:
+            raise SpecError(
+                f"tube.delta={o.delta:g}: a detour needs two transitions of Δ inside (0, t_c); "
+                f"expected tube.delta below t_c/2 = {t_c / 2:g} s"
+            )
+        if self.simulation.dt >= t_c:
+            raise SpecError(f"simulation.dt={self.simulation.dt:g}: expected a step below t_c={t_c:g} s")
 
     @property
     def n(self) -> int:
@@ -426,7 +480,7 @@ def spec_from_dict(data: dict, *, name: str = "task") -> Spec:
         t_c=data["t_c"],
         initial=_box("initial", data["initial"], allow_inf=False),
         target=_box("target", data["target"], allow_inf=False),
-        unsafe=tuple(_box(f"unsafe[{j}]", u, allow_inf=True) for j, u in enumerate(unsafe_tables)),
+        unsafe=tuple(_box(f"U{j + 1}", u, allow_inf=True) for j, u in enumerate(unsafe_tables)),
         x0=data.get("x0"),
         name=str(data.get("name", name)),
         **kwargs,

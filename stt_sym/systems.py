@@ -103,7 +103,7 @@ class ControlAffineSystem:
                 lo, hi = self.region_lo[i], self.region_hi[i]
                 if not (lo < box.lo[i] and box.hi[i] < hi):
                     raise SpecError(
-                        f"{label}: [{box.lo[i]:g}, {box.hi[i]:g}] in dimension {i} leaves the region "
+                        f"{label}: [{box.lo[i]:g}, {box.hi[i]:g}] in x{i + 1} leaves the region "
                         f"({lo:.4g}, {hi:.4g}) where model {self.name!r} satisfies Assumption 2"
                     )
 

@@ -12,7 +12,7 @@ SPEC = Spec(
     t_c=10.0,
     initial=Box([0], [1], name="initial"),
     target=Box([9], [10], name="target"),
-    unsafe=(Box([4], [5], name="unsafe[0]"),),
+    unsafe=(Box([4], [5], name="U1"),),
     system=SystemSettings("integrator"),
 )
 T = np.linspace(0, 12, 13)

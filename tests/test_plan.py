@@ -100,7 +100,7 @@ def _two_walls(sides=()):
         t_c=20.0,
         initial=Box([0, 0], [1, 1], name="initial"),
         target=Box([9, 0], [10, 1], name="target"),
-        unsafe=(Box([3, -3], [4, 0.6], name="unsafe[0]"), Box([4.5, 0.4], [5.5, 4], name="unsafe[1]")),
+        unsafe=(Box([3, -3], [4, 0.6], name="U1"), Box([4.5, 0.4], [5.5, 4], name="U2")),
         system=SystemSettings("integrator"),
         tube=TubeSettings(kind="closed-form", delta=1.0, delta_t=0.2, v=0.05, sides=sides),
     )
@@ -110,7 +110,7 @@ def test_detours_that_cannot_be_separated_are_refused():
     plan = plan_for(_two_walls())  # auto sides: merged onto one side
     assert len(plan.detours) == 1 and plan.detours[0].obstacles == (0, 1)
     assert certify(build_tube(plan, "closed-form")).certified
-    with pytest.raises(PlanError, match=r"unsafe\[0\] and unsafe\[1\]: detours in dimension 1 overlap"):
+    with pytest.raises(PlanError, match=r"U1 and U2: detours in x2 overlap"):
         plan_for(_two_walls(sides=("L", "U")))
 
 

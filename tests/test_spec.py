@@ -48,23 +48,23 @@ def test_builtin_case_study_matches_the_paper(paper_spec):
 @pytest.mark.parametrize(
     ("make", "pattern"),
     [
-        (lambda: box([1, 0], [0, 1]), r"box: lo\[0\]=1 > hi\[0\]=0"),
-        (lambda: box([0, 1], [1, 1]), r"lo\[1\]=hi\[1\]=1 is a degenerate"),
-        (lambda: box([0, math.nan], [1, 1]), r"box.lo\[1\]: NaN"),
-        (lambda: box([0, 0], [1, math.inf]), r"box.hi\[1\]=inf: expected a finite"),
+        (lambda: box([1, 0], [0, 1]), r"box: lo=1 > hi=0 in x1"),
+        (lambda: box([0, 1], [1, 1]), r"lo=hi=1 in x2 is a degenerate"),
+        (lambda: box([0, math.nan], [1, 1]), r"box.lo \(x2\): NaN"),
+        (lambda: box([0, 0], [1, math.inf]), r"box.hi \(x2\)=inf: expected a finite"),
         (lambda: box([0], [1, 1]), r"lo has 1 entries but hi has 2"),
         (lambda: box([], []), r"box.lo: expected at least one entry"),
         (lambda: simple(t_c=0.0), r"t_c=0.0: expected a finite number > 0"),
         (lambda: simple(t_c=-1), r"t_c=-1"),
         (lambda: simple(target=box([9, 9, 0], [10, 10, 1], "target")), r"target: has 3 dimensions"),
-        (lambda: simple(x0=[2.0, 0.5]), r"x0\[0\]=2: expected a value strictly inside initial"),
+        (lambda: simple(x0=[2.0, 0.5]), r"x0 \(x1\)=2: expected a value strictly inside initial"),
         (lambda: simple(x0=[0.5]), r"x0: has 1 entries, expected 2"),
-        (lambda: simple(unsafe=(box([0.5, 0.5], [2, 2], "unsafe[0]"),)), r"unsafe\[0\]: meets the initial"),
-        (lambda: simple(unsafe=(box([8, 8], [9.5, 9.5], "unsafe[0]"),)), r"unsafe\[0\]: meets the target"),
-        (lambda: simple(unsafe=(box([4, 4, 4], [5, 5, 5], "unsafe[0]"),)), r"unsafe\[0\]: has 3 dimensions"),
+        (lambda: simple(unsafe=(box([0.5, 0.5], [2, 2], "U1"),)), r"U1: meets the initial"),
+        (lambda: simple(unsafe=(box([8, 8], [9.5, 9.5], "U1"),)), r"U1: meets the target"),
+        (lambda: simple(unsafe=(box([4, 4, 4], [5, 5, 5], "U1"),)), r"U1: has 3 dimensions"),
         (
             lambda: simple(target=box([9, 9], [9.2, 9.2], "target")),
-            r"x0\[0\]=0.5: lies on the boundary of the tube at t=0",
+            r"x0 \(x1\)=0.5: lies on the boundary of the tube at t=0",
         ),
     ],
 )
@@ -88,15 +88,15 @@ def test_bad_values_give_one_line_errors_naming_the_field(make, pattern):
         ),
         (lambda s: s.replace("t_c = 80.0", "tc = 80.0"), r"unknown key 'tc'; did you mean 't_c'"),
         (lambda s: s.replace("[initial]", "[initial\n"), r"malformed TOML"),
-        (lambda s: s.replace("lo = [1.5, 0.5, -inf]", "lo = [1.5, nan, -inf]"), r"unsafe\[0\].lo\[1\]: NaN"),
+        (lambda s: s.replace("lo = [1.5, 0.5, -inf]", "lo = [1.5, nan, -inf]"), r"U1.lo \(x2\): NaN"),
         (
             lambda s: s.replace("lo = [1.5, 0.5, -inf]", "lo = [1.5, 0.5, -inf]\nlow = 1"),
-            r"unknown key 'unsafe\[0\].low'; did you mean 'lo'",
+            r"unknown key 'U1.low'; did you mean 'lo'",
         ),
         (lambda s: s.replace("delta = 4.0", 'delta = "big"'), r"tube.delta: expected a number, got 'big'"),
         (
             lambda s: s.replace("hi = [0.5, 0.5, 0.5]", "hi = [0.5, 0.5, 2.0]"),
-            r"initial: \[-0.5, 2\] in dimension 2 leaves the region",
+            r"initial: \[-0.5, 2\] in x3 leaves the region",
         ),
     ],
 )
@@ -113,6 +113,6 @@ def test_missing_file_is_a_spec_error(tmp_path):
 
 def test_unreachable_target_violates_assumption_3():
     # Ŝ = [0, 1]² meets the x1-range of one obstacle and the x2-range of the other.
-    blocked = simple(unsafe=(box([0.1, 5], [0.9, 6], "unsafe[0]"), box([5, 0.1], [6, 0.9], "unsafe[1]")))
+    blocked = simple(unsafe=(box([0.1, 5], [0.9, 6], "U1"), box([5, 0.1], [6, 0.9], "U2")))
     with pytest.raises(PlanError, match=r"initial: no dimension of its inner box .*Assumption 3"):
         plan_for(blocked)

@@ -94,7 +94,7 @@ def _thin_obstacle_spec(thickness):
         t_c=10.0,
         initial=Box([0, 0], [1, 1], name="initial"),
         target=Box([20, 0], [21, 1], name="target"),
-        unsafe=(Box([10, 0.2], [10 + thickness, 0.3], name="unsafe[0]"),),
+        unsafe=(Box([10, 0.2], [10 + thickness, 0.3], name="U1"),),
         system=SystemSettings("integrator"),
         tube=TubeSettings(kind="closed-form", rule="paper", delta=1.0, delta_t=0.2, v=0.05),
     )
