@@ -227,7 +227,7 @@ def _analyse(spec: Spec, j: int, s_lo, t_lo, w, d_u, delta) -> ObstacleAnalysis:
     for k in range(n):
         jk = _intersect([ivs[i] for i in range(n) if i != k]) if n > 1 else (0.0, t_c)
         holds.append(jk)
-        bounded = np.isfinite(u.lo[k]) and np.isfinite(u.hi[k])
+        bounded = np.isfinite(u.lo[k]) or np.isfinite(u.hi[k])  # at least one face to pass
         if window is not None and bounded and jk is not None and jk[0] >= delta and jk[1] <= t_c - delta:
             eligible.append(k)
     paper_dim = None
@@ -248,7 +248,7 @@ def _level(spec: Spec, j: int, k: int, side: str, w) -> float:
 
 def _candidate(spec, a: ObstacleAnalysis, k, side, hold, delta, s_lo, t_lo, w, region):
     psi = _level(spec, a.index, k, side, w)
-    if not (region[0][k] < psi and psi + w[k] < region[1][k]):
+    if not np.isfinite(psi) or not (region[0][k] < psi and psi + w[k] < region[1][k]):
         return None
     d = Detour((a.index,), k, side, psi, hold[0] - delta, hold[0], hold[1], hold[1] + delta)
     r = [geo.rho(t, s_lo[k], t_lo[k], spec.t_c) for t in (d.t1, d.t_on, d.t_off, d.t2)]

@@ -166,7 +166,9 @@ def draw_input_norms(ax, spec: Spec, results: Sequence[SimulationResult], *, log
     ax.axvline(spec.t_c, color="gray", ls="--", lw=0.8)
     if log:
         ax.set_yscale("log")
-        peak = max(float(np.linalg.norm(r.trajectory.u, axis=1).max()) for r in results)
+        norms = [np.linalg.norm(r.trajectory.u, axis=1) for r in results]
+        finite = [n[np.isfinite(n)] for n in norms]
+        peak = max((float(n.max()) for n in finite if n.size), default=1.0)
         ax.set_ylim(bottom=max(peak, 1e-12) * 1e-4)  # the tail below is the exact decay to rest
     ax.set_xlabel("t [s]")
     ax.set_ylabel("‖u(t)‖")

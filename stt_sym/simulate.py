@@ -118,7 +118,7 @@ def simulate(
         traj, step_times, notes = _continuous(spec, controller, system, disturbance, ts, progress, rtol, atol)
         path = "continuous (CVODES)"
     between = check_between_samples(spec, system, disturbance, controller, traj, sampled=use_sampled)
-    if between.undecided is not None:
+    if between.undecided is not None and np.all(np.isfinite(traj.x)):
         a, b = between.undecided
         notes.append(f"between samples: undecided on t ∈ [{a:.6g}, {b:.6g}] s (refinement budget exhausted)")
     wall = time.perf_counter() - t0
@@ -173,7 +173,7 @@ def _continuous(spec, ctrl: STTController, system, dist, ts, progress, rtol, ato
         if not grid or grid[-1] < hi:
             grid.append(hi)
         stiff = any(a <= 0.5 * (lo + hi) <= b for a, b in windows)
-        opts = {"reltol": rtol, "abstol": atol, "max_num_steps": 500000}
+        opts = {"reltol": rtol, "abstol": atol, "max_num_steps": 500000, "disable_internal_warnings": True}
         if stiff:
             opts["max_step_size"] = 0.5 * o.v
         integ = ca.integrator("closed_loop", "cvodes", dae, float(lo), grid, opts)
@@ -206,7 +206,7 @@ def _continuous(spec, ctrl: STTController, system, dist, ts, progress, rtol, ato
 
 def _first_line(exc: BaseException) -> str:
     lines = [ln.strip() for ln in str(exc).splitlines() if ln.strip()]
-    tail = [ln for ln in lines if "CV_" in ln or "returned" in ln]
+    tail = [ln[ln.index("CVode returned") :] if "CVode returned" in ln else ln for ln in lines if "CV_" in ln]
     return (tail[-1] if tail else lines[-1] if lines else type(exc).__name__)[:200]
 
 

@@ -216,7 +216,7 @@ class Tube(ABC):
             inside = ts[(ts > lo) & (ts <= hi)]
             grid = inside.tolist() if inside.size and inside[-1] == hi else [*inside.tolist(), hi]
             stiff = any(a <= 0.5 * (lo + hi) <= b for a, b in windows)
-            opts = {"reltol": rtol, "abstol": atol, "max_num_steps": 100000}
+            opts = {"reltol": rtol, "abstol": atol, "max_num_steps": 100000, "disable_internal_warnings": True}
             if stiff:
                 opts["max_step_size"] = 0.5 * o.v
             dae = {"x": self._z, "t": self._t, "ode": self._exprs[1]}
@@ -254,5 +254,5 @@ def _merge(intervals):
 
 def _first_line(exc: BaseException) -> str:
     lines = [ln for ln in str(exc).splitlines() if ln.strip()]
-    tail = [ln for ln in lines if "CV_" in ln or "returned" in ln]
+    tail = [ln[ln.index("CVode returned") :] if "CVode returned" in ln else ln for ln in lines if "CV_" in ln]
     return (tail[-1] if tail else lines[-1] if lines else type(exc).__name__).strip()

@@ -1,0 +1,166 @@
+"""Every bad-input class: its exit code, one line on stderr naming the field, nothing left behind."""
+
+from __future__ import annotations
+
+import pytest
+
+from stt_sym import builtin_spec_path
+from stt_sym.cli import main
+
+BASE = """t_c = 10.0
+[initial]
+lo = [0.0, 0.0]
+hi = [1.0, 1.0]
+[target]
+lo = [9.0, 9.0]
+hi = [10.0, 10.0]
+[[unsafe]]
+lo = [4.0, 4.0]
+hi = [6.0, 6.0]
+[system]
+model = "integrator"
+[tube]
+kind = "closed-form"
+delta = 1.0
+delta_t = 0.2
+v = 0.05
+"""
+
+CASES = [
+    # (name, edit of BASE, command, exit code, needle in the one stderr line)
+    (
+        "x0 next to the edge",
+        lambda s: s.replace("t_c = 10.0", "t_c = 10.0\nx0 = [1e-12, 0.5]"),
+        "run",
+        2,
+        "x0 (x1)=1e-12: the tube would be 2e-12 wide in x1",
+    ),
+    ("kappa overflows", lambda s: s + "[controller]\nkappa = 1e308\n", "run", 2, "controller.kappa=1e+308"),
+    (
+        "start box 1e-300 wide",
+        lambda s: s.replace("hi = [1.0, 1.0]", "hi = [1e-300, 1.0]"),
+        "run",
+        2,
+        "the tube would be 1e-300 wide in x1",
+    ),
+    (
+        "ramp below the time resolution",
+        lambda s: s.replace("t_c = 10.0", "t_c = 1e9").replace("v = 0.05", "v = 1e-9"),
+        "check",
+        2,
+        "tube.v=1e-09: expected at least 1e-12 × t_c",
+    ),
+    ("dt = 1e-9", lambda s: s + "[simulation]\ndt = 1e-9\n", "run", 2, "exceeds the cap of 2e+06"),
+    ("horizon = 1e9", lambda s: s + "[simulation]\nhorizon = 1e9\n", "run", 2, "exceeds the cap of 2e+06"),
+    ("t_c = 1e5 at dt 0.02", lambda s: s.replace("t_c = 10.0", "t_c = 1e5"), "run", 2, "5.5e+06 samples"),
+    (
+        "target bound 1e308",
+        lambda s: s.replace("hi = [10.0, 10.0]", "hi = [1e308, 10.0]"),
+        "check",
+        2,
+        "target.hi (x1)=1e+308: expected |value| <= 1e+12",
+    ),
+    (
+        "subnormal t_c",
+        lambda s: s.replace("t_c = 10.0", "t_c = 5e-324"),
+        "check",
+        2,
+        "expected a deadline in",
+    ),
+    (
+        "dt above t_c",
+        lambda s: s + "[simulation]\ndt = 20\n",
+        "run",
+        2,
+        "simulation.dt=20: expected a step below t_c",
+    ),
+    (
+        "t_c = 1e-6 with the default Δ",
+        lambda s: s.replace("t_c = 10.0", "t_c = 1e-6"),
+        "check",
+        2,
+        "tube.delta=1: a detour needs two transitions",
+    ),
+    (
+        "a wall across the whole space",
+        lambda s: s.replace("lo = [4.0, 4.0]", "lo = [4.0, -inf]").replace(
+            "hi = [6.0, 6.0]", "hi = [6.0, inf]"
+        ),
+        "check",
+        1,
+        "no certified plan: U1",
+    ),
+    (
+        "lo > hi",
+        lambda s: s.replace("lo = [4.0, 4.0]", "lo = [7.0, 4.0]"),
+        "check",
+        2,
+        "U1: lo=7 > hi=6 in x1",
+    ),
+    ("NaN bound", lambda s: s.replace("lo = [4.0, 4.0]", "lo = [4.0, nan]"), "check", 2, "U1.lo (x2): NaN"),
+]
+
+
+def _run(tmp_path, capsys, text, command):
+    spec = tmp_path / "task.toml"
+    spec.write_text(text)
+    out = tmp_path / "out"
+    argv = [command, str(spec)] + (["--out", str(out), "--quiet"] if command == "run" else [])
+    rc = main(argv)
+    err = capsys.readouterr().err
+    return rc, err, out
+
+
+@pytest.mark.parametrize(("name", "edit", "command", "code", "needle"), CASES, ids=[c[0] for c in CASES])
+def test_bad_input_class(tmp_path, capsys, name, edit, command, code, needle):
+    rc, err, out = _run(tmp_path, capsys, edit(BASE), command)
+    assert rc == code, err
+    lines = [ln for ln in err.splitlines() if ln.strip()]
+    assert len(lines) == 1 and needle in lines[0], err
+    assert not out.exists()
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["task.toml"]  # no staging folder either
+
+
+def test_out_naming_a_file_exits_2_and_leaves_nothing(tmp_path, capsys):
+    target = tmp_path / "result.txt"
+    target.write_text("keep me")
+    rc = main(["run", str(builtin_spec_path("paper_case")), "--out", str(target), "--quiet"])
+    err = capsys.readouterr().err
+    assert rc == 2 and "exists and is not a folder" in err and len(err.strip().splitlines()) == 1
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["result.txt"] and target.read_text() == "keep me"
+
+
+def test_a_run_whose_integration_fails_exits_1_with_a_note(tmp_path, capsys):
+    text = BASE + '[disturbance]\nkind = "random"\nbound = 1e6\n'
+    rc, err, out = _run(tmp_path, capsys, text, "run")
+    assert rc == 1
+    lines = [ln for ln in err.splitlines() if ln.strip()]
+    assert len(lines) == 1 and "task not met" in lines[0] and "integration failed" in lines[0], err
+
+
+def test_an_uncertified_tube_exits_1_even_when_simulated(tmp_path, capsys):
+    rc = main(["run", "paper_case", "--mode", "paper", "--out", str(tmp_path / "o"), "--quiet"])
+    err = capsys.readouterr().err
+    assert rc == 1 and "tube not certified: (ii) Γ(t_c) ⊂ T: violated" in err
+
+
+def test_half_infinite_obstacles_keep_d_u_on_their_finite_face():
+    from stt_sym import build_tube, certify, plan_for
+    from stt_sym.spec import spec_from_dict
+
+    def task(lo_x2):
+        return spec_from_dict(
+            {
+                "t_c": 30.0,
+                "initial": {"lo": [0.0, 0.0], "hi": [1.0, 1.0]},
+                "target": {"lo": [9.0, 0.0], "hi": [10.0, 1.0]},
+                "unsafe": [{"lo": [4.0, lo_x2], "hi": [6.0, 0.02]}],
+                "system": {"model": "integrator"},
+            }
+        )
+
+    for lo_x2 in (-float("inf"), -3.0):  # the half-infinite obstacle and its finite twin
+        plan = plan_for(task(lo_x2))
+        assert len(plan.detours) == 1  # 0.03 from the tube: inside d_U, so it needs a detour
+        cert = certify(build_tube(plan, "closed-form"))
+        assert cert.certified and cert.condition("(iii)").margin >= 0.05 - 1e-9
