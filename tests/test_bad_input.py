@@ -132,7 +132,7 @@ def test_out_naming_a_file_exits_2_and_leaves_nothing(tmp_path, capsys):
 
 def test_a_run_whose_integration_fails_exits_1_with_a_note(tmp_path, capsys):
     text = BASE + '[disturbance]\nkind = "random"\nbound = 1e6\n'
-    rc, err, out = _run(tmp_path, capsys, text, "run")
+    rc, err, _out = _run(tmp_path, capsys, text, "run")
     assert rc == 1
     lines = [ln for ln in err.splitlines() if ln.strip()]
     assert len(lines) == 1 and "task not met" in lines[0] and "integration failed" in lines[0], err

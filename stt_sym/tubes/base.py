@@ -216,7 +216,8 @@ class Tube(ABC):
             inside = ts[(ts > lo) & (ts <= hi)]
             grid = inside.tolist() if inside.size and inside[-1] == hi else [*inside.tolist(), hi]
             stiff = any(a <= 0.5 * (lo + hi) <= b for a, b in windows)
-            opts = {"reltol": rtol, "abstol": atol, "max_num_steps": 100000, "disable_internal_warnings": True}
+            opts = {"reltol": rtol, "abstol": atol, "max_num_steps": 100000}
+            opts["disable_internal_warnings"] = True
             if stiff:
                 opts["max_step_size"] = 0.5 * o.v
             dae = {"x": self._z, "t": self._t, "ode": self._exprs[1]}
