@@ -3,7 +3,7 @@
     e_i = (2 x_i - (γ_U,i + γ_L,i)) / (γ_U,i - γ_L,i),   ε_i = ln((1 + e_i) / (1 - e_i)),
     ξ = 4 diag(1 / (γ_d,i (1 - e_i²))),   γ_d,i = γ_U,i - γ_L,i.
 
-The law uses neither f nor g: only the tube and the measured state. Singular points (DESIGN §2.10):
+The law uses neither f nor g: only the tube and the measured state. Singular points (docs/design.md §2.10):
 |e_i| ≥ 1 means the state has left the tube and the guarantee is already lost; the law then
 saturates e at ±e_max (default 1 - 1e-9) so u stays finite, and raises the output ``violation``.
 A non-finite input (NaN, ±inf) is mapped to the saturated value the same way and also flagged, and

@@ -35,7 +35,7 @@ def progress(t, t_c: float, ops=NUMPY):
 
 
 def rho(t, s_lo, t_lo, t_c: float, ops=NUMPY):
-    """Reachability margin ρ_i(t) = Ŝlo_i + (T̂lo_i - Ŝlo_i) r(t) (DESIGN §2.1, paper eq. (rho))."""
+    """Reachability margin ρ_i(t) = Ŝlo_i + (T̂lo_i - Ŝlo_i) r(t) (docs/design.md §2.1, paper eq. (rho))."""
     return s_lo + (t_lo - s_lo) * progress(t, t_c, ops)
 
 
@@ -51,7 +51,7 @@ def rho_dot_paper(t, s_lo, t_lo, t_c: float):
 
 
 def warp_inverse(r: float, t_c: float) -> float:
-    """Time at which r(t) = r: t = a / (1 + a) t_c with a = atanh(r) (DESIGN §2.3); r clamped to [0, 1]."""
+    """Time at which r(t) = r: t = a / (1 + a) t_c with a = atanh(r) (docs/design.md §2.3); r clamped to [0, 1]."""
     if r <= 0.0:
         return 0.0
     if r >= 1.0:

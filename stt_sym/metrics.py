@@ -1,4 +1,4 @@
-"""What "works" means for a run (DESIGN §3), computed the same way for every method."""
+"""What "works" means for a run (docs/design.md §3), computed the same way for every method."""
 
 from __future__ import annotations
 

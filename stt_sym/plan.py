@@ -3,17 +3,17 @@
 Pure numbers, no CasADi (the geometry is evaluated through :mod:`stt_sym.geometry` with NumPy).
 For each obstacle U^(j) the plan computes
 
-* the per-dimension intersection intervals I_i in closed form (DESIGN §2.3),
+* the per-dimension intersection intervals I_i in closed form (docs/design.md §2.3),
 * [t_lower, t_upper] = ∩_i I_i (paper eq. (time_bounds)); empty means no detour is needed,
 * the *detour*: dimension k, side M ∈ {L, U}, level ψ (the value of γ_L,k on the hold) and the
   times t1 < t_on ≤ t_off < t2 of the transitions and the hold.
 
-The default *safe* dimension rule (DESIGN §2.4) holds dimension k clear of U over
+The default *safe* dimension rule (docs/design.md §2.4) holds dimension k clear of U over
 J_k = ∩_{i≠k} I_i, the whole time every other dimension overlaps U. The paper's argmax/argmin rule
 (eq. (argmin_argmax)) is selectable with ``rule="paper"``; it holds only over [t_lower, t_upper] and
 is shown to fail on the paper's own case study (paper/NOTES.md).
 
-Detours interact (DESIGN §2.6), so the safe rule searches over the alternatives (eligible
+Detours interact (docs/design.md §2.6), so the safe rule searches over the alternatives (eligible
 dimensions, sides, a shorter Δ, merging holds of one dimension) and keeps the first combination
 whose *combined* closed-form tube keeps clear of every obstacle.
 """
@@ -89,7 +89,7 @@ def signed_gap(lo, hi, u_lo, u_hi):
 def overlap_interval(
     s_lo: float, t_lo: float, w: float, u_lo: float, u_hi: float, t_c: float
 ) -> Interval | None:
-    """Closed-form I = {t ∈ [0, t_c] : ρ(t) < u_hi and ρ(t) + w > u_lo} (DESIGN §2.3).
+    """Closed-form I = {t ∈ [0, t_c] : ρ(t) < u_hi and ρ(t) + w > u_lo} (docs/design.md §2.3).
 
     ρ = s_lo + (t_lo - s_lo) r(t) is monotone in t, so I is an interval whose ends are the times
     at which ρ crosses the levels u_lo - w and u_hi, obtained from the inverse warp. The returned
@@ -146,7 +146,7 @@ class Plan:
         return [geo.rho(t, self.s_lo[i], self.t_lo[i], self.spec.t_c, ops) for i in range(self.n)]
 
     def closed_form_lower(self, t, ops=geo.NUMPY):
-        """γ_L,i(t) of the closed-form tube (DESIGN §2.8): ρ_k + Σ b_j (ψ_j - ρ_k) per dimension."""
+        """γ_L,i(t) of the closed-form tube (docs/design.md §2.8): ρ_k + Σ b_j (ψ_j - ρ_k) per dimension."""
         lower = self.rho(t, ops)
         for d in self.detours:
             r = lower[d.dim]
@@ -304,7 +304,7 @@ def _clearance(plan_like: Plan, spec: Spec, t: np.ndarray) -> tuple[float, list[
 
 
 def plan_for(spec: Spec, *, rule: str | None = None) -> Plan:
-    """Plan the detours of a task (DESIGN §2.3–2.6).
+    """Plan the detours of a task (docs/design.md §2.3–2.6).
 
     Parameters
     ----------
@@ -356,7 +356,7 @@ def plan_for(spec: Spec, *, rule: str | None = None) -> Plan:
                     f"no room Δ inside (0, t_c)); expected a dimension in which it can be passed"
                 )
                 break
-            # Prefer the shortest hold window, then the smaller displacement (DESIGN §2.4–2.5).
+            # Prefer the shortest hold window, then the smaller displacement (docs/design.md §2.4–2.5).
             cands.sort(key=lambda c: (c[1].t_off - c[1].t_on, c[0]))
             options.append(cands)
         else:

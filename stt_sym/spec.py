@@ -168,9 +168,9 @@ class TubeSettings:
     kind : {"smooth", "closed-form", "circumvent"}
     mode : {"guarded", "paper"}
         Only for ``kind="smooth"``: the paper's adaptive ODE literally, or with the guards of
-        DESIGN §2.7.
+        docs/design.md §2.7.
     rule : {"safe", "paper"}
-        Dimension rule of the avoidance plan (DESIGN §2.4).
+        Dimension rule of the avoidance plan (docs/design.md §2.4).
     delta : float
         Transition margin Δ [s] before and after each hold (paper: Δ).
     delta_t : float
@@ -329,7 +329,7 @@ class Spec:
         from stt_sym.systems import system_for
 
         system_for(self).check_spec(self)
-        # x0 strictly inside Γ(0) (DESIGN §2.2): needs d_S,i < w_i.
+        # x0 strictly inside Γ(0) (docs/design.md §2.2): needs d_S,i < w_i.
         d_s, d_t = self.d_s, self.d_t
         for i in range(n):
             w = 2 * min(d_s[i], d_t[i])

@@ -1,4 +1,4 @@
-"""Circumvent-function tube: the step-like baseline the paper improves on (DESIGN §2.9).
+"""Circumvent-function tube: the step-like baseline the paper improves on (docs/design.md §2.9).
 
 The paper gives no formula for the earlier method, so this is a reconstruction:
 γ_L,k = ρ_k + c(t) (ψ - ρ_k) with c(t) = s(t - t_on + τ) - s(t - t_off - τ) and

@@ -1,4 +1,4 @@
-"""Closed-form smooth tube (ours, DESIGN §2.8): no ODE, no drift, a static controller u(t, x).
+"""Closed-form smooth tube (ours, docs/design.md §2.8): no ODE, no drift, a static controller u(t, x).
 
 γ_L,k(t) = ρ_k(t) + b(t) (ψ - ρ_k(t)), with b a C^∞ bump (0 before t1, 1 on the hold, 0 after t2)
 whose transitions use the symmetric tanh warp of :func:`stt_sym.geometry.smooth_step`. Theorem 1

@@ -9,7 +9,7 @@ towards the references h1 (onto the hold level ψ by t_on) and h2 (back to ρ_k 
 dimensions follow ρ_i in closed form. Several detours in one dimension are combined by the product
 of their α1 weights (each is 1 away from its own detour), which the paper leaves open.
 
-Two modes (DESIGN §2.7, paper/NOTES.md):
+Two modes (docs/design.md §2.7, paper/NOTES.md):
 
 ``paper``
     The equations as printed. The singular denominators (t_on - t) and (t2 - t) are kept with
