@@ -51,7 +51,7 @@ def rho_dot_paper(t, s_lo, t_lo, t_c: float):
 
 
 def warp_inverse(r: float, t_c: float) -> float:
-    """Time at which r(t) = r: t = a / (1 + a) t_c, a = atanh(r) (docs/design.md §2.3); r in [0, 1] to [0, 1]."""
+    """Time at which r(t) = r: t = a/(1 + a) t_c, a = atanh(r), r clamped to [0, 1] (docs/design.md §2.3)."""
     if r <= 0.0:
         return 0.0
     if r >= 1.0:
