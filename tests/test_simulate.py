@@ -42,11 +42,16 @@ def test_case_study_is_satisfied(runs, case, label, paper_spec):
 
 @pytest.mark.slow
 def test_paper_mode_outcome_is_the_measured_one(runs):
-    """The literal ODE's tube ends beside T (drift 0.288 in x2), so the robot, inside it, misses T."""
+    """The robot stays inside the literal ODE's tube, and that tube fails the task.
+
+    The literal ODE has non-unique solutions past t_lower (paper/NOTES.md), so *how* it fails
+    depends on the integration: integrated on its own it ends beside T (drift 0.288 in x2);
+    integrated jointly with the closed loop it passes through U3 at t ≈ 35.4 s.
+    """
     for case in ("nominal", "disturbed"):
         m = runs[case, "smooth (paper)"].metrics
-        assert m.inside_tube and not m.collided
-        assert not m.reached and not m.satisfied
+        assert m.inside_tube and not m.satisfied
+        assert m.collided or not m.stayed
 
 
 @pytest.mark.slow
