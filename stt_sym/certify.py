@@ -197,7 +197,7 @@ class _Enclosures:
         m = 0.5 * (a + b)
         h = b - a
         N = a.size
-        t_box = widen(a, b)
+        t_box = (a, b)  # the cell ends are exact floats: the cell itself needs no widening
         ok = np.ones(N, dtype=bool)
         if tube.nz:
             times = np.unique(np.concatenate([a, m, b]))

@@ -27,7 +27,7 @@ from dataclasses import dataclass
 import casadi as ca
 import numpy as np
 
-from stt_sym.intervals import IntervalFunction, hull, picard, widen
+from stt_sym.intervals import IntervalFunction, hull, picard
 from stt_sym.plan import signed_gap
 from stt_sym.systems import rk4_states
 
@@ -131,7 +131,7 @@ class _Problem:
             sep = np.where(np.isnan(sep), -np.inf, sep)
             good &= sep.max(axis=0) > 0
         if self.tube is not None and good.any():
-            (elo, ehi), *_ = self.e_box(widen(a, b), xbox, zbox)
+            (elo, ehi), *_ = self.e_box((a, b), xbox, zbox)
             good &= np.all((elo > -1) & (ehi < 1), axis=0)
         return good
 

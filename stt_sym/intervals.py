@@ -419,7 +419,7 @@ def picard(rhs: IntervalFunction, a, b, start: Interval, guess: Interval, *extra
     ok : (N,) bool
     """
     h = b - a
-    t_box = widen(a, b)
+    t_box = (a, b)  # the cell ends are exact floats: the cell itself needs no widening
     box = guess
     width = box[1] - box[0]
     box = (box[0] - width, box[1] + width)

@@ -106,3 +106,19 @@ class SmoothTube(Tube):
                 adaptive = adaptive + a2 * phi1 + a3 * phi2
             out.append(alpha1_prod * rho_dot + adaptive)
         return ca.vertcat(*out) if out else ca.SX.zeros(0, 1)
+
+    def feature_times(self) -> np.ndarray:
+        """The base feature times plus geometric sequences approaching t_on and t2 from the left.
+
+        The adaptive gains 2/(t_end - t) grow without bound towards t_end (floored at 1e-6 t_c); a
+        cell there is enclosed only when it is shorter than about (t_end - t)/2, so the cells start
+        geometric instead of being found by splitting round after round.
+        """
+        eps = 1e-6 * self.t_c
+        extra = []
+        for d in self.plan.detours:
+            for end, span in ((d.t_on, d.t_on - d.t1), (d.t2, d.t2 - d.t_off)):
+                k = np.arange(1, int(np.ceil(np.log2(max(span / eps, 2.0)))) + 1)
+                extra.extend(end - span * 0.5**k)
+        times = np.concatenate([super().feature_times(), np.asarray(extra, dtype=float)])
+        return np.unique(np.clip(times, 0.0, self.t_c))
