@@ -1,98 +1,123 @@
-"""Receding-horizon MPC baseline for the reach-avoid-stay tasks of :mod:`stt_sym`.
+"""Robust receding-horizon MPC baseline for the reach-avoid-stay tasks of :mod:`stt_sym`.
 
-Unlike the STT controller, MPC *uses the model*: it solves, every ``dt_mpc`` seconds, a
-nonlinear program on the nominal plant ẋ = f(x) + g(x) u (no disturbance) of the task's built-in
-system (:func:`stt_sym.systems.system_for`), and applies the first input of the plan.
+Unlike the STT controller, MPC *uses the nominal model* ẋ = f(x) + g(x) u of the task's built-in
+system (:func:`stt_sym.systems.system_for`) and the stated disturbance bound w̄ (‖w‖∞ ≤ w̄). It is
+run the way robust MPC is usually run on a sampled-data plant: a nonlinear program re-solved from
+the measured state every ``solve_period`` (10 Hz by default), constraints tightened by the error
+tube that an ancillary feedback guarantees, and that feedback applied at every control call in
+between (tube MPC).
 
-The NLP (built once, re-solved with new parameters):
+**The NLP** (built once, re-solved with new parameters), on a fixed non-uniform grid
+0 = τ_0 < τ_1 < … < τ_N of prediction times (:func:`prediction_grid`): the first interval is
+``first_interval`` (default: the solve period) and the lengths grow geometrically, h_k = h_0 ρ^k,
+so that τ_N = ``horizon`` (default t_c: from the start the horizon reaches the deadline; the whole
+detour round the obstacles is in the first plan). Fine near the start, where the plan is applied;
+coarse far out, where it only shapes the cost-to-go.
 
-* **multiple shooting**, N intervals of length h = ``dt_mpc``; on each, u is constant and the
-  nominal model is integrated by RK4 with ``rk4_substeps`` substeps (the simulator holds u the
-  same way, so the prediction matches the sampled-data plant up to RK4 error);
-* **cost** Σ_k h (‖x_k − c‖²_Q + r ‖u_k‖²) + q_f ‖x_N − c‖²_Q with c the centre of T,
-  Q = q · diag(``state_weights``) and, by default, q_f = √(q r) · diag(``state_weights``): the
-  exact infinite-horizon cost-to-go of the continuous-time LQ problem of the single integrator
-  ẋ = u (the omni robot is one in its body frame, and ‖R(x₃) u‖ = ‖u‖);
-* **obstacles**: each box U (its bounded dimensions only; the task's obstacles are unbounded in
-  the heading) is replaced by a superellipse Σ_i |(x_i − m_i)/a_i|^p ≥ 1 written smoothly as
-  ((Σ_i ((x_i − m_i)²/a_i²)^(p/2)) + ε)^(1/p) ≥ 1, with a_i = d^(1/p) h_i + ``obstacle_margin``
-  (h_i the half-widths, d the number of bounded dimensions): d^(1/p) puts the box's corners on
-  the superellipse, the margin strictly outside it. The p-th root keeps the constraint of
-  order one and its gradient away from zero inside the obstacle (a plain Σ|·|^p ≥ 1 is flat near
-  the centre, where a straight-line initial guess may start). It is imposed at every node x_k and,
-  with ``interior_checks``, at the interior RK4 substep states of every interval (h/4 apart by
-  default), so that the robot cannot jump over a thin obstacle between two nodes (without them it
-  did, with r = 5: at ≈ 5 m/s it crossed the 0.5 m wide U¹ within one 0.5 s interval, both
-  nodes outside);
-* **deadline (time-to-go aware)**: at every node whose time t + k h is ≥ t_c, x_k must lie in T
-  shrunk by ``target_margin`` (a fraction of T's half-widths). Before t_c enters the horizon, only
-  the cost pulls x towards c; after t_c every node must stay in T (regulation to c);
-* **validity region** of the model (omni: |x₃| < π/2) shrunk by ``region_margin``;
-* every state constraint is **softened** by a nonnegative slack per node and constraint group,
-  penalised by ``slack_l1`` · s + ``slack_l2`` · s² (exact L1 penalty: zero slack whenever a
-  feasible plan exists and the multipliers are below ``slack_l1``), so the NLP is always
-  feasible; only |u_i| ≤ ``u_max`` (optional) is hard.
+* multiple shooting; on interval k the input u_k is constant and the model is integrated by
+  ``rk4_substeps`` RK4 steps (:func:`stt_sym.systems.rk4_states`, the plant's own scheme);
+* cost Σ_k h_k (‖x_k − c‖²_Q + r ‖u_k‖²) + q_f ‖x_N − c‖²_Q + slack penalties, with c the centre
+  of T, Q = q·diag(``state_weights``) and by default q_f = √(q r)·diag(``state_weights``), the
+  exact infinite-horizon cost-to-go of the LQ problem of ẋ = u (the omni robot is a single
+  integrator in its body frame and ‖R(x₃) u‖ = ‖u‖);
+* **obstacles**: the one cover of the baselines (:mod:`comparisons.obstacles`), the
+  corner-covering superellipse h(x) = ‖(x − m)/a‖_p − 1 ≥ 0, of each box *inflated by the tube
+  radius* r(τ) of the row's prediction time τ (the extension e of the covering is recomputed
+  for the inflated half-widths, so that the inflated box — every state within r of the planned
+  one — is covered; adding r to the axes alone leaves its corners outside) plus
+  ``obstacle_margin``. Imposed at every node and, with ``interior_checks``, at every interior RK4
+  substep state, so the plan cannot jump over a thin obstacle between two nodes;
+* **deadline (time-to-go aware terminal sets)**: every node whose absolute time t + τ_k is ≥ t_c
+  must lie in T shrunk by ``target_margin`` (a fraction of T's half-widths) plus r(τ_k). Before
+  t_c enters the horizon only the cost pulls x to c; afterwards every node must stay in T;
+* the model's validity region (omni: |x₃| < π/2) shrunk by ``region_margin`` + r(τ);
+* **per-row slacks**: every state-constraint row (each node and each interior check, each
+  obstacle; one per dimension for the target and region boxes, whose two sides cannot both be
+  violated) has its own slack s ≥ 0 with penalty ``slack_l1``·s + ``slack_l2``·s². With a slack
+  shared by a node and its interior checks, a state pushed inside the margin would make the whole
+  interval's violation free up to that depth; with one slack per row every row pays for its own
+  violation, so the plan pushes away. The exact L1 penalty keeps s = 0 whenever a feasible plan
+  exists and the multipliers stay below ``slack_l1``; the NLP is always feasible (only the
+  optional |u_i| ≤ ``u_max`` is hard).
 
-Decision variables and constraints are laid out in stage order ([x_k, u_k, s_k] per stage; per
-stage the gap-closing constraint x_{k+1} = F(x_k, u_k) first, then the stage's path
-constraints; s_N at the end), which is what fatrop's automatic structure detection needs
-(``structure_detection='auto'`` with the ``equality`` flags passed to nlpsol). The same NLP is
-given unchanged to IPOPT. Every constraint is a row of g (no lbx/ubx), so both solvers see the
-same problem.
+Variables and constraints are laid out in stage order ([x_k, u_k, s_k]; per stage the
+gap-closing x_{k+1} = F(x_k, u_k) first, then the stage's path rows), which fatrop's
+``structure_detection='auto'`` needs; IPOPT gets the same NLP.
 
-Defaults and why:
+**Robust tightening** (constraint tightening of Chisci, Rossiter & Zappa, "Systems with persistent
+disturbances: predictive control with restricted constraints", Automatica 2001, with the
+ancillary feedback of tube MPC, Mayne, Seron & Raković, "Robust model predictive control of
+constrained linear systems with bounded disturbances", Automatica 2005). Between re-solves the
+controller applies, at every call (control period δ, the input held for δ),
 
-* ``horizon=40``, ``dt_mpc=0.5`` s: a 20 s look-ahead. In the paper case the wall U³ is 8 m long
-  and the robot has to go around its end: with the default weights it travels at 2.2 → 0.9 m/s
-  and reaches the wall's top corner ≈ 7 s after the start, so the whole detour and the approach to
-  T fit in the first horizon (a short horizon with a distance cost is the classic way to get stuck
-  in front of a wall), and t_c enters the horizon 20 s before t_c. h = 0.5 s keeps the NLP small
-  (40 stages × (3 states + 3 inputs + slacks)); the interior checks bound the spacing of the
-  collision checks by h/4 · speed ≈ 0.3 m, below the obstacles' widths.
-* **re-solve once per MPC step**: the simulator calls the controller every 0.02 s; the plan is
-  re-solved only when a new step of length ``dt_mpc`` starts, and its first input is held until
-  then. This is exactly the ZOH the NLP's discretisation assumes (the plan is consistent with
-  what is applied) and costs 1/25 of re-solving at every call (4400 NLPs over the 88 s run of the
-  paper case). Without disturbance the open-loop prediction over one step is exact up to RK4
-  error, so re-solving faster would gain nothing.
-* ``q=1``, ``r=20``: time constant √(r/q) ≈ 4.5 s of the unconstrained integrator LQ (initial
-  speed ≈ distance / 4.5 s, reduced by the obstacles). This sets the effort scale; it was chosen so
-  that the peak input in the paper case (measured 2.4) is of the order of the STT controller's
-  (3.0, README), which keeps effort comparisons meaningful. ``u_max=None``: no hard input bound
-  (the robot's model has none, and the NLP is then feasible by construction); pass e.g.
-  ``u_max=1.0`` to bound each input component.
-* ``slack_l1=1e3``, ``slack_l2=1e2``: well above the multipliers of the normalised constraints
-  in the paper case, yet not so large that fatrop's (unscaled) dual-infeasibility test stalls:
-  with 1e4 / 1e4 fatrop reached IPOPT's solution but stopped on the iteration limit with a dual
-  infeasibility of ≈ 4e-4 on the cold start and on 17 of 177 solves.
-* ``solver='fatrop'`` (tolerance 1e-6, 300 iterations), with IPOPT (same tolerance, MUMPS) as the
-  alternative: see :data:`FATROP_OPTIONS` / :data:`IPOPT_OPTIONS`; both print nothing. On the
-  paper case both solve all 177 NLPs; fatrop is ≈ 2× faster (median ≈ 9 ms vs ≈ 21 ms).
+    u = g(x)⁻¹ [ f(x̄) − f(x) + g(x̄) ū − K (x − x̄) ],
 
-Warm start: each solve starts from the previous plan shifted by one step (last control
-repeated, last state propagated by F); the very first solve (and the first after
-:meth:`reset`) starts from the straight line from x to c with the matching constant input.
-A solve whose status is not success (or that returns non-finite values) is recorded, and the
-controller then falls back to the shifted previous plan (its next input); if there is no previous
-plan it applies u = 0 for that step (a non-converged iterate can be far off) and warm-starts the
-next attempt from the failed solve's last iterate. Every solve is recorded in
-:attr:`MPCController.solves`, every fall-back in :attr:`MPCController.fallbacks`, and
-:attr:`MPCController.notes` summarises them (copied by :func:`stt_sym.simulate.simulate`).
+with (x̄, ū) the current plan at the call's time and K = ``feedback_gain``. It cancels the model
+terms of the error e = x − x̄, so per component e_{j+1} = (1 − Kδ) e_j + ∫w over one hold, and
+from e = 0 at a re-solve (the NLP starts at the measured state) |e_i(τ)| ≤ w̄ δ Σ_{i<j}(1 − Kδ)^i
+≤ w̄ · min(τ, 1/K) for Kδ ≤ 1, at every instant between samples too. The tightening at
+prediction time τ is therefore
+
+    r(τ) = w̄ · min(τ, 1/K)              (K > 0; needs K · control_period ≤ 1),
+    r(τ) = w̄ · min(τ, solve_period)     (K = 0: the plan's input is held; only the worst drift
+                                         between two re-solves is covered, not the later ones).
+
+For a state-dependent g (omni: the heading rotates g within a hold) the cancellation is exact
+only at the sampling instants; the difference is second order in δ and is what
+``obstacle_margin`` is for. Recursive feasibility follows the cited argument (the shifted plan
+plus the feedback stays inside the tightened sets) up to that approximation and to the slacks.
+
+**Warm start, failures, cold guess.** Each solve starts from the previous plan moved onto the
+new grid (states interpolated at the new node times, inputs taken at the interval midpoints,
+last input and state held beyond the old horizon; the first node is the measured state).
+The cold guess (first solve, and the first retry) is the planner's tube centre re-timed to
+constant speed (:func:`comparisons.reference.tube_centre_guess`, ``guess="tube"``) or the
+straight line to c (``guess="line"``), with the matching inputs. When a solve fails (status not
+success or a non-finite result) the controller retries from the cold guess with the same solver,
+then with IPOPT from the warm guess, and only then falls back to the previous plan (tracked with
+the ancillary feedback) or, with no plan at all, to u = 0. Every decision is recorded in
+:attr:`MPCController.decisions` (time, status, success, wall time including retries, retries).
+
+**Fast solves.** With ``jit=True`` the NLP's functions are JIT-compiled (CasADi ``jit`` with the
+shell compiler, gcc ``-O2``) and the compiled solver is serialised with the binary embedded into
+a cache directory (``STT_SYM_CACHE`` or the system temp dir) keyed by a hash of the NLP, the
+options and the CasADi version, so later controllers — in this or any worker process — load it
+in milliseconds instead of recompiling. Measured timings are in ``python -m comparisons.bench``.
 """
 
 from __future__ import annotations
 
+import dataclasses
+import hashlib
+import json
 import math
+import os
+import shutil
+import tempfile
 import time
+from collections.abc import Mapping
+from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Any, NamedTuple
 
 import casadi as ca
 import numpy as np
 
+from comparisons.obstacles import Superellipse, obstacle_covers, superellipse_extension
+from stt_sym.errors import SpecError
 from stt_sym.spec import Spec
 from stt_sym.systems import ControlAffineSystem, rk4_states, system_for
 
-__all__ = ["FATROP_OPTIONS", "IPOPT_OPTIONS", "MPCController", "SolveRecord", "superellipse_axes"]
+__all__ = [
+    "FATROP_OPTIONS",
+    "IPOPT_OPTIONS",
+    "Decision",
+    "MPCController",
+    "MPCSettings",
+    "prediction_grid",
+    "robust_covers",
+    "tube_radius",
+]
 
 #: nlpsol options for fatrop (casadi 3.8 interface; the inner dict goes to fatrop itself).
 FATROP_OPTIONS: dict[str, Any] = {
@@ -108,73 +133,290 @@ IPOPT_OPTIONS: dict[str, Any] = {
     "print_time": False,
     "ipopt": {"print_level": 0, "sb": "yes", "max_iter": 300, "tol": 1e-6},
 }
+#: Extra options when the NLP functions are JIT-compiled.
+JIT_OPTIONS: dict[str, Any] = {
+    "jit": True,
+    "compiler": "shell",
+    "jit_options": {"flags": ["-O2"], "verbose": False},
+    "jit_serialize": "embed",
+}
 SOLVERS = ("fatrop", "ipopt")
+GUESSES = ("tube", "line")
+REFERENCES = ("tube", "target")
 
 
-class SolveRecord(NamedTuple):
-    """One NLP solve: time of the call [s], solver status, success flag, wall time [s]."""
+def _bad(name: str, value, expected: str) -> SpecError:
+    return SpecError(f"MPCSettings.{name}={value!r}: expected {expected}")
+
+
+@dataclass(frozen=True)
+class MPCSettings:
+    """Every parameter of the MPC baseline (see the module docstring for the formulation).
+
+    Attributes
+    ----------
+    intervals : int
+        Number N of shooting intervals.
+    horizon : float or None
+        Prediction horizon τ_N [s]; None: t_c (from the start the horizon reaches the deadline).
+    first_interval : float or None
+        Length h_0 of the first interval [s]; None: ``solve_period``.
+    solve_period : float
+        Time between re-solves [s] (≥ 10 Hz by default).
+    feedback_gain : float
+        Ancillary feedback gain K [1/s] applied between re-solves; 0: hold the plan's input.
+    control_period : float or None
+        Period δ at which the controller is called (default: the task's ``simulation.dt``);
+        only used to check K δ ≤ 1, which the tube radius needs.
+    tighten : bool
+        Tighten the constraints by the tube radius r(τ) for the given w̄.
+    q, r : float
+        State and input weights of the stage cost h_k (q ‖x − c‖²_W + r ‖u‖²).
+    q_terminal : float or None
+        Terminal weight (times W); None: √(q r).
+    state_weights : tuple of float or None
+        Diagonal W (None: all ones).
+    u_max : float or None
+        Hard bound |u_i| ≤ u_max (also applied to the tracked input); None: no bound.
+    obstacle_margin : float
+        Margin beyond the (inflated) corner-covering superellipse [state units].
+    superellipse_p : float
+        Exponent p ≥ 2 of the covers (the baselines' common default is 8).
+    target_margin : float
+        Fraction of T's half-widths removed on each side for the deadline rows.
+    region_margin : float
+        Margin kept from the boundary of the model's validity region.
+    slack_l1, slack_l2 : float
+        Penalty weights of the per-row slacks.
+    rk4_substeps : int
+        RK4 steps per interval (the interior checks are at their states).
+    interior_checks : bool
+        Impose the obstacle rows at the interior RK4 states too.
+    solver : {"fatrop", "ipopt"}
+    jit : bool
+        JIT-compile the NLP functions (cached on disk).
+    warm_start : bool
+        Start each solve from the previous plan (False: from the cold guess every time).
+    reference : {"tube", "target"}
+        What the stage cost tracks: the planner's route (the STT tube centre re-timed to constant
+        speed, reaching c at ``arrival`` · t_c) or the target centre c itself (pure regulation).
+    arrival : float
+        Fraction of t_c at which the tube-centre reference reaches c (0 < arrival ≤ 1).
+    guess : {"tube", "line"}
+        Cold guess: the re-timed tube centre (as the reference), or the straight line to c.
+    retry : bool
+        On a failed solve, retry from the cold guess and with IPOPT before falling back.
+    solver_options : mapping or None
+        Merged over the solver's defaults (nested dicts for "fatrop"/"ipopt" key by key).
+    """
+
+    intervals: int = 20
+    horizon: float | None = None
+    first_interval: float | None = None
+    solve_period: float = 0.1
+    feedback_gain: float = 10.0
+    control_period: float | None = None
+    tighten: bool = True
+    q: float = 1.0
+    r: float = 20.0
+    q_terminal: float | None = None
+    state_weights: tuple[float, ...] | None = None
+    u_max: float | None = None
+    obstacle_margin: float = 0.05
+    superellipse_p: float = 8.0
+    target_margin: float = 0.2
+    region_margin: float = 0.1
+    slack_l1: float = 1e3
+    slack_l2: float = 1e2
+    rk4_substeps: int = 4
+    interior_checks: bool = True
+    solver: str = "fatrop"
+    jit: bool = True
+    warm_start: bool = True
+    reference: str = "tube"
+    arrival: float = 0.75
+    guess: str = "tube"
+    retry: bool = True
+    solver_options: Mapping | None = field(default=None, compare=False, hash=False)
+
+    def __post_init__(self) -> None:
+        def integer(name, lo):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < lo:
+                raise _bad(name, v, f"an integer >= {lo}")
+
+        def number(name, *, positive=False, optional=False, upper=None):
+            v = getattr(self, name)
+            if v is None and optional:
+                return
+            ok = isinstance(v, (int, float, np.number)) and not isinstance(v, bool) and math.isfinite(v)
+            ok = ok and (v > 0 if positive else v >= 0) and (upper is None or v < upper)
+            if not ok:
+                rng = "> 0" if positive else ">= 0"
+                extra = f" and < {upper:g}" if upper is not None else ""
+                raise _bad(name, v, f"a finite number {rng}{extra}" + (" or None" if optional else ""))
+
+        integer("intervals", 1)
+        integer("rk4_substeps", 1)
+        for name in ("horizon", "first_interval", "control_period", "u_max", "q_terminal"):
+            number(name, positive=name != "q_terminal", optional=True)
+        number("solve_period", positive=True)
+        for name in ("feedback_gain", "q", "obstacle_margin", "region_margin", "slack_l1", "slack_l2"):
+            number(name)
+        number("r", positive=True)
+        number("target_margin", upper=1.0)
+        if not (isinstance(self.superellipse_p, (int, float)) and 2 <= self.superellipse_p < math.inf):
+            raise _bad("superellipse_p", self.superellipse_p, "a finite exponent >= 2")
+        if self.solver not in SOLVERS:
+            raise _bad("solver", self.solver, f"one of {', '.join(map(repr, SOLVERS))}")
+        if self.reference not in REFERENCES:
+            raise _bad("reference", self.reference, f"one of {', '.join(map(repr, REFERENCES))}")
+        if not (isinstance(self.arrival, (int, float)) and 0 < self.arrival <= 1):
+            raise _bad("arrival", self.arrival, "a fraction of t_c in (0, 1]")
+        if self.guess not in GUESSES:
+            raise _bad("guess", self.guess, f"one of {', '.join(map(repr, GUESSES))}")
+        if self.state_weights is not None:
+            w = np.asarray(self.state_weights, dtype=float)
+            if w.ndim != 1 or not np.all(np.isfinite(w)) or np.any(w < 0):
+                raise _bad("state_weights", self.state_weights, "a sequence of finite numbers >= 0")
+            object.__setattr__(self, "state_weights", tuple(float(v) for v in w))
+        if self.solver_options is not None and not isinstance(self.solver_options, Mapping):
+            raise _bad("solver_options", self.solver_options, "a mapping of nlpsol options or None")
+        if (
+            self.feedback_gain > 0
+            and self.control_period is not None
+            and self.feedback_gain * self.control_period > 1 + 1e-12
+        ):
+            raise _bad(
+                "feedback_gain",
+                self.feedback_gain,
+                f"K · control_period <= 1 (control_period={self.control_period:g} s)",
+            )
+
+    def to_dict(self) -> dict:
+        """Plain data (for result tables)."""
+        out = dataclasses.asdict(self)
+        out["solver_options"] = None if self.solver_options is None else json.loads(
+            json.dumps(self.solver_options, default=str)
+        )
+        return out
+
+
+class Decision(NamedTuple):
+    """One re-solve: time [s], final status, success, wall time incl. retries [s], retries, iterations."""
 
     t: float
     status: str
     success: bool
     solve_time: float
+    retries: int
+    iterations: int
 
 
-def superellipse_axes(half_widths: np.ndarray, p: float, margin: float) -> np.ndarray:
-    """Semi-axes a_i = d^(1/p) h_i + margin: the superellipse Σ|x_i/a_i|^p = 1 passes through
-    (or, with margin > 0, outside) the 2^d corners (±h_i) of the box it replaces."""
-    h = np.asarray(half_widths, dtype=float)
-    return h.size ** (1.0 / p) * h + margin
+def prediction_grid(intervals: int, horizon: float, first: float) -> np.ndarray:
+    """Interval lengths h_k = h_0 ρ^k (k < N) with Σ h_k = ``horizon`` and ρ ≥ 1 (geometric growth).
+
+    If N h_0 ≥ horizon the grid is uniform with h = horizon / N (no interval longer than h_0).
+    """
+    N = int(intervals)
+    if N * first >= horizon * (1 - 1e-12):
+        return np.full(N, horizon / N)
+    lo, hi = 1.0, 2.0
+    while first * (hi**N - 1) / (hi - 1) < horizon:
+        hi *= 2
+    for _ in range(200):  # Σ_k h_0 ρ^k is increasing in ρ: bisection
+        mid = 0.5 * (lo + hi)
+        if first * (mid**N - 1) / (mid - 1) < horizon:
+            lo = mid
+        else:
+            hi = mid
+    h = first * hi ** np.arange(N)
+    return h * (horizon / h.sum())  # exact sum; h_0 changes by the bisection tolerance only
 
 
-def _rk4(system: ControlAffineSystem, substeps: int) -> tuple[ca.Function, ca.Function]:
-    """F(x, u, h): the nominal model integrated over h with u held, by RK4 with ``substeps``;
-    and F_inner(x, u, h): the (n, substeps - 1) states at the interior substep times."""
-    n = system.n
-    x, u, h = ca.SX.sym("x", n), ca.SX.sym("u", n), ca.SX.sym("h")
-    inner = rk4_states(lambda _t, xx: system.xdot(xx, u), 0.0, x, h, substeps)
-    xk = inner[-1]
-    F = ca.Function("F", [x, u, h], [xk], ["x", "u", "h"], ["xf"])
-    F_inner = ca.Function("F_inner", [x, u, h], [ca.horzcat(*inner[:-1])], ["x", "u", "h"], ["xs"])
-    return F, F_inner
+def tube_radius(tau, w_max: float, feedback_gain: float, solve_period: float):
+    """r(τ) = w̄ min(τ, 1/K) (K > 0) or w̄ min(τ, solve_period) (K = 0): see the module docstring."""
+    cap = 1.0 / feedback_gain if feedback_gain > 0 else solve_period
+    return w_max * np.minimum(np.asarray(tau, dtype=float), cap)
+
+
+def robust_covers(spec: Spec, radius: float, *, margin: float, p: float) -> list[Superellipse]:
+    """Corner-covering superellipses of the obstacles inflated by ``radius`` in every axis, + margin.
+
+    For ``radius = 0`` these are exactly :func:`comparisons.obstacles.obstacle_covers`. For
+    ``radius > 0`` the extension is recomputed for the half-widths d_i + radius, so that every
+    state within L∞ distance ``radius`` of a point outside the cover lies outside the box.
+    """
+    covers = obstacle_covers(spec, margin=margin, p=p)
+    if radius <= 0:
+        return covers
+    out = []
+    for c in covers:
+        idx = list(c.dims)
+        half = 0.5 * (c.box_hi[idx] - c.box_lo[idx]) + radius
+        e = superellipse_extension(half, p)
+        out.append(dataclasses.replace(c, axes=half + e + margin))
+    return out
+
+
+def _merge(base: dict, over: Mapping | None) -> dict:
+    out = {k: (dict(v) if isinstance(v, dict) else v) for k, v in base.items()}
+    for k, v in (over or {}).items():
+        if isinstance(v, Mapping) and isinstance(out.get(k), dict):
+            out[k].update(v)
+        else:
+            out[k] = v
+    return out
+
+
+def cache_dir() -> Path:
+    """Directory of the compiled solvers (``STT_SYM_CACHE`` or <tmp>/stt_sym_cache)."""
+    return Path(os.environ.get("STT_SYM_CACHE") or Path(tempfile.gettempdir()) / "stt_sym_cache")
+
+
+def _nlpsol(name: str, solver: str, nlp: dict, opts: dict, jit: bool) -> tuple[ca.Function, str]:
+    """nlpsol, JIT-compiled and cached on disk when ``jit``; returns (solver, how it was obtained)."""
+    if not jit:
+        return ca.nlpsol(name, solver, nlp, opts), "interpreted"
+    opts = _merge(opts, JIT_OPTIONS)
+    oracle = ca.Function("nlp", [nlp["x"], nlp["p"]], [nlp["f"], nlp["g"]])
+    key = hashlib.sha256()
+    key.update(oracle.serialize().encode())
+    key.update(json.dumps(opts, sort_keys=True, default=str).encode())
+    key.update(f"{ca.__version__}|{solver}".encode())
+    path = cache_dir() / f"mpc_{solver}_{key.hexdigest()[:24]}.casadi"
+    if path.exists():
+        try:
+            return ca.Function.load(str(path)), "cached"
+        except RuntimeError:  # a truncated or foreign file: rebuild it
+            pass
+    # Compile in a private directory (the shell compiler writes its sources to the cwd).
+    path.parent.mkdir(parents=True, exist_ok=True)
+    opts["jit_cleanup"] = False  # the private directory is removed below instead
+    tmp = tempfile.mkdtemp(dir=path.parent)
+    cwd = os.getcwd()
+    os.chdir(tmp)
+    try:
+        ca.nlpsol(name, solver, nlp, opts).save(str(Path(tmp) / "solver.casadi"))
+    finally:
+        os.chdir(cwd)
+    os.replace(Path(tmp) / "solver.casadi", path)  # atomic: parallel workers never see a partial file
+    shutil.rmtree(tmp, ignore_errors=True)
+    return ca.Function.load(str(path)), "compiled"
 
 
 class MPCController:
-    """Receding-horizon NLP controller ``u = mpc(t, x)`` for a :class:`~stt_sym.spec.Spec`.
+    """Robust receding-horizon NLP controller ``u = mpc(t, x)`` for a :class:`~stt_sym.spec.Spec`.
 
     Parameters
     ----------
     spec : Spec
-    horizon : int
-        Number N of shooting intervals.
-    dt_mpc : float
-        Interval length h [s]; the plan is re-solved every h, its first input held meanwhile.
-    solver : {"fatrop", "ipopt"}
-    q, r : float
-        State and input weights of the stage cost h (q ‖x − c‖²_W + r ‖u‖²).
-    q_terminal : float, optional
-        Terminal weight (times W); default √(q r) (LQ cost-to-go of ẋ = u).
-    state_weights : sequence of float, optional
-        Diagonal W (default all ones).
-    u_max : float, optional
-        Hard bound |u_i| ≤ u_max on every input component (default: none).
-    obstacle_margin : float
-        Added to the superellipse semi-axes [state units].
-    superellipse_p : float
-        Exponent p (≥ 2) of the superellipses.
-    target_margin : float
-        Fraction of T's half-widths removed on each side for the deadline constraint.
-    region_margin : float
-        Margin kept from the boundary of the model's validity region (omni: |x₃| < π/2).
-    slack_l1, slack_l2 : float
-        Penalty weights of the slacks.
-    rk4_substeps : int
-    interior_checks : bool
-        Also impose the obstacle constraints at the interior RK4 substep states of every interval.
-    solver_options : dict, optional
-        Merged over the defaults (nested dicts for "fatrop"/"ipopt" are merged key by key).
+    settings : MPCSettings
     system : ControlAffineSystem, optional
         Prediction model (default: the task's built-in system).
+    w_max : float, optional
+        Disturbance bound w̄ (‖w‖∞ ≤ w̄) the constraints are tightened for; None: the task's stated
+        ``disturbance.bound`` (the information every method is given).
     """
 
     name = "MPC"
@@ -182,117 +424,139 @@ class MPCController:
     def __init__(
         self,
         spec: Spec,
-        *,
-        horizon: int = 40,
-        dt_mpc: float = 0.5,
-        solver: str = "fatrop",
-        q: float = 1.0,
-        r: float = 20.0,
-        q_terminal: float | None = None,
-        state_weights: Any = None,
-        u_max: float | None = None,
-        obstacle_margin: float = 0.1,
-        superellipse_p: float = 4.0,
-        target_margin: float = 0.2,
-        region_margin: float = 0.1,
-        slack_l1: float = 1e3,
-        slack_l2: float = 1e2,
-        rk4_substeps: int = 4,
-        interior_checks: bool = True,
-        solver_options: dict | None = None,
+        settings: MPCSettings | None = None,
         system: ControlAffineSystem | None = None,
+        w_max: float | None = None,
     ) -> None:
-        if solver not in SOLVERS:
-            raise ValueError(f"solver={solver!r}: expected one of {', '.join(map(repr, SOLVERS))}")
-        if int(horizon) != horizon or horizon < 1:
-            raise ValueError(f"horizon={horizon!r}: expected an integer >= 1")
-        if not (math.isfinite(dt_mpc) and dt_mpc > 0):
-            raise ValueError(f"dt_mpc={dt_mpc!r}: expected a finite number > 0")
-        if u_max is not None and not u_max > 0:
-            raise ValueError(f"u_max={u_max!r}: expected None or a number > 0")
-        if superellipse_p < 2:
-            raise ValueError(f"superellipse_p={superellipse_p!r}: expected a value >= 2")
+        st = settings or MPCSettings()
+        if not isinstance(st, MPCSettings):
+            raise SpecError(f"settings={st!r}: expected an MPCSettings")
+        w_max = spec.disturbance.bound if w_max is None else w_max
+        if not (isinstance(w_max, (int, float)) and math.isfinite(w_max) and w_max >= 0):
+            raise SpecError(f"w_max={w_max!r}: expected a finite bound >= 0")
         self.spec = spec
+        self.settings = st
         self.system = system or system_for(spec)
-        self.n = spec.n
-        self.N = int(horizon)
-        self.h = float(dt_mpc)
-        self.solver_name = solver
-        self.q = float(q)
-        self.r = float(r)
-        self.q_terminal = math.sqrt(self.q * self.r) if q_terminal is None else float(q_terminal)
-        w = np.ones(self.n) if state_weights is None else np.asarray(state_weights, dtype=float)
-        if w.shape != (self.n,) or np.any(w < 0):
-            raise ValueError(f"state_weights: expected {self.n} nonnegative numbers, got {state_weights!r}")
-        self.state_weights = w
-        self.u_max = None if u_max is None else float(u_max)
-        self.obstacle_margin = float(obstacle_margin)
-        self.p = float(superellipse_p)
-        self.target_margin = float(target_margin)
-        self.region_margin = float(region_margin)
-        self.slack_l1 = float(slack_l1)
-        self.slack_l2 = float(slack_l2)
-        self.rk4_substeps = int(rk4_substeps)
-        self.interior_checks = bool(interior_checks)
+        self.n = n = spec.n
+        if st.state_weights is not None and len(st.state_weights) != n:
+            raise _bad("state_weights", st.state_weights, f"{n} numbers (one per state)")
+        self.w_max = float(w_max)
+        self.control_period = st.control_period or spec.simulation.dt
+        self.N = st.intervals
+        horizon = st.horizon if st.horizon is not None else spec.t_c
+        self.h = prediction_grid(st.intervals, horizon, st.first_interval or st.solve_period)
+        self.tau = np.concatenate([[0.0], np.cumsum(self.h)])
+        self.K = float(st.feedback_gain)
+        self.q_terminal = math.sqrt(st.q * st.r) if st.q_terminal is None else float(st.q_terminal)
+        self.W = np.ones(n) if st.state_weights is None else np.asarray(st.state_weights)
         self.centre = spec.target.center
-        half = 0.5 * (spec.target.hi_array - spec.target.lo_array)
-        self.target_lo = spec.target.lo_array + self.target_margin * half
-        self.target_hi = spec.target.hi_array - self.target_margin * half
-        self.obstacles = self._obstacles()
-        self.F, self.F_inner = _rk4(self.system, self.rk4_substeps)
-        self._build(solver_options or {})
+        self._half_T = 0.5 * (spec.target.hi_array - spec.target.lo_array)
+        self._notes: list[str] = []
+        S = st.rk4_substeps
+        self._checks = S - 1 if (st.interior_checks and S > 1) else 0
+        self._build_functions()
+        self._build()
+        self._ipopt: ca.Function | None = None
+        self._route_cache: np.ndarray | None = None
         self.reset()
 
     # --- construction -------------------------------------------------------------------------
 
-    def _obstacles(self) -> list[tuple[np.ndarray, np.ndarray, np.ndarray]]:
-        """(dims, centre, semi-axes) of the superellipse of every obstacle with a bounded dim."""
-        out = []
-        for box in self.spec.unsafe:
-            lo, hi = box.lo_array, box.hi_array
-            dims = np.flatnonzero(np.isfinite(lo) & np.isfinite(hi))
-            if dims.size == 0:
-                continue
-            centre = 0.5 * (lo[dims] + hi[dims])
-            axes = superellipse_axes(0.5 * (hi[dims] - lo[dims]), self.p, self.obstacle_margin)
-            out.append((dims, centre, axes))
-        return out
+    def radius(self, tau) -> np.ndarray:
+        """Tube radius r(τ) the constraints at prediction time τ are tightened by."""
+        if not self.settings.tighten or self.w_max == 0:
+            return np.zeros_like(np.asarray(tau, dtype=float))
+        st = self.settings
+        return tube_radius(tau, self.w_max, self.K, st.solve_period)
 
-    def _obstacle_values(self, x) -> list:
-        """Normalised superellipse 'radius' of x for every obstacle (≥ 1: outside)."""
-        vals = []
-        for dims, centre, axes in self.obstacles:
-            acc = 0
-            for i, m, a in zip(dims, centre, axes):
-                acc = acc + ((x[int(i)] - m) ** 2 / a**2) ** (self.p / 2)
-            vals.append((acc + 1e-12) ** (1.0 / self.p))
-        return vals
+    def _build_functions(self) -> None:
+        n, sysm = self.n, self.system
+        x, u, h = ca.SX.sym("x", n), ca.SX.sym("u", n), ca.SX.sym("h")
+        S = self.settings.rk4_substeps
+        states = rk4_states(lambda _t, xx: sysm.xdot(xx, u), 0.0, x, h, S)
+        self.F = ca.Function("F", [x, u, h], [states[-1]], ["x", "u", "h"], ["xf"])
+        self._states = states
+        self._xsym, self._usym, self._hsym = x, u, h
+        # Ancillary feedback at plan time s into interval (xk, uk): x̄ = F(xk, uk, s).
+        xk, uk, s, K = ca.SX.sym("xk", n), ca.SX.sym("uk", n), ca.SX.sym("s"), ca.SX.sym("K")
+        xbar = rk4_states(lambda _t, xx: sysm.xdot(xx, uk), 0.0, xk, s, S)[-1]
+        rhs = sysm.f(xbar) - sysm.f(x) + ca.mtimes(sysm.g(xbar), uk) - K * (x - xbar)
+        u_fb = ca.solve(sysm.g(x), rhs)
+        self._track = ca.Function("track", [x, xk, uk, s, K], [u_fb, xbar])
+        self._ginv_xdot = ca.Function("ginv", [x, u], [ca.solve(sysm.g(x), u)])  # u with g(x) u = v
 
-    def _build(self, overrides: dict) -> None:
-        n, N, h = self.n, self.N, self.h
+    def _row_covers(self, tau: float) -> list[Superellipse]:
+        """The obstacle covers of a row at prediction time τ (inflated by r(τ), + obstacle_margin)."""
+        key = round(float(self.radius(tau)), 12)
+        if key not in self._cover_cache:
+            st = self.settings
+            self._cover_cache[key] = robust_covers(
+                self.spec, key, margin=st.obstacle_margin, p=st.superellipse_p
+            )
+        return self._cover_cache[key]
+
+    def _build(self) -> None:
+        """The NLP, with every tunable number (grid, weights, margins) a parameter.
+
+        Only the structure (N, substeps, interior checks, p, u_max, the task's sets) is fixed, so
+        one compiled solver serves every setting of the weights, margins, grid and tube radius.
+        """
+        st, n, N = self.settings, self.n, self.N
         sysm = self.system
+        self._cover_cache: dict[float, list[Superellipse]] = {}
+        base_covers = obstacle_covers(self.spec, margin=0.0, p=st.superellipse_p)
+        n_obs = len(base_covers)
+        self.n_obstacles = n_obs
         region = [
-            (i, lo + self.region_margin, hi - self.region_margin)
+            (i, lo, hi)
             for i, (lo, hi) in enumerate(zip(sysm.region_lo, sysm.region_hi))
             if math.isfinite(lo) or math.isfinite(hi)
         ]
-        n_obs = len(self.obstacles)
-        # Slack groups per stage: [target, one per obstacle, region] (only the groups that exist).
-        n_s = 1 + n_obs + (1 if region else 0)
+        self._region = region
+        checks = self._checks
+        # Slacks per stage: n (target, one per dim) + obstacles × (node + checks) + region dims.
+        n_s = [n + n_obs * (1 + (checks if k < N else 0)) + len(region) for k in range(N + 1)]
         self.n_slack = n_s
+        n_rows = [1 + (checks if k < N else 0) for k in range(N + 1)]  # obstacle rows per stage
 
+        # Parameters: measured state, deadline flags, then the static data (set once per settings).
         x_init = ca.SX.sym("x_init", n)
         active = ca.SX.sym("active", N + 1)  # 1 where the node's time is >= t_c
-        P = ca.vertcat(x_init, active)
+        xref = [ca.SX.sym(f"xref{k}", n) for k in range(N + 1)]  # reference at the node times
+        hs = ca.SX.sym("h", N)  # interval lengths
+        wts = ca.SX.sym("weights", 5)  # q, r, q_f, slack_l1, slack_l2
+        Wp = ca.SX.sym("W", n)
+        t_lo = [ca.SX.sym(f"tlo{k}", n) for k in range(N + 1)]  # tightened target per node
+        t_hi = [ca.SX.sym(f"thi{k}", n) for k in range(N + 1)]
+        r_lo = [ca.SX.sym(f"rlo{k}", len(region)) for k in range(N + 1)]  # tightened region
+        r_hi = [ca.SX.sym(f"rhi{k}", len(region)) for k in range(N + 1)]
+        axes = [  # inflated superellipse semi-axes per stage, row and obstacle
+            [[ca.SX.sym(f"a{k}_{i}_{o}", len(c.dims)) for o, c in enumerate(base_covers)] for i in range(n_rows[k])]
+            for k in range(N + 1)
+        ]
+        static = [hs, wts, Wp, *t_lo, *t_hi, *r_lo, *r_hi]
+        static += [a for k in range(N + 1) for row in axes[k] for a in row]
+        P = ca.vertcat(x_init, active, *xref, *static)
+        q, r, qf, l1, l2 = (wts[i] for i in range(5))
 
         X = [ca.SX.sym(f"x{k}", n) for k in range(N + 1)]
         U = [ca.SX.sym(f"u{k}", n) for k in range(N)]
-        S = [ca.SX.sym(f"s{k}", n_s) for k in range(N + 1)]
-        W = ca.DM(self.state_weights)
-        c = ca.DM(self.centre)
-        t_lo, t_hi = ca.DM(self.target_lo), ca.DM(self.target_hi)
+        Sl = [ca.SX.sym(f"s{k}", n_s[k]) for k in range(N + 1)]
+        F_inner = (
+            ca.Function("F_inner", [self._xsym, self._usym, self._hsym], [ca.horzcat(*self._states[:-1])])
+            if checks
+            else None
+        )
+        p_exp = float(st.superellipse_p)
 
-        w_parts, g_parts, lbg, ubg, eq = [], [], [], [], []
+        def h_obstacle(cover: Superellipse, a, x):
+            # the cover's h(x) (Superellipse.expr) with parametric semi-axes a
+            acc = 0
+            for j, (i, m) in enumerate(zip(cover.dims, cover.center)):
+                acc = acc + (((x[i] - float(m)) / a[j]) ** 2) ** (p_exp / 2)
+            return (acc + 1e-16) ** (1.0 / p_exp) - 1.0
+
+        g_parts, lbg, ubg, eq = [], [], [], []
 
         def add(expr, lo, hi):
             expr = ca.vec(expr)
@@ -303,204 +567,324 @@ class MPCController:
             eq.extend([bool(lo == hi)] * m)
 
         def path(k):
-            """Path constraints of stage k (on x_k, u_k, s_k)."""
-            xk, sk = X[k], S[k]
+            xk, sk = X[k], Sl[k]
             j = 0
-            # deadline: active * (lo - x) <= s_T and active * (x - hi) <= s_T
-            add(active[k] * (t_lo - xk) - sk[j], -np.inf, 0.0)
-            add(active[k] * (xk - t_hi) - sk[j], -np.inf, 0.0)
-            j += 1
-            inner = []
-            if k < N and self.interior_checks and self.rk4_substeps > 1:
-                xs = self.F_inner(xk, U[k], h)
-                inner = [self._obstacle_values(xs[:, i]) for i in range(self.rk4_substeps - 1)]
-            for o, val in enumerate(self._obstacle_values(xk)):
-                add(val + sk[j + o], 1.0, np.inf)
-                for vals in inner:
-                    add(vals[o] + sk[j + o], 1.0, np.inf)
-            j += n_obs
-            if region:
-                for i, lo, hi in region:
-                    if math.isfinite(lo):
-                        add(xk[i] - lo + sk[j], 0.0, np.inf)
-                    if math.isfinite(hi):
-                        add(hi - xk[i] + sk[j], 0.0, np.inf)
+            for i in range(n):  # deadline: active·(lo' − x) ≤ s, active·(x − hi') ≤ s, one slack per dim
+                add(active[k] * (t_lo[k][i] - xk[i]) - sk[j], -np.inf, 0.0)
+                add(active[k] * (xk[i] - t_hi[k][i]) - sk[j], -np.inf, 0.0)
+                j += 1
+            rows = [xk]
+            if k < N and checks:
+                xs = F_inner(xk, U[k], hs[k])
+                rows += [xs[:, i] for i in range(checks)]
+            for o, cover in enumerate(base_covers):  # one slack per obstacle row
+                for i, xr in enumerate(rows):
+                    add(h_obstacle(cover, axes[k][i][o], xr) + sk[j], 0.0, np.inf)
+                    j += 1
+            for m, (i, lo, hi) in enumerate(region):  # one slack per dimension
+                if math.isfinite(lo):
+                    add(xk[i] - r_lo[k][m] + sk[j], 0.0, np.inf)
+                if math.isfinite(hi):
+                    add(r_hi[k][m] - xk[i] + sk[j], 0.0, np.inf)
                 j += 1
             add(sk, 0.0, np.inf)
-            if k < N and self.u_max is not None:
-                add(U[k], -self.u_max, self.u_max)
+            if k < N and st.u_max is not None:
+                add(U[k], -st.u_max, st.u_max)
 
         J = 0
+        w_parts = []
         for k in range(N):
-            w_parts += [X[k], U[k], S[k]]
-            add(X[k + 1] - self.F(X[k], U[k], h), 0.0, 0.0)  # gap closing first (fatrop)
+            w_parts += [X[k], U[k], Sl[k]]
+            add(X[k + 1] - self.F(X[k], U[k], hs[k]), 0.0, 0.0)  # gap closing first (fatrop)
             if k == 0:
                 add(X[0] - x_init, 0.0, 0.0)
             path(k)
-            e = X[k] - c
-            J += h * (self.q * ca.dot(W * e, e) + self.r * ca.dot(U[k], U[k]))
-            J += self.slack_l1 * ca.sum1(S[k]) + self.slack_l2 * ca.dot(S[k], S[k])
-        w_parts += [X[N], S[N]]
+            e = X[k] - xref[k]
+            J += hs[k] * (q * ca.dot(Wp * e, e) + r * ca.dot(U[k], U[k]))
+            J += l1 * ca.sum1(Sl[k]) + l2 * ca.dot(Sl[k], Sl[k])
+        w_parts += [X[N], Sl[N]]
         path(N)
-        e = X[N] - c
-        J += self.q_terminal * ca.dot(W * e, e)
-        J += self.slack_l1 * ca.sum1(S[N]) + self.slack_l2 * ca.dot(S[N], S[N])
+        e = X[N] - xref[N]
+        J += qf * ca.dot(Wp * e, e)
+        J += l1 * ca.sum1(Sl[N]) + l2 * ca.dot(Sl[N], Sl[N])
 
         w = ca.vertcat(*w_parts)
-        g = ca.vertcat(*g_parts)
-        self._lbg = np.array(lbg)
-        self._ubg = np.array(ubg)
-        # offsets of the blocks in w
-        stride = 2 * n + n_s
-        self._ix = [np.arange(k * stride, k * stride + n) for k in range(N + 1)]
-        self._iu = [np.arange(k * stride + n, k * stride + 2 * n) for k in range(N)]
-        self._is = [np.arange(k * stride + 2 * n, k * stride + 2 * n + n_s) for k in range(N)]
-        self._is.append(np.arange(N * stride + n, N * stride + n + n_s))
-        self.n_w = w.numel()
-        opts = _merge(FATROP_OPTIONS if self.solver_name == "fatrop" else IPOPT_OPTIONS, overrides)
-        opts["equality"] = eq
-        self._solver = ca.nlpsol("mpc", self.solver_name, {"x": w, "p": P, "f": J, "g": g}, opts)
-        self._slack_fun = ca.Function("slack", [w], [ca.vertcat(*S)])
+        self._nlp = {"x": w, "p": P, "f": J, "g": ca.vertcat(*g_parts)}
+        self._eq = eq
+        self._lbg, self._ubg = np.array(lbg), np.array(ubg)
+        off, self._ix, self._iu, self._is = 0, [], [], []
+        for k in range(N + 1):
+            self._ix.append(np.arange(off, off + n))
+            off += n
+            if k < N:
+                self._iu.append(np.arange(off, off + n))
+                off += n
+            self._is.append(np.arange(off, off + n_s[k]))
+            off += n_s[k]
+        self.n_w = off
+        self._p_static = self._static_parameters(base_covers, n_rows)
+        assert self._p_static.size + n + (N + 1) * (n + 1) == P.numel()
+        base = FATROP_OPTIONS if st.solver == "fatrop" else IPOPT_OPTIONS
+        opts = _merge(base, st.solver_options)
+        if st.solver == "fatrop":
+            opts["equality"] = eq
+        c0 = time.perf_counter()
+        self._solver, how = _nlpsol("mpc", st.solver, self._nlp, opts, st.jit)
+        self.build_note = f"{st.solver} solver {how} in {time.perf_counter() - c0:.2f} s"
+        self._slack_fun = ca.Function("slack", [w], [ca.vertcat(*Sl)])
 
-    # --- runtime ------------------------------------------------------------------------------
+    def _static_parameters(self, base_covers, n_rows) -> np.ndarray:
+        """Grid, weights, tightened target/region bounds and inflated axes, in the order of P."""
+        st, n, N = self.settings, self.n, self.N
+        r_node = self.radius(self.tau)
+        lo_T, hi_T = self.spec.target.lo_array, self.spec.target.hi_array
+        shrink = st.target_margin * self._half_T[None, :] + r_node[:, None]
+        cap = 0.95 * self._half_T[None, :]
+        if np.any(shrink > cap):
+            self._notes.append(
+                f"MPC: target tightening capped at 95 % of T's half-widths (tube radius up to {r_node.max():.3g})"
+            )
+        shrink = np.minimum(shrink, cap)
+        t_lo, t_hi = lo_T[None, :] + shrink, hi_T[None, :] - shrink
+        reg = self._region
+        m_reg = st.region_margin + r_node
+        r_lo = np.array([[lo + m_reg[k] if math.isfinite(lo) else 0.0 for _, lo, _ in reg] for k in range(N + 1)])
+        r_hi = np.array([[hi - m_reg[k] if math.isfinite(hi) else 0.0 for _, _, hi in reg] for k in range(N + 1)])
+        axes = []
+        for k in range(N + 1):
+            for i in range(n_rows[k]):
+                tr = self.tau[k] + (i * self.h[k] / st.rk4_substeps if k < N else 0.0)
+                axes += [c.axes for c in self._row_covers(tr)]
+        parts = [
+            self.h,
+            [st.q, st.r, self.q_terminal, st.slack_l1, st.slack_l2],
+            self.W,
+            t_lo.ravel(),
+            t_hi.ravel(),
+            r_lo.ravel(),
+            r_hi.ravel(),
+            *axes,
+        ]
+        return np.concatenate([np.asarray(v, dtype=float).ravel() for v in parts])
+
+    def _ipopt_solver(self) -> ca.Function:
+        if self._ipopt is None:
+            over = (self.settings.solver_options or {}) if self.settings.solver == "ipopt" else {}
+            self._ipopt = ca.nlpsol("mpc_ipopt", "ipopt", self._nlp, _merge(IPOPT_OPTIONS, over))
+        return self._ipopt
+
+    # --- plans and guesses --------------------------------------------------------------------
 
     def reset(self) -> None:
         """Forget the plan and the logs (called by the simulator before a run)."""
-        self._w: np.ndarray | None = None  # last accepted (or shifted fall-back) plan
-        self._retry: np.ndarray | None = None  # last iterate of a failed solve without a plan
-        self._step: int | None = None
-        self._u = np.zeros(self.n)
-        self.solves: list[SolveRecord] = []
+        self._w: np.ndarray | None = None  # current plan (accepted solve or fall-back)
+        self._t_plan: float | None = None  # absolute time of the plan's node 0
+        self._next_solve: float | None = None
+        self.decisions: list[Decision] = []
         self.fallbacks: list[tuple[float, str]] = []
         self.max_slack: list[float] = []
+        self._last_call: float | None = None
+        self._periods: list[float] = []
+
+    @property
+    def solves(self) -> list[Decision]:
+        """Alias of :attr:`decisions` (one record per re-solve)."""
+        return self.decisions
+
+    @property
+    def failures(self) -> int:
+        """Decisions whose final status (after the retries) is not success."""
+        return sum(not d.success for d in self.decisions)
 
     def _unpack(self, w: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        X = np.array([w[i] for i in self._ix])
-        U = np.array([w[i] for i in self._iu])
-        return X, U
+        return np.array([w[i] for i in self._ix]), np.array([w[i] for i in self._iu])
 
-    def _pack(self, X: np.ndarray, U: np.ndarray, S: np.ndarray) -> np.ndarray:
+    def _pack(self, X: np.ndarray, U: np.ndarray) -> np.ndarray:
         w = np.zeros(self.n_w)
         for k in range(self.N + 1):
             w[self._ix[k]] = X[k]
-            w[self._is[k]] = S[k]
         for k in range(self.N):
             w[self._iu[k]] = U[k]
         return w
 
     @property
     def plan(self) -> tuple[np.ndarray, np.ndarray] | None:
-        """Last accepted plan (X (N+1, n), U (N, n)), or None before the first solve."""
+        """Current plan (X (N+1, n) at times t_plan + τ, U (N, n)), or None before the first solve."""
         return None if self._w is None else self._unpack(self._w)
 
-    def _initial_guess(self, x: np.ndarray) -> np.ndarray:
-        S = np.zeros((self.N + 1, self.n_slack))
-        if self._w is None and self._retry is not None:
-            X, U = self._unpack(self._retry)
-            X[0] = x
-            return self._pack(X, U, S)
-        if self._w is None:
-            s = np.linspace(0.0, 1.0, self.N + 1)[:, None]
-            X = x[None, :] + s * (self.centre - x)[None, :]
-            # constant input of the straight line, for the integrator (omni at zero heading)
-            U = np.tile((self.centre - x) / (self.N * self.h), (self.N, 1))
-            return self._pack(X, U, S)
-        X, U = self._shifted()
-        X[0] = x
-        return self._pack(X, U, S)
+    def _inputs_along(self, X: np.ndarray) -> np.ndarray:
+        """Inputs that move x_k to x_{k+1} in h_k at constant velocity (g(x_k) u = Δx / h_k)."""
+        return np.array(
+            [
+                self._ginv_xdot(X[k], (X[k + 1] - X[k]) / self.h[k]).full().ravel()
+                for k in range(self.N)
+            ]
+        )
 
-    def _shifted(self) -> tuple[np.ndarray, np.ndarray]:
+    def _route(self) -> np.ndarray | None:
+        """The tube centre re-timed to constant speed, sampled on [0, t_c] (None if unavailable)."""
+        if self._route_cache is None:
+            try:
+                from comparisons.reference import tube_centre_guess
+
+                self._route_t = np.linspace(0.0, self.spec.t_c, 1601)
+                self._route_cache = tube_centre_guess(self.spec, self._route_t)
+            except Exception as exc:  # planning can fail for a task; then regulate / go straight
+                self._notes.append(f"MPC: no tube-centre route ({type(exc).__name__}); target centre used")
+                self._route_cache = np.empty((0, self.n))
+        return self._route_cache if self._route_cache.size else None
+
+    def reference_at(self, times: np.ndarray) -> np.ndarray:
+        """Reference states (len(times), n): the re-timed route (reaching c at arrival · t_c) or c."""
+        times = np.asarray(times, dtype=float)
+        route = self._route() if self.settings.reference == "tube" else None
+        if route is None:
+            return np.tile(self.centre, (times.size, 1))
+        s = np.clip(times / self.settings.arrival, 0.0, self.spec.t_c)
+        out = np.column_stack([np.interp(s, self._route_t, route[:, i]) for i in range(self.n)])
+        out[s >= self.spec.t_c] = self.centre
+        return out
+
+    def cold_guess(self, t: float, x: np.ndarray) -> np.ndarray:
+        """The cold initial guess at (t, x): the re-timed tube centre or the straight line to c."""
+        route = self._route() if self.settings.guess == "tube" else None
+        if route is not None:
+            s = np.clip((t + self.tau) / self.settings.arrival, 0.0, self.spec.t_c)
+            X = np.column_stack([np.interp(s, self._route_t, route[:, i]) for i in range(self.n)])
+            X[s >= self.spec.t_c] = self.centre
+        else:
+            frac = np.clip(self.tau / max(self.spec.t_c - t, self.tau[-1] / 4, 1e-9), 0.0, 1.0)[:, None]
+            X = x[None, :] + frac * (self.centre - x)[None, :]
+        X[0] = x
+        return self._pack(X, self._inputs_along(X))
+
+    def _shifted(self, t: float, x: np.ndarray) -> np.ndarray:
+        """The current plan moved onto the grid starting at t (see the module docstring)."""
         X, U = self._unpack(self._w)
-        U = np.vstack([U[1:], U[-1:]])
-        x_last = self.F(X[-1], U[-1], self.h).full().ravel()
-        X = np.vstack([X[1:], x_last[None, :]])
-        return X, U
+        old = self._t_plan + self.tau
+        new = t + self.tau
+        Xn = np.column_stack([np.interp(new, old, X[:, i]) for i in range(self.n)])
+        mid = t + 0.5 * (self.tau[:-1] + self.tau[1:])
+        idx = np.clip(np.searchsorted(old, mid, side="right") - 1, 0, self.N - 1)
+        Un = U[idx]
+        Xn[0] = x
+        return self._pack(Xn, Un)
 
     def _active(self, t: float) -> np.ndarray:
-        times = t + self.h * np.arange(self.N + 1)
-        return (times >= self.spec.t_c - 1e-9).astype(float)
+        return ((t + self.tau) >= self.spec.t_c - 1e-9).astype(float)
 
-    def solve(self, t: float, x: np.ndarray) -> np.ndarray:
-        """Solve the NLP at (t, x); return the input to hold (records status and fall-back)."""
-        x = np.asarray(x, dtype=float).reshape(-1)
-        w0 = self._initial_guess(x)
-        p = np.concatenate([x, self._active(t)])
-        c0 = time.perf_counter()
+    # --- solving ------------------------------------------------------------------------------
+
+    def _run(self, solver: ca.Function, w0: np.ndarray, p: np.ndarray, kind: str):
         try:
-            res = self._solver(x0=w0, p=p, lbg=self._lbg, ubg=self._ubg)
-        except RuntimeError as exc:  # e.g. a non-finite evaluation: record it like a failure
-            dt = time.perf_counter() - c0
-            status, success, w = f"exception: {str(exc).strip().splitlines()[-1][:120]}", False, w0
-        else:
-            dt = time.perf_counter() - c0
-            stats = self._solver.stats()
-            status = str(stats.get("return_status", "unknown"))
-            if self.solver_name == "fatrop":  # an integer flag; 0 is success
-                status = f"fatrop {status} ({stats.get('unified_return_status', '?')})"
-            success = bool(stats.get("success", False))
-            w = np.asarray(res["x"].full()).ravel()
-        finite = bool(np.all(np.isfinite(w)))
-        self.solves.append(SolveRecord(float(t), status, success and finite, dt))
-        if success and finite:
-            self._w = w
-            self._retry = None
+            res = solver(x0=w0, p=p, lbg=self._lbg, ubg=self._ubg)
+        except RuntimeError as exc:  # e.g. a non-finite evaluation: a failure like any other
+            return False, f"{kind}: exception {str(exc).strip().splitlines()[-1][:100]}", None, 0
+        stats = solver.stats()
+        status = str(stats.get("return_status", "unknown"))
+        if kind.startswith("fatrop"):
+            status = f"{status} ({stats.get('unified_return_status', '?')})"
+        w = np.asarray(res["x"].full()).ravel()
+        ok = bool(stats.get("success", False)) and bool(np.all(np.isfinite(w)))
+        return ok, f"{kind}: {status}", w, int(stats.get("iter_count", 0))
+
+    def solve(self, t: float, x: np.ndarray) -> bool:
+        """Re-solve at (t, x) with retries; install the new plan (or the fall-back). True on success."""
+        st = self.settings
+        x = np.asarray(x, dtype=float).reshape(-1)
+        p = np.concatenate([x, self._active(t), self.reference_at(t + self.tau).ravel(), self._p_static])
+        have_plan = self._w is not None
+        warm = self._shifted(t, x) if (have_plan and st.warm_start) else None
+        attempts: list[tuple[str, np.ndarray | None]] = []
+        primary = st.solver
+        attempts.append((primary, warm))  # None: cold guess (built lazily)
+        if st.retry:
+            if warm is not None:
+                attempts.append((primary, None))
+            if primary != "ipopt":
+                attempts.append(("ipopt", warm))
+        c0 = time.perf_counter()
+        ok, status, w, iters, retries = False, "", None, 0, -1
+        for kind, w0 in attempts:
+            retries += 1
+            if w0 is None:
+                w0 = self.cold_guess(t, x)
+            solver = self._solver if kind == primary else self._ipopt_solver()
+            label = kind + (" (cold)" if (w0 is not warm) else "")
+            ok, status, w, it = self._run(solver, w0, p, label)
+            iters += it
+            if ok:
+                break
+        dt = time.perf_counter() - c0
+        self.decisions.append(Decision(float(t), status, ok, dt, retries, iters))
+        if ok:
+            self._w, self._t_plan = w, float(t)
             self.max_slack.append(float(np.max(self._slack_fun(w).full())))
-            return self._unpack(w)[1][0]
-        # fall back
-        if self._w is not None:
-            X, U = self._shifted()
-            X[0] = x
-            self._w = self._pack(X, U, np.zeros((self.N + 1, self.n_slack)))
-            self.fallbacks.append((float(t), f"{status}: shifted previous plan"))
-            return U[0]
-        # No plan yet: a non-converged iterate may be far off, so stop (u = 0) and retry at the
-        # next step from that iterate.
-        self._retry = w if finite else None
-        self.fallbacks.append((float(t), f"{status}: no previous plan, u = 0"))
-        return np.zeros(self.n)
+            return True
+        if have_plan:
+            self.fallbacks.append((float(t), f"{status}: previous plan kept"))
+            return False
+        self.fallbacks.append((float(t), f"{status}: no plan, u = 0"))
+        return False
 
     def __call__(self, t: float, x: np.ndarray) -> np.ndarray:
-        step = math.floor(float(t) / self.h + 1e-9)
-        if self._step is None or step != self._step:
-            self._step = step
-            u = self.solve(t, x)
-            if self.u_max is not None:
-                u = np.clip(u, -self.u_max, self.u_max)
-            if not np.all(np.isfinite(u)):  # pragma: no cover - guarded above
-                u = np.zeros(self.n)
-            self._u = np.asarray(u, dtype=float).copy()
-        return self._u.copy()
+        t = float(t)
+        x = np.asarray(x, dtype=float).reshape(-1)
+        if self._last_call is not None and t > self._last_call:
+            if len(self._periods) < 64:
+                self._periods.append(t - self._last_call)
+        self._last_call = t
+        if not np.all(np.isfinite(x)):
+            return np.zeros(self.n)
+        if self._next_solve is None or t >= self._next_solve - 1e-9:
+            period = self.settings.solve_period
+            self._next_solve = (math.floor(t / period + 1e-9) + 1) * period
+            self.solve(t, x)
+        u = self._tracked(t, x)
+        if self.settings.u_max is not None:
+            u = np.clip(u, -self.settings.u_max, self.settings.u_max)
+        return u if np.all(np.isfinite(u)) else np.zeros(self.n)
+
+    def _tracked(self, t: float, x: np.ndarray) -> np.ndarray:
+        """The plan's input at t, corrected by the ancillary feedback (hold it if K = 0)."""
+        if self._w is None:
+            return np.zeros(self.n)
+        X, U = self._unpack(self._w)
+        s = t - self._t_plan
+        k = int(np.clip(np.searchsorted(self.tau, s, side="right") - 1, 0, self.N - 1))
+        if self.K == 0:
+            return U[k].copy()
+        u, _ = self._track(x, X[k], U[k], s - self.tau[k], self.K)
+        return np.asarray(u.full()).ravel()
 
     # --- reporting ----------------------------------------------------------------------------
 
-    @property
-    def failures(self) -> int:
-        return sum(not s.success for s in self.solves)
-
-    @property
     def notes(self) -> list[str]:
-        if not self.solves:
-            return [f"MPC ({self.solver_name}): no solves"]
-        times = np.array([s.solve_time for s in self.solves]) * 1e3
-        statuses = sorted({s.status for s in self.solves if not s.success})
-        out = [
-            f"MPC ({self.solver_name}, N={self.N}, dt_mpc={self.h:g} s): {len(self.solves)} solves, "
-            f"{self.failures} failed, {len(self.fallbacks)} fall-backs to the shifted plan",
-            f"MPC solve time [ms]: median {np.median(times):.2f}, p99 {np.percentile(times, 99):.2f}, "
-            f"max {times.max():.2f}",
+        """Summary lines (copied into the simulation result by :func:`stt_sym.simulate.simulate`)."""
+        st = self.settings
+        head = (
+            f"MPC ({st.solver}{', JIT' if st.jit else ''}, N={self.N}, horizon {self.tau[-1]:g} s, "
+            f"first interval {self.h[0]:.3g} s, re-solve every {st.solve_period:g} s, K={self.K:g}, "
+            f"w̄={self.w_max:g}, tube radius <= {float(self.radius(self.tau[-1])):.3g})"
+        )
+        out = [head, *dict.fromkeys(self._notes)]
+        if self._periods and self.K > 0 and self.K * float(np.median(self._periods)) > 1 + 1e-9:
+            out.append(
+                f"MPC: K·(call period {np.median(self._periods):g} s) > 1: the tube radius bound does not hold"
+            )
+        if not self.decisions:
+            return [*out, "MPC: no solves"]
+        times = np.array([d.solve_time for d in self.decisions]) * 1e3
+        retried = sum(d.retries > 0 for d in self.decisions)
+        out += [
+            f"MPC: {len(self.decisions)} solves, {retried} retried, {self.failures} failed after retries, "
+            f"{len(self.fallbacks)} fall-backs",
+            f"MPC solve time [ms]: median {np.median(times):.2f}, p90 {np.percentile(times, 90):.2f}, "
+            f"max {times.max():.2f} ({self.build_note})",
         ]
         if self.max_slack:
             out.append(f"MPC max slack of an accepted plan: {max(self.max_slack):.3g}")
+        statuses = sorted({d.status for d in self.decisions if not d.success})
         if statuses:
             out.append("MPC failure statuses: " + ", ".join(statuses))
         return out
-
-
-def _merge(base: dict, over: dict) -> dict:
-    out = {k: (dict(v) if isinstance(v, dict) else v) for k, v in base.items()}
-    for k, v in over.items():
-        if isinstance(v, dict) and isinstance(out.get(k), dict):
-            out[k].update(v)
-        else:
-            out[k] = v
-    return out
