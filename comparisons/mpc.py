@@ -10,16 +10,23 @@ between (tube MPC).
 **The NLP** (built once, re-solved with new parameters), on a fixed non-uniform grid
 0 = τ_0 < τ_1 < … < τ_N of prediction times (:func:`prediction_grid`): the first interval is
 ``first_interval`` (default: the solve period) and the lengths grow geometrically, h_k = h_0 ρ^k,
-so that τ_N = ``horizon`` (default t_c: from the start the horizon reaches the deadline; the whole
-detour round the obstacles is in the first plan). Fine near the start, where the plan is applied;
-coarse far out, where it only shapes the cost-to-go.
+so that τ_N = ``horizon`` (``None``: t_c, so that from the start the horizon reaches the deadline;
+the default is a shorter look-ahead, enough with the route reference below and several times
+cheaper per solve). Fine near the start, where the plan is applied; coarse far out, where it only
+shapes the cost-to-go.
 
 * multiple shooting; on interval k the input u_k is constant and the model is integrated by
   ``rk4_substeps`` RK4 steps (:func:`stt_sym.systems.rk4_states`, the plant's own scheme);
-* cost Σ_k h_k (‖x_k − c‖²_Q + r ‖u_k‖²) + q_f ‖x_N − c‖²_Q + slack penalties, with c the centre
-  of T, Q = q·diag(``state_weights``) and by default q_f = √(q r)·diag(``state_weights``), the
-  exact infinite-horizon cost-to-go of the LQ problem of ẋ = u (the omni robot is a single
-  integrator in its body frame and ‖R(x₃) u‖ = ‖u‖);
+* cost Σ_k h_k (‖x_k − x_ref(t + τ_k)‖²_Q + r ‖u_k‖²) + q_f ‖x_N − x_ref(t + τ_N)‖²_Q + slack
+  penalties, with Q = q·diag(``state_weights``) and by default q_f = √(q r)·diag(``state_weights``),
+  the exact infinite-horizon cost-to-go of the LQ problem of ẋ = u (the omni robot is a single
+  integrator in its body frame and ‖R(x₃) u‖ = ‖u‖). The reference x_ref is the planner's route
+  (``reference="tube"``: the centre of the STT closed-form tube re-timed to constant speed,
+  reaching the target centre c at ``arrival`` · t_c, then c) — the same route information the STT
+  controller gets — or c itself (``reference="target"``, pure regulation). Regulating to c with a
+  horizon of a few seconds is the classic way to get stuck in front of a wall (in the paper case the
+  robot parks below U² in front of the wall U³, whose far side is 5 m up); tracking the route
+  avoids that local minimum without a horizon that spans the whole detour;
 * **obstacles**: the one cover of the baselines (:mod:`comparisons.obstacles`), the
   corner-covering superellipse h(x) = ‖(x − m)/a‖_p − 1 ≥ 0, of each box *inflated by the tube
   radius* r(τ) of the row's prediction time τ (the extension e of the covering is recomputed
@@ -88,6 +95,7 @@ in milliseconds instead of recompiling. Measured timings are in ``python -m comp
 from __future__ import annotations
 
 import dataclasses
+import fcntl
 import hashlib
 import json
 import math
@@ -125,7 +133,7 @@ FATROP_OPTIONS: dict[str, Any] = {
     "print_time": False,
     "structure_detection": "auto",
     "debug": False,
-    "fatrop": {"print_level": 0, "max_iter": 300, "tol": 1e-6},
+    "fatrop": {"print_level": 0, "max_iter": 300, "tol": 1e-4},
 }
 #: nlpsol options for IPOPT.
 IPOPT_OPTIONS: dict[str, Any] = {
@@ -210,8 +218,8 @@ class MPCSettings:
         Merged over the solver's defaults (nested dicts for "fatrop"/"ipopt" key by key).
     """
 
-    intervals: int = 20
-    horizon: float | None = None
+    intervals: int = 12
+    horizon: float | None = 16.0
     first_interval: float | None = None
     solve_period: float = 0.1
     feedback_gain: float = 10.0
@@ -228,7 +236,7 @@ class MPCSettings:
     region_margin: float = 0.1
     slack_l1: float = 1e3
     slack_l2: float = 1e2
-    rk4_substeps: int = 4
+    rk4_substeps: int = 2
     interior_checks: bool = True
     solver: str = "fatrop"
     jit: bool = True
@@ -296,8 +304,8 @@ class MPCSettings:
     def to_dict(self) -> dict:
         """Plain data (for result tables)."""
         out = dataclasses.asdict(self)
-        out["solver_options"] = None if self.solver_options is None else json.loads(
-            json.dumps(self.solver_options, default=str)
+        out["solver_options"] = (
+            None if self.solver_options is None else json.loads(json.dumps(self.solver_options, default=str))
         )
         return out
 
@@ -385,23 +393,24 @@ def _nlpsol(name: str, solver: str, nlp: dict, opts: dict, jit: bool) -> tuple[c
     key.update(json.dumps(opts, sort_keys=True, default=str).encode())
     key.update(f"{ca.__version__}|{solver}".encode())
     path = cache_dir() / f"mpc_{solver}_{key.hexdigest()[:24]}.casadi"
-    if path.exists():
-        try:
-            return ca.Function.load(str(path)), "cached"
-        except RuntimeError:  # a truncated or foreign file: rebuild it
-            pass
-    # Compile in a private directory (the shell compiler writes its sources to the cwd).
     path.parent.mkdir(parents=True, exist_ok=True)
-    opts["jit_cleanup"] = False  # the private directory is removed below instead
-    tmp = tempfile.mkdtemp(dir=path.parent)
-    cwd = os.getcwd()
-    os.chdir(tmp)
-    try:
-        ca.nlpsol(name, solver, nlp, opts).save(str(Path(tmp) / "solver.casadi"))
-    finally:
-        os.chdir(cwd)
-    os.replace(Path(tmp) / "solver.casadi", path)  # atomic: parallel workers never see a partial file
-    shutil.rmtree(tmp, ignore_errors=True)
+    with open(path.with_suffix(".lock"), "w") as lock:
+        fcntl.flock(lock, fcntl.LOCK_EX)  # one compile per artefact, other workers wait and load it
+        if path.exists():
+            try:
+                return ca.Function.load(str(path)), "cached"
+            except RuntimeError:  # a truncated or foreign file: rebuild it
+                pass
+        opts["jit_cleanup"] = False  # the private directory is removed below instead
+        tmp = tempfile.mkdtemp(dir=path.parent)
+        cwd = os.getcwd()
+        os.chdir(tmp)  # the shell compiler writes its sources to the working directory
+        try:
+            ca.nlpsol(name, solver, nlp, opts).save(str(Path(tmp) / "solver.casadi"))
+        finally:
+            os.chdir(cwd)
+        os.replace(Path(tmp) / "solver.casadi", path)  # atomic: a reader never sees a partial file
+        shutil.rmtree(tmp, ignore_errors=True)
     return ca.Function.load(str(path)), "compiled"
 
 
@@ -531,7 +540,10 @@ class MPCController:
         r_lo = [ca.SX.sym(f"rlo{k}", len(region)) for k in range(N + 1)]  # tightened region
         r_hi = [ca.SX.sym(f"rhi{k}", len(region)) for k in range(N + 1)]
         axes = [  # inflated superellipse semi-axes per stage, row and obstacle
-            [[ca.SX.sym(f"a{k}_{i}_{o}", len(c.dims)) for o, c in enumerate(base_covers)] for i in range(n_rows[k])]
+            [
+                [ca.SX.sym(f"a{k}_{i}_{o}", len(c.dims)) for o, c in enumerate(base_covers)]
+                for i in range(n_rows[k])
+            ]
             for k in range(N + 1)
         ]
         static = [hs, wts, Wp, *t_lo, *t_hi, *r_lo, *r_hi]
@@ -635,21 +647,26 @@ class MPCController:
 
     def _static_parameters(self, base_covers, n_rows) -> np.ndarray:
         """Grid, weights, tightened target/region bounds and inflated axes, in the order of P."""
-        st, n, N = self.settings, self.n, self.N
+        st, N = self.settings, self.N
         r_node = self.radius(self.tau)
         lo_T, hi_T = self.spec.target.lo_array, self.spec.target.hi_array
         shrink = st.target_margin * self._half_T[None, :] + r_node[:, None]
         cap = 0.95 * self._half_T[None, :]
         if np.any(shrink > cap):
             self._notes.append(
-                f"MPC: target tightening capped at 95 % of T's half-widths (tube radius up to {r_node.max():.3g})"
+                "MPC: target tightening capped at 95 % of T's half-widths "
+                f"(tube radius up to {r_node.max():.3g})"
             )
         shrink = np.minimum(shrink, cap)
         t_lo, t_hi = lo_T[None, :] + shrink, hi_T[None, :] - shrink
         reg = self._region
         m_reg = st.region_margin + r_node
-        r_lo = np.array([[lo + m_reg[k] if math.isfinite(lo) else 0.0 for _, lo, _ in reg] for k in range(N + 1)])
-        r_hi = np.array([[hi - m_reg[k] if math.isfinite(hi) else 0.0 for _, _, hi in reg] for k in range(N + 1)])
+        r_lo = np.array(
+            [[lo + m_reg[k] if math.isfinite(lo) else 0.0 for _, lo, _ in reg] for k in range(N + 1)]
+        )
+        r_hi = np.array(
+            [[hi - m_reg[k] if math.isfinite(hi) else 0.0 for _, _, hi in reg] for k in range(N + 1)]
+        )
         axes = []
         for k in range(N + 1):
             for i in range(n_rows[k]):
@@ -715,10 +732,7 @@ class MPCController:
     def _inputs_along(self, X: np.ndarray) -> np.ndarray:
         """Inputs that move x_k to x_{k+1} in h_k at constant velocity (g(x_k) u = Δx / h_k)."""
         return np.array(
-            [
-                self._ginv_xdot(X[k], (X[k + 1] - X[k]) / self.h[k]).full().ravel()
-                for k in range(self.N)
-            ]
+            [self._ginv_xdot(X[k], (X[k + 1] - X[k]) / self.h[k]).full().ravel() for k in range(self.N)]
         )
 
     def _route(self) -> np.ndarray | None:
@@ -870,7 +884,8 @@ class MPCController:
         out = [head, *dict.fromkeys(self._notes)]
         if self._periods and self.K > 0 and self.K * float(np.median(self._periods)) > 1 + 1e-9:
             out.append(
-                f"MPC: K·(call period {np.median(self._periods):g} s) > 1: the tube radius bound does not hold"
+                f"MPC: K·(call period {np.median(self._periods):g} s) > 1: "
+                "the tube radius bound does not hold"
             )
         if not self.decisions:
             return [*out, "MPC: no solves"]

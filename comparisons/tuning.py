@@ -1,0 +1,227 @@
+"""One small, method-agnostic parameter search, the same budget for every baseline.
+
+    tune(method_factory, grid, seeds, spec, bound=1.0, period=0.02)
+
+runs every configuration of ``grid`` on every tuning seed through the one simulator
+(:func:`stt_sym.simulate.simulate` on the sampled-data path at control period ``period``), with the
+seeded task of the comparison studies (x0 drawn in the central half of S, a seeded random
+disturbance with ‖w‖∞ ≤ ``bound``; :func:`seeded_spec`), and picks the configuration with the most
+satisfied runs; ties go to the lower mean effort ∫‖u‖², then to the earlier configuration. The
+tuning seeds must be disjoint from the evaluation seeds (the default 100–104 is; the studies
+evaluate from seed 0). Every configuration's score is kept, so the choice lands in the results
+together with what it was chosen against.
+
+``method_factory(spec, settings, period)`` builds a fresh controller (callable (t, x) -> u) from
+one configuration (a dict); it must be a module-level function when ``workers > 1`` (it is sent to
+worker processes). A configuration the method rejects (``SpecError``/``ValueError`` from the
+factory) scores zero and is recorded as invalid.
+
+    python -m comparisons.tuning mpc      # the MPC search of MPC_GRID at 50 Hz and 10 Hz
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import itertools
+import json
+import time
+from collections.abc import Callable, Mapping, Sequence
+from concurrent.futures import ProcessPoolExecutor
+from dataclasses import dataclass
+
+import numpy as np
+
+from stt_sym.spec import DisturbanceSettings, Spec
+
+__all__ = ["MPC_GRID", "TuningResult", "grid_product", "mpc_factory", "seeded_spec", "tune"]
+
+#: Default tuning seeds (disjoint from the evaluation seeds 0, 1, …).
+TUNING_SEEDS = (100, 101, 102, 103, 104)
+
+
+def seeded_spec(spec: Spec, seed: int, bound: float) -> Spec:
+    """The task of one seed, drawn as the comparison runner draws it (``comparisons.runner``):
+    x0 uniform in the central half of S, disturbance ``random`` with ‖w‖∞ ≤ bound and this seed."""
+    rng = np.random.default_rng(seed)
+    lo, hi = spec.initial.lo_array, spec.initial.hi_array
+    c, half = 0.5 * (lo + hi), 0.5 * (hi - lo)
+    x0 = c + rng.uniform(-0.5, 0.5, size=spec.n) * half
+    dist = DisturbanceSettings(kind="random", bound=bound, seed=seed) if bound > 0 else DisturbanceSettings()
+    return dataclasses.replace(spec, x0=tuple(x0.tolist()), disturbance=dist)
+
+
+def grid_product(**axes: Sequence) -> list[dict]:
+    """All combinations of the given values, as a list of configurations (dicts)."""
+    names = list(axes)
+    return [dict(zip(names, values)) for values in itertools.product(*(axes[k] for k in names))]
+
+
+@dataclass(frozen=True)
+class TuningResult:
+    """Outcome of :func:`tune`: the chosen configuration and every configuration's score."""
+
+    best: dict
+    rows: tuple[dict, ...]
+    seeds: tuple[int, ...]
+    bound: float
+    period: float
+    wall_time_s: float
+
+    def to_dict(self) -> dict:
+        return {
+            "best": self.best,
+            "seeds": list(self.seeds),
+            "bound": self.bound,
+            "period": self.period,
+            "wall_time_s": self.wall_time_s,
+            "configurations": list(self.rows),
+        }
+
+    def table(self) -> str:
+        """Markdown table of the search (one line per configuration)."""
+        lines = [
+            "| # | configuration | success | collisions | effort mean | peak ‖u‖ |",
+            "|---|---|---|---|---|---|",
+        ]
+        for i, r in enumerate(self.rows):
+            mark = " **(chosen)**" if r["config"] == self.best else ""
+            eff = "–" if r["effort_mean"] is None else f"{r['effort_mean']:.3g}"
+            peak = "–" if r["peak_u_mean"] is None else f"{r['peak_u_mean']:.3g}"
+            lines.append(
+                f"| {i} | `{json.dumps(r['config'])}`{mark} | {r['successes']}/{r['runs']} | "
+                f"{r['collisions']} | {eff} | {peak} |"
+            )
+        return "\n".join(lines) + "\n"
+
+
+def _run(job) -> dict:
+    from stt_sym.errors import SpecError
+    from stt_sym.simulate import simulate
+
+    factory, spec, config, seed, bound, period = job
+    task = seeded_spec(spec, seed, bound)
+    try:
+        ctrl = factory(task, dict(config), period)
+    except (SpecError, ValueError) as exc:
+        return {"seed": seed, "invalid": str(exc)}
+    res = simulate(task, ctrl, sampled=True, dt=period)
+    m = res.metrics
+    return {
+        "seed": seed,
+        "satisfied": m.satisfied,
+        "collided": m.collided,
+        "effort": m.effort_l2,
+        "peak_u": m.peak_u,
+        "min_clearance": m.min_clearance,
+    }
+
+
+def tune(
+    method_factory: Callable[[Spec, dict, float], Callable],
+    grid: Sequence[Mapping],
+    seeds: Sequence[int] = TUNING_SEEDS,
+    spec: Spec | None = None,
+    *,
+    bound: float = 1.0,
+    period: float = 0.02,
+    workers: int = 1,
+) -> TuningResult:
+    """Score every configuration of ``grid`` on ``seeds`` and choose the best (module docstring).
+
+    Parameters
+    ----------
+    method_factory : callable (spec, settings dict, control period) -> controller
+    grid : sequence of dict
+        The configurations (e.g. from :func:`grid_product`); 8–12 is the shared budget.
+    seeds : sequence of int
+        Tuning seeds, disjoint from the evaluation seeds.
+    spec : Spec, optional
+        The task (default: the paper's case study).
+    bound : float
+        Disturbance bound ‖w‖∞ ≤ bound of the tuning runs.
+    period : float
+        Control period [s] of the sampled-data loop.
+    workers : int
+        Worker processes (1: in this process).
+    """
+    if spec is None:
+        from stt_sym import builtin_spec_path, load_spec
+
+        spec = load_spec(builtin_spec_path("paper_case"))
+    grid = [dict(c) for c in grid]
+    if not grid:
+        raise ValueError("grid: expected at least one configuration")
+    seeds = tuple(int(s) for s in seeds)
+    t0 = time.perf_counter()
+    jobs = [(method_factory, spec, c, s, bound, period) for c in grid for s in seeds]
+    if workers > 1:
+        with ProcessPoolExecutor(max_workers=workers) as pool:
+            outs = list(pool.map(_run, jobs))
+    else:
+        outs = [_run(j) for j in jobs]
+    rows = []
+    for i, config in enumerate(grid):
+        runs = outs[i * len(seeds) : (i + 1) * len(seeds)]
+        ok = [r for r in runs if "invalid" not in r]
+        effort = [r["effort"] for r in ok if np.isfinite(r["effort"])]
+        peak = [r["peak_u"] for r in ok if np.isfinite(r["peak_u"])]
+        rows.append(
+            {
+                "config": config,
+                "runs": len(runs),
+                "successes": sum(bool(r["satisfied"]) for r in ok),
+                "collisions": sum(bool(r["collided"]) for r in ok),
+                "effort_mean": float(np.mean(effort)) if effort else None,
+                "peak_u_mean": float(np.mean(peak)) if peak else None,
+                "invalid": next((r["invalid"] for r in runs if "invalid" in r), None),
+                "per_seed": runs,
+            }
+        )
+
+    def key(i):
+        r = rows[i]
+        return (-r["successes"], r["effort_mean"] if r["effort_mean"] is not None else np.inf, i)
+
+    best = rows[min(range(len(rows)), key=key)]["config"]
+    return TuningResult(best, tuple(rows), seeds, float(bound), float(period), time.perf_counter() - t0)
+
+
+# --- the MPC search ------------------------------------------------------------------------------
+
+#: The MPC search (12 configurations): ancillary gain K, input weight r and obstacle margin.
+#: K sets the tube radius w̄/K (and must satisfy K · period ≤ 1); r the speed/effort trade-off;
+#: the margin the slack left for the heading-dependent part of the tracking error.
+MPC_GRID = grid_product(feedback_gain=(5.0, 10.0, 25.0), r=(5.0, 20.0), obstacle_margin=(0.02, 0.05))
+
+
+def mpc_factory(spec: Spec, settings: dict, period: float):
+    """An :class:`comparisons.mpc.MPCController` for one configuration, told the control period."""
+    from comparisons.mpc import MPCController, MPCSettings
+
+    return MPCController(spec, MPCSettings(control_period=period, **settings))
+
+
+def main(argv: Sequence[str] | None = None) -> None:
+    ap = argparse.ArgumentParser(prog="python -m comparisons.tuning", description=__doc__.splitlines()[0])
+    ap.add_argument("method", choices=["mpc"])
+    ap.add_argument("--periods", type=float, nargs="+", default=[0.02, 0.1])
+    ap.add_argument("--seeds", type=int, nargs="+", default=list(TUNING_SEEDS))
+    ap.add_argument("--bound", type=float, default=1.0)
+    ap.add_argument("--workers", type=int, default=2)
+    ap.add_argument("--out", default=None, help="write the results as JSON here")
+    args = ap.parse_args(argv)
+    results = {}
+    for period in args.periods:
+        res = tune(mpc_factory, MPC_GRID, args.seeds, bound=args.bound, period=period, workers=args.workers)
+        print(f"## MPC search at control period {period:g} s (seeds {list(res.seeds)}, w̄ = {args.bound:g})")
+        print(res.table())
+        print(f"chosen: {json.dumps(res.best)}  ({res.wall_time_s:.0f} s)\n")
+        results[str(period)] = res.to_dict()
+    if args.out:
+        with open(args.out, "w") as fh:
+            json.dump(results, fh, indent=1, default=float)
+
+
+if __name__ == "__main__":
+    main()
