@@ -398,7 +398,7 @@ def _nlpsol(name: str, solver: str, nlp: dict, opts: dict, jit: bool) -> tuple[c
         fcntl.flock(lock, fcntl.LOCK_EX)  # one compile per artefact, other workers wait and load it
         if path.exists():
             try:
-                return ca.Function.load(str(path)), "cached"
+                return _load(path), "cached"
             except RuntimeError:  # a truncated or foreign file: rebuild it
                 pass
         opts["jit_cleanup"] = False  # the private directory is removed below instead
@@ -411,7 +411,19 @@ def _nlpsol(name: str, solver: str, nlp: dict, opts: dict, jit: bool) -> tuple[c
             os.chdir(cwd)
         os.replace(Path(tmp) / "solver.casadi", path)  # atomic: a reader never sees a partial file
         shutil.rmtree(tmp, ignore_errors=True)
-    return ca.Function.load(str(path)), "compiled"
+    return _load(path), "compiled"
+
+
+def _load(path: Path) -> ca.Function:
+    """Load a serialised solver; in a private directory, where CasADi leaves an empty jit_tmp*.c."""
+    tmp = tempfile.mkdtemp(prefix="stt_sym_load_")
+    cwd = os.getcwd()
+    os.chdir(tmp)
+    try:
+        return ca.Function.load(str(path))
+    finally:
+        os.chdir(cwd)
+        shutil.rmtree(tmp, ignore_errors=True)
 
 
 class MPCController:
@@ -451,6 +463,12 @@ class MPCController:
             raise _bad("state_weights", st.state_weights, f"{n} numbers (one per state)")
         self.w_max = float(w_max)
         self.control_period = st.control_period or spec.simulation.dt
+        if st.feedback_gain * self.control_period > 1 + 1e-12:
+            raise _bad(
+                "feedback_gain",
+                st.feedback_gain,
+                f"K · control_period <= 1 (the task's simulation.dt = {self.control_period:g} s)",
+            )
         self.N = st.intervals
         horizon = st.horizon if st.horizon is not None else spec.t_c
         self.h = prediction_grid(st.intervals, horizon, st.first_interval or st.solve_period)

@@ -34,7 +34,7 @@ import numpy as np
 
 from stt_sym.spec import DisturbanceSettings, Spec
 
-__all__ = ["MPC_GRID", "TuningResult", "grid_product", "mpc_factory", "seeded_spec", "tune"]
+__all__ = ["MPC_GRID", "TuningResult", "evaluate", "grid_product", "mpc_factory", "seeded_spec", "tune"]
 
 #: Default tuning seeds (disjoint from the evaluation seeds 0, 1, …).
 TUNING_SEEDS = (100, 101, 102, 103, 104)
@@ -107,8 +107,10 @@ def _run(job) -> dict:
         return {"seed": seed, "invalid": str(exc)}
     res = simulate(task, ctrl, sampled=True, dt=period)
     m = res.metrics
+    solve_ms = [1e3 * d.solve_time for d in getattr(ctrl, "decisions", ())]
     return {
         "seed": seed,
+        "solve_ms": solve_ms,
         "satisfied": m.satisfied,
         "collided": m.collided,
         "effort": m.effort_l2,
@@ -187,6 +189,50 @@ def tune(
     return TuningResult(best, tuple(rows), seeds, float(bound), float(period), time.perf_counter() - t0)
 
 
+def evaluate(
+    method_factory: Callable[[Spec, dict, float], Callable],
+    settings: Mapping,
+    seeds: Sequence[int],
+    spec: Spec | None = None,
+    *,
+    bound: float = 1.0,
+    period: float = 0.02,
+    workers: int = 1,
+) -> dict:
+    """Run one configuration on evaluation seeds; success, collisions, effort, peak, per-solve times."""
+    if spec is None:
+        from stt_sym import builtin_spec_path, load_spec
+
+        spec = load_spec(builtin_spec_path("paper_case"))
+    t0 = time.perf_counter()
+    jobs = [(method_factory, spec, dict(settings), int(s), bound, period) for s in seeds]
+    if workers > 1:
+        with ProcessPoolExecutor(max_workers=workers) as pool:
+            runs = list(pool.map(_run, jobs))
+    else:
+        runs = [_run(j) for j in jobs]
+    if any("invalid" in r for r in runs):
+        return {"settings": dict(settings), "invalid": next(r["invalid"] for r in runs if "invalid" in r)}
+    solve = np.array([v for r in runs for v in r["solve_ms"]])
+    return {
+        "settings": dict(settings),
+        "seeds": [int(s) for s in seeds],
+        "bound": bound,
+        "period": period,
+        "runs": len(runs),
+        "successes": sum(bool(r["satisfied"]) for r in runs),
+        "collisions": sum(bool(r["collided"]) for r in runs),
+        "failed_seeds": [r["seed"] for r in runs if not r["satisfied"]],
+        "effort_mean": float(np.mean([r["effort"] for r in runs])),
+        "peak_u_mean": float(np.mean([r["peak_u"] for r in runs])),
+        "peak_u_max": float(np.max([r["peak_u"] for r in runs])),
+        "min_clearance": float(np.min([r["min_clearance"] for r in runs])),
+        "solve_ms_median": float(np.median(solve)) if solve.size else None,
+        "solve_ms_p90": float(np.percentile(solve, 90)) if solve.size else None,
+        "wall_time_s": time.perf_counter() - t0,
+    }
+
+
 # --- the MPC search ------------------------------------------------------------------------------
 
 #: The MPC search (12 configurations): ancillary gain K, input weight r and obstacle margin.
@@ -209,6 +255,7 @@ def main(argv: Sequence[str] | None = None) -> None:
     ap.add_argument("--seeds", type=int, nargs="+", default=list(TUNING_SEEDS))
     ap.add_argument("--bound", type=float, default=1.0)
     ap.add_argument("--workers", type=int, default=2)
+    ap.add_argument("--evaluate", type=int, default=0, help="then evaluate the choice on seeds 0..N-1")
     ap.add_argument("--out", default=None, help="write the results as JSON here")
     args = ap.parse_args(argv)
     results = {}
@@ -216,8 +263,18 @@ def main(argv: Sequence[str] | None = None) -> None:
         res = tune(mpc_factory, MPC_GRID, args.seeds, bound=args.bound, period=period, workers=args.workers)
         print(f"## MPC search at control period {period:g} s (seeds {list(res.seeds)}, w̄ = {args.bound:g})")
         print(res.table())
-        print(f"chosen: {json.dumps(res.best)}  ({res.wall_time_s:.0f} s)\n")
-        results[str(period)] = res.to_dict()
+        print(f"chosen: {json.dumps(res.best)}  ({res.wall_time_s:.0f} s)\n", flush=True)
+        results[str(period)] = {"tuning": res.to_dict()}
+        if args.evaluate:
+            seeds = range(args.evaluate)
+            for bound in (args.bound, 0.0):
+                ev = evaluate(mpc_factory, res.best, seeds, bound=bound, period=period, workers=args.workers)
+                print(
+                    f"evaluation (w̄ = {bound:g}, period {period:g} s, seeds 0–{args.evaluate - 1}): "
+                    + json.dumps({k: v for k, v in ev.items() if k != "settings"}),
+                    flush=True,
+                )
+                results[str(period)][f"evaluation_w{bound:g}"] = ev
     if args.out:
         with open(args.out, "w") as fh:
             json.dump(results, fh, indent=1, default=float)
