@@ -161,6 +161,10 @@ def _bad(name: str, value, expected: str) -> SpecError:
 class MPCSettings:
     """Every parameter of the MPC baseline (see the module docstring for the formulation).
 
+    The defaults of ``feedback_gain``, ``r`` and ``obstacle_margin`` are the choice of the search
+    ``comparisons.tuning.MPC_GRID`` at 50 Hz on the tuning seeds (``python -m comparisons.tuning
+    mpc``); at 10 Hz that search chooses ``feedback_gain=10``.
+
     Attributes
     ----------
     intervals : int
@@ -222,7 +226,7 @@ class MPCSettings:
     horizon: float | None = 16.0
     first_interval: float | None = None
     solve_period: float = 0.1
-    feedback_gain: float = 10.0
+    feedback_gain: float = 5.0
     control_period: float | None = None
     tighten: bool = True
     q: float = 1.0
@@ -230,7 +234,7 @@ class MPCSettings:
     q_terminal: float | None = None
     state_weights: tuple[float, ...] | None = None
     u_max: float | None = None
-    obstacle_margin: float = 0.05
+    obstacle_margin: float = 0.02
     superellipse_p: float = 8.0
     target_margin: float = 0.2
     region_margin: float = 0.1
@@ -311,7 +315,8 @@ class MPCSettings:
 
 
 class Decision(NamedTuple):
-    """One re-solve: time [s], final status, success, wall time incl. retries [s], retries, iterations."""
+    """One re-solve: time [s], final status, success, wall time incl. retries [s], retries, iterations,
+    and the process CPU time of the solve [s] (less sensitive than wall time to a loaded machine)."""
 
     t: float
     status: str
@@ -319,6 +324,7 @@ class Decision(NamedTuple):
     solve_time: float
     retries: int
     iterations: int
+    cpu_time: float = math.nan
 
 
 def prediction_grid(intervals: int, horizon: float, first: float) -> np.ndarray:
@@ -835,7 +841,7 @@ class MPCController:
                 attempts.append((primary, None))
             if primary != "ipopt":
                 attempts.append(("ipopt", warm))
-        c0 = time.perf_counter()
+        c0, p0 = time.perf_counter(), time.process_time()
         ok, status, w, iters, retries = False, "", None, 0, -1
         for kind, w0 in attempts:
             retries += 1
@@ -847,8 +853,8 @@ class MPCController:
             iters += it
             if ok:
                 break
-        dt = time.perf_counter() - c0
-        self.decisions.append(Decision(float(t), status, ok, dt, retries, iters))
+        dt, cpu = time.perf_counter() - c0, time.process_time() - p0
+        self.decisions.append(Decision(float(t), status, ok, dt, retries, iters, cpu))
         if ok:
             self._w, self._t_plan = w, float(t)
             self.max_slack.append(float(np.max(self._slack_fun(w).full())))
@@ -908,12 +914,13 @@ class MPCController:
         if not self.decisions:
             return [*out, "MPC: no solves"]
         times = np.array([d.solve_time for d in self.decisions]) * 1e3
+        cpu = np.array([d.cpu_time for d in self.decisions]) * 1e3
         retried = sum(d.retries > 0 for d in self.decisions)
         out += [
             f"MPC: {len(self.decisions)} solves, {retried} retried, {self.failures} failed after retries, "
             f"{len(self.fallbacks)} fall-backs",
             f"MPC solve time [ms]: median {np.median(times):.2f}, p90 {np.percentile(times, 90):.2f}, "
-            f"max {times.max():.2f} ({self.build_note})",
+            f"max {times.max():.2f}; CPU median {np.median(cpu):.2f} ({self.build_note})",
         ]
         if self.max_slack:
             out.append(f"MPC max slack of an accepted plan: {max(self.max_slack):.3g}")

@@ -86,6 +86,8 @@ class TuningResult:
         ]
         for i, r in enumerate(self.rows):
             mark = " **(chosen)**" if r["config"] == self.best else ""
+            if r["invalid"]:
+                mark += f" — rejected: {r['invalid']}"
             eff = "–" if r["effort_mean"] is None else f"{r['effort_mean']:.3g}"
             peak = "–" if r["peak_u_mean"] is None else f"{r['peak_u_mean']:.3g}"
             lines.append(
@@ -107,10 +109,13 @@ def _run(job) -> dict:
         return {"seed": seed, "invalid": str(exc)}
     res = simulate(task, ctrl, sampled=True, dt=period)
     m = res.metrics
-    solve_ms = [1e3 * d.solve_time for d in getattr(ctrl, "decisions", ())]
+    decisions = getattr(ctrl, "decisions", ())
     return {
         "seed": seed,
-        "solve_ms": solve_ms,
+        "solve_ms": [1e3 * d.solve_time for d in decisions],
+        "solve_cpu_ms": [1e3 * getattr(d, "cpu_time", np.nan) for d in decisions],
+        "retried": sum(getattr(d, "retries", 0) > 0 for d in decisions),
+        "failed_solves": sum(not getattr(d, "success", True) for d in decisions),
         "satisfied": m.satisfied,
         "collided": m.collided,
         "effort": m.effort_l2,
@@ -214,6 +219,7 @@ def evaluate(
     if any("invalid" in r for r in runs):
         return {"settings": dict(settings), "invalid": next(r["invalid"] for r in runs if "invalid" in r)}
     solve = np.array([v for r in runs for v in r["solve_ms"]])
+    cpu = np.array([v for r in runs for v in r["solve_cpu_ms"]])
     return {
         "settings": dict(settings),
         "seeds": [int(s) for s in seeds],
@@ -229,6 +235,11 @@ def evaluate(
         "min_clearance": float(np.min([r["min_clearance"] for r in runs])),
         "solve_ms_median": float(np.median(solve)) if solve.size else None,
         "solve_ms_p90": float(np.percentile(solve, 90)) if solve.size else None,
+        "solve_cpu_ms_median": float(np.nanmedian(cpu)) if solve.size else None,
+        "solve_cpu_ms_p90": float(np.nanpercentile(cpu, 90)) if solve.size else None,
+        "solves": int(solve.size),
+        "solves_retried": sum(r["retried"] for r in runs),
+        "solves_failed_after_retries": sum(r["failed_solves"] for r in runs),
         "wall_time_s": time.perf_counter() - t0,
     }
 
