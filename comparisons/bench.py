@@ -67,6 +67,7 @@ def main() -> None:
             mpc = MPCController(task, st)
             res = simulate(task, mpc)
             times = np.array([d.solve_time for d in mpc.decisions]) * 1e6
+            cpu = np.array([d.cpu_time for d in mpc.decisions]) * 1e3
             rows.append(
                 (
                     f"MPC ({label}, {case}), per solve",
@@ -78,6 +79,7 @@ def main() -> None:
             mpc_lines.append(
                 f"MPC {label:<20s} {case:<8s} solves {len(times):4d}  "
                 f"median {np.median(times) / 1e3:6.2f} ms  p90 {np.percentile(times, 90) / 1e3:6.2f} ms  "
+                f"CPU median {np.median(cpu):5.2f} ms  p90 {np.percentile(cpu, 90):5.2f} ms  "
                 f"retried {sum(d.retries > 0 for d in mpc.decisions)}  failed {mpc.failures}  "
                 f"satisfied {res.metrics.satisfied}"
             )
@@ -107,11 +109,11 @@ def main() -> None:
         f"{load0[0]:.1f} before the MPC runs, {load1[0]:.1f} after, on {os.cpu_count()} cores)"
     )
     head = ("method", "median", "p99", "÷ STT C", "÷ STT Python", "ms per s")
-    print(f"{head[0]:<34s} {head[1]:>12s} {head[2]:>12s} {head[3]:>10s} {head[4]:>13s} {head[5]:>9s}")
+    print(f"{head[0]:<44s} {head[1]:>12s} {head[2]:>12s} {head[3]:>10s} {head[4]:>13s} {head[5]:>9s}")
     for name, med, p99, rate in rows:
         p99s = "-" if p99 is None else f"{p99:10.2f} us"
         print(
-            f"{name:<34s} {med:10.3f} us {p99s:>12s} {med / c_us:10.0f} {med / py_us:13.2f} "
+            f"{name:<44s} {med:10.3f} us {p99s:>12s} {med / c_us:10.0f} {med / py_us:13.2f} "
             f"{med * rate / 1e3:9.3f}"
         )
     print()

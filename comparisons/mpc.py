@@ -857,6 +857,7 @@ class MPCController:
         self.decisions.append(Decision(float(t), status, ok, dt, retries, iters, cpu))
         if ok:
             self._w, self._t_plan = w, float(t)
+            self._XU = self._unpack(w)  # unpacked once: the tracking calls read it at every sample
             self.max_slack.append(float(np.max(self._slack_fun(w).full())))
             return True
         if have_plan:
@@ -887,7 +888,7 @@ class MPCController:
         """The plan's input at t, corrected by the ancillary feedback (hold it if K = 0)."""
         if self._w is None:
             return np.zeros(self.n)
-        X, U = self._unpack(self._w)
+        X, U = self._XU
         s = t - self._t_plan
         k = int(np.clip(np.searchsorted(self.tau, s, side="right") - 1, 0, self.N - 1))
         if self.K == 0:
