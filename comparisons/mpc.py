@@ -516,6 +516,9 @@ class MPCController:
         rhs = sysm.f(xbar) - sysm.f(x) + ca.mtimes(sysm.g(xbar), uk) - K * (x - xbar)
         u_fb = ca.solve(sysm.g(x), rhs)
         self._track = ca.Function("track", [x, xk, uk, s, K], [u_fb, xbar])
+        # the same law with one packed input [x, x_k, u_k, s, K]: one conversion per call at 50 Hz
+        packed = ca.vertcat(x, xk, uk, s, K)
+        self._track_packed = ca.Function("track_packed", [packed], [u_fb])
         self._ginv_xdot = ca.Function("ginv", [x, u], [ca.solve(sysm.g(x), u)])  # u with g(x) u = v
 
     def _row_covers(self, tau: float) -> list[Superellipse]:
@@ -893,8 +896,8 @@ class MPCController:
         k = int(np.clip(np.searchsorted(self.tau, s, side="right") - 1, 0, self.N - 1))
         if self.K == 0:
             return U[k].copy()
-        u, _ = self._track(x, X[k], U[k], s - self.tau[k], self.K)
-        return np.asarray(u.full()).ravel()
+        arg = np.concatenate([x, X[k], U[k], (s - self.tau[k], self.K)])
+        return self._track_packed(arg).full().ravel()
 
     # --- reporting ----------------------------------------------------------------------------
 
