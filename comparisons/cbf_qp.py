@@ -1,96 +1,128 @@
-"""CLF-CBF-QP baseline on the nominal model (the usual "safety filter + CLF" controller).
+"""CLF-CBF-QP baseline on the nominal model, set up as the CBF literature runs it.
 
 At every sample the controller solves, in the decision (u, δ),
 
-    minimise    ‖u‖² + p δ²
-    subject to  L_f V + L_g V u ≤ -λ(t, V) V + δ              (relaxed CLF, reach)
-                L_f h_j + L_g h_j u ≥ -α h_j,  j = 1 … J        (hard CBFs, avoid)
-                -u_max ≤ u ≤ u_max                               (optional)
+    minimise    ‖u - u_esc‖² + p δ²
+    subject to  L_f V + L_g V u + σ(V) κ_V ‖∂V/∂x‖₁ w̄ ≤ -λ(t, V) V + δ     (robust CLF, relaxed)
+                L_f h_j + L_g h_j u ≥ -α h_j + κ_h ‖∂h_j/∂x‖₁ w̄,  j = 1 … J    (robust CBFs, hard)
+                -u_max ≤ u ≤ u_max                                           (optional box)
 
-with f, g the task's nominal model (:func:`stt_sym.systems.system_for`), evaluated numerically by one
-CasADi Function built once. Unlike the STT controller it needs the model, and it has no route: it
-descends V and lets the barriers push it around the obstacles, so it can stall on an obstacle face
-where -∇V is normal to the face (deadlock). Deadlock is detected and reported as its own outcome.
+with f, g the task's nominal model (:func:`stt_sym.systems.system_for`) evaluated by one CasADi
+Function built once, w̄ the stated bound ‖w‖∞ ≤ w̄ of the additive disturbance ẋ = f + g u + w, V
+the CLF of the current waypoint and u_esc = 0 except during a deadlock escape. Unlike the STT
+controller it needs the model; like the STT it is given the planner's route (as waypoints).
 
-**CLF.** V(x) = (x - x*)ᵀ P (x - x*) / c_T toward the target centre x*, with P the LQR Riccati solution
-(``control.lqr``) of the model linearised at x* (for the omni robot: ẋ = R(x₃) u ≈ v with B = R(0) = I;
-R is orthogonal, so ‖u‖ = ‖v‖ and the linearisation at heading 0 loses nothing in the cost). Weights
-by Bryson's rule: Q = diag(1/d_T,i²) (the acceptable error in each dimension is T̂'s half-width) and
-R = I/u_ref² with u_ref = ‖x* - x0‖/t_c, the constant speed of the straight-line reach by the
-deadline. c_T = min_i d_T,i² / (P⁻¹)_ii normalises V so that {V ≤ 1} is the largest P-ellipsoid
-inside T̂ ⊂ T: V ≤ 1 implies x ∈ T.
+**Robust CBF.** For ẋ = f + g u + w, ḣ = L_f h + L_g h u + ∂h/∂x · w ≥ L_f h + L_g h u - ‖∂h/∂x‖₁ w̄
+(Hölder: the ℓ1 norm is dual to the ∞-norm bound on w), so the row above makes ḣ ≥ -α h for every
+admissible w, and {h ≥ 0} is forward invariant in continuous time: the worst-case robust CBF of
+Jankovic (2018, "Robust control barrier functions for constrained stabilization of nonlinear
+systems", Automatica 96) with a known disturbance bound; the input-to-state-safe CBF of Kolathaya &
+Ames (2019, "Input-to-state safety with control barrier functions", IEEE L-CSS 3(1)) replaces the
+margin by ‖L_g h‖²/ε, which only keeps a neighbourhood of the safe set invariant. κ_h = 1 is the
+exact worst case; κ_h = 0 gives the plain CBF, whose penetration under w is about w̄/α.
 
-**Rate λ (time-to-go aware).** For an integrator with isotropic P the minimum-energy way to bring
-√V to √V_aim exactly at t_c is to decrease √V linearly, i.e. V̇ = -λ V with
+**Obstacles.** h_j is the corner-covering superellipse of :mod:`comparisons.obstacles` (the one
+obstacle model of every baseline), with half-widths extended by ``margin`` (default: the task's
+tube clearance d_U) plus the *hold margin*. The controller is sampled: u is held for one control
+period T while the state moves by at most (v̄ + w̄) T in each coordinate (v̄ a bound of ‖g u‖∞: the
+box bound u_max ‖g‖∞ if one is given, else ``hold_speed``), and the continuous-time argument above
+holds only at the samples. The hold margin (v̄ + w̄) T, added to every half-width, keeps the state
+reachable within one hold outside the true box along the faces (where the p = 8 superellipse is
+flat, the cover's face distance grows by exactly that amount). It is a first-order margin: at the
+rounded corners of the cover it is not a certified bound; it was chosen over the certified
+h-offset ‖(1/a_i)‖_p (v̄ + w̄) T (h is ‖(1/a_i)‖_p-Lipschitz in the ∞-norm), which inflates the long
+axis of an elongated obstacle by a_max/a_min times as much (8× on the case study's wall, enough to
+close the gaps the route uses at 10 Hz).
 
-    λ(t, V) = 2 (1 - √(V_aim/V))₊ / max(t_c - t, τ),   clipped below at λ_min,
+**CLF.** V(x) = (x - x_g)ᵀ P (x - x_g) / c_T toward the current goal x_g (a waypoint or the target's
+centre x*), with P the LQR Riccati solution (``control.lqr``) of the model linearised at x* with
+Bryson weights Q = diag(1/d_T,i²), R = I/u_ref² (u_ref = ‖x* - x0‖/t_c, the constant speed of the
+straight-line reach by the deadline); c_T = min_i d_T,i² / (P⁻¹)_ii normalises V so that {V ≤ 1} is
+the largest P-ellipsoid inside T̂ ⊂ T: on the last leg V ≤ 1 implies x ∈ T.
 
-so the CLF constraint asks for constant speed (‖x - x*‖ - r_aim)/(t_c - t), re-planned at every
-sample: a detour that puts the robot behind schedule raises the demanded speed. V_aim = 1/4 (half
-the radius of the in-target ellipsoid) keeps the arrival well inside T; λ_min = 1/t_c keeps
-converging to x* inside the target and after the aim is met; τ = 1 s caps λ at 2/τ at and after
-the deadline.
+**Robust CLF with a boundary layer.** The term σ(V) κ_V ‖∂V/∂x‖₁ w̄ asks V to decrease despite
+the worst admissible w, the CLF analogue of the robust CBF (Freeman & Kokotović's robust CLF).
+Near the goal ‖∂V/∂x‖₁/‖L_g V‖ does not vanish, so the robust demand alone is a discontinuous,
+chattering "sliding" speed w̄ toward x_g; as in sliding-mode control it is faded inside a boundary
+layer, σ(V) = min(1, √V / φ) (Slotine & Li), so the input is continuous and the error is
+ultimately bounded by about the layer, √V ≲ φ: φ < 1 keeps the bound inside T.
 
-**Relaxation and its weight.** The CLF row is divided by ‖L_gV‖ (``normalize=True``; ‖L_gV‖ > 0
-away from x*): it reads â u ≤ b̂ + δ with â = L_gV/‖L_gV‖ and b̂ = (-λV - L_fV)/‖L_gV‖, so δ is the
-shortfall [m/s] of the speed along -∇V from the speed s_d = -b̂ the CLF demands. This is the stated
-QP with the state-dependent weight p/‖L_gV‖²; with a constant weight on the raw row, p δ² would
-scale with ‖∇V‖² ∝ distance², and where -∇V is nearly normal to an obstacle face the QP buys
-V-decrease by sliding along the face at up to √p ‖L_gV‖ s_d / 2 (measured on the paper case before
-this normalisation: peak ‖u‖ = 59 at the top of U3, effort 95). With it, the CLF-only solution is
-u = b̂ âᵀ/(1 + 1/p) when b̂ < 0 (else u = 0): the fraction p/(1 + p) of the min-norm CLF input, and
-the sliding speed on a face is at most √p s_d / 2. p = 100 gives 99 % of the demanded decrease in
-free space and at most 5 s_d along a face, and lets δ resolve every CLF/CBF conflict in favour of
-safety.
+**Rate λ (deadline aware).** For an integrator with isotropic P the minimum-energy way to bring
+√V to √V_aim exactly at the leg's deadline t_d is to decrease √V linearly, i.e. V̇ = -λ V with
 
-**CBFs.** One per obstacle, on its bounded dimensions only (dropping a dimension gives a cylinder
-that contains the box, which is conservative): the p-norm superellipse
+    λ(t, V) = 2 (1 - √(V_aim/V))₊ / max(t_d - t, τ),   clipped below at λ_min,
 
-    h_j(x) = ‖((x_i - c_i)/a_i)_i‖_p - 1,   p = 8 (even: |·|^p is smooth),
+a constant speed re-planned at every sample. On the last leg t_d = t_c and V_aim = ``v_aim``
+(1/4: half the radius of the in-target ellipsoid); on a waypoint leg √(V_aim/V) = r_aim/‖e‖ with
+r_aim half the switching radius and ‖e‖ the position distance to the waypoint. λ_min = 1/t_c keeps
+converging after the aim is met, τ = 1 s caps λ at 2/τ at and after the deadline.
 
-zero on a superellipse that contains the box and positive outside. This is the superellipse
-Σ|(x_i - c_i)/a_i|^p = 1 written homogeneous of degree one, so h grows like distance/a instead of
-distance^p (a well-scaled QP row) and α h is a distance-proportional closing speed: α = 1/s allows
-approaching a face at speed ≈ α · (distance to it). The half-widths a_i = d_i + e + m extend every
-half-width d_i by the same amount e chosen so that the box corners lie exactly on the superellipse
-(Σ_i (d_i/(d_i + e))^p = 1, solved by bisection; less conservative for elongated boxes than the
-uniform scale 2^(1/p)), plus a margin m (default: the task's tube clearance d_U = 0.05) for the
-sampled-data implementation. For the omni robot L_g h = ∇hᵀ R(x₃) ≠ 0 away from the obstacle centre
-(relative degree 1) and L_f h = 0, so u = 0 satisfies every barrier row wherever all h_j ≥ 0: the
-QP without input bounds is always feasible in the safe set.
+**Waypoints.** From :func:`comparisons.waypoints.plan_waypoints`: two points per planned detour
+(beyond the obstacle's entry and exit corners on the planned side) and the target's centre, with
+per-leg deadlines (``deadlines="arc"``: t_c split by leg length; ``"plan"``: the plan's t_on/t_off).
+The controller switches to the next waypoint when within ``waypoint_radius`` (position distance)
+of the current one or when its deadline has passed; the last leg is the target with deadline t_c.
+``waypoints="none"`` is the textbook controller that descends V toward x* only.
+
+**Relaxation and its weight.** The CLF row is divided by ‖L_g V‖ (‖L_g V‖ > 0 away from x_g), so δ
+is the shortfall [m/s] of the speed along -∇V from the speed s_d = -b̂ the CLF demands. With a
+constant weight on the raw row, p δ² would scale with ‖∇V‖² ∝ distance², and where -∇V is nearly
+normal to an obstacle face the QP would buy V-decrease by sliding along the face at up to
+√p ‖L_g V‖ s_d / 2. With it, the CLF-only solution is u = b̂ âᵀ/(1 + 1/p) when b̂ < 0 (else u = 0);
+p = 100 gives 99 % of the demanded decrease in free space and lets δ resolve every CLF/CBF conflict
+in favour of safety (the barriers and the box are hard).
+
+**Deadlock and escape.** The classic CLF-CBF-QP undesired equilibrium (Reis et al. 2021, "Control
+barrier function-based quadratic programs introduce undesirable asymptotically stable equilibria",
+IEEE L-CSS 5(2)) is where -∇V is normal to a barrier's level set: the relaxed CLF and the barrier
+balance and u → 0. It is detected as: x ∉ T, the CLF relaxed (δ > ``deadlock_delta``) and the
+position distance to the current goal not reduced by ``deadlock_progress`` for ``deadlock_hold``
+seconds. The escape is the standard tangential perturbation: for ``escape_time`` seconds the QP's
+objective becomes ‖u - u_esc‖² with u_esc = g⁺ v_esc, v_esc = ``escape_speed`` · t̂ and t̂ the unit
+tangent of the nearest barrier's level set (the projection of the planned side's direction ±e_k
+onto the tangent plane; without a plan, of the goal direction, or of the axis most tangent to the
+barrier when those are normal to it). The barrier rows stay hard, so safety is unchanged. Each
+stall and each escape is recorded (``stalls``, ``escapes``, ``notes()``, ``decisions``).
+
+**Input bound.** ``u_max`` is a per-component box -u_max ≤ u ≤ u_max (linear, so the problem stays
+a QP; a Euclidean-norm bound would make it a second-order cone program). The barrier rows stay hard
+and the CLF relaxed; if barriers and box together are infeasible (the barrier asks more than the
+box allows), the controller uses the box vertex that best increases the most violated barrier and
+records it.
 
 **Backends.** ``"cvxpy"``: the readable reference, one DPP problem with Parameters built once
-(CLARABEL by default). ``"osqp"``: the same QP assembled in numpy and solved by OSQP directly, set up
-once, then ``update()`` of the matrix values and bounds and OSQP's warm start, tolerances 1e-9
-(solution polishing is off: OSQP 1.x prints "Polishing not needed" to stdout on every solve without an
-active constraint even when not verbose, osqp/osqp#785). If a QP fails the controller falls back to the
-CLF-free safe QP (min ‖u‖² subject to the barriers and bounds), then to u = 0, and records it.
-
-**Deadlock.** A stall is counted when the model speed ‖f + g u‖ stays below ``deadlock_speed``
-(default 0.1 u_ref) for ``deadlock_hold`` (default 0.05 t_c) while x ∉ T. Each stall is kept with its
-start, its end if the robot moves on again (the time-to-go law keeps raising the demanded speed, which
-can carry it round a rounded superellipse corner) and the nearest barrier; ``deadlocked`` is True if
-any stall occurred, ``outcome`` tells "deadlock" (still stuck at the end) from "stalled" (released).
+(CLARABEL by default). ``"osqp"``: the same QP assembled in NumPy and solved by OSQP directly, set up
+once, then ``update()`` of the matrix values, bounds and linear term, warm-started, tolerances 1e-9
+(solution polishing is off: OSQP 1.x prints "Polishing not needed" to stdout on every solve without
+an active constraint even when not verbose, osqp/osqp#785). If a QP fails the controller falls
+back to the CLF-free safe QP (min ‖u - u_esc‖² subject to the barriers and bounds), then to the
+box-vertex/zero input above, and records it.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import time
 import warnings
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import casadi as ca
 import numpy as np
 import scipy.sparse as sp
 
+from comparisons.obstacles import Superellipse, obstacle_covers, superellipse_extension
+from comparisons.waypoints import DEADLINE_POLICIES, Waypoint, plan_waypoints, position_dims
+from stt_sym.errors import PlanError, SpecError
 from stt_sym.spec import Spec
 from stt_sym.systems import ControlAffineSystem, system_for
 
 __all__ = [
     "BACKENDS",
-    "Barrier",
     "CBFQPController",
+    "CBFQPSettings",
+    "Decision",
+    "Escape",
     "QPTerms",
     "Stall",
     "clf_matrix",
@@ -99,73 +131,122 @@ __all__ = [
 ]
 
 BACKENDS = ("osqp", "cvxpy")
+WAYPOINT_POLICIES = ("plan", "none")
 _TINY = 1e-12
-_EPS_ROOT = 1e-16  # keeps ∇h finite at the obstacle centre (never visited); shifts h there only
 
 
-def superellipse_extension(half: np.ndarray, p: int) -> float:
-    """Common extension e ≥ 0 with Σ_i (d_i / (d_i + e))^p = 1: the box's corners on the superellipse."""
-    half = np.asarray(half, dtype=float)
-    if half.size <= 1:
-        return 0.0
+# --- settings ------------------------------------------------------------------------------------
 
-    def excess(e: float) -> float:
-        return float(np.sum((half / (half + e)) ** p)) - 1.0
 
-    lo, hi = 0.0, float(half.max() * (half.size ** (1.0 / p) - 1.0))  # excess(lo) > 0 >= excess(hi)
-    for _ in range(200):
-        mid = 0.5 * (lo + hi)
-        if excess(mid) > 0:
-            lo = mid
-        else:
-            hi = mid
-        if hi - lo < 1e-14 * max(1.0, hi):
-            break
-    return hi  # the side that covers the corners
+def _positive(name: str, v, *, allow_zero: bool = False, allow_none: bool = False) -> None:
+    if v is None and allow_none:
+        return
+    ok = isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
+    ok = ok and (v >= 0 if allow_zero else v > 0)
+    if not ok:
+        what = "a finite number >= 0" if allow_zero else "a finite number > 0"
+        raise SpecError(f"CBFQPSettings.{name}={v!r}: expected {what}" + (" or None" if allow_none else ""))
 
 
 @dataclass(frozen=True)
-class Barrier:
-    """h(x) = ‖((x_i - c_i)/a_i)_{i ∈ dims}‖_p - 1 ≥ 0 outside a superellipse covering one obstacle."""
+class CBFQPSettings:
+    """Every tunable of the CLF-CBF-QP (module docstring); validated on construction.
 
-    name: str
-    dims: tuple[int, ...]
-    center: np.ndarray
-    axes: np.ndarray
-    p: int
-    box_lo: np.ndarray = field(repr=False)
-    box_hi: np.ndarray = field(repr=False)
+    Parameters
+    ----------
+    alpha : class-K gain α of the barrier condition [1/s].
+    p : even superellipse exponent of the obstacle covers.
+    margin : added to the covers' half-widths [m] (None: the task's ``tube.d_u``).
+    barrier_robust : κ_h, multiplier of the robust barrier margin ‖∂h/∂x‖₁ w̄ (0: plain CBF).
+    hold_margin : add the sampled-data hold margin (v̄ + w̄) T to the covers.
+    period : control period T [s] of the hold margin (None: the task's ``simulation.dt``).
+    hold_speed : v̄ [m/s] of the hold margin when no input bound is given.
+    clf_robust : κ_V, multiplier of the robust CLF term ‖∂V/∂x‖₁ w̄ (0: nominal CLF).
+    clf_layer : boundary-layer width φ in √V units (σ = min(1, √V/φ)).
+    relax_weight : p of the relaxation cost p δ².
+    rate : constant CLF rate λ [1/s]; None: the deadline-aware law.
+    v_aim, tau, lam_min : parameters of the deadline-aware law (lam_min None: 1/t_c).
+    waypoints : "plan" (waypoints from the avoidance plan) or "none" (the target only).
+    deadlines : "arc" (t_c split by leg length) or "plan" (the plan's t_on / t_off).
+    waypoint_radius : switch to the next waypoint within this position distance [m].
+    waypoint_clearance : waypoints are moved this far outside the covers [m].
+    u_max : per-component box bound |u_i| ≤ u_max (None: unbounded).
+    backend : "osqp" or "cvxpy"; cvxpy_solver: the cvxpy backend's solver.
+    escape : enable the deadlock escape.
+    deadlock_hold : no-progress time [s] that counts as a stall (None: 0.025 t_c).
+    deadlock_progress : distance [m] the goal distance must drop by to count as progress.
+    deadlock_delta : CLF relaxation δ [m/s] above which the CLF counts as blocked.
+    escape_speed : tangential speed [m/s] of the escape (None: 2 u_ref).
+    escape_time : duration [s] of one escape (None: 0.05 t_c).
+    """
 
-    def expr(self, x):
-        """h(x) for a CasADi column x."""
-        s = 0
-        for i, c, a in zip(self.dims, self.center, self.axes):
-            s = s + ((x[i] - float(c)) / float(a)) ** self.p
-        return (s + _EPS_ROOT) ** (1.0 / self.p) - 1.0
+    alpha: float = 1.0
+    p: int = 8
+    margin: float | None = None
+    barrier_robust: float = 1.0
+    hold_margin: bool = True
+    period: float | None = None
+    hold_speed: float = 1.0
+    clf_robust: float = 1.0
+    clf_layer: float = 0.5
+    relax_weight: float = 100.0
+    rate: float | None = None
+    v_aim: float = 0.25
+    tau: float = 1.0
+    lam_min: float | None = None
+    waypoints: str = "plan"
+    deadlines: str = "arc"
+    waypoint_radius: float = 0.3
+    waypoint_clearance: float = 0.1
+    u_max: float | None = None
+    backend: str = "osqp"
+    cvxpy_solver: str = "CLARABEL"
+    escape: bool = True
+    deadlock_hold: float | None = None
+    deadlock_progress: float = 0.02
+    deadlock_delta: float = 0.01
+    escape_speed: float | None = None
+    escape_time: float | None = None
 
-    def __call__(self, x: np.ndarray) -> np.ndarray:
-        """h at states x (..., n), in numpy."""
-        x = np.asarray(x, dtype=float)
-        d = (x[..., list(self.dims)] - self.center) / self.axes
-        return (np.sum(d**self.p, axis=-1) + _EPS_ROOT) ** (1.0 / self.p) - 1.0
+    def __post_init__(self):
+        if self.backend not in BACKENDS:
+            raise SpecError(
+                f"CBFQPSettings.backend={self.backend!r}: expected one of {', '.join(map(repr, BACKENDS))}"
+            )
+        if self.waypoints not in WAYPOINT_POLICIES:
+            raise SpecError(
+                f"CBFQPSettings.waypoints={self.waypoints!r}: expected one of "
+                f"{', '.join(map(repr, WAYPOINT_POLICIES))}"
+            )
+        if self.deadlines not in DEADLINE_POLICIES:
+            raise SpecError(
+                f"CBFQPSettings.deadlines={self.deadlines!r}: expected one of "
+                f"{', '.join(map(repr, DEADLINE_POLICIES))}"
+            )
+        if not (isinstance(self.p, int) and not isinstance(self.p, bool) and self.p >= 2 and self.p % 2 == 0):
+            raise SpecError(f"CBFQPSettings.p={self.p!r}: expected an even integer >= 2 (|s|^p smooth)")
+        for name in ("alpha", "hold_speed", "clf_layer", "relax_weight", "tau", "waypoint_radius", "v_aim"):
+            _positive(name, getattr(self, name))
+        for name in ("barrier_robust", "clf_robust", "waypoint_clearance", "deadlock_progress", "deadlock_delta"):
+            _positive(name, getattr(self, name), allow_zero=True)
+        for name in ("margin",):
+            _positive(name, getattr(self, name), allow_zero=True, allow_none=True)
+        for name in ("period", "rate", "lam_min", "u_max", "deadlock_hold", "escape_speed", "escape_time"):
+            _positive(name, getattr(self, name), allow_none=True)
+        for name in ("hold_margin", "escape"):
+            if not isinstance(getattr(self, name), bool):
+                raise SpecError(f"CBFQPSettings.{name}={getattr(self, name)!r}: expected true or false")
+
+    def to_dict(self) -> dict:
+        return dataclasses.asdict(self)
 
 
-def obstacle_barriers(spec: Spec, *, margin: float | None = None, p: int = 8) -> list[Barrier]:
-    """One corner-covering superellipse barrier per obstacle with at least one bounded dimension."""
-    if p < 2 or p % 2:
-        raise ValueError(f"p={p!r}: expected an even integer >= 2 (|s|^p smooth)")
-    margin = spec.tube.d_u if margin is None else float(margin)
-    out = []
-    for j, box in enumerate(spec.unsafe):
-        lo, hi = box.lo_array, box.hi_array
-        dims = tuple(int(i) for i in np.flatnonzero(np.isfinite(lo) & np.isfinite(hi)))
-        if not dims:
-            continue
-        idx = list(dims)
-        half = 0.5 * (hi[idx] - lo[idx])
-        e = superellipse_extension(half, p)
-        out.append(Barrier(f"U{j + 1}", dims, 0.5 * (lo[idx] + hi[idx]), half + e + margin, p, lo, hi))
-    return out
+# --- model pieces --------------------------------------------------------------------------------
+
+
+def obstacle_barriers(spec: Spec, *, margin: float | None = None, p: int = 8) -> list[Superellipse]:
+    """The covers :func:`comparisons.obstacles.obstacle_covers` with the CBF-QP's default margin d_U."""
+    return obstacle_covers(spec, margin=spec.tube.d_u if margin is None else float(margin), p=p)
 
 
 def clf_matrix(spec: Spec, system: ControlAffineSystem | None = None) -> tuple[np.ndarray, np.ndarray]:
@@ -176,9 +257,8 @@ def clf_matrix(spec: Spec, system: ControlAffineSystem | None = None) -> tuple[n
     import control
 
     system = system or system_for(spec)
-    n = spec.n
     x_star = spec.target.center
-    xs = ca.SX.sym("x", n)
+    xs = ca.SX.sym("x", spec.n)
     G = ca.Function("g", [xs], [system.g(xs)])
     F = ca.Function("f", [xs], [system.f(xs)])
     g_star = G(x_star).full()
@@ -199,7 +279,7 @@ def clf_matrix(spec: Spec, system: ControlAffineSystem | None = None) -> tuple[n
 
 @dataclass(frozen=True)
 class QPTerms:
-    """The QP's data at one (t, x): CLF row a_V u ≤ b_V + δ and barrier rows A_h u ≥ b_h."""
+    """The QP's data at one (t, x): CLF row a_V u ≤ b_V + δ, barrier rows A_h u ≥ b_h, target u_esc."""
 
     a_v: np.ndarray
     b_v: float
@@ -208,8 +288,12 @@ class QPTerms:
     V: float
     lam: float
     h: np.ndarray
+    dh: np.ndarray
     xdot_free: np.ndarray
     g: np.ndarray
+    robust_h: np.ndarray
+    robust_v: float
+    u_esc: np.ndarray | None = None
 
 
 @dataclass
@@ -223,8 +307,34 @@ class Stall:
     obstacle: str | None
 
 
+@dataclass
+class Escape:
+    """One tangential escape: from ``start`` to ``end`` around ``obstacle`` along ``direction``."""
+
+    start: float
+    end: float | None
+    obstacle: str | None
+    direction: np.ndarray
+
+
+@dataclass(frozen=True, slots=True)
+class Decision:
+    """One QP: time, how it was solved, the active barriers, δ, compute time, leg and escape flag."""
+
+    t: float
+    status: str
+    active: tuple[str, ...]
+    slack: float
+    solve_time: float
+    leg: int
+    escaping: bool
+
+
+# --- QP backends ---------------------------------------------------------------------------------
+
+
 class _OSQPBackend:
-    """The QP in OSQP form, z = (u, δ): min ½ zᵀ P z s.t. l ≤ A z ≤ u, set up once, updated per call."""
+    """The QP in OSQP form, z = (u, δ): min ½ zᵀ P z + qᵀz s.t. l ≤ A z ≤ u, set up once, updated per call."""
 
     def __init__(self, m: int, n_bar: int, relax: float, u_max: np.ndarray | None):
         import osqp
@@ -246,6 +356,7 @@ class _OSQPBackend:
         self.dense[0, m] = -1.0
         self.l = np.full(rows, -np.inf)
         self.u = np.full(rows, np.inf)
+        self.q = np.zeros(m + 1)
         if u_max is not None:
             self.dense[1 + n_bar + np.arange(m), np.arange(m)] = 1.0
             self.l[1 + n_bar :], self.u[1 + n_bar :] = -u_max, u_max
@@ -253,7 +364,7 @@ class _OSQPBackend:
         self.solver = osqp.OSQP()
         self.solver.setup(
             P,
-            np.zeros(m + 1),
+            self.q,
             self.A,
             self.l,
             self.u,
@@ -265,19 +376,18 @@ class _OSQPBackend:
             max_iter=20000,
         )
 
-    def _solve(self):
-        res = self.solver.solve(raise_error=False)
-        ok = res.info.status_val in self.status_ok and np.all(np.isfinite(res.x))
-        return (res.x[: self.m].copy(), float(res.x[self.m])) if ok else None, res.info.status
-
     def solve(self, terms: QPTerms, *, with_clf: bool = True):
         m, J = self.m, self.J
         self.dense[0, :m] = terms.a_v
         self.dense[1 : 1 + J, :m] = terms.a_h
         self.u[0] = terms.b_v if with_clf else np.inf
         self.l[1 : 1 + J] = terms.b_h
-        self.solver.update(Ax=self.dense[self._rows, self._cols], l=self.l, u=self.u)
-        return self._solve()
+        self.q[:m] = 0.0 if terms.u_esc is None else -2.0 * terms.u_esc
+        self.solver.update(Ax=self.dense[self._rows, self._cols], l=self.l, u=self.u, q=self.q)
+        res = self.solver.solve(raise_error=False)
+        ok = res.info.status_val in self.status_ok and np.all(np.isfinite(res.x))
+        sol = (res.x[:m].copy(), max(float(res.x[m]), 0.0) if with_clf else 0.0) if ok else None
+        return sol, res.info.status
 
 
 class _CvxpyBackend:
@@ -292,6 +402,7 @@ class _CvxpyBackend:
         self.delta = cp.Variable(name="delta")
         self.a_v = cp.Parameter(m, name="a_V")
         self.b_v = cp.Parameter(name="b_V")
+        self.u_esc = cp.Parameter(m, name="u_esc")
         safe = []
         self.a_h = self.b_h = None
         if n_bar:
@@ -301,10 +412,10 @@ class _CvxpyBackend:
         if u_max is not None:
             safe += [self.u <= u_max, self.u >= -u_max]
         clf = self.a_v @ self.u - self.delta <= self.b_v
-        self.problem = cp.Problem(
-            cp.Minimize(cp.sum_squares(self.u) + relax * cp.square(self.delta)), [clf, *safe]
-        )
-        self.safe_problem = cp.Problem(cp.Minimize(cp.sum_squares(self.u)), safe) if safe else None
+        # ‖u - u_esc‖² = ‖u‖² - 2 u_escᵀu + const: written with the linear term to stay DPP.
+        cost = cp.sum_squares(self.u) - 2 * self.u_esc @ self.u
+        self.problem = cp.Problem(cp.Minimize(cost + relax * cp.square(self.delta)), [clf, *safe])
+        self.safe_problem = cp.Problem(cp.Minimize(cost), safe) if safe else None
         if not self.problem.is_dcp(dpp=True):  # pragma: no cover - guards the formulation above
             raise RuntimeError("CBF-QP: the cvxpy problem is not DPP")
 
@@ -312,12 +423,13 @@ class _CvxpyBackend:
         cp = self.cp
         self.a_v.value = terms.a_v
         self.b_v.value = terms.b_v
+        self.u_esc.value = np.zeros(self.u.shape[0]) if terms.u_esc is None else terms.u_esc
         if self.a_h is not None:
             self.a_h.value = terms.a_h
             self.b_h.value = terms.b_h
         problem = self.problem if with_clf else self.safe_problem
-        if problem is None:  # no barrier and no bound: the safe QP is u = 0
-            return (np.zeros(self.u.shape[0]), 0.0), "trivial"
+        if problem is None:  # no barrier and no bound: the safe QP is u = u_esc
+            return (self.u_esc.value.copy(), 0.0), "trivial"
         with warnings.catch_warnings(record=True) as caught:  # recorded as a failure, never escapes
             warnings.simplefilter("always")
             try:
@@ -332,151 +444,221 @@ class _CvxpyBackend:
             return None, status
         if not np.all(np.isfinite(u)):
             return None, status
-        d = self.delta.value if with_clf else 0.0
-        return (np.asarray(u, dtype=float).copy(), float(d)), status
+        d = max(float(self.delta.value), 0.0) if with_clf else 0.0
+        return (np.asarray(u, dtype=float).copy(), d), status
+
+
+# --- the controller ------------------------------------------------------------------------------
 
 
 class CBFQPController:
-    """CLF-CBF-QP controller (t, x) -> u on the nominal model; see the module docstring.
+    """Robust CLF-CBF-QP controller (t, x) -> u on the nominal model; see the module docstring.
 
     Parameters
     ----------
     spec : Spec
-    backend : {"osqp", "cvxpy"}
-    relax_weight : float
-        p of the relaxation cost p δ².
-    alpha : float
-        Linear class-K gain of the barrier condition [1/s].
-    p : int
-        Even superellipse exponent of the barriers.
-    margin : float, optional
-        Added to the corner-covering half-widths (default: the task's ``tube.d_u``).
-    u_max : float or array, optional
-        Box bound ‖u‖∞ ≤ u_max (none by default).
-    rate : float, optional
-        Constant CLF rate λ [1/s]; default: the time-to-go law of the module docstring.
-    v_aim, tau, lam_min : parameters of the time-to-go law (defaults 1/4, 1 s, 1/t_c).
-    deadlock_speed : float, optional
-        Speed ‖f + g u‖ below which the robot counts as stalled (default 0.1 u_ref).
-    deadlock_hold : float, optional
-        Time [s] it must stay stalled outside T to count as a deadlock (default 0.05 t_c).
-    normalize : bool
-        Divide the CLF row by ‖L_gV‖ (δ becomes a speed shortfall; module docstring).
-    cvxpy_solver : str
-        Solver of the cvxpy backend ("CLARABEL" or "OSQP").
+    settings : CBFQPSettings, optional
+        Every tunable (defaults: the robust, waypoint-following controller).
     system : ControlAffineSystem, optional
         The model the QP uses (default: the task's nominal model).
+    w_max : float, optional
+        The disturbance bound w̄ (‖w‖∞ ≤ w̄) the robust terms use; default: the task's stated
+        ``disturbance.bound`` (0 for an undisturbed task).
+    plan : Plan, optional
+        The avoidance plan the waypoints come from (default: ``plan_for(spec)``).
+    **overrides
+        Fields of :class:`CBFQPSettings` replacing those of ``settings`` (e.g. ``backend="cvxpy"``).
     """
 
     def __init__(
         self,
         spec: Spec,
+        settings: CBFQPSettings | None = None,
         *,
-        backend: str = "osqp",
-        relax_weight: float = 100.0,
-        alpha: float = 1.0,
-        p: int = 8,
-        margin: float | None = None,
-        u_max: float | np.ndarray | None = None,
-        rate: float | None = None,
-        v_aim: float = 0.25,
-        tau: float = 1.0,
-        lam_min: float | None = None,
-        deadlock_speed: float | None = None,
-        deadlock_hold: float | None = None,
-        normalize: bool = True,
-        cvxpy_solver: str = "CLARABEL",
         system: ControlAffineSystem | None = None,
+        w_max: float | None = None,
+        plan=None,
+        **overrides,
     ):
-        if backend not in BACKENDS:
-            raise ValueError(f"backend={backend!r}: expected one of {', '.join(map(repr, BACKENDS))}")
+        settings = settings or CBFQPSettings()
+        if overrides:
+            bad = sorted(set(overrides) - {f.name for f in dataclasses.fields(CBFQPSettings)})
+            if bad:
+                raise SpecError(f"CBFQPController: unknown setting {bad[0]!r}; expected a CBFQPSettings field")
+            settings = dataclasses.replace(settings, **overrides)
+        w_max = spec.disturbance.bound if w_max is None else w_max
+        _positive("w_max", w_max, allow_zero=True)
+        s = self.settings = settings
         self.spec = spec
-        self.backend = backend
-        self.name = f"CBF-QP ({backend})"
+        self.backend = s.backend
+        self.name = f"CBF-QP ({s.backend})"
         self.system = system or system_for(spec)
-        self.relax_weight = float(relax_weight)
-        self.normalize = bool(normalize)
-        self.alpha = float(alpha)
-        self.rate = None if rate is None else float(rate)
-        self.v_aim, self.tau = float(v_aim), float(tau)
-        self.lam_min = 1.0 / spec.t_c if lam_min is None else float(lam_min)
+        self.w_max = float(w_max)
+        t_c = spec.t_c
+        self.lam_min = 1.0 / t_c if s.lam_min is None else s.lam_min
         self.P, self.x_star = clf_matrix(spec, self.system)
-        self.barriers = obstacle_barriers(spec, margin=margin, p=p)
-        u_ref = float(np.linalg.norm(self.x_star - spec.x0_array)) / spec.t_c
-        self.deadlock_speed = 0.1 * u_ref if deadlock_speed is None else float(deadlock_speed)
-        self.deadlock_hold = 0.05 * spec.t_c if deadlock_hold is None else float(deadlock_hold)
+        self.u_ref = max(float(np.linalg.norm(self.x_star - spec.x0_array)) / t_c, 1e-6)
+        self.deadlock_hold = 0.025 * t_c if s.deadlock_hold is None else s.deadlock_hold
+        self.escape_speed = 2.0 * self.u_ref if s.escape_speed is None else s.escape_speed
+        self.escape_time = 0.05 * t_c if s.escape_time is None else s.escape_time
+        self.period = spec.simulation.dt if s.period is None else s.period
+
+        # Model terms first (m, g's norm for the hold speed), then the covers.
+        self._terms_fn = None
+        self.m = self._input_dim()
+        self.u_max = None if s.u_max is None else np.full(self.m, float(s.u_max))
+        base_margin = spec.tube.d_u if s.margin is None else s.margin
+        self.hold_extra = self._hold_margin() if s.hold_margin else 0.0
+        self.barriers = obstacle_barriers(spec, margin=base_margin + self.hold_extra, p=s.p)
+        self.pos = list(position_dims(spec, self.barriers))
+        self.plan = None
+        self.plan_note = ""
+        self.waypoints: tuple[Waypoint, ...] = self._waypoints(plan)
         self._terms_fn = self._build_terms()
-        self.m = self._m
-        u_max_arr = None if u_max is None else np.broadcast_to(np.asarray(u_max, float), (self.m,)).copy()
-        self.u_max = u_max_arr
         J = len(self.barriers)
-        if backend == "osqp":
-            self._qp = _OSQPBackend(self.m, J, self.relax_weight, u_max_arr)
+        if s.backend == "osqp":
+            self._qp = _OSQPBackend(self.m, J, s.relax_weight, self.u_max)
         else:
-            self._qp = _CvxpyBackend(self.m, J, self.relax_weight, u_max_arr, cvxpy_solver)
+            self._qp = _CvxpyBackend(self.m, J, s.relax_weight, self.u_max, s.cvxpy_solver)
         self.reset()
 
-    # --- model terms, one CasADi Function --------------------------------------------------
+    # --- construction helpers --------------------------------------------------------------
+
+    def _input_dim(self) -> int:
+        x = ca.SX.sym("x", self.spec.n)
+        return int(self.system.g(x).shape[1])
+
+    def _hold_margin(self) -> float:
+        """(v̄ + w̄) T: the ∞-norm distance the state can move during one hold (module docstring)."""
+        if self.settings.u_max is not None:
+            # ‖g u‖∞ ≤ ‖g‖∞ u_max for |u_i| ≤ u_max; ‖g‖∞ (max row sum) sampled at the target centre
+            # and maximised over headings for state-dependent g (rotations: ‖R‖∞ ≤ √2).
+            x = ca.SX.sym("x", self.spec.n)
+            G = ca.Function("g", [x], [self.system.g(x)])
+            probes = [self.x_star.copy()]
+            rng = np.random.default_rng(0)
+            lo = np.maximum(self.system.region_lo, -np.pi)
+            hi = np.minimum(self.system.region_hi, np.pi)
+            for _ in range(64):
+                probes.append(np.where(np.isfinite(lo) & np.isfinite(hi), rng.uniform(lo, hi), self.x_star))
+            g_inf = max(float(np.abs(G(pt).full()).sum(axis=1).max()) for pt in probes)
+            v = g_inf * float(self.settings.u_max)
+        else:
+            v = self.settings.hold_speed
+        return (v + self.w_max) * self.period
+
+    def _waypoints(self, plan) -> tuple[Waypoint, ...]:
+        target = Waypoint(np.asarray(self.x_star, float).copy(), float(self.spec.t_c), "target")
+        if self.settings.waypoints == "none" or not self.spec.unsafe:
+            return (target,)
+        if plan is None:
+            from stt_sym.plan import plan_for
+
+            try:
+                plan = plan_for(self.spec)
+            except PlanError as exc:
+                self.plan_note = f"no plan ({str(exc).splitlines()[0]}): target only"
+                return (target,)
+        self.plan = plan
+        s = self.settings
+        clear = obstacle_barriers(
+            self.spec,
+            margin=(self.spec.tube.d_u if s.margin is None else s.margin)
+            + self.hold_extra
+            + s.waypoint_clearance
+            + s.barrier_robust * self.w_max / s.alpha,  # the robust barrier's worst-case stand-off
+            p=s.p,
+        )
+        return plan_waypoints(self.spec, plan, covers=clear, deadlines=s.deadlines)
 
     def _build_terms(self) -> ca.Function:
+        """One CasADi Function (x, x_g) -> [V, ∇V, f, g, h, ∂h/∂x] as one dense column."""
         n = self.spec.n
         x = ca.SX.sym("x", n)
+        xg = ca.SX.sym("x_g", n)
         f = self.system.f(x)
         g = self.system.g(x)
         if isinstance(g, ca.DM):
             g = ca.SX(g)
-        self._m = int(g.shape[1])
-        e = x - self.x_star
+        e = x - xg
         V = ca.mtimes([e.T, ca.DM(self.P), e])
-        dV = ca.jacobian(V, x)  # (1, n)
+        dV = ca.jacobian(V, x)
         hs = [b.expr(x) for b in self.barriers]
         h = ca.vertcat(*hs) if hs else ca.SX(0, 1)
         dh = ca.jacobian(h, x) if hs else ca.SX(0, n)
-        n_out = [1, 1, self._m, len(hs), len(hs), len(hs) * self._m, n, n * self._m]
+        J, m = len(hs), self.m
+        n_out = [1, n, n, n * m, J, J * n]
         self._split = np.cumsum([0, *n_out])
-        out = ca.vertcat(
-            V,
-            ca.mtimes(dV, f),
-            ca.mtimes(dV, g).T,
-            h,
-            ca.mtimes(dh, f),
-            ca.vec(ca.mtimes(dh, g).T),  # row-major (J, m)
-            f,
-            ca.vec(g.T),  # row-major (n, m)
-        )
+        out = ca.vertcat(V, dV.T, f, ca.vec(g.T), h, ca.vec(dh.T))  # g, dh row-major
         # One dense output: a single conversion per call (the per-step cost is mostly Python overhead).
-        return ca.Function("cbf_qp_terms", [x], [ca.densify(out)], ["x"], ["terms"])
+        return ca.Function("cbf_qp_terms", [x, xg], [ca.densify(out)], ["x", "x_g"], ["terms"])
 
-    def clf_rate(self, t: float, V: float) -> float:
-        """λ(t, V): constant if ``rate`` was given, else the time-to-go law (module docstring)."""
-        if self.rate is not None:
-            return self.rate
-        t_go = max(self.spec.t_c - t, self.tau)
-        lam = 2.0 * max(0.0, 1.0 - math.sqrt(self.v_aim / V)) / t_go if V > 0 else 0.0
-        return max(lam, self.lam_min)
+    # --- QP data ---------------------------------------------------------------------------
 
-    def terms(self, t: float, x: np.ndarray) -> QPTerms:
-        """The QP data at (t, x)."""
-        v = self._terms_fn(np.asarray(x, float)).full().ravel()
+    @property
+    def relax_weight(self) -> float:
+        return self.settings.relax_weight
+
+    @property
+    def alpha(self) -> float:
+        return self.settings.alpha
+
+    def goal(self, leg: int | None = None) -> Waypoint:
+        return self.waypoints[self.leg if leg is None else leg]
+
+    def clf_rate(self, t: float, V: float, *, leg: int | None = None, dist: float | None = None) -> float:
+        """λ(t, V) of the leg (module docstring); the last leg uses V_aim = ``v_aim``."""
+        s = self.settings
+        if s.rate is not None:
+            return s.rate
+        leg = len(self.waypoints) - 1 if leg is None else leg
+        t_go = max(self.waypoints[leg].deadline - t, s.tau)
+        if V <= 0:
+            return self.lam_min
+        if leg == len(self.waypoints) - 1 or dist is None:
+            ratio = math.sqrt(s.v_aim / V)
+        else:
+            ratio = 0.5 * s.waypoint_radius / max(dist, _TINY)
+        return max(2.0 * max(0.0, 1.0 - ratio) / t_go, self.lam_min)
+
+    def terms(self, t: float, x: np.ndarray, *, leg: int | None = None, u_esc=None) -> QPTerms:
+        """The QP data at (t, x) for the current (or a given) leg."""
+        leg = self.leg if leg is None else leg
+        wp = self.waypoints[leg]
+        n, m = self.spec.n, self.m
+        v = self._terms_fn(np.asarray(x, float), wp.x).full().ravel()
         k = self._split
-        V, LfV = float(v[0]), float(v[1])
-        a_v = v[k[2] : k[3]]
-        h = v[k[3] : k[4]]
-        lam = self.clf_rate(t, V)
-        scale = max(float(np.linalg.norm(a_v)), _TINY) if self.normalize else 1.0
+        V = float(v[0])
+        dV = v[k[1] : k[2]]
+        f = v[k[2] : k[3]]
+        g = v[k[3] : k[4]].reshape(n, m)
+        h = v[k[4] : k[5]]
+        dh = v[k[5] : k[6]].reshape(-1, n)
+        s = self.settings
+        dist = float(np.linalg.norm((np.asarray(x, float) - wp.x)[self.pos]))
+        lam = self.clf_rate(t, V, leg=leg, dist=dist)
+        a_v = dV @ g
+        scale = max(float(np.linalg.norm(a_v)), _TINY)
+        sigma = min(1.0, math.sqrt(max(V, 0.0)) / s.clf_layer)
+        robust_v = sigma * s.clf_robust * float(np.abs(dV).sum()) * self.w_max
+        robust_h = s.barrier_robust * np.abs(dh).sum(axis=1) * self.w_max
         return QPTerms(
             a_v=a_v / scale,
-            b_v=(-lam * V - LfV) / scale,
-            a_h=v[k[5] : k[6]].reshape(-1, self.m),
-            b_h=-self.alpha * h - v[k[4] : k[5]],
+            b_v=(-lam * V - float(dV @ f) - robust_v) / scale,
+            a_h=dh @ g,
+            b_h=-s.alpha * h - dh @ f + robust_h,
             V=V,
             lam=lam,
             h=h,
-            xdot_free=v[k[6] : k[7]],
-            g=v[k[7] : k[8]].reshape(self.spec.n, self.m),
+            dh=dh,
+            xdot_free=f,
+            g=g,
+            robust_h=robust_h,
+            robust_v=robust_v,
+            u_esc=u_esc,
         )
 
-    # --- the controller --------------------------------------------------------------------
+    # --- the loop --------------------------------------------------------------------------
 
     def reset(self) -> None:
         self.calls = 0
@@ -484,12 +666,18 @@ class CBFQPController:
         self.safe_failures = 0
         self.first_failure: tuple[float, str] | None = None
         self.stalls: list[Stall] = []
-        self._slow_since: float | None = None
+        self.escapes: list[Escape] = []
+        self.decisions: list[Decision] = []
+        self.switches: list[tuple[float, int, str]] = []
+        self.leg = 0
         self.last: dict = {}
         self.max_delta = 0.0
+        self._ref = None  # (t, distance) of the last progress on the current leg
+        self._escape: Escape | None = None
+        self._t_last = -np.inf
 
     def solve(self, terms: QPTerms) -> tuple[np.ndarray, float, str]:
-        """(u, δ, how) for given QP data: how ∈ {"qp", "safe", "zero"} (the fallbacks)."""
+        """(u, δ, how) for given QP data: how ∈ {"qp", "safe", "bound", "zero"} (the fallbacks)."""
         sol, status = self._qp.solve(terms)
         if sol is not None:
             return sol[0], sol[1], "qp"
@@ -500,46 +688,131 @@ class CBFQPController:
         if sol is not None:
             return sol[0], 0.0, "safe"
         self.safe_failures += 1
+        if self.u_max is not None and terms.h.size:
+            # The box vertex that most increases the most violated barrier row.
+            j = int(np.argmin(terms.a_h @ np.zeros(self.m) - terms.b_h))
+            return self.u_max * np.sign(terms.a_h[j]), 0.0, "bound"
         return np.zeros(self.m), 0.0, "zero"
+
+    def _advance_leg(self, t: float, x: np.ndarray) -> None:
+        while self.leg < len(self.waypoints) - 1:
+            wp = self.waypoints[self.leg]
+            near = np.linalg.norm((x - wp.x)[self.pos]) <= self.settings.waypoint_radius
+            if not (near or t >= wp.deadline):
+                return
+            self.switches.append((float(t), self.leg + 1, "radius" if near else "deadline"))
+            self.leg += 1
+            self._ref = None
 
     def __call__(self, t: float, x) -> np.ndarray:
         x = np.asarray(x, dtype=float).reshape(-1)
+        t = float(t)
         self.calls += 1
-        self.last = {"t": float(t)}
-        if not np.all(np.isfinite(x)):
+        self.last = {"t": t}
+        if not (np.all(np.isfinite(x)) and math.isfinite(t)):
             self.qp_failures += 1
             self.safe_failures += 1
             if self.first_failure is None:
-                self.first_failure = (float(t), "non-finite state")
+                self.first_failure = (t, "non-finite state")
             return np.zeros(self.m)
         c0 = time.perf_counter()
-        terms = self.terms(t, x)
+        self._advance_leg(t, x)
+        u_esc = self._escape_input(t, x) if self._escape is not None else None
+        terms = self.terms(t, x, u_esc=u_esc)
         u, delta, how = self.solve(terms)
+        solve_s = time.perf_counter() - c0
         self.max_delta = max(self.max_delta, delta)
-        self.last.update(how=how, V=terms.V, lam=terms.lam, delta=delta, solve_s=time.perf_counter() - c0)
-        self._track_deadlock(t, x, u, terms)
+        active = tuple(
+            b.name for b, r in zip(self.barriers, terms.a_h @ u - terms.b_h) if r <= 1e-6 * max(1.0, abs(r))
+        )
+        self.decisions.append(
+            Decision(t, how, active, delta, solve_s, self.leg, self._escape is not None)
+        )
+        self.last.update(how=how, V=terms.V, lam=terms.lam, delta=delta, solve_s=solve_s, leg=self.leg)
+        self._track_deadlock(t, x, delta, terms)
+        self._t_last = t
         return u
 
-    def _track_deadlock(self, t, x, u, terms: QPTerms) -> None:
-        speed = float(np.linalg.norm(terms.xdot_free + terms.g @ u))
-        stalled = self.stalls and self.stalls[-1].end is None
-        if speed >= self.deadlock_speed or self.spec.target.contains(x):
-            self._slow_since = None
+    # --- deadlock detection and escape ------------------------------------------------------
+
+    def _track_deadlock(self, t: float, x: np.ndarray, delta: float, terms: QPTerms) -> None:
+        s = self.settings
+        dist = float(np.linalg.norm((x - self.goal().x)[self.pos]))
+        in_target = self.spec.target.contains(x)
+        stalled = bool(self.stalls) and self.stalls[-1].end is None
+        if self._ref is None or dist < self._ref[1] - s.deadlock_progress or in_target:
+            self._ref = (t, dist)
             if stalled:
-                self.stalls[-1].end = float(t)
+                self.stalls[-1].end = t
+            if self._escape is not None and (in_target or stalled):
+                self._end_escape(t)
             return
-        if self._slow_since is None:
-            self._slow_since = float(t)
-        elif not stalled and t - self._slow_since >= self.deadlock_hold:
-            obstacle = self.barriers[int(np.argmin(terms.h))].name if self.barriers else None
-            self.stalls.append(Stall(self._slow_since, None, x.copy(), obstacle))
+        if self._escape is not None and t - self._escape.start >= self.escape_time:
+            self._end_escape(t)
+            self._ref = (t, dist)  # a fresh window before the next detection
+            return
+        if stalled or self._escape is not None:
+            return
+        if t - self._ref[0] >= self.deadlock_hold and delta > s.deadlock_delta:
+            j = int(np.argmin(terms.h)) if terms.h.size else None
+            name = self.barriers[j].name if j is not None else None
+            self.stalls.append(Stall(self._ref[0], None, x.copy(), name))
+            if s.escape and j is not None:
+                d = self._escape_direction(x, j, terms)
+                self._escape = Escape(t, None, name, d)
+                self.escapes.append(self._escape)
+
+    def _end_escape(self, t: float) -> None:
+        self._escape.end = t
+        self._escape = None
+
+    def _escape_direction(self, x: np.ndarray, j: int, terms: QPTerms) -> np.ndarray:
+        """Unit tangent (full state, zero off the barrier's dims) of barrier j's level set at x."""
+        bar = self.barriers[j]
+        dims = list(bar.dims)
+        normal = terms.dh[j][dims]
+        nrm = float(np.linalg.norm(normal))
+        normal = normal / nrm if nrm > _TINY else np.eye(len(dims))[0]
+        want = None
+        if self.plan is not None:
+            k = int(bar.name[1:]) - 1
+            for d in self.plan.detours:
+                if k in d.obstacles and d.dim in dims:
+                    want = np.zeros(len(dims))
+                    want[dims.index(d.dim)] = 1.0 if d.side == "L" else -1.0
+                    break
+        if want is None:
+            want = (self.goal().x - x)[dims]
+        tangent = want - float(want @ normal) * normal
+        if np.linalg.norm(tangent) < 0.1 * max(float(np.linalg.norm(want)), _TINY):
+            axis = np.zeros(len(dims))
+            axis[int(np.argmin(np.abs(normal)))] = 1.0  # the axis most tangent to the level set
+            tangent = axis - float(axis @ normal) * normal
+        out = np.zeros(self.spec.n)
+        out[dims] = tangent / max(float(np.linalg.norm(tangent)), _TINY)
+        return out
+
+    def _escape_input(self, t: float, x: np.ndarray) -> np.ndarray:
+        """u_esc = g⁺ v_esc, v_esc along the current tangent on the side chosen at the stall."""
+        terms = self.terms(t, x)
+        j = self.barriers.index(next(b for b in self.barriers if b.name == self._escape.obstacle))
+        d = self._escape_direction(x, j, terms)
+        if float(d @ self._escape.direction) < 0:  # keep turning the same way round the obstacle
+            d = -d
+        self._escape.direction = d
+        return np.linalg.lstsq(terms.g, self.escape_speed * d - terms.xdot_free, rcond=None)[0]
 
     # --- outcome ---------------------------------------------------------------------------
 
     @property
-    def deadlocked(self) -> bool:
-        """True if the robot stalled outside T for ``deadlock_hold`` s at least once (see ``stalls``)."""
+    def stalled(self) -> bool:
+        """True if a stall was detected at least once (see ``stalls``)."""
         return bool(self.stalls)
+
+    @property
+    def deadlocked(self) -> bool:
+        """True if the run ended stalled: a deadlock that no escape released."""
+        return bool(self.stalls) and self.stalls[-1].end is None
 
     @property
     def deadlock_time(self) -> float | None:
@@ -559,19 +832,42 @@ class CBFQPController:
             return "stalled" if self.deadlock_released else "deadlock"
         return "qp-failure" if self.qp_failures else "ok"
 
+    def solve_times(self) -> np.ndarray:
+        """Compute time [s] of every decision (QP data + QP + bookkeeping)."""
+        return np.array([d.solve_time for d in self.decisions])
+
     def notes(self) -> list[str]:
+        s = self.settings
         out = [
             f"{self.name}: {self.calls} QPs, {self.qp_failures} failed (fell back to the safe QP), "
-            f"{self.safe_failures} fell back to u = 0; max relaxation δ = {self.max_delta:.3g}"
+            f"{self.safe_failures} fell back to a bound vertex or u = 0; max relaxation δ = {self.max_delta:.3g}",
+            f"settings: α={s.alpha:g}, p={s.p}, w̄={self.w_max:g} (κ_h={s.barrier_robust:g}, "
+            f"κ_V={s.clf_robust:g}, layer φ={s.clf_layer:g}), hold margin {self.hold_extra:.3g} m "
+            f"(T={self.period:g} s), u_max={s.u_max}, waypoints={s.waypoints} ({len(self.waypoints) - 1} "
+            f"before the target, deadlines {s.deadlines}, radius {s.waypoint_radius:g} m)",
         ]
+        if self.plan_note:
+            out.append(self.plan_note)
+        if self.switches:
+            out.append(
+                "waypoint switches: "
+                + ", ".join(f"t={t:.2f} s → leg {k} ({why})" for t, k, why in self.switches)
+            )
         if self.first_failure is not None:
             out.append(f"first QP failure at t={self.first_failure[0]:.2f} s: {self.first_failure[1]}")
         for st in self.stalls:
             xs = ", ".join(f"{v:.3f}" for v in st.state)
             end = "not released by the end of the run" if st.end is None else f"released at t={st.end:.2f} s"
             out.append(
-                f"deadlock: stalled (speed < {self.deadlock_speed:.3g} outside T for >= "
-                f"{self.deadlock_hold:g} s) from t={st.start:.2f} s at x=({xs}) against {st.obstacle}; {end}"
+                f"deadlock: stalled (no progress by {s.deadlock_progress:g} m toward the goal for >= "
+                f"{self.deadlock_hold:g} s with the CLF relaxed) from t={st.start:.2f} s at x=({xs}) against "
+                f"{st.obstacle}; {end}"
+            )
+        for esc in self.escapes:
+            end = "still active at the end" if esc.end is None else f"until t={esc.end:.2f} s"
+            out.append(
+                f"deadlock escape: tangential {self.escape_speed:.3g} m/s around {esc.obstacle} from "
+                f"t={esc.start:.2f} s {end}"
             )
         if not self.stalls:
             out.append("deadlock: none detected")
