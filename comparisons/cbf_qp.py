@@ -227,7 +227,13 @@ class CBFQPSettings:
             raise SpecError(f"CBFQPSettings.p={self.p!r}: expected an even integer >= 2 (|s|^p smooth)")
         for name in ("alpha", "hold_speed", "clf_layer", "relax_weight", "tau", "waypoint_radius", "v_aim"):
             _positive(name, getattr(self, name))
-        for name in ("barrier_robust", "clf_robust", "waypoint_clearance", "deadlock_progress", "deadlock_delta"):
+        for name in (
+            "barrier_robust",
+            "clf_robust",
+            "waypoint_clearance",
+            "deadlock_progress",
+            "deadlock_delta",
+        ):
             _positive(name, getattr(self, name), allow_zero=True)
         for name in ("margin",):
             _positive(name, getattr(self, name), allow_zero=True, allow_none=True)
@@ -484,7 +490,9 @@ class CBFQPController:
         if overrides:
             bad = sorted(set(overrides) - {f.name for f in dataclasses.fields(CBFQPSettings)})
             if bad:
-                raise SpecError(f"CBFQPController: unknown setting {bad[0]!r}; expected a CBFQPSettings field")
+                raise SpecError(
+                    f"CBFQPController: unknown setting {bad[0]!r}; expected a CBFQPSettings field"
+                )
             settings = dataclasses.replace(settings, **overrides)
         w_max = spec.disturbance.bound if w_max is None else w_max
         _positive("w_max", w_max, allow_zero=True)
@@ -725,9 +733,7 @@ class CBFQPController:
         active = tuple(
             b.name for b, r in zip(self.barriers, terms.a_h @ u - terms.b_h) if r <= 1e-6 * max(1.0, abs(r))
         )
-        self.decisions.append(
-            Decision(t, how, active, delta, solve_s, self.leg, self._escape is not None)
-        )
+        self.decisions.append(Decision(t, how, active, delta, solve_s, self.leg, self._escape is not None))
         self.last.update(how=how, V=terms.V, lam=terms.lam, delta=delta, solve_s=solve_s, leg=self.leg)
         self._track_deadlock(t, x, delta, terms)
         self._t_last = t
@@ -840,7 +846,8 @@ class CBFQPController:
         s = self.settings
         out = [
             f"{self.name}: {self.calls} QPs, {self.qp_failures} failed (fell back to the safe QP), "
-            f"{self.safe_failures} fell back to a bound vertex or u = 0; max relaxation δ = {self.max_delta:.3g}",
+            f"{self.safe_failures} fell back to a bound vertex or u = 0; "
+            f"max relaxation δ = {self.max_delta:.3g}",
             f"settings: α={s.alpha:g}, p={s.p}, w̄={self.w_max:g} (κ_h={s.barrier_robust:g}, "
             f"κ_V={s.clf_robust:g}, layer φ={s.clf_layer:g}), hold margin {self.hold_extra:.3g} m "
             f"(T={self.period:g} s), u_max={s.u_max}, waypoints={s.waypoints} ({len(self.waypoints) - 1} "
@@ -872,3 +879,275 @@ class CBFQPController:
         if not self.stalls:
             out.append("deadlock: none detected")
         return out
+
+
+# --- tuning and evaluation (method-agnostic: a factory and a grid) -------------------------------
+
+
+class ZeroOrderHold:
+    """Evaluates ``ctrl`` once per ``period`` and holds its input in between.
+
+    Lets a run keep the plant's fine output grid (every sample is checked for collisions and
+    enters the effort) while the controller runs at a slower rate.
+    """
+
+    def __init__(self, ctrl, period: float):
+        self.ctrl, self.period = ctrl, float(period)
+        self.name = getattr(ctrl, "name", type(ctrl).__name__)
+        self.reset()
+
+    def reset(self) -> None:
+        if hasattr(self.ctrl, "reset"):
+            self.ctrl.reset()
+        self._next, self._u = -np.inf, None
+
+    def __call__(self, t: float, x) -> np.ndarray:
+        if self._u is None or t >= self._next - 1e-9 * self.period:
+            self._u = np.asarray(self.ctrl(t, x), dtype=float).reshape(-1)
+            self._next = (self._next if np.isfinite(self._next) else t) + self.period
+            if self._next <= t:  # a late call: re-anchor the grid
+                self._next = t + self.period
+        return self._u.copy()
+
+    def notes(self) -> list[str]:
+        return self.ctrl.notes() if hasattr(self.ctrl, "notes") else []
+
+
+def seeded_task(spec: Spec, seed: int, bound: float) -> Spec:
+    """The study's task of one seed: x0 drawn in the central half of S and a seeded random w.
+
+    The same draw as the comparison runner's per-run task (``numpy.random.default_rng(seed)``,
+    x0 = centre + U(-½, ½) · half-width, then ``DisturbanceSettings(kind="random", seed=seed)``).
+    """
+    from stt_sym.spec import DisturbanceSettings
+
+    rng = np.random.default_rng(seed)
+    lo, hi = spec.initial.lo_array, spec.initial.hi_array
+    x0 = 0.5 * (lo + hi) + rng.uniform(-0.5, 0.5, size=spec.n) * 0.5 * (hi - lo)
+    dist = DisturbanceSettings(kind="random", bound=bound, seed=seed) if bound > 0 else DisturbanceSettings()
+    return dataclasses.replace(spec, x0=tuple(x0.tolist()), disturbance=dist)
+
+
+def run_seed(spec: Spec, factory, params: dict, seed: int, *, bound: float, period: float, plant_dt=None):
+    """One run: ``factory(task, period, **params)`` on the seeded task, held for ``period``.
+
+    ``plant_dt`` (default: ``period``, i.e. ``simulate(task, ctrl, sampled=True, dt=period)``) is
+    the simulator's step; a finer one checks collisions between the control samples.
+    """
+    from stt_sym.simulate import simulate
+
+    task = seeded_task(spec, seed, bound)
+    ctrl = factory(task, period, **params)
+    plant_dt = period if plant_dt is None else plant_dt
+    loop = ctrl if abs(plant_dt - period) < 1e-12 else ZeroOrderHold(ctrl, period)
+    res = simulate(task, loop, sampled=True, dt=plant_dt)
+    m = res.metrics
+    row = {
+        "seed": seed,
+        "params": dict(params),
+        "x0": list(task.x0),
+        "satisfied": m.satisfied,
+        "reached": m.reached,
+        "reach_time": m.reach_time,
+        "collided": m.collided,
+        "min_clearance": m.min_clearance,
+        "effort_l2": m.effort_l2,
+        "peak_u": m.peak_u,
+    }
+    if hasattr(ctrl, "decisions"):
+        st = ctrl.solve_times() * 1e6
+        row.update(
+            deadlock=bool(ctrl.deadlocked),
+            stalls=len(ctrl.stalls),
+            escapes=len(ctrl.escapes),
+            qp_failures=ctrl.qp_failures,
+            qp_time_median_us=float(np.median(st)) if st.size else None,
+            qp_time_p99_us=float(np.percentile(st, 99)) if st.size else None,
+        )
+    return row
+
+
+def _run_many(jobs, workers: int):
+    if workers <= 1:
+        return [run_seed(*a, **k) for a, k in jobs]
+    from concurrent.futures import ProcessPoolExecutor
+
+    with ProcessPoolExecutor(max_workers=workers) as pool:
+        futures = [pool.submit(run_seed, *a, **k) for a, k in jobs]
+        return [f.result() for f in futures]
+
+
+def tune(
+    spec: Spec,
+    factory,
+    grid: list[dict],
+    seeds=range(100, 105),
+    *,
+    bound: float = 1.0,
+    period: float = 0.02,
+    plant_dt=None,
+    workers: int = 1,
+) -> dict:
+    """The same small search for any method: every configuration of ``grid`` on every tuning seed.
+
+    The chosen configuration has the most satisfied runs, ties broken by the lower mean effort.
+    ``factory(task, period, **params)`` builds a controller; returns the table and the choice.
+    """
+    jobs = [
+        ((spec, factory, p, s), {"bound": bound, "period": period, "plant_dt": plant_dt})
+        for p in grid
+        for s in seeds
+    ]
+    rows = _run_many(jobs, workers)
+    table = []
+    for k, p in enumerate(grid):
+        rs = rows[k * len(seeds) : (k + 1) * len(seeds)]
+        table.append(
+            {
+                "params": p,
+                "successes": int(sum(r["satisfied"] for r in rs)),
+                "runs": len(rs),
+                "effort_mean": float(np.mean([r["effort_l2"] for r in rs])),
+            }
+        )
+    best = min(range(len(grid)), key=lambda k: (-table[k]["successes"], table[k]["effort_mean"]))
+    return {
+        "seeds": list(seeds),
+        "bound": bound,
+        "period": period,
+        "plant_dt": plant_dt or period,
+        "table": table,
+        "chosen": grid[best],
+    }
+
+
+def evaluate_seeds(
+    spec: Spec,
+    factory,
+    params: dict,
+    seeds=range(20),
+    *,
+    bound: float,
+    period: float,
+    plant_dt=None,
+    workers=1,
+) -> dict:
+    """Rows and summary of ``params`` on the evaluation seeds."""
+    jobs = [
+        ((spec, factory, params, s), {"bound": bound, "period": period, "plant_dt": plant_dt}) for s in seeds
+    ]
+    rows = _run_many(jobs, workers)
+
+    def col(key):
+        return np.array([r[key] for r in rows if r.get(key) is not None], dtype=float)
+
+    summary = {
+        "runs": len(rows),
+        "successes": int(sum(r["satisfied"] for r in rows)),
+        "collisions": int(sum(r["collided"] for r in rows)),
+        "deadlocks": int(sum(r.get("deadlock", False) for r in rows)),
+        "runs_with_stalls": int(sum(r.get("stalls", 0) > 0 for r in rows)),
+        "escapes": int(sum(r.get("escapes", 0) for r in rows)),
+        "effort_mean": float(col("effort_l2").mean()),
+        "effort_p90": float(np.percentile(col("effort_l2"), 90)),
+        "peak_u_mean": float(col("peak_u").mean()),
+        "peak_u_max": float(col("peak_u").max()),
+        "min_clearance": float(col("min_clearance").min()),
+        "reach_time_mean": float(col("reach_time").mean()) if col("reach_time").size else None,
+        "qp_time_median_us": float(np.median(col("qp_time_median_us")))
+        if col("qp_time_median_us").size
+        else None,
+        "qp_time_p99_us": float(np.max(col("qp_time_p99_us"))) if col("qp_time_p99_us").size else None,
+    }
+    return {
+        "params": params,
+        "bound": bound,
+        "period": period,
+        "plant_dt": plant_dt or period,
+        "summary": summary,
+        "rows": rows,
+    }
+
+
+def cbf_factory(task: Spec, period: float, **params) -> CBFQPController:
+    """The robust CBF-QP for a study run: w̄ from the task, the hold margin from ``period``."""
+    return CBFQPController(task, CBFQPSettings(period=period, **params))
+
+
+#: The CBF-QP's search: α × boundary layer φ × waypoint radius (12 configurations).
+CBF_GRID = [
+    {"alpha": a, "clf_layer": phi, "waypoint_radius": r}
+    for a in (1.0, 3.0, 10.0)
+    for phi in (0.25, 0.5)
+    for r in (0.3, 0.6)
+]
+
+
+def main(argv=None) -> None:
+    """Tune on seeds 100–104 and evaluate on seeds 0–19 at 50 Hz and 10 Hz; write one JSON file."""
+    import argparse
+    import json
+    from pathlib import Path
+
+    from stt_sym import builtin_spec_path, load_spec
+    from stt_sym.simulate import simulate
+
+    ap = argparse.ArgumentParser(prog="python -m comparisons.cbf_qp", description=main.__doc__)
+    ap.add_argument("--out", default="comparisons/results/cbf_qp_study.json")
+    ap.add_argument("--workers", type=int, default=2)
+    ap.add_argument("--eval-seeds", type=int, default=20)
+    ap.add_argument("--plant-dt", type=float, default=0.02, help="simulator step (collisions checked on it)")
+    args = ap.parse_args(argv)
+    spec = load_spec(builtin_spec_path("paper_case"))
+    out = {"task": spec.name, "bound": 1.0, "grid": CBF_GRID, "rates": {}}
+    for period in (0.02, 0.1):
+        c0 = time.perf_counter()
+        tuned = tune(
+            spec,
+            cbf_factory,
+            CBF_GRID,
+            bound=1.0,
+            period=period,
+            plant_dt=args.plant_dt,
+            workers=args.workers,
+        )
+        ev = evaluate_seeds(
+            spec,
+            cbf_factory,
+            tuned["chosen"],
+            range(args.eval_seeds),
+            bound=1.0,
+            period=period,
+            plant_dt=args.plant_dt,
+            workers=args.workers,
+        )
+        out["rates"][f"{1 / period:g} Hz"] = {
+            "tuning": tuned,
+            "evaluation": ev,
+            "wall_s": time.perf_counter() - c0,
+        }
+        print(f"{1 / period:g} Hz: chosen {tuned['chosen']}; {ev['summary']}", flush=True)
+    nominal = {}
+    for label, params in (("waypoints", {}), ("no waypoints", {"waypoints": "none"})):
+        ctrl = CBFQPController(spec, CBFQPSettings(**params), w_max=0.0)
+        res = simulate(spec, ctrl)
+        m = res.metrics
+        nominal[label] = {
+            "satisfied": m.satisfied,
+            "reach_time": m.reach_time,
+            "effort_l2": m.effort_l2,
+            "peak_u": m.peak_u,
+            "min_clearance": m.min_clearance,
+            "outcome": ctrl.outcome,
+            "notes": list(res.notes),
+        }
+        print(f"nominal ({label}): {nominal[label]}", flush=True)
+    out["nominal"] = nominal
+    path = Path(args.out)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(json.dumps(out, indent=1, default=float))
+    print(f"wrote {path}")
+
+
+if __name__ == "__main__":
+    main()

@@ -50,7 +50,11 @@ def position_dims(spec: Spec, covers: Sequence[Superellipse] = ()) -> tuple[int,
     dims = sorted({i for c in covers for i in c.dims})
     if not dims:
         dims = sorted(
-            {int(i) for b in spec.unsafe for i in np.flatnonzero(np.isfinite(b.lo_array) & np.isfinite(b.hi_array))}
+            {
+                int(i)
+                for b in spec.unsafe
+                for i in np.flatnonzero(np.isfinite(b.lo_array) & np.isfinite(b.hi_array))
+            }
         )
     return tuple(dims) if dims else tuple(range(spec.n))
 
@@ -115,7 +119,9 @@ def plan_waypoints(
         return tuple(route)
     start = np.asarray(spec.x0_array if x0 is None else x0, dtype=float)
     pos = list(position_dims(spec, covers))
-    legs = np.array([np.linalg.norm((b.x - a)[pos]) for a, b in zip([start, *[w.x for w in route[:-1]]], route)])
+    legs = np.array(
+        [np.linalg.norm((b.x - a)[pos]) for a, b in zip([start, *[w.x for w in route[:-1]]], route)]
+    )
     arc = np.cumsum(legs)
     share = arc / arc[-1] if arc[-1] > 0 else np.linspace(1.0 / len(route), 1.0, len(route))
     return tuple(
