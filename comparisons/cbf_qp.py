@@ -154,7 +154,7 @@ class CBFQPSettings:
 
     Parameters
     ----------
-    alpha : class-K gain α of the barrier condition [1/s].
+    alpha : class-K gain α of the barrier condition [1/s] (default: the tuned value, module ``main``).
     p : even superellipse exponent of the obstacle covers.
     margin : added to the covers' half-widths [m] (None: the task's ``tube.d_u``).
     barrier_robust : κ_h, multiplier of the robust barrier margin ‖∂h/∂x‖₁ w̄ (0: plain CBF).
@@ -180,7 +180,7 @@ class CBFQPSettings:
     escape_time : duration [s] of one escape (None: 0.05 t_c).
     """
 
-    alpha: float = 1.0
+    alpha: float = 10.0
     p: int = 8
     margin: float | None = None
     barrier_robust: float = 1.0
@@ -1127,9 +1127,30 @@ def main(argv=None) -> None:
             "wall_s": time.perf_counter() - c0,
         }
         print(f"{1 / period:g} Hz: chosen {tuned['chosen']}; {ev['summary']}", flush=True)
+    # Ablations at 50 Hz, with the chosen values: what the robust terms and the waypoints buy.
+    chosen = out["rates"]["50 Hz"]["tuning"]["chosen"]
+    ablations = {
+        "plain CBF and CLF (κ_h = κ_V = 0)": {**chosen, "barrier_robust": 0.0, "clf_robust": 0.0},
+        "robust, no waypoints": {**chosen, "waypoints": "none"},
+        "robust, no escape": {**chosen, "escape": False},
+    }
+    out["ablations_50Hz"] = {}
+    for label, params in ablations.items():
+        ev = evaluate_seeds(
+            spec,
+            cbf_factory,
+            params,
+            range(args.eval_seeds),
+            bound=1.0,
+            period=0.02,
+            plant_dt=args.plant_dt,
+            workers=args.workers,
+        )
+        out["ablations_50Hz"][label] = ev
+        print(f"ablation {label}: {ev['summary']}", flush=True)
     nominal = {}
     for label, params in (("waypoints", {}), ("no waypoints", {"waypoints": "none"})):
-        ctrl = CBFQPController(spec, CBFQPSettings(**params), w_max=0.0)
+        ctrl = CBFQPController(spec, CBFQPSettings(**{**chosen, **params}), w_max=0.0)
         res = simulate(spec, ctrl)
         m = res.metrics
         nominal[label] = {

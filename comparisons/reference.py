@@ -2,7 +2,7 @@
 
     minimise    ∫_0^{t_c} ‖u‖² dt
     subject to  ẋ = f(x) + g(x) u,  x(0) = x0,  x(t_c) ∈ T shrunk by a tiny margin,
-                h_j(x(t)) ≥ 0  (the corner-covering superellipses of :mod:`comparisons.cbf_qp`)
+                h_j(x(t)) ≥ 0  (the corner-covering superellipses of :mod:`comparisons.obstacles`)
 
 solved by CasADi direct multiple shooting: N intervals of length t_c/N with piecewise-constant u,
 each integrated by ``substeps`` RK4 steps of the exact nominal model (so the cost Σ ‖u_k‖² t_c/N is
@@ -33,7 +33,7 @@ from dataclasses import dataclass, field
 import casadi as ca
 import numpy as np
 
-from comparisons.cbf_qp import Barrier, obstacle_barriers
+from comparisons.obstacles import Superellipse, obstacle_covers
 from stt_sym.plan import signed_gap
 from stt_sym.spec import Spec
 from stt_sym.systems import ControlAffineSystem, rk4_states, system_for
@@ -196,7 +196,7 @@ def min_energy_reference(
     t_c = spec.t_c
     h = t_c / N
     ts = np.linspace(0.0, t_c, N + 1)
-    barriers: list[Barrier] = obstacle_barriers(spec, margin=margin, p=p)
+    barriers: list[Superellipse] = obstacle_covers(spec, margin=margin, p=p)
     c0 = time.perf_counter()
 
     step = _rk4_steps(system, substeps)

@@ -1,4 +1,4 @@
-"""CLF-CBF-QP baseline: barriers, the CLF-only closed form, backend agreement, fallbacks, deadlock."""
+"""CLF-CBF-QP baseline: covers, robust rows, the CLF-only closed form, backends, waypoints, escape."""
 
 from __future__ import annotations
 
@@ -9,8 +9,20 @@ import casadi as ca
 import numpy as np
 import pytest
 
-from comparisons.cbf_qp import BACKENDS, CBFQPController, obstacle_barriers, superellipse_extension
+from comparisons.cbf_qp import (
+    BACKENDS,
+    CBFQPController,
+    CBFQPSettings,
+    ZeroOrderHold,
+    obstacle_barriers,
+    seeded_task,
+    superellipse_extension,
+)
+from comparisons.obstacles import obstacle_covers
+from comparisons.waypoints import plan_waypoints
 from stt_sym import Box, builtin_spec_path, load_spec, simulate, spec_from_dict
+from stt_sym.errors import SpecError
+from stt_sym.plan import Detour, plan_for
 from stt_sym.systems import system_for
 
 INF = float("inf")
@@ -31,14 +43,14 @@ def far_specs(paper_spec):
 
 @pytest.fixture(scope="module")
 def paper_ctrls(paper_spec):
-    return {b: CBFQPController(paper_spec, backend=b) for b in BACKENDS}
+    return {b: CBFQPController(paper_spec, backend=b, escape=False) for b in BACKENDS}
 
 
-# --- barriers and CLF ---------------------------------------------------------------------------
+# --- the common covers ------------------------------------------------------------------------------
 
 
 @pytest.mark.parametrize("p", [2, 4, 8, 16])
-def test_superellipse_passes_through_the_corners(paper_spec, p):
+def test_covers_pass_through_the_corners(paper_spec, p):
     for bar in obstacle_barriers(paper_spec, margin=0.0, p=p):
         lo, hi = bar.box_lo[list(bar.dims)], bar.box_hi[list(bar.dims)]
         for corner in itertools.product(*zip(lo, hi)):
@@ -47,17 +59,14 @@ def test_superellipse_passes_through_the_corners(paper_spec, p):
             assert bar(x) == pytest.approx(0.0, abs=1e-9)
 
 
-def test_barriers_cover_the_boxes_and_vanish_outside(paper_spec):
-    rng = np.random.default_rng(0)
-    for bar in obstacle_barriers(paper_spec):
-        lo, hi = bar.box_lo[list(bar.dims)], bar.box_hi[list(bar.dims)]
-        inside = np.zeros((500, paper_spec.n))
-        inside[:, list(bar.dims)] = rng.uniform(lo, hi, size=(500, len(lo)))
-        inside[:, 2] = rng.uniform(-1, 1, 500)  # unbounded heading: irrelevant
-        assert np.all(bar(inside) < 0)
-        far = np.zeros(paper_spec.n)
-        far[list(bar.dims)] = hi + 1.0
-        assert bar(far) > 0
+def test_the_controller_uses_the_common_cover_with_its_margins(paper_spec):
+    s = CBFQPSettings(margin=0.07, hold_speed=2.0, period=0.05)
+    ctrl = CBFQPController(paper_spec, s, w_max=0.5)
+    assert ctrl.hold_extra == pytest.approx((2.0 + 0.5) * 0.05)  # (v̄ + w̄) T
+    ref = obstacle_covers(paper_spec, margin=0.07 + ctrl.hold_extra, p=8)
+    assert [b.name for b in ctrl.barriers] == [b.name for b in ref]
+    for a, b in zip(ctrl.barriers, ref):
+        np.testing.assert_array_equal(a.axes, b.axes)
     assert superellipse_extension(np.array([0.5]), 8) == 0.0
 
 
@@ -80,43 +89,89 @@ def test_clf_sublevel_set_one_lies_inside_the_target(paper_spec):
     assert np.max(d / paper_spec.d_t) == pytest.approx(1.0, abs=1e-3)  # the largest such ellipsoid
 
 
-# --- the QP ---------------------------------------------------------------------------------------
+# --- robust rows ------------------------------------------------------------------------------------
 
 
-def _independent_row(ctrl, t, x):
-    """CLF row from V = eᵀPe, the model's f, g and the controller's rate law, without the QP code."""
-    sys = system_for(ctrl.spec)
-    xs = ca.SX.sym("x", ctrl.spec.n)
-    fg = ca.Function("fg", [xs], [sys.f(xs), sys.g(xs)])
-    f, g = (np.asarray(a.full()) for a in fg(x))
-    e = x - ctrl.x_star
-    V = float(e @ ctrl.P @ e)
-    grad = 2 * ctrl.P @ e
-    a, b = grad @ g, -ctrl.clf_rate(t, V) * V - float(grad @ f.ravel())
-    s = np.linalg.norm(a)
-    return a / s, b / s
+def test_robust_barrier_margin_is_the_l1_gradient_norm_times_the_bound(paper_spec):
+    """At a point, b_h = -α h + ‖∂h/∂x‖₁ w̄ with the superellipse's gradient written out by hand."""
+    w_max, alpha = 0.7, 2.5
+    ctrl = CBFQPController(paper_spec, CBFQPSettings(alpha=alpha, hold_margin=False), w_max=w_max)
+    x = np.array([6.4, 5.1, 0.3])
+    terms = ctrl.terms(10.0, x)
+    for j, bar in enumerate(ctrl.barriers):
+        z = (x[list(bar.dims)] - bar.center) / bar.axes
+        norm = np.sum(z**8) ** (1 / 8)
+        grad = np.zeros(3)
+        grad[list(bar.dims)] = z**7 / norm**7 / bar.axes  # ∂‖z‖_8/∂x_i = (z_i/‖z‖)^7 / a_i
+        h = norm - 1.0
+        assert terms.h[j] == pytest.approx(h, rel=1e-12)
+        assert terms.robust_h[j] == pytest.approx(np.abs(grad).sum() * w_max, rel=1e-9)
+        # omni: L_f h = 0 and L_g h = ∇hᵀ R(x3)
+        assert terms.b_h[j] == pytest.approx(-alpha * h + np.abs(grad).sum() * w_max, rel=1e-9)
+        c, s = np.cos(x[2]), np.sin(x[2])
+        R = np.array([[c, -s, 0], [s, c, 0], [0, 0, 1]])
+        np.testing.assert_allclose(terms.a_h[j], grad @ R, rtol=1e-9, atol=1e-14)
+    plain = CBFQPController(
+        paper_spec, CBFQPSettings(alpha=alpha, hold_margin=False, barrier_robust=0.0), w_max=w_max
+    )
+    np.testing.assert_allclose(plain.terms(10.0, x).b_h, -alpha * terms.h, rtol=1e-12)
+
+
+def test_robust_barrier_keeps_the_worst_case_disturbance_out():
+    """Pushed straight at a face by w = w̄ (the worst case), the robust CBF keeps h ≥ 0."""
+    spec = spec_from_dict(WALL_TASK)
+    w_max = 0.5
+    ctrl = CBFQPController(
+        spec, CBFQPSettings(waypoints="none", escape=False, hold_margin=False), w_max=w_max
+    )
+    x = np.array([2.5, 0.25, 0.0])
+    dt = 0.002
+    hmin = np.inf
+    for k in range(3000):  # explicit Euler of ẋ = R u + w with w = (w̄, 0, 0) toward the wall
+        u = ctrl(k * dt, x)
+        c, s = np.cos(x[2]), np.sin(x[2])
+        x = x + dt * np.array([c * u[0] - s * u[1] + w_max, s * u[0] + c * u[1], u[2]])
+        hmin = min(hmin, float(ctrl.barriers[0](x)))
+    # Euler with dt = 2 ms moves at most (‖u‖+w̄)·dt ≈ 3 mm past the continuous-time invariant set,
+    # i.e. h ≥ -3e-3/a_x ≈ -0.01; the plain CBF would settle at h ≈ -w̄/(α a_x) ≈ -1.3.
+    assert hmin > -0.01
 
 
 @pytest.mark.parametrize("backend", BACKENDS)
 @pytest.mark.parametrize("task", ["paper_case", "van_der_pol"])
-def test_without_active_barrier_the_qp_is_the_clf_only_closed_form(far_specs, backend, task):
+def test_without_active_barrier_the_qp_is_the_robust_clf_only_closed_form(far_specs, backend, task):
     spec = far_specs[task]
-    ctrl = CBFQPController(spec, backend=backend)
+    w_max = 0.2
+    # escape off: random (t, x) calls are no trajectory, the stall detector must not act on them
+    ctrl = CBFQPController(spec, CBFQPSettings(backend=backend, waypoints="none", escape=False), w_max=w_max)
+    sys = system_for(spec)
+    xs = ca.SX.sym("x", spec.n)
+    fg = ca.Function("fg", [xs], [sys.f(xs), sys.g(xs)])
     rng = np.random.default_rng(3)
     lo = np.minimum(spec.initial.lo_array, spec.target.lo_array) - 1.0
     hi = np.maximum(spec.initial.hi_array, spec.target.hi_array) + 1.0
     if task == "paper_case":
         lo[2], hi[2] = -1.0, 1.0
     branches = set()
-    states = [*rng.uniform(lo, hi, size=(30, spec.n)), ctrl.x_star.copy()]
-    for x in states:
+    for x in [*rng.uniform(lo, hi, size=(30, spec.n)), ctrl.x_star.copy()]:
         t = float(rng.uniform(0, 1.1 * spec.t_c))
         terms = ctrl.terms(t, x)
-        if np.linalg.norm(x - ctrl.x_star) > 0:
-            a_ind, b_ind = _independent_row(ctrl, t, x)
-            np.testing.assert_allclose(terms.a_v, a_ind, rtol=1e-9, atol=1e-12)
-            assert terms.b_v == pytest.approx(b_ind, rel=1e-9, abs=1e-12)
-        a, b = terms.a_v, terms.b_v
+        if np.array_equal(x, ctrl.x_star):  # at the goal: ∇V = 0, the row reads 0 ≤ 0 + δ
+            assert terms.b_v == 0.0 and np.all(terms.a_v == 0.0)
+            np.testing.assert_allclose(ctrl(t, x), 0.0, atol=1e-9)  # the QP solvers' tolerance
+            branches.add("inactive")
+            continue
+        # The CLF row from V = eᵀPe, f, g and the rate law, without the controller's QP code.
+        f, g = (np.asarray(a.full()) for a in fg(x))
+        e = x - ctrl.x_star
+        V = float(e @ ctrl.P @ e)
+        grad = 2 * ctrl.P @ e
+        sigma = min(1.0, np.sqrt(V) / ctrl.settings.clf_layer)
+        a = grad @ g
+        b = -ctrl.clf_rate(t, V) * V - float(grad @ f.ravel()) - sigma * np.abs(grad).sum() * w_max
+        a, b = a / np.linalg.norm(a), b / np.linalg.norm(a)
+        np.testing.assert_allclose(terms.a_v, a, rtol=1e-9, atol=1e-12)
+        assert terms.b_v == pytest.approx(b, rel=1e-9, abs=1e-12)
         if b >= 0:  # u = 0 already meets the CLF condition
             expected = np.zeros_like(a)
             branches.add("inactive")
@@ -126,6 +181,7 @@ def test_without_active_barrier_the_qp_is_the_clf_only_closed_form(far_specs, ba
         assert np.all(terms.a_h @ expected > terms.b_h + 1e-3)  # no barrier active at the solution
         u = ctrl(t, x)
         np.testing.assert_allclose(u, expected, atol=1e-6 * max(1.0, np.abs(expected).max()))
+        assert ctrl.decisions[-1].active == () and ctrl.decisions[-1].status == "qp"
     assert ctrl.qp_failures == 0
     assert branches == {"inactive", "active"}
 
@@ -151,10 +207,28 @@ def test_backends_agree_on_random_states(paper_ctrls):
         t = float(rng.uniform(0, 88))
         u_o, u_c = ctrl_o(t, x), ctrl_c(t, x)
         np.testing.assert_allclose(u_o, u_c, atol=1e-4)
-        terms = ctrl_o.terms(t, x)
-        n_active += bool(np.any(np.abs(terms.a_h @ u_o - terms.b_h) < 1e-6))
+        n_active += bool(ctrl_o.decisions[-1].active)
     assert n_active >= 5  # the comparison covers states where a barrier is active
     assert ctrl_o.qp_failures == 0 and ctrl_c.qp_failures == 0
+
+
+@pytest.mark.parametrize("backend", BACKENDS)
+def test_input_bound_is_respected_and_the_barrier_stays_hard(paper_spec, backend):
+    u_max = 0.3
+    ctrl = CBFQPController(paper_spec, CBFQPSettings(backend=backend, u_max=u_max, escape=False), w_max=0.1)
+    rng = np.random.default_rng(5)
+    n_bound = 0
+    for x in _paper_states(rng):
+        if min(b(x) for b in ctrl.barriers) <= 0.05:
+            continue
+        t = float(rng.uniform(0, 88))
+        u = ctrl(t, x)
+        assert np.all(np.abs(u) <= u_max * (1 + 1e-6))  # solver tolerance 1e-9 on the box rows
+        terms = ctrl.terms(t, x)
+        if ctrl.decisions[-1].status == "qp":
+            assert np.all(terms.a_h @ u >= terms.b_h - 1e-6)
+        n_bound += bool(np.any(np.abs(u) >= u_max * (1 - 1e-6)))
+    assert n_bound >= 5  # the bound was active somewhere
 
 
 @pytest.mark.parametrize("backend", BACKENDS)
@@ -164,19 +238,49 @@ def test_infeasible_qp_falls_back_and_is_recorded(paper_spec, backend):
     u = ctrl(1.0, x)
     assert u.shape == (3,) and np.all(np.isfinite(u))
     assert ctrl.qp_failures == 1 and ctrl.safe_failures == 1
-    np.testing.assert_array_equal(u, 0.0)
+    assert np.all(np.abs(u) <= 1e-3 + 1e-15) and ctrl.decisions[-1].status == "bound"
     assert any("fell back" in s for s in ctrl.notes()) and ctrl.first_failure is not None
     assert ctrl.outcome == "qp-failure"
     u = ctrl(1.0, np.array([np.nan, 0.0, 0.0]))
     assert np.all(np.isfinite(u))
 
 
-def test_bad_backend_is_refused(paper_spec):
-    with pytest.raises(ValueError, match="backend"):
-        CBFQPController(paper_spec, backend="gurobi")
+# --- settings ---------------------------------------------------------------------------------------
 
 
-# --- closed loop -----------------------------------------------------------------------------------
+@pytest.mark.parametrize(
+    ("field", "value"),
+    [
+        ("alpha", 0.0),
+        ("alpha", float("nan")),
+        ("p", 7),
+        ("p", 8.0),
+        ("margin", -0.1),
+        ("clf_layer", -1.0),
+        ("waypoints", "spline"),
+        ("deadlines", "soon"),
+        ("backend", "gurobi"),
+        ("u_max", 0.0),
+        ("escape", "yes"),
+        ("period", float("inf")),
+    ],
+)
+def test_bad_settings_are_one_line_errors_naming_the_field(field, value):
+    with pytest.raises(SpecError, match=f"CBFQPSettings.{field}=") as err:
+        CBFQPSettings(**{field: value})
+    assert "\n" not in str(err.value) and "expected" in str(err.value)
+
+
+def test_unknown_override_and_bad_bound_are_refused(paper_spec):
+    with pytest.raises(SpecError, match="unknown setting 'gain'"):
+        CBFQPController(paper_spec, gain=2.0)
+    with pytest.raises(SpecError, match="w_max"):
+        CBFQPController(paper_spec, w_max=-1.0)
+    ctrl = CBFQPController(paper_spec, backend="cvxpy", alpha=3.0)
+    assert ctrl.settings.backend == "cvxpy" and ctrl.settings.alpha == 3.0 and ctrl.name == "CBF-QP (cvxpy)"
+
+
+# --- waypoints --------------------------------------------------------------------------------------
 
 WALL_TASK = {
     "name": "wall",
@@ -187,20 +291,95 @@ WALL_TASK = {
 }
 
 
-def test_symmetric_wall_is_a_detected_deadlock():
-    """Target straight behind a wall centred on the line of sight: -∇V is normal to the face."""
+def test_waypoints_from_a_hand_made_plan():
     spec = spec_from_dict(WALL_TASK)
-    ctrl = CBFQPController(spec)
-    res = simulate(spec, ctrl)
-    m = res.metrics
-    assert m.finite and not m.collided and not m.reached
-    assert ctrl.deadlocked and ctrl.outcome == "deadlock" and not ctrl.deadlock_released
-    assert ctrl.deadlock_time < spec.t_c
-    st = ctrl.stalls[0]
-    assert st.obstacle == "U1" and st.state[0] < 3.0
-    assert any("deadlock" in s and "not released" in s for s in res.notes)
+    plan = plan_for(spec)
+    d = Detour((0,), 1, "L", 3.8, 4.0, 6.0, 9.0, 11.0)  # pass above the wall, hold x2 ≥ 3.8 on [6, 9]
+    plan = dataclasses.replace(plan, detours=(d,))
+    covers = obstacle_covers(spec, margin=0.2)
+    wps = plan_waypoints(spec, plan, covers=covers, deadlines="plan")
+    assert [w.label for w in wps] == ["U1 on (x2 L)", "U1 off (x2 L)", "target"]
+    assert [w.deadline for w in wps] == [6.0, 9.0, 20.0]
+    np.testing.assert_array_equal(wps[-1].x, spec.target.center)
+    width = np.array(plan.width)
+    for w, t in zip(wps[:2], (6.0, 9.0)):
+        centre = np.array(plan.closed_form_lower(t), dtype=float) + width / 2
+        assert centre[1] == pytest.approx(3.8 + width[1] / 2)  # the hold level ψ plus half the width
+        np.testing.assert_allclose(w.x[[0, 2]], centre[[0, 2]])  # moved only along the detour's x2 ...
+        assert w.x[1] >= centre[1]  # ... upward, the planned side ("L": above)
+        assert min(c(w.x) for c in covers) >= -1e-9  # outside every cover
+        y = w.x.copy()
+        y[1] -= 1e-3 * (w.x[1] - centre[1] > 0)
+        assert w.x[1] == centre[1] or min(c(y) for c in covers) < 0  # and by the least such move
+    arc = plan_waypoints(spec, plan, covers=covers, deadlines="arc", x0=np.array([0.25, 0.25, 0.0]))
+    pts = [np.array([0.25, 0.25, 0.0]), *[w.x for w in arc]]
+    legs = np.array([np.linalg.norm((b - a)[:2]) for a, b in itertools.pairwise(pts)])
+    np.testing.assert_allclose([w.deadline for w in arc], 20.0 * np.cumsum(legs) / legs.sum())
+    np.testing.assert_array_equal([w.x for w in arc], [w.x for w in wps])
+
+
+def test_the_controller_switches_legs_by_radius_and_by_deadline(paper_spec):
+    ctrl = CBFQPController(paper_spec)
+    assert len(ctrl.waypoints) == 5 and ctrl.waypoints[-1].label == "target"
+    wp0 = ctrl.waypoints[0]
+    ctrl(0.0, wp0.x + np.array([0.1, 0.0, 0.0]))  # within the 0.3 m radius of the first waypoint
+    assert ctrl.leg == 1 and ctrl.switches[-1][2] == "radius"
+    ctrl(ctrl.waypoints[1].deadline + 0.01, paper_spec.x0_array)  # far away, but the deadline passed
+    assert ctrl.leg == 2 and ctrl.switches[-1][2] == "deadline"
+    ctrl(1e3, paper_spec.x0_array)
+    assert ctrl.leg == len(ctrl.waypoints) - 1  # never beyond the target
     ctrl.reset()
-    assert not ctrl.deadlocked and ctrl.calls == 0
+    assert ctrl.leg == 0 and not ctrl.switches and not ctrl.decisions
+
+
+# --- closed loop ------------------------------------------------------------------------------------
+
+ROUND_TASK = {
+    "name": "round",
+    "t_c": 20.0,
+    "initial": {"lo": [0.0, 0.0, -0.5], "hi": [0.5, 0.5, 0.5]},
+    "target": {"lo": [6.0, 0.0, -0.5], "hi": [6.5, 0.5, 0.5]},
+    # A square centred on the line of sight; with p = 2 its cover is the circumscribed disc.
+    "unsafe": [{"lo": [2.75, -0.25, -INF], "hi": [3.75, 0.75, INF]}],
+}
+
+
+def test_symmetric_deadlock_is_detected_and_the_escape_reaches_the_goal():
+    """Goal straight behind a round obstacle: -∇V normal to the barrier, the classic equilibrium."""
+    spec = spec_from_dict(ROUND_TASK)
+    stuck = CBFQPController(spec, waypoints="none", p=2, escape=False)
+    m = simulate(spec, stuck).metrics
+    assert m.finite and not m.collided and not m.reached
+    assert stuck.deadlocked and stuck.outcome == "deadlock" and not stuck.escapes
+    st = stuck.stalls[0]
+    assert st.obstacle == "U1" and st.state[0] < 2.75 and st.state[1] == pytest.approx(0.25, abs=1e-6)
+
+    ctrl = CBFQPController(spec, waypoints="none", p=2)
+    res = simulate(spec, ctrl)
+    assert res.metrics.satisfied and not res.metrics.collided
+    assert ctrl.escapes and ctrl.escapes[0].obstacle == "U1" and ctrl.stalls[0].end is not None
+    assert not ctrl.deadlocked and ctrl.outcome == "stalled"
+    assert any(s.startswith("deadlock escape: tangential") for s in res.notes)
+    assert any(d.escaping for d in ctrl.decisions)
+    # The escape moved the robot off the symmetry line (the equilibrium's stable manifold).
+    assert np.max(np.abs(res.trajectory.x[:, 1] - 0.25)) > 0.5
+
+
+def test_zero_order_hold_evaluates_once_per_period(paper_spec):
+    ctrl = CBFQPController(paper_spec)
+    held = ZeroOrderHold(ctrl, 0.1)
+    res = simulate(paper_spec, held, t_end=2.0, dt=0.02)
+    assert ctrl.calls == 21  # t = 0, 0.1, …, 2.0: 101 plant samples, one decision per 5
+    u = res.trajectory.u
+    assert np.all(u[1:5] == u[0]) and not np.all(u[5] == u[0])
+
+
+def test_seeded_task_matches_the_runner_draw(paper_spec):
+    from comparisons.runner import RunTask, _task_spec
+
+    for seed in (0, 7, 101):
+        a, b = seeded_task(paper_spec, seed, 1.0), _task_spec(RunTask(paper_spec, "cbf-qp", seed, 1.0))
+        assert a.x0 == b.x0 and a.disturbance == b.disturbance
 
 
 @pytest.fixture(scope="module")
@@ -214,16 +393,14 @@ def paper_runs(paper_spec):
 
 @pytest.mark.slow
 @pytest.mark.parametrize("backend", BACKENDS)
-def test_paper_case_closed_loop_is_finite_safe_and_its_outcome_recorded(paper_runs, backend):
+def test_nominal_paper_case_with_waypoints_satisfies_the_task(paper_runs, backend):
     ctrl, res = paper_runs[backend]
     m = res.metrics
     assert res.method == f"CBF-QP ({backend})"
-    assert m.finite and np.all(np.isfinite(res.trajectory.u))
-    assert not m.collided and m.min_clearance > 0  # hard barriers with a margin
-    assert ctrl.outcome in ("ok", "stalled", "deadlock", "qp-failure")
+    assert m.satisfied and not m.collided and m.min_clearance > 0
+    assert ctrl.outcome == "ok" and len(ctrl.decisions) == ctrl.calls
     assert any(s.startswith(f"CBF-QP ({backend}): {ctrl.calls} QPs") for s in res.notes)
-    assert any(s.startswith("deadlock:") for s in res.notes)
-    assert ctrl.deadlocked == (ctrl.deadlock_time is not None)
+    assert any(s.startswith("waypoint switches:") for s in res.notes)
 
 
 @pytest.mark.slow
