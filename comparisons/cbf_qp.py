@@ -404,6 +404,11 @@ class _CvxpyBackend:
 
         self.cp = cp
         self.solver = solver
+        # Clarabel's equilibration makes it cycle to its iteration limit on some of these QPs
+        # (paper case, nominal: 37 of 4401 closed-loop QPs near a waypoint, every barrier row far
+        # from active); the rows are already scaled (the CLF row is normalised, the barriers are
+        # distance-like), and without it every QP of that run solves.
+        self.options = {"equilibrate_enable": False} if solver == "CLARABEL" else {}
         self.u = cp.Variable(m, name="u")
         self.delta = cp.Variable(name="delta")
         self.a_v = cp.Parameter(m, name="a_V")
@@ -439,7 +444,7 @@ class _CvxpyBackend:
         with warnings.catch_warnings(record=True) as caught:  # recorded as a failure, never escapes
             warnings.simplefilter("always")
             try:
-                problem.solve(solver=self.solver, warm_start=True)
+                problem.solve(solver=self.solver, warm_start=True, **self.options)
             except cp.error.SolverError as exc:
                 return None, f"solver error: {str(exc).splitlines()[0]}"
         status = problem.status
