@@ -77,12 +77,15 @@ barrier function-based quadratic programs introduce undesirable asymptotically s
 IEEE L-CSS 5(2)) is where -∇V is normal to a barrier's level set: the relaxed CLF and the barrier
 balance and u → 0. It is detected as: x ∉ T, the CLF relaxed (δ > ``deadlock_delta``) and the
 position distance to the current goal not reduced by ``deadlock_progress`` for ``deadlock_hold``
-seconds. The escape is the standard tangential perturbation: for ``escape_time`` seconds the QP's
-objective becomes ‖u - u_esc‖² with u_esc = g⁺ v_esc, v_esc = ``escape_speed`` · t̂ and t̂ the unit
-tangent of the nearest barrier's level set (the projection of the planned side's direction ±e_k
-onto the tangent plane; without a plan, of the goal direction, or of the axis most tangent to the
-barrier when those are normal to it). The barrier rows stay hard, so safety is unchanged. Each
-stall and each escape is recorded (``stalls``, ``escapes``, ``notes()``, ``decisions``).
+seconds. The escape is the standard tangential perturbation: until the straight line to the goal
+no longer points into that barrier (∇h · (x_g - x) ≥ 0: the CLF is no longer blocked by it), at
+most ``escape_time`` seconds, the QP drops the CLF row (whose demand toward the goal is what
+holds the robot in the equilibrium) and its objective becomes ‖u - u_esc‖² with u_esc = g⁺ v_esc,
+v_esc = ``escape_speed`` · t̂ and t̂ the unit tangent of the nearest barrier's level set (the
+projection of the planned side's direction ±e_k onto the tangent plane; without a plan, of the
+goal direction, or of the axis most tangent to the barrier when those are normal to it). The
+barrier rows stay hard, so safety is unchanged. Each stall and each escape is recorded
+(``stalls``, ``escapes``, ``notes()``, ``decisions``).
 
 **Input bound.** ``u_max`` is a per-component box -u_max ≤ u ≤ u_max (linear, so the problem stays
 a QP; a Euclidean-norm bound would make it a second-order cone program). The barrier rows stay hard
@@ -176,8 +179,8 @@ class CBFQPSettings:
     deadlock_hold : no-progress time [s] that counts as a stall (None: 0.025 t_c).
     deadlock_progress : distance [m] the goal distance must drop by to count as progress.
     deadlock_delta : CLF relaxation δ [m/s] above which the CLF counts as blocked.
-    escape_speed : tangential speed [m/s] of the escape (None: 2 u_ref).
-    escape_time : duration [s] of one escape (None: 0.05 t_c).
+    escape_speed : tangential speed [m/s] of the escape (None: 2 u_ref + w̄, above the worst w).
+    escape_time : longest duration [s] of one escape (None: 0.25 t_c).
     """
 
     alpha: float = 10.0
@@ -512,8 +515,8 @@ class CBFQPController:
         self.P, self.x_star = clf_matrix(spec, self.system)
         self.u_ref = max(float(np.linalg.norm(self.x_star - spec.x0_array)) / t_c, 1e-6)
         self.deadlock_hold = 0.025 * t_c if s.deadlock_hold is None else s.deadlock_hold
-        self.escape_speed = 2.0 * self.u_ref if s.escape_speed is None else s.escape_speed
-        self.escape_time = 0.05 * t_c if s.escape_time is None else s.escape_time
+        self.escape_speed = 2.0 * self.u_ref + self.w_max if s.escape_speed is None else s.escape_speed
+        self.escape_time = 0.25 * t_c if s.escape_time is None else s.escape_time
         self.period = spec.simulation.dt if s.period is None else s.period
 
         # Model terms first (m, g's norm for the hold speed), then the covers.
@@ -689,15 +692,19 @@ class CBFQPController:
         self._escape: Escape | None = None
         self._t_last = -np.inf
 
-    def solve(self, terms: QPTerms) -> tuple[np.ndarray, float, str]:
-        """(u, δ, how) for given QP data: how ∈ {"qp", "safe", "bound", "zero"} (the fallbacks)."""
-        sol, status = self._qp.solve(terms)
+    def solve(self, terms: QPTerms, *, with_clf: bool = True) -> tuple[np.ndarray, float, str]:
+        """(u, δ, how) for given QP data: how ∈ {"qp", "escape", "safe", "bound", "zero"}.
+
+        ``with_clf=False`` (during an escape) solves the safe QP min ‖u - u_esc‖² subject to the
+        barriers and the box only; "safe", "bound" and "zero" are the fallbacks of a failed QP.
+        """
+        sol, status = self._qp.solve(terms, with_clf=with_clf)
         if sol is not None:
-            return sol[0], sol[1], "qp"
+            return sol[0], sol[1], "qp" if with_clf else "escape"
         self.qp_failures += 1
         if self.first_failure is None:
             self.first_failure = (float(self.last.get("t", np.nan)), str(status))
-        sol, status = self._qp.solve(terms, with_clf=False)
+        sol, status = self._qp.solve(terms, with_clf=False) if with_clf else (None, status)
         if sol is not None:
             return sol[0], 0.0, "safe"
         self.safe_failures += 1
@@ -732,7 +739,7 @@ class CBFQPController:
         self._advance_leg(t, x)
         u_esc = self._escape_input(t, x) if self._escape is not None else None
         terms = self.terms(t, x, u_esc=u_esc)
-        u, delta, how = self.solve(terms)
+        u, delta, how = self.solve(terms, with_clf=u_esc is None)
         solve_s = time.perf_counter() - c0
         self.max_delta = max(self.max_delta, delta)
         active = tuple(
@@ -748,21 +755,26 @@ class CBFQPController:
 
     def _track_deadlock(self, t: float, x: np.ndarray, delta: float, terms: QPTerms) -> None:
         s = self.settings
-        dist = float(np.linalg.norm((x - self.goal().x)[self.pos]))
+        goal = self.goal().x
+        dist = float(np.linalg.norm((x - goal)[self.pos]))
         in_target = self.spec.target.contains(x)
         stalled = bool(self.stalls) and self.stalls[-1].end is None
-        if self._ref is None or dist < self._ref[1] - s.deadlock_progress or in_target:
+        progress = self._ref is None or dist < self._ref[1] - s.deadlock_progress or in_target
+        if progress:
             self._ref = (t, dist)
             if stalled:
                 self.stalls[-1].end = t
-            if self._escape is not None and (in_target or stalled):
+        esc = self._escape
+        if esc is not None:
+            j = next(k for k, b in enumerate(self.barriers) if b.name == esc.obstacle)
+            # Done once the straight line to the goal no longer points into the barrier's level
+            # set (the CLF's pull is no longer blocked by it), in T, or after escape_time.
+            clear = float((goal - x) @ terms.dh[j]) >= 0.0
+            if clear or in_target or t - esc.start >= self.escape_time:
                 self._end_escape(t)
+                self._ref = (t, dist)  # a fresh window before the next detection
             return
-        if self._escape is not None and t - self._escape.start >= self.escape_time:
-            self._end_escape(t)
-            self._ref = (t, dist)  # a fresh window before the next detection
-            return
-        if stalled or self._escape is not None:
+        if progress or stalled:
             return
         if t - self._ref[0] >= self.deadlock_hold and delta > s.deadlock_delta:
             j = int(np.argmin(terms.h)) if terms.h.size else None
