@@ -37,7 +37,15 @@ __all__ = [
 ]
 
 #: Method names accepted by the runner and ``stt-sym compare --methods``.
-METHODS = ("stt-smooth", "stt-closed-form", "stt-circumvent", "mpc", "cbf-qp", "cbf-qp-cvxpy")
+METHODS = (
+    "stt-smooth",
+    "stt-closed-form",
+    "stt-circumvent",
+    "stt-optimal",
+    "mpc",
+    "cbf-qp",
+    "cbf-qp-cvxpy",
+)
 #: Per-run fields that depend on the machine's load, excluded when comparing two executions.
 TIMING_FIELDS = (
     "step_time_median_us",

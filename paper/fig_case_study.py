@@ -17,10 +17,16 @@ def make(ctx: Context) -> None:
     grid = fig.add_gridspec(2, 2, width_ratios=[1.25, 1])
     ax = fig.add_subplot(grid[:, 0])
     plotting.draw_sets(ax, spec)
-    plotting.draw_tube_boxes(ax, spec, result, n_boxes=60 if ctx.fast else 90, label="STT Γ(t) (projection)")
-    plotting.draw_trajectories(ax, [result])
+    boxes = 60 if ctx.fast else 90
+    plotting.draw_tube_boxes(ax, spec, result, n_boxes=boxes, label="STT Γ(t), smooth (guarded)")
+    drawn = [result]
+    if "optimal" in runs:  # the minimum-effort tube beside it
+        opt = runs["optimal"][1]
+        plotting.draw_tube_boxes(ax, spec, opt, n_boxes=boxes, color="tab:olive", label="STT Γ(t), optimal")
+        drawn.append(opt)
+    plotting.draw_trajectories(ax, drawn)
     ax.legend(loc="upper left", fontsize=8, framealpha=0.9)
-    ax.set_title(f"trajectory and STT, smooth tube (guarded), t_c = {spec.t_c:g} s")
+    ax.set_title(f"trajectories and STTs (projections), t_c = {spec.t_c:g} s")
     for row, i in enumerate((0, 1)):
         a = fig.add_subplot(grid[row, 1])
         plotting.draw_dimension(a, spec, result, i, legend=row == 0)

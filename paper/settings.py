@@ -24,6 +24,7 @@ STT_VARIANTS = (
     ("smooth (guarded)", "smooth", "guarded"),
     ("closed-form", "closed-form", None),
     ("circumvent", "circumvent", None),
+    ("optimal", "optimal", None),
 )
 
 

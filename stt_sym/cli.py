@@ -31,7 +31,13 @@ from stt_sym.spec import (
 EXIT_OK, EXIT_FAILED, EXIT_INVALID = 0, 1, 2
 
 #: The variants of the demo: (kind, mode); the paper mode is reported, not guaranteed.
-DEMO_VARIANTS = (("smooth", "paper"), ("smooth", "guarded"), ("closed-form", None), ("circumvent", None))
+DEMO_VARIANTS = (
+    ("smooth", "paper"),
+    ("smooth", "guarded"),
+    ("closed-form", None),
+    ("circumvent", None),
+    ("optimal", None),
+)
 #: Demo disturbance: seeded random, ‖w‖∞ ≤ 1 m/s (≈ 36 % of the tube's peak speed; paper/NOTES.md).
 DEMO_DISTURBANCE = DisturbanceSettings(kind="random", bound=1.0, frequency=0.2, seed=1)
 
@@ -151,7 +157,11 @@ def cmd_check(args) -> int:
     plan = plan_for(spec, rule=args.rule)
     print(plan.table())
     kind = args.tube or spec.tube.kind
-    cert = certify(build_tube(plan, kind, mode=args.mode))
+    tube = build_tube(plan, kind, mode=args.mode)
+    cert = getattr(tube, "certificate", None) or certify(tube)
+    if hasattr(tube, "centre"):
+        print()
+        print(tube.describe())
     print()
     print(cert.summary())
     return EXIT_OK if cert.certified else EXIT_FAILED
@@ -213,8 +223,11 @@ def cmd_demo(args) -> int:
             plotting.save(plotting.plot_dimensions(s, result), folder / "tube_per_dimension")
         for case, results in by_case.items():
             s = dict(cases)[case]
+            # The guarded smooth tube and the optimal tube side by side (DEMO_VARIANTS order).
+            kinds = [k for k, _ in variants]
+            tubes = (1, kinds.index("optimal")) if "optimal" in kinds else 1
             plotting.save(
-                plotting.plot_plane(s, results, tube_of=1, title=f"{s.name} ({case}): every tube variant"),
+                plotting.plot_plane(s, results, tube_of=tubes, title=f"{s.name} ({case}): every tube variant"),
                 tmp / f"{case}_plane_all",
             )
             plotting.save(plotting.plot_input_norms(s, results), tmp / f"{case}_input_norms")
@@ -388,7 +401,8 @@ def build_parser() -> argparse.ArgumentParser:
     q.add_argument(
         "--methods",
         default="stt-smooth,stt-closed-form,stt-circumvent,mpc,cbf-qp",
-        help="comma-separated: stt-smooth, stt-closed-form, stt-circumvent, mpc, cbf-qp, cbf-qp-cvxpy",
+        help="comma-separated: stt-smooth, stt-closed-form, stt-circumvent, stt-optimal, mpc, cbf-qp, "
+        "cbf-qp-cvxpy",
     )
     q.add_argument("--runs", type=int, default=10, help="seeds per method (random x0 and disturbance)")
     q.add_argument("--out", required=True, help="output folder")

@@ -42,6 +42,7 @@ def synthesize(
     """Plan, build, (optionally) certify a tube and wrap it in the STT controller."""
     plan = plan or plan_for(spec, rule=rule)
     tube = build_tube(plan, kind, mode=mode)
-    cert = certify(tube) if check else None
+    # A tube that was certified while it was synthesised (kind="optimal") carries its certificate.
+    cert = (getattr(tube, "certificate", None) or certify(tube)) if check else None
     ctrl = STTController(tube, kappa=spec.controller.kappa, e_max=spec.controller.e_max)
     return Synthesis(spec, plan, tube, ctrl, cert)

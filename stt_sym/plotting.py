@@ -30,6 +30,8 @@ __all__ = [
 ]
 
 COLORS = ("tab:blue", "tab:orange", "tab:green", "tab:purple", "tab:brown", "tab:pink", "tab:gray")
+#: Colours of the tube projections when several tubes are drawn on one plane.
+TUBE_COLORS = ("tab:cyan", "tab:olive", "tab:red")
 
 
 def _finite_box(lo, hi, limits):
@@ -178,15 +180,16 @@ def plot_plane(
     spec: Spec,
     results: Sequence[SimulationResult],
     *,
-    tube_of: int | None = 0,
+    tube_of: int | Sequence[int] | None = 0,
     title: str | None = None,
     n_boxes: int = 70,
 ):
-    """Plane (x1, x2) with S, T, U, trajectories and the projection of one result's tube."""
+    """Plane (x1, x2) with S, T, U, trajectories and the projection of one or several results' tubes."""
     fig, ax = plt.subplots(figsize=(7, 5.2), constrained_layout=True)
     draw_sets(ax, spec)
-    if tube_of is not None:
-        draw_tube_boxes(ax, spec, results[tube_of], n_boxes=n_boxes)
+    which = [] if tube_of is None else [tube_of] if isinstance(tube_of, int) else list(tube_of)
+    for m, k in enumerate(which):
+        draw_tube_boxes(ax, spec, results[k], n_boxes=n_boxes, color=TUBE_COLORS[m % len(TUBE_COLORS)])
     draw_trajectories(ax, results)
     ax.legend(loc="upper left", fontsize=8, framealpha=0.9)
     ax.set_title(title or f"{spec.name}: trajectories, t_c = {spec.t_c:g} s")

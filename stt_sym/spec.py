@@ -34,7 +34,7 @@ __all__ = [
     "spec_from_dict",
 ]
 
-TUBE_KINDS = ("smooth", "closed-form", "circumvent")
+TUBE_KINDS = ("smooth", "closed-form", "circumvent", "optimal")
 SMOOTH_MODES = ("guarded", "paper")
 DIMENSION_RULES = ("safe", "paper")
 SIDES = ("auto", "L", "U")
@@ -150,7 +150,7 @@ class TubeSettings:
 
     Attributes
     ----------
-    kind : {"smooth", "closed-form", "circumvent"}
+    kind : {"smooth", "closed-form", "circumvent", "optimal"}
     mode : {"guarded", "paper"}
         Only for ``kind="smooth"``: the paper's adaptive ODE literally, or with the guards of
         DESIGN §2.7.
@@ -168,6 +168,9 @@ class TubeSettings:
         Fraction of T's half-width kept as slack: d_T = (1 - target_margin) · half-width.
     sides : tuple of {"auto", "L", "U"}
         Forced side per obstacle (empty: all "auto").
+    max_speed : float
+        Bound on every |γ̇_i| [state units/s] kept by ``kind="optimal"`` (inf: none), e.g. to fit
+        a control period.
     """
 
     kind: str = "smooth"
@@ -179,9 +182,16 @@ class TubeSettings:
     d_u: float = 0.05
     target_margin: float = 0.1
     sides: tuple[str, ...] = ()
+    max_speed: float = math.inf
 
     def __post_init__(self) -> None:
         _choice("tube.kind", self.kind, TUBE_KINDS)
+        vmax = self.max_speed
+        if isinstance(vmax, bool) or not isinstance(vmax, (int, float, np.integer, np.floating)):
+            raise SpecError(f"tube.max_speed: expected a number, got {vmax!r}")
+        if math.isnan(vmax) or vmax <= 0:
+            raise SpecError(f"tube.max_speed={vmax!r}: expected a number > 0 (inf: no bound)")
+        object.__setattr__(self, "max_speed", float(vmax))
         _choice("tube.mode", self.mode, SMOOTH_MODES)
         _choice("tube.rule", self.rule, DIMENSION_RULES)
         for name in ("delta", "delta_t", "v", "d_u"):

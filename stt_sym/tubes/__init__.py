@@ -8,9 +8,19 @@ from stt_sym.spec import TUBE_KINDS
 from stt_sym.tubes.base import Tube, TubeSamples
 from stt_sym.tubes.circumvent import CircumventTube
 from stt_sym.tubes.closed_form import ClosedFormTube
+from stt_sym.tubes.optimal import OptimalTube, optimal_tube
 from stt_sym.tubes.smooth import SmoothTube
 
-__all__ = ["CircumventTube", "ClosedFormTube", "SmoothTube", "Tube", "TubeSamples", "build_tube"]
+__all__ = [
+    "CircumventTube",
+    "ClosedFormTube",
+    "OptimalTube",
+    "SmoothTube",
+    "Tube",
+    "TubeSamples",
+    "build_tube",
+    "optimal_tube",
+]
 
 
 def build_tube(plan: Plan, kind: str | None = None, *, mode: str | None = None) -> Tube:
@@ -22,4 +32,6 @@ def build_tube(plan: Plan, kind: str | None = None, *, mode: str | None = None) 
         return ClosedFormTube(plan)
     if kind == "circumvent":
         return CircumventTube(plan)
+    if kind == "optimal":
+        return optimal_tube(plan)
     raise SpecError(f"tube.kind={kind!r}: expected one of {', '.join(map(repr, TUBE_KINDS))}")

@@ -1,0 +1,534 @@
+"""Minimum-effort tube: the centre is an optimised C² cubic spline, the width is constant.
+
+    Γ(t) = Π_i [c_i(t) - r_i, c_i(t) + r_i],   r = w / 2,  w = 2 min(d_S, d_T) (paper eq. (gamma_add))
+
+c is a uniform cubic B-spline with K segments on [0, t_c] (knots τ_i = i t_c / K), written as a
+chain of ``if_else`` over the knot intervals with one cubic polynomial per interval, and held at its
+last value after t_c. The last three control points are equal, so ċ = c̈ = 0 at t_c and c is C²
+on the whole real line; the expression is elementary (+, *, comparisons, if_else), so the control
+law, the certifier, the derivatives and the C export use it as they use every other tube.
+
+Synthesis (see docs/design.md, "minimum-effort tube"):
+
+* **Route.** For a fixed arrival time, ∫₀^{t_c}‖ċ‖² ≥ ℓ²/t_c for a centre path of length ℓ, with
+  equality at constant speed, so the cheapest route is the shortest path of the *centre* from x0
+  to the box of admissible final centres [T̂lo + r, T̂hi - r] around the obstacles inflated by
+  r + d_U. In the position plane (omni: x1, x2; any 2-D model; an n-D task whose obstacles are all
+  unbounded outside two dimensions) that path is exact, from the visibility graph of
+  :mod:`stt_sym.bounds`; otherwise, and as a fallback, the routes come from the planner's certified
+  closed-form tubes (one per forced side of every detoured obstacle).
+* **Program.** The route, traversed at constant speed, is the initial guess of a convex QP (solved
+  by IPOPT through CasADi) over the control points Q: minimise ∫‖ċ‖² + λ ∫‖c̈‖² (exact quadratic
+  forms of Q, λ = 10⁻² h², h = t_c/K: a smoothness term worth about 1 % of the effort) subject to
+  c(0) = x0 (so x0 is the centre of Γ(0) ⊂ Ŝ ⊂ S), Q_K ∈ [T̂lo + r, T̂hi - r] (so Γ(t) ⊂ T̂ ⊂ T
+  for t ≥ t_c), |Q_{p+1} - Q_p| ≤ v_max h (so |ċ_i| ≤ v_max, ``tube.max_speed``), every control
+  point inside the model's region shrunk by r, and, for every segment i and obstacle j, one
+  *separating* half-space: all four control points Q_i..Q_{i+3} of the segment satisfy
+  Q_k + r_k ≤ Ulo_k - d_U (below U in dimension k) or Q_k - r_k ≥ Uhi_k + d_U (above). By the
+  convex-hull property of B-splines the segment then lies in that half-space for every t in the
+  segment, not only at sample times, so the tube keeps d_U from every obstacle in continuous time.
+* **Re-timing.** The separating (dimension, side) of every (segment, obstacle) is the one with the
+  largest clearance of the current solution; after each solve it is re-chosen and the QP solved
+  again until the choice is stable. The current solution stays feasible for the new choice, so the
+  effort never increases, and the times at which the tube passes each obstacle move freely.
+* **Certification.** Every candidate is certified by :func:`stt_sym.certify.certify`; the cheapest
+  certified one is kept, and :class:`PlanError` is raised, naming the obstacles, when none is.
+"""
+
+from __future__ import annotations
+
+import itertools
+import sys
+import time
+from collections import OrderedDict
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+import casadi as ca
+import numpy as np
+
+from stt_sym.errors import PlanError
+from stt_sym.plan import Plan
+from stt_sym.tubes.base import Tube
+
+__all__ = ["CentreSpline", "OptimalTube", "optimal_tube"]
+
+#: Uniform cubic B-spline basis: segment value = [1, s, s², s³] @ _M @ Q[i:i+4], s ∈ [0, 1].
+_M = np.array([[1, 4, 1, 0], [-3, 0, 3, 0], [3, -6, 3, 0], [-1, 3, -3, 1]], dtype=float) / 6.0
+#: ∫₀¹ b'(s) b'(s)ᵀ ds and ∫₀¹ b''(s) b''(s)ᵀ ds for the monomials b = [1, s, s², s³].
+_G1 = np.array([[j * k / (j + k - 1) if j and k else 0.0 for k in range(4)] for j in range(4)])
+_G2 = np.array(
+    [[j * (j - 1) * k * (k - 1) / (j + k - 3) if j > 1 and k > 1 else 0.0 for k in range(4)] for j in range(4)]
+)
+#: Weight of ∫‖c̈‖² relative to ∫‖ċ‖², in units of h² (module docstring).
+_SMOOTH_WEIGHT = 1e-2
+#: Re-timing rounds at most (the separating choice is usually stable after two or three).
+_MAX_ROUNDS = 8
+_CACHE: OrderedDict = OrderedDict()
+_CACHE_SIZE = 16
+
+
+@dataclass(frozen=True)
+class CentreSpline:
+    """A solved centre: control points ``points`` (K+3, n) of a uniform cubic B-spline on [0, t_c].
+
+    ``effort`` is ∫₀^{t_c}‖ċ‖² of the centre (the nominal effort of a perfectly tracking run),
+    ``route`` names where the initial guess came from, ``rounds`` the QP solves, ``status`` IPOPT's.
+    """
+
+    points: np.ndarray = field(repr=False)
+    t_c: float
+    effort: float
+    route: str
+    rounds: int
+    status: str
+
+    @property
+    def segments(self) -> int:
+        return self.points.shape[0] - 3
+
+    @property
+    def knots(self) -> np.ndarray:
+        return np.linspace(0.0, self.t_c, self.segments + 1)
+
+    def coefficients(self) -> np.ndarray:
+        """Per-segment monomial coefficients in s = (t - τ_i)/h, shape (K, 4, n)."""
+        Q = self.points
+        return np.stack([_M @ Q[i : i + 4] for i in range(self.segments)])
+
+    def evaluate(self, t: np.ndarray, derivative: int = 0) -> np.ndarray:
+        """c(t) (or its first/second derivative) with NumPy, shape (N, n); held after t_c."""
+        t = np.asarray(t, dtype=float)
+        K, h = self.segments, self.t_c / self.segments
+        i = np.clip(np.floor(t / h).astype(int), 0, K - 1)
+        s = np.clip(t / h - i, None, 1.0)
+        s = np.where(t >= self.t_c, 1.0, s)
+        A = self.coefficients()[i]  # (N, 4, n)
+        if derivative == 0:
+            b = np.stack([np.ones_like(s), s, s**2, s**3], axis=1)
+        elif derivative == 1:
+            b = np.stack([0 * s, np.ones_like(s), 2 * s, 3 * s**2], axis=1) / h
+        else:
+            b = np.stack([0 * s, 0 * s, 2 * np.ones_like(s), 6 * s], axis=1) / h**2
+        out = np.einsum("nk,nkd->nd", b, A)
+        if derivative:
+            out[t >= self.t_c] = 0.0
+        return out
+
+
+class OptimalTube(Tube):
+    """Tube with an optimised spline centre and constant half-width r = w/2 (module docstring).
+
+    Build it with :func:`optimal_tube` (route search, QP, certification); the constructor only
+    turns a solved :class:`CentreSpline` into CasADi expressions.
+    """
+
+    kind = "optimal"
+
+    def __init__(self, plan: Plan, centre: CentreSpline, certificate=None):
+        super().__init__(plan)
+        self.centre = centre
+        self.certificate = certificate
+        self.half_width = 0.5 * self.width
+
+    @property
+    def t_rest(self) -> float:
+        return self.t_c
+
+    def describe(self) -> str:
+        """One line on the solved centre (used by ``stt-sym check``)."""
+        c = self.centre
+        return (
+            f"optimal tube: {c.segments} cubic segments (C², knots every {c.t_c / c.segments:.4g} s), route "
+            f"from the {c.route}, {c.rounds} QP solve(s) ({c.status}), centre effort ∫‖ċ‖² = {c.effort:.4g}, "
+            f"half-width r = {np.array2string(self.half_width, precision=4)}"
+        )
+
+    def feature_times(self) -> np.ndarray:
+        return self.centre.knots
+
+    def _centre_expr(self, t):
+        c = self.centre
+        K, h = c.segments, c.t_c / c.segments
+        coef = c.coefficients()
+        knots = c.knots
+        out = ca.DM(c.points[-1])  # held after t_c (value of the last segment at s = 1)
+        for i in range(K - 1, -1, -1):
+            s = (t - knots[i]) * (1.0 / h)
+            a = coef[i]
+            poly = ca.DM(a[0]) + s * (ca.DM(a[1]) + s * (ca.DM(a[2]) + s * ca.DM(a[3])))
+            out = ca.if_else(t < knots[i + 1], poly, out)
+        return out
+
+    def _lower(self, t, z):
+        return self._centre_expr(t) - ca.DM(self.half_width)
+
+    def _upper(self, t, z):
+        return self._centre_expr(t) + ca.DM(self.half_width)
+
+
+# --- synthesis ---------------------------------------------------------------------------------
+
+
+def _solver(n: int, K: int, m: int):
+    """The QP of the module docstring for n dimensions, K segments and m obstacles, built once.
+
+    Decision variables: Q_0..Q_K (Q_{K+1} = Q_{K+2} = Q_K). Parameters: h, the smoothness weight,
+    and per (segment, obstacle) the separating row ``sel`` (±e_k) and level ``b``.
+    """
+    key = (n, K, m)
+    if key in _SOLVERS:
+        return _SOLVERS[key]
+    X = ca.SX.sym("Q", n, K + 1)
+    Q = ca.horzcat(X, X[:, K], X[:, K])  # n × (K+3)
+    h, lam = ca.SX.sym("h"), ca.SX.sym("lam")
+    sel = ca.SX.sym("sel", n, K * m)
+    b = ca.SX.sym("b", K * m)
+    M = ca.DM(_M)
+    e1 = e2 = 0
+    for i in range(K):
+        A = ca.mtimes(M, Q[:, i : i + 4].T)  # 4 × n monomial coefficients
+        e1 += ca.trace(ca.mtimes([A.T, ca.DM(_G1), A]))
+        e2 += ca.trace(ca.mtimes([A.T, ca.DM(_G2), A]))
+    cost = e1 / h + lam * e2 / h**3
+    g_start = (Q[:, 0] + 4 * Q[:, 1] + Q[:, 2]) / 6
+    g_speed = ca.vec(Q[:, 1 : K + 1] - Q[:, :K])
+    rows = []
+    for i in range(K):
+        for j in range(m):
+            col = i * m + j
+            for p in range(i, i + 4):
+                rows.append(ca.dot(sel[:, col], Q[:, p]) - b[col])
+    g_obs = ca.vertcat(*rows) if rows else ca.SX(0, 1)
+    nlp = {
+        "x": ca.vec(X),
+        "p": ca.vertcat(h, lam, ca.vec(sel), b),
+        "f": cost,
+        "g": ca.vertcat(g_start, g_speed, g_obs),
+    }
+    opts = {
+        "ipopt.print_level": 0,
+        "ipopt.sb": "yes",
+        "print_time": False,
+        "ipopt.tol": 1e-10,
+        "ipopt.hessian_constant": "yes",
+        "ipopt.jac_c_constant": "yes",
+        "ipopt.jac_d_constant": "yes",
+        "ipopt.mu_strategy": "adaptive",
+        "ipopt.max_iter": 500,
+    }
+    solver = ca.nlpsol(f"optimal_tube_qp_{n}_{K}_{m}", "ipopt", nlp, opts)
+    cost_f = ca.Function("effort", [ca.vec(X), h], [e1 / h])
+    _SOLVERS[key] = (solver, cost_f)
+    return _SOLVERS[key]
+
+
+_SOLVERS: dict = {}
+
+
+@dataclass(frozen=True)
+class _Problem:
+    """Numbers of one task's QP (everything but the separating choice)."""
+
+    n: int
+    K: int
+    h: float
+    x0: np.ndarray
+    r: np.ndarray
+    end_lo: np.ndarray
+    end_hi: np.ndarray
+    point_lo: np.ndarray
+    point_hi: np.ndarray
+    v_max: float
+    obstacles: tuple  # (lo, hi) arrays of the obstacles inflated by r + d_U
+
+
+def _problem(spec, K: int) -> _Problem:
+    from stt_sym.systems import system_for
+
+    system = system_for(spec)
+    r = 0.5 * spec.width
+    d_u = spec.tube.d_u
+    end_lo = spec.t_hat_lo + r
+    end_hi = spec.t_hat_lo + 2 * spec.d_t - r
+    # The region is open: keep the tube a rounding-size distance inside it.
+    lo = np.array(system.region_lo, dtype=float) + r
+    hi = np.array(system.region_hi, dtype=float) - r
+    with np.errstate(invalid="ignore"):
+        lo = np.where(np.isfinite(lo), lo + 1e-9 * np.maximum(1.0, np.abs(lo)), -np.inf)
+        hi = np.where(np.isfinite(hi), hi - 1e-9 * np.maximum(1.0, np.abs(hi)), np.inf)
+    obstacles = tuple((u.lo_array - r - d_u, u.hi_array + r + d_u) for u in spec.unsafe)
+    return _Problem(
+        spec.n, K, spec.t_c / K, spec.x0_array, r, end_lo, end_hi, lo, hi, spec.tube.max_speed, obstacles
+    )
+
+
+def _separations(pr: _Problem, Q: np.ndarray) -> np.ndarray:
+    """Clearance of every (segment, obstacle, dimension, side) over the segment's control points.
+
+    Shape (K, m, n, 2): side 0 = below (Q_k ≤ lo_k of the inflated box), 1 = above (Q_k ≥ hi_k);
+    -inf where the obstacle is unbounded on that side.
+    """
+    K, m = pr.K, len(pr.obstacles)
+    seg = np.stack([Q[i : i + 4] for i in range(K)])  # (K, 4, n)
+    out = np.full((K, m, pr.n, 2), -np.inf)
+    for j, (lo, hi) in enumerate(pr.obstacles):
+        with np.errstate(invalid="ignore"):
+            below = (lo[None, None, :] - seg).min(axis=1)
+            above = (seg - hi[None, None, :]).min(axis=1)
+        out[:, j, :, 0] = np.where(np.isfinite(lo), below, -np.inf)
+        out[:, j, :, 1] = np.where(np.isfinite(hi), above, -np.inf)
+    return out
+
+
+def _choice(pr: _Problem, Q: np.ndarray) -> np.ndarray:
+    """Best separating (dimension, side) per (segment, obstacle) as flat indices k*2 + side, (K, m)."""
+    sep = _separations(pr, Q)
+    K, m = pr.K, len(pr.obstacles)
+    return sep.reshape(K, m, -1).argmax(axis=2)  # first maximum: deterministic
+
+
+def _parameters(pr: _Problem, choice: np.ndarray) -> np.ndarray:
+    K, m, n = pr.K, len(pr.obstacles), pr.n
+    sel = np.zeros((n, K * m))
+    b = np.zeros(K * m)
+    for i in range(K):
+        for j in range(m):
+            k, side = divmod(int(choice[i, j]), 2)
+            lo, hi = pr.obstacles[j]
+            col = i * m + j
+            if side == 0:  # Q_k ≤ lo_k
+                sel[k, col], b[col] = 1.0, lo[k]
+            else:  # -Q_k ≤ -hi_k
+                sel[k, col], b[col] = -1.0, -hi[k]
+    lam = _SMOOTH_WEIGHT * pr.h**2
+    return np.concatenate([[pr.h, lam], sel.ravel(order="F"), b])
+
+
+def _solve(pr: _Problem, Q0: np.ndarray, choice: np.ndarray):
+    """One QP solve from the guess Q0 (K+3, n) with a fixed separating choice."""
+    K, n, m = pr.K, pr.n, len(pr.obstacles)
+    solver, cost_f = _solver(n, K, m)
+    lbx = np.tile(pr.point_lo, (K + 1, 1))
+    ubx = np.tile(pr.point_hi, (K + 1, 1))
+    lbx[K] = np.maximum(lbx[K], pr.end_lo)
+    ubx[K] = np.minimum(ubx[K], pr.end_hi)
+    vh = pr.v_max * pr.h
+    lbg = np.concatenate([pr.x0, np.full(n * K, -vh), np.full(4 * K * m, -np.inf)])
+    ubg = np.concatenate([pr.x0, np.full(n * K, vh), np.zeros(4 * K * m)])
+    x0 = np.clip(Q0[: K + 1], lbx, ubx).ravel()
+    sol = solver(x0=x0, lbx=lbx.ravel(), ubx=ubx.ravel(), lbg=lbg, ubg=ubg, p=_parameters(pr, choice))
+    stats = solver.stats()
+    X = sol["x"].full().reshape(K + 1, n)
+    Q = np.vstack([X, X[K], X[K]])
+    effort = float(cost_f(X.ravel(), pr.h))
+    return Q, effort, bool(stats.get("success", False)), str(stats.get("return_status", ""))
+
+
+def _optimise(pr: _Problem, Q0: np.ndarray):
+    """Solve, re-choose the separating half-spaces from the solution, repeat until stable."""
+    choice = _choice(pr, Q0)
+    Q, status, ok, effort = Q0, "", False, np.inf
+    rounds = 0
+    for rounds in range(1, _MAX_ROUNDS + 1):
+        Q, effort, ok, status = _solve(pr, Q, choice)
+        if not ok:
+            break
+        new = _choice(pr, Q)
+        if np.array_equal(new, choice):
+            break
+        choice = new
+    return Q, effort, ok, status, rounds
+
+
+def _guess_points(path_t: Callable, K: int, t_c: float) -> np.ndarray:
+    """Control points from a timed path: Q_p ≈ path(τ_{p-1}) (Greville abscissae), clipped to [0, t_c]."""
+    h = t_c / K
+    ts = np.clip((np.arange(K + 3) - 1) * h, 0.0, t_c)
+    return path_t(ts)
+
+
+def _constant_speed(waypoints: np.ndarray, t_c: float) -> Callable:
+    w = np.asarray(waypoints, dtype=float)
+    arc = np.r_[0.0, np.cumsum(np.linalg.norm(np.diff(w, axis=0), axis=1))]
+    total = arc[-1] if arc[-1] > 0 else 1.0
+
+    def path(ts):
+        s = np.clip(np.asarray(ts) / t_c, 0.0, 1.0) * total
+        return np.column_stack([np.interp(s, arc, w[:, i]) for i in range(w.shape[1])])
+
+    return path
+
+
+def _plane(spec) -> tuple[int, int] | None:
+    """Two dimensions outside which every obstacle is unbounded (the position plane), if any."""
+    n = spec.n
+    if n < 2:
+        return None
+    if spec.system.model == "omni":
+        pairs = [(0, 1)]
+    else:
+        pairs = list(itertools.combinations(range(n), 2))
+    for pr in pairs:
+        others = [k for k in range(n) if k not in pr]
+        if all(np.isinf(u.lo[k]) and np.isinf(u.hi[k]) for u in spec.unsafe for k in others):
+            return pr
+    return None
+
+
+def _visibility_route(spec, pr: _Problem):
+    """The shortest centre path (module docstring) as waypoints in all n dimensions, or None."""
+    from stt_sym.bounds import shortest_path_to_box
+
+    dims = _plane(spec)
+    if dims is None:
+        return None
+    sel = list(dims)
+    obstacles = [(lo[sel], hi[sel]) for lo, hi in pr.obstacles]
+    length, path = shortest_path_to_box(pr.x0[sel], pr.end_lo[sel], pr.end_hi[sel], obstacles)
+    if not np.isfinite(length):
+        return None
+    path = np.array(path)
+    # Other dimensions: straight from x0 to their nearest admissible final value, in step.
+    arc = np.r_[0.0, np.cumsum(np.linalg.norm(np.diff(path, axis=0), axis=1))]
+    frac = arc / arc[-1] if arc[-1] > 0 else np.linspace(0, 1, arc.size)
+    end = np.clip(pr.x0, pr.end_lo, pr.end_hi)
+    full = np.outer(1 - frac, pr.x0) + np.outer(frac, end)
+    full[:, sel] = path
+    return full
+
+
+def _planner_routes(spec, plan: Plan):
+    """Centres of the planner's certified closed-form routes (the plan, then every forced side)."""
+    from stt_sym.plan import plan_for
+    from stt_sym.tubes.closed_form import ClosedFormTube
+
+    detoured = sorted({j for d in plan.detours for j in d.obstacles})
+    plans = [("planner's route", plan)]
+    seen = {tuple((d.dim, d.side, d.obstacles) for d in plan.detours)}
+    for sides in itertools.product("LU", repeat=len(detoured)):
+        forced = ["auto"] * len(spec.unsafe)
+        for j, s in zip(detoured, sides):
+            forced[j] = s
+        try:
+            p = plan_for(spec.with_options(sides=tuple(forced)))
+        except PlanError:
+            continue
+        key = tuple((d.dim, d.side, d.obstacles) for d in p.detours)
+        if key not in seen:
+            seen.add(key)
+            plans.append((", ".join(f"U{j + 1}:{s}" for j, s in zip(detoured, sides)), p))
+    for label, p in plans:
+        s = ClosedFormTube(p).sample(np.linspace(0.0, spec.t_c, 801))
+        yield label, 0.5 * (s.lower + s.upper)
+
+
+def _segments(spec, length: float) -> int:
+    """K: the centre moves at most about r_min / 2 per segment, 16 ≤ K ≤ 120."""
+    r_min = float(np.min(0.5 * spec.width))
+    return int(np.clip(np.ceil(2.0 * length / r_min), 16, 120))
+
+
+def optimal_tube(
+    plan: Plan,
+    *,
+    segments: int | None = None,
+    warm_start: OptimalTube | CentreSpline | None = None,
+    progress: Callable[[str], None] | None = None,
+    use_cache: bool = True,
+) -> OptimalTube:
+    """Synthesise and certify the minimum-effort tube of a plan's task (module docstring).
+
+    Parameters
+    ----------
+    plan : Plan
+        The task's avoidance plan: its width and, as fallback routes, its detours.
+    segments : int, optional
+        Spline segments K (default: from the route length, see :func:`_segments`).
+    warm_start : OptimalTube or CentreSpline, optional
+        A previous solution (e.g. of a slightly changed task): tried first as the initial guess.
+    progress : callable(str), optional
+        Receives one line per candidate route when the search goes beyond the first; by default
+        such lines go to stderr once the search has taken more than a second.
+    use_cache : bool
+        Reuse the result of an identical earlier call (same spec and options); the synthesis is
+        deterministic, so the cached tube is the one a fresh call would build.
+
+    Raises
+    ------
+    PlanError
+        When no candidate is certified, naming the obstacles the best candidate meets.
+    """
+    from stt_sym.certify import certify
+
+    spec = plan.spec
+    key = (spec, segments)
+    if use_cache and warm_start is None and key in _CACHE:
+        _CACHE.move_to_end(key)
+        centre, cert = _CACHE[key]
+        return OptimalTube(plan, centre, cert)
+    t0 = time.perf_counter()
+
+    def say(msg):
+        if progress is not None:
+            progress(msg)
+        elif time.perf_counter() - t0 > 1.0:
+            print(f"optimal tube: {msg}", file=sys.stderr)
+
+    pr_cache: dict[int, _Problem] = {}
+
+    def problem(K):
+        if K not in pr_cache:
+            pr_cache[K] = _problem(spec, K)
+        return pr_cache[K]
+
+    def candidates():
+        if warm_start is not None:
+            c = warm_start.centre if isinstance(warm_start, OptimalTube) else warm_start
+            yield "warm start", c.points.shape[0] - 3, c.points
+        base = _problem(spec, 16)
+        route = _visibility_route(spec, base)
+        if route is not None:
+            length = float(np.sum(np.linalg.norm(np.diff(route, axis=0), axis=1)))
+            K = segments or _segments(spec, length)
+            yield "shortest centre path", K, _guess_points(_constant_speed(route, spec.t_c), K, spec.t_c)
+        for label, centre in _planner_routes(spec, plan):
+            length = float(np.sum(np.linalg.norm(np.diff(centre, axis=0), axis=1)))
+            K = segments or _segments(spec, length)
+            yield label, K, _guess_points(_constant_speed(centre, spec.t_c), K, spec.t_c)
+
+    best = None
+    failures = []
+    for k, (label, K, Q0) in enumerate(candidates()):
+        if best is not None and label != "warm start" and best[0].route in ("shortest centre path",):
+            break  # the shortest centre path is the cheapest route: nothing else can beat it
+        if k:
+            say(f"route {k + 1} ({label})")
+        pr = problem(K)
+        Q, effort, ok, status, rounds = _optimise(pr, np.asarray(Q0, dtype=float))
+        if not ok:
+            failures.append(f"{label}: QP {status}")
+            continue
+        centre = CentreSpline(Q, spec.t_c, effort, label, rounds, status)
+        tube = OptimalTube(plan, centre)
+        cert = certify(tube)
+        if not cert.certified:
+            bad = [c for c in cert.conditions if not c.holds]
+            failures.append(f"{label}: " + "; ".join(f"{c.name} {c.detail}".strip() for c in bad))
+            continue
+        if best is None or effort < best[0].effort:
+            best = (centre, cert)
+        if label == "warm start":
+            break
+    if best is None:
+        raise PlanError(
+            "tube.kind='optimal': no certified minimum-effort tube ("
+            + " | ".join(failures or ["no route found"])
+            + "); expected a task whose obstacles leave room for the tube"
+        )
+    centre, cert = best
+    if use_cache:
+        _CACHE[key] = (centre, cert)
+        while len(_CACHE) > _CACHE_SIZE:
+            _CACHE.popitem(last=False)
+    return OptimalTube(plan, centre, cert)
