@@ -227,7 +227,9 @@ def cmd_demo(args) -> int:
             kinds = [k for k, _ in variants]
             tubes = (1, kinds.index("optimal")) if "optimal" in kinds else 1
             plotting.save(
-                plotting.plot_plane(s, results, tube_of=tubes, title=f"{s.name} ({case}): every tube variant"),
+                plotting.plot_plane(
+                    s, results, tube_of=tubes, title=f"{s.name} ({case}): every tube variant"
+                ),
                 tmp / f"{case}_plane_all",
             )
             plotting.save(plotting.plot_input_norms(s, results), tmp / f"{case}_input_norms")

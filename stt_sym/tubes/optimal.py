@@ -46,6 +46,7 @@ from dataclasses import dataclass, field
 
 import casadi as ca
 import numpy as np
+import scipy.sparse as sp
 
 from stt_sym.errors import PlanError
 from stt_sym.plan import Plan
@@ -58,7 +59,10 @@ _M = np.array([[1, 4, 1, 0], [-3, 0, 3, 0], [3, -6, 3, 0], [-1, 3, -3, 1]], dtyp
 #: ∫₀¹ b'(s) b'(s)ᵀ ds and ∫₀¹ b''(s) b''(s)ᵀ ds for the monomials b = [1, s, s², s³].
 _G1 = np.array([[j * k / (j + k - 1) if j and k else 0.0 for k in range(4)] for j in range(4)])
 _G2 = np.array(
-    [[j * (j - 1) * k * (k - 1) / (j + k - 3) if j > 1 and k > 1 else 0.0 for k in range(4)] for j in range(4)]
+    [
+        [j * (j - 1) * k * (k - 1) / (j + k - 3) if j > 1 and k > 1 else 0.0 for k in range(4)]
+        for j in range(4)
+    ]
 )
 #: Weight of ∫‖c̈‖² relative to ∫‖ċ‖², in units of h² (module docstring).
 _SMOOTH_WEIGHT = 1e-2
@@ -130,6 +134,7 @@ class OptimalTube(Tube):
         self.centre = centre
         self.certificate = certificate
         self.half_width = 0.5 * self.width
+        self._built: list = []
 
     @property
     def t_rest(self) -> float:
@@ -148,17 +153,31 @@ class OptimalTube(Tube):
         return self.centre.knots
 
     def _centre_expr(self, t):
+        """c(t) as an (n, 1) expression; built once per time symbol (γ_L and γ_U share it)."""
+        for sym, expr in self._built:
+            if ca.is_equal(sym, t):
+                return expr
+        expr = self._build_centre(t)
+        self._built.append((t, expr))
+        return expr
+
+    def _build_centre(self, t):
+        # Select the knot interval's start τ_i and coefficients (constants) by comparisons, then
+        # evaluate one cubic by Horner: the selection has zero derivative, so γ̇ and γ̈ cost one
+        # polynomial each, and on a time cell inside one knot interval the selection is exact.
         c = self.centre
-        K, h = c.segments, c.t_c / c.segments
+        K, h, n = c.segments, c.t_c / c.segments, self.n
         coef = c.coefficients()
         knots = c.knots
-        out = ca.DM(c.points[-1])  # held after t_c (value of the last segment at s = 1)
+        rows = [np.concatenate([[knots[i]], coef[i].ravel()]) for i in range(K)]
+        # After t_c: the last value, held (s is then irrelevant: the higher coefficients are 0).
+        held = np.concatenate([[c.t_c], c.points[-1], np.zeros(3 * n)])
+        sel = ca.DM(held)
         for i in range(K - 1, -1, -1):
-            s = (t - knots[i]) * (1.0 / h)
-            a = coef[i]
-            poly = ca.DM(a[0]) + s * (ca.DM(a[1]) + s * (ca.DM(a[2]) + s * ca.DM(a[3])))
-            out = ca.if_else(t < knots[i + 1], poly, out)
-        return out
+            sel = ca.if_else(t < knots[i + 1], ca.DM(rows[i]), sel)
+        s = (t - sel[0]) * (1.0 / h)
+        a = [sel[1 + k * n : 1 + (k + 1) * n] for k in range(4)]
+        return a[0] + s * (a[1] + s * (a[2] + s * a[3]))
 
     def _lower(self, t, z):
         return self._centre_expr(t) - ca.DM(self.half_width)
@@ -170,60 +189,80 @@ class OptimalTube(Tube):
 # --- synthesis ---------------------------------------------------------------------------------
 
 
-def _solver(n: int, K: int, m: int):
-    """The QP of the module docstring for n dimensions, K segments and m obstacles, built once.
+def _sparse_dm(M) -> ca.DM:
+    M = sp.csc_matrix(M)
+    M.sort_indices()
+    return ca.DM(ca.Sparsity(M.shape[0], M.shape[1], M.indptr.tolist(), M.indices.tolist()), M.data)
 
-    Decision variables: Q_0..Q_K (Q_{K+1} = Q_{K+2} = Q_K). Parameters: h, the smoothness weight,
-    and per (segment, obstacle) the separating row ``sel`` (±e_k) and level ``b``.
+
+@dataclass(frozen=True)
+class _Structure:
+    """The QP's matrices that depend only on (n, K, m): Hessian, start and speed rows, and the
+    sparsity of the obstacle rows (one row per (segment, obstacle, control point), n entries)."""
+
+    H: ca.DM
+    H_effort: np.ndarray
+    fixed_rows: sp.csr_matrix
+    obs_rows: np.ndarray
+    obs_cols: np.ndarray
+    solver: ca.Function
+    a_sparsity: ca.Sparsity
+
+
+def _structure(n: int, K: int, m: int, h: float) -> _Structure:
+    """Build (once per n, K, m, h) the QP of the module docstring in matrix form.
+
+    Variables x = (Q_0, …, Q_K) row by row (x[p n + d] = Q_{p,d}); Q_{K+1} = Q_{K+2} = Q_K.
     """
-    key = (n, K, m)
-    if key in _SOLVERS:
-        return _SOLVERS[key]
-    X = ca.SX.sym("Q", n, K + 1)
-    Q = ca.horzcat(X, X[:, K], X[:, K])  # n × (K+3)
-    h, lam = ca.SX.sym("h"), ca.SX.sym("lam")
-    sel = ca.SX.sym("sel", n, K * m)
-    b = ca.SX.sym("b", K * m)
-    M = ca.DM(_M)
-    e1 = e2 = 0
+    key = (n, K, m, h)
+    if key in _STRUCTURES:
+        return _STRUCTURES[key]
+    sel = np.zeros((K + 3, K + 1))
+    sel[np.arange(K + 3), np.minimum(np.arange(K + 3), K)] = 1.0
+    H1 = np.zeros((K + 1, K + 1))
+    H2 = np.zeros((K + 1, K + 1))
     for i in range(K):
-        A = ca.mtimes(M, Q[:, i : i + 4].T)  # 4 × n monomial coefficients
-        e1 += ca.trace(ca.mtimes([A.T, ca.DM(_G1), A]))
-        e2 += ca.trace(ca.mtimes([A.T, ca.DM(_G2), A]))
-    cost = e1 / h + lam * e2 / h**3
-    g_start = (Q[:, 0] + 4 * Q[:, 1] + Q[:, 2]) / 6
-    g_speed = ca.vec(Q[:, 1 : K + 1] - Q[:, :K])
-    rows = []
+        C = _M @ sel[i : i + 4]  # monomial coefficients of segment i from the free points
+        H1 += C.T @ _G1 @ C
+        H2 += C.T @ _G2 @ C
+    lam = _SMOOTH_WEIGHT * h**2
+    eye = np.eye(n)
+    H_effort = np.kron(H1 / h, eye)  # ∫‖ċ‖² = xᵀ H_effort x
+    H = sp.csc_matrix(2.0 * (H_effort + np.kron(lam * H2 / h**3, eye)))
+    start = np.zeros((1, K + 1))
+    start[0, :3] = np.array([1.0, 4.0, 1.0]) / 6.0  # c(0) = (Q_0 + 4 Q_1 + Q_2) / 6
+    D = np.zeros((K, K + 1))
+    D[np.arange(K), np.arange(K)] = -1.0
+    D[np.arange(K), np.arange(K) + 1] = 1.0
+    fixed = sp.csr_matrix(np.vstack([np.kron(start, eye), np.kron(D, eye)]))
+    rows, cols = [], []
+    r = fixed.shape[0]
     for i in range(K):
-        for j in range(m):
-            col = i * m + j
+        for _j in range(m):
             for p in range(i, i + 4):
-                rows.append(ca.dot(sel[:, col], Q[:, p]) - b[col])
-    g_obs = ca.vertcat(*rows) if rows else ca.SX(0, 1)
-    nlp = {
-        "x": ca.vec(X),
-        "p": ca.vertcat(h, lam, ca.vec(sel), b),
-        "f": cost,
-        "g": ca.vertcat(g_start, g_speed, g_obs),
-    }
-    opts = {
-        "ipopt.print_level": 0,
-        "ipopt.sb": "yes",
-        "print_time": False,
-        "ipopt.tol": 1e-10,
-        "ipopt.hessian_constant": "yes",
-        "ipopt.jac_c_constant": "yes",
-        "ipopt.jac_d_constant": "yes",
-        "ipopt.mu_strategy": "adaptive",
-        "ipopt.max_iter": 500,
-    }
-    solver = ca.nlpsol(f"optimal_tube_qp_{n}_{K}_{m}", "ipopt", nlp, opts)
-    cost_f = ca.Function("effort", [ca.vec(X), h], [e1 / h])
-    _SOLVERS[key] = (solver, cost_f)
-    return _SOLVERS[key]
+                q = min(p, K)
+                rows.extend([r] * n)
+                cols.extend(q * n + d for d in range(n))
+                r += 1
+    rows, cols = np.array(rows, dtype=int), np.array(cols, dtype=int)
+    pattern = sp.vstack(
+        [
+            fixed,
+            sp.csr_matrix(
+                (np.ones(rows.size), (rows - fixed.shape[0], cols)), shape=(r - fixed.shape[0], n * (K + 1))
+            ),
+        ]
+    )
+    a_sp = _sparse_dm(pattern).sparsity()
+    H_dm = _sparse_dm(H)
+    opts = {"error_on_fail": False, "highs": {"output_flag": False, "log_to_console": False}}
+    solver = ca.conic(f"optimal_tube_qp_{n}_{K}_{m}", "highs", {"h": H_dm.sparsity(), "a": a_sp}, opts)
+    out = _Structure(H_dm, H_effort, fixed, rows, cols, solver, a_sp)
+    _STRUCTURES[key] = out
+    return out
 
 
-_SOLVERS: dict = {}
+_STRUCTURES: dict = {}
 
 
 @dataclass(frozen=True)
@@ -249,8 +288,9 @@ def _problem(spec, K: int) -> _Problem:
     system = system_for(spec)
     r = 0.5 * spec.width
     d_u = spec.tube.d_u
-    end_lo = spec.t_hat_lo + r
-    end_hi = spec.t_hat_lo + 2 * spec.d_t - r
+    # Admissible final centres: Γ ⊂ T̂ ⟺ |c - η| ≤ d_T - r (≥ 0, since r ≤ d_T).
+    slack = np.maximum(spec.d_t - r, 0.0)
+    end_lo, end_hi = spec.eta - slack, spec.eta + slack
     # The region is open: keep the tube a rounding-size distance inside it.
     lo = np.array(system.region_lo, dtype=float) + r
     hi = np.array(system.region_hi, dtype=float) - r
@@ -288,40 +328,70 @@ def _choice(pr: _Problem, Q: np.ndarray) -> np.ndarray:
     return sep.reshape(K, m, -1).argmax(axis=2)  # first maximum: deterministic
 
 
-def _parameters(pr: _Problem, choice: np.ndarray) -> np.ndarray:
+def _constraints(pr: _Problem, st: _Structure, choice: np.ndarray):
+    """A (with the fixed sparsity), lbA, ubA for a separating choice (K, m)."""
     K, m, n = pr.K, len(pr.obstacles), pr.n
-    sel = np.zeros((n, K * m))
-    b = np.zeros(K * m)
+    vals = np.zeros(st.obs_rows.size)
+    b = np.zeros(K * m * 4)
+    r = 0
     for i in range(K):
         for j in range(m):
             k, side = divmod(int(choice[i, j]), 2)
             lo, hi = pr.obstacles[j]
-            col = i * m + j
-            if side == 0:  # Q_k ≤ lo_k
-                sel[k, col], b[col] = 1.0, lo[k]
-            else:  # -Q_k ≤ -hi_k
-                sel[k, col], b[col] = -1.0, -hi[k]
-    lam = _SMOOTH_WEIGHT * pr.h**2
-    return np.concatenate([[pr.h, lam], sel.ravel(order="F"), b])
+            sign, level = (1.0, lo[k]) if side == 0 else (-1.0, -hi[k])  # Q_k ≤ lo_k or -Q_k ≤ -hi_k
+            for _p in range(4):
+                vals[r * n + k] = sign
+                b[r] = level
+                r += 1
+    nf = st.fixed_rows.shape[0]
+    obs = sp.csr_matrix((vals, (st.obs_rows - nf, st.obs_cols)), shape=(K * m * 4, n * (K + 1)))
+    A = sp.vstack([st.fixed_rows, obs]).tocsc()
+    A.sort_indices()
+    # The explicit zeros of the pattern must stay: rebuild the values on the fixed sparsity.
+    dense_vals = _values_on(st.a_sparsity, A)
+    vh = pr.v_max * pr.h
+    lba = np.concatenate([pr.x0, np.full(n * K, -vh), np.full(K * m * 4, -np.inf)])
+    uba = np.concatenate([pr.x0, np.full(n * K, vh), b])
+    return ca.DM(st.a_sparsity, dense_vals), lba, uba
+
+
+def _values_on(sparsity: ca.Sparsity, A: sp.spmatrix) -> np.ndarray:
+    """Values of A at the nonzeros of ``sparsity`` (column-major), zeros where A has none."""
+    colind, row = np.array(sparsity.colind()), np.array(sparsity.row())
+    col = np.repeat(np.arange(sparsity.size2()), np.diff(colind))
+    return np.asarray(A.toarray()[row, col]).ravel()
+
+
+def _finite(v: np.ndarray) -> np.ndarray:
+    """HiGHS reads |bounds| ≥ 1e20 as infinite."""
+    return np.clip(v, -1e20, 1e20)
 
 
 def _solve(pr: _Problem, Q0: np.ndarray, choice: np.ndarray):
-    """One QP solve from the guess Q0 (K+3, n) with a fixed separating choice."""
+    """One QP solve with a fixed separating choice; Q0 (K+3, n) is a (clipped) starting point."""
     K, n, m = pr.K, pr.n, len(pr.obstacles)
-    solver, cost_f = _solver(n, K, m)
+    st = _structure(n, K, m, pr.h)
     lbx = np.tile(pr.point_lo, (K + 1, 1))
     ubx = np.tile(pr.point_hi, (K + 1, 1))
     lbx[K] = np.maximum(lbx[K], pr.end_lo)
     ubx[K] = np.minimum(ubx[K], pr.end_hi)
-    vh = pr.v_max * pr.h
-    lbg = np.concatenate([pr.x0, np.full(n * K, -vh), np.full(4 * K * m, -np.inf)])
-    ubg = np.concatenate([pr.x0, np.full(n * K, vh), np.zeros(4 * K * m)])
+    A, lba, uba = _constraints(pr, st, choice)
     x0 = np.clip(Q0[: K + 1], lbx, ubx).ravel()
-    sol = solver(x0=x0, lbx=lbx.ravel(), ubx=ubx.ravel(), lbg=lbg, ubg=ubg, p=_parameters(pr, choice))
-    stats = solver.stats()
-    X = sol["x"].full().reshape(K + 1, n)
+    sol = st.solver(
+        h=st.H,
+        g=np.zeros(n * (K + 1)),
+        a=A,
+        lba=_finite(lba),
+        uba=_finite(uba),
+        lbx=_finite(lbx.ravel()),
+        ubx=_finite(ubx.ravel()),
+        x0=x0,
+    )
+    stats = st.solver.stats()
+    x = sol["x"].full().ravel()
+    X = x.reshape(K + 1, n)
     Q = np.vstack([X, X[K], X[K]])
-    effort = float(cost_f(X.ravel(), pr.h))
+    effort = float(x @ st.H_effort @ x)
     return Q, effort, bool(stats.get("success", False)), str(stats.get("return_status", ""))
 
 
