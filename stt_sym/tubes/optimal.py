@@ -2,9 +2,9 @@
 
     Γ(t) = Π_i [c_i(t) - r_i, c_i(t) + r_i],   r = w / 2,  w = 2 min(d_S, d_T) (paper eq. (gamma_add))
 
-c is a uniform cubic B-spline with K segments on [0, t_c] (knots τ_i = i t_c / K), written as a
-chain of ``if_else`` over the knot intervals with one cubic polynomial per interval, and held at its
-last value after t_c. The last three control points are equal, so ċ = c̈ = 0 at t_c and c is C²
+c is a uniform cubic B-spline with K segments on [0, t_c] (knots τ_i = i t_c / K), held at its last
+value after t_c. As an expression, a chain of ``if_else`` on t selects the knot interval's start and
+its polynomial coefficients (constants), and one cubic is evaluated by Horner's rule. The last three control points are equal, so ċ = c̈ = 0 at t_c and c is C²
 on the whole real line; the expression is elementary (+, *, comparisons, if_else), so the control
 law, the certifier, the derivatives and the C export use it as they use every other tube.
 
@@ -17,9 +17,11 @@ Synthesis (see docs/design.md, "minimum-effort tube"):
   unbounded outside two dimensions) that path is exact, from the visibility graph of
   :mod:`stt_sym.bounds`; otherwise, and as a fallback, the routes come from the planner's certified
   closed-form tubes (one per forced side of every detoured obstacle).
-* **Program.** The route, traversed at constant speed, is the initial guess of a convex QP (solved
-  by IPOPT through CasADi) over the control points Q: minimise ∫‖ċ‖² + λ ∫‖c̈‖² (exact quadratic
-  forms of Q, λ = 10⁻² h², h = t_c/K: a smoothness term worth about 1 % of the effort) subject to
+* **Program.** The route, traversed at constant speed, is the initial guess of a convex QP over the
+  control points Q, solved through CasADi's ``conic`` interface by HiGHS (active set: the linear
+  constraints hold to rounding; the QP is assembled as matrices, so building it costs next to
+  nothing): minimise ∫‖ċ‖² + λ ∫‖c̈‖² (exact quadratic forms of Q, λ = 10⁻² h², h = t_c/K, a
+  smoothness term small against the effort) subject to
   c(0) = x0 (so x0 is the centre of Γ(0) ⊂ Ŝ ⊂ S), Q_K ∈ [T̂lo + r, T̂hi - r] (so Γ(t) ⊂ T̂ ⊂ T
   for t ≥ t_c), |Q_{p+1} - Q_p| ≤ v_max h (so |ċ_i| ≤ v_max, ``tube.max_speed``), every control
   point inside the model's region shrunk by r, and, for every segment i and obstacle j, one
@@ -400,7 +402,8 @@ def _optimise(pr: _Problem, Q0: np.ndarray):
     choice = _choice(pr, Q0)
     Q, status, ok, effort = Q0, "", False, np.inf
     rounds = 0
-    for rounds in range(1, _MAX_ROUNDS + 1):
+    while rounds < _MAX_ROUNDS:
+        rounds += 1
         Q, effort, ok, status = _solve(pr, Q, choice)
         if not ok:
             break
