@@ -5,8 +5,9 @@
 c is a uniform cubic B-spline with K segments on [0, t_c] (knots τ_i = i t_c / K), held at its last
 value after t_c. As an expression, a chain of ``if_else`` on t selects the knot interval's start and
 its polynomial coefficients (constants), and one cubic is evaluated by Horner's rule. The last
-three control points are equal, so ċ = c̈ = 0 at t_c and c is C² on the whole real line; the expression is elementary (+, *, comparisons, if_else), so the control
-law, the certifier, the derivatives and the C export use it as they use every other tube.
+three control points are equal, so ċ = c̈ = 0 at t_c and c is C² on the whole real line. The
+expression is elementary (+, *, comparisons, if_else), so the control law, the certifier, the
+derivatives and the C export use it as they use every other tube.
 
 Synthesis (see docs/design.md, "minimum-effort tube"):
 
