@@ -168,18 +168,23 @@ class OptimalTube(Tube):
         # Select the knot interval's start τ_i and coefficients (constants) by comparisons, then
         # evaluate one cubic by Horner: the selection has zero derivative, so γ̇ and γ̈ cost one
         # polynomial each, and on a time cell inside one knot interval the selection is exact.
+        # Entries equal on every interval (and after t_c) are constants, not selections.
         c = self.centre
         K, h, n = c.segments, c.t_c / c.segments, self.n
         coef = c.coefficients()
         knots = c.knots
-        rows = [np.concatenate([[knots[i]], coef[i].ravel()]) for i in range(K)]
+        table = np.array([np.concatenate([[knots[i]], coef[i].ravel()]) for i in range(K)])
         # After t_c: the last value, held (s is then irrelevant: the higher coefficients are 0).
         held = np.concatenate([[c.t_c], c.points[-1], np.zeros(3 * n)])
-        sel = ca.DM(held)
+        varies = np.flatnonzero(np.any(np.vstack([table, held]) != held, axis=0))
+        sel = ca.DM(held[varies])
         for i in range(K - 1, -1, -1):
-            sel = ca.if_else(t < knots[i + 1], ca.DM(rows[i]), sel)
-        s = (t - sel[0]) * (1.0 / h)
-        a = [sel[1 + k * n : 1 + (k + 1) * n] for k in range(4)]
+            sel = ca.if_else(t < knots[i + 1], ca.DM(table[i, varies]), sel)
+        entries = [ca.DM(v) for v in held]
+        for m, idx in enumerate(varies):
+            entries[idx] = sel[m]
+        s = (t - entries[0]) * (1.0 / h)
+        a = [ca.vertcat(*entries[1 + k * n : 1 + (k + 1) * n]) for k in range(4)]
         return a[0] + s * (a[1] + s * (a[2] + s * a[3]))
 
     def _lower(self, t, z):
@@ -498,9 +503,13 @@ def _planner_routes(spec, plan: Plan):
 
 
 def _segments(spec, length: float) -> int:
-    """K: the centre moves at most about r_min / 2 per segment, 16 ≤ K ≤ 120."""
+    """K: the centre moves at most about r_min / 2 per segment, 16 ≤ K ≤ 96.
+
+    The per-segment half-spaces are conservative by about the distance travelled in a segment,
+    and the expression (certification, C code) grows linearly in K, hence the cap.
+    """
     r_min = float(np.min(0.5 * spec.width))
-    return int(np.clip(np.ceil(2.0 * length / r_min), 16, 120))
+    return int(np.clip(np.ceil(2.0 * length / r_min), 16, 96))
 
 
 def optimal_tube(

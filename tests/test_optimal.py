@@ -1,0 +1,209 @@
+"""The minimum-effort tube: certified, near the effort lower bound, deterministic, exported, refused."""
+
+from __future__ import annotations
+
+import math
+import shutil
+
+import numpy as np
+import pytest
+
+from stt_sym import PlanError, STTController, codegen, plan_for, simulate, synthesize
+from stt_sym.bounds import effort_lower_bound, shortest_path_to_box
+from stt_sym.certify import certify
+from stt_sym.derivatives import check_derivatives
+from stt_sym.errors import SpecError
+from stt_sym.plan import Plan
+from stt_sym.spec import Box, Spec, SystemSettings, TubeSettings, builtin_spec_path, builtin_specs, load_spec
+from stt_sym.tubes import build_tube
+from stt_sym.tubes.optimal import OptimalTube, _problem, optimal_tube
+
+
+@pytest.fixture(scope="module")
+def case_tube(safe_plan):
+    return optimal_tube(safe_plan)
+
+
+def _centre_path_effort(spec: Spec) -> float:
+    """ℓ²/t_c: ℓ the shortest path of the *centre* around the obstacles inflated by r + d_U.
+
+    Every tube of half-width r that keeps d_U has its centre outside those inflated boxes, so
+    ∫‖ċ‖² ≥ ℓ²/t_c (Cauchy–Schwarz): the least effort any constant-width tube can have.
+    """
+    pr = _problem(spec, 16)
+    obstacles = [(lo[:2], hi[:2]) for lo, hi in pr.obstacles]
+    length, _ = shortest_path_to_box(pr.x0[:2], pr.end_lo[:2], pr.end_hi[:2], obstacles)
+    return length**2 / spec.t_c
+
+
+@pytest.mark.parametrize("name", builtin_specs())
+def test_certified_on_every_builtin_task(name):
+    spec = load_spec(builtin_spec_path(name))
+    tube = build_tube(plan_for(spec), "optimal")
+    assert isinstance(tube, OptimalTube) and tube.kind == "optimal" and tube.nz == 0
+    assert tube.certificate.certified, tube.certificate.summary()
+    # The stored certificate is the certifier's verdict on this very tube.
+    assert certify(tube).certified
+
+
+def test_case_study_effort_is_within_the_stated_ratio_of_the_lower_bound(case_tube, paper_spec):
+    bound = effort_lower_bound(paper_spec)
+    centre = case_tube.centre.effort
+    floor = _centre_path_effort(paper_spec)
+    # Lower bounds first: no tube of this width can beat ℓ²/t_c, no run at all L*²/t_c.
+    assert bound.effort <= floor <= centre
+    # The stated goal: nominal effort ≤ 1.3 L*²/t_c on the case study.
+    assert centre / bound.effort <= 1.3
+    # The spline's rounding of the corners and the per-segment half-spaces cost little over ℓ²/t_c;
+    # 5 % is the budget of the knot spacing (the centre moves ≤ r/2 per segment, see _segments).
+    assert centre / floor <= 1.05
+    ctrl = STTController(case_tube, kappa=paper_spec.controller.kappa, e_max=paper_spec.controller.e_max)
+    res = simulate(paper_spec, ctrl)
+    assert res.satisfied
+    # The closed loop tracks the centre with gain 4κ/r² (≈ 79 s⁻¹ here): its effort is the
+    # centre's up to the lag transients, well within 1 %.
+    assert res.metrics.effort_l2 == pytest.approx(centre, rel=1e-2)
+    assert res.metrics.effort_l2 / bound.effort <= 1.3
+
+
+def test_lower_bound_is_below_every_method_nominal_effort(paper_spec, safe_plan, case_tube):
+    bound = effort_lower_bound(paper_spec)
+    assert bound.valid
+    for kind, mode in (("closed-form", None), ("circumvent", None), ("optimal", None)):
+        syn = synthesize(paper_spec, kind=kind, mode=mode, plan=safe_plan, check=False)
+        res = simulate(paper_spec, syn.controller)
+        assert res.satisfied, kind
+        assert bound.effort <= res.metrics.effort_l2, kind
+
+
+def test_deterministic(safe_plan, case_tube):
+    again = optimal_tube(safe_plan, use_cache=False)
+    assert np.array_equal(again.centre.points, case_tube.centre.points)
+    assert again.centre.effort == case_tube.centre.effort
+
+
+def test_warm_start_reproduces_the_solution(safe_plan, case_tube):
+    warm = optimal_tube(safe_plan, warm_start=case_tube, use_cache=False)
+    assert warm.certificate.certified and warm.centre.route == "warm start"
+    # Same convex QP, same separating choice: the same optimum to the solver's tolerance.
+    assert np.abs(warm.centre.points - case_tube.centre.points).max() <= 1e-6
+
+
+def test_tube_holds_in_the_target_after_t_c_and_is_c2(case_tube, paper_spec):
+    t_c = paper_spec.t_c
+    s = case_tube.sample(np.array([t_c, t_c + 1.0, 10 * t_c]))
+    assert np.array_equal(s.lower[0], s.lower[1]) and np.array_equal(s.lower[0], s.lower[2])
+    assert np.all(s.dlower == 0) and np.all(s.ddlower == 0)
+    assert np.all(s.lower[0] >= paper_spec.target.lo_array) and np.all(
+        s.upper[0] <= paper_spec.target.hi_array
+    )
+    # C² at every knot: left and right limits of γ, γ̇, γ̈ agree to rounding.
+    knots = case_tube.feature_times()
+    assert knots[0] == 0.0 and knots[-1] == t_c
+    eps = 1e-9
+    left, right = case_tube.sample(knots[1:-1] - eps), case_tube.sample(knots[1:-1] + eps)
+    scale = np.abs(right.ddlower).max()
+    assert np.abs(left.ddlower - right.ddlower).max() <= 1e-6 * scale  # c''' bounded: jump ~ eps
+    assert np.abs(left.dlower - right.dlower).max() <= 1e-8
+    # x0 is the centre of Γ(0).
+    s0 = case_tube.sample(np.array([0.0]))
+    assert np.allclose(0.5 * (s0.lower[0] + s0.upper[0]), paper_spec.x0_array, atol=1e-12)
+
+
+def test_peak_speed_is_far_below_the_closed_form_tube(case_tube, safe_plan):
+    ts = np.linspace(0, case_tube.t_c, 8001)
+    opt = np.linalg.norm(case_tube.sample(ts).dlower, axis=1).max()
+    cf = np.linalg.norm(build_tube(safe_plan, "closed-form").sample(ts).dlower, axis=1).max()
+    # Constant-speed travel: peak speed near ℓ / t_c, not the closed-form tube's sprints.
+    floor = math.sqrt(_centre_path_effort(safe_plan.spec) * case_tube.t_c) / case_tube.t_c
+    assert floor <= opt * (1 + 1e-9) and opt <= 1.5 * floor
+    assert opt < cf / 5
+
+
+def test_max_speed_is_kept(paper_spec):
+    # ℓ/t_c is the least possible peak speed; ask for 20 % above it.
+    floor = math.sqrt(_centre_path_effort(paper_spec) * paper_spec.t_c) / paper_spec.t_c
+    spec = paper_spec.with_options(max_speed=1.2 * floor)
+    tube = optimal_tube(plan_for(spec))
+    s = tube.sample(np.linspace(0, spec.t_c, 16001))
+    # Convex hull of the derivative's control points: the bound holds everywhere, to rounding.
+    assert np.abs(s.dlower).max() <= spec.tube.max_speed * (1 + 1e-9)
+    assert tube.certificate.certified
+
+
+def test_refuses_with_a_reason_when_the_speed_bound_makes_it_impossible(paper_spec):
+    spec = paper_spec.with_options(max_speed=0.05)  # 80 s × 0.05 m/s = 4 m < the 14.5 m needed
+    with pytest.raises(PlanError, match=r"optimal.*no certified") as err:
+        optimal_tube(plan_for(spec))
+    assert "\n" not in str(err.value) and "QP" in str(err.value)
+
+
+def test_refuses_when_the_tube_does_not_fit_through_the_gap():
+    # A wall with a 0.6 m slit; the tube is 0.9 m wide (+ 2 d_U): only the slit leads to T.
+    spec = Spec(
+        t_c=30.0,
+        initial=Box((0, 0), (1, 1)),
+        target=Box((9, 0), (10, 1)),
+        unsafe=(Box((4, -np.inf), (5, 0.2), allow_inf=True), Box((4, 0.8), (5, np.inf), allow_inf=True)),
+        system=SystemSettings("integrator"),
+    )
+    try:
+        plan = plan_for(spec)
+    except PlanError:  # the planner refuses too; the optimal tube must refuse on its own
+        plan = Plan(
+            spec, "safe", 4.0, tuple(spec.s_hat_lo), tuple(spec.t_hat_lo), tuple(spec.width), (), (), 0.0, 0
+        )
+    with pytest.raises(PlanError, match=r"optimal.*no certified"):
+        optimal_tube(plan)
+
+
+@pytest.mark.parametrize("value", [0, -1.0, float("nan"), "fast", True])
+def test_max_speed_validation(value):
+    with pytest.raises(SpecError, match=r"tube\.max_speed"):
+        TubeSettings(max_speed=value)
+
+
+def test_max_speed_accepts_inf_and_toml(tmp_path):
+    assert TubeSettings().max_speed == math.inf
+    text = builtin_spec_path("figure1").read_text().replace("[tube]", "[tube]\nmax_speed = 0.5")
+    (tmp_path / "t.toml").write_text(text)
+    assert load_spec(tmp_path / "t.toml").tube.max_speed == 0.5
+    bad = text.replace("max_speed = 0.5", "max_speed = -2")
+    (tmp_path / "b.toml").write_text(bad)
+    with pytest.raises(SpecError, match=r"tube\.max_speed=-2"):
+        load_spec(tmp_path / "b.toml")
+
+
+@pytest.mark.parametrize("name", builtin_specs())
+def test_derivative_checks_pass(name):
+    syn = synthesize(load_spec(builtin_spec_path(name)), kind="optimal", check=False)
+    report = check_derivatives(syn, points=60)
+    assert report.passed, report.summary()
+
+
+@pytest.mark.skipif(shutil.which("cc") is None and shutil.which("gcc") is None, reason="no C compiler")
+def test_c_export_parity(tmp_path):
+    # figure1 (2-D, fewer segments) keeps the generated file small; the expression is the same kind.
+    spec = load_spec(builtin_spec_path("figure1"))
+    syn = synthesize(spec, kind="optimal")
+    code = codegen.compile_code(codegen.generate(syn, tmp_path, step=0.01))
+    ext = codegen.load_library(code.library)
+    py = codegen.export_functions(syn)
+    rng = np.random.default_rng(0)
+    n = 5000
+    ts = np.sort(rng.uniform(0, 1.1 * spec.t_c, n))
+    zs = np.zeros((0, n))
+    lo, up = (np.asarray(a.full()).T for a in syn.tube.bounds.map(n)(ts[None, :], zs))
+    xs = 0.5 * (lo + up) + 0.5 * (up - lo) * rng.uniform(-3, 3, size=lo.shape)
+    for name, args in (
+        ("controller", (ts[None, :], xs.T, zs)),
+        ("tube", (ts[None, :], zs)),
+        ("jacobians", (ts[None, :], xs.T, zs)),
+    ):
+        for a, b in zip(ext[name].map(n)(*args), py[f"sttgen_{name}"].map(n)(*args)):
+            a, b = np.asarray(a), np.asarray(b)
+            # Same expression graph, same libm: agreement to rounding of the operation order.
+            err = np.abs(a - b) / np.maximum(np.abs(b), 1e-300)
+            assert np.all(np.isfinite(a)) and float(err.max(initial=0.0)) <= 1e-12, name
+    rc, report = codegen.run_closed_loop(code)
+    assert rc == 0 and report["satisfied"] and report["inside_tube"]
