@@ -5,7 +5,9 @@
 * the synthesis time of ``kind="optimal"`` on the case study (route search + QP + certification),
   the median of several uncached runs, cold (first, including the QP's construction) and warm;
 * one table over every built-in task and a few random 2-D integrator tasks: L*²/t_c
-  (:func:`stt_sym.bounds.effort_lower_bound`), the nominal closed-loop effort ∫‖u‖² of the
+  (:func:`stt_sym.bounds.effort_lower_bound`), ℓ²/t_c (the least effort of any tube of the task's
+  width, :func:`stt_sym.tubes.optimal.centre_effort_floor`, and its ratio to L*²/t_c: the price of
+  the width), the nominal closed-loop effort ∫‖u‖² of the
   closed-form and the optimal tube and its ratio to the bound, and the peak tube speed max_t ‖γ̇‖;
 * on the case study with ‖w‖∞ ≤ 1 (seeded random disturbances): success and effort of both tubes.
 
@@ -37,7 +39,7 @@ from stt_sym.spec import (
     load_spec,
 )
 from stt_sym.tubes import build_tube
-from stt_sym.tubes.optimal import optimal_tube
+from stt_sym.tubes.optimal import centre_effort_floor, optimal_tube
 
 __all__ = ["peak_speed", "random_tasks", "run_table", "synthesis_times"]
 
@@ -106,7 +108,8 @@ def run_table(specs: list[Spec]) -> list[dict]:
     rows = []
     for spec in specs:
         bound = effort_lower_bound(spec)
-        row = {"task": spec.name, "bound": bound.effort, "valid": bound.valid}
+        floor = centre_effort_floor(spec)
+        row = {"task": spec.name, "bound": bound.effort, "valid": bound.valid, "floor": floor}
         for kind in ("closed-form", "optimal"):
             tube, res = _run(spec, kind)
             row[kind] = {
@@ -121,15 +124,16 @@ def run_table(specs: list[Spec]) -> list[dict]:
 
 def _print_table(rows: list[dict]) -> None:
     print(
-        "| task | L*²/t_c | closed-form effort | ratio | optimal effort | ratio | "
+        "| task | L*²/t_c | ℓ²/t_c (width) | closed-form effort | ratio | optimal effort | ratio | "
         "peak tube speed closed-form | optimal |"
     )
-    print("|---|---|---|---|---|---|---|---|")
+    print("|---|---|---|---|---|---|---|---|---|")
     for r in rows:
         mark = "" if r["valid"] else " (not a bound: model)"
         cf, op = r["closed-form"], r["optimal"]
+        floor = "-" if r["floor"] is None else f"{r['floor']:.4g} ({r['floor'] / r['bound']:.3g})"
         print(
-            f"| {r['task']} | {r['bound']:.4g}{mark} | {cf['effort']:.4g} | {cf['ratio']:.3g} | "
+            f"| {r['task']} | {r['bound']:.4g}{mark} | {floor} | {cf['effort']:.4g} | {cf['ratio']:.3g} | "
             f"{op['effort']:.4g} | {op['ratio']:.3g} | {cf['speed']:.3g} | {op['speed']:.3g} |"
         )
 

@@ -112,7 +112,7 @@ def test_demo_runs_every_variant_and_writes_the_comparison(tmp_path, capsys):
     assert {(r["case"], r["method"]) for r in rows} == {
         (c, f"STT {m}")
         for c in ("nominal", "disturbed")
-        for m in ("smooth (paper)", "smooth (guarded)", "closed-form", "circumvent")
+        for m in ("smooth (paper)", "smooth (guarded)", "closed-form", "circumvent", "optimal")
     }
     assert (out / "nominal_input_norms.png").exists() and (out / "summary.md").exists()
     assert "control effort, circumvent / smooth (guarded)" in capsys.readouterr().out

@@ -16,7 +16,7 @@ from stt_sym.errors import SpecError
 from stt_sym.plan import Plan
 from stt_sym.spec import Box, Spec, SystemSettings, TubeSettings, builtin_spec_path, builtin_specs, load_spec
 from stt_sym.tubes import build_tube
-from stt_sym.tubes.optimal import OptimalTube, _problem, optimal_tube
+from stt_sym.tubes.optimal import OptimalTube, centre_effort_floor, optimal_tube
 
 
 @pytest.fixture(scope="module")
@@ -25,14 +25,18 @@ def case_tube(safe_plan):
 
 
 def _centre_path_effort(spec: Spec) -> float:
-    """ℓ²/t_c: ℓ the shortest path of the *centre* around the obstacles inflated by r + d_U.
+    """ℓ²/t_c of the shortest centre path, recomputed here from the inflated boxes directly.
 
-    Every tube of half-width r that keeps d_U has its centre outside those inflated boxes, so
-    ∫‖ċ‖² ≥ ℓ²/t_c (Cauchy–Schwarz): the least effort any constant-width tube can have.
+    Every tube of half-width r that keeps d_U has its centre outside the obstacles inflated by
+    r + d_U, so ∫‖ċ‖² ≥ ℓ²/t_c (Cauchy–Schwarz): the least effort a constant-width tube can have.
     """
-    pr = _problem(spec, 16)
-    obstacles = [(lo[:2], hi[:2]) for lo, hi in pr.obstacles]
-    length, _ = shortest_path_to_box(pr.x0[:2], pr.end_lo[:2], pr.end_hi[:2], obstacles)
+    r = 0.5 * spec.width
+    obstacles = [
+        (u.lo_array[:2] - r[:2] - spec.tube.d_u, u.hi_array[:2] + r[:2] + spec.tube.d_u) for u in spec.unsafe
+    ]
+    slack = spec.d_t[:2] - r[:2]
+    length, _ = shortest_path_to_box(spec.x0_array[:2], spec.eta[:2] - slack, spec.eta[:2] + slack, obstacles)
+    assert length**2 / spec.t_c == pytest.approx(centre_effort_floor(spec), rel=1e-12)
     return length**2 / spec.t_c
 
 

@@ -38,7 +38,7 @@ class Tube(ABC):
     ----------
     plan : Plan
     kind : str
-        ``"smooth"``, ``"closed-form"`` or ``"circumvent"``.
+        ``"smooth"``, ``"closed-form"``, ``"circumvent"`` or ``"optimal"``.
     nz : int
         Size of the internal state z (0 for closed-form tubes: u depends on (t, x) only).
     """

@@ -55,7 +55,7 @@ from stt_sym.errors import PlanError
 from stt_sym.plan import Plan
 from stt_sym.tubes.base import Tube
 
-__all__ = ["CentreSpline", "OptimalTube", "optimal_tube"]
+__all__ = ["CentreSpline", "OptimalTube", "centre_effort_floor", "optimal_tube"]
 
 #: Uniform cubic B-spline basis: segment value = [1, s, s², s³] @ _M @ Q[i:i+4], s ∈ [0, 1].
 _M = np.array([[1, 4, 1, 0], [-3, 0, 3, 0], [3, -6, 3, 0], [-1, 3, -3, 1]], dtype=float) / 6.0
@@ -475,6 +475,20 @@ def _visibility_route(spec, pr: _Problem):
     full = np.outer(1 - frac, pr.x0) + np.outer(frac, end)
     full[:, sel] = path
     return full
+
+
+def centre_effort_floor(spec) -> float | None:
+    """ℓ²/t_c, ℓ the shortest centre path (module docstring): no tube of half-width r = w/2 that
+    keeps d_U from the obstacles has ∫₀^{t_c}‖ċ‖² below it (Cauchy–Schwarz, as in
+    :mod:`stt_sym.bounds`). ``None`` when the task has no position plane.
+
+    Its ratio to :func:`stt_sym.bounds.effort_lower_bound` is the price of the tube's width alone.
+    """
+    route = _visibility_route(spec, _problem(spec, 16))
+    if route is None:
+        return None
+    length = float(np.sum(np.linalg.norm(np.diff(route, axis=0), axis=1)))
+    return length**2 / spec.t_c
 
 
 def _planner_routes(spec, plan: Plan):
