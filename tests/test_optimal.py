@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import shutil
 
@@ -36,7 +37,8 @@ def _centre_path_effort(spec: Spec) -> float:
     ]
     slack = spec.d_t[:2] - r[:2]
     length, _ = shortest_path_to_box(spec.x0_array[:2], spec.eta[:2] - slack, spec.eta[:2] + slack, obstacles)
-    assert length**2 / spec.t_c == pytest.approx(centre_effort_floor(spec), rel=1e-12)
+    # The tube's r is w/2 shrunk by 1e-9 relative (rounding guard): ℓ moves by less than that.
+    assert length**2 / spec.t_c == pytest.approx(centre_effort_floor(spec), rel=1e-8)
     return length**2 / spec.t_c
 
 
@@ -211,3 +213,25 @@ def test_c_export_parity(tmp_path):
             assert np.all(np.isfinite(a)) and float(err.max(initial=0.0)) <= 1e-12, name
     rc, report = codegen.run_closed_loop(code)
     assert rc == 0 and report["satisfied"] and report["inside_tube"]
+
+
+def test_certified_with_x0_off_centre_where_gamma0_touches_the_initial_set(paper_spec):
+    # d_S < d_T in x1 and x3: r = d_S there, Γ(0) shares a face with S; still Γ(0) ⊂ S.
+    spec = dataclasses.replace(paper_spec, x0=(0.15, 0.3, -0.3))
+    tube = optimal_tube(plan_for(spec))
+    assert tube.certificate.certified, tube.certificate.summary()
+    s0 = tube.sample(np.array([0.0]))
+    assert np.all(s0.lower[0] >= spec.initial.lo_array) and np.all(s0.upper[0] <= spec.initial.hi_array)
+    assert np.all(s0.lower[0] < spec.x0_array) and np.all(spec.x0_array < s0.upper[0])
+
+
+def test_random_tasks_certified_and_between_the_bounds():
+    from stt_sym.bench_optimal import random_tasks
+
+    for spec in random_tasks(3):
+        tube = optimal_tube(plan_for(spec))
+        assert tube.certificate.certified, (spec.name, tube.certificate.summary())
+        bound, floor = effort_lower_bound(spec).effort, centre_effort_floor(spec)
+        assert bound <= floor <= tube.centre.effort
+        # Same knot-spacing budget as on the case study (see _segments).
+        assert tube.centre.effort <= 1.05 * floor, spec.name

@@ -1,6 +1,6 @@
 """Minimum-effort tube: the centre is an optimised C² cubic spline, the width is constant.
 
-    Γ(t) = Π_i [c_i(t) - r_i, c_i(t) + r_i],   r = w / 2,  w = 2 min(d_S, d_T) (paper eq. (gamma_add))
+    Γ(t) = Π_i [c_i(t) - r_i, c_i(t) + r_i],   r ≈ w / 2,  w = 2 min(d_S, d_T) (paper eq. (gamma_add))
 
 c is a uniform cubic B-spline with K segments on [0, t_c] (knots τ_i = i t_c / K), held at its last
 value after t_c. As an expression, a chain of ``if_else`` on t selects the knot interval's start and
@@ -136,7 +136,7 @@ class OptimalTube(Tube):
         super().__init__(plan)
         self.centre = centre
         self.certificate = certificate
-        self.half_width = 0.5 * self.width
+        self.half_width = half_width(plan.spec)
         self._built: list = []
 
     @property
@@ -195,6 +195,15 @@ class OptimalTube(Tube):
 
 
 # --- synthesis ---------------------------------------------------------------------------------
+
+#: Relative shrink of r = w/2. With x0 near a side of S, r = d_S and Γ(0) touches ∂S; the guard
+#: keeps Γ(0) ⊂ S through the rounding of c(0) = x0 (the QP meets it to rounding, not exactly).
+_WIDTH_GUARD = 1e-9
+
+
+def half_width(spec) -> np.ndarray:
+    """The tube's constant half-width r = (1 - 10⁻⁹) w/2, w = 2 min(d_S, d_T) as every tube."""
+    return 0.5 * spec.width * (1.0 - _WIDTH_GUARD)
 
 
 def _sparse_dm(M) -> ca.DM:
@@ -294,7 +303,7 @@ def _problem(spec, K: int) -> _Problem:
     from stt_sym.systems import system_for
 
     system = system_for(spec)
-    r = 0.5 * spec.width
+    r = half_width(spec)
     d_u = spec.tube.d_u
     # Admissible final centres: Γ ⊂ T̂ ⟺ |c - η| ≤ d_T - r (≥ 0, since r ≤ d_T).
     slack = np.maximum(spec.d_t - r, 0.0)
