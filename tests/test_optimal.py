@@ -138,7 +138,11 @@ def test_max_speed_is_kept(paper_spec):
 
 
 def test_refuses_with_a_reason_when_the_speed_bound_makes_it_impossible(paper_spec):
-    spec = paper_spec.with_options(max_speed=0.05)  # 80 s × 0.05 m/s = 4 m < the 14.5 m needed
+    spec = paper_spec.with_options(max_speed=0.05)  # 80 s × 0.05 m/s = 4 m < the 11 m to go in x1
+    with pytest.raises(PlanError, match=r"tube\.max_speed=0\.05: .* expected at least 0\.1375"):
+        optimal_tube(plan_for(spec))
+    # Fast enough for the distance per dimension, too slow for the detour: the QP refuses.
+    spec = paper_spec.with_options(max_speed=0.14)
     with pytest.raises(PlanError, match=r"optimal.*no certified") as err:
         optimal_tube(plan_for(spec))
     assert "\n" not in str(err.value) and "QP" in str(err.value)

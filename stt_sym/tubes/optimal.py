@@ -594,6 +594,10 @@ def optimal_tube(
             yield "warm start", c.points.shape[0] - 3, c.points
         base = _problem(spec, 16)
         route = _visibility_route(spec, base)
+        if route is None and _plane(spec) is not None:
+            failures.append(
+                "no path for the tube's centre: the obstacles inflated by r + d_U close every way to T̂"
+            )
         if route is not None:
             length = float(np.sum(np.linalg.norm(np.diff(route, axis=0), axis=1)))
             K = segments or _segments(spec, length)
@@ -603,8 +607,16 @@ def optimal_tube(
             K = segments or _segments(spec, length)
             yield label, K, _guess_points(_constant_speed(centre, spec.t_c), K, spec.t_c)
 
+    # A speed bound too low to cover the distance to T̂ in t_c makes every route infeasible.
+    pr16 = _problem(spec, 16)
+    need = float(np.max(np.maximum(pr16.end_lo - pr16.x0, pr16.x0 - pr16.end_hi).clip(0.0))) / spec.t_c
+    if need > spec.tube.max_speed:
+        raise PlanError(
+            f"tube.max_speed={spec.tube.max_speed:g}: the optimal tube cannot reach T̂ by t_c={spec.t_c:g} s; "
+            f"expected at least {need:.4g} (the largest distance per dimension over t_c)"
+        )
     best = None
-    failures = []
+    failures: list[str] = []
     for k, (label, K, Q0) in enumerate(candidates()):
         if best is not None and label != "warm start" and best[0].route in ("shortest centre path",):
             break  # the shortest centre path is the cheapest route: nothing else can beat it
