@@ -9,7 +9,8 @@
   width, :func:`stt_sym.tubes.optimal.centre_effort_floor`, and its ratio to L*²/t_c: the price of
   the width), the nominal closed-loop effort ∫‖u‖² of the
   closed-form and the optimal tube and its ratio to the bound, and the peak tube speed max_t ‖γ̇‖;
-* on the case study with ‖w‖∞ ≤ 1 (seeded random disturbances): success and effort of both tubes.
+* on the case study with ‖w‖∞ ≤ 1 (seeded random disturbances): success and effort of both tubes;
+* on the case study with a 10 Hz zero-order-hold loop (κ = 0.1): whether each tube can be tracked.
 
 Timings depend on the machine's load; ratios and efforts do not.
 """
@@ -160,6 +161,24 @@ def disturbed(spec: Spec, seeds: int = 20) -> dict:
     return out
 
 
+def sampled(spec: Spec, period: float = 0.1, kappa: float = 0.1) -> dict:
+    """Both tubes under a zero-order-hold loop of ``period`` with gain κ (no disturbance).
+
+    The law's gain near e = 0 is 4κ/r²; κ must make the held-input loop stable at the period
+    (4κ h / r² < 2), and the tube must then be slow enough for the lag |ċ| r²/(4κ) to stay inside.
+    """
+    out = {}
+    for kind in ("closed-form", "optimal"):
+        tube = build_tube(plan_for(spec), kind)
+        res = simulate(spec, STTController(tube, kappa=kappa), sampled=True, dt=period)
+        out[kind] = {
+            "satisfied": res.satisfied,
+            "max_abs_e": res.metrics.max_abs_e,
+            "effort": res.metrics.effort_l2,
+        }
+    return out
+
+
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(prog="python -m stt_sym.bench_optimal", description=__doc__.splitlines()[0])
     p.add_argument("--repeats", type=int, default=5, help="timed synthesis runs (median)")
@@ -184,6 +203,13 @@ def main(argv=None) -> int:
                 f"| {kind} | {r['satisfied']}/{r['runs']} | {r['effort_median']:.4g} | "
                 f"{r['effort_min']:.4g} | {r['effort_max']:.4g} |"
             )
+    period, kappa = 0.1, 0.1
+    print(f"\npaper_case, sampled-data loop at {1 / period:g} Hz, κ = {kappa:g}, no disturbance:")
+    print("| tube | satisfied | max abs e | effort |")
+    print("|---|---|---|---|")
+    for kind, r in sampled(case, period, kappa).items():
+        e = r["max_abs_e"]
+        print(f"| {kind} | {r['satisfied']} | {e:.3g} | {r['effort']:.4g} |")
     return 0
 
 
