@@ -243,6 +243,6 @@ def test_random_tasks_certified_and_between_the_bounds():
 
 def test_trackable_by_a_10_hz_sampled_loop(paper_spec, case_tube):
     # κ = 0.1: held-input loop stable at h = 0.1 s (4κh/r² ≈ 0.8 < 2); the lag |ċ| r²/(4κ) ≈ 0.03 m
-    # of this slow tube is well inside r = 0.225 m, so the run stays in the tube and meets the task.
+    # of this slow tube is e ≈ 0.14 of r = 0.225 m; 0.5 leaves over 3× that for the hold overshoot.
     res = simulate(paper_spec, STTController(case_tube, kappa=0.1), sampled=True, dt=0.1)
     assert res.satisfied and res.metrics.max_abs_e < 0.5
