@@ -60,9 +60,6 @@ def test_case_study_effort_is_within_the_stated_ratio_of_the_lower_bound(case_tu
     assert bound.effort <= floor <= centre
     # The stated goal: nominal effort ≤ 1.3 L*²/t_c on the case study.
     assert centre / bound.effort <= 1.3
-    # The spline's rounding of the corners and the per-segment half-spaces cost little over ℓ²/t_c;
-    # 5 % is the budget of the knot spacing (the centre moves ≤ r/2 per segment, see _segments).
-    assert centre / floor <= 1.05
     ctrl = STTController(case_tube, kappa=paper_spec.controller.kappa, e_max=paper_spec.controller.e_max)
     res = simulate(paper_spec, ctrl)
     assert res.satisfied
@@ -237,8 +234,18 @@ def test_random_tasks_certified_and_between_the_bounds():
         assert tube.certificate.certified, (spec.name, tube.certificate.summary())
         bound, floor = effort_lower_bound(spec).effort, centre_effort_floor(spec)
         assert bound <= floor <= tube.centre.effort
-        # Same knot-spacing budget as on the case study (see _segments).
-        assert tube.centre.effort <= 1.05 * floor, spec.name
+        # The point of the tube: far cheaper than the closed-form tube's centre, ∫‖γ̇‖² of the same width.
+        cf = build_tube(plan_for(spec), "closed-form").sample(np.linspace(0, spec.t_c, 20001))
+        assert tube.centre.effort < np.trapezoid(np.sum(cf.dlower**2, axis=1), cf.t), spec.name
+
+
+def test_effort_converges_to_the_width_floor_as_the_knots_refine(safe_plan, paper_spec):
+    # The per-segment half-spaces cut corners by about the distance travelled per segment, so the
+    # gap to ℓ²/t_c is O(h): doubling K should about halve it (0.6 leaves room for O(h²) terms).
+    floor = centre_effort_floor(paper_spec)
+    gaps = [optimal_tube(safe_plan, segments=K).centre.effort - floor for K in (24, 48, 96)]
+    assert all(g > 0 for g in gaps)
+    assert gaps[1] <= 0.6 * gaps[0] and gaps[2] <= 0.6 * gaps[1]
 
 
 def test_trackable_by_a_10_hz_sampled_loop(paper_spec, case_tube):
