@@ -86,15 +86,21 @@ def peak_speed(tube, samples: int = 8001) -> float:
     return float(np.linalg.norm(s.dlower, axis=1).max())
 
 
-def synthesis_times(spec: Spec, repeats: int = 5) -> tuple[float, float]:
-    """(first, median of the rest) wall time [s] of ``optimal_tube`` without its result cache."""
+def synthesis_times(spec: Spec, repeats: int = 5) -> dict:
+    """Wall times [s] of ``optimal_tube`` without its result cache: the first call (it also builds
+    the QP's structure), the median of ``repeats`` more, and the median including ``plan_for``."""
     plan = plan_for(spec)
-    times = []
+    times, with_plan = [], []
     for _ in range(repeats + 1):
         t0 = time.perf_counter()
         optimal_tube(plan, use_cache=False)
         times.append(time.perf_counter() - t0)
-    return times[0], statistics.median(times[1:])
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        optimal_tube(plan_for(spec), use_cache=False)
+        with_plan.append(time.perf_counter() - t0)
+    med = statistics.median
+    return {"first": times[0], "median": med(times[1:]), "with_plan": med(with_plan)}
 
 
 def _run(spec: Spec, kind: str):
@@ -186,10 +192,11 @@ def main(argv=None) -> int:
     p.add_argument("--random", type=int, default=3, help="random 2-D tasks in the table")
     args = p.parse_args(argv)
     case = load_spec(builtin_spec_path("paper_case"))
-    first, med = synthesis_times(case, args.repeats)
+    t = synthesis_times(case, args.repeats)
     print(
-        f"optimal tube synthesis on paper_case (route + QP + certification): first {first:.3f} s, "
-        f"median of {args.repeats} further runs {med:.3f} s (measured under the machine's current load)"
+        f"optimal tube synthesis on paper_case (route + QP + certification): first {t['first']:.3f} s, "
+        f"median of {args.repeats} further runs {t['median']:.3f} s, with plan_for {t['with_plan']:.3f} s "
+        "(measured under the machine's current load)"
     )
     specs = [load_spec(builtin_spec_path(n)) for n in builtin_specs()] + random_tasks(args.random)
     _print_table(run_table(specs))

@@ -69,18 +69,19 @@ _G2 = np.array(
 )
 #: Weight of ∫‖c̈‖² relative to ∫‖ċ‖², in units of h² (module docstring).
 _SMOOTH_WEIGHT = 1e-2
-#: Re-timing rounds at most (the separating choice is usually stable after two or three).
+#: Re-timing rounds at most (each round can only lower the effort; the choice settles in a few).
 _MAX_ROUNDS = 8
 _CACHE: OrderedDict = OrderedDict()
 _CACHE_SIZE = 16
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, eq=False)
 class CentreSpline:
     """A solved centre: control points ``points`` (K+3, n) of a uniform cubic B-spline on [0, t_c].
 
     ``effort`` is ∫₀^{t_c}‖ċ‖² of the centre (the nominal effort of a perfectly tracking run),
-    ``route`` names where the initial guess came from, ``rounds`` the QP solves, ``status`` IPOPT's.
+    ``route`` names where the initial guess came from, ``rounds`` the QP solves, ``status`` the QP
+    solver's last return status. Compared by identity (it holds an array).
     """
 
     points: np.ndarray = field(repr=False)
@@ -563,7 +564,9 @@ def optimal_tube(
     Raises
     ------
     PlanError
-        When no candidate is certified, naming the obstacles the best candidate meets.
+        When no candidate is certified: one line with why each route failed (the QP's status,
+        or the certificate's failed conditions and the obstacles they name), or when
+        ``tube.max_speed`` is too low to reach T̂ by t_c at all.
     """
     from stt_sym.certify import certify
 
@@ -618,8 +621,8 @@ def optimal_tube(
     best = None
     failures: list[str] = []
     for k, (label, K, Q0) in enumerate(candidates()):
-        if best is not None and label != "warm start" and best[0].route in ("shortest centre path",):
-            break  # the shortest centre path is the cheapest route: nothing else can beat it
+        if best is not None and best[0].route in ("warm start", "shortest centre path"):
+            break  # certified on the cheapest route (or the caller's): no other route can beat it
         if k:
             say(f"route {k + 1} ({label})")
         pr = problem(K)
@@ -636,8 +639,6 @@ def optimal_tube(
             continue
         if best is None or effort < best[0].effort:
             best = (centre, cert)
-        if label == "warm start":
-            break
     if best is None:
         raise PlanError(
             "tube.kind='optimal': no certified minimum-effort tube ("
