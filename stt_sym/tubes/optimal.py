@@ -3,8 +3,8 @@
     Γ(t) = Π_i [c_i(t) - r_i, c_i(t) + r_i],   r ≈ w / 2,  w = 2 min(d_S, d_T) (paper eq. (gamma_add))
 
 c is a uniform cubic B-spline with K segments on [0, t_c] (knots τ_i = i t_c / K), held at its last
-value after t_c. As an expression, a chain of ``if_else`` on t selects the knot interval's start and
-its polynomial coefficients (constants), and one cubic is evaluated by Horner's rule. The last
+value after t_c. As an expression, every knot interval's cubic is evaluated by Horner's rule in its
+own local time and a chain of ``if_else`` on t selects the value of the interval t lies in. The last
 three control points are equal, so ċ = c̈ = 0 at t_c and c is C² on the whole real line. The
 expression is elementary (+, *, comparisons, if_else), so the control law, the certifier, the
 derivatives and the C export use it as they use every other tube.
@@ -166,27 +166,27 @@ class OptimalTube(Tube):
         return expr
 
     def _build_centre(self, t):
-        # Select the knot interval's start τ_i and coefficients (constants) by comparisons, then
-        # evaluate one cubic by Horner: the selection has zero derivative, so γ̇ and γ̈ cost one
-        # polynomial each, and on a time cell inside one knot interval the selection is exact.
-        # Entries equal on every interval (and after t_c) are constants, not selections.
+        # One cubic per knot interval, each in its own local time s_i = (t - τ_i)/h, selected by a
+        # chain of comparisons. Selecting *values* (not coefficients) keeps interval enclosures
+        # tight: on a time cell that straddles a knot the enclosure is the hull of the two
+        # neighbouring pieces, which agree there (C²), instead of a mix of their coefficients.
+        # A dimension with equal control points is the constant it is.
         c = self.centre
-        K, h, n = c.segments, c.t_c / c.segments, self.n
-        coef = c.coefficients()
+        K, h = c.segments, c.t_c / c.segments
+        Q = c.points
+        moving = [d for d in range(self.n) if np.any(Q[:, d] != Q[0, d])]
+        coef = c.coefficients()[:, :, moving]
         knots = c.knots
-        table = np.array([np.concatenate([[knots[i]], coef[i].ravel()]) for i in range(K)])
-        # After t_c: the last value, held (s is then irrelevant: the higher coefficients are 0).
-        held = np.concatenate([[c.t_c], c.points[-1], np.zeros(3 * n)])
-        varies = np.flatnonzero(np.any(np.vstack([table, held]) != held, axis=0))
-        sel = ca.DM(held[varies])
+        out = ca.DM(Q[-1, moving])  # held after t_c (the last piece's value at s = 1)
         for i in range(K - 1, -1, -1):
-            sel = ca.if_else(t < knots[i + 1], ca.DM(table[i, varies]), sel)
-        entries = [ca.DM(v) for v in held]
-        for m, idx in enumerate(varies):
-            entries[idx] = sel[m]
-        s = (t - entries[0]) * (1.0 / h)
-        a = [ca.vertcat(*entries[1 + k * n : 1 + (k + 1) * n]) for k in range(4)]
-        return a[0] + s * (a[1] + s * (a[2] + s * a[3]))
+            s = (t - knots[i]) * (1.0 / h)
+            a = coef[i]
+            poly = ca.DM(a[0]) + s * (ca.DM(a[1]) + s * (ca.DM(a[2]) + s * ca.DM(a[3])))
+            out = ca.if_else(t < knots[i + 1], poly, out)
+        entries = [ca.SX(Q[0, d]) for d in range(self.n)]
+        for m, d in enumerate(moving):
+            entries[d] = out[m]
+        return ca.vertcat(*entries)
 
     def _lower(self, t, z):
         return self._centre_expr(t) - ca.DM(self.half_width)
@@ -430,6 +430,17 @@ def _optimise(pr: _Problem, Q0: np.ndarray):
     return Q, effort, ok, status, rounds
 
 
+def _snap_constant(Q: np.ndarray) -> np.ndarray:
+    """Dimensions whose control points agree to 1e-12 (e.g. a heading that need not turn) are set
+    exactly equal, so the centre is constant there and its expression a constant, not a chain."""
+    Q = Q.copy()
+    spread = Q.max(axis=0) - Q.min(axis=0)
+    scale = np.maximum(1.0, np.abs(Q).max(axis=0))
+    for d in np.flatnonzero(spread <= 1e-12 * scale):
+        Q[:, d] = Q[0, d]
+    return Q
+
+
 def _guess_points(path_t: Callable, K: int, t_c: float) -> np.ndarray:
     """Control points from a timed path: Q_p ≈ path(τ_{p-1}) (Greville abscissae), clipped to [0, t_c]."""
     h = t_c / K
@@ -506,13 +517,18 @@ def _planner_routes(spec, plan: Plan):
     from stt_sym.plan import plan_for
     from stt_sym.tubes.closed_form import ClosedFormTube
 
+    def centre(p):
+        smp = ClosedFormTube(p).sample(np.linspace(0.0, spec.t_c, 801))
+        return 0.5 * (smp.lower + smp.upper)
+
+    # Lazily: each alternative is planned only when the routes before it failed.
+    yield "planner's route", centre(plan)
     detoured = sorted({j for d in plan.detours for j in d.obstacles})
-    plans = [("planner's route", plan)]
     seen = {tuple((d.dim, d.side, d.obstacles) for d in plan.detours)}
     for sides in itertools.product("LU", repeat=len(detoured)):
         forced = ["auto"] * len(spec.unsafe)
-        for j, s in zip(detoured, sides):
-            forced[j] = s
+        for j, side in zip(detoured, sides):
+            forced[j] = side
         try:
             p = plan_for(spec.with_options(sides=tuple(forced)))
         except PlanError:
@@ -520,20 +536,17 @@ def _planner_routes(spec, plan: Plan):
         key = tuple((d.dim, d.side, d.obstacles) for d in p.detours)
         if key not in seen:
             seen.add(key)
-            plans.append((", ".join(f"U{j + 1}:{s}" for j, s in zip(detoured, sides)), p))
-    for label, p in plans:
-        s = ClosedFormTube(p).sample(np.linspace(0.0, spec.t_c, 801))
-        yield label, 0.5 * (s.lower + s.upper)
+            yield ", ".join(f"U{j + 1}:{side}" for j, side in zip(detoured, sides)), centre(p)
 
 
 def _segments(spec, length: float) -> int:
-    """K: the centre moves at most about r_min / 2 per segment, 16 ≤ K ≤ 96.
+    """K: the centre moves at most about r_min / 2 per segment, 16 ≤ K ≤ 64.
 
     The per-segment half-spaces are conservative by about the distance travelled in a segment,
     and the expression (certification, C code) grows linearly in K, hence the cap.
     """
     r_min = float(np.min(0.5 * spec.width))
-    return int(np.clip(np.ceil(2.0 * length / r_min), 16, 96))
+    return int(np.clip(np.ceil(2.0 * length / r_min), 16, 64))
 
 
 def optimal_tube(
@@ -621,8 +634,6 @@ def optimal_tube(
     best = None
     failures: list[str] = []
     for k, (label, K, Q0) in enumerate(candidates()):
-        if best is not None and best[0].route in ("warm start", "shortest centre path"):
-            break  # certified on the cheapest route (or the caller's): no other route can beat it
         if k:
             say(f"route {k + 1} ({label})")
         pr = problem(K)
@@ -630,7 +641,7 @@ def optimal_tube(
         if not ok:
             failures.append(f"{label}: QP {status}")
             continue
-        centre = CentreSpline(Q, spec.t_c, effort, label, rounds, status)
+        centre = CentreSpline(_snap_constant(Q), spec.t_c, effort, label, rounds, status)
         tube = OptimalTube(plan, centre)
         cert = certify(tube)
         if not cert.certified:
@@ -639,6 +650,8 @@ def optimal_tube(
             continue
         if best is None or effort < best[0].effort:
             best = (centre, cert)
+        if label in ("warm start", "shortest centre path"):
+            break  # certified on the cheapest route (or the caller's): no other route can beat it
     if best is None:
         raise PlanError(
             "tube.kind='optimal': no certified minimum-effort tube ("
