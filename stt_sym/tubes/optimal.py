@@ -1,0 +1,666 @@
+"""Minimum-effort tube: the centre is an optimised C² cubic spline, the width is constant.
+
+    Γ(t) = Π_i [c_i(t) - r_i, c_i(t) + r_i],   r ≈ w / 2,  w = 2 min(d_S, d_T) (paper eq. (gamma_add))
+
+c is a uniform cubic B-spline with K segments on [0, t_c] (knots τ_i = i t_c / K), held at its last
+value after t_c. As an expression, every knot interval's cubic is evaluated by Horner's rule in its
+own local time and a chain of ``if_else`` on t selects the value of the interval t lies in. The last
+three control points are equal, so ċ = c̈ = 0 at t_c and c is C² on the whole real line. The
+expression is elementary (+, *, comparisons, if_else), so the control law, the certifier, the
+derivatives and the C export use it as they use every other tube.
+
+Synthesis (see docs/design.md, "minimum-effort tube"):
+
+* **Route.** For a fixed arrival time, ∫₀^{t_c}‖ċ‖² ≥ ℓ²/t_c for a centre path of length ℓ, with
+  equality at constant speed, so the cheapest route is the shortest path of the *centre* from x0
+  to the box of admissible final centres [T̂lo + r, T̂hi - r] around the obstacles inflated by
+  r + d_U. In the position plane (omni: x1, x2; any 2-D model; an n-D task whose obstacles are all
+  unbounded outside two dimensions) that path is exact, from the visibility graph of
+  :mod:`stt_sym.bounds`; otherwise, and as a fallback, the routes come from the planner's certified
+  closed-form tubes (one per forced side of every detoured obstacle).
+* **Program.** The route, traversed at constant speed, is the initial guess of a convex QP over the
+  control points Q, solved through CasADi's ``conic`` interface by HiGHS (active set: the linear
+  constraints hold to rounding; the QP is assembled as matrices, so building it costs next to
+  nothing): minimise ∫‖ċ‖² + λ ∫‖c̈‖² (exact quadratic forms of Q, λ = 10⁻² h², h = t_c/K, a
+  smoothness term small against the effort) subject to
+  c(0) = x0 (so x0 is the centre of Γ(0) ⊂ Ŝ ⊂ S), Q_K ∈ [T̂lo + r, T̂hi - r] (so Γ(t) ⊂ T̂ ⊂ T
+  for t ≥ t_c), |Q_{p+1} - Q_p| ≤ v_max h (so |ċ_i| ≤ v_max, ``tube.max_speed``), every control
+  point inside the model's region shrunk by r, and, for every segment i and obstacle j, one
+  *separating* half-space: all four control points Q_i..Q_{i+3} of the segment satisfy
+  Q_k + r_k ≤ Ulo_k - d_U (below U in dimension k) or Q_k - r_k ≥ Uhi_k + d_U (above). By the
+  convex-hull property of B-splines the segment then lies in that half-space for every t in the
+  segment, not only at sample times, so the tube keeps d_U from every obstacle in continuous time.
+* **Re-timing.** The separating (dimension, side) of every (segment, obstacle) is the one with the
+  largest clearance of the current solution; after each solve it is re-chosen and the QP solved
+  again until the choice is stable. The current solution stays feasible for the new choice, so the
+  effort never increases, and the times at which the tube passes each obstacle move freely.
+* **Certification.** Every candidate is certified by :func:`stt_sym.certify.certify`; the cheapest
+  certified one is kept, and :class:`PlanError` is raised, naming the obstacles, when none is.
+"""
+
+from __future__ import annotations
+
+import itertools
+import sys
+import time
+from collections import OrderedDict
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+import casadi as ca
+import numpy as np
+import scipy.sparse as sp
+
+from stt_sym.errors import PlanError
+from stt_sym.plan import Plan
+from stt_sym.tubes.base import Tube
+
+__all__ = ["CentreSpline", "OptimalTube", "centre_effort_floor", "optimal_tube"]
+
+#: Uniform cubic B-spline basis: segment value = [1, s, s², s³] @ _M @ Q[i:i+4], s ∈ [0, 1].
+_M = np.array([[1, 4, 1, 0], [-3, 0, 3, 0], [3, -6, 3, 0], [-1, 3, -3, 1]], dtype=float) / 6.0
+#: ∫₀¹ b'(s) b'(s)ᵀ ds and ∫₀¹ b''(s) b''(s)ᵀ ds for the monomials b = [1, s, s², s³].
+_G1 = np.array([[j * k / (j + k - 1) if j and k else 0.0 for k in range(4)] for j in range(4)])
+_G2 = np.array(
+    [
+        [j * (j - 1) * k * (k - 1) / (j + k - 3) if j > 1 and k > 1 else 0.0 for k in range(4)]
+        for j in range(4)
+    ]
+)
+#: Weight of ∫‖c̈‖² relative to ∫‖ċ‖², in units of h² (module docstring).
+_SMOOTH_WEIGHT = 1e-2
+#: Re-timing rounds at most (each round can only lower the effort; the choice settles in a few).
+_MAX_ROUNDS = 8
+_CACHE: OrderedDict = OrderedDict()
+_CACHE_SIZE = 16
+
+
+@dataclass(frozen=True, eq=False)
+class CentreSpline:
+    """A solved centre: control points ``points`` (K+3, n) of a uniform cubic B-spline on [0, t_c].
+
+    ``effort`` is ∫₀^{t_c}‖ċ‖² of the centre (the nominal effort of a perfectly tracking run),
+    ``route`` names where the initial guess came from, ``rounds`` the QP solves, ``status`` the QP
+    solver's last return status. Compared by identity (it holds an array).
+    """
+
+    points: np.ndarray = field(repr=False)
+    t_c: float
+    effort: float
+    route: str
+    rounds: int
+    status: str
+
+    @property
+    def segments(self) -> int:
+        return self.points.shape[0] - 3
+
+    @property
+    def knots(self) -> np.ndarray:
+        return np.linspace(0.0, self.t_c, self.segments + 1)
+
+    def coefficients(self) -> np.ndarray:
+        """Per-segment monomial coefficients in s = (t - τ_i)/h, shape (K, 4, n)."""
+        Q = self.points
+        return np.stack([_M @ Q[i : i + 4] for i in range(self.segments)])
+
+    def evaluate(self, t: np.ndarray, derivative: int = 0) -> np.ndarray:
+        """c(t) (or its first/second derivative) with NumPy, shape (N, n); held after t_c."""
+        t = np.asarray(t, dtype=float)
+        K, h = self.segments, self.t_c / self.segments
+        i = np.clip(np.floor(t / h).astype(int), 0, K - 1)
+        s = np.clip(t / h - i, None, 1.0)
+        s = np.where(t >= self.t_c, 1.0, s)
+        A = self.coefficients()[i]  # (N, 4, n)
+        if derivative == 0:
+            b = np.stack([np.ones_like(s), s, s**2, s**3], axis=1)
+        elif derivative == 1:
+            b = np.stack([0 * s, np.ones_like(s), 2 * s, 3 * s**2], axis=1) / h
+        else:
+            b = np.stack([0 * s, 0 * s, 2 * np.ones_like(s), 6 * s], axis=1) / h**2
+        out = np.einsum("nk,nkd->nd", b, A)
+        if derivative:
+            out[t >= self.t_c] = 0.0
+        return out
+
+
+class OptimalTube(Tube):
+    """Tube with an optimised spline centre and constant half-width r = w/2 (module docstring).
+
+    Build it with :func:`optimal_tube` (route search, QP, certification); the constructor only
+    turns a solved :class:`CentreSpline` into CasADi expressions.
+    """
+
+    kind = "optimal"
+
+    def __init__(self, plan: Plan, centre: CentreSpline, certificate=None):
+        super().__init__(plan)
+        self.centre = centre
+        self.certificate = certificate
+        self.half_width = half_width(plan.spec)
+        self._built: list = []
+
+    @property
+    def t_rest(self) -> float:
+        return self.t_c
+
+    def describe(self) -> str:
+        """One line on the solved centre (used by ``stt-sym check``)."""
+        c = self.centre
+        return (
+            f"optimal tube: {c.segments} cubic segments (C², knots every {c.t_c / c.segments:.4g} s), route "
+            f"from the {c.route}, {c.rounds} QP solve(s) ({c.status}), centre effort ∫‖ċ‖² = {c.effort:.4g}, "
+            f"half-width r = {np.array2string(self.half_width, precision=4)}"
+        )
+
+    def feature_times(self) -> np.ndarray:
+        return self.centre.knots
+
+    def _centre_expr(self, t):
+        """c(t) as an (n, 1) expression; built once per time symbol (γ_L and γ_U share it)."""
+        for sym, expr in self._built:
+            if ca.is_equal(sym, t):
+                return expr
+        expr = self._build_centre(t)
+        self._built.append((t, expr))
+        return expr
+
+    def _build_centre(self, t):
+        # One cubic per knot interval, each in its own local time s_i = (t - τ_i)/h, selected by a
+        # chain of comparisons. Selecting *values* (not coefficients) keeps interval enclosures
+        # tight: on a time cell that straddles a knot the enclosure is the hull of the two
+        # neighbouring pieces, which agree there (C²), instead of a mix of their coefficients.
+        # A dimension with equal control points is the constant it is.
+        c = self.centre
+        K, h = c.segments, c.t_c / c.segments
+        Q = c.points
+        moving = [d for d in range(self.n) if np.any(Q[:, d] != Q[0, d])]
+        coef = c.coefficients()[:, :, moving]
+        knots = c.knots
+        out = ca.DM(Q[-1, moving])  # held after t_c (the last piece's value at s = 1)
+        for i in range(K - 1, -1, -1):
+            s = (t - knots[i]) * (1.0 / h)
+            a = coef[i]
+            poly = ca.DM(a[0]) + s * (ca.DM(a[1]) + s * (ca.DM(a[2]) + s * ca.DM(a[3])))
+            out = ca.if_else(t < knots[i + 1], poly, out)
+        entries = [ca.SX(Q[0, d]) for d in range(self.n)]
+        for m, d in enumerate(moving):
+            entries[d] = out[m]
+        return ca.vertcat(*entries)
+
+    def _lower(self, t, z):
+        return self._centre_expr(t) - ca.DM(self.half_width)
+
+    def _upper(self, t, z):
+        return self._centre_expr(t) + ca.DM(self.half_width)
+
+
+# --- synthesis ---------------------------------------------------------------------------------
+
+#: Relative shrink of r = w/2. With x0 near a side of S, r = d_S and Γ(0) touches ∂S; the guard
+#: keeps Γ(0) ⊂ S through the rounding of c(0) = x0 (the QP meets it to rounding, not exactly).
+_WIDTH_GUARD = 1e-9
+
+
+def half_width(spec) -> np.ndarray:
+    """The tube's constant half-width r = (1 - 10⁻⁹) w/2, w = 2 min(d_S, d_T) as every tube."""
+    return 0.5 * spec.width * (1.0 - _WIDTH_GUARD)
+
+
+def _sparse_dm(M) -> ca.DM:
+    M = sp.csc_matrix(M)
+    M.sort_indices()
+    return ca.DM(ca.Sparsity(M.shape[0], M.shape[1], M.indptr.tolist(), M.indices.tolist()), M.data)
+
+
+@dataclass(frozen=True)
+class _Structure:
+    """The QP's matrices that depend only on (n, K, m): Hessian, start and speed rows, and the
+    sparsity of the obstacle rows (one row per (segment, obstacle, control point), n entries)."""
+
+    H: ca.DM
+    H_effort: np.ndarray
+    fixed_rows: sp.csr_matrix
+    obs_rows: np.ndarray
+    obs_cols: np.ndarray
+    solver: ca.Function
+    a_sparsity: ca.Sparsity
+
+
+def _structure(n: int, K: int, m: int, h: float) -> _Structure:
+    """Build (once per n, K, m, h) the QP of the module docstring in matrix form.
+
+    Variables x = (Q_0, …, Q_K) row by row (x[p n + d] = Q_{p,d}); Q_{K+1} = Q_{K+2} = Q_K.
+    """
+    key = (n, K, m, h)
+    if key in _STRUCTURES:
+        return _STRUCTURES[key]
+    sel = np.zeros((K + 3, K + 1))
+    sel[np.arange(K + 3), np.minimum(np.arange(K + 3), K)] = 1.0
+    H1 = np.zeros((K + 1, K + 1))
+    H2 = np.zeros((K + 1, K + 1))
+    for i in range(K):
+        C = _M @ sel[i : i + 4]  # monomial coefficients of segment i from the free points
+        H1 += C.T @ _G1 @ C
+        H2 += C.T @ _G2 @ C
+    lam = _SMOOTH_WEIGHT * h**2
+    eye = np.eye(n)
+    H_effort = np.kron(H1 / h, eye)  # ∫‖ċ‖² = xᵀ H_effort x
+    H = sp.csc_matrix(2.0 * (H_effort + np.kron(lam * H2 / h**3, eye)))
+    start = np.zeros((1, K + 1))
+    start[0, :3] = np.array([1.0, 4.0, 1.0]) / 6.0  # c(0) = (Q_0 + 4 Q_1 + Q_2) / 6
+    D = np.zeros((K, K + 1))
+    D[np.arange(K), np.arange(K)] = -1.0
+    D[np.arange(K), np.arange(K) + 1] = 1.0
+    fixed = sp.csr_matrix(np.vstack([np.kron(start, eye), np.kron(D, eye)]))
+    rows, cols = [], []
+    r = fixed.shape[0]
+    for i in range(K):
+        for _j in range(m):
+            for p in range(i, i + 4):
+                q = min(p, K)
+                rows.extend([r] * n)
+                cols.extend(q * n + d for d in range(n))
+                r += 1
+    rows, cols = np.array(rows, dtype=int), np.array(cols, dtype=int)
+    pattern = sp.vstack(
+        [
+            fixed,
+            sp.csr_matrix(
+                (np.ones(rows.size), (rows - fixed.shape[0], cols)), shape=(r - fixed.shape[0], n * (K + 1))
+            ),
+        ]
+    )
+    a_sp = _sparse_dm(pattern).sparsity()
+    H_dm = _sparse_dm(H)
+    opts = {"error_on_fail": False, "highs": {"output_flag": False, "log_to_console": False}}
+    solver = ca.conic(f"optimal_tube_qp_{n}_{K}_{m}", "highs", {"h": H_dm.sparsity(), "a": a_sp}, opts)
+    out = _Structure(H_dm, H_effort, fixed, rows, cols, solver, a_sp)
+    _STRUCTURES[key] = out
+    return out
+
+
+_STRUCTURES: dict = {}
+
+
+@dataclass(frozen=True)
+class _Problem:
+    """Numbers of one task's QP (everything but the separating choice)."""
+
+    n: int
+    K: int
+    h: float
+    x0: np.ndarray
+    r: np.ndarray
+    end_lo: np.ndarray
+    end_hi: np.ndarray
+    point_lo: np.ndarray
+    point_hi: np.ndarray
+    v_max: float
+    obstacles: tuple  # (lo, hi) arrays of the obstacles inflated by r + d_U
+
+
+def _problem(spec, K: int) -> _Problem:
+    from stt_sym.systems import system_for
+
+    system = system_for(spec)
+    r = half_width(spec)
+    d_u = spec.tube.d_u
+    # Admissible final centres: Γ ⊂ T̂ ⟺ |c - η| ≤ d_T - r (≥ 0, since r ≤ d_T).
+    slack = np.maximum(spec.d_t - r, 0.0)
+    end_lo, end_hi = spec.eta - slack, spec.eta + slack
+    # The region is open: keep the tube a rounding-size distance inside it.
+    lo = np.array(system.region_lo, dtype=float) + r
+    hi = np.array(system.region_hi, dtype=float) - r
+    with np.errstate(invalid="ignore"):
+        lo = np.where(np.isfinite(lo), lo + 1e-9 * np.maximum(1.0, np.abs(lo)), -np.inf)
+        hi = np.where(np.isfinite(hi), hi - 1e-9 * np.maximum(1.0, np.abs(hi)), np.inf)
+    obstacles = tuple((u.lo_array - r - d_u, u.hi_array + r + d_u) for u in spec.unsafe)
+    return _Problem(
+        spec.n, K, spec.t_c / K, spec.x0_array, r, end_lo, end_hi, lo, hi, spec.tube.max_speed, obstacles
+    )
+
+
+def _separations(pr: _Problem, Q: np.ndarray) -> np.ndarray:
+    """Clearance of every (segment, obstacle, dimension, side) over the segment's control points.
+
+    Shape (K, m, n, 2): side 0 = below (Q_k ≤ lo_k of the inflated box), 1 = above (Q_k ≥ hi_k);
+    -inf where the obstacle is unbounded on that side.
+    """
+    K, m = pr.K, len(pr.obstacles)
+    seg = np.stack([Q[i : i + 4] for i in range(K)])  # (K, 4, n)
+    out = np.full((K, m, pr.n, 2), -np.inf)
+    for j, (lo, hi) in enumerate(pr.obstacles):
+        with np.errstate(invalid="ignore"):
+            below = (lo[None, None, :] - seg).min(axis=1)
+            above = (seg - hi[None, None, :]).min(axis=1)
+        out[:, j, :, 0] = np.where(np.isfinite(lo), below, -np.inf)
+        out[:, j, :, 1] = np.where(np.isfinite(hi), above, -np.inf)
+    return out
+
+
+def _choice(pr: _Problem, Q: np.ndarray) -> np.ndarray:
+    """Best separating (dimension, side) per (segment, obstacle) as flat indices k*2 + side, (K, m)."""
+    sep = _separations(pr, Q)
+    K, m = pr.K, len(pr.obstacles)
+    return sep.reshape(K, m, -1).argmax(axis=2)  # first maximum: deterministic
+
+
+def _constraints(pr: _Problem, st: _Structure, choice: np.ndarray):
+    """A (with the fixed sparsity), lbA, ubA for a separating choice (K, m)."""
+    K, m, n = pr.K, len(pr.obstacles), pr.n
+    vals = np.zeros(st.obs_rows.size)
+    b = np.zeros(K * m * 4)
+    r = 0
+    for i in range(K):
+        for j in range(m):
+            k, side = divmod(int(choice[i, j]), 2)
+            lo, hi = pr.obstacles[j]
+            sign, level = (1.0, lo[k]) if side == 0 else (-1.0, -hi[k])  # Q_k ≤ lo_k or -Q_k ≤ -hi_k
+            for _p in range(4):
+                vals[r * n + k] = sign
+                b[r] = level
+                r += 1
+    nf = st.fixed_rows.shape[0]
+    obs = sp.csr_matrix((vals, (st.obs_rows - nf, st.obs_cols)), shape=(K * m * 4, n * (K + 1)))
+    A = sp.vstack([st.fixed_rows, obs]).tocsc()
+    A.sort_indices()
+    # The explicit zeros of the pattern must stay: rebuild the values on the fixed sparsity.
+    dense_vals = _values_on(st.a_sparsity, A)
+    vh = pr.v_max * pr.h
+    lba = np.concatenate([pr.x0, np.full(n * K, -vh), np.full(K * m * 4, -np.inf)])
+    uba = np.concatenate([pr.x0, np.full(n * K, vh), b])
+    return ca.DM(st.a_sparsity, dense_vals), lba, uba
+
+
+def _values_on(sparsity: ca.Sparsity, A: sp.spmatrix) -> np.ndarray:
+    """Values of A at the nonzeros of ``sparsity`` (column-major), zeros where A has none."""
+    colind, row = np.array(sparsity.colind()), np.array(sparsity.row())
+    col = np.repeat(np.arange(sparsity.size2()), np.diff(colind))
+    return np.asarray(A.toarray()[row, col]).ravel()
+
+
+def _finite(v: np.ndarray) -> np.ndarray:
+    """HiGHS reads |bounds| ≥ 1e20 as infinite."""
+    return np.clip(v, -1e20, 1e20)
+
+
+def _solve(pr: _Problem, Q0: np.ndarray, choice: np.ndarray):
+    """One QP solve with a fixed separating choice; Q0 (K+3, n) is a (clipped) starting point."""
+    K, n, m = pr.K, pr.n, len(pr.obstacles)
+    st = _structure(n, K, m, pr.h)
+    lbx = np.tile(pr.point_lo, (K + 1, 1))
+    ubx = np.tile(pr.point_hi, (K + 1, 1))
+    lbx[K] = np.maximum(lbx[K], pr.end_lo)
+    ubx[K] = np.minimum(ubx[K], pr.end_hi)
+    A, lba, uba = _constraints(pr, st, choice)
+    x0 = np.clip(Q0[: K + 1], lbx, ubx).ravel()
+    sol = st.solver(
+        h=st.H,
+        g=np.zeros(n * (K + 1)),
+        a=A,
+        lba=_finite(lba),
+        uba=_finite(uba),
+        lbx=_finite(lbx.ravel()),
+        ubx=_finite(ubx.ravel()),
+        x0=x0,
+    )
+    stats = st.solver.stats()
+    x = sol["x"].full().ravel()
+    X = x.reshape(K + 1, n)
+    Q = np.vstack([X, X[K], X[K]])
+    effort = float(x @ st.H_effort @ x)
+    return Q, effort, bool(stats.get("success", False)), str(stats.get("return_status", ""))
+
+
+def _optimise(pr: _Problem, Q0: np.ndarray):
+    """Solve, re-choose the separating half-spaces from the solution, repeat until stable."""
+    choice = _choice(pr, Q0)
+    Q, status, ok, effort = Q0, "", False, np.inf
+    rounds = 0
+    while rounds < _MAX_ROUNDS:
+        rounds += 1
+        Q, effort, ok, status = _solve(pr, Q, choice)
+        if not ok:
+            break
+        new = _choice(pr, Q)
+        if np.array_equal(new, choice):
+            break
+        choice = new
+    return Q, effort, ok, status, rounds
+
+
+def _snap_constant(Q: np.ndarray) -> np.ndarray:
+    """Dimensions whose control points agree to 1e-12 (e.g. a heading that need not turn) are set
+    exactly equal, so the centre is constant there and its expression a constant, not a chain."""
+    Q = Q.copy()
+    spread = Q.max(axis=0) - Q.min(axis=0)
+    scale = np.maximum(1.0, np.abs(Q).max(axis=0))
+    for d in np.flatnonzero(spread <= 1e-12 * scale):
+        Q[:, d] = Q[0, d]
+    return Q
+
+
+def _guess_points(path_t: Callable, K: int, t_c: float) -> np.ndarray:
+    """Control points from a timed path: Q_p ≈ path(τ_{p-1}) (Greville abscissae), clipped to [0, t_c]."""
+    h = t_c / K
+    ts = np.clip((np.arange(K + 3) - 1) * h, 0.0, t_c)
+    return path_t(ts)
+
+
+def _constant_speed(waypoints: np.ndarray, t_c: float) -> Callable:
+    w = np.asarray(waypoints, dtype=float)
+    arc = np.r_[0.0, np.cumsum(np.linalg.norm(np.diff(w, axis=0), axis=1))]
+    total = arc[-1] if arc[-1] > 0 else 1.0
+
+    def path(ts):
+        s = np.clip(np.asarray(ts) / t_c, 0.0, 1.0) * total
+        return np.column_stack([np.interp(s, arc, w[:, i]) for i in range(w.shape[1])])
+
+    return path
+
+
+def _plane(spec) -> tuple[int, int] | None:
+    """Two dimensions outside which every obstacle is unbounded (the position plane), if any."""
+    n = spec.n
+    if n < 2:
+        return None
+    if spec.system.model == "omni":
+        pairs = [(0, 1)]
+    else:
+        pairs = list(itertools.combinations(range(n), 2))
+    for pr in pairs:
+        others = [k for k in range(n) if k not in pr]
+        if all(np.isinf(u.lo[k]) and np.isinf(u.hi[k]) for u in spec.unsafe for k in others):
+            return pr
+    return None
+
+
+def _visibility_route(spec, pr: _Problem):
+    """The shortest centre path (module docstring) as waypoints in all n dimensions, or None."""
+    from stt_sym.bounds import shortest_path_to_box
+
+    dims = _plane(spec)
+    if dims is None:
+        return None
+    sel = list(dims)
+    obstacles = [(lo[sel], hi[sel]) for lo, hi in pr.obstacles]
+    length, path = shortest_path_to_box(pr.x0[sel], pr.end_lo[sel], pr.end_hi[sel], obstacles)
+    if not np.isfinite(length):
+        return None
+    path = np.array(path)
+    # Other dimensions: straight from x0 to their nearest admissible final value, in step.
+    arc = np.r_[0.0, np.cumsum(np.linalg.norm(np.diff(path, axis=0), axis=1))]
+    frac = arc / arc[-1] if arc[-1] > 0 else np.linspace(0, 1, arc.size)
+    end = np.clip(pr.x0, pr.end_lo, pr.end_hi)
+    full = np.outer(1 - frac, pr.x0) + np.outer(frac, end)
+    full[:, sel] = path
+    return full
+
+
+def centre_effort_floor(spec) -> float | None:
+    """ℓ²/t_c, ℓ the shortest centre path (module docstring): no tube of half-width r = w/2 that
+    keeps d_U from the obstacles has ∫₀^{t_c}‖ċ‖² below it (Cauchy–Schwarz, as in
+    :mod:`stt_sym.bounds`). ``None`` when the task has no position plane.
+
+    Its ratio to :func:`stt_sym.bounds.effort_lower_bound` is the price of the tube's width alone.
+    """
+    route = _visibility_route(spec, _problem(spec, 16))
+    if route is None:
+        return None
+    length = float(np.sum(np.linalg.norm(np.diff(route, axis=0), axis=1)))
+    return length**2 / spec.t_c
+
+
+def _planner_routes(spec, plan: Plan):
+    """Centres of the planner's certified closed-form routes (the plan, then every forced side)."""
+    from stt_sym.plan import plan_for
+    from stt_sym.tubes.closed_form import ClosedFormTube
+
+    def centre(p):
+        smp = ClosedFormTube(p).sample(np.linspace(0.0, spec.t_c, 801))
+        return 0.5 * (smp.lower + smp.upper)
+
+    # Lazily: each alternative is planned only when the routes before it failed.
+    yield "planner's route", centre(plan)
+    detoured = sorted({j for d in plan.detours for j in d.obstacles})
+    seen = {tuple((d.dim, d.side, d.obstacles) for d in plan.detours)}
+    for sides in itertools.product("LU", repeat=len(detoured)):
+        forced = ["auto"] * len(spec.unsafe)
+        for j, side in zip(detoured, sides):
+            forced[j] = side
+        try:
+            p = plan_for(spec.with_options(sides=tuple(forced)))
+        except PlanError:
+            continue
+        key = tuple((d.dim, d.side, d.obstacles) for d in p.detours)
+        if key not in seen:
+            seen.add(key)
+            yield ", ".join(f"U{j + 1}:{side}" for j, side in zip(detoured, sides)), centre(p)
+
+
+def _segments(spec, length: float) -> int:
+    """K: the centre moves at most about r_min / 2 per segment, 16 ≤ K ≤ 64.
+
+    The per-segment half-spaces are conservative by about the distance travelled in a segment,
+    and the expression (certification, C code) grows linearly in K, hence the cap.
+    """
+    r_min = float(np.min(0.5 * spec.width))
+    return int(np.clip(np.ceil(2.0 * length / r_min), 16, 64))
+
+
+def optimal_tube(
+    plan: Plan,
+    *,
+    segments: int | None = None,
+    warm_start: OptimalTube | CentreSpline | None = None,
+    progress: Callable[[str], None] | None = None,
+    use_cache: bool = True,
+) -> OptimalTube:
+    """Synthesise and certify the minimum-effort tube of a plan's task (module docstring).
+
+    Parameters
+    ----------
+    plan : Plan
+        The task's avoidance plan: its width and, as fallback routes, its detours.
+    segments : int, optional
+        Spline segments K (default: from the route length, see :func:`_segments`).
+    warm_start : OptimalTube or CentreSpline, optional
+        A previous solution (e.g. of a slightly changed task): tried first as the initial guess.
+    progress : callable(str), optional
+        Receives one line per candidate route when the search goes beyond the first; by default
+        such lines go to stderr once the search has taken more than a second.
+    use_cache : bool
+        Reuse the result of an identical earlier call (same spec and options); the synthesis is
+        deterministic, so the cached tube is the one a fresh call would build.
+
+    Raises
+    ------
+    PlanError
+        When no candidate is certified: one line with why each route failed (the QP's status,
+        or the certificate's failed conditions and the obstacles they name), or when
+        ``tube.max_speed`` is too low to reach T̂ by t_c at all.
+    """
+    from stt_sym.certify import certify
+
+    spec = plan.spec
+    key = (spec, segments)
+    if use_cache and warm_start is None and key in _CACHE:
+        _CACHE.move_to_end(key)
+        centre, cert = _CACHE[key]
+        return OptimalTube(plan, centre, cert)
+    t0 = time.perf_counter()
+
+    def say(msg):
+        if progress is not None:
+            progress(msg)
+        elif time.perf_counter() - t0 > 1.0:
+            print(f"optimal tube: {msg}", file=sys.stderr)
+
+    pr_cache: dict[int, _Problem] = {}
+
+    def problem(K):
+        if K not in pr_cache:
+            pr_cache[K] = _problem(spec, K)
+        return pr_cache[K]
+
+    def candidates():
+        if warm_start is not None:
+            c = warm_start.centre if isinstance(warm_start, OptimalTube) else warm_start
+            yield "warm start", c.points.shape[0] - 3, c.points
+        base = _problem(spec, 16)
+        route = _visibility_route(spec, base)
+        if route is None and _plane(spec) is not None:
+            failures.append(
+                "no path for the tube's centre: the obstacles inflated by r + d_U close every way to T̂"
+            )
+        if route is not None:
+            length = float(np.sum(np.linalg.norm(np.diff(route, axis=0), axis=1)))
+            K = segments or _segments(spec, length)
+            yield "shortest centre path", K, _guess_points(_constant_speed(route, spec.t_c), K, spec.t_c)
+        for label, centre in _planner_routes(spec, plan):
+            length = float(np.sum(np.linalg.norm(np.diff(centre, axis=0), axis=1)))
+            K = segments or _segments(spec, length)
+            yield label, K, _guess_points(_constant_speed(centre, spec.t_c), K, spec.t_c)
+
+    # A speed bound too low to cover the distance to T̂ in t_c makes every route infeasible.
+    pr16 = _problem(spec, 16)
+    need = float(np.max(np.maximum(pr16.end_lo - pr16.x0, pr16.x0 - pr16.end_hi).clip(0.0))) / spec.t_c
+    if need > spec.tube.max_speed:
+        raise PlanError(
+            f"tube.max_speed={spec.tube.max_speed:g}: the optimal tube cannot reach T̂ by t_c={spec.t_c:g} s; "
+            f"expected at least {need:.4g} (the largest distance per dimension over t_c)"
+        )
+    best = None
+    failures: list[str] = []
+    for k, (label, K, Q0) in enumerate(candidates()):
+        if k:
+            say(f"route {k + 1} ({label})")
+        pr = problem(K)
+        Q, effort, ok, status, rounds = _optimise(pr, np.asarray(Q0, dtype=float))
+        if not ok:
+            failures.append(f"{label}: QP {status}")
+            continue
+        centre = CentreSpline(_snap_constant(Q), spec.t_c, effort, label, rounds, status)
+        tube = OptimalTube(plan, centre)
+        cert = certify(tube)
+        if not cert.certified:
+            bad = [c for c in cert.conditions if not c.holds]
+            failures.append(f"{label}: " + "; ".join(f"{c.name} {c.detail}".strip() for c in bad))
+            continue
+        if best is None or effort < best[0].effort:
+            best = (centre, cert)
+        if label in ("warm start", "shortest centre path"):
+            break  # certified on the cheapest route (or the caller's): no other route can beat it
+    if best is None:
+        raise PlanError(
+            "tube.kind='optimal': no certified minimum-effort tube ("
+            + " | ".join(failures or ["no route found"])
+            + "); expected a task whose obstacles leave room for the tube"
+        )
+    centre, cert = best
+    if use_cache:
+        _CACHE[key] = (centre, cert)
+        while len(_CACHE) > _CACHE_SIZE:
+            _CACHE.popitem(last=False)
+    return OptimalTube(plan, centre, cert)
