@@ -15,7 +15,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from stt_sym.plan import signed_gap
-from stt_sym.systems import system_for
+from stt_sym.systems import ControlAffineSystem, system_for
 from stt_sym.tubes.base import Tube, TubeSamples
 
 __all__ = ["Certificate", "Condition", "certify"]
@@ -129,7 +129,9 @@ def _avoidance(s: TubeSamples, spec, speed) -> tuple[float, float, str, str, dic
     return worst, when, status, which, hit
 
 
-def certify(tube: Tube, *, samples: int = 4001, max_samples: int = 64001) -> Certificate:
+def certify(
+    tube: Tube, *, system: ControlAffineSystem | None = None, samples: int = 4001, max_samples: int = 64001
+) -> Certificate:
     """Check Theorem 1 (i)–(iv), Lemma 1 and the model's region on a tube over [0, t_c].
 
     Parameters
@@ -187,7 +189,7 @@ def certify(tube: Tube, *, samples: int = 4001, max_samples: int = 64001) -> Cer
             f"max|γ̇|={max_d.max():.3g}, max|γ̈|={max_dd.max():.3g}",
         )
     )
-    system = system_for(spec)
+    system = system or system_for(spec)
     rlo, rhi = np.array(system.region_lo), np.array(system.region_hi)
     mr = np.minimum(s.lower - rlo, rhi - s.upper)
     kr = np.unravel_index(np.argmin(mr), mr.shape)

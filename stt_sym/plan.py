@@ -29,7 +29,7 @@ import numpy as np
 from stt_sym import geometry as geo
 from stt_sym.errors import PlanError
 from stt_sym.spec import Spec
-from stt_sym.systems import system_for
+from stt_sym.systems import ControlAffineSystem, system_for
 
 __all__ = ["Detour", "ObstacleAnalysis", "Plan", "overlap_interval", "plan_for", "signed_gap"]
 
@@ -306,7 +306,7 @@ def _clearance(plan_like: Plan, spec: Spec, t: np.ndarray) -> tuple[float, list[
     return worst, bad
 
 
-def plan_for(spec: Spec, *, rule: str | None = None) -> Plan:
+def plan_for(spec: Spec, *, rule: str | None = None, system: ControlAffineSystem | None = None) -> Plan:
     """Plan the detours of a task (DESIGN §2.3–2.6).
 
     Parameters
@@ -314,18 +314,24 @@ def plan_for(spec: Spec, *, rule: str | None = None) -> Plan:
     spec : Spec
     rule : {"safe", "paper"}, optional
         Overrides ``spec.tube.rule``.
+    system : ControlAffineSystem, optional
+        The plant (default: the task's built-in model); its region of Assumption 2 bounds the
+        sets and every detour level.
 
     Raises
     ------
+    SpecError
+        When S or T leaves the model's region of Assumption 2, or the dimensions differ.
     PlanError
         When Assumption 3 fails (no dimension of Ŝ or T̂ clear of every obstacle), no eligible
         dimension exists for an obstacle, or no combination of detours keeps the tube clear.
     """
     rule = rule or spec.tube.rule
+    system = system or system_for(spec)
+    system.check_spec(spec)
     n = spec.n
     s_lo, t_lo, w = spec.s_hat_lo, spec.t_hat_lo, spec.width
     _check_assumption_3(spec)
-    system = system_for(spec)
     region = (system.region_lo, system.region_hi)
     base = dict(spec=spec, rule=rule, s_lo=tuple(s_lo), t_lo=tuple(t_lo), width=tuple(w))
     sides_forced = spec.tube.sides or ("auto",) * len(spec.unsafe)

@@ -39,6 +39,10 @@ SMOOTH_MODES = ("guarded", "paper")
 DIMENSION_RULES = ("safe", "paper")
 SIDES = ("auto", "L", "U")
 DISTURBANCE_KINDS = ("none", "sinusoidal", "random")
+#: Built-in plant models (built in :mod:`stt_sym.systems`; listed here so the spec needs no model).
+SYSTEM_NAMES = ("omni", "integrator", "skewed-integrator", "van-der-pol")
+#: Control laws: the paper's barrier law, its bounded-gain variant, or chosen from the period.
+LAWS = ("auto", "paper", "bounded")
 
 
 def _vector(name: str, value: Any, *, allow_inf: bool) -> tuple[float, ...]:
@@ -132,16 +136,56 @@ class Box:
         return bool(np.all((self.lo_array <= other.hi_array) & (other.lo_array <= self.hi_array)))
 
 
+def _optional_number(name: str, value: Any, *, allow_inf: bool = False) -> float | None:
+    if value is None:
+        return None
+    if isinstance(value, bool) or not isinstance(value, (int, float, np.integer, np.floating)):
+        raise SpecError(f"{name}: expected a number, got {value!r}")
+    v = float(value)
+    if math.isnan(v) or v < 0 or (math.isinf(v) and not allow_inf):
+        raise SpecError(f"{name}={value!r}: expected a finite number >= 0")
+    return v
+
+
 @dataclass(frozen=True)
 class SystemSettings:
-    """Which built-in model the task is posed for (see :mod:`stt_sym.systems`)."""
+    """Which built-in model the task is posed for, and optionally its stated bounds.
+
+    The stated bounds are what the sampled-data certificate (:mod:`stt_sym.sampled`) may assume of
+    the plant over the whole state space: g_ii ∈ [``g_diag_min``, ``g_diag_max``],
+    |g_ij| ≤ ``g_offdiag_max`` (j ≠ i) and |f_i| ≤ ``drift_max``. Built-in models declare their own
+    (tighter, over each box the tube visits); stating them here replaces those. The controller
+    never uses them.
+    """
 
     model: str = "omni"
+    g_diag_min: float | None = None
+    g_diag_max: float | None = None
+    g_offdiag_max: float | None = None
+    drift_max: float | None = None
 
     def __post_init__(self) -> None:
-        from stt_sym.systems import SYSTEM_NAMES
-
         _choice("system.model", self.model, SYSTEM_NAMES)
+        for name in ("g_diag_min", "g_diag_max", "g_offdiag_max", "drift_max"):
+            object.__setattr__(self, name, _optional_number(f"system.{name}", getattr(self, name)))
+        lo, hi = self.g_diag_min, self.g_diag_max
+        given = [v is not None for v in (lo, hi, self.g_offdiag_max, self.drift_max)]
+        if any(given) and not (given[0] and given[1]):
+            raise SpecError(
+                "system: declared bounds need both g_diag_min and g_diag_max "
+                "(g_offdiag_max and drift_max default to 0)"
+            )
+        if lo is not None and not 0 < lo <= hi:
+            raise SpecError(
+                f"system.g_diag_min={lo:g}: expected 0 < g_diag_min <= g_diag_max={hi:g} "
+                "(Assumption 2 needs a positive input gain)"
+            )
+
+    def declared_bounds(self) -> tuple[float, float, float, float] | None:
+        """(g_diag_min, g_diag_max, g_offdiag_max, drift_max) if the task states them, else None."""
+        if self.g_diag_min is None:
+            return None
+        return (self.g_diag_min, self.g_diag_max, self.g_offdiag_max or 0.0, self.drift_max or 0.0)
 
 
 @dataclass(frozen=True)
@@ -202,10 +246,26 @@ class TubeSettings:
 
 @dataclass(frozen=True)
 class ControllerSettings:
-    """Gain of the control law u = -κ ξ ε (paper eq. (control)); ``e_max`` saturates |e|."""
+    """The control law and its gain; ``e_max`` saturates |e|.
+
+    Attributes
+    ----------
+    kappa : float
+        Gain κ of u = -κ ξ ε (paper eq. (control)) in continuous time.
+    period : float, optional
+        Control period h [s] of a sampled-data (held-input) deployment. When set, the law and its
+        gain are chosen from h and the disturbance bound so that the sampled-data certificate holds
+        (:func:`stt_sym.sampled.design_law`), and ``kappa`` is the paper law's first candidate.
+    law : {"auto", "paper", "bounded"}
+        ``paper``: the barrier law; ``bounded``: its bounded-gain variant u_i = -κ r_i sat(e_i);
+        ``auto``: the paper law in continuous time, and with a period the paper law if it
+        certifies, else the bounded-gain law.
+    """
 
     kappa: float = 1.0
     e_max: float = 1.0 - 1e-9
+    period: float | None = None
+    law: str = "auto"
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "kappa", _positive("controller.kappa", self.kappa))
@@ -213,6 +273,9 @@ class ControllerSettings:
         if e >= 1:
             raise SpecError(f"controller.e_max={e!r}: expected a value in (0, 1)")
         object.__setattr__(self, "e_max", e)
+        if self.period is not None:
+            object.__setattr__(self, "period", _positive("controller.period", self.period))
+        _choice("controller.law", self.law, LAWS)
 
 
 @dataclass(frozen=True)
@@ -305,9 +368,7 @@ class Spec:
             raise SpecError(
                 f"tube.sides: has {len(self.tube.sides)} entries, expected one per obstacle ({len(unsafe)})"
             )
-        from stt_sym.systems import system_for
-
-        system_for(self).check_spec(self)
+        # The model's region (Assumption 2) is checked where the system object is known: plan_for.
         # x0 strictly inside Γ(0) (DESIGN §2.2): needs d_S,i < w_i.
         d_s, d_t = self.d_s, self.d_t
         for i in range(n):

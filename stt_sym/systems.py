@@ -8,18 +8,62 @@ definite on the region the tube can visit) and to export the model to python-con
 from __future__ import annotations
 
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import TYPE_CHECKING
 
 import casadi as ca
 import numpy as np
 
 from stt_sym.errors import SpecError
+from stt_sym.spec import SYSTEM_NAMES
 
 if TYPE_CHECKING:
     from stt_sym.spec import Spec
 
-__all__ = ["SYSTEM_NAMES", "ControlAffineSystem", "make_system", "rk4_states", "system_for"]
+__all__ = [
+    "SYSTEM_NAMES",
+    "ControlAffineSystem",
+    "ModelBounds",
+    "constant_bounds",
+    "make_system",
+    "rk4_states",
+    "system_for",
+]
+
+
+@dataclass(frozen=True)
+class ModelBounds:
+    """Stated bounds of g and f over a box of states (what the sampled-data certificate may use).
+
+    Arrays have any leading shape (one entry per box) and a last axis of the state dimension n:
+    ``g_diag_lo[..., i] <= g_ii(x) <= g_diag_hi[..., i]``, ``|g_ij(x)| <= g_off[..., i, j]`` for
+    j ≠ i (the diagonal of ``g_off`` is 0) and ``|f_i(x)| <= drift[..., i]`` for every x in the box.
+    The controller never uses them; only :mod:`stt_sym.sampled` does.
+    """
+
+    g_diag_lo: np.ndarray
+    g_diag_hi: np.ndarray
+    g_off: np.ndarray
+    drift: np.ndarray
+
+
+def constant_bounds(
+    n: int, g_diag: tuple[float, float], g_offdiag: float = 0.0, drift: float = 0.0
+) -> Callable[[np.ndarray, np.ndarray], ModelBounds]:
+    """Bounds that hold on the whole state space: g_ii ∈ g_diag, |g_ij| ≤ g_offdiag, |f_i| ≤ drift."""
+    off = np.full((n, n), float(g_offdiag))
+    np.fill_diagonal(off, 0.0)
+
+    def bounds(lo: np.ndarray, hi: np.ndarray) -> ModelBounds:
+        shape = np.shape(lo)
+        return ModelBounds(
+            np.full(shape, float(g_diag[0])),
+            np.full(shape, float(g_diag[1])),
+            np.broadcast_to(off, (*shape, n)).copy(),
+            np.full(shape, float(drift)),
+        )
+
+    return bounds
 
 
 def rk4_states(f: Callable, t, x, h, substeps: int) -> list:
@@ -55,6 +99,10 @@ class ControlAffineSystem:
     region_lo, region_hi : tuple of float
         Open box on which Assumption 2 holds (``±inf`` where unrestricted). A tube must stay inside.
     description : str
+    bounds_on : callable, optional
+        ``bounds_on(lo, hi) -> ModelBounds``: sound bounds of g's entries and of the drift f over
+        the boxes [lo, hi] (arrays (..., n)). ``None``: the model states none, and no sampled-data
+        certificate can be given for it.
     """
 
     name: str
@@ -64,6 +112,17 @@ class ControlAffineSystem:
     region_lo: tuple[float, ...]
     region_hi: tuple[float, ...]
     description: str = ""
+    bounds_on: Callable[[np.ndarray, np.ndarray], ModelBounds] | None = None
+
+    def model_bounds(self, lo, hi) -> ModelBounds | None:
+        """The stated bounds over the boxes [lo, hi] (shape (..., n)), or None if none are stated."""
+        if self.bounds_on is None:
+            return None
+        return self.bounds_on(np.asarray(lo, dtype=float), np.asarray(hi, dtype=float))
+
+    def with_bounds(self, bounds_on: Callable[[np.ndarray, np.ndarray], ModelBounds]) -> ControlAffineSystem:
+        """A copy of this system with other stated bounds (e.g. a task's ``[system]`` declarations)."""
+        return replace(self, bounds_on=bounds_on)
 
     def xdot(self, x, u, w=None):
         """The one place the dynamics are written: f(x) + g(x) u + w."""
@@ -145,7 +204,28 @@ def _omni(n: int) -> ControlAffineSystem:
         (-np.inf, -np.inf, -half_pi),
         (np.inf, np.inf, half_pi),
         "omnidirectional robot (paper eq. (omni_dyn)); g_s = diag(cos x3, cos x3, 1) > 0 for |x3| < π/2",
+        _omni_bounds,
     )
+
+
+def _omni_bounds(lo: np.ndarray, hi: np.ndarray) -> ModelBounds:
+    """g = R(x3) ⊕ 1 over x3 ∈ [lo3, hi3]: g11 = g22 = cos x3, |g12| = |g21| = |sin x3|, no drift.
+
+    cos is concave on [-π/2, π/2], so its minimum over an interval is at an end and its maximum is
+    1 when the interval contains 0; |sin| is largest at the end farther from 0. Outside that range
+    the lower bound is taken as min(cos) over the interval clipped to [-π, π] (≤ 0: no certificate).
+    """
+    a, b = lo[..., 2], hi[..., 2]
+    inside = (a > -np.pi / 2) & (b < np.pi / 2)
+    cos_lo = np.where(inside, np.minimum(np.cos(a), np.cos(b)), -1.0)
+    cos_hi = np.where((a <= 0) & (b >= 0), 1.0, np.maximum(np.cos(a), np.cos(b)))
+    sin_max = np.where(inside, np.maximum(np.abs(np.sin(a)), np.abs(np.sin(b))), 1.0)
+    ones = np.ones_like(a)
+    g_lo = np.stack([cos_lo, cos_lo, ones], axis=-1)
+    g_hi = np.stack([cos_hi, cos_hi, ones], axis=-1)
+    off = np.zeros((*a.shape, 3, 3))
+    off[..., 0, 1] = off[..., 1, 0] = sin_max
+    return ModelBounds(g_lo, g_hi, off, np.zeros_like(g_lo))
 
 
 def _integrator(n: int) -> ControlAffineSystem:
@@ -157,6 +237,7 @@ def _integrator(n: int) -> ControlAffineSystem:
         (-np.inf,) * n,
         (np.inf,) * n,
         f"{n}-D single integrator ẋ = u + w",
+        constant_bounds(n, (1.0, 1.0)),
     )
 
 
@@ -176,6 +257,8 @@ def _skewed_integrator(n: int) -> ControlAffineSystem:
         (-np.inf,) * n,
         (np.inf,) * n,
         f"{n}-D integrator with state-dependent, non-symmetric input gain g(x) ≠ I",
+        # g_ii = 1 + 0.5 sin² x_i ∈ [1, 1.5]; |g_ij| = 0.4 off the diagonal; no drift.
+        constant_bounds(n, (1.0, 1.5), 0.4),
     )
 
 
@@ -198,7 +281,23 @@ def _van_der_pol(n: int) -> ControlAffineSystem:
         (-np.inf,) * 2,
         (np.inf,) * 2,
         "Van der Pol oscillator (μ = 1) with state-dependent input gain; drift unknown to the controller",
+        _van_der_pol_bounds,
     )
+
+
+def _van_der_pol_bounds(lo: np.ndarray, hi: np.ndarray) -> ModelBounds:
+    """Interval bounds over the box: |f1| = |x2|, |f2| ≤ max|1 - x1²| max|x2| + max|x1|; g_ii ∈ [0.7, 1.3].
+
+    The drift is state-dependent and unbounded on R², so it is bounded over each box the tube
+    visits (interval arithmetic on f's expression: sound, not tight).
+    """
+    ax1 = np.maximum(np.abs(lo[..., 0]), np.abs(hi[..., 0]))
+    ax2 = np.maximum(np.abs(lo[..., 1]), np.abs(hi[..., 1]))
+    x1sq_lo = np.where((lo[..., 0] <= 0) & (hi[..., 0] >= 0), 0.0, np.minimum(lo[..., 0] ** 2, hi[..., 0] ** 2))
+    one_minus = np.maximum(np.abs(1 - x1sq_lo), np.abs(1 - ax1**2))
+    drift = np.stack([ax2, one_minus * ax2 + ax1], axis=-1)
+    shape = drift.shape
+    return ModelBounds(np.full(shape, 0.7), np.full(shape, 1.3), np.zeros((*shape, 2)), drift)
 
 
 _BUILDERS = {
@@ -207,7 +306,8 @@ _BUILDERS = {
     "skewed-integrator": _skewed_integrator,
     "van-der-pol": _van_der_pol,
 }
-SYSTEM_NAMES = tuple(_BUILDERS)
+if tuple(_BUILDERS) != SYSTEM_NAMES:  # pragma: no cover - the spec validates exactly these names
+    raise ImportError("stt_sym.spec.SYSTEM_NAMES and the built-in models differ")
 
 
 def make_system(name: str, n: int) -> ControlAffineSystem:
@@ -218,5 +318,14 @@ def make_system(name: str, n: int) -> ControlAffineSystem:
 
 
 def system_for(spec: Spec) -> ControlAffineSystem:
-    """The built-in system a task is posed for."""
-    return make_system(spec.system.model, spec.n)
+    """The built-in system a task is posed for, with the task's ``[system]`` declared bounds if any.
+
+    Call it once where a run starts (:func:`stt_sym.pipeline.synthesize`, the CLI); every later
+    stage takes the system object, so a user's own :class:`ControlAffineSystem` flows the same way.
+    """
+    system = make_system(spec.system.model, spec.n)
+    declared = spec.system.declared_bounds()
+    if declared is not None:
+        g_lo, g_hi, g_off, drift = declared
+        system = system.with_bounds(constant_bounds(spec.n, (g_lo, g_hi), g_off, drift))
+    return system
