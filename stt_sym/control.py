@@ -30,7 +30,7 @@ from stt_sym.tubes.base import Tube
 __all__ = ["LAW_SHAPES", "Law", "STTController", "bounded_law", "control_law", "law_expr"]
 
 _GAMMA_D_MIN = 1e-12
-LAW_SHAPES = ("paper", "bounded")
+LAW_SHAPES = ("paper", "bounded", "feedforward")
 
 
 def control_law(x, gamma_l, gamma_u, kappa: float, e_max: float):
@@ -64,12 +64,20 @@ def bounded_law(x, gamma_l, gamma_u, kappa: float, e_max: float):
     return u, e, violation
 
 
-def law_expr(shape: str, x, gamma_l, gamma_u, kappa: float, e_max: float):
-    """The law of ``shape`` ("paper" or "bounded") as symbolic (u, e, violation)."""
+def law_expr(shape: str, x, gamma_l, gamma_u, kappa: float, e_max: float, cdot=None):
+    """The law of ``shape`` as symbolic (u, e, violation).
+
+    ``feedforward`` is the bounded-gain law plus the tube centre's own velocity,
+    u_i = ċ_i - κ r_i sat(e_i): still free of f and g (ċ is the tube's), it leaves feedback to
+    chase only the part of the tube's motion that the unknown gain g distorts. ``cdot`` is ċ.
+    """
     if shape == "paper":
         return control_law(x, gamma_l, gamma_u, kappa, e_max)
     if shape == "bounded":
         return bounded_law(x, gamma_l, gamma_u, kappa, e_max)
+    if shape == "feedforward":
+        u, e, viol = bounded_law(x, gamma_l, gamma_u, kappa, e_max)
+        return u + cdot, e, viol
     raise ValueError(f"law={shape!r}: expected one of {', '.join(LAW_SHAPES)}")
 
 
@@ -79,7 +87,8 @@ class Law:
 
     Per dimension |u_i| = scale(r_i) ψ(|e_i|) with sign opposite to e_i, where r_i is the tube's
     half-width: paper law scale = κ / r, ψ(e) = 4 atanh(e) / (1 - e²) (ψ'(0) = 4); bounded law
-    scale = κ r, ψ(e) = min(e, 1). Both ψ are increasing and convex on [0, 1).
+    scale = κ r, ψ(e) = min(e, 1). Both ψ are increasing and convex on [0, 1). The feedforward
+    law is the bounded law's feedback plus ċ (:attr:`feedforward`).
     """
 
     shape: str = "paper"
@@ -91,6 +100,10 @@ class Law:
             raise ValueError(f"law={self.shape!r}: expected one of {', '.join(LAW_SHAPES)}")
         if not (np.isfinite(self.kappa) and self.kappa > 0):
             raise ValueError(f"kappa={self.kappa!r}: expected a finite gain > 0")
+
+    @property
+    def feedforward(self) -> bool:
+        return self.shape == "feedforward"
 
     def scale(self, r):
         r = np.asarray(r, dtype=float)
@@ -114,12 +127,11 @@ class Law:
         """|u_i| at |e_i| = e on a tube of half-width r."""
         return self.scale(r) * self.psi(e)
 
-    def expr(self, x, gamma_l, gamma_u):
-        return law_expr(self.shape, x, gamma_l, gamma_u, self.kappa, self.e_max)
-
     def describe(self) -> str:
         if self.shape == "paper":
             return f"paper law u = -κ ξ ε, κ = {self.kappa:.4g}"
+        if self.shape == "feedforward":
+            return f"bounded-gain law with tube feedforward u = ċ - κ r sat(e), κ = {self.kappa:.4g} 1/s"
         return f"bounded-gain law u = -κ r sat(e), κ = {self.kappa:.4g} 1/s"
 
 
@@ -159,7 +171,11 @@ class STTController:
         t, x, z = ca.SX.sym("t"), ca.SX.sym("x", n), ca.SX.sym("z", nz)
         lo = self.tube.lower_expr(t, z)
         up = self.tube.upper_expr(t, z)
-        u, e, viol = law_expr(self.law, x, lo, up, self.kappa, self.e_max)
+        cdot = None
+        if self.law == "feedforward":  # the centre's velocity along the tube's own flow
+            c = 0.5 * (lo + up)
+            cdot = ca.jacobian(c, t) + (ca.jtimes(c, z, self.tube.rhs_expr(t, z)) if nz else 0)
+        u, e, viol = law_expr(self.law, x, lo, up, self.kappa, self.e_max, cdot)
         return t, x, z, u, e, viol, lo, up
 
     @cached_property

@@ -77,6 +77,7 @@ class TubeKinematics:
     r_max: np.ndarray
     cdot: np.ndarray
     rdot: np.ndarray
+    cddot: np.ndarray
     e0: np.ndarray
     build_time_s: float
 
@@ -85,7 +86,7 @@ class TubeKinematics:
         return float(self.t[1] - self.t[0])
 
     def windows(self, period: float, n_ticks: int):
-        """Per tick window [k h, (k+1) h], k < n_ticks: (c_min, c_max, r_min, r_max, cdot, rdot)."""
+        """Per tick window [k h, (k+1) h], k < n_ticks: (c_min, c_max, r_min, r_max, cdot, rdot, cddot)."""
         tau = self.tau
         m = int(math.ceil(period / tau)) + 1  # cells a window can touch
         start = np.floor(np.arange(n_ticks) * period / tau + 1e-9).astype(int)
@@ -98,6 +99,7 @@ class TubeKinematics:
             (self.r_max, np.max),
             (self.cdot, np.max),
             (self.rdot, np.max),
+            (self.cddot, np.max),
         ):
             if need > arr.shape[0]:  # past the grid the tube is at rest: repeat the last cell
                 arr = np.vstack([arr, np.repeat(arr[-1:], need - arr.shape[0], axis=0)])
@@ -145,11 +147,14 @@ def kinematics(tube: Tube, t_end: float | None = None) -> TubeKinematics:
     c, r, cd, rd, cdd, rdd = (np.asarray(a.full()).T for a in f(ts[None, :], zs.T))
     tau = ts[1] - ts[0]
 
-    def speed(d, dd):
-        d, dd = np.abs(d), np.abs(dd)
+    def cell_max(dd):  # twice the largest sample at the cell and its neighbours
+        dd = np.abs(dd)
         pad = np.vstack([dd[:1], dd, dd[-1:]])
-        dd_cell = 2.0 * np.maximum.reduce([pad[:-3], pad[1:-2], pad[2:-1], pad[3:]])
-        return np.maximum(d[:-1], d[1:]) + 0.5 * tau * dd_cell
+        return 2.0 * np.maximum.reduce([pad[:-3], pad[1:-2], pad[2:-1], pad[3:]])
+
+    def speed(d, dd):
+        d = np.abs(d)
+        return np.maximum(d[:-1], d[1:]) + 0.5 * tau * cell_max(dd)
 
     cdot, rdot = speed(cd, cdd), speed(rd, rdd)
     mid_c, mid_r = 0.5 * (c[:-1] + c[1:]), 0.5 * (r[:-1] + r[1:])
@@ -163,6 +168,7 @@ def kinematics(tube: Tube, t_end: float | None = None) -> TubeKinematics:
         mid_r + 0.5 * tau * rdot,
         cdot,
         rdot,
+        cell_max(cdd),
         e0,
         time.perf_counter() - c0,
     )
@@ -258,6 +264,7 @@ class _Window:
     r_max: np.ndarray
     cdot: np.ndarray
     rdot: np.ndarray
+    cddot: np.ndarray
 
 
 _PAPER_E = np.linspace(0.0, 0.99999, 20001)
@@ -306,8 +313,15 @@ def _evaluate(e_bar: np.ndarray, win: _Window, system, law: Law, h: float, w_max
     mb = system.model_bounds(box_lo, box_hi)
     s_w = np.maximum(law.scale(win.r_min), law.scale(win.r_max))[None]  # (1, W, n)
     u_max = s_w * law.psi(E)  # (C, W, n)
+    if law.feedforward:
+        # u = ċ(t_k) - feedback: g_ii ċ_i(t_k) - ċ_i(t) = (g_ii - 1) ċ_i(t_k) + (ċ_i(t_k) - ċ_i(t)).
+        u_max = u_max + win.cdot[None]
+        gain_err = np.maximum(1.0 - mb.g_diag_lo, mb.g_diag_hi - 1.0)
+        chase = gain_err * win.cdot[None] + h * win.cddot[None]
+    else:
+        chase = win.cdot[None]
     coupling = np.einsum("cwij,cwj->cwi", mb.g_off, u_max)
-    d = mb.drift + w_max + win.cdot[None] + coupling + E * win.rdot[None]
+    d = mb.drift + w_max + chase + coupling + E * win.rdot[None]
     refuse = ""
     if not np.all(np.isfinite(d)):
         refuse = "the model's drift bound is unbounded over the tube"
@@ -346,6 +360,7 @@ def _grouped(win: _Window, groups: int) -> tuple[_Window, int]:
         "r_max": np.maximum,
         "cdot": np.maximum,
         "rdot": np.maximum,
+        "cddot": np.maximum,
     }
     return _Window(**{k: f.reduceat(getattr(win, k), idx, axis=0) for k, f in red.items()}), size
 
@@ -507,25 +522,27 @@ def design_law(
     candidates: list[Law] = []
     if shape in ("auto", "paper"):
         candidates.append(Law("paper", kappa0))
-    if shape in ("auto", "bounded"):
-        k_star = 2.0 / (period * (g_lo + g_hi))
-        candidates += [Law("bounded", k_star * f) for f in (1.0, 0.85, 0.7, 0.55, 0.4, 0.25, 1.1)]
+    k_dead = 2.0 / (period * (g_lo + g_hi))
+    for s in ("feedforward", "bounded"):
+        if shape in ("auto", s):
+            candidates += [Law(s, k_dead * f) for f in (1.0, 0.75, 0.5, 0.3)]
     if shape in ("auto", "paper"):
         k_star = r**2 / (4.0 * period * g_hi)
-        candidates += [Law("paper", k_star * f) for f in (1.0, 0.7, 0.5, 0.35, 0.25, 0.15, 1.4)]
-    best, first = None, None
+        candidates += [Law("paper", k_star * f) for f in (1.0, 0.5, 0.25)]
+    best, report = None, None
     for j, law in enumerate(candidates):
         cert = certify_sampled(tube, system, period, w_max, law, t_end=t_end)
-        first = first or cert
         if cert.status == "refused":
             return law, cert
+        if j == 0 or (law.shape != "paper" and report.law.shape == "paper"):
+            report = cert  # reported when nothing certifies: the paper law, else the first variant
         if cert.certified and shape == "auto" and j == 0:
             return law, cert  # the paper's law as given certifies: keep it
         if cert.certified and (best is None or max(cert.e_bar) < max(best.e_bar)):
             best = cert
     if best is not None:
         return best.law, best
-    return first.law, first
+    return report.law, report
 
 
 # --- largest period / disturbance ---------------------------------------------------------------

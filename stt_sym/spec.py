@@ -42,7 +42,7 @@ DISTURBANCE_KINDS = ("none", "sinusoidal", "random")
 #: Built-in plant models (built in :mod:`stt_sym.systems`; listed here so the spec needs no model).
 SYSTEM_NAMES = ("omni", "integrator", "skewed-integrator", "van-der-pol")
 #: Control laws: the paper's barrier law, its bounded-gain variant, or chosen from the period.
-LAWS = ("auto", "paper", "bounded")
+LAWS = ("auto", "paper", "bounded", "feedforward")
 
 
 def _vector(name: str, value: Any, *, allow_inf: bool) -> tuple[float, ...]:
@@ -256,10 +256,11 @@ class ControllerSettings:
         Control period h [s] of a sampled-data (held-input) deployment. When set, the law and its
         gain are chosen from h and the disturbance bound so that the sampled-data certificate holds
         (:func:`stt_sym.sampled.design_law`), and ``kappa`` is the paper law's first candidate.
-    law : {"auto", "paper", "bounded"}
+    law : {"auto", "paper", "bounded", "feedforward"}
         ``paper``: the barrier law; ``bounded``: its bounded-gain variant u_i = -κ r_i sat(e_i);
-        ``auto``: the paper law in continuous time, and with a period the paper law if it
-        certifies, else the bounded-gain law.
+        ``feedforward``: the bounded-gain law plus the tube centre's velocity ċ_i; ``auto``: the
+        paper law in continuous time, and with a period the paper law if it certifies, else the
+        certified variant with the smallest invariant level.
     """
 
     kappa: float = 1.0
