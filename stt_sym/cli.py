@@ -102,15 +102,30 @@ def _progress_bar(total_label: str, enabled: bool):
     )
 
 
-def _run_one(spec: Spec, kind: str | None, mode: str | None, *, show_progress: bool):
+def _run_one(
+    spec: Spec,
+    kind: str | None,
+    mode: str | None,
+    *,
+    show_progress: bool,
+    period: float | None = None,
+    w_max: float | None = None,
+    continuous: bool = False,
+):
     from stt_sym.pipeline import synthesize
     from stt_sym.simulate import simulate
 
-    syn = synthesize(spec, kind=kind, mode=mode)
+    syn = synthesize(spec, kind=kind, mode=mode, period=period, w_max=w_max)
     bar = _progress_bar(f"simulating {syn.label}", show_progress)
+    held = syn.period is not None and not continuous  # a period means the held-input loop
     try:
         result = simulate(
-            spec, syn.controller, progress=(lambda f: bar.update(round(100 * f) - bar.n)) if bar else None
+            spec,
+            syn.controller,
+            system=syn.system,
+            sampled=True if held else None,
+            dt=syn.period if held else None,
+            progress=(lambda f: bar.update(round(100 * f) - bar.n)) if bar else None,
         )
     finally:
         if bar:
@@ -127,7 +142,11 @@ def _result_dict(spec: Spec, syn, result) -> dict:
         certificate=syn.certificate.to_dict(),
         plan=syn.plan.to_dict(),
         disturbance=dataclasses.asdict(spec.disturbance),
-        kappa=spec.controller.kappa,
+        kappa=syn.controller.kappa,
+        law=syn.controller.law,
+        period=syn.period,
+        sampled_certificate=syn.sampled.to_dict() if syn.sampled else None,
+        planner_notes=list(syn.notes),
     )
 
 
@@ -142,26 +161,62 @@ def _figures(spec, results, folder: Path) -> None:
 # --- commands ----------------------------------------------------------------------------------
 
 
+def _period_args(args, spec: Spec) -> tuple[float | None, float]:
+    """(period, w̄) from --period/--w-max, the spec's [controller] period and [disturbance] bound."""
+    period = getattr(args, "period", None)
+    if period is not None and not (math.isfinite(period) and period > 0):
+        raise SpecError(f"--period={period!r}: expected a finite period > 0 [s]")
+    w = getattr(args, "w_max", None)
+    if w is not None and not (math.isfinite(w) and w >= 0):
+        raise SpecError(f"--w-max={w!r}: expected a finite disturbance bound >= 0")
+    period = period if period is not None else spec.controller.period
+    return period, (spec.disturbance.bound if w is None else w)
+
+
 def cmd_check(args) -> int:
-    from stt_sym.certify import certify
-    from stt_sym.plan import plan_for
-    from stt_sym.tubes import build_tube
+    from stt_sym.pipeline import synthesize
 
     spec = resolve_spec(args.spec)
-    plan = plan_for(spec, rule=args.rule)
-    print(plan.table())
-    kind = args.tube or spec.tube.kind
-    cert = certify(build_tube(plan, kind, mode=args.mode))
+    period, w = _period_args(args, spec)
+    syn = synthesize(spec, kind=args.tube, mode=args.mode, rule=args.rule, period=period, w_max=w)
+    print(syn.plan.table())
+    cert = syn.certificate
     print()
     print(cert.summary())
-    return EXIT_OK if cert.certified else EXIT_FAILED
+    if period is None:
+        return EXIT_OK if cert.certified else EXIT_FAILED
+    from stt_sym.sampled import largest_disturbance, largest_period
+
+    sc = syn.sampled
+    print()
+    for note in syn.notes:
+        print(f"planner: {note}")
+    print(sc.summary())
+    if sc.status != "refused":
+        # Limits for the law shape chosen at h (κ re-designed at each h), as the deployment would.
+        shape, k0 = syn.controller.law, spec.controller.kappa
+        lp = largest_period(syn.tube, syn.system, w, shape, kappa0=k0)
+        ld = largest_disturbance(syn.tube, syn.system, period, shape, kappa0=k0)
+        flag = {True: "", False: " (non-monotone)"}
+        print(f"  largest certified period at w̄ = {w:g}: {lp.value:.4g} s{flag[lp.monotone]}")
+        print(f"  largest certified w̄ at h = {period:g} s: {ld.value:.4g}{flag[ld.monotone]}")
+    return EXIT_OK if cert.certified and sc.certified else EXIT_FAILED
 
 
 def cmd_run(args) -> int:
     spec = resolve_spec(args.spec)
     if args.rule:
         spec = spec.with_options(rule=args.rule)
-    syn, result = _run_one(spec, args.tube, args.mode, show_progress=not args.quiet)
+    period, w = _period_args(args, spec)
+    syn, result = _run_one(
+        spec,
+        args.tube,
+        args.mode,
+        show_progress=not args.quiet,
+        period=period,
+        w_max=w,
+        continuous=args.continuous,
+    )
     with staged_output(Path(args.out)) as tmp:
         data = _result_dict(spec, syn, result)
         write_json(tmp / "result.json", data)
@@ -258,7 +313,19 @@ def cmd_codegen(args) -> int:
     spec = resolve_spec(args.spec)
     if not (args.step > 0 and math.isfinite(args.step)):
         raise SpecError(f"--step={args.step!r}: expected a finite step > 0 [s]")
-    syn = synthesize(spec, kind=args.tube, mode=args.mode, rule=args.rule)
+    _, w = _period_args(args, spec)
+    syn = synthesize(spec, kind=args.tube, mode=args.mode, rule=args.rule, period=args.step, w_max=w)
+    if not syn.sampled.certified and not args.force:
+        from stt_sym.sampled import largest_period
+
+        best = largest_period(syn.tube, syn.system, w, spec.controller.law, kappa0=spec.controller.kappa)
+        limit = f"the largest certified step is {best.value:.4g} s" if best.value > 0 else "no step certifies"
+        print(
+            f"stt-sym: error: tick {args.step:g} s is not certified for {syn.label} with |w| <= {w:g} "
+            f"({syn.sampled.status}); {limit} (--force to export anyway)",
+            file=sys.stderr,
+        )
+        return EXIT_FAILED
     with staged_output(Path(args.out)) as tmp:
         code = codegen.generate(syn, tmp, step=args.step)
         report = {
@@ -266,6 +333,11 @@ def cmd_codegen(args) -> int:
             "tube": syn.label,
             "tube_certified": syn.certificate.certified,
             "step": args.step,
+            "law": syn.controller.law,
+            "kappa": syn.controller.kappa,
+            "sampled_certificate": syn.sampled.to_dict(),
+            "forced": bool(args.force and not syn.sampled.certified),
+            "planner_notes": list(syn.notes),
             "files": [f.name for f in code.files],
         }
         if args.compile:
@@ -346,9 +418,17 @@ def build_parser() -> argparse.ArgumentParser:
         q.add_argument("--mode", choices=SMOOTH_MODES, help="smooth tube mode (default: the spec's)")
         q.add_argument("--rule", choices=("safe", "paper"), help="dimension rule (default: the spec's)")
 
+    def period_opts(q, *, period: bool = True):
+        if period:
+            q.add_argument("--period", type=float, metavar="H", help="control period h [s] (held input)")
+        q.add_argument(
+            "--w-max", type=float, metavar="W", help="disturbance bound w̄ (default: [disturbance] bound)"
+        )
+
     q = sub.add_parser("check", help="print the avoidance plan and the tube's certificate")
     q.add_argument("spec")
     tube_opts(q)
+    period_opts(q)
     q.set_defaults(func=cmd_check)
 
     q = sub.add_parser("run", help="simulate one task; write result.json and figures")
@@ -356,6 +436,8 @@ def build_parser() -> argparse.ArgumentParser:
     q.add_argument("--out", required=True, help="output folder")
     q.add_argument("--quiet", action="store_true", help="no progress bar")
     tube_opts(q)
+    period_opts(q)
+    q.add_argument("--continuous", action="store_true", help="simulate in continuous time even with a period")
     q.set_defaults(func=cmd_run)
 
     q = sub.add_parser("demo", help="the paper's case study with every tube variant")
@@ -373,7 +455,9 @@ def build_parser() -> argparse.ArgumentParser:
         action="store_true",
         help="build the shared library and the closed-loop program, and run it",
     )
+    q.add_argument("--force", action="store_true", help="export even when the tick is not certified")
     tube_opts(q)
+    period_opts(q, period=False)
     q.set_defaults(func=cmd_codegen)
 
     q = sub.add_parser("derivatives", help="check AD Jacobians against finite differences and closed forms")

@@ -1,7 +1,12 @@
 """The whole data flow in one call: spec → plan → tube → certificate → controller.
 
 Spec ──plan_for──▶ Plan ──build_tube──▶ Tube ──certify──▶ Certificate
+                                          ├──certify_sampled──▶ SampledCertificate (a period h)
                                           └──STTController──▶ u(t, x, z) ──▶ simulate / C code
+
+The plant is one :class:`~stt_sym.systems.ControlAffineSystem` object that flows through every
+stage (planning checks its region, certification its region and stated bounds, simulation and
+the C export its dynamics); by default the task's built-in model, or a user's own.
 """
 
 from __future__ import annotations
@@ -10,11 +15,17 @@ from dataclasses import dataclass
 
 from stt_sym.certify import Certificate, certify
 from stt_sym.control import STTController
+from stt_sym.errors import PlanError
 from stt_sym.plan import Plan, plan_for
+from stt_sym.sampled import SampledCertificate, design_law, kinematics
 from stt_sym.spec import Spec
+from stt_sym.systems import ControlAffineSystem, system_for
 from stt_sym.tubes import Tube, build_tube
 
 __all__ = ["Synthesis", "synthesize"]
+
+#: Transition lengths tried, as multiples of the task's Δ, when a period does not certify.
+DELTA_FACTORS = (1.25, 1.5, 1.75, 2.0, 2.5, 3.0)
 
 
 @dataclass
@@ -24,10 +35,17 @@ class Synthesis:
     tube: Tube
     controller: STTController
     certificate: Certificate | None
+    system: ControlAffineSystem | None = None
+    sampled: SampledCertificate | None = None
+    notes: tuple[str, ...] = ()
 
     @property
     def label(self) -> str:
         return self.tube.label
+
+    @property
+    def period(self) -> float | None:
+        return self.controller.period
 
 
 def synthesize(
@@ -38,10 +56,74 @@ def synthesize(
     rule: str | None = None,
     plan: Plan | None = None,
     check: bool = True,
+    system: ControlAffineSystem | None = None,
+    period: float | None = None,
+    w_max: float | None = None,
+    fit: bool = True,
 ) -> Synthesis:
-    """Plan, build, (optionally) certify a tube and wrap it in the STT controller."""
-    plan = plan or plan_for(spec, rule=rule)
+    """Plan, build, (optionally) certify a tube and wrap it in the STT controller.
+
+    Parameters
+    ----------
+    system : ControlAffineSystem, optional
+        The plant (default: the task's built-in model with its ``[system]`` declarations).
+    period : float, optional
+        Control period h (default: ``spec.controller.period``). With a period the law and its gain
+        are designed for (h, w̄) (:func:`stt_sym.sampled.design_law`) and the sampled-data
+        certificate is attached; without, the paper's law with the task's κ (continuous time).
+    w_max : float, optional
+        Disturbance bound of the design (default: ``spec.disturbance.bound``).
+    fit : bool
+        When the period does not certify, let the planner lengthen the transitions Δ (slower
+        bends, smaller max|ċ|) and keep the first plan that certifies; ``notes`` says what it did.
+    """
+    system = system or system_for(spec)
+    period = period if period is not None else spec.controller.period
+    c = spec.controller
+    if period is None:
+        shape = "paper" if c.law in ("auto", "paper") else c.law
+        plan = plan or plan_for(spec, rule=rule, system=system)
+        tube = build_tube(plan, kind, mode=mode)
+        cert = certify(tube, system=system) if check else None
+        ctrl = STTController(tube, kappa=c.kappa, e_max=c.e_max, law=shape)
+        return Synthesis(spec, plan, tube, ctrl, cert, system)
+    w = spec.disturbance.bound if w_max is None else w_max
+    plan = plan or plan_for(spec, rule=rule, system=system)
     tube = build_tube(plan, kind, mode=mode)
-    cert = certify(tube) if check else None
-    ctrl = STTController(tube, kappa=spec.controller.kappa, e_max=spec.controller.e_max)
-    return Synthesis(spec, plan, tube, ctrl, cert)
+    law, scert = design_law(tube, system, period, w, c.law, c.kappa)
+    notes: list[str] = []
+    if not scert.certified and fit and scert.status != "refused":
+        found = _lengthen_transitions(spec, plan, kind, mode, rule, system, period, w)
+        if found is not None:
+            plan, tube, law, scert, note = found
+            notes.append(note)
+    cert = certify(tube, system=system) if check else None
+    ctrl = STTController(tube, kappa=law.kappa, e_max=c.e_max, law=law.shape, period=period)
+    return Synthesis(spec, plan, tube, ctrl, cert, system, scert, tuple(notes))
+
+
+def _lengthen_transitions(spec, plan, kind, mode, rule, system, period, w):
+    """The first longer Δ whose plan's tube certifies at the period (None: none does)."""
+    if not plan.detours:
+        return None
+    tried = {plan.delta}
+    for f in DELTA_FACTORS:
+        delta = spec.tube.delta * f
+        try:
+            longer = plan_for(spec.with_options(delta=delta), rule=rule, system=system)
+        except PlanError:
+            continue
+        if longer.delta in tried:  # the planner fell back to a Δ already tried
+            continue
+        tried.add(longer.delta)
+        tube = build_tube(longer, kind, mode=mode)
+        law, scert = design_law(tube, system, period, w, spec.controller.law, spec.controller.kappa)
+        if scert.certified:
+            before = float(kinematics(build_tube(plan, kind, mode=mode)).cdot.max())
+            after = float(kinematics(tube).cdot.max())
+            note = (
+                f"lengthened the transitions Δ from {plan.delta:g} s to {longer.delta:g} s "
+                f"(max tube speed {before:.3g} → {after:.3g}) so that h = {period:g} s certifies"
+            )
+            return longer, tube, law, scert, note
+    return None

@@ -88,7 +88,7 @@ class TubeKinematics:
     def windows(self, period: float, n_ticks: int):
         """Per tick window [k h, (k+1) h], k < n_ticks: (c_min, c_max, r_min, r_max, cdot, rdot, cddot)."""
         tau = self.tau
-        m = int(math.ceil(period / tau)) + 1  # cells a window can touch
+        m = math.ceil(period / tau) + 1  # cells a window can touch
         start = np.floor(np.arange(n_ticks) * period / tau + 1e-9).astype(int)
         need = start[-1] + m
         out = []
@@ -233,7 +233,8 @@ class SampledCertificate:
                 + "  ".join(f"x{i + 1}: {v:.3g}" for i, v in enumerate(self.u_peak))
                 + f"  (‖u‖ ≤ {self.u_peak_norm:.3g})"
             )
-        lines.append("  max|ċ|  " + "  ".join(f"x{i + 1}: {v:.3g}" for i, v in enumerate(self.max_tube_speed)))
+        speeds = "  ".join(f"x{i + 1}: {v:.3g}" for i, v in enumerate(self.max_tube_speed))
+        lines.append("  max|ċ|  " + speeds)
         return "\n".join(lines)
 
     def to_dict(self) -> dict:
@@ -453,7 +454,8 @@ def certify_sampled(
         )  # fmt: skip
 
     if system.bounds_on is None:
-        return result("refused", f"model {system.name!r} states no bounds of g and f; declare them in [system]")
+        why = f"model {system.name!r} states no bounds of g and f; declare them in [system]"
+        return result("refused", why)
     if np.any(win.r_min <= 0):
         return result("not certified", "the tube's width reaches 0")
     e_start = np.maximum(kin.e0 + 1e-12, _E_GRID[0])
@@ -471,9 +473,8 @@ def certify_sampled(
         i_, w_, cond = fail
         t_w = w_ * size * period
         what = "feedback cannot dominate the disturbance" if cond == "A" else "the held step overshoots"
-        return result(
-            "not certified", f"no invariant level ē < 1 for x{i_ + 1}: {what} (condition {cond}) near t={t_w:.2f} s"
-        )
+        why = f"no invariant level ē < 1 for x{i_ + 1}: {what} (condition {cond}) near t={t_w:.2f} s"
+        return result("not certified", why)
     ev = _evaluate(e_bar[None, :], win, system, law, period, w_max)  # the check that decides
     if not ev.ok.all():  # pragma: no cover - blocks bound their windows
         return result("not certified", "the final verification failed")
@@ -581,7 +582,8 @@ def _largest(pred, lo: float, hi: float, *, geometric: bool, scan: int = 16, bis
             a, best = m, c
         else:
             b = m
-    note = "" if monotone else f"also certified at larger values in the scan ({xs[first_bad:][ok[first_bad:]]})"
+    later = xs[first_bad:][np.asarray(ok[first_bad:])]
+    note = "" if monotone else f"also certified at larger values in the scan ({later})"
     return LimitResult(a, best, monotone, note)
 
 
@@ -653,7 +655,10 @@ def _held_step(system: ControlAffineSystem, substeps: int, w_fun=None):
     n = system.n
     t, h = ca.SX.sym("t"), ca.SX.sym("h")
     x, u, w = ca.SX.sym("x", n), ca.SX.sym("u", n), ca.SX.sym("w", n)
-    rhs = (lambda tt, xx: system.xdot(xx, u, w)) if w_fun is None else (lambda tt, xx: system.xdot(xx, u, w_fun(tt)))
+
+    def rhs(tt, xx):
+        return system.xdot(xx, u, w if w_fun is None else w_fun(tt))
+
     states = rk4_states(rhs, t, x, h, substeps)
     f = ca.Function("held_step", [t, x, u, w, h], [ca.horzcat(*states)])
     _STEP_CACHE[key] = (system, f, w_fun)  # keep the objects alive so their ids stay unique

@@ -293,7 +293,8 @@ def _van_der_pol_bounds(lo: np.ndarray, hi: np.ndarray) -> ModelBounds:
     """
     ax1 = np.maximum(np.abs(lo[..., 0]), np.abs(hi[..., 0]))
     ax2 = np.maximum(np.abs(lo[..., 1]), np.abs(hi[..., 1]))
-    x1sq_lo = np.where((lo[..., 0] <= 0) & (hi[..., 0] >= 0), 0.0, np.minimum(lo[..., 0] ** 2, hi[..., 0] ** 2))
+    spans_0 = (lo[..., 0] <= 0) & (hi[..., 0] >= 0)
+    x1sq_lo = np.where(spans_0, 0.0, np.minimum(lo[..., 0] ** 2, hi[..., 0] ** 2))
     one_minus = np.maximum(np.abs(1 - x1sq_lo), np.abs(1 - ax1**2))
     drift = np.stack([ax2, one_minus * ax2 + ax1], axis=-1)
     shape = drift.shape
