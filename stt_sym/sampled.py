@@ -385,7 +385,7 @@ def _search(e_start: np.ndarray, win: _Window, system, law, h, w_max):
         for i in range(n):
             cands = _E_GRID[_E_GRID >= e_bar[i] - 1e-15]
             if cands.size == 0:
-                return None, (i, 0, "B"), ""
+                return None, (i, 0, "B", -np.inf), ""
             # Coarse pass over every 16th candidate, then the fine ones just below the first pass.
             coarse = cands[::16]
             ev = _trial(e_bar, i, coarse, win, system, law, h, w_max)
@@ -394,7 +394,7 @@ def _search(e_start: np.ndarray, win: _Window, system, law, h, w_max):
             passing = np.flatnonzero(ev.ok[:, i])
             if passing.size == 0:
                 c = int(np.argmax(ev.margin[:, i]))
-                return None, (i, int(ev.where[c, i]), "A" if ev.cond[c, i] else "B"), ""
+                return None, (i, int(ev.where[c, i]), "A" if ev.cond[c, i] else "B", ev.margin[c, i]), ""
             p = int(passing[0]) * 16
             fine = cands[max(0, p - 15) : p + 1]
             ev = _trial(e_bar, i, fine, win, system, law, h, w_max)
@@ -403,7 +403,7 @@ def _search(e_start: np.ndarray, win: _Window, system, law, h, w_max):
             e_bar[i] = cands[passing[0]]
         if np.array_equal(e_bar, prev):
             return e_bar, None, ""
-    return None, (0, 0, "A"), ""  # pragma: no cover - monotone on a finite grid
+    return None, (0, 0, "A", -np.inf), ""  # pragma: no cover - monotone on a finite grid
 
 
 def certify_sampled(
@@ -467,10 +467,11 @@ def certify_sampled(
         e_bar, fail, refuse = _search(e_start, w_s, system, law, period, w_max)
         if refuse:
             return result("refused", refuse)
-        if e_bar is not None or size == 1:
+        # Finer blocks can only recover what merging lost: not a failure by a wide margin.
+        if e_bar is not None or size == 1 or fail[3] < -0.1:
             break
     if e_bar is None:
-        i_, w_, cond = fail
+        i_, w_, cond, _ = fail
         t_w = w_ * size * period
         what = "feedback cannot dominate the disturbance" if cond == "A" else "the held step overshoots"
         why = f"no invariant level ē < 1 for x{i_ + 1}: {what} (condition {cond}) near t={t_w:.2f} s"

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+from pathlib import Path
 
 import pytest
 
@@ -94,9 +95,15 @@ def test_bad_values_give_one_line_errors_naming_the_field(make, pattern):
             r"unknown key 'unsafe\[0\].low'; did you mean 'lo'",
         ),
         (lambda s: s.replace("delta = 4.0", 'delta = "big"'), r"tube.delta: expected a number, got 'big'"),
+        (lambda s: s.replace("kappa = 1.0", "period = -0.1"), r"controller.period=-0.1: expected"),
+        (lambda s: s.replace("kappa = 1.0", 'law = "fast"'), r"controller.law='fast': expected one of"),
         (
-            lambda s: s.replace("hi = [0.5, 0.5, 0.5]", "hi = [0.5, 0.5, 2.0]"),
-            r"initial: \[-0.5, 2\] in dimension 2 leaves the region",
+            lambda s: s.replace('model = "omni"', 'model = "omni"\ng_diag_min = 0.5'),
+            r"system: declared bounds need both g_diag_min and g_diag_max",
+        ),
+        (
+            lambda s: s.replace('model = "omni"', 'model = "omni"\ng_diag_min = 0\ng_diag_max = 1'),
+            r"system.g_diag_min=0: expected 0 < g_diag_min",
         ),
     ],
 )
@@ -104,6 +111,26 @@ def test_bad_files_give_one_line_errors(tmp_path, edit, pattern):
     with pytest.raises(SpecError, match=pattern) as info:
         load_spec(write(tmp_path, edit(PAPER_TOML)))
     assert "\n" not in str(info.value)
+
+
+def test_leaving_the_model_region_is_refused_by_the_planner_with_one_line(tmp_path):
+    # The spec itself knows no model (no import of stt_sym.systems); plan_for checks the region.
+    spec = load_spec(write(tmp_path, PAPER_TOML.replace("hi = [0.5, 0.5, 0.5]", "hi = [0.5, 0.5, 2.0]")))
+    with pytest.raises(SpecError, match=r"initial: \[-0.5, 2\] in dimension 2 leaves the region") as info:
+        plan_for(spec)
+    assert "\n" not in str(info.value)
+
+
+def test_spec_module_does_not_import_the_models():
+    # No spec ↔ systems cycle: spec.py imports nothing from stt_sym.systems, at any level.
+    import ast
+
+    import stt_sym.spec
+
+    tree = ast.parse(Path(stt_sym.spec.__file__).read_text(encoding="utf-8"))
+    names = [n.module for n in ast.walk(tree) if isinstance(n, ast.ImportFrom)]
+    names += [a.name for n in ast.walk(tree) if isinstance(n, ast.Import) for a in n.names]
+    assert not any(m and "systems" in m for m in names)
 
 
 def test_missing_file_is_a_spec_error(tmp_path):
