@@ -185,7 +185,7 @@ def cmd_check(args) -> int:
     print(cert.summary())
     if period is None:
         return EXIT_OK if cert.certified else EXIT_FAILED
-    from stt_sym.sampled import largest_disturbance, largest_period
+    from stt_sym.sampled import largest_disturbance, largest_period, scaled_family
 
     sc = syn.sampled
     print()
@@ -193,10 +193,10 @@ def cmd_check(args) -> int:
         print(f"planner: {note}")
     print(sc.summary())
     if sc.status != "refused":
-        # Limits for the law shape chosen at h (κ re-designed at each h), as the deployment would.
-        shape, k0 = syn.controller.law, spec.controller.kappa
-        lp = largest_period(syn.tube, syn.system, w, shape, kappa0=k0)
-        ld = largest_disturbance(syn.tube, syn.system, period, shape, kappa0=k0)
+        # Limits of the law chosen at h: over periods its κ scales as designed (κ h fixed).
+        law = syn.controller.law_spec
+        lp = largest_period(syn.tube, syn.system, w, scaled_family(law, period, spec.controller.kappa))
+        ld = largest_disturbance(syn.tube, syn.system, period, law)
         flag = {True: "", False: " (non-monotone)"}
         print(f"  largest certified period at w̄ = {w:g}: {lp.value:.4g} s{flag[lp.monotone]}")
         print(f"  largest certified w̄ at h = {period:g} s: {ld.value:.4g}{flag[ld.monotone]}")
@@ -316,9 +316,10 @@ def cmd_codegen(args) -> int:
     _, w = _period_args(args, spec)
     syn = synthesize(spec, kind=args.tube, mode=args.mode, rule=args.rule, period=args.step, w_max=w)
     if not syn.sampled.certified and not args.force:
-        from stt_sym.sampled import largest_period
+        from stt_sym.sampled import auto_family, largest_period
 
-        best = largest_period(syn.tube, syn.system, w, spec.controller.law, kappa0=spec.controller.kappa)
+        fam = auto_family(syn.tube, syn.system, spec.controller.kappa)
+        best = largest_period(syn.tube, syn.system, w, fam)
         limit = f"the largest certified step is {best.value:.4g} s" if best.value > 0 else "no step certifies"
         print(
             f"stt-sym: error: tick {args.step:g} s is not certified for {syn.label} with |w| <= {w:g} "

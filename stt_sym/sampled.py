@@ -48,11 +48,13 @@ __all__ = [
     "LimitResult",
     "SampledCertificate",
     "TubeKinematics",
+    "auto_family",
     "certify_sampled",
     "design_law",
     "kinematics",
     "largest_disturbance",
     "largest_period",
+    "scaled_family",
     "simulate_held",
 ]
 
@@ -278,8 +280,9 @@ def _phi(law: Law, k: np.ndarray, e_bar: np.ndarray) -> tuple[np.ndarray, np.nda
     ψ is convex on [0, 1) for both laws (the paper law's ψ = 4 atanh(e)/(1 - e²) is a power series
     with non-negative coefficients; the bounded law's ψ is linear there), so q is concave: its
     minimum over an interval is at an end, and every tangent line lies above it. The maximum is
-    bounded by the tangent at a point a near the stationary point (ψ'(a) ≈ 1/k, clipped to
-    [0, ē]): max q ≤ q(a) + max(q'(a)(0 - a), q'(a)(ē - a)), exact when a is the stationary point.
+    bounded by the tangent at any point a: max q ≤ q(a) + max(q'(a)(0 - a), q'(a)(ē - a)), exact
+    when a is the stationary point; the smaller of the bounds at the two table points that bracket
+    it (ψ'(a) = 1/k, a clipped to [0, ē]) is taken.
     """
     k = np.asarray(k, dtype=float)
     e_bar = np.broadcast_to(e_bar, k.shape)
@@ -288,10 +291,12 @@ def _phi(law: Law, k: np.ndarray, e_bar: np.ndarray) -> tuple[np.ndarray, np.nda
     if law.shape == "bounded":
         return np.maximum(0.0, q_end), q_min
     j = np.searchsorted(_PAPER_DPSI, 1.0 / np.maximum(k, 1e-300))
-    a = np.minimum(_PAPER_E[np.clip(j, 0, _PAPER_E.size - 1)], e_bar)
-    qa = a - k * law.psi(a)
-    slope = 1.0 - k * law.dpsi_max(a)
-    q_max = qa + np.maximum(slope * (0.0 - a), slope * (e_bar - a))
+    q_max = np.full(k.shape, np.inf)
+    for jj in (j - 1, j):  # the two table points around the stationary point: each bound holds
+        a = np.minimum(_PAPER_E[np.clip(jj, 0, _PAPER_E.size - 1)], e_bar)
+        qa = a - k * law.psi(a)
+        slope = 1.0 - k * law.dpsi_max(a)
+        q_max = np.minimum(q_max, qa + np.maximum(slope * (0.0 - a), slope * (e_bar - a)))
     return q_max, q_min
 
 
@@ -588,45 +593,68 @@ def _largest(pred, lo: float, hi: float, *, geometric: bool, scan: int = 16, bis
     return LimitResult(a, best, monotone, note)
 
 
+def scaled_family(law: Law, period: float, kappa0: float | None = None):
+    """h ↦ the law's shape with κ rescaled as designed at ``period`` (κ h fixed), for limit scans.
+
+    The designed gains are dead-beat multiples (κ ∝ 1/h); the paper law with its given κ
+    (``kappa0``) keeps κ. Used to scan periods with one certificate per h instead of a design.
+    """
+    if law.shape == "paper" and kappa0 is not None and law.kappa == kappa0:
+        return lambda h: [law]
+    return lambda h: [Law(law.shape, law.kappa * period / h, law.e_max)]
+
+
+def auto_family(tube: Tube, system: ControlAffineSystem, kappa0: float = 1.0, t_end: float | None = None):
+    """h ↦ [paper law with κ0, feedforward law at its dead-beat gain]: the cheap form of ``auto``."""
+    g_lo, g_hi = _gain_range(tube, system, t_end)
+    return lambda h: [Law("paper", kappa0), Law("feedforward", 2.0 / (h * (g_lo + g_hi)))]
+
+
+def _pred(tube, system, law, kappa0, t_end, h, w):
+    if isinstance(law, Law):
+        return certify_sampled(tube, system, h, w, law, t_end=t_end)
+    if callable(law):
+        cert = None
+        for cand in law(h):
+            cert = certify_sampled(tube, system, h, w, cand, t_end=t_end)
+            if cert.certified:
+                return cert
+        return cert
+    return design_law(tube, system, h, w, law, kappa0, t_end=t_end)[1]
+
+
 def largest_period(
     tube: Tube,
     system: ControlAffineSystem,
     w_max: float = 0.0,
-    law: Law | str = "auto",
+    law="auto",
     *,
     h_min: float = 1e-3,
     h_max: float = 0.5,
     kappa0: float = 1.0,
     t_end: float | None = None,
 ) -> LimitResult:
-    """Largest certified control period for w̄ (``law``: a fixed :class:`Law` or a shape to design)."""
+    """Largest certified control period for w̄.
 
-    def pred(h):
-        if isinstance(law, Law):
-            return certify_sampled(tube, system, h, w_max, law, t_end=t_end)
-        return design_law(tube, system, h, w_max, law, kappa0, t_end=t_end)[1]
-
-    return _largest(pred, h_min, h_max, geometric=True)
+    ``law``: a fixed :class:`Law`; a callable h ↦ candidate laws (certified when one is, e.g.
+    :func:`scaled_family`, :func:`auto_family`); or a shape name, designed at every h.
+    """
+    return _largest(lambda h: _pred(tube, system, law, kappa0, t_end, h, w_max), h_min, h_max, geometric=True)
 
 
 def largest_disturbance(
     tube: Tube,
     system: ControlAffineSystem,
     period: float,
-    law: Law | str = "auto",
+    law="auto",
     *,
     w_hi: float = 20.0,
     kappa0: float = 1.0,
     t_end: float | None = None,
 ) -> LimitResult:
-    """Largest certified disturbance bound w̄ for a control period h."""
-
-    def pred(w):
-        if isinstance(law, Law):
-            return certify_sampled(tube, system, period, w, law, t_end=t_end)
-        return design_law(tube, system, period, w, law, kappa0, t_end=t_end)[1]
-
-    return _largest(pred, 0.0, w_hi, geometric=False)
+    """Largest certified disturbance bound w̄ for a control period h (``law`` as for
+    :func:`largest_period`)."""
+    return _largest(lambda w: _pred(tube, system, law, kappa0, t_end, period, w), 0.0, w_hi, geometric=False)
 
 
 # --- held-input simulation with inter-sample checks ----------------------------------------------
