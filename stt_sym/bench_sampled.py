@@ -3,6 +3,7 @@
     python -m stt_sym.bench_sampled                 # timing of one certificate per tube kind
     python -m stt_sym.bench_sampled --table         # certified vs empirical largest period
     python -m stt_sym.bench_sampled --property 200  # random tasks: soundness and conservatism
+    python -m stt_sym.bench_sampled --robot         # certified periods / bounds, built-in tasks
 
 The empirical largest period is the largest h on a grid at which the held-input loop, with the
 law the certificate uses at that h and the bang-bang disturbances of :func:`simulate_held`
@@ -21,7 +22,15 @@ from stt_sym.control import Law
 from stt_sym.disturbances import disturbance_for
 from stt_sym.errors import SpecError
 from stt_sym.plan import plan_for
-from stt_sym.sampled import certify_sampled, design_law, kinematics, largest_period, simulate_held
+from stt_sym.sampled import (
+    auto_family,
+    certify_sampled,
+    design_law,
+    kinematics,
+    largest_disturbance,
+    largest_period,
+    simulate_held,
+)
 from stt_sym.spec import (
     Box,
     DisturbanceSettings,
@@ -29,6 +38,7 @@ from stt_sym.spec import (
     SystemSettings,
     TubeSettings,
     builtin_spec_path,
+    builtin_specs,
     load_spec,
 )
 from stt_sym.systems import system_for
@@ -96,6 +106,28 @@ def table() -> None:
                 ratio = f"{lp.value / emp:.2f}" if emp > 0 else "-"
                 mono = "" if lp.monotone else " (non-monotone)"
                 print(f"| {kind} | {label} | {w:g} | {lp.value:.4g}{mono} | {emp:g} | {ratio} |")
+
+
+def robot_table() -> None:
+    """Certified limits per built-in task and tube kind, for the law ``auto`` picks at each h."""
+    print("| task | tube | largest h, w̄ = 0 [s] | largest h, w̄ = 1 [s] | largest w̄ at 10 Hz | at 50 Hz |")
+    print("|---|---|---|---|---|---|")
+    for name in builtin_specs():
+        spec = load_spec(builtin_spec_path(name))
+        system = system_for(spec)
+        try:
+            plan = plan_for(spec, system=system)
+        except SpecError as exc:
+            print(f"| {name} | - | plan refused: {exc} | | | |")
+            continue
+        for kind in KINDS:
+            tube = build_tube(plan, kind)
+            fam = auto_family(tube, system, spec.controller.kappa)
+            h0 = largest_period(tube, system, 0.0, fam).value
+            h1 = largest_period(tube, system, 1.0, fam).value
+            w10 = largest_disturbance(tube, system, 0.1, fam).value
+            w50 = largest_disturbance(tube, system, 0.02, fam).value
+            print(f"| {name} | {tube.label} | {h0:.3g} | {h1:.3g} | {w10:.3g} | {w50:.3g} |")
 
 
 def random_task(rng: np.random.Generator) -> Spec | None:
@@ -193,12 +225,15 @@ def main(argv=None) -> int:
     p = argparse.ArgumentParser(prog="python -m stt_sym.bench_sampled", description=__doc__.splitlines()[0])
     p.add_argument("--table", action="store_true", help="case-study table of certified vs empirical h")
     p.add_argument("--property", type=int, metavar="N", help="property study over N random cases")
+    p.add_argument("--robot", action="store_true", help="certified limits on every built-in task")
     p.add_argument("--seed", type=int, default=0)
     args = p.parse_args(argv)
     if args.property:
         property_study(args.property, args.seed)
     elif args.table:
         table()
+    elif args.robot:
+        robot_table()
     else:
         timing()
     return 0
