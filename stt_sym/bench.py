@@ -44,7 +44,7 @@ def bench_plan_and_build(spec, repeat: int = 21) -> None:
 def _scipy_reference(spec, syn, t_end, rtol, atol, max_step):
     from scipy.integrate import solve_ivp
 
-    ctrl, tube, system = syn.controller, syn.tube, system_for(spec)
+    ctrl, tube, system = syn.controller, syn.tube, syn.system or system_for(spec)
     t, x, z, u, *_ = ctrl.symbols
     rhs = ca.Function("cl", [t, ca.vertcat(x, z)], [ca.vertcat(system.xdot(x, u), tube.rhs_expr(t, z))])
     jac = ca.Function(

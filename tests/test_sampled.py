@@ -208,6 +208,28 @@ def test_planner_lengthens_transitions_when_the_period_needs_slower_bends(paper_
     ).certified
 
 
+def test_declared_bounds_in_the_task_replace_the_models(tmp_path, closed):
+    from stt_sym import builtin_spec_path, load_spec
+
+    text = (
+        builtin_spec_path("paper_case")
+        .read_text()
+        .replace('model = "omni"', 'model = "omni"\ng_diag_min = 0.8\ng_diag_max = 1.0\ng_offdiag_max = 0.6')
+    )
+    text = text.replace("kappa = 1.0", 'kappa = 1.0\nperiod = 0.05\nlaw = "feedforward"')
+    path = tmp_path / "declared.toml"
+    path.write_text(text)
+    spec = load_spec(path)
+    system = system_for(spec)
+    mb = system.model_bounds(np.zeros(3), np.ones(3))
+    assert np.allclose(mb.g_diag_lo, 0.8) and np.allclose(mb.g_off, 0.6 * (1 - np.eye(3)))
+    syn = synthesize(spec, kind="closed-form", check=False, fit=False)
+    assert syn.period == 0.05 and syn.controller.law == "feedforward"
+    # Weaker stated bounds (|g_12| ≤ 0.6 everywhere instead of sin of the heading tube) cost level.
+    builtin = certify_sampled(closed, make_system("omni", 3), 0.05, 0.0, syn.controller.law_spec)
+    assert syn.sampled.status != "certified" or max(syn.sampled.e_bar) > max(builtin.e_bar)
+
+
 def test_python_tick_rejects_bad_steps(closed):
     ctrl = STTController(closed, period=0.1)
     for h in (float("nan"), float("inf"), -0.01, 0.1 * (1 + 1e-6)):
