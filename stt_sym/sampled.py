@@ -91,7 +91,8 @@ class TubeKinematics:
         """Per tick window [k h, (k+1) h], k < n_ticks: (c_min, c_max, r_min, r_max, cdot, rdot, cddot)."""
         tau = self.tau
         m = math.ceil(period / tau) + 1  # cells a window can touch
-        start = np.floor(np.arange(n_ticks) * period / tau + 1e-9).astype(int)
+        # Rounded down: a window may start in the cell before, never after (conservative).
+        start = np.maximum(np.floor(np.arange(n_ticks) * period / tau - 1e-9).astype(int), 0)
         need = start[-1] + m
         out = []
         for arr, red in (
@@ -314,8 +315,12 @@ class _Eval:
 def _evaluate(e_bar: np.ndarray, win: _Window, system, law: Law, h: float, w_max: float) -> _Eval:
     """Conditions (A), (B) for candidate levels ``e_bar`` (C, n) on every window (W, n)."""
     E = np.asarray(e_bar, dtype=float)[:, None, :]  # (C, 1, n)
+    # The box is inflated by a hair so that the state cannot leave it within a tick unseen (the
+    # first-exit argument of docs/design.md needs the invariant set strictly inside the box).
     box_lo = win.c_min[None] - E * win.r_max[None]
     box_hi = win.c_max[None] + E * win.r_max[None]
+    pad = 1e-9 * (1.0 + np.maximum(np.abs(box_lo), np.abs(box_hi)))
+    box_lo, box_hi = box_lo - pad, box_hi + pad
     mb = system.model_bounds(box_lo, box_hi)
     s_w = np.maximum(law.scale(win.r_min), law.scale(win.r_max))[None]  # (1, W, n)
     u_max = s_w * law.psi(E)  # (C, W, n)
@@ -345,7 +350,8 @@ def _evaluate(e_bar: np.ndarray, win: _Window, system, law: Law, h: float, w_max
     where = np.argmin(m, axis=1)  # (C, n)
     margin = np.take_along_axis(m, where[:, None, :], axis=1)[:, 0, :]
     cond = np.take_along_axis(m_a <= m_b, where[:, None, :], axis=1)[:, 0, :]
-    return _Eval(margin >= 0, margin, where, cond, u_max.max(axis=1), d.max(axis=1), refuse)
+    # 1e-12: floating-point slack of the few operations per margin (values of order 1).
+    return _Eval(margin >= 1e-12, margin, where, cond, u_max.max(axis=1), d.max(axis=1), refuse)
 
 
 def _grouped(win: _Window, groups: int) -> tuple[_Window, int]:
