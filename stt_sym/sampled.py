@@ -312,6 +312,29 @@ class _Eval:
     refuse: str
 
 
+_K_RES = 1e-4  # relative resolution of the gains k in the tabulated one-step bounds
+
+
+def _phi_windows(law: Law, k: np.ndarray, E: np.ndarray, *, up: bool) -> tuple[np.ndarray, np.ndarray]:
+    """_phi for k of shape (C, W, n), tabulated over the few distinct gains of each (C, n).
+
+    k is rounded on a log grid of relative step ``_K_RES`` towards the harder side (down for
+    condition (A), whose bound decreases in k; up for (B), whose bound also decreases in k, so
+    the lower bound of min q needs the larger k): the bounds stay sound, within 1e-4 of exact.
+    Falls back to the direct evaluation when the gains spread over many grid steps.
+    """
+    lk = np.log(np.maximum(k, 1e-300)) / _K_RES
+    idx = np.ceil(lk) if up else np.floor(lk)
+    base = idx.min(axis=1, keepdims=True)
+    off = (idx - base).astype(np.int64)
+    span = int(off.max()) + 1
+    if span > 256:
+        return _phi(law, k, np.broadcast_to(E, k.shape))
+    levels = np.exp((base + np.arange(span)[None, :, None]) * _K_RES)  # (C, span, n)
+    q_max, q_min = _phi(law, levels, np.broadcast_to(E, levels.shape))
+    return np.take_along_axis(q_max, off, axis=1), np.take_along_axis(q_min, off, axis=1)
+
+
 def _evaluate(e_bar: np.ndarray, win: _Window, system, law: Law, h: float, w_max: float) -> _Eval:
     """Conditions (A), (B) for candidate levels ``e_bar`` (C, n) on every window (W, n)."""
     E = np.asarray(e_bar, dtype=float)[:, None, :]  # (C, 1, n)
@@ -342,8 +365,8 @@ def _evaluate(e_bar: np.ndarray, win: _Window, system, law: Law, h: float, w_max
     k_lo = h * mb.g_diag_lo * gain_r.min(axis=0)[None]
     k_hi = h * mb.g_diag_hi * gain_r.max(axis=0)[None]
     delta = h * d / win.r_min[None]
-    q_max, _ = _phi(law, k_lo, E)
-    _, q_min = _phi(law, k_hi, E)
+    q_max, _ = _phi_windows(law, k_lo, E, up=False)
+    _, q_min = _phi_windows(law, k_hi, E, up=True)
     m_a = E - (q_max + delta)  # (A): max q + δ ≤ ē
     m_b = E - (delta - q_min)  # (B): min q - δ ≥ -ē
     m = np.minimum(m_a, m_b)
