@@ -26,6 +26,7 @@ from stt_sym.sampled import (
 )
 from stt_sym.spec import DisturbanceSettings
 from stt_sym.systems import ControlAffineSystem, constant_bounds, make_system, system_for
+from stt_sym.tubes import ClosedFormTube
 
 has_cc = shutil.which("cc") is not None or shutil.which("gcc") is not None
 #: RK4 (8 substeps) error of the simulated plant, far below the levels compared (≥ 1e-3 apart).
@@ -110,6 +111,30 @@ def test_tube_speed_bounds_hold_between_grid_points(safe_plan, kind):
     dlo = np.asarray(f(ts[None, :], np.zeros((0, ts.size)))[1].full()).T
     cell = np.minimum((ts / kin.tau).astype(int), kin.cdot.shape[0] - 1)
     assert np.all(np.abs(dlo) <= kin.cdot[cell] + 1e-9)
+
+
+class _BreathingTube(ClosedFormTube):
+    """The closed-form tube with a width that varies in time (r and ṙ enter the certificate)."""
+
+    kind = "breathing"
+
+    def _upper(self, t, z):
+        lo = self._lower(t, z)
+        return lo + ca.DM(self.width) * (1.0 + 0.25 * ca.sin(0.5 * t) ** 2)
+
+
+def test_a_tube_of_varying_width_is_certified_soundly(paper_spec, safe_plan, omni):
+    tube = _BreathingTube(safe_plan)
+    kin = kinematics(tube)
+    assert kin.rdot.max() > 0.01  # the width really moves
+    for h, w in ((0.02, 0.5), (0.05, 1.0), (0.1, 1.0)):
+        law, cert = design_law(tube, omni, h, w)
+        assert cert.certified or h > 0.02, cert.reason  # 50 Hz certifies; slower ticks may not
+        if not cert.certified:
+            continue
+        for d in ("outward", "greedy"):
+            run = simulate_held(paper_spec, tube, law, omni, h, w_max=w, disturbance=d)
+            assert run.satisfied and np.all(run.max_abs_e <= np.array(cert.e_bar) + RK4_TOL), (h, w, d)
 
 
 def test_paper_law_certificate_brackets_the_measured_divergence(paper_spec, closed, omni):
