@@ -289,7 +289,7 @@ def _phi(law: Law, k: np.ndarray, e_bar: np.ndarray) -> tuple[np.ndarray, np.nda
     e_bar = np.broadcast_to(e_bar, k.shape)
     q_end = e_bar - k * law.psi(e_bar)
     q_min = np.minimum(0.0, q_end)
-    if law.shape == "bounded":
+    if law.shape != "paper":  # ψ(e) = e: q is linear, its maximum is at an end
         return np.maximum(0.0, q_end), q_min
     j = np.searchsorted(_PAPER_DPSI, 1.0 / np.maximum(k, 1e-300))
     q_max = np.full(k.shape, np.inf)
@@ -409,8 +409,10 @@ def _trial(e_bar, i, cands, win, system, law, h, w_max) -> _Eval:
 def _search(e_start: np.ndarray, win: _Window, system, law, h, w_max):
     """Least fixed point of "each dimension's smallest passing level given the others" on _E_GRID.
 
-    Returns (levels, None) or (None, (dimension, window, condition)) for the first dimension that
-    has no passing level. The levels only ever grow, so the iteration ends on the finite grid.
+    Returns (levels, None, "") or (None, (dimension, window, condition, margin), "") for the first
+    dimension that has no passing level, or (None, None, reason) to refuse. The levels only ever
+    grow, so the iteration ends on the finite grid. Soundness does not rest on this search: the
+    levels it returns are verified on every window by the caller.
     """
     e_bar = e_start.copy()
     n = e_bar.size
