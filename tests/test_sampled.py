@@ -58,7 +58,7 @@ def test_law_magnitude_is_the_symbolic_law(shape):
     assert np.all(np.sign(u_num) == -np.sign(e))
 
 
-@pytest.mark.parametrize("shape", ["paper", "bounded"])
+@pytest.mark.parametrize("shape", ["paper", "bounded", "feedforward"])
 def test_phi_bounds_the_one_step_map_over_the_whole_interval(shape):
     rng = np.random.default_rng(1)
     law = Law(shape)
