@@ -8,7 +8,7 @@
 The empirical largest period is the largest h on a grid at which the held-input loop, with the
 law the certificate uses at that h and the bang-bang disturbances of :func:`simulate_held`
 (outward and one-step greedy), stays strictly inside the tube and meets the task. Timings depend
-on the machine's load; the ratios between rows are what carries over.
+on the machine's load; the CPU-time column (process time) is less sensitive to it.
 """
 
 from __future__ import annotations
@@ -53,7 +53,7 @@ def timing(repeats: int = 5) -> None:
     plan = plan_for(spec, system=system)
     print(
         f"{'tube':<12s} {'h':>6s} {'w̄':>4s} {'law':<12s} {'status':<14s} "
-        f"{'kinematics':>10s} {'cert. [ms]':>10s}"
+        f"{'kinematics':>10s} {'cert. [ms]':>10s} {'cpu [ms]':>8s}"
     )
     for kind in KINDS:
         tube = build_tube(plan, kind)
@@ -61,13 +61,15 @@ def timing(repeats: int = 5) -> None:
         kinematics(tube)
         kin_ms = 1e3 * (time.perf_counter() - c0)
         for h, w, law in ((0.01, 0.0, Law("paper", 1.0)), (0.1, 1.0, Law("feedforward", 10.65))):
-            times = []
+            times, cpu = [], []
             for _ in range(repeats):
+                p0 = time.process_time()
                 cert = certify_sampled(tube, system, h, w, law)
+                cpu.append(time.process_time() - p0)
                 times.append(cert.time_s)
             print(
                 f"{kind:<12s} {h:>6g} {w:>4g} {law.shape:<12s} {cert.status:<14s} {kin_ms:>8.0f}ms "
-                f"{1e3 * np.median(times):>10.1f}"
+                f"{1e3 * np.median(times):>10.1f} {1e3 * np.median(cpu):>8.1f}"
             )
 
 
