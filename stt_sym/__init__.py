@@ -3,6 +3,7 @@
 Data flow (one module per stage)::
 
     spec.Spec ─▶ plan.plan_for ─▶ tubes.build_tube ─▶ certify.certify
+                                        ├─▶ sampled.certify_sampled (a control period h)
                                         └─▶ control.STTController ─▶ simulate.simulate / codegen
 """
 
@@ -11,6 +12,7 @@ from stt_sym.control import STTController
 from stt_sym.errors import PlanError, SpecError
 from stt_sym.pipeline import Synthesis, synthesize
 from stt_sym.plan import Plan, plan_for
+from stt_sym.sampled import SampledCertificate, certify_sampled
 from stt_sym.simulate import SimulationResult, simulate
 from stt_sym.spec import Box, Spec, builtin_spec_path, load_spec, spec_from_dict
 from stt_sym.systems import ControlAffineSystem, make_system
@@ -25,6 +27,7 @@ __all__ = [
     "Plan",
     "PlanError",
     "STTController",
+    "SampledCertificate",
     "SimulationResult",
     "Spec",
     "SpecError",
@@ -33,6 +36,7 @@ __all__ = [
     "build_tube",
     "builtin_spec_path",
     "certify",
+    "certify_sampled",
     "load_spec",
     "make_system",
     "plan_for",
