@@ -362,7 +362,8 @@ def cmd_derivatives(args) -> int:
     if args.points < 1:
         raise SpecError(f"--points={args.points}: expected a positive number of points")
     # The closed forms checked are the paper law's: derive in continuous time even with a period.
-    spec = dataclasses.replace(spec, controller=dataclasses.replace(spec.controller, period=None, law="paper"))
+    continuous = dataclasses.replace(spec.controller, period=None, law="paper")
+    spec = dataclasses.replace(spec, controller=continuous)
     syn = synthesize(spec, kind=args.tube, mode=args.mode, rule=args.rule, check=False)
     report = check_derivatives(syn, points=args.points, seed=args.seed)
     print(report.summary())
