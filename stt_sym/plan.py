@@ -3,17 +3,17 @@
 Pure numbers, no CasADi (the geometry is evaluated through :mod:`stt_sym.geometry` with NumPy).
 For each obstacle U^(j) the plan computes
 
-* the per-dimension intersection intervals I_i in closed form (DESIGN §2.3),
+* the per-dimension intersection intervals I_i in closed form (docs/design.md §2.3),
 * [t_lower, t_upper] = ∩_i I_i (paper eq. (time_bounds)); empty means no detour is needed,
 * the *detour*: dimension k, side M ∈ {L, U}, level ψ (the value of γ_L,k on the hold) and the
   times t1 < t_on ≤ t_off < t2 of the transitions and the hold.
 
-The default *safe* dimension rule (DESIGN §2.4) holds dimension k clear of U over
+The default *safe* dimension rule (docs/design.md §2.4) holds dimension k clear of U over
 J_k = ∩_{i≠k} I_i, the whole time every other dimension overlaps U. The paper's argmax/argmin rule
 (eq. (argmin_argmax)) is selectable with ``rule="paper"``; it holds only over [t_lower, t_upper] and
 is shown to fail on the paper's own case study (paper/NOTES.md).
 
-Detours interact (DESIGN §2.6), so the safe rule searches over the alternatives (eligible
+Detours interact (docs/design.md §2.6), so the safe rule searches over the alternatives (eligible
 dimensions, sides, a shorter Δ, merging holds of one dimension) and keeps the first combination
 whose *combined* closed-form tube keeps clear of every obstacle.
 """
@@ -89,7 +89,7 @@ def signed_gap(lo, hi, u_lo, u_hi):
 def overlap_interval(
     s_lo: float, t_lo: float, w: float, u_lo: float, u_hi: float, t_c: float
 ) -> Interval | None:
-    """Closed-form I = {t ∈ [0, t_c] : ρ(t) < u_hi and ρ(t) + w > u_lo} (DESIGN §2.3).
+    """Closed-form I = {t ∈ [0, t_c] : ρ(t) < u_hi and ρ(t) + w > u_lo} (docs/design.md §2.3).
 
     ρ = s_lo + (t_lo - s_lo) r(t) is monotone in t, so I is an interval whose ends are the times
     at which ρ crosses the levels u_lo - w and u_hi, obtained from the inverse warp. The returned
@@ -146,7 +146,7 @@ class Plan:
         return [geo.rho(t, self.s_lo[i], self.t_lo[i], self.spec.t_c, ops) for i in range(self.n)]
 
     def closed_form_lower(self, t, ops=geo.NUMPY):
-        """γ_L,i(t) of the closed-form tube (DESIGN §2.8): ρ_k + Σ b_j (ψ_j - ρ_k) per dimension."""
+        """γ_L,i(t) of the closed-form tube (docs/design.md §2.8): ρ_k + Σ b_j (ψ_j - ρ_k) per dimension."""
         lower = self.rho(t, ops)
         for d in self.detours:
             r = lower[d.dim]
@@ -219,18 +219,15 @@ class Plan:
 def _analyse(spec: Spec, j: int, s_lo, t_lo, w, d_u, delta) -> ObstacleAnalysis:
     u = spec.unsafe[j]
     n, t_c = spec.n, spec.t_c
-    inflate = [0.0 if np.isinf(u.lo[i]) else d_u for i in range(n)]
-    ivs = tuple(
-        overlap_interval(s_lo[i], t_lo[i], w[i], u.lo[i] - inflate[i], u.hi[i] + inflate[i], t_c)
-        for i in range(n)
-    )
+    # d_U inflates every finite face; an infinite one stays infinite (a half-space keeps its face).
+    ivs = tuple(overlap_interval(s_lo[i], t_lo[i], w[i], u.lo[i] - d_u, u.hi[i] + d_u, t_c) for i in range(n))
     window = _intersect(ivs)
     holds: list[Interval | None] = []
     eligible = []
     for k in range(n):
         jk = _intersect([ivs[i] for i in range(n) if i != k]) if n > 1 else (0.0, t_c)
         holds.append(jk)
-        bounded = np.isfinite(u.lo[k]) and np.isfinite(u.hi[k])
+        bounded = np.isfinite(u.lo[k]) or np.isfinite(u.hi[k])  # at least one face to pass
         if window is not None and bounded and jk is not None and jk[0] >= delta and jk[1] <= t_c - delta:
             eligible.append(k)
     paper_dim = None
@@ -251,7 +248,7 @@ def _level(spec: Spec, j: int, k: int, side: str, w) -> float:
 
 def _candidate(spec, a: ObstacleAnalysis, k, side, hold, delta, s_lo, t_lo, w, region):
     psi = _level(spec, a.index, k, side, w)
-    if not (region[0][k] < psi and psi + w[k] < region[1][k]):
+    if not np.isfinite(psi) or not (region[0][k] < psi and psi + w[k] < region[1][k]):
         return None
     d = Detour((a.index,), k, side, psi, hold[0] - delta, hold[0], hold[1], hold[1] + delta)
     r = [geo.rho(t, s_lo[k], t_lo[k], spec.t_c) for t in (d.t1, d.t_on, d.t_off, d.t2)]
@@ -307,7 +304,7 @@ def _clearance(plan_like: Plan, spec: Spec, t: np.ndarray) -> tuple[float, list[
 
 
 def plan_for(spec: Spec, *, rule: str | None = None, system: ControlAffineSystem | None = None) -> Plan:
-    """Plan the detours of a task (DESIGN §2.3–2.6).
+    """Plan the detours of a task (docs/design.md §2.3–2.6).
 
     Parameters
     ----------
@@ -360,12 +357,12 @@ def plan_for(spec: Spec, *, rule: str | None = None, system: ControlAffineSystem
             ]
             if not cands:
                 last_failure = PlanError(
-                    f"unsafe[{a.index}]: no dimension can hold the tube clear of it with Δ={delta:g} s "
+                    f"U{a.index + 1}: no dimension can hold the tube clear of it with Δ={delta:g} s "
                     f"(every other dimension overlaps it during the hold window, or the window leaves "
                     f"no room Δ inside (0, t_c)); expected a dimension in which it can be passed"
                 )
                 break
-            # Prefer the shortest hold window, then the smaller displacement (DESIGN §2.4–2.5).
+            # Prefer the shortest hold window, then the smaller displacement (docs/design.md §2.4–2.5).
             cands.sort(key=lambda c: (c[1].t_off - c[1].t_on, c[0]))
             options.append(cands)
         else:
@@ -376,7 +373,7 @@ def plan_for(spec: Spec, *, rule: str | None = None, system: ControlAffineSystem
                 if detours is None:
                     a, b, k = conflict
                     last_failure = PlanError(
-                        f"unsafe[{a[0]}] and unsafe[{b[0]}]: detours in dimension {k} overlap in time "
+                        f"U{a[0] + 1} and U{b[0] + 1}: detours in x{k + 1} overlap in time "
                         f"on opposite sides and cannot be merged; expected holds separated by 2Δ="
                         f"{2 * delta:g} s"
                     )
@@ -392,14 +389,31 @@ def plan_for(spec: Spec, *, rule: str | None = None, system: ControlAffineSystem
                 gap, bad = _clearance(candidate, spec, _grid(spec, detours))
                 candidate = dataclasses.replace(candidate, clearance=gap)
                 best_gap = max(best_gap, gap)
-                if rule == "paper" or not bad:
+                if rule == "paper":
                     return candidate
+                if not bad:
+                    # The search grid can step over a fast bend: the sound certifier decides.
+                    bad = _uncertified_obstacles(candidate, system)
+                    if not bad:
+                        return candidate
                 last_failure = PlanError(
                     "no combination of detours keeps the tube clear of "
-                    + ", ".join(f"unsafe[{j}]" for j in bad)
+                    + ", ".join(f"U{j + 1}" for j in bad)
                     + f" (best clearance {best_gap:.3g}); expected obstacles the tube can pass one at a time"
                 )
     raise last_failure or PlanError("no avoidance plan found")  # every path above records a reason
+
+
+def _uncertified_obstacles(plan: Plan, system) -> list[int]:
+    """Obstacles the combined closed-form tube of ``plan`` is not proven to avoid ([] if none)."""
+    from stt_sym.certify import certify
+    from stt_sym.tubes import build_tube
+
+    cert = certify(build_tube(plan, "closed-form"), system=system)
+    if cert.certified:
+        return []
+    hit = [int(k[1:]) - 1 for k in cert.extras.get("intersected", {})]
+    return hit or list(range(len(plan.spec.unsafe)))
 
 
 def _ranked_product(options, limit: int = 4096):
