@@ -80,6 +80,8 @@ class TubeKinematics:
     cdot: np.ndarray
     rdot: np.ndarray
     cddot: np.ndarray
+    cdot_lo: np.ndarray
+    cdot_hi: np.ndarray
     e0: np.ndarray
     build_time_s: float
 
@@ -88,7 +90,7 @@ class TubeKinematics:
         return float(self.t[1] - self.t[0])
 
     def windows(self, period: float, n_ticks: int):
-        """Per tick window [k h, (k+1) h], k < n_ticks: (c_min, c_max, r_min, r_max, cdot, rdot, cddot)."""
+        """Per tick window [k h, (k+1) h], k < n_ticks: the fields of :class:`_Window`."""
         tau = self.tau
         m = math.ceil(period / tau) + 1  # cells a window can touch
         # Rounded down: a window may start in the cell before, never after (conservative).
@@ -103,6 +105,8 @@ class TubeKinematics:
             (self.cdot, np.max),
             (self.rdot, np.max),
             (self.cddot, np.max),
+            (self.cdot_lo, np.min),
+            (self.cdot_hi, np.max),
         ):
             if need > arr.shape[0]:  # past the grid the tube is at rest: repeat the last cell
                 arr = np.vstack([arr, np.repeat(arr[-1:], need - arr.shape[0], axis=0)])
@@ -126,13 +130,77 @@ def _flow_function(tube: Tube) -> ca.Function:
     return ca.Function("tube_kin", [t, z], [c, r, cd, rd, along(cd), along(rd)])
 
 
-def kinematics(tube: Tube, t_end: float | None = None) -> TubeKinematics:
-    """Sound per-cell bounds of the tube's centre, half-width and speeds (cached per tube).
+def _cell_enclosures(tube: Tube, a: np.ndarray, b: np.ndarray, depth: int = 0):
+    """Interval enclosures of (c, r, ċ, ṙ, c̈, r̈) over every cell [a_i, b_i], six (lo, hi) pairs (n, N).
 
-    The grid spacing τ is an eighth of the tube's shortest time scale (v, δt), at most t_end/2e4.
-    On a cell [a, b] a function with |φ̇| ≤ L lies within (φ(a)+φ(b))/2 ± L τ/2; L for ċ, ṙ is the
-    larger end value of |ċ| plus τ/2 times twice the largest |c̈| at the cell and its neighbours
-    (the rule of :mod:`stt_sym.certify`, sound while τ resolves the tube's features).
+    The natural interval extension of the CasADi expressions (:mod:`stt_sym.intervals`) with
+    t ranging over the cell and, for adaptive tubes, z over a Picard enclosure of the tube ODE's
+    solution from the integrated z(a) (the certifier's construction, :mod:`stt_sym.certify`);
+    c, r and ṙ are also enclosed in mean-value form (value at the midpoint ± half the cell times
+    the derivative's enclosure) and the two are intersected. Cells whose Picard iteration does
+    not close are split in four, up to 8 levels; what still does not close is the whole line.
+    """
+    from stt_sym.certify import _PICARD_ITERATIONS, Z_TOLERANCE
+    from stt_sym.intervals import IntervalFunction, hull, mul_rows, picard, widen
+
+    n_cells = a.size
+    fun = _interval_flow(tube)
+    mid = 0.5 * (a + b)
+    ok = np.ones(n_cells, dtype=bool)
+    if tube.nz:
+        t, z = ca.SX.sym("t"), ca.SX.sym("z", tube.nz)
+        rhs = IntervalFunction(ca.Function("tube_rhs_box", [t, z], [tube.rhs_expr(t, z)]))
+        times = np.unique(np.concatenate([a, mid, b]))
+        zs = tube.integrate_z(np.concatenate([[0.0], times]) if times[0] > 0 else times).T[:, -times.size :]
+        za, zm, zb = (zs[:, np.searchsorted(times, x)] for x in (a, mid, b))
+        pad_a = Z_TOLERANCE * (1 + np.abs(za))
+        za_box = widen(za - pad_a, za + pad_a)
+        guess = hull(hull(za_box, (zm, zm)), (zb, zb))
+        pad = Z_TOLERANCE * (1 + np.abs(guess[0]))
+        z_box, ok = picard(rhs, a, b, za_box, (guess[0] - pad, guess[1] + pad), iterations=_PICARD_ITERATIONS)
+        z_mid = (zm, zm)
+    else:
+        z_box = z_mid = (np.zeros((0, n_cells)), np.zeros((0, n_cells)))
+    out = list(fun(widen(a, b), z_box))
+    if not tube.nz:  # mean-value form at the exact midpoint (z is exact there only without ODE)
+        at_mid = fun(widen(mid, mid), z_mid)
+        half = (-0.5 * (b - a), 0.5 * (b - a))
+        for j, dj in ((0, 2), (1, 3), (3, 5)):  # c via ċ, r via ṙ, ṙ via r̈
+            inc = mul_rows(out[dj], half)
+            mv = widen(at_mid[j][0] + inc[0], at_mid[j][1] + inc[1], 2)
+            out[j] = (np.maximum(out[j][0], mv[0]), np.minimum(out[j][1], mv[1]))
+    bad = np.flatnonzero(~ok)
+    if bad.size:
+        if depth >= 8:
+            for j in range(6):
+                out[j][0][:, bad], out[j][1][:, bad] = -np.inf, np.inf
+        else:
+            edges = a[bad, None] + (b[bad] - a[bad])[:, None] * np.linspace(0, 1, 5)[None, :]
+            sub = _cell_enclosures(tube, edges[:, :-1].ravel(), edges[:, 1:].ravel(), depth + 1)
+            for j in range(6):
+                lo = sub[j][0].reshape(-1, bad.size, 4).min(axis=2)
+                hi = sub[j][1].reshape(-1, bad.size, 4).max(axis=2)
+                out[j][0][:, bad], out[j][1][:, bad] = lo, hi
+    return out
+
+
+_IFUN_CACHE: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()
+
+
+def _interval_flow(tube: Tube):
+    from stt_sym.intervals import IntervalFunction
+
+    if tube not in _IFUN_CACHE:
+        _IFUN_CACHE[tube] = IntervalFunction(_flow_function(tube))
+    return _IFUN_CACHE[tube]
+
+
+def kinematics(tube: Tube, t_end: float | None = None) -> TubeKinematics:
+    """Proven per-cell bounds of the tube's centre, half-width and speeds (cached per tube).
+
+    The grid spacing τ is an eighth of the tube's shortest time scale (v, δt), at most 0.02 s:
+    small cells keep the interval enclosures (:func:`_cell_enclosures`) tight. Every bound holds
+    over its whole cell, so a window's bound is the extreme over the cells it touches.
     """
     spec = tube.plan.spec
     t_end = float(t_end if t_end is not None else spec.simulation.horizon * spec.t_c)
@@ -145,35 +213,25 @@ def kinematics(tube: Tube, t_end: float | None = None) -> TubeKinematics:
     t_cover = t_end + 1.0  # ticks may end past t_end (n_ticks = round(t_end/h)); beyond, at rest
     n_cells = int(min(max(math.ceil(t_cover / (scale / 8)), math.ceil(t_cover / 0.02)), 400_000))
     ts = np.linspace(0.0, t_cover, n_cells + 1)
-    zs = tube.integrate_z(ts) if tube.nz else np.zeros((ts.size, 0))
-    f = _flow_function(tube).map(ts.size)
-    c, r, cd, rd, cdd, rdd = (np.asarray(a.full()).T for a in f(ts[None, :], zs.T))
-    tau = ts[1] - ts[0]
+    c, r, cd, rd, cdd, _ = _cell_enclosures(tube, ts[:-1], ts[1:])
+    if type(tube)._upper is Tube._upper:  # γ_U = γ_L + w by construction: r = w/2, ṙ = 0 exactly
+        half_w = np.broadcast_to(0.5 * np.asarray(tube.width, dtype=float)[:, None], r[0].shape)
+        r, rd = (half_w, half_w), (0.0 * half_w, 0.0 * half_w)
 
-    def cell_max(dd):  # twice the largest sample at the cell and its neighbours
-        dd = np.abs(dd)
-        pad = np.vstack([dd[:1], dd, dd[-1:]])
-        return 2.0 * np.maximum.reduce([pad[:-3], pad[1:-2], pad[2:-1], pad[3:]])
+    def mag(iv):  # sup |.| over the cell (inf where no enclosure closed)
+        return np.maximum(np.abs(iv[0]), np.abs(iv[1])).T
 
-    def speed(d, dd):
-        d = np.abs(d)
-        return np.maximum(d[:-1], d[1:]) + 0.5 * tau * cell_max(dd)
+    def ends(iv):
+        return iv[0].T, iv[1].T
 
-    cdot, rdot = speed(cd, cdd), speed(rd, rdd)
-    mid_c, mid_r = 0.5 * (c[:-1] + c[1:]), 0.5 * (r[:-1] + r[1:])
-    x0 = spec.x0_array
-    e0 = np.abs((x0 - c[0]) / r[0])
+    c_min, c_max = ends(c)
+    r_min, r_max = ends(r)
+    z0 = np.asarray(tube.z0, dtype=float)
+    lo0, up0 = (np.asarray(v).ravel() for v in tube.bounds(0.0, z0))
+    e0 = np.abs((spec.x0_array - 0.5 * (lo0 + up0)) / (0.5 * (up0 - lo0)))
+    cd_lo, cd_hi = ends(cd)
     kin = TubeKinematics(
-        ts,
-        mid_c - 0.5 * tau * cdot,
-        mid_c + 0.5 * tau * cdot,
-        mid_r - 0.5 * tau * rdot,
-        mid_r + 0.5 * tau * rdot,
-        cdot,
-        rdot,
-        cell_max(cdd),
-        e0,
-        time.perf_counter() - c0,
+        ts, c_min, c_max, r_min, r_max, mag(cd), mag(rd), mag(cdd), cd_lo, cd_hi, e0, time.perf_counter() - c0
     )
     _KIN_CACHE[tube] = kin
     return kin
@@ -269,6 +327,8 @@ class _Window:
     cdot: np.ndarray
     rdot: np.ndarray
     cddot: np.ndarray
+    cdot_lo: np.ndarray
+    cdot_hi: np.ndarray
 
 
 _PAPER_E = np.linspace(0.0, 0.99999, 20001)
@@ -351,7 +411,9 @@ def _evaluate(e_bar: np.ndarray, win: _Window, system, law: Law, h: float, w_max
         # u = ċ(t_k) - feedback: g_ii ċ_i(t_k) - ċ_i(t) = (g_ii - 1) ċ_i(t_k) + (ċ_i(t_k) - ċ_i(t)).
         u_max = u_max + win.cdot[None]
         gain_err = np.maximum(1.0 - mb.g_diag_lo, mb.g_diag_hi - 1.0)
-        chase = gain_err * win.cdot[None] + h * win.cddot[None]
+        # |ċ_i(t_k) - ċ_i(t)| ≤ min(h max|c̈_i|, max ċ_i - min ċ_i) over the window.
+        spread = np.minimum(h * win.cddot, win.cdot_hi - win.cdot_lo)
+        chase = gain_err * win.cdot[None] + spread[None]
     else:
         chase = win.cdot[None]
     coupling = np.einsum("cwij,cwj->cwi", mb.g_off, u_max)
@@ -396,6 +458,8 @@ def _grouped(win: _Window, groups: int) -> tuple[_Window, int]:
         "cdot": np.maximum,
         "rdot": np.maximum,
         "cddot": np.maximum,
+        "cdot_lo": np.minimum,
+        "cdot_hi": np.maximum,
     }
     return _Window(**{k: f.reduceat(getattr(win, k), idx, axis=0) for k, f in red.items()}), size
 
