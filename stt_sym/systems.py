@@ -217,9 +217,11 @@ def _omni_bounds(lo: np.ndarray, hi: np.ndarray) -> ModelBounds:
     """
     a, b = lo[..., 2], hi[..., 2]
     inside = (a > -np.pi / 2) & (b < np.pi / 2)
-    cos_lo = np.where(inside, np.minimum(np.cos(a), np.cos(b)), -1.0)
-    cos_hi = np.where((a <= 0) & (b >= 0), 1.0, np.maximum(np.cos(a), np.cos(b)))
-    sin_max = np.where(inside, np.maximum(np.abs(np.sin(a)), np.abs(np.sin(b))), 1.0)
+    with np.errstate(invalid="ignore"):  # unbounded boxes: cos(±inf) is NaN, masked below
+        cos_a, cos_b, sin_a, sin_b = np.cos(a), np.cos(b), np.abs(np.sin(a)), np.abs(np.sin(b))
+    cos_lo = np.where(inside, np.minimum(cos_a, cos_b), -1.0)
+    cos_hi = np.where(~inside, 1.0, np.where((a <= 0) & (b >= 0), 1.0, np.maximum(cos_a, cos_b)))
+    sin_max = np.where(inside, np.maximum(sin_a, sin_b), 1.0)
     ones = np.ones_like(a)
     g_lo = np.stack([cos_lo, cos_lo, ones], axis=-1)
     g_hi = np.stack([cos_hi, cos_hi, ones], axis=-1)

@@ -219,18 +219,17 @@ def test_a_users_system_is_planned_certified_simulated_and_exported(tmp_path):
     assert np.allclose(step(0.0, x, u, 0.05).full().ravel(), ref, rtol=0, atol=1e-14)
 
 
-def test_planner_lengthens_transitions_when_the_period_needs_slower_bends(paper_spec):
-    syn = synthesize(paper_spec, kind="closed-form", period=0.11, w_max=1.0, check=False)
-    # Δ = 4 s certifies up to h ≈ 0.10 s at w̄ = 1 (the bend's 2.76 m/s); Δ = 5 s bends slower.
+def test_planner_lengthens_transitions_when_the_period_needs_slower_bends(paper_spec, closed, omni):
+    from stt_sym.sampled import auto_family
+
+    # Just beyond the largest period the task's Δ certifies (its bend's speed is the limit) ...
+    limit = largest_period(closed, omni, 1.0, auto_family(closed, omni)).value
+    h = 1.05 * limit
+    syn = synthesize(paper_spec, kind="closed-form", period=h, w_max=1.0, check=False)
+    # ... a longer Δ (slower bends) certifies, and the synthesis says so.
     assert syn.sampled.certified and syn.plan.delta > paper_spec.tube.delta
     assert len(syn.notes) == 1 and "lengthened the transitions" in syn.notes[0]
-    assert not certify_sampled(
-        build_tube(synthesize(paper_spec, kind="closed-form", check=False).plan, "closed-form"),
-        syn.system,
-        0.11,
-        1.0,
-        syn.controller.law_spec,
-    ).certified
+    assert not certify_sampled(closed, omni, h, 1.0, syn.controller.law_spec).certified
 
 
 def test_declared_bounds_in_the_task_replace_the_models(tmp_path, closed):
