@@ -22,9 +22,10 @@ Lipschitz margin. The coupling (|u_j|max and the box where g and f are bounded d
 fixed point in ē, searched from below; whatever the search finds is verified once more, and only
 that verification decides.
 
-The tube's motion max|ċ|, max|ṙ| per window comes from a fine grid (spacing below the tube's own
-time scales v and δt) with a per-cell second-derivative margin, the same rule as the tube
-certificate (:mod:`stt_sym.certify`).
+The tube's motion (c, r, max|ċ|, max|ṙ|, max|c̈| per window) comes from interval enclosures of
+the tube's CasADi expressions over the cells of a fine grid (:mod:`stt_sym.intervals`; Picard
+enclosures of z for adaptive tubes, as in :mod:`stt_sym.certify`), so every bound holds over the
+whole window, not only at samples.
 """
 
 from __future__ import annotations
