@@ -109,15 +109,30 @@ def _progress_bar(total_label: str, enabled: bool):
     )
 
 
-def _run_one(spec: Spec, kind: str | None, mode: str | None, *, show_progress: bool):
+def _run_one(
+    spec: Spec,
+    kind: str | None,
+    mode: str | None,
+    *,
+    show_progress: bool,
+    period: float | None = None,
+    w_max: float | None = None,
+    continuous: bool = False,
+):
     from stt_sym.pipeline import synthesize
     from stt_sym.simulate import simulate
 
-    syn = synthesize(spec, kind=kind, mode=mode)
+    syn = synthesize(spec, kind=kind, mode=mode, period=period, w_max=w_max)
     bar = _progress_bar(f"simulating {syn.label}", show_progress)
+    held = syn.period is not None and not continuous  # a period means the held-input loop
     try:
         result = simulate(
-            spec, syn.controller, progress=(lambda f: bar.update(round(100 * f) - bar.n)) if bar else None
+            spec,
+            syn.controller,
+            system=syn.system,
+            sampled=True if held else None,
+            dt=syn.period if held else None,
+            progress=(lambda f: bar.update(round(100 * f) - bar.n)) if bar else None,
         )
     finally:
         if bar:
@@ -134,7 +149,11 @@ def _result_dict(spec: Spec, syn, result) -> dict:
         certificate=syn.certificate.to_dict(),
         plan=syn.plan.to_dict(),
         disturbance=dataclasses.asdict(spec.disturbance),
-        kappa=spec.controller.kappa,
+        kappa=syn.controller.kappa,
+        law=syn.controller.law,
+        period=syn.period,
+        sampled_certificate=syn.sampled.to_dict() if syn.sampled else None,
+        planner_notes=list(syn.notes),
     )
 
 
@@ -149,25 +168,53 @@ def _figures(spec, results, folder: Path) -> None:
 # --- commands ----------------------------------------------------------------------------------
 
 
+def _period_args(args, spec: Spec) -> tuple[float | None, float]:
+    """(period, w̄) from --period/--w-max, the spec's [controller] period and [disturbance] bound."""
+    period = getattr(args, "period", None)
+    if period is not None and not (math.isfinite(period) and period > 0):
+        raise SpecError(f"--period={period!r}: expected a finite period > 0 [s]")
+    w = getattr(args, "w_max", None)
+    if w is not None and not (math.isfinite(w) and w >= 0):
+        raise SpecError(f"--w-max={w!r}: expected a finite disturbance bound >= 0")
+    period = period if period is not None else spec.controller.period
+    return period, (spec.disturbance.bound if w is None else w)
+
+
 def cmd_check(args) -> int:
-    from stt_sym.certify import certify
-    from stt_sym.plan import plan_for
-    from stt_sym.tubes import build_tube
+    from stt_sym.pipeline import synthesize
 
     spec = resolve_spec(args.spec)
-    plan = plan_for(spec, rule=args.rule)
-    print(plan.table())
-    kind = args.tube or spec.tube.kind
-    tube = build_tube(plan, kind, mode=args.mode)
-    cert = getattr(tube, "certificate", None) or certify(tube)
-    if hasattr(tube, "centre"):
+    period, w = _period_args(args, spec)
+    syn = synthesize(spec, kind=args.tube, mode=args.mode, rule=args.rule, period=period, w_max=w)
+    print(syn.plan.table())
+    cert = syn.certificate
+    if hasattr(syn.tube, "centre"):
         print()
-        print(tube.describe())
+        print(syn.tube.describe())
     print()
     print(cert.summary())
     if not cert.certified:
         print(f"stt-sym: not certified: {cert.reason}", file=sys.stderr)
-    return EXIT_OK if cert.certified else EXIT_FAILED
+    if period is None:
+        return EXIT_OK if cert.certified else EXIT_FAILED
+    from stt_sym.sampled import largest_disturbance, largest_period, scaled_family
+
+    sc = syn.sampled
+    print()
+    for note in syn.notes:
+        print(f"planner: {note}")
+    print(sc.summary())
+    if sc.status != "refused":
+        # Limits of the law chosen at h: over periods its κ scales as designed (κ h fixed).
+        law = syn.controller.law_spec
+        lp = largest_period(syn.tube, syn.system, w, scaled_family(law, period, spec.controller.kappa))
+        ld = largest_disturbance(syn.tube, syn.system, period, law)
+        flag = {True: "", False: " (non-monotone)"}
+        print(f"  largest certified period at w̄ = {w:g}: {lp.value:.4g} s{flag[lp.monotone]}")
+        print(f"  largest certified w̄ at h = {period:g} s: {ld.value:.4g}{flag[ld.monotone]}")
+    if not sc.certified:
+        print(f"stt-sym: not certified at h = {period:g} s: {sc.reason}", file=sys.stderr)
+    return EXIT_OK if cert.certified and sc.certified else EXIT_FAILED
 
 
 def cmd_run(args) -> int:
@@ -176,9 +223,19 @@ def cmd_run(args) -> int:
     spec = resolve_spec(args.spec)
     if args.rule:
         spec = spec.with_options(rule=args.rule)
-    check_sample_count(spec.simulation.horizon * spec.t_c, spec.simulation.dt)
+    period, w = _period_args(args, spec)
+    step = period if period is not None and not args.continuous else spec.simulation.dt
+    check_sample_count(spec.simulation.horizon * spec.t_c, step)
     _check_out(Path(args.out))
-    syn, result = _run_one(spec, args.tube, args.mode, show_progress=not args.quiet)
+    syn, result = _run_one(
+        spec,
+        args.tube,
+        args.mode,
+        show_progress=not args.quiet,
+        period=period,
+        w_max=w,
+        continuous=args.continuous,
+    )
     with staged_output(Path(args.out)) as tmp:
         data = _result_dict(spec, syn, result)
         write_json(tmp / "result.json", data)
@@ -307,7 +364,20 @@ def cmd_codegen(args) -> int:
     spec = resolve_spec(args.spec)
     if not (args.step > 0 and math.isfinite(args.step)):
         raise SpecError(f"--step={args.step!r}: expected a finite step > 0 [s]")
-    syn = synthesize(spec, kind=args.tube, mode=args.mode, rule=args.rule)
+    _, w = _period_args(args, spec)
+    syn = synthesize(spec, kind=args.tube, mode=args.mode, rule=args.rule, period=args.step, w_max=w)
+    if not syn.sampled.certified and not args.force:
+        from stt_sym.sampled import auto_family, largest_period
+
+        fam = auto_family(syn.tube, syn.system, spec.controller.kappa)
+        best = largest_period(syn.tube, syn.system, w, fam)
+        limit = f"the largest certified step is {best.value:.4g} s" if best.value > 0 else "no step certifies"
+        print(
+            f"stt-sym: error: tick {args.step:g} s is not certified for {syn.label} with |w| <= {w:g} "
+            f"({syn.sampled.status}); {limit} (--force to export anyway)",
+            file=sys.stderr,
+        )
+        return EXIT_FAILED
     with staged_output(Path(args.out)) as tmp:
         code = codegen.generate(syn, tmp, step=args.step)
         report = {
@@ -315,6 +385,11 @@ def cmd_codegen(args) -> int:
             "tube": syn.label,
             "tube_certified": syn.certificate.certified,
             "step": args.step,
+            "law": syn.controller.law,
+            "kappa": syn.controller.kappa,
+            "sampled_certificate": syn.sampled.to_dict(),
+            "forced": bool(args.force and not syn.sampled.certified),
+            "planner_notes": list(syn.notes),
             "files": [f.name for f in code.files],
         }
         if args.compile:
@@ -337,6 +412,9 @@ def cmd_derivatives(args) -> int:
     spec = resolve_spec(args.spec)
     if args.points < 1:
         raise SpecError(f"--points={args.points}: expected a positive number of points")
+    # The closed forms checked are the paper law's: derive in continuous time even with a period.
+    continuous = dataclasses.replace(spec.controller, period=None, law="paper")
+    spec = dataclasses.replace(spec, controller=continuous)
     syn = synthesize(spec, kind=args.tube, mode=args.mode, rule=args.rule, check=False)
     report = check_derivatives(syn, points=args.points, seed=args.seed)
     print(report.summary())
@@ -395,9 +473,17 @@ def build_parser() -> argparse.ArgumentParser:
         q.add_argument("--mode", choices=SMOOTH_MODES, help="smooth tube mode (default: the spec's)")
         q.add_argument("--rule", choices=("safe", "paper"), help="dimension rule (default: the spec's)")
 
+    def period_opts(q, *, period: bool = True):
+        if period:
+            q.add_argument("--period", type=float, metavar="H", help="control period h [s] (held input)")
+        q.add_argument(
+            "--w-max", type=float, metavar="W", help="disturbance bound w̄ (default: [disturbance] bound)"
+        )
+
     q = sub.add_parser("check", help="print the avoidance plan and the tube's certificate")
     q.add_argument("spec")
     tube_opts(q)
+    period_opts(q)
     q.set_defaults(func=cmd_check)
 
     q = sub.add_parser("run", help="simulate one task; write result.json and figures")
@@ -405,6 +491,8 @@ def build_parser() -> argparse.ArgumentParser:
     q.add_argument("--out", required=True, help="output folder")
     q.add_argument("--quiet", action="store_true", help="no progress bar")
     tube_opts(q)
+    period_opts(q)
+    q.add_argument("--continuous", action="store_true", help="simulate in continuous time even with a period")
     q.set_defaults(func=cmd_run)
 
     q = sub.add_parser("demo", help="the paper's case study with every tube variant")
@@ -422,7 +510,9 @@ def build_parser() -> argparse.ArgumentParser:
         action="store_true",
         help="build the shared library and the closed-loop program, and run it",
     )
+    q.add_argument("--force", action="store_true", help="export even when the tick is not certified")
     tube_opts(q)
+    period_opts(q, period=False)
     q.set_defaults(func=cmd_codegen)
 
     q = sub.add_parser("derivatives", help="check AD Jacobians against finite differences and closed forms")
