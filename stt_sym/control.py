@@ -20,7 +20,7 @@ import numpy as np
 
 from stt_sym.tubes.base import Tube
 
-__all__ = ["STTController", "control_law"]
+__all__ = ["STTController", "STTSettings", "control_law"]
 
 _GAMMA_D_MIN = 1e-12
 
@@ -39,6 +39,17 @@ def control_law(x, gamma_l, gamma_u, kappa: float, e_max: float):
     return u, e, violation
 
 
+@dataclass(frozen=True)
+class STTSettings:
+    """What defines an STT controller: the tube variant and the gains of the law."""
+
+    kind: str
+    mode: str | None
+    kappa: float
+    e_max: float
+    tube_step: float
+
+
 @dataclass
 class STTController:
     """STT controller on a tube: a CasADi ``Function`` u(t, x, z) plus a stateful (t, x) → u.
@@ -47,7 +58,9 @@ class STTController:
     Calling the object as ``controller(t, x)`` advances the tube state z to t (fixed steps of at
     most ``tube_step`` seconds with :attr:`Tube.stepper`, the scheme the generated C code uses;
     nothing to do for closed-form tubes) and returns u: the calling convention every method
-    shares in :func:`stt_sym.simulate.simulate`.
+    shares in :func:`stt_sym.simulate.simulate` (the method interface of :mod:`stt_sym.methods`:
+    ``settings``, ``decisions`` — empty, a decision is one evaluation of the law and the simulator
+    times those calls — and ``notes()``).
     """
 
     tube: Tube
@@ -81,7 +94,17 @@ class STTController:
         t, x, z, u, *_ = self.symbols
         return ca.Function("stt_u", [t, x, z], [u])
 
+    @property
+    def settings(self) -> STTSettings:
+        return STTSettings(
+            self.tube.kind, getattr(self.tube, "mode", None), self.kappa, self.e_max, self.tube_step
+        )
+
+    def notes(self) -> list[str]:
+        return []
+
     def reset(self) -> None:
+        self.decisions: list = []
         self._t = 0.0
         self._z = np.array(self.tube.z0, dtype=float)
 

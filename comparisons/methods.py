@@ -1,0 +1,201 @@
+"""The baselines as :class:`stt_sym.methods.Method`: MPC, CBF-QP and the minimum-energy reference.
+
+:func:`register` is this package's ``stt_sym.methods`` entry point (pyproject.toml): it registers
+``mpc``, ``cbf-qp`` (OSQP), ``cbf-qp-cvxpy`` and ``reference``. Each factory builds the controller
+with its own constructor (``MPCController(spec, ...)``, ``CBFQPController(spec, backend=...)``,
+the reference solved for the run's own x0), passes the run's input bound u_max and the task's
+model, and passes the disturbance bound ``w_max`` only to a constructor that accepts it. The
+:class:`Baseline` adapter gives every controller the one interface: ``settings`` (the controller's
+own settings dataclass if it has one, else its resolved constructor keywords), ``decisions`` (MPC:
+one per NLP solve; CBF-QP and the reference: one per call) and ``notes()``.
+"""
+
+from __future__ import annotations
+
+import inspect
+import math
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from stt_sym.methods import Decision, register_method, unknown_settings
+
+__all__ = ["Baseline", "ConstructorSettings", "register"]
+
+
+@dataclass(frozen=True)
+class ConstructorSettings:
+    """Settings of a controller without its own settings dataclass: its constructor keywords."""
+
+    constructor: str
+    options: dict = field(default_factory=dict)
+
+
+def _constructor_kwargs(cls, given: dict) -> dict:
+    """Every keyword of ``cls(spec, ...)`` with its default, overridden by ``given``."""
+    params = inspect.signature(cls).parameters
+    out = {k: p.default for k, p in params.items() if p.default is not inspect.Parameter.empty}
+    out.update(given)
+    return out
+
+
+def _accepts(cls, name: str) -> bool:
+    return name in inspect.signature(cls).parameters
+
+
+class Baseline:
+    """A baseline controller behind the :class:`~stt_sym.methods.Method` interface.
+
+    ``records`` maps the controller to its own decision records (MPC's NLP solves); without it,
+    every call is a decision and is timed here.
+    """
+
+    def __init__(self, controller, settings, records: Callable[[Any], list[Decision]] | None = None):
+        self.controller = controller
+        self.name = controller.name
+        self._settings = getattr(controller, "settings", None) or settings
+        self._records = records
+        self._calls: list[Decision] = []
+
+    @property
+    def settings(self):
+        return self._settings
+
+    @property
+    def decisions(self) -> list[Decision]:
+        return self._records(self.controller) if self._records else self._calls
+
+    def reset(self) -> None:
+        self.controller.reset()
+        self._calls = []
+
+    def __call__(self, t: float, x) -> np.ndarray:
+        if self._records:
+            return self.controller(t, x)
+        c0 = time.perf_counter()
+        u = self.controller(t, x)
+        self._calls.append(Decision(float(t), time.perf_counter() - c0))
+        return u
+
+    def notes(self) -> list[str]:
+        notes = getattr(self.controller, "notes", None)
+        if notes is None:
+            return []
+        return list(notes() if callable(notes) else notes)
+
+
+def _build(cls, token: str, spec, *, system, w_max, u_max, overrides: dict, fixed: dict):
+    allowed = set(inspect.signature(cls).parameters) - {"spec", "system", "settings", "w_max"}
+    unknown_settings(token, overrides, allowed - set(fixed))
+    kwargs = {**fixed, **overrides}
+    if math.isfinite(u_max):
+        kwargs["u_max"] = u_max
+    if system is not None:
+        kwargs["system"] = system
+    if _accepts(cls, "w_max"):
+        kwargs["w_max"] = w_max
+    options = {k: v for k, v in _constructor_kwargs(cls, kwargs).items() if k != "system"}
+    settings = ConstructorSettings(cls.__name__, options)
+    return cls(spec, **kwargs), settings
+
+
+def _mpc(spec, *, system, w_max, period, u_max, overrides):
+    from comparisons.mpc import MPCController
+
+    ctrl, settings = _build(
+        MPCController, "mpc", spec, system=system, w_max=w_max, u_max=u_max, overrides=overrides, fixed={}
+    )
+    return Baseline(
+        ctrl,
+        settings,
+        records=lambda c: [Decision(s.t, s.solve_time, s.status) for s in c.solves],
+    )
+
+
+def _cbf(backend: str, token: str):
+    def factory(spec, *, system, w_max, period, u_max, overrides):
+        from comparisons.cbf_qp import CBFQPController
+
+        ctrl, settings = _build(
+            CBFQPController,
+            token,
+            spec,
+            system=system,
+            w_max=w_max,
+            u_max=u_max,
+            overrides=overrides,
+            fixed={"backend": backend},
+        )
+        return Baseline(ctrl, settings)
+
+    return factory
+
+
+@dataclass(frozen=True)
+class ReferenceSettings:
+    """The minimum-energy reference: shooting intervals, and all certified routes or the planner's."""
+
+    intervals: int = 250
+    all_routes: bool = False
+
+
+class _Reference:
+    """The open-loop replay of the minimum-energy reference solved for this run's x0."""
+
+    def __init__(self, spec, settings: ReferenceSettings, system, u_max: float):
+        from comparisons.reference import min_energy_reference, minimum_energy_reference
+
+        solve = minimum_energy_reference if settings.all_routes else min_energy_reference
+        kw = {"intervals": settings.intervals}
+        if system is not None:
+            kw["system"] = system
+        c0 = time.perf_counter()
+        self.result = solve(spec, **kw)
+        self.solve_s = time.perf_counter() - c0
+        self.replay = self.result.as_controller()
+        self.name = "min-energy reference (open loop)"
+        self.settings = settings
+        self.decisions = [Decision(0.0, self.solve_s, self.result.status)]
+        self.u_max = u_max
+
+    def reset(self) -> None:
+        pass  # open loop: nothing to forget; the offline solve stays the one decision
+
+    def __call__(self, t: float, x) -> np.ndarray:
+        return self.replay(t, x)
+
+    def notes(self) -> list[str]:
+        out = self.replay.notes()
+        if math.isfinite(self.u_max) and self.result.peak_u > self.u_max:
+            out.append(f"the reference ignores u_max: its peak ‖u‖ {self.result.peak_u:.3g} is clipped")
+        return out
+
+
+def _reference(spec, *, system, w_max, period, u_max, overrides):
+    unknown_settings("reference", overrides, ("intervals", "all_routes"))
+    return _Reference(spec, ReferenceSettings(**overrides), system, u_max)
+
+
+def register() -> None:
+    """Register the baselines with :mod:`stt_sym.methods` (the entry point of this package)."""
+    register_method(
+        "mpc", _mpc, description="receding-horizon NLP on the nominal model (comparisons.mpc)"
+    )
+    register_method(
+        "cbf-qp",
+        _cbf("osqp", "cbf-qp"),
+        description="CLF-CBF-QP on the nominal model, OSQP (comparisons.cbf_qp)",
+    )
+    register_method(
+        "cbf-qp-cvxpy",
+        _cbf("cvxpy", "cbf-qp-cvxpy"),
+        description="CLF-CBF-QP on the nominal model, cvxpy/Clarabel (comparisons.cbf_qp)",
+    )
+    register_method(
+        "reference",
+        _reference,
+        description="open-loop replay of the minimum-energy reference for the run's x0 (comparisons.reference)",
+    )
