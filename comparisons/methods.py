@@ -181,9 +181,7 @@ def _reference(spec, *, system, w_max, period, u_max, overrides):
 
 def register() -> None:
     """Register the baselines with :mod:`stt_sym.methods` (the entry point of this package)."""
-    register_method(
-        "mpc", _mpc, description="receding-horizon NLP on the nominal model (comparisons.mpc)"
-    )
+    register_method("mpc", _mpc, description="receding-horizon NLP on the nominal model (comparisons.mpc)")
     register_method(
         "cbf-qp",
         _cbf("osqp", "cbf-qp"),
@@ -197,5 +195,5 @@ def register() -> None:
     register_method(
         "reference",
         _reference,
-        description="open-loop replay of the minimum-energy reference for the run's x0 (comparisons.reference)",
+        description="open-loop replay of the minimum-energy reference solved for the run's x0",
     )

@@ -11,8 +11,8 @@ from stt_sym import plotting
 
 def make(ctx: Context) -> None:
     runs = stt_runs(ctx)
-    syn, result = runs["smooth (guarded)"]
-    spec = syn.spec
+    _method, result = runs["smooth (guarded)"]
+    spec = ctx.case
     fig = plt.figure(figsize=(12, 5.2), constrained_layout=True)
     grid = fig.add_gridspec(2, 2, width_ratios=[1.25, 1])
     ax = fig.add_subplot(grid[:, 0])

@@ -32,7 +32,7 @@ def make(ctx: Context) -> None:
         axes[0, col].set_ylabel("‖u(t)‖")
         axes[1, col].set_ylabel("∫₀ᵗ ‖u‖² dτ")
         axes[1, col].set_xlabel("t [s]")
-        spec = runs["circumvent"][0].spec
+        spec = ctx.case
         for a in axes[:, col]:
             a.axvline(spec.t_c, color="gray", ls="--", lw=0.8)
             a.grid(alpha=0.3)

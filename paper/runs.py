@@ -1,46 +1,49 @@
-"""Closed-loop runs shared by the figures and the table, computed once per invocation."""
+"""Closed-loop runs shared by the figures and the table, computed once per invocation.
+
+Every run goes through the method registry and the one loop (:func:`stt_sym.study.run_method`):
+every method sampled (ZOH) at :data:`paper.settings.PERIOD`, plus the STT variants in continuous
+time as rows labelled "ideal (continuous time)" (the setting of the paper's theorem, and of the
+figures).
+"""
 
 from __future__ import annotations
 
-from paper.settings import STT_VARIANTS, Context
-from stt_sym import plan_for, simulate, synthesize
+from paper.settings import BASELINES, PERIOD, STT_VARIANTS, Context
+from stt_sym.study import run_method
+
+
+def _spec(ctx: Context, case: str):
+    return ctx.case if case == "nominal" else ctx.disturbed(ctx.case)
+
+
+def table_runs(ctx: Context, case: str = "nominal") -> list[tuple]:
+    """[(method, SimulationResult, Row)]: sampled STT variants, baselines, then the ideal STT rows."""
+    key = ("runs", case)
+    if key not in ctx.cache:
+        spec = _spec(ctx, case)
+        runs = []
+        for kind, mode in STT_VARIANTS:
+            runs.append(_run(spec, f"stt-{kind}", mode, case))
+        for token, settings in BASELINES:
+            if token == "reference" and ctx.fast:
+                settings = {**settings, "all_routes": False}  # fast: the planner's route only
+            runs.append(run_method(spec, token, period=PERIOD, settings=settings, case=case))
+        for kind, mode in STT_VARIANTS:
+            runs.append(_run(spec, f"stt-{kind}-ideal", mode, case))
+        ctx.cache[key] = runs
+    return ctx.cache[key]
+
+
+def _run(spec, token: str, mode: str | None, case: str):
+    return run_method(
+        spec, token, period=PERIOD, settings={"mode": mode} if mode else None, case=case, certify=True
+    )
 
 
 def stt_runs(ctx: Context, case: str = "nominal") -> dict[str, tuple]:
-    """{label: (Synthesis, SimulationResult)} for every tube variant on the case study."""
-    key = ("stt", case)
-    if key not in ctx.cache:
-        spec = ctx.case if case == "nominal" else ctx.disturbed(ctx.case)
-        plan = plan_for(spec)
-        out = {}
-        for label, kind, mode in STT_VARIANTS:
-            syn = synthesize(spec, kind=kind, mode=mode, plan=plan)
-            out[label] = (syn, simulate(spec, syn.controller, method=f"STT {label}"))
-        ctx.cache[key] = out
-    return ctx.cache[key]
-
-
-def baseline_runs(ctx: Context, case: str = "nominal") -> dict[str, tuple]:
-    """{name: (controller, SimulationResult)} of MPC and CBF-QP on the same task and metrics."""
-    key = ("baselines", case)
-    if key not in ctx.cache:
-        from comparisons.cbf_qp import CBFQPController
-        from comparisons.mpc import MPCController
-
-        spec = ctx.case if case == "nominal" else ctx.disturbed(ctx.case)
-        out = {}
-        for ctrl in (MPCController(spec), CBFQPController(spec)):
-            out[ctrl.name] = (ctrl, simulate(spec, ctrl))
-        ctx.cache[key] = out
-    return ctx.cache[key]
-
-
-def reference(ctx: Context):
-    """Minimum-energy open-loop optimum of the nominal task (lower bound of the effort)."""
-    if "reference" not in ctx.cache:
-        from comparisons.reference import min_energy_reference, minimum_energy_reference
-
-        # Full: the best local optimum over every certified route; fast: the planner's route only.
-        solve = min_energy_reference if ctx.fast else minimum_energy_reference
-        ctx.cache["reference"] = solve(ctx.case)
-    return ctx.cache["reference"]
+    """{tube label: (method, SimulationResult)} of the STT variants in continuous time (figures)."""
+    return {
+        method.tube.label: (method, result)
+        for method, result, row in table_runs(ctx, case)
+        if row.method.startswith("stt-") and row.control_period_s == 0
+    }

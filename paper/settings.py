@@ -18,13 +18,13 @@ DEFAULT_OUT = ROOT / "out"
 FORMATS = ("png", "pdf")
 #: The disturbance of the "disturbed" case: seeded random, ‖w‖∞ ≤ 1 m/s (NOTES.md, "disturbance").
 DISTURBANCE = DisturbanceSettings(kind="random", bound=1.0, frequency=0.2, seed=1)
-#: Tube variants of the paper reproduction: (label, kind, mode).
-STT_VARIANTS = (
-    ("smooth (paper mode)", "smooth", "paper"),
-    ("smooth (guarded)", "smooth", "guarded"),
-    ("closed-form", "closed-form", None),
-    ("circumvent", "circumvent", None),
-)
+#: Control period [s] of every method's sampled-data loop (ZOH), the same for all.
+PERIOD = 0.02
+#: Tube variants of the paper reproduction: (kind, smooth mode).
+STT_VARIANTS = (("smooth", "paper"), ("smooth", "guarded"), ("closed-form", None), ("circumvent", None))
+#: The baselines of the results table: (method token, settings); the reference is solved for the
+#: task's x0 over every certified route (fast mode: the planner's route only).
+BASELINES = (("mpc", {}), ("cbf-qp", {}), ("reference", {"all_routes": True}))
 
 
 @dataclass
@@ -39,8 +39,6 @@ class Context:
     @property
     def case(self) -> Spec:
         spec = load_spec(builtin_spec_path("paper_case"))
-        if self.fast:  # coarser output sampling; the integration tolerances are unchanged
-            spec = dataclasses.replace(spec, simulation=dataclasses.replace(spec.simulation, dt=0.05))
         return spec
 
     def disturbed(self, spec: Spec) -> Spec:

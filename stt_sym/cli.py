@@ -1,4 +1,4 @@
-"""Command-line interface: ``stt-sym check | run | demo | codegen | derivatives | specs``.
+"""Command-line interface: ``stt-sym check | run | demo | compare | methods | codegen | derivatives | specs``.
 
 Exit codes: 0 success (plan certified / task satisfied), 1 valid input but the tube is not
 certified or the task not satisfied, 2 invalid input (one-line error on stderr, nothing written).
@@ -18,6 +18,7 @@ from contextlib import contextmanager
 from pathlib import Path
 
 from stt_sym.errors import SpecError
+from stt_sym.report import write_json
 from stt_sym.spec import (
     SMOOTH_MODES,
     TUBE_KINDS,
@@ -46,22 +47,6 @@ def resolve_spec(arg: str) -> Spec:
     if not path.exists() and arg in builtin_specs():
         path = builtin_spec_path(arg)
     return load_spec(path)
-
-
-def _json_safe(obj):
-    if isinstance(obj, float):
-        return obj if math.isfinite(obj) else None
-    if isinstance(obj, dict):
-        return {k: _json_safe(v) for k, v in obj.items()}
-    if isinstance(obj, (list, tuple)):
-        return [_json_safe(v) for v in obj]
-    if hasattr(obj, "item") and not isinstance(obj, (str, bytes)):
-        return _json_safe(obj.item())
-    return obj
-
-
-def write_json(path: Path, data) -> None:
-    path.write_text(json.dumps(_json_safe(data), indent=2, allow_nan=False) + "\n")
 
 
 @contextmanager
@@ -166,89 +151,103 @@ def cmd_run(args) -> int:
         data = _result_dict(spec, syn, result)
         write_json(tmp / "result.json", data)
         _figures(spec, [result], tmp)
-    _print_rows([data])
+    from stt_sym.report import DEMO_COLUMNS, to_markdown
+
+    print(to_markdown([_run_row(spec, syn, result)], DEMO_COLUMNS), end="")
     return EXIT_OK if result.satisfied else EXIT_FAILED
 
 
-def _print_rows(rows) -> None:
-    head = (
-        f"{'method':<28s} {'dist.':>5s} {'sat':>4s} {'reach[s]':>8s} {'clear':>6s} {'max|e|':>6s} "
-        f"{'effort':>9s} {'peak|u|':>8s} {'cert':>4s} {'step[us]':>8s}"
+def _run_row(spec: Spec, syn, result):
+    """The run's :class:`~stt_sym.report.Row` (the STT controller in continuous time)."""
+    from stt_sym.study import make_row
+
+    token = f"stt-{syn.tube.kind}-ideal"
+    return make_row(
+        spec,
+        token,
+        syn.controller,
+        result,
+        period=spec.simulation.dt,
+        u_max=math.inf,
+        case=spec.name,
+        certified=syn.certificate.certified,
     )
-    print(head)
-    for r in rows:
-        reach = "-" if r["reach_time"] is None else f"{r['reach_time']:.2f}"
-        dist = r["disturbance"]["bound"] if r["disturbance"]["kind"] != "none" else 0
-        print(
-            f"{r['method']:<28s} {dist:>5g} {'yes' if r['satisfied'] else 'NO':>4s} {reach:>8s} "
-            f"{r['min_clearance']:>6.3f} {r['max_abs_e']:>6.3f} {r['effort_l2']:>9.3f} "
-            f"{r['peak_u']:>8.3f} {'yes' if r['tube_certified'] else 'no':>4s} "
-            f"{r['step_time_us']['median']:>8.1f}"
-        )
 
 
 def cmd_demo(args) -> int:
-    from stt_sym import plotting
-
-    spec = resolve_spec(args.spec)
-    cases = [("nominal", spec), ("disturbed", dataclasses.replace(spec, disturbance=DEMO_DISTURBANCE))]
-    variants = DEMO_VARIANTS
-    rows, by_case = [], {}
     from tqdm import tqdm
 
-    runs = [(c, s, k, m) for c, s in cases for k, m in variants]
+    from stt_sym import plotting
+    from stt_sym.report import DEMO_COLUMNS, to_markdown, write_table
+    from stt_sym.study import run_method
+
+    spec = resolve_spec(args.spec)
+    period = _period(args.period)
+    cases = [("nominal", spec), ("disturbed", dataclasses.replace(spec, disturbance=DEMO_DISTURBANCE))]
+    # Every variant sampled at the control period (the headline) and in continuous time (ideal).
+    runs = [
+        (case, s, f"stt-{kind}{suffix}", mode)
+        for case, s in cases
+        for suffix in ("", "-ideal")
+        for kind, mode in DEMO_VARIANTS
+    ]
+    rows, by_case = [], {}
     with staged_output(Path(args.out)) as tmp:
-        for case, s, kind, mode in tqdm(
+        for case, s, token, mode in tqdm(
             runs, desc="demo runs", file=sys.stderr, leave=False, disable=args.quiet
         ):
-            syn, result = _run_one(s, kind, mode, show_progress=False)
-            data = _result_dict(s, syn, result)
-            data["case"] = case
-            rows.append(data)
-            by_case.setdefault(case, []).append(result)
-            folder = tmp / case / syn.label.replace(" ", "_").replace("(", "").replace(")", "")
+            method, result, row = run_method(
+                s,
+                token,
+                period=period,
+                settings={"mode": mode} if mode else None,
+                case=case,
+                certify=True,
+            )
+            rows.append(row)
+            by_case.setdefault((case, token.endswith("-ideal")), []).append(result)
+            name = method.name.replace(", ideal (continuous time)", " ideal")
+            folder = tmp / case / name.replace(" ", "_").replace("(", "").replace(")", "")
             folder.mkdir(parents=True)
-            write_json(folder / "result.json", data)
+            write_json(folder / "result.json", result.to_dict(**row.to_dict()))
             plotting.save(plotting.plot_plane(s, [result]), folder / "plane")
             plotting.save(plotting.plot_dimensions(s, result), folder / "tube_per_dimension")
-        for case, results in by_case.items():
+        for (case, ideal), results in by_case.items():
             s = dict(cases)[case]
+            what = "ideal (continuous time)" if ideal else f"sampled every {period:g} s"
+            stem = f"{case}{'_ideal' if ideal else ''}"
             plotting.save(
-                plotting.plot_plane(s, results, tube_of=1, title=f"{s.name} ({case}): every tube variant"),
-                tmp / f"{case}_plane_all",
+                plotting.plot_plane(
+                    s, results, tube_of=1, title=f"{s.name} ({case}, {what}): every tube variant"
+                ),
+                tmp / f"{stem}_plane_all",
             )
-            plotting.save(plotting.plot_input_norms(s, results), tmp / f"{case}_input_norms")
-        write_json(tmp / "summary.json", rows)
-        (tmp / "summary.md").write_text(_markdown_table(rows))
-    _print_rows(rows)
+            plotting.save(plotting.plot_input_norms(s, results), tmp / f"{stem}_input_norms")
+        write_table(rows, tmp, "summary", DEMO_COLUMNS)
+    print(to_markdown(rows, DEMO_COLUMNS), end="")
     ratio = _effort_ratio(rows)
     if ratio:
-        print(f"control effort, circumvent / smooth (guarded): {ratio:.2f}x (nominal)")
+        print(
+            f"control effort, circumvent / smooth (guarded): {ratio:.2f}x "
+            f"(nominal, sampled every {period:g} s)"
+        )
     print(f"results written to {args.out}/")
-    guaranteed = [r for r in rows if r.get("tube_mode") != "paper"]
-    return EXIT_OK if all(r["satisfied"] for r in guaranteed) else EXIT_FAILED
+    # The tube's guarantee is a continuous-time one: the exit status follows the ideal rows of the
+    # certified modes; the sampled rows are measured and reported.
+    guaranteed = [r for r in rows if r.control_period_s == 0 and r.settings.get("mode") != "paper"]
+    return EXIT_OK if all(r.satisfied for r in guaranteed) else EXIT_FAILED
 
 
 def _effort_ratio(rows):
-    nominal = {r["method"]: r for r in rows if r["case"] == "nominal"}
+    nominal = {r.label: r for r in rows if r.case == "nominal" and r.control_period_s > 0}
     a, b = nominal.get("STT circumvent"), nominal.get("STT smooth (guarded)")
-    return a["effort_l2"] / b["effort_l2"] if a and b and b["effort_l2"] > 0 else None
+    return a.effort_l2 / b.effort_l2 if a and b and b.effort_l2 > 0 else None
 
 
-def _markdown_table(rows) -> str:
-    lines = [
-        "| case | method | satisfied | reach time [s] | min clearance | max abs e | effort ∫‖u‖²dt | "
-        "peak ‖u‖ | tube certified |",
-        "|---|---|---|---|---|---|---|---|---|",
-    ]
-    for r in rows:
-        reach = "-" if r["reach_time"] is None else f"{r['reach_time']:.2f}"
-        lines.append(
-            f"| {r['case']} | {r['method']} | {r['satisfied']} | {reach} | {r['min_clearance']:.3f} | "
-            f"{r['max_abs_e']:.3f} | {r['effort_l2']:.3f} | {r['peak_u']:.3f} | "
-            f"{r['tube_certified']} |"
-        )
-    return "\n".join(lines) + "\n"
+def _period(value: float) -> float:
+    if not (math.isfinite(value) and value > 0):
+        raise SpecError(f"--period={value!r}: expected a finite control period > 0 [s]")
+    return value
 
 
 def cmd_codegen(args) -> int:
@@ -297,37 +296,44 @@ def cmd_derivatives(args) -> int:
 def cmd_compare(args) -> int:
     from tqdm import tqdm
 
-    from comparisons import runner
+    from stt_sym import study
+    from stt_sym.report import SUMMARY_COLUMNS, to_markdown
 
     spec = resolve_spec(args.spec)
     methods = [m.strip() for m in args.methods.split(",") if m.strip()]
     if not methods:
         raise SpecError("--methods: expected a comma-separated list of methods")
-    tasks = runner.make_tasks(
+    tasks = study.make_tasks(
         spec,
         methods,
         args.runs,
+        period=args.period,
         bound=args.bound,
+        u_max=args.u_max,
+        sweep=study.parse_sweep(args.sweep or []),
         gain_error=args.gain_error,
         drift=args.drift,
         seed0=args.seed,
     )
     if args.workers < 1:
         raise SpecError(f"--workers={args.workers}: expected at least 1")
-    ref_effort = None
-    if args.reference:
-        from comparisons.reference import minimum_energy_reference
-
-        ref_effort = minimum_energy_reference(spec).effort
     bar = tqdm(total=len(tasks), desc="runs", file=sys.stderr, leave=False, disable=args.quiet)
-    study = runner.run_study(
+    result = study.run_study(
         tasks, workers=args.workers, dask_address=args.dask, progress=lambda k, n: bar.update(k - bar.n)
     )
     bar.close()
     with staged_output(Path(args.out)) as tmp:
-        runner.write_outputs(study, tmp, reference_effort=ref_effort)
-    print(runner.summary_markdown(runner.summarise(study.rows, ref_effort)), end="")
-    print(f"{len(tasks)} runs in {study.wall_time_s:.1f} s on {study.executor}; results in {args.out}/")
+        study.write_study(result, tmp, spec)
+    print(to_markdown(result.summary(), SUMMARY_COLUMNS), end="")
+    print(f"{len(tasks)} runs in {result.wall_time_s:.1f} s on {result.executor}; results in {args.out}/")
+    return EXIT_OK
+
+
+def cmd_methods(args) -> int:
+    from stt_sym.methods import method_info, method_tokens
+
+    for token in method_tokens():
+        print(f"{token:<24s} {method_info(token).description}")
     return EXIT_OK
 
 
@@ -360,6 +366,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     q = sub.add_parser("demo", help="the paper's case study with every tube variant")
     q.add_argument("--spec", default="paper_case", help="task (default: the paper's case study)")
+    q.add_argument("--period", type=float, default=0.02, help="control period of the sampled rows [s]")
     q.add_argument("--out", default="out/demo", help="output folder (default: out/demo)")
     q.add_argument("--quiet", action="store_true", help="no progress bar")
     q.set_defaults(func=cmd_demo)
@@ -383,24 +390,34 @@ def build_parser() -> argparse.ArgumentParser:
     tube_opts(q)
     q.set_defaults(func=cmd_derivatives)
 
-    q = sub.add_parser("compare", help="methods x seeds study: STT, MPC, CBF-QP on one task")
+    q = sub.add_parser("compare", help="methods x seeds x sweep study: STT, MPC, CBF-QP on one task")
     q.add_argument("spec")
     q.add_argument(
         "--methods",
         default="stt-smooth,stt-closed-form,stt-circumvent,mpc,cbf-qp",
-        help="comma-separated: stt-smooth, stt-closed-form, stt-circumvent, mpc, cbf-qp, cbf-qp-cvxpy",
+        help="comma-separated method tokens (`stt-sym methods` lists them)",
     )
     q.add_argument("--runs", type=int, default=10, help="seeds per method (random x0 and disturbance)")
     q.add_argument("--out", required=True, help="output folder")
+    q.add_argument("--period", type=float, default=0.02, help="control period of every method [s]")
     q.add_argument("--bound", type=float, default=0.0, help="disturbance bound ‖w‖∞ (0: none)")
+    q.add_argument("--u-max", type=float, default=math.inf, help="input box |u_i| <= u_max (default inf)")
+    q.add_argument(
+        "--sweep",
+        action="append",
+        metavar="KEY=V1,V2,...",
+        help="sweep period, bound or u_max (repeatable; the grid is their product)",
+    )
     q.add_argument("--gain-error", type=float, default=0.0, help="plant g scaled by (1 + this)")
     q.add_argument("--drift", type=float, default=0.0, help="unmodelled plant drift amplitude")
     q.add_argument("--seed", type=int, default=0, help="first seed")
     q.add_argument("--workers", type=int, default=2, help="local processes (default 2)")
     q.add_argument("--dask", metavar="ADDRESS", help="run on an existing Dask cluster instead")
-    q.add_argument("--reference", action="store_true", help="also solve the minimum-energy reference")
     q.add_argument("--quiet", action="store_true", help="no progress bar")
     q.set_defaults(func=cmd_compare)
+
+    q = sub.add_parser("methods", help="list the method tokens of demo/compare")
+    q.set_defaults(func=cmd_methods)
 
     q = sub.add_parser("specs", help="list the built-in tasks")
     q.set_defaults(func=cmd_specs)

@@ -252,7 +252,9 @@ def _stt_factory(kind: str, continuous: bool) -> Factory:
         unknown_settings(token, overrides, _STT_SETTINGS)
         mode = overrides.get("mode")
         if mode is not None and mode not in SMOOTH_MODES:
-            raise SpecError(f"settings of {token!r}: mode={mode!r}; expected one of {', '.join(SMOOTH_MODES)}")
+            raise SpecError(
+                f"settings of {token!r}: mode={mode!r}; expected one of {', '.join(SMOOTH_MODES)}"
+            )
         plan = plan_for(spec, rule=overrides.get("rule"))
         tube = build_tube(plan, kind, mode=mode)
         kw = {

@@ -85,7 +85,10 @@ def wilson_interval(successes: int, runs: int, z: float = Z95) -> tuple[float, f
     d = 1 + z * z / runs
     centre = (p + z * z / (2 * runs)) / d
     half = z * math.sqrt(p * (1 - p) / runs + z * z / (4 * runs * runs)) / d
-    return max(0.0, centre - half), min(1.0, centre + half)
+    # At k = 0 (k = n) the lower (upper) end is exactly 0 (1); the subtraction would leave rounding.
+    lo = 0.0 if successes == 0 else max(0.0, centre - half)
+    hi = 1.0 if successes == runs else min(1.0, centre + half)
+    return lo, hi
 
 
 def _sweep_value(key: str, text: str, item: str) -> float:
@@ -113,7 +116,9 @@ def parse_sweep(items: Sequence[str]) -> dict[str, tuple[float, ...]]:
         key, sep, values = item.partition("=")
         key = key.strip().replace("-", "_")
         if not sep:
-            raise SpecError(f"--sweep {item!r}: expected KEY=v1,v2,... with KEY one of {', '.join(SWEEP_KEYS)}")
+            raise SpecError(
+                f"--sweep {item!r}: expected KEY=v1,v2,... with KEY one of {', '.join(SWEEP_KEYS)}"
+            )
         if key not in SWEEP_KEYS:
             raise SpecError(f"--sweep {item}: unknown key {key!r}; expected one of {', '.join(SWEEP_KEYS)}")
         if key in out:
@@ -398,7 +403,9 @@ def make_tasks(
         raise SpecError(f"--runs={runs}: expected at least 1")
     for name, v in (("--period", period), ("--bound", bound), ("--u-max", u_max)):
         key = name[2:].replace("-", "_")
-        if not {"period": math.isfinite(v) and v > 0, "bound": math.isfinite(v) and v >= 0, "u_max": v > 0}[key]:
+        if not {"period": math.isfinite(v) and v > 0, "bound": math.isfinite(v) and v >= 0, "u_max": v > 0}[
+            key
+        ]:
             raise SpecError(f"{name}={v!r}: expected {SWEEP_KEYS[key]}")
     for name, v in (("--gain-error", gain_error), ("--drift", drift)):
         if not math.isfinite(v) or v < 0 or (name == "--gain-error" and v >= 1):
@@ -586,14 +593,18 @@ def write_figures(study: StudyResult, summary: list[dict], spec: Spec | None, fo
     first = [(r, xy) for r, xy in zip(rows, study.xy) if r.case == r0.case and r.seed == r0.seed]
     for k, (r, xy) in enumerate(first):
         xy = np.array(xy)
-        ax.plot(xy[:, 0], xy[:, 1], color=color[r.method], lw=1.3, label=r.label, ls=("-", "--", "-.", ":")[k % 4])
+        ax.plot(
+            xy[:, 0], xy[:, 1], color=color[r.method], lw=1.3, label=r.label, ls=("-", "--", "-.", ":")[k % 4]
+        )
     ax.legend(fontsize=8, loc="upper left")
     ax.set_title(f"trajectories of every method (seed {r0.seed}, {r0.case})")
     plotting.save(fig, folder / "trajectories")
     written.append(folder / "trajectories.png")
 
     u_maxes = sorted({s["u_max"] for s in summary})
-    fig, axes = plt.subplots(1, len(u_maxes), figsize=(5.5 * len(u_maxes), 4.2), squeeze=False, constrained_layout=True)
+    fig, axes = plt.subplots(
+        1, len(u_maxes), figsize=(5.5 * len(u_maxes), 4.2), squeeze=False, constrained_layout=True
+    )
     for ax, um in zip(axes[0], u_maxes):
         for m in methods:
             for h in periods:
@@ -607,8 +618,16 @@ def write_figures(study: StudyResult, summary: list[dict], spec: Spec | None, fo
                 b, p, lo, hi = map(np.array, zip(*pts))
                 period = "continuous" if h == 0 else f"h={h:g} s"
                 ax.errorbar(
-                    b, p, yerr=[p - lo, hi - p], color=color[m], ls=style[h], marker=marker[h],
-                    capsize=3, lw=1.1, ms=4, label=f"{m} ({period})",
+                    b,
+                    p,
+                    yerr=[p - lo, hi - p],
+                    color=color[m],
+                    ls=style[h],
+                    marker=marker[h],
+                    capsize=3,
+                    lw=1.1,
+                    ms=4,
+                    label=f"{m} ({period})",
                 )
         ax.set_xlabel("disturbance bound w̄ = ‖w‖∞")
         ax.set_ylabel("success rate (95 % Wilson interval)")
