@@ -162,7 +162,7 @@ def test_sweep_parsing():
     ],
 )
 def test_bad_sweeps_are_one_line_errors(items, needle):
-    with pytest.raises(SpecError, match="^--sweep ") as info:
+    with pytest.raises(SpecError, match=r"^--sweep ") as info:
         st.parse_sweep(items)
     assert needle in str(info.value) and "\n" not in str(info.value)
 
