@@ -49,9 +49,11 @@ __all__ = [
     "make_tasks",
     "mismatched_plant",
     "parse_sweep",
+    "run_batch",
     "run_method",
     "run_study",
     "run_task",
+    "run_unit",
     "summarise",
     "task_spec",
     "wilson_interval",
@@ -372,6 +374,83 @@ def run_task(task: RunTask) -> RunOutput:
     return RunOutput(row, xy)
 
 
+def run_batch(tasks: Sequence[RunTask]) -> list[RunOutput]:
+    """Run tasks of one batchable STT method and sweep point in lock step (:mod:`stt_sym.batch`).
+
+    The rows are those :func:`run_task` gives, task by task (timings aside); ``wall_time_s`` is
+    the batch's wall time shared equally.
+    """
+    from stt_sym.batch import simulate_stt_batch
+
+    t0 = time.perf_counter()
+    task = tasks[0]
+    specs = [task_spec(t) for t in tasks]
+    plants = []
+    for spec in specs:
+        nominal = system_for(spec)
+        plant = mismatched_plant(nominal, task.gain_error, task.drift)
+        plants.append(None if plant is nominal else plant)
+    methods = [
+        make_method(
+            task.method,
+            spec,
+            w_max=spec.disturbance.bound,
+            period=task.period,
+            u_max=task.u_max,
+            settings_overrides=dict(task.settings),
+        )
+        for spec in specs
+    ]
+    results = simulate_stt_batch(specs, methods, dt=task.period, systems=plants)
+    share = (time.perf_counter() - t0) / len(tasks)
+    every = max(1, round(0.5 / task.period))
+    return [
+        RunOutput(
+            make_row(
+                spec,
+                t.method,
+                m,
+                r,
+                period=t.period,
+                u_max=t.u_max,
+                case=_case(t),
+                seed=t.seed,
+                gain_error=t.gain_error,
+                drift=t.drift,
+                wall_time_s=share,
+            ),
+            tuple(map(tuple, r.trajectory.x[::every, :2].tolist())),
+        )
+        for t, spec, m, r in zip(tasks, specs, methods, results)
+    ]
+
+
+def run_unit(tasks: Sequence[RunTask]) -> list[RunOutput]:
+    """A unit of work of :func:`run_study`: one task, or a batch of one batchable method."""
+    if len(tasks) > 1:
+        return run_batch(tasks)
+    return [run_task(tasks[0])]
+
+
+def _units(tasks: Sequence[RunTask], batch: int) -> list[list[int]]:
+    """Task indices grouped into units: batchable tasks that share everything but the seed, in
+    chunks of at most ``batch``; every other task alone. Deterministic (same units everywhere)."""
+    units: list[list[int]] = []
+    open_: dict[tuple, list[int]] = {}
+    for i, t in enumerate(tasks):
+        if batch <= 1 or not method_info(t.method).batch:
+            units.append([i])
+            continue
+        key = (t.spec, t.method, t.period, t.bound, t.u_max, t.gain_error, t.drift, t.settings)
+        cur = open_.get(key)
+        if cur is None or len(cur) >= batch:
+            cur = []
+            open_[key] = cur
+            units.append(cur)
+        cur.append(i)
+    return units
+
+
 def _case(task: RunTask) -> str:
     parts = [f"period={task.period:g}", f"bound={task.bound:g}", f"u_max={task.u_max:g}"]
     if task.gain_error or task.drift:
@@ -453,34 +532,48 @@ def run_study(
     *,
     workers: int = 2,
     dask_address: str | None = None,
+    batch: int = 25,
     progress: Callable[[int, int], None] | None = None,
 ) -> StudyResult:
-    """Run every task on a local process pool (default) or on an existing Dask cluster."""
+    """Run every task on a local process pool (default), serially, or on an existing Dask cluster.
+
+    Tasks of a batchable method (the sampled STT variants) that differ only in their seed run in
+    lock step, ``batch`` at a time (1: every task alone); the rows are the same either way.
+    Work is handed out in units (:func:`_units`), the same on every executor.
+    """
     t0 = time.perf_counter()
+    units = _units(tasks, batch)
+    unit_tasks = [[tasks[i] for i in u] for u in units]
     outs: list[RunOutput | None] = [None] * len(tasks)
+    done_count = 0
+
+    def collect(u: list[int], res: list[RunOutput]) -> None:
+        nonlocal done_count
+        for i, o in zip(u, res):
+            outs[i] = o
+        done_count += len(u)
+        if progress:
+            progress(done_count, len(tasks))
+
     if dask_address:
         from distributed import Client, as_completed
 
         with Client(dask_address) as client:
-            futures = client.map(run_task, list(tasks), pure=False)
-            index = {f.key: i for i, f in enumerate(futures)}
-            for k, fut in enumerate(as_completed(futures), 1):
-                outs[index[fut.key]] = fut.result()
-                if progress:
-                    progress(k, len(futures))
+            futures = client.map(run_unit, unit_tasks, pure=False)
+            index = {f.key: k for k, f in enumerate(futures)}
+            for fut in as_completed(futures):
+                collect(units[index[fut.key]], fut.result())
         executor = f"dask ({dask_address})"
     elif workers <= 1:
-        for k, task in enumerate(tasks):
-            outs[k] = run_task(task)
-            if progress:
-                progress(k + 1, len(tasks))
+        for u, ts in zip(units, unit_tasks):
+            collect(u, run_unit(ts))
         executor = "serial"
     else:
+        # Longest units first: a batch of STT runs or an MPC run should not start last.
+        order = sorted(range(len(units)), key=lambda k: -len(units[k]))
         with ProcessPoolExecutor(max_workers=workers) as pool:
-            for k, out in enumerate(pool.map(run_task, tasks, chunksize=1)):
-                outs[k] = out
-                if progress:
-                    progress(k + 1, len(tasks))
+            for k, res in zip(order, pool.map(run_unit, [unit_tasks[k] for k in order], chunksize=1)):
+                collect(units[k], res)
         executor = f"process pool ({workers} workers)"
     done = [o for o in outs if o is not None]
     return StudyResult([o.row for o in done], [o.xy for o in done], time.perf_counter() - t0, executor)

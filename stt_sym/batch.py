@@ -1,0 +1,168 @@
+"""The sampled-data loop of :func:`stt_sym.simulate.simulate`, for many STT runs at once.
+
+A study runs the same STT variant from many seeds (x0 and disturbance differ, so every run has
+its own tube, controller and plant step). One run of the sampled loop costs a few CasADi calls per
+tick, and each call's cost is almost all Python-to-CasADi conversion, not arithmetic. This module
+advances S runs in lock step with one call per tick for all of them: an MX Function whose body calls
+each run's own Functions (``controller._u_only``, ``tube.stepper``, the plant's
+``step_function``) on its own column. The Functions and their inputs are the same as in
+:func:`~stt_sym.simulate.simulate`, so every number is the same (bit for bit; the tests compare the
+two), and the trajectory is evaluated by the same :func:`stt_sym.metrics.evaluate`.
+
+The controller's tube-state stepping (:meth:`STTController.advance`: fixed steps of at most
+``tube_step``, none beyond ``t_rest``) is reproduced per run, vectorised. Compute per decision is
+measured on the run's own controller call (law and tube steps) at every ``timing_every``-th tick,
+so the reported decision time is that of a single control loop, not of the batch.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Sequence
+
+import casadi as ca
+import numpy as np
+
+from stt_sym.control import STTController
+from stt_sym.disturbances import disturbance_for
+from stt_sym.metrics import evaluate
+from stt_sym.simulate import SimulationResult, Trajectory
+from stt_sym.spec import Spec
+from stt_sym.systems import ControlAffineSystem, system_for
+
+__all__ = ["simulate_stt_batch"]
+
+
+def _columns(name: str, funcs: Sequence[ca.Function], shapes: Sequence[tuple[int, bool]]) -> ca.Function:
+    """F(A_1, ..., A_m): column i of the output is funcs[i] applied to column i of every input.
+
+    ``shapes`` gives each input's rows and whether it is shared by all runs (a scalar such as t).
+    """
+    S = len(funcs)
+    syms = [ca.MX.sym(f"a{j}", rows, 1 if shared else S) for j, (rows, shared) in enumerate(shapes)]
+    cols = []
+    for i, f in enumerate(funcs):
+        args = [a if shared else a[:, i] for a, (_, shared) in zip(syms, shapes)]
+        cols.append(f(*args))
+    return ca.Function(name, syms, [ca.horzcat(*cols)])
+
+
+def simulate_stt_batch(
+    specs: Sequence[Spec],
+    controllers: Sequence[STTController],
+    *,
+    dt: float,
+    systems: Sequence[ControlAffineSystem | None] | None = None,
+    timing_every: int = 10,
+) -> list[SimulationResult]:
+    """Sampled-data (ZOH, RK4) runs of ``controllers[i]`` on ``specs[i]``, all at period ``dt``.
+
+    Same result, run by run, as ``simulate(specs[i], controllers[i], system=systems[i],
+    sampled=True, dt=dt)``; the specs must share t_c, the horizon and the state dimension (one
+    time grid). Runs whose tubes have different state sizes are advanced in separate groups.
+    """
+    S = len(specs)
+    if len(controllers) != S:
+        raise ValueError(f"{len(controllers)} controllers for {S} specs")
+    systems = list(systems) if systems is not None else [None] * S
+    groups: dict[int, list[int]] = {}
+    for i, c in enumerate(controllers):
+        groups.setdefault(c.tube.nz, []).append(i)
+    out: list[SimulationResult | None] = [None] * S
+    for idx in groups.values():
+        part = _batch(
+            [specs[i] for i in idx],
+            [controllers[i] for i in idx],
+            [systems[i] for i in idx],
+            dt,
+            timing_every,
+        )
+        for i, r in zip(idx, part):
+            out[i] = r
+    return out
+
+
+def _batch(specs, controllers, systems, dt: float, timing_every: int) -> list[SimulationResult]:
+    S = len(specs)
+    spec0 = specs[0]
+    n = spec0.n
+    t_end = spec0.simulation.horizon * spec0.t_c
+    for s in specs:
+        if s.n != n or s.simulation.horizon * s.t_c != t_end:
+            raise ValueError("simulate_stt_batch: every spec needs the same dimension and horizon")
+    nz = controllers[0].tube.nz
+    n_steps = max(1, round(t_end / dt))
+    ts = np.linspace(0.0, n_steps * dt, n_steps + 1)
+    N = ts.size
+    t0 = time.perf_counter()
+
+    plants = [sys or system_for(s) for sys, s in zip(systems, specs)]
+    steps = [p.step_function(disturbance_for(s.disturbance, n).expr) for p, s in zip(plants, specs)]
+    for c in controllers:
+        c.reset()
+    law = _columns("batch_law", [c._u_only for c in controllers], [(1, True), (n, False), (nz, False)])
+    plant = _columns("batch_plant", steps, [(1, True), (n, False), (n, False), (1, True)])
+    stepper = (
+        _columns(
+            "batch_stepper", [c.tube.stepper for c in controllers], [(1, False), (nz, False), (1, False)]
+        )
+        if nz
+        else None
+    )
+    tube_step = np.array([c.tube_step for c in controllers])
+    t_rest = np.array([c.tube.t_rest for c in controllers])
+    z_state = (
+        np.column_stack([np.array(c.tube.z0, dtype=float) for c in controllers]) if nz else np.zeros((0, S))
+    )
+    t_state = np.zeros(S)
+
+    xs = np.zeros((N, n, S))
+    us = np.zeros((N, n, S))
+    zs = np.zeros((N, nz, S))
+    xs[0] = np.column_stack([s.x0_array for s in specs])
+    times: list[list[float]] = [[] for _ in range(S)]
+    for k in range(N):
+        t = float(ts[k])
+        n_sub = np.zeros(S, dtype=int)
+        if nz:
+            # STTController.advance, run by run: at most tube_step per step, nothing past t_rest.
+            t_to = np.minimum(t, np.maximum(t_state, t_rest))
+            move = t_to > t_state
+            n_sub = np.where(move, np.ceil((t_to - t_state) / tube_step - 1e-9).astype(int), 0)
+            h = np.where(move, (t_to - t_state) / np.maximum(n_sub, 1), 0.0)
+            if k % timing_every == 0:
+                z_before = z_state.copy()
+            for j in range(int(n_sub.max(initial=0))):
+                active = n_sub > j
+                z_new = stepper(t_state + j * h, z_state, h).full()
+                z_state[:, active] = z_new[:, active]
+            t_state = np.where(move, t_to, t_state)
+        u = law(ts[k], xs[k], z_state).full()
+        us[k] = u
+        zs[k] = z_state
+        if k % timing_every == 0:
+            for i, c in enumerate(controllers):
+                # The run's own controller call: its tube steps (on a copy) and the law.
+                c0 = time.perf_counter()
+                if nz:
+                    z = z_before[:, i]
+                    for j in range(n_sub[i]):
+                        z = c.tube.stepper(t_state[i] - (n_sub[i] - j) * h[i], z, h[i]).full().ravel()
+                c._u_only(ts[k], xs[k, :, i], zs[k, :, i]).full()
+                times[i].append(time.perf_counter() - c0)
+        if k + 1 < N:
+            xs[k + 1] = plant(ts[k], xs[k], u, ts[k + 1] - ts[k]).full()
+    loop_s = time.perf_counter() - t0
+
+    out = []
+    for i, (spec, c) in enumerate(zip(specs, controllers)):
+        x, uu = xs[:, :, i], us[:, :, i]
+        z = zs[:, :, i]
+        lo, up = (np.asarray(a.full()).T for a in c.tube.bounds.map(N)(ts[None, :], z.T))
+        e = (2 * x - (lo + up)) / (up - lo)
+        traj = Trajectory(ts, x, uu, lo, up, e, z)
+        metrics = evaluate(spec, ts, x, uu, e, np.array(times[i]))
+        out.append(
+            SimulationResult(c.name, traj, metrics, loop_s / S, "sampled-data (ZOH, RK4)", tuple(c.notes()))
+        )
+    return out
