@@ -1,76 +1,56 @@
-"""Per-step compute time of every method's fastest implementation, in one run, as ratios.
+"""Benchmarks of the comparison: compute per decision, and the throughput of a whole study.
 
-    python -m comparisons.bench
+    python -m comparisons.bench                      # per-decision compute of every method
+    python -m comparisons.bench study [--runs 200] [--bound 1] [--workers 2] [--methods ...]
 
-Every method runs the paper's case study (nominal) through the one simulator; the times are the
-controller's own work per decision:
+**Per decision.** Every method runs the paper's case study (nominal) through the one loop
+(:func:`stt_sym.study.run_method`, ZOH at the same control period); the times are the method's own
+work per decision: one evaluation of u = -κ ξ ε (also from generated C, a 10⁶-call loop), one NLP
+solve of MPC (fatrop and IPOPT), one QP of the CBF-QP (OSQP directly and through cvxpy). A control
+loop must finish a decision within its period, so the table also gives the time per second of
+controlled motion (decision time × decisions per second).
 
-* STT: one evaluation of u = -κ ξ ε, from generated C (10⁶-call loop) and through the CasADi
-  Function from Python (the simulator's measured calls);
-* MPC: one NLP solve per MPC step (every 0.5 s; the calls in between only hold the input), with
-  fatrop (default) and IPOPT;
-* CBF-QP: one QP per control step (every 0.02 s), OSQP directly (fast path) and through cvxpy.
-
-A control loop must finish a decision within its period, so the table also gives the time per
-second of controlled motion (decision time × decisions per second).
+**Study throughput.** The ``stt-sym compare`` study (default: 200 seeds × the five default
+methods at w̄ = 1, both cores), with the total wall time and each method's wall time per run
+(the batched STT runs share their batch's time equally).
 """
 
 from __future__ import annotations
 
-import numpy as np
+import argparse
+import sys
+import time
 
-from stt_sym import builtin_spec_path, load_spec, simulate, synthesize
+from stt_sym import builtin_spec_path, load_spec, synthesize
 from stt_sym.bench_codegen import c_call_ns
 
 
-def main() -> None:
-    from comparisons.cbf_qp import CBFQPController
-    from comparisons.mpc import MPCController
+def decisions(period: float = 0.02) -> None:
+    import numpy as np
+
+    from stt_sym.study import run_method
 
     spec = load_spec(builtin_spec_path("paper_case"))
-    dt = spec.simulation.dt
-    rows = []  # (method, median µs, p99 µs, decisions per second)
-
+    rows = []  # (name, median µs, p99 µs, decisions per second)
     syn = synthesize(spec, kind="smooth", check=False)
     t = 30.0
     z = syn.tube.integrate_z(np.array([0.0, t]))[-1]
     lo, up = (np.asarray(a).ravel() for a in syn.tube.bounds(t, z))
     x = 0.5 * (lo + up) + 0.1 * (up - lo)
-    rows.append(("STT smooth, generated C", c_call_ns(syn, t, x, z) / 1e3, None, 1 / dt))
-    r = simulate(spec, syn.controller)
-    rows.append(
-        (
-            "STT smooth, CasADi from Python",
-            r.metrics.step_time_us["median"],
-            r.metrics.step_time_us["p99"],
-            1 / dt,
-        )
-    )
-    for solver in ("fatrop", "ipopt"):
-        mpc = MPCController(spec, solver=solver)
-        simulate(spec, mpc)
-        times = np.array([s.solve_time for s in mpc.solves]) * 1e6
-        rows.append(
-            (
-                f"MPC ({solver}), per NLP solve",
-                float(np.median(times)),
-                float(np.percentile(times, 99)),
-                1 / mpc.h,
-            )
-        )
-    for backend in ("osqp", "cvxpy"):
-        r = simulate(spec, CBFQPController(spec, backend=backend))
-        rows.append(
-            (
-                f"CBF-QP ({backend}), per QP",
-                r.metrics.step_time_us["median"],
-                r.metrics.step_time_us["p99"],
-                1 / dt,
-            )
-        )
+    rows.append(("STT smooth, generated C", c_call_ns(syn, t, x, z) / 1e3, None, 1 / period))
+    for name, token, settings in (
+        ("STT smooth, CasADi from Python", "stt-smooth", None),
+        ("MPC (fatrop), per NLP solve", "mpc", {"solver": "fatrop"}),
+        ("MPC (ipopt), per NLP solve", "mpc", {"solver": "ipopt"}),
+        ("CBF-QP (osqp), per QP", "cbf-qp", None),
+        ("CBF-QP (cvxpy), per QP", "cbf-qp-cvxpy", None),
+    ):
+        _m, _r, row = run_method(spec, token, period=period, settings=settings)
+        horizon = spec.simulation.horizon * spec.t_c
+        rows.append((name, row.decision_time_median_us, row.decision_time_p99_us, row.decisions / horizon))
 
     c_us, py_us = rows[0][1], rows[1][1]
-    print(f"per-decision compute on {spec.name} (one run, this machine)")
+    print(f"per-decision compute on {spec.name}, control period {period:g} s (one run each, this machine)")
     head = ("method", "median", "p99", "÷ STT C", "÷ STT Python", "ms per s")
     print(f"{head[0]:<34s} {head[1]:>12s} {head[2]:>12s} {head[3]:>10s} {head[4]:>13s} {head[5]:>9s}")
     for name, med, p99, rate in rows:
@@ -81,5 +61,47 @@ def main() -> None:
         )
 
 
+def study(runs: int, bound: float, workers: int, methods: list[str], period: float, batch: int) -> None:
+    from stt_sym.report import SUMMARY_COLUMNS, to_markdown
+    from stt_sym.study import make_tasks, run_study
+
+    spec = load_spec(builtin_spec_path("paper_case"))
+    tasks = make_tasks(spec, methods, runs, bound=bound, period=period)
+    t0 = time.perf_counter()
+    result = run_study(tasks, workers=workers, batch=batch)
+    wall = time.perf_counter() - t0
+    print(to_markdown(result.summary(), SUMMARY_COLUMNS), end="")
+    print(f"{len(tasks)} runs ({runs} seeds × {len(methods)} methods, w̄ = {bound:g}, period {period:g} s)")
+    print(f"wall time {wall:.1f} s on {result.executor}, STT batch {batch}")
+    print(f"{'method':<18s} {'wall per run [s]':>16s} {'total [s]':>10s}")
+    total = 0.0
+    for m in methods:
+        w = [r.wall_time_s for r in result.rows if r.method == m]
+        total += sum(w)
+        print(f"{m:<18s} {sum(w) / len(w):16.3f} {sum(w):10.1f}")
+    print(f"sum of run wall times {total:.1f} s; ÷ wall time = {total / wall:.2f} (parallel efficiency)")
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(prog="python -m comparisons.bench", description=__doc__.splitlines()[0])
+    sub = p.add_subparsers(dest="what")
+    d = sub.add_parser("decisions", help="per-decision compute (default)")
+    d.add_argument("--period", type=float, default=0.02)
+    s = sub.add_parser("study", help="throughput of a whole study")
+    s.add_argument("--runs", type=int, default=200)
+    s.add_argument("--bound", type=float, default=1.0)
+    s.add_argument("--workers", type=int, default=2)
+    s.add_argument("--period", type=float, default=0.02)
+    s.add_argument("--batch", type=int, default=25, help="STT runs advanced in lock step (1: none)")
+    s.add_argument("--methods", default="stt-smooth,stt-closed-form,stt-circumvent,mpc,cbf-qp")
+    args = p.parse_args(argv)
+    if args.what == "study":
+        methods = [m for m in args.methods.split(",") if m]
+        study(args.runs, args.bound, args.workers, methods, args.period, args.batch)
+    else:
+        decisions(getattr(args, "period", 0.02))
+    return 0
+
+
 if __name__ == "__main__":
-    main()
+    sys.exit(main())

@@ -109,12 +109,19 @@ def test_demo_runs_every_variant_and_writes_the_comparison(tmp_path, capsys):
     out = tmp_path / "demo"
     assert main(["demo", "--out", str(out), "--quiet"]) == 0
     rows = json.loads((out / "summary.json").read_text())
-    assert {(r["case"], r["method"]) for r in rows} == {
-        (c, f"STT {m}")
+    assert {(r["case"], r["label"]) for r in rows} == {
+        (c, f"STT {m}{suffix}")
         for c in ("nominal", "disturbed")
         for m in ("smooth (paper)", "smooth (guarded)", "closed-form", "circumvent")
+        for suffix in ("", ", ideal (continuous time)")
     }
-    assert (out / "nominal_input_norms.png").exists() and (out / "summary.md").exists()
+    # Sampled rows at the control period, ideal rows marked 0 (continuous time).
+    assert {(r["label"].endswith("ideal (continuous time)"), r["control_period_s"]) for r in rows} == {
+        (False, 0.02),
+        (True, 0.0),
+    }
+    for name in ("nominal_input_norms.png", "nominal_ideal_input_norms.png", "summary.md", "summary.csv"):
+        assert (out / name).exists()
     assert "control effort, circumvent / smooth (guarded)" in capsys.readouterr().out
 
 

@@ -22,20 +22,20 @@ def test_fast_paper_run_writes_every_output(tmp_path, capsys):
         assert {f"{stem}.png", f"{stem}.pdf"} <= names
     with (tmp_path / "results.csv").open() as fh:
         rows = list(csv.DictReader(fh))
-    methods = {(r["case"], r["method"]) for r in rows}
+    methods = {(r["case"], r["label"]) for r in rows}
+    stt = ("STT smooth (paper)", "STT smooth (guarded)", "STT closed-form", "STT circumvent")
     for case in ("nominal", "disturbed"):
-        for m in (
-            "STT smooth (paper mode)",
-            "STT smooth (guarded)",
-            "STT closed-form",
-            "STT circumvent",
-            "MPC",
-            "CBF-QP (osqp)",
-        ):
+        for m in (*stt, "MPC", "CBF-QP (osqp)", "min-energy reference (open loop)"):
             assert (case, m) in methods
-    by = {(r["case"], r["method"]): r for r in rows}
-    assert by["nominal", "STT smooth (guarded)"]["satisfied"] == "True"
-    assert by["nominal", "STT smooth (paper mode)"]["satisfied"] == "False"
-    # The reference is a lower bound of every method's effort on the nominal task.
-    assert all(float(r["effort_over_reference"]) >= 1.0 for r in rows if r["case"] == "nominal")
+        for m in stt:
+            assert (case, f"{m}, ideal (continuous time)") in methods
+    # Every sampled row at the same control period; the ideal rows at 0 (continuous time).
+    for r in rows:
+        assert float(r["control_period_s"]) == (0.0 if r["label"].endswith("(continuous time)") else 0.02)
+    by = {(r["case"], r["label"]): r for r in rows}
+    assert by["nominal", "STT smooth (guarded), ideal (continuous time)"]["satisfied"] == "True"
+    assert by["nominal", "STT smooth (paper), ideal (continuous time)"]["satisfied"] == "False"
+    # The reference (a local optimum of the nominal effort) is below every method's nominal effort.
+    ref = float(by["nominal", "min-energy reference (open loop)"]["effort_l2"])
+    assert all(float(r["effort_l2"]) >= ref for r in rows if r["case"] == "nominal")
     assert "results.md" in names and "wrote" in capsys.readouterr().out

@@ -1,0 +1,80 @@
+"""The one row schema and writer: Markdown, CSV and JSON from the same records."""
+
+from __future__ import annotations
+
+import csv
+import io
+import json
+import math
+
+from stt_sym.report import Column, Row, to_csv, to_markdown, write_table
+
+
+def _row(**kw):
+    base = dict(
+        method="stt-smooth",
+        label="STT smooth (guarded)",
+        case="nominal",
+        seed=3,
+        x0=(0.25, 0.25, 0.0),
+        control_period_s=0.02,
+        bound=1.0,
+        u_max=math.inf,
+        gain_error=0.0,
+        drift=0.0,
+        disturbance={"kind": "random", "bound": 1.0, "frequency": 0.2, "seed": 3},
+        satisfied=True,
+        reached=True,
+        reach_time=41.5,
+        stayed=True,
+        collided=False,
+        min_clearance=0.12345,
+        max_abs_e=0.5,
+        inside_tube=True,
+        deadlock=False,
+        late=False,
+        effort_l2=18.9,
+        effort_bound=2.626,
+        effort_ratio=18.9 / 2.626,
+        w_energy=22.7,
+        peak_u=3.0,
+        saturated_fraction=0.25,
+        decisions=4401,
+        decision_time_median_us=40.0,
+        decision_time_p99_us=None,
+        wall_time_s=0.5,
+        notes=("a | b",),
+    )
+    base.update(kw)
+    return Row(**base)
+
+
+COLS = (
+    Column("label", "method"),
+    Column("satisfied", "ok"),
+    Column("min_clearance", "clear"),
+    Column("saturated_fraction", "sat", "pct"),
+    Column("u_max", "u_max"),
+    Column("decision_time_p99_us", "p99"),
+    Column("notes", "notes"),
+)
+
+
+def test_markdown_formats_cells_and_escapes_pipes():
+    md = to_markdown([_row()], COLS).splitlines()
+    assert md[0] == "| method | ok | clear | sat | u_max | p99 | notes |"
+    assert md[1] == "|---|---|---|---|---|---|---|"
+    assert md[2] == "| STT smooth (guarded) | yes | 0.123 | 25.0% | inf | – | a \\| b |"
+
+
+def test_csv_and_json_keep_every_key_in_full_precision(tmp_path):
+    rows = [_row(), _row(seed=4, satisfied=False, u_max=3.0)]
+    paths = write_table(rows, tmp_path, "t", COLS)
+    assert [p.name for p in paths] == ["t.md", "t.csv", "t.json"]
+    back = list(csv.DictReader(io.StringIO(to_csv(rows))))
+    assert set(back[0]) == set(rows[0].to_dict())
+    assert float(back[0]["effort_ratio"]) == rows[0].effort_ratio  # repr round-trips exactly
+    assert json.loads(back[0]["x0"]) == [0.25, 0.25, 0.0]
+    data = json.loads((tmp_path / "t.json").read_text())
+    assert data[0]["u_max"] is None and data[1]["u_max"] == 3.0  # inf → null
+    assert data[1]["seed"] == 4 and data[0]["notes"] == ["a | b"]
