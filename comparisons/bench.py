@@ -61,25 +61,44 @@ def decisions(period: float = 0.02) -> None:
         )
 
 
+def _cpu_s() -> float:
+    """CPU seconds of this process and its finished children (the pool's workers)."""
+    import resource
+
+    own = resource.getrusage(resource.RUSAGE_SELF)
+    kids = resource.getrusage(resource.RUSAGE_CHILDREN)
+    return own.ru_utime + own.ru_stime + kids.ru_utime + kids.ru_stime
+
+
 def study(runs: int, bound: float, workers: int, methods: list[str], period: float, batch: int) -> None:
+    """One study per method (so each method's CPU time is measured alone), then the totals.
+
+    CPU seconds do not depend on how loaded the machine is; the wall time an idle machine would
+    need is at least the CPU total divided by the workers.
+    """
     from stt_sym.report import SUMMARY_COLUMNS, to_markdown
     from stt_sym.study import make_tasks, run_study
 
     spec = load_spec(builtin_spec_path("paper_case"))
-    tasks = make_tasks(spec, methods, runs, bound=bound, period=period)
-    t0 = time.perf_counter()
-    result = run_study(tasks, workers=workers, batch=batch)
-    wall = time.perf_counter() - t0
-    print(to_markdown(result.summary(), SUMMARY_COLUMNS), end="")
-    print(f"{len(tasks)} runs ({runs} seeds × {len(methods)} methods, w̄ = {bound:g}, period {period:g} s)")
-    print(f"wall time {wall:.1f} s on {result.executor}, STT batch {batch}")
-    print(f"{'method':<18s} {'wall per run [s]':>16s} {'total [s]':>10s}")
-    total = 0.0
+    lines, summary = [], []
     for m in methods:
-        w = [r.wall_time_s for r in result.rows if r.method == m]
-        total += sum(w)
-        print(f"{m:<18s} {sum(w) / len(w):16.3f} {sum(w):10.1f}")
-    print(f"sum of run wall times {total:.1f} s; ÷ wall time = {total / wall:.2f} (parallel efficiency)")
+        tasks = make_tasks(spec, [m], runs, bound=bound, period=period)
+        c0, t0 = _cpu_s(), time.perf_counter()
+        result = run_study(tasks, workers=workers, batch=batch)
+        lines.append((m, time.perf_counter() - t0, _cpu_s() - c0, result.executor))
+        summary += result.summary()
+        print(f"{m}: {lines[-1][1]:.1f} s wall, {lines[-1][2]:.1f} s CPU", file=sys.stderr, flush=True)
+    print(to_markdown(summary, SUMMARY_COLUMNS), end="")
+    print(f"\n{runs} seeds × {len(methods)} methods, w̄ = {bound:g}, period {period:g} s, STT batch {batch}")
+    print(f"{'method':<18s} {'wall [s]':>9s} {'CPU [s]':>9s} {'CPU per run [s]':>16s}  executor")
+    for m, wall, cpu, ex in lines:
+        print(f"{m:<18s} {wall:9.1f} {cpu:9.1f} {cpu / runs:16.3f}  {ex}")
+    wall = sum(x[1] for x in lines)
+    cpu = sum(x[2] for x in lines)
+    print(
+        f"{'total':<18s} {wall:9.1f} {cpu:9.1f}   idle-machine wall >= CPU / {workers} "
+        f"= {cpu / workers:.1f} s"
+    )
 
 
 def main(argv: list[str] | None = None) -> int:
