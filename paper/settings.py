@@ -21,7 +21,13 @@ DISTURBANCE = DisturbanceSettings(kind="random", bound=1.0, frequency=0.2, seed=
 #: Control period [s] of every method's sampled-data loop (ZOH), the same for all.
 PERIOD = 0.02
 #: Tube variants of the paper reproduction: (kind, smooth mode).
-STT_VARIANTS = (("smooth", "paper"), ("smooth", "guarded"), ("closed-form", None), ("circumvent", None))
+STT_VARIANTS = (
+    ("smooth", "paper"),
+    ("smooth", "guarded"),
+    ("closed-form", None),
+    ("circumvent", None),
+    ("optimal", None),
+)
 #: The baselines of the results table: (method token, settings); the reference is solved for the
 #: task's x0 over every certified route (fast mode: the planner's route only).
 BASELINES = (("mpc", {}), ("cbf-qp", {}), ("reference", {"all_routes": True}))

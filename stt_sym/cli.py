@@ -32,7 +32,13 @@ from stt_sym.spec import (
 EXIT_OK, EXIT_FAILED, EXIT_INVALID = 0, 1, 2
 
 #: The variants of the demo: (kind, mode); the paper mode is reported, not guaranteed.
-DEMO_VARIANTS = (("smooth", "paper"), ("smooth", "guarded"), ("closed-form", None), ("circumvent", None))
+DEMO_VARIANTS = (
+    ("smooth", "paper"),
+    ("smooth", "guarded"),
+    ("closed-form", None),
+    ("circumvent", None),
+    ("optimal", None),
+)
 #: Demo disturbance: seeded random, ‖w‖∞ ≤ 1 m/s (≈ 36 % of the tube's peak speed; paper/NOTES.md).
 DEMO_DISTURBANCE = DisturbanceSettings(kind="random", bound=1.0, frequency=0.2, seed=1)
 
@@ -136,7 +142,11 @@ def cmd_check(args) -> int:
     plan = plan_for(spec, rule=args.rule)
     print(plan.table())
     kind = args.tube or spec.tube.kind
-    cert = certify(build_tube(plan, kind, mode=args.mode))
+    tube = build_tube(plan, kind, mode=args.mode)
+    cert = getattr(tube, "certificate", None) or certify(tube)
+    if hasattr(tube, "centre"):
+        print()
+        print(tube.describe())
     print()
     print(cert.summary())
     return EXIT_OK if cert.certified else EXIT_FAILED
@@ -216,9 +226,12 @@ def cmd_demo(args) -> int:
             s = dict(cases)[case]
             what = "ideal (continuous time)" if ideal else f"sampled every {period:g} s"
             stem = f"{case}{'_ideal' if ideal else ''}"
+            # The guarded smooth tube and the optimal tube side by side (DEMO_VARIANTS order).
+            kinds = [k for k, _ in DEMO_VARIANTS]
+            tubes = (1, kinds.index("optimal")) if "optimal" in kinds else 1
             plotting.save(
                 plotting.plot_plane(
-                    s, results, tube_of=1, title=f"{s.name} ({case}, {what}): every tube variant"
+                    s, results, tube_of=tubes, title=f"{s.name} ({case}, {what}): every tube variant"
                 ),
                 tmp / f"{stem}_plane_all",
             )

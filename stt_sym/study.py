@@ -334,7 +334,8 @@ def run_method(
         if tube is not None:
             from stt_sym.certify import certify as certify_tube
 
-            cert = certify_tube(tube).certified
+            # A tube certified while it was synthesised (kind "optimal") carries its certificate.
+            cert = (getattr(tube, "certificate", None) or certify_tube(tube)).certified
     row = make_row(
         spec,
         token,

@@ -112,7 +112,7 @@ def test_demo_runs_every_variant_and_writes_the_comparison(tmp_path, capsys):
     assert {(r["case"], r["label"]) for r in rows} == {
         (c, f"STT {m}{suffix}")
         for c in ("nominal", "disturbed")
-        for m in ("smooth (paper)", "smooth (guarded)", "closed-form", "circumvent")
+        for m in ("smooth (paper)", "smooth (guarded)", "closed-form", "circumvent", "optimal")
         for suffix in ("", ", ideal (continuous time)")
     }
     # Sampled rows at the control period, ideal rows marked 0 (continuous time).
