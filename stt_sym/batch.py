@@ -7,7 +7,8 @@ advances S runs in lock step with one call per tick for all of them: an MX Funct
 each run's own Functions (``controller._u_only``, ``tube.stepper``, the plant's
 ``step_function``) on its own column. The Functions and their inputs are the same as in
 :func:`~stt_sym.simulate.simulate`, so every number is the same (bit for bit; the tests compare the
-two), and the trajectory is evaluated by the same :func:`stt_sym.metrics.evaluate`.
+two), and every run is checked between its samples (:func:`stt_sym.intersample.check_between_samples`)
+and evaluated (:func:`stt_sym.metrics.evaluate`) as the one loop does.
 
 The controller's tube-state stepping (:meth:`STTController.advance`: fixed steps of at most
 ``tube_step``, none beyond ``t_rest``) is reproduced per run, vectorised. Compute per decision is
@@ -25,6 +26,7 @@ import numpy as np
 
 from stt_sym.control import STTController
 from stt_sym.disturbances import disturbance_for
+from stt_sym.intersample import check_between_samples
 from stt_sym.metrics import evaluate
 from stt_sym.simulate import SimulationResult, Trajectory
 from stt_sym.spec import Spec
@@ -97,7 +99,8 @@ def _batch(specs, controllers, systems, dt: float, timing_every: int) -> list[Si
     t0 = time.perf_counter()
 
     plants = [sys or system_for(s) for sys, s in zip(systems, specs)]
-    steps = [p.step_function(disturbance_for(s.disturbance, n).expr) for p, s in zip(plants, specs)]
+    dists = [disturbance_for(s.disturbance, n) for s in specs]
+    steps = [p.step_function(d.expr) for p, d in zip(plants, dists)]
     for c in controllers:
         c.reset()
     law = _columns("batch_law", [c._u_only for c in controllers], [(1, True), (n, False), (nz, False)])
@@ -161,8 +164,16 @@ def _batch(specs, controllers, systems, dt: float, timing_every: int) -> list[Si
         lo, up = (np.asarray(a.full()).T for a in c.tube.bounds.map(N)(ts[None, :], z.T))
         e = (2 * x - (lo + up)) / (up - lo)
         traj = Trajectory(ts, x, uu, lo, up, e, z)
-        metrics = evaluate(spec, ts, x, uu, e, np.array(times[i]))
+        notes = list(c.notes())
+        # What simulate does after its loop: the run between its samples, then the metrics.
+        between = check_between_samples(spec, plants[i], dists[i], c, traj, sampled=True)
+        if between.undecided is not None and np.all(np.isfinite(traj.x)):
+            a, b = between.undecided
+            notes.append(
+                f"between samples: undecided on t ∈ [{a:.6g}, {b:.6g}] s (refinement budget exhausted)"
+            )
+        metrics = evaluate(spec, ts, x, uu, e, np.array(times[i]), between=between)
         out.append(
-            SimulationResult(c.name, traj, metrics, loop_s / S, "sampled-data (ZOH, RK4)", tuple(c.notes()))
+            SimulationResult(c.name, traj, metrics, loop_s / S, "sampled-data (ZOH, RK4)", tuple(notes))
         )
     return out

@@ -16,7 +16,9 @@ Conventions of the schema:
   nominal task (None when no bound applies) and ``effort_ratio`` = ``effort_l2 / effort_bound``.
   Under a disturbance the bound is not a bound of the disturbed effort (w moves x too), which is
   why ``w_energy`` is reported beside it;
-* ``saturated_fraction`` is the fraction of control ticks with some |u_i| at u_max.
+* ``saturated_fraction`` is the fraction of control ticks with some |u_i| at u_max;
+* ``between_samples``: "proven", "violated" or "undecided" (:mod:`stt_sym.intersample`); a run is
+  ``satisfied`` only when proven between its samples.
 """
 
 from __future__ import annotations
@@ -70,6 +72,7 @@ class Row:
     reach_time: float | None
     stayed: bool
     collided: bool
+    between_samples: str
     min_clearance: float
     max_abs_e: float | None
     inside_tube: bool | None
@@ -116,6 +119,7 @@ ROW_COLUMNS = (
     Column("satisfied", "satisfied"),
     Column("reach_time", "reach time [s]"),
     Column("collided", "collided"),
+    Column("between_samples", "between samples"),
     Column("min_clearance", "min clearance"),
     Column("max_abs_e", "max abs e"),
     Column("effort_l2", "∫‖u‖²dt"),
@@ -172,6 +176,7 @@ SUMMARY_COLUMNS = (
     Column("wilson_lo", "95% lo", "pct"),
     Column("wilson_hi", "95% hi", "pct"),
     Column("collisions", "collisions"),
+    Column("undecided", "undecided"),
     Column("deadlocks", "deadlocks"),
     Column("late_or_missed", "late/missed"),
     Column("effort_median", "effort median"),

@@ -28,6 +28,7 @@ def _row(**kw):
         reach_time=41.5,
         stayed=True,
         collided=False,
+        between_samples="proven",
         min_clearance=0.12345,
         max_abs_e=0.5,
         inside_tube=True,
