@@ -107,8 +107,15 @@ def test_console_script_is_installed():
 @pytest.mark.slow
 def test_demo_runs_every_variant_and_writes_the_comparison(tmp_path, capsys):
     out = tmp_path / "demo"
-    assert main(["demo", "--out", str(out), "--quiet"]) == 0
+    code = main(["demo", "--out", str(out), "--quiet"])
     rows = json.loads((out / "summary.json").read_text())
+    # Exit 0 exactly when every ideal (continuous-time) row of a guaranteed mode is satisfied.
+    ideal = [r for r in rows if r["control_period_s"] == 0 and r["settings"]["mode"] != "paper"]
+    assert code == (0 if all(r["satisfied"] for r in ideal) else 1)
+    by = {(r["case"], r["label"]): r for r in rows}
+    for case in ("nominal", "disturbed"):
+        for m in ("smooth (guarded)", "closed-form"):
+            assert by[case, f"STT {m}, ideal (continuous time)"]["satisfied"]
     assert {(r["case"], r["label"]) for r in rows} == {
         (c, f"STT {m}{suffix}")
         for c in ("nominal", "disturbed")
