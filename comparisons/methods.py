@@ -4,14 +4,16 @@
 ``mpc``, ``cbf-qp`` (OSQP), ``cbf-qp-cvxpy`` and ``reference``. Each factory builds the controller
 with its own constructor (``MPCController(spec, ...)``, ``CBFQPController(spec, backend=...)``,
 the reference solved for the run's own x0), passes the run's input bound u_max and the task's
-model, and passes the disturbance bound ``w_max`` only to a constructor that accepts it. The
-:class:`Baseline` adapter gives every controller the one interface: ``settings`` (the controller's
-own settings dataclass if it has one, else its resolved constructor keywords), ``decisions`` (MPC:
-one per NLP solve; CBF-QP and the reference: one per call) and ``notes()``.
+model and the control period, and passes the disturbance bound ``w_max`` only to a constructor
+that accepts it. The :class:`Baseline` adapter gives every controller the one interface:
+``settings`` (the controller's own settings dataclass if it has one, else its resolved
+constructor keywords), ``decisions`` (MPC: one per NLP solve; CBF-QP: one per call; the reference:
+its offline solve) and ``notes()``.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import inspect
 import math
 import time
@@ -56,7 +58,7 @@ class Baseline:
     def __init__(self, controller, settings, records: Callable[[Any], list[Decision]] | None = None):
         self.controller = controller
         self.name = controller.name
-        self._settings = getattr(controller, "settings", None) or settings
+        self._settings = settings
         self._records = records
         self._calls: list[Decision] = []
 
@@ -87,44 +89,82 @@ class Baseline:
         return list(notes() if callable(notes) else notes)
 
 
-def _build(cls, token: str, spec, *, system, w_max, u_max, overrides: dict, fixed: dict):
-    allowed = set(inspect.signature(cls).parameters) - {"spec", "system", "settings", "w_max"}
-    unknown_settings(token, overrides, allowed - set(fixed))
-    kwargs = {**fixed, **overrides}
-    if math.isfinite(u_max):
-        kwargs["u_max"] = u_max
+#: Settings fields that mean "the control period the method is sampled at".
+_PERIOD_FIELDS = ("control_period", "period")
+
+
+def _build(
+    cls, settings_cls, token: str, spec, *, system, w_max, period, u_max, overrides: dict, fixed: dict
+):
+    """``cls(spec, ...)`` with the run's model, input bound, control period and w̄.
+
+    A controller with a settings dataclass (``settings_cls``) gets ``settings=`` (the overrides
+    replace its fields; a field naming the control period gets ``period``); one without gets its
+    constructor keywords. ``w_max`` is passed only to a constructor that accepts it.
+    """
+    kwargs: dict[str, Any] = {}
     if system is not None:
         kwargs["system"] = system
     if _accepts(cls, "w_max"):
         kwargs["w_max"] = w_max
-    options = {k: v for k, v in _constructor_kwargs(cls, kwargs).items() if k != "system"}
-    settings = ConstructorSettings(cls.__name__, options)
-    return cls(spec, **kwargs), settings
+    if settings_cls is not None and _accepts(cls, "settings"):
+        names = {f.name for f in dataclasses.fields(settings_cls)}
+        unknown_settings(token, overrides, names - set(fixed))
+        values = {**fixed, **overrides}
+        if math.isfinite(u_max):
+            values["u_max"] = u_max
+        for name in _PERIOD_FIELDS:
+            if name in names and name not in overrides:
+                values[name] = period
+        settings = dataclasses.replace(settings_cls(), **values)
+        return cls(spec, settings, **kwargs), settings
+    allowed = set(inspect.signature(cls).parameters) - {"spec", "system", "settings", "w_max"}
+    unknown_settings(token, overrides, allowed - set(fixed))
+    kwargs.update(fixed, **overrides)
+    if math.isfinite(u_max):
+        kwargs["u_max"] = u_max
+    options = {k: v for k, v in _constructor_kwargs(cls, kwargs).items() if k not in ("system", "w_max")}
+    return cls(spec, **kwargs), ConstructorSettings(cls.__name__, options)
+
+
+def _records(controller) -> list[Decision]:
+    """A controller's own decision records (one per NLP solve) as :class:`Decision`."""
+    own = getattr(controller, "decisions", None)
+    if own is None:
+        own = controller.solves
+    return [Decision(float(d.t), float(d.solve_time), str(d.status)) for d in own]
 
 
 def _mpc(spec, *, system, w_max, period, u_max, overrides):
-    from comparisons.mpc import MPCController
+    from comparisons import mpc
 
     ctrl, settings = _build(
-        MPCController, "mpc", spec, system=system, w_max=w_max, u_max=u_max, overrides=overrides, fixed={}
+        mpc.MPCController,
+        getattr(mpc, "MPCSettings", None),
+        "mpc",
+        spec,
+        system=system,
+        w_max=w_max,
+        period=period,
+        u_max=u_max,
+        overrides=overrides,
+        fixed={},
     )
-    return Baseline(
-        ctrl,
-        settings,
-        records=lambda c: [Decision(s.t, s.solve_time, s.status) for s in c.solves],
-    )
+    return Baseline(ctrl, settings, records=_records)
 
 
 def _cbf(backend: str, token: str):
     def factory(spec, *, system, w_max, period, u_max, overrides):
-        from comparisons.cbf_qp import CBFQPController
+        from comparisons import cbf_qp
 
         ctrl, settings = _build(
-            CBFQPController,
+            cbf_qp.CBFQPController,
+            getattr(cbf_qp, "CBFQPSettings", None),
             token,
             spec,
             system=system,
             w_max=w_max,
+            period=period,
             u_max=u_max,
             overrides=overrides,
             fixed={"backend": backend},
