@@ -3,7 +3,8 @@
     python -m paper [--fast] [--out DIR]
 
 Outputs (PNG and PDF, plus results.md / results.csv) go to paper/out/ (ignored by git).
-``--fast`` samples the runs more coarsely for CI; the integration and the methods are unchanged.
+``--fast`` solves the minimum-energy reference on the planner's route only (not on every certified
+route) and draws fewer tube boxes, for CI; every run, method and control period is unchanged.
 """
 
 from __future__ import annotations
@@ -21,7 +22,7 @@ SCRIPTS = (fig_case_study, fig_effort, fig_illustration, fig_dimension_rule, tab
 
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="python -m paper", description=__doc__.splitlines()[0])
-    p.add_argument("--fast", action="store_true", help="coarser sampling, for CI")
+    p.add_argument("--fast", action="store_true", help="reference on the planner's route only, for CI")
     p.add_argument("--out", type=Path, default=DEFAULT_OUT, help=f"output folder (default {DEFAULT_OUT})")
     args = p.parse_args(argv)
     ctx = Context(out=args.out, fast=args.fast)

@@ -48,6 +48,7 @@ __all__ = [
     "method_info",
     "method_tokens",
     "register_method",
+    "unknown_settings",
 ]
 
 #: The entry-point group other packages register their methods under.
