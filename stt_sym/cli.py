@@ -272,12 +272,11 @@ def cmd_demo(args) -> int:
             plotting.save(plotting.plot_input_norms(s, results), tmp / f"{stem}_input_norms")
         write_table(rows, tmp, "summary", DEMO_COLUMNS)
     print(to_markdown(rows, DEMO_COLUMNS), end="")
-    ratio = _effort_ratio(rows)
-    if ratio:
-        print(
-            f"control effort, circumvent / smooth (guarded): {ratio:.2f}x "
-            f"(nominal, sampled every {period:g} s)"
-        )
+    ideal, sampled = _effort_ratio(rows, ideal=True), _effort_ratio(rows, ideal=False)
+    if ideal or sampled:
+        parts = [f"{ideal:.2f}x ideal (continuous time)" if ideal else None]
+        parts.append(f"{sampled:.3g}x sampled every {period:g} s" if sampled else None)
+        print("control effort, circumvent / smooth (guarded), nominal: " + "; ".join(p for p in parts if p))
     print(f"results written to {args.out}/")
     # The tube's guarantee is a continuous-time one: the exit status follows the ideal rows of the
     # certified modes; the sampled rows are measured and reported.
@@ -285,9 +284,10 @@ def cmd_demo(args) -> int:
     return EXIT_OK if all(r.satisfied for r in guaranteed) else EXIT_FAILED
 
 
-def _effort_ratio(rows):
-    nominal = {r.label: r for r in rows if r.case == "nominal" and r.control_period_s > 0}
-    a, b = nominal.get("STT circumvent"), nominal.get("STT smooth (guarded)")
+def _effort_ratio(rows, *, ideal: bool):
+    nominal = {r.label: r for r in rows if r.case == "nominal" and (r.control_period_s == 0) == ideal}
+    suffix = ", ideal (continuous time)" if ideal else ""
+    a, b = nominal.get(f"STT circumvent{suffix}"), nominal.get(f"STT smooth (guarded){suffix}")
     return a.effort_l2 / b.effort_l2 if a and b and b.effort_l2 > 0 else None
 
 
