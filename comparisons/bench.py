@@ -6,7 +6,8 @@
 **Per decision.** Every method runs the paper's case study (nominal) through the one loop
 (:func:`stt_sym.study.run_method`, ZOH at the same control period); the times are the method's own
 work per decision: one evaluation of u = -κ ξ ε (also from generated C, a 10⁶-call loop), one NLP
-solve of MPC (fatrop and IPOPT), one QP of the CBF-QP (OSQP directly and through cvxpy). A control
+solve of MPC (fatrop on JIT-compiled functions, fatrop interpreted and IPOPT, nominal and w̄ = 1,
+and from a cold guess at every solve), one QP of the CBF-QP (OSQP directly and through cvxpy). A control
 loop must finish a decision within its period, so the table also gives the time per second of
 controlled motion (decision time × decisions per second).
 
@@ -26,11 +27,17 @@ from stt_sym.bench_codegen import c_call_ns
 
 
 def decisions(period: float = 0.02) -> None:
+    import dataclasses
+    import os
+
     import numpy as np
 
+    from stt_sym.spec import DisturbanceSettings
     from stt_sym.study import run_method
 
     spec = load_spec(builtin_spec_path("paper_case"))
+    disturbed = dataclasses.replace(spec, disturbance=DisturbanceSettings(kind="random", bound=1.0, seed=0))
+    horizon = spec.simulation.horizon * spec.t_c
     rows = []  # (name, median µs, p99 µs, decisions per second)
     syn = synthesize(spec, kind="smooth", check=False)
     t = 30.0
@@ -38,27 +45,68 @@ def decisions(period: float = 0.02) -> None:
     lo, up = (np.asarray(a).ravel() for a in syn.tube.bounds(t, z))
     x = 0.5 * (lo + up) + 0.1 * (up - lo)
     rows.append(("STT smooth, generated C", c_call_ns(syn, t, x, z) / 1e3, None, 1 / period))
-    for name, token, settings in (
-        ("STT smooth, CasADi from Python", "stt-smooth", None),
-        ("MPC (fatrop), per NLP solve", "mpc", {"solver": "fatrop"}),
-        ("MPC (ipopt), per NLP solve", "mpc", {"solver": "ipopt"}),
-        ("CBF-QP (osqp), per QP", "cbf-qp", None),
-        ("CBF-QP (cvxpy), per QP", "cbf-qp-cvxpy", None),
-    ):
-        _m, _r, row = run_method(spec, token, period=period, settings=settings)
-        horizon = spec.simulation.horizon * spec.t_c
+    _m, _r, row = run_method(spec, "stt-smooth", period=period)
+    rows.append(
+        ("STT smooth, CasADi from Python", row.decision_time_median_us, row.decision_time_p99_us, 1 / period)
+    )
+
+    load0 = os.getloadavg()
+    mpc_lines = []
+    variants = (
+        ("fatrop, JIT", {}),
+        ("fatrop, interpreted", {"jit": False}),
+        ("ipopt", {"solver": "ipopt", "jit": False}),
+    )
+    for case, task in (("nominal", spec), ("w̄=1", disturbed)):
+        for label, settings in variants:
+            method, res, row = run_method(task, "mpc", period=period, settings=settings)
+            own = method.controller.decisions
+            times = np.array([d.solve_time for d in own]) * 1e6
+            cpu = np.array([d.cpu_time for d in own]) * 1e3
+            rows.append(
+                (
+                    f"MPC ({label}, {case}), per solve",
+                    row.decision_time_median_us,
+                    row.decision_time_p99_us,
+                    row.decisions / horizon,
+                )
+            )
+            mpc_lines.append(
+                f"MPC {label:<20s} {case:<8s} solves {len(times):4d}  "
+                f"median {np.median(times) / 1e3:6.2f} ms  p90 {np.percentile(times, 90) / 1e3:6.2f} ms  "
+                f"CPU median {np.median(cpu):5.2f} ms  p90 {np.percentile(cpu, 90):5.2f} ms  "
+                f"retried {sum(d.retries > 0 for d in own)}  failed {method.controller.failures}  "
+                f"satisfied {res.metrics.satisfied}"
+            )
+    for guess in ("tube", "line"):  # cold guess at every solve, every 0.5 s
+        settings = {"warm_start": False, "retry": False, "guess": guess, "solve_period": 0.5}
+        method, _res, _row = run_method(spec, "mpc", period=period, settings=settings)
+        mpc = method.controller
+        mpc_lines.append(
+            f"MPC fatrop from the cold '{guess}' guess at every solve: "
+            f"{mpc.failures} of {len(mpc.decisions)} failed"
+        )
+    load1 = os.getloadavg()
+    for name, token in (("CBF-QP (osqp), per QP", "cbf-qp"), ("CBF-QP (cvxpy), per QP", "cbf-qp-cvxpy")):
+        _m, _r, row = run_method(spec, token, period=period)
         rows.append((name, row.decision_time_median_us, row.decision_time_p99_us, row.decisions / horizon))
 
     c_us, py_us = rows[0][1], rows[1][1]
-    print(f"per-decision compute on {spec.name}, control period {period:g} s (one run each, this machine)")
+    print(
+        f"per-decision compute on {spec.name}, control period {period:g} s (one run each, this machine; "
+        f"1-min load average {load0[0]:.1f} before the MPC runs, {load1[0]:.1f} after, on "
+        f"{os.cpu_count()} cores)"
+    )
     head = ("method", "median", "p99", "÷ STT C", "÷ STT Python", "ms per s")
-    print(f"{head[0]:<34s} {head[1]:>12s} {head[2]:>12s} {head[3]:>10s} {head[4]:>13s} {head[5]:>9s}")
+    print(f"{head[0]:<44s} {head[1]:>12s} {head[2]:>12s} {head[3]:>10s} {head[4]:>13s} {head[5]:>9s}")
     for name, med, p99, rate in rows:
         p99s = "-" if p99 is None else f"{p99:10.2f} us"
         print(
-            f"{name:<34s} {med:10.3f} us {p99s:>12s} {med / c_us:10.0f} {med / py_us:13.2f} "
+            f"{name:<44s} {med:10.3f} us {p99s:>12s} {med / c_us:10.0f} {med / py_us:13.2f} "
             f"{med * rate / 1e3:9.3f}"
         )
+    print()
+    print("\n".join(mpc_lines))
 
 
 def _cpu_s() -> float:
