@@ -3,3 +3,4 @@ the baselines included, through the registry); this module keeps the old import 
 
 from stt_sym.study import *  # noqa: F403
 from stt_sym.study import __all__  # noqa: F401
+from stt_sym.study import task_spec as _task_spec  # noqa: F401  (the old private name)

@@ -142,11 +142,11 @@ class RunTask:
     spec: Spec
     method: str
     seed: int
-    period: float = 0.02
     bound: float = 0.0
-    u_max: float = math.inf
     gain_error: float = 0.0
     drift: float = 0.0
+    period: float = 0.02
+    u_max: float = math.inf
     settings: tuple[tuple[str, object], ...] = ()
 
 
@@ -503,12 +503,12 @@ def make_tasks(
             spec,
             m,
             seed0 + i,
-            float(h),
-            float(b),
-            float(um),
-            gain_error,
-            drift,
-            tuple(sorted(settings.get(m, {}).items())),
+            bound=float(b),
+            gain_error=gain_error,
+            drift=drift,
+            period=float(h),
+            u_max=float(um),
+            settings=tuple(sorted(settings.get(m, {}).items())),
         )
         for h, b, um in itertools.product(periods, bounds, u_maxes)
         for i in range(runs)

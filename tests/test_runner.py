@@ -84,9 +84,10 @@ def test_every_method_saturates_at_the_same_box(small_spec, token):
     _m, result, row = st.run_method(small_spec, token, period=0.05, u_max=0.3)
     # The clip is exact (np.clip / fmin-fmax), so no tolerance is needed.
     assert np.max(np.abs(result.trajectory.u)) <= 0.3
-    assert row.u_max == 0.3 and row.saturated_fraction > 0
     at = np.max(np.abs(result.trajectory.u[:-1]), axis=1) >= 0.3 * (1 - 1e-6)
-    assert row.saturated_fraction == pytest.approx(at.mean())
+    assert row.u_max == 0.3 and row.saturated_fraction == pytest.approx(at.mean())
+    if token.startswith("stt-"):  # the unclipped law starts well above 0.3 on this task
+        assert row.saturated_fraction > 0
 
 
 def _straight_line_bound(spec, gain_error, drift):
