@@ -27,7 +27,7 @@ import numpy as np
 
 from stt_sym.tubes.base import Tube
 
-__all__ = ["LAW_SHAPES", "Law", "STTController", "bounded_law", "control_law", "law_expr"]
+__all__ = ["LAW_SHAPES", "Law", "STTController", "STTSettings", "bounded_law", "control_law", "law_expr"]
 
 _GAMMA_D_MIN = 1e-12
 LAW_SHAPES = ("paper", "bounded", "feedforward")
@@ -135,6 +135,19 @@ class Law:
         return f"bounded-gain law u = -κ r sat(e), κ = {self.kappa:.4g} 1/s"
 
 
+@dataclass(frozen=True)
+class STTSettings:
+    """What defines an STT controller: the tube variant and the gains of the law."""
+
+    kind: str
+    mode: str | None
+    kappa: float
+    e_max: float
+    tube_step: float
+    law: str = "paper"
+    period: float | None = None
+
+
 @dataclass
 class STTController:
     """STT controller on a tube: a CasADi ``Function`` u(t, x, z) plus a stateful (t, x) → u.
@@ -143,11 +156,13 @@ class STTController:
     Calling the object as ``controller(t, x)`` advances the tube state z to t (fixed steps of at
     most ``tube_step`` seconds with :attr:`Tube.stepper`, the scheme the generated C code uses;
     nothing to do for closed-form tubes) and returns u: the calling convention every method
-    shares in :func:`stt_sym.simulate.simulate`.
+    shares in :func:`stt_sym.simulate.simulate` (the method interface of :mod:`stt_sym.methods`:
+    ``settings``, ``decisions`` — empty, a decision is one evaluation of the law and the simulator
+    times those calls — and ``notes()``).
 
-    ``law`` is "paper" (default) or "bounded" (:func:`bounded_law`); ``period`` is the control
-    period the law was designed and certified for (None: continuous time). :meth:`tick` is the
-    sampled-data call, with the same checks of h as the generated C ``stt_tick``.
+    ``law`` is "paper" (default), "bounded" (:func:`bounded_law`) or "feedforward"; ``period`` is
+    the control period the law was designed and certified for (None: continuous time).
+    :meth:`tick` is the sampled-data call, with the same checks of h as the generated C ``stt_tick``.
     """
 
     tube: Tube
@@ -191,7 +206,25 @@ class STTController:
         t, x, z, u, *_ = self.symbols
         return ca.Function("stt_u", [t, x, z], [u])
 
+    @property
+    def settings(self) -> STTSettings:
+        return STTSettings(
+            self.tube.kind,
+            getattr(self.tube, "mode", None),
+            self.kappa,
+            self.e_max,
+            self.tube_step,
+            self.law,
+            self.period,
+        )
+
+    def notes(self) -> list[str]:
+        if self.period is None:
+            return []
+        return [f"{self.law_spec.describe()}, designed for a period of {self.period:g} s"]
+
     def reset(self) -> None:
+        self.decisions: list = []
         self._t = 0.0
         self._z = np.array(self.tube.z0, dtype=float)
 
