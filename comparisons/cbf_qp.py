@@ -931,18 +931,10 @@ class ZeroOrderHold:
 
 
 def seeded_task(spec: Spec, seed: int, bound: float) -> Spec:
-    """The study's task of one seed: x0 drawn in the central half of S and a seeded random w.
+    """The study's task of one seed (:func:`stt_sym.study.seeded_spec`, the one draw)."""
+    from stt_sym.study import seeded_spec
 
-    The same draw as the comparison runner's per-run task (``numpy.random.default_rng(seed)``,
-    x0 = centre + U(-½, ½) · half-width, then ``DisturbanceSettings(kind="random", seed=seed)``).
-    """
-    from stt_sym.spec import DisturbanceSettings
-
-    rng = np.random.default_rng(seed)
-    lo, hi = spec.initial.lo_array, spec.initial.hi_array
-    x0 = 0.5 * (lo + hi) + rng.uniform(-0.5, 0.5, size=spec.n) * 0.5 * (hi - lo)
-    dist = DisturbanceSettings(kind="random", bound=bound, seed=seed) if bound > 0 else DisturbanceSettings()
-    return dataclasses.replace(spec, x0=tuple(x0.tolist()), disturbance=dist)
+    return seeded_spec(spec, seed, bound)
 
 
 def run_seed(spec: Spec, factory, params: dict, seed: int, *, bound: float, period: float, plant_dt=None):

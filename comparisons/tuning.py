@@ -22,7 +22,6 @@ factory) scores zero and is recorded as invalid.
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import itertools
 import json
 import time
@@ -32,23 +31,13 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from stt_sym.spec import DisturbanceSettings, Spec
+from stt_sym.spec import Spec
+from stt_sym.study import seeded_spec
 
 __all__ = ["MPC_GRID", "TuningResult", "evaluate", "grid_product", "mpc_factory", "seeded_spec", "tune"]
 
 #: Default tuning seeds (disjoint from the evaluation seeds 0, 1, …).
 TUNING_SEEDS = (100, 101, 102, 103, 104)
-
-
-def seeded_spec(spec: Spec, seed: int, bound: float) -> Spec:
-    """The task of one seed, drawn as the comparison runner draws it (``comparisons.runner``):
-    x0 uniform in the central half of S, disturbance ``random`` with ‖w‖∞ ≤ bound and this seed."""
-    rng = np.random.default_rng(seed)
-    lo, hi = spec.initial.lo_array, spec.initial.hi_array
-    c, half = 0.5 * (lo + hi), 0.5 * (hi - lo)
-    x0 = c + rng.uniform(-0.5, 0.5, size=spec.n) * half
-    dist = DisturbanceSettings(kind="random", bound=bound, seed=seed) if bound > 0 else DisturbanceSettings()
-    return dataclasses.replace(spec, x0=tuple(x0.tolist()), disturbance=dist)
 
 
 def grid_product(**axes: Sequence) -> list[dict]:

@@ -55,6 +55,7 @@ __all__ = [
     "run_task",
     "run_unit",
     "summarise",
+    "seeded_spec",
     "task_spec",
     "wilson_interval",
     "write_study",
@@ -170,19 +171,21 @@ def mismatched_plant(system: ControlAffineSystem, gain_error: float, drift: floa
     )
 
 
-def task_spec(task: RunTask) -> Spec:
-    """The task's spec with the seed's x0 and disturbance."""
-    spec = task.spec
-    rng = np.random.default_rng(task.seed)
+def seeded_spec(spec: Spec, seed: int, bound: float) -> Spec:
+    """The task of one seed: x0 uniform in the central half of S (a tube needs room around x0)
+    and a seeded random disturbance with ‖w‖∞ ≤ ``bound`` (none when 0). The one draw every study,
+    tuning search and test uses."""
+    rng = np.random.default_rng(seed)
     lo, hi = spec.initial.lo_array, spec.initial.hi_array
     c, half = 0.5 * (lo + hi), 0.5 * (hi - lo)
     x0 = c + rng.uniform(-0.5, 0.5, size=spec.n) * half
-    dist = (
-        DisturbanceSettings(kind="random", bound=task.bound, seed=task.seed)
-        if task.bound > 0
-        else DisturbanceSettings()
-    )
+    dist = DisturbanceSettings(kind="random", bound=bound, seed=seed) if bound > 0 else DisturbanceSettings()
     return dataclasses.replace(spec, x0=tuple(x0.tolist()), disturbance=dist)
+
+
+def task_spec(task: RunTask) -> Spec:
+    """The task's spec with the seed's x0 and disturbance."""
+    return seeded_spec(task.spec, task.seed, task.bound)
 
 
 @lru_cache(maxsize=256)
