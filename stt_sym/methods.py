@@ -294,6 +294,7 @@ def _stt_factory(kind: str, continuous: bool) -> Factory:
             ctrl = STTController(syn.tube, **kw)
         if continuous:
             ctrl.name = f"{ctrl.name}, ideal (continuous time)"
+        ctrl.sampled_certificate = syn.sampled  # None in continuous time
         return ctrl
 
     return factory

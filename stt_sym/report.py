@@ -144,7 +144,7 @@ DEMO_COLUMNS = (
     Column("effort_ratio", "÷ L*²/t_c"),
     Column("w_energy", "∫‖w‖²dt"),
     Column("peak_u", "peak ‖u‖"),
-    Column("certified", "tube certified"),
+    Column("certified", "certified (tube; sampled rows: and the held loop)"),
     Column("decision_time_median_us", "decision [µs]"),
 )
 #: The paper's results table.

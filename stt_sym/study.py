@@ -54,8 +54,8 @@ __all__ = [
     "run_study",
     "run_task",
     "run_unit",
-    "summarise",
     "seeded_spec",
+    "summarise",
     "task_spec",
     "wilson_interval",
     "write_study",
@@ -340,6 +340,10 @@ def run_method(
 
             # A tube certified while it was synthesised (kind "optimal") carries its certificate.
             cert = (getattr(tube, "certificate", None) or certify_tube(tube)).certified
+            # A sampled row is certified only when the held loop is too (the law's certificate).
+            held = getattr(_inner(method), "sampled_certificate", None)
+            if held is not None and not info.continuous:
+                cert = cert and held.certified
     row = make_row(
         spec,
         token,
