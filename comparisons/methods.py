@@ -3,49 +3,26 @@
 :func:`register` is this package's ``stt_sym.methods`` entry point (pyproject.toml): it registers
 ``mpc``, ``cbf-qp`` (OSQP), ``cbf-qp-cvxpy`` and ``reference``. Each factory builds the controller
 with its own constructor (``MPCController(spec, ...)``, ``CBFQPController(spec, backend=...)``,
-the reference solved for the run's own x0), passes the run's input bound u_max and the task's
-model and the control period, and passes the disturbance bound ``w_max`` only to a constructor
-that accepts it. The :class:`Baseline` adapter gives every controller the one interface:
-``settings`` (the controller's own settings dataclass if it has one, else its resolved
-constructor keywords), ``decisions`` (MPC: one per NLP solve; CBF-QP: one per call; the reference:
-its offline solve) and ``notes()``.
+the reference solved for the run's own x0) from its settings dataclass, with the run's input
+bound u_max, the task's model, the control period and the disturbance bound ``w_max``. The
+:class:`Baseline` adapter gives every controller the one interface: ``settings``, ``decisions``
+(MPC: one per NLP solve; CBF-QP: one per call; the reference: its offline solve) and ``notes()``.
 """
 
 from __future__ import annotations
 
 import dataclasses
-import inspect
 import math
 import time
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
 
 from stt_sym.methods import Decision, register_method, unknown_settings
 
-__all__ = ["Baseline", "ConstructorSettings", "register"]
-
-
-@dataclass(frozen=True)
-class ConstructorSettings:
-    """Settings of a controller without its own settings dataclass: its constructor keywords."""
-
-    constructor: str
-    options: dict = field(default_factory=dict)
-
-
-def _constructor_kwargs(cls, given: dict) -> dict:
-    """Every keyword of ``cls(spec, ...)`` with its default, overridden by ``given``."""
-    params = inspect.signature(cls).parameters
-    out = {k: p.default for k, p in params.items() if p.default is not inspect.Parameter.empty}
-    out.update(given)
-    return out
-
-
-def _accepts(cls, name: str) -> bool:
-    return name in inspect.signature(cls).parameters
+__all__ = ["Baseline", "register"]
 
 
 class Baseline:
@@ -96,43 +73,29 @@ _PERIOD_FIELDS = ("control_period", "period")
 def _build(
     cls, settings_cls, token: str, spec, *, system, w_max, period, u_max, overrides: dict, fixed: dict
 ):
-    """``cls(spec, ...)`` with the run's model, input bound, control period and w̄.
+    """``cls(spec, settings, system=..., w_max=...)`` with the run's model, input bound and period.
 
-    A controller with a settings dataclass (``settings_cls``) gets ``settings=`` (the overrides
-    replace its fields; a field naming the control period gets ``period``); one without gets its
-    constructor keywords. ``w_max`` is passed only to a constructor that accepts it.
+    The overrides replace fields of the controller's settings dataclass (an unknown one is a
+    one-line error); a field naming the control period gets ``period``.
     """
-    kwargs: dict[str, Any] = {}
+    names = {f.name for f in dataclasses.fields(settings_cls)}
+    unknown_settings(token, overrides, names - set(fixed))
+    values = {**fixed, **overrides}
+    if math.isfinite(u_max):
+        values["u_max"] = u_max
+    for name in _PERIOD_FIELDS:
+        if name in names and name not in overrides:
+            values[name] = period
+    settings = dataclasses.replace(settings_cls(), **values)
+    kwargs: dict[str, Any] = {"w_max": w_max}
     if system is not None:
         kwargs["system"] = system
-    if _accepts(cls, "w_max"):
-        kwargs["w_max"] = w_max
-    if settings_cls is not None and _accepts(cls, "settings"):
-        names = {f.name for f in dataclasses.fields(settings_cls)}
-        unknown_settings(token, overrides, names - set(fixed))
-        values = {**fixed, **overrides}
-        if math.isfinite(u_max):
-            values["u_max"] = u_max
-        for name in _PERIOD_FIELDS:
-            if name in names and name not in overrides:
-                values[name] = period
-        settings = dataclasses.replace(settings_cls(), **values)
-        return cls(spec, settings, **kwargs), settings
-    allowed = set(inspect.signature(cls).parameters) - {"spec", "system", "settings", "w_max"}
-    unknown_settings(token, overrides, allowed - set(fixed))
-    kwargs.update(fixed, **overrides)
-    if math.isfinite(u_max):
-        kwargs["u_max"] = u_max
-    options = {k: v for k, v in _constructor_kwargs(cls, kwargs).items() if k not in ("system", "w_max")}
-    return cls(spec, **kwargs), ConstructorSettings(cls.__name__, options)
+    return cls(spec, settings, **kwargs), settings
 
 
 def _records(controller) -> list[Decision]:
-    """A controller's own decision records (one per NLP solve) as :class:`Decision`."""
-    own = getattr(controller, "decisions", None)
-    if own is None:
-        own = controller.solves
-    return [Decision(float(d.t), float(d.solve_time), str(d.status)) for d in own]
+    """MPC's own decision records (one per NLP solve) as :class:`Decision`."""
+    return [Decision(float(d.t), float(d.solve_time), str(d.status)) for d in controller.decisions]
 
 
 def _mpc(spec, *, system, w_max, period, u_max, overrides):
@@ -140,7 +103,7 @@ def _mpc(spec, *, system, w_max, period, u_max, overrides):
 
     ctrl, settings = _build(
         mpc.MPCController,
-        getattr(mpc, "MPCSettings", None),
+        mpc.MPCSettings,
         "mpc",
         spec,
         system=system,
@@ -159,7 +122,7 @@ def _cbf(backend: str, token: str):
 
         ctrl, settings = _build(
             cbf_qp.CBFQPController,
-            getattr(cbf_qp, "CBFQPSettings", None),
+            cbf_qp.CBFQPSettings,
             token,
             spec,
             system=system,
