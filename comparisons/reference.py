@@ -308,24 +308,9 @@ def minimum_energy_reference(spec: Spec, **options) -> ReferenceResult:
     returned; ``alternatives`` lists (route, effort, success) of every start. Still a local
     optimum in principle, but over every route the planner can certify.
     """
-    import itertools
+    from stt_sym.plan import plan_for, route_alternatives
 
-    from stt_sym import PlanError, plan_for
-
-    base = plan_for(spec)
-    detoured = sorted({j for d in base.detours for j in d.obstacles})
-    plans = {"planner's route": base}
-    for sides in itertools.product("LU", repeat=len(detoured)):
-        forced = ["auto"] * len(spec.unsafe)
-        for j, side in zip(detoured, sides):
-            forced[j] = side
-        try:
-            plan = plan_for(spec.with_options(sides=tuple(forced)))
-        except PlanError:
-            continue
-        key = tuple((d.dim, d.side, d.obstacles) for d in plan.detours)
-        if all(key != tuple((d.dim, d.side, d.obstacles) for d in p.detours) for p in plans.values()):
-            plans[", ".join(f"U{j + 1}:{s}" for j, s in zip(detoured, sides))] = plan
+    plans = dict(route_alternatives(spec, plan_for(spec)))
     results = []
     for label, plan in plans.items():
         ts = np.linspace(0.0, spec.t_c, int(options.get("intervals", 250)) + 1)

@@ -31,7 +31,15 @@ from stt_sym.errors import PlanError
 from stt_sym.spec import Spec
 from stt_sym.systems import ControlAffineSystem, system_for
 
-__all__ = ["Detour", "ObstacleAnalysis", "Plan", "overlap_interval", "plan_for", "signed_gap"]
+__all__ = [
+    "Detour",
+    "ObstacleAnalysis",
+    "Plan",
+    "overlap_interval",
+    "plan_for",
+    "route_alternatives",
+    "signed_gap",
+]
 
 Interval = tuple[float, float]
 
@@ -402,6 +410,30 @@ def plan_for(spec: Spec, *, rule: str | None = None, system: ControlAffineSystem
                     + f" (best clearance {best_gap:.3g}); expected obstacles the tube can pass one at a time"
                 )
     raise last_failure or PlanError("no avoidance plan found")  # every path above records a reason
+
+
+def route_alternatives(spec: Spec, plan: Plan, *, system: ControlAffineSystem | None = None):
+    """Yield (label, plan): ``plan``, then every distinct plan that forces the side of each
+    obstacle it detours (L or U; the planner still picks the dimension). Lazy: an alternative is
+    planned only when asked for, and plans that find no certified route are skipped."""
+    yield "planner's route", plan
+    detoured = sorted({j for d in plan.detours for j in d.obstacles})
+
+    def key(p):
+        return tuple((d.dim, d.side, d.obstacles) for d in p.detours)
+
+    seen = {key(plan)}
+    for sides in itertools.product("LU", repeat=len(detoured)):
+        forced = ["auto"] * len(spec.unsafe)
+        for j, side in zip(detoured, sides):
+            forced[j] = side
+        try:
+            other = plan_for(spec.with_options(sides=tuple(forced)), system=system)
+        except PlanError:
+            continue
+        if key(other) not in seen:
+            seen.add(key(other))
+            yield ", ".join(f"U{j + 1}:{side}" for j, side in zip(detoured, sides)), other
 
 
 def _uncertified_obstacles(plan: Plan, system) -> list[int]:

@@ -514,7 +514,7 @@ def centre_effort_floor(spec) -> float | None:
 
 def _planner_routes(spec, plan: Plan):
     """Centres of the planner's certified closed-form routes (the plan, then every forced side)."""
-    from stt_sym.plan import plan_for
+    from stt_sym.plan import route_alternatives
     from stt_sym.tubes.closed_form import ClosedFormTube
 
     def centre(p):
@@ -522,21 +522,8 @@ def _planner_routes(spec, plan: Plan):
         return 0.5 * (smp.lower + smp.upper)
 
     # Lazily: each alternative is planned only when the routes before it failed.
-    yield "planner's route", centre(plan)
-    detoured = sorted({j for d in plan.detours for j in d.obstacles})
-    seen = {tuple((d.dim, d.side, d.obstacles) for d in plan.detours)}
-    for sides in itertools.product("LU", repeat=len(detoured)):
-        forced = ["auto"] * len(spec.unsafe)
-        for j, side in zip(detoured, sides):
-            forced[j] = side
-        try:
-            p = plan_for(spec.with_options(sides=tuple(forced)))
-        except PlanError:
-            continue
-        key = tuple((d.dim, d.side, d.obstacles) for d in p.detours)
-        if key not in seen:
-            seen.add(key)
-            yield ", ".join(f"U{j + 1}:{side}" for j, side in zip(detoured, sides)), centre(p)
+    for label, p in route_alternatives(spec, plan):
+        yield label, centre(p)
 
 
 def _segments(spec, length: float) -> int:
