@@ -34,15 +34,11 @@ class Disturbance:
         """w(t) as an (n, 1) CasADi expression."""
         if self.kind == "none":
             return ca.DM.zeros(self.n, 1)
-        rows = []
-        for i in range(self.n):
-            a = self.amplitudes[i]
-            terms = sum(
-                float(a[k]) * ca.sin(float(self.omegas[k]) * t + float(self.phases[i, k]))
-                for k in range(a.size)
-            )
-            rows.append(self.bound * terms / float(np.abs(a).sum()))
-        return ca.vertcat(*rows)
+        # One matrix expression (n, K): built in a few CasADi calls whatever n and K are.
+        a = ca.DM(self.amplitudes)
+        arg = ca.repmat(ca.DM(self.omegas).T, self.n, 1) * t + ca.DM(self.phases)
+        scale = ca.DM(self.bound / np.abs(self.amplitudes).sum(axis=1))
+        return scale * ca.sum2(a * ca.sin(arg))
 
     def __call__(self, t) -> np.ndarray:
         t = np.asarray(t, dtype=float)

@@ -55,9 +55,13 @@ def _clean(lo, hi) -> Interval:
 
 def _mul(a: Interval, b: Interval) -> Interval:
     with np.errstate(invalid="ignore", over="ignore"):
-        c = np.stack([a[0] * b[0], a[0] * b[1], a[1] * b[0], a[1] * b[1]])
-    c = np.where(np.isnan(c), 0.0, c)  # 0 · ±inf: the factors are real numbers, the product is 0
-    return widen(c.min(0), c.max(0))
+        p = (a[0] * b[0], a[0] * b[1], a[1] * b[0], a[1] * b[1])
+    lo = np.minimum(np.minimum(p[0], p[1]), np.minimum(p[2], p[3]))
+    hi = np.maximum(np.maximum(p[0], p[1]), np.maximum(p[2], p[3]))
+    if np.isnan(lo).any() or np.isnan(hi).any():  # 0 · ±inf somewhere: real factors, product 0
+        c = np.where(np.isnan(np.stack(p)), 0.0, np.stack(p))
+        lo, hi = c.min(0), c.max(0)
+    return widen(lo, hi)
 
 
 def _inv(a: Interval) -> Interval:
@@ -392,10 +396,7 @@ def point(values: Sequence[float] | np.ndarray) -> Interval:
 
 def mul_rows(a: Interval, s: Interval) -> Interval:
     """Interval product of rows a = (lo, hi), shape (k, N), with scalar intervals s, shape (N,)."""
-    with np.errstate(invalid="ignore", over="ignore"):
-        c = np.stack([a[0] * s[0], a[0] * s[1], a[1] * s[0], a[1] * s[1]])
-    c = np.where(np.isnan(c), 0.0, c)  # 0 · ±inf: real factors, product 0
-    return widen(c.min(0), c.max(0))
+    return _mul(a, s)
 
 
 def picard(rhs: IntervalFunction, a, b, start: Interval, guess: Interval, *extra, iterations: int = 3):

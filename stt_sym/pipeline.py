@@ -94,7 +94,7 @@ def synthesize(
     law, scert = design_law(tube, system, period, w, c.law, c.kappa)
     notes: list[str] = []
     if not scert.certified and fit and scert.status != "refused":
-        found = _lengthen_transitions(spec, plan, kind, mode, rule, system, period, w)
+        found = _lengthen_transitions(spec, plan, tube, kind, mode, rule, system, period, w)
         if found is not None:
             plan, tube, law, scert, note = found
             notes.append(note)
@@ -110,7 +110,7 @@ def _certificate(tube, system: ControlAffineSystem, own_model: bool):
     return own if own is not None and own_model else certify(tube, system=system)
 
 
-def _lengthen_transitions(spec, plan, kind, mode, rule, system, period, w):
+def _lengthen_transitions(spec, plan, tube0, kind, mode, rule, system, period, w):
     """The first longer Δ whose plan's tube certifies at the period (None: none does)."""
     if not plan.detours:
         return None
@@ -127,7 +127,7 @@ def _lengthen_transitions(spec, plan, kind, mode, rule, system, period, w):
         tube = build_tube(longer, kind, mode=mode)
         law, scert = design_law(tube, system, period, w, spec.controller.law, spec.controller.kappa)
         if scert.certified:
-            before = float(kinematics(build_tube(plan, kind, mode=mode)).cdot.max())
+            before = float(kinematics(tube0).cdot.max())
             after = float(kinematics(tube).cdot.max())
             note = (
                 f"lengthened the transitions Δ from {plan.delta:g} s to {longer.delta:g} s "

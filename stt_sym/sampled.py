@@ -85,13 +85,20 @@ class TubeKinematics:
     cdot_hi: np.ndarray
     e0: np.ndarray
     build_time_s: float
+    _window_cache: dict = field(default_factory=dict, repr=False, compare=False)
 
     @property
     def tau(self) -> float:
         return float(self.t[1] - self.t[0])
 
     def windows(self, period: float, n_ticks: int):
-        """Per tick window [k h, (k+1) h], k < n_ticks: the fields of :class:`_Window`."""
+        """Per tick window [k h, (k+1) h], k < n_ticks: the fields of :class:`_Window` (cached)."""
+        key = (float(period), int(n_ticks))
+        if key not in self._window_cache:
+            self._window_cache[key] = self._windows(period, n_ticks)
+        return self._window_cache[key]
+
+    def _windows(self, period: float, n_ticks: int):
         tau = self.tau
         m = math.ceil(period / tau) + 1  # cells a window can touch
         # Rounded down: a window may start in the cell before, never after (conservative).
@@ -633,7 +640,10 @@ def design_law(
         k_star = r**2 / (4.0 * period * g_hi)
         candidates += [Law("paper", k_star * f) for f in (1.0, 0.5, 0.25)]
     best, report = None, None
+    done: set[str] = set()  # shapes whose best gain is found
     for j, law in enumerate(candidates):
+        if law.shape in done and j > 0:
+            continue
         cert = certify_sampled(tube, system, period, w_max, law, t_end=t_end)
         if cert.status == "refused":
             return law, cert
@@ -641,6 +651,11 @@ def design_law(
             report = cert  # reported when nothing certifies: the paper law, else the first variant
         if cert.certified and shape == "auto" and j == 0:
             return law, cert  # the paper's law as given certifies: keep it
+        if cert.certified and j > 0:
+            # A shape's gains are tried from the dead-beat one down: the one-step contraction
+            # max|1 - κ h g| only worsens below it, so the first certified gain has the smallest ē
+            # of its shape and the lower ones are skipped.
+            done.add(law.shape)
         if cert.certified and (best is None or max(cert.e_bar) < max(best.e_bar)):
             best = cert
     if best is not None:
