@@ -18,7 +18,11 @@ Conventions of the schema:
   why ``w_energy`` is reported beside it;
 * ``saturated_fraction`` is the fraction of control ticks with some |u_i| at u_max;
 * ``between_samples``: "proven", "violated" or "undecided" (:mod:`stt_sym.intersample`); a run is
-  ``satisfied`` only when proven between its samples.
+  ``satisfied`` only when proven between its samples;
+* ``held_certificate``: for a sampled STT row, the status of the sampled-data certificate of the
+  law it ran (:func:`stt_sym.sampled.certify_sampled` at the row's period and w̄: "certified",
+  "not certified" or "refused"); None for the baselines and the continuous-time rows. It comes
+  with the synthesis, so it costs a study nothing extra.
 """
 
 from __future__ import annotations
@@ -89,6 +93,7 @@ class Row:
     decision_time_p99_us: float | None
     wall_time_s: float
     certified: bool | None = None
+    held_certificate: str | None = None
     settings: dict = field(default_factory=dict)
     notes: tuple[str, ...] = ()
 
@@ -122,6 +127,7 @@ ROW_COLUMNS = (
     Column("between_samples", "between samples"),
     Column("min_clearance", "min clearance"),
     Column("max_abs_e", "max abs e"),
+    Column("held_certificate", "held-loop certificate"),
     Column("effort_l2", "∫‖u‖²dt"),
     Column("effort_bound", "L*²/t_c"),
     Column("effort_ratio", "÷ bound"),
@@ -176,6 +182,7 @@ SUMMARY_COLUMNS = (
     Column("wilson_lo", "95% lo", "pct"),
     Column("wilson_hi", "95% hi", "pct"),
     Column("collisions", "collisions"),
+    Column("held_certified", "held loop certified"),
     Column("undecided", "undecided"),
     Column("deadlocks", "deadlocks"),
     Column("late_or_missed", "late/missed"),

@@ -260,6 +260,7 @@ def make_row(
     settings = method.settings
     settings = dataclasses.asdict(settings) if dataclasses.is_dataclass(settings) else dict(settings or {})
     ratio = m.effort_l2 / bound_value if bound_value and math.isfinite(m.effort_l2) else None
+    held = getattr(_inner(method), "sampled_certificate", None)
     return Row(
         method=token,
         label=method.name,
@@ -294,6 +295,7 @@ def make_row(
         decision_time_p99_us=dec_p99,
         wall_time_s=result.wall_time_s if wall_time_s is None else wall_time_s,
         certified=certified,
+        held_certificate=None if held is None or info.continuous else held.status,
         settings=settings,
         notes=tuple(notes),
     )
@@ -627,6 +629,12 @@ def summarise(rows: Sequence[Row]) -> list[dict]:
                 "wilson_lo": lo,
                 "wilson_hi": hi,
                 "collisions": sum(r.collided for r in rs),
+                # Sampled STT rows: how many runs' held loop (law, κ, h, w̄) was certified.
+                "held_certified": (
+                    sum(r.held_certificate == "certified" for r in rs)
+                    if any(r.held_certificate is not None for r in rs)
+                    else None
+                ),
                 "undecided": sum(r.between_samples == "undecided" for r in rs),
                 "deadlocks": sum(r.deadlock for r in rs),
                 "late_or_missed": sum(r.late for r in rs),

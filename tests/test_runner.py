@@ -47,6 +47,10 @@ def test_every_method_runs_at_the_same_period_with_the_same_disturbance(small_sp
     assert rows[0].w_energy > 0
     # Same output grid for every method, so ∫‖w‖² agrees to rounding.
     assert all(r.w_energy == pytest.approx(rows[0].w_energy, rel=1e-12) for r in rows)
+    # Sampled STT rows carry their law's held-loop certificate; baselines and ideal rows none.
+    for r in rows:
+        stt_sampled = r.method.startswith("stt-") and not r.method.endswith("-ideal")
+        assert (r.held_certificate in ("certified", "not certified", "refused")) == stt_sampled
 
 
 def test_the_realisation_depends_on_the_seed_and_scales_with_the_bound(small_spec):
