@@ -428,19 +428,36 @@ def picard(rhs: IntervalFunction, a, b, start: Interval, guess: Interval, *extra
     ok = np.zeros(n, dtype=bool)
     out = (np.full_like(box[0], -np.inf), np.full_like(box[1], np.inf))
     step = (np.zeros_like(h), h)
-    for _ in range(iterations):
-        (dy,) = rhs(t_box, box, *extra)
-        inc = mul_rows(dy, step)
-        new = widen(start[0] + inc[0], start[1] + inc[1])
-        inside = np.all((new[0] >= box[0]) & (new[1] <= box[1]), axis=0) & np.all(
+    for it in range(iterations):
+        # Only the cells still open are evaluated again (all of them in the first round).
+        cols = slice(None) if it == 0 else np.flatnonzero(~ok)
+        (dy,) = rhs(
+            (t_box[0][cols], t_box[1][cols]),
+            (box[0][:, cols], box[1][:, cols]),
+            *(_columns(e, cols, n) for e in extra),
+        )
+        inc = mul_rows(dy, (step[0][cols], step[1][cols]))
+        new = widen(start[0][:, cols] + inc[0], start[1][:, cols] + inc[1])
+        inside = np.all((new[0] >= box[0][:, cols]) & (new[1] <= box[1][:, cols]), axis=0) & np.all(
             np.isfinite(new[0]) & np.isfinite(new[1]), axis=0
         )
-        closed = inside & ~ok
-        out = (np.where(closed, new[0], out[0]), np.where(closed, new[1], out[1]))
-        ok |= inside
+        idx = np.arange(n)[cols][inside]
+        out[0][:, idx], out[1][:, idx] = new[0][:, inside], new[1][:, inside]
+        ok[idx] = True
         if ok.all():
             break
         grow = new[1] - new[0]
-        grown = hull(box, new)
-        box = (np.where(ok, box[0], grown[0] - grow), np.where(ok, box[1], grown[1] + grow))
+        grown = hull((box[0][:, cols], box[1][:, cols]), new)
+        open_ = np.arange(n)[cols][~inside]
+        box = (box[0].copy(), box[1].copy())
+        box[0][:, open_] = (grown[0] - grow)[:, ~inside]
+        box[1][:, open_] = (grown[1] + grow)[:, ~inside]
     return out, ok
+
+
+def _columns(iv: Interval, cols, n: int) -> Interval:
+    """The columns ``cols`` of an (m, n) interval argument (a shared 1-D box passes unchanged)."""
+    lo, hi = iv
+    if np.ndim(lo) == 2 and np.shape(lo)[1] == n:
+        return lo[:, cols], hi[:, cols]
+    return lo, hi

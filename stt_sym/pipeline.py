@@ -94,7 +94,7 @@ def synthesize(
     law, scert = design_law(tube, system, period, w, c.law, c.kappa)
     notes: list[str] = []
     if not scert.certified and fit and scert.status != "refused":
-        found = _lengthen_transitions(spec, plan, tube, kind, mode, rule, system, period, w)
+        found = _lengthen_transitions(spec, plan, tube, scert, kind, mode, rule, system, period, w)
         if found is not None:
             plan, tube, law, scert, note = found
             notes.append(note)
@@ -110,11 +110,17 @@ def _certificate(tube, system: ControlAffineSystem, own_model: bool):
     return own if own is not None and own_model else certify(tube, system=system)
 
 
-def _lengthen_transitions(spec, plan, tube0, kind, mode, rule, system, period, w):
-    """The first longer Δ whose plan's tube certifies at the period (None: none does)."""
+def _lengthen_transitions(spec, plan, tube0, cert0, kind, mode, rule, system, period, w):
+    """The first longer Δ whose plan's tube certifies at the period (None: none does).
+
+    The search stops as soon as a longer Δ leaves the failure where it was (same dimension,
+    condition and time): a longer Δ moves and slows every transition, so a failure it does not
+    move is not caused by one (e.g. a held step that overshoots where the tube is narrow).
+    """
     if not plan.detours:
         return None
     tried = {plan.delta}
+    where = cert0.extras.get("where")
     for f in DELTA_FACTORS:
         delta = spec.tube.delta * f
         try:
@@ -134,4 +140,8 @@ def _lengthen_transitions(spec, plan, tube0, kind, mode, rule, system, period, w
                 f"(max tube speed {before:.3g} → {after:.3g}) so that h = {period:g} s certifies"
             )
             return longer, tube, law, scert, note
+        at = scert.extras.get("where")
+        if at is not None and at == where:
+            return None
+        where = at
     return None

@@ -149,15 +149,14 @@ def _cell_enclosures(tube: Tube, a: np.ndarray, b: np.ndarray, depth: int = 0):
     not close are split in four, up to 8 levels; what still does not close is the whole line.
     """
     from stt_sym.certify import _PICARD_ITERATIONS, Z_TOLERANCE
-    from stt_sym.intervals import IntervalFunction, hull, mul_rows, picard, widen
+    from stt_sym.intervals import hull, mul_rows, picard, widen
 
     n_cells = a.size
     fun = _interval_flow(tube)
     mid = 0.5 * (a + b)
     ok = np.ones(n_cells, dtype=bool)
     if tube.nz:
-        t, z = ca.SX.sym("t"), ca.SX.sym("z", tube.nz)
-        rhs = IntervalFunction(ca.Function("tube_rhs_box", [t, z], [tube.rhs_expr(t, z)]))
+        rhs = _interval_rhs(tube)
         times = np.unique(np.concatenate([a, mid, b]))
         zs = tube.integrate_z(np.concatenate([[0.0], times]) if times[0] > 0 else times).T[:, -times.size :]
         za, zm, zb = (zs[:, np.searchsorted(times, x)] for x in (a, mid, b))
@@ -193,6 +192,19 @@ def _cell_enclosures(tube: Tube, a: np.ndarray, b: np.ndarray, depth: int = 0):
 
 
 _IFUN_CACHE: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()
+
+
+def _interval_rhs(tube: Tube):
+    """The interval extension of the tube ODE's right-hand side ż(t, z) (cached per tube)."""
+    from stt_sym.intervals import IntervalFunction
+
+    if tube not in _RHS_CACHE:
+        t, z = ca.SX.sym("t"), ca.SX.sym("z", tube.nz)
+        _RHS_CACHE[tube] = IntervalFunction(ca.Function("tube_rhs_box", [t, z], [tube.rhs_expr(t, z)]))
+    return _RHS_CACHE[tube]
+
+
+_RHS_CACHE: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()
 
 
 def _interval_flow(tube: Tube):
@@ -583,7 +595,8 @@ def certify_sampled(
         t_w = w_ * size * period
         what = "feedback cannot dominate the disturbance" if cond == "A" else "the held step overshoots"
         why = f"no invariant level ē < 1 for x{i_ + 1}: {what} (condition {cond}) near t={t_w:.2f} s"
-        return result("not certified", why)
+        # margin: how far the failing condition is from holding (< 0; larger is closer).
+        return result("not certified", why, margin=float(fail[3]), where=(int(i_), cond, float(t_w)))
     ev = _evaluate(e_bar[None, :], win, system, law, period, w_max)  # the check that decides
     if not ev.ok.all():  # pragma: no cover - blocks bound their windows
         return result("not certified", "the final verification failed")
