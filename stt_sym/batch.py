@@ -10,6 +10,11 @@ each run's own Functions (``controller._u_only``, ``tube.stepper``, the plant's
 two), and every run is checked between its samples (:func:`stt_sym.intersample.check_between_samples`)
 and evaluated (:func:`stt_sym.metrics.evaluate`) as the one loop does.
 
+Any other method (MPC, CBF-QP, the reference: a Python callable u = method(t, x) with state of its
+own) is advanced in lock step too (:func:`simulate_batch`): each run's method is called on its own
+state at every tick, timed call by call as in the one loop, and the plant steps of all runs are one
+call. That call is where the batch saves: the methods' own work is unchanged.
+
 The controller's tube-state stepping (:meth:`STTController.advance`: fixed steps of at most
 ``tube_step``, none beyond ``t_rest``) is reproduced per run, vectorised. Compute per decision is
 measured on the run's own controller call (law and tube steps) at every ``timing_every``-th tick,
@@ -32,7 +37,7 @@ from stt_sym.simulate import SimulationResult, Trajectory
 from stt_sym.spec import Spec
 from stt_sym.systems import ControlAffineSystem, system_for
 
-__all__ = ["simulate_stt_batch"]
+__all__ = ["simulate_batch", "simulate_stt_batch"]
 
 
 def _columns(name: str, funcs: Sequence[ca.Function], shapes: Sequence[tuple[int, bool]]) -> ca.Function:
@@ -47,6 +52,87 @@ def _columns(name: str, funcs: Sequence[ca.Function], shapes: Sequence[tuple[int
         args = [a if shared else a[:, i] for a, (_, shared) in zip(syms, shapes)]
         cols.append(f(*args))
     return ca.Function(name, syms, [ca.horzcat(*cols)])
+
+
+def simulate_batch(
+    specs: Sequence[Spec],
+    methods: Sequence,
+    *,
+    dt: float,
+    systems: Sequence[ControlAffineSystem | None] | None = None,
+    timing_every: int = 10,
+) -> list[SimulationResult]:
+    """Sampled-data (ZOH, RK4) runs of ``methods[i]`` on ``specs[i]`` in lock step, at period ``dt``.
+
+    Same result, run by run, as ``simulate(specs[i], methods[i], system=systems[i], sampled=True,
+    dt=dt)``. STT controllers go through :func:`simulate_stt_batch` (one law call for all runs);
+    any other callable is called run by run, its plant steps batched.
+    """
+    if all(isinstance(m, STTController) for m in methods):
+        return simulate_stt_batch(specs, methods, dt=dt, systems=systems, timing_every=timing_every)
+    S = len(specs)
+    if len(methods) != S:
+        raise ValueError(f"{len(methods)} methods for {S} specs")
+    systems = list(systems) if systems is not None else [None] * S
+    ts, plants, dists, plant = _grid_and_plants(specs, systems, dt)
+    n, N = specs[0].n, ts.size
+    for m in methods:
+        if hasattr(m, "reset"):
+            m.reset()
+    xs = np.zeros((N, n, S))
+    us = np.zeros((N, n, S))
+    times = np.zeros((N, S))
+    xs[0] = np.column_stack([s.x0_array for s in specs])
+    t0 = time.perf_counter()
+    for k in range(N):
+        t = ts[k]
+        for i, m in enumerate(methods):
+            c0 = time.perf_counter()
+            u = np.asarray(m(t, xs[k, :, i]), dtype=float).reshape(-1)
+            times[k, i] = time.perf_counter() - c0
+            if u.shape != (n,):
+                raise ValueError(f"controller returned shape {u.shape}, expected ({n},)")
+            us[k, :, i] = u
+        if k + 1 < N:
+            xs[k + 1] = plant(ts[k], xs[k], us[k], ts[k + 1] - ts[k]).full()
+    loop_s = time.perf_counter() - t0
+    out = []
+    for i, (spec, m) in enumerate(zip(specs, methods)):
+        traj = Trajectory(ts, xs[:, :, i].copy(), us[:, :, i].copy(), None, None, None, None)
+        notes = []
+        note = getattr(m, "notes", None)
+        if note:
+            notes.extend(note() if callable(note) else note)
+        out.append(_finish(spec, plants[i], dists[i], m, traj, times[:, i], notes, loop_s / S))
+    return out
+
+
+def _grid_and_plants(specs, systems, dt):
+    """The shared time grid, each run's plant and disturbance, and their plant steps as one call."""
+    spec0 = specs[0]
+    n = spec0.n
+    t_end = spec0.simulation.horizon * spec0.t_c
+    for s in specs:
+        if s.n != n or s.simulation.horizon * s.t_c != t_end:
+            raise ValueError("batch: every spec needs the same dimension and horizon")
+    n_steps = max(1, round(t_end / dt))
+    ts = np.linspace(0.0, n_steps * dt, n_steps + 1)
+    plants = [sys or system_for(s) for sys, s in zip(systems, specs)]
+    dists = [disturbance_for(s.disturbance, n) for s in specs]
+    steps = [p.step_function(d.expr) for p, d in zip(plants, dists)]
+    plant = _columns("batch_plant", steps, [(1, True), (n, False), (n, False), (1, True)])
+    return ts, plants, dists, plant
+
+
+def _finish(spec, plant, dist, method, traj, step_times, notes, wall) -> SimulationResult:
+    """What simulate does after its loop: the run between its samples, then the metrics."""
+    between = check_between_samples(spec, plant, dist, method, traj, sampled=True)
+    if between.undecided is not None and np.all(np.isfinite(traj.x)):
+        a, b = between.undecided
+        notes.append(f"between samples: undecided on t ∈ [{a:.6g}, {b:.6g}] s (refinement budget exhausted)")
+    metrics = evaluate(spec, traj.t, traj.x, traj.u, traj.e, np.asarray(step_times), between=between)
+    name = getattr(method, "name", type(method).__name__)
+    return SimulationResult(name, traj, metrics, wall, "sampled-data (ZOH, RK4)", tuple(notes))
 
 
 def simulate_stt_batch(
@@ -86,25 +172,14 @@ def simulate_stt_batch(
 
 def _batch(specs, controllers, systems, dt: float, timing_every: int) -> list[SimulationResult]:
     S = len(specs)
-    spec0 = specs[0]
-    n = spec0.n
-    t_end = spec0.simulation.horizon * spec0.t_c
-    for s in specs:
-        if s.n != n or s.simulation.horizon * s.t_c != t_end:
-            raise ValueError("simulate_stt_batch: every spec needs the same dimension and horizon")
+    n = specs[0].n
     nz = controllers[0].tube.nz
-    n_steps = max(1, round(t_end / dt))
-    ts = np.linspace(0.0, n_steps * dt, n_steps + 1)
-    N = ts.size
     t0 = time.perf_counter()
-
-    plants = [sys or system_for(s) for sys, s in zip(systems, specs)]
-    dists = [disturbance_for(s.disturbance, n) for s in specs]
-    steps = [p.step_function(d.expr) for p, d in zip(plants, dists)]
+    ts, plants, dists, plant = _grid_and_plants(specs, systems, dt)
+    N = ts.size
     for c in controllers:
         c.reset()
     law = _columns("batch_law", [c._u_only for c in controllers], [(1, True), (n, False), (nz, False)])
-    plant = _columns("batch_plant", steps, [(1, True), (n, False), (n, False), (1, True)])
     stepper = (
         _columns(
             "batch_stepper", [c.tube.stepper for c in controllers], [(1, False), (nz, False), (1, False)]
@@ -164,16 +239,5 @@ def _batch(specs, controllers, systems, dt: float, timing_every: int) -> list[Si
         lo, up = (np.asarray(a.full()).T for a in c.tube.bounds.map(N)(ts[None, :], z.T))
         e = (2 * x - (lo + up)) / (up - lo)
         traj = Trajectory(ts, x, uu, lo, up, e, z)
-        notes = list(c.notes())
-        # What simulate does after its loop: the run between its samples, then the metrics.
-        between = check_between_samples(spec, plants[i], dists[i], c, traj, sampled=True)
-        if between.undecided is not None and np.all(np.isfinite(traj.x)):
-            a, b = between.undecided
-            notes.append(
-                f"between samples: undecided on t ∈ [{a:.6g}, {b:.6g}] s (refinement budget exhausted)"
-            )
-        metrics = evaluate(spec, ts, x, uu, e, np.array(times[i]), between=between)
-        out.append(
-            SimulationResult(c.name, traj, metrics, loop_s / S, "sampled-data (ZOH, RK4)", tuple(notes))
-        )
+        out.append(_finish(spec, plants[i], dists[i], c, traj, times[i], list(c.notes()), loop_s / S))
     return out

@@ -92,8 +92,8 @@ class MethodInfo:
 
     ``continuous``: simulated in continuous time (the "ideal" rows). ``saturates``: the factory
     applies u_max itself (else :func:`make_method` wraps the method in :class:`Saturated`).
-    ``batch``: the factory returns an :class:`~stt_sym.control.STTController`, so a study may
-    advance many of its runs in lock step (:mod:`stt_sym.batch`, same numbers).
+    Every sampled method may be advanced by a study in lock step with other runs of itself
+    (:mod:`stt_sym.batch`, same numbers).
     """
 
     token: str
@@ -101,7 +101,6 @@ class MethodInfo:
     description: str
     continuous: bool = False
     saturates: bool = False
-    batch: bool = False
 
 
 _REGISTRY: dict[str, MethodInfo] = {}
@@ -115,12 +114,11 @@ def register_method(
     description: str,
     continuous: bool = False,
     saturates: bool = False,
-    batch: bool = False,
 ) -> None:
     """Register (or replace) the method ``token`` (flags: :class:`MethodInfo`)."""
     if not token or token != token.strip().lower() or "," in token or " " in token:
         raise ValueError(f"token={token!r}: expected a lower-case name without commas or spaces")
-    _REGISTRY[token] = MethodInfo(token, factory, description, continuous, saturates, batch)
+    _REGISTRY[token] = MethodInfo(token, factory, description, continuous, saturates)
 
 
 def _load_plugins() -> None:
@@ -306,7 +304,6 @@ for _kind in _STT_KINDS:
         _stt_factory(_kind, False),
         description=f"STT controller on the {_kind} tube, sampled (ZOH) at the control period",
         saturates=True,
-        batch=True,
     )
 for _kind in _STT_KINDS:
     register_method(

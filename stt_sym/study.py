@@ -386,12 +386,12 @@ def run_task(task: RunTask) -> RunOutput:
 
 
 def run_batch(tasks: Sequence[RunTask]) -> list[RunOutput]:
-    """Run tasks of one batchable STT method and sweep point in lock step (:mod:`stt_sym.batch`).
+    """Run tasks of one sampled method and sweep point in lock step (:mod:`stt_sym.batch`).
 
     The rows are those :func:`run_task` gives, task by task (timings aside); ``wall_time_s`` is
     the batch's wall time shared equally.
     """
-    from stt_sym.batch import simulate_stt_batch
+    from stt_sym.batch import simulate_batch
 
     t0 = time.perf_counter()
     task = tasks[0]
@@ -412,7 +412,7 @@ def run_batch(tasks: Sequence[RunTask]) -> list[RunOutput]:
         )
         for spec in specs
     ]
-    results = simulate_stt_batch(specs, methods, dt=task.period, systems=plants)
+    results = simulate_batch(specs, methods, dt=task.period, systems=plants)
     share = (time.perf_counter() - t0) / len(tasks)
     every = max(1, round(0.5 / task.period))
     return [
@@ -437,19 +437,19 @@ def run_batch(tasks: Sequence[RunTask]) -> list[RunOutput]:
 
 
 def run_unit(tasks: Sequence[RunTask]) -> list[RunOutput]:
-    """A unit of work of :func:`run_study`: one task, or a batch of one batchable method."""
+    """A unit of work of :func:`run_study`: one task, or a batch of one sampled method."""
     if len(tasks) > 1:
         return run_batch(tasks)
     return [run_task(tasks[0])]
 
 
 def _units(tasks: Sequence[RunTask], batch: int) -> list[list[int]]:
-    """Task indices grouped into units: batchable tasks that share everything but the seed, in
-    chunks of at most ``batch``; every other task alone. Deterministic (same units everywhere)."""
+    """Task indices grouped into units: sampled tasks that share everything but the seed, in
+    chunks of at most ``batch``; continuous-time tasks alone. Deterministic (same units everywhere)."""
     units: list[list[int]] = []
     open_: dict[tuple, list[int]] = {}
     for i, t in enumerate(tasks):
-        if batch <= 1 or not method_info(t.method).batch:
+        if batch <= 1 or method_info(t.method).continuous:
             units.append([i])
             continue
         key = (t.spec, t.method, t.period, t.bound, t.u_max, t.gain_error, t.drift, t.settings)
@@ -548,8 +548,8 @@ def run_study(
 ) -> StudyResult:
     """Run every task on a local process pool (default), serially, or on an existing Dask cluster.
 
-    Tasks of a batchable method (the sampled STT variants) that differ only in their seed run in
-    lock step, ``batch`` at a time (1: every task alone); the rows are the same either way.
+    Tasks of a sampled method that differ only in their seed run in lock step, ``batch`` at a
+    time (1: every task alone); the rows are the same either way.
     Work is handed out in units (:func:`_units`), the same on every executor.
     """
     t0 = time.perf_counter()

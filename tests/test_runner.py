@@ -291,7 +291,26 @@ def test_lock_step_batch_gives_the_same_numbers_as_the_one_loop(paper_spec):
 def test_study_rows_are_the_same_batched_or_not(small_spec):
     kw = {"period": 0.05, "bound": 0.3, "u_max": 2.0, "gain_error": 0.1}
     tasks = st.make_tasks(small_spec, ["stt-smooth", "stt-circumvent", "cbf-qp"], 3, **kw)
-    assert [len(u) for u in st._units(tasks, 25)] == [3, 3, 1, 1, 1]
+    assert [len(u) for u in st._units(tasks, 25)] == [3, 3, 3]
     alone = st.run_study(tasks, workers=1, batch=1)
     batched = st.run_study(tasks, workers=2, batch=2)
     assert _strip(alone.rows) == _strip(batched.rows)
+
+
+@pytest.mark.parametrize("token", ["cbf-qp", "mpc", "reference"])
+def test_lock_step_baselines_give_the_same_numbers_as_the_one_loop(small_spec, token):
+    from stt_sym.batch import simulate_batch
+    from stt_sym.simulate import simulate
+
+    tasks = st.make_tasks(small_spec, [token], 2, bound=0.3, period=0.05, u_max=2.0)
+    specs = [st.task_spec(t) for t in tasks]
+    batch = simulate_batch(specs, [make_method(token, s, period=0.05, u_max=2.0) for s in specs], dt=0.05)
+    for spec, b in zip(specs, batch):
+        one = simulate(spec, make_method(token, spec, period=0.05, u_max=2.0), sampled=True, dt=0.05)
+        assert np.array_equal(b.trajectory.x, one.trajectory.x) and np.array_equal(
+            b.trajectory.u, one.trajectory.u
+        )
+        assert dataclasses.replace(b.metrics, step_time_us={}) == dataclasses.replace(
+            one.metrics, step_time_us={}
+        )
+        assert b.method == one.method and b.notes[:1] == one.notes[:1]
