@@ -138,6 +138,10 @@ def _flow_function(tube: Tube) -> ca.Function:
     return ca.Function("tube_kin", [t, z], [c, r, cd, rd, along(cd), along(rd)])
 
 
+#: Sub-cells per split and split levels of a cell whose Picard enclosure does not close.
+_SPLIT, _SPLIT_LEVELS = 16, 4
+
+
 def _cell_enclosures(tube: Tube, a: np.ndarray, b: np.ndarray, depth: int = 0):
     """Interval enclosures of (c, r, ċ, ṙ, c̈, r̈) over every cell [a_i, b_i], six (lo, hi) pairs (n, N).
 
@@ -146,7 +150,9 @@ def _cell_enclosures(tube: Tube, a: np.ndarray, b: np.ndarray, depth: int = 0):
     solution from the integrated z(a) (the certifier's construction, :mod:`stt_sym.certify`);
     c, r and ṙ are also enclosed in mean-value form (value at the midpoint ± half the cell times
     the derivative's enclosure) and the two are intersected. Cells whose Picard iteration does
-    not close are split in four, up to 8 levels; what still does not close is the whole line.
+    not close are split in ``_SPLIT`` (16), up to 4 levels (a 65536-fold refinement: the adaptive
+    tube's gains grow without bound towards its singular times); what still does not close is the
+    whole line.
     """
     from stt_sym.certify import _PICARD_ITERATIONS, Z_TOLERANCE
     from stt_sym.intervals import hull, mul_rows, picard, widen
@@ -178,15 +184,15 @@ def _cell_enclosures(tube: Tube, a: np.ndarray, b: np.ndarray, depth: int = 0):
             out[j] = (np.maximum(out[j][0], mv[0]), np.minimum(out[j][1], mv[1]))
     bad = np.flatnonzero(~ok)
     if bad.size:
-        if depth >= 8:
+        if depth >= _SPLIT_LEVELS:
             for j in range(6):
                 out[j][0][:, bad], out[j][1][:, bad] = -np.inf, np.inf
         else:
-            edges = a[bad, None] + (b[bad] - a[bad])[:, None] * np.linspace(0, 1, 5)[None, :]
+            edges = a[bad, None] + (b[bad] - a[bad])[:, None] * np.linspace(0, 1, _SPLIT + 1)[None, :]
             sub = _cell_enclosures(tube, edges[:, :-1].ravel(), edges[:, 1:].ravel(), depth + 1)
             for j in range(6):
-                lo = sub[j][0].reshape(-1, bad.size, 4).min(axis=2)
-                hi = sub[j][1].reshape(-1, bad.size, 4).max(axis=2)
+                lo = sub[j][0].reshape(-1, bad.size, _SPLIT).min(axis=2)
+                hi = sub[j][1].reshape(-1, bad.size, _SPLIT).max(axis=2)
                 out[j][0][:, bad], out[j][1][:, bad] = lo, hi
     return out
 
