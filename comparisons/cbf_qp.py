@@ -94,8 +94,9 @@ box allows), the controller uses the box vertex that best increases the most vio
 records it.
 
 **Backends.** ``"cvxpy"``: the readable reference, one DPP problem with Parameters built once
-(CLARABEL by default). ``"osqp"``: the same QP assembled in NumPy and solved by OSQP directly, set up
-once, then ``update()`` of the matrix values, bounds and linear term, warm-started, tolerances 1e-9
+(CLARABEL by default). ``"osqp"``: the same QP solved by OSQP directly, set up once; per call the
+one CasADi Function returns the constraint matrix's values in OSQP's column order and the bounds,
+and OSQP is updated with what changed (the linear term only when u_esc does), warm-started, tolerances 1e-9
 (solution polishing is off: OSQP 1.x prints "Polishing not needed" to stdout on every solve without
 an active constraint even when not verbose, osqp/osqp#785). If a QP fails the controller falls
 back to the CLF-free safe QP (min ‖u - u_esc‖² subject to the barriers and bounds), then to the
@@ -288,7 +289,11 @@ def clf_matrix(spec: Spec, system: ControlAffineSystem | None = None) -> tuple[n
 
 @dataclass(frozen=True)
 class QPTerms:
-    """The QP's data at one (t, x): CLF row a_V u ≤ b_V + δ, barrier rows A_h u ≥ b_h, target u_esc."""
+    """The QP's data at one (t, x): CLF row a_V u ≤ b_V + δ, barrier rows A_h u ≥ b_h, target u_esc.
+
+    ``dist`` is the position distance to the leg's goal; ``a_csc`` the constraint matrix's values
+    in the OSQP backend's column order (:func:`_constraint_pattern`), None when not computed.
+    """
 
     a_v: np.ndarray
     b_v: float
@@ -303,6 +308,8 @@ class QPTerms:
     robust_h: np.ndarray
     robust_v: float
     u_esc: np.ndarray | None = None
+    dist: float = math.nan
+    a_csc: np.ndarray | None = None
 
 
 @dataclass
@@ -342,35 +349,58 @@ class Decision:
 # --- QP backends ---------------------------------------------------------------------------------
 
 
+def _constraint_pattern(m: int, n_bar: int, box: bool) -> np.ndarray:
+    """Structural nonzeros of the constraint matrix of z = (u, δ): rows CLF, barriers, box.
+
+    The CLF and barrier rows are dense in u (their values change every call), the CLF row holds
+    -δ, the box rows are the identity on u. OSQP's CSC values are the entries of this mask taken
+    column by column (rows ascending); the CasADi terms Function returns them in that order.
+    """
+    rows = 1 + n_bar + (m if box else 0)
+    mask = np.zeros((rows, m + 1), dtype=bool)
+    mask[: 1 + n_bar, :m] = True
+    mask[0, m] = True
+    if box:
+        mask[1 + n_bar + np.arange(m), np.arange(m)] = True
+    return mask
+
+
 class _OSQPBackend:
-    """The QP in OSQP form, z = (u, δ): min ½ zᵀ P z + qᵀz s.t. l ≤ A z ≤ u, set up once, updated per call."""
+    """The QP in OSQP form, z = (u, δ): min ½ zᵀ P z + qᵀz s.t. l ≤ A z ≤ u, set up once, updated per call.
+
+    Per call only what changes is passed on: the matrix values, the bounds (the CLF row's upper
+    and the barrier rows' lower bound; infinities are stored as ±OSQP_INFTY, as OSQP clips them)
+    and the linear term only when u_esc changed. The calls go to the solver object of OSQP's
+    Python interface (its ``update``/``solve`` wrappers re-clip the bounds, cache data for
+    derivatives and copy every info field on each call); without it, to the interface.
+    """
 
     def __init__(self, m: int, n_bar: int, relax: float, u_max: np.ndarray | None):
         import osqp
 
         self.m, self.J = m, n_bar
-        self.status_ok = (osqp.SolverStatus.OSQP_SOLVED, osqp.SolverStatus.OSQP_SOLVED_INACCURATE)
+        self.status_ok = frozenset(
+            int(v) for v in (osqp.SolverStatus.OSQP_SOLVED, osqp.SolverStatus.OSQP_SOLVED_INACCURATE)
+        )
         P = sp.diags(np.r_[np.full(m, 2.0), 2.0 * relax]).tocsc()
-        rows = 1 + n_bar + (m if u_max is not None else 0)
-        mask = np.zeros((rows, m + 1), dtype=bool)
-        mask[: 1 + n_bar, :m] = True  # CLF and barrier rows: dense in u (values change every call)
-        mask[0, m] = True  # -δ in the CLF row
-        if u_max is not None:
-            mask[1 + n_bar + np.arange(m), np.arange(m)] = True
+        mask = _constraint_pattern(m, n_bar, u_max is not None)
+        rows = mask.shape[0]
         self.A = sp.csc_matrix(mask.astype(float))
         self.A.sort_indices()
         self._cols = np.repeat(np.arange(m + 1), np.diff(self.A.indptr))
         self._rows = self.A.indices.copy()
         self.dense = np.zeros((rows, m + 1))
         self.dense[0, m] = -1.0
-        self.l = np.full(rows, -np.inf)
-        self.u = np.full(rows, np.inf)
+        self.solver = osqp.OSQP()
+        self.inf = float(self.solver.constant("OSQP_INFTY"))
+        self.l = np.full(rows, -self.inf)
+        self.u = np.full(rows, self.inf)
         self.q = np.zeros(m + 1)
+        self._q_zero = True  # the linear term currently set is 0 (no u_esc)
         if u_max is not None:
             self.dense[1 + n_bar + np.arange(m), np.arange(m)] = 1.0
             self.l[1 + n_bar :], self.u[1 + n_bar :] = -u_max, u_max
         self.A.data = self.dense[self._rows, self._cols]
-        self.solver = osqp.OSQP()
         self.solver.setup(
             P,
             self.q,
@@ -384,19 +414,44 @@ class _OSQPBackend:
             eps_rel=1e-9,
             max_iter=20000,
         )
+        ext = getattr(self.solver, "_solver", None)
+        needed = ("update_data_vec", "update_data_mat", "solve", "info", "solution")
+        self._ext = ext if ext is not None and all(hasattr(ext, k) for k in needed) else None
 
-    def solve(self, terms: QPTerms, *, with_clf: bool = True):
+    def _matrix_values(self, terms: QPTerms) -> np.ndarray:
+        if terms.a_csc is not None:
+            return terms.a_csc
         m, J = self.m, self.J
         self.dense[0, :m] = terms.a_v
         self.dense[1 : 1 + J, :m] = terms.a_h
-        self.u[0] = terms.b_v if with_clf else np.inf
+        return self.dense[self._rows, self._cols]
+
+    def solve(self, terms: QPTerms, *, with_clf: bool = True):
+        m, J = self.m, self.J
+        self.u[0] = terms.b_v if with_clf else self.inf
         self.l[1 : 1 + J] = terms.b_h
-        self.q[:m] = 0.0 if terms.u_esc is None else -2.0 * terms.u_esc
-        self.solver.update(Ax=self.dense[self._rows, self._cols], l=self.l, u=self.u, q=self.q)
-        res = self.solver.solve(raise_error=False)
-        ok = res.info.status_val in self.status_ok and np.all(np.isfinite(res.x))
-        sol = (res.x[:m].copy(), max(float(res.x[m]), 0.0) if with_clf else 0.0) if ok else None
-        return sol, res.info.status
+        ax = self._matrix_values(terms)
+        q = None
+        if terms.u_esc is not None:
+            self.q[:m] = -2.0 * terms.u_esc
+            q, self._q_zero = self.q, False
+        elif not self._q_zero:
+            self.q[:m] = 0.0
+            q, self._q_zero = self.q, True
+        ext = self._ext
+        if ext is not None:
+            ext.update_data_vec(q=q, l=self.l, u=self.u)
+            ext.update_data_mat(P_x=None, P_i=None, A_x=ax, A_i=None)
+            ext.solve()
+            info = ext.info
+            x = ext.solution.x
+        else:
+            self.solver.update(Ax=ax, l=self.l, u=self.u, **({} if q is None else {"q": q}))
+            res = self.solver.solve(raise_error=False)
+            info, x = res.info, res.x
+        ok = int(info.status_val) in self.status_ok and all(map(math.isfinite, x.tolist()))
+        sol = (x[:m], max(float(x[m]), 0.0) if with_clf else 0.0) if ok else None
+        return sol, info.status
 
 
 class _CvxpyBackend:
@@ -530,6 +585,8 @@ class CBFQPController:
         self.plan = None
         self.plan_note = ""
         self.waypoints: tuple[Waypoint, ...] = self._waypoints(plan)
+        self._wp_pos = [[float(w.x[i]) for i in self.pos] for w in self.waypoints]
+        self._target_lo, self._target_hi = list(spec.target.lo), list(spec.target.hi)
         self._terms_fn = self._build_terms()
         J = len(self.barriers)
         if s.backend == "osqp":
@@ -588,26 +645,81 @@ class CBFQPController:
         return plan_waypoints(self.spec, plan, covers=clear, deadlines=s.deadlines)
 
     def _build_terms(self) -> ca.Function:
-        """One CasADi Function (x, x_g) -> [V, ∇V, f, g, h, ∂h/∂x] as one dense column."""
-        n = self.spec.n
+        """One CasADi Function (x, x_g) -> every QP datum but the rate λ(t), as one dense column.
+
+        Segments (``self._split``): V, the position distance to x_g, ‖L_g V‖ (the row's scale,
+        at least _TINY), L_f V, the robust CLF term σ(V) κ_V ‖∂V/∂x‖₁ w̄; the normalised CLF row
+        a_V; A_h = ∂h/∂x g, b_h = -α h - L_f h + κ_h ‖∂h/∂x‖₁ w̄, h, the robust barrier margins,
+        ∂h/∂x, f, g (matrices row-major) and the constraint matrix's values in the OSQP backend's
+        column order (:func:`_constraint_pattern`). Evaluated into preallocated arrays through
+        CasADi's buffer interface: no DM conversion per call.
+        """
+        s = self.settings
+        n, m = self.spec.n, self.m
         x = ca.SX.sym("x", n)
         xg = ca.SX.sym("x_g", n)
         f = self.system.f(x)
         g = self.system.g(x)
         if isinstance(g, ca.DM):
             g = ca.SX(g)
+        if isinstance(f, ca.DM):
+            f = ca.SX(f)
         e = x - xg
         V = ca.mtimes([e.T, ca.DM(self.P), e])
         dV = ca.jacobian(V, x)
         hs = [b.expr(x) for b in self.barriers]
+        J = len(hs)
         h = ca.vertcat(*hs) if hs else ca.SX(0, 1)
         dh = ca.jacobian(h, x) if hs else ca.SX(0, n)
-        J, m = len(hs), self.m
-        n_out = [1, n, n, n * m, J, J * n]
-        self._split = np.cumsum([0, *n_out])
-        out = ca.vertcat(V, dV.T, f, ca.vec(g.T), h, ca.vec(dh.T))  # g, dh row-major
-        # One dense output: a single conversion per call (the per-step cost is mostly Python overhead).
-        return ca.Function("cbf_qp_terms", [x, xg], [ca.densify(out)], ["x", "x_g"], ["terms"])
+        a_v = ca.mtimes(dV, g)
+        scale = ca.fmax(ca.norm_2(a_v), _TINY)
+        a_vn = a_v / scale
+        sigma = ca.fmin(1.0, ca.sqrt(ca.fmax(V, 0.0)) / s.clf_layer)
+        robust_v = sigma * s.clf_robust * ca.sum2(ca.fabs(dV)) * self.w_max
+        robust_h = s.barrier_robust * ca.sum2(ca.fabs(dh)) * self.w_max if hs else ca.SX(0, 1)
+        a_h = ca.mtimes(dh, g)
+        b_h = -s.alpha * h - ca.mtimes(dh, f) + robust_h
+        dist = ca.norm_2(e[self.pos])
+        # The constraint matrix with its values, then its structural nonzeros column by column.
+        mask = _constraint_pattern(m, J, self.u_max is not None)
+        full = [[0.0] * (m + 1) for _ in range(mask.shape[0])]
+        for k in range(m):
+            full[0][k] = a_vn[k]
+            for j in range(J):
+                full[1 + j][k] = a_h[j, k]
+            if self.u_max is not None:
+                full[1 + J + k][k] = 1.0
+        full[0][m] = -1.0
+        csc = [full[r][c] for c in range(m + 1) for r in np.flatnonzero(mask[:, c])]
+        parts = [
+            V,
+            dist,
+            scale,
+            ca.mtimes(dV, f),
+            robust_v,
+            a_vn.T,
+            ca.vec(a_h.T),
+            b_h,
+            h,
+            robust_h,
+            ca.vec(dh.T),
+            f,
+            ca.vec(g.T),
+            ca.vertcat(*csc),
+        ]
+        sizes = [1, 1, 1, 1, 1, m, J * m, J, J, J, J * n, n, n * m, len(csc)]
+        self._split = tuple(int(c) for c in np.cumsum([0, *sizes]))
+        out = ca.densify(ca.vertcat(*parts))
+        fn = ca.Function("cbf_qp_terms", [x, xg], [out], ["x", "x_g"], ["terms"])
+        self._x_in = np.zeros(n)
+        self._xg_in = np.zeros(n)
+        self._out = np.zeros(int(self._split[-1]))
+        buf, self._eval = fn.buffer()
+        buf.set_arg(0, memoryview(self._x_in))
+        buf.set_arg(1, memoryview(self._xg_in))
+        buf.set_res(0, memoryview(self._out))
+        self._buffer = buf  # keeps the bound arrays' buffer alive
+        return fn
 
     # --- QP data ---------------------------------------------------------------------------
 
@@ -641,37 +753,30 @@ class CBFQPController:
         """The QP data at (t, x) for the current (or a given) leg."""
         leg = self.leg if leg is None else leg
         wp = self.waypoints[leg]
-        n, m = self.spec.n, self.m
-        v = self._terms_fn(np.asarray(x, float), wp.x).full().ravel()
+        n, m, J = self.spec.n, self.m, len(self.barriers)
+        self._x_in[:] = x
+        self._xg_in[:] = wp.x
+        self._eval()
+        v = self._out.copy()  # the returned views outlive the next evaluation
         k = self._split
-        V = float(v[0])
-        dV = v[k[1] : k[2]]
-        f = v[k[2] : k[3]]
-        g = v[k[3] : k[4]].reshape(n, m)
-        h = v[k[4] : k[5]]
-        dh = v[k[5] : k[6]].reshape(-1, n)
-        s = self.settings
-        dist = float(np.linalg.norm((np.asarray(x, float) - wp.x)[self.pos]))
+        V, dist, scale, lf_v, robust_v = v[:5].tolist()
         lam = self.clf_rate(t, V, leg=leg, dist=dist)
-        a_v = dV @ g
-        scale = max(float(np.linalg.norm(a_v)), _TINY)
-        sigma = min(1.0, math.sqrt(max(V, 0.0)) / s.clf_layer)
-        robust_v = sigma * s.clf_robust * float(np.abs(dV).sum()) * self.w_max
-        robust_h = s.barrier_robust * np.abs(dh).sum(axis=1) * self.w_max
         return QPTerms(
-            a_v=a_v / scale,
-            b_v=(-lam * V - float(dV @ f) - robust_v) / scale,
-            a_h=dh @ g,
-            b_h=-s.alpha * h - dh @ f + robust_h,
+            a_v=v[k[5] : k[6]],
+            b_v=(-lam * V - lf_v - robust_v) / scale,
+            a_h=v[k[6] : k[7]].reshape(J, m),
+            b_h=v[k[7] : k[8]],
             V=V,
             lam=lam,
-            h=h,
-            dh=dh,
-            xdot_free=f,
-            g=g,
-            robust_h=robust_h,
+            h=v[k[8] : k[9]],
+            dh=v[k[10] : k[11]].reshape(J, n),
+            xdot_free=v[k[11] : k[12]],
+            g=v[k[12] : k[13]].reshape(n, m),
+            robust_h=v[k[9] : k[10]],
             robust_v=robust_v,
             u_esc=u_esc,
+            dist=dist,
+            a_csc=v[k[13] : k[14]],
         )
 
     # --- the loop --------------------------------------------------------------------------
@@ -714,10 +819,13 @@ class CBFQPController:
             return self.u_max * np.sign(terms.a_h[j]), 0.0, "bound"
         return np.zeros(self.m), 0.0, "zero"
 
-    def _advance_leg(self, t: float, x: np.ndarray) -> None:
+    def _advance_leg(self, t: float, x: list[float]) -> None:
+        if self.leg >= len(self.waypoints) - 1:
+            return
+        xp = [x[i] for i in self.pos]  # x: a list of floats
         while self.leg < len(self.waypoints) - 1:
             wp = self.waypoints[self.leg]
-            near = np.linalg.norm((x - wp.x)[self.pos]) <= self.settings.waypoint_radius
+            near = math.dist(xp, self._wp_pos[self.leg]) <= self.settings.waypoint_radius
             if not (near or t >= wp.deadline):
                 return
             self.switches.append((float(t), self.leg + 1, "radius" if near else "deadline"))
@@ -729,35 +837,41 @@ class CBFQPController:
         t = float(t)
         self.calls += 1
         self.last = {"t": t}
-        if not (np.all(np.isfinite(x)) and math.isfinite(t)):
+        xl = x.tolist()
+        if not (math.isfinite(t) and all(map(math.isfinite, xl))):
             self.qp_failures += 1
             self.safe_failures += 1
             if self.first_failure is None:
                 self.first_failure = (t, "non-finite state")
             return np.zeros(self.m)
         c0 = time.perf_counter()
-        self._advance_leg(t, x)
-        u_esc = self._escape_input(t, x) if self._escape is not None else None
-        terms = self.terms(t, x, u_esc=u_esc)
-        u, delta, how = self.solve(terms, with_clf=u_esc is None)
+        self._advance_leg(t, xl)
+        terms = self.terms(t, x)
+        escaping = self._escape is not None
+        if escaping:
+            terms = dataclasses.replace(terms, u_esc=self._escape_input(t, x, terms))
+        u, delta, how = self.solve(terms, with_clf=not escaping)
         solve_s = time.perf_counter() - c0
-        self.max_delta = max(self.max_delta, delta)
-        active = tuple(
-            b.name for b, r in zip(self.barriers, terms.a_h @ u - terms.b_h) if r <= 1e-6 * max(1.0, abs(r))
-        )
-        self.decisions.append(Decision(t, how, active, delta, solve_s, self.leg, self._escape is not None))
+        if delta > self.max_delta:
+            self.max_delta = delta
+        # Active barrier rows: residual r = A_h u - b_h <= 1e-6 max(1, |r|), i.e. r <= 1e-6.
+        r = (terms.a_h @ u - terms.b_h).tolist()
+        active = tuple(b.name for b, rj in zip(self.barriers, r) if rj <= 1e-6)
+        self.decisions.append(Decision(t, how, active, delta, solve_s, self.leg, escaping))
         self.last.update(how=how, V=terms.V, lam=terms.lam, delta=delta, solve_s=solve_s, leg=self.leg)
-        self._track_deadlock(t, x, delta, terms)
+        self._track_deadlock(t, x, delta, terms, self._in_target(xl))
         self._t_last = t
         return u
 
     # --- deadlock detection and escape ------------------------------------------------------
 
-    def _track_deadlock(self, t: float, x: np.ndarray, delta: float, terms: QPTerms) -> None:
+    def _in_target(self, x: list[float]) -> bool:
+        return all(a <= v <= b for a, v, b in zip(self._target_lo, x, self._target_hi))
+
+    def _track_deadlock(self, t: float, x: np.ndarray, delta: float, terms: QPTerms, in_target: bool) -> None:
         s = self.settings
-        goal = self.goal().x
-        dist = float(np.linalg.norm((x - goal)[self.pos]))
-        in_target = self.spec.target.contains(x)
+        goal = self.waypoints[self.leg].x
+        dist = terms.dist  # to the current leg's goal: terms are computed after the leg switch
         stalled = bool(self.stalls) and self.stalls[-1].end is None
         progress = self._ref is None or dist < self._ref[1] - s.deadlock_progress or in_target
         if progress:
@@ -815,9 +929,9 @@ class CBFQPController:
         out[dims] = tangent / max(float(np.linalg.norm(tangent)), _TINY)
         return out
 
-    def _escape_input(self, t: float, x: np.ndarray) -> np.ndarray:
+    def _escape_input(self, t: float, x: np.ndarray, terms: QPTerms | None = None) -> np.ndarray:
         """u_esc = g⁺ v_esc, v_esc along the current tangent on the side chosen at the stall."""
-        terms = self.terms(t, x)
+        terms = self.terms(t, x) if terms is None else terms
         j = self.barriers.index(next(b for b in self.barriers if b.name == self._escape.obstacle))
         d = self._escape_direction(x, j, terms)
         if float(d @ self._escape.direction) < 0:  # keep turning the same way round the obstacle

@@ -212,6 +212,38 @@ def test_backends_agree_on_random_states(paper_ctrls):
     assert ctrl_o.qp_failures == 0 and ctrl_c.qp_failures == 0
 
 
+@pytest.mark.parametrize("u_max", [None, 0.3])
+def test_osqp_fast_path_matches_the_interface_and_the_dense_assembly(paper_spec, u_max):
+    """The per-call path (CasADi's CSC values, OSQP's solver object) solves the same QP as the
+    interface's update/solve on the matrix assembled from a_V and A_h."""
+    from comparisons.cbf_qp import _constraint_pattern, _OSQPBackend
+
+    ctrl = CBFQPController(paper_spec, u_max=u_max, escape=False)
+    J = len(ctrl.barriers)
+    plain = _OSQPBackend(ctrl.m, J, ctrl.relax_weight, ctrl.u_max)
+    plain._ext = None
+    assert ctrl._qp._ext is not None  # the fast path is the one the controller runs
+    mask = _constraint_pattern(ctrl.m, J, u_max is not None)
+    rng = np.random.default_rng(6)
+    for k, x in enumerate(_paper_states(rng)):
+        t = float(rng.uniform(0, 88))
+        terms = ctrl.terms(t, x)
+        dense = np.zeros(mask.shape)
+        dense[0, : ctrl.m], dense[0, ctrl.m], dense[1 : 1 + J, : ctrl.m] = terms.a_v, -1.0, terms.a_h
+        if u_max is not None:
+            dense[1 + J :, : ctrl.m] = np.eye(ctrl.m)
+        np.testing.assert_array_equal(terms.a_csc, dense.T[mask.T])  # column by column
+        u_esc = None if k % 3 else rng.normal(size=ctrl.m)  # the linear term set and cleared
+        terms = dataclasses.replace(terms, u_esc=u_esc)
+        for with_clf in (True, False):
+            a, _ = ctrl._qp.solve(terms, with_clf=with_clf)
+            b, _ = plain.solve(dataclasses.replace(terms, a_csc=None), with_clf=with_clf)
+            assert (a is None) == (b is None)
+            if a is not None:
+                np.testing.assert_allclose(a[0], b[0], atol=1e-6)
+                assert a[1] == pytest.approx(b[1], abs=1e-6)
+
+
 @pytest.mark.parametrize("backend", BACKENDS)
 def test_input_bound_is_respected_and_the_barrier_stays_hard(paper_spec, backend):
     u_max = 0.3
