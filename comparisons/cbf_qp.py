@@ -1012,246 +1012,63 @@ class CBFQPController:
         return out
 
 
-# --- tuning and evaluation (method-agnostic: a factory and a grid) -------------------------------
+# --- the CBF-QP study ----------------------------------------------------------------------------
 
 
-class ZeroOrderHold:
-    """Evaluates ``ctrl`` once per ``period`` and holds its input in between.
-
-    Lets a run keep the plant's fine output grid (every sample is checked for collisions and
-    enters the effort) while the controller runs at a slower rate.
-    """
-
-    def __init__(self, ctrl, period: float):
-        self.ctrl, self.period = ctrl, float(period)
-        self.name = getattr(ctrl, "name", type(ctrl).__name__)
-        self.reset()
-
-    def reset(self) -> None:
-        if hasattr(self.ctrl, "reset"):
-            self.ctrl.reset()
-        self._next, self._u = -np.inf, None
-
-    def __call__(self, t: float, x) -> np.ndarray:
-        if self._u is None or t >= self._next - 1e-9 * self.period:
-            self._u = np.asarray(self.ctrl(t, x), dtype=float).reshape(-1)
-            self._next = (self._next if np.isfinite(self._next) else t) + self.period
-            if self._next <= t:  # a late call: re-anchor the grid
-                self._next = t + self.period
-        return self._u.copy()
-
-    def notes(self) -> list[str]:
-        return self.ctrl.notes() if hasattr(self.ctrl, "notes") else []
-
-
-def seeded_task(spec: Spec, seed: int, bound: float) -> Spec:
-    """The study's task of one seed (:func:`stt_sym.study.seeded_spec`, the one draw)."""
-    from stt_sym.study import seeded_spec
-
-    return seeded_spec(spec, seed, bound)
-
-
-def run_seed(spec: Spec, factory, params: dict, seed: int, *, bound: float, period: float, plant_dt=None):
-    """One run: ``factory(task, period, **params)`` on the seeded task, held for ``period``.
-
-    ``plant_dt`` (default: ``period``, i.e. ``simulate(task, ctrl, sampled=True, dt=period)``) is
-    the simulator's step; a finer one checks collisions between the control samples.
-    """
-    from stt_sym.simulate import simulate
-
-    task = seeded_task(spec, seed, bound)
-    ctrl = factory(task, period, **params)
-    plant_dt = period if plant_dt is None else plant_dt
-    loop = ctrl if abs(plant_dt - period) < 1e-12 else ZeroOrderHold(ctrl, period)
-    res = simulate(task, loop, sampled=True, dt=plant_dt)
-    m = res.metrics
-    row = {
-        "seed": seed,
-        "params": dict(params),
-        "x0": list(task.x0),
-        "satisfied": m.satisfied,
-        "reached": m.reached,
-        "reach_time": m.reach_time,
-        "collided": m.collided,
-        "min_clearance": m.min_clearance,
-        "effort_l2": m.effort_l2,
-        "peak_u": m.peak_u,
-    }
-    if hasattr(ctrl, "decisions"):
-        st = ctrl.solve_times() * 1e6
-        row.update(
-            deadlock=bool(ctrl.deadlocked),
-            stalls=len(ctrl.stalls),
-            escapes=len(ctrl.escapes),
-            qp_failures=ctrl.qp_failures,
-            qp_time_median_us=float(np.median(st)) if st.size else None,
-            qp_time_p99_us=float(np.percentile(st, 99)) if st.size else None,
-        )
-    return row
-
-
-def _run_many(jobs, workers: int):
-    if workers <= 1:
-        return [run_seed(*a, **k) for a, k in jobs]
-    from concurrent.futures import ProcessPoolExecutor
-
-    with ProcessPoolExecutor(max_workers=workers) as pool:
-        futures = [pool.submit(run_seed, *a, **k) for a, k in jobs]
-        return [f.result() for f in futures]
-
-
-def tune(
-    spec: Spec,
-    factory,
-    grid: list[dict],
-    seeds=range(100, 105),
-    *,
-    bound: float = 1.0,
-    period: float = 0.02,
-    plant_dt=None,
-    workers: int = 1,
-) -> dict:
-    """The same small search for any method: every configuration of ``grid`` on every tuning seed.
-
-    The chosen configuration has the most satisfied runs, ties broken by the lower mean effort.
-    ``factory(task, period, **params)`` builds a controller; returns the table and the choice.
-    """
-    jobs = [
-        ((spec, factory, p, s), {"bound": bound, "period": period, "plant_dt": plant_dt})
-        for p in grid
-        for s in seeds
+def _without_solve_lists(tuning: dict) -> dict:
+    """The tuning result with each run's per-QP time lists left out (kept: the summaries)."""
+    out = dict(tuning)
+    out["configurations"] = [
+        {
+            **row,
+            "per_seed": [
+                {k: v for k, v in r.items() if k not in ("solve_ms", "solve_cpu_ms")} for r in row["per_seed"]
+            ],
+        }
+        for row in tuning["configurations"]
     ]
-    rows = _run_many(jobs, workers)
-    table = []
-    for k, p in enumerate(grid):
-        rs = rows[k * len(seeds) : (k + 1) * len(seeds)]
-        table.append(
-            {
-                "params": p,
-                "successes": int(sum(r["satisfied"] for r in rs)),
-                "runs": len(rs),
-                "effort_mean": float(np.mean([r["effort_l2"] for r in rs])),
-            }
-        )
-    best = min(range(len(grid)), key=lambda k: (-table[k]["successes"], table[k]["effort_mean"]))
-    return {
-        "seeds": list(seeds),
-        "bound": bound,
-        "period": period,
-        "plant_dt": plant_dt or period,
-        "table": table,
-        "chosen": grid[best],
-    }
-
-
-def evaluate_seeds(
-    spec: Spec,
-    factory,
-    params: dict,
-    seeds=range(20),
-    *,
-    bound: float,
-    period: float,
-    plant_dt=None,
-    workers=1,
-) -> dict:
-    """Rows and summary of ``params`` on the evaluation seeds."""
-    jobs = [
-        ((spec, factory, params, s), {"bound": bound, "period": period, "plant_dt": plant_dt}) for s in seeds
-    ]
-    rows = _run_many(jobs, workers)
-
-    def col(key):
-        return np.array([r[key] for r in rows if r.get(key) is not None], dtype=float)
-
-    summary = {
-        "runs": len(rows),
-        "successes": int(sum(r["satisfied"] for r in rows)),
-        "collisions": int(sum(r["collided"] for r in rows)),
-        "deadlocks": int(sum(r.get("deadlock", False) for r in rows)),
-        "runs_with_stalls": int(sum(r.get("stalls", 0) > 0 for r in rows)),
-        "escapes": int(sum(r.get("escapes", 0) for r in rows)),
-        "effort_mean": float(col("effort_l2").mean()),
-        "effort_p90": float(np.percentile(col("effort_l2"), 90)),
-        "peak_u_mean": float(col("peak_u").mean()),
-        "peak_u_max": float(col("peak_u").max()),
-        "min_clearance": float(col("min_clearance").min()),
-        "reach_time_mean": float(col("reach_time").mean()) if col("reach_time").size else None,
-        "qp_time_median_us": float(np.median(col("qp_time_median_us")))
-        if col("qp_time_median_us").size
-        else None,
-        "qp_time_p99_us": float(np.max(col("qp_time_p99_us"))) if col("qp_time_p99_us").size else None,
-    }
-    return {
-        "params": params,
-        "bound": bound,
-        "period": period,
-        "plant_dt": plant_dt or period,
-        "summary": summary,
-        "rows": rows,
-    }
-
-
-def cbf_factory(task: Spec, period: float, **params) -> CBFQPController:
-    """The robust CBF-QP for a study run: w̄ from the task, the hold margin from ``period``."""
-    return CBFQPController(task, CBFQPSettings(period=period, **params))
-
-
-#: The CBF-QP's search: α × boundary layer φ × waypoint radius (12 configurations).
-CBF_GRID = [
-    {"alpha": a, "clf_layer": phi, "waypoint_radius": r}
-    for a in (1.0, 3.0, 10.0)
-    for phi in (0.25, 0.5)
-    for r in (0.3, 0.6)
-]
+    return out
 
 
 def main(argv=None) -> None:
-    """Tune on seeds 100–104 and evaluate on seeds 0–19 at 50 Hz and 10 Hz; write one JSON file."""
+    """Tune on seeds 100–104 and evaluate on seeds 0–19 at 50 Hz and 10 Hz; write one JSON file.
+
+    The search and the evaluation are :func:`comparisons.tuning.tune` and
+    :func:`comparisons.tuning.evaluate` with :data:`comparisons.tuning.CBF_GRID` (the budget and
+    the sampled-data loop of every baseline); then ablations at 50 Hz and the nominal runs.
+    """
     import argparse
     import json
     from pathlib import Path
 
+    from comparisons.tuning import CBF_GRID, cbf_factory, evaluate, tune
     from stt_sym import builtin_spec_path, load_spec
     from stt_sym.simulate import simulate
 
-    ap = argparse.ArgumentParser(prog="python -m comparisons.cbf_qp", description=main.__doc__)
+    ap = argparse.ArgumentParser(
+        prog="python -m comparisons.cbf_qp", description=main.__doc__.splitlines()[0]
+    )
     ap.add_argument("--out", default="comparisons/results/cbf_qp_study.json")
     ap.add_argument("--workers", type=int, default=2)
     ap.add_argument("--eval-seeds", type=int, default=20)
-    ap.add_argument("--plant-dt", type=float, default=0.02, help="simulator step (collisions checked on it)")
     args = ap.parse_args(argv)
     spec = load_spec(builtin_spec_path("paper_case"))
+    seeds = range(args.eval_seeds)
     out = {"task": spec.name, "bound": 1.0, "grid": CBF_GRID, "rates": {}}
+
+    def summary(ev: dict) -> str:
+        return json.dumps({k: v for k, v in ev.items() if k not in ("settings", "seeds")})
+
     for period in (0.02, 0.1):
-        c0 = time.perf_counter()
-        tuned = tune(
-            spec,
-            cbf_factory,
-            CBF_GRID,
-            bound=1.0,
-            period=period,
-            plant_dt=args.plant_dt,
-            workers=args.workers,
-        )
-        ev = evaluate_seeds(
-            spec,
-            cbf_factory,
-            tuned["chosen"],
-            range(args.eval_seeds),
-            bound=1.0,
-            period=period,
-            plant_dt=args.plant_dt,
-            workers=args.workers,
-        )
+        tuned = tune(cbf_factory, CBF_GRID, spec=spec, bound=1.0, period=period, workers=args.workers)
+        ev = evaluate(cbf_factory, tuned.best, seeds, spec, bound=1.0, period=period, workers=args.workers)
         out["rates"][f"{1 / period:g} Hz"] = {
-            "tuning": tuned,
+            "tuning": _without_solve_lists(tuned.to_dict()),
             "evaluation": ev,
-            "wall_s": time.perf_counter() - c0,
         }
-        print(f"{1 / period:g} Hz: chosen {tuned['chosen']}; {ev['summary']}", flush=True)
+        print(f"{1 / period:g} Hz: chosen {tuned.best}; {summary(ev)}", flush=True)
     # Ablations at 50 Hz, with the chosen values: what the robust terms and the waypoints buy.
-    chosen = out["rates"]["50 Hz"]["tuning"]["chosen"]
+    chosen = out["rates"]["50 Hz"]["tuning"]["best"]
     ablations = {
         "plain CBF and CLF (κ_h = κ_V = 0)": {**chosen, "barrier_robust": 0.0, "clf_robust": 0.0},
         "robust, no waypoints": {**chosen, "waypoints": "none"},
@@ -1259,18 +1076,9 @@ def main(argv=None) -> None:
     }
     out["ablations_50Hz"] = {}
     for label, params in ablations.items():
-        ev = evaluate_seeds(
-            spec,
-            cbf_factory,
-            params,
-            range(args.eval_seeds),
-            bound=1.0,
-            period=0.02,
-            plant_dt=args.plant_dt,
-            workers=args.workers,
-        )
+        ev = evaluate(cbf_factory, params, seeds, spec, bound=1.0, period=0.02, workers=args.workers)
         out["ablations_50Hz"][label] = ev
-        print(f"ablation {label}: {ev['summary']}", flush=True)
+        print(f"ablation {label}: {summary(ev)}", flush=True)
     nominal = {}
     for label, params in (("waypoints", {}), ("no waypoints", {"waypoints": "none"})):
         ctrl = CBFQPController(spec, CBFQPSettings(**{**chosen, **params}), w_max=0.0)

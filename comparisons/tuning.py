@@ -17,6 +17,8 @@ worker processes). A configuration the method rejects (``SpecError``/``ValueErro
 factory) scores zero and is recorded as invalid.
 
     python -m comparisons.tuning mpc      # the MPC search of MPC_GRID at 50 Hz and 10 Hz
+    python -m comparisons.tuning cbf-qp   # the CBF-QP search of CBF_GRID
+    python -m comparisons.cbf_qp          # the CBF-QP study: this search, evaluation, ablations
 """
 
 from __future__ import annotations
@@ -34,7 +36,17 @@ import numpy as np
 from stt_sym.spec import Spec
 from stt_sym.study import seeded_spec
 
-__all__ = ["MPC_GRID", "TuningResult", "evaluate", "grid_product", "mpc_factory", "seeded_spec", "tune"]
+__all__ = [
+    "CBF_GRID",
+    "MPC_GRID",
+    "TuningResult",
+    "cbf_factory",
+    "evaluate",
+    "grid_product",
+    "mpc_factory",
+    "seeded_spec",
+    "tune",
+]
 
 #: Default tuning seeds (disjoint from the evaluation seeds 0, 1, …).
 TUNING_SEEDS = (100, 101, 102, 103, 104)
@@ -99,7 +111,7 @@ def _run(job) -> dict:
     res = simulate(task, ctrl, sampled=True, dt=period)
     m = res.metrics
     decisions = getattr(ctrl, "decisions", ())
-    return {
+    row = {
         "seed": seed,
         "solve_ms": [1e3 * d.solve_time for d in decisions],
         "solve_cpu_ms": [1e3 * getattr(d, "cpu_time", np.nan) for d in decisions],
@@ -110,7 +122,23 @@ def _run(job) -> dict:
         "effort": m.effort_l2,
         "peak_u": m.peak_u,
         "min_clearance": m.min_clearance,
+        "reach_time": m.reach_time,
     }
+    if hasattr(ctrl, "stalls"):  # a controller that detects deadlocks (the CBF-QP)
+        row.update(
+            deadlock=bool(ctrl.deadlocked),
+            stalls=len(ctrl.stalls),
+            escapes=len(getattr(ctrl, "escapes", ())),
+            qp_failures=int(getattr(ctrl, "qp_failures", 0)),
+        )
+    return row
+
+
+def _stat(fn, values) -> float | None:
+    """fn of the finite values (None if there are none)."""
+    values = np.asarray(values, dtype=float)
+    values = values[np.isfinite(values)]
+    return float(fn(values)) if values.size else None
 
 
 def tune(
@@ -209,6 +237,15 @@ def evaluate(
         return {"settings": dict(settings), "invalid": next(r["invalid"] for r in runs if "invalid" in r)}
     solve = np.array([v for r in runs for v in r["solve_ms"]])
     cpu = np.array([v for r in runs for v in r["solve_cpu_ms"]])
+    reach = [r["reach_time"] for r in runs if r["reach_time"] is not None]
+    extra = {}
+    if all("stalls" in r for r in runs):
+        extra = {
+            "deadlocks": sum(r["deadlock"] for r in runs),
+            "runs_with_stalls": sum(r["stalls"] > 0 for r in runs),
+            "escapes": sum(r["escapes"] for r in runs),
+            "qp_failures": sum(r["qp_failures"] for r in runs),
+        }
     return {
         "settings": dict(settings),
         "seeds": [int(s) for s in seeds],
@@ -222,10 +259,12 @@ def evaluate(
         "peak_u_mean": float(np.mean([r["peak_u"] for r in runs])),
         "peak_u_max": float(np.max([r["peak_u"] for r in runs])),
         "min_clearance": float(np.min([r["min_clearance"] for r in runs])),
-        "solve_ms_median": float(np.median(solve)) if solve.size else None,
-        "solve_ms_p90": float(np.percentile(solve, 90)) if solve.size else None,
-        "solve_cpu_ms_median": float(np.nanmedian(cpu)) if solve.size else None,
-        "solve_cpu_ms_p90": float(np.nanpercentile(cpu, 90)) if solve.size else None,
+        "reach_time_mean": float(np.mean(reach)) if reach else None,
+        **extra,
+        "solve_ms_median": _stat(np.median, solve),
+        "solve_ms_p90": _stat(lambda v: np.percentile(v, 90), solve),
+        "solve_cpu_ms_median": _stat(np.median, cpu),
+        "solve_cpu_ms_p90": _stat(lambda v: np.percentile(v, 90), cpu),
         "solves": int(solve.size),
         "solves_retried": sum(r["retried"] for r in runs),
         "solves_failed_after_retries": sum(r["failed_solves"] for r in runs),
@@ -248,9 +287,31 @@ def mpc_factory(spec: Spec, settings: dict, period: float):
     return MPCController(spec, MPCSettings(control_period=period, **settings))
 
 
+# --- the CBF-QP search ---------------------------------------------------------------------------
+
+#: The CBF-QP search (12 configurations): class-K gain α of the barriers, the CLF's boundary layer
+#: φ and the waypoint switching radius.
+CBF_GRID = grid_product(alpha=(1.0, 3.0, 10.0), clf_layer=(0.25, 0.5), waypoint_radius=(0.3, 0.6))
+
+
+def cbf_factory(spec: Spec, settings: dict, period: float):
+    """The study's ``cbf-qp`` method (OSQP, :func:`stt_sym.methods.make_method`) for one
+    configuration: w̄ from the task's disturbance bound, the hold margin from the control period."""
+    from stt_sym.methods import make_method
+
+    method = make_method(
+        "cbf-qp", spec, w_max=spec.disturbance.bound, period=period, settings_overrides=settings
+    )
+    return method.controller  # the CBFQPController, with its own per-QP records
+
+
+#: The searches of ``python -m comparisons.tuning``: method -> (factory, grid).
+SEARCHES = {"mpc": (mpc_factory, MPC_GRID), "cbf-qp": (cbf_factory, CBF_GRID)}
+
+
 def main(argv: Sequence[str] | None = None) -> None:
     ap = argparse.ArgumentParser(prog="python -m comparisons.tuning", description=__doc__.splitlines()[0])
-    ap.add_argument("method", choices=["mpc"])
+    ap.add_argument("method", choices=sorted(SEARCHES))
     ap.add_argument("--periods", type=float, nargs="+", default=[0.02, 0.1])
     ap.add_argument("--seeds", type=int, nargs="+", default=list(TUNING_SEEDS))
     ap.add_argument("--bound", type=float, default=1.0)
@@ -258,17 +319,21 @@ def main(argv: Sequence[str] | None = None) -> None:
     ap.add_argument("--evaluate", type=int, default=0, help="then evaluate the choice on seeds 0..N-1")
     ap.add_argument("--out", default=None, help="write the results as JSON here")
     args = ap.parse_args(argv)
+    factory, grid = SEARCHES[args.method]
     results = {}
     for period in args.periods:
-        res = tune(mpc_factory, MPC_GRID, args.seeds, bound=args.bound, period=period, workers=args.workers)
-        print(f"## MPC search at control period {period:g} s (seeds {list(res.seeds)}, w̄ = {args.bound:g})")
+        res = tune(factory, grid, args.seeds, bound=args.bound, period=period, workers=args.workers)
+        print(
+            f"## {args.method} search at control period {period:g} s "
+            f"(seeds {list(res.seeds)}, w̄ = {args.bound:g})"
+        )
         print(res.table())
         print(f"chosen: {json.dumps(res.best)}  ({res.wall_time_s:.0f} s)\n", flush=True)
         results[str(period)] = {"tuning": res.to_dict()}
         if args.evaluate:
             seeds = range(args.evaluate)
             for bound in (args.bound, 0.0):
-                ev = evaluate(mpc_factory, res.best, seeds, bound=bound, period=period, workers=args.workers)
+                ev = evaluate(factory, res.best, seeds, bound=bound, period=period, workers=args.workers)
                 print(
                     f"evaluation (w̄ = {bound:g}, period {period:g} s, seeds 0–{args.evaluate - 1}): "
                     + json.dumps({k: v for k, v in ev.items() if k != "settings"}),

@@ -13,12 +13,11 @@ from comparisons.cbf_qp import (
     BACKENDS,
     CBFQPController,
     CBFQPSettings,
-    ZeroOrderHold,
     obstacle_barriers,
-    seeded_task,
     superellipse_extension,
 )
 from comparisons.obstacles import obstacle_covers
+from comparisons.tuning import CBF_GRID, cbf_factory, evaluate, grid_product, tune
 from comparisons.waypoints import plan_waypoints
 from stt_sym import Box, builtin_spec_path, load_spec, simulate, spec_from_dict
 from stt_sym.errors import SpecError
@@ -397,21 +396,35 @@ def test_symmetric_deadlock_is_detected_and_the_escape_reaches_the_goal():
     assert np.max(np.abs(res.trajectory.x[:, 1] - 0.25)) > 0.5
 
 
-def test_zero_order_hold_evaluates_once_per_period(paper_spec):
-    ctrl = CBFQPController(paper_spec)
-    held = ZeroOrderHold(ctrl, 0.1)
-    res = simulate(paper_spec, held, t_end=2.0, dt=0.02)
-    assert ctrl.calls == 21  # t = 0, 0.1, …, 2.0: 101 plant samples, one decision per 5
-    u = res.trajectory.u
-    assert np.all(u[1:5] == u[0]) and not np.all(u[5] == u[0])
+def test_the_factory_of_the_search_is_the_study_method(paper_spec):
+    """comparisons.tuning builds the CBF-QP the study runs (the registry's ``cbf-qp``, as
+    stt_sym.study.run_method makes it for a seeded task)."""
+    from stt_sym.methods import make_method
+    from stt_sym.study import seeded_spec
+
+    task = seeded_spec(paper_spec, 101, 1.0)
+    config = {"alpha": 3.0, "waypoint_radius": 0.6}
+    ctrl = cbf_factory(task, config, 0.1)
+    method = make_method("cbf-qp", task, w_max=1.0, period=0.1, settings_overrides=config)
+    assert isinstance(ctrl, CBFQPController) and ctrl.settings == method.controller.settings
+    assert ctrl.w_max == 1.0 and ctrl.period == 0.1 and ctrl.settings.backend == "osqp"
+    assert len(CBF_GRID) == 12 and len({tuple(sorted(c.items())) for c in CBF_GRID}) == 12
 
 
-def test_seeded_task_matches_the_runner_draw(paper_spec):
-    from comparisons.runner import RunTask, _task_spec
-
-    for seed in (0, 7, 101):
-        a, b = seeded_task(paper_spec, seed, 1.0), _task_spec(RunTask(paper_spec, "cbf-qp", seed, 1.0))
-        assert a.x0 == b.x0 and a.disturbance == b.disturbance
+@pytest.mark.slow
+def test_the_cbf_qp_is_tuned_and_evaluated_through_the_common_search():
+    spec = spec_from_dict(WALL_TASK)
+    grid = grid_product(alpha=(1.0, 10.0, -1.0))
+    res = tune(cbf_factory, grid, seeds=(100, 101), spec=spec, bound=0.2, period=0.05)
+    by_alpha = {r["config"]["alpha"]: r for r in res.rows}
+    assert by_alpha[1.0]["successes"] == 2 == by_alpha[10.0]["successes"]
+    assert by_alpha[-1.0]["invalid"].startswith("CBFQPSettings.alpha=-1.0")
+    best = min((1.0, 10.0), key=lambda a: by_alpha[a]["effort_mean"])
+    assert res.best == {"alpha": best}  # all satisfied: the lower mean effort
+    ev = evaluate(cbf_factory, res.best, seeds=(0, 1), spec=spec, bound=0.2, period=0.05)
+    assert ev["runs"] == 2 == ev["successes"] and ev["collisions"] == 0
+    assert ev["deadlocks"] == 0 and ev["qp_failures"] == 0 and ev["reach_time_mean"] <= spec.t_c
+    assert ev["solves"] > 0 and ev["solve_ms_median"] > 0 and ev["solve_cpu_ms_median"] is None
 
 
 @pytest.fixture(scope="module")
