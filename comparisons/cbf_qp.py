@@ -94,8 +94,9 @@ box allows), the controller uses the box vertex that best increases the most vio
 records it.
 
 **Backends.** ``"cvxpy"``: the readable reference, one DPP problem with Parameters built once
-(CLARABEL by default). ``"osqp"``: the same QP assembled in NumPy and solved by OSQP directly, set up
-once, then ``update()`` of the matrix values, bounds and linear term, warm-started, tolerances 1e-9
+(CLARABEL by default). ``"osqp"``: the same QP solved by OSQP directly, set up once; per call the
+one CasADi Function returns the constraint matrix's values in OSQP's column order and the bounds,
+and OSQP is updated with what changed (the linear term only when u_esc does), warm-started, tolerances 1e-9
 (solution polishing is off: OSQP 1.x prints "Polishing not needed" to stdout on every solve without
 an active constraint even when not verbose, osqp/osqp#785). If a QP fails the controller falls
 back to the CLF-free safe QP (min ‖u - u_esc‖² subject to the barriers and bounds), then to the
@@ -288,7 +289,11 @@ def clf_matrix(spec: Spec, system: ControlAffineSystem | None = None) -> tuple[n
 
 @dataclass(frozen=True)
 class QPTerms:
-    """The QP's data at one (t, x): CLF row a_V u ≤ b_V + δ, barrier rows A_h u ≥ b_h, target u_esc."""
+    """The QP's data at one (t, x): CLF row a_V u ≤ b_V + δ, barrier rows A_h u ≥ b_h, target u_esc.
+
+    ``dist`` is the position distance to the leg's goal; ``a_csc`` the constraint matrix's values
+    in the OSQP backend's column order (:func:`_constraint_pattern`), None when not computed.
+    """
 
     a_v: np.ndarray
     b_v: float
@@ -303,6 +308,8 @@ class QPTerms:
     robust_h: np.ndarray
     robust_v: float
     u_esc: np.ndarray | None = None
+    dist: float = math.nan
+    a_csc: np.ndarray | None = None
 
 
 @dataclass
@@ -342,35 +349,58 @@ class Decision:
 # --- QP backends ---------------------------------------------------------------------------------
 
 
+def _constraint_pattern(m: int, n_bar: int, box: bool) -> np.ndarray:
+    """Structural nonzeros of the constraint matrix of z = (u, δ): rows CLF, barriers, box.
+
+    The CLF and barrier rows are dense in u (their values change every call), the CLF row holds
+    -δ, the box rows are the identity on u. OSQP's CSC values are the entries of this mask taken
+    column by column (rows ascending); the CasADi terms Function returns them in that order.
+    """
+    rows = 1 + n_bar + (m if box else 0)
+    mask = np.zeros((rows, m + 1), dtype=bool)
+    mask[: 1 + n_bar, :m] = True
+    mask[0, m] = True
+    if box:
+        mask[1 + n_bar + np.arange(m), np.arange(m)] = True
+    return mask
+
+
 class _OSQPBackend:
-    """The QP in OSQP form, z = (u, δ): min ½ zᵀ P z + qᵀz s.t. l ≤ A z ≤ u, set up once, updated per call."""
+    """The QP in OSQP form, z = (u, δ): min ½ zᵀ P z + qᵀz s.t. l ≤ A z ≤ u, set up once, updated per call.
+
+    Per call only what changes is passed on: the matrix values, the bounds (the CLF row's upper
+    and the barrier rows' lower bound; infinities are stored as ±OSQP_INFTY, as OSQP clips them)
+    and the linear term only when u_esc changed. The calls go to the solver object of OSQP's
+    Python interface (its ``update``/``solve`` wrappers re-clip the bounds, cache data for
+    derivatives and copy every info field on each call); without it, to the interface.
+    """
 
     def __init__(self, m: int, n_bar: int, relax: float, u_max: np.ndarray | None):
         import osqp
 
         self.m, self.J = m, n_bar
-        self.status_ok = (osqp.SolverStatus.OSQP_SOLVED, osqp.SolverStatus.OSQP_SOLVED_INACCURATE)
+        self.status_ok = frozenset(
+            int(v) for v in (osqp.SolverStatus.OSQP_SOLVED, osqp.SolverStatus.OSQP_SOLVED_INACCURATE)
+        )
         P = sp.diags(np.r_[np.full(m, 2.0), 2.0 * relax]).tocsc()
-        rows = 1 + n_bar + (m if u_max is not None else 0)
-        mask = np.zeros((rows, m + 1), dtype=bool)
-        mask[: 1 + n_bar, :m] = True  # CLF and barrier rows: dense in u (values change every call)
-        mask[0, m] = True  # -δ in the CLF row
-        if u_max is not None:
-            mask[1 + n_bar + np.arange(m), np.arange(m)] = True
+        mask = _constraint_pattern(m, n_bar, u_max is not None)
+        rows = mask.shape[0]
         self.A = sp.csc_matrix(mask.astype(float))
         self.A.sort_indices()
         self._cols = np.repeat(np.arange(m + 1), np.diff(self.A.indptr))
         self._rows = self.A.indices.copy()
         self.dense = np.zeros((rows, m + 1))
         self.dense[0, m] = -1.0
-        self.l = np.full(rows, -np.inf)
-        self.u = np.full(rows, np.inf)
+        self.solver = osqp.OSQP()
+        self.inf = float(self.solver.constant("OSQP_INFTY"))
+        self.l = np.full(rows, -self.inf)
+        self.u = np.full(rows, self.inf)
         self.q = np.zeros(m + 1)
+        self._q_zero = True  # the linear term currently set is 0 (no u_esc)
         if u_max is not None:
             self.dense[1 + n_bar + np.arange(m), np.arange(m)] = 1.0
             self.l[1 + n_bar :], self.u[1 + n_bar :] = -u_max, u_max
         self.A.data = self.dense[self._rows, self._cols]
-        self.solver = osqp.OSQP()
         self.solver.setup(
             P,
             self.q,
@@ -384,19 +414,44 @@ class _OSQPBackend:
             eps_rel=1e-9,
             max_iter=20000,
         )
+        ext = getattr(self.solver, "_solver", None)
+        needed = ("update_data_vec", "update_data_mat", "solve", "info", "solution")
+        self._ext = ext if ext is not None and all(hasattr(ext, k) for k in needed) else None
 
-    def solve(self, terms: QPTerms, *, with_clf: bool = True):
+    def _matrix_values(self, terms: QPTerms) -> np.ndarray:
+        if terms.a_csc is not None:
+            return terms.a_csc
         m, J = self.m, self.J
         self.dense[0, :m] = terms.a_v
         self.dense[1 : 1 + J, :m] = terms.a_h
-        self.u[0] = terms.b_v if with_clf else np.inf
+        return self.dense[self._rows, self._cols]
+
+    def solve(self, terms: QPTerms, *, with_clf: bool = True):
+        m, J = self.m, self.J
+        self.u[0] = terms.b_v if with_clf else self.inf
         self.l[1 : 1 + J] = terms.b_h
-        self.q[:m] = 0.0 if terms.u_esc is None else -2.0 * terms.u_esc
-        self.solver.update(Ax=self.dense[self._rows, self._cols], l=self.l, u=self.u, q=self.q)
-        res = self.solver.solve(raise_error=False)
-        ok = res.info.status_val in self.status_ok and np.all(np.isfinite(res.x))
-        sol = (res.x[:m].copy(), max(float(res.x[m]), 0.0) if with_clf else 0.0) if ok else None
-        return sol, res.info.status
+        ax = self._matrix_values(terms)
+        q = None
+        if terms.u_esc is not None:
+            self.q[:m] = -2.0 * terms.u_esc
+            q, self._q_zero = self.q, False
+        elif not self._q_zero:
+            self.q[:m] = 0.0
+            q, self._q_zero = self.q, True
+        ext = self._ext
+        if ext is not None:
+            ext.update_data_vec(q=q, l=self.l, u=self.u)
+            ext.update_data_mat(P_x=None, P_i=None, A_x=ax, A_i=None)
+            ext.solve()
+            info = ext.info
+            x = ext.solution.x
+        else:
+            self.solver.update(Ax=ax, l=self.l, u=self.u, **({} if q is None else {"q": q}))
+            res = self.solver.solve(raise_error=False)
+            info, x = res.info, res.x
+        ok = int(info.status_val) in self.status_ok and all(map(math.isfinite, x.tolist()))
+        sol = (x[:m], max(float(x[m]), 0.0) if with_clf else 0.0) if ok else None
+        return sol, info.status
 
 
 class _CvxpyBackend:
@@ -530,6 +585,8 @@ class CBFQPController:
         self.plan = None
         self.plan_note = ""
         self.waypoints: tuple[Waypoint, ...] = self._waypoints(plan)
+        self._wp_pos = [[float(w.x[i]) for i in self.pos] for w in self.waypoints]
+        self._target_lo, self._target_hi = list(spec.target.lo), list(spec.target.hi)
         self._terms_fn = self._build_terms()
         J = len(self.barriers)
         if s.backend == "osqp":
@@ -588,26 +645,81 @@ class CBFQPController:
         return plan_waypoints(self.spec, plan, covers=clear, deadlines=s.deadlines)
 
     def _build_terms(self) -> ca.Function:
-        """One CasADi Function (x, x_g) -> [V, ∇V, f, g, h, ∂h/∂x] as one dense column."""
-        n = self.spec.n
+        """One CasADi Function (x, x_g) -> every QP datum but the rate λ(t), as one dense column.
+
+        Segments (``self._split``): V, the position distance to x_g, ‖L_g V‖ (the row's scale,
+        at least _TINY), L_f V, the robust CLF term σ(V) κ_V ‖∂V/∂x‖₁ w̄; the normalised CLF row
+        a_V; A_h = ∂h/∂x g, b_h = -α h - L_f h + κ_h ‖∂h/∂x‖₁ w̄, h, the robust barrier margins,
+        ∂h/∂x, f, g (matrices row-major) and the constraint matrix's values in the OSQP backend's
+        column order (:func:`_constraint_pattern`). Evaluated into preallocated arrays through
+        CasADi's buffer interface: no DM conversion per call.
+        """
+        s = self.settings
+        n, m = self.spec.n, self.m
         x = ca.SX.sym("x", n)
         xg = ca.SX.sym("x_g", n)
         f = self.system.f(x)
         g = self.system.g(x)
         if isinstance(g, ca.DM):
             g = ca.SX(g)
+        if isinstance(f, ca.DM):
+            f = ca.SX(f)
         e = x - xg
         V = ca.mtimes([e.T, ca.DM(self.P), e])
         dV = ca.jacobian(V, x)
         hs = [b.expr(x) for b in self.barriers]
+        J = len(hs)
         h = ca.vertcat(*hs) if hs else ca.SX(0, 1)
         dh = ca.jacobian(h, x) if hs else ca.SX(0, n)
-        J, m = len(hs), self.m
-        n_out = [1, n, n, n * m, J, J * n]
-        self._split = np.cumsum([0, *n_out])
-        out = ca.vertcat(V, dV.T, f, ca.vec(g.T), h, ca.vec(dh.T))  # g, dh row-major
-        # One dense output: a single conversion per call (the per-step cost is mostly Python overhead).
-        return ca.Function("cbf_qp_terms", [x, xg], [ca.densify(out)], ["x", "x_g"], ["terms"])
+        a_v = ca.mtimes(dV, g)
+        scale = ca.fmax(ca.norm_2(a_v), _TINY)
+        a_vn = a_v / scale
+        sigma = ca.fmin(1.0, ca.sqrt(ca.fmax(V, 0.0)) / s.clf_layer)
+        robust_v = sigma * s.clf_robust * ca.sum2(ca.fabs(dV)) * self.w_max
+        robust_h = s.barrier_robust * ca.sum2(ca.fabs(dh)) * self.w_max if hs else ca.SX(0, 1)
+        a_h = ca.mtimes(dh, g)
+        b_h = -s.alpha * h - ca.mtimes(dh, f) + robust_h
+        dist = ca.norm_2(e[self.pos])
+        # The constraint matrix with its values, then its structural nonzeros column by column.
+        mask = _constraint_pattern(m, J, self.u_max is not None)
+        full = [[0.0] * (m + 1) for _ in range(mask.shape[0])]
+        for k in range(m):
+            full[0][k] = a_vn[k]
+            for j in range(J):
+                full[1 + j][k] = a_h[j, k]
+            if self.u_max is not None:
+                full[1 + J + k][k] = 1.0
+        full[0][m] = -1.0
+        csc = [full[r][c] for c in range(m + 1) for r in np.flatnonzero(mask[:, c])]
+        parts = [
+            V,
+            dist,
+            scale,
+            ca.mtimes(dV, f),
+            robust_v,
+            a_vn.T,
+            ca.vec(a_h.T),
+            b_h,
+            h,
+            robust_h,
+            ca.vec(dh.T),
+            f,
+            ca.vec(g.T),
+            ca.vertcat(*csc),
+        ]
+        sizes = [1, 1, 1, 1, 1, m, J * m, J, J, J, J * n, n, n * m, len(csc)]
+        self._split = tuple(int(c) for c in np.cumsum([0, *sizes]))
+        out = ca.densify(ca.vertcat(*parts))
+        fn = ca.Function("cbf_qp_terms", [x, xg], [out], ["x", "x_g"], ["terms"])
+        self._x_in = np.zeros(n)
+        self._xg_in = np.zeros(n)
+        self._out = np.zeros(int(self._split[-1]))
+        buf, self._eval = fn.buffer()
+        buf.set_arg(0, memoryview(self._x_in))
+        buf.set_arg(1, memoryview(self._xg_in))
+        buf.set_res(0, memoryview(self._out))
+        self._buffer = buf  # keeps the bound arrays' buffer alive
+        return fn
 
     # --- QP data ---------------------------------------------------------------------------
 
@@ -641,37 +753,30 @@ class CBFQPController:
         """The QP data at (t, x) for the current (or a given) leg."""
         leg = self.leg if leg is None else leg
         wp = self.waypoints[leg]
-        n, m = self.spec.n, self.m
-        v = self._terms_fn(np.asarray(x, float), wp.x).full().ravel()
+        n, m, J = self.spec.n, self.m, len(self.barriers)
+        self._x_in[:] = x
+        self._xg_in[:] = wp.x
+        self._eval()
+        v = self._out.copy()  # the returned views outlive the next evaluation
         k = self._split
-        V = float(v[0])
-        dV = v[k[1] : k[2]]
-        f = v[k[2] : k[3]]
-        g = v[k[3] : k[4]].reshape(n, m)
-        h = v[k[4] : k[5]]
-        dh = v[k[5] : k[6]].reshape(-1, n)
-        s = self.settings
-        dist = float(np.linalg.norm((np.asarray(x, float) - wp.x)[self.pos]))
+        V, dist, scale, lf_v, robust_v = v[:5].tolist()
         lam = self.clf_rate(t, V, leg=leg, dist=dist)
-        a_v = dV @ g
-        scale = max(float(np.linalg.norm(a_v)), _TINY)
-        sigma = min(1.0, math.sqrt(max(V, 0.0)) / s.clf_layer)
-        robust_v = sigma * s.clf_robust * float(np.abs(dV).sum()) * self.w_max
-        robust_h = s.barrier_robust * np.abs(dh).sum(axis=1) * self.w_max
         return QPTerms(
-            a_v=a_v / scale,
-            b_v=(-lam * V - float(dV @ f) - robust_v) / scale,
-            a_h=dh @ g,
-            b_h=-s.alpha * h - dh @ f + robust_h,
+            a_v=v[k[5] : k[6]],
+            b_v=(-lam * V - lf_v - robust_v) / scale,
+            a_h=v[k[6] : k[7]].reshape(J, m),
+            b_h=v[k[7] : k[8]],
             V=V,
             lam=lam,
-            h=h,
-            dh=dh,
-            xdot_free=f,
-            g=g,
-            robust_h=robust_h,
+            h=v[k[8] : k[9]],
+            dh=v[k[10] : k[11]].reshape(J, n),
+            xdot_free=v[k[11] : k[12]],
+            g=v[k[12] : k[13]].reshape(n, m),
+            robust_h=v[k[9] : k[10]],
             robust_v=robust_v,
             u_esc=u_esc,
+            dist=dist,
+            a_csc=v[k[13] : k[14]],
         )
 
     # --- the loop --------------------------------------------------------------------------
@@ -714,10 +819,13 @@ class CBFQPController:
             return self.u_max * np.sign(terms.a_h[j]), 0.0, "bound"
         return np.zeros(self.m), 0.0, "zero"
 
-    def _advance_leg(self, t: float, x: np.ndarray) -> None:
+    def _advance_leg(self, t: float, x: list[float]) -> None:
+        if self.leg >= len(self.waypoints) - 1:
+            return
+        xp = [x[i] for i in self.pos]  # x: a list of floats
         while self.leg < len(self.waypoints) - 1:
             wp = self.waypoints[self.leg]
-            near = np.linalg.norm((x - wp.x)[self.pos]) <= self.settings.waypoint_radius
+            near = math.dist(xp, self._wp_pos[self.leg]) <= self.settings.waypoint_radius
             if not (near or t >= wp.deadline):
                 return
             self.switches.append((float(t), self.leg + 1, "radius" if near else "deadline"))
@@ -729,35 +837,41 @@ class CBFQPController:
         t = float(t)
         self.calls += 1
         self.last = {"t": t}
-        if not (np.all(np.isfinite(x)) and math.isfinite(t)):
+        xl = x.tolist()
+        if not (math.isfinite(t) and all(map(math.isfinite, xl))):
             self.qp_failures += 1
             self.safe_failures += 1
             if self.first_failure is None:
                 self.first_failure = (t, "non-finite state")
             return np.zeros(self.m)
         c0 = time.perf_counter()
-        self._advance_leg(t, x)
-        u_esc = self._escape_input(t, x) if self._escape is not None else None
-        terms = self.terms(t, x, u_esc=u_esc)
-        u, delta, how = self.solve(terms, with_clf=u_esc is None)
+        self._advance_leg(t, xl)
+        terms = self.terms(t, x)
+        escaping = self._escape is not None
+        if escaping:
+            terms = dataclasses.replace(terms, u_esc=self._escape_input(t, x, terms))
+        u, delta, how = self.solve(terms, with_clf=not escaping)
         solve_s = time.perf_counter() - c0
-        self.max_delta = max(self.max_delta, delta)
-        active = tuple(
-            b.name for b, r in zip(self.barriers, terms.a_h @ u - terms.b_h) if r <= 1e-6 * max(1.0, abs(r))
-        )
-        self.decisions.append(Decision(t, how, active, delta, solve_s, self.leg, self._escape is not None))
+        if delta > self.max_delta:
+            self.max_delta = delta
+        # Active barrier rows: residual r = A_h u - b_h <= 1e-6 max(1, |r|), i.e. r <= 1e-6.
+        r = (terms.a_h @ u - terms.b_h).tolist()
+        active = tuple(b.name for b, rj in zip(self.barriers, r) if rj <= 1e-6)
+        self.decisions.append(Decision(t, how, active, delta, solve_s, self.leg, escaping))
         self.last.update(how=how, V=terms.V, lam=terms.lam, delta=delta, solve_s=solve_s, leg=self.leg)
-        self._track_deadlock(t, x, delta, terms)
+        self._track_deadlock(t, x, delta, terms, self._in_target(xl))
         self._t_last = t
         return u
 
     # --- deadlock detection and escape ------------------------------------------------------
 
-    def _track_deadlock(self, t: float, x: np.ndarray, delta: float, terms: QPTerms) -> None:
+    def _in_target(self, x: list[float]) -> bool:
+        return all(a <= v <= b for a, v, b in zip(self._target_lo, x, self._target_hi))
+
+    def _track_deadlock(self, t: float, x: np.ndarray, delta: float, terms: QPTerms, in_target: bool) -> None:
         s = self.settings
-        goal = self.goal().x
-        dist = float(np.linalg.norm((x - goal)[self.pos]))
-        in_target = self.spec.target.contains(x)
+        goal = self.waypoints[self.leg].x
+        dist = terms.dist  # to the current leg's goal: terms are computed after the leg switch
         stalled = bool(self.stalls) and self.stalls[-1].end is None
         progress = self._ref is None or dist < self._ref[1] - s.deadlock_progress or in_target
         if progress:
@@ -815,9 +929,9 @@ class CBFQPController:
         out[dims] = tangent / max(float(np.linalg.norm(tangent)), _TINY)
         return out
 
-    def _escape_input(self, t: float, x: np.ndarray) -> np.ndarray:
+    def _escape_input(self, t: float, x: np.ndarray, terms: QPTerms | None = None) -> np.ndarray:
         """u_esc = g⁺ v_esc, v_esc along the current tangent on the side chosen at the stall."""
-        terms = self.terms(t, x)
+        terms = self.terms(t, x) if terms is None else terms
         j = self.barriers.index(next(b for b in self.barriers if b.name == self._escape.obstacle))
         d = self._escape_direction(x, j, terms)
         if float(d @ self._escape.direction) < 0:  # keep turning the same way round the obstacle
@@ -898,246 +1012,63 @@ class CBFQPController:
         return out
 
 
-# --- tuning and evaluation (method-agnostic: a factory and a grid) -------------------------------
+# --- the CBF-QP study ----------------------------------------------------------------------------
 
 
-class ZeroOrderHold:
-    """Evaluates ``ctrl`` once per ``period`` and holds its input in between.
-
-    Lets a run keep the plant's fine output grid (every sample is checked for collisions and
-    enters the effort) while the controller runs at a slower rate.
-    """
-
-    def __init__(self, ctrl, period: float):
-        self.ctrl, self.period = ctrl, float(period)
-        self.name = getattr(ctrl, "name", type(ctrl).__name__)
-        self.reset()
-
-    def reset(self) -> None:
-        if hasattr(self.ctrl, "reset"):
-            self.ctrl.reset()
-        self._next, self._u = -np.inf, None
-
-    def __call__(self, t: float, x) -> np.ndarray:
-        if self._u is None or t >= self._next - 1e-9 * self.period:
-            self._u = np.asarray(self.ctrl(t, x), dtype=float).reshape(-1)
-            self._next = (self._next if np.isfinite(self._next) else t) + self.period
-            if self._next <= t:  # a late call: re-anchor the grid
-                self._next = t + self.period
-        return self._u.copy()
-
-    def notes(self) -> list[str]:
-        return self.ctrl.notes() if hasattr(self.ctrl, "notes") else []
-
-
-def seeded_task(spec: Spec, seed: int, bound: float) -> Spec:
-    """The study's task of one seed (:func:`stt_sym.study.seeded_spec`, the one draw)."""
-    from stt_sym.study import seeded_spec
-
-    return seeded_spec(spec, seed, bound)
-
-
-def run_seed(spec: Spec, factory, params: dict, seed: int, *, bound: float, period: float, plant_dt=None):
-    """One run: ``factory(task, period, **params)`` on the seeded task, held for ``period``.
-
-    ``plant_dt`` (default: ``period``, i.e. ``simulate(task, ctrl, sampled=True, dt=period)``) is
-    the simulator's step; a finer one checks collisions between the control samples.
-    """
-    from stt_sym.simulate import simulate
-
-    task = seeded_task(spec, seed, bound)
-    ctrl = factory(task, period, **params)
-    plant_dt = period if plant_dt is None else plant_dt
-    loop = ctrl if abs(plant_dt - period) < 1e-12 else ZeroOrderHold(ctrl, period)
-    res = simulate(task, loop, sampled=True, dt=plant_dt)
-    m = res.metrics
-    row = {
-        "seed": seed,
-        "params": dict(params),
-        "x0": list(task.x0),
-        "satisfied": m.satisfied,
-        "reached": m.reached,
-        "reach_time": m.reach_time,
-        "collided": m.collided,
-        "min_clearance": m.min_clearance,
-        "effort_l2": m.effort_l2,
-        "peak_u": m.peak_u,
-    }
-    if hasattr(ctrl, "decisions"):
-        st = ctrl.solve_times() * 1e6
-        row.update(
-            deadlock=bool(ctrl.deadlocked),
-            stalls=len(ctrl.stalls),
-            escapes=len(ctrl.escapes),
-            qp_failures=ctrl.qp_failures,
-            qp_time_median_us=float(np.median(st)) if st.size else None,
-            qp_time_p99_us=float(np.percentile(st, 99)) if st.size else None,
-        )
-    return row
-
-
-def _run_many(jobs, workers: int):
-    if workers <= 1:
-        return [run_seed(*a, **k) for a, k in jobs]
-    from concurrent.futures import ProcessPoolExecutor
-
-    with ProcessPoolExecutor(max_workers=workers) as pool:
-        futures = [pool.submit(run_seed, *a, **k) for a, k in jobs]
-        return [f.result() for f in futures]
-
-
-def tune(
-    spec: Spec,
-    factory,
-    grid: list[dict],
-    seeds=range(100, 105),
-    *,
-    bound: float = 1.0,
-    period: float = 0.02,
-    plant_dt=None,
-    workers: int = 1,
-) -> dict:
-    """The same small search for any method: every configuration of ``grid`` on every tuning seed.
-
-    The chosen configuration has the most satisfied runs, ties broken by the lower mean effort.
-    ``factory(task, period, **params)`` builds a controller; returns the table and the choice.
-    """
-    jobs = [
-        ((spec, factory, p, s), {"bound": bound, "period": period, "plant_dt": plant_dt})
-        for p in grid
-        for s in seeds
+def _without_solve_lists(tuning: dict) -> dict:
+    """The tuning result with each run's per-QP time lists left out (kept: the summaries)."""
+    out = dict(tuning)
+    out["configurations"] = [
+        {
+            **row,
+            "per_seed": [
+                {k: v for k, v in r.items() if k not in ("solve_ms", "solve_cpu_ms")} for r in row["per_seed"]
+            ],
+        }
+        for row in tuning["configurations"]
     ]
-    rows = _run_many(jobs, workers)
-    table = []
-    for k, p in enumerate(grid):
-        rs = rows[k * len(seeds) : (k + 1) * len(seeds)]
-        table.append(
-            {
-                "params": p,
-                "successes": int(sum(r["satisfied"] for r in rs)),
-                "runs": len(rs),
-                "effort_mean": float(np.mean([r["effort_l2"] for r in rs])),
-            }
-        )
-    best = min(range(len(grid)), key=lambda k: (-table[k]["successes"], table[k]["effort_mean"]))
-    return {
-        "seeds": list(seeds),
-        "bound": bound,
-        "period": period,
-        "plant_dt": plant_dt or period,
-        "table": table,
-        "chosen": grid[best],
-    }
-
-
-def evaluate_seeds(
-    spec: Spec,
-    factory,
-    params: dict,
-    seeds=range(20),
-    *,
-    bound: float,
-    period: float,
-    plant_dt=None,
-    workers=1,
-) -> dict:
-    """Rows and summary of ``params`` on the evaluation seeds."""
-    jobs = [
-        ((spec, factory, params, s), {"bound": bound, "period": period, "plant_dt": plant_dt}) for s in seeds
-    ]
-    rows = _run_many(jobs, workers)
-
-    def col(key):
-        return np.array([r[key] for r in rows if r.get(key) is not None], dtype=float)
-
-    summary = {
-        "runs": len(rows),
-        "successes": int(sum(r["satisfied"] for r in rows)),
-        "collisions": int(sum(r["collided"] for r in rows)),
-        "deadlocks": int(sum(r.get("deadlock", False) for r in rows)),
-        "runs_with_stalls": int(sum(r.get("stalls", 0) > 0 for r in rows)),
-        "escapes": int(sum(r.get("escapes", 0) for r in rows)),
-        "effort_mean": float(col("effort_l2").mean()),
-        "effort_p90": float(np.percentile(col("effort_l2"), 90)),
-        "peak_u_mean": float(col("peak_u").mean()),
-        "peak_u_max": float(col("peak_u").max()),
-        "min_clearance": float(col("min_clearance").min()),
-        "reach_time_mean": float(col("reach_time").mean()) if col("reach_time").size else None,
-        "qp_time_median_us": float(np.median(col("qp_time_median_us")))
-        if col("qp_time_median_us").size
-        else None,
-        "qp_time_p99_us": float(np.max(col("qp_time_p99_us"))) if col("qp_time_p99_us").size else None,
-    }
-    return {
-        "params": params,
-        "bound": bound,
-        "period": period,
-        "plant_dt": plant_dt or period,
-        "summary": summary,
-        "rows": rows,
-    }
-
-
-def cbf_factory(task: Spec, period: float, **params) -> CBFQPController:
-    """The robust CBF-QP for a study run: w̄ from the task, the hold margin from ``period``."""
-    return CBFQPController(task, CBFQPSettings(period=period, **params))
-
-
-#: The CBF-QP's search: α × boundary layer φ × waypoint radius (12 configurations).
-CBF_GRID = [
-    {"alpha": a, "clf_layer": phi, "waypoint_radius": r}
-    for a in (1.0, 3.0, 10.0)
-    for phi in (0.25, 0.5)
-    for r in (0.3, 0.6)
-]
+    return out
 
 
 def main(argv=None) -> None:
-    """Tune on seeds 100–104 and evaluate on seeds 0–19 at 50 Hz and 10 Hz; write one JSON file."""
+    """Tune on seeds 100–104 and evaluate on seeds 0–19 at 50 Hz and 10 Hz; write one JSON file.
+
+    The search and the evaluation are :func:`comparisons.tuning.tune` and
+    :func:`comparisons.tuning.evaluate` with :data:`comparisons.tuning.CBF_GRID` (the budget and
+    the sampled-data loop of every baseline); then ablations at 50 Hz and the nominal runs.
+    """
     import argparse
     import json
     from pathlib import Path
 
+    from comparisons.tuning import CBF_GRID, cbf_factory, evaluate, tune
     from stt_sym import builtin_spec_path, load_spec
     from stt_sym.simulate import simulate
 
-    ap = argparse.ArgumentParser(prog="python -m comparisons.cbf_qp", description=main.__doc__)
+    ap = argparse.ArgumentParser(
+        prog="python -m comparisons.cbf_qp", description=main.__doc__.splitlines()[0]
+    )
     ap.add_argument("--out", default="comparisons/results/cbf_qp_study.json")
     ap.add_argument("--workers", type=int, default=2)
     ap.add_argument("--eval-seeds", type=int, default=20)
-    ap.add_argument("--plant-dt", type=float, default=0.02, help="simulator step (collisions checked on it)")
     args = ap.parse_args(argv)
     spec = load_spec(builtin_spec_path("paper_case"))
+    seeds = range(args.eval_seeds)
     out = {"task": spec.name, "bound": 1.0, "grid": CBF_GRID, "rates": {}}
+
+    def summary(ev: dict) -> str:
+        return json.dumps({k: v for k, v in ev.items() if k not in ("settings", "seeds")})
+
     for period in (0.02, 0.1):
-        c0 = time.perf_counter()
-        tuned = tune(
-            spec,
-            cbf_factory,
-            CBF_GRID,
-            bound=1.0,
-            period=period,
-            plant_dt=args.plant_dt,
-            workers=args.workers,
-        )
-        ev = evaluate_seeds(
-            spec,
-            cbf_factory,
-            tuned["chosen"],
-            range(args.eval_seeds),
-            bound=1.0,
-            period=period,
-            plant_dt=args.plant_dt,
-            workers=args.workers,
-        )
+        tuned = tune(cbf_factory, CBF_GRID, spec=spec, bound=1.0, period=period, workers=args.workers)
+        ev = evaluate(cbf_factory, tuned.best, seeds, spec, bound=1.0, period=period, workers=args.workers)
         out["rates"][f"{1 / period:g} Hz"] = {
-            "tuning": tuned,
+            "tuning": _without_solve_lists(tuned.to_dict()),
             "evaluation": ev,
-            "wall_s": time.perf_counter() - c0,
         }
-        print(f"{1 / period:g} Hz: chosen {tuned['chosen']}; {ev['summary']}", flush=True)
+        print(f"{1 / period:g} Hz: chosen {tuned.best}; {summary(ev)}", flush=True)
     # Ablations at 50 Hz, with the chosen values: what the robust terms and the waypoints buy.
-    chosen = out["rates"]["50 Hz"]["tuning"]["chosen"]
+    chosen = out["rates"]["50 Hz"]["tuning"]["best"]
     ablations = {
         "plain CBF and CLF (κ_h = κ_V = 0)": {**chosen, "barrier_robust": 0.0, "clf_robust": 0.0},
         "robust, no waypoints": {**chosen, "waypoints": "none"},
@@ -1145,18 +1076,9 @@ def main(argv=None) -> None:
     }
     out["ablations_50Hz"] = {}
     for label, params in ablations.items():
-        ev = evaluate_seeds(
-            spec,
-            cbf_factory,
-            params,
-            range(args.eval_seeds),
-            bound=1.0,
-            period=0.02,
-            plant_dt=args.plant_dt,
-            workers=args.workers,
-        )
+        ev = evaluate(cbf_factory, params, seeds, spec, bound=1.0, period=0.02, workers=args.workers)
         out["ablations_50Hz"][label] = ev
-        print(f"ablation {label}: {ev['summary']}", flush=True)
+        print(f"ablation {label}: {summary(ev)}", flush=True)
     nominal = {}
     for label, params in (("waypoints", {}), ("no waypoints", {"waypoints": "none"})):
         ctrl = CBFQPController(spec, CBFQPSettings(**{**chosen, **params}), w_max=0.0)

@@ -13,12 +13,11 @@ from comparisons.cbf_qp import (
     BACKENDS,
     CBFQPController,
     CBFQPSettings,
-    ZeroOrderHold,
     obstacle_barriers,
-    seeded_task,
     superellipse_extension,
 )
 from comparisons.obstacles import obstacle_covers
+from comparisons.tuning import CBF_GRID, cbf_factory, evaluate, grid_product, tune
 from comparisons.waypoints import plan_waypoints
 from stt_sym import Box, builtin_spec_path, load_spec, simulate, spec_from_dict
 from stt_sym.errors import SpecError
@@ -212,6 +211,38 @@ def test_backends_agree_on_random_states(paper_ctrls):
     assert ctrl_o.qp_failures == 0 and ctrl_c.qp_failures == 0
 
 
+@pytest.mark.parametrize("u_max", [None, 0.3])
+def test_osqp_fast_path_matches_the_interface_and_the_dense_assembly(paper_spec, u_max):
+    """The per-call path (CasADi's CSC values, OSQP's solver object) solves the same QP as the
+    interface's update/solve on the matrix assembled from a_V and A_h."""
+    from comparisons.cbf_qp import _constraint_pattern, _OSQPBackend
+
+    ctrl = CBFQPController(paper_spec, u_max=u_max, escape=False)
+    J = len(ctrl.barriers)
+    plain = _OSQPBackend(ctrl.m, J, ctrl.relax_weight, ctrl.u_max)
+    plain._ext = None
+    assert ctrl._qp._ext is not None  # the fast path is the one the controller runs
+    mask = _constraint_pattern(ctrl.m, J, u_max is not None)
+    rng = np.random.default_rng(6)
+    for k, x in enumerate(_paper_states(rng)):
+        t = float(rng.uniform(0, 88))
+        terms = ctrl.terms(t, x)
+        dense = np.zeros(mask.shape)
+        dense[0, : ctrl.m], dense[0, ctrl.m], dense[1 : 1 + J, : ctrl.m] = terms.a_v, -1.0, terms.a_h
+        if u_max is not None:
+            dense[1 + J :, : ctrl.m] = np.eye(ctrl.m)
+        np.testing.assert_array_equal(terms.a_csc, dense.T[mask.T])  # column by column
+        u_esc = None if k % 3 else rng.normal(size=ctrl.m)  # the linear term set and cleared
+        terms = dataclasses.replace(terms, u_esc=u_esc)
+        for with_clf in (True, False):
+            a, _ = ctrl._qp.solve(terms, with_clf=with_clf)
+            b, _ = plain.solve(dataclasses.replace(terms, a_csc=None), with_clf=with_clf)
+            assert (a is None) == (b is None)
+            if a is not None:
+                np.testing.assert_allclose(a[0], b[0], atol=1e-6)
+                assert a[1] == pytest.approx(b[1], abs=1e-6)
+
+
 @pytest.mark.parametrize("backend", BACKENDS)
 def test_input_bound_is_respected_and_the_barrier_stays_hard(paper_spec, backend):
     u_max = 0.3
@@ -365,21 +396,35 @@ def test_symmetric_deadlock_is_detected_and_the_escape_reaches_the_goal():
     assert np.max(np.abs(res.trajectory.x[:, 1] - 0.25)) > 0.5
 
 
-def test_zero_order_hold_evaluates_once_per_period(paper_spec):
-    ctrl = CBFQPController(paper_spec)
-    held = ZeroOrderHold(ctrl, 0.1)
-    res = simulate(paper_spec, held, t_end=2.0, dt=0.02)
-    assert ctrl.calls == 21  # t = 0, 0.1, …, 2.0: 101 plant samples, one decision per 5
-    u = res.trajectory.u
-    assert np.all(u[1:5] == u[0]) and not np.all(u[5] == u[0])
+def test_the_factory_of_the_search_is_the_study_method(paper_spec):
+    """comparisons.tuning builds the CBF-QP the study runs (the registry's ``cbf-qp``, as
+    stt_sym.study.run_method makes it for a seeded task)."""
+    from stt_sym.methods import make_method
+    from stt_sym.study import seeded_spec
+
+    task = seeded_spec(paper_spec, 101, 1.0)
+    config = {"alpha": 3.0, "waypoint_radius": 0.6}
+    ctrl = cbf_factory(task, config, 0.1)
+    method = make_method("cbf-qp", task, w_max=1.0, period=0.1, settings_overrides=config)
+    assert isinstance(ctrl, CBFQPController) and ctrl.settings == method.controller.settings
+    assert ctrl.w_max == 1.0 and ctrl.period == 0.1 and ctrl.settings.backend == "osqp"
+    assert len(CBF_GRID) == 12 and len({tuple(sorted(c.items())) for c in CBF_GRID}) == 12
 
 
-def test_seeded_task_matches_the_runner_draw(paper_spec):
-    from comparisons.runner import RunTask, _task_spec
-
-    for seed in (0, 7, 101):
-        a, b = seeded_task(paper_spec, seed, 1.0), _task_spec(RunTask(paper_spec, "cbf-qp", seed, 1.0))
-        assert a.x0 == b.x0 and a.disturbance == b.disturbance
+@pytest.mark.slow
+def test_the_cbf_qp_is_tuned_and_evaluated_through_the_common_search():
+    spec = spec_from_dict(WALL_TASK)
+    grid = grid_product(alpha=(1.0, 10.0, -1.0))
+    res = tune(cbf_factory, grid, seeds=(100, 101), spec=spec, bound=0.2, period=0.05)
+    by_alpha = {r["config"]["alpha"]: r for r in res.rows}
+    assert by_alpha[1.0]["successes"] == 2 == by_alpha[10.0]["successes"]
+    assert by_alpha[-1.0]["invalid"].startswith("CBFQPSettings.alpha=-1.0")
+    best = min((1.0, 10.0), key=lambda a: by_alpha[a]["effort_mean"])
+    assert res.best == {"alpha": best}  # all satisfied: the lower mean effort
+    ev = evaluate(cbf_factory, res.best, seeds=(0, 1), spec=spec, bound=0.2, period=0.05)
+    assert ev["runs"] == 2 == ev["successes"] and ev["collisions"] == 0
+    assert ev["deadlocks"] == 0 and ev["qp_failures"] == 0 and ev["reach_time_mean"] <= spec.t_c
+    assert ev["solves"] > 0 and ev["solve_ms_median"] > 0 and ev["solve_cpu_ms_median"] is None
 
 
 @pytest.fixture(scope="module")
