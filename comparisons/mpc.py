@@ -94,6 +94,7 @@ in milliseconds instead of recompiling. Measured timings are in ``python -m comp
 
 from __future__ import annotations
 
+import bisect
 import dataclasses
 import fcntl
 import hashlib
@@ -432,6 +433,40 @@ def _load(path: Path) -> ca.Function:
         shutil.rmtree(tmp, ignore_errors=True)
 
 
+class _FastCall:
+    """A CasADi Function evaluated in place on numpy arrays bound once (CasADi's FunctionBuffer).
+
+    ``args[i]`` / ``res[i]`` are the nonzeros of input / output i (the inputs start at the
+    Function's defaults); a call converts and allocates nothing, which at the controller's call
+    rate is most of the cost of a small Function. ``stats()`` are those of the last call.
+    """
+
+    def __init__(self, f: ca.Function) -> None:
+        self.function = f
+        self._buffer, self._eval = f.buffer()
+        self.args = [np.full(f.nnz_in(i), float(f.default_in(i))) for i in range(f.n_in())]
+        self.res = [np.zeros(f.nnz_out(i)) for i in range(f.n_out())]
+        for i, a in enumerate(self.args):
+            self._buffer.set_arg(i, memoryview(a))
+        for i, r in enumerate(self.res):
+            self._buffer.set_res(i, memoryview(r))
+        self.index_in = {f.name_in(i): i for i in range(f.n_in())}
+        self.index_out = {f.name_out(i): i for i in range(f.n_out())}
+
+    def arg(self, name: str) -> np.ndarray:
+        return self.args[self.index_in[name]]
+
+    def out(self, name: str) -> np.ndarray:
+        return self.res[self.index_out[name]]
+
+    def __call__(self) -> int:
+        self._eval()
+        return self._buffer.ret()
+
+    def stats(self) -> dict:
+        return self._buffer.stats()
+
+
 class MPCController:
     """Robust receding-horizon NLP controller ``u = mpc(t, x)`` for a :class:`~stt_sym.spec.Spec`.
 
@@ -479,6 +514,7 @@ class MPCController:
         horizon = st.horizon if st.horizon is not None else spec.t_c
         self.h = prediction_grid(st.intervals, horizon, st.first_interval or st.solve_period)
         self.tau = np.concatenate([[0.0], np.cumsum(self.h)])
+        self._tau_list = self.tau.tolist()
         self.K = float(st.feedback_gain)
         self.q_terminal = math.sqrt(st.q * st.r) if st.q_terminal is None else float(st.q_terminal)
         self.W = np.ones(n) if st.state_weights is None else np.asarray(st.state_weights)
@@ -519,6 +555,9 @@ class MPCController:
         # the same law with one packed input [x, x_k, u_k, s, K]: one conversion per call at 50 Hz
         packed = ca.vertcat(x, xk, uk, s, K)
         self._track_packed = ca.Function("track_packed", [packed], [u_fb])
+        self._track_fast = _FastCall(self._track_packed)
+        self._track_arg, self._track_out = self._track_fast.args[0], self._track_fast.res[0]
+        self._track_arg[3 * n + 1] = self.K
         self._ginv_xdot = ca.Function("ginv", [x, u], [ca.solve(sysm.g(x), u)])  # u with g(x) u = v
 
     def _row_covers(self, tau: float) -> list[Superellipse]:
@@ -661,6 +700,8 @@ class MPCController:
             self._is.append(np.arange(off, off + n_s[k]))
             off += n_s[k]
         self.n_w = off
+        self._ix_all, self._iu_all = np.array(self._ix), np.array(self._iu)  # (N + 1, n), (N, n)
+        self._is_all = np.concatenate(self._is)
         self._p_static = self._static_parameters(base_covers, n_rows)
         assert self._p_static.size + n + (N + 1) * (n + 1) == P.numel()
         base = FATROP_OPTIONS if st.solver == "fatrop" else IPOPT_OPTIONS
@@ -670,7 +711,14 @@ class MPCController:
         c0 = time.perf_counter()
         self._solver, how = _nlpsol("mpc", st.solver, self._nlp, opts, st.jit)
         self.build_note = f"{st.solver} solver {how} in {time.perf_counter() - c0:.2f} s"
+        self._solver_fast = self._fast_solver(self._solver)
         self._slack_fun = ca.Function("slack", [w], [ca.vertcat(*Sl)])
+
+    def _fast_solver(self, solver: ca.Function) -> _FastCall:
+        fast = _FastCall(solver)
+        fast.arg("lbg")[:] = self._lbg
+        fast.arg("ubg")[:] = self._ubg
+        return fast
 
     def _static_parameters(self, base_covers, n_rows) -> np.ndarray:
         """Grid, weights, tightened target/region bounds and inflated axes, in the order of P."""
@@ -741,14 +789,12 @@ class MPCController:
         return sum(not d.success for d in self.decisions)
 
     def _unpack(self, w: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        return np.array([w[i] for i in self._ix]), np.array([w[i] for i in self._iu])
+        return w[self._ix_all], w[self._iu_all]
 
     def _pack(self, X: np.ndarray, U: np.ndarray) -> np.ndarray:
         w = np.zeros(self.n_w)
-        for k in range(self.N + 1):
-            w[self._ix[k]] = X[k]
-        for k in range(self.N):
-            w[self._iu[k]] = U[k]
+        w[self._ix_all] = X
+        w[self._iu_all] = U
         return w
 
     @property
@@ -816,16 +862,24 @@ class MPCController:
 
     # --- solving ------------------------------------------------------------------------------
 
-    def _run(self, solver: ca.Function, w0: np.ndarray, p: np.ndarray, kind: str):
+    def _run(self, solver: ca.Function | _FastCall, w0: np.ndarray, p: np.ndarray, kind: str):
         try:
-            res = solver(x0=w0, p=p, lbg=self._lbg, ubg=self._ubg)
+            if isinstance(solver, _FastCall):  # the same solve on bound arrays
+                solver.arg("x0")[:] = w0
+                solver.arg("p")[:] = p
+                solver()
+            else:
+                res = solver(x0=w0, p=p, lbg=self._lbg, ubg=self._ubg)
         except RuntimeError as exc:  # e.g. a non-finite evaluation: a failure like any other
             return False, f"{kind}: exception {str(exc).strip().splitlines()[-1][:100]}", None, 0
         stats = solver.stats()
         status = str(stats.get("return_status", "unknown"))
         if kind.startswith("fatrop"):
             status = f"{status} ({stats.get('unified_return_status', '?')})"
-        w = np.asarray(res["x"].full()).ravel()
+        if isinstance(solver, _FastCall):
+            w = solver.out("x").copy()
+        else:
+            w = np.asarray(res["x"].full()).ravel()
         ok = bool(stats.get("success", False)) and bool(np.all(np.isfinite(w)))
         return ok, f"{kind}: {status}", w, int(stats.get("iter_count", 0))
 
@@ -850,7 +904,7 @@ class MPCController:
             retries += 1
             if w0 is None:
                 w0 = self.cold_guess(t, x)
-            solver = self._solver if kind == primary else self._ipopt_solver()
+            solver = self._solver_fast if kind == primary else self._ipopt_solver()
             label = kind + (" (cold)" if (w0 is not warm) else "")
             ok, status, w, it = self._run(solver, w0, p, label)
             iters += it
@@ -861,7 +915,7 @@ class MPCController:
         if ok:
             self._w, self._t_plan = w, float(t)
             self._XU = self._unpack(w)  # unpacked once: the tracking calls read it at every sample
-            self.max_slack.append(float(np.max(self._slack_fun(w).full())))
+            self.max_slack.append(float(w[self._is_all].max()))
             return True
         if have_plan:
             self.fallbacks.append((float(t), f"{status}: previous plan kept"))
@@ -876,7 +930,7 @@ class MPCController:
             if len(self._periods) < 64:
                 self._periods.append(t - self._last_call)
         self._last_call = t
-        if not np.all(np.isfinite(x)):
+        if not np.isfinite(x).all():
             return np.zeros(self.n)
         if self._next_solve is None or t >= self._next_solve - 1e-9:
             period = self.settings.solve_period
@@ -885,7 +939,7 @@ class MPCController:
         u = self._tracked(t, x)
         if self.settings.u_max is not None:
             u = np.clip(u, -self.settings.u_max, self.settings.u_max)
-        return u if np.all(np.isfinite(u)) else np.zeros(self.n)
+        return u if np.isfinite(u).all() else np.zeros(self.n)
 
     def _tracked(self, t: float, x: np.ndarray) -> np.ndarray:
         """The plan's input at t, corrected by the ancillary feedback (hold it if K = 0)."""
@@ -893,11 +947,16 @@ class MPCController:
             return np.zeros(self.n)
         X, U = self._XU
         s = t - self._t_plan
-        k = int(np.clip(np.searchsorted(self.tau, s, side="right") - 1, 0, self.N - 1))
+        k = min(max(bisect.bisect_right(self._tau_list, s) - 1, 0), self.N - 1)
         if self.K == 0:
             return U[k].copy()
-        arg = np.concatenate([x, X[k], U[k], (s - self.tau[k], self.K)])
-        return self._track_packed(arg).full().ravel()
+        n, arg = self.n, self._track_arg  # [x, x_k, u_k, s - τ_k, K] (K set once)
+        arg[:n] = x
+        arg[n : 2 * n] = X[k]
+        arg[2 * n : 3 * n] = U[k]
+        arg[3 * n] = s - self._tau_list[k]
+        self._track_fast()
+        return self._track_out.copy()
 
     # --- reporting ----------------------------------------------------------------------------
 
