@@ -77,19 +77,30 @@ plus the feedback stays inside the tightened sets) up to that approximation and 
 **Warm start, failures, cold guess.** Each solve starts from the previous plan moved onto the
 new grid (states interpolated at the new node times, inputs taken at the interval midpoints,
 last input and state held beyond the old horizon; the first node is the measured state).
+Only the primal plan is carried over (fatrop takes no multipliers), but it is close to the new
+optimum, so the warm-started fatrop solves start the interior point method from a small barrier
+parameter and leave the guess almost where it is with respect to its bounds
+(:data:`FATROP_WARM_OPTIONS`: ``mu_init`` 1e-3 and ``bound_push`` = ``bound_frac`` = 1e-6 instead
+of fatrop's 0.1 and 0.01, which are meant for a guess of unknown quality); the same NLP and
+tolerance, about half the iterations. The cold starts keep fatrop's defaults.
 The cold guess (first solve, and the first retry) is the planner's tube centre re-timed to
 constant speed (:func:`comparisons.reference.tube_centre_guess`, ``guess="tube"``) or the
 straight line to c (``guess="line"``), with the matching inputs. When a solve fails (status not
-success or a non-finite result) the controller retries from the cold guess with the same solver,
-then with IPOPT from the warm guess, and only then falls back to the previous plan (tracked with
-the ancillary feedback) or, with no plan at all, to u = 0. Every decision is recorded in
-:attr:`MPCController.decisions` (time, status, success, wall time including retries, retries).
+success or a non-finite result) the controller retries from the cold guess with the same solver
+(with its cold-start options), then with IPOPT from the warm guess, and only then falls back to
+the previous plan (tracked with the ancillary feedback) or, with no plan at all, to u = 0. Every
+decision is recorded in :attr:`MPCController.decisions` (time, status, success, wall time
+including retries, retries).
 
 **Fast solves.** With ``jit=True`` the NLP's functions are JIT-compiled (CasADi ``jit`` with the
 shell compiler, gcc ``-O2``) and the compiled solver is serialised with the binary embedded into
 a cache directory (``STT_SYM_CACHE`` or the system temp dir) keyed by a hash of the NLP, the
 options and the CasADi version, so later controllers — in this or any worker process — load it
-in milliseconds instead of recompiling. Measured timings are in ``python -m comparisons.bench``.
+in milliseconds instead of recompiling (the cold-start and the warm-start solver are two such
+artefacts; a process keeps the solvers it has loaded for its next controllers). The solver and
+the feedback law are called on numpy arrays bound once (CasADi's ``FunctionBuffer``), which
+avoids converting and allocating the arguments at every call. Measured timings are in
+``python -m comparisons.bench``.
 """
 
 from __future__ import annotations
@@ -119,6 +130,7 @@ from stt_sym.systems import ControlAffineSystem, rk4_states, system_for
 
 __all__ = [
     "FATROP_OPTIONS",
+    "FATROP_WARM_OPTIONS",
     "IPOPT_OPTIONS",
     "Decision",
     "MPCController",
@@ -136,6 +148,9 @@ FATROP_OPTIONS: dict[str, Any] = {
     "debug": False,
     "fatrop": {"print_level": 0, "max_iter": 300, "tol": 1e-4},
 }
+#: Merged over the fatrop options for the solves warm-started from the previous plan (see the
+#: module docstring; ``MPCSettings.warm_solver_options`` replaces it).
+FATROP_WARM_OPTIONS: dict[str, Any] = {"fatrop": {"mu_init": 1e-3, "bound_push": 1e-6, "bound_frac": 1e-6}}
 #: nlpsol options for IPOPT.
 IPOPT_OPTIONS: dict[str, Any] = {
     "expand": True,
@@ -221,6 +236,10 @@ class MPCSettings:
         On a failed solve, retry from the cold guess and with IPOPT before falling back.
     solver_options : mapping or None
         Merged over the solver's defaults (nested dicts for "fatrop"/"ipopt" key by key).
+    warm_solver_options : mapping or None
+        Merged over those for the solves warm-started from the previous plan; None:
+        :data:`FATROP_WARM_OPTIONS` with fatrop, nothing with IPOPT. When it changes nothing
+        (e.g. ``{}``), the warm and the cold starts share one solver.
     """
 
     intervals: int = 12
@@ -251,6 +270,7 @@ class MPCSettings:
     guess: str = "tube"
     retry: bool = True
     solver_options: Mapping | None = field(default=None, compare=False, hash=False)
+    warm_solver_options: Mapping | None = field(default=None, compare=False, hash=False)
 
     def __post_init__(self) -> None:
         def integer(name, lo):
@@ -293,8 +313,9 @@ class MPCSettings:
             if w.ndim != 1 or not np.all(np.isfinite(w)) or np.any(w < 0):
                 raise _bad("state_weights", self.state_weights, "a sequence of finite numbers >= 0")
             object.__setattr__(self, "state_weights", tuple(float(v) for v in w))
-        if self.solver_options is not None and not isinstance(self.solver_options, Mapping):
-            raise _bad("solver_options", self.solver_options, "a mapping of nlpsol options or None")
+        for name in ("solver_options", "warm_solver_options"):
+            if getattr(self, name) is not None and not isinstance(getattr(self, name), Mapping):
+                raise _bad(name, getattr(self, name), "a mapping of nlpsol options or None")
         if (
             self.feedback_gain > 0
             and self.control_period is not None
@@ -309,9 +330,9 @@ class MPCSettings:
     def to_dict(self) -> dict:
         """Plain data (for result tables)."""
         out = dataclasses.asdict(self)
-        out["solver_options"] = (
-            None if self.solver_options is None else json.loads(json.dumps(self.solver_options, default=str))
-        )
+        for name in ("solver_options", "warm_solver_options"):
+            v = getattr(self, name)
+            out[name] = None if v is None else json.loads(json.dumps(v, default=str))
         return out
 
 
@@ -389,17 +410,43 @@ def cache_dir() -> Path:
     return Path(os.environ.get("STT_SYM_CACHE") or Path(tempfile.gettempdir()) / "stt_sym_cache")
 
 
-def _nlpsol(name: str, solver: str, nlp: dict, opts: dict, jit: bool) -> tuple[ca.Function, str]:
-    """nlpsol, JIT-compiled and cached on disk when ``jit``; returns (solver, how it was obtained)."""
+#: Compiled solvers already loaded in this process, by artefact path (a content hash): a study
+#: runs many controllers per worker, and each takes its own memory (:class:`_FastCall`).
+_LOADED: dict[Path, ca.Function] = {}
+_LOADED_MAX = 16
+
+
+def _nlp_serialized(nlp: dict) -> str:
+    """The NLP's functions f, g serialised (what the cache key hashes)."""
+    return ca.Function("nlp", [nlp["x"], nlp["p"]], [nlp["f"], nlp["g"]]).serialize()
+
+
+def _nlpsol(
+    name: str, solver: str, nlp: dict, opts: dict, jit: bool, serialized: str | None = None
+) -> tuple[ca.Function, str]:
+    """nlpsol, JIT-compiled and cached on disk when ``jit``; returns (solver, how it was obtained).
+
+    ``serialized``: :func:`_nlp_serialized` of ``nlp`` if already computed.
+    """
     if not jit:
         return ca.nlpsol(name, solver, nlp, opts), "interpreted"
     opts = _merge(opts, JIT_OPTIONS)
-    oracle = ca.Function("nlp", [nlp["x"], nlp["p"]], [nlp["f"], nlp["g"]])
     key = hashlib.sha256()
-    key.update(oracle.serialize().encode())
+    key.update((serialized or _nlp_serialized(nlp)).encode())
     key.update(json.dumps(opts, sort_keys=True, default=str).encode())
     key.update(f"{ca.__version__}|{solver}".encode())
     path = cache_dir() / f"mpc_{solver}_{key.hexdigest()[:24]}.casadi"
+    if path in _LOADED:
+        return _LOADED[path], "cached (loaded)"
+    f, how = _nlpsol_file(name, solver, nlp, opts, path)
+    if len(_LOADED) >= _LOADED_MAX:
+        _LOADED.pop(next(iter(_LOADED)))
+    _LOADED[path] = f
+    return f, how
+
+
+def _nlpsol_file(name: str, solver: str, nlp: dict, opts: dict, path: Path) -> tuple[ca.Function, str]:
+    """The compiled solver at ``path``, compiled and saved there first if it is not there yet."""
     path.parent.mkdir(parents=True, exist_ok=True)
     with open(path.with_suffix(".lock"), "w") as lock:
         fcntl.flock(lock, fcntl.LOCK_EX)  # one compile per artefact, other workers wait and load it
@@ -708,10 +755,23 @@ class MPCController:
         opts = _merge(base, st.solver_options)
         if st.solver == "fatrop":
             opts["equality"] = eq
+        warm_over = st.warm_solver_options
+        if warm_over is None:
+            warm_over = FATROP_WARM_OPTIONS if st.solver == "fatrop" else {}
+        warm_opts = _merge(opts, warm_over)
         c0 = time.perf_counter()
-        self._solver, how = _nlpsol("mpc", st.solver, self._nlp, opts, st.jit)
+        serialized = _nlp_serialized(self._nlp) if st.jit else None
+        self._solver, how = _nlpsol("mpc", st.solver, self._nlp, opts, st.jit, serialized)
+        if warm_opts == opts:
+            self._warm_solver = self._solver
+        else:  # the warm-start variant: same NLP, other interior-point initialisation
+            self._warm_solver, how_warm = _nlpsol("mpc", st.solver, self._nlp, warm_opts, st.jit, serialized)
+            how = f"{how}, its warm-start variant {how_warm}"
         self.build_note = f"{st.solver} solver {how} in {time.perf_counter() - c0:.2f} s"
         self._solver_fast = self._fast_solver(self._solver)
+        self._warm_fast = (
+            self._solver_fast if self._warm_solver is self._solver else self._fast_solver(self._warm_solver)
+        )
         self._slack_fun = ca.Function("slack", [w], [ca.vertcat(*Sl)])
 
     def _fast_solver(self, solver: ca.Function) -> _FastCall:
@@ -904,8 +964,12 @@ class MPCController:
             retries += 1
             if w0 is None:
                 w0 = self.cold_guess(t, x)
-            solver = self._solver_fast if kind == primary else self._ipopt_solver()
-            label = kind + (" (cold)" if (w0 is not warm) else "")
+            cold = w0 is not warm
+            if kind == primary:
+                solver = self._solver_fast if cold else self._warm_fast
+            else:
+                solver = self._ipopt_solver()
+            label = kind + (" (cold)" if cold else "")
             ok, status, w, it = self._run(solver, w0, p, label)
             iters += it
             if ok:

@@ -298,10 +298,30 @@ def test_jit_solver_is_cached_and_equal(tmp_path, monkeypatch):
     b = MPCController(spec, st)
     plain = MPCController(spec, dataclasses.replace(st, jit=False))
     assert "compiled" in a.build_note and "cached" in b.build_note
-    assert len(list(tmp_path.glob("*.casadi"))) == 1
+    assert len(list(tmp_path.glob("*.casadi"))) == 2  # the cold-start and the warm-start solver
+    assert b._solver is a._solver and b._solver_fast is not a._solver_fast  # loaded once, own memory
     ua, ub, up = (m(0.0, spec.x0_array) for m in (a, b, plain))
     np.testing.assert_allclose(ua, up, atol=1e-9)  # same NLP, same iterations: rounding only
     np.testing.assert_array_equal(ua, ub)
+    ua, ub, up = (m(0.1, spec.x0_array) for m in (a, b, plain))  # warm-started solves
+    np.testing.assert_allclose(ua, up, atol=1e-9)
+    np.testing.assert_array_equal(ua, ub)
+
+
+def test_warm_starts_use_their_own_initialisation_and_reach_the_same_plan(paper_spec):
+    x = paper_spec.x0_array
+    shared = MPCController(paper_spec, MPCSettings(warm_solver_options={}, **FAST))
+    assert shared._warm_solver is shared._solver
+    ctrls = [MPCController(paper_spec, MPCSettings(**FAST)), shared]
+    assert ctrls[0]._warm_solver is not ctrls[0]._solver
+    for k in range(4):  # one cold solve, then three warm-started ones from the previous plan
+        for c in ctrls:
+            c(0.1 * k, x)
+    for c in ctrls:
+        assert all(d.success and d.retries == 0 for d in c.decisions) and not c.fallbacks
+    # the same NLP to the same tolerance: the plans agree (to well below the tube radius)
+    np.testing.assert_allclose(ctrls[0].plan[1], shared.plan[1], atol=1e-2)
+    np.testing.assert_allclose(ctrls[0].plan[0], shared.plan[0], atol=1e-2)
 
 
 @pytest.mark.slow
