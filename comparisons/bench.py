@@ -6,10 +6,12 @@
 **Per decision.** Every method runs the paper's case study (nominal) through the one loop
 (:func:`stt_sym.study.run_method`, ZOH at the same control period); the times are the method's own
 work per decision: one evaluation of u = -κ ξ ε (also from generated C, a 10⁶-call loop), one NLP
-solve of MPC (fatrop on JIT-compiled functions, fatrop interpreted and IPOPT, nominal and w̄ = 1,
-and from a cold guess at every solve), one QP of the CBF-QP (OSQP directly and through cvxpy). A control
-loop must finish a decision within its period, so the table also gives the time per second of
-controlled motion (decision time × decisions per second).
+solve of MPC (fatrop on JIT-compiled functions, also with fatrop's default initialisation for
+the warm starts, fatrop interpreted and IPOPT, nominal and w̄ = 1, and from a cold guess at every
+solve; with the iterations per solve and the CPU time of the whole run), one QP of the CBF-QP
+(OSQP directly and through cvxpy). A control loop must finish a decision within its period, so
+the table also gives the time per second of controlled motion (decision time × decisions per
+second).
 
 **Study throughput.** The ``stt-sym compare`` study (default: 200 seeds × the five default
 methods at w̄ = 1, both cores), with the total wall time and each method's wall time per run
@@ -54,13 +56,17 @@ def decisions(period: float = 0.02) -> None:
     mpc_lines = []
     variants = (
         ("fatrop, JIT", {}),
+        ("fatrop, JIT, cold init", {"warm_solver_options": {}}),  # warm starts with fatrop's defaults
         ("fatrop, interpreted", {"jit": False}),
         ("ipopt", {"solver": "ipopt", "jit": False}),
     )
     for case, task in (("nominal", spec), ("w̄=1", disturbed)):
         for label, settings in variants:
+            run_cpu = time.process_time()
             method, res, row = run_method(task, "mpc", period=period, settings=settings)
+            run_cpu = time.process_time() - run_cpu
             own = method.controller.decisions
+            iters = np.array([d.iterations for d in own])
             times = np.array([d.solve_time for d in own]) * 1e6
             cpu = np.array([d.cpu_time for d in own]) * 1e3
             rows.append(
@@ -72,9 +78,10 @@ def decisions(period: float = 0.02) -> None:
                 )
             )
             mpc_lines.append(
-                f"MPC {label:<20s} {case:<8s} solves {len(times):4d}  "
+                f"MPC {label:<23s} {case:<8s} solves {len(times):4d}  "
                 f"median {np.median(times) / 1e3:6.2f} ms  p90 {np.percentile(times, 90) / 1e3:6.2f} ms  "
                 f"CPU median {np.median(cpu):5.2f} ms  p90 {np.percentile(cpu, 90):5.2f} ms  "
+                f"iterations mean {iters.mean():5.2f}  run CPU {run_cpu:5.2f} s  "
                 f"retried {sum(d.retries > 0 for d in own)}  failed {method.controller.failures}  "
                 f"satisfied {res.metrics.satisfied}"
             )
