@@ -56,7 +56,7 @@ def decisions(period: float = 0.02) -> None:
     mpc_lines = []
     variants = (
         ("fatrop, JIT", {}),
-        ("fatrop, JIT, cold init", {"warm_solver_options": {}}),  # warm starts with fatrop's defaults
+        ("fatrop, JIT, default init", {"warm_solver_options": {}}),  # fatrop defaults for warm starts too
         ("fatrop, interpreted", {"jit": False}),
         ("ipopt", {"solver": "ipopt", "jit": False}),
     )
@@ -78,7 +78,7 @@ def decisions(period: float = 0.02) -> None:
                 )
             )
             mpc_lines.append(
-                f"MPC {label:<23s} {case:<8s} solves {len(times):4d}  "
+                f"MPC {label:<26s} {case:<8s} solves {len(times):4d}  "
                 f"median {np.median(times) / 1e3:6.2f} ms  p90 {np.percentile(times, 90) / 1e3:6.2f} ms  "
                 f"CPU median {np.median(cpu):5.2f} ms  p90 {np.percentile(cpu, 90):5.2f} ms  "
                 f"iterations mean {iters.mean():5.2f}  run CPU {run_cpu:5.2f} s  "
@@ -105,11 +105,11 @@ def decisions(period: float = 0.02) -> None:
         f"{os.cpu_count()} cores)"
     )
     head = ("method", "median", "p99", "÷ STT C", "÷ STT Python", "ms per s")
-    print(f"{head[0]:<44s} {head[1]:>12s} {head[2]:>12s} {head[3]:>10s} {head[4]:>13s} {head[5]:>9s}")
+    print(f"{head[0]:<50s} {head[1]:>12s} {head[2]:>12s} {head[3]:>10s} {head[4]:>13s} {head[5]:>9s}")
     for name, med, p99, rate in rows:
         p99s = "-" if p99 is None else f"{p99:10.2f} us"
         print(
-            f"{name:<44s} {med:10.3f} us {p99s:>12s} {med / c_us:10.0f} {med / py_us:13.2f} "
+            f"{name:<50s} {med:10.3f} us {p99s:>12s} {med / c_us:10.0f} {med / py_us:13.2f} "
             f"{med * rate / 1e3:9.3f}"
         )
     print()

@@ -414,6 +414,8 @@ def cache_dir() -> Path:
 #: runs many controllers per worker, and each takes its own memory (:class:`_FastCall`).
 _LOADED: dict[Path, ca.Function] = {}
 _LOADED_MAX = 16
+#: Symbolic NLPs built in this process, by structure (see :meth:`MPCController._build`).
+_NLPS: dict[tuple, dict] = {}
 
 
 def _nlp_serialized(nlp: dict) -> str:
@@ -641,6 +643,62 @@ class MPCController:
         self.n_slack = n_s
         n_rows = [1 + (checks if k < N else 0) for k in range(N + 1)]  # obstacle rows per stage
 
+        # The symbolic NLP depends on the structure only (its numbers are parameters): built once
+        # per process for a structure, also for the later controllers of a study.
+        covers_key = tuple((tuple(c.dims), tuple(float(m) for m in c.center)) for c in base_covers)
+        key = (self.F.serialize(), n, N, st.rk4_substeps, checks, float(st.superellipse_p), st.u_max)
+        key += (covers_key, tuple(region))
+        built = _NLPS.get(key)
+        if built is None:
+            built = self._symbolic_nlp(base_covers, region, n_s, n_rows)
+            if len(_NLPS) >= _LOADED_MAX:
+                _NLPS.pop(next(iter(_NLPS)))
+            _NLPS[key] = built
+        self._nlp, self._eq = built["nlp"], built["eq"]
+        self._lbg, self._ubg = built["lbg"], built["ubg"]
+        P = self._nlp["p"]
+        off, self._ix, self._iu, self._is = 0, [], [], []
+        for k in range(N + 1):
+            self._ix.append(np.arange(off, off + n))
+            off += n
+            if k < N:
+                self._iu.append(np.arange(off, off + n))
+                off += n
+            self._is.append(np.arange(off, off + n_s[k]))
+            off += n_s[k]
+        self.n_w = off
+        self._ix_all, self._iu_all = np.array(self._ix), np.array(self._iu)  # (N + 1, n), (N, n)
+        self._is_all = np.concatenate(self._is)
+        self._p_static = self._static_parameters(base_covers, n_rows)
+        assert self._p_static.size + n + (N + 1) * (n + 1) == P.numel()
+        base = FATROP_OPTIONS if st.solver == "fatrop" else IPOPT_OPTIONS
+        opts = _merge(base, st.solver_options)
+        if st.solver == "fatrop":
+            opts["equality"] = self._eq
+        warm_over = st.warm_solver_options
+        if warm_over is None:
+            warm_over = FATROP_WARM_OPTIONS if st.solver == "fatrop" else {}
+        warm_opts = _merge(opts, warm_over)
+        c0 = time.perf_counter()
+        if st.jit and built["serialized"] is None:
+            built["serialized"] = _nlp_serialized(self._nlp)
+        serialized = built["serialized"]
+        self._solver, how = _nlpsol("mpc", st.solver, self._nlp, opts, st.jit, serialized)
+        if warm_opts == opts:
+            self._warm_solver = self._solver
+        else:  # the warm-start variant: same NLP, other interior-point initialisation
+            self._warm_solver, how_warm = _nlpsol("mpc", st.solver, self._nlp, warm_opts, st.jit, serialized)
+            how = f"{how}, its warm-start variant {how_warm}"
+        self.build_note = f"{st.solver} solver {how} in {time.perf_counter() - c0:.2f} s"
+        self._solver_fast = self._fast_solver(self._solver)
+        self._warm_fast = (
+            self._solver_fast if self._warm_solver is self._solver else self._fast_solver(self._warm_solver)
+        )
+
+    def _symbolic_nlp(self, base_covers, region, n_s, n_rows) -> dict:
+        """The NLP's expressions and constraint bounds (see :meth:`_build`)."""
+        st, n, N = self.settings, self.n, self.N
+        checks = self._checks
         # Parameters: measured state, deadline flags, then the static data (set once per settings).
         x_init = ca.SX.sym("x_init", n)
         active = ca.SX.sym("active", N + 1)  # 1 where the node's time is >= t_c
@@ -732,47 +790,8 @@ class MPCController:
         e = X[N] - xref[N]
         J += qf * ca.dot(Wp * e, e)
         J += l1 * ca.sum1(Sl[N]) + l2 * ca.dot(Sl[N], Sl[N])
-
-        w = ca.vertcat(*w_parts)
-        self._nlp = {"x": w, "p": P, "f": J, "g": ca.vertcat(*g_parts)}
-        self._eq = eq
-        self._lbg, self._ubg = np.array(lbg), np.array(ubg)
-        off, self._ix, self._iu, self._is = 0, [], [], []
-        for k in range(N + 1):
-            self._ix.append(np.arange(off, off + n))
-            off += n
-            if k < N:
-                self._iu.append(np.arange(off, off + n))
-                off += n
-            self._is.append(np.arange(off, off + n_s[k]))
-            off += n_s[k]
-        self.n_w = off
-        self._ix_all, self._iu_all = np.array(self._ix), np.array(self._iu)  # (N + 1, n), (N, n)
-        self._is_all = np.concatenate(self._is)
-        self._p_static = self._static_parameters(base_covers, n_rows)
-        assert self._p_static.size + n + (N + 1) * (n + 1) == P.numel()
-        base = FATROP_OPTIONS if st.solver == "fatrop" else IPOPT_OPTIONS
-        opts = _merge(base, st.solver_options)
-        if st.solver == "fatrop":
-            opts["equality"] = eq
-        warm_over = st.warm_solver_options
-        if warm_over is None:
-            warm_over = FATROP_WARM_OPTIONS if st.solver == "fatrop" else {}
-        warm_opts = _merge(opts, warm_over)
-        c0 = time.perf_counter()
-        serialized = _nlp_serialized(self._nlp) if st.jit else None
-        self._solver, how = _nlpsol("mpc", st.solver, self._nlp, opts, st.jit, serialized)
-        if warm_opts == opts:
-            self._warm_solver = self._solver
-        else:  # the warm-start variant: same NLP, other interior-point initialisation
-            self._warm_solver, how_warm = _nlpsol("mpc", st.solver, self._nlp, warm_opts, st.jit, serialized)
-            how = f"{how}, its warm-start variant {how_warm}"
-        self.build_note = f"{st.solver} solver {how} in {time.perf_counter() - c0:.2f} s"
-        self._solver_fast = self._fast_solver(self._solver)
-        self._warm_fast = (
-            self._solver_fast if self._warm_solver is self._solver else self._fast_solver(self._warm_solver)
-        )
-        self._slack_fun = ca.Function("slack", [w], [ca.vertcat(*Sl)])
+        nlp = {"x": ca.vertcat(*w_parts), "p": P, "f": J, "g": ca.vertcat(*g_parts)}
+        return {"nlp": nlp, "eq": eq, "lbg": np.array(lbg), "ubg": np.array(ubg), "serialized": None}
 
     def _fast_solver(self, solver: ca.Function) -> _FastCall:
         fast = _FastCall(solver)
