@@ -350,3 +350,12 @@ def test_paper_case_closed_loop_disturbed(paper_spec, record_property):
     assert len(mpc.decisions) == round(1.1 * paper_spec.t_c / mpc.settings.solve_period) + 1
     assert all(isinstance(d.status, str) and d.solve_time > 0 for d in mpc.decisions)
     assert any(n.startswith("MPC") for n in res.notes)
+
+
+def test_controllers_of_one_structure_share_the_symbolic_nlp(paper_spec):
+    a = MPCController(paper_spec, MPCSettings(**FAST))
+    b = MPCController(paper_spec, MPCSettings(r=5.0, feedback_gain=10.0, **FAST))  # numbers: parameters
+    c = MPCController(paper_spec, MPCSettings(u_max=2.0, **FAST))  # a hard bound: other rows
+    assert b._nlp is a._nlp and c._nlp is not a._nlp
+    assert not np.array_equal(a._p_static, b._p_static)
+    assert c._ubg.size == a._ubg.size + 3 * c.N  # |u_i| <= u_max rows
