@@ -77,23 +77,35 @@ plus the feedback stays inside the tightened sets) up to that approximation and 
 **Warm start, failures, cold guess.** Each solve starts from the previous plan moved onto the
 new grid (states interpolated at the new node times, inputs taken at the interval midpoints,
 last input and state held beyond the old horizon; the first node is the measured state).
+Only the primal plan is carried over (fatrop takes no multipliers), but it is close to the new
+optimum, so the warm-started fatrop solves start the interior point method from a small barrier
+parameter and leave the guess almost where it is with respect to its bounds
+(:data:`FATROP_WARM_OPTIONS`: ``mu_init`` 1e-3 and ``bound_push`` = ``bound_frac`` = 1e-6 instead
+of fatrop's 0.1 and 0.01, which are meant for a guess of unknown quality); the same NLP and
+tolerance, about half the iterations. The cold starts keep fatrop's defaults.
 The cold guess (first solve, and the first retry) is the planner's tube centre re-timed to
 constant speed (:func:`comparisons.reference.tube_centre_guess`, ``guess="tube"``) or the
 straight line to c (``guess="line"``), with the matching inputs. When a solve fails (status not
-success or a non-finite result) the controller retries from the cold guess with the same solver,
-then with IPOPT from the warm guess, and only then falls back to the previous plan (tracked with
-the ancillary feedback) or, with no plan at all, to u = 0. Every decision is recorded in
-:attr:`MPCController.decisions` (time, status, success, wall time including retries, retries).
+success or a non-finite result) the controller retries from the cold guess with the same solver
+(with its cold-start options), then with IPOPT from the warm guess, and only then falls back to
+the previous plan (tracked with the ancillary feedback) or, with no plan at all, to u = 0. Every
+decision is recorded in :attr:`MPCController.decisions` (time, status, success, wall time
+including retries, retries).
 
 **Fast solves.** With ``jit=True`` the NLP's functions are JIT-compiled (CasADi ``jit`` with the
 shell compiler, gcc ``-O2``) and the compiled solver is serialised with the binary embedded into
 a cache directory (``STT_SYM_CACHE`` or the system temp dir) keyed by a hash of the NLP, the
 options and the CasADi version, so later controllers — in this or any worker process — load it
-in milliseconds instead of recompiling. Measured timings are in ``python -m comparisons.bench``.
+in milliseconds instead of recompiling (the cold-start and the warm-start solver are two such
+artefacts; a process keeps the solvers it has loaded for its next controllers). The solver and
+the feedback law are called on numpy arrays bound once (CasADi's ``FunctionBuffer``), which
+avoids converting and allocating the arguments at every call. Measured timings are in
+``python -m comparisons.bench``.
 """
 
 from __future__ import annotations
 
+import bisect
 import dataclasses
 import fcntl
 import hashlib
@@ -118,6 +130,7 @@ from stt_sym.systems import ControlAffineSystem, rk4_states, system_for
 
 __all__ = [
     "FATROP_OPTIONS",
+    "FATROP_WARM_OPTIONS",
     "IPOPT_OPTIONS",
     "Decision",
     "MPCController",
@@ -135,6 +148,9 @@ FATROP_OPTIONS: dict[str, Any] = {
     "debug": False,
     "fatrop": {"print_level": 0, "max_iter": 300, "tol": 1e-4},
 }
+#: Merged over the fatrop options for the solves warm-started from the previous plan (see the
+#: module docstring; ``MPCSettings.warm_solver_options`` replaces it).
+FATROP_WARM_OPTIONS: dict[str, Any] = {"fatrop": {"mu_init": 1e-3, "bound_push": 1e-6, "bound_frac": 1e-6}}
 #: nlpsol options for IPOPT.
 IPOPT_OPTIONS: dict[str, Any] = {
     "expand": True,
@@ -220,6 +236,10 @@ class MPCSettings:
         On a failed solve, retry from the cold guess and with IPOPT before falling back.
     solver_options : mapping or None
         Merged over the solver's defaults (nested dicts for "fatrop"/"ipopt" key by key).
+    warm_solver_options : mapping or None
+        Merged over those for the solves warm-started from the previous plan; None:
+        :data:`FATROP_WARM_OPTIONS` with fatrop, nothing with IPOPT. When it changes nothing
+        (e.g. ``{}``), the warm and the cold starts share one solver.
     """
 
     intervals: int = 12
@@ -250,6 +270,7 @@ class MPCSettings:
     guess: str = "tube"
     retry: bool = True
     solver_options: Mapping | None = field(default=None, compare=False, hash=False)
+    warm_solver_options: Mapping | None = field(default=None, compare=False, hash=False)
 
     def __post_init__(self) -> None:
         def integer(name, lo):
@@ -292,8 +313,9 @@ class MPCSettings:
             if w.ndim != 1 or not np.all(np.isfinite(w)) or np.any(w < 0):
                 raise _bad("state_weights", self.state_weights, "a sequence of finite numbers >= 0")
             object.__setattr__(self, "state_weights", tuple(float(v) for v in w))
-        if self.solver_options is not None and not isinstance(self.solver_options, Mapping):
-            raise _bad("solver_options", self.solver_options, "a mapping of nlpsol options or None")
+        for name in ("solver_options", "warm_solver_options"):
+            if getattr(self, name) is not None and not isinstance(getattr(self, name), Mapping):
+                raise _bad(name, getattr(self, name), "a mapping of nlpsol options or None")
         if (
             self.feedback_gain > 0
             and self.control_period is not None
@@ -308,9 +330,9 @@ class MPCSettings:
     def to_dict(self) -> dict:
         """Plain data (for result tables)."""
         out = dataclasses.asdict(self)
-        out["solver_options"] = (
-            None if self.solver_options is None else json.loads(json.dumps(self.solver_options, default=str))
-        )
+        for name in ("solver_options", "warm_solver_options"):
+            v = getattr(self, name)
+            out[name] = None if v is None else json.loads(json.dumps(v, default=str))
         return out
 
 
@@ -388,17 +410,45 @@ def cache_dir() -> Path:
     return Path(os.environ.get("STT_SYM_CACHE") or Path(tempfile.gettempdir()) / "stt_sym_cache")
 
 
-def _nlpsol(name: str, solver: str, nlp: dict, opts: dict, jit: bool) -> tuple[ca.Function, str]:
-    """nlpsol, JIT-compiled and cached on disk when ``jit``; returns (solver, how it was obtained)."""
+#: Compiled solvers already loaded in this process, by artefact path (a content hash): a study
+#: runs many controllers per worker, and each takes its own memory (:class:`_FastCall`).
+_LOADED: dict[Path, ca.Function] = {}
+_LOADED_MAX = 16
+#: Symbolic NLPs built in this process, by structure (see :meth:`MPCController._build`).
+_NLPS: dict[tuple, dict] = {}
+
+
+def _nlp_serialized(nlp: dict) -> str:
+    """The NLP's functions f, g serialised (what the cache key hashes)."""
+    return ca.Function("nlp", [nlp["x"], nlp["p"]], [nlp["f"], nlp["g"]]).serialize()
+
+
+def _nlpsol(
+    name: str, solver: str, nlp: dict, opts: dict, jit: bool, serialized: str | None = None
+) -> tuple[ca.Function, str]:
+    """nlpsol, JIT-compiled and cached on disk when ``jit``; returns (solver, how it was obtained).
+
+    ``serialized``: :func:`_nlp_serialized` of ``nlp`` if already computed.
+    """
     if not jit:
         return ca.nlpsol(name, solver, nlp, opts), "interpreted"
     opts = _merge(opts, JIT_OPTIONS)
-    oracle = ca.Function("nlp", [nlp["x"], nlp["p"]], [nlp["f"], nlp["g"]])
     key = hashlib.sha256()
-    key.update(oracle.serialize().encode())
+    key.update((serialized or _nlp_serialized(nlp)).encode())
     key.update(json.dumps(opts, sort_keys=True, default=str).encode())
     key.update(f"{ca.__version__}|{solver}".encode())
     path = cache_dir() / f"mpc_{solver}_{key.hexdigest()[:24]}.casadi"
+    if path in _LOADED:
+        return _LOADED[path], "cached (loaded)"
+    f, how = _nlpsol_file(name, solver, nlp, opts, path)
+    if len(_LOADED) >= _LOADED_MAX:
+        _LOADED.pop(next(iter(_LOADED)))
+    _LOADED[path] = f
+    return f, how
+
+
+def _nlpsol_file(name: str, solver: str, nlp: dict, opts: dict, path: Path) -> tuple[ca.Function, str]:
+    """The compiled solver at ``path``, compiled and saved there first if it is not there yet."""
     path.parent.mkdir(parents=True, exist_ok=True)
     with open(path.with_suffix(".lock"), "w") as lock:
         fcntl.flock(lock, fcntl.LOCK_EX)  # one compile per artefact, other workers wait and load it
@@ -430,6 +480,40 @@ def _load(path: Path) -> ca.Function:
     finally:
         os.chdir(cwd)
         shutil.rmtree(tmp, ignore_errors=True)
+
+
+class _FastCall:
+    """A CasADi Function evaluated in place on numpy arrays bound once (CasADi's FunctionBuffer).
+
+    ``args[i]`` / ``res[i]`` are the nonzeros of input / output i (the inputs start at the
+    Function's defaults); a call converts and allocates nothing, which at the controller's call
+    rate is most of the cost of a small Function. ``stats()`` are those of the last call.
+    """
+
+    def __init__(self, f: ca.Function) -> None:
+        self.function = f
+        self._buffer, self._eval = f.buffer()
+        self.args = [np.full(f.nnz_in(i), float(f.default_in(i))) for i in range(f.n_in())]
+        self.res = [np.zeros(f.nnz_out(i)) for i in range(f.n_out())]
+        for i, a in enumerate(self.args):
+            self._buffer.set_arg(i, memoryview(a))
+        for i, r in enumerate(self.res):
+            self._buffer.set_res(i, memoryview(r))
+        self.index_in = {f.name_in(i): i for i in range(f.n_in())}
+        self.index_out = {f.name_out(i): i for i in range(f.n_out())}
+
+    def arg(self, name: str) -> np.ndarray:
+        return self.args[self.index_in[name]]
+
+    def out(self, name: str) -> np.ndarray:
+        return self.res[self.index_out[name]]
+
+    def __call__(self) -> int:
+        self._eval()
+        return self._buffer.ret()
+
+    def stats(self) -> dict:
+        return self._buffer.stats()
 
 
 class MPCController:
@@ -479,6 +563,7 @@ class MPCController:
         horizon = st.horizon if st.horizon is not None else spec.t_c
         self.h = prediction_grid(st.intervals, horizon, st.first_interval or st.solve_period)
         self.tau = np.concatenate([[0.0], np.cumsum(self.h)])
+        self._tau_list = self.tau.tolist()
         self.K = float(st.feedback_gain)
         self.q_terminal = math.sqrt(st.q * st.r) if st.q_terminal is None else float(st.q_terminal)
         self.W = np.ones(n) if st.state_weights is None else np.asarray(st.state_weights)
@@ -519,6 +604,9 @@ class MPCController:
         # the same law with one packed input [x, x_k, u_k, s, K]: one conversion per call at 50 Hz
         packed = ca.vertcat(x, xk, uk, s, K)
         self._track_packed = ca.Function("track_packed", [packed], [u_fb])
+        self._track_fast = _FastCall(self._track_packed)
+        self._track_arg, self._track_out = self._track_fast.args[0], self._track_fast.res[0]
+        self._track_arg[3 * n + 1] = self.K
         self._ginv_xdot = ca.Function("ginv", [x, u], [ca.solve(sysm.g(x), u)])  # u with g(x) u = v
 
     def _row_covers(self, tau: float) -> list[Superellipse]:
@@ -555,6 +643,62 @@ class MPCController:
         self.n_slack = n_s
         n_rows = [1 + (checks if k < N else 0) for k in range(N + 1)]  # obstacle rows per stage
 
+        # The symbolic NLP depends on the structure only (its numbers are parameters): built once
+        # per process for a structure, also for the later controllers of a study.
+        covers_key = tuple((tuple(c.dims), tuple(float(m) for m in c.center)) for c in base_covers)
+        key = (self.F.serialize(), n, N, st.rk4_substeps, checks, float(st.superellipse_p), st.u_max)
+        key += (covers_key, tuple(region))
+        built = _NLPS.get(key)
+        if built is None:
+            built = self._symbolic_nlp(base_covers, region, n_s, n_rows)
+            if len(_NLPS) >= _LOADED_MAX:
+                _NLPS.pop(next(iter(_NLPS)))
+            _NLPS[key] = built
+        self._nlp, self._eq = built["nlp"], built["eq"]
+        self._lbg, self._ubg = built["lbg"], built["ubg"]
+        P = self._nlp["p"]
+        off, self._ix, self._iu, self._is = 0, [], [], []
+        for k in range(N + 1):
+            self._ix.append(np.arange(off, off + n))
+            off += n
+            if k < N:
+                self._iu.append(np.arange(off, off + n))
+                off += n
+            self._is.append(np.arange(off, off + n_s[k]))
+            off += n_s[k]
+        self.n_w = off
+        self._ix_all, self._iu_all = np.array(self._ix), np.array(self._iu)  # (N + 1, n), (N, n)
+        self._is_all = np.concatenate(self._is)
+        self._p_static = self._static_parameters(base_covers, n_rows)
+        assert self._p_static.size + n + (N + 1) * (n + 1) == P.numel()
+        base = FATROP_OPTIONS if st.solver == "fatrop" else IPOPT_OPTIONS
+        opts = _merge(base, st.solver_options)
+        if st.solver == "fatrop":
+            opts["equality"] = self._eq
+        warm_over = st.warm_solver_options
+        if warm_over is None:
+            warm_over = FATROP_WARM_OPTIONS if st.solver == "fatrop" else {}
+        warm_opts = _merge(opts, warm_over)
+        c0 = time.perf_counter()
+        if st.jit and built["serialized"] is None:
+            built["serialized"] = _nlp_serialized(self._nlp)
+        serialized = built["serialized"]
+        self._solver, how = _nlpsol("mpc", st.solver, self._nlp, opts, st.jit, serialized)
+        if warm_opts == opts:
+            self._warm_solver = self._solver
+        else:  # the warm-start variant: same NLP, other interior-point initialisation
+            self._warm_solver, how_warm = _nlpsol("mpc", st.solver, self._nlp, warm_opts, st.jit, serialized)
+            how = f"{how}, its warm-start variant {how_warm}"
+        self.build_note = f"{st.solver} solver {how} in {time.perf_counter() - c0:.2f} s"
+        self._solver_fast = self._fast_solver(self._solver)
+        self._warm_fast = (
+            self._solver_fast if self._warm_solver is self._solver else self._fast_solver(self._warm_solver)
+        )
+
+    def _symbolic_nlp(self, base_covers, region, n_s, n_rows) -> dict:
+        """The NLP's expressions and constraint bounds (see :meth:`_build`)."""
+        st, n, N = self.settings, self.n, self.N
+        checks = self._checks
         # Parameters: measured state, deadline flags, then the static data (set once per settings).
         x_init = ca.SX.sym("x_init", n)
         active = ca.SX.sym("active", N + 1)  # 1 where the node's time is >= t_c
@@ -646,31 +790,14 @@ class MPCController:
         e = X[N] - xref[N]
         J += qf * ca.dot(Wp * e, e)
         J += l1 * ca.sum1(Sl[N]) + l2 * ca.dot(Sl[N], Sl[N])
+        nlp = {"x": ca.vertcat(*w_parts), "p": P, "f": J, "g": ca.vertcat(*g_parts)}
+        return {"nlp": nlp, "eq": eq, "lbg": np.array(lbg), "ubg": np.array(ubg), "serialized": None}
 
-        w = ca.vertcat(*w_parts)
-        self._nlp = {"x": w, "p": P, "f": J, "g": ca.vertcat(*g_parts)}
-        self._eq = eq
-        self._lbg, self._ubg = np.array(lbg), np.array(ubg)
-        off, self._ix, self._iu, self._is = 0, [], [], []
-        for k in range(N + 1):
-            self._ix.append(np.arange(off, off + n))
-            off += n
-            if k < N:
-                self._iu.append(np.arange(off, off + n))
-                off += n
-            self._is.append(np.arange(off, off + n_s[k]))
-            off += n_s[k]
-        self.n_w = off
-        self._p_static = self._static_parameters(base_covers, n_rows)
-        assert self._p_static.size + n + (N + 1) * (n + 1) == P.numel()
-        base = FATROP_OPTIONS if st.solver == "fatrop" else IPOPT_OPTIONS
-        opts = _merge(base, st.solver_options)
-        if st.solver == "fatrop":
-            opts["equality"] = eq
-        c0 = time.perf_counter()
-        self._solver, how = _nlpsol("mpc", st.solver, self._nlp, opts, st.jit)
-        self.build_note = f"{st.solver} solver {how} in {time.perf_counter() - c0:.2f} s"
-        self._slack_fun = ca.Function("slack", [w], [ca.vertcat(*Sl)])
+    def _fast_solver(self, solver: ca.Function) -> _FastCall:
+        fast = _FastCall(solver)
+        fast.arg("lbg")[:] = self._lbg
+        fast.arg("ubg")[:] = self._ubg
+        return fast
 
     def _static_parameters(self, base_covers, n_rows) -> np.ndarray:
         """Grid, weights, tightened target/region bounds and inflated axes, in the order of P."""
@@ -741,14 +868,12 @@ class MPCController:
         return sum(not d.success for d in self.decisions)
 
     def _unpack(self, w: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        return np.array([w[i] for i in self._ix]), np.array([w[i] for i in self._iu])
+        return w[self._ix_all], w[self._iu_all]
 
     def _pack(self, X: np.ndarray, U: np.ndarray) -> np.ndarray:
         w = np.zeros(self.n_w)
-        for k in range(self.N + 1):
-            w[self._ix[k]] = X[k]
-        for k in range(self.N):
-            w[self._iu[k]] = U[k]
+        w[self._ix_all] = X
+        w[self._iu_all] = U
         return w
 
     @property
@@ -816,16 +941,24 @@ class MPCController:
 
     # --- solving ------------------------------------------------------------------------------
 
-    def _run(self, solver: ca.Function, w0: np.ndarray, p: np.ndarray, kind: str):
+    def _run(self, solver: ca.Function | _FastCall, w0: np.ndarray, p: np.ndarray, kind: str):
         try:
-            res = solver(x0=w0, p=p, lbg=self._lbg, ubg=self._ubg)
+            if isinstance(solver, _FastCall):  # the same solve on bound arrays
+                solver.arg("x0")[:] = w0
+                solver.arg("p")[:] = p
+                solver()
+            else:
+                res = solver(x0=w0, p=p, lbg=self._lbg, ubg=self._ubg)
         except RuntimeError as exc:  # e.g. a non-finite evaluation: a failure like any other
             return False, f"{kind}: exception {str(exc).strip().splitlines()[-1][:100]}", None, 0
         stats = solver.stats()
         status = str(stats.get("return_status", "unknown"))
         if kind.startswith("fatrop"):
             status = f"{status} ({stats.get('unified_return_status', '?')})"
-        w = np.asarray(res["x"].full()).ravel()
+        if isinstance(solver, _FastCall):
+            w = solver.out("x").copy()
+        else:
+            w = np.asarray(res["x"].full()).ravel()
         ok = bool(stats.get("success", False)) and bool(np.all(np.isfinite(w)))
         return ok, f"{kind}: {status}", w, int(stats.get("iter_count", 0))
 
@@ -850,8 +983,12 @@ class MPCController:
             retries += 1
             if w0 is None:
                 w0 = self.cold_guess(t, x)
-            solver = self._solver if kind == primary else self._ipopt_solver()
-            label = kind + (" (cold)" if (w0 is not warm) else "")
+            cold = w0 is not warm
+            if kind == primary:
+                solver = self._solver_fast if cold else self._warm_fast
+            else:
+                solver = self._ipopt_solver()
+            label = kind + (" (cold)" if cold else "")
             ok, status, w, it = self._run(solver, w0, p, label)
             iters += it
             if ok:
@@ -861,7 +998,7 @@ class MPCController:
         if ok:
             self._w, self._t_plan = w, float(t)
             self._XU = self._unpack(w)  # unpacked once: the tracking calls read it at every sample
-            self.max_slack.append(float(np.max(self._slack_fun(w).full())))
+            self.max_slack.append(float(w[self._is_all].max()))
             return True
         if have_plan:
             self.fallbacks.append((float(t), f"{status}: previous plan kept"))
@@ -876,7 +1013,7 @@ class MPCController:
             if len(self._periods) < 64:
                 self._periods.append(t - self._last_call)
         self._last_call = t
-        if not np.all(np.isfinite(x)):
+        if not np.isfinite(x).all():
             return np.zeros(self.n)
         if self._next_solve is None or t >= self._next_solve - 1e-9:
             period = self.settings.solve_period
@@ -885,7 +1022,7 @@ class MPCController:
         u = self._tracked(t, x)
         if self.settings.u_max is not None:
             u = np.clip(u, -self.settings.u_max, self.settings.u_max)
-        return u if np.all(np.isfinite(u)) else np.zeros(self.n)
+        return u if np.isfinite(u).all() else np.zeros(self.n)
 
     def _tracked(self, t: float, x: np.ndarray) -> np.ndarray:
         """The plan's input at t, corrected by the ancillary feedback (hold it if K = 0)."""
@@ -893,11 +1030,16 @@ class MPCController:
             return np.zeros(self.n)
         X, U = self._XU
         s = t - self._t_plan
-        k = int(np.clip(np.searchsorted(self.tau, s, side="right") - 1, 0, self.N - 1))
+        k = min(max(bisect.bisect_right(self._tau_list, s) - 1, 0), self.N - 1)
         if self.K == 0:
             return U[k].copy()
-        arg = np.concatenate([x, X[k], U[k], (s - self.tau[k], self.K)])
-        return self._track_packed(arg).full().ravel()
+        n, arg = self.n, self._track_arg  # [x, x_k, u_k, s - τ_k, K] (K set once)
+        arg[:n] = x
+        arg[n : 2 * n] = X[k]
+        arg[2 * n : 3 * n] = U[k]
+        arg[3 * n] = s - self._tau_list[k]
+        self._track_fast()
+        return self._track_out.copy()
 
     # --- reporting ----------------------------------------------------------------------------
 
