@@ -133,8 +133,16 @@ def _flow_function(tube: Tube) -> ca.Function:
     def along(e):  # d/dt along the tube's own flow
         return ca.jacobian(e, t) + (ca.jtimes(e, z, zd) if tube.nz else 0)
 
-    c, r = 0.5 * (lo + up), 0.5 * (up - lo)
-    cd, rd = along(c), along(r)
+    c = 0.5 * (lo + up)
+    cd = along(c)
+    if type(tube)._upper is Tube._upper:
+        # γ_U = γ_L + w by construction: r = w/2 and ṙ = r̈ = 0 exactly, so the (large) expressions
+        # of r and its derivatives are not evaluated at all.
+        r = ca.DM(0.5 * np.asarray(tube.width, dtype=float).reshape(-1, 1))
+        zero = ca.DM.zeros(tube.n, 1)
+        return ca.Function("tube_kin", [t, z], [c, r, cd, zero, along(cd), zero])
+    r = 0.5 * (up - lo)
+    rd = along(r)
     return ca.Function("tube_kin", [t, z], [c, r, cd, rd, along(cd), along(rd)])
 
 
