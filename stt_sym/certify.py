@@ -172,10 +172,23 @@ class _Enclosures:
         t, z = tube._t, tube._z
         lo, zdot, dlo, _ = tube._exprs
         up = tube.upper_expr(t, z)
-        dup = ca.jacobian(up, t) + (ca.jtimes(up, z, zdot) if tube.nz else 0)
         self.point = ca.Function("tube_point", [t, z], [lo, up, tube._exprs[3]])
-        self.box = IntervalFunction(ca.Function("tube_box", [t, z], [lo, up, dlo, dup]))
+        # γ_U = γ_L + w by construction: enclose γ_L and its derivative only, add w exactly after.
+        constant = type(tube)._upper is Tube._upper
+        self.width = np.asarray(tube.width, dtype=float)[:, None] if constant else None
+        if self.width is not None:
+            self.box = IntervalFunction(ca.Function("tube_box", [t, z], [lo, dlo]))
+        else:
+            dup = ca.jacobian(up, t) + (ca.jtimes(up, z, zdot) if tube.nz else 0)
+            self.box = IntervalFunction(ca.Function("tube_box", [t, z], [lo, up, dlo, dup]))
         self.rhs = IntervalFunction(ca.Function("tube_rhs_box", [t, z], [zdot])) if tube.nz else None
+
+    def _boxes(self, t_box, z_box):
+        """Enclosures (lo, up, dlo, dup) of γ_L, γ_U and their time derivatives over the boxes."""
+        if self.width is None:
+            return self.box(t_box, z_box)
+        lo, dlo = self.box(t_box, z_box)
+        return lo, widen(lo[0] + self.width, lo[1] + self.width), dlo, dlo
 
     def z_at(self, ts: np.ndarray) -> np.ndarray:
         """z at the sorted times ``ts`` (nz, N), integrated from z(0)."""
@@ -214,14 +227,17 @@ class _Enclosures:
         else:
             z_box = (np.zeros((0, N)), np.zeros((0, N)))
             z_mid = np.zeros((0, N))
-        lo_n, up_n, dlo, dup = self.box(t_box, z_box)
+        lo_n, up_n, dlo, dup = self._boxes(t_box, z_box)
         mid_lo, mid_up, mid_dd = (np.asarray(v.full()) for v in self.point.map(N)(m[None, :], z_mid))
         if not tube.nz:  # mean-value form, intersected with the natural extension
+            # The midpoint values are enclosed too (a floating-point evaluation of a long
+            # expression can be off by more than a few ulps), then the increments added.
+            at_lo, at_up, _, _ = self._boxes((m, m), z_box)
             half = (-0.5 * h, 0.5 * h)
             lo_c = mul_rows(dlo, half)
             up_c = mul_rows(dup, half)
-            lo_m = widen(mid_lo + lo_c[0], mid_lo + lo_c[1], 2)
-            up_m = widen(mid_up + up_c[0], mid_up + up_c[1], 2)
+            lo_m = widen(at_lo[0] + lo_c[0], at_lo[1] + lo_c[1])
+            up_m = widen(at_up[0] + up_c[0], at_up[1] + up_c[1])
             lo_n = (np.maximum(lo_n[0], lo_m[0]), np.minimum(lo_n[1], lo_m[1]))
             up_n = (np.maximum(up_n[0], up_m[0]), np.minimum(up_n[1], up_m[1]))
         return lo_n, up_n, dlo, mid_lo, mid_up, mid_dd, ok

@@ -140,9 +140,19 @@ class ControlAffineSystem:
     ) -> ca.Function:
         """``name(t, x, u, h) -> x_next``: RK4 (``substeps``) from t to t + h with u held and w(t) added."""
         t, x, u, h = ca.SX.sym("t"), ca.SX.sym("x", self.n), ca.SX.sym("u", self.n), ca.SX.sym("h")
-        x_next = rk4_states(lambda tt, xx: self.xdot(xx, u, None if w is None else w(tt)), t, x, h, substeps)[
-            -1
-        ]
+        # The model and w are traced once as Functions and inlined at every RK4 stage (tracing the
+        # Python expressions 4·substeps times costs more than the whole step's evaluation).
+        xs, us = ca.SX.sym("xs", self.n), ca.SX.sym("us", self.n)
+        if w is None:
+            model = ca.Function("model", [xs, us], [self.xdot(xs, us)])
+            rhs = lambda tt, xx: model(xx, u)  # noqa: E731
+        else:
+            ws = ca.SX.sym("ws", self.n)
+            model = ca.Function("model", [xs, us, ws], [self.xdot(xs, us, ws)])
+            ts = ca.SX.sym("ts")
+            wf = ca.Function("w", [ts], [w(ts)])
+            rhs = lambda tt, xx: model(xx, u, wf(tt))  # noqa: E731
+        x_next = rk4_states(rhs, t, x, h, substeps)[-1]
         return ca.Function(name, [t, x, u, h], [x_next], ["t", "x", "u", "h"], ["x_next"])
 
     def g_s_min_eig(self, x: np.ndarray) -> float:
