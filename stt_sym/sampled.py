@@ -126,7 +126,13 @@ class TubeKinematics:
 _KIN_CACHE: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()
 
 
-def _flow_function(tube: Tube) -> ca.Function:
+def _flow_functions(tube: Tube) -> tuple[ca.Function, ca.Function]:
+    """(over cells, at midpoints): the first gives (c, r, ċ, ṙ, c̈[, r̈]), the second (c, r, ṙ).
+
+    r̈ only serves the mean-value form of ṙ, used only for tubes without ODE state; the others
+    leave it out (their enclosure of r̈ is the whole line). The midpoint function has only what
+    the mean-value form starts from, so it is a fraction of the cell function's work.
+    """
     t, z = ca.SX.sym("t"), ca.SX.sym("z", tube.nz)
     lo, up, zd = tube.lower_expr(t, z), tube.upper_expr(t, z), tube.rhs_expr(t, z)
 
@@ -140,10 +146,12 @@ def _flow_function(tube: Tube) -> ca.Function:
         # of r and its derivatives are not evaluated at all.
         r = ca.DM(0.5 * np.asarray(tube.width, dtype=float).reshape(-1, 1))
         zero = ca.DM.zeros(tube.n, 1)
-        return ca.Function("tube_kin", [t, z], [c, r, cd, zero, along(cd), zero])
+        cells = ca.Function("tube_kin", [t, z], [c, r, cd, zero, along(cd), zero])
+        return cells, ca.Function("tube_kin_mid", [t, z], [c, r, zero])
     r = 0.5 * (up - lo)
     rd = along(r)
-    return ca.Function("tube_kin", [t, z], [c, r, cd, rd, along(cd), along(rd)])
+    outs = [c, r, cd, rd, along(cd)] + ([] if tube.nz else [along(rd)])
+    return ca.Function("tube_kin", [t, z], outs), ca.Function("tube_kin_mid", [t, z], [c, r, rd])
 
 
 #: Sub-cells per split and split levels of a cell whose Picard enclosure does not close.
@@ -166,7 +174,7 @@ def _cell_enclosures(tube: Tube, a: np.ndarray, b: np.ndarray, depth: int = 0):
     from stt_sym.intervals import hull, mul_rows, picard, widen
 
     n_cells = a.size
-    fun = _interval_flow(tube)
+    fun, at = _interval_flow(tube)
     mid = 0.5 * (a + b)
     ok = np.ones(n_cells, dtype=bool)
     if tube.nz:
@@ -183,12 +191,14 @@ def _cell_enclosures(tube: Tube, a: np.ndarray, b: np.ndarray, depth: int = 0):
     else:
         z_box = z_mid = (np.zeros((0, n_cells)), np.zeros((0, n_cells)))
     out = list(fun(widen(a, b), z_box))
+    if len(out) == 5:  # r̈ not enclosed (see _flow_functions)
+        out.append((np.full_like(out[1][0], -np.inf), np.full_like(out[1][1], np.inf)))
     if not tube.nz:  # mean-value form at the exact midpoint (z is exact there only without ODE)
-        at_mid = fun(widen(mid, mid), z_mid)
+        at_mid = at(widen(mid, mid), z_mid)  # (c, r, ṙ)
         half = (-0.5 * (b - a), 0.5 * (b - a))
-        for j, dj in ((0, 2), (1, 3), (3, 5)):  # c via ċ, r via ṙ, ṙ via r̈
+        for j, dj, k in ((0, 2, 0), (1, 3, 1), (3, 5, 2)):  # c via ċ, r via ṙ, ṙ via r̈
             inc = mul_rows(out[dj], half)
-            mv = widen(at_mid[j][0] + inc[0], at_mid[j][1] + inc[1], 2)
+            mv = widen(at_mid[k][0] + inc[0], at_mid[k][1] + inc[1], 2)
             out[j] = (np.maximum(out[j][0], mv[0]), np.minimum(out[j][1], mv[1]))
     bad = np.flatnonzero(~ok)
     if bad.size:
@@ -222,10 +232,11 @@ _RHS_CACHE: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()
 
 
 def _interval_flow(tube: Tube):
+    """Interval extensions of :func:`_flow_functions` (cached per tube)."""
     from stt_sym.intervals import IntervalFunction
 
     if tube not in _IFUN_CACHE:
-        _IFUN_CACHE[tube] = IntervalFunction(_flow_function(tube))
+        _IFUN_CACHE[tube] = tuple(IntervalFunction(f) for f in _flow_functions(tube))
     return _IFUN_CACHE[tube]
 
 
