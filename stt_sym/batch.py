@@ -60,7 +60,7 @@ def simulate_batch(
     *,
     dt: float,
     systems: Sequence[ControlAffineSystem | None] | None = None,
-    timing_every: int = 10,
+    timing_every: int = 25,
 ) -> list[SimulationResult]:
     """Sampled-data (ZOH, RK4) runs of ``methods[i]`` on ``specs[i]`` in lock step, at period ``dt``.
 
@@ -107,8 +107,9 @@ def simulate_batch(
     return out
 
 
-def _grid_and_plants(specs, systems, dt):
-    """The shared time grid, each run's plant and disturbance, and their plant steps as one call."""
+def _grid_and_plants(specs, systems, dt, batched: bool = True):
+    """The shared time grid, each run's plant and disturbance, and (``batched``) their plant steps
+    as one call."""
     spec0 = specs[0]
     n = spec0.n
     t_end = spec0.simulation.horizon * spec0.t_c
@@ -119,6 +120,8 @@ def _grid_and_plants(specs, systems, dt):
     ts = np.linspace(0.0, n_steps * dt, n_steps + 1)
     plants = [sys or system_for(s) for sys, s in zip(systems, specs)]
     dists = [disturbance_for(s.disturbance, n) for s in specs]
+    if not batched:
+        return ts, plants, dists
     steps = [p.step_function(d.expr) for p, d in zip(plants, dists)]
     plant = _columns("batch_plant", steps, [(1, True), (n, False), (n, False), (1, True)])
     return ts, plants, dists, plant
@@ -141,7 +144,7 @@ def simulate_stt_batch(
     *,
     dt: float,
     systems: Sequence[ControlAffineSystem | None] | None = None,
-    timing_every: int = 10,
+    timing_every: int = 25,
 ) -> list[SimulationResult]:
     """Sampled-data (ZOH, RK4) runs of ``controllers[i]`` on ``specs[i]``, all at period ``dt``.
 
@@ -175,11 +178,17 @@ def _batch(specs, controllers, systems, dt: float, timing_every: int) -> list[Si
     n = specs[0].n
     nz = controllers[0].tube.nz
     t0 = time.perf_counter()
-    ts, plants, dists, plant = _grid_and_plants(specs, systems, dt)
+    ts, plants, dists = _grid_and_plants(specs, systems, dt, batched=False)
     N = ts.size
     for c in controllers:
         c.reset()
-    law = _columns("batch_law", [c._u_only for c in controllers], [(1, True), (n, False), (nz, False)])
+    # One call per tick: every run's law, then its plant step with that input (the same Functions
+    # as the one loop, composed, so the numbers are the same).
+    T, X, Z, DT = ca.MX.sym("t"), ca.MX.sym("x", n, S), ca.MX.sym("z", nz, S), ca.MX.sym("dt")
+    U = [c._u_only(T, X[:, i], Z[:, i]) for i, c in enumerate(controllers)]
+    steps = [p.step_function(d.expr) for p, d in zip(plants, dists)]
+    XN = [f(T, X[:, i], U[i], DT) for i, f in enumerate(steps)]
+    law_plant = ca.Function("batch_law_plant", [T, X, Z, DT], [ca.horzcat(*U), ca.horzcat(*XN)])
     stepper = (
         _columns(
             "batch_stepper", [c.tube.stepper for c in controllers], [(1, False), (nz, False), (1, False)]
@@ -215,7 +224,8 @@ def _batch(specs, controllers, systems, dt: float, timing_every: int) -> list[Si
                 z_new = stepper(t_state + j * h, z_state, h).full()
                 z_state[:, active] = z_new[:, active]
             t_state = np.where(move, t_to, t_state)
-        u = law(ts[k], xs[k], z_state).full()
+        dt_k = ts[k + 1] - ts[k] if k + 1 < N else 0.0
+        u, x_next = (a.full() for a in law_plant(ts[k], xs[k], z_state, dt_k))
         us[k] = u
         zs[k] = z_state
         if k % timing_every == 0:
@@ -229,7 +239,7 @@ def _batch(specs, controllers, systems, dt: float, timing_every: int) -> list[Si
                 c._u_only(ts[k], xs[k, :, i], zs[k, :, i]).full()
                 times[i].append(time.perf_counter() - c0)
         if k + 1 < N:
-            xs[k + 1] = plant(ts[k], xs[k], u, ts[k + 1] - ts[k]).full()
+            xs[k + 1] = x_next
     loop_s = time.perf_counter() - t0
 
     out = []
