@@ -15,7 +15,7 @@ second).
 
 **Study throughput.** The ``stt-sym compare`` study (default: 200 seeds × the five default
 methods at w̄ = 1, both cores), with the total wall time and each method's wall time per run
-(the batched STT runs share their batch's time equally).
+(runs advanced in lock step share their batch's time equally).
 """
 
 from __future__ import annotations
@@ -144,7 +144,7 @@ def study(runs: int, bound: float, workers: int, methods: list[str], period: flo
         summary += result.summary()
         print(f"{m}: {lines[-1][1]:.1f} s wall, {lines[-1][2]:.1f} s CPU", file=sys.stderr, flush=True)
     print(to_markdown(summary, SUMMARY_COLUMNS), end="")
-    print(f"\n{runs} seeds × {len(methods)} methods, w̄ = {bound:g}, period {period:g} s, STT batch {batch}")
+    print(f"\n{runs} seeds × {len(methods)} methods, w̄ = {bound:g}, period {period:g} s, batch {batch}")
     print(f"{'method':<18s} {'wall [s]':>9s} {'CPU [s]':>9s} {'CPU per run [s]':>16s}  executor")
     for m, wall, cpu, ex in lines:
         print(f"{m:<18s} {wall:9.1f} {cpu:9.1f} {cpu / runs:16.3f}  {ex}")
@@ -166,7 +166,7 @@ def main(argv: list[str] | None = None) -> int:
     s.add_argument("--bound", type=float, default=1.0)
     s.add_argument("--workers", type=int, default=2)
     s.add_argument("--period", type=float, default=0.02)
-    s.add_argument("--batch", type=int, default=25, help="STT runs advanced in lock step (1: none)")
+    s.add_argument("--batch", type=int, default=25, help="runs of one method advanced in lock step (1: none)")
     s.add_argument("--methods", default="stt-smooth,stt-closed-form,stt-circumvent,mpc,cbf-qp")
     args = p.parse_args(argv)
     if args.what == "study":
