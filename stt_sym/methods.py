@@ -292,10 +292,30 @@ def _stt_factory(kind: str, continuous: bool) -> Factory:
             ctrl = STTController(syn.tube, **kw)
         if continuous:
             ctrl.name = f"{ctrl.name}, ideal (continuous time)"
-        ctrl.sampled_certificate = syn.sampled  # None in continuous time
+        ctrl.sampled_certificate = _within_input_box(syn.sampled, u_max)  # None in continuous time
         return ctrl
 
     return factory
+
+
+def _within_input_box(cert, u_max: float):
+    """The held-loop certificate of the law as run under the input box |u_i| <= u_max.
+
+    The certificate is of the unsaturated law; it carries over only when its proven peak |u_i|
+    stays inside the box (then the saturation never acts). Otherwise the saturated loop is not
+    what was certified, and the certificate says so.
+    """
+    if cert is None or not cert.certified or not math.isfinite(u_max):
+        return cert
+    peak = max(cert.u_peak)
+    if peak <= u_max:
+        return cert
+    i = int(np.argmax(cert.u_peak))
+    reason = (
+        f"the certified law needs |u{i + 1}| up to {peak:.3g} > u_max = {u_max:g}; "
+        "the saturated loop is not certified"
+    )
+    return dataclasses.replace(cert, status="not certified", reason=reason)
 
 
 for _kind in _STT_KINDS:

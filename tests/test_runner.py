@@ -314,3 +314,16 @@ def test_lock_step_baselines_give_the_same_numbers_as_the_one_loop(small_spec, t
             one.metrics, step_time_us={}
         )
         assert b.method == one.method and b.notes[:1] == one.notes[:1]
+
+
+def test_the_held_loop_certificate_covers_the_input_box_only_when_the_law_stays_inside(small_spec):
+    free = make_method("stt-closed-form", small_spec, period=0.05)
+    assert free.sampled_certificate.certified
+    peak = max(free.sampled_certificate.u_peak)
+    # A box the certified law never reaches changes nothing; a smaller one makes the run's
+    # (saturated) loop one that was not certified.
+    assert make_method(
+        "stt-closed-form", small_spec, period=0.05, u_max=2 * peak
+    ).sampled_certificate.certified
+    boxed = make_method("stt-closed-form", small_spec, period=0.05, u_max=0.5 * peak).sampled_certificate
+    assert boxed.status == "not certified" and "u_max" in boxed.reason
