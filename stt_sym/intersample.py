@@ -23,6 +23,7 @@ RK4 steps).
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import cached_property
 
 import casadi as ca
 import numpy as np
@@ -76,7 +77,7 @@ class _Problem:
         if sampled:
             u = ca.SX.sym("u", n)
             self.rhs = IntervalFunction(ca.Function("held", [t, x, u], [system.xdot(x, u, w)]))
-            self.step = system.step_function(disturbance.expr)
+            self._plant = (system, disturbance)  # its step is built only if a refinement needs it
         else:
             tt, xx, zz, uu, *_ = controller.symbols
             xdot = system.xdot(xx, uu, disturbance.expr(tt))
@@ -92,6 +93,12 @@ class _Problem:
             self.e_box = IntervalFunction(ca.Function("e_box", [tt, xx, zz], [e]))
             self.e_point = ca.Function("e_point", [tt, xx, zz], [e])
         self.obstacles = [(np.array(b.lo), np.array(b.hi)) for b in spec.unsafe]
+
+    @cached_property
+    def step(self) -> ca.Function:
+        """The plant's held-input step (the simulator's), for re-simulating undecided intervals."""
+        system, disturbance = self._plant
+        return system.step_function(disturbance.expr)
 
     # --- exact checks at points ---------------------------------------------------------------
 
