@@ -445,7 +445,11 @@ def run_unit(tasks: Sequence[RunTask]) -> list[RunOutput]:
 
 def _units(tasks: Sequence[RunTask], batch: int) -> list[list[int]]:
     """Task indices grouped into units: sampled tasks that share everything but the seed, in
-    chunks of at most ``batch``; continuous-time tasks alone. Deterministic (same units everywhere)."""
+    chunks of at most ``batch``; continuous-time tasks alone. Deterministic (same units everywhere).
+
+    Each group's last chunk is cut into pieces of ``batch // 5``: a pool runs the longest units
+    first, so the small pieces come last and the workers finish together.
+    """
     units: list[list[int]] = []
     open_: dict[tuple, list[int]] = {}
     for i, t in enumerate(tasks):
@@ -459,7 +463,12 @@ def _units(tasks: Sequence[RunTask], batch: int) -> list[list[int]]:
             open_[key] = cur
             units.append(cur)
         cur.append(i)
-    return units
+    piece = max(1, batch // 5)
+    last = {id(u) for u in open_.values()}
+    out: list[list[int]] = []
+    for u in units:
+        out += [u[j : j + piece] for j in range(0, len(u), piece)] if id(u) in last else [u]
+    return out
 
 
 def _case(task: RunTask) -> str:
