@@ -196,6 +196,20 @@ def _batch(specs, controllers, systems, dt: float, timing_every: int) -> list[Si
         if nz
         else None
     )
+    # The common tick of an adaptive tube (every run takes two tube steps of the same length
+    # before the law): both steps, the law and the plant in one call.
+    two = None
+    if nz:
+        T0, H = ca.MX.sym("t0", 1, S), ca.MX.sym("h", 1, S)
+        Z2, U2, XN2 = [], [], []
+        for i, (c, f) in enumerate(zip(controllers, steps)):
+            z1 = c.tube.stepper(T0[i], Z[:, i], H[i])
+            Z2.append(c.tube.stepper(T0[i] + H[i], z1, H[i]))
+            U2.append(c._u_only(T, X[:, i], Z2[-1]))
+            XN2.append(f(T, X[:, i], U2[-1], DT))
+        two = ca.Function(
+            "batch_two_steps_law_plant", [T0, Z, H, T, X, DT], [ca.horzcat(*v) for v in (Z2, U2, XN2)]
+        )
     tube_step = np.array([c.tube_step for c in controllers])
     t_rest = np.array([c.tube.t_rest for c in controllers])
     z_state = (
@@ -219,13 +233,21 @@ def _batch(specs, controllers, systems, dt: float, timing_every: int) -> list[Si
             h = np.where(move, (t_to - t_state) / np.maximum(n_sub, 1), 0.0)
             if k % timing_every == 0:
                 z_before = z_state.copy()
-            for j in range(int(n_sub.max(initial=0))):
+            fused = bool(np.all(n_sub == 2))
+            for j in range(0 if fused else int(n_sub.max(initial=0))):
                 active = n_sub > j
                 z_new = stepper(t_state + j * h, z_state, h).full()
                 z_state[:, active] = z_new[:, active]
+            t_start = t_state
             t_state = np.where(move, t_to, t_state)
+        else:
+            fused = False
         dt_k = ts[k + 1] - ts[k] if k + 1 < N else 0.0
-        u, x_next = (a.full() for a in law_plant(ts[k], xs[k], z_state, dt_k))
+        if fused:
+            out = two(t_start[None, :], z_state, h[None, :], ts[k], xs[k], dt_k)
+            z_state, u, x_next = (a.full() for a in out)
+        else:
+            u, x_next = (a.full() for a in law_plant(ts[k], xs[k], z_state, dt_k))
         us[k] = u
         zs[k] = z_state
         if k % timing_every == 0:

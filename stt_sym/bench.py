@@ -33,7 +33,7 @@ def bench_plan_and_build(spec, repeat: int = 21) -> None:
     for kind, mode in (("closed-form", None), ("smooth", "guarded"), ("circumvent", None)):
 
         def job(kind=kind, mode=mode):
-            tube = build_tube(plan_for(spec), kind, mode=mode)
+            tube = build_tube(plan_for(spec, cache=False), kind, mode=mode)
             tube.bounds  # noqa: B018 - forces the CasADi expressions and Functions to be built
             tube.rhs  # noqa: B018
 

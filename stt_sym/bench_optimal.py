@@ -97,7 +97,7 @@ def synthesis_times(spec: Spec, repeats: int = 5) -> dict:
         times.append(time.perf_counter() - t0)
     for _ in range(repeats):
         t0 = time.perf_counter()
-        optimal_tube(plan_for(spec), use_cache=False)
+        optimal_tube(plan_for(spec, cache=False), use_cache=False)
         with_plan.append(time.perf_counter() - t0)
     med = statistics.median
     return {"first": times[0], "median": med(times[1:]), "with_plan": med(with_plan)}

@@ -311,8 +311,16 @@ def _clearance(plan_like: Plan, spec: Spec, t: np.ndarray) -> tuple[float, list[
     return worst, bad
 
 
-def plan_for(spec: Spec, *, rule: str | None = None, system: ControlAffineSystem | None = None) -> Plan:
-    """Plan the detours of a task (docs/design.md §2.3–2.6).
+#: Plans already made in this process, by (spec, rule, system): a plan is a pure function of them
+#: and immutable, and a study asks for the same task's plan once per method.
+_PLANS: dict[tuple, Plan] = {}
+_PLANS_MAX = 256
+
+
+def plan_for(
+    spec: Spec, *, rule: str | None = None, system: ControlAffineSystem | None = None, cache: bool = True
+) -> Plan:
+    """Plan the detours of a task (docs/design.md §2.3–2.6), memoised per process (``cache``).
 
     Parameters
     ----------
@@ -322,6 +330,9 @@ def plan_for(spec: Spec, *, rule: str | None = None, system: ControlAffineSystem
     system : ControlAffineSystem, optional
         The plant (default: the task's built-in model); its region of Assumption 2 bounds the
         sets and every detour level.
+    cache : bool
+        Reuse the plan of an earlier call with the same (spec, rule, system) in this process
+        (False: plan afresh, e.g. to time the planner).
 
     Raises
     ------
@@ -333,6 +344,18 @@ def plan_for(spec: Spec, *, rule: str | None = None, system: ControlAffineSystem
     """
     rule = rule or spec.tube.rule
     system = system or system_for(spec)
+    key = (spec, rule, system)
+    if cache and key in _PLANS:
+        return _PLANS[key]
+    plan = _plan(spec, rule, system)
+    if cache:
+        if len(_PLANS) >= _PLANS_MAX:
+            _PLANS.pop(next(iter(_PLANS)))
+        _PLANS[key] = plan
+    return plan
+
+
+def _plan(spec: Spec, rule: str, system: ControlAffineSystem) -> Plan:
     system.check_spec(spec)
     n = spec.n
     s_lo, t_lo, w = spec.s_hat_lo, spec.t_hat_lo, spec.width

@@ -437,15 +437,30 @@ def run_batch(tasks: Sequence[RunTask]) -> list[RunOutput]:
 
 
 def run_unit(tasks: Sequence[RunTask]) -> list[RunOutput]:
-    """A unit of work of :func:`run_study`: one task, or a batch of one sampled method."""
-    if len(tasks) > 1:
-        return run_batch(tasks)
-    return [run_task(tasks[0])]
+    """A unit of work of :func:`run_study`: one task, or the seeds of a sweep point for every
+    sampled method, each method's runs in lock step (outputs in the unit's order).
+
+    Running a seed's methods in one process lets them share the task's plan (one route for all,
+    :func:`stt_sym.plan.plan_for` is memoised per process).
+    """
+    if len(tasks) == 1:
+        return [run_task(tasks[0])]
+    groups: dict[tuple, list[int]] = {}
+    for i, t in enumerate(tasks):
+        groups.setdefault((t.method, t.settings), []).append(i)
+    out: list[RunOutput | None] = [None] * len(tasks)
+    for idx in groups.values():
+        part = [tasks[i] for i in idx]
+        res = run_batch(part) if len(part) > 1 else [run_task(part[0])]
+        for i, o in zip(idx, res):
+            out[i] = o
+    return out
 
 
 def _units(tasks: Sequence[RunTask], batch: int) -> list[list[int]]:
-    """Task indices grouped into units: sampled tasks that share everything but the seed, in
-    chunks of at most ``batch``; continuous-time tasks alone. Deterministic (same units everywhere).
+    """Task indices grouped into units: the sampled tasks of one sweep point (every method), in
+    chunks of at most ``batch`` seeds; continuous-time tasks alone. Deterministic (same units
+    everywhere).
 
     Each group's last chunk is cut into pieces of ``batch // 5``: a pool runs the longest units
     first, so the small pieces come last and the workers finish together.
@@ -456,9 +471,9 @@ def _units(tasks: Sequence[RunTask], batch: int) -> list[list[int]]:
         if batch <= 1 or method_info(t.method).continuous:
             units.append([i])
             continue
-        key = (t.spec, t.method, t.period, t.bound, t.u_max, t.gain_error, t.drift, t.settings)
+        key = (t.spec, t.period, t.bound, t.u_max, t.gain_error, t.drift)
         cur = open_.get(key)
-        if cur is None or len(cur) >= batch:
+        if cur is None or len({tasks[j].seed for j in cur} | {t.seed}) > batch:
             cur = []
             open_[key] = cur
             units.append(cur)
@@ -467,7 +482,13 @@ def _units(tasks: Sequence[RunTask], batch: int) -> list[list[int]]:
     last = {id(u) for u in open_.values()}
     out: list[list[int]] = []
     for u in units:
-        out += [u[j : j + piece] for j in range(0, len(u), piece)] if id(u) in last else [u]
+        if id(u) not in last:
+            out.append(u)
+            continue
+        seeds = sorted({tasks[j].seed for j in u})
+        for j in range(0, len(seeds), piece):
+            keep = set(seeds[j : j + piece])
+            out.append([k for k in u if tasks[k].seed in keep])
     return out
 
 

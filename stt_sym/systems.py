@@ -9,6 +9,7 @@ from __future__ import annotations
 
 from collections.abc import Callable
 from dataclasses import dataclass, replace
+from functools import lru_cache
 from typing import TYPE_CHECKING
 
 import casadi as ca
@@ -330,11 +331,13 @@ def make_system(name: str, n: int) -> ControlAffineSystem:
     return _BUILDERS[name](n)
 
 
+@lru_cache(maxsize=256)
 def system_for(spec: Spec) -> ControlAffineSystem:
     """The built-in system a task is posed for, with the task's ``[system]`` declared bounds if any.
 
     Call it once where a run starts (:func:`stt_sym.pipeline.synthesize`, the CLI); every later
     stage takes the system object, so a user's own :class:`ControlAffineSystem` flows the same way.
+    Memoised per task (systems are immutable): every method of a run gets the same object.
     """
     system = make_system(spec.system.model, spec.n)
     declared = spec.system.declared_bounds()

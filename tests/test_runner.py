@@ -269,17 +269,20 @@ def test_compare_bad_input_exits_2_and_writes_nothing(tmp_path, capsys, extra, n
     assert needle in err and err.count("\n") == 1 and not (tmp_path / "x").exists()
 
 
-def test_lock_step_batch_gives_the_same_numbers_as_the_one_loop(paper_spec):
+@pytest.mark.parametrize("period", [0.1, 0.02])  # 10 tube steps per tick; 2 (the fused tick)
+def test_lock_step_batch_gives_the_same_numbers_as_the_one_loop(paper_spec, period):
     from stt_sym.batch import simulate_stt_batch
     from stt_sym.simulate import simulate
 
-    tasks = st.make_tasks(paper_spec, ["stt-smooth"], 3, bound=1.0, period=0.1, u_max=2.0)
+    tasks = st.make_tasks(paper_spec, ["stt-smooth"], 3, bound=1.0, period=period, u_max=2.0)
     specs = [st.task_spec(t) for t in tasks]
     batch = simulate_stt_batch(
-        specs, [make_method("stt-smooth", s, period=0.1, u_max=2.0) for s in specs], dt=0.1
+        specs, [make_method("stt-smooth", s, period=period, u_max=2.0) for s in specs], dt=period
     )
     for spec, b in zip(specs, batch):
-        one = simulate(spec, make_method("stt-smooth", spec, period=0.1, u_max=2.0), sampled=True, dt=0.1)
+        one = simulate(
+            spec, make_method("stt-smooth", spec, period=period, u_max=2.0), sampled=True, dt=period
+        )
         # The same Functions on the same inputs: equal bit for bit, not just close.
         for field in ("t", "x", "u", "e", "z", "gamma_l", "gamma_u"):
             assert np.array_equal(getattr(b.trajectory, field), getattr(one.trajectory, field)), field
@@ -291,7 +294,7 @@ def test_lock_step_batch_gives_the_same_numbers_as_the_one_loop(paper_spec):
 def test_study_rows_are_the_same_batched_or_not(small_spec):
     kw = {"period": 0.05, "bound": 0.3, "u_max": 2.0, "gain_error": 0.1}
     tasks = st.make_tasks(small_spec, ["stt-smooth", "stt-circumvent", "cbf-qp"], 3, **kw)
-    assert [len(u) for u in st._units(tasks, 25)] == [3, 3, 3]
+    assert [len(u) for u in st._units(tasks, 25)] == [9]  # one unit: 3 seeds × 3 methods
     alone = st.run_study(tasks, workers=1, batch=1)
     batched = st.run_study(tasks, workers=2, batch=2)
     assert _strip(alone.rows) == _strip(batched.rows)
