@@ -33,7 +33,7 @@ from stt_sym.control import STTController
 from stt_sym.disturbances import disturbance_for
 from stt_sym.intersample import check_between_samples
 from stt_sym.metrics import evaluate
-from stt_sym.simulate import SimulationResult, Trajectory
+from stt_sym.simulate import TIMING_EVERY, SimulationResult, Trajectory
 from stt_sym.spec import Spec
 from stt_sym.systems import ControlAffineSystem, system_for
 
@@ -60,7 +60,7 @@ def simulate_batch(
     *,
     dt: float,
     systems: Sequence[ControlAffineSystem | None] | None = None,
-    timing_every: int = 25,
+    timing_every: int = TIMING_EVERY,
 ) -> list[SimulationResult]:
     """Sampled-data (ZOH, RK4) runs of ``methods[i]`` on ``specs[i]`` in lock step, at period ``dt``.
 
@@ -74,8 +74,9 @@ def simulate_batch(
     if len(methods) != S:
         raise ValueError(f"{len(methods)} methods for {S} specs")
     systems = list(systems) if systems is not None else [None] * S
-    ts, plants, dists, plant = _grid_and_plants(specs, systems, dt)
+    ts, plants, dists, steps = _grid_and_plants(specs, systems, dt)
     n, N = specs[0].n, ts.size
+    plant = _columns("batch_plant", steps, [(1, True), (n, False), (n, False), (1, True)])
     for m in methods:
         if hasattr(m, "reset"):
             m.reset()
@@ -107,9 +108,8 @@ def simulate_batch(
     return out
 
 
-def _grid_and_plants(specs, systems, dt, batched: bool = True):
-    """The shared time grid, each run's plant and disturbance, and (``batched``) their plant steps
-    as one call."""
+def _grid_and_plants(specs, systems, dt):
+    """The shared time grid, each run's plant, disturbance and plant step."""
     spec0 = specs[0]
     n = spec0.n
     t_end = spec0.simulation.horizon * spec0.t_c
@@ -120,11 +120,8 @@ def _grid_and_plants(specs, systems, dt, batched: bool = True):
     ts = np.linspace(0.0, n_steps * dt, n_steps + 1)
     plants = [sys or system_for(s) for sys, s in zip(systems, specs)]
     dists = [disturbance_for(s.disturbance, n) for s in specs]
-    if not batched:
-        return ts, plants, dists
     steps = [p.step_function(d.expr) for p, d in zip(plants, dists)]
-    plant = _columns("batch_plant", steps, [(1, True), (n, False), (n, False), (1, True)])
-    return ts, plants, dists, plant
+    return ts, plants, dists, steps
 
 
 def _finish(spec, plant, dist, method, traj, step_times, notes, wall) -> SimulationResult:
@@ -144,7 +141,7 @@ def simulate_stt_batch(
     *,
     dt: float,
     systems: Sequence[ControlAffineSystem | None] | None = None,
-    timing_every: int = 25,
+    timing_every: int = TIMING_EVERY,
 ) -> list[SimulationResult]:
     """Sampled-data (ZOH, RK4) runs of ``controllers[i]`` on ``specs[i]``, all at period ``dt``.
 
@@ -178,7 +175,7 @@ def _batch(specs, controllers, systems, dt: float, timing_every: int) -> list[Si
     n = specs[0].n
     nz = controllers[0].tube.nz
     t0 = time.perf_counter()
-    ts, plants, dists = _grid_and_plants(specs, systems, dt, batched=False)
+    ts, plants, dists, steps = _grid_and_plants(specs, systems, dt)
     N = ts.size
     for c in controllers:
         c.reset()
@@ -186,7 +183,6 @@ def _batch(specs, controllers, systems, dt: float, timing_every: int) -> list[Si
     # as the one loop, composed, so the numbers are the same).
     T, X, Z, DT = ca.MX.sym("t"), ca.MX.sym("x", n, S), ca.MX.sym("z", nz, S), ca.MX.sym("dt")
     U = [c._u_only(T, X[:, i], Z[:, i]) for i, c in enumerate(controllers)]
-    steps = [p.step_function(d.expr) for p, d in zip(plants, dists)]
     XN = [f(T, X[:, i], U[i], DT) for i, f in enumerate(steps)]
     law_plant = ca.Function("batch_law_plant", [T, X, Z, DT], [ca.horzcat(*U), ca.horzcat(*XN)])
     stepper = (

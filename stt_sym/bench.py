@@ -70,7 +70,8 @@ def bench_simulation(spec, repeat: int = 5) -> None:
     print(f"closed-loop simulation to {t_end:g} s (median of {repeat} runs; rtol={rtol:g}, atol={atol:g})")
     for kind, mode in (("closed-form", None), ("smooth", "guarded")):
         syn = synthesize(spec, kind=kind, mode=mode, check=False)
-        t_ours = _median_time(lambda syn=syn: simulate(spec, syn.controller, rtol=rtol, atol=atol), repeat)
+        t_run = _median_time(lambda syn=syn: simulate(spec, syn.controller, rtol=rtol, atol=atol), repeat)
+        t_ours = _median_time(lambda syn=syn: _integrate(spec, syn, t_end, rtol, atol), repeat)
         ref = None
 
         def scipy_job(syn=syn):
@@ -82,8 +83,21 @@ def bench_simulation(spec, repeat: int = 5) -> None:
         dev = np.abs(ours.x[-1] - ref.y[: spec.n, -1]).max()
         print(
             f"  {syn.label:<18s} CasADi/CVODES {t_ours:6.3f} s   SciPy BDF {t_ref:6.3f} s   "
-            f"ratio {t_ref / t_ours:5.1f}x   |x_ours(T) - x_scipy(T)| = {dev:.1e}"
+            f"ratio {t_ref / t_ours:5.1f}x   |x_ours(T) - x_scipy(T)| = {dev:.1e}   "
+            f"whole run (+ between-sample proof, metrics) {t_run:6.3f} s"
         )
+
+
+def _integrate(spec, syn, t_end, rtol, atol):
+    """The integration alone (what SciPy is compared with): simulate's continuous path."""
+    from stt_sym.disturbances import disturbance_for
+    from stt_sym.simulate import _continuous
+
+    n_steps = round(t_end / spec.simulation.dt)
+    ts = np.linspace(0.0, n_steps * spec.simulation.dt, n_steps + 1)
+    system = syn.system or system_for(spec)
+    dist = disturbance_for(spec.disturbance, spec.n)
+    return _continuous(spec, syn.controller, system, dist, ts, None, rtol, atol)
 
 
 def main() -> None:

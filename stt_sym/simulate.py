@@ -126,6 +126,9 @@ def simulate(
     return SimulationResult(name, traj, metrics, wall, path, tuple(notes))
 
 
+#: Continuous-time runs time the law on every TIMING_EVERY-th sample (its values come from one call).
+TIMING_EVERY = 25
+
 #: Largest number of output samples of one run (memory: ~(3n + nz) · 8 bytes each, plus the tube).
 MAX_SAMPLES = 2_000_000
 
@@ -191,12 +194,15 @@ def _continuous(spec, ctrl: STTController, system, dist, ts, progress, rtol, ato
             progress(hi / ts[-1])
     xs, zs = out[:, :n], out[:, n:]
     F = ctrl.function
-    us, es, times = np.zeros_like(xs), np.zeros_like(xs), np.zeros(ts.size)
-    for k in range(ts.size):
+    # u and e at every sample in one mapped call (the same Function, column by column); the law's
+    # compute per call is timed on single calls at every TIMING_EVERY-th sample.
+    u_all, e_all, *_ = F.map(ts.size)(ts[None, :], np.nan_to_num(xs).T, np.nan_to_num(zs).T)
+    us, es = np.asarray(u_all.full()).T.copy(), np.asarray(e_all.full()).T.copy()
+    times = np.zeros(len(range(0, ts.size, TIMING_EVERY)))
+    for j, k in enumerate(range(0, ts.size, TIMING_EVERY)):
         c0 = time.perf_counter()
-        r = F(ts[k], xs[k], zs[k])
-        times[k] = time.perf_counter() - c0
-        us[k], es[k] = r[0].full().ravel(), r[1].full().ravel()
+        F(ts[k], xs[k], zs[k])
+        times[j] = time.perf_counter() - c0
     bad = ~np.all(np.isfinite(xs), axis=1)
     us[bad] = np.nan
     es[bad] = np.nan
