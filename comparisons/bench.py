@@ -4,7 +4,7 @@
     python -m comparisons.bench study [--runs 200] [--bound 1] [--workers 2] [--methods ...]
 
 **Per decision.** Every method runs the paper's case study (nominal) through the one loop
-(:func:`stt_sym.study.run_method`, ZOH at the same control period); the times are the method's own
+(:func:`stt_sym.study.engine.run_method`, ZOH at the same control period); the times are the method's own
 work per decision: one evaluation of u = -κ ξ ε (also from generated C, a 10⁶-call loop), one NLP
 solve of MPC (fatrop on JIT-compiled functions, also with fatrop's default initialisation for
 the warm starts, fatrop interpreted and IPOPT, nominal and w̄ = 1, and from a cold guess at every
@@ -25,7 +25,7 @@ import sys
 import time
 
 from stt_sym import builtin_spec_path, load_spec, synthesize
-from stt_sym.bench_codegen import c_call_ns
+from stt_sym.bench.codegen import c_call_ns
 
 
 def decisions(period: float = 0.02) -> None:
@@ -34,8 +34,8 @@ def decisions(period: float = 0.02) -> None:
 
     import numpy as np
 
-    from stt_sym.spec import DisturbanceSettings
-    from stt_sym.study import run_method
+    from stt_sym.study.engine import run_method
+    from stt_sym.task.spec import DisturbanceSettings
 
     spec = load_spec(builtin_spec_path("paper_case"))
     disturbed = dataclasses.replace(spec, disturbance=DisturbanceSettings(kind="random", bound=1.0, seed=0))
@@ -131,8 +131,8 @@ def study(runs: int, bound: float, workers: int, methods: list[str], period: flo
     CPU seconds do not depend on how loaded the machine is; the wall time an idle machine would
     need is at least the CPU total divided by the workers.
     """
-    from stt_sym.report import SUMMARY_COLUMNS, to_markdown
-    from stt_sym.study import make_tasks, run_study
+    from stt_sym.study.engine import make_tasks, run_study
+    from stt_sym.study.report import SUMMARY_COLUMNS, to_markdown
 
     spec = load_spec(builtin_spec_path("paper_case"))
     lines, summary = [], []

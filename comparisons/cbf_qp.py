@@ -7,7 +7,7 @@ At every sample the controller solves, in the decision (u, δ),
                 L_f h_j + L_g h_j u ≥ -α h_j + κ_h ‖∂h_j/∂x‖₁ w̄,  j = 1 … J    (robust CBFs, hard)
                 -u_max ≤ u ≤ u_max                                           (optional box)
 
-with f, g the task's nominal model (:func:`stt_sym.systems.system_for`) evaluated by one CasADi
+with f, g the task's nominal model (:func:`stt_sym.task.systems.system_for`) evaluated by one CasADi
 Function built once, w̄ the stated bound ‖w‖∞ ≤ w̄ of the additive disturbance ẋ = f + g u + w, V
 the CLF of the current waypoint and u_esc = 0 except during a deadlock escape. Unlike the STT
 controller it needs the model; like the STT it is given the planner's route (as waypoints).
@@ -118,8 +118,8 @@ import scipy.sparse as sp
 from comparisons.obstacles import Superellipse, obstacle_covers, superellipse_extension
 from comparisons.waypoints import DEADLINE_POLICIES, Waypoint, plan_waypoints, position_dims
 from stt_sym.errors import PlanError, SpecError
-from stt_sym.spec import Spec
-from stt_sym.systems import ControlAffineSystem, system_for
+from stt_sym.task.spec import Spec
+from stt_sym.task.systems import ControlAffineSystem, system_for
 
 __all__ = [
     "BACKENDS",
@@ -625,7 +625,7 @@ class CBFQPController:
         if self.settings.waypoints == "none" or not self.spec.unsafe:
             return (target,)
         if plan is None:
-            from stt_sym.plan import plan_for
+            from stt_sym.synthesis.routes import plan_for
 
             try:
                 plan = plan_for(self.spec)
@@ -1043,7 +1043,7 @@ def main(argv=None) -> None:
 
     from comparisons.tuning import CBF_GRID, cbf_factory, evaluate, tune
     from stt_sym import builtin_spec_path, load_spec
-    from stt_sym.simulate import simulate
+    from stt_sym.sim.simulate import simulate
 
     ap = argparse.ArgumentParser(
         prog="python -m comparisons.cbf_qp", description=main.__doc__.splitlines()[0]

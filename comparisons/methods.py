@@ -1,6 +1,6 @@
-"""The baselines as :class:`stt_sym.methods.Method`: MPC, CBF-QP and the minimum-energy reference.
+"""The baselines as :class:`stt_sym.study.methods.Method`: MPC, CBF-QP and the minimum-energy reference.
 
-:func:`register` is this package's ``stt_sym.methods`` entry point (pyproject.toml): it registers
+:func:`register` is this package's ``stt_sym.study.methods`` entry point (pyproject.toml): it registers
 ``mpc``, ``cbf-qp`` (OSQP), ``cbf-qp-cvxpy`` and ``reference``. Each factory builds the controller
 with its own constructor (``MPCController(spec, ...)``, ``CBFQPController(spec, backend=...)``,
 the reference solved for the run's own x0) from its settings dataclass, with the run's input
@@ -20,13 +20,13 @@ from typing import Any
 
 import numpy as np
 
-from stt_sym.methods import Decision, register_method, unknown_settings
+from stt_sym.study.methods import Decision, register_method, unknown_settings
 
 __all__ = ["Baseline", "register"]
 
 
 class Baseline:
-    """A baseline controller behind the :class:`~stt_sym.methods.Method` interface.
+    """A baseline controller behind the :class:`~stt_sym.study.methods.Method` interface.
 
     ``records`` maps the controller to its own decision records (MPC's NLP solves); without it,
     every call is a decision and is timed here.
@@ -183,7 +183,7 @@ def _reference(spec, *, system, w_max, period, u_max, overrides):
 
 
 def register() -> None:
-    """Register the baselines with :mod:`stt_sym.methods` (the entry point of this package)."""
+    """Register the baselines with :mod:`stt_sym.study.methods` (the entry point of this package)."""
     register_method("mpc", _mpc, description="receding-horizon NLP on the nominal model (comparisons.mpc)")
     register_method(
         "cbf-qp",

@@ -1,7 +1,7 @@
 """Robust receding-horizon MPC baseline for the reach-avoid-stay tasks of :mod:`stt_sym`.
 
 Unlike the STT controller, MPC *uses the nominal model* ẋ = f(x) + g(x) u of the task's built-in
-system (:func:`stt_sym.systems.system_for`) and the stated disturbance bound w̄ (‖w‖∞ ≤ w̄). It is
+system (:func:`stt_sym.task.systems.system_for`) and the stated disturbance bound w̄ (‖w‖∞ ≤ w̄). It is
 run the way robust MPC is usually run on a sampled-data plant: a nonlinear program re-solved from
 the measured state every ``solve_period`` (10 Hz by default), constraints tightened by the error
 tube that an ancillary feedback guarantees, and that feedback applied at every control call in
@@ -16,7 +16,7 @@ cheaper per solve). Fine near the start, where the plan is applied; coarse far o
 shapes the cost-to-go.
 
 * multiple shooting; on interval k the input u_k is constant and the model is integrated by
-  ``rk4_substeps`` RK4 steps (:func:`stt_sym.systems.rk4_states`, the plant's own scheme);
+  ``rk4_substeps`` RK4 steps (:func:`stt_sym.task.systems.rk4_states`, the plant's own scheme);
 * cost Σ_k h_k (‖x_k − x_ref(t + τ_k)‖²_Q + r ‖u_k‖²) + q_f ‖x_N − x_ref(t + τ_N)‖²_Q + slack
   penalties, with Q = q·diag(``state_weights``) and by default q_f = √(q r)·diag(``state_weights``),
   the exact infinite-horizon cost-to-go of the LQ problem of ẋ = u (the omni robot is a single
@@ -125,8 +125,8 @@ import numpy as np
 
 from comparisons.obstacles import Superellipse, obstacle_covers, superellipse_extension
 from stt_sym.errors import SpecError
-from stt_sym.spec import Spec
-from stt_sym.systems import ControlAffineSystem, rk4_states, system_for
+from stt_sym.task.spec import Spec
+from stt_sym.task.systems import ControlAffineSystem, rk4_states, system_for
 
 __all__ = [
     "FATROP_OPTIONS",
@@ -517,7 +517,7 @@ class _FastCall:
 
 
 class MPCController:
-    """Robust receding-horizon NLP controller ``u = mpc(t, x)`` for a :class:`~stt_sym.spec.Spec`.
+    """Robust receding-horizon NLP controller ``u = mpc(t, x)`` for a :class:`~stt_sym.task.spec.Spec`.
 
     Parameters
     ----------
@@ -1044,7 +1044,7 @@ class MPCController:
     # --- reporting ----------------------------------------------------------------------------
 
     def notes(self) -> list[str]:
-        """Summary lines (copied into the simulation result by :func:`stt_sym.simulate.simulate`)."""
+        """Summary lines (copied into the simulation result by :func:`stt_sym.sim.simulate.simulate`)."""
         st = self.settings
         head = (
             f"MPC ({st.solver}{', JIT' if st.jit else ''}, N={self.N}, horizon {self.tau[-1]:g} s, "

@@ -17,7 +17,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from stt_sym.spec import Spec
+from stt_sym.task.spec import Spec
 
 __all__ = ["Superellipse", "obstacle_covers", "superellipse_extension"]
 

@@ -11,7 +11,7 @@ constraints are imposed at every node *and* at every RK4 sub-step end (``substep
 interval), with a small margin beyond the corner-covering superellipse, so that the chord between
 two constrained points cannot reach the true box; the returned ``min_clearance`` is measured on a fine
 re-integration of the input (≥ 64 RK4 steps per interval) against the true boxes (signed L∞ gap, as
-in :mod:`stt_sym.metrics`).
+in :mod:`stt_sym.sim.metrics`).
 
 The problem is non-convex (one local optimum per way round each obstacle). The default initial guess
 is the centre of the STT closed-form tube, i.e. the STT route (under U1, over the wall U3, down to T),
@@ -21,7 +21,7 @@ slightly cheaper local optimum: 2.65 against 2.78, both far below the STT contro
 
 It is a lower-bound-style yardstick for the closed-loop methods, not a controller: it knows the model
 exactly, sees no disturbance and needs a whole-horizon solve. ``as_controller()`` replays the input
-open loop (zero-order hold, u = 0 after t_c) through :func:`stt_sym.simulate.simulate`.
+open loop (zero-order hold, u = 0 after t_c) through :func:`stt_sym.sim.simulate.simulate`.
 """
 
 from __future__ import annotations
@@ -34,9 +34,9 @@ import casadi as ca
 import numpy as np
 
 from comparisons.obstacles import Superellipse, obstacle_covers
-from stt_sym.plan import signed_gap
-from stt_sym.spec import Spec
-from stt_sym.systems import ControlAffineSystem, rk4_states, system_for
+from stt_sym.task.geometry import signed_gap
+from stt_sym.task.spec import Spec
+from stt_sym.task.systems import ControlAffineSystem, rk4_states, system_for
 
 __all__ = [
     "OpenLoopController",
@@ -308,7 +308,7 @@ def minimum_energy_reference(spec: Spec, **options) -> ReferenceResult:
     returned; ``alternatives`` lists (route, effort, success) of every start. Still a local
     optimum in principle, but over every route the planner can certify.
     """
-    from stt_sym.plan import plan_for, route_alternatives
+    from stt_sym.synthesis.routes import plan_for, route_alternatives
 
     plans = dict(route_alternatives(spec, plan_for(spec)))
     results = []

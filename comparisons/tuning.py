@@ -3,7 +3,7 @@
     tune(method_factory, grid, seeds, spec, bound=1.0, period=0.02)
 
 runs every configuration of ``grid`` on every tuning seed through the one simulator
-(:func:`stt_sym.simulate.simulate` on the sampled-data path at control period ``period``), with the
+(:func:`stt_sym.sim.simulate.simulate` on the sampled-data path at control period ``period``), with the
 seeded task of the comparison studies (x0 drawn in the central half of S, a seeded random
 disturbance with ‖w‖∞ ≤ ``bound``; :func:`seeded_spec`), and picks the configuration with the most
 satisfied runs; ties go to the lower mean effort ∫‖u‖², then to the earlier configuration. The
@@ -33,8 +33,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from stt_sym.spec import Spec
-from stt_sym.study import seeded_spec
+from stt_sym.study.engine import seeded_spec
+from stt_sym.task.spec import Spec
 
 __all__ = [
     "CBF_GRID",
@@ -100,7 +100,7 @@ class TuningResult:
 
 def _run(job) -> dict:
     from stt_sym.errors import SpecError
-    from stt_sym.simulate import simulate
+    from stt_sym.sim.simulate import simulate
 
     factory, spec, config, seed, bound, period = job
     task = seeded_spec(spec, seed, bound)
@@ -295,9 +295,9 @@ CBF_GRID = grid_product(alpha=(1.0, 3.0, 10.0), clf_layer=(0.25, 0.5), waypoint_
 
 
 def cbf_factory(spec: Spec, settings: dict, period: float):
-    """The study's ``cbf-qp`` method (OSQP, :func:`stt_sym.methods.make_method`) for one
+    """The study's ``cbf-qp`` method (OSQP, :func:`stt_sym.study.methods.make_method`) for one
     configuration: w̄ from the task's disturbance bound, the hold margin from the control period."""
-    from stt_sym.methods import make_method
+    from stt_sym.study.methods import make_method
 
     method = make_method(
         "cbf-qp", spec, w_max=spec.disturbance.bound, period=period, settings_overrides=settings

@@ -1,6 +1,6 @@
 """Waypoints with per-leg deadlines from the avoidance plan, for the baselines that need a route.
 
-The planner (:func:`stt_sym.plan.plan_for`) states each detour as *which* dimension k is held, on
+The planner (:func:`stt_sym.synthesis.routes.plan_for`) states each detour as *which* dimension k is held, on
 *which* side (``"L"``: above the obstacle, γ_L,k = ψ ≥ U_hi,k + d_U; ``"U"``: below it,
 γ_U,k = ψ + w_k ≤ U_lo,k - d_U), and *when* (the hold [t_on, t_off], during which every other
 dimension overlaps the obstacle). The closed-form tube's centre at t_on and at t_off is therefore
@@ -25,8 +25,8 @@ from dataclasses import dataclass
 import numpy as np
 
 from comparisons.obstacles import Superellipse
-from stt_sym.plan import Plan
-from stt_sym.spec import Spec
+from stt_sym.plan.detours import Plan
+from stt_sym.task.spec import Spec
 
 __all__ = ["DEADLINE_POLICIES", "Waypoint", "plan_waypoints", "position_dims"]
 

@@ -6,7 +6,7 @@ import matplotlib.pyplot as plt
 
 from paper.runs import stt_runs
 from paper.settings import Context
-from stt_sym import plotting
+from stt_sym.study import plotting
 
 
 def make(ctx: Context) -> None:

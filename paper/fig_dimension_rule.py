@@ -11,8 +11,9 @@ import numpy as np
 from matplotlib.patches import Rectangle
 
 from paper.settings import Context
-from stt_sym import build_tube, certify, plan_for, plotting
-from stt_sym.plan import signed_gap
+from stt_sym import build_tube, certify, plan_for
+from stt_sym.study import plotting
+from stt_sym.task.geometry import signed_gap
 
 
 def _draw(ax, spec, tube, color, label, n):

@@ -13,7 +13,8 @@ import numpy as np
 from matplotlib.patches import Rectangle
 
 from paper.settings import Context
-from stt_sym import builtin_spec_path, load_spec, plotting, simulate, synthesize
+from stt_sym import builtin_spec_path, load_spec, simulate, synthesize
+from stt_sym.study import plotting
 
 
 def _windows(t, lower, upper, spec, j, i):

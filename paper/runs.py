@@ -1,6 +1,6 @@
 """Closed-loop runs shared by the figures and the table, computed once per invocation.
 
-Every run goes through the method registry and the one loop (:func:`stt_sym.study.run_method`):
+Every run goes through the method registry and the one loop (:func:`stt_sym.study.engine.run_method`):
 every method sampled (ZOH) at :data:`paper.settings.PERIOD`, plus the STT variants in continuous
 time as rows labelled "ideal (continuous time)" (the setting of the paper's theorem, and of the
 figures).
@@ -9,7 +9,7 @@ figures).
 from __future__ import annotations
 
 from paper.settings import BASELINES, PERIOD, STT_VARIANTS, Context
-from stt_sym.study import run_method
+from stt_sym.study.engine import run_method
 
 
 def _spec(ctx: Context, case: str):

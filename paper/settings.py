@@ -11,7 +11,7 @@ import matplotlib
 matplotlib.use("Agg")
 
 from stt_sym import builtin_spec_path, load_spec
-from stt_sym.spec import DisturbanceSettings, Spec
+from stt_sym.task.spec import DisturbanceSettings, Spec
 
 ROOT = Path(__file__).resolve().parent
 DEFAULT_OUT = ROOT / "out"
@@ -51,7 +51,7 @@ class Context:
         return dataclasses.replace(spec, disturbance=DISTURBANCE)
 
     def save(self, fig, name: str) -> None:
-        from stt_sym.plotting import save
+        from stt_sym.study.plotting import save
 
         self.out.mkdir(parents=True, exist_ok=True)
         self.written.extend(save(fig, self.out / name, formats=FORMATS))

@@ -5,11 +5,11 @@ from __future__ import annotations
 
 from paper.runs import table_runs
 from paper.settings import Context
-from stt_sym.report import PAPER_COLUMNS, write_table
+from stt_sym.study.report import PAPER_COLUMNS, write_table
 
 
 def rows(ctx: Context) -> list:
-    """The :class:`~stt_sym.report.Row` of every run of both cases."""
+    """The :class:`~stt_sym.study.report.Row` of every run of both cases."""
     return [row for case in ("nominal", "disturbed") for _m, _r, row in table_runs(ctx, case)]
 
 

@@ -19,8 +19,8 @@ from contextlib import contextmanager
 from pathlib import Path
 
 from stt_sym.errors import PlanError, SpecError
-from stt_sym.report import write_json
-from stt_sym.spec import (
+from stt_sym.study.report import write_json
+from stt_sym.task.spec import (
     SMOOTH_MODES,
     TUBE_KINDS,
     DisturbanceSettings,
@@ -104,8 +104,8 @@ def _run_one(
     w_max: float | None = None,
     continuous: bool = False,
 ):
-    from stt_sym.pipeline import synthesize
-    from stt_sym.simulate import simulate
+    from stt_sym.sim.simulate import simulate
+    from stt_sym.synthesis.pipeline import synthesize
 
     syn = synthesize(spec, kind=kind, mode=mode, period=period, w_max=w_max)
     bar = _progress_bar(f"simulating {syn.label}", show_progress)
@@ -143,7 +143,7 @@ def _result_dict(spec: Spec, syn, result) -> dict:
 
 
 def _figures(spec, results, folder: Path) -> None:
-    from stt_sym import plotting
+    from stt_sym.study import plotting
 
     plotting.save(plotting.plot_plane(spec, results), folder / "plane")
     plotting.save(plotting.plot_dimensions(spec, results[0]), folder / "tube_per_dimension")
@@ -166,7 +166,7 @@ def _period_args(args, spec: Spec) -> tuple[float | None, float]:
 
 
 def cmd_check(args) -> int:
-    from stt_sym.pipeline import synthesize
+    from stt_sym.synthesis.pipeline import synthesize
 
     spec = resolve_spec(args.spec)
     period, w = _period_args(args, spec)
@@ -182,7 +182,7 @@ def cmd_check(args) -> int:
         print(f"stt-sym: not certified: {cert.reason}", file=sys.stderr)
     if period is None:
         return EXIT_OK if cert.certified else EXIT_FAILED
-    from stt_sym.sampled import largest_disturbance, largest_period, scaled_family
+    from stt_sym.synthesis.law_design import largest_disturbance, largest_period, scaled_family
 
     sc = syn.sampled
     print()
@@ -203,7 +203,7 @@ def cmd_check(args) -> int:
 
 
 def cmd_run(args) -> int:
-    from stt_sym.simulate import check_sample_count
+    from stt_sym.sim.simulate import check_sample_count
 
     spec = resolve_spec(args.spec)
     if args.rule:
@@ -225,7 +225,7 @@ def cmd_run(args) -> int:
         data = _result_dict(spec, syn, result)
         write_json(tmp / "result.json", data)
         _figures(spec, [result], tmp)
-    from stt_sym.report import DEMO_COLUMNS, to_markdown
+    from stt_sym.study.report import DEMO_COLUMNS, to_markdown
 
     print(to_markdown([_run_row(spec, syn, result)], DEMO_COLUMNS), end="")
     if not syn.certificate.certified:
@@ -259,8 +259,8 @@ def _why_not(result) -> str:
 
 
 def _run_row(spec: Spec, syn, result):
-    """The run's :class:`~stt_sym.report.Row` (the STT controller in continuous time)."""
-    from stt_sym.study import make_row
+    """The run's :class:`~stt_sym.study.report.Row` (the STT controller in continuous time)."""
+    from stt_sym.study.engine import make_row
 
     token = f"stt-{syn.tube.kind}-ideal"
     return make_row(
@@ -278,9 +278,9 @@ def _run_row(spec: Spec, syn, result):
 def cmd_demo(args) -> int:
     from tqdm import tqdm
 
-    from stt_sym import plotting
-    from stt_sym.report import DEMO_COLUMNS, to_markdown, write_table
-    from stt_sym.study import run_method
+    from stt_sym.study import plotting
+    from stt_sym.study.engine import run_method
+    from stt_sym.study.report import DEMO_COLUMNS, to_markdown, write_table
 
     spec = resolve_spec(args.spec)
     period = _period(args.period)
@@ -355,8 +355,8 @@ def _period(value: float) -> float:
 
 
 def cmd_codegen(args) -> int:
-    from stt_sym import codegen
-    from stt_sym.pipeline import synthesize
+    from stt_sym.export import codegen
+    from stt_sym.synthesis.pipeline import synthesize
 
     spec = resolve_spec(args.spec)
     if not (args.step > 0 and math.isfinite(args.step)):
@@ -364,7 +364,7 @@ def cmd_codegen(args) -> int:
     _, w = _period_args(args, spec)
     syn = synthesize(spec, kind=args.tube, mode=args.mode, rule=args.rule, period=args.step, w_max=w)
     if not syn.sampled.certified and not args.force:
-        from stt_sym.sampled import auto_family, largest_period
+        from stt_sym.synthesis.law_design import auto_family, largest_period
 
         fam = auto_family(syn.tube, syn.system, spec.controller.kappa)
         best = largest_period(syn.tube, syn.system, w, fam)
@@ -403,8 +403,8 @@ def cmd_codegen(args) -> int:
 
 
 def cmd_derivatives(args) -> int:
-    from stt_sym.derivatives import check_derivatives
-    from stt_sym.pipeline import synthesize
+    from stt_sym.export.derivatives import check_derivatives
+    from stt_sym.synthesis.pipeline import synthesize
 
     spec = resolve_spec(args.spec)
     if args.points < 1:
@@ -421,8 +421,8 @@ def cmd_derivatives(args) -> int:
 def cmd_compare(args) -> int:
     from tqdm import tqdm
 
-    from stt_sym import study
-    from stt_sym.report import SUMMARY_COLUMNS, to_markdown
+    from stt_sym.study import engine as study
+    from stt_sym.study.report import SUMMARY_COLUMNS, to_markdown
 
     spec = resolve_spec(args.spec)
     methods = [m.strip() for m in args.methods.split(",") if m.strip()]
@@ -455,7 +455,7 @@ def cmd_compare(args) -> int:
 
 
 def cmd_methods(args) -> int:
-    from stt_sym.methods import method_info, method_tokens
+    from stt_sym.study.methods import method_info, method_tokens
 
     for token in method_tokens():
         print(f"{token:<24s} {method_info(token).description}")

@@ -146,7 +146,7 @@ def test_an_uncertified_tube_exits_1_even_when_simulated(tmp_path, capsys):
 
 def test_half_infinite_obstacles_keep_d_u_on_their_finite_face():
     from stt_sym import build_tube, certify, plan_for
-    from stt_sym.spec import spec_from_dict
+    from stt_sym.task.spec import spec_from_dict
 
     def task(lo_x2):
         return spec_from_dict(

@@ -6,8 +6,8 @@ import math
 import numpy as np
 import pytest
 
-from stt_sym.bounds import effort_lower_bound, segment_blocked, shortest_path_to_box
-from stt_sym.spec import Box, Spec, SystemSettings, builtin_spec_path, load_spec
+from stt_sym.plan.bounds import effort_lower_bound, segment_blocked, shortest_path_to_box
+from stt_sym.task.spec import Box, Spec, SystemSettings, builtin_spec_path, load_spec
 
 
 def _spec(obstacles, *, t_c=20.0, model="integrator", x0=(0.0, 0.0), target=((10, -0.5), (11, 0.5))):

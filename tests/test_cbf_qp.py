@@ -21,8 +21,9 @@ from comparisons.tuning import CBF_GRID, cbf_factory, evaluate, grid_product, tu
 from comparisons.waypoints import plan_waypoints
 from stt_sym import Box, builtin_spec_path, load_spec, simulate, spec_from_dict
 from stt_sym.errors import SpecError
-from stt_sym.plan import Detour, plan_for
-from stt_sym.systems import system_for
+from stt_sym.plan.detours import Detour
+from stt_sym.synthesis.routes import plan_for
+from stt_sym.task.systems import system_for
 
 INF = float("inf")
 
@@ -398,9 +399,9 @@ def test_symmetric_deadlock_is_detected_and_the_escape_reaches_the_goal():
 
 def test_the_factory_of_the_search_is_the_study_method(paper_spec):
     """comparisons.tuning builds the CBF-QP the study runs (the registry's ``cbf-qp``, as
-    stt_sym.study.run_method makes it for a seeded task)."""
-    from stt_sym.methods import make_method
-    from stt_sym.study import seeded_spec
+    stt_sym.study.engine.run_method makes it for a seeded task)."""
+    from stt_sym.study.engine import seeded_spec
+    from stt_sym.study.methods import make_method
 
     task = seeded_spec(paper_spec, 101, 1.0)
     config = {"alpha": 3.0, "waypoint_radius": 0.6}

@@ -9,9 +9,9 @@ import numpy as np
 import pytest
 
 from stt_sym import build_tube, certify, plan_for
-from stt_sym.adversarial import dense_check
-from stt_sym.intervals import IntervalFunction, picard
-from stt_sym.spec import spec_from_dict
+from stt_sym.task.spec import spec_from_dict
+from stt_sym.verify.adversarial import dense_check
+from stt_sym.verify.intervals import IntervalFunction, picard
 
 
 def test_interval_extension_contains_every_sampled_value():

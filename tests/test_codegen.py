@@ -7,7 +7,8 @@ import shutil
 import numpy as np
 import pytest
 
-from stt_sym import codegen, synthesize
+from stt_sym import synthesize
+from stt_sym.export import codegen
 
 pytestmark = pytest.mark.skipif(
     shutil.which("cc") is None and shutil.which("gcc") is None, reason="no C compiler"

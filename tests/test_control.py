@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 from stt_sym import STTController, build_tube
-from stt_sym.control import control_law
+from stt_sym.control.law import control_law
 
 
 @pytest.fixture(

@@ -5,8 +5,8 @@ from __future__ import annotations
 import pytest
 
 from stt_sym import builtin_spec_path, load_spec, synthesize
-from stt_sym.derivatives import check_derivatives, law_diagonal_closed_form
-from stt_sym.spec import builtin_specs
+from stt_sym.export.derivatives import check_derivatives, law_diagonal_closed_form
+from stt_sym.task.spec import builtin_specs
 
 
 @pytest.mark.parametrize("name", builtin_specs())

@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 
 from stt_sym import simulate
-from stt_sym.spec import spec_from_dict
+from stt_sym.task.spec import spec_from_dict
 
 
 def _wall_task(thickness: float):

@@ -5,8 +5,8 @@ from __future__ import annotations
 import numpy as np
 
 from stt_sym import Box, Spec
-from stt_sym.metrics import evaluate
-from stt_sym.spec import SystemSettings
+from stt_sym.sim.metrics import evaluate
+from stt_sym.task.spec import SystemSettings
 
 SPEC = Spec(
     t_c=10.0,

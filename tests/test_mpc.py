@@ -18,8 +18,8 @@ from comparisons.mpc import (
 )
 from comparisons.obstacles import obstacle_covers
 from stt_sym.errors import SpecError
-from stt_sym.simulate import simulate
-from stt_sym.spec import Box, DisturbanceSettings, Spec, SystemSettings
+from stt_sym.sim.simulate import simulate
+from stt_sym.task.spec import Box, DisturbanceSettings, Spec, SystemSettings
 
 SOLVERS = ("fatrop", "ipopt")
 TIGHT = {"fatrop": {"fatrop": {"tol": 1e-9}}, "ipopt": {"ipopt": {"tol": 1e-10}}}

@@ -9,15 +9,24 @@ import shutil
 import numpy as np
 import pytest
 
-from stt_sym import PlanError, STTController, codegen, plan_for, simulate, synthesize
-from stt_sym.bounds import effort_lower_bound, shortest_path_to_box
-from stt_sym.certify import certify
-from stt_sym.derivatives import check_derivatives
+from stt_sym import PlanError, STTController, plan_for, simulate, synthesize
 from stt_sym.errors import SpecError
-from stt_sym.plan import Plan
-from stt_sym.spec import Box, Spec, SystemSettings, TubeSettings, builtin_spec_path, builtin_specs, load_spec
-from stt_sym.tubes import build_tube
-from stt_sym.tubes.optimal import OptimalTube, centre_effort_floor, optimal_tube
+from stt_sym.export import codegen
+from stt_sym.export.derivatives import check_derivatives
+from stt_sym.plan.bounds import effort_lower_bound, shortest_path_to_box
+from stt_sym.plan.detours import Plan
+from stt_sym.synthesis.routes import build_tube, optimal_tube
+from stt_sym.task.spec import (
+    Box,
+    Spec,
+    SystemSettings,
+    TubeSettings,
+    builtin_spec_path,
+    builtin_specs,
+    load_spec,
+)
+from stt_sym.tubes.optimal import OptimalTube, centre_effort_floor
+from stt_sym.verify.certify import certify
 
 
 @pytest.fixture(scope="module")
@@ -38,7 +47,7 @@ def _centre_path_effort(spec: Spec) -> float:
     slack = spec.d_t[:2] - r[:2]
     length, _ = shortest_path_to_box(spec.x0_array[:2], spec.eta[:2] - slack, spec.eta[:2] + slack, obstacles)
     # The tube's r is w/2 shrunk by 1e-9 relative (rounding guard): ℓ moves by less than that.
-    assert length**2 / spec.t_c == pytest.approx(centre_effort_floor(spec), rel=1e-8)
+    assert length**2 / spec.t_c == pytest.approx(centre_effort_floor(plan_for(spec)), rel=1e-8)
     return length**2 / spec.t_c
 
 
@@ -227,12 +236,12 @@ def test_certified_with_x0_off_centre_where_gamma0_touches_the_initial_set(paper
 
 
 def test_random_tasks_certified_and_between_the_bounds():
-    from stt_sym.bench_optimal import random_tasks
+    from stt_sym.bench.optimal import random_tasks
 
     for spec in random_tasks(3):
         tube = optimal_tube(plan_for(spec))
         assert tube.certificate.certified, (spec.name, tube.certificate.summary())
-        bound, floor = effort_lower_bound(spec).effort, centre_effort_floor(spec)
+        bound, floor = effort_lower_bound(spec).effort, centre_effort_floor(plan_for(spec))
         assert bound <= floor <= tube.centre.effort
         # The point of the tube: far cheaper than the closed-form tube's centre, ∫‖γ̇‖² of the same width.
         cf = build_tube(plan_for(spec), "closed-form").sample(np.linspace(0, spec.t_c, 20001))
@@ -242,7 +251,7 @@ def test_random_tasks_certified_and_between_the_bounds():
 def test_effort_converges_to_the_width_floor_as_the_knots_refine(safe_plan, paper_spec):
     # The per-segment half-spaces cut corners by about the distance travelled per segment, so the
     # gap to ℓ²/t_c is O(h): doubling K should about halve it (0.6 leaves room for O(h²) terms).
-    floor = centre_effort_floor(paper_spec)
+    floor = centre_effort_floor(safe_plan)
     gaps = [optimal_tube(safe_plan, segments=K).centre.effort - floor for K in (24, 48, 96)]
     assert all(g > 0 for g in gaps)
     assert gaps[1] <= 0.6 * gaps[0] and gaps[2] <= 0.6 * gaps[1]

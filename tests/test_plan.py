@@ -9,9 +9,9 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from stt_sym import PlanError, certify, plan_for
-from stt_sym import geometry as geo
-from stt_sym.plan import overlap_interval
-from stt_sym.tubes import build_tube
+from stt_sym.plan.detours import overlap_interval
+from stt_sym.synthesis.routes import build_tube
+from stt_sym.task import geometry as geo
 
 
 def test_paper_rho_dot_equals_the_casadi_derivative_of_rho():
@@ -94,7 +94,7 @@ def test_safe_rule_bends_x2_and_every_sound_variant_is_certified(safe_plan):
 
 def _two_walls(sides=()):
     from stt_sym import Box, Spec
-    from stt_sym.spec import SystemSettings, TubeSettings
+    from stt_sym.task.spec import SystemSettings, TubeSettings
 
     return Spec(
         t_c=20.0,

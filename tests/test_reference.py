@@ -7,7 +7,7 @@ import pytest
 
 from comparisons.reference import OpenLoopController, min_energy_reference, tube_centre_guess
 from stt_sym import simulate, synthesize
-from stt_sym.plan import signed_gap
+from stt_sym.task.geometry import signed_gap
 
 
 @pytest.fixture(scope="module")

@@ -7,7 +7,7 @@ import io
 import json
 import math
 
-from stt_sym.report import Column, Row, to_csv, to_markdown, write_table
+from stt_sym.study.report import Column, Row, to_csv, to_markdown, write_table
 
 
 def _row(**kw):

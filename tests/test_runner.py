@@ -13,10 +13,10 @@ import numpy as np
 import pytest
 
 from stt_sym import SpecError, builtin_spec_path, load_spec
-from stt_sym import study as st
 from stt_sym.cli import main
-from stt_sym.methods import Method, make_method, method_tokens
-from stt_sym.report import TIMING_FIELDS
+from stt_sym.study import engine as st
+from stt_sym.study.methods import Method, make_method, method_tokens
+from stt_sym.study.report import TIMING_FIELDS
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -271,8 +271,8 @@ def test_compare_bad_input_exits_2_and_writes_nothing(tmp_path, capsys, extra, n
 
 @pytest.mark.parametrize("period", [0.1, 0.02])  # 10 tube steps per tick; 2 (the fused tick)
 def test_lock_step_batch_gives_the_same_numbers_as_the_one_loop(paper_spec, period):
-    from stt_sym.batch import simulate_stt_batch
-    from stt_sym.simulate import simulate
+    from stt_sym.sim.batch import simulate_stt_batch
+    from stt_sym.sim.simulate import simulate
 
     tasks = st.make_tasks(paper_spec, ["stt-smooth"], 3, bound=1.0, period=period, u_max=2.0)
     specs = [st.task_spec(t) for t in tasks]
@@ -302,8 +302,8 @@ def test_study_rows_are_the_same_batched_or_not(small_spec):
 
 @pytest.mark.parametrize("token", ["cbf-qp", "mpc", "reference"])
 def test_lock_step_baselines_give_the_same_numbers_as_the_one_loop(small_spec, token):
-    from stt_sym.batch import simulate_batch
-    from stt_sym.simulate import simulate
+    from stt_sym.sim.batch import simulate_batch
+    from stt_sym.sim.simulate import simulate
 
     tasks = st.make_tasks(small_spec, [token], 2, bound=0.3, period=0.05, u_max=2.0)
     specs = [st.task_spec(t) for t in tasks]

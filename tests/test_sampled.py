@@ -10,23 +10,19 @@ import casadi as ca
 import numpy as np
 import pytest
 
-from stt_sym import build_tube, codegen, synthesize
-from stt_sym.bench_sampled import property_cases, run_property
+from stt_sym import build_tube, synthesize
+from stt_sym.bench.sampled import property_cases, run_property
 from stt_sym.cli import main
-from stt_sym.control import Law, STTController, bounded_law, control_law
-from stt_sym.disturbances import disturbance_for
-from stt_sym.sampled import (
-    _phi,
-    certify_sampled,
-    design_law,
-    kinematics,
-    largest_disturbance,
-    largest_period,
-    simulate_held,
-)
-from stt_sym.spec import DisturbanceSettings
-from stt_sym.systems import ControlAffineSystem, constant_bounds, make_system, system_for
+from stt_sym.control.law import Law, STTController, bounded_law, control_law
+from stt_sym.export import codegen
+from stt_sym.sim.held import simulate_held
+from stt_sym.synthesis.law_design import design_law, largest_disturbance, largest_period
+from stt_sym.task.disturbances import disturbance_for
+from stt_sym.task.spec import DisturbanceSettings
+from stt_sym.task.systems import ControlAffineSystem, constant_bounds, make_system, system_for
 from stt_sym.tubes import ClosedFormTube
+from stt_sym.verify.kinematics import kinematics
+from stt_sym.verify.sampled import _phi, certify_sampled
 
 has_cc = shutil.which("cc") is not None or shutil.which("gcc") is not None
 #: RK4 (8 substeps) error of the simulated plant, far below the levels compared (≥ 1e-3 apart).
@@ -220,7 +216,7 @@ def test_a_users_system_is_planned_certified_simulated_and_exported(tmp_path):
 
 
 def test_planner_lengthens_transitions_when_the_period_needs_slower_bends(paper_spec, closed, omni):
-    from stt_sym.sampled import auto_family
+    from stt_sym.synthesis.law_design import auto_family
 
     # Just beyond the largest period the task's Δ certifies (its bend's speed is the limit) ...
     limit = largest_period(closed, omni, 1.0, auto_family(closed, omni)).value

@@ -8,9 +8,9 @@ import numpy as np
 import pytest
 
 from stt_sym import builtin_spec_path, load_spec, simulate, synthesize
-from stt_sym.disturbances import disturbance_for
-from stt_sym.spec import DisturbanceSettings
-from stt_sym.systems import make_system
+from stt_sym.task.disturbances import disturbance_for
+from stt_sym.task.spec import DisturbanceSettings
+from stt_sym.task.systems import make_system
 
 SOUND = (("smooth", "guarded"), ("closed-form", None), ("circumvent", None))
 DISTURBED = DisturbanceSettings(kind="random", bound=1.0, frequency=0.2, seed=1)

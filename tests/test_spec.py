@@ -8,7 +8,7 @@ from pathlib import Path
 import pytest
 
 from stt_sym import Box, PlanError, Spec, SpecError, builtin_spec_path, load_spec, plan_for
-from stt_sym.spec import SystemSettings
+from stt_sym.task.spec import SystemSettings
 
 PAPER_TOML = builtin_spec_path("paper_case").read_text()
 
@@ -114,7 +114,7 @@ def test_bad_files_give_one_line_errors(tmp_path, edit, pattern):
 
 
 def test_leaving_the_model_region_is_refused_by_the_planner_with_one_line(tmp_path):
-    # The spec itself knows no model (no import of stt_sym.systems); plan_for checks the region.
+    # The spec itself knows no model (no import of stt_sym.task.systems); plan_for checks the region.
     spec = load_spec(write(tmp_path, PAPER_TOML.replace("hi = [0.5, 0.5, 0.5]", "hi = [0.5, 0.5, 2.0]")))
     with pytest.raises(SpecError, match=r"initial: \[-0.5, 2\] in x3 leaves the region") as info:
         plan_for(spec)
@@ -122,12 +122,12 @@ def test_leaving_the_model_region_is_refused_by_the_planner_with_one_line(tmp_pa
 
 
 def test_spec_module_does_not_import_the_models():
-    # No spec ↔ systems cycle: spec.py imports nothing from stt_sym.systems, at any level.
+    # No spec ↔ systems cycle: spec.py imports nothing from stt_sym.task.systems, at any level.
     import ast
 
-    import stt_sym.spec
+    import stt_sym.task.spec
 
-    tree = ast.parse(Path(stt_sym.spec.__file__).read_text(encoding="utf-8"))
+    tree = ast.parse(Path(stt_sym.task.spec.__file__).read_text(encoding="utf-8"))
     names = [n.module for n in ast.walk(tree) if isinstance(n, ast.ImportFrom)]
     names += [a.name for n in ast.walk(tree) if isinstance(n, ast.Import) for a in n.names]
     assert not any(m and "systems" in m for m in names)

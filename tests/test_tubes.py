@@ -7,8 +7,8 @@ import numpy as np
 import pytest
 
 from stt_sym import Box, Spec, certify, plan_for
-from stt_sym.spec import SystemSettings, TubeSettings
-from stt_sym.tubes import build_tube
+from stt_sym.synthesis.routes import build_tube
+from stt_sym.task.spec import SystemSettings, TubeSettings
 
 TS = np.linspace(0.0, 80.0, 8001)
 
@@ -109,7 +109,7 @@ def test_certify_is_not_fooled_by_a_coarse_grid():
     straight = replace(plan, detours=())
     tube = build_tube(straight, "closed-form")
     coarse = tube.sample(np.linspace(0, 10, 11))
-    from stt_sym.plan import signed_gap
+    from stt_sym.task.geometry import signed_gap
 
     u = spec.unsafe[0]
     assert np.all(signed_gap(coarse.lower, coarse.upper, np.array(u.lo), np.array(u.hi)) > 0)

@@ -8,7 +8,7 @@ import numpy as np
 
 from comparisons.tuning import evaluate, grid_product, seeded_spec, tune
 from stt_sym.errors import SpecError
-from stt_sym.spec import Box, Spec, SystemSettings
+from stt_sym.task.spec import Box, Spec, SystemSettings
 
 
 def _task() -> Spec:

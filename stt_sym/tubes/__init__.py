@@ -1,37 +1,40 @@
-"""Tube variants behind one interface (:class:`Tube`) and the factory :func:`build_tube`."""
+"""Tube variants behind one interface (:class:`Tube`).
+
+The detour tubes follow from an avoidance plan directly (:func:`detour_tube`); the minimum-effort
+tube's centre is a solved program (:class:`OptimalTube`), searched and certified above this layer
+(:func:`stt_sym.synthesis.routes.build_tube` is the factory for every kind).
+"""
 
 from __future__ import annotations
 
 from stt_sym.errors import SpecError
-from stt_sym.plan import Plan
-from stt_sym.spec import TUBE_KINDS
+from stt_sym.plan.detours import Plan
 from stt_sym.tubes.base import Tube, TubeSamples
 from stt_sym.tubes.circumvent import CircumventTube
 from stt_sym.tubes.closed_form import ClosedFormTube
-from stt_sym.tubes.optimal import OptimalTube, optimal_tube
+from stt_sym.tubes.optimal import CentreSpline, OptimalTube
 from stt_sym.tubes.smooth import SmoothTube
 
 __all__ = [
+    "CentreSpline",
     "CircumventTube",
     "ClosedFormTube",
     "OptimalTube",
     "SmoothTube",
     "Tube",
     "TubeSamples",
-    "build_tube",
-    "optimal_tube",
+    "detour_tube",
 ]
 
+DETOUR_KINDS = ("smooth", "closed-form", "circumvent")
 
-def build_tube(plan: Plan, kind: str | None = None, *, mode: str | None = None) -> Tube:
-    """The tube of ``kind`` (default: the spec's) on an avoidance plan."""
-    kind = kind or plan.spec.tube.kind
+
+def detour_tube(plan: Plan, kind: str, *, mode: str | None = None) -> Tube:
+    """The detour tube of ``kind`` (smooth, closed-form or circumvent) on an avoidance plan."""
     if kind == "smooth":
         return SmoothTube(plan, mode or plan.spec.tube.mode)
     if kind == "closed-form":
         return ClosedFormTube(plan)
     if kind == "circumvent":
         return CircumventTube(plan)
-    if kind == "optimal":
-        return optimal_tube(plan)
-    raise SpecError(f"tube.kind={kind!r}: expected one of {', '.join(map(repr, TUBE_KINDS))}")
+    raise SpecError(f"tube.kind={kind!r}: expected one of {', '.join(map(repr, DETOUR_KINDS))}")

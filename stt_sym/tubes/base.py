@@ -15,7 +15,8 @@ from functools import cached_property
 import casadi as ca
 import numpy as np
 
-from stt_sym.plan import Plan
+from stt_sym.plan.detours import Plan
+from stt_sym.task.systems import rk4_states
 
 __all__ = ["Tube", "TubeSamples"]
 
@@ -181,8 +182,6 @@ class Tube(ABC):
             M = ca.Function("M", [self._t], [ca.diag(ca.jacobian(self._exprs[1], zs))])
             z_next = (z + h / 2 * (f(t, z) + A(t + h))) / (1 - h / 2 * M(t + h))
         else:  # pragma: no cover - no built-in tube takes this path
-            from stt_sym.systems import rk4_states
-
             z_next = rk4_states(f, t, z, h, 1)[-1]
         return ca.Function("tube_step", [t, z, h], [z_next], ["t", "z", "h"], ["z_next"])
 

@@ -14,7 +14,7 @@ from __future__ import annotations
 import casadi as ca
 import numpy as np
 
-from stt_sym import geometry as geo
+from stt_sym.task import geometry as geo
 from stt_sym.tubes.base import Tube
 
 

@@ -16,7 +16,7 @@ Synthesis (see docs/design.md, "minimum-effort tube"):
   to the box of admissible final centres [T̂lo + r, T̂hi - r] around the obstacles inflated by
   r + d_U. In the position plane (omni: x1, x2; any 2-D model; an n-D task whose obstacles are all
   unbounded outside two dimensions) that path is exact, from the visibility graph of
-  :mod:`stt_sym.bounds`; otherwise, and as a fallback, the routes come from the planner's certified
+  :mod:`stt_sym.plan.bounds`; otherwise, and as a fallback, the routes come from the planner's certified
   closed-form tubes (one per forced side of every detoured obstacle).
 * **Program.** The route, traversed at constant speed, is the initial guess of a convex QP over the
   control points Q, solved through CasADi's ``conic`` interface by HiGHS (active set: the linear
@@ -34,16 +34,14 @@ Synthesis (see docs/design.md, "minimum-effort tube"):
   largest clearance of the current solution; after each solve it is re-chosen and the QP solved
   again until the choice is stable. The current solution stays feasible for the new choice, so the
   effort never increases, and the times at which the tube passes each obstacle move freely.
-* **Certification.** Every candidate is certified by :func:`stt_sym.certify.certify`; the cheapest
-  certified one is kept, and :class:`PlanError` is raised, naming the obstacles, when none is.
+* **Certification.** The route search above this layer (:func:`stt_sym.synthesis.routes.optimal_tube`)
+  certifies every candidate with :func:`stt_sym.verify.certify.certify`, keeps the cheapest certified
+  one, and raises :class:`PlanError`, naming the obstacles, when none is.
 """
 
 from __future__ import annotations
 
 import itertools
-import sys
-import time
-from collections import OrderedDict
 from collections.abc import Callable
 from dataclasses import dataclass, field
 
@@ -51,11 +49,19 @@ import casadi as ca
 import numpy as np
 import scipy.sparse as sp
 
-from stt_sym.errors import PlanError
-from stt_sym.plan import Plan
+from stt_sym.plan.bounds import shortest_path_to_box
+from stt_sym.plan.detours import Plan
 from stt_sym.tubes.base import Tube
 
-__all__ = ["CentreSpline", "OptimalTube", "centre_effort_floor", "optimal_tube"]
+__all__ = [
+    "CentreSpline",
+    "OptimalTube",
+    "centre_effort_floor",
+    "fit_centre",
+    "required_speed",
+    "route_guess",
+    "shortest_route",
+]
 
 #: Uniform cubic B-spline basis: segment value = [1, s, s², s³] @ _M @ Q[i:i+4], s ∈ [0, 1].
 _M = np.array([[1, 4, 1, 0], [-3, 0, 3, 0], [3, -6, 3, 0], [-1, 3, -3, 1]], dtype=float) / 6.0
@@ -71,8 +77,6 @@ _G2 = np.array(
 _SMOOTH_WEIGHT = 1e-2
 #: Re-timing rounds at most (each round can only lower the effort; the choice settles in a few).
 _MAX_ROUNDS = 8
-_CACHE: OrderedDict = OrderedDict()
-_CACHE_SIZE = 16
 
 
 @dataclass(frozen=True, eq=False)
@@ -127,7 +131,8 @@ class CentreSpline:
 class OptimalTube(Tube):
     """Tube with an optimised spline centre and constant half-width r = w/2 (module docstring).
 
-    Build it with :func:`optimal_tube` (route search, QP, certification); the constructor only
+    Build it with :func:`stt_sym.synthesis.routes.optimal_tube` (route search, QP, certification); the
+    constructor only
     turns a solved :class:`CentreSpline` into CasADi expressions.
     """
 
@@ -300,10 +305,8 @@ class _Problem:
     obstacles: tuple  # (lo, hi) arrays of the obstacles inflated by r + d_U
 
 
-def _problem(spec, K: int) -> _Problem:
-    from stt_sym.systems import system_for
-
-    system = system_for(spec)
+def _problem(plan: Plan, K: int) -> _Problem:
+    spec, system = plan.spec, plan.system
     r = half_width(spec)
     d_u = spec.tube.d_u
     # Admissible final centres: Γ ⊂ T̂ ⟺ |c - η| ≤ d_T - r (≥ 0, since r ≤ d_T).
@@ -478,7 +481,6 @@ def _plane(spec) -> tuple[int, int] | None:
 
 def _visibility_route(spec, pr: _Problem):
     """The shortest centre path (module docstring) as waypoints in all n dimensions, or None."""
-    from stt_sym.bounds import shortest_path_to_box
 
     dims = _plane(spec)
     if dims is None:
@@ -498,32 +500,19 @@ def _visibility_route(spec, pr: _Problem):
     return full
 
 
-def centre_effort_floor(spec) -> float | None:
+def centre_effort_floor(plan: Plan) -> float | None:
     """ℓ²/t_c, ℓ the shortest centre path (module docstring): no tube of half-width r = w/2 that
     keeps d_U from the obstacles has ∫₀^{t_c}‖ċ‖² below it (Cauchy–Schwarz, as in
-    :mod:`stt_sym.bounds`). ``None`` when the task has no position plane.
+    :mod:`stt_sym.plan.bounds`). ``None`` when the task has no position plane.
 
-    Its ratio to :func:`stt_sym.bounds.effort_lower_bound` is the price of the tube's width alone.
+    Its ratio to :func:`stt_sym.plan.bounds.effort_lower_bound` is the price of the tube's width alone.
     """
-    route = _visibility_route(spec, _problem(spec, 16))
+    spec = plan.spec
+    route = _visibility_route(spec, _problem(plan, 16))
     if route is None:
         return None
     length = float(np.sum(np.linalg.norm(np.diff(route, axis=0), axis=1)))
     return length**2 / spec.t_c
-
-
-def _planner_routes(spec, plan: Plan):
-    """Centres of the planner's certified closed-form routes (the plan, then every forced side)."""
-    from stt_sym.plan import route_alternatives
-    from stt_sym.tubes.closed_form import ClosedFormTube
-
-    def centre(p):
-        smp = ClosedFormTube(p).sample(np.linspace(0.0, spec.t_c, 801))
-        return 0.5 * (smp.lower + smp.upper)
-
-    # Lazily: each alternative is planned only when the routes before it failed.
-    for label, p in route_alternatives(spec, plan):
-        yield label, centre(p)
 
 
 def _segments(spec, length: float) -> int:
@@ -536,118 +525,38 @@ def _segments(spec, length: float) -> int:
     return int(np.clip(np.ceil(2.0 * length / r_min), 16, 64))
 
 
-def optimal_tube(
-    plan: Plan,
-    *,
-    segments: int | None = None,
-    warm_start: OptimalTube | CentreSpline | None = None,
-    progress: Callable[[str], None] | None = None,
-    use_cache: bool = True,
-) -> OptimalTube:
-    """Synthesise and certify the minimum-effort tube of a plan's task (module docstring).
+def route_guess(spec, waypoints: np.ndarray, segments: int | None = None) -> tuple[int, np.ndarray]:
+    """(K, Q0): the spline size for a route and its control points at constant speed along it.
 
-    Parameters
-    ----------
-    plan : Plan
-        The task's avoidance plan: its width and, as fallback routes, its detours.
-    segments : int, optional
-        Spline segments K (default: from the route length, see :func:`_segments`).
-    warm_start : OptimalTube or CentreSpline, optional
-        A previous solution (e.g. of a slightly changed task): tried first as the initial guess.
-    progress : callable(str), optional
-        Receives one line per candidate route when the search goes beyond the first; by default
-        such lines go to stderr once the search has taken more than a second.
-    use_cache : bool
-        Reuse the result of an identical earlier call (same spec and options); the synthesis is
-        deterministic, so the cached tube is the one a fresh call would build.
-
-    Raises
-    ------
-    PlanError
-        When no candidate is certified: one line with why each route failed (the QP's status,
-        or the certificate's failed conditions and the obstacles they name), or when
-        ``tube.max_speed`` is too low to reach T̂ by t_c at all.
+    ``waypoints`` is the route's centre path as points in all n dimensions (rows); K defaults to
+    :func:`_segments` of its length.
     """
-    from stt_sym.certify import certify
+    length = float(np.sum(np.linalg.norm(np.diff(waypoints, axis=0), axis=1)))
+    K = segments or _segments(spec, length)
+    return K, _guess_points(_constant_speed(waypoints, spec.t_c), K, spec.t_c)
 
+
+def shortest_route(plan: Plan) -> tuple[np.ndarray | None, str | None]:
+    """The shortest centre path (module docstring) as waypoints, or (None, why) without one.
+
+    ``why`` is None when the task simply has no position plane (other routes may still serve).
+    """
     spec = plan.spec
-    key = (spec, segments)
-    if use_cache and warm_start is None and key in _CACHE:
-        _CACHE.move_to_end(key)
-        centre, cert = _CACHE[key]
-        return OptimalTube(plan, centre, cert)
-    t0 = time.perf_counter()
+    route = _visibility_route(spec, _problem(plan, 16))
+    if route is None and _plane(spec) is not None:
+        return None, "no path for the tube's centre: the obstacles inflated by r + d_U close every way to T̂"
+    return route, None
 
-    def say(msg):
-        if progress is not None:
-            progress(msg)
-        elif time.perf_counter() - t0 > 1.0:
-            print(f"optimal tube: {msg}", file=sys.stderr)
 
-    pr_cache: dict[int, _Problem] = {}
+def required_speed(plan: Plan) -> float:
+    """The least max|ċ| that reaches T̂ by t_c: the largest distance per dimension over t_c."""
+    pr = _problem(plan, 16)
+    return float(np.max(np.maximum(pr.end_lo - pr.x0, pr.x0 - pr.end_hi).clip(0.0))) / plan.spec.t_c
 
-    def problem(K):
-        if K not in pr_cache:
-            pr_cache[K] = _problem(spec, K)
-        return pr_cache[K]
 
-    def candidates():
-        if warm_start is not None:
-            c = warm_start.centre if isinstance(warm_start, OptimalTube) else warm_start
-            yield "warm start", c.points.shape[0] - 3, c.points
-        base = _problem(spec, 16)
-        route = _visibility_route(spec, base)
-        if route is None and _plane(spec) is not None:
-            failures.append(
-                "no path for the tube's centre: the obstacles inflated by r + d_U close every way to T̂"
-            )
-        if route is not None:
-            length = float(np.sum(np.linalg.norm(np.diff(route, axis=0), axis=1)))
-            K = segments or _segments(spec, length)
-            yield "shortest centre path", K, _guess_points(_constant_speed(route, spec.t_c), K, spec.t_c)
-        for label, centre in _planner_routes(spec, plan):
-            length = float(np.sum(np.linalg.norm(np.diff(centre, axis=0), axis=1)))
-            K = segments or _segments(spec, length)
-            yield label, K, _guess_points(_constant_speed(centre, spec.t_c), K, spec.t_c)
-
-    # A speed bound too low to cover the distance to T̂ in t_c makes every route infeasible.
-    pr16 = _problem(spec, 16)
-    need = float(np.max(np.maximum(pr16.end_lo - pr16.x0, pr16.x0 - pr16.end_hi).clip(0.0))) / spec.t_c
-    if need > spec.tube.max_speed:
-        raise PlanError(
-            f"tube.max_speed={spec.tube.max_speed:g}: the optimal tube cannot reach T̂ by t_c={spec.t_c:g} s; "
-            f"expected at least {need:.4g} (the largest distance per dimension over t_c)"
-        )
-    best = None
-    failures: list[str] = []
-    for k, (label, K, Q0) in enumerate(candidates()):
-        if k:
-            say(f"route {k + 1} ({label})")
-        pr = problem(K)
-        Q, effort, ok, status, rounds = _optimise(pr, np.asarray(Q0, dtype=float))
-        if not ok:
-            failures.append(f"{label}: QP {status}")
-            continue
-        centre = CentreSpline(_snap_constant(Q), spec.t_c, effort, label, rounds, status)
-        tube = OptimalTube(plan, centre)
-        cert = certify(tube)
-        if not cert.certified:
-            bad = [c for c in cert.conditions if not c.holds]
-            failures.append(f"{label}: " + "; ".join(f"{c.name} {c.detail}".strip() for c in bad))
-            continue
-        if best is None or effort < best[0].effort:
-            best = (centre, cert)
-        if label in ("warm start", "shortest centre path"):
-            break  # certified on the cheapest route (or the caller's): no other route can beat it
-    if best is None:
-        raise PlanError(
-            "tube.kind='optimal': no certified minimum-effort tube ("
-            + " | ".join(failures or ["no route found"])
-            + "); expected a task whose obstacles leave room for the tube"
-        )
-    centre, cert = best
-    if use_cache:
-        _CACHE[key] = (centre, cert)
-        while len(_CACHE) > _CACHE_SIZE:
-            _CACHE.popitem(last=False)
-    return OptimalTube(plan, centre, cert)
+def fit_centre(plan: Plan, K: int, Q0: np.ndarray, label: str) -> tuple[CentreSpline | None, str]:
+    """Solve the program (module docstring) from the guess Q0: (centre, status); None if it failed."""
+    Q, effort, ok, status, rounds = _optimise(_problem(plan, K), np.asarray(Q0, dtype=float))
+    if not ok:
+        return None, status
+    return CentreSpline(_snap_constant(Q), plan.spec.t_c, effort, label, rounds, status), status

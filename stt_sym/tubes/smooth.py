@@ -26,8 +26,9 @@ from __future__ import annotations
 import casadi as ca
 import numpy as np
 
-from stt_sym import geometry as geo
-from stt_sym.spec import SMOOTH_MODES
+from stt_sym.errors import SpecError
+from stt_sym.task import geometry as geo
+from stt_sym.task.spec import SMOOTH_MODES
 from stt_sym.tubes.base import Tube
 
 _G = geo.CASADI
@@ -45,8 +46,6 @@ class SmoothTube(Tube):
 
     def __init__(self, plan, mode: str = "guarded"):
         if mode not in SMOOTH_MODES:
-            from stt_sym.errors import SpecError
-
             raise SpecError(f"tube.mode={mode!r}: expected one of {', '.join(SMOOTH_MODES)}")
         self.mode = mode
         self._dims = plan.bent_dims()

@@ -1,0 +1,223 @@
+"""Benchmark of the minimum-effort tube: synthesis time, effort ÷ L*²/t_c, tube speed, disturbed runs.
+
+``python -m stt_sym.bench.optimal [--repeats 5] [--disturbed 20] [--random 3]`` prints
+
+* the synthesis time of ``kind="optimal"`` on the case study (route search + QP + certification),
+  the median of several uncached runs, cold (first, including the QP's construction) and warm;
+* one table over every built-in task and a few random 2-D integrator tasks: L*²/t_c
+  (:func:`stt_sym.plan.bounds.effort_lower_bound`), ℓ²/t_c (the least effort of any tube of the task's
+  width, :func:`stt_sym.tubes.optimal.centre_effort_floor`, and its ratio to L*²/t_c: the price of
+  the width), the nominal closed-loop effort ∫‖u‖² of the
+  closed-form and the optimal tube and its ratio to the bound, and the peak tube speed max_t ‖γ̇‖;
+* on the case study with ‖w‖∞ ≤ 1 (seeded random disturbances): success and effort of both tubes;
+* on the case study with a 10 Hz zero-order-hold loop (κ = 0.1): whether each tube can be tracked.
+
+Timings depend on the machine's load; ratios and efforts do not.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import statistics
+import time
+
+import numpy as np
+
+from stt_sym.control.law import STTController
+from stt_sym.errors import PlanError
+from stt_sym.plan.bounds import effort_lower_bound
+from stt_sym.sim.simulate import simulate
+from stt_sym.synthesis.routes import build_tube, optimal_tube, plan_for
+from stt_sym.task.spec import (
+    Box,
+    DisturbanceSettings,
+    Spec,
+    SystemSettings,
+    TubeSettings,
+    builtin_spec_path,
+    builtin_specs,
+    load_spec,
+)
+from stt_sym.tubes.optimal import centre_effort_floor
+from stt_sym.verify.certify import certify
+
+__all__ = ["peak_speed", "random_tasks", "run_table", "synthesis_times"]
+
+
+def random_tasks(count: int = 3, seed: int = 2024) -> list[Spec]:
+    """``count`` random 2-D integrator tasks with two or three box obstacles, reproducible from ``seed``.
+
+    S near the left edge of a 12 × 10 field, T near the right edge, obstacles between them; a draw
+    is kept when the closed-form tube of the planner is certified, so every method has a tube.
+    """
+
+    rng = np.random.default_rng(seed)
+    out: list[Spec] = []
+    while len(out) < count:
+        s = rng.uniform([0.0, 0.0], [1.0, 9.0])
+        t = rng.uniform([10.0, 0.0], [11.0, 9.0])
+        obstacles = []
+        for j in range(int(rng.integers(2, 4))):
+            lo = rng.uniform([2.5, 0.0], [8.5, 8.5])
+            size = rng.uniform([0.5, 1.0], [2.0, 4.0])
+            obstacles.append(Box(tuple(lo), tuple(np.minimum(lo + size, [9.5, 10.0])), name=f"U{j + 1}"))
+        try:
+            spec = Spec(
+                t_c=float(np.round(rng.uniform(30.0, 60.0))),
+                initial=Box(tuple(s), tuple(s + 1.0), name="initial"),
+                target=Box(tuple(t), tuple(t + 1.0), name="target"),
+                unsafe=tuple(obstacles),
+                system=SystemSettings("integrator"),
+                tube=TubeSettings(kind="closed-form", delta=3.0, delta_t=0.3, v=0.05, d_u=0.1),
+                name=f"random_{len(out) + 1}",
+            )
+            if certify(build_tube(plan_for(spec), "closed-form")).certified:
+                out.append(spec)
+        except PlanError:
+            continue
+    return out
+
+
+def peak_speed(tube, samples: int = 8001) -> float:
+    """max over [0, t_c] of ‖γ̇(t)‖₂ (γ̇_L = γ̇_U for constant-width tubes), on a dense grid."""
+    s = tube.sample(np.linspace(0.0, tube.t_c, samples))
+    return float(np.linalg.norm(s.dlower, axis=1).max())
+
+
+def synthesis_times(spec: Spec, repeats: int = 5) -> dict:
+    """Wall times [s] of ``optimal_tube`` without its result cache: the first call (it also builds
+    the QP's structure), the median of ``repeats`` more, and the median including ``plan_for``."""
+    plan = plan_for(spec)
+    times, with_plan = [], []
+    for _ in range(repeats + 1):
+        t0 = time.perf_counter()
+        optimal_tube(plan, use_cache=False)
+        times.append(time.perf_counter() - t0)
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        optimal_tube(plan_for(spec, cache=False), use_cache=False)
+        with_plan.append(time.perf_counter() - t0)
+    med = statistics.median
+    return {"first": times[0], "median": med(times[1:]), "with_plan": med(with_plan)}
+
+
+def _run(spec: Spec, kind: str):
+    plan = plan_for(spec)
+    tube = build_tube(plan, kind)
+    ctrl = STTController(tube, kappa=spec.controller.kappa, e_max=spec.controller.e_max)
+    return tube, simulate(spec, ctrl)
+
+
+def run_table(specs: list[Spec]) -> list[dict]:
+    """One row per task: bound, nominal efforts and ratios, peak tube speeds."""
+    rows = []
+    for spec in specs:
+        bound = effort_lower_bound(spec)
+        floor = centre_effort_floor(plan_for(spec))
+        row = {"task": spec.name, "bound": bound.effort, "valid": bound.valid, "floor": floor}
+        for kind in ("closed-form", "optimal"):
+            tube, res = _run(spec, kind)
+            row[kind] = {
+                "effort": res.metrics.effort_l2,
+                "ratio": res.metrics.effort_l2 / bound.effort,
+                "speed": peak_speed(tube),
+                "satisfied": res.satisfied,
+            }
+        rows.append(row)
+    return rows
+
+
+def _print_table(rows: list[dict]) -> None:
+    print(
+        "| task | L*²/t_c | ℓ²/t_c (width) | closed-form effort | ratio | optimal effort | ratio | "
+        "peak tube speed closed-form | optimal |"
+    )
+    print("|---|---|---|---|---|---|---|---|---|")
+    for r in rows:
+        mark = "" if r["valid"] else " (not a bound: model)"
+        cf, op = r["closed-form"], r["optimal"]
+        floor = "-" if r["floor"] is None else f"{r['floor']:.4g} ({r['floor'] / r['bound']:.3g})"
+        print(
+            f"| {r['task']} | {r['bound']:.4g}{mark} | {floor} | {cf['effort']:.4g} | {cf['ratio']:.3g} | "
+            f"{op['effort']:.4g} | {op['ratio']:.3g} | {cf['speed']:.3g} | {op['speed']:.3g} |"
+        )
+
+
+def disturbed(spec: Spec, seeds: int = 20) -> dict:
+    """Success count and efforts of both tubes under ‖w‖∞ ≤ 1, seeds 0..seeds-1."""
+    out = {}
+    for kind in ("closed-form", "optimal"):
+        tube = build_tube(plan_for(spec), kind)
+        ctrl = STTController(tube, kappa=spec.controller.kappa, e_max=spec.controller.e_max)
+        ok, efforts = 0, []
+        for seed in range(seeds):
+            s = dataclasses.replace(spec, disturbance=DisturbanceSettings("random", 1.0, seed=seed))
+            res = simulate(s, ctrl)
+            ok += res.satisfied
+            efforts.append(res.metrics.effort_l2)
+        out[kind] = {
+            "satisfied": ok,
+            "runs": seeds,
+            "effort_median": float(np.median(efforts)),
+            "effort_min": float(np.min(efforts)),
+            "effort_max": float(np.max(efforts)),
+        }
+    return out
+
+
+def sampled(spec: Spec, period: float = 0.1, kappa: float = 0.1) -> dict:
+    """Both tubes under a zero-order-hold loop of ``period`` with gain κ (no disturbance).
+
+    The law's gain near e = 0 is 4κ/r²; κ must make the held-input loop stable at the period
+    (4κ h / r² < 2), and the tube must then be slow enough for the lag |ċ| r²/(4κ) to stay inside.
+    """
+    out = {}
+    for kind in ("closed-form", "optimal"):
+        tube = build_tube(plan_for(spec), kind)
+        res = simulate(spec, STTController(tube, kappa=kappa), sampled=True, dt=period)
+        out[kind] = {
+            "satisfied": res.satisfied,
+            "max_abs_e": res.metrics.max_abs_e,
+            "effort": res.metrics.effort_l2,
+        }
+    return out
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(prog="python -m stt_sym.bench.optimal", description=__doc__.splitlines()[0])
+    p.add_argument("--repeats", type=int, default=5, help="timed synthesis runs (median)")
+    p.add_argument("--disturbed", type=int, default=20, help="disturbed seeds on the case study (0: skip)")
+    p.add_argument("--random", type=int, default=3, help="random 2-D tasks in the table")
+    args = p.parse_args(argv)
+    case = load_spec(builtin_spec_path("paper_case"))
+    t = synthesis_times(case, args.repeats)
+    print(
+        f"optimal tube synthesis on paper_case (route + QP + certification): first {t['first']:.3f} s, "
+        f"median of {args.repeats} further runs {t['median']:.3f} s, with plan_for {t['with_plan']:.3f} s "
+        "(measured under the machine's current load)"
+    )
+    specs = [load_spec(builtin_spec_path(n)) for n in builtin_specs()] + random_tasks(args.random)
+    _print_table(run_table(specs))
+    if args.disturbed:
+        d = disturbed(case, args.disturbed)
+        print(f"\npaper_case, ‖w‖∞ ≤ 1 (random, seeds 0..{args.disturbed - 1}):")
+        print("| tube | satisfied | effort median | min | max |")
+        print("|---|---|---|---|---|")
+        for kind, r in d.items():
+            print(
+                f"| {kind} | {r['satisfied']}/{r['runs']} | {r['effort_median']:.4g} | "
+                f"{r['effort_min']:.4g} | {r['effort_max']:.4g} |"
+            )
+    period, kappa = 0.1, 0.1
+    print(f"\npaper_case, sampled-data loop at {1 / period:g} Hz, κ = {kappa:g}, no disturbance:")
+    print("| tube | satisfied | max abs e | effort |")
+    print("|---|---|---|---|")
+    for kind, r in sampled(case, period, kappa).items():
+        e = r["max_abs_e"]
+        print(f"| {kind} | {r['satisfied']} | {e:.3g} | {r['effort']:.4g} |")
+    return 0
+
+
+if __name__ == "__main__":  # pragma: no cover
+    raise SystemExit(main())

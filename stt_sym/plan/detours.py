@@ -1,0 +1,416 @@
+"""Avoidance plan: where the reachability tube meets each obstacle and how to bend it around.
+
+Pure numbers, no CasADi (the geometry is evaluated through :mod:`stt_sym.task.geometry` with NumPy).
+For each obstacle U^(j) the plan computes
+
+* the per-dimension intersection intervals I_i in closed form (docs/design.md §2.3),
+* [t_lower, t_upper] = ∩_i I_i (paper eq. (time_bounds)); empty means no detour is needed,
+* the *detour*: dimension k, side M ∈ {L, U}, level ψ (the value of γ_L,k on the hold) and the
+  times t1 < t_on ≤ t_off < t2 of the transitions and the hold.
+
+The default *safe* dimension rule (docs/design.md §2.4) holds dimension k clear of U over
+J_k = ∩_{i≠k} I_i, the whole time every other dimension overlaps U. The paper's argmax/argmin rule
+(eq. (argmin_argmax)) is selectable with ``rule="paper"``; it holds only over [t_lower, t_upper] and
+is shown to fail on the paper's own case study (paper/NOTES.md).
+
+Detours interact (docs/design.md §2.6), so the safe rule enumerates the alternatives (eligible
+dimensions, sides, a shorter Δ, merging holds of one dimension), best first, with each combined
+closed-form tube's clearance on a grid (:func:`detour_candidates`). Which candidate is kept is
+decided above this layer, by the route search that certifies them
+(:mod:`stt_sym.synthesis.routes`).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import itertools
+from dataclasses import dataclass
+
+import numpy as np
+
+from stt_sym.errors import PlanError
+from stt_sym.task import geometry as geo
+from stt_sym.task.geometry import signed_gap
+from stt_sym.task.spec import Spec
+from stt_sym.task.systems import ControlAffineSystem, system_for
+
+__all__ = [
+    "Detour",
+    "ObstacleAnalysis",
+    "Plan",
+    "detour_candidates",
+    "overlap_interval",
+]
+
+Interval = tuple[float, float]
+
+
+@dataclass(frozen=True)
+class Detour:
+    """One hold of γ_L,k at level ψ, for one or several (merged) obstacles.
+
+    γ_L,k leaves ρ_k at ``t1``, reaches ψ at ``t_on`` (paper: t_lower), holds it until ``t_off``
+    (paper: t_upper) and is back on ρ_k at ``t2``. ``side="L"`` keeps the tube above U
+    (γ_L,k ≥ Uhi_k + d_U, paper ψ_L); ``side="U"`` keeps it below (γ_U,k ≤ Ulo_k - d_U, paper ψ_U).
+    """
+
+    obstacles: tuple[int, ...]
+    dim: int
+    side: str
+    psi: float
+    t1: float
+    t_on: float
+    t_off: float
+    t2: float
+
+    def to_dict(self) -> dict:
+        return {k: (list(v) if isinstance(v, tuple) else v) for k, v in self.__dict__.items()}
+
+
+@dataclass(frozen=True)
+class ObstacleAnalysis:
+    """Intervals of one obstacle: I_i per dimension, their intersection, hold windows J_k."""
+
+    index: int
+    intervals: tuple[Interval | None, ...]
+    window: Interval | None
+    hold_windows: tuple[Interval | None, ...]
+    eligible: tuple[int, ...]
+    paper_dim: int | None
+
+    @property
+    def needs_detour(self) -> bool:
+        return self.window is not None
+
+
+def overlap_interval(
+    s_lo: float, t_lo: float, w: float, u_lo: float, u_hi: float, t_c: float
+) -> Interval | None:
+    """Closed-form I = {t ∈ [0, t_c] : ρ(t) < u_hi and ρ(t) + w > u_lo} (docs/design.md §2.3).
+
+    ρ = s_lo + (t_lo - s_lo) r(t) is monotone in t, so I is an interval whose ends are the times
+    at which ρ crosses the levels u_lo - w and u_hi, obtained from the inverse warp. The returned
+    closed interval contains the open one (conservative at the ends); ``None`` when empty.
+    """
+    if np.isinf(u_lo) and np.isinf(u_hi):
+        return (0.0, t_c)
+    d = t_lo - s_lo
+    lo_level, hi_level = u_lo - w, u_hi
+    if d == 0.0:
+        return (0.0, t_c) if lo_level < s_lo < hi_level else None
+    r_a, r_b = sorted(((lo_level - s_lo) / d, (hi_level - s_lo) / d))
+    if np.isnan(r_a) or np.isnan(r_b):  # pragma: no cover - inf/inf cannot occur above
+        return (0.0, t_c)
+    if r_b <= 0.0 or r_a >= 1.0:
+        return None
+    return (geo.warp_inverse(r_a, t_c), geo.warp_inverse(r_b, t_c))
+
+
+def _intersect(intervals) -> Interval | None:
+    out = (-np.inf, np.inf)
+    for iv in intervals:
+        if iv is None:
+            return None
+        out = (max(out[0], iv[0]), min(out[1], iv[1]))
+    return out if out[0] < out[1] else None
+
+
+@dataclass(frozen=True)
+class Plan:
+    """The avoidance plan of a task: reachability margin, per-obstacle analysis and detours.
+
+    ``clearance`` is the smallest signed gap between the combined closed-form tube and any
+    obstacle, sampled on the search grid; :func:`stt_sym.verify.certify.certify` certifies it properly.
+    """
+
+    spec: Spec
+    rule: str
+    delta: float
+    s_lo: tuple[float, ...]
+    t_lo: tuple[float, ...]
+    width: tuple[float, ...]
+    analyses: tuple[ObstacleAnalysis, ...]
+    detours: tuple[Detour, ...]
+    clearance: float
+    candidates_tried: int
+    #: The plant the plan was made for (its region bounds every level); every later stage (tube
+    #: synthesis, certificates, baselines) takes it from here. Default: the task's built-in model.
+    system: ControlAffineSystem | None = None
+
+    def __post_init__(self):
+        if self.system is None:
+            object.__setattr__(self, "system", system_for(self.spec))
+
+    @property
+    def n(self) -> int:
+        return len(self.s_lo)
+
+    def rho(self, t, ops=geo.NUMPY):
+        """ρ_i(t) for every dimension, as a list."""
+        return [geo.rho(t, self.s_lo[i], self.t_lo[i], self.spec.t_c, ops) for i in range(self.n)]
+
+    def closed_form_lower(self, t, ops=geo.NUMPY):
+        """γ_L,i(t) of the closed-form tube (docs/design.md §2.8): ρ_k + Σ b_j (ψ_j - ρ_k) per dimension."""
+        lower = self.rho(t, ops)
+        for d in self.detours:
+            r = lower[d.dim]
+            lower[d.dim] = r + geo.bump(t, d.t1, d.t_on, d.t_off, d.t2, ops) * (d.psi - r)
+        return lower
+
+    def bent_dims(self) -> tuple[int, ...]:
+        return tuple(sorted({d.dim for d in self.detours}))
+
+    def to_dict(self) -> dict:
+        return {
+            "rule": self.rule,
+            "delta": self.delta,
+            "s_hat_lo": list(self.s_lo),
+            "t_hat_lo": list(self.t_lo),
+            "width": list(self.width),
+            "obstacles": [
+                {
+                    "index": a.index,
+                    "intervals": [list(iv) if iv else None for iv in a.intervals],
+                    "window": list(a.window) if a.window else None,
+                    "hold_windows": [list(iv) if iv else None for iv in a.hold_windows],
+                    "eligible": list(a.eligible),
+                    "paper_dim": a.paper_dim,
+                }
+                for a in self.analyses
+            ],
+            "detours": [d.to_dict() for d in self.detours],
+            "clearance": self.clearance,
+        }
+
+    def table(self) -> str:
+        """The plan as readable text (used by ``stt-sym check``)."""
+        sp = self.spec
+
+        def iv(x):
+            return "-" if x is None else f"[{x[0]:6.2f}, {x[1]:6.2f}]"
+
+        lines = [
+            f"task {sp.name!r}: n={self.n}, t_c={sp.t_c:g} s, {len(sp.unsafe)} obstacle(s), "
+            f"rule={self.rule}, Δ={self.delta:g} s, d_U={sp.tube.d_u:g}",
+            "dimension   Ŝlo       T̂lo       width",
+        ]
+        for i in range(self.n):
+            lines.append(f"x{i + 1:<10d} {self.s_lo[i]:<9.4g} {self.t_lo[i]:<9.4g} {self.width[i]:<.4g}")
+        lines.append("")
+        head = "obstacle  " + "  ".join(f"I_{i + 1:<17d}" for i in range(self.n)) + "  [t_lower, t_upper]"
+        lines.append(head)
+        for a in self.analyses:
+            row = f"U{a.index + 1:<8d} " + "  ".join(f"{iv(x):<19s}" for x in a.intervals)
+            lines.append(row + "  " + (iv(a.window) if a.window else "no intersection"))
+        lines.append("")
+        if not self.detours:
+            lines.append("no detour needed: the reachability tube avoids every obstacle")
+        else:
+            lines.append("detour  obstacles  dim  side  ψ         t1       t_on     t_off    t2")
+            for m, d in enumerate(self.detours):
+                obs = ",".join(f"U{j + 1}" for j in d.obstacles)
+                lines.append(
+                    f"{m + 1:<7d} {obs:<10s} x{d.dim + 1:<3d} {d.side:<5s} {d.psi + 0.0:<9.4f} "
+                    f"{d.t1:<8.3f} {d.t_on:<8.3f} {d.t_off:<8.3f} {d.t2:<8.3f}"
+                )
+        lines.append(f"closed-form tube clearance (search grid): {self.clearance:.4g}")
+        return "\n".join(lines)
+
+
+# --- planning ----------------------------------------------------------------------------------
+
+
+def _analyse(spec: Spec, j: int, s_lo, t_lo, w, d_u, delta) -> ObstacleAnalysis:
+    u = spec.unsafe[j]
+    n, t_c = spec.n, spec.t_c
+    # d_U inflates every finite face; an infinite one stays infinite (a half-space keeps its face).
+    ivs = tuple(overlap_interval(s_lo[i], t_lo[i], w[i], u.lo[i] - d_u, u.hi[i] + d_u, t_c) for i in range(n))
+    window = _intersect(ivs)
+    holds: list[Interval | None] = []
+    eligible = []
+    for k in range(n):
+        jk = _intersect([ivs[i] for i in range(n) if i != k]) if n > 1 else (0.0, t_c)
+        holds.append(jk)
+        bounded = np.isfinite(u.lo[k]) or np.isfinite(u.hi[k])  # at least one face to pass
+        if window is not None and bounded and jk is not None and jk[0] >= delta and jk[1] <= t_c - delta:
+            eligible.append(k)
+    paper_dim = None
+    if window is not None:
+        starts = [iv[0] for iv in ivs]
+        ends = [iv[1] for iv in ivs]
+        i1, i2 = int(np.argmax(starts)), int(np.argmin(ends))
+        paper_dim = min((i1, i2), key=lambda k: ends[k] - starts[k])
+    return ObstacleAnalysis(j, ivs, window, tuple(holds), tuple(eligible), paper_dim)
+
+
+def _level(spec: Spec, j: int, k: int, side: str, w) -> float:
+    u = spec.unsafe[j]
+    if side == "L":
+        return round(float(u.hi[k] + spec.tube.d_u), 12) + 0.0  # no -1e-17 from cancellation
+    return round(float(u.lo[k] - w[k] - spec.tube.d_u), 12) + 0.0
+
+
+def _candidate(spec, a: ObstacleAnalysis, k, side, hold, delta, s_lo, t_lo, w, region):
+    psi = _level(spec, a.index, k, side, w)
+    if not np.isfinite(psi) or not (region[0][k] < psi and psi + w[k] < region[1][k]):
+        return None
+    d = Detour((a.index,), k, side, psi, hold[0] - delta, hold[0], hold[1], hold[1] + delta)
+    r = [geo.rho(t, s_lo[k], t_lo[k], spec.t_c) for t in (d.t1, d.t_on, d.t_off, d.t2)]
+    cost = max(abs(psi - r[1]), abs(psi - r[2]))
+    return cost, d
+
+
+def _combine(detours: list[Detour], n: int):
+    """Merge holds of one dimension closer than 2Δ (same side, extreme ψ); None if impossible."""
+    out: list[Detour] = []
+    conflict = None
+    for k in range(n):
+        ds = sorted((d for d in detours if d.dim == k), key=lambda d: d.t_on)
+        merged: list[Detour] = []
+        for d in ds:
+            if merged and d.t1 < merged[-1].t2:
+                p = merged[-1]
+                if p.side != d.side:
+                    conflict = (p.obstacles, d.obstacles, k)
+                    return None, conflict
+                psi = max(p.psi, d.psi) if d.side == "L" else min(p.psi, d.psi)
+                merged[-1] = Detour(
+                    p.obstacles + d.obstacles,
+                    k,
+                    d.side,
+                    psi,
+                    p.t1,
+                    p.t_on,
+                    max(p.t_off, d.t_off),
+                    max(p.t2, d.t2),
+                )
+            else:
+                merged.append(d)
+        out.extend(merged)
+    return out, conflict
+
+
+def _grid(spec: Spec, detours, n_grid: int = 2001) -> np.ndarray:
+    knots = [x for d in detours for x in (d.t1, d.t_on, d.t_off, d.t2)]
+    return np.unique(np.concatenate([np.linspace(0.0, spec.t_c, n_grid), knots]))
+
+
+def _clearance(plan_like: Plan, spec: Spec, t: np.ndarray) -> tuple[float, list[int]]:
+    lower = np.array(plan_like.closed_form_lower(t))  # (n, N)
+    upper = lower + np.array(plan_like.width)[:, None]
+    worst, bad = np.inf, []
+    for j, u in enumerate(spec.unsafe):
+        gap = signed_gap(lower.T, upper.T, np.array(u.lo), np.array(u.hi)).min()
+        worst = min(worst, float(gap))
+        if gap <= 0:
+            bad.append(j)
+    return worst, bad
+
+
+def detour_candidates(spec: Spec, rule: str, system: ControlAffineSystem, failures: list[PlanError]):
+    """Candidate plans of a task, best first, each with the obstacles its grid clearance meets.
+
+    Yields ``(plan, hit)``: the plan of one combination of per-obstacle detours (eligible
+    dimensions, sides, a shorter Δ, merged holds; docs/design.md §2.4–2.6) with its clearance on
+    the search grid, and the obstacles the combined closed-form tube meets on that grid ([] when
+    none). Pure numbers: deciding a candidate soundly is the route search's job
+    (:func:`stt_sym.synthesis.routes.plan_for`). Why a candidate or a Δ had no plan is appended to
+    ``failures`` (the last entry is the most specific reason).
+
+    Raises
+    ------
+    SpecError
+        When S or T leaves the model's region of Assumption 2, or the dimensions differ.
+    PlanError
+        When Assumption 3 fails (no dimension of Ŝ or T̂ clear of every obstacle).
+    """
+    system.check_spec(spec)
+    n = spec.n
+    s_lo, t_lo, w = spec.s_hat_lo, spec.t_hat_lo, spec.width
+    _check_assumption_3(spec)
+    region = (system.region_lo, system.region_hi)
+    base = dict(spec=spec, rule=rule, s_lo=tuple(s_lo), t_lo=tuple(t_lo), width=tuple(w), system=system)
+    sides_forced = spec.tube.sides or ("auto",) * len(spec.unsafe)
+
+    deltas = [spec.tube.delta * f for f in (1.0, 0.5, 0.25)]
+    deltas = [d for d in deltas if d > spec.tube.delta_t] or [spec.tube.delta]
+    tried = 0
+    for delta in deltas if rule == "safe" else deltas[:1]:
+        analyses = [_analyse(spec, j, s_lo, t_lo, w, spec.tube.d_u, delta) for j in range(len(spec.unsafe))]
+        options: list[list[tuple[float, Detour]]] = []
+        for a in analyses:
+            if not a.needs_detour:
+                continue
+            sides = ("L", "U") if sides_forced[a.index] == "auto" else (sides_forced[a.index],)
+            if rule == "paper":
+                dims, hold_of = [a.paper_dim], lambda k, a=a: a.window
+            else:
+                dims, hold_of = list(a.eligible), lambda k, a=a: a.hold_windows[k]
+            cands = [
+                c
+                for k in dims
+                for s in sides
+                if (c := _candidate(spec, a, k, s, hold_of(k), delta, s_lo, t_lo, w, region))
+            ]
+            if not cands:
+                failures.append(
+                    PlanError(
+                        f"U{a.index + 1}: no dimension can hold the tube clear of it with Δ={delta:g} s "
+                        f"(every other dimension overlaps it during the hold window, or the window "
+                        f"leaves no room Δ inside (0, t_c)); expected a dimension in which it can be passed"
+                    )
+                )
+                break
+            # Prefer the shortest hold window, then the smaller displacement (docs/design.md §2.4–2.5).
+            cands.sort(key=lambda c: (c[1].t_off - c[1].t_on, c[0]))
+            options.append(cands)
+        else:
+            for combo in _ranked_product(options):
+                tried += 1
+                detours, conflict = _combine([d for _, d in combo], n)
+                if detours is None:
+                    a, b, k = conflict
+                    failures.append(
+                        PlanError(
+                            f"U{a[0] + 1} and U{b[0] + 1}: detours in x{k + 1} overlap in time "
+                            f"on opposite sides and cannot be merged; expected holds separated by 2Δ="
+                            f"{2 * delta:g} s"
+                        )
+                    )
+                    continue
+                candidate = Plan(
+                    delta=delta,
+                    analyses=tuple(analyses),
+                    detours=tuple(detours),
+                    clearance=np.nan,
+                    candidates_tried=tried,
+                    **base,
+                )
+                gap, hit = _clearance(candidate, spec, _grid(spec, detours))
+                yield dataclasses.replace(candidate, clearance=gap), hit
+
+
+def _ranked_product(options, limit: int = 4096):
+    """Combinations of per-obstacle candidates, best (smallest rank sum) first."""
+    if not options:
+        return [()]
+    sizes = [len(o) for o in options]
+    if int(np.prod(sizes)) > limit:
+        options = [o[:2] for o in options]
+    combos = list(itertools.product(*[list(enumerate(o)) for o in options]))
+    combos.sort(key=lambda c: sum(r for r, _ in c))
+    return [tuple(c for _, c in combo) for combo in combos[:limit]]
+
+
+def _check_assumption_3(spec: Spec) -> None:
+    """Assumption 3: some dimension of Ŝ (and of T̂) is clear of every obstacle."""
+    if not spec.unsafe:
+        return
+    for label, lo, half in (("initial", spec.s_hat_lo, spec.d_s), ("target", spec.t_hat_lo, spec.d_t)):
+        hi = lo + 2 * half
+        clear = [all(hi[i] < u.lo[i] or lo[i] > u.hi[i] for u in spec.unsafe) for i in range(spec.n)]
+        if not any(clear):
+            raise PlanError(
+                f"{label}: no dimension of its inner box (Ŝ or T̂) is clear of every obstacle "
+                f"(Assumption 3), so the target is unreachable under the method's assumptions"
+            )

@@ -1,0 +1,126 @@
+"""What "works" means for a run (docs/design.md §3), computed the same way for every method."""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass
+
+import numpy as np
+
+from stt_sym.task.geometry import signed_gap
+from stt_sym.task.spec import Spec
+
+__all__ = ["Metrics", "evaluate"]
+
+
+@dataclass(frozen=True)
+class Metrics:
+    """Outcome of one closed-loop run.
+
+    ``satisfied``: reached T by t_c, stayed in T from some time ≤ t_c until the end, never entered
+    any U, no non-finite value, and (for tube methods) stayed strictly inside the tube (max |e_i| < 1).
+    ``reach_time`` is the first entry into T; ``stay_time`` the time from which x stays in T (a
+    disturbance may push x out of T again before t_c while the tube still allows it).
+    ``min_clearance`` is the signed L∞ distance to the nearest obstacle (negative: inside one).
+    ``effort_l2`` = ∫_0^{t_c} ‖u‖² dt (trapezoidal rule on the output grid).
+    ``between_samples``: "proven" when the run was shown free of collisions and tube exits over
+    every output interval (:mod:`stt_sym.verify.intersample`), "violated" when a point between samples
+    collides or leaves the tube, "undecided" when refinement could not decide some interval; a
+    run is satisfied only when it is "proven". Collisions, clearance and max |e| include the
+    points re-simulated between samples.
+    """
+
+    satisfied: bool
+    reached: bool
+    reach_time: float | None
+    stayed: bool
+    stay_time: float | None
+    collided: bool
+    min_clearance: float
+    inside_tube: bool | None
+    max_abs_e: float | None
+    effort_l2: float
+    peak_u: float
+    finite: bool
+    step_time_us: dict
+    between_samples: str = "not checked"
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+
+def evaluate(
+    spec: Spec,
+    t: np.ndarray,
+    x: np.ndarray,
+    u: np.ndarray,
+    e: np.ndarray | None,
+    step_times: np.ndarray,
+    *,
+    between=None,
+) -> Metrics:
+    """Metrics of a trajectory sampled at times ``t`` (N,), states ``x`` and inputs ``u`` (N, n).
+
+    ``between`` (an :class:`stt_sym.verify.intersample.InterSample`) adds what happens between samples.
+    """
+    finite = bool(np.all(np.isfinite(x)) and np.all(np.isfinite(u)))
+    in_t = np.all((x >= spec.target.lo_array) & (x <= spec.target.hi_array), axis=1)
+    t_c = spec.t_c
+    hits = np.flatnonzero(in_t & (t <= t_c + 1e-12))
+    reached = bool(hits.size)
+    reach_time = float(t[hits[0]]) if reached else None
+    outside = np.flatnonzero(~in_t)
+    settle = 0 if outside.size == 0 else outside[-1] + 1
+    stay_time = float(t[settle]) if settle < t.size and t[settle] <= t_c + 1e-12 else None
+    stayed = stay_time is not None
+    if spec.unsafe:
+        gaps = np.min([signed_gap(x, x, np.array(b.lo), np.array(b.hi)) for b in spec.unsafe], axis=0)
+        min_clear = float(np.nanmin(gaps)) if finite else -np.inf
+        collided = bool(min_clear <= 0)
+    else:
+        min_clear, collided = np.inf, False
+    max_e = None if e is None else float(np.max(np.abs(e))) if finite else np.inf
+    inside = None if e is None else bool(max_e < 1)
+    m = t <= t_c + 1e-12
+    un = np.linalg.norm(u, axis=1)
+    effort = float(np.trapezoid(un[m] ** 2, t[m])) if finite else np.inf
+    peak = float(un.max()) if finite else np.inf
+    st = np.asarray(step_times, dtype=float) * 1e6
+    steps = (
+        {"median": float(np.median(st)), "p99": float(np.percentile(st, 99))}
+        if st.size
+        else {"median": None, "p99": None}
+    )
+    verdict = "not checked"
+    if between is not None:
+        collided = collided or between.collided
+        if finite:
+            min_clear = min(min_clear, between.min_clearance)
+        if between.max_abs_e is not None and max_e is not None and finite:
+            max_e = max(max_e, between.max_abs_e)
+            inside = bool(max_e < 1) and not between.left_tube
+        verdict = (
+            "proven"
+            if between.proven
+            else "violated"
+            if (between.collided or between.left_tube)
+            else "undecided"
+        )
+    satisfied = bool(reached and stayed and not collided and finite and (inside is not False))
+    if between is not None:
+        satisfied = satisfied and verdict == "proven"
+    return Metrics(
+        satisfied,
+        reached,
+        reach_time,
+        stayed,
+        stay_time,
+        collided,
+        min_clear,
+        inside,
+        max_e,
+        effort,
+        peak,
+        finite,
+        steps,
+        verdict,
+    )

@@ -1,0 +1,252 @@
+"""Closed-loop simulation shared by every method, returning a :class:`SimulationResult`.
+
+Two paths, one result type and one metrics module:
+
+* **continuous** (STT controllers): the closed loop [ẋ; ż] = [f(x) + g(x) u(t, x, z) + w(t); ż(t, z)]
+  is one CasADi expression integrated by CVODES (BDF, rtol 1e-8), sampled every ``dt``;
+* **sampled-data** (any controller with the call signature (t, x) → u, e.g. MPC, CBF-QP): u is held
+  for ``dt`` while the plant is integrated by RK4 with 4 substeps.
+
+Controller compute time per step is measured on the same calls in both paths.
+"""
+
+from __future__ import annotations
+
+import itertools
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import Any
+
+import casadi as ca
+import numpy as np
+
+from stt_sym.control.law import STTController
+from stt_sym.errors import SpecError
+from stt_sym.sim.metrics import Metrics, evaluate
+from stt_sym.task.disturbances import Disturbance, disturbance_for
+from stt_sym.task.spec import Spec
+from stt_sym.task.systems import ControlAffineSystem, system_for
+from stt_sym.verify.intersample import check_between_samples
+
+__all__ = ["MAX_SAMPLES", "SimulationResult", "Trajectory", "check_sample_count", "simulate"]
+
+
+@dataclass(frozen=True)
+class Trajectory:
+    """Sampled closed-loop run; arrays are (N, n) except ``t`` (N,). Tube fields None if no tube."""
+
+    t: np.ndarray
+    x: np.ndarray
+    u: np.ndarray
+    gamma_l: np.ndarray | None
+    gamma_u: np.ndarray | None
+    e: np.ndarray | None
+    z: np.ndarray | None
+
+
+@dataclass(frozen=True)
+class SimulationResult:
+    method: str
+    trajectory: Trajectory
+    metrics: Metrics
+    wall_time_s: float
+    path: str
+    notes: tuple[str, ...] = ()
+
+    @property
+    def satisfied(self) -> bool:
+        return self.metrics.satisfied
+
+    def to_dict(self, **extra: Any) -> dict:
+        out = {
+            "method": self.method,
+            **self.metrics.to_dict(),
+            "final_state": self.trajectory.x[-1].tolist(),
+            "simulation": {
+                "path": self.path,
+                "wall_time_s": self.wall_time_s,
+                "samples": int(self.trajectory.t.size),
+            },
+            "notes": list(self.notes),
+        }
+        out.update(extra)
+        return out
+
+
+def simulate(
+    spec: Spec,
+    controller: STTController | Callable,
+    *,
+    system: ControlAffineSystem | None = None,
+    disturbance: Disturbance | None = None,
+    t_end: float | None = None,
+    dt: float | None = None,
+    sampled: bool | None = None,
+    method: str | None = None,
+    progress: Callable | None = None,
+    rtol: float = 1e-8,
+    atol: float = 1e-10,
+) -> SimulationResult:
+    """Simulate ``controller`` on the task's plant from ``spec.x0`` to ``t_end`` (default horizon·t_c).
+
+    Parameters
+    ----------
+    controller : STTController or callable (t, x) -> u
+    system, disturbance : optional overrides of the task's plant and disturbance
+        (e.g. model mismatch): the controller is never told.
+    sampled : bool, optional
+        Force the sampled-data path for an STT controller (default: continuous for STT).
+    progress : callable(fraction), optional
+        Called as the run advances (for progress bars).
+    """
+    system = system or system_for(spec)
+    disturbance = disturbance or disturbance_for(spec.disturbance, spec.n)
+    t_end = t_end if t_end is not None else spec.simulation.horizon * spec.t_c
+    dt = dt or spec.simulation.dt
+    n_steps = max(1, round(t_end / dt))
+    check_sample_count(t_end, dt)
+    ts = np.linspace(0.0, n_steps * dt, n_steps + 1)
+    is_stt = isinstance(controller, STTController)
+    use_sampled = (not is_stt) if sampled is None else sampled
+    name = method or getattr(controller, "name", type(controller).__name__)
+    t0 = time.perf_counter()
+    if use_sampled:
+        traj, step_times, notes = _sampled(spec, controller, system, disturbance, ts, progress)
+        path = "sampled-data (ZOH, RK4)"
+    else:
+        traj, step_times, notes = _continuous(spec, controller, system, disturbance, ts, progress, rtol, atol)
+        path = "continuous (CVODES)"
+    between = check_between_samples(spec, system, disturbance, controller, traj, sampled=use_sampled)
+    if between.undecided is not None and np.all(np.isfinite(traj.x)):
+        a, b = between.undecided
+        notes.append(f"between samples: undecided on t ∈ [{a:.6g}, {b:.6g}] s (refinement budget exhausted)")
+    wall = time.perf_counter() - t0
+    metrics = evaluate(spec, traj.t, traj.x, traj.u, traj.e, step_times, between=between)
+    return SimulationResult(name, traj, metrics, wall, path, tuple(notes))
+
+
+#: Continuous-time runs time the law on every TIMING_EVERY-th sample (its values come from one call).
+TIMING_EVERY = 25
+
+#: Largest number of output samples of one run (memory: ~(3n + nz) · 8 bytes each, plus the tube).
+MAX_SAMPLES = 2_000_000
+
+
+def check_sample_count(t_end: float, dt: float) -> None:
+    """Refuse, before allocating anything, a run with more than :data:`MAX_SAMPLES` samples."""
+    count = t_end / dt
+    if not np.isfinite(count) or count > MAX_SAMPLES:
+        raise SpecError(
+            f"simulation: {t_end:.6g} s / dt={dt:.6g} s = {count:.3g} samples exceeds the cap of "
+            f"{MAX_SAMPLES:.0e}; expected a larger simulation.dt or a shorter simulation.horizon"
+        )
+
+
+def _tube_fields(controller: STTController, ts, zs):
+    f = controller.tube.bounds.map(ts.size)
+    lo, up = (np.asarray(a.full()).T for a in f(ts[None, :], zs.T))
+    return lo, up
+
+
+def _continuous(spec, ctrl: STTController, system, dist, ts, progress, rtol, atol):
+    t, x, z, u, *_ = ctrl.symbols
+    tube = ctrl.tube
+    xdot = system.xdot(x, u, dist.expr(t))
+    zdot = tube.rhs_expr(t, z)
+    X = ca.vertcat(x, z)
+    dae = {"x": X, "t": t, "ode": ca.vertcat(xdot, zdot)}
+    X0 = np.concatenate([spec.x0_array, tube.z0])
+    n = spec.n
+    notes = []
+    # Segments: 20 for the progress bar, cut again at the tube's feature windows. Inside a window
+    # the step is bounded by v/2 (a tanh ramp cannot be stepped over); outside it is free.
+    o = spec.tube
+    pad = 40 * o.v + o.delta_t
+    windows = [(f - pad, f + pad) for f in tube.feature_times()]
+    cuts = {float(ts[c[-1]]) for c in np.array_split(np.arange(1, ts.size), 20) if c.size}
+    cuts |= {w for win in windows for w in win if ts[0] < w < ts[-1]}
+    edges = sorted(cuts | {float(ts[0]), float(ts[-1])})
+    out = np.full((ts.size, X0.size), np.nan)
+    out[0] = X0
+    cur = X0
+    for lo, hi in itertools.pairwise(edges):
+        idx = np.flatnonzero((ts > lo) & (ts <= hi))
+        grid = ts[idx].tolist()
+        if not grid or grid[-1] < hi:
+            grid.append(hi)
+        stiff = any(a <= 0.5 * (lo + hi) <= b for a, b in windows)
+        opts = {"reltol": rtol, "abstol": atol, "max_num_steps": 500000, "disable_internal_warnings": True}
+        if stiff:
+            opts["max_step_size"] = 0.5 * o.v
+        integ = ca.integrator("closed_loop", "cvodes", dae, float(lo), grid, opts)
+        try:
+            res = integ(x0=cur)["xf"].full().T
+        except RuntimeError as exc:  # the integrator gave up: record it; the rest stays NaN
+            notes.append(f"integration failed after t={lo:.6g} s: {_first_line(exc)}")
+            break
+        if not np.all(np.isfinite(res)):
+            notes.append(f"integration produced non-finite states after t={lo:.6g} s")
+            break
+        out[idx] = res[: idx.size]
+        cur = res[-1]
+        if progress:
+            progress(hi / ts[-1])
+    xs, zs = out[:, :n], out[:, n:]
+    F = ctrl.function
+    # u and e at every sample in one mapped call (the same Function, column by column); the law's
+    # compute per call is timed on single calls at every TIMING_EVERY-th sample.
+    u_all, e_all, *_ = F.map(ts.size)(ts[None, :], np.nan_to_num(xs).T, np.nan_to_num(zs).T)
+    us, es = np.asarray(u_all.full()).T.copy(), np.asarray(e_all.full()).T.copy()
+    times = np.zeros(len(range(0, ts.size, TIMING_EVERY)))
+    for j, k in enumerate(range(0, ts.size, TIMING_EVERY)):
+        c0 = time.perf_counter()
+        F(ts[k], xs[k], zs[k])
+        times[j] = time.perf_counter() - c0
+    bad = ~np.all(np.isfinite(xs), axis=1)
+    us[bad] = np.nan
+    es[bad] = np.nan
+    lo, up = _tube_fields(ctrl, ts, np.where(np.isfinite(zs), zs, 0.0))
+    return Trajectory(ts, xs, us, lo, up, es, zs), times, notes
+
+
+def _first_line(exc: BaseException) -> str:
+    lines = [ln.strip() for ln in str(exc).splitlines() if ln.strip()]
+    tail = [ln[ln.index("CVode returned") :] if "CVode returned" in ln else ln for ln in lines if "CV_" in ln]
+    return (tail[-1] if tail else lines[-1] if lines else type(exc).__name__)[:200]
+
+
+def _sampled(spec, ctrl, system, dist, ts, progress):
+    step = system.step_function(dist.expr)
+    is_stt = isinstance(ctrl, STTController)
+    if hasattr(ctrl, "reset"):
+        ctrl.reset()
+    n = spec.n
+    xs = np.zeros((ts.size, n))
+    us = np.zeros((ts.size, n))
+    times = np.zeros(ts.size)
+    zs = np.zeros((ts.size, ctrl.tube.nz)) if is_stt else None
+    xs[0] = spec.x0_array
+    notes = []
+    every = max(1, ts.size // 50)
+    for k in range(ts.size):
+        c0 = time.perf_counter()
+        uk = np.asarray(ctrl(ts[k], xs[k]), dtype=float).reshape(-1)
+        times[k] = time.perf_counter() - c0
+        if uk.shape != (n,):
+            raise ValueError(f"controller returned shape {uk.shape}, expected ({n},)")
+        us[k] = uk
+        if is_stt:
+            zs[k] = ctrl.advance(ts[k])  # already advanced by the call: returns the state at ts[k]
+        if k + 1 < ts.size:
+            xs[k + 1] = step(ts[k], xs[k], uk, ts[k + 1] - ts[k]).full().ravel()
+        if progress and k % every == 0:
+            progress(k / (ts.size - 1))
+    e = lo = up = None
+    if is_stt:
+        lo, up = _tube_fields(ctrl, ts, zs)
+        e = (2 * xs - (lo + up)) / (up - lo)
+    note = getattr(ctrl, "notes", None)
+    if note:
+        notes.extend(note() if callable(note) else note)
+    return Trajectory(ts, xs, us, lo, up, e, zs), times, notes

@@ -1,0 +1,337 @@
+"""One interface for every control method, and the registry of method tokens.
+
+A *method* is anything that satisfies :class:`Method`: a ``name``, its ``settings`` (a
+dataclass), ``reset()``, ``u = method(t, x)``, the ``decisions`` it recorded in the last run
+(:class:`Decision`; may be empty when one call is one decision, then the simulator's timing of
+the calls is the decision time) and ``notes()``. Every STT variant, MPC, the CBF-QP and the
+minimum-energy reference are methods, made by :func:`make_method` from a *token*:
+
+* the STT tokens are registered here: ``stt-smooth``, ``stt-closed-form``, ``stt-circumvent`` and
+  each one's ``-ideal`` twin, simulated in continuous time (the law evaluated inside the ODE's
+  right-hand side: an infinite control rate, an idealisation reported beside the sampled rows);
+* other packages register theirs through the ``stt_sym.study.methods`` entry-point group (the
+  ``comparisons`` package registers ``mpc``, ``cbf-qp``, ``cbf-qp-cvxpy`` and ``reference``; see
+  pyproject.toml): the core never imports them. An entry point names a callable that takes no
+  argument and calls :func:`register_method`.
+
+Input bound. ``make_method(..., u_max=...)`` gives every method the same componentwise box
+|u_i| ≤ u_max: the baselines receive it (their optimisers know the bound) and are clipped by
+:class:`Saturated`; the STT law is clipped inside its CasADi expression
+(:class:`SaturatedSTTController`), so the sampled and the continuous-time rows saturate alike.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass
+from functools import cached_property
+from importlib import metadata
+from typing import Any, Protocol, runtime_checkable
+
+import casadi as ca
+import numpy as np
+
+from stt_sym.control.law import STTController
+from stt_sym.errors import SpecError
+from stt_sym.synthesis.pipeline import synthesize
+from stt_sym.task.spec import SMOOTH_MODES, TUBE_KINDS, Spec
+from stt_sym.task.systems import ControlAffineSystem
+
+__all__ = [
+    "ENTRY_POINT_GROUP",
+    "Decision",
+    "Method",
+    "MethodInfo",
+    "Saturated",
+    "SaturatedSTTController",
+    "make_method",
+    "method_info",
+    "method_tokens",
+    "register_method",
+    "unknown_settings",
+]
+
+#: The entry-point group other packages register their methods under.
+ENTRY_POINT_GROUP = "stt_sym.methods"
+
+
+@dataclass(frozen=True)
+class Decision:
+    """One decision of a method: when, the compute it took [s], and how it ended."""
+
+    t: float
+    compute_s: float
+    status: str = "ok"
+
+
+@runtime_checkable
+class Method(Protocol):
+    """The calling convention every method shares in :func:`stt_sym.sim.simulate.simulate`."""
+
+    name: str
+    decisions: list
+
+    @property
+    def settings(self) -> Any: ...
+
+    def reset(self) -> None: ...
+
+    def __call__(self, t: float, x: np.ndarray) -> np.ndarray: ...
+
+    def notes(self) -> list[str]: ...
+
+
+#: factory(spec, *, system, w_max, period, u_max, overrides) -> Method
+Factory = Callable[..., Method]
+
+
+@dataclass(frozen=True)
+class MethodInfo:
+    """A registered token: its factory, a one-line description and how it is simulated.
+
+    ``continuous``: simulated in continuous time (the "ideal" rows). ``saturates``: the factory
+    applies u_max itself (else :func:`make_method` wraps the method in :class:`Saturated`).
+    Every sampled method may be advanced by a study in lock step with other runs of itself
+    (:mod:`stt_sym.sim.batch`, same numbers).
+    """
+
+    token: str
+    factory: Factory
+    description: str
+    continuous: bool = False
+    saturates: bool = False
+
+
+_REGISTRY: dict[str, MethodInfo] = {}
+_PLUGINS_LOADED = False
+
+
+def register_method(
+    token: str,
+    factory: Factory,
+    *,
+    description: str,
+    continuous: bool = False,
+    saturates: bool = False,
+) -> None:
+    """Register (or replace) the method ``token`` (flags: :class:`MethodInfo`)."""
+    if not token or token != token.strip().lower() or "," in token or " " in token:
+        raise ValueError(f"token={token!r}: expected a lower-case name without commas or spaces")
+    _REGISTRY[token] = MethodInfo(token, factory, description, continuous, saturates)
+
+
+def _load_plugins() -> None:
+    """Run every entry point's registration once; marked done only when all of them succeeded,
+    so a plugin that failed to import is retried (and fails loudly) at the next lookup."""
+    global _PLUGINS_LOADED
+    if _PLUGINS_LOADED:
+        return
+    for ep in metadata.entry_points(group=ENTRY_POINT_GROUP):
+        ep.load()()
+    _PLUGINS_LOADED = True
+
+
+def method_tokens() -> tuple[str, ...]:
+    """Every registered token (the core's STT tokens and the entry points' methods)."""
+    _load_plugins()
+    return tuple(_REGISTRY)
+
+
+def method_info(token: str) -> MethodInfo:
+    """The registration of ``token``; unknown tokens are a one-line :class:`SpecError`."""
+    _load_plugins()
+    try:
+        return _REGISTRY[token]
+    except KeyError:
+        raise SpecError(f"method {token!r}: unknown; expected one of {', '.join(_REGISTRY)}") from None
+
+
+def make_method(
+    token: str,
+    spec: Spec,
+    *,
+    system: ControlAffineSystem | None = None,
+    w_max: float = 0.0,
+    period: float = 0.02,
+    u_max: float = math.inf,
+    settings_overrides: Mapping[str, Any] | None = None,
+) -> Method:
+    """A fresh method ``token`` for ``spec``.
+
+    Parameters
+    ----------
+    system : ControlAffineSystem, optional
+        The model a model-based method may use (default: the task's nominal model); never the
+        plant of a mismatch study.
+    w_max : float
+        The disturbance bound ‖w‖∞ ≤ w̄ of the run: the same information for every method (a
+        method that cannot use it ignores it).
+    period : float
+        The control period the method will be sampled at [s].
+    u_max : float
+        Componentwise input bound |u_i| ≤ u_max (``inf``: none), the same for every method.
+    settings_overrides : mapping, optional
+        Method-specific settings (constructor keywords); unknown keys are a :class:`SpecError`.
+    """
+    info = method_info(token)
+    if not (math.isfinite(period) and period > 0):
+        raise SpecError(f"period={period!r}: expected a finite control period > 0 [s]")
+    if not (u_max > 0):  # also refuses NaN
+        raise SpecError(f"u_max={u_max!r}: expected a bound > 0 (inf: none)")
+    if not (math.isfinite(w_max) and w_max >= 0):
+        raise SpecError(f"w_max={w_max!r}: expected a finite bound >= 0")
+    method = info.factory(
+        spec,
+        system=system,
+        w_max=float(w_max),
+        period=float(period),
+        u_max=float(u_max),
+        overrides=dict(settings_overrides or {}),
+    )
+    if math.isfinite(u_max) and not info.saturates:
+        method = Saturated(method, u_max)
+    return method
+
+
+def unknown_settings(token: str, given: Mapping, allowed) -> None:
+    """Raise a one-line :class:`SpecError` for setting keys of ``token`` not in ``allowed``."""
+    extra = sorted(set(given) - set(allowed))
+    if extra:
+        raise SpecError(
+            f"settings of {token!r}: unknown key(s) {', '.join(extra)}; expected some of "
+            f"{', '.join(sorted(allowed))}"
+        )
+
+
+class Saturated:
+    """``method`` with its input clipped to the box |u_i| ≤ ``u_max`` (the same for every method)."""
+
+    def __init__(self, method: Method, u_max: float):
+        self.method = method
+        self.u_max = float(u_max)
+        self.name = method.name
+
+    @property
+    def settings(self):
+        return self.method.settings
+
+    @property
+    def decisions(self) -> list:
+        return self.method.decisions
+
+    def reset(self) -> None:
+        self.method.reset()
+
+    def __call__(self, t: float, x) -> np.ndarray:
+        return np.clip(np.asarray(self.method(t, x), dtype=float), -self.u_max, self.u_max)
+
+    def notes(self) -> list[str]:
+        return self.method.notes()
+
+
+@dataclass
+class SaturatedSTTController(STTController):
+    """The STT law clipped to |u_i| ≤ ``u_max`` inside its expression.
+
+    The clip is part of the one CasADi expression, so the sampled loop (``__call__``) and the
+    continuous-time closed loop (``symbols``) apply the same saturated law. Outside the box the
+    tube's guarantee no longer holds; the runs measure what is left of it.
+    """
+
+    u_max: float = math.inf
+
+    @cached_property
+    def symbols(self):
+        t, x, z, u, e, viol, lo, up = STTController.symbols.func(self)
+        u = ca.fmin(ca.fmax(u, -self.u_max), self.u_max)
+        return t, x, z, u, e, viol, lo, up
+
+
+#: Every tube kind the core builds is a method (a new kind registers itself).
+_STT_KINDS = TUBE_KINDS
+_STT_SETTINGS = ("mode", "rule", "kappa", "e_max", "tube_step")
+
+
+def _stt_factory(kind: str, continuous: bool) -> Factory:
+    token = f"stt-{kind}" + ("-ideal" if continuous else "")
+
+    def factory(spec, *, system, w_max, period, u_max, overrides) -> STTController:
+
+        unknown_settings(token, overrides, _STT_SETTINGS)
+        mode = overrides.get("mode")
+        if mode is not None and mode not in SMOOTH_MODES:
+            raise SpecError(
+                f"settings of {token!r}: mode={mode!r}; expected one of {', '.join(SMOOTH_MODES)}"
+            )
+        gains = {k: float(overrides[k]) for k in ("kappa", "e_max") if k in overrides}
+        if gains:
+            spec = dataclasses.replace(spec, controller=dataclasses.replace(spec.controller, **gains))
+        # Sampled: the law and its gain are designed for this period and w̄ (the same information
+        # every method gets); ideal: the paper's law in continuous time.
+        syn = synthesize(
+            spec,
+            kind=kind,
+            mode=mode,
+            rule=overrides.get("rule"),
+            system=system,
+            period=None if continuous else period,
+            w_max=w_max,
+            check=False,
+        )
+        base = syn.controller
+        kw = {
+            "kappa": base.kappa,
+            "e_max": base.e_max,
+            "tube_step": float(overrides.get("tube_step", 0.01)),
+            "law": base.law,
+            "period": base.period,
+        }
+        if math.isfinite(u_max):
+            ctrl = SaturatedSTTController(syn.tube, u_max=u_max, **kw)
+        else:
+            ctrl = STTController(syn.tube, **kw)
+        if continuous:
+            ctrl.name = f"{ctrl.name}, ideal (continuous time)"
+        ctrl.sampled_certificate = _within_input_box(syn.sampled, u_max)  # None in continuous time
+        return ctrl
+
+    return factory
+
+
+def _within_input_box(cert, u_max: float):
+    """The held-loop certificate of the law as run under the input box |u_i| <= u_max.
+
+    The certificate is of the unsaturated law; it carries over only when its proven peak |u_i|
+    stays inside the box (then the saturation never acts). Otherwise the saturated loop is not
+    what was certified, and the certificate says so.
+    """
+    if cert is None or not cert.certified or not math.isfinite(u_max):
+        return cert
+    peak = max(cert.u_peak)
+    if peak <= u_max:
+        return cert
+    i = int(np.argmax(cert.u_peak))
+    reason = (
+        f"the certified law needs |u{i + 1}| up to {peak:.3g} > u_max = {u_max:g}; "
+        "the saturated loop is not certified"
+    )
+    return dataclasses.replace(cert, status="not certified", reason=reason)
+
+
+for _kind in _STT_KINDS:
+    register_method(
+        f"stt-{_kind}",
+        _stt_factory(_kind, False),
+        description=f"STT controller on the {_kind} tube, sampled (ZOH) at the control period",
+        saturates=True,
+    )
+for _kind in _STT_KINDS:
+    register_method(
+        f"stt-{_kind}-ideal",
+        _stt_factory(_kind, True),
+        description=f"STT controller on the {_kind} tube in continuous time (ideal: infinite rate)",
+        continuous=True,
+        saturates=True,
+    )

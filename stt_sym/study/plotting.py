@@ -1,0 +1,229 @@
+"""Figures a control engineer expects: the plane, the tube per dimension, the input norm.
+
+All functions take results and return a matplotlib Figure (Agg backend, no display needed).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt
+import numpy as np
+from matplotlib.patches import Rectangle
+
+from stt_sym.sim.simulate import SimulationResult
+from stt_sym.task.spec import Spec
+
+__all__ = [
+    "draw_dimension",
+    "draw_input_norms",
+    "draw_sets",
+    "draw_trajectories",
+    "draw_tube_boxes",
+    "plot_dimensions",
+    "plot_input_norms",
+    "plot_plane",
+    "save",
+]
+
+COLORS = ("tab:blue", "tab:orange", "tab:green", "tab:purple", "tab:brown", "tab:pink", "tab:gray")
+#: Colours of the tube projections when several tubes are drawn on one plane.
+TUBE_COLORS = ("tab:cyan", "tab:olive", "tab:red")
+
+
+def _finite_box(lo, hi, limits):
+    lo = [max(a, limits[i][0]) for i, a in enumerate(lo)]
+    hi = [min(b, limits[i][1]) for i, b in enumerate(hi)]
+    return lo, hi
+
+
+def draw_sets(ax, spec: Spec, dims=(0, 1)):
+    i, j = dims
+    xs = [spec.initial.lo[i], spec.initial.hi[i], spec.target.lo[i], spec.target.hi[i]]
+    ys = [spec.initial.lo[j], spec.initial.hi[j], spec.target.lo[j], spec.target.hi[j]]
+    for u in spec.unsafe:
+        xs += [v for v in (u.lo[i], u.hi[i]) if np.isfinite(v)]
+        ys += [v for v in (u.lo[j], u.hi[j]) if np.isfinite(v)]
+    pad = 0.08 * max(max(xs) - min(xs), max(ys) - min(ys))
+    limits = [(min(xs) - pad, max(xs) + pad), (min(ys) - pad, max(ys) + pad)]
+    for box, color, label in ((spec.initial, "tab:blue", "S"), (spec.target, "tab:green", "T")):
+        ax.add_patch(
+            Rectangle(
+                (box.lo[i], box.lo[j]),
+                box.hi[i] - box.lo[i],
+                box.hi[j] - box.lo[j],
+                fc=color,
+                ec=color,
+                alpha=0.35,
+                label=label,
+                zorder=1,
+            )
+        )
+    for k, u in enumerate(spec.unsafe):
+        lo, hi = _finite_box((u.lo[i], u.lo[j]), (u.hi[i], u.hi[j]), limits)
+        ax.add_patch(
+            Rectangle(
+                lo,
+                hi[0] - lo[0],
+                hi[1] - lo[1],
+                fc="tab:red",
+                ec="darkred",
+                alpha=0.6,
+                label="U" if k == 0 else None,
+                zorder=1,
+            )
+        )
+        ax.annotate(
+            f"U{k + 1}",
+            (0.5 * (lo[0] + hi[0]), 0.5 * (lo[1] + hi[1])),
+            ha="center",
+            va="center",
+            fontsize=8,
+            color="white",
+            zorder=5,
+        )
+    ax.set_xlim(*limits[0])
+    ax.set_ylim(*limits[1])
+    ax.set_aspect("equal")
+    ax.set_xlabel(f"x{i + 1} [m]")
+    ax.set_ylabel(f"x{j + 1} [m]")
+    ax.grid(alpha=0.3)
+
+
+def draw_tube_boxes(
+    ax, spec: Spec, result: SimulationResult, *, n_boxes: int = 70, color="tab:cyan", label: str | None = None
+):
+    """Projections of Γ(t) on the plane at ``n_boxes`` instants of [0, t_c]."""
+    tr = result.trajectory
+    if tr.gamma_l is None:
+        return
+    m = tr.t <= spec.t_c
+    idx = np.linspace(0, np.flatnonzero(m)[-1], n_boxes).astype(int)
+    for n, k in enumerate(idx):
+        lo, up = tr.gamma_l[k], tr.gamma_u[k]
+        ax.add_patch(
+            Rectangle(
+                (lo[0], lo[1]),
+                up[0] - lo[0],
+                up[1] - lo[1],
+                fill=False,
+                ec=color,
+                lw=0.6,
+                alpha=0.8,
+                label=(label or f"tube Γ(t), {result.method}") if n == 0 else None,
+                zorder=2,
+            )
+        )
+
+
+def draw_trajectories(ax, results: Sequence[SimulationResult]):
+    for k, r in enumerate(results):
+        x = r.trajectory.x
+        color = "black" if len(results) == 1 else COLORS[k % len(COLORS)]
+        ax.plot(x[:, 0], x[:, 1], color=color, lw=1.4, label=r.method, zorder=4)
+        ax.plot(x[0, 0], x[0, 1], "o", color=color, ms=4, zorder=4)
+
+
+def draw_dimension(ax, spec: Spec, result: SimulationResult, i: int, *, legend: bool = True):
+    """γ_L,i, γ_U,i and x_i versus time, with the obstacles' and the target's projections."""
+    tr = result.trajectory
+    if tr.gamma_l is not None:
+        ax.fill_between(
+            tr.t, tr.gamma_l[:, i], tr.gamma_u[:, i], color="tab:cyan", alpha=0.35, label="tube [γ_L, γ_U]"
+        )
+        ax.plot(tr.t, tr.gamma_l[:, i], color="tab:blue", lw=0.8)
+        ax.plot(tr.t, tr.gamma_u[:, i], color="tab:blue", lw=0.8)
+    for k, u in enumerate(spec.unsafe):
+        if np.isfinite(u.lo[i]) and np.isfinite(u.hi[i]):
+            ax.axhspan(
+                u.lo[i],
+                u.hi[i],
+                color="tab:red",
+                alpha=0.12,
+                label="obstacle projections" if k == 0 else None,
+            )
+    ax.axhspan(spec.target.lo[i], spec.target.hi[i], color="tab:green", alpha=0.2, label="T")
+    ax.plot(tr.t, tr.x[:, i], color="black", lw=1.2, label=f"x{i + 1}(t)")
+    ax.axvline(spec.t_c, color="gray", ls="--", lw=0.8)
+    ax.set_ylabel(f"x{i + 1}")
+    ax.grid(alpha=0.3)
+    if legend:
+        ax.legend(loc="upper left", fontsize=7, ncol=2)
+
+
+def draw_input_norms(ax, spec: Spec, results: Sequence[SimulationResult], *, log: bool = True):
+    """‖u(t)‖ of every result on one axis."""
+    for k, r in enumerate(results):
+        un = np.linalg.norm(r.trajectory.u, axis=1)
+        ax.plot(
+            r.trajectory.t,
+            un,
+            color=COLORS[k % len(COLORS)],
+            lw=1.0,
+            label=f"{r.method} (∫‖u‖²dt = {r.metrics.effort_l2:.3g})",
+        )
+    ax.axvline(spec.t_c, color="gray", ls="--", lw=0.8)
+    if log:
+        ax.set_yscale("log")
+        norms = [np.linalg.norm(r.trajectory.u, axis=1) for r in results]
+        finite = [n[np.isfinite(n)] for n in norms]
+        peak = max((float(n.max()) for n in finite if n.size), default=1.0)
+        ax.set_ylim(bottom=max(peak, 1e-12) * 1e-4)  # the tail below is the exact decay to rest
+    ax.set_xlabel("t [s]")
+    ax.set_ylabel("‖u(t)‖")
+    ax.grid(alpha=0.3, which="both")
+    ax.legend(fontsize=8)
+
+
+def plot_plane(
+    spec: Spec,
+    results: Sequence[SimulationResult],
+    *,
+    tube_of: int | Sequence[int] | None = 0,
+    title: str | None = None,
+    n_boxes: int = 70,
+):
+    """Plane (x1, x2) with S, T, U, trajectories and the projection of one or several results' tubes."""
+    fig, ax = plt.subplots(figsize=(7, 5.2), constrained_layout=True)
+    draw_sets(ax, spec)
+    which = [] if tube_of is None else [tube_of] if isinstance(tube_of, int) else list(tube_of)
+    for m, k in enumerate(which):
+        draw_tube_boxes(ax, spec, results[k], n_boxes=n_boxes, color=TUBE_COLORS[m % len(TUBE_COLORS)])
+    draw_trajectories(ax, results)
+    ax.legend(loc="upper left", fontsize=8, framealpha=0.9)
+    ax.set_title(title or f"{spec.name}: trajectories, t_c = {spec.t_c:g} s")
+    return fig
+
+
+def plot_dimensions(spec: Spec, result: SimulationResult, *, dims: Sequence[int] | None = None):
+    """γ_L, γ_U and x_i versus time, one panel per dimension."""
+    dims = list(range(spec.n)) if dims is None else list(dims)
+    fig, axes = plt.subplots(len(dims), 1, figsize=(8, 2.3 * len(dims)), sharex=True, constrained_layout=True)
+    axes = np.atleast_1d(axes)
+    for k, (ax, i) in enumerate(zip(axes, dims)):
+        draw_dimension(ax, spec, result, i, legend=k == 0)
+    axes[0].set_title(f"{result.method}: tube and state per dimension (dashed: t_c)")
+    axes[-1].set_xlabel("t [s]")
+    return fig
+
+
+def plot_input_norms(spec: Spec, results: Sequence[SimulationResult], *, log: bool = True):
+    """‖u(t)‖ of every result on one axis."""
+    fig, ax = plt.subplots(figsize=(8, 3.6), constrained_layout=True)
+    draw_input_norms(ax, spec, results, log=log)
+    ax.set_title("control input norm")
+    return fig
+
+
+def save(fig, path_stem, *, formats=("png",)) -> list[str]:
+    """Save in each of ``formats`` (and close); returns the paths written."""
+    paths = []
+    for fmt in formats:
+        path = f"{path_stem}.{fmt}"
+        fig.savefig(path, dpi=130)
+        paths.append(path)
+    plt.close(fig)
+    return paths

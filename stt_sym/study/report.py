@@ -1,0 +1,297 @@
+"""One row schema for every closed-loop run, and one writer for Markdown, CSV and JSON.
+
+The demo (``stt-sym demo``), the study (``stt-sym compare``) and the paper table (``python -m
+paper``) all produce :class:`Row` records and write them with :func:`write_table`; summaries of a
+study are plain dicts written by the same functions. A table is a selection of :class:`Column`
+(key, header, format); JSON always holds every key of every record.
+
+Conventions of the schema:
+
+* ``control_period_s`` is the ZOH period every method is sampled at; ``0.0`` marks a run in
+  continuous time (the "ideal" STT rows, labelled so);
+* ``u_max`` is the componentwise input box |u_i| ≤ u_max applied to every method alike (``inf``:
+  none; JSON writes non-finite numbers as ``null``);
+* ``effort_l2`` = ∫_0^{t_c} ‖u‖² dt and ``w_energy`` = ∫_0^{t_c} ‖w‖² dt of the disturbance
+  realisation, both on the output grid; ``effort_bound`` is the per-x0 lower bound L*²/t_c of the
+  nominal task (None when no bound applies) and ``effort_ratio`` = ``effort_l2 / effort_bound``.
+  Under a disturbance the bound is not a bound of the disturbed effort (w moves x too), which is
+  why ``w_energy`` is reported beside it;
+* ``saturated_fraction`` is the fraction of control ticks with some |u_i| at u_max;
+* ``between_samples``: "proven", "violated" or "undecided" (:mod:`stt_sym.verify.intersample`); a run is
+  ``satisfied`` only when proven between its samples;
+* ``held_certificate``: for a sampled STT row, the status of the sampled-data certificate of the
+  law it ran (:func:`stt_sym.verify.sampled.certify_sampled` at the row's period and w̄: "certified",
+  "not certified" or "refused"); None for the baselines and the continuous-time rows. It comes
+  with the synthesis, so it costs a study nothing extra.
+"""
+
+from __future__ import annotations
+
+import csv
+import dataclasses
+import io
+import json
+import math
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+__all__ = [
+    "DEMO_COLUMNS",
+    "PAPER_COLUMNS",
+    "ROW_COLUMNS",
+    "SUMMARY_COLUMNS",
+    "TIMING_FIELDS",
+    "Column",
+    "Row",
+    "json_safe",
+    "to_csv",
+    "to_markdown",
+    "write_json",
+    "write_table",
+]
+
+#: Row fields that depend on the machine's load, excluded when two executions are compared.
+TIMING_FIELDS = ("decision_time_median_us", "decision_time_p99_us", "wall_time_s")
+
+
+@dataclass(frozen=True)
+class Row:
+    """Outcome of one run of one method (module docstring for the conventions)."""
+
+    method: str
+    label: str
+    case: str
+    seed: int | None
+    x0: tuple[float, ...]
+    control_period_s: float
+    bound: float
+    u_max: float
+    gain_error: float
+    drift: float
+    disturbance: dict
+    satisfied: bool
+    reached: bool
+    reach_time: float | None
+    stayed: bool
+    collided: bool
+    between_samples: str
+    min_clearance: float
+    max_abs_e: float | None
+    inside_tube: bool | None
+    deadlock: bool
+    late: bool
+    effort_l2: float
+    effort_bound: float | None
+    effort_ratio: float | None
+    w_energy: float
+    peak_u: float
+    saturated_fraction: float
+    decisions: int
+    decision_time_median_us: float | None
+    decision_time_p99_us: float | None
+    wall_time_s: float
+    certified: bool | None = None
+    held_certificate: str | None = None
+    settings: dict = field(default_factory=dict)
+    notes: tuple[str, ...] = ()
+
+    def to_dict(self) -> dict:
+        out = dataclasses.asdict(self)
+        out["x0"] = list(self.x0)
+        out["notes"] = list(self.notes)
+        return out
+
+
+@dataclass(frozen=True)
+class Column:
+    """A table column: record key, header and number format (``"pct"``: a fraction as percent)."""
+
+    key: str
+    header: str
+    fmt: str = ".3g"
+
+
+#: One row per run (the study's results table).
+ROW_COLUMNS = (
+    Column("method", "method"),
+    Column("label", "label"),
+    Column("seed", "seed"),
+    Column("control_period_s", "period [s]"),
+    Column("bound", "w̄"),
+    Column("u_max", "u_max"),
+    Column("satisfied", "satisfied"),
+    Column("reach_time", "reach time [s]"),
+    Column("collided", "collided"),
+    Column("between_samples", "between samples"),
+    Column("min_clearance", "min clearance"),
+    Column("max_abs_e", "max abs e"),
+    Column("held_certificate", "held-loop certificate"),
+    Column("effort_l2", "∫‖u‖²dt"),
+    Column("effort_bound", "L*²/t_c"),
+    Column("effort_ratio", "÷ bound"),
+    Column("w_energy", "∫‖w‖²dt"),
+    Column("peak_u", "peak ‖u‖"),
+    Column("saturated_fraction", "saturated", "pct"),
+    Column("decision_time_median_us", "decision median [µs]"),
+    Column("decision_time_p99_us", "decision p99 [µs]"),
+)
+#: The demo: every STT variant, sampled at the control period and ideal, nominal and disturbed.
+DEMO_COLUMNS = (
+    Column("case", "case"),
+    Column("label", "method"),
+    Column("control_period_s", "period [s]"),
+    Column("satisfied", "satisfied"),
+    Column("reach_time", "reach time [s]"),
+    Column("min_clearance", "min clearance"),
+    Column("max_abs_e", "max abs e"),
+    Column("effort_l2", "∫‖u‖²dt"),
+    Column("effort_ratio", "÷ L*²/t_c"),
+    Column("w_energy", "∫‖w‖²dt"),
+    Column("peak_u", "peak ‖u‖"),
+    Column("certified", "certified (tube; sampled rows: and the held loop)"),
+    Column("decision_time_median_us", "decision [µs]"),
+)
+#: The paper's results table.
+PAPER_COLUMNS = (
+    Column("case", "case"),
+    Column("label", "method"),
+    Column("control_period_s", "period [s]"),
+    Column("satisfied", "satisfied"),
+    Column("reach_time", "reach time [s]"),
+    Column("collided", "collided"),
+    Column("min_clearance", "min clearance [m]"),
+    Column("effort_l2", "∫‖u‖²dt"),
+    Column("effort_bound", "L*²/t_c"),
+    Column("effort_ratio", "÷ bound"),
+    Column("w_energy", "∫‖w‖²dt"),
+    Column("peak_u", "peak ‖u‖"),
+    Column("decision_time_median_us", "decision median [µs]"),
+    Column("decision_time_p99_us", "decision p99 [µs]"),
+    Column("notes", "notes"),
+)
+#: One line per method and sweep point (see :func:`stt_sym.study.engine.summarise`).
+SUMMARY_COLUMNS = (
+    Column("label", "method"),
+    Column("control_period_s", "period [s]"),
+    Column("bound", "w̄"),
+    Column("u_max", "u_max"),
+    Column("runs", "runs"),
+    Column("success_rate", "success", "pct"),
+    Column("wilson_lo", "95% lo", "pct"),
+    Column("wilson_hi", "95% hi", "pct"),
+    Column("collisions", "collisions"),
+    Column("held_certified", "held loop certified"),
+    Column("undecided", "undecided"),
+    Column("deadlocks", "deadlocks"),
+    Column("late_or_missed", "late/missed"),
+    Column("effort_median", "effort median"),
+    Column("effort_ratio_median", "÷ L*²/t_c median"),
+    Column("w_energy_median", "∫‖w‖² median"),
+    Column("peak_u_mean", "peak ‖u‖ mean"),
+    Column("saturated_fraction_mean", "saturated", "pct"),
+    Column("min_clearance_min", "min clearance"),
+    Column("decision_time_median_us", "decision median [µs]"),
+    Column("decision_time_p99_us", "decision p99 [µs]"),
+    Column("wall_time_per_run_s", "wall per run [s]"),
+)
+
+
+def _record(r: Row | Mapping) -> Mapping:
+    return r.to_dict() if isinstance(r, Row) else r
+
+
+def format_value(v: Any, fmt: str = ".3g") -> str:
+    """A cell: – for None, yes/no for booleans, ``fmt`` for numbers, ``; ``-joined sequences."""
+    if v is None:
+        return "–"
+    if isinstance(v, bool):
+        return "yes" if v else "no"
+    if isinstance(v, (int, float)) and not isinstance(v, bool):
+        if isinstance(v, float) and not math.isfinite(v):
+            return "inf" if v > 0 else ("-inf" if v < 0 else "nan")
+        if fmt == "pct":
+            return f"{100 * v:.1f}%"
+        if isinstance(v, int):
+            return str(v)
+        return format(v, fmt) if abs(v) < 1e5 else format(v, ".3e")
+    if isinstance(v, (list, tuple)):
+        return "; ".join(format_value(x, fmt) for x in v)
+    if isinstance(v, dict):
+        return json.dumps(json_safe(v), sort_keys=True)
+    return str(v)
+
+
+def to_markdown(records: Sequence[Row | Mapping], columns: Sequence[Column]) -> str:
+    """A Markdown table of ``records`` with ``columns`` (``|`` in cells escaped)."""
+    lines = ["| " + " | ".join(c.header for c in columns) + " |", "|" + "---|" * len(columns)]
+    for r in map(_record, records):
+        cells = (format_value(r.get(c.key), c.fmt).replace("|", "\\|") for c in columns)
+        lines.append("| " + " | ".join(cells) + " |")
+    return "\n".join(lines) + "\n"
+
+
+def to_csv(records: Sequence[Row | Mapping], columns: Sequence[Column] | None = None) -> str:
+    """CSV with one column per key (all keys of the first record if ``columns`` is None).
+
+    Numbers are written in full precision (``repr``), sequences and dicts as JSON.
+    """
+    recs = [_record(r) for r in records]
+    keys = [c.key for c in columns] if columns is not None else list(recs[0]) if recs else []
+    buf = io.StringIO()
+    w = csv.writer(buf, lineterminator="\n")
+    w.writerow(keys)
+    for r in recs:
+        w.writerow(
+            [
+                json.dumps(json_safe(v)) if isinstance(v, (list, tuple, dict)) else ("" if v is None else v)
+                for v in (r.get(k) for k in keys)
+            ]
+        )
+    return buf.getvalue()
+
+
+def json_safe(obj):
+    """JSON-ready copy: non-finite floats → None, numpy scalars → Python, tuples → lists."""
+    if isinstance(obj, float):
+        return obj if math.isfinite(obj) else None
+    if isinstance(obj, Row):
+        return json_safe(obj.to_dict())
+    if isinstance(obj, Mapping):
+        return {k: json_safe(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [json_safe(v) for v in obj]
+    if hasattr(obj, "item") and not isinstance(obj, (str, bytes)):
+        return json_safe(obj.item())
+    return obj
+
+
+def write_json(path: Path, data) -> None:
+    """Write ``data`` as indented, strict JSON (see :func:`json_safe`)."""
+    Path(path).write_text(json.dumps(json_safe(data), indent=2, allow_nan=False) + "\n")
+
+
+def write_table(
+    records: Sequence[Row | Mapping],
+    folder: Path,
+    stem: str,
+    columns: Sequence[Column],
+    *,
+    formats: Sequence[str] = ("md", "csv", "json"),
+) -> list[Path]:
+    """``stem.md`` (``columns``), ``stem.csv`` (every key) and ``stem.json`` (every key) in ``folder``."""
+    folder = Path(folder)
+    written = []
+    for fmt in formats:
+        path = folder / f"{stem}.{fmt}"
+        if fmt == "md":
+            path.write_text(to_markdown(records, columns))
+        elif fmt == "csv":
+            path.write_text(to_csv(records))
+        elif fmt == "json":
+            write_json(path, [_record(r) for r in records])
+        else:
+            raise ValueError(f"format={fmt!r}: expected md, csv or json")
+        written.append(path)
+    return written

@@ -1,0 +1,289 @@
+"""Route search: the plan and the tube of a task, kept only once the sound certifier agrees.
+
+The planner (:mod:`stt_sym.plan.detours`) and the minimum-effort program
+(:mod:`stt_sym.tubes.optimal`) propose candidates in pure numbers; this layer sits above the
+certifier (:mod:`stt_sym.verify.certify`) and decides between them:
+
+* :func:`plan_for` — the first detour plan, best first, whose combined closed-form tube is clear of
+  every obstacle on the search grid *and* certified (the grid can step over a fast bend);
+* :func:`route_alternatives` — the plan, then every distinct plan with forced sides;
+* :func:`optimal_tube` — the minimum-effort tube: the shortest centre path, then the planner's
+  certified routes, each solved as a QP and certified; the cheapest certified one is kept;
+* :func:`build_tube` — the tube of a kind on a plan (the one factory of the library).
+
+Everything here is a pure function of (spec, rule, system) and options, so results are memoised
+per process by value, in bounded caches.
+"""
+
+from __future__ import annotations
+
+import itertools
+import sys
+import time
+from collections import OrderedDict
+from collections.abc import Callable
+
+import numpy as np
+
+from stt_sym.errors import PlanError, SpecError
+from stt_sym.plan.detours import Plan, detour_candidates
+from stt_sym.task.spec import TUBE_KINDS, Spec
+from stt_sym.task.systems import ControlAffineSystem, system_for
+from stt_sym.tubes import ClosedFormTube, Tube, detour_tube
+from stt_sym.tubes.optimal import (
+    CentreSpline,
+    OptimalTube,
+    fit_centre,
+    required_speed,
+    route_guess,
+    shortest_route,
+)
+from stt_sym.verify.certify import certify
+
+__all__ = ["build_tube", "optimal_tube", "plan_for", "route_alternatives"]
+
+
+class _Memo:
+    """A bounded least-recently-used cache keyed by value."""
+
+    def __init__(self, size: int):
+        self.size = size
+        self._d: OrderedDict = OrderedDict()
+
+    def get(self, key):
+        if key in self._d:
+            self._d.move_to_end(key)
+            return self._d[key]
+        return None
+
+    def put(self, key, value) -> None:
+        self._d[key] = value
+        self._d.move_to_end(key)
+        while len(self._d) > self.size:
+            self._d.popitem(last=False)
+
+    def clear(self) -> None:
+        self._d.clear()
+
+
+#: Plans already made in this process, by (spec, rule, system): a plan is a pure function of them
+#: and immutable, and a study asks for the same task's plan once per method.
+_PLANS = _Memo(256)
+#: Minimum-effort centres and their certificates, by (spec, rule, system, segments).
+_OPTIMAL = _Memo(16)
+
+
+def plan_for(
+    spec: Spec, *, rule: str | None = None, system: ControlAffineSystem | None = None, cache: bool = True
+) -> Plan:
+    """Plan the detours of a task (docs/design.md §2.3–2.6), memoised per process (``cache``).
+
+    Parameters
+    ----------
+    spec : Spec
+    rule : {"safe", "paper"}, optional
+        Overrides ``spec.tube.rule``.
+    system : ControlAffineSystem, optional
+        The plant (default: the task's built-in model); its region of Assumption 2 bounds the
+        sets and every detour level. The plan carries it to every later stage.
+    cache : bool
+        Reuse the plan of an earlier call with the same (spec, rule, system) in this process
+        (False: plan afresh, e.g. to time the planner).
+
+    Raises
+    ------
+    SpecError
+        When S or T leaves the model's region of Assumption 2, or the dimensions differ.
+    PlanError
+        When Assumption 3 fails (no dimension of Ŝ or T̂ clear of every obstacle), no eligible
+        dimension exists for an obstacle, or no combination of detours keeps the tube clear.
+    """
+    rule = rule or spec.tube.rule
+    system = system or system_for(spec)
+    key = (spec, rule, system)
+    plan = _PLANS.get(key) if cache else None
+    if plan is None:
+        plan = _search_plan(spec, rule, system)
+        if cache:
+            _PLANS.put(key, plan)
+    return plan
+
+
+def _search_plan(spec: Spec, rule: str, system: ControlAffineSystem) -> Plan:
+    failures: list[PlanError] = []
+    best_gap = -np.inf
+    for candidate, hit in detour_candidates(spec, rule, system, failures):
+        best_gap = max(best_gap, candidate.clearance)
+        if rule == "paper":
+            return candidate  # the paper's rule, reproduced as stated (it is not certified)
+        if not hit:
+            # The search grid can step over a fast bend: the sound certifier decides.
+            hit = _uncertified_obstacles(candidate)
+            if not hit:
+                return candidate
+        failures.append(
+            PlanError(
+                "no combination of detours keeps the tube clear of "
+                + ", ".join(f"U{j + 1}" for j in hit)
+                + f" (best clearance {best_gap:.3g}); expected obstacles the tube can pass one at a time"
+            )
+        )
+    raise failures[-1] if failures else PlanError("no avoidance plan found")
+
+
+def _uncertified_obstacles(plan: Plan) -> list[int]:
+    """Obstacles the combined closed-form tube of ``plan`` is not proven to avoid ([] if none)."""
+    cert = certify(ClosedFormTube(plan), system=plan.system)
+    if cert.certified:
+        return []
+    hit = [int(k[1:]) - 1 for k in cert.extras.get("intersected", {})]
+    return hit or list(range(len(plan.spec.unsafe)))
+
+
+def route_alternatives(spec: Spec, plan: Plan, *, system: ControlAffineSystem | None = None):
+    """Yield (label, plan): ``plan``, then every distinct plan that forces the side of each
+    obstacle it detours (L or U; the planner still picks the dimension). Lazy: an alternative is
+    planned only when asked for, and plans that find no certified route are skipped."""
+    yield "planner's route", plan
+    system = system or plan.system
+    detoured = sorted({j for d in plan.detours for j in d.obstacles})
+
+    def key(p):
+        return tuple((d.dim, d.side, d.obstacles) for d in p.detours)
+
+    seen = {key(plan)}
+    for sides in itertools.product("LU", repeat=len(detoured)):
+        forced = ["auto"] * len(spec.unsafe)
+        for j, side in zip(detoured, sides):
+            forced[j] = side
+        try:
+            other = plan_for(spec.with_options(sides=tuple(forced)), rule=plan.rule, system=system)
+        except PlanError:
+            continue
+        if key(other) not in seen:
+            seen.add(key(other))
+            yield ", ".join(f"U{j + 1}:{side}" for j, side in zip(detoured, sides)), other
+
+
+# --- the minimum-effort tube -------------------------------------------------------------------
+
+
+def _planner_routes(plan: Plan):
+    """Centres of the planner's certified closed-form routes (the plan, then every forced side)."""
+
+    def centre(p):
+        smp = ClosedFormTube(p).sample(np.linspace(0.0, p.spec.t_c, 801))
+        return 0.5 * (smp.lower + smp.upper)
+
+    # Lazily: each alternative is planned only when the routes before it failed.
+    for label, p in route_alternatives(plan.spec, plan):
+        yield label, centre(p)
+
+
+def optimal_tube(
+    plan: Plan,
+    *,
+    segments: int | None = None,
+    warm_start: OptimalTube | CentreSpline | None = None,
+    progress: Callable[[str], None] | None = None,
+    use_cache: bool = True,
+) -> OptimalTube:
+    """Synthesise and certify the minimum-effort tube of a plan's task (:mod:`stt_sym.tubes.optimal`).
+
+    Parameters
+    ----------
+    plan : Plan
+        The task's avoidance plan: its width, its system and, as fallback routes, its detours.
+    segments : int, optional
+        Spline segments K (default: from the route length).
+    warm_start : OptimalTube or CentreSpline, optional
+        A previous solution (e.g. of a slightly changed task): tried first as the initial guess.
+    progress : callable(str), optional
+        Receives one line per candidate route when the search goes beyond the first; by default
+        such lines go to stderr once the search has taken more than a second.
+    use_cache : bool
+        Reuse the result of an identical earlier call (same spec, rule, system and segments); the
+        synthesis is deterministic, so the cached tube is the one a fresh call would build.
+
+    Raises
+    ------
+    PlanError
+        When no candidate is certified: one line with why each route failed (the QP's status,
+        or the certificate's failed conditions and the obstacles they name), or when
+        ``tube.max_speed`` is too low to reach T̂ by t_c at all.
+    """
+    spec = plan.spec
+    key = (spec, plan.rule, plan.system, segments)
+    if use_cache and warm_start is None:
+        hit = _OPTIMAL.get(key)
+        if hit is not None:
+            centre, cert = hit
+            return OptimalTube(plan, centre, cert)
+    need = required_speed(plan)
+    if need > spec.tube.max_speed:
+        raise PlanError(
+            f"tube.max_speed={spec.tube.max_speed:g}: the optimal tube cannot reach T̂ by t_c={spec.t_c:g} s; "
+            f"expected at least {need:.4g} (the largest distance per dimension over t_c)"
+        )
+    t0 = time.perf_counter()
+
+    def say(msg):
+        if progress is not None:
+            progress(msg)
+        elif time.perf_counter() - t0 > 1.0:
+            print(f"optimal tube: {msg}", file=sys.stderr)
+
+    failures: list[str] = []
+
+    def candidates():
+        if warm_start is not None:
+            c = warm_start.centre if isinstance(warm_start, OptimalTube) else warm_start
+            yield "warm start", c.points.shape[0] - 3, c.points
+        route, why = shortest_route(plan)
+        if why is not None:
+            failures.append(why)
+        if route is not None:
+            yield "shortest centre path", *route_guess(spec, route, segments)
+        for label, centre in _planner_routes(plan):
+            yield label, *route_guess(spec, centre, segments)
+
+    best = None
+    for k, (label, K, Q0) in enumerate(candidates()):
+        if k:
+            say(f"route {k + 1} ({label})")
+        centre, status = fit_centre(plan, K, Q0, label)
+        if centre is None:
+            failures.append(f"{label}: QP {status}")
+            continue
+        cert = certify(OptimalTube(plan, centre), system=plan.system)
+        if not cert.certified:
+            bad = [c for c in cert.conditions if not c.holds]
+            failures.append(f"{label}: " + "; ".join(f"{c.name} {c.detail}".strip() for c in bad))
+            continue
+        if best is None or centre.effort < best[0].effort:
+            best = (centre, cert)
+        if label in ("warm start", "shortest centre path"):
+            break  # certified on the cheapest route (or the caller's): no other route can beat it
+    if best is None:
+        raise PlanError(
+            "tube.kind='optimal': no certified minimum-effort tube ("
+            + " | ".join(failures or ["no route found"])
+            + "); expected a task whose obstacles leave room for the tube"
+        )
+    if use_cache:
+        _OPTIMAL.put(key, best)
+    return OptimalTube(plan, *best)
+
+
+def build_tube(plan: Plan, kind: str | None = None, *, mode: str | None = None) -> Tube:
+    """The tube of ``kind`` (default: the spec's) on an avoidance plan.
+
+    The detour tubes (smooth, closed-form, circumvent) follow from the plan directly; the
+    minimum-effort tube is searched and certified (:func:`optimal_tube`).
+    """
+    kind = kind or plan.spec.tube.kind
+    if kind == "optimal":
+        return optimal_tube(plan)
+    if kind not in TUBE_KINDS:
+        raise SpecError(f"tube.kind={kind!r}: expected one of {', '.join(map(repr, TUBE_KINDS))}")
+    return detour_tube(plan, kind, mode=mode)

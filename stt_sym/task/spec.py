@@ -1,0 +1,587 @@
+"""Task specifications: boxes, the RAS task and its settings, loaded from TOML.
+
+A :class:`Spec` is the single input of the pipeline (spec → plan → tube → controller → simulation /
+C code). It is a frozen value object that validates itself on construction, so every later stage can
+assume a well-formed task. All validation errors are :class:`~stt_sym.errors.SpecError` with a
+one-line message naming the field.
+"""
+
+from __future__ import annotations
+
+import difflib
+import math
+import tomllib
+from dataclasses import dataclass, field, fields, replace
+from importlib import resources
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from stt_sym.errors import SpecError
+
+__all__ = [
+    "Box",
+    "ControllerSettings",
+    "DisturbanceSettings",
+    "SimulationSettings",
+    "Spec",
+    "SystemSettings",
+    "TubeSettings",
+    "builtin_spec_path",
+    "builtin_specs",
+    "load_spec",
+    "spec_from_dict",
+]
+
+TUBE_KINDS = ("smooth", "closed-form", "circumvent", "optimal")
+#: Largest |coordinate| of a finite set bound (beyond it a tube's width has too few bits).
+MAX_COORDINATE = 1e12
+#: Deadlines outside this range [s] are refused (subnormal or astronomically long).
+MIN_T_C, MAX_T_C = 1e-6, 1e9
+#: A tube narrower than this times (1 + the largest |coordinate| of S, T) is numerically meaningless.
+MIN_RELATIVE_WIDTH = 1e-9
+#: Tube time scales (v, δt, Δ) below this times t_c have no distinct floating-point times.
+MIN_RELATIVE_TIME = 1e-12
+#: Largest gain κ: beyond it u = -κ ξ ε overflows near the tube's boundary.
+MAX_KAPPA = 1e6
+SMOOTH_MODES = ("guarded", "paper")
+DIMENSION_RULES = ("safe", "paper")
+SIDES = ("auto", "L", "U")
+DISTURBANCE_KINDS = ("none", "sinusoidal", "random")
+#: Built-in plant models (built in :mod:`stt_sym.task.systems`; listed here so the spec needs no model).
+SYSTEM_NAMES = ("omni", "integrator", "skewed-integrator", "van-der-pol")
+#: Control laws: the paper's barrier law, its bounded-gain variant, or chosen from the period.
+LAWS = ("auto", "paper", "bounded", "feedforward")
+
+
+def _vector(name: str, value: Any, *, allow_inf: bool) -> tuple[float, ...]:
+    if isinstance(value, (str, bytes)) or not hasattr(value, "__len__"):
+        raise SpecError(f"{name}: expected a list of numbers, got {value!r}")
+    out = []
+    for i, v in enumerate(value):
+        if isinstance(v, bool) or not isinstance(v, (int, float, np.integer, np.floating)):
+            raise SpecError(f"{name} (x{i + 1}): expected a number, got {v!r}")
+        v = float(v)
+        if math.isnan(v):
+            raise SpecError(f"{name} (x{i + 1}): NaN is not a valid bound")
+        if math.isinf(v) and not allow_inf:
+            raise SpecError(f"{name} (x{i + 1})={v}: expected a finite number")
+        if math.isfinite(v) and abs(v) > MAX_COORDINATE:
+            raise SpecError(
+                f"{name} (x{i + 1})={v:g}: expected |value| <= {MAX_COORDINATE:g} (beyond it doubles lose "
+                f"the resolution a tube needs)"
+            )
+        out.append(v)
+    if not out:
+        raise SpecError(f"{name}: expected at least one entry, got an empty list")
+    return tuple(out)
+
+
+def _positive(name: str, value: Any, *, allow_zero: bool = False) -> float:
+    if isinstance(value, bool) or not isinstance(value, (int, float, np.integer, np.floating)):
+        raise SpecError(f"{name}: expected a number, got {value!r}")
+    v = float(value)
+    if not math.isfinite(v) or v < 0 or (v == 0 and not allow_zero):
+        expected = "a finite number >= 0" if allow_zero else "a finite number > 0"
+        raise SpecError(f"{name}={value!r}: expected {expected}")
+    return v
+
+
+def _choice(name: str, value: Any, options: tuple[str, ...]) -> str:
+    if value not in options:
+        near = difflib.get_close_matches(str(value), options, n=1)
+        hint = f" (did you mean {near[0]!r}?)" if near else ""
+        raise SpecError(f"{name}={value!r}: expected one of {', '.join(map(repr, options))}{hint}")
+    return value
+
+
+@dataclass(frozen=True)
+class Box:
+    """Axis-aligned box ``[lo_1, hi_1] × … × [lo_n, hi_n]``.
+
+    Bounds may be ``±inf`` only where ``allow_inf`` (obstacles unbounded in a dimension); they are
+    never NaN, and ``lo_i < hi_i`` strictly (a degenerate box has no interior).
+    """
+
+    lo: tuple[float, ...]
+    hi: tuple[float, ...]
+    name: str = "box"
+    allow_inf: bool = False
+
+    def __post_init__(self) -> None:
+        lo = _vector(f"{self.name}.lo", self.lo, allow_inf=self.allow_inf)
+        hi = _vector(f"{self.name}.hi", self.hi, allow_inf=self.allow_inf)
+        if len(lo) != len(hi):
+            raise SpecError(
+                f"{self.name}: lo has {len(lo)} entries but hi has {len(hi)}; expected equal lengths"
+            )
+        for i, (a, b) in enumerate(zip(lo, hi)):
+            if a > b:
+                raise SpecError(f"{self.name}: lo={a:g} > hi={b:g} in x{i + 1}")
+            if a == b:
+                raise SpecError(f"{self.name}: lo=hi={a:g} in x{i + 1} is a degenerate (empty) box")
+        object.__setattr__(self, "lo", lo)
+        object.__setattr__(self, "hi", hi)
+
+    @property
+    def n(self) -> int:
+        return len(self.lo)
+
+    @property
+    def lo_array(self) -> np.ndarray:
+        return np.array(self.lo)
+
+    @property
+    def hi_array(self) -> np.ndarray:
+        return np.array(self.hi)
+
+    @property
+    def center(self) -> np.ndarray:
+        return 0.5 * (self.lo_array + self.hi_array)
+
+    def contains(self, x: Any, *, strict: bool = False) -> bool:
+        x = np.asarray(x, dtype=float)
+        if strict:
+            return bool(np.all((self.lo_array < x) & (x < self.hi_array)))
+        return bool(np.all((self.lo_array <= x) & (x <= self.hi_array)))
+
+    def intersects(self, other: Box) -> bool:
+        """True when the closed boxes share a point."""
+        return bool(np.all((self.lo_array <= other.hi_array) & (other.lo_array <= self.hi_array)))
+
+
+def _optional_number(name: str, value: Any, *, allow_inf: bool = False) -> float | None:
+    if value is None:
+        return None
+    if isinstance(value, bool) or not isinstance(value, (int, float, np.integer, np.floating)):
+        raise SpecError(f"{name}: expected a number, got {value!r}")
+    v = float(value)
+    if math.isnan(v) or v < 0 or (math.isinf(v) and not allow_inf):
+        raise SpecError(f"{name}={value!r}: expected a finite number >= 0")
+    return v
+
+
+@dataclass(frozen=True)
+class SystemSettings:
+    """Which built-in model the task is posed for, and optionally its stated bounds.
+
+    The stated bounds are what the sampled-data certificate (:mod:`stt_sym.verify.sampled`) may assume of
+    the plant over the whole state space: g_ii ∈ [``g_diag_min``, ``g_diag_max``],
+    |g_ij| ≤ ``g_offdiag_max`` (j ≠ i) and |f_i| ≤ ``drift_max``. Built-in models declare their own
+    (tighter, over each box the tube visits); stating them here replaces those. The controller
+    never uses them.
+    """
+
+    model: str = "omni"
+    g_diag_min: float | None = None
+    g_diag_max: float | None = None
+    g_offdiag_max: float | None = None
+    drift_max: float | None = None
+
+    def __post_init__(self) -> None:
+        _choice("system.model", self.model, SYSTEM_NAMES)
+        for name in ("g_diag_min", "g_diag_max", "g_offdiag_max", "drift_max"):
+            object.__setattr__(self, name, _optional_number(f"system.{name}", getattr(self, name)))
+        lo, hi = self.g_diag_min, self.g_diag_max
+        given = [v is not None for v in (lo, hi, self.g_offdiag_max, self.drift_max)]
+        if any(given) and not (given[0] and given[1]):
+            raise SpecError(
+                "system: declared bounds need both g_diag_min and g_diag_max "
+                "(g_offdiag_max and drift_max default to 0)"
+            )
+        if lo is not None and not 0 < lo <= hi:
+            raise SpecError(
+                f"system.g_diag_min={lo:g}: expected 0 < g_diag_min <= g_diag_max={hi:g} "
+                "(Assumption 2 needs a positive input gain)"
+            )
+
+    def declared_bounds(self) -> tuple[float, float, float, float] | None:
+        """(g_diag_min, g_diag_max, g_offdiag_max, drift_max) if the task states them, else None."""
+        if self.g_diag_min is None:
+            return None
+        return (self.g_diag_min, self.g_diag_max, self.g_offdiag_max or 0.0, self.drift_max or 0.0)
+
+
+@dataclass(frozen=True)
+class TubeSettings:
+    """Tube construction parameters; the paper leaves most of them unstated (paper/NOTES.md).
+
+    Attributes
+    ----------
+    kind : {"smooth", "closed-form", "circumvent", "optimal"}
+    mode : {"guarded", "paper"}
+        Only for ``kind="smooth"``: the paper's adaptive ODE literally, or with the guards of
+        docs/design.md §2.7.
+    rule : {"safe", "paper"}
+        Dimension rule of the avoidance plan (docs/design.md §2.4).
+    delta : float
+        Transition margin Δ [s] before and after each hold (paper: Δ).
+    delta_t : float
+        Buffer δt [s] of the α weights (paper: δt < Δ).
+    v : float
+        Steepness v [s] of s(t) = 0.5 tanh(t/v) (paper: v).
+    d_u : float
+        Clearance d_U kept from every obstacle (paper: d_U^(j)), in state units.
+    target_margin : float
+        Fraction of T's half-width kept as slack: d_T = (1 - target_margin) · half-width.
+    sides : tuple of {"auto", "L", "U"}
+        Forced side per obstacle (empty: all "auto").
+    max_speed : float
+        Bound on every |γ̇_i| [state units/s] kept by ``kind="optimal"`` (inf: none), e.g. to fit
+        a control period.
+    """
+
+    kind: str = "smooth"
+    mode: str = "guarded"
+    rule: str = "safe"
+    delta: float = 4.0
+    delta_t: float = 0.5
+    v: float = 0.1
+    d_u: float = 0.05
+    target_margin: float = 0.1
+    sides: tuple[str, ...] = ()
+    max_speed: float = math.inf
+
+    def __post_init__(self) -> None:
+        _choice("tube.kind", self.kind, TUBE_KINDS)
+        vmax = self.max_speed
+        if isinstance(vmax, bool) or not isinstance(vmax, (int, float, np.integer, np.floating)):
+            raise SpecError(f"tube.max_speed: expected a number, got {vmax!r}")
+        if math.isnan(vmax) or vmax <= 0:
+            raise SpecError(f"tube.max_speed={vmax!r}: expected a number > 0 (inf: no bound)")
+        object.__setattr__(self, "max_speed", float(vmax))
+        _choice("tube.mode", self.mode, SMOOTH_MODES)
+        _choice("tube.rule", self.rule, DIMENSION_RULES)
+        for name in ("delta", "delta_t", "v", "d_u"):
+            object.__setattr__(self, name, _positive(f"tube.{name}", getattr(self, name)))
+        if self.delta_t >= self.delta:
+            raise SpecError(
+                f"tube.delta_t={self.delta_t:g}: expected a value below tube.delta={self.delta:g}"
+            )
+        m = _positive("tube.target_margin", self.target_margin, allow_zero=True)
+        if m >= 1:
+            raise SpecError(f"tube.target_margin={m:g}: expected a fraction in [0, 1)")
+        object.__setattr__(self, "target_margin", m)
+        sides = tuple(self.sides)
+        for j, s in enumerate(sides):
+            _choice(f"tube.sides[{j}]", s, SIDES)
+        object.__setattr__(self, "sides", sides)
+
+
+@dataclass(frozen=True)
+class ControllerSettings:
+    """The control law and its gain; ``e_max`` saturates |e|.
+
+    Attributes
+    ----------
+    kappa : float
+        Gain κ of u = -κ ξ ε (paper eq. (control)) in continuous time.
+    period : float, optional
+        Control period h [s] of a sampled-data (held-input) deployment. When set, the law and its
+        gain are chosen from h and the disturbance bound so that the sampled-data certificate holds
+        (:func:`stt_sym.synthesis.law_design.design_law`), and ``kappa`` is the paper law's first candidate.
+    law : {"auto", "paper", "bounded", "feedforward"}
+        ``paper``: the barrier law; ``bounded``: its bounded-gain variant u_i = -κ r_i sat(e_i);
+        ``feedforward``: the bounded-gain law plus the tube centre's velocity ċ_i; ``auto``: the
+        paper law in continuous time, and with a period the paper law if it certifies, else the
+        certified variant with the smallest invariant level.
+    """
+
+    kappa: float = 1.0
+    e_max: float = 1.0 - 1e-9
+    period: float | None = None
+    law: str = "auto"
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "kappa", _positive("controller.kappa", self.kappa))
+        if self.kappa > MAX_KAPPA:
+            raise SpecError(
+                f"controller.kappa={self.kappa:g}: expected a gain <= {MAX_KAPPA:g} (u overflows beyond)"
+            )
+        e = _positive("controller.e_max", self.e_max)
+        if e >= 1:
+            raise SpecError(f"controller.e_max={e!r}: expected a value in (0, 1)")
+        object.__setattr__(self, "e_max", e)
+        if self.period is not None:
+            object.__setattr__(self, "period", _positive("controller.period", self.period))
+        _choice("controller.law", self.law, LAWS)
+
+
+@dataclass(frozen=True)
+class DisturbanceSettings:
+    """Additive disturbance w(t) with ‖w‖∞ ≤ ``bound`` (see :mod:`stt_sym.task.disturbances`)."""
+
+    kind: str = "none"
+    bound: float = 0.0
+    frequency: float = 0.2
+    seed: int = 0
+
+    def __post_init__(self) -> None:
+        _choice("disturbance.kind", self.kind, DISTURBANCE_KINDS)
+        object.__setattr__(self, "bound", _positive("disturbance.bound", self.bound, allow_zero=True))
+        object.__setattr__(self, "frequency", _positive("disturbance.frequency", self.frequency))
+        if isinstance(self.seed, bool) or not isinstance(self.seed, (int, np.integer)):
+            raise SpecError(f"disturbance.seed={self.seed!r}: expected an integer")
+        if self.kind != "none" and self.bound == 0:
+            raise SpecError(f"disturbance.bound=0 with kind={self.kind!r}: expected a bound > 0")
+
+
+@dataclass(frozen=True)
+class SimulationSettings:
+    """Closed-loop simulation horizon (as a multiple of t_c) and output sampling."""
+
+    horizon: float = 1.1
+    dt: float = 0.02
+
+    def __post_init__(self) -> None:
+        h = _positive("simulation.horizon", self.horizon)
+        if h < 1:
+            raise SpecError(f"simulation.horizon={h:g}: expected a multiple of t_c that is >= 1")
+        object.__setattr__(self, "horizon", h)
+        object.__setattr__(self, "dt", _positive("simulation.dt", self.dt))
+
+
+@dataclass(frozen=True)
+class Spec:
+    """A prescribed-time reach-avoid-stay task (paper Definition 1) and its settings.
+
+    Attributes
+    ----------
+    t_c : float
+        Prescribed completion time [s].
+    initial, target : Box
+        Initial set S and target set T (bounded).
+    unsafe : tuple of Box
+        Obstacles U^(j); a dimension may be unbounded (±inf).
+    x0 : tuple of float
+        Initial state; defaults to the centre of S.
+    """
+
+    t_c: float
+    initial: Box
+    target: Box
+    unsafe: tuple[Box, ...] = ()
+    x0: tuple[float, ...] | None = None
+    system: SystemSettings = field(default_factory=SystemSettings)
+    tube: TubeSettings = field(default_factory=TubeSettings)
+    controller: ControllerSettings = field(default_factory=ControllerSettings)
+    disturbance: DisturbanceSettings = field(default_factory=DisturbanceSettings)
+    simulation: SimulationSettings = field(default_factory=SimulationSettings)
+    name: str = "task"
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "t_c", _positive("t_c", self.t_c))
+        n = self.initial.n
+        if self.target.n != n:
+            raise SpecError(f"target: has {self.target.n} dimensions, initial has {n}")
+        unsafe = tuple(self.unsafe)
+        for j, u in enumerate(unsafe):
+            if u.n != n:
+                raise SpecError(f"U{j + 1}: has {u.n} dimensions, initial has {n}")
+        object.__setattr__(self, "unsafe", unsafe)
+        if self.x0 is None:
+            object.__setattr__(self, "x0", tuple(self.initial.center.tolist()))
+        x0 = _vector("x0", self.x0, allow_inf=False)
+        if len(x0) != n:
+            raise SpecError(f"x0: has {len(x0)} entries, expected {n} (the dimension of initial)")
+        object.__setattr__(self, "x0", x0)
+        for i, (a, v, b) in enumerate(zip(self.initial.lo, x0, self.initial.hi)):
+            if not a < v < b:
+                raise SpecError(
+                    f"x0 (x{i + 1})={v:g}: expected a value strictly inside initial ({a:g}, {b:g})"
+                )
+        for j, u in enumerate(unsafe):
+            if self.initial.intersects(u):
+                raise SpecError(f"U{j + 1}: meets the initial set; expected S and U disjoint")
+            if self.target.intersects(u):
+                raise SpecError(f"U{j + 1}: meets the target set; expected T and U disjoint")
+        if self.tube.sides and len(self.tube.sides) != len(unsafe):
+            raise SpecError(
+                f"tube.sides: has {len(self.tube.sides)} entries, expected one per obstacle ({len(unsafe)})"
+            )
+        # The model's region (Assumption 2) is checked where the system object is known: plan_for.
+        # x0 strictly inside Γ(0) (docs/design.md §2.2): needs d_S,i < w_i.
+        d_s, d_t = self.d_s, self.d_t
+        for i in range(n):
+            w = 2 * min(d_s[i], d_t[i])
+            if not d_s[i] < w:
+                raise SpecError(
+                    f"x0 (x{i + 1})={x0[i]:g}: lies on the boundary of the tube at t=0 (d_S={d_s[i]:g} >= "
+                    f"width {w:g}); expected x0 closer to the centre of initial or a larger target"
+                )
+        self._check_numerics()
+
+    def _check_numerics(self) -> None:
+        """Refuse parameters whose ratios leave the tube without meaning in double precision."""
+        t_c, o = self.t_c, self.tube
+        if not MIN_T_C <= t_c <= MAX_T_C:
+            raise SpecError(f"t_c={t_c:g}: expected a deadline in [{MIN_T_C:g}, {MAX_T_C:g}] s")
+        scale = 1.0 + max(
+            float(np.max(np.abs(np.concatenate([b.lo_array, b.hi_array]))))
+            for b in (self.initial, self.target)
+        )
+        w = self.width
+        for i in range(self.n):
+            if w[i] < MIN_RELATIVE_WIDTH * scale:
+                raise SpecError(
+                    f"x0 (x{i + 1})={self.x0[i]:g}: the tube would be {w[i]:.3g} wide in x{i + 1} (twice the "
+                    f"distance of x0 to the edge of initial or half the width of target), expected at least "
+                    f"{MIN_RELATIVE_WIDTH:g} × (1 + largest |coordinate|) = {MIN_RELATIVE_WIDTH * scale:.3g}"
+                )
+        for name in ("v", "delta_t", "delta"):
+            value = getattr(o, name)
+            if value < MIN_RELATIVE_TIME * t_c:
+                raise SpecError(
+                    f"tube.{name}={value:g}: expected at least {MIN_RELATIVE_TIME:g} × t_c = "
+                    f"{MIN_RELATIVE_TIME * t_c:.3g} s (a shorter ramp has no distinct times at this t_c)"
+                )
+        if self.unsafe and 2 * o.delta >= t_c:
+            raise SpecError(
+                f"tube.delta={o.delta:g}: a detour needs two transitions of Δ inside (0, t_c); "
+                f"expected tube.delta below t_c/2 = {t_c / 2:g} s"
+            )
+        if self.simulation.dt >= t_c:
+            raise SpecError(f"simulation.dt={self.simulation.dt:g}: expected a step below t_c={t_c:g} s")
+
+    @property
+    def n(self) -> int:
+        return self.initial.n
+
+    @property
+    def x0_array(self) -> np.ndarray:
+        return np.array(self.x0)
+
+    @property
+    def d_s(self) -> np.ndarray:
+        """Half-widths d_S of Ŝ, the largest box centred at x0 inside S (paper eq. (initial reg))."""
+        x0 = self.x0_array
+        return np.minimum(x0 - self.initial.lo_array, self.initial.hi_array - x0)
+
+    @property
+    def eta(self) -> np.ndarray:
+        """Reference point η of T̂: the centre of T."""
+        return self.target.center
+
+    @property
+    def d_t(self) -> np.ndarray:
+        """Half-widths d_T of T̂ (T's half-width less ``tube.target_margin``)."""
+        half = 0.5 * (self.target.hi_array - self.target.lo_array)
+        return (1.0 - self.tube.target_margin) * half
+
+    @property
+    def width(self) -> np.ndarray:
+        """Tube width w_i = 2 min(d_S,i, d_T,i) (paper eq. (gamma_add))."""
+        return 2.0 * np.minimum(self.d_s, self.d_t)
+
+    @property
+    def s_hat_lo(self) -> np.ndarray:
+        return self.x0_array - self.d_s
+
+    @property
+    def t_hat_lo(self) -> np.ndarray:
+        return self.eta - self.d_t
+
+    def with_options(self, **tube_options: Any) -> Spec:
+        """A copy with some tube settings replaced (e.g. ``kind="circumvent"``)."""
+        return replace(self, tube=replace(self.tube, **tube_options))
+
+
+# --- TOML --------------------------------------------------------------------------------------
+
+_TOP_KEYS = (
+    "t_c",
+    "x0",
+    "name",
+    "initial",
+    "target",
+    "unsafe",
+    "system",
+    "tube",
+    "controller",
+    "disturbance",
+    "simulation",
+)
+_BOX_KEYS = ("lo", "hi", "name")
+_SECTIONS = {
+    "system": SystemSettings,
+    "tube": TubeSettings,
+    "controller": ControllerSettings,
+    "disturbance": DisturbanceSettings,
+    "simulation": SimulationSettings,
+}
+
+
+def _check_keys(where: str, table: Any, allowed: tuple[str, ...]) -> dict:
+    if not isinstance(table, dict):
+        raise SpecError(f"{where}: expected a table, got {table!r}")
+    for key in table:
+        if key not in allowed:
+            near = difflib.get_close_matches(key, allowed, n=1)
+            hint = f"; did you mean {near[0]!r}?" if near else f"; expected one of {', '.join(allowed)}"
+            label = f"{where}.{key}" if where else key
+            raise SpecError(f"unknown key {label!r}{hint}")
+    return table
+
+
+def _box(where: str, table: Any, *, allow_inf: bool) -> Box:
+    table = _check_keys(where, table, _BOX_KEYS)
+    for key in ("lo", "hi"):
+        if key not in table:
+            raise SpecError(f"{where}.{key}: missing; expected a list of numbers")
+    return Box(table["lo"], table["hi"], name=where, allow_inf=allow_inf)
+
+
+def spec_from_dict(data: dict, *, name: str = "task") -> Spec:
+    """Build a :class:`Spec` from the parsed TOML table (see ``stt_sym/data/paper_case.toml``)."""
+    data = _check_keys("", data, _TOP_KEYS)
+    for key in ("t_c", "initial", "target"):
+        if key not in data:
+            raise SpecError(f"{key}: missing; every task needs t_c, [initial] and [target]")
+    unsafe_tables = data.get("unsafe", [])
+    if not isinstance(unsafe_tables, list):
+        raise SpecError("unsafe: expected an array of tables ([[unsafe]])")
+    kwargs: dict[str, Any] = {}
+    for section, cls in _SECTIONS.items():
+        table = _check_keys(section, data.get(section, {}), tuple(f.name for f in fields(cls)))
+        try:
+            kwargs[section] = cls(**table)
+        except TypeError as exc:  # pragma: no cover - keys are checked above
+            raise SpecError(f"{section}: {exc}") from None
+    return Spec(
+        t_c=data["t_c"],
+        initial=_box("initial", data["initial"], allow_inf=False),
+        target=_box("target", data["target"], allow_inf=False),
+        unsafe=tuple(_box(f"U{j + 1}", u, allow_inf=True) for j, u in enumerate(unsafe_tables)),
+        x0=data.get("x0"),
+        name=str(data.get("name", name)),
+        **kwargs,
+    )
+
+
+def load_spec(path: str | Path) -> Spec:
+    """Load and validate a task file; raises :class:`SpecError` with a one-line message."""
+    path = Path(path)
+    try:
+        text = path.read_text(encoding="utf-8")
+    except FileNotFoundError:
+        raise SpecError(f"{path}: no such file") from None
+    except (OSError, UnicodeDecodeError) as exc:
+        raise SpecError(f"{path}: cannot read ({exc.__class__.__name__})") from None
+    try:
+        data = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as exc:
+        raise SpecError(f"{path}: malformed TOML: {exc}") from None
+    return spec_from_dict(data, name=path.stem)
+
+
+def builtin_specs() -> list[str]:
+    """Names of the task files that ship with the package."""
+    return sorted(p.name[:-5] for p in resources.files("stt_sym.data").iterdir() if p.name.endswith(".toml"))
+
+
+def builtin_spec_path(name: str = "paper_case") -> Path:
+    """Path of a built-in task file (``paper_case`` is the paper's case study)."""
+    names = builtin_specs()
+    _choice("builtin spec", name, tuple(names))
+    return Path(str(resources.files("stt_sym.data") / f"{name}.toml"))

@@ -1,0 +1,347 @@
+"""Control-affine systems ẋ = f(x) + g(x) u + w (paper eq. (sysdyn)).
+
+The controller never sees f or g: they exist here only to *simulate* the plant, to state the
+assumption the guarantee needs (Assumption 2: the symmetric part g_s(x) is uniformly positive
+definite on the region the tube can visit) and to export the model to python-control and C.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass, replace
+from functools import lru_cache
+from typing import TYPE_CHECKING
+
+import casadi as ca
+import numpy as np
+
+from stt_sym.errors import SpecError
+from stt_sym.task.spec import SYSTEM_NAMES
+
+if TYPE_CHECKING:
+    from stt_sym.task.spec import Spec
+
+__all__ = [
+    "SYSTEM_NAMES",
+    "ControlAffineSystem",
+    "ModelBounds",
+    "constant_bounds",
+    "make_system",
+    "rk4_states",
+    "system_for",
+]
+
+
+@dataclass(frozen=True)
+class ModelBounds:
+    """Stated bounds of g and f over a box of states (what the sampled-data certificate may use).
+
+    Arrays have any leading shape (one entry per box) and a last axis of the state dimension n:
+    ``g_diag_lo[..., i] <= g_ii(x) <= g_diag_hi[..., i]``, ``|g_ij(x)| <= g_off[..., i, j]`` for
+    j ≠ i (the diagonal of ``g_off`` is 0) and ``|f_i(x)| <= drift[..., i]`` for every x in the box.
+    The controller never uses them; only :mod:`stt_sym.verify.sampled` does.
+    """
+
+    g_diag_lo: np.ndarray
+    g_diag_hi: np.ndarray
+    g_off: np.ndarray
+    drift: np.ndarray
+
+
+def constant_bounds(
+    n: int, g_diag: tuple[float, float], g_offdiag: float = 0.0, drift: float = 0.0
+) -> Callable[[np.ndarray, np.ndarray], ModelBounds]:
+    """Bounds that hold on the whole state space: g_ii ∈ g_diag, |g_ij| ≤ g_offdiag, |f_i| ≤ drift."""
+    off = np.full((n, n), float(g_offdiag))
+    np.fill_diagonal(off, 0.0)
+
+    def bounds(lo: np.ndarray, hi: np.ndarray) -> ModelBounds:
+        shape = np.shape(lo)
+        return ModelBounds(
+            np.full(shape, float(g_diag[0])),
+            np.full(shape, float(g_diag[1])),
+            np.broadcast_to(off, (*shape, n)).copy(),
+            np.full(shape, float(drift)),
+        )
+
+    return bounds
+
+
+def rk4_states(f: Callable, t, x, h, substeps: int) -> list:
+    """States after each of ``substeps`` classical RK4 steps of h/substeps for ẋ = f(t, x).
+
+    The one fixed-step scheme of the project: the sampled-data plant, its C export, the MPC's
+    prediction and the reference's shooting intervals all use it.
+    """
+    hs = h / substeps
+    xk, out = x, []
+    for i in range(substeps):
+        tk = t + i * hs
+        k1 = f(tk, xk)
+        k2 = f(tk + hs / 2, xk + hs / 2 * k1)
+        k3 = f(tk + hs / 2, xk + hs / 2 * k2)
+        k4 = f(tk + hs, xk + hs * k3)
+        xk = xk + hs / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
+        out.append(xk)
+    return out
+
+
+@dataclass(frozen=True)
+class ControlAffineSystem:
+    """ẋ = f(x) + g(x) u + w with f, g given as CasADi expression builders.
+
+    Parameters
+    ----------
+    name : str
+    n : int
+        State (and input) dimension.
+    f, g : callable
+        ``f(x) -> (n,)`` and ``g(x) -> (n, n)`` for a CasADi ``SX``/``MX`` column ``x``.
+    region_lo, region_hi : tuple of float
+        Open box on which Assumption 2 holds (``±inf`` where unrestricted). A tube must stay inside.
+    description : str
+    bounds_on : callable, optional
+        ``bounds_on(lo, hi) -> ModelBounds``: sound bounds of g's entries and of the drift f over
+        the boxes [lo, hi] (arrays (..., n)). ``None``: the model states none, and no sampled-data
+        certificate can be given for it.
+    """
+
+    name: str
+    n: int
+    f: Callable[[ca.SX], ca.SX]
+    g: Callable[[ca.SX], ca.SX]
+    region_lo: tuple[float, ...]
+    region_hi: tuple[float, ...]
+    description: str = ""
+    bounds_on: Callable[[np.ndarray, np.ndarray], ModelBounds] | None = None
+
+    def model_bounds(self, lo, hi) -> ModelBounds | None:
+        """The stated bounds over the boxes [lo, hi] (shape (..., n)), or None if none are stated."""
+        if self.bounds_on is None:
+            return None
+        return self.bounds_on(np.asarray(lo, dtype=float), np.asarray(hi, dtype=float))
+
+    def with_bounds(self, bounds_on: Callable[[np.ndarray, np.ndarray], ModelBounds]) -> ControlAffineSystem:
+        """A copy of this system with other stated bounds (e.g. a task's ``[system]`` declarations)."""
+        return replace(self, bounds_on=bounds_on)
+
+    def xdot(self, x, u, w=None):
+        """The one place the dynamics are written: f(x) + g(x) u + w."""
+        out = self.f(x) + ca.mtimes(self.g(x), u)
+        return out if w is None else out + w
+
+    @property
+    def dynamics(self) -> ca.Function:
+        """CasADi Function ``xdot(x, u, w)``."""
+        x, u, w = (ca.SX.sym(s, self.n) for s in "xuw")
+        return ca.Function(f"{self.name}_xdot", [x, u, w], [self.xdot(x, u, w)], ["x", "u", "w"], ["xdot"])
+
+    def step_function(
+        self, w: Callable | None = None, substeps: int = 4, name: str = "plant_step"
+    ) -> ca.Function:
+        """``name(t, x, u, h) -> x_next``: RK4 (``substeps``) from t to t + h with u held and w(t) added."""
+        t, x, u, h = ca.SX.sym("t"), ca.SX.sym("x", self.n), ca.SX.sym("u", self.n), ca.SX.sym("h")
+        # The model and w are traced once as Functions and inlined at every RK4 stage (tracing the
+        # Python expressions 4·substeps times costs more than the whole step's evaluation).
+        xs, us = ca.SX.sym("xs", self.n), ca.SX.sym("us", self.n)
+        if w is None:
+            model = ca.Function("model", [xs, us], [self.xdot(xs, us)])
+            rhs = lambda tt, xx: model(xx, u)  # noqa: E731
+        else:
+            ws = ca.SX.sym("ws", self.n)
+            model = ca.Function("model", [xs, us, ws], [self.xdot(xs, us, ws)])
+            ts = ca.SX.sym("ts")
+            wf = ca.Function("w", [ts], [w(ts)])
+            rhs = lambda tt, xx: model(xx, u, wf(tt))  # noqa: E731
+        x_next = rk4_states(rhs, t, x, h, substeps)[-1]
+        return ca.Function(name, [t, x, u, h], [x_next], ["t", "x", "u", "h"], ["x_next"])
+
+    def g_s_min_eig(self, x: np.ndarray) -> float:
+        """λ_min of the symmetric part g_s(x) (Assumption 2) at one state."""
+        xs = ca.SX.sym("x", self.n)
+        G = ca.Function("g", [xs], [self.g(xs)])(np.asarray(x, dtype=float)).full()
+        return float(np.linalg.eigvalsh(0.5 * (G + G.T)).min())
+
+    def check_spec(self, spec: Spec) -> None:
+        """Refuse tasks that break this model's assumptions (dimension, region of Assumption 2)."""
+        if spec.n != self.n:
+            raise SpecError(
+                f"system.model={self.name!r}: has {self.n} states but the sets have {spec.n} dimensions"
+            )
+        for label, box in (("initial", spec.initial), ("target", spec.target)):
+            for i in range(self.n):
+                lo, hi = self.region_lo[i], self.region_hi[i]
+                if not (lo < box.lo[i] and box.hi[i] < hi):
+                    raise SpecError(
+                        f"{label}: [{box.lo[i]:g}, {box.hi[i]:g}] in x{i + 1} leaves the region "
+                        f"({lo:.4g}, {hi:.4g}) where model {self.name!r} satisfies Assumption 2"
+                    )
+
+    def to_control(self):
+        """This plant as a python-control ``NonlinearIOSystem`` with inputs ``u`` then ``w``."""
+        import control
+
+        fun = self.dynamics
+        n = self.n
+
+        def updfcn(t, x, uw, params):
+            uw = np.asarray(uw, dtype=float).reshape(-1)
+            return fun(x, uw[:n], uw[n:]).full().ravel()
+
+        return control.nlsys(
+            updfcn,
+            None,
+            states=[f"x[{i}]" for i in range(n)],
+            inputs=[f"u[{i}]" for i in range(n)] + [f"w[{i}]" for i in range(n)],
+            outputs=[f"x[{i}]" for i in range(n)],
+            name=self.name,
+        )
+
+
+def _omni(n: int) -> ControlAffineSystem:
+    if n != 3:
+        raise SpecError(f"system.model='omni': has 3 states (x1, x2, heading); the sets have {n}")
+
+    def g(x):
+        c, s = ca.cos(x[2]), ca.sin(x[2])
+        return ca.vertcat(ca.horzcat(c, -s, 0), ca.horzcat(s, c, 0), ca.horzcat(0, 0, 1))
+
+    half_pi = float(np.pi / 2)
+    return ControlAffineSystem(
+        "omni",
+        3,
+        lambda x: 0 * x,
+        g,
+        (-np.inf, -np.inf, -half_pi),
+        (np.inf, np.inf, half_pi),
+        "omnidirectional robot (paper eq. (omni_dyn)); g_s = diag(cos x3, cos x3, 1) > 0 for |x3| < π/2",
+        _omni_bounds,
+    )
+
+
+def _omni_bounds(lo: np.ndarray, hi: np.ndarray) -> ModelBounds:
+    """g = R(x3) ⊕ 1 over x3 ∈ [lo3, hi3]: g11 = g22 = cos x3, |g12| = |g21| = |sin x3|, no drift.
+
+    cos is concave on [-π/2, π/2], so its minimum over an interval is at an end and its maximum is
+    1 when the interval contains 0; |sin| is largest at the end farther from 0. Outside that range
+    the lower bound is taken as min(cos) over the interval clipped to [-π, π] (≤ 0: no certificate).
+    """
+    a, b = lo[..., 2], hi[..., 2]
+    inside = (a > -np.pi / 2) & (b < np.pi / 2)
+    with np.errstate(invalid="ignore"):  # unbounded boxes: cos(±inf) is NaN, masked below
+        cos_a, cos_b, sin_a, sin_b = np.cos(a), np.cos(b), np.abs(np.sin(a)), np.abs(np.sin(b))
+    cos_lo = np.where(inside, np.minimum(cos_a, cos_b), -1.0)
+    cos_hi = np.where(~inside, 1.0, np.where((a <= 0) & (b >= 0), 1.0, np.maximum(cos_a, cos_b)))
+    sin_max = np.where(inside, np.maximum(sin_a, sin_b), 1.0)
+    ones = np.ones_like(a)
+    g_lo = np.stack([cos_lo, cos_lo, ones], axis=-1)
+    g_hi = np.stack([cos_hi, cos_hi, ones], axis=-1)
+    off = np.zeros((*a.shape, 3, 3))
+    off[..., 0, 1] = off[..., 1, 0] = sin_max
+    return ModelBounds(g_lo, g_hi, off, np.zeros_like(g_lo))
+
+
+def _integrator(n: int) -> ControlAffineSystem:
+    return ControlAffineSystem(
+        "integrator",
+        n,
+        lambda x: 0 * x,
+        lambda x: ca.DM.eye(n),
+        (-np.inf,) * n,
+        (np.inf,) * n,
+        f"{n}-D single integrator ẋ = u + w",
+        constant_bounds(n, (1.0, 1.0)),
+    )
+
+
+def _skewed_integrator(n: int) -> ControlAffineSystem:
+    """g(x) = diag(1 + 0.5 sin² x_i) + 0.4 (J - Jᵀ): not symmetric, not I; g_s ≥ I."""
+    J = np.triu(np.ones((n, n)), 1)
+    skew = ca.DM(0.4 * (J - J.T))
+
+    def g(x):
+        return ca.diag(1 + 0.5 * ca.sin(x) ** 2) + skew
+
+    return ControlAffineSystem(
+        "skewed-integrator",
+        n,
+        lambda x: 0 * x,
+        g,
+        (-np.inf,) * n,
+        (np.inf,) * n,
+        f"{n}-D integrator with state-dependent, non-symmetric input gain g(x) ≠ I",
+        # g_ii = 1 + 0.5 sin² x_i ∈ [1, 1.5]; |g_ij| = 0.4 off the diagonal; no drift.
+        constant_bounds(n, (1.0, 1.5), 0.4),
+    )
+
+
+def _van_der_pol(n: int) -> ControlAffineSystem:
+    if n != 2:
+        raise SpecError(f"system.model='van-der-pol': has 2 states; the sets have {n}")
+
+    def f(x):
+        mu = 1.0
+        return ca.vertcat(x[1], mu * (1 - x[0] ** 2) * x[1] - x[0])
+
+    def g(x):
+        return ca.diag(ca.vertcat(1 + 0.3 * ca.cos(x[0]), 1 + 0.3 * ca.sin(x[1])))
+
+    return ControlAffineSystem(
+        "van-der-pol",
+        2,
+        f,
+        g,
+        (-np.inf,) * 2,
+        (np.inf,) * 2,
+        "Van der Pol oscillator (μ = 1) with state-dependent input gain; drift unknown to the controller",
+        _van_der_pol_bounds,
+    )
+
+
+def _van_der_pol_bounds(lo: np.ndarray, hi: np.ndarray) -> ModelBounds:
+    """Interval bounds over the box: |f1| = |x2|, |f2| ≤ max|1 - x1²| max|x2| + max|x1|; g_ii ∈ [0.7, 1.3].
+
+    The drift is state-dependent and unbounded on R², so it is bounded over each box the tube
+    visits (interval arithmetic on f's expression: sound, not tight).
+    """
+    ax1 = np.maximum(np.abs(lo[..., 0]), np.abs(hi[..., 0]))
+    ax2 = np.maximum(np.abs(lo[..., 1]), np.abs(hi[..., 1]))
+    spans_0 = (lo[..., 0] <= 0) & (hi[..., 0] >= 0)
+    x1sq_lo = np.where(spans_0, 0.0, np.minimum(lo[..., 0] ** 2, hi[..., 0] ** 2))
+    one_minus = np.maximum(np.abs(1 - x1sq_lo), np.abs(1 - ax1**2))
+    drift = np.stack([ax2, one_minus * ax2 + ax1], axis=-1)
+    shape = drift.shape
+    return ModelBounds(np.full(shape, 0.7), np.full(shape, 1.3), np.zeros((*shape, 2)), drift)
+
+
+_BUILDERS = {
+    "omni": _omni,
+    "integrator": _integrator,
+    "skewed-integrator": _skewed_integrator,
+    "van-der-pol": _van_der_pol,
+}
+if tuple(_BUILDERS) != SYSTEM_NAMES:  # pragma: no cover - the spec validates exactly these names
+    raise ImportError("stt_sym.task.spec.SYSTEM_NAMES and the built-in models differ")
+
+
+def make_system(name: str, n: int) -> ControlAffineSystem:
+    """Built-in system ``name`` with ``n`` states."""
+    if name not in _BUILDERS:
+        raise SpecError(f"system.model={name!r}: expected one of {', '.join(SYSTEM_NAMES)}")
+    return _BUILDERS[name](n)
+
+
+@lru_cache(maxsize=256)
+def system_for(spec: Spec) -> ControlAffineSystem:
+    """The built-in system a task is posed for, with the task's ``[system]`` declared bounds if any.
+
+    Call it once where a run starts (:func:`stt_sym.synthesis.pipeline.synthesize`, the CLI); every later
+    stage takes the system object, so a user's own :class:`ControlAffineSystem` flows the same way.
+    Memoised per task (systems are immutable): every method of a run gets the same object.
+    """
+    system = make_system(spec.system.model, spec.n)
+    declared = spec.system.declared_bounds()
+    if declared is not None:
+        g_lo, g_hi, g_off, drift = declared
+        system = system.with_bounds(constant_bounds(spec.n, (g_lo, g_hi), g_off, drift))
+    return system
