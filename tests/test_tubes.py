@@ -3,12 +3,14 @@ smoothness per variant, and a certifier that a coarse grid cannot fool."""
 
 from __future__ import annotations
 
+import tomllib
+
 import numpy as np
 import pytest
 
 from stt_sym import Box, Spec, certify, plan_for
 from stt_sym.synthesis.routes import build_tube
-from stt_sym.task.spec import SystemSettings, TubeSettings
+from stt_sym.task.spec import SystemSettings, TubeSettings, builtin_spec_path, spec_from_dict
 
 TS = np.linspace(0.0, 80.0, 8001)
 
@@ -136,3 +138,39 @@ def test_adaptive_ode_is_finite_at_its_singular_times(safe_plan, mode):
                     assert np.all(np.isfinite(zdot)), (t, dt, z)
                     assert all(np.all(np.isfinite(np.asarray(a))) for a in jac(t + dt, z))
                     assert np.all(np.isfinite(np.asarray(tube.stepper(t + dt, z, 0.01))))
+
+
+def _short_task():
+    """The case study compressed in time to t_c = 4.8e-4 s (every time constant scaled alike)."""
+    d = tomllib.loads(builtin_spec_path().read_text())
+    scale = 4.8e-4 / d["t_c"]
+    d["t_c"] *= scale
+    d["tube"]["delta_t"] *= scale
+    d["tube"]["delta"] *= scale
+    d.setdefault("simulation", {})["dt"] = 1e-7
+    return spec_from_dict(d)
+
+
+def test_integrate_z_on_a_grid_finer_than_a_nanosecond():
+    # 10⁶ points over 4.8e-4 s are 4.8e-10 s apart: each value must be the state at its time, as
+    # the integration from 0 to that time alone gives it (not z0 repeated).
+    spec = _short_task()
+    tube = build_tube(plan_for(spec), "smooth")
+    ts = np.linspace(0.0, spec.t_c, 10**6)
+    dense = tube.integrate_z(ts)[:, 0]
+    for k in (1, 10, 451_000, 480_000, 999_999):
+        alone = tube.integrate_z(np.array([0.0, ts[k]]))[-1, 0]
+        assert dense[k] == pytest.approx(alone, rel=1e-7, abs=1e-9), (k, ts[k])
+
+
+def test_integrate_z_with_near_duplicate_times():
+    spec = _short_task()
+    tube = build_tube(plan_for(spec), "smooth")
+    t = 2.3e-4
+    ts = np.array([0.0, t, t + 1e-15, t + 1e-13, spec.t_c])
+    z = tube.integrate_z(ts)[:, 0]
+    alone = tube.integrate_z(np.array([0.0, t]))[-1, 0]
+    assert z[1] == pytest.approx(alone, rel=1e-7)
+    # A time 1e-15 s later is filled by one Euler step: the same state to rounding.
+    assert abs(z[2] - z[1]) < 1e-10 and abs(z[3] - z[1]) < 1e-8
+    assert z[4] == pytest.approx(tube.integrate_z(np.array([0.0, spec.t_c]))[-1, 0], rel=1e-7)

@@ -23,6 +23,7 @@ import numpy as np
 
 from stt_sym.control.law import STTController
 from stt_sym.errors import SpecError
+from stt_sym.ode import first_line, solve_on_grid
 from stt_sym.sim.metrics import Metrics, evaluate
 from stt_sym.task.disturbances import Disturbance, disturbance_for
 from stt_sym.task.spec import Spec
@@ -179,11 +180,10 @@ def _continuous(spec, ctrl: STTController, system, dist, ts, progress, rtol, ato
         opts = {"reltol": rtol, "abstol": atol, "max_num_steps": 500000, "disable_internal_warnings": True}
         if stiff:
             opts["max_step_size"] = 0.5 * o.v
-        integ = ca.integrator("closed_loop", "cvodes", dae, float(lo), grid, opts)
         try:
-            res = integ(x0=cur)["xf"].full().T
+            res = solve_on_grid(dae, lo, grid, cur, opts, "closed_loop")
         except RuntimeError as exc:  # the integrator gave up: record it; the rest stays NaN
-            notes.append(f"integration failed after t={lo:.6g} s: {_first_line(exc)}")
+            notes.append(f"integration failed after t={lo:.6g} s: {first_line(exc)}")
             break
         if not np.all(np.isfinite(res)):
             notes.append(f"integration produced non-finite states after t={lo:.6g} s")
@@ -208,12 +208,6 @@ def _continuous(spec, ctrl: STTController, system, dist, ts, progress, rtol, ato
     es[bad] = np.nan
     lo, up = _tube_fields(ctrl, ts, np.where(np.isfinite(zs), zs, 0.0))
     return Trajectory(ts, xs, us, lo, up, es, zs), times, notes
-
-
-def _first_line(exc: BaseException) -> str:
-    lines = [ln.strip() for ln in str(exc).splitlines() if ln.strip()]
-    tail = [ln[ln.index("CVode returned") :] if "CVode returned" in ln else ln for ln in lines if "CV_" in ln]
-    return (tail[-1] if tail else lines[-1] if lines else type(exc).__name__)[:200]
 
 
 def _sampled(spec, ctrl, system, dist, ts, progress):

@@ -15,6 +15,7 @@ from functools import cached_property
 import casadi as ca
 import numpy as np
 
+from stt_sym.ode import first_line, solve_on_grid
 from stt_sym.plan.detours import Plan
 from stt_sym.task.systems import rk4_states
 
@@ -220,12 +221,11 @@ class Tube(ABC):
             if stiff:
                 opts["max_step_size"] = 0.5 * o.v
             dae = {"x": self._z, "t": self._t, "ode": self._exprs[1]}
-            integ = ca.integrator("tube_flow", "cvodes", dae, float(lo), grid, opts)
             try:
-                zs = integ(x0=z)["xf"].full().T
+                zs = solve_on_grid(dae, lo, grid, z, opts, "tube_flow")
             except RuntimeError as exc:
                 raise RuntimeError(
-                    f"tube ODE integration failed on [{lo:.6g}, {hi:.6g}] s: {_first_line(exc)}"
+                    f"tube ODE integration failed on [{lo:.6g}, {hi:.6g}] s: {first_line(exc)}"
                 ) from None
             out.extend(zs[: inside.size])
             z = zs[-1]
@@ -250,9 +250,3 @@ def _merge(intervals):
         else:
             out.append([a, b])
     return [tuple(w) for w in out]
-
-
-def _first_line(exc: BaseException) -> str:
-    lines = [ln for ln in str(exc).splitlines() if ln.strip()]
-    tail = [ln[ln.index("CVode returned") :] if "CVode returned" in ln else ln for ln in lines if "CV_" in ln]
-    return (tail[-1] if tail else lines[-1] if lines else type(exc).__name__).strip()
