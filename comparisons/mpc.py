@@ -105,6 +105,7 @@ avoids converting and allocating the arguments at every call. Measured timings a
 
 from __future__ import annotations
 
+import atexit
 import bisect
 import dataclasses
 import fcntl
@@ -113,7 +114,10 @@ import json
 import math
 import os
 import shutil
+import subprocess
+import sys
 import tempfile
+import threading
 import time
 from collections.abc import Mapping
 from dataclasses import dataclass, field
@@ -124,7 +128,8 @@ import casadi as ca
 import numpy as np
 
 from comparisons.obstacles import Superellipse, obstacle_covers, superellipse_extension
-from stt_sym.errors import SpecError
+from comparisons.reference import tube_centre_guess
+from stt_sym.errors import PlanError, SpecError
 from stt_sym.task.spec import Spec
 from stt_sym.task.systems import ControlAffineSystem, rk4_states, system_for
 
@@ -447,6 +452,23 @@ def _nlpsol(
     return f, how
 
 
+#: Run in a child process whose working directory is a private one: CasADi's JIT writes its C
+#: sources to the working directory, and changing the directory of this process would change it
+#: for every thread (a threaded worker pool runs several controllers at once).
+_COMPILE = """
+import json, sys
+import casadi as ca
+tmp, name, solver = sys.argv[1:4]
+nlp_fn = ca.Function.load(tmp + "/nlp.casadi")
+with open(tmp + "/opts.json") as fh:
+    opts = json.load(fh)
+sym = ca.SX if nlp_fn.is_a("SXFunction") else ca.MX
+x, p = sym.sym("x", nlp_fn.sparsity_in(0)), sym.sym("p", nlp_fn.sparsity_in(1))
+f, g = nlp_fn(x, p)
+ca.nlpsol(name, solver, {"x": x, "p": p, "f": f, "g": g}, opts).save(tmp + "/solver.casadi")
+"""
+
+
 def _nlpsol_file(name: str, solver: str, nlp: dict, opts: dict, path: Path) -> tuple[ca.Function, str]:
     """The compiled solver at ``path``, compiled and saved there first if it is not there yet."""
     path.parent.mkdir(parents=True, exist_ok=True)
@@ -457,29 +479,45 @@ def _nlpsol_file(name: str, solver: str, nlp: dict, opts: dict, path: Path) -> t
                 return _load(path), "cached"
             except RuntimeError:  # a truncated or foreign file: rebuild it
                 pass
-        opts["jit_cleanup"] = False  # the private directory is removed below instead
-        tmp = tempfile.mkdtemp(dir=path.parent)
-        cwd = os.getcwd()
-        os.chdir(tmp)  # the shell compiler writes its sources to the working directory
+        tmp = Path(tempfile.mkdtemp(dir=path.parent))
         try:
-            ca.nlpsol(name, solver, nlp, opts).save(str(Path(tmp) / "solver.casadi"))
+            ca.Function("nlp", [nlp["x"], nlp["p"]], [nlp["f"], nlp["g"]]).save(str(tmp / "nlp.casadi"))
+            opts = _merge(opts, {"jit_options": {"directory": f"{tmp}{os.sep}"}})
+            (tmp / "opts.json").write_text(json.dumps(opts))
+            run = subprocess.run(
+                [sys.executable, "-c", _COMPILE, str(tmp), name, solver],
+                cwd=tmp,
+                capture_output=True,
+                text=True,
+            )
+            if run.returncode != 0:
+                lines = [ln for ln in run.stderr.splitlines() if ln.strip()] or ["no message"]
+                raise RuntimeError(f"MPC: compiling the {solver} solver failed: {lines[-1].strip()}")
+            os.replace(tmp / "solver.casadi", path)  # atomic: a reader never sees a partial file
         finally:
-            os.chdir(cwd)
-        os.replace(Path(tmp) / "solver.casadi", path)  # atomic: a reader never sees a partial file
-        shutil.rmtree(tmp, ignore_errors=True)
+            shutil.rmtree(tmp, ignore_errors=True)
     return _load(path), "compiled"
 
 
+#: CasADi writes the library embedded in a solver file to its temporary work directory (by
+#: default the working directory, where an empty source file would be left behind); a load
+#: points it at a private directory of this process for the time of the load.
+_WORK_DIR: list[str] = []
+_WORK_LOCK = threading.Lock()
+
+
 def _load(path: Path) -> ca.Function:
-    """Load a serialised solver; in a private directory, where CasADi leaves an empty jit_tmp*.c."""
-    tmp = tempfile.mkdtemp(prefix="stt_sym_load_")
-    cwd = os.getcwd()
-    os.chdir(tmp)
-    try:
-        return ca.Function.load(str(path))
-    finally:
-        os.chdir(cwd)
-        shutil.rmtree(tmp, ignore_errors=True)
+    """Load a serialised solver (its compiled library is embedded in the file)."""
+    with _WORK_LOCK:
+        if not _WORK_DIR:
+            _WORK_DIR.append(tempfile.mkdtemp(prefix="stt_sym_casadi_"))
+            atexit.register(shutil.rmtree, _WORK_DIR[0], True)
+        before = ca.GlobalOptions.getTempWorkDir()
+        ca.GlobalOptions.setTempWorkDir(f"{_WORK_DIR[0]}{os.sep}")
+        try:
+            return ca.Function.load(str(path))
+        finally:
+            ca.GlobalOptions.setTempWorkDir(before)
 
 
 class _FastCall:
@@ -891,12 +929,10 @@ class MPCController:
         """The tube centre re-timed to constant speed, sampled on [0, t_c] (None if unavailable)."""
         if self._route_cache is None:
             try:
-                from comparisons.reference import tube_centre_guess
-
                 self._route_t = np.linspace(0.0, self.spec.t_c, 1601)
                 self._route_cache = tube_centre_guess(self.spec, self._route_t)
-            except Exception as exc:  # planning can fail for a task; then regulate / go straight
-                self._notes.append(f"MPC: no tube-centre route ({type(exc).__name__}); target centre used")
+            except PlanError as exc:  # no detour plan for this task: regulate to the target centre
+                self._notes.append(f"MPC: no tube-centre route ({exc}); target centre used")
                 self._route_cache = np.empty((0, self.n))
         return self._route_cache if self._route_cache.size else None
 

@@ -34,6 +34,7 @@ import casadi as ca
 import numpy as np
 
 from comparisons.obstacles import Superellipse, obstacle_covers
+from stt_sym.synthesis.routes import build_tube, plan_for
 from stt_sym.task.geometry import signed_gap
 from stt_sym.task.spec import Spec
 from stt_sym.task.systems import ControlAffineSystem, rk4_states, system_for
@@ -66,8 +67,6 @@ def tube_centre_guess(spec: Spec, t: np.ndarray, *, retime: bool = True, plan=No
     stops and sprints: the tube centre waits during holds), which IPOPT converges from several
     times faster than from the tube's own timing.
     """
-    from stt_sym import build_tube, plan_for
-
     tube = build_tube(plan or plan_for(spec), "closed-form")
     t = np.asarray(t, dtype=float)
     if not retime:

@@ -5,6 +5,7 @@ from __future__ import annotations
 import dataclasses
 import itertools
 import json
+import os
 
 import numpy as np
 import pytest
@@ -292,6 +293,14 @@ def test_re_solves_at_the_solve_period_and_tracks_in_between(paper_spec):
 
 def test_jit_solver_is_cached_and_equal(tmp_path, monkeypatch):
     monkeypatch.setenv("STT_SYM_CACHE", str(tmp_path))
+    work = tmp_path / "cwd"
+    work.mkdir()
+    monkeypatch.chdir(work)
+
+    def no_chdir(path):  # the working directory is process-wide: compiling must not change it
+        raise AssertionError(f"os.chdir({path!r}) while building a solver")
+
+    monkeypatch.setattr(os, "chdir", no_chdir)
     spec = _integrator_spec()
     st = MPCSettings(intervals=3, horizon=3.0, rk4_substeps=1, reference="target", guess="line")
     a = MPCController(spec, st)
@@ -299,6 +308,7 @@ def test_jit_solver_is_cached_and_equal(tmp_path, monkeypatch):
     plain = MPCController(spec, dataclasses.replace(st, jit=False))
     assert "compiled" in a.build_note and "cached" in b.build_note
     assert len(list(tmp_path.glob("*.casadi"))) == 2  # the cold-start and the warm-start solver
+    assert list(work.iterdir()) == []  # nothing written to the working directory
     assert b._solver is a._solver and b._solver_fast is not a._solver_fast  # loaded once, own memory
     ua, ub, up = (m(0.0, spec.x0_array) for m in (a, b, plain))
     np.testing.assert_allclose(ua, up, atol=1e-9)  # same NLP, same iterations: rounding only
