@@ -217,38 +217,49 @@ def optimal_tube(
     if use_cache and warm_start is None:
         hit = _OPTIMAL.get(key)
         if hit is not None:
-            centre, cert = hit
-            return OptimalTube(plan, centre, cert)
+            return OptimalTube(plan, *hit)
     need = required_speed(plan)
     if need > spec.tube.max_speed:
         raise PlanError(
             f"tube.max_speed={spec.tube.max_speed:g}: the optimal tube cannot reach T̂ by t_c={spec.t_c:g} s; "
             f"expected at least {need:.4g} (the largest distance per dimension over t_c)"
         )
+    best = _search_optimal(plan, segments, warm_start, progress or _stderr_after(1.0))
+    if use_cache:
+        _OPTIMAL.put(key, best)
+    return OptimalTube(plan, *best)
+
+
+def _stderr_after(seconds: float) -> Callable[[str], None]:
+    """A progress sink that prints to stderr once ``seconds`` have passed since it was made."""
     t0 = time.perf_counter()
 
-    def say(msg):
-        if progress is not None:
-            progress(msg)
-        elif time.perf_counter() - t0 > 1.0:
+    def say(msg: str) -> None:
+        if time.perf_counter() - t0 > seconds:
             print(f"optimal tube: {msg}", file=sys.stderr)
 
+    return say
+
+
+def _optimal_candidates(plan: Plan, segments, warm_start, failures: list[str]):
+    """(label, K, initial control points) of every route worth a QP, the cheapest first."""
+    if warm_start is not None:
+        c = warm_start.centre if isinstance(warm_start, OptimalTube) else warm_start
+        yield "warm start", c.points.shape[0] - 3, c.points
+    route, why = shortest_route(plan)
+    if why is not None:
+        failures.append(why)
+    if route is not None:
+        yield "shortest centre path", *route_guess(plan.spec, route, segments)
+    for label, centre in _planner_routes(plan):
+        yield label, *route_guess(plan.spec, centre, segments)
+
+
+def _search_optimal(plan: Plan, segments, warm_start, say: Callable[[str], None]):
+    """(centre, certificate) of the cheapest certified candidate; PlanError naming every failure."""
     failures: list[str] = []
-
-    def candidates():
-        if warm_start is not None:
-            c = warm_start.centre if isinstance(warm_start, OptimalTube) else warm_start
-            yield "warm start", c.points.shape[0] - 3, c.points
-        route, why = shortest_route(plan)
-        if why is not None:
-            failures.append(why)
-        if route is not None:
-            yield "shortest centre path", *route_guess(spec, route, segments)
-        for label, centre in _planner_routes(plan):
-            yield label, *route_guess(spec, centre, segments)
-
     best = None
-    for k, (label, K, Q0) in enumerate(candidates()):
+    for k, (label, K, Q0) in enumerate(_optimal_candidates(plan, segments, warm_start, failures)):
         if k:
             say(f"route {k + 1} ({label})")
         centre, status = fit_centre(plan, K, Q0, label)
@@ -270,9 +281,7 @@ def optimal_tube(
             + " | ".join(failures or ["no route found"])
             + "); expected a task whose obstacles leave room for the tube"
         )
-    if use_cache:
-        _OPTIMAL.put(key, best)
-    return OptimalTube(plan, *best)
+    return best
 
 
 def build_tube(plan: Plan, kind: str | None = None, *, mode: str | None = None) -> Tube:
