@@ -2,12 +2,15 @@
 
 from __future__ import annotations
 
+import tomllib
+
 import casadi as ca
 import numpy as np
 import pytest
 
 from stt_sym.errors import SpecError
 from stt_sym.task.obstacles import Obstacle
+from stt_sym.task.spec import spec_from_dict
 
 INF = float("inf")
 
@@ -36,7 +39,7 @@ def _random_obstacle(rng, n=3):
     [
         ({"shape": "disk", "center": (0.0, 0.0), "radius": 0.0}, "radius=0.0: expected a positive"),
         ({"shape": "disk", "center": (0.0, 0.0), "radius": -1.0}, "radius=-1.0"),
-        ({"shape": "disk", "center": (0.0, float("nan")), "radius": 1.0}, "center[1]=nan"),
+        ({"shape": "disk", "center": (0.0, float("nan")), "radius": 1.0}, "center (x2): NaN"),
         (
             {"shape": "disk", "center": (0.0, 0.0), "radius": 1.0, "path": ((1.0, 0, 0), (0.5, 1, 1))},
             "strictly increasing",
@@ -144,3 +147,92 @@ def test_swept_box_holds_the_obstacle_at_every_time():
         for t in np.linspace(a, b, 50):
             blo, bhi = ob.box_at(t)
             assert np.all(lo <= blo) and np.all(bhi <= hi)
+
+
+ARENA = """
+name = "arena"
+t_c = 5.0
+x0 = [0.25, 0.25, 0.0]
+[initial]
+lo = [0.0, 0.0, -0.5]
+hi = [0.5, 0.5, 0.5]
+[target]
+lo = [2.5, 2.5, -0.5]
+hi = [3.0, 3.0, 0.5]
+[tube]
+delta = 1.0
+delta_t = 0.1
+[[unsafe]]
+lo = [1.5, 0.5, -inf]
+hi = [2.0, 1.0, inf]
+[[unsafe]]
+shape = "disk"
+center = [1.0, 1.5]
+radius = 0.25
+[[unsafe]]
+shape = "disk"
+center = [0.95, 0.35]
+radius = 0.25
+velocity = [0.0, 0.2]
+[[unsafe]]
+name = "cart"
+lo = [2.2, 0.2, -inf]
+hi = [2.4, 0.4, inf]
+path = [[0.0, 0.0, 0.0, 0.0], [2.0, 0.0, 0.5, 0.0], [4.0, -0.5, 0.5, 0.0]]
+"""
+
+
+def _arena(**replace):
+    text = ARENA
+    for old, new in replace.items():
+        text = text.replace(old, new)
+    return spec_from_dict(tomllib.loads(text))
+
+
+def test_the_task_format_states_boxes_disks_and_moving_obstacles():
+    spec = _arena()
+    kinds = [(u.shape, u.motion) for u in spec.unsafe]
+    assert kinds == [("box", "static"), ("disk", "static"), ("disk", "velocity"), ("box", "path")]
+    assert all(u.n == 3 for u in spec.unsafe) and spec.has_moving_obstacles
+    lo, hi = spec.obstacle_boxes[2]  # the moving disk over [0, horizon · t_c]
+    t_end = spec.simulation.horizon * spec.t_c
+    np.testing.assert_allclose(lo[:2], [0.7, 0.1])
+    np.testing.assert_allclose(hi[:2], [1.2, 0.6 + 0.2 * t_end])
+    assert np.isinf(lo[2]) and np.isinf(hi[2])
+
+
+@pytest.mark.parametrize(
+    ("old", "new", "message"),
+    [
+        ("radius = 0.25\nvelocity", "radius = -0.25\nvelocity", "U3.radius=-0.25"),
+        ("[2.0, 0.0, 0.5, 0.0]", "[-1.0, 0.0, 0.5, 0.0]", "U4.path[1]: t=-1 after t=0"),
+        ("[2.0, 0.0, 0.5, 0.0]", "[2.0, 0.0, 0.5]", "U4.path[1]: has 3 entries, expected 4"),
+        ("[4.0, -0.5, 0.5, 0.0]", "[4.0, -0.5, 0.5, 0.1]", "U4: moves in x3, where it is unbounded"),
+        (
+            "velocity = [0.0, 0.2]",
+            "velocity = [0.0, 0.2]\npath = [[0.0, 0.0, 0.0]]",
+            "both velocity and path",
+        ),
+        ("velocity = [0.0, 0.2]", "velocity = [0.0, nan]", "U3.velocity (x2): NaN"),
+        ('shape = "disk"\ncenter = [1.0, 1.5]', 'shape = "disc"\ncenter = [1.0, 1.5]', "U2.shape='disc'"),
+        ("radius = 0.25\n[[unsafe]]", "[[unsafe]]", "U2.radius: missing"),
+        ('name = "cart"', 'name = "cart"\nradius = 1.0', "U4: center/radius given for a box"),
+        ("center = [1.0, 1.5]", "center = [0.3, 0.3]", "U2: meets the initial set at t=0"),
+        ("center = [1.0, 1.5]", "center = [2.75, 2.75]", "U2: meets the target set at t_c=5 s"),
+        ("velocity = [0.0, 0.2]", "velocity = [0.36, 0.48]", "U3: meets the target set at t_c=5 s"),
+        ("velocity = [0.0, 0.2]", "speed = [0.0, 0.2]", "unknown key 'U3.speed'"),
+    ],
+)
+def test_bad_obstacles_in_a_task_file(old, new, message):
+    assert old in ARENA
+    with pytest.raises(SpecError) as err:
+        _arena(**{old: new})
+    assert message in str(err.value) and "\n" not in str(err.value)
+
+
+def test_an_obstacle_that_leaves_the_target_before_t_c_is_a_valid_task():
+    # The cart starts on the target and leaves it: only the target at t_c matters.
+    spec = _arena(
+        **{"lo = [2.2, 0.2, -inf]": "lo = [2.6, 2.6, -inf]", "hi = [2.4, 0.4, inf]": "hi = [2.8, 2.8, inf]"}
+    )
+    assert spec.unsafe[3].moving

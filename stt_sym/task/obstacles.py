@@ -36,6 +36,7 @@ import numpy as np
 
 from stt_sym.errors import SpecError
 from stt_sym.task.geometry import signed_gap
+from stt_sym.task.values import vector
 
 __all__ = ["MOTIONS", "SHAPES", "Obstacle"]
 
@@ -44,17 +45,7 @@ MOTIONS = ("static", "velocity", "path")
 
 
 def _numbers(where: str, value: Any, *, allow_inf: bool = False) -> tuple[float, ...]:
-    if isinstance(value, (str, bytes)) or not hasattr(value, "__len__"):
-        raise SpecError(f"{where}={value!r}: expected a list of numbers")
-    out = []
-    for i, v in enumerate(value):
-        if isinstance(v, bool) or not isinstance(v, (int, float, np.integer, np.floating)):
-            raise SpecError(f"{where}[{i}]={v!r}: expected a number")
-        f = float(v)
-        if math.isnan(f) or (math.isinf(f) and not allow_inf):
-            raise SpecError(f"{where}[{i}]={f!r}: expected a finite number")
-        out.append(f)
-    return tuple(out)
+    return vector(where, value, allow_inf=allow_inf)
 
 
 @dataclass(frozen=True)
@@ -99,10 +90,10 @@ class Obstacle:
             if len(lo) != len(hi):
                 raise SpecError(f"{w}: lo has {len(lo)} entries but hi has {len(hi)}; expected equal lengths")
             for i, (a, b) in enumerate(zip(lo, hi)):
-                if not a < b:
-                    raise SpecError(
-                        f"{w}: lo={a:g} >= hi={b:g} in x{i + 1}; expected lo < hi (a box with interior)"
-                    )
+                if a > b:
+                    raise SpecError(f"{w}: lo={a:g} > hi={b:g} in x{i + 1}")
+                if a == b:
+                    raise SpecError(f"{w}: lo=hi={a:g} in x{i + 1} is a degenerate (empty) box")
             if self.center or self.radius:
                 raise SpecError(f'{w}: center/radius given for a box; expected shape = "disk" for a ball')
             object.__setattr__(self, "lo", lo)
@@ -144,7 +135,7 @@ class Obstacle:
                 raise SpecError(f"{w}.path={rows!r}: expected rows [t, d_1, ..., d_{k}]")
             parsed = []
             for j, row in enumerate(rows):
-                r = _numbers(f"{w}.path[{j}]", row)
+                r = _numbers(f"{w}.path[{j}]", row)  # entry i is "x{i+1}" of the row
                 if len(r) != k + 1:
                     raise SpecError(
                         f"{w}.path[{j}]: has {len(r)} entries, expected {k + 1} (t and {k} displacements)"

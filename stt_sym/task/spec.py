@@ -19,6 +19,8 @@ from typing import Any
 import numpy as np
 
 from stt_sym.errors import SpecError
+from stt_sym.task.obstacles import Obstacle
+from stt_sym.task.values import vector as _vector
 
 __all__ = [
     "Box",
@@ -35,8 +37,6 @@ __all__ = [
 ]
 
 TUBE_KINDS = ("smooth", "closed-form", "circumvent", "optimal")
-#: Largest |coordinate| of a finite set bound (beyond it a tube's width has too few bits).
-MAX_COORDINATE = 1e12
 #: Deadlines outside this range [s] are refused (subnormal or astronomically long).
 MIN_T_C, MAX_T_C = 1e-6, 1e9
 #: A tube narrower than this times (1 + the largest |coordinate| of S, T) is numerically meaningless.
@@ -53,29 +53,6 @@ DISTURBANCE_KINDS = ("none", "sinusoidal", "random")
 SYSTEM_NAMES = ("omni", "integrator", "skewed-integrator", "van-der-pol")
 #: Control laws: the paper's barrier law, its bounded-gain variant, or chosen from the period.
 LAWS = ("auto", "paper", "bounded", "feedforward")
-
-
-def _vector(name: str, value: Any, *, allow_inf: bool) -> tuple[float, ...]:
-    if isinstance(value, (str, bytes)) or not hasattr(value, "__len__"):
-        raise SpecError(f"{name}: expected a list of numbers, got {value!r}")
-    out = []
-    for i, v in enumerate(value):
-        if isinstance(v, bool) or not isinstance(v, (int, float, np.integer, np.floating)):
-            raise SpecError(f"{name} (x{i + 1}): expected a number, got {v!r}")
-        v = float(v)
-        if math.isnan(v):
-            raise SpecError(f"{name} (x{i + 1}): NaN is not a valid bound")
-        if math.isinf(v) and not allow_inf:
-            raise SpecError(f"{name} (x{i + 1})={v}: expected a finite number")
-        if math.isfinite(v) and abs(v) > MAX_COORDINATE:
-            raise SpecError(
-                f"{name} (x{i + 1})={v:g}: expected |value| <= {MAX_COORDINATE:g} (beyond it doubles lose "
-                f"the resolution a tube needs)"
-            )
-        out.append(v)
-    if not out:
-        raise SpecError(f"{name}: expected at least one entry, got an empty list")
-    return tuple(out)
 
 
 def _positive(name: str, value: Any, *, allow_zero: bool = False) -> float:
@@ -361,7 +338,7 @@ class Spec:
     t_c: float
     initial: Box
     target: Box
-    unsafe: tuple[Box, ...] = ()
+    unsafe: tuple[Obstacle, ...] = ()
     x0: tuple[float, ...] | None = None
     system: SystemSettings = field(default_factory=SystemSettings)
     tube: TubeSettings = field(default_factory=TubeSettings)
@@ -375,10 +352,7 @@ class Spec:
         n = self.initial.n
         if self.target.n != n:
             raise SpecError(f"target: has {self.target.n} dimensions, initial has {n}")
-        unsafe = tuple(self.unsafe)
-        for j, u in enumerate(unsafe):
-            if u.n != n:
-                raise SpecError(f"U{j + 1}: has {u.n} dimensions, initial has {n}")
+        unsafe = tuple(_as_obstacle(u, f"U{j + 1}", n) for j, u in enumerate(self.unsafe))
         object.__setattr__(self, "unsafe", unsafe)
         if self.x0 is None:
             object.__setattr__(self, "x0", tuple(self.initial.center.tolist()))
@@ -392,10 +366,12 @@ class Spec:
                     f"x0 (x{i + 1})={v:g}: expected a value strictly inside initial ({a:g}, {b:g})"
                 )
         for j, u in enumerate(unsafe):
-            if self.initial.intersects(u):
-                raise SpecError(f"U{j + 1}: meets the initial set; expected S and U disjoint")
-            if self.target.intersects(u):
-                raise SpecError(f"U{j + 1}: meets the target set; expected T and U disjoint")
+            if u.meets_box(self.initial.lo, self.initial.hi, 0.0):
+                raise SpecError(f"U{j + 1}: meets the initial set at t=0; expected S and U disjoint")
+            if u.meets_box(self.target.lo, self.target.hi, self.t_c):
+                raise SpecError(
+                    f"U{j + 1}: meets the target set at t_c={self.t_c:g} s; expected T and U disjoint"
+                )
         if self.tube.sides and len(self.tube.sides) != len(unsafe):
             raise SpecError(
                 f"tube.sides: has {len(self.tube.sides)} entries, expected one per obstacle ({len(unsafe)})"
@@ -482,6 +458,20 @@ class Spec:
     def t_hat_lo(self) -> np.ndarray:
         return self.eta - self.d_t
 
+    @property
+    def obstacle_boxes(self) -> tuple[tuple[np.ndarray, np.ndarray], ...]:
+        """Per obstacle one box holding it at every time of a run, [0, simulation.horizon · t_c].
+
+        Exact for a static box; a ball becomes its bounding box and a moving obstacle the box it
+        sweeps (:meth:`stt_sym.task.obstacles.Obstacle.static_box`). Stages that reason about
+        static boxes only (the detour planner, the paper's tubes) use these, which is sound.
+        """
+        return tuple(u.static_box(self.simulation.horizon * self.t_c) for u in self.unsafe)
+
+    @property
+    def has_moving_obstacles(self) -> bool:
+        return any(u.moving for u in self.unsafe)
+
     def with_options(self, **tube_options: Any) -> Spec:
         """A copy with some tube settings replaced (e.g. ``kind="circumvent"``)."""
         return replace(self, tube=replace(self.tube, **tube_options))
@@ -503,6 +493,7 @@ _TOP_KEYS = (
     "simulation",
 )
 _BOX_KEYS = ("lo", "hi", "name")
+_UNSAFE_KEYS = ("lo", "hi", "name", "shape", "center", "radius", "velocity", "path")
 _SECTIONS = {
     "system": SystemSettings,
     "tube": TubeSettings,
@@ -532,6 +523,46 @@ def _box(where: str, table: Any, *, allow_inf: bool) -> Box:
     return Box(table["lo"], table["hi"], name=where, allow_inf=allow_inf)
 
 
+def _as_obstacle(u: Any, where: str, n: int) -> Obstacle:
+    """An obstacle of an n-dimensional task from an :class:`Obstacle` or a :class:`Box`."""
+    if isinstance(u, Box):
+        u = Obstacle("box", u.lo, u.hi, name=where)
+    if not isinstance(u, Obstacle):
+        raise SpecError(f"{where}: expected an obstacle (Obstacle or Box), got {type(u).__name__}")
+    if u.name != where or u.n != n:
+        if u.shape == "box" and len(u.lo) != n:
+            raise SpecError(f"{where}: has {len(u.lo)} dimensions, initial has {n}")
+        u = replace(u, name=where, n=n)
+    return u
+
+
+def _obstacle(where: str, table: Any, n: int) -> Obstacle:
+    table = _check_keys(where, table, _UNSAFE_KEYS)
+    shape = table.get("shape", "box")
+    if shape == "box":
+        for key in ("lo", "hi"):
+            if key not in table:
+                raise SpecError(f"{where}.{key}: missing; expected a list of numbers (a box)")
+    elif shape == "disk":
+        for key in ("center", "radius"):
+            if key not in table:
+                raise SpecError(f"{where}.{key}: missing; a disk needs center and radius")
+    path = table.get("path")
+    if path is not None and (isinstance(path, (str, bytes)) or not isinstance(path, list)):
+        raise SpecError(f"{where}.path={path!r}: expected rows [t, d_1, ..., d_k]")
+    return Obstacle(
+        shape=shape,
+        lo=table.get("lo", ()),
+        hi=table.get("hi", ()),
+        center=table.get("center", ()),
+        radius=table.get("radius", 0.0),
+        velocity=table.get("velocity"),
+        path=None if path is None else tuple(tuple(r) if isinstance(r, list) else r for r in path),
+        name=where,
+        n=n,
+    )
+
+
 def spec_from_dict(data: dict, *, name: str = "task") -> Spec:
     """Build a :class:`Spec` from the parsed TOML table (see ``stt_sym/data/paper_case.toml``)."""
     data = _check_keys("", data, _TOP_KEYS)
@@ -548,11 +579,12 @@ def spec_from_dict(data: dict, *, name: str = "task") -> Spec:
             kwargs[section] = cls(**table)
         except TypeError as exc:  # pragma: no cover - keys are checked above
             raise SpecError(f"{section}: {exc}") from None
+    initial = _box("initial", data["initial"], allow_inf=False)
     return Spec(
         t_c=data["t_c"],
-        initial=_box("initial", data["initial"], allow_inf=False),
+        initial=initial,
         target=_box("target", data["target"], allow_inf=False),
-        unsafe=tuple(_box(f"U{j + 1}", u, allow_inf=True) for j, u in enumerate(unsafe_tables)),
+        unsafe=tuple(_obstacle(f"U{j + 1}", u, initial.n) for j, u in enumerate(unsafe_tables)),
         x0=data.get("x0"),
         name=str(data.get("name", name)),
         **kwargs,
