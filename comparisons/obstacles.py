@@ -72,14 +72,17 @@ class Superellipse:
 
 
 def obstacle_covers(spec: Spec, *, margin: float, p: float = 8) -> list[Superellipse]:
-    """One corner-covering superellipse per obstacle with at least one bounded dimension."""
+    """One corner-covering superellipse per obstacle with at least one bounded dimension.
+
+    It covers the obstacle's static box (:attr:`stt_sym.task.spec.Spec.obstacle_boxes`): the box
+    itself, a disk's bounding box, or the box a moving obstacle sweeps over the run.
+    """
     if not (p >= 2 and np.isfinite(p)):
         raise ValueError(f"p={p!r}: expected a finite exponent >= 2")
     if not (margin >= 0 and np.isfinite(margin)):
         raise ValueError(f"margin={margin!r}: expected a finite margin >= 0")
     out = []
-    for j, box in enumerate(spec.unsafe):
-        lo, hi = box.lo_array, box.hi_array
+    for j, (lo, hi) in enumerate(spec.obstacle_boxes):
         dims = tuple(int(i) for i in np.flatnonzero(np.isfinite(lo) & np.isfinite(hi)))
         if not dims:
             continue

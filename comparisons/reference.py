@@ -35,7 +35,6 @@ import numpy as np
 
 from comparisons.obstacles import Superellipse, obstacle_covers
 from stt_sym.synthesis.routes import build_tube, plan_for
-from stt_sym.task.geometry import signed_gap
 from stt_sym.task.spec import Spec
 from stt_sym.task.systems import ControlAffineSystem, rk4_states, system_for
 
@@ -274,7 +273,7 @@ def min_energy_reference(
     x_fine = np.array(x_fine)
     t_fine = np.linspace(0.0, t_c, N * fine_steps + 1)
     if spec.unsafe:
-        gaps = [signed_gap(x_fine, x_fine, b.lo_array, b.hi_array) for b in spec.unsafe]
+        gaps = [b.distance(x_fine, t_fine) for b in spec.unsafe]
         min_clear = float(np.min(gaps))
     else:
         min_clear = np.inf

@@ -52,8 +52,8 @@ def position_dims(spec: Spec, covers: Sequence[Superellipse] = ()) -> tuple[int,
         dims = sorted(
             {
                 int(i)
-                for b in spec.unsafe
-                for i in np.flatnonzero(np.isfinite(b.lo_array) & np.isfinite(b.hi_array))
+                for lo, hi in spec.obstacle_boxes
+                for i in np.flatnonzero(np.isfinite(lo) & np.isfinite(hi))
             }
         )
     return tuple(dims) if dims else tuple(range(spec.n))

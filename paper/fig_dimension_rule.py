@@ -18,7 +18,7 @@ from stt_sym.task.geometry import signed_gap
 
 def _draw(ax, spec, tube, color, label, n):
     s = tube.sample(np.linspace(0, spec.t_c, n))
-    gaps = np.min([signed_gap(s.lower, s.upper, np.array(u.lo), np.array(u.hi)) for u in spec.unsafe], axis=0)
+    gaps = np.min([signed_gap(s.lower, s.upper, lo, hi) for lo, hi in spec.obstacle_boxes], axis=0)
     for k in range(0, s.t.size, max(1, s.t.size // 80)):
         bad = gaps[k] <= 0
         ax.add_patch(

@@ -19,20 +19,18 @@ from stt_sym.study import plotting
 
 def _windows(t, lower, upper, spec, j, i):
     """Time intervals during which every dimension but i of the tube overlaps obstacle j."""
-    u = spec.unsafe[j]
+    ulo, uhi = spec.obstacle_boxes[j]
     others = [k for k in range(spec.n) if k != i]
-    mask = np.all([(lower[:, k] < u.hi[k]) & (upper[:, k] > u.lo[k]) for k in others], axis=0)
+    mask = np.all([(lower[:, k] < uhi[k]) & (upper[:, k] > ulo[k]) for k in others], axis=0)
     edges = np.flatnonzero(np.diff(np.r_[0, mask.astype(int), 0]))
     return [(t[a], t[min(b, t.size - 1)]) for a, b in zip(edges[::2], edges[1::2])]
 
 
 def _obstacle_in_time(ax, spec, t, lower, upper, i, label):
     """The obstacle as the tube's dimension i meets it: U_i during the other dimensions' overlap."""
-    for j, u in enumerate(spec.unsafe):
+    for j, (ulo, uhi) in enumerate(spec.obstacle_boxes):
         for a, b in _windows(t, lower, upper, spec, j, i):
-            ax.add_patch(
-                Rectangle((a, u.lo[i]), b - a, u.hi[i] - u.lo[i], fc="tab:red", alpha=0.5, label=label)
-            )
+            ax.add_patch(Rectangle((a, ulo[i]), b - a, uhi[i] - ulo[i], fc="tab:red", alpha=0.5, label=label))
             label = None
 
 

@@ -92,7 +92,7 @@ def test_bound_is_below_every_random_obstacle_free_polyline():
     spec = _spec([((4, -1), (6, 2)), ((7, -3), (8, 0.2))])
     b = effort_lower_bound(spec)
     rng = np.random.default_rng(0)
-    obs = [(u.lo_array, u.hi_array) for u in spec.unsafe]
+    obs = list(spec.obstacle_boxes)
     checked = 0
     for _ in range(300):
         mids = rng.uniform([-2, -6], [12, 6], size=(rng.integers(1, 4), 2))

@@ -8,8 +8,11 @@ from stt_sym import builtin_spec_path, load_spec, synthesize
 from stt_sym.export.derivatives import check_derivatives, law_diagonal_closed_form
 from stt_sym.task.spec import builtin_specs
 
+#: Built-in tasks the detour tubes handle (crossing_disk is for the minimum-effort tube only).
+DETOUR_TASKS = [n for n in builtin_specs() if n != "crossing_disk"]
 
-@pytest.mark.parametrize("name", builtin_specs())
+
+@pytest.mark.parametrize("name", DETOUR_TASKS)
 @pytest.mark.parametrize(
     ("kind", "mode"),
     [("closed-form", None), ("smooth", "guarded"), ("smooth", "paper"), ("circumvent", None)],

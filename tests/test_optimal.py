@@ -42,7 +42,7 @@ def _centre_path_effort(spec: Spec) -> float:
     """
     r = 0.5 * spec.width
     obstacles = [
-        (u.lo_array[:2] - r[:2] - spec.tube.d_u, u.hi_array[:2] + r[:2] + spec.tube.d_u) for u in spec.unsafe
+        (lo[:2] - r[:2] - spec.tube.d_u, hi[:2] + r[:2] + spec.tube.d_u) for lo, hi in spec.obstacle_boxes
     ]
     slack = spec.d_t[:2] - r[:2]
     length, _ = shortest_path_to_box(spec.x0_array[:2], spec.eta[:2] - slack, spec.eta[:2] + slack, obstacles)

@@ -42,7 +42,7 @@ def test_trajectory_meets_the_target_at_t_c(ref, paper_spec):
 
 def test_trajectory_keeps_clear_of_the_true_boxes(ref, paper_spec):
     assert ref.min_clearance > 0
-    gaps = [signed_gap(ref.x_fine, ref.x_fine, b.lo_array, b.hi_array) for b in paper_spec.unsafe]
+    gaps = [signed_gap(ref.x_fine, ref.x_fine, lo, hi) for lo, hi in paper_spec.obstacle_boxes]
     assert np.min(gaps) == pytest.approx(ref.min_clearance)
     assert ref.min_clearance <= 2 * ref.barrier_margin  # it does touch the (inflated) obstacles
 

@@ -275,8 +275,10 @@ def _closed_loop_source(syn: Synthesis, step: float) -> str:
     t_end = spec.simulation.horizon * spec.t_c
     n_steps = round(t_end / step)
     nu = max(len(spec.unsafe), 1)
-    u_lo = [list(b.lo) for b in spec.unsafe] or [[0.0] * spec.n]
-    u_hi = [list(b.hi) for b in spec.unsafe] or [[0.0] * spec.n]
+    # The demo's collision check uses each obstacle's static box (Spec.obstacle_boxes: exact for a
+    # static box, conservative for a disk or a moving obstacle).
+    u_lo = [list(lo) for lo, _ in spec.obstacle_boxes] or [[0.0] * spec.n]
+    u_hi = [list(hi) for _, hi in spec.obstacle_boxes] or [[0.0] * spec.n]
     return f"""/* stt_closed_loop.c: the built-in model in closed loop with the generated controller.
  * Prints the final state and the task outcome (as JSON); exit code 0 when the task was met.
  * Outcome as in stt_sym.sim.metrics: reached T by t_c and stays in it from some time <= t_c to the end,

@@ -158,15 +158,48 @@ def _distance_to_interval(x: float, lo: float, hi: float) -> float:
     return max(lo - x, 0.0, x - hi)
 
 
+def _static_inner_boxes(spec: Spec) -> list[tuple[np.ndarray, np.ndarray]]:
+    """Boxes inside the static obstacles: a static box itself, the square inscribed in a static disk.
+
+    A path that must avoid a set is at least as long as one that avoids a subset of it, so L*
+    computed among these boxes bounds the path among the true obstacles from below. Moving
+    obstacles are left out (ignoring an obstacle can only shorten the path).
+    """
+    out = []
+    for u in spec.unsafe:
+        if u.moving:
+            continue
+        if u.is_box:
+            out.append((np.array(u.lo), np.array(u.hi)))
+            continue
+        if u.k != 2:
+            continue  # a ball in 1 or 3+ dimensions: left out, which keeps the bound valid
+        half = u.radius / np.sqrt(2.0) * (1.0 - 1e-12)
+        lo, hi = np.full(spec.n, -np.inf), np.full(spec.n, np.inf)
+        lo[:2], hi[:2] = np.array(u.center) - half, np.array(u.center) + half
+        out.append((lo, hi))
+    return out
+
+
+def _obstacle_note(spec: Spec) -> str:
+    moving = sum(u.moving for u in spec.unsafe)
+    disks = sum(not u.moving and not u.is_box for u in spec.unsafe)
+    parts = []
+    if disks:
+        parts.append(f"{disks} static disk(s) as their inscribed squares")
+    if moving:
+        parts.append(f"{moving} moving obstacle(s) ignored")
+    return f"; {', '.join(parts)} (a lower bound still)" if parts else ""
+
+
 def _planar_bound(spec: Spec, dims: tuple[int, int]) -> tuple[float, list[np.ndarray], float]:
     """(L* in ``dims``, its path, Σ d_k² over the other dimensions)."""
     x0 = spec.x0_array
     others = [k for k in range(spec.n) if k not in dims]
-    obstacles = [
-        (np.array([u.lo[i] for i in dims]), np.array([u.hi[i] for i in dims]))
-        for u in spec.unsafe
-        if all(np.isinf(u.lo[k]) and np.isinf(u.hi[k]) for k in others)
-    ]
+    obstacles = []
+    for lo, hi in _static_inner_boxes(spec):
+        if all(np.isinf(lo[k]) and np.isinf(hi[k]) for k in others):
+            obstacles.append((lo[list(dims)], hi[list(dims)]))
     sel = list(dims)
     length, path = shortest_path_to_box(
         x0[sel], spec.target.lo_array[sel], spec.target.hi_array[sel], obstacles
@@ -220,6 +253,7 @@ def effort_lower_bound(spec: Spec, system=None) -> EffortBound:
     else:
         valid = False
         reason = f"{model}: the bound's hypothesis (drift-free, ‖g‖ ≤ 1) is not established for this model"
+    reason += _obstacle_note(spec)
     if not np.isfinite(length):
         reason += "; no obstacle-free path reaches the target"
     return EffortBound(

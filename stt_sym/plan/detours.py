@@ -38,8 +38,10 @@ __all__ = [
     "Detour",
     "ObstacleAnalysis",
     "Plan",
+    "bare_plan",
     "detour_candidates",
     "overlap_interval",
+    "reindexed",
 ]
 
 Interval = tuple[float, float]
@@ -136,6 +138,11 @@ class Plan:
     #: The plant the plan was made for (its region bounds every level); every later stage (tube
     #: synthesis, certificates, baselines) takes it from here. Default: the task's built-in model.
     system: ControlAffineSystem | None = None
+    #: Moving obstacles the detours do not clear (indices): the plan holds the static ones only,
+    #: and only a tube that handles moving obstacles itself (``optimal``) may be built on it.
+    unplanned: tuple[int, ...] = ()
+    #: Why the detour planner left obstacles unplanned (its failure), for the table.
+    why: str = ""
 
     def __post_init__(self):
         if self.system is None:
@@ -162,6 +169,7 @@ class Plan:
 
     def to_dict(self) -> dict:
         return {
+            "unplanned": [f"U{j + 1}" for j in self.unplanned],
             "rule": self.rule,
             "delta": self.delta,
             "s_hat_lo": list(self.s_lo),
@@ -202,9 +210,26 @@ class Plan:
         for a in self.analyses:
             row = f"U{a.index + 1:<8d} " + "  ".join(f"{iv(x):<19s}" for x in a.intervals)
             lines.append(row + "  " + (iv(a.window) if a.window else "no intersection"))
+        for j, u in enumerate(sp.unsafe):
+            if j not in self.unplanned and (u.moving or not u.is_box):
+                lines.append(
+                    f"U{j + 1}: {u.describe()}; the detours keep clear of the box it covers over the run "
+                    "(sound, larger than the obstacle)"
+                )
         lines.append("")
+        if self.unplanned and self.why:
+            lines.append(
+                f"no detour plan ({self.why}); the minimum-effort tube keeps clear of every obstacle"
+            )
+        elif self.unplanned:
+            names = ", ".join(f"U{j + 1}" for j in self.unplanned)
+            lines.append(
+                f"{names}: moving where no detour hold clears the box it sweeps; not planned here "
+                "(the minimum-effort tube times its passage)"
+            )
         if not self.detours:
-            lines.append("no detour needed: the reachability tube avoids every obstacle")
+            others = " of the planned obstacles" if self.unplanned else ""
+            lines.append(f"no detour needed: the reachability tube avoids every obstacle{others}")
         else:
             lines.append("detour  obstacles  dim  side  ψ         t1       t_on     t_off    t2")
             for m, d in enumerate(self.detours):
@@ -213,7 +238,8 @@ class Plan:
                     f"{m + 1:<7d} {obs:<10s} x{d.dim + 1:<3d} {d.side:<5s} {d.psi + 0.0:<9.4f} "
                     f"{d.t1:<8.3f} {d.t_on:<8.3f} {d.t_off:<8.3f} {d.t2:<8.3f}"
                 )
-        lines.append(f"closed-form tube clearance (search grid): {self.clearance:.4g}")
+        if np.isfinite(self.clearance):
+            lines.append(f"closed-form tube clearance (search grid): {self.clearance:.4g}")
         return "\n".join(lines)
 
 
@@ -221,17 +247,17 @@ class Plan:
 
 
 def _analyse(spec: Spec, j: int, s_lo, t_lo, w, d_u, delta) -> ObstacleAnalysis:
-    u = spec.unsafe[j]
+    ulo, uhi = spec.obstacle_boxes[j]
     n, t_c = spec.n, spec.t_c
     # d_U inflates every finite face; an infinite one stays infinite (a half-space keeps its face).
-    ivs = tuple(overlap_interval(s_lo[i], t_lo[i], w[i], u.lo[i] - d_u, u.hi[i] + d_u, t_c) for i in range(n))
+    ivs = tuple(overlap_interval(s_lo[i], t_lo[i], w[i], ulo[i] - d_u, uhi[i] + d_u, t_c) for i in range(n))
     window = _intersect(ivs)
     holds: list[Interval | None] = []
     eligible = []
     for k in range(n):
         jk = _intersect([ivs[i] for i in range(n) if i != k]) if n > 1 else (0.0, t_c)
         holds.append(jk)
-        bounded = np.isfinite(u.lo[k]) or np.isfinite(u.hi[k])  # at least one face to pass
+        bounded = np.isfinite(ulo[k]) or np.isfinite(uhi[k])  # at least one face to pass
         if window is not None and bounded and jk is not None and jk[0] >= delta and jk[1] <= t_c - delta:
             eligible.append(k)
     paper_dim = None
@@ -244,10 +270,10 @@ def _analyse(spec: Spec, j: int, s_lo, t_lo, w, d_u, delta) -> ObstacleAnalysis:
 
 
 def _level(spec: Spec, j: int, k: int, side: str, w) -> float:
-    u = spec.unsafe[j]
+    ulo, uhi = spec.obstacle_boxes[j]
     if side == "L":
-        return round(float(u.hi[k] + spec.tube.d_u), 12) + 0.0  # no -1e-17 from cancellation
-    return round(float(u.lo[k] - w[k] - spec.tube.d_u), 12) + 0.0
+        return round(float(uhi[k] + spec.tube.d_u), 12) + 0.0  # no -1e-17 from cancellation
+    return round(float(ulo[k] - w[k] - spec.tube.d_u), 12) + 0.0
 
 
 def _candidate(spec, a: ObstacleAnalysis, k, side, hold, delta, s_lo, t_lo, w, region):
@@ -299,8 +325,8 @@ def _clearance(plan_like: Plan, spec: Spec, t: np.ndarray) -> tuple[float, list[
     lower = np.array(plan_like.closed_form_lower(t))  # (n, N)
     upper = lower + np.array(plan_like.width)[:, None]
     worst, bad = np.inf, []
-    for j, u in enumerate(spec.unsafe):
-        gap = signed_gap(lower.T, upper.T, np.array(u.lo), np.array(u.hi)).min()
+    for j, (ulo, uhi) in enumerate(spec.obstacle_boxes):
+        gap = signed_gap(lower.T, upper.T, ulo, uhi).min()
         worst = min(worst, float(gap))
         if gap <= 0:
             bad.append(j)
@@ -390,6 +416,40 @@ def detour_candidates(spec: Spec, rule: str, system: ControlAffineSystem, failur
                 yield dataclasses.replace(candidate, clearance=gap), hit
 
 
+def bare_plan(spec: Spec, rule: str, system: ControlAffineSystem, why: str = "") -> Plan:
+    """The plan without detours: reachability margins and width only, every obstacle ``unplanned``.
+
+    For a tube that keeps clear of the obstacles by itself (the minimum-effort tube) when the
+    detour planner has no plan for the task; ``why`` (the planner's reason) is kept for the table.
+    """
+    system.check_spec(spec)
+    return Plan(
+        spec=spec,
+        rule=rule,
+        delta=spec.tube.delta,
+        s_lo=tuple(spec.s_hat_lo),
+        t_lo=tuple(spec.t_hat_lo),
+        width=tuple(spec.width),
+        analyses=(),
+        detours=(),
+        clearance=np.nan,
+        candidates_tried=0,
+        system=system,
+        unplanned=tuple(range(len(spec.unsafe))),
+        why=why,
+    )
+
+
+def reindexed(plan: Plan, spec: Spec, keep: list[int], unplanned: tuple[int, ...]) -> Plan:
+    """A plan made for ``spec`` restricted to the obstacles ``keep`` (in that order), stated for the
+    full ``spec``: obstacle indices mapped back, the others recorded as ``unplanned``."""
+    analyses = tuple(dataclasses.replace(a, index=keep[a.index]) for a in plan.analyses)
+    detours = tuple(
+        dataclasses.replace(d, obstacles=tuple(keep[j] for j in d.obstacles)) for d in plan.detours
+    )
+    return dataclasses.replace(plan, spec=spec, analyses=analyses, detours=detours, unplanned=unplanned)
+
+
 def _ranked_product(options, limit: int = 4096):
     """Combinations of per-obstacle candidates, best (smallest rank sum) first."""
     if not options:
@@ -408,7 +468,9 @@ def _check_assumption_3(spec: Spec) -> None:
         return
     for label, lo, half in (("initial", spec.s_hat_lo, spec.d_s), ("target", spec.t_hat_lo, spec.d_t)):
         hi = lo + 2 * half
-        clear = [all(hi[i] < u.lo[i] or lo[i] > u.hi[i] for u in spec.unsafe) for i in range(spec.n)]
+        clear = [
+            all(hi[i] < ulo[i] or lo[i] > uhi[i] for ulo, uhi in spec.obstacle_boxes) for i in range(spec.n)
+        ]
         if not any(clear):
             raise PlanError(
                 f"{label}: no dimension of its inner box (Ŝ or T̂) is clear of every obstacle "

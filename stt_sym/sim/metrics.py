@@ -6,7 +6,6 @@ from dataclasses import asdict, dataclass
 
 import numpy as np
 
-from stt_sym.task.geometry import signed_gap
 from stt_sym.task.spec import Spec
 
 __all__ = ["Metrics", "evaluate"]
@@ -73,7 +72,7 @@ def evaluate(
     stay_time = float(t[settle]) if settle < t.size and t[settle] <= t_c + 1e-12 else None
     stayed = stay_time is not None
     if spec.unsafe:
-        gaps = np.min([signed_gap(x, x, np.array(b.lo), np.array(b.hi)) for b in spec.unsafe], axis=0)
+        gaps = np.min([b.distance(x, t) for b in spec.unsafe], axis=0)
         min_clear = float(np.nanmin(gaps)) if finite else -np.inf
         collided = bool(min_clear <= 0)
     else:

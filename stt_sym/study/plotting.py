@@ -12,7 +12,7 @@ import matplotlib
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt
 import numpy as np
-from matplotlib.patches import Rectangle
+from matplotlib.patches import Circle, Rectangle
 
 from stt_sym.sim.simulate import SimulationResult
 from stt_sym.task.spec import Spec
@@ -44,9 +44,9 @@ def draw_sets(ax, spec: Spec, dims=(0, 1)):
     i, j = dims
     xs = [spec.initial.lo[i], spec.initial.hi[i], spec.target.lo[i], spec.target.hi[i]]
     ys = [spec.initial.lo[j], spec.initial.hi[j], spec.target.lo[j], spec.target.hi[j]]
-    for u in spec.unsafe:
-        xs += [v for v in (u.lo[i], u.hi[i]) if np.isfinite(v)]
-        ys += [v for v in (u.lo[j], u.hi[j]) if np.isfinite(v)]
+    for lo, hi in spec.obstacle_boxes:  # what every obstacle covers over a run
+        xs += [v for v in (lo[i], hi[i]) if np.isfinite(v)]
+        ys += [v for v in (lo[j], hi[j]) if np.isfinite(v)]
     pad = 0.08 * max(max(xs) - min(xs), max(ys) - min(ys))
     limits = [(min(xs) - pad, max(xs) + pad), (min(ys) - pad, max(ys) + pad)]
     for box, color, label in ((spec.initial, "tab:blue", "S"), (spec.target, "tab:green", "T")):
@@ -62,35 +62,44 @@ def draw_sets(ax, spec: Spec, dims=(0, 1)):
                 zorder=1,
             )
         )
+    t_end = spec.simulation.horizon * spec.t_c
     for k, u in enumerate(spec.unsafe):
-        lo, hi = _finite_box((u.lo[i], u.lo[j]), (u.hi[i], u.hi[j]), limits)
-        ax.add_patch(
-            Rectangle(
-                lo,
-                hi[0] - lo[0],
-                hi[1] - lo[1],
-                fc="tab:red",
-                ec="darkred",
-                alpha=0.6,
-                label="U" if k == 0 else None,
-                zorder=1,
-            )
-        )
-        ax.annotate(
-            f"U{k + 1}",
-            (0.5 * (lo[0] + hi[0]), 0.5 * (lo[1] + hi[1])),
-            ha="center",
-            va="center",
-            fontsize=8,
-            color="white",
-            zorder=5,
-        )
+        # A moving obstacle: faded at four later times of the run and along its path, solid at t = 0.
+        for t in np.linspace(t_end, 0.0, 5) if u.moving else ():
+            if t > 0:
+                at = _draw_obstacle(ax, u, float(t), (i, j), limits, alpha=0.15)
+                ax.annotate(f"{t:.3g} s", at, ha="center", va="center", fontsize=6, color="darkred", zorder=5)
+        centre = _draw_obstacle(ax, u, 0.0, (i, j), limits, alpha=0.6)
+        if u.moving:
+            ts = np.unique(np.r_[np.linspace(0.0, t_end, 200), u.motion_times()])
+            d = u.displacement(ts[(ts >= 0) & (ts <= t_end)])
+            px = centre[0] + (d[:, i] if i < u.k else 0.0)
+            py = centre[1] + (d[:, j] if j < u.k else 0.0)
+            ax.plot(px, py, color="darkred", lw=0.8, ls=":", zorder=2)
+        if k == 0:
+            ax.add_patch(Rectangle((np.nan, np.nan), 0, 0, fc="tab:red", ec="darkred", alpha=0.6, label="U"))
+        ax.annotate(f"U{k + 1}", centre, ha="center", va="center", fontsize=8, color="white", zorder=5)
     ax.set_xlim(*limits[0])
     ax.set_ylim(*limits[1])
     ax.set_aspect("equal")
     ax.set_xlabel(f"x{i + 1} [m]")
     ax.set_ylabel(f"x{j + 1} [m]")
     ax.grid(alpha=0.3)
+
+
+def _draw_obstacle(ax, u, t: float, dims, limits, *, alpha: float):
+    """One obstacle at time t on the plane ``dims``: its box, or its disk where both are its own."""
+    i, j = dims
+    lo, hi = u.box_at(t)
+    if u.shape == "disk" and i < u.k and j < u.k:
+        c = np.array(u.center) + u.displacement(t)
+        ax.add_patch(Circle((c[i], c[j]), u.radius, fc="tab:red", ec="darkred", alpha=alpha, zorder=1))
+        return float(c[i]), float(c[j])
+    blo, bhi = _finite_box((lo[i], lo[j]), (hi[i], hi[j]), limits)
+    ax.add_patch(
+        Rectangle(blo, bhi[0] - blo[0], bhi[1] - blo[1], fc="tab:red", ec="darkred", alpha=alpha, zorder=1)
+    )
+    return 0.5 * (blo[0] + bhi[0]), 0.5 * (blo[1] + bhi[1])
 
 
 def draw_tube_boxes(
@@ -136,11 +145,11 @@ def draw_dimension(ax, spec: Spec, result: SimulationResult, i: int, *, legend: 
         )
         ax.plot(tr.t, tr.gamma_l[:, i], color="tab:blue", lw=0.8)
         ax.plot(tr.t, tr.gamma_u[:, i], color="tab:blue", lw=0.8)
-    for k, u in enumerate(spec.unsafe):
-        if np.isfinite(u.lo[i]) and np.isfinite(u.hi[i]):
+    for k, (ulo, uhi) in enumerate(spec.obstacle_boxes):  # each obstacle's extent over the run
+        if np.isfinite(ulo[i]) and np.isfinite(uhi[i]):
             ax.axhspan(
-                u.lo[i],
-                u.hi[i],
+                ulo[i],
+                uhi[i],
                 color="tab:red",
                 alpha=0.12,
                 label="obstacle projections" if k == 0 else None,

@@ -17,7 +17,7 @@ from stt_sym.control.law import STTController
 from stt_sym.errors import PlanError
 from stt_sym.plan.detours import Plan
 from stt_sym.synthesis.law_design import design_law
-from stt_sym.synthesis.routes import build_tube, plan_for
+from stt_sym.synthesis.routes import build_tube, plan_for, plan_for_kind
 from stt_sym.task.spec import Spec
 from stt_sym.task.systems import ControlAffineSystem, system_for
 from stt_sym.tubes import Tube
@@ -86,13 +86,13 @@ def synthesize(
     c = spec.controller
     if period is None:
         shape = "paper" if c.law in ("auto", "paper") else c.law
-        plan = plan or plan_for(spec, rule=rule, system=system)
+        plan = plan or plan_for_kind(spec, kind, rule=rule, system=system)
         tube = build_tube(plan, kind, mode=mode)
         cert = _certificate(tube, system, own_model) if check else None
         ctrl = STTController(tube, kappa=c.kappa, e_max=c.e_max, law=shape)
         return Synthesis(spec, plan, tube, ctrl, cert, system)
     w = spec.disturbance.bound if w_max is None else w_max
-    plan = plan or plan_for(spec, rule=rule, system=system)
+    plan = plan or plan_for_kind(spec, kind, rule=rule, system=system)
     tube = build_tube(plan, kind, mode=mode)
     law, scert = design_law(tube, system, period, w, c.law, c.kappa)
     notes: list[str] = []

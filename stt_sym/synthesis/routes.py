@@ -17,6 +17,7 @@ per process by value, in bounded caches.
 
 from __future__ import annotations
 
+import dataclasses
 import itertools
 import sys
 import time
@@ -26,7 +27,7 @@ from collections.abc import Callable
 import numpy as np
 
 from stt_sym.errors import PlanError, SpecError
-from stt_sym.plan.detours import Plan, detour_candidates
+from stt_sym.plan.detours import Plan, bare_plan, detour_candidates, reindexed
 from stt_sym.task.spec import TUBE_KINDS, Spec
 from stt_sym.task.systems import ControlAffineSystem, system_for
 from stt_sym.tubes import ClosedFormTube, Tube, detour_tube
@@ -103,10 +104,49 @@ def plan_for(
     key = (spec, rule, system)
     plan = _PLANS.get(key) if cache else None
     if plan is None:
-        plan = _search_plan(spec, rule, system)
+        plan = _plan_with_moving(spec, rule, system)
         if cache:
             _PLANS.put(key, plan)
     return plan
+
+
+def plan_for_kind(
+    spec: Spec,
+    kind: str | None = None,
+    *,
+    rule: str | None = None,
+    system: ControlAffineSystem | None = None,
+) -> Plan:
+    """The plan a tube of ``kind`` is built on (:func:`plan_for`).
+
+    The minimum-effort tube needs no detours: when the planner has none for the task, it is built
+    on the bare plan (:func:`stt_sym.plan.detours.bare_plan`) and keeps clear of every obstacle by
+    its own program; the detour tubes get the planner's PlanError.
+    """
+    try:
+        return plan_for(spec, rule=rule, system=system)
+    except PlanError as exc:
+        if (kind or spec.tube.kind) != "optimal":
+            raise
+        return bare_plan(spec, rule or spec.tube.rule, system or system_for(spec), str(exc))
+
+
+def _plan_with_moving(spec: Spec, rule: str, system: ControlAffineSystem) -> Plan:
+    """The detour plan; for moving obstacles the detours may hold clear of the box an obstacle
+    sweeps over the run. When they cannot, the plan covers the static obstacles only and records the
+    moving ones as ``unplanned`` (a tube that handles them, ``optimal``, may still be built)."""
+    try:
+        return _search_plan(spec, rule, system)
+    except PlanError:
+        if not spec.has_moving_obstacles:
+            raise
+    keep = [j for j, u in enumerate(spec.unsafe) if not u.moving]
+    moving = tuple(j for j, u in enumerate(spec.unsafe) if u.moving)
+    sides = tuple(spec.tube.sides[j] for j in keep) if spec.tube.sides else spec.tube.sides
+    static = dataclasses.replace(
+        spec, unsafe=tuple(spec.unsafe[j] for j in keep), tube=dataclasses.replace(spec.tube, sides=sides)
+    )
+    return reindexed(_search_plan(static, rule, system), spec, keep, moving)
 
 
 def _search_plan(spec: Spec, rule: str, system: ControlAffineSystem) -> Plan:
@@ -251,6 +291,12 @@ def _optimal_candidates(plan: Plan, segments, warm_start, failures: list[str]):
         failures.append(why)
     if route is not None:
         yield "shortest centre path", *route_guess(plan.spec, route, segments)
+    if any(not u.is_box and not u.moving for u in plan.spec.unsafe):
+        # Balls as their bounding boxes may close a gap the balls leave open: the route among the
+        # boxes only, bent around the balls by their tangent half-spaces.
+        direct, _ = shortest_route(plan, balls=False)
+        if direct is not None:
+            yield "route between the balls", *route_guess(plan.spec, direct, segments)
     for label, centre in _planner_routes(plan):
         yield label, *route_guess(plan.spec, centre, segments)
 
@@ -259,6 +305,8 @@ def _search_optimal(plan: Plan, segments, warm_start, say: Callable[[str], None]
     """(centre, certificate) of the cheapest certified candidate; PlanError naming every failure."""
     failures: list[str] = []
     best = None
+    # The visibility route is the shortest one only among static boxes (balls enter as boxes).
+    exact = all(u.is_box and not u.moving for u in plan.spec.unsafe)
     for k, (label, K, Q0) in enumerate(_optimal_candidates(plan, segments, warm_start, failures)):
         if k:
             say(f"route {k + 1} ({label})")
@@ -273,7 +321,7 @@ def _search_optimal(plan: Plan, segments, warm_start, say: Callable[[str], None]
             continue
         if best is None or centre.effort < best[0].effort:
             best = (centre, cert)
-        if label in ("warm start", "shortest centre path"):
+        if label == "warm start" or (label == "shortest centre path" and exact):
             break  # certified on the cheapest route (or the caller's): no other route can beat it
     if best is None:
         raise PlanError(
@@ -295,4 +343,12 @@ def build_tube(plan: Plan, kind: str | None = None, *, mode: str | None = None) 
         return optimal_tube(plan)
     if kind not in TUBE_KINDS:
         raise SpecError(f"tube.kind={kind!r}: expected one of {', '.join(map(repr, TUBE_KINDS))}")
+    if plan.unplanned and plan.why:
+        raise PlanError(plan.why)
+    if plan.unplanned:
+        names = ", ".join(f"U{j + 1}" for j in plan.unplanned)
+        raise PlanError(
+            f"tube.kind={kind!r}: {names} moves where no hold of a detour clears the box it sweeps; "
+            "expected --tube optimal, which times its passage of moving obstacles"
+        )
     return detour_tube(plan, kind, mode=mode)

@@ -12,6 +12,7 @@ import difflib
 import math
 import tomllib
 from dataclasses import dataclass, field, fields, replace
+from functools import cached_property
 from importlib import resources
 from pathlib import Path
 from typing import Any
@@ -458,7 +459,7 @@ class Spec:
     def t_hat_lo(self) -> np.ndarray:
         return self.eta - self.d_t
 
-    @property
+    @cached_property
     def obstacle_boxes(self) -> tuple[tuple[np.ndarray, np.ndarray], ...]:
         """Per obstacle one box holding it at every time of a run, [0, simulation.horizon · t_c].
 

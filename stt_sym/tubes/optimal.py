@@ -302,7 +302,28 @@ class _Problem:
     point_lo: np.ndarray
     point_hi: np.ndarray
     v_max: float
-    obstacles: tuple  # (lo, hi) arrays of the obstacles inflated by r + d_U
+    obstacles: tuple  # per obstacle a _Keepout: its per-segment sets inflated by r + d_U
+    route_boxes: tuple  # (lo, hi, is a ball) of the static obstacles' boxes inflated by r + d_U
+
+
+@dataclass(frozen=True, eq=False)
+class _Keepout:
+    """One obstacle as segment i's spline must avoid it over the segment's time window.
+
+    ``lo``, ``hi`` (K, n): the box the obstacle sweeps over the window, inflated by r + d_U (its
+    axis half-spaces); for a ball also ``clo``, ``chi`` (K, k): the box of its centre over the
+    window, and ``reach`` = radius + d_U (its tangent half-space, module docstring).
+    """
+
+    lo: np.ndarray
+    hi: np.ndarray
+    clo: np.ndarray | None = None
+    chi: np.ndarray | None = None
+    reach: float = 0.0
+
+    @property
+    def ball(self) -> bool:
+        return self.clo is not None
 
 
 def _problem(plan: Plan, K: int) -> _Problem:
@@ -318,51 +339,107 @@ def _problem(plan: Plan, K: int) -> _Problem:
     with np.errstate(invalid="ignore"):
         lo = np.where(np.isfinite(lo), lo + 1e-9 * np.maximum(1.0, np.abs(lo)), -np.inf)
         hi = np.where(np.isfinite(hi), hi - 1e-9 * np.maximum(1.0, np.abs(hi)), np.inf)
-    obstacles = tuple((u.lo_array - r - d_u, u.hi_array + r + d_u) for u in spec.unsafe)
+    h = spec.t_c / K
+    # Segment i spans [i h, (i+1) h]; the last one also holds the centre after t_c, to the run's end.
+    a = np.arange(K) * h
+    b = np.r_[np.arange(1, K) * h, max(spec.simulation.horizon, 1.0) * spec.t_c]
+    keepouts = []
+    for u in spec.unsafe:
+        slo, shi = u.swept_box(a, b)
+        inflated = (slo - r - d_u, shi + r + d_u)
+        if u.is_box:
+            keepouts.append(_Keepout(*inflated))
+        else:
+            dlo, dhi = u.displacement_range(a, b)
+            c = np.array(u.center)
+            keepouts.append(_Keepout(*inflated, c + dlo, c + dhi, u.radius + d_u))
+    route_boxes = tuple(
+        (lo - r - d_u, hi + r + d_u, not u.is_box)
+        for u, (lo, hi) in zip(spec.unsafe, spec.obstacle_boxes)
+        if not u.moving
+    )
     return _Problem(
-        spec.n, K, spec.t_c / K, spec.x0_array, r, end_lo, end_hi, lo, hi, spec.tube.max_speed, obstacles
+        spec.n,
+        K,
+        h,
+        spec.x0_array,
+        r,
+        end_lo,
+        end_hi,
+        lo,
+        hi,
+        spec.tube.max_speed,
+        tuple(keepouts),
+        route_boxes,
     )
 
 
-def _separations(pr: _Problem, Q: np.ndarray) -> np.ndarray:
-    """Clearance of every (segment, obstacle, dimension, side) over the segment's control points.
+def _options(pr: _Problem, Q: np.ndarray, i: int, ko: _Keepout):
+    """The half-spaces a·Q_p ≤ b that keep segment i off an obstacle, with their clearance at Q.
 
-    Shape (K, m, n, 2): side 0 = below (Q_k ≤ lo_k of the inflated box), 1 = above (Q_k ≥ hi_k);
-    -inf where the obstacle is unbounded on that side.
+    Axis half-spaces of the swept box (2n: below / above in each dimension; none on an unbounded
+    side), and for a ball one tangent half-space whose normal points from the ball's centre box to
+    the segment's control points (chosen from Q, module docstring). Returns (A (o, n), b (o,),
+    clearance (o,)), clearance = min over the segment's four points of (b - a·Q_p) / ‖a‖.
     """
-    K, m = pr.K, len(pr.obstacles)
-    seg = np.stack([Q[i : i + 4] for i in range(K)])  # (K, 4, n)
-    out = np.full((K, m, pr.n, 2), -np.inf)
-    for j, (lo, hi) in enumerate(pr.obstacles):
-        with np.errstate(invalid="ignore"):
-            below = (lo[None, None, :] - seg).min(axis=1)
-            above = (seg - hi[None, None, :]).min(axis=1)
-        out[:, j, :, 0] = np.where(np.isfinite(lo), below, -np.inf)
-        out[:, j, :, 1] = np.where(np.isfinite(hi), above, -np.inf)
-    return out
+    n = pr.n
+    seg = Q[i : i + 4]
+    A, bs = [], []
+    for k in range(n):
+        e = np.zeros(n)
+        e[k] = 1.0
+        A.append(e.copy())
+        bs.append(ko.lo[i, k])  # Q_k ≤ lo_k: below
+        A.append(-e)
+        bs.append(-ko.hi[i, k])  # Q_k ≥ hi_k: above
+    if ko.ball:
+        kd = ko.clo.shape[1]
+        mid, half = 0.5 * (ko.clo[i] + ko.chi[i]), 0.5 * (ko.chi[i] - ko.clo[i])
+        g = seg[:, :kd].mean(axis=0) - mid
+        norm = float(np.linalg.norm(g))
+        nrm = g / norm if norm > 1e-12 else np.eye(kd)[0]
+        a = np.zeros(n)
+        a[:kd] = -nrm  # -n·Q ≤ -(n·mid + Σ|n_i| (half_i + r_i) + reach)
+        A.append(a)
+        bs.append(-(nrm @ mid + np.abs(nrm) @ (half + pr.r[:kd]) + ko.reach))
+    A, bs = np.array(A), np.array(bs)
+    with np.errstate(invalid="ignore"):
+        clear = (bs[:, None] - A @ seg.T).min(axis=1) / np.linalg.norm(A, axis=1)
+    clear = np.where(np.isfinite(bs), clear, -np.inf)
+    return A, bs, clear
 
 
-def _choice(pr: _Problem, Q: np.ndarray) -> np.ndarray:
-    """Best separating (dimension, side) per (segment, obstacle) as flat indices k*2 + side, (K, m)."""
-    sep = _separations(pr, Q)
-    K, m = pr.K, len(pr.obstacles)
-    return sep.reshape(K, m, -1).argmax(axis=2)  # first maximum: deterministic
-
-
-def _constraints(pr: _Problem, st: _Structure, choice: np.ndarray):
-    """A (with the fixed sparsity), lbA, ubA for a separating choice (K, m)."""
+def _choice(pr: _Problem, Q: np.ndarray):
+    """The best half-space per (segment, obstacle): (index (K, m), A (K, m, n), b (K, m))."""
     K, m, n = pr.K, len(pr.obstacles), pr.n
+    idx = np.zeros((K, m), dtype=int)
+    A = np.zeros((K, m, n))
+    b = np.zeros((K, m))
+    for i in range(K):
+        for j, ko in enumerate(pr.obstacles):
+            Ai, bi, clear = _options(pr, Q, i, ko)
+            best = int(np.argmax(clear))  # first maximum: deterministic
+            idx[i, j], A[i, j], b[i, j] = best, Ai[best], bi[best]
+    return idx, A, b
+
+
+def _same_choice(a, b) -> bool:
+    """Settled: the same half-space kinds, and tangent normals that moved by less than 1e-9."""
+    return bool(np.array_equal(a[0], b[0]) and np.allclose(a[1], b[1], rtol=0.0, atol=1e-9))
+
+
+def _constraints(pr: _Problem, st: _Structure, choice):
+    """A (with the fixed sparsity), lbA, ubA for a choice of half-spaces (:func:`_choice`)."""
+    K, m, n = pr.K, len(pr.obstacles), pr.n
+    _idx, normals, levels = choice
     vals = np.zeros(st.obs_rows.size)
     b = np.zeros(K * m * 4)
     r = 0
     for i in range(K):
         for j in range(m):
-            k, side = divmod(int(choice[i, j]), 2)
-            lo, hi = pr.obstacles[j]
-            sign, level = (1.0, lo[k]) if side == 0 else (-1.0, -hi[k])  # Q_k ≤ lo_k or -Q_k ≤ -hi_k
             for _p in range(4):
-                vals[r * n + k] = sign
-                b[r] = level
+                vals[r * n : (r + 1) * n] = normals[i, j]
+                b[r] = levels[i, j]
                 r += 1
     nf = st.fixed_rows.shape[0]
     obs = sp.csr_matrix((vals, (st.obs_rows - nf, st.obs_cols)), shape=(K * m * 4, n * (K + 1)))
@@ -427,7 +504,7 @@ def _optimise(pr: _Problem, Q0: np.ndarray):
         if not ok:
             break
         new = _choice(pr, Q)
-        if np.array_equal(new, choice):
+        if _same_choice(new, choice):
             break
         choice = new
     return Q, effort, ok, status, rounds
@@ -474,19 +551,23 @@ def _plane(spec) -> tuple[int, int] | None:
         pairs = list(itertools.combinations(range(n), 2))
     for pr in pairs:
         others = [k for k in range(n) if k not in pr]
-        if all(np.isinf(u.lo[k]) and np.isinf(u.hi[k]) for u in spec.unsafe for k in others):
+        if all(np.isinf(lo[k]) and np.isinf(hi[k]) for lo, hi in spec.obstacle_boxes for k in others):
             return pr
     return None
 
 
-def _visibility_route(spec, pr: _Problem):
-    """The shortest centre path (module docstring) as waypoints in all n dimensions, or None."""
+def _visibility_route(spec, pr: _Problem, balls: bool = True):
+    """The shortest centre path (module docstring) as waypoints in all n dimensions, or None.
+
+    Moving obstacles are left to the program (it times the passage); static balls count as their
+    bounding boxes, or not at all without ``balls`` (the tangent half-spaces then bend the route).
+    """
 
     dims = _plane(spec)
     if dims is None:
         return None
     sel = list(dims)
-    obstacles = [(lo[sel], hi[sel]) for lo, hi in pr.obstacles]
+    obstacles = [(lo[sel], hi[sel]) for lo, hi, ball in pr.route_boxes if balls or not ball]
     length, path = shortest_path_to_box(pr.x0[sel], pr.end_lo[sel], pr.end_hi[sel], obstacles)
     if not np.isfinite(length):
         return None
@@ -506,8 +587,12 @@ def centre_effort_floor(plan: Plan) -> float | None:
     :mod:`stt_sym.plan.bounds`). ``None`` when the task has no position plane.
 
     Its ratio to :func:`stt_sym.plan.bounds.effort_lower_bound` is the price of the tube's width alone.
+    ``None`` also for a task with a ball or a moving obstacle: its route is a guess there, not a
+    shortest path.
     """
     spec = plan.spec
+    if any(u.moving or not u.is_box for u in spec.unsafe):
+        return None
     route = _visibility_route(spec, _problem(plan, 16))
     if route is None:
         return None
@@ -536,13 +621,14 @@ def route_guess(spec, waypoints: np.ndarray, segments: int | None = None) -> tup
     return K, _guess_points(_constant_speed(waypoints, spec.t_c), K, spec.t_c)
 
 
-def shortest_route(plan: Plan) -> tuple[np.ndarray | None, str | None]:
+def shortest_route(plan: Plan, *, balls: bool = True) -> tuple[np.ndarray | None, str | None]:
     """The shortest centre path (module docstring) as waypoints, or (None, why) without one.
 
     ``why`` is None when the task simply has no position plane (other routes may still serve).
+    Without ``balls`` static balls are ignored (:func:`_visibility_route`).
     """
     spec = plan.spec
-    route = _visibility_route(spec, _problem(plan, 16))
+    route = _visibility_route(spec, _problem(plan, 16), balls)
     if route is None and _plane(spec) is not None:
         return None, "no path for the tube's centre: the obstacles inflated by r + d_U close every way to T̂"
     return route, None

@@ -8,7 +8,6 @@ from __future__ import annotations
 
 import numpy as np
 
-from stt_sym.task.geometry import signed_gap
 from stt_sym.task.spec import TUBE_KINDS, Box, ControllerSettings, Spec, SystemSettings, TubeSettings
 
 __all__ = ["adversarial_spec", "dense_check"]
@@ -81,7 +80,7 @@ def dense_check(tube, points: int = 1_000_000) -> dict:
     lo, up = (np.asarray(a.full()).T for a in f(ts[None, :], zs.T))
     gap = np.inf
     for u in spec.unsafe:
-        gap = min(gap, float(signed_gap(lo, up, np.array(u.lo), np.array(u.hi)).min()))
+        gap = min(gap, float(u.separation(lo, up, ts, ts).min()))
     end = np.minimum(lo[-1] - spec.target.lo_array, spec.target.hi_array - up[-1]).min()
     return {"gap": gap, "target_margin": float(end), "width": float((up - lo).min()), "points": ts.size}
 

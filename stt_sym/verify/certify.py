@@ -29,7 +29,6 @@ from dataclasses import dataclass, field
 import casadi as ca
 import numpy as np
 
-from stt_sym.task.geometry import signed_gap
 from stt_sym.task.systems import ControlAffineSystem
 from stt_sym.tubes.base import Tube
 from stt_sym.verify.intervals import IntervalFunction, hull, mul_rows, picard, widen
@@ -282,24 +281,28 @@ class _Checks:
 
     def __init__(self, tube: Tube, system: ControlAffineSystem):
         spec = tube.plan.spec
-        self.obstacles = [(np.array(u.lo)[:, None], np.array(u.hi)[:, None]) for u in spec.unsafe]
+        self.obstacles = spec.unsafe
         self.rlo = np.array(system.region_lo, dtype=float)[:, None]
         self.rhi = np.array(system.region_hi, dtype=float)[:, None]
 
-    def avoidance(self, lo, up):
-        """Per obstacle: lower bound over the cell of the best-separating gap, (n_obs, N)."""
-        out = []
-        for ulo, uhi in self.obstacles:
-            with np.errstate(invalid="ignore"):
-                per_dim = np.maximum(ulo - up[1], lo[0] - uhi)
-            per_dim = np.where(np.isnan(per_dim), -np.inf, per_dim)
-            out.append(per_dim.max(axis=0))
-        return np.array(out).reshape(len(self.obstacles), -1)
+    def avoidance(self, lo, up, a, b):
+        """Per obstacle: a lower bound over the cell [a, b] of the tube box's distance to it, (n_obs, N).
 
-    def avoidance_point(self, lo, up):
-        return np.array(
-            [signed_gap(lo.T, up.T, ulo[:, 0], uhi[:, 0]) for ulo, uhi in self.obstacles]
-        ).reshape(len(self.obstacles), -1)
+        The tube box of a cell is [min γ_L, max γ_U]; the obstacle is enclosed over the cell's
+        times (:meth:`stt_sym.task.obstacles.Obstacle.separation`: box–box in the best dimension,
+        box–ball by Euclidean distance).
+        """
+        return self._separations(lo[0].T, up[1].T, a, b)
+
+    def avoidance_point(self, lo, up, t):
+        return self._separations(lo.T, up.T, t, t)
+
+    def _separations(self, blo, bhi, a, b):
+        out = np.empty((len(self.obstacles), blo.shape[0]))
+        with np.errstate(invalid="ignore"):
+            for j, u in enumerate(self.obstacles):
+                out[j] = u.separation(blo, bhi, a, b)
+        return np.where(np.isnan(out), -np.inf, out)
 
     def width(self, lo, up):
         return (up[0] - lo[1]).min(axis=0)
@@ -375,8 +378,8 @@ def _certify(tube, spec, system, enc, samples, max_samples) -> Certificate:
         undecided = ~ok
         # (iii): proven clear when some dimension separates over the whole cell.
         if per_obstacle:
-            proven = checks.avoidance(lo, up)
-            at_mid = checks.avoidance_point(mlo, mup)
+            proven = checks.avoidance(lo, up, a, b)
+            at_mid = checks.avoidance_point(mlo, mup, mid)
             for j, tal in enumerate(per_obstacle):
                 tal.sample(at_mid[j], mid)
                 clear = ok & (proven[j] > 0)
@@ -423,7 +426,8 @@ def _certify(tube, spec, system, enc, samples, max_samples) -> Certificate:
     conds.append(Condition("(i)", "Γ(0) ⊂ S", m0, 0.0, m0 >= 0, f"dimension x{i0 + 1}"))
     m1, i1 = _box_margin(lo_ends[:, 1], up_ends[:, 1], spec.target.lo_array, spec.target.hi_array)
     conds.append(Condition("(ii)", "Γ(t_c) ⊂ T", m1, t_c, m1 >= 0, f"dimension x{i1 + 1}"))
-    conds.append(_avoidance_condition(per_obstacle))
+    _stay_phase(spec, lo_ends[:, 1], up_ends[:, 1], per_obstacle)
+    conds.append(_avoidance_condition(per_obstacle, spec.has_moving_obstacles))
     conds.append(_time_condition("(iv)", "γ_L < γ_U", tallies["(iv)"]))
     finite = bool(np.all(np.isfinite(dmax)))
     conds.append(
@@ -451,6 +455,35 @@ def _certify(tube, spec, system, enc, samples, max_samples) -> Certificate:
     )
 
 
+#: Cells of the stay phase [t_c, t_end] on which a moving obstacle is enclosed (plus its path times).
+STAY_CELLS = 512
+
+
+def _stay_phase(spec, lo, up, per_obstacle: list[_Tally]) -> None:
+    """After t_c the tube is Γ(t_c); a moving obstacle must keep off it until the run's end.
+
+    Each moving obstacle is enclosed on STAY_CELLS cells of [t_c, simulation.horizon · t_c], cut
+    also at its path times, and separated from the box Γ(t_c) like a cell of [0, t_c]; a static
+    obstacle keeps off Γ(t_c) if it does at t_c.
+    """
+    t_c, t_end = spec.t_c, max(spec.simulation.horizon, 1.0) * spec.t_c
+    for u, tal in zip(spec.unsafe, per_obstacle):
+        if not u.moving or t_end <= t_c:
+            continue
+        cuts = u.motion_times()
+        edges = np.unique(np.r_[np.linspace(t_c, t_end, STAY_CELLS + 1), cuts[(cuts > t_c) & (cuts < t_end)]])
+        a, b = edges[:-1], edges[1:]
+        box_lo, box_hi = np.tile(lo, (a.size, 1)), np.tile(up, (a.size, 1))
+        with np.errstate(invalid="ignore"):
+            sep = u.separation(box_lo, box_hi, a, b)
+            at_start = u.separation(box_lo, box_hi, a, a)  # exact at a time: the margin
+        sep = np.where(np.isnan(sep), -np.inf, sep)
+        tal.sample(np.where(np.isnan(at_start), -np.inf, at_start), a)
+        clear = sep > 0
+        tal.proven(sep[clear])
+        tal.leave_undecided(a[~clear], b[~clear])
+
+
 def _time_condition(name: str, description: str, tal: _Tally, detail: str = "") -> Condition:
     if tal.violated:
         status = "violated"
@@ -467,8 +500,8 @@ def _time_condition(name: str, description: str, tal: _Tally, detail: str = "") 
     )
 
 
-def _avoidance_condition(per_obstacle: list[_Tally]) -> Condition:
-    desc = "Γ(t) ∩ U = ∅ on [0, t_c]"
+def _avoidance_condition(per_obstacle: list[_Tally], moving: bool = False) -> Condition:
+    desc = "Γ(t) ∩ U = ∅ on [0, t_c]" + (" and after (moving U)" if moving else "")
     if not per_obstacle:
         return Condition("(iii)", desc, np.inf, np.nan, True, "no obstacles")
     worst = min(range(len(per_obstacle)), key=lambda j: per_obstacle[j].margin)

@@ -28,7 +28,6 @@ from functools import cached_property
 import casadi as ca
 import numpy as np
 
-from stt_sym.task.geometry import signed_gap
 from stt_sym.task.systems import rk4_states
 from stt_sym.verify.intervals import IntervalFunction, hull, picard
 
@@ -92,7 +91,7 @@ class _Problem:
             tt, xx, zz, _u, e, *_ = controller.symbols
             self.e_box = IntervalFunction(ca.Function("e_box", [tt, xx, zz], [e]))
             self.e_point = ca.Function("e_point", [tt, xx, zz], [e])
-        self.obstacles = [(np.array(b.lo), np.array(b.hi)) for b in spec.unsafe]
+        self.obstacles = spec.unsafe
 
     @cached_property
     def step(self) -> ca.Function:
@@ -102,11 +101,11 @@ class _Problem:
 
     # --- exact checks at points ---------------------------------------------------------------
 
-    def clearance(self, x: np.ndarray) -> np.ndarray:
-        """Signed distance of points x (N, n) to the nearest obstacle."""
+    def clearance(self, x: np.ndarray, t: np.ndarray) -> np.ndarray:
+        """Signed distance of points x (N, n) at times t (N,) to the nearest obstacle."""
         if not self.obstacles:
             return np.full(x.shape[0], np.inf)
-        return np.min([signed_gap(x, x, lo, hi) for lo, hi in self.obstacles], axis=0)
+        return np.min([u.distance(x, t) for u in self.obstacles], axis=0)
 
     def abs_e(self, t, x, z) -> np.ndarray:
         zz = z.T if self.nz else np.zeros((0, t.size))
@@ -132,11 +131,10 @@ class _Problem:
     def clear(self, a, b, xbox, zbox, ok):
         """Intervals proven free of obstacles and (tube methods) with |e| < 1."""
         good = ok.copy()
-        for lo, hi in self.obstacles:
+        for u in self.obstacles:  # the state box of each interval against the obstacle over it
             with np.errstate(invalid="ignore"):
-                sep = np.maximum(lo[:, None] - xbox[1], xbox[0] - hi[:, None])
-            sep = np.where(np.isnan(sep), -np.inf, sep)
-            good &= sep.max(axis=0) > 0
+                sep = u.separation(xbox[0].T, xbox[1].T, a, b)
+            good &= np.where(np.isnan(sep), -np.inf, sep) > 0
         if self.tube is not None and good.any():
             (elo, ehi), *_ = self.e_box((a, b), xbox, zbox)
             good &= np.all((elo > -1) & (ehi < 1), axis=0)
@@ -188,7 +186,7 @@ def check_between_samples(spec, system, disturbance, controller, traj, *, sample
     prob = _Problem(spec, system, disturbance, controller, sampled)
     nz = prob.nz
     z = traj.z if traj.z is not None and nz else np.zeros((t.size, 0))
-    clear_pts = prob.clearance(x)
+    clear_pts = prob.clearance(x, t)
     min_clear = float(clear_pts.min())
     collided = bool(min_clear <= 0)
     max_e = None
@@ -220,7 +218,7 @@ def check_between_samples(spec, system, disturbance, controller, traj, *, sample
         ts[:, -1] = b
         flat_x = xs.reshape(a.size * SPLIT, xs.shape[-1])
         flat_z = zs.reshape(a.size * SPLIT, zs.shape[-1])
-        cl = prob.clearance(flat_x)
+        cl = prob.clearance(flat_x, ts.ravel())
         if not np.all(np.isfinite(flat_x)):
             collided = left = True
             break

@@ -1,0 +1,151 @@
+"""Round and moving obstacles end to end: plans, tubes, certificates, runs, the CLI."""
+
+from __future__ import annotations
+
+import dataclasses
+import subprocess
+import sys
+import tomllib
+
+import numpy as np
+import pytest
+
+from stt_sym import PlanError, simulate, synthesize
+from stt_sym.errors import SpecError
+from stt_sym.plan.bounds import effort_lower_bound
+from stt_sym.synthesis.routes import build_tube, plan_for, plan_for_kind
+from stt_sym.task.obstacles import Obstacle
+from stt_sym.task.spec import builtin_spec_path, load_spec, spec_from_dict
+
+GAP = """
+name = "disk_gap"
+t_c = 10.0
+x0 = [0.25, 0.25, 0.0]
+[initial]
+lo = [0.0, 0.0, -0.5]
+hi = [0.5, 0.5, 0.5]
+[target]
+lo = [2.5, 2.5, -0.5]
+hi = [3.0, 3.0, 0.5]
+[tube]
+delta = 1.0
+delta_t = 0.2
+[[unsafe]]
+shape = "disk"
+center = [0.9, 2.0]
+radius = 0.38
+[[unsafe]]
+shape = "disk"
+center = [2.1, 1.0]
+radius = 0.38
+[[unsafe]]
+lo = [-100.0, 2.0, -inf]
+hi = [0.9, 2.3, inf]
+[[unsafe]]
+lo = [2.1, 0.6, -inf]
+hi = [100.0, 0.9, inf]
+"""
+
+
+def _gap(boxes: bool):
+    text = GAP
+    if boxes:  # each disk replaced by its bounding box
+        text = text.replace(
+            'shape = "disk"\ncenter = [0.9, 2.0]\nradius = 0.38',
+            "lo = [0.52, 1.62, -inf]\nhi = [1.28, 2.38, inf]",
+        )
+        text = text.replace(
+            'shape = "disk"\ncenter = [2.1, 1.0]\nradius = 0.38',
+            "lo = [1.72, 0.62, -inf]\nhi = [2.48, 1.38, inf]",
+        )
+    return spec_from_dict(tomllib.loads(text))
+
+
+def test_disks_leave_a_gap_that_their_bounding_boxes_close():
+    balls, boxes = _gap(False), _gap(True)
+    assert [u.shape for u in balls.unsafe] == ["disk", "disk", "box", "box"]
+    for kind in ("optimal", "closed-form", "smooth"):
+        with pytest.raises(PlanError):
+            build_tube(plan_for_kind(boxes, kind), kind)
+    syn = synthesize(balls, kind="optimal")
+    assert syn.certificate.certified, syn.certificate.summary()
+    res = simulate(balls, syn.controller)
+    assert res.satisfied and res.metrics.min_clearance > 0
+    # The detour tubes see each disk as its box: no plan for them either.
+    with pytest.raises(PlanError):
+        build_tube(plan_for_kind(balls, "closed-form"), "closed-form")
+
+
+def test_a_disk_crossing_the_route_is_passed_in_time_by_the_optimal_tube():
+    spec = load_spec(builtin_spec_path("crossing_disk"))
+    assert spec.unsafe[0].moving
+    syn = synthesize(spec, kind="optimal")
+    cond = syn.certificate.condition("(iii)")
+    assert syn.certificate.certified and "after (moving U)" in cond.description
+    res = simulate(spec, syn.controller)
+    assert res.satisfied and res.metrics.min_clearance > 0
+    # The crossing disk sweeps the straight route: the detour tubes refuse it with one line.
+    for kind in ("closed-form", "smooth", "circumvent"):
+        with pytest.raises(PlanError, match=r"U1 moves .*--tube optimal"):
+            build_tube(plan_for(spec), kind)
+    assert "U1: moving where no detour hold clears" in plan_for(spec).table()
+
+
+def test_cli_names_the_moving_obstacle_and_the_tube_that_handles_it(tmp_path):
+    run = subprocess.run(
+        [sys.executable, "-m", "stt_sym.cli", "check", "crossing_disk", "--tube", "closed-form"],
+        capture_output=True,
+        text=True,
+    )
+    assert run.returncode == 1, run.stderr
+    lines = [ln for ln in run.stderr.splitlines() if ln.strip()]
+    assert len(lines) == 1 and "U1 moves" in lines[0] and "--tube optimal" in lines[0]
+
+
+def test_the_effort_bound_says_how_it_treats_disks_and_moving_obstacles():
+    b = effort_lower_bound(load_spec(builtin_spec_path("crossing_disk")))
+    assert "1 moving obstacle(s) ignored" in b.reason and b.valid
+    d = effort_lower_bound(load_spec(builtin_spec_path("disk_field")))
+    assert "4 static disk(s) as their inscribed squares" in d.reason
+
+
+def _random_moving_task(rng):
+    """A 3-D omni task in a 3 m arena with 1-2 disks or boxes moving across the diagonal."""
+    unsafe = []
+    for _ in range(int(rng.integers(1, 3))):
+        start = rng.uniform([0.9, 0.9], [2.1, 2.1])
+        v = rng.uniform(-0.3, 0.3, 2)
+        if rng.random() < 0.5:
+            unsafe.append(
+                Obstacle("disk", center=tuple(start), radius=float(rng.uniform(0.15, 0.3)), velocity=tuple(v))
+            )
+        else:
+            half = rng.uniform(0.1, 0.25, 2)
+            path = ((0.0, 0.0, 0.0, 0.0), (float(rng.uniform(3, 8)), *(v * 5.0), 0.0))
+            lo, hi = (*(start - half), -np.inf), (*(start + half), np.inf)
+            unsafe.append(Obstacle("box", lo, hi, path=path))
+    spec = spec_from_dict(tomllib.loads(GAP.split("[[unsafe]]")[0]))
+    return dataclasses.replace(spec, unsafe=tuple(unsafe), name="random_moving")
+
+
+def test_property_no_certified_tube_meets_a_moving_obstacle():
+    """Dense sampling in time: every certified tube keeps off every moving obstacle to the run's end."""
+    rng = np.random.default_rng(7)
+    certified = 0
+    for _ in range(12):
+        try:
+            spec = _random_moving_task(rng)
+        except SpecError:  # a draw whose obstacle meets S at 0 or T at t_c is not a task
+            continue
+        try:
+            tube = build_tube(plan_for_kind(spec, "optimal"), "optimal")
+        except PlanError:
+            continue
+        certified += 1
+        t_end = spec.simulation.horizon * spec.t_c
+        ts = np.linspace(0.0, t_end, 40001)
+        smp = tube.sample(np.minimum(ts, spec.t_c))  # the tube is Γ(t_c) after t_c
+        for u in spec.unsafe:
+            sep = u.separation(smp.lower, smp.upper, ts, ts)
+            assert sep.min() > 0, (u.describe(), float(sep.min()), float(ts[np.argmin(sep)]))
+    assert certified >= 4  # the property is exercised, not vacuous
