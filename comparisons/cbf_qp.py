@@ -645,7 +645,7 @@ class CBFQPController:
         return plan_waypoints(self.spec, plan, covers=clear, deadlines=s.deadlines)
 
     def _build_terms(self) -> ca.Function:
-        """One CasADi Function (x, x_g) -> every QP datum but the rate λ(t), as one dense column.
+        """One CasADi Function (x, x_g, t) -> every QP datum but the rate λ(t), as one dense column.
 
         Segments (``self._split``): V, the position distance to x_g, ‖L_g V‖ (the row's scale,
         at least _TINY), L_f V, the robust CLF term σ(V) κ_V ‖∂V/∂x‖₁ w̄; the normalised CLF row
@@ -658,6 +658,7 @@ class CBFQPController:
         n, m = self.spec.n, self.m
         x = ca.SX.sym("x", n)
         xg = ca.SX.sym("x_g", n)
+        t = ca.SX.sym("t")
         f = self.system.f(x)
         g = self.system.g(x)
         if isinstance(g, ca.DM):
@@ -667,10 +668,11 @@ class CBFQPController:
         e = x - xg
         V = ca.mtimes([e.T, ca.DM(self.P), e])
         dV = ca.jacobian(V, x)
-        hs = [b.expr(x) for b in self.barriers]
+        hs = [b.expr(x, t) for b in self.barriers]  # a moving obstacle's barrier depends on t
         J = len(hs)
         h = ca.vertcat(*hs) if hs else ca.SX(0, 1)
         dh = ca.jacobian(h, x) if hs else ca.SX(0, n)
+        dh_dt = ca.jacobian(h, t) if hs else ca.SX(0, 1)
         a_v = ca.mtimes(dV, g)
         scale = ca.fmax(ca.norm_2(a_v), _TINY)
         a_vn = a_v / scale
@@ -678,7 +680,8 @@ class CBFQPController:
         robust_v = sigma * s.clf_robust * ca.sum2(ca.fabs(dV)) * self.w_max
         robust_h = s.barrier_robust * ca.sum2(ca.fabs(dh)) * self.w_max if hs else ca.SX(0, 1)
         a_h = ca.mtimes(dh, g)
-        b_h = -s.alpha * h - ca.mtimes(dh, f) + robust_h
+        # ḣ = ∂h/∂x (f + g u) + ∂h/∂t ≥ -α h + margin: the obstacle's own motion enters as ∂h/∂t.
+        b_h = -s.alpha * h - ca.mtimes(dh, f) - dh_dt + robust_h
         dist = ca.norm_2(e[self.pos])
         # The constraint matrix with its values, then its structural nonzeros column by column.
         mask = _constraint_pattern(m, J, self.u_max is not None)
@@ -710,13 +713,15 @@ class CBFQPController:
         sizes = [1, 1, 1, 1, 1, m, J * m, J, J, J, J * n, n, n * m, len(csc)]
         self._split = tuple(int(c) for c in np.cumsum([0, *sizes]))
         out = ca.densify(ca.vertcat(*parts))
-        fn = ca.Function("cbf_qp_terms", [x, xg], [out], ["x", "x_g"], ["terms"])
+        fn = ca.Function("cbf_qp_terms", [x, xg, t], [out], ["x", "x_g", "t"], ["terms"])
         self._x_in = np.zeros(n)
         self._xg_in = np.zeros(n)
+        self._t_in = np.zeros(1)
         self._out = np.zeros(int(self._split[-1]))
         buf, self._eval = fn.buffer()
         buf.set_arg(0, memoryview(self._x_in))
         buf.set_arg(1, memoryview(self._xg_in))
+        buf.set_arg(2, memoryview(self._t_in))
         buf.set_res(0, memoryview(self._out))
         self._buffer = buf  # keeps the bound arrays' buffer alive
         return fn
@@ -756,6 +761,7 @@ class CBFQPController:
         n, m, J = self.spec.n, self.m, len(self.barriers)
         self._x_in[:] = x
         self._xg_in[:] = wp.x
+        self._t_in[0] = t
         self._eval()
         v = self._out.copy()  # the returned views outlive the next evaluation
         k = self._split

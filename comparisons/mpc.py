@@ -127,7 +127,7 @@ from typing import Any, NamedTuple
 import casadi as ca
 import numpy as np
 
-from comparisons.obstacles import Superellipse, obstacle_covers, superellipse_extension
+from comparisons.obstacles import Superellipse, obstacle_covers
 from comparisons.reference import tube_centre_guess
 from stt_sym.errors import PlanError, SpecError
 from stt_sym.task.spec import Spec
@@ -391,13 +391,7 @@ def robust_covers(spec: Spec, radius: float, *, margin: float, p: float) -> list
     covers = obstacle_covers(spec, margin=margin, p=p)
     if radius <= 0:
         return covers
-    out = []
-    for c in covers:
-        idx = list(c.dims)
-        half = 0.5 * (c.box_hi[idx] - c.box_lo[idx]) + radius
-        e = superellipse_extension(half, p)
-        out.append(dataclasses.replace(c, axes=half + e + margin))
-    return out
+    return [c.inflated(radius, margin) for c in covers]
 
 
 def _merge(base: dict, over: Mapping | None) -> dict:
@@ -683,7 +677,9 @@ class MPCController:
 
         # The symbolic NLP depends on the structure only (its numbers are parameters): built once
         # per process for a structure, also for the later controllers of a study.
-        covers_key = tuple((tuple(c.dims), tuple(float(m) for m in c.center)) for c in base_covers)
+        covers_key = tuple(
+            (tuple(c.dims), tuple(float(m) for m in c.center), float(c.p), c.moving) for c in base_covers
+        )
         key = (self.F.serialize(), n, N, st.rk4_substeps, checks, float(st.superellipse_p), st.u_max)
         key += (covers_key, tuple(region))
         built = _NLPS.get(key)
@@ -708,7 +704,9 @@ class MPCController:
         self._ix_all, self._iu_all = np.array(self._ix), np.array(self._iu)  # (N + 1, n), (N, n)
         self._is_all = np.concatenate(self._is)
         self._p_static = self._static_parameters(base_covers, n_rows)
-        assert self._p_static.size + n + (N + 1) * (n + 1) == P.numel()
+        self._base_covers, self._n_rows = base_covers, n_rows
+        n_moving = sum(len(c.dims) for c in base_covers if c.moving) * sum(n_rows)
+        assert self._p_static.size + n + (N + 1) * (n + 1) + n_moving == P.numel()
         base = FATROP_OPTIONS if st.solver == "fatrop" else IPOPT_OPTIONS
         opts = _merge(base, st.solver_options)
         if st.solver == "fatrop":
@@ -757,7 +755,19 @@ class MPCController:
         ]
         static = [hs, wts, Wp, *t_lo, *t_hi, *r_lo, *r_hi]
         static += [a for k in range(N + 1) for row in axes[k] for a in row]
-        P = ca.vertcat(x_init, active, *xref, *static)
+        # A moving obstacle's cover centre at every row's time: set at each solve (its motion).
+        centres = [
+            [
+                [
+                    ca.SX.sym(f"c{k}_{i}_{o}", len(c.dims)) if c.moving else None
+                    for o, c in enumerate(base_covers)
+                ]
+                for i in range(n_rows[k])
+            ]
+            for k in range(N + 1)
+        ]
+        moving = [c for k in range(N + 1) for row in centres[k] for c in row if c is not None]
+        P = ca.vertcat(x_init, active, *xref, *static, *moving)
         q, r, qf, l1, l2 = (wts[i] for i in range(5))
 
         X = [ca.SX.sym(f"x{k}", n) for k in range(N + 1)]
@@ -768,13 +778,14 @@ class MPCController:
             if checks
             else None
         )
-        p_exp = float(st.superellipse_p)
 
-        def h_obstacle(cover: Superellipse, a, x):
-            # the cover's h(x) (Superellipse.expr) with parametric semi-axes a
+        def h_obstacle(cover: Superellipse, a, x, centre):
+            # the cover's h(x) (Superellipse.expr) with parametric semi-axes a (and centre, moving)
+            p_exp = float(cover.p)
             acc = 0
             for j, (i, m) in enumerate(zip(cover.dims, cover.center)):
-                acc = acc + (((x[i] - float(m)) / a[j]) ** 2) ** (p_exp / 2)
+                c = float(m) if centre is None else centre[j]
+                acc = acc + (((x[i] - c) / a[j]) ** 2) ** (p_exp / 2)
             return (acc + 1e-16) ** (1.0 / p_exp) - 1.0
 
         g_parts, lbg, ubg, eq = [], [], [], []
@@ -800,7 +811,7 @@ class MPCController:
                 rows += [xs[:, i] for i in range(checks)]
             for o, cover in enumerate(base_covers):  # one slack per obstacle row
                 for i, xr in enumerate(rows):
-                    add(h_obstacle(cover, axes[k][i][o], xr) + sk[j], 0.0, np.inf)
+                    add(h_obstacle(cover, axes[k][i][o], xr, centres[k][i][o]) + sk[j], 0.0, np.inf)
                     j += 1
             for m, (i, lo, hi) in enumerate(region):  # one slack per dimension
                 if math.isfinite(lo):
@@ -972,6 +983,24 @@ class MPCController:
         Xn[0] = x
         return self._pack(Xn, Un)
 
+    def _row_times(self) -> np.ndarray:
+        """Prediction times of every obstacle row (nodes and interior checks), in P's order."""
+        st, N = self.settings, self.N
+        out = []
+        for k in range(N + 1):
+            for i in range(self._n_rows[k]):
+                out.append(self.tau[k] + (i * self.h[k] / st.rk4_substeps if k < N else 0.0))
+        return np.array(out)
+
+    def _centres(self, t: float) -> np.ndarray:
+        """The moving covers' centres at the rows' absolute times t + τ (empty for static tasks)."""
+        moving = [c for c in self._base_covers if c.moving]
+        if not moving:
+            return np.zeros(0)
+        times = t + self._row_times()
+        per_row = np.stack([c.center_at(times) for c in moving], axis=1)  # (rows, covers, dims)
+        return np.concatenate([per_row[r, o] for r in range(times.size) for o in range(len(moving))])
+
     def _active(self, t: float) -> np.ndarray:
         return ((t + self.tau) >= self.spec.t_c - 1e-9).astype(float)
 
@@ -1002,7 +1031,9 @@ class MPCController:
         """Re-solve at (t, x) with retries; install the new plan (or the fall-back). True on success."""
         st = self.settings
         x = np.asarray(x, dtype=float).reshape(-1)
-        p = np.concatenate([x, self._active(t), self.reference_at(t + self.tau).ravel(), self._p_static])
+        p = np.concatenate(
+            [x, self._active(t), self.reference_at(t + self.tau).ravel(), self._p_static, self._centres(t)]
+        )
         have_plan = self._w is not None
         warm = self._shifted(t, x) if (have_plan and st.warm_start) else None
         attempts: list[tuple[str, np.ndarray | None]] = []

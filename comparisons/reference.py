@@ -198,8 +198,9 @@ def min_energy_reference(
     c0 = time.perf_counter()
 
     step = _rk4_steps(system, substeps)
-    xs = ca.SX.sym("x", n)
-    hfun = ca.Function("h", [xs], [ca.vertcat(*[b.expr(xs) for b in barriers]) if barriers else ca.SX(0, 1)])
+    xs, tt = ca.SX.sym("x", n), ca.SX.sym("t")
+    hs = ca.vertcat(*[b.expr(xs, tt) for b in barriers]) if barriers else ca.SX(0, 1)
+    hfun = ca.Function("h", [xs, tt], [hs])  # a moving obstacle's cover at the substep's time
 
     X = ca.MX.sym("X", n, N + 1)
     U = ca.MX.sym("U", n, N)
@@ -208,7 +209,8 @@ def min_energy_reference(
     lbg = [np.zeros(n * N)]
     ubg = [np.zeros(n * N)]
     if barriers:
-        hv = hfun.map(N * substeps)(x_sub)
+        t_sub = (np.arange(N)[:, None] + np.arange(1, substeps + 1)[None, :] / substeps).ravel() * h
+        hv = hfun.map(N * substeps)(x_sub, ca.DM(t_sub).T)
         cons.append(ca.vec(hv))
         lbg.append(np.zeros(len(barriers) * N * substeps))
         ubg.append(np.full(len(barriers) * N * substeps, np.inf))

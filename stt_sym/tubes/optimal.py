@@ -528,13 +528,14 @@ def _guess_points(path_t: Callable, K: int, t_c: float) -> np.ndarray:
     return path_t(ts)
 
 
-def _constant_speed(waypoints: np.ndarray, t_c: float) -> Callable:
+def _constant_speed(waypoints: np.ndarray, t_c: float, timing: float = 1.0) -> Callable:
+    """The route traversed with progress (t/t_c)^timing: 1 constant speed, < 1 early, > 1 late."""
     w = np.asarray(waypoints, dtype=float)
     arc = np.r_[0.0, np.cumsum(np.linalg.norm(np.diff(w, axis=0), axis=1))]
     total = arc[-1] if arc[-1] > 0 else 1.0
 
     def path(ts):
-        s = np.clip(np.asarray(ts) / t_c, 0.0, 1.0) * total
+        s = np.clip(np.asarray(ts) / t_c, 0.0, 1.0) ** timing * total
         return np.column_stack([np.interp(s, arc, w[:, i]) for i in range(w.shape[1])])
 
     return path
@@ -610,15 +611,19 @@ def _segments(spec, length: float) -> int:
     return int(np.clip(np.ceil(2.0 * length / r_min), 16, 64))
 
 
-def route_guess(spec, waypoints: np.ndarray, segments: int | None = None) -> tuple[int, np.ndarray]:
-    """(K, Q0): the spline size for a route and its control points at constant speed along it.
+def route_guess(
+    spec, waypoints: np.ndarray, segments: int | None = None, timing: float = 1.0
+) -> tuple[int, np.ndarray]:
+    """(K, Q0): the spline size for a route and its control points along it.
 
     ``waypoints`` is the route's centre path as points in all n dimensions (rows); K defaults to
-    :func:`_segments` of its length.
+    :func:`_segments` of its length. ``timing`` 1 traverses it at constant speed; below 1 the
+    guess is ahead of that schedule early on, above 1 behind it (passing a moving obstacle before
+    or after it crosses the route).
     """
     length = float(np.sum(np.linalg.norm(np.diff(waypoints, axis=0), axis=1)))
     K = segments or _segments(spec, length)
-    return K, _guess_points(_constant_speed(waypoints, spec.t_c), K, spec.t_c)
+    return K, _guess_points(_constant_speed(waypoints, spec.t_c, timing), K, spec.t_c)
 
 
 def shortest_route(plan: Plan, *, balls: bool = True) -> tuple[np.ndarray | None, str | None]:
