@@ -225,9 +225,10 @@ def cmd_run(args) -> int:
         data = _result_dict(spec, syn, result)
         write_json(tmp / "result.json", data)
         _figures(spec, [result], tmp)
-    from stt_sym.study.report import DEMO_COLUMNS, to_markdown
+    from stt_sym.study.report import RUN_COLUMNS, to_markdown
 
-    print(to_markdown([_run_row(spec, syn, result)], DEMO_COLUMNS), end="")
+    held = syn.period is not None and not args.continuous
+    print(to_markdown([_run_row(spec, syn, result, held=held)], RUN_COLUMNS), end="")
     if not syn.certificate.certified:
         print(f"stt-sym: tube not certified: {syn.certificate.reason}", file=sys.stderr)
     elif not result.satisfied:
@@ -258,20 +259,25 @@ def _why_not(result) -> str:
     return ", ".join(reasons + list(result.notes)) or "not satisfied"
 
 
-def _run_row(spec: Spec, syn, result):
-    """The run's :class:`~stt_sym.study.report.Row` (the STT controller in continuous time)."""
+def _run_row(spec: Spec, syn, result, *, held: bool):
+    """The run's :class:`~stt_sym.study.report.Row`: the held-input loop at the synthesis' period
+    (with its sampled-data certificate), or the controller in continuous time."""
     from stt_sym.study.engine import make_row
 
-    token = f"stt-{syn.tube.kind}-ideal"
+    token = f"stt-{syn.tube.kind}" + ("" if held else "-ideal")
+    cert = syn.certificate.certified
+    if held:  # a sampled row is certified only when the held loop is too
+        syn.controller.sampled_certificate = syn.sampled
+        cert = cert and syn.sampled.certified
     return make_row(
         spec,
         token,
         syn.controller,
         result,
-        period=spec.simulation.dt,
+        period=syn.period if held else spec.simulation.dt,
         u_max=math.inf,
         case=spec.name,
-        certified=syn.certificate.certified,
+        certified=cert,
     )
 
 

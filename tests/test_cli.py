@@ -159,3 +159,23 @@ def test_output_path_that_is_a_file_exits_2_with_one_line(tmp_path, capsys):
     err = capsys.readouterr().err
     assert err.startswith("stt-sym: error:") and err.count("\n") == 1
     assert blocker.read_text() == "not a folder"
+
+
+def _printed_row(out: str) -> dict:
+    """The one row of the Markdown table ``run`` prints, by header."""
+    lines = [ln for ln in out.splitlines() if ln.startswith("|")]
+    cells = [[c.strip() for c in ln.strip("|").split("|")] for ln in lines]
+    assert len(cells) == 3
+    return dict(zip(cells[0], cells[2]))
+
+
+def test_run_with_a_period_prints_the_held_loop_row(tmp_path, capsys):
+    out = tmp_path / "r"
+    argv = ["run", "paper_case", "--tube", "closed-form", "--period", "0.05", "--out", str(out), "--quiet"]
+    assert main(argv) == 0
+    row = _printed_row(capsys.readouterr().out)
+    data = json.loads((out / "result.json").read_text())
+    assert data["period"] == 0.05 and data["sampled_certificate"]["certified"]
+    assert row["period [s]"] == "0.05"
+    assert row["held-loop certificate"] == "certified"
+    assert row["certified (tube; sampled rows: and the held loop)"] == "yes"

@@ -41,6 +41,7 @@ __all__ = [
     "DEMO_COLUMNS",
     "PAPER_COLUMNS",
     "ROW_COLUMNS",
+    "RUN_COLUMNS",
     "SUMMARY_COLUMNS",
     "TIMING_FIELDS",
     "Column",
@@ -153,6 +154,8 @@ DEMO_COLUMNS = (
     Column("certified", "certified (tube; sampled rows: and the held loop)"),
     Column("decision_time_median_us", "decision [µs]"),
 )
+#: ``stt-sym run``: the demo's columns and the held loop's certificate (sampled runs).
+RUN_COLUMNS = (*DEMO_COLUMNS[:-1], Column("held_certificate", "held-loop certificate"), DEMO_COLUMNS[-1])
 #: The paper's results table.
 PAPER_COLUMNS = (
     Column("case", "case"),
