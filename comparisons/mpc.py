@@ -125,6 +125,7 @@ import numpy as np
 
 from comparisons.obstacles import Superellipse, obstacle_covers, superellipse_extension
 from stt_sym.errors import SpecError
+from stt_sym.task.checks import check_bound
 from stt_sym.task.spec import Spec
 from stt_sym.task.systems import ControlAffineSystem, rk4_states, system_for
 
@@ -543,8 +544,7 @@ class MPCController:
         if not isinstance(st, MPCSettings):
             raise SpecError(f"settings={st!r}: expected an MPCSettings")
         w_max = spec.disturbance.bound if w_max is None else w_max
-        if not (isinstance(w_max, (int, float)) and math.isfinite(w_max) and w_max >= 0):
-            raise SpecError(f"w_max={w_max!r}: expected a finite bound >= 0")
+        w_max = check_bound(w_max, "w_max", t_end=spec.t_end)
         self.spec = spec
         self.settings = st
         self.system = system or system_for(spec)

@@ -20,6 +20,7 @@ from pathlib import Path
 
 from stt_sym.errors import PlanError, SpecError
 from stt_sym.study.report import write_json
+from stt_sym.task.checks import check_bound, check_period
 from stt_sym.task.spec import (
     SMOOTH_MODES,
     TUBE_KINDS,
@@ -156,11 +157,11 @@ def _figures(spec, results, folder: Path) -> None:
 def _period_args(args, spec: Spec) -> tuple[float | None, float]:
     """(period, w̄) from --period/--w-max, the spec's [controller] period and [disturbance] bound."""
     period = getattr(args, "period", None)
-    if period is not None and not (math.isfinite(period) and period > 0):
-        raise SpecError(f"--period={period!r}: expected a finite period > 0 [s]")
+    if period is not None:
+        check_period(period, "--period")
     w = getattr(args, "w_max", None)
-    if w is not None and not (math.isfinite(w) and w >= 0):
-        raise SpecError(f"--w-max={w!r}: expected a finite disturbance bound >= 0")
+    if w is not None:
+        check_bound(w, "--w-max", t_end=spec.t_end)
     period = period if period is not None else spec.controller.period
     return period, (spec.disturbance.bound if w is None else w)
 
@@ -210,7 +211,7 @@ def cmd_run(args) -> int:
         spec = spec.with_options(rule=args.rule)
     period, w = _period_args(args, spec)
     step = period if period is not None and not args.continuous else spec.simulation.dt
-    check_sample_count(spec.simulation.horizon * spec.t_c, step)
+    check_sample_count(spec.t_end, step)
     _check_out(Path(args.out))
     syn, result = _run_one(
         spec,
@@ -289,7 +290,7 @@ def cmd_demo(args) -> int:
     from stt_sym.study.report import DEMO_COLUMNS, to_markdown, write_table
 
     spec = resolve_spec(args.spec)
-    period = _period(args.period)
+    period = check_period(args.period, "--period")
     cases = [("nominal", spec), ("disturbed", dataclasses.replace(spec, disturbance=DEMO_DISTURBANCE))]
     # Every variant sampled at the control period (the headline) and in continuous time (ideal).
     runs = [
@@ -354,19 +355,12 @@ def _effort_ratio(rows, *, ideal: bool):
     return a.effort_l2 / b.effort_l2 if a and b and b.effort_l2 > 0 else None
 
 
-def _period(value: float) -> float:
-    if not (math.isfinite(value) and value > 0):
-        raise SpecError(f"--period={value!r}: expected a finite control period > 0 [s]")
-    return value
-
-
 def cmd_codegen(args) -> int:
     from stt_sym.export import codegen
     from stt_sym.synthesis.pipeline import synthesize
 
     spec = resolve_spec(args.spec)
-    if not (args.step > 0 and math.isfinite(args.step)):
-        raise SpecError(f"--step={args.step!r}: expected a finite step > 0 [s]")
+    check_period(args.step, "--step")
     _, w = _period_args(args, spec)
     syn = synthesize(spec, kind=args.tube, mode=args.mode, rule=args.rule, period=args.step, w_max=w)
     if not syn.sampled.certified and not args.force:

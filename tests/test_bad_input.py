@@ -98,6 +98,13 @@ CASES = [
         "U1: lo=7 > hi=6 in x1",
     ),
     ("NaN bound", lambda s: s.replace("lo = [4.0, 4.0]", "lo = [4.0, nan]"), "check", 2, "U1.lo (x2): NaN"),
+    (
+        "disturbance bound 1e300",
+        lambda s: s + '[disturbance]\nkind = "random"\nbound = 1e300\n',
+        "run",
+        2,
+        "disturbance.bound=1e+300: expected a bound <= 9.09e+10",
+    ),
 ]
 
 
@@ -136,6 +143,28 @@ def test_a_run_whose_integration_fails_exits_1_with_a_note(tmp_path, capsys):
     assert rc == 1
     lines = [ln for ln in err.splitlines() if ln.strip()]
     assert len(lines) == 1 and "task not met" in lines[0] and "integration failed" in lines[0], err
+
+
+@pytest.mark.parametrize(
+    ("argv", "needle"),
+    [
+        (
+            ["run", "paper_case", "--w-max", "1e300"],
+            "--w-max=1e+300: expected a disturbance bound <= 1.14e+10",
+        ),
+        (
+            ["compare", "paper_case", "--bound", "1e300"],
+            "--bound=1e+300: expected a disturbance bound <= 1.14e+10",
+        ),
+        (["compare", "paper_case", "--sweep", "bound=0,1e300"], "bound=1e+300: expected a disturbance bound"),
+    ],
+)
+def test_a_disturbance_bound_past_the_coordinate_range_exits_2(tmp_path, capsys, argv, needle):
+    out = tmp_path / "out"
+    assert main([*argv, "--out", str(out), "--quiet"]) == 2
+    lines = [ln for ln in capsys.readouterr().err.splitlines() if ln.strip()]
+    assert len(lines) == 1 and needle in lines[0], lines
+    assert not out.exists() and list(tmp_path.iterdir()) == []
 
 
 def test_an_uncertified_tube_exits_1_even_when_simulated(tmp_path, capsys):

@@ -112,9 +112,9 @@ def _grid_and_plants(specs, systems, dt):
     """The shared time grid, each run's plant, disturbance and plant step."""
     spec0 = specs[0]
     n = spec0.n
-    t_end = spec0.simulation.horizon * spec0.t_c
+    t_end = spec0.t_end
     for s in specs:
-        if s.n != n or s.simulation.horizon * s.t_c != t_end:
+        if s.n != n or s.t_end != t_end:
             raise ValueError("batch: every spec needs the same dimension and horizon")
     n_steps = max(1, round(t_end / dt))
     ts = np.linspace(0.0, n_steps * dt, n_steps + 1)

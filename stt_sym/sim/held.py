@@ -68,7 +68,7 @@ def simulate_held(
     max_i |e_i(t_{k+1})|, a one-step worst case), ``None``, or a
     :class:`stt_sym.task.disturbances.Disturbance` (w(t) varying within the tick).
     """
-    t_end = float(t_end if t_end is not None else spec.simulation.horizon * spec.t_c)
+    t_end = float(t_end if t_end is not None else spec.t_end)
     n = spec.n
     n_ticks = max(1, round(t_end / period))
     ctrl = STTController(tube, kappa=law.kappa, e_max=law.e_max, law=law.shape)

@@ -102,7 +102,7 @@ def simulate(
     """
     system = system or system_for(spec)
     disturbance = disturbance or disturbance_for(spec.disturbance, spec.n)
-    t_end = t_end if t_end is not None else spec.simulation.horizon * spec.t_c
+    t_end = t_end if t_end is not None else spec.t_end
     dt = dt or spec.simulation.dt
     n_steps = max(1, round(t_end / dt))
     check_sample_count(t_end, dt)

@@ -39,6 +39,7 @@ from stt_sym.sim.simulate import simulate
 from stt_sym.study import plotting
 from stt_sym.study.methods import Method, make_method, method_info
 from stt_sym.study.report import ROW_COLUMNS, SUMMARY_COLUMNS, TIMING_FIELDS, Row, write_json, write_table
+from stt_sym.task.checks import BOUND, PERIOD, U_MAX, check_bound, check_period, check_u_max
 from stt_sym.task.disturbances import disturbance_for
 from stt_sym.task.spec import DisturbanceSettings, Spec
 from stt_sym.task.systems import ControlAffineSystem, system_for
@@ -69,11 +70,7 @@ __all__ = [
 #: The methods of ``stt-sym compare`` by default.
 DEFAULT_METHODS = ("stt-smooth", "stt-closed-form", "stt-circumvent", "mpc", "cbf-qp")
 #: Keys ``--sweep`` accepts, and what each value must be.
-SWEEP_KEYS = {
-    "period": "a finite control period > 0 [s]",
-    "bound": "a finite disturbance bound >= 0",
-    "u_max": "an input bound > 0 (inf: none)",
-}
+SWEEP_KEYS = {"period": PERIOD.expected, "bound": BOUND.expected, "u_max": U_MAX.expected}
 #: z of the two-sided 95 % normal quantile, Φ⁻¹(0.975).
 Z95 = 1.959963984540054
 #: Relative tolerance of "at the bound" when counting saturated ticks: the optimisers' own
@@ -99,17 +96,16 @@ def wilson_interval(successes: int, runs: int, z: float = Z95) -> tuple[float, f
     return lo, hi
 
 
+#: The validator of each sweep key.
+_QUANTITY = {"period": PERIOD, "bound": BOUND, "u_max": U_MAX}
+
+
 def _sweep_value(key: str, text: str, item: str) -> float:
     try:
         v = float(text)
     except ValueError:
         raise SpecError(f"--sweep {item}: {text!r} is not a number; expected {SWEEP_KEYS[key]}") from None
-    ok = {
-        "period": math.isfinite(v) and v > 0,
-        "bound": math.isfinite(v) and v >= 0,
-        "u_max": v > 0,
-    }[key]
-    if not ok:
+    if not _QUANTITY[key].valid(v):
         raise SpecError(f"--sweep {item}: {key}={text}; expected {SWEEP_KEYS[key]}")
     return v
 
@@ -518,12 +514,9 @@ def make_tasks(
         method_info(m)  # unknown token: one line listing the tokens
     if runs < 1:
         raise SpecError(f"--runs={runs}: expected at least 1")
-    for name, v in (("--period", period), ("--bound", bound), ("--u-max", u_max)):
-        key = name[2:].replace("-", "_")
-        if not {"period": math.isfinite(v) and v > 0, "bound": math.isfinite(v) and v >= 0, "u_max": v > 0}[
-            key
-        ]:
-            raise SpecError(f"{name}={v!r}: expected {SWEEP_KEYS[key]}")
+    check_period(period, "--period")
+    check_bound(bound, "--bound", t_end=spec.t_end)
+    check_u_max(u_max, "--u-max")
     for name, v in (("--gain-error", gain_error), ("--drift", drift)):
         if not math.isfinite(v) or v < 0 or (name == "--gain-error" and v >= 1):
             raise SpecError(
@@ -532,6 +525,8 @@ def make_tasks(
     sweep = dict(sweep or {})
     periods = tuple(sweep.get("period", (period,)))
     bounds = tuple(sweep.get("bound", (bound,)))
+    for b in bounds:  # the upper limit depends on the task's horizon
+        check_bound(b, "--sweep bound" if "bound" in sweep else "--bound", t_end=spec.t_end)
     u_maxes = tuple(sweep.get("u_max", (u_max,)))
     settings = settings or {}
     return [

@@ -36,6 +36,7 @@ import numpy as np
 from stt_sym.control.law import STTController
 from stt_sym.errors import SpecError
 from stt_sym.synthesis.pipeline import synthesize
+from stt_sym.task.checks import check_bound, check_period, check_u_max
 from stt_sym.task.spec import SMOOTH_MODES, TUBE_KINDS, Spec
 from stt_sym.task.systems import ControlAffineSystem
 
@@ -176,12 +177,9 @@ def make_method(
         Method-specific settings (constructor keywords); unknown keys are a :class:`SpecError`.
     """
     info = method_info(token)
-    if not (math.isfinite(period) and period > 0):
-        raise SpecError(f"period={period!r}: expected a finite control period > 0 [s]")
-    if not (u_max > 0):  # also refuses NaN
-        raise SpecError(f"u_max={u_max!r}: expected a bound > 0 (inf: none)")
-    if not (math.isfinite(w_max) and w_max >= 0):
-        raise SpecError(f"w_max={w_max!r}: expected a finite bound >= 0")
+    check_period(period)
+    check_u_max(u_max)
+    check_bound(w_max, "w_max", t_end=spec.t_end)
     method = info.factory(
         spec,
         system=system,

@@ -31,6 +31,7 @@ __all__ = [
     "builtin_spec_path",
     "builtin_specs",
     "load_spec",
+    "max_disturbance",
     "spec_from_dict",
 ]
 
@@ -53,6 +54,15 @@ DISTURBANCE_KINDS = ("none", "sinusoidal", "random")
 SYSTEM_NAMES = ("omni", "integrator", "skewed-integrator", "van-der-pol")
 #: Control laws: the paper's barrier law, its bounded-gain variant, or chosen from the period.
 LAWS = ("auto", "paper", "bounded", "feedforward")
+
+
+def max_disturbance(t_end: float) -> float:
+    """The largest disturbance bound w̄ with meaning over a run of ``t_end`` s: MAX_COORDINATE / t_end.
+
+    The disturbance alone moves the state by up to w̄ · t_end; past MAX_COORDINATE no task has
+    coordinates (:mod:`stt_sym.task.checks`).
+    """
+    return MAX_COORDINATE / t_end
 
 
 def _vector(name: str, value: Any, *, allow_inf: bool) -> tuple[float, ...]:
@@ -443,6 +453,18 @@ class Spec:
             )
         if self.simulation.dt >= t_c:
             raise SpecError(f"simulation.dt={self.simulation.dt:g}: expected a step below t_c={t_c:g} s")
+        w, cap = self.disturbance.bound, max_disturbance(self.t_end)
+        if w > cap:
+            raise SpecError(
+                f"disturbance.bound={w:g}: expected a bound <= {cap:.3g} ({MAX_COORDINATE:g} / "
+                f"(simulation.horizon × t_c = {self.t_end:g} s): beyond it the disturbance alone moves the "
+                f"state farther than any coordinate of a task)"
+            )
+
+    @property
+    def t_end(self) -> float:
+        """End of a closed-loop run [s]: ``simulation.horizon`` × t_c (every simulation's default)."""
+        return self.simulation.horizon * self.t_c
 
     @property
     def n(self) -> int:

@@ -201,7 +201,7 @@ def kinematics(tube: Tube, t_end: float | None = None) -> TubeKinematics:
     over its whole cell, so a window's bound is the extreme over the cells it touches.
     """
     spec = tube.plan.spec
-    t_end = float(t_end if t_end is not None else spec.simulation.horizon * spec.t_c)
+    t_end = float(t_end if t_end is not None else spec.t_end)
     cached = _KIN_CACHE.get(tube)
     if cached is not None and cached.t[-1] >= t_end:
         return cached

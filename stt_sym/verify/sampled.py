@@ -37,6 +37,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from stt_sym.control.law import Law
+from stt_sym.task.checks import check_bound, check_period
 from stt_sym.task.systems import ControlAffineSystem
 from stt_sym.tubes.base import Tube
 from stt_sym.verify.kinematics import kinematics
@@ -345,11 +346,9 @@ def certify_sampled(
     c0 = time.perf_counter()
     law = law or Law()
     spec = tube.plan.spec
-    if not (math.isfinite(period) and period > 0):
-        raise ValueError(f"period={period!r}: expected a finite period > 0")
-    if not (math.isfinite(w_max) and w_max >= 0):
-        raise ValueError(f"w_max={w_max!r}: expected a finite bound >= 0")
-    t_end = float(t_end if t_end is not None else spec.simulation.horizon * spec.t_c)
+    check_period(period)
+    t_end = float(t_end if t_end is not None else spec.t_end)
+    check_bound(w_max, "w_max", t_end=t_end)
     n = tube.n
     kin = kinematics(tube, t_end)
     n_ticks = max(1, round(t_end / period))
