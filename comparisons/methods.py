@@ -20,7 +20,7 @@ from typing import Any
 
 import numpy as np
 
-from stt_sym.study.methods import Decision, register_method, unknown_settings
+from stt_sym.study.methods import Decision, MethodReport, register_method, settings_dict, unknown_settings
 
 __all__ = ["Baseline", "register"]
 
@@ -29,14 +29,22 @@ class Baseline:
     """A baseline controller behind the :class:`~stt_sym.study.methods.Method` interface.
 
     ``records`` maps the controller to its own decision records (MPC's NLP solves); without it,
-    every call is a decision and is timed here.
+    every call is a decision and is timed here. ``deadlocked`` tells from the controller whether
+    its run ended stuck (the CBF-QP's deadlock); without it, never.
     """
 
-    def __init__(self, controller, settings, records: Callable[[Any], list[Decision]] | None = None):
+    def __init__(
+        self,
+        controller,
+        settings,
+        records: Callable[[Any], list[Decision]] | None = None,
+        deadlocked: Callable[[Any], bool] | None = None,
+    ):
         self.controller = controller
         self.name = controller.name
         self._settings = settings
         self._records = records
+        self._deadlocked = deadlocked
         self._calls: list[Decision] = []
 
     @property
@@ -64,6 +72,10 @@ class Baseline:
         if notes is None:
             return []
         return list(notes() if callable(notes) else notes)
+
+    def report(self) -> MethodReport:
+        stuck = bool(self._deadlocked(self.controller)) if self._deadlocked else False
+        return MethodReport(self.name, settings_dict(self.settings), tuple(self.decisions), deadlocked=stuck)
 
 
 #: Settings fields that mean "the control period the method is sampled at".
@@ -132,7 +144,7 @@ def _cbf(backend: str, token: str):
             overrides=overrides,
             fixed={"backend": backend},
         )
-        return Baseline(ctrl, settings)
+        return Baseline(ctrl, settings, deadlocked=lambda c: c.deadlocked)
 
     return factory
 
@@ -169,6 +181,9 @@ class _Reference:
 
     def __call__(self, t: float, x) -> np.ndarray:
         return self.replay(t, x)
+
+    def report(self) -> MethodReport:
+        return MethodReport(self.name, settings_dict(self.settings), tuple(self.decisions))
 
     def notes(self) -> list[str]:
         out = self.replay.notes()

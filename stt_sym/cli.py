@@ -19,7 +19,7 @@ from contextlib import contextmanager
 from pathlib import Path
 
 from stt_sym.errors import PlanError, SpecError
-from stt_sym.study.report import write_json
+from stt_sym.study.report import write_json, write_trajectory
 from stt_sym.task.checks import check_bound, check_period
 from stt_sym.task.spec import (
     SMOOTH_MODES,
@@ -225,6 +225,7 @@ def cmd_run(args) -> int:
     with staged_output(Path(args.out)) as tmp:
         data = _result_dict(spec, syn, result)
         write_json(tmp / "result.json", data)
+        write_trajectory(tmp / "trajectory.csv", result.trajectory)
         _figures(spec, [result], tmp)
     from stt_sym.study.report import RUN_COLUMNS, to_markdown
 
@@ -263,96 +264,144 @@ def _why_not(result) -> str:
 def _run_row(spec: Spec, syn, result, *, held: bool):
     """The run's :class:`~stt_sym.study.report.Row`: the held-input loop at the synthesis' period
     (with its sampled-data certificate), or the controller in continuous time."""
-    from stt_sym.study.engine import make_row
+    from stt_sym.study.engine import RunTask, make_row
+    from stt_sym.study.methods import MethodReport, settings_dict
 
-    token = f"stt-{syn.tube.kind}" + ("" if held else "-ideal")
-    cert = syn.certificate.certified
-    if held:  # a sampled row is certified only when the held loop is too
-        syn.controller.sampled_certificate = syn.sampled
-        cert = cert and syn.sampled.certified
-    return make_row(
+    ctrl = syn.controller
+    task = RunTask(
         spec,
-        token,
-        syn.controller,
-        result,
+        f"stt-{syn.tube.kind}" + ("" if held else "-ideal"),
+        None,
         period=syn.period if held else spec.simulation.dt,
-        u_max=math.inf,
         case=spec.name,
-        certified=cert,
     )
+    report = MethodReport(
+        ctrl.name,
+        settings_dict(ctrl.settings),
+        tube=syn.tube,
+        held_certificate=syn.sampled if held else None,
+    )
+    cert = syn.certificate.certified and (syn.sampled.certified if held else True)
+    return make_row(task, spec, result, report, certified=cert)
+
+
+def demo_tasks(spec: Spec, period: float):
+    """The demo's runs: every variant, nominal and disturbed, sampled at ``period`` (the headline)
+    and in continuous time (ideal); each keeps its result and is certified."""
+    from stt_sym.study.engine import RunTask
+
+    cases = [("nominal", spec), ("disturbed", dataclasses.replace(spec, disturbance=DEMO_DISTURBANCE))]
+    return [
+        RunTask(
+            s,
+            f"stt-{kind}{suffix}",
+            None,
+            bound=s.disturbance.bound,
+            period=period,
+            settings=(("mode", mode),) if mode else (),
+            case=case,
+            certify=True,
+            keep=True,
+        )
+        for case, s in cases
+        for suffix in ("", "-ideal")
+        for kind, mode in DEMO_VARIANTS
+    ]
+
+
+def _demo_key(row) -> tuple:
+    """A demo row's key: (case, method token, smooth mode)."""
+    return row.case, row.method, row.settings.get("mode")
+
+
+def _demo_folder(row) -> str:
+    name = row.label.replace(", ideal (continuous time)", " ideal")
+    return f"{row.case}/" + name.replace(" ", "_").replace("(", "").replace(")", "")
+
+
+def write_demo(folder: Path, study) -> None:
+    """Per run: result.json and trajectory.csv in <case>/<method>/; summary.{md,csv,json}."""
+    from stt_sym.study.report import DEMO_COLUMNS, write_table
+
+    for row, result in zip(study.rows, study.results):
+        sub = folder / _demo_folder(row)
+        sub.mkdir(parents=True)
+        write_json(sub / "result.json", result.to_dict(**row.to_dict()))
+        write_trajectory(sub / "trajectory.csv", result.trajectory)
+    write_table(study.rows, folder, "summary", DEMO_COLUMNS)
+
+
+def demo_figures(folder: Path, tasks, study, period: float, *, workers: int = 2) -> None:
+    """Per run: plane and tube per dimension; per case and time model: every variant on the plane
+    (the guarded smooth tube and the optimal tube drawn) and the input norms."""
+    from stt_sym.study import plotting
+
+    jobs = []
+    by_case: dict[tuple, tuple] = {}
+    for task, row, result in zip(tasks, study.rows, study.results):
+        sub = folder / _demo_folder(row)
+        jobs.append(("plot_plane", (task.spec, [result]), {}, sub / "plane"))
+        jobs.append(("plot_dimensions", (task.spec, result), {}, sub / "tube_per_dimension"))
+        by_case.setdefault((row.case, row.control_period_s == 0), (task.spec, []))[1].append(result)
+    kinds = [k for k, _ in DEMO_VARIANTS]
+    tubes = (1, kinds.index("optimal")) if "optimal" in kinds else 1
+    for (case, ideal), (spec, results) in by_case.items():
+        what = "ideal (continuous time)" if ideal else f"sampled every {period:g} s"
+        stem = f"{case}{'_ideal' if ideal else ''}"
+        title = f"{spec.name} ({case}, {what}): every tube variant"
+        jobs.append(
+            ("plot_plane", (spec, results), {"tube_of": tubes, "title": title}, folder / f"{stem}_plane_all")
+        )
+        jobs.append(("plot_input_norms", (spec, results), {}, folder / f"{stem}_input_norms"))
+    plotting.render(jobs, workers=workers)
+
+
+def demo_report(rows, period: float, out) -> None:
+    """The table, the control-effort ratio circumvent / smooth (guarded) and where the files are."""
+    from stt_sym.study.report import DEMO_COLUMNS, to_markdown
+
+    print(to_markdown(rows, DEMO_COLUMNS), end="")
+    by = {_demo_key(r): r for r in rows}
+    ideal, sampled = _effort_ratio(by, ideal=True), _effort_ratio(by, ideal=False)
+    if ideal or sampled:
+        parts = [f"{ideal:.2f}x ideal (continuous time)" if ideal else None]
+        parts.append(f"{sampled:.3g}x sampled every {period:g} s" if sampled else None)
+        print("control effort, circumvent / smooth (guarded), nominal: " + "; ".join(p for p in parts if p))
+    print(f"results written to {out}/")
+
+
+def demo_exit_code(rows) -> int:
+    """The tube's guarantee is a continuous-time one: the exit status follows the ideal rows of the
+    certified modes; the sampled rows are measured and reported."""
+    guaranteed = [r for r in rows if r.control_period_s == 0 and r.settings.get("mode") != "paper"]
+    return EXIT_OK if all(r.satisfied for r in guaranteed) else EXIT_FAILED
+
+
+def _effort_ratio(by: dict, *, ideal: bool):
+    """∫‖u‖² of circumvent ÷ smooth (guarded), nominal, from the rows by :func:`_demo_key`."""
+    suffix = "-ideal" if ideal else ""
+    a = by.get(("nominal", f"stt-circumvent{suffix}", None))
+    b = by.get(("nominal", f"stt-smooth{suffix}", "guarded"))
+    return a.effort_l2 / b.effort_l2 if a and b and b.effort_l2 > 0 else None
 
 
 def cmd_demo(args) -> int:
     from tqdm import tqdm
 
-    from stt_sym.study import plotting
-    from stt_sym.study.engine import run_method
-    from stt_sym.study.report import DEMO_COLUMNS, to_markdown, write_table
+    from stt_sym.study.engine import run_study
 
     spec = resolve_spec(args.spec)
     period = check_period(args.period, "--period")
-    cases = [("nominal", spec), ("disturbed", dataclasses.replace(spec, disturbance=DEMO_DISTURBANCE))]
-    # Every variant sampled at the control period (the headline) and in continuous time (ideal).
-    runs = [
-        (case, s, f"stt-{kind}{suffix}", mode)
-        for case, s in cases
-        for suffix in ("", "-ideal")
-        for kind, mode in DEMO_VARIANTS
-    ]
-    rows, by_case = [], {}
+    _check_out(Path(args.out))
+    tasks = demo_tasks(spec, period)
+    bar = tqdm(total=len(tasks), desc="demo runs", file=sys.stderr, leave=False, disable=args.quiet)
+    study = run_study(tasks, workers=2, progress=lambda k, n: bar.update(k - bar.n))
+    bar.close()
     with staged_output(Path(args.out)) as tmp:
-        for case, s, token, mode in tqdm(
-            runs, desc="demo runs", file=sys.stderr, leave=False, disable=args.quiet
-        ):
-            method, result, row = run_method(
-                s,
-                token,
-                period=period,
-                settings={"mode": mode} if mode else None,
-                case=case,
-                certify=True,
-            )
-            rows.append(row)
-            by_case.setdefault((case, token.endswith("-ideal")), []).append(result)
-            name = method.name.replace(", ideal (continuous time)", " ideal")
-            folder = tmp / case / name.replace(" ", "_").replace("(", "").replace(")", "")
-            folder.mkdir(parents=True)
-            write_json(folder / "result.json", result.to_dict(**row.to_dict()))
-            plotting.save(plotting.plot_plane(s, [result]), folder / "plane")
-            plotting.save(plotting.plot_dimensions(s, result), folder / "tube_per_dimension")
-        for (case, ideal), results in by_case.items():
-            s = dict(cases)[case]
-            what = "ideal (continuous time)" if ideal else f"sampled every {period:g} s"
-            stem = f"{case}{'_ideal' if ideal else ''}"
-            # The guarded smooth tube and the optimal tube side by side (DEMO_VARIANTS order).
-            kinds = [k for k, _ in DEMO_VARIANTS]
-            tubes = (1, kinds.index("optimal")) if "optimal" in kinds else 1
-            plotting.save(
-                plotting.plot_plane(
-                    s, results, tube_of=tubes, title=f"{s.name} ({case}, {what}): every tube variant"
-                ),
-                tmp / f"{stem}_plane_all",
-            )
-            plotting.save(plotting.plot_input_norms(s, results), tmp / f"{stem}_input_norms")
-        write_table(rows, tmp, "summary", DEMO_COLUMNS)
-    print(to_markdown(rows, DEMO_COLUMNS), end="")
-    ideal, sampled = _effort_ratio(rows, ideal=True), _effort_ratio(rows, ideal=False)
-    if ideal or sampled:
-        parts = [f"{ideal:.2f}x ideal (continuous time)" if ideal else None]
-        parts.append(f"{sampled:.3g}x sampled every {period:g} s" if sampled else None)
-        print("control effort, circumvent / smooth (guarded), nominal: " + "; ".join(p for p in parts if p))
-    print(f"results written to {args.out}/")
-    # The tube's guarantee is a continuous-time one: the exit status follows the ideal rows of the
-    # certified modes; the sampled rows are measured and reported.
-    guaranteed = [r for r in rows if r.control_period_s == 0 and r.settings.get("mode") != "paper"]
-    return EXIT_OK if all(r.satisfied for r in guaranteed) else EXIT_FAILED
-
-
-def _effort_ratio(rows, *, ideal: bool):
-    nominal = {r.label: r for r in rows if r.case == "nominal" and (r.control_period_s == 0) == ideal}
-    suffix = ", ideal (continuous time)" if ideal else ""
-    a, b = nominal.get(f"STT circumvent{suffix}"), nominal.get(f"STT smooth (guarded){suffix}")
-    return a.effort_l2 / b.effort_l2 if a and b and b.effort_l2 > 0 else None
+        write_demo(tmp, study)
+        demo_figures(tmp, tasks, study, period)
+    demo_report(study.rows, period, args.out)
+    return demo_exit_code(study.rows)
 
 
 def cmd_codegen(args) -> int:
@@ -422,6 +471,7 @@ def cmd_compare(args) -> int:
     from tqdm import tqdm
 
     from stt_sym.study import engine as study
+    from stt_sym.study import plotting
     from stt_sym.study.report import SUMMARY_COLUMNS, to_markdown
 
     spec = resolve_spec(args.spec)
@@ -440,6 +490,8 @@ def cmd_compare(args) -> int:
         drift=args.drift,
         seed0=args.seed,
     )
+    if args.save_trajectories:
+        tasks = [dataclasses.replace(t, keep=True) for t in tasks]
     if args.workers < 1:
         raise SpecError(f"--workers={args.workers}: expected at least 1")
     bar = tqdm(total=len(tasks), desc="runs", file=sys.stderr, leave=False, disable=args.quiet)
@@ -448,7 +500,8 @@ def cmd_compare(args) -> int:
     )
     bar.close()
     with staged_output(Path(args.out)) as tmp:
-        study.write_study(result, tmp, spec)
+        study.write_study(result, tmp)
+        plotting.write_study_figures(result, spec, tmp)
     print(to_markdown(result.summary(), SUMMARY_COLUMNS), end="")
     print(f"{len(tasks)} runs in {result.wall_time_s:.1f} s on {result.executor}; results in {args.out}/")
     return EXIT_OK
@@ -550,6 +603,11 @@ def build_parser() -> argparse.ArgumentParser:
     q.add_argument("--seed", type=int, default=0, help="first seed")
     q.add_argument("--workers", type=int, default=2, help="local processes (default 2)")
     q.add_argument("--dask", metavar="ADDRESS", help="run on an existing Dask cluster instead")
+    q.add_argument(
+        "--save-trajectories",
+        action="store_true",
+        help="also write every run's samples to trajectories/<method>/<case>/seed<k>.csv",
+    )
     q.add_argument("--quiet", action="store_true", help="no progress bar")
     q.set_defaults(func=cmd_compare)
 

@@ -179,3 +179,36 @@ def test_run_with_a_period_prints_the_held_loop_row(tmp_path, capsys):
     assert row["period [s]"] == "0.05"
     assert row["held-loop certificate"] == "certified"
     assert row["certified (tube; sampled rows: and the held loop)"] == "yes"
+
+
+def _trajectory(path):
+    import csv
+
+    with open(path) as f:
+        rows = list(csv.reader(f))
+    return rows[0], rows[1:]
+
+
+def test_run_writes_the_trajectory_as_csv(tmp_path):
+    out = tmp_path / "run"
+    assert main(["run", "paper_case", "--out", str(out), "--quiet"]) == 0
+    data = json.loads((out / "result.json").read_text())
+    header, rows = _trajectory(out / "trajectory.csv")
+    groups = ("x", "u", "e", "gamma_l", "gamma_u")
+    assert header == ["t"] + [f"{g}{i}" for g in groups for i in (1, 2, 3)]
+    assert len(rows) == data["simulation"]["samples"]
+    assert [float(v) for v in rows[-1][1:4]] == data["final_state"]  # exactly: full precision
+    assert all(v != "" for v in rows[0])
+
+
+def test_compare_saves_every_trajectory_and_leaves_tube_cells_empty_for_baselines(tmp_path):
+    out = tmp_path / "cmp"
+    argv = ["compare", "figure1", "--methods", "stt-closed-form,cbf-qp", "--runs", "1", "--period", "0.1"]
+    assert main([*argv, "--out", str(out), "--workers", "1", "--quiet", "--save-trajectories"]) == 0
+    results = json.loads((out / "results.json").read_text())
+    for r in results:
+        path = out / "trajectories" / r["method"] / r["case"].replace(" ", "_") / f"seed{r['seed']}.csv"
+        header, rows = _trajectory(path)
+        assert header[:5] == ["t", "x1", "x2", "u1", "u2"] and header[-1] == "gamma_u2"
+        tube = [v for v in rows[0][5:]]
+        assert all(v == "" for v in tube) == (r["method"] == "cbf-qp")

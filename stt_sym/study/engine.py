@@ -23,6 +23,7 @@ import dataclasses
 import itertools
 import math
 import time
+import weakref
 from collections.abc import Callable, Sequence
 from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass
@@ -35,14 +36,22 @@ import numpy as np
 from stt_sym.errors import SpecError
 from stt_sym.plan.bounds import effort_lower_bound
 from stt_sym.sim.batch import simulate_batch
-from stt_sym.sim.simulate import simulate
-from stt_sym.study import plotting
-from stt_sym.study.methods import Method, make_method, method_info
-from stt_sym.study.report import ROW_COLUMNS, SUMMARY_COLUMNS, TIMING_FIELDS, Row, write_json, write_table
+from stt_sym.sim.simulate import SimulationResult, simulate
+from stt_sym.study.methods import Method, MethodReport, make_method, method_info
+from stt_sym.study.report import (
+    ROW_COLUMNS,
+    SUMMARY_COLUMNS,
+    TIMING_FIELDS,
+    Row,
+    write_json,
+    write_table,
+    write_trajectory,
+)
 from stt_sym.task.checks import BOUND, PERIOD, U_MAX, check_bound, check_period, check_u_max
 from stt_sym.task.disturbances import disturbance_for
 from stt_sym.task.spec import DisturbanceSettings, Spec
 from stt_sym.task.systems import ControlAffineSystem, system_for
+from stt_sym.tubes.optimal import OptimalTube
 from stt_sym.verify.certify import certify as certify_tube
 
 __all__ = [
@@ -63,6 +72,8 @@ __all__ = [
     "seeded_spec",
     "summarise",
     "task_spec",
+    "trajectory_path",
+    "tube_certified",
     "wilson_interval",
     "write_study",
 ]
@@ -139,25 +150,36 @@ def parse_sweep(items: Sequence[str]) -> dict[str, tuple[float, ...]]:
 
 @dataclass(frozen=True)
 class RunTask:
-    """One simulation: a method on the task from a seeded x0 and disturbance, at one sweep point."""
+    """One simulation: a method on the task from a seeded x0 and disturbance, at one sweep point.
+
+    ``seed`` None: the spec's own x0 and disturbance (``bound`` unused). ``case``: the row's case
+    label (default: the sweep point, :func:`_case`). ``certify``: fill the row's ``certified``
+    (the tube's certificate, and for a sampled row the held loop's). ``keep``: return the whole
+    :class:`~stt_sym.sim.simulate.SimulationResult` with the row (trajectories, figures).
+    """
 
     spec: Spec
     method: str
-    seed: int
+    seed: int | None
     bound: float = 0.0
     gain_error: float = 0.0
     drift: float = 0.0
     period: float = 0.02
     u_max: float = math.inf
     settings: tuple[tuple[str, object], ...] = ()
+    case: str | None = None
+    certify: bool = False
+    keep: bool = False
 
 
 @dataclass(frozen=True)
 class RunOutput:
-    """A run's row and its plane trajectory every 0.5 s (for the figures only)."""
+    """A run's row, its plane trajectory every 0.5 s (for the figures) and, when the task asked
+    to keep it, its whole result."""
 
     row: Row
     xy: tuple[tuple[float, float], ...]
+    result: SimulationResult | None = None
 
 
 def mismatched_plant(system: ControlAffineSystem, gain_error: float, drift: float) -> ControlAffineSystem:
@@ -185,8 +207,8 @@ def seeded_spec(spec: Spec, seed: int, bound: float) -> Spec:
 
 
 def task_spec(task: RunTask) -> Spec:
-    """The task's spec with the seed's x0 and disturbance."""
-    return seeded_spec(task.spec, task.seed, task.bound)
+    """The task's spec with the seed's x0 and disturbance (the spec itself without a seed)."""
+    return task.spec if task.seed is None else seeded_spec(task.spec, task.seed, task.bound)
 
 
 @lru_cache(maxsize=256)
@@ -208,45 +230,32 @@ def _w_energy(spec: Spec, t: np.ndarray) -> float:
     return float(np.trapezoid(np.sum(w**2, axis=1), t[m]))
 
 
-def _decision_times(method: Method, result) -> tuple[int, float | None, float | None]:
+def _decision_times(report: MethodReport, result) -> tuple[int, float | None, float | None]:
     """(count, median µs, p99 µs) of compute per decision: one law evaluation, QP or NLP solve."""
-    records = list(method.decisions)
-    if records:
-        dec = np.array([d.compute_s for d in records]) * 1e6
-        return len(records), float(np.median(dec)), float(np.percentile(dec, 99))
+    if report.decisions:
+        dec = np.array([d.compute_s for d in report.decisions]) * 1e6
+        return len(report.decisions), float(np.median(dec)), float(np.percentile(dec, 99))
     st = result.metrics.step_time_us
     return int(result.trajectory.t.size), st["median"], st["p99"]
 
 
-def _inner(method):
-    """The controller behind the wrappers (:class:`~stt_sym.study.methods.Saturated`, adapters)."""
-    while True:
-        nxt = getattr(method, "method", None) or getattr(method, "controller", None)
-        if nxt is None:
-            return method
-        method = nxt
-
-
 def make_row(
+    task: RunTask,
     spec: Spec,
-    token: str,
-    method: Method,
     result,
+    report: MethodReport,
     *,
-    period: float,
-    u_max: float,
-    case: str = "",
-    seed: int | None = None,
-    gain_error: float = 0.0,
-    drift: float = 0.0,
     wall_time_s: float | None = None,
     certified: bool | None = None,
 ) -> Row:
-    """The :class:`~stt_sym.study.report.Row` of a finished run of ``method`` (token ``token``)."""
+    """The :class:`~stt_sym.study.report.Row` of a finished run: the task says what was run
+    (``spec`` is its spec, :func:`task_spec`), the result what happened, the method's report
+    what the method was and proved."""
     m = result.metrics
-    info = method_info(token)
-    n_dec, dec_med, dec_p99 = _decision_times(method, result)
-    bound_value, bound_note = _effort_bound(spec, float(gain_error), float(drift))
+    info = method_info(task.method)
+    u_max = float(task.u_max)
+    n_dec, dec_med, dec_p99 = _decision_times(report, result)
+    bound_value, bound_note = _effort_bound(spec, float(task.gain_error), float(task.drift))
     tr = result.trajectory
     if math.isfinite(u_max) and tr.u.shape[0] > 1:
         at_bound = np.max(np.abs(tr.u[:-1]), axis=1) >= u_max * (1 - _SATURATION_RTOL)
@@ -254,21 +263,19 @@ def make_row(
     else:
         saturated = 0.0
     notes = list(result.notes) + ([bound_note] if bound_note else [])
-    settings = method.settings
-    settings = dataclasses.asdict(settings) if dataclasses.is_dataclass(settings) else dict(settings or {})
     ratio = m.effort_l2 / bound_value if bound_value and math.isfinite(m.effort_l2) else None
-    held = getattr(_inner(method), "sampled_certificate", None)
+    held = report.held_certificate
     return Row(
-        method=token,
-        label=method.name,
-        case=case,
-        seed=seed,
+        method=task.method,
+        label=report.label,
+        case=_case(task) if task.case is None else task.case,
+        seed=task.seed,
         x0=tuple(float(v) for v in spec.x0),
-        control_period_s=0.0 if info.continuous else float(period),
+        control_period_s=0.0 if info.continuous else float(task.period),
         bound=float(spec.disturbance.bound),
-        u_max=float(u_max),
-        gain_error=float(gain_error),
-        drift=float(drift),
+        u_max=u_max,
+        gain_error=float(task.gain_error),
+        drift=float(task.drift),
         disturbance=dataclasses.asdict(spec.disturbance),
         satisfied=m.satisfied,
         reached=m.reached,
@@ -279,7 +286,7 @@ def make_row(
         min_clearance=m.min_clearance,
         max_abs_e=m.max_abs_e,
         inside_tube=m.inside_tube,
-        deadlock=bool(getattr(_inner(method), "deadlocked", False)),
+        deadlock=report.deadlocked,
         late=bool(m.reached is False or (m.reach_time is not None and m.reach_time > spec.t_c)),
         effort_l2=m.effort_l2,
         effort_bound=bound_value,
@@ -293,9 +300,84 @@ def make_row(
         wall_time_s=result.wall_time_s if wall_time_s is None else wall_time_s,
         certified=certified,
         held_certificate=None if held is None or info.continuous else held.status,
-        settings=settings,
+        settings=dict(report.settings),
         notes=tuple(notes),
     )
+
+
+#: Certificates of the tubes run in this process (a tube is immutable; runs share tubes).
+_TUBE_CERTIFIED: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()
+
+
+def tube_certified(tube) -> bool:
+    """Whether ``tube`` is certified, once per tube and process. A tube certified while it was
+    synthesised (kind "optimal") carries its certificate."""
+    if tube not in _TUBE_CERTIFIED:
+        own = tube.certificate if isinstance(tube, OptimalTube) else None
+        _TUBE_CERTIFIED[tube] = (own or certify_tube(tube)).certified
+    return _TUBE_CERTIFIED[tube]
+
+
+def _certified(task: RunTask, report: MethodReport) -> bool | None:
+    """The row's ``certified``: the tube's certificate and, for a sampled row, the held loop's."""
+    if not task.certify or report.tube is None:
+        return None
+    cert = tube_certified(report.tube)
+    held = report.held_certificate
+    if held is not None and not method_info(task.method).continuous:
+        cert = cert and held.certified
+    return cert
+
+
+def _prepare(task: RunTask) -> tuple[Spec, ControlAffineSystem | None, Method]:
+    """The task's spec, its plant (None: the nominal model) and a fresh method, built once."""
+    spec = task_spec(task)
+    nominal = system_for(spec)
+    plant = mismatched_plant(nominal, task.gain_error, task.drift)
+    method = make_method(
+        task.method,
+        spec,
+        w_max=spec.disturbance.bound,
+        period=task.period,
+        u_max=task.u_max,
+        settings_overrides=dict(task.settings),
+    )
+    return spec, (None if plant is nominal else plant), method
+
+
+def _output(task: RunTask, spec: Spec, method: Method, result, wall: float) -> RunOutput:
+    report = method.report()
+    row = make_row(task, spec, result, report, wall_time_s=wall, certified=_certified(task, report))
+    every = max(1, round(0.5 / task.period))
+    xy = tuple(map(tuple, result.trajectory.x[::every, :2].tolist()))
+    return RunOutput(row, xy, result if task.keep else None)
+
+
+def _run(task: RunTask, progress: Callable | None = None) -> tuple[Method, RunOutput]:
+    t0 = time.perf_counter()
+    spec, plant, method = _prepare(task)
+    continuous = method_info(task.method).continuous
+    result = simulate(spec, method, system=plant, sampled=not continuous, dt=task.period, progress=progress)
+    return method, _output(task, spec, method, result, time.perf_counter() - t0)
+
+
+def run_task(task: RunTask) -> RunOutput:
+    """Run one task (picklable in and out, for process pools and Dask)."""
+    return _run(task)[1]
+
+
+def run_batch(tasks: Sequence[RunTask]) -> list[RunOutput]:
+    """Run sampled tasks that share a time grid in lock step (:mod:`stt_sym.sim.batch`).
+
+    The rows are those :func:`run_task` gives, task by task (timings aside); ``wall_time_s`` is
+    the batch's wall time shared equally.
+    """
+    t0 = time.perf_counter()
+    prepared = [_prepare(t) for t in tasks]
+    specs, plants, methods = (list(v) for v in zip(*prepared))
+    results = simulate_batch(specs, methods, dt=tasks[0].period, systems=plants)
+    share = (time.perf_counter() - t0) / len(tasks)
+    return [_output(t, *p[::2], r, share) for t, p, r in zip(tasks, prepared, results)]
 
 
 def run_method(
@@ -304,12 +386,8 @@ def run_method(
     *,
     period: float = 0.02,
     u_max: float = math.inf,
-    plant: ControlAffineSystem | None = None,
     settings: dict | None = None,
     case: str = "",
-    seed: int | None = None,
-    gain_error: float = 0.0,
-    drift: float = 0.0,
     certify: bool = False,
     progress: Callable | None = None,
 ):
@@ -318,115 +396,19 @@ def run_method(
     Returns (method, SimulationResult, Row). Sampled-data ZOH at ``period`` for every method but
     the ``-ideal`` ones (continuous time, output every ``period``).
     """
-
-    info = method_info(token)
-    t0 = time.perf_counter()
-    method = make_method(
-        token,
-        spec,
-        w_max=spec.disturbance.bound,
-        period=period,
-        u_max=u_max,
-        settings_overrides=settings,
-    )
-    result = simulate(spec, method, system=plant, sampled=not info.continuous, dt=period, progress=progress)
-    cert = None
-    if certify:
-        tube = getattr(_inner(method), "tube", None)
-        if tube is not None:
-            # A tube certified while it was synthesised (kind "optimal") carries its certificate.
-            cert = (getattr(tube, "certificate", None) or certify_tube(tube)).certified
-            # A sampled row is certified only when the held loop is too (the law's certificate).
-            held = getattr(_inner(method), "sampled_certificate", None)
-            if held is not None and not info.continuous:
-                cert = cert and held.certified
-    row = make_row(
+    task = RunTask(
         spec,
         token,
-        method,
-        result,
+        None,
         period=period,
         u_max=u_max,
+        settings=tuple(sorted((settings or {}).items())),
         case=case,
-        seed=seed,
-        gain_error=gain_error,
-        drift=drift,
-        wall_time_s=time.perf_counter() - t0,
-        certified=cert,
+        certify=certify,
+        keep=True,
     )
-    return method, result, row
-
-
-def run_task(task: RunTask) -> RunOutput:
-    """Run one task (picklable in and out, for process pools and Dask)."""
-    spec = task_spec(task)
-    nominal = system_for(spec)
-    plant = mismatched_plant(nominal, task.gain_error, task.drift)
-    _method, result, row = run_method(
-        spec,
-        task.method,
-        period=task.period,
-        u_max=task.u_max,
-        plant=None if plant is nominal else plant,
-        settings=dict(task.settings),
-        case=_case(task),
-        seed=task.seed,
-        gain_error=task.gain_error,
-        drift=task.drift,
-    )
-    every = max(1, round(0.5 / task.period))
-    xy = tuple(map(tuple, result.trajectory.x[::every, :2].tolist()))
-    return RunOutput(row, xy)
-
-
-def run_batch(tasks: Sequence[RunTask]) -> list[RunOutput]:
-    """Run tasks of one sampled method and sweep point in lock step (:mod:`stt_sym.sim.batch`).
-
-    The rows are those :func:`run_task` gives, task by task (timings aside); ``wall_time_s`` is
-    the batch's wall time shared equally.
-    """
-
-    t0 = time.perf_counter()
-    task = tasks[0]
-    specs = [task_spec(t) for t in tasks]
-    plants = []
-    for spec in specs:
-        nominal = system_for(spec)
-        plant = mismatched_plant(nominal, task.gain_error, task.drift)
-        plants.append(None if plant is nominal else plant)
-    methods = [
-        make_method(
-            task.method,
-            spec,
-            w_max=spec.disturbance.bound,
-            period=task.period,
-            u_max=task.u_max,
-            settings_overrides=dict(task.settings),
-        )
-        for spec in specs
-    ]
-    results = simulate_batch(specs, methods, dt=task.period, systems=plants)
-    share = (time.perf_counter() - t0) / len(tasks)
-    every = max(1, round(0.5 / task.period))
-    return [
-        RunOutput(
-            make_row(
-                spec,
-                t.method,
-                m,
-                r,
-                period=t.period,
-                u_max=t.u_max,
-                case=_case(t),
-                seed=t.seed,
-                gain_error=t.gain_error,
-                drift=t.drift,
-                wall_time_s=share,
-            ),
-            tuple(map(tuple, r.trajectory.x[::every, :2].tolist())),
-        )
-        for t, spec, m, r in zip(tasks, specs, methods, results)
-    ]
+    method, out = _run(task, progress)
+    return method, out.result, out.row
 
 
 def run_unit(tasks: Sequence[RunTask]) -> list[RunOutput]:
@@ -434,13 +416,15 @@ def run_unit(tasks: Sequence[RunTask]) -> list[RunOutput]:
     sampled method, each method's runs in lock step (outputs in the unit's order).
 
     Running a seed's methods in one process lets them share the task's plan (one route for all,
-    :func:`stt_sym.synthesis.routes.plan_for` is memoised per process).
+    :func:`stt_sym.synthesis.routes.plan_for` is memoised per process); the methods of one family
+    (:class:`~stt_sym.study.methods.MethodInfo`) run in one lock step.
     """
     if len(tasks) == 1:
         return [run_task(tasks[0])]
     groups: dict[tuple, list[int]] = {}
     for i, t in enumerate(tasks):
-        groups.setdefault((t.method, t.settings), []).append(i)
+        family = method_info(t.method).family  # the sampled STT variants advance together
+        groups.setdefault((family,) if family else (t.method, t.settings), []).append(i)
     out: list[RunOutput | None] = [None] * len(tasks)
     for idx in groups.values():
         part = [tasks[i] for i in idx]
@@ -549,12 +533,14 @@ def make_tasks(
 
 @dataclass
 class StudyResult:
-    """Rows in task order, the figures' plane trajectories, total wall time and where it ran."""
+    """Rows in task order, the figures' plane trajectories, total wall time, where it ran and
+    the whole results of the tasks that kept theirs (None for the others)."""
 
     rows: list[Row]
     xy: list[tuple]
     wall_time_s: float
     executor: str
+    results: list[SimulationResult | None] = dataclasses.field(default_factory=list)
 
     def summary(self) -> list[dict]:
         return summarise(self.rows)
@@ -609,7 +595,13 @@ def run_study(
                 collect(units[k], res)
         executor = f"process pool ({workers} workers)"
     done = [o for o in outs if o is not None]
-    return StudyResult([o.row for o in done], [o.xy for o in done], time.perf_counter() - t0, executor)
+    return StudyResult(
+        [o.row for o in done],
+        [o.xy for o in done],
+        time.perf_counter() - t0,
+        executor,
+        [o.result for o in done],
+    )
 
 
 def _median(values) -> float | None:
@@ -676,8 +668,10 @@ def summarise(rows: Sequence[Row]) -> list[dict]:
     return out
 
 
-def write_study(study: StudyResult, folder, spec: Spec | None = None) -> list[str]:
-    """results.{md,csv,json}, summary.{md,csv,json}, study.json and the figures into ``folder``."""
+def write_study(study: StudyResult, folder) -> list[str]:
+    """results.{md,csv,json}, summary.{md,csv,json}, study.json and, for the runs that kept
+    theirs, ``trajectories/<method>/<case>/seed<k>.csv`` into ``folder``; the figures are
+    :func:`stt_sym.study.plotting.write_study_figures`."""
 
     folder = Path(folder)
     summary = summarise(study.rows)
@@ -696,113 +690,16 @@ def write_study(study: StudyResult, folder, spec: Spec | None = None) -> list[st
         },
     )
     written.append(folder / "study.json")
-    written += write_figures(study, summary, spec, folder)
-    return [p.name for p in written]
+    for row, result in zip(study.rows, study.results):
+        if result is not None:
+            path = folder / trajectory_path(row)
+            path.parent.mkdir(parents=True, exist_ok=True)
+            write_trajectory(path, result.trajectory)
+            written.append(path)
+    return [str(p.relative_to(folder)) for p in written]
 
 
-def write_figures(study: StudyResult, summary: list[dict], spec: Spec | None, folder: Path) -> list[Path]:
-    """Trajectories (first seed and sweep point); success vs w̄ per control period with Wilson
-    intervals (one panel per u_max); effort ÷ L*²/t_c against success (Pareto); compute per decision."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    rows = study.rows
-    methods = list(dict.fromkeys(r.method for r in rows))
-    color = {m: plotting.COLORS[k % len(plotting.COLORS)] for k, m in enumerate(methods)}
-    periods = sorted({r.control_period_s for r in rows})
-    marker = {h: "osD^v<>"[k % 7] for k, h in enumerate(periods)}
-    style = {h: ("-", "--", "-.", ":")[k % 4] for k, h in enumerate(periods)}
-    written = []
-
-    fig, ax = plt.subplots(figsize=(7, 5.2), constrained_layout=True)
-    if spec is not None:
-        plotting.draw_sets(ax, spec)
-    r0 = rows[0]
-    first = [(r, xy) for r, xy in zip(rows, study.xy) if r.case == r0.case and r.seed == r0.seed]
-    for k, (r, xy) in enumerate(first):
-        xy = np.array(xy)
-        ax.plot(
-            xy[:, 0], xy[:, 1], color=color[r.method], lw=1.3, label=r.label, ls=("-", "--", "-.", ":")[k % 4]
-        )
-    ax.legend(fontsize=8, loc="upper left")
-    ax.set_title(f"trajectories of every method (seed {r0.seed}, {r0.case})")
-    plotting.save(fig, folder / "trajectories")
-    written.append(folder / "trajectories.png")
-
-    u_maxes = sorted({s["u_max"] for s in summary})
-    fig, axes = plt.subplots(
-        1, len(u_maxes), figsize=(5.5 * len(u_maxes), 4.2), squeeze=False, constrained_layout=True
-    )
-    for ax, um in zip(axes[0], u_maxes):
-        for m in methods:
-            for h in periods:
-                pts = sorted(
-                    (s["bound"], s["success_rate"], s["wilson_lo"], s["wilson_hi"])
-                    for s in summary
-                    if s["method"] == m and s["control_period_s"] == h and s["u_max"] == um
-                )
-                if not pts:
-                    continue
-                b, p, lo, hi = map(np.array, zip(*pts))
-                period = "continuous" if h == 0 else f"h={h:g} s"
-                ax.errorbar(
-                    b,
-                    p,
-                    yerr=[p - lo, hi - p],
-                    color=color[m],
-                    ls=style[h],
-                    marker=marker[h],
-                    capsize=3,
-                    lw=1.1,
-                    ms=4,
-                    label=f"{m} ({period})",
-                )
-        ax.set_xlabel("disturbance bound w̄ = ‖w‖∞")
-        ax.set_ylabel("success rate (95 % Wilson interval)")
-        ax.set_ylim(-0.03, 1.03)
-        ax.set_title(f"u_max = {um:g}")
-        ax.grid(alpha=0.3)
-    axes[0][-1].legend(fontsize=7, loc="best")
-    plotting.save(fig, folder / "success_vs_bound")
-    written.append(folder / "success_vs_bound.png")
-
-    fig, ax = plt.subplots(figsize=(7, 4.8), constrained_layout=True)
-    use_ratio = any(s["effort_ratio_median"] is not None for s in summary)
-    key = "effort_ratio_median" if use_ratio else "effort_median"
-    for s in summary:
-        y = s[key]
-        if y is None or not np.isfinite(y):
-            continue
-        ax.scatter(s["success_rate"], y, color=color[s["method"]], marker=marker[s["control_period_s"]], s=30)
-    for m in methods:
-        ax.scatter([], [], color=color[m], label=m)
-    ax.set_yscale("log")
-    ax.set_xlabel("success rate")
-    ax.set_ylabel("median ∫‖u‖²dt ÷ L*²/t_c" if use_ratio else "median ∫‖u‖²dt")
-    ax.set_title("effort against success, one point per method and sweep point")
-    ax.grid(alpha=0.3, which="both")
-    ax.legend(fontsize=8)
-    plotting.save(fig, folder / "pareto")
-    written.append(folder / "pareto.png")
-
-    fig, ax = plt.subplots(figsize=(max(6, 1.2 * len(methods) * len(periods)), 4.2), constrained_layout=True)
-    data, labels = [], []
-    for m in methods:
-        for h in periods:
-            v = [r.decision_time_median_us for r in rows if r.method == m and r.control_period_s == h]
-            v = [x for x in v if x is not None and np.isfinite(x) and x > 0]
-            if v:
-                data.append(v)
-                labels.append(f"{m}\n{'continuous' if h == 0 else f'h={h:g}'}")
-    if data:
-        ax.boxplot(data, tick_labels=labels)
-    ax.set_yscale("log")
-    ax.set_ylabel("compute per decision [µs] (median per run)")
-    ax.set_title("compute per decision (MPC: per NLP solve; CBF-QP: per QP; STT: per law evaluation)")
-    ax.tick_params(axis="x", labelsize=7)
-    ax.grid(alpha=0.3, which="both")
-    plotting.save(fig, folder / "compute_per_decision")
-    written.append(folder / "compute_per_decision.png")
-    return written
+def trajectory_path(row: Row) -> Path:
+    """Where ``compare --save-trajectories`` writes a run: trajectories/<method>/<case>/seed<k>.csv."""
+    case = row.case.replace(" ", "_") or "run"
+    return Path("trajectories") / row.method / case / f"seed{row.seed}.csv"

@@ -45,6 +45,8 @@ __all__ = [
     "Decision",
     "Method",
     "MethodInfo",
+    "MethodReport",
+    "STTMethod",
     "Saturated",
     "SaturatedSTTController",
     "make_method",
@@ -67,6 +69,29 @@ class Decision:
     status: str = "ok"
 
 
+@dataclass(frozen=True)
+class MethodReport:
+    """What a method reports of its last run besides the simulation: the source of a row's
+    method fields (label, settings, decisions) and of what the method can prove or got stuck in.
+
+    ``tube``: the tube of a tube method (None otherwise); ``held_certificate``: the sampled-data
+    certificate of the law at the run's period (sampled STT runs; None in continuous time and for
+    the baselines); ``deadlocked``: the method ended stuck (e.g. a CBF-QP at a saddle of its barriers).
+    """
+
+    label: str
+    settings: dict
+    decisions: tuple[Decision, ...] = ()
+    tube: Any = None
+    held_certificate: Any = None
+    deadlocked: bool = False
+
+
+def settings_dict(settings) -> dict:
+    """A method's settings (a dataclass or a mapping) as a plain dict."""
+    return dataclasses.asdict(settings) if dataclasses.is_dataclass(settings) else dict(settings or {})
+
+
 @runtime_checkable
 class Method(Protocol):
     """The calling convention every method shares in :func:`stt_sym.sim.simulate.simulate`."""
@@ -83,6 +108,8 @@ class Method(Protocol):
 
     def notes(self) -> list[str]: ...
 
+    def report(self) -> MethodReport: ...
+
 
 #: factory(spec, *, system, w_max, period, u_max, overrides) -> Method
 Factory = Callable[..., Method]
@@ -95,7 +122,8 @@ class MethodInfo:
     ``continuous``: simulated in continuous time (the "ideal" rows). ``saturates``: the factory
     applies u_max itself (else :func:`make_method` wraps the method in :class:`Saturated`).
     Every sampled method may be advanced by a study in lock step with other runs of itself
-    (:mod:`stt_sym.sim.batch`, same numbers).
+    (:mod:`stt_sym.sim.batch`, same numbers); methods of one ``family`` (the sampled STT
+    variants) also with each other's runs.
     """
 
     token: str
@@ -103,6 +131,7 @@ class MethodInfo:
     description: str
     continuous: bool = False
     saturates: bool = False
+    family: str | None = None
 
 
 _REGISTRY: dict[str, MethodInfo] = {}
@@ -116,11 +145,12 @@ def register_method(
     description: str,
     continuous: bool = False,
     saturates: bool = False,
+    family: str | None = None,
 ) -> None:
     """Register (or replace) the method ``token`` (flags: :class:`MethodInfo`)."""
     if not token or token != token.strip().lower() or "," in token or " " in token:
         raise ValueError(f"token={token!r}: expected a lower-case name without commas or spaces")
-    _REGISTRY[token] = MethodInfo(token, factory, description, continuous, saturates)
+    _REGISTRY[token] = MethodInfo(token, factory, description, continuous, saturates, family)
 
 
 def _load_plugins() -> None:
@@ -228,9 +258,29 @@ class Saturated:
     def notes(self) -> list[str]:
         return self.method.notes()
 
+    def report(self) -> MethodReport:
+        return self.method.report()
+
 
 @dataclass
-class SaturatedSTTController(STTController):
+class STTMethod(STTController):
+    """The STT controller as a method: the controller and the held-loop certificate of its law
+    (``sampled_certificate``, None in continuous time), reported with every run."""
+
+    sampled_certificate: Any = None
+
+    def report(self) -> MethodReport:
+        return MethodReport(
+            self.name,
+            settings_dict(self.settings),
+            tuple(self.decisions),
+            tube=self.tube,
+            held_certificate=self.sampled_certificate,
+        )
+
+
+@dataclass
+class SaturatedSTTController(STTMethod):
     """The STT law clipped to |u_i| ≤ ``u_max`` inside its expression.
 
     The clip is part of the one CasADi expression, so the sampled loop (``__call__``) and the
@@ -255,7 +305,7 @@ _STT_SETTINGS = ("mode", "rule", "kappa", "e_max", "tube_step")
 def _stt_factory(kind: str, continuous: bool) -> Factory:
     token = f"stt-{kind}" + ("-ideal" if continuous else "")
 
-    def factory(spec, *, system, w_max, period, u_max, overrides) -> STTController:
+    def factory(spec, *, system, w_max, period, u_max, overrides) -> STTMethod:
 
         unknown_settings(token, overrides, _STT_SETTINGS)
         mode = overrides.get("mode")
@@ -286,13 +336,13 @@ def _stt_factory(kind: str, continuous: bool) -> Factory:
             "law": base.law,
             "period": base.period,
         }
+        held = _within_input_box(syn.sampled, u_max)  # None in continuous time
         if math.isfinite(u_max):
-            ctrl = SaturatedSTTController(syn.tube, u_max=u_max, **kw)
+            ctrl = SaturatedSTTController(syn.tube, u_max=u_max, sampled_certificate=held, **kw)
         else:
-            ctrl = STTController(syn.tube, **kw)
+            ctrl = STTMethod(syn.tube, sampled_certificate=held, **kw)
         if continuous:
             ctrl.name = f"{ctrl.name}, ideal (continuous time)"
-        ctrl.sampled_certificate = _within_input_box(syn.sampled, u_max)  # None in continuous time
         return ctrl
 
     return factory
@@ -324,6 +374,7 @@ for _kind in _STT_KINDS:
         _stt_factory(_kind, False),
         description=f"STT controller on the {_kind} tube, sampled (ZOH) at the control period",
         saturates=True,
+        family="stt",
     )
 for _kind in _STT_KINDS:
     register_method(

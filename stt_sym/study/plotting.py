@@ -6,6 +6,7 @@ All functions take results and return a matplotlib Figure (Agg backend, no displ
 from __future__ import annotations
 
 from collections.abc import Sequence
+from pathlib import Path
 
 import matplotlib
 
@@ -26,7 +27,9 @@ __all__ = [
     "plot_dimensions",
     "plot_input_norms",
     "plot_plane",
+    "render",
     "save",
+    "write_study_figures",
 ]
 
 COLORS = ("tab:blue", "tab:orange", "tab:green", "tab:purple", "tab:brown", "tab:pink", "tab:gray")
@@ -218,6 +221,23 @@ def plot_input_norms(spec: Spec, results: Sequence[SimulationResult], *, log: bo
     return fig
 
 
+def _render(job) -> list[str]:
+    name, args, kwargs, stem = job
+    return save(globals()[name](*args, **kwargs), stem)
+
+
+def render(jobs, *, workers: int = 1) -> list[str]:
+    """Draw and save figures: each job is (name of a ``plot_*`` function here, args, kwargs, path
+    stem), on ``workers`` processes (figures are independent; the files are the same)."""
+    jobs = list(jobs)
+    if workers <= 1 or len(jobs) < 2:
+        return [p for job in jobs for p in _render(job)]
+    from concurrent.futures import ProcessPoolExecutor
+
+    with ProcessPoolExecutor(max_workers=workers) as pool:
+        return [p for paths in pool.map(_render, jobs, chunksize=2) for p in paths]
+
+
 def save(fig, path_stem, *, formats=("png",)) -> list[str]:
     """Save in each of ``formats`` (and close); returns the paths written."""
     paths = []
@@ -227,3 +247,110 @@ def save(fig, path_stem, *, formats=("png",)) -> list[str]:
         paths.append(path)
     plt.close(fig)
     return paths
+
+
+def write_study_figures(study, spec: Spec | None, folder) -> list[Path]:
+    """Trajectories (first seed and sweep point); success vs w̄ per control period with Wilson
+    intervals (one panel per u_max); effort ÷ L*²/t_c against success (Pareto); compute per decision.
+
+    ``study`` is a :class:`~stt_sym.study.engine.StudyResult`."""
+    folder = Path(folder)
+    summary = study.summary()
+    rows = study.rows
+    methods = list(dict.fromkeys(r.method for r in rows))
+    color = {m: COLORS[k % len(COLORS)] for k, m in enumerate(methods)}
+    periods = sorted({r.control_period_s for r in rows})
+    marker = {h: "osD^v<>"[k % 7] for k, h in enumerate(periods)}
+    style = {h: ("-", "--", "-.", ":")[k % 4] for k, h in enumerate(periods)}
+    written = []
+
+    fig, ax = plt.subplots(figsize=(7, 5.2), constrained_layout=True)
+    if spec is not None:
+        draw_sets(ax, spec)
+    r0 = rows[0]
+    first = [(r, xy) for r, xy in zip(rows, study.xy) if r.case == r0.case and r.seed == r0.seed]
+    for k, (r, xy) in enumerate(first):
+        xy = np.array(xy)
+        ax.plot(
+            xy[:, 0], xy[:, 1], color=color[r.method], lw=1.3, label=r.label, ls=("-", "--", "-.", ":")[k % 4]
+        )
+    ax.legend(fontsize=8, loc="upper left")
+    ax.set_title(f"trajectories of every method (seed {r0.seed}, {r0.case})")
+    save(fig, folder / "trajectories")
+    written.append(folder / "trajectories.png")
+
+    u_maxes = sorted({s["u_max"] for s in summary})
+    fig, axes = plt.subplots(
+        1, len(u_maxes), figsize=(5.5 * len(u_maxes), 4.2), squeeze=False, constrained_layout=True
+    )
+    for ax, um in zip(axes[0], u_maxes):
+        for m in methods:
+            for h in periods:
+                pts = sorted(
+                    (s["bound"], s["success_rate"], s["wilson_lo"], s["wilson_hi"])
+                    for s in summary
+                    if s["method"] == m and s["control_period_s"] == h and s["u_max"] == um
+                )
+                if not pts:
+                    continue
+                b, p, lo, hi = map(np.array, zip(*pts))
+                period = "continuous" if h == 0 else f"h={h:g} s"
+                ax.errorbar(
+                    b,
+                    p,
+                    yerr=[p - lo, hi - p],
+                    color=color[m],
+                    ls=style[h],
+                    marker=marker[h],
+                    capsize=3,
+                    lw=1.1,
+                    ms=4,
+                    label=f"{m} ({period})",
+                )
+        ax.set_xlabel("disturbance bound w̄ = ‖w‖∞")
+        ax.set_ylabel("success rate (95 % Wilson interval)")
+        ax.set_ylim(-0.03, 1.03)
+        ax.set_title(f"u_max = {um:g}")
+        ax.grid(alpha=0.3)
+    axes[0][-1].legend(fontsize=7, loc="best")
+    save(fig, folder / "success_vs_bound")
+    written.append(folder / "success_vs_bound.png")
+
+    fig, ax = plt.subplots(figsize=(7, 4.8), constrained_layout=True)
+    use_ratio = any(s["effort_ratio_median"] is not None for s in summary)
+    key = "effort_ratio_median" if use_ratio else "effort_median"
+    for s in summary:
+        y = s[key]
+        if y is None or not np.isfinite(y):
+            continue
+        ax.scatter(s["success_rate"], y, color=color[s["method"]], marker=marker[s["control_period_s"]], s=30)
+    for m in methods:
+        ax.scatter([], [], color=color[m], label=m)
+    ax.set_yscale("log")
+    ax.set_xlabel("success rate")
+    ax.set_ylabel("median ∫‖u‖²dt ÷ L*²/t_c" if use_ratio else "median ∫‖u‖²dt")
+    ax.set_title("effort against success, one point per method and sweep point")
+    ax.grid(alpha=0.3, which="both")
+    ax.legend(fontsize=8)
+    save(fig, folder / "pareto")
+    written.append(folder / "pareto.png")
+
+    fig, ax = plt.subplots(figsize=(max(6, 1.2 * len(methods) * len(periods)), 4.2), constrained_layout=True)
+    data, labels = [], []
+    for m in methods:
+        for h in periods:
+            v = [r.decision_time_median_us for r in rows if r.method == m and r.control_period_s == h]
+            v = [x for x in v if x is not None and np.isfinite(x) and x > 0]
+            if v:
+                data.append(v)
+                labels.append(f"{m}\n{'continuous' if h == 0 else f'h={h:g}'}")
+    if data:
+        ax.boxplot(data, tick_labels=labels)
+    ax.set_yscale("log")
+    ax.set_ylabel("compute per decision [µs] (median per run)")
+    ax.set_title("compute per decision (MPC: per NLP solve; CBF-QP: per QP; STT: per law evaluation)")
+    ax.tick_params(axis="x", labelsize=7)
+    ax.grid(alpha=0.3, which="both")
+    save(fig, folder / "compute_per_decision")
+    written.append(folder / "compute_per_decision.png")
+    return written

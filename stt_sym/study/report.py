@@ -49,8 +49,10 @@ __all__ = [
     "json_safe",
     "to_csv",
     "to_markdown",
+    "trajectory_header",
     "write_json",
     "write_table",
+    "write_trajectory",
 ]
 
 #: Row fields that depend on the machine's load, excluded when two executions are compared.
@@ -298,3 +300,29 @@ def write_table(
             raise ValueError(f"format={fmt!r}: expected md, csv or json")
         written.append(path)
     return written
+
+
+def trajectory_header(n: int, m: int) -> list[str]:
+    """``t, x1..xn, u1..um, e1..en, gamma_l1..gamma_ln, gamma_u1..gamma_un``."""
+    groups = (("x", n), ("u", m), ("e", n), ("gamma_l", n), ("gamma_u", n))
+    return ["t"] + [f"{name}{i + 1}" for name, k in groups for i in range(k)]
+
+
+def write_trajectory(path: Path, traj) -> None:
+    """A run's samples as CSV, one row per output sample (:func:`trajectory_header`).
+
+    Numbers in full precision (``repr``: the last row's x is ``final_state`` of result.json
+    exactly); the e and γ cells are empty for a method without a tube.
+    """
+    t, x, u = traj.t, traj.x, traj.u
+    n, m = x.shape[1], u.shape[1]
+    tube = [traj.e, traj.gamma_l, traj.gamma_u]
+    buf = io.StringIO()
+    w = csv.writer(buf, lineterminator="\n")
+    w.writerow(trajectory_header(n, m))
+    for k in range(t.size):
+        cells = [repr(float(t[k]))] + [repr(float(v)) for v in x[k]] + [repr(float(v)) for v in u[k]]
+        for a in tube:
+            cells += [repr(float(v)) for v in a[k]] if a is not None else [""] * n
+        w.writerow(cells)
+    Path(path).write_text(buf.getvalue())
