@@ -28,7 +28,16 @@ import numpy as np
 
 from stt_sym.tubes.base import Tube
 
-__all__ = ["LAW_SHAPES", "Law", "STTController", "STTSettings", "bounded_law", "control_law", "law_expr"]
+__all__ = [
+    "LAW_SHAPES",
+    "Law",
+    "STTController",
+    "STTSettings",
+    "bounded_law",
+    "control_law",
+    "law_expr",
+    "tube_schedule",
+]
 
 _GAMMA_D_MIN = 1e-12
 LAW_SHAPES = ("paper", "bounded", "feedforward")
@@ -149,6 +158,20 @@ class STTSettings:
     period: float | None = None
 
 
+def tube_schedule(t_from, t, t_rest, tube_step):
+    """The tube steps that advance z from ``t_from`` to ``t``: (t_to, move, steps, h).
+
+    Fixed steps of h ≤ ``tube_step`` from t_from to t_to = min(t, max(t_from, t_rest)) (z is at
+    rest beyond t_rest); ``move`` is t_to > t_from. Elementwise on arrays, so one schedule serves
+    one controller (:meth:`STTController.advance`) and a batch of runs (:mod:`stt_sym.sim.batch`).
+    """
+    t_to = np.minimum(t, np.maximum(t_from, t_rest))
+    move = t_to > t_from
+    steps = np.where(move, np.ceil((t_to - t_from) / tube_step - 1e-9).astype(int), 0)
+    h = np.where(move, (t_to - t_from) / np.maximum(steps, 1), 0.0)
+    return t_to, move, steps, h
+
+
 @dataclass
 class STTController:
     """STT controller on a tube: a CasADi ``Function`` u(t, x, z) plus a stateful (t, x) → u.
@@ -237,14 +260,12 @@ class STTController:
         """
         if not np.isfinite(t):
             return self._z
-        t = min(t, max(self._t, self.tube.t_rest))
-        if self.tube.nz and t > self._t:
-            steps = int(np.ceil((t - self._t) / self.tube_step - 1e-9))
-            h = (t - self._t) / steps
-            z = self._z
+        t_to, move, steps, h = tube_schedule(self._t, t, self.tube.t_rest, self.tube_step)
+        if self.tube.nz and move:
+            z, steps, h = self._z, int(steps), float(h)
             for k in range(steps):
                 z = self.tube.stepper(self._t + k * h, z, h).full().ravel()
-            self._z, self._t = z, t
+            self._z, self._t = z, float(t_to)
         return self._z
 
     def __call__(self, t: float, x) -> np.ndarray:

@@ -15,8 +15,9 @@ own) is advanced in lock step too (:func:`simulate_batch`): each run's method is
 state at every tick, timed call by call as in the one loop, and the plant steps of all runs are one
 call. That call is where the batch saves: the methods' own work is unchanged.
 
-The controller's tube-state stepping (:meth:`STTController.advance`: fixed steps of at most
-``tube_step``, none beyond ``t_rest``) is reproduced per run, vectorised. Compute per decision is
+The controller's tube-state stepping follows the one schedule of :meth:`STTController.advance`
+(:func:`~stt_sym.control.law.tube_schedule`: fixed steps of at most ``tube_step``, none beyond
+``t_rest``), evaluated for every run at once. Compute per decision is
 measured on the run's own controller call (law and tube steps) at every ``timing_every``-th tick,
 so the reported decision time is that of a single control loop, not of the batch.
 """
@@ -29,7 +30,7 @@ from collections.abc import Sequence
 import casadi as ca
 import numpy as np
 
-from stt_sym.control.law import STTController
+from stt_sym.control.law import STTController, tube_schedule
 from stt_sym.sim.metrics import evaluate
 from stt_sym.sim.simulate import TIMING_EVERY, SimulationResult, Trajectory
 from stt_sym.task.disturbances import disturbance_for
@@ -222,11 +223,8 @@ def _batch(specs, controllers, systems, dt: float, timing_every: int) -> list[Si
         t = float(ts[k])
         n_sub = np.zeros(S, dtype=int)
         if nz:
-            # STTController.advance, run by run: at most tube_step per step, nothing past t_rest.
-            t_to = np.minimum(t, np.maximum(t_state, t_rest))
-            move = t_to > t_state
-            n_sub = np.where(move, np.ceil((t_to - t_state) / tube_step - 1e-9).astype(int), 0)
-            h = np.where(move, (t_to - t_state) / np.maximum(n_sub, 1), 0.0)
+            # The schedule of STTController.advance, for every run at once.
+            t_to, move, n_sub, h = tube_schedule(t_state, t, t_rest, tube_step)
             if k % timing_every == 0:
                 z_before = z_state.copy()
             fused = bool(np.all(n_sub == 2))
