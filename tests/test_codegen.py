@@ -2,13 +2,16 @@
 
 from __future__ import annotations
 
+import dataclasses
 import shutil
 
+import casadi as ca
 import numpy as np
 import pytest
 
-from stt_sym import synthesize
+from stt_sym import STTController, synthesize
 from stt_sym.export import codegen
+from stt_sym.tubes.optimal import OptimalTube
 
 pytestmark = pytest.mark.skipif(
     shutil.which("cc") is None and shutil.which("gcc") is None, reason="no C compiler"
@@ -126,3 +129,165 @@ def test_c_tick_keeps_the_tube_state_on_a_non_finite_time(built):
     lib.stt_tick(0.0, x, z, 0.01, u, None)
     expected = np.asarray(syn.tube.stepper(0.0, syn.tube.z0, 0.01)).ravel()
     assert np.allclose(list(z)[: syn.tube.nz], expected, rtol=1e-14, atol=0)
+
+
+# --- the exported Functions: piece by piece, the same numbers as the tube's own expressions -----
+
+_CASES = {
+    "closed": {"kind": "closed-form"},
+    "smooth": {"kind": "smooth", "mode": "guarded"},
+    "circumvent": {"kind": "circumvent"},
+    "optimal": {"kind": "optimal"},
+    "optimal-ff": {"kind": "optimal", "period": 0.1},  # the feedforward law of the 0.1 s design
+}
+
+
+@pytest.fixture(scope="module", params=list(_CASES))
+def case(request, paper_spec, safe_plan):
+    syn = synthesize(paper_spec, plan=safe_plan, check=False, **_CASES[request.param])
+    if request.param == "optimal-ff":
+        assert syn.controller.law == "feedforward"
+    return syn
+
+
+def _dense_times(syn):
+    """A dense grid over [-0.1 t_c, 1.2 t_c], every break with its neighbours, and the extremes."""
+    t_c = syn.spec.t_c
+    ts = [np.linspace(-0.1 * t_c, 1.2 * t_c, 6001), [0.0, -0.0, t_c, syn.tube.t_rest]]
+    pieces = syn.tube.pieces()
+    feats = np.concatenate([syn.tube.feature_times(), [] if pieces is None else pieces.breaks])
+    for b in feats:
+        ts.append([np.nextafter(b, -np.inf), b, np.nextafter(b, np.inf), b - 1e-9, b + 1e-9])
+    ts.append([-np.inf, -1e300, -1.0, 1e300, np.inf, np.nan])
+    return np.concatenate([np.asarray(a, dtype=float) for a in ts])
+
+
+def _states(syn, ts, rng):
+    """z on the tube's trajectory (z0 outside [0, 1.2 t_c]) and x inside the tube, near its edge
+    (|e| up to 1 - 1e-9) and outside it."""
+    finite = np.isfinite(ts) & (ts >= 0) & (ts <= 1.2 * syn.spec.t_c)
+    zs = np.tile(syn.tube.z0, (ts.size, 1))
+    if syn.tube.nz:
+        grid, where = np.unique(ts[finite], return_inverse=True)
+        grid = grid + 0.0  # -0.0 is 0.0
+        zz = syn.tube.integrate_z(grid if grid[0] == 0.0 else np.concatenate([[0.0], grid]))
+        zs[finite] = zz[-grid.size :][where]
+    lo, up = (np.asarray(a.full()).T for a in syn.tube.bounds.map(ts.size)(ts[None, :], zs.T))
+    lo, up = np.where(np.isfinite(lo), lo, 0.0), np.where(np.isfinite(up), up, 1.0)
+    edge = 1.0 - 10.0 ** -rng.integers(1, 10, size=lo.shape)
+    near = edge * rng.choice([-1, 1], lo.shape)
+    e = np.where(rng.random(lo.shape) < 0.5, rng.uniform(-1.5, 1.5, lo.shape), near)
+    return 0.5 * (lo + up) + 0.5 * (up - lo) * e, zs
+
+
+def test_exported_functions_match_the_tube_expressions_to_1e_15(case):
+    syn = case
+    ex, ref = codegen.export_functions(syn), codegen.reference_functions(syn)
+    assert set(ex) == set(ref)
+    ts = _dense_times(syn)
+    xs, zs = _states(syn, ts, np.random.default_rng(1))
+    n = ts.size
+    args = {
+        "controller": (ts[None, :], xs.T, zs.T),
+        "step": (ts[None, :], xs.T, zs.T, np.full((1, n), 0.01)),
+        "tube": (ts[None, :], zs.T),
+        "tube_rhs": (ts[None, :], zs.T),
+        "jacobians": (ts[None, :], xs.T, zs.T),
+    }
+    for name, a in args.items():
+        outs_ex = ex[f"sttgen_{name}"].map(n)(*a)
+        outs_ref = ref[f"sttgen_{name}"].map(n)(*a)
+        outs_ex = outs_ex if isinstance(outs_ex, tuple | list) else [outs_ex]
+        outs_ref = outs_ref if isinstance(outs_ref, tuple | list) else [outs_ref]
+        for k, (got, want) in enumerate(zip(outs_ex, outs_ref)):
+            got, want = np.asarray(got, float), np.asarray(want, float)
+            ok = np.isfinite(want)
+            assert np.all(np.isfinite(got[ok])), (name, k)
+            err = np.abs(got[ok] - want[ok])
+            assert np.all(err <= 1e-15 * np.abs(want[ok])), (name, k, float(err.max(initial=0)))
+    u, _e, viol = (np.asarray(v, float) for v in ex["sttgen_controller"].map(n)(*args["controller"]))
+    assert np.all(np.isfinite(u)) and set(np.unique(viol)) <= {0.0, 1.0}
+
+
+def test_pieces_are_what_the_export_uses(case):
+    # Piecewise exactly for the tubes with pieces (static tubes only): the controller is then an
+    # MX Function that looks up the piece of t, the reference an SX expression.
+    syn = case
+    pieces = syn.tube.pieces()
+    f = codegen.export_functions(syn)["sttgen_controller"]
+    assert (pieces is not None) == (syn.tube.kind in ("closed-form", "optimal"))
+    assert f.is_a("MXFunction") == (pieces is not None)
+    if pieces is not None:
+        assert pieces.count == pieces.breaks.size + 1 and np.all(np.diff(pieces.breaks) > 0)
+
+
+def test_optimal_first_segment_with_a_zero_cubic_coefficient_keeps_minus_infinity(safe_plan, paper_spec):
+    # A first segment whose cubic coefficient is exactly 0 (set here; a solved centre rarely has
+    # one): the tube's expression folds u * 0 away, where the export's table form would compute
+    # -inf * 0 = NaN at t = -inf; the first segment then has a form of its own.
+    syn = synthesize(paper_spec, kind="optimal", plan=safe_plan, check=False)
+    tube = OptimalTube(safe_plan, syn.tube.centre)
+    coef = tube._local_coefficients.copy()
+    coef[0, 3] = 0.0
+    tube.__dict__["_local_coefficients"] = coef  # before any expression is built
+    pieces = tube.pieces()
+    assert len(pieces.forms) == 2 and pieces.form_of[0] == 1 and np.all(pieces.form_of[1:] == 0)
+    syn = dataclasses.replace(syn, tube=tube, controller=STTController(tube, kappa=1.0))
+    ex, ref = codegen.export_functions(syn), codegen.reference_functions(syn)
+    for t in (-np.inf, -1e300, -1.0, 0.0, 1.0, 1.25, paper_spec.t_c, np.inf, np.nan):
+        for name in ("tube", "controller", "jacobians"):
+            x = [] if name == "tube" else [[0.3, 0.3, 0.0]]
+            got = ex[f"sttgen_{name}"](t, *x, [])
+            want = ref[f"sttgen_{name}"](t, *x, [])
+            for g, w in zip(got, want):
+                assert np.array_equal(np.asarray(g), np.asarray(w), equal_nan=True), (name, t)
+
+
+def test_operation_counts_count_each_distinct_operation_once():
+    x, y = ca.SX.sym("x"), ca.SX.sym("y")
+    f = ca.Function("f", [x, y], [ca.tanh(x * y) + ca.tanh(x * y) + 3.0, ca.log(x) / y])
+    assert codegen.operation_counts(f) == {"ops": 4, "tanh": 1, "log": 1}  # *, +, +, /
+
+
+@pytest.fixture(scope="module", params=["optimal", "optimal-ff", "closed", "smooth"])
+def compiled(request, tmp_path_factory, paper_spec, safe_plan):
+    syn = synthesize(paper_spec, plan=safe_plan, check=False, **_CASES[request.param])
+    code = codegen.compile_code(codegen.generate(syn, tmp_path_factory.mktemp(request.param)))
+    return request.param, syn, code
+
+
+def test_compiled_controller_is_finite_for_every_time_and_state(compiled):
+    _, syn, code = compiled
+    ext = codegen.load_library(code.library)
+    z = syn.tube.z0
+    inf, nan = float("inf"), float("nan")
+    for t in (-inf, -1.0, 0.0, syn.spec.t_c, 1e300, inf, nan):
+        lo, up = (np.asarray(a, float).ravel() for a in syn.tube.bounds(t, z))
+        centre = np.where(np.isfinite(lo + up), 0.5 * (lo + up), 0.0)
+        for x in (centre, [nan, 0.2, 0.0], [inf, -inf, 0.0], [1e300, -1e300, 1e-300], [0.0, 0.0, 0.0]):
+            u, _e, v = ext["controller"](t, x, z)
+            assert np.all(np.isfinite(np.asarray(u))) and float(v) in (0.0, 1.0), (t, x)
+
+
+def test_header_states_the_operations_of_one_call(compiled):
+    _, syn, code = compiled
+    header = (code.out_dir / "stt_api.h").read_text()
+    source = (code.out_dir / "sttgen.c").read_text()
+    _, costs = codegen._exports(syn)
+    cost = costs["sttgen_controller"]
+    assert "Cost of one call" in header and "Cost of one call" in source
+    if cost.lookup is None:
+        n = sum(codegen.operation_counts(codegen.reference_functions(syn)["sttgen_controller"]).values())
+        assert f"stt_control: {n} operations" in header
+    else:
+        assert "to find the piece of t" in header
+        for form in cost.forms:
+            assert f"{sum(form.values())} operations" in header
+
+
+def test_optimal_controller_machine_code_is_at_most_32_kb(compiled):
+    name, _, code = compiled
+    if not name.startswith("optimal"):
+        pytest.skip("the size bound is the minimum-effort tube's")
+    sizes = codegen.object_sizes(code)
+    assert 0 < sizes["text"] <= 32 * 1024, sizes

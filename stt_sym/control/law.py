@@ -31,6 +31,7 @@ from stt_sym.tubes.base import Tube
 __all__ = ["LAW_SHAPES", "Law", "STTController", "STTSettings", "bounded_law", "control_law", "law_expr"]
 
 _GAMMA_D_MIN = 1e-12
+_FINITE_MAX = float(np.finfo(float).max)
 LAW_SHAPES = ("paper", "bounded", "feedforward")
 
 
@@ -70,7 +71,9 @@ def law_expr(shape: str, x, gamma_l, gamma_u, kappa: float, e_max: float, cdot=N
 
     ``feedforward`` is the bounded-gain law plus the tube centre's own velocity,
     u_i = ċ_i - κ r_i sat(e_i): still free of f and g (ċ is the tube's), it leaves feedback to
-    chase only the part of the tube's motion that the unknown gain g distorts. ``cdot`` is ċ.
+    chase only the part of the tube's motion that the unknown gain g distorts. ``cdot`` is ċ; where
+    it is not finite (t = ±inf or NaN, a spline centre extrapolated until it overflows) it adds
+    nothing, so u stays finite for every input as the other laws' u does.
     """
     if shape == "paper":
         return control_law(x, gamma_l, gamma_u, kappa, e_max)
@@ -78,6 +81,7 @@ def law_expr(shape: str, x, gamma_l, gamma_u, kappa: float, e_max: float, cdot=N
         return bounded_law(x, gamma_l, gamma_u, kappa, e_max)
     if shape == "feedforward":
         u, e, viol = bounded_law(x, gamma_l, gamma_u, kappa, e_max)
+        cdot = ca.if_else(ca.fabs(cdot) <= _FINITE_MAX, cdot, 0.0)  # false for NaN
         return u + cdot, e, viol
     raise ValueError(f"law={shape!r}: expected one of {', '.join(LAW_SHAPES)}")
 
@@ -187,12 +191,20 @@ class STTController:
         t, x, z = ca.SX.sym("t"), ca.SX.sym("x", n), ca.SX.sym("z", nz)
         lo = self.tube.lower_expr(t, z)
         up = self.tube.upper_expr(t, z)
+        u, e, viol = self.law_on(t, x, z, lo, up, self.tube.rhs_expr(t, z))
+        return t, x, z, u, e, viol, lo, up
+
+    def law_on(self, t, x, z, lo, up, zdot):
+        """(u, e, violation) of this law on tube bounds ``lo``, ``up`` given as expressions of (t, z).
+
+        :attr:`symbols` applies it to the tube's own expressions; the exported controller applies
+        it to the tube piece by piece (:meth:`stt_sym.tubes.Tube.pieces`), with the same operations.
+        """
         cdot = None
         if self.law == "feedforward":  # the centre's velocity along the tube's own flow
             c = 0.5 * (lo + up)
-            cdot = ca.jacobian(c, t) + (ca.jtimes(c, z, self.tube.rhs_expr(t, z)) if nz else 0)
-        u, e, viol = law_expr(self.law, x, lo, up, self.kappa, self.e_max, cdot)
-        return t, x, z, u, e, viol, lo, up
+            cdot = ca.jacobian(c, t) + (ca.jtimes(c, z, zdot) if self.tube.nz else 0)
+        return law_expr(self.law, x, lo, up, self.kappa, self.e_max, cdot)
 
     @cached_property
     def function(self) -> ca.Function:

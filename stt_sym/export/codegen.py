@@ -23,7 +23,9 @@ from __future__ import annotations
 import json
 import re
 import shutil
+import struct
 import subprocess
+from collections import Counter
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -33,14 +35,19 @@ import numpy as np
 from stt_sym.synthesis.pipeline import Synthesis
 from stt_sym.task.disturbances import disturbance_for
 from stt_sym.task.systems import system_for
+from stt_sym.tubes.base import Pieces, Piecewise, piecewise_function
 
 __all__ = [
     "CFLAGS",
+    "CallCost",
     "GeneratedCode",
     "compile_code",
     "export_functions",
     "generate",
     "load_library",
+    "object_sizes",
+    "operation_counts",
+    "reference_functions",
     "simulate_fixed_step",
 ]
 
@@ -61,6 +68,12 @@ _SIG = re.compile(
     re.M,
 )
 _REL = re.compile(r"^(CASADI_SYMBOL_EXPORT void \w+_release\(int mem\) \{)$", re.M)
+# fmin/fmax as comparisons the compiler inlines (a libm call each otherwise): the same value as
+# fmin/fmax for every input, NaN included (the other operand; x86-64 libm gives the same zero).
+_MINMAX = {
+    "  return fmin(x, y);\n": "  return x < y ? x : (y == y ? y : x);\n",
+    "  return fmax(x, y);\n": "  return x > y ? x : (y == y ? y : x);\n",
+}
 
 
 @dataclass
@@ -89,8 +102,13 @@ def _plant_step(syn: Synthesis) -> ca.Function:
     return _fn(f"{_PREFIX}plant_step", [t, x, u, h], [step(t, x, u, h)], ["t", "x", "u", "h"], ["x_next"])
 
 
-def export_functions(syn: Synthesis) -> dict[str, ca.Function]:
-    """The CasADi Functions that are written to C, by their C name."""
+def reference_functions(syn: Synthesis) -> dict[str, ca.Function]:
+    """The exported Functions written directly as the tube's own expressions, by their C name.
+
+    These are the expressions that are simulated, certified and differentiated; the Functions
+    that :func:`export_functions` writes to C evaluate them piece by piece in time and must give
+    the same numbers (the tests compare the two at many points, to 1e-15 relative).
+    """
     ctrl, tube = syn.controller, syn.tube
     t, x, z, u, e, viol, lo, up = ctrl.symbols
     h = ca.SX.sym("h")
@@ -122,6 +140,239 @@ def export_functions(syn: Synthesis) -> dict[str, ca.Function]:
     return {f.name(): f for f in fns}
 
 
+def export_functions(syn: Synthesis) -> dict[str, ca.Function]:
+    """The CasADi Functions that are written to C, by their C name.
+
+    For a tube with pieces (:meth:`stt_sym.tubes.Tube.pieces`: the closed-form and the optimal
+    tube) the controller and the tick look up the piece of t and evaluate only its form: the law
+    built on that form by the same code as on the tube's own expression
+    (:meth:`stt_sym.control.law.STTController.law_on`), so the operations and the numbers are those
+    of :func:`reference_functions` on that piece, without the work of the other pieces. The tube
+    bounds and the Jacobians are built the same way when that is the smaller code (the spline
+    tube: one table-driven form instead of every segment) and as the reference otherwise. Other
+    tubes export :func:`reference_functions` as they are.
+    """
+    return _exports(syn)[0]
+
+
+@dataclass(frozen=True)
+class CallCost:
+    """Operations of one call of an exported Function (:func:`operation_counts` of its parts).
+
+    ``lookup`` is None for a Function evaluated as one expression, whose operations are
+    ``forms[0]``; otherwise ``lookup`` finds the piece of t and one form of ``forms`` is evaluated,
+    ``spans[k]`` the pieces of form k as [lo, hi) intervals of t.
+    """
+
+    lookup: Counter | None
+    forms: tuple[Counter, ...]
+    spans: tuple[tuple[tuple[float, float], ...], ...] = ()
+
+    def totals(self) -> list[int]:
+        base = sum(self.lookup.values()) if self.lookup else 0
+        return [base + sum(c.values()) for c in self.forms]
+
+
+def _exports(syn: Synthesis) -> tuple[dict[str, ca.Function], dict[str, CallCost]]:
+    ref = reference_functions(syn)
+    pieces = syn.tube.pieces()
+    if pieces is None:
+        costs = {name: CallCost(None, (operation_counts(f),)) for name, f in ref.items()}
+        return ref, costs
+    pw = _piecewise_functions(syn, pieces)
+    fns, costs = {}, {}
+    for name, f in ref.items():
+        p = pw.get(name)
+        # The tick and the controller always (the per-tick path); the others when smaller.
+        if p is not None and (name in (f"{_PREFIX}controller", f"{_PREFIX}step") or _size(p) <= _size(f)):
+            fns[name] = p.function
+            # A static tube's tick is its controller call (listed before it).
+            costs[name] = costs[f"{_PREFIX}controller"] if name == f"{_PREFIX}step" else _piecewise_cost(p)
+        else:
+            fns[name], costs[name] = f, CallCost(None, (operation_counts(f),))
+    return fns, costs
+
+
+def _size(f) -> int:
+    """Instructions of a Function or of a :class:`Piecewise`'s parts (a proxy for its code)."""
+    if isinstance(f, Piecewise):
+        return f.function.n_instructions() + sum(g.n_instructions() for g in f.forms)
+    return f.n_instructions()
+
+
+def _piecewise_functions(syn: Synthesis, pieces: Pieces) -> dict[str, Piecewise]:
+    ctrl, n = syn.controller, syn.tube.n
+    t, x, z = ca.SX.sym("t"), ca.SX.sym("x", n), ca.SX.sym("z", 0)
+    zdot = ca.SX.zeros(0, 1)
+
+    def law(lo, up):
+        return list(ctrl.law_on(t, x, z, lo, up, zdot))
+
+    def jacobians(lo, up):
+        u = law(lo, up)[0]
+        return [ca.jacobian(u, x), ca.jacobian(u, t), ca.jacobian(lo, t)]
+
+    def pw(name, ins, build, names_in, names_out):
+        return piecewise_function(f"{_PREFIX}{name}", pieces, ins, build, names_in, names_out)
+
+    controller = pw("controller", [t, x, z], law, ["t", "x", "z"], ["u", "e", "violation"])
+    # A static tube's tick is the controller call; its state (empty) is passed through.
+    T, X, Z, H = ca.MX.sym("t"), ca.MX.sym("x", n), ca.MX.sym("z", 0), ca.MX.sym("h")
+    step = ca.Function(
+        f"{_PREFIX}step",
+        [T, X, Z, H],
+        [*controller.function(T, X, Z), Z],
+        ["t", "x", "z", "h"],
+        ["u", "e", "violation", "z_next"],
+    )
+    out = {
+        f"{_PREFIX}controller": controller,
+        f"{_PREFIX}tube": pw("tube", [t, z], lambda lo, up: [lo, up], ["t", "z"], ["gamma_l", "gamma_u"]),
+        f"{_PREFIX}step": Piecewise(step, controller.forms, pieces),  # the controller's forms
+        f"{_PREFIX}jacobians": pw(
+            "jacobians", [t, x, z], jacobians, ["t", "x", "z"], ["du_dx", "du_dt", "dgamma_dt"]
+        ),
+    }
+    return out
+
+
+# --- operation counts ---------------------------------------------------------------------------
+
+_LIBM = {
+    getattr(ca, f"OP_{name.upper()}"): name
+    for name in (
+        "tanh", "log", "exp", "sqrt", "sin", "cos", "tan", "asin", "acos", "atan", "sinh", "cosh",
+        "asinh", "acosh", "atanh", "atan2", "pow", "constpow", "erf", "log1p", "expm1", "hypot",
+    )
+    if hasattr(ca, f"OP_{name.upper()}")
+}  # fmt: skip
+_COMMUTATIVE = {ca.OP_ADD, ca.OP_MUL, ca.OP_FMIN, ca.OP_FMAX, ca.OP_EQ, ca.OP_NE, ca.OP_AND, ca.OP_OR}
+_NOT_COUNTED = {ca.OP_INPUT, ca.OP_OUTPUT, ca.OP_CONST, ca.OP_PARAMETER}
+_MOVES = {
+    getattr(ca, op)
+    for op in (
+        "OP_GETNONZEROS", "OP_GETNONZEROS_PARAM", "OP_SETNONZEROS", "OP_SETNONZEROS_PARAM",
+        "OP_ADDNONZEROS", "OP_ADDNONZEROS_PARAM", "OP_RESHAPE", "OP_HORZCAT", "OP_VERTCAT",
+        "OP_DIAGCAT", "OP_HORZSPLIT", "OP_VERTSPLIT", "OP_DIAGSPLIT", "OP_SPARSITY_CAST", "OP_PROJECT",
+    )
+    if hasattr(ca, op)
+}  # fmt: skip
+
+
+def operation_counts(f: ca.Function) -> Counter:
+    """Operations one call of ``f`` performs, by kind: ``ops`` (+ - * /, comparisons, min/max,
+    selections, floor, ...) and each libm function by name.
+
+    An SX Function is counted in its algorithm, each distinct operation once (value numbering:
+    an operation on the same operands as an earlier one is the compiler's to reuse, as it does
+    for repeated pure operations). An MX Function counts every elementwise operation once per
+    entry and the operations of the Functions it calls; reading table entries and copying are
+    not counted.
+    """
+    out: Counter = Counter()
+    if f.is_a("SXFunction"):
+        slot: dict[int, object] = {}
+        seen: set = set()
+        for k in range(f.n_instructions()):
+            op = f.instruction_id(k)
+            if op == ca.OP_OUTPUT:
+                continue
+            if op == ca.OP_INPUT:
+                value = ("in", *f.instruction_input(k))
+            elif op == ca.OP_CONST:
+                value = ("const", f.instruction_constant(k))
+            else:
+                args = [slot[i] for i in f.instruction_input(k)]
+                if op in _COMMUTATIVE:
+                    args = sorted(args, key=repr)
+                value = (op, *args)
+                if value not in seen:
+                    seen.add(value)
+                    out[_LIBM.get(op, "ops")] += 1
+            slot[f.instruction_output(k)[0]] = value
+        return out
+    for k in range(f.n_instructions()):
+        op = f.instruction_id(k)
+        if op in _NOT_COUNTED or op in _MOVES:
+            continue
+        if op == ca.OP_CALL:
+            out.update(operation_counts(f.instruction_MX(k).which_function()))
+        else:
+            out[_LIBM.get(op, "ops")] += f.instruction_MX(k).nnz()
+    return out
+
+
+def _piecewise_cost(p: Piecewise) -> CallCost:
+    lookup = Counter()
+    f = p.function
+    for k in range(f.n_instructions()):
+        op = f.instruction_id(k)
+        if op == ca.OP_CALL:
+            continue  # the forms, counted below
+        elif op not in _NOT_COUNTED and op not in _MOVES:
+            lookup[_LIBM.get(op, "ops")] += f.instruction_MX(k).nnz()
+    spans = []
+    for k in range(len(p.forms)):
+        idx = [i for i in range(p.pieces.count) if p.pieces.form_of[i] == k]
+        merged: list[list[float]] = []
+        for i in idx:
+            lo, hi = p.pieces.span(i)
+            if merged and merged[-1][1] == lo:
+                merged[-1][1] = hi
+            else:
+                merged.append([lo, hi])
+        spans.append(tuple((a, b) for a, b in merged))
+    return CallCost(lookup, tuple(operation_counts(g) for g in p.forms), tuple(spans))
+
+
+def _describe_counts(c: Counter) -> str:
+    libm = ", ".join(f"{v} {k}" for k, v in sorted(c.items()) if k != "ops")
+    return f"{sum(c.values())} operations" + (f" ({libm})" if libm else "")
+
+
+def _describe_span(a: float, b: float) -> str:
+    if a == -np.inf and b == np.inf:
+        return "every t"
+    if a == -np.inf:
+        return f"t < {b:.6g}"
+    if b == np.inf:
+        return f"t >= {a:.6g} (and NaN)"
+    return f"{a:.6g} <= t < {b:.6g}"
+
+
+def _cost_comment(costs: dict[str, CallCost]) -> str:
+    """The header's account of what one call costs (:func:`operation_counts`)."""
+    lines = [
+        " * Cost of one call, counted in the CasADi Functions this code was generated from",
+        " * (operations: + - * /, comparisons, min/max, selections, floor; libm calls named;",
+        " * table reads and copies not counted; a repeated operation counted once):",
+    ]
+    api = (("stt_control", "controller"), ("stt_tick", "step"), ("stt_tube", "tube"))
+    api += (("stt_jacobians", "jacobians"),)
+    for c_name, fn in api:
+        cost = costs[f"{_PREFIX}{fn}"]
+        if fn == "step" and cost is costs[f"{_PREFIX}controller"]:
+            lines.append(f" *   {c_name}: as stt_control (the tube has no state to advance).")
+            continue
+        if cost.lookup is None:
+            lines.append(f" *   {c_name}: {_describe_counts(cost.forms[0])}.")
+            continue
+        tot = cost.totals()
+        lines.append(
+            f" *   {c_name}: {min(tot)}-{max(tot)} operations: {sum(cost.lookup.values())} to find the "
+            f"piece of t, then its form only:"
+            if min(tot) != max(tot)
+            else f" *   {c_name}: {tot[0]} operations: {sum(cost.lookup.values())} to find the piece of t, "
+            "then its form only:"
+        )
+        for form, spans in zip(cost.forms, cost.spans):
+            where = " or ".join(_describe_span(a, b) for a, b in spans)
+            if len(spans) > 3:
+                where = f"{len(spans)} spans of t"
+            lines.append(f" *     {where}: {_describe_counts(form)}")
+    return "\n".join(lines) + "\n"
+
+
 def _c_array(values) -> str:
     def num(v):
         if np.isposinf(v):
@@ -149,7 +400,7 @@ def _law_comment(syn: Synthesis, step: float) -> str:
     return f" * Law: {law}.\n * Tick {step!r} s: {status}.\n"
 
 
-def _api_header(syn: Synthesis, step: float) -> str:
+def _api_header(syn: Synthesis, step: float, costs: dict[str, CallCost]) -> str:
     spec, tube = syn.spec, syn.tube
     n, nz = spec.n, tube.nz
     return f"""/* stt_api.h: STT controller for task '{spec.name}' (tube: {tube.label}), generated by stt_sym.
@@ -161,6 +412,7 @@ def _api_header(syn: Synthesis, step: float) -> str:
  * (0 for closed-form tubes: pass NULL). Times in seconds. No function allocates memory; all are
  * reentrant apart from sharing read-only constants.
  *
+{_cost_comment(costs)} *
  * A control loop, one call per tick of length STT_STEP:
  *     double z[STT_NZ_ALLOC], u[STT_NX];
  *     stt_reset(z);
@@ -342,8 +594,21 @@ def generate(syn: Synthesis, out_dir: str | Path, *, step: float = 0.01) -> Gene
     """Write the C sources for a synthesised controller into ``out_dir`` (created)."""
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
+    fns, costs = _exports(syn)
+    write_casadi_sources(fns.values(), out, _cost_comment(costs))
+    (out / "stt_api.h").write_text(_api_header(syn, step, costs))
+    (out / "stt_api.c").write_text(_api_source(syn))
+    (out / "stt_closed_loop.c").write_text(_closed_loop_source(syn, step))
+    files = [out / n for n in ("sttgen.c", "sttgen.h", "stt_api.h", "stt_api.c", "stt_closed_loop.c")]
+    return GeneratedCode(out, files, step)
+
+
+def write_casadi_sources(functions, out: Path, comment: str = "") -> None:
+    """``sttgen.c``/``sttgen.h`` for ``functions`` by CasADi's code generator, made to compile
+    with :data:`CFLAGS` (unused parameters marked) and with fmin/fmax inlined; ``comment`` (lines
+    of a C comment body) is put at the top of ``sttgen.c``."""
     cg = ca.CodeGenerator("sttgen", _CG_OPTS)
-    for f in export_functions(syn).values():
+    for f in functions:
         cg.add(f)
     cg.add_include("sttgen.h", True)  # prototypes for every exported symbol (-Wmissing-prototypes)
     cg.generate(str(out) + "/")
@@ -351,12 +616,11 @@ def generate(syn: Synthesis, out_dir: str | Path, *, step: float = 0.01) -> Gene
     text = src.read_text()
     text = _SIG.sub(r"\1\n  (void)arg; (void)res; (void)iw; (void)w; (void)mem;", text)
     text = _REL.sub(r"\1\n  (void)mem;", text)
+    for libm, inline in _MINMAX.items():
+        text = text.replace(libm, inline)
+    if comment:
+        text = f"/* sttgen.c: the controller, tube and plant Functions of stt_api.h.\n{comment} */\n" + text
     src.write_text(text)
-    (out / "stt_api.h").write_text(_api_header(syn, step))
-    (out / "stt_api.c").write_text(_api_source(syn))
-    (out / "stt_closed_loop.c").write_text(_closed_loop_source(syn, step))
-    files = [out / n for n in ("sttgen.c", "sttgen.h", "stt_api.h", "stt_api.c", "stt_closed_loop.c")]
-    return GeneratedCode(out, files, step)
 
 
 def compile_code(code: GeneratedCode, *, cc: str | None = None) -> GeneratedCode:
@@ -376,6 +640,35 @@ def compile_code(code: GeneratedCode, *, cc: str | None = None) -> GeneratedCode
             raise RuntimeError(f"C compilation failed: {' '.join(cmd)}\n{r.stderr}")
     code.library, code.program, code.compile_commands = lib, prog, cmds
     return code
+
+
+def object_sizes(code: GeneratedCode, *, cc: str | None = None) -> dict[str, int]:
+    """Bytes of ``sttgen.c`` compiled alone (``cc CFLAGS -c``): ``text`` is the machine code (the
+    executable sections), ``data`` the constants and tables (the other allocated sections)."""
+    cc = cc or shutil.which("cc") or shutil.which("gcc")
+    if not cc:
+        raise RuntimeError("no C compiler found (looked for cc and gcc)")
+    cmd = [cc, *CFLAGS, "-c", "sttgen.c", "-o", "sttgen.o"]
+    r = subprocess.run(cmd, cwd=code.out_dir, capture_output=True, text=True)
+    if r.returncode != 0:
+        raise RuntimeError(f"C compilation failed: {' '.join(cmd)}\n{r.stderr}")
+    return _elf_section_sizes((code.out_dir / "sttgen.o").read_bytes())
+
+
+def _elf_section_sizes(elf: bytes) -> dict[str, int]:
+    """Sizes of the allocated sections of an ELF object, split into executable and other."""
+    if elf[:4] != b"\x7fELF":
+        raise RuntimeError("not an ELF object file")
+    wide, order = elf[4] == 2, "<" if elf[5] == 1 else ">"  # ELF64 or ELF32, byte order
+    shoff = struct.unpack_from(order + ("Q" if wide else "I"), elf, 0x28 if wide else 0x20)[0]
+    shentsize, shnum = struct.unpack_from(order + "HH", elf, 0x3A if wide else 0x2E)
+    fmt = order + ("IIQQQQ" if wide else "IIIIII")  # name, type, flags, addr, offset, size
+    out = {"text": 0, "data": 0}
+    for k in range(shnum):
+        _name, _type, flags, _addr, _offset, size = struct.unpack_from(fmt, elf, shoff + k * shentsize)
+        if flags & 0x2:  # SHF_ALLOC
+            out["text" if flags & 0x4 else "data"] += size  # SHF_EXECINSTR
+    return out
 
 
 def run_closed_loop(code: GeneratedCode) -> tuple[int, dict]:

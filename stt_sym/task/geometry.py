@@ -4,6 +4,12 @@ Every function takes an ``ops`` namespace (:data:`NUMPY` or :data:`CASADI`), so 
 evaluates exactly the expressions that the CasADi tubes are built from. The singular points of the
 paper's warp ``tanh(t / (t_c - t))`` are removed by clamping arguments where the result is already
 exact in double precision, so no NaN or inf can arise for any real input, in values or derivatives.
+
+:func:`casadi_on` gives CASADI ops for one span of time: :func:`rho` and :func:`bump` then return
+the constants that their warps are, to the last bit, over the whole span (tanh(x) is ±1.0 in double
+for |x| ≥ 22), so an expression built for a span needs no tanh where the tube does not bend. Such
+an expression equals the CASADI one for every t of its span (the exported controller is built
+from them piece by piece, :meth:`stt_sym.tubes.Tube.pieces`).
 """
 
 from __future__ import annotations
@@ -13,7 +19,18 @@ from types import SimpleNamespace
 import casadi as ca
 import numpy as np
 
-__all__ = ["CASADI", "NUMPY", "bump", "progress", "rho", "smooth_step", "warp_inverse"]
+__all__ = [
+    "CASADI",
+    "NUMPY",
+    "bump",
+    "casadi_on",
+    "progress",
+    "progress_saturation_time",
+    "rho",
+    "smooth_step",
+    "smooth_step_breaks",
+    "warp_inverse",
+]
 
 NUMPY = SimpleNamespace(tanh=np.tanh, where=np.where, fmin=np.minimum, fmax=np.maximum, name="numpy")
 CASADI = SimpleNamespace(tanh=ca.tanh, where=ca.if_else, fmin=ca.fmin, fmax=ca.fmax, name="casadi")
@@ -22,6 +39,25 @@ CASADI = SimpleNamespace(tanh=ca.tanh, where=ca.if_else, fmin=ca.fmin, fmax=ca.f
 _WARP_ARG_MAX = 40.0
 #: σ(τ) is exactly 0 (1) in double for τ ≤ 0.02 (τ ≥ 0.98), since tanh(24.5) == 1.0.
 _STEP_EPS = 0.02
+#: An argument from which on tanh is 1.0 in double with margin (1 - tanh(22) < 2e-19, half an ulp of
+#: 1 is 1.1e-16): the spans of :func:`casadi_on` treat the warps as constant only beyond it.
+_TANH_ONE = 22.0
+
+
+def casadi_on(t_lo: float, t_hi: float, one=1.0) -> SimpleNamespace:
+    """CASADI ops for expressions that hold for t in [t_lo, t_hi) only (module docstring).
+
+    With ``t_hi = inf`` the span also holds t = +inf and NaN, so a constant is used there only
+    where the CASADI expression has that value at +inf and NaN too. ``one`` stands for a bump
+    that is 1 on the span: a symbol whose value is 1.0 keeps γ = ρ + b (ψ - ρ) evaluated as
+    the tube evaluates it (a constant 1 would let CasADi simplify ρ + (ψ - ρ) to ψ, which is
+    not the same double).
+    """
+    return SimpleNamespace(**vars(CASADI), span=(float(t_lo), float(t_hi)), one=one)
+
+
+def _span(ops):
+    return getattr(ops, "span", None)
 
 
 def progress(t, t_c: float, ops=NUMPY):
@@ -34,8 +70,28 @@ def progress(t, t_c: float, ops=NUMPY):
     return ops.where(t < t_c, ops.tanh(t / denom), 1.0 + 0.0 * t)
 
 
+def progress_saturation_time(t_c: float) -> float:
+    """A time from which on r(t) is 1.0 in double: t / max(t_c - t, t_c/41) ≥ 22 there.
+
+    r(t) = 1.0 also at t = +inf and NaN (the branch for t ≥ t_c is taken), so the span from this
+    time to inf may use the constant 1.0 for every input.
+    """
+    t = _TANH_ONE / (_TANH_ONE + 1.0) * t_c
+    while not t / max(t_c - t, t_c / (_WARP_ARG_MAX + 1.0)) >= _TANH_ONE:
+        t = np.nextafter(t, np.inf)
+    return float(t)
+
+
 def rho(t, s_lo, t_lo, t_c: float, ops=NUMPY):
-    """Reachability margin ρ_i(t) = Ŝlo_i + (T̂lo_i - Ŝlo_i) r(t) (docs/design.md §2.1, paper eq. (rho))."""
+    """Reachability margin ρ_i(t) = Ŝlo_i + (T̂lo_i - Ŝlo_i) r(t) (docs/design.md §2.1, paper eq. (rho)).
+
+    On a span of :func:`casadi_on` that starts at or after :func:`progress_saturation_time`, r is
+    the constant 1.0: the argument of tanh is non-decreasing in t for t > 0 (rounding is monotone)
+    and at least 22 from that time on.
+    """
+    span = _span(ops)
+    if span is not None and span[0] >= progress_saturation_time(t_c):
+        return s_lo + (t_lo - s_lo) * 1.0
     return s_lo + (t_lo - s_lo) * progress(t, t_c, ops)
 
 
@@ -70,9 +126,51 @@ def smooth_step(tau, ops=NUMPY):
     return 0.5 * (1.0 + ops.tanh((2.0 * tc - 1.0) / (2.0 * tc * (1.0 - tc))))
 
 
+def smooth_step_breaks(a: float, b: float) -> tuple[float, float]:
+    """Times (t_0, t_1) with σ((t - a)/(b - a)) exactly 0 for t ≤ t_0 and exactly 1 for t ≥ t_1.
+
+    τ = (t - a)/(b - a) as evaluated in double is non-decreasing in t, so it suffices that τ(t_0)
+    ≤ 0.02 and τ(t_1) ≥ 0.98 as evaluated; the nominal times are moved by ulps until they are.
+    """
+    t0 = a + _STEP_EPS * (b - a)
+    while (t0 - a) / (b - a) > _STEP_EPS:
+        t0 = np.nextafter(t0, -np.inf)
+    t1 = a + (1.0 - _STEP_EPS) * (b - a)
+    while (t1 - a) / (b - a) < 1.0 - _STEP_EPS:
+        t1 = np.nextafter(t1, np.inf)
+    return float(t0), float(t1)
+
+
+def _step_on(t, a: float, b: float, ops):
+    """σ((t - a)/(b - a)), or its constant value 0.0 / 1.0 on a span where it is constant."""
+    span = _span(ops)
+    if span is not None:
+        t0, t1 = smooth_step_breaks(a, b)
+        if span[1] <= t0:  # t < span[1] ≤ t0
+            return 0.0
+        if span[0] >= t1:
+            return 1.0
+    return smooth_step((t - a) / (b - a), ops)
+
+
 def bump(t, t1: float, t_on: float, t_off: float, t2: float, ops=NUMPY):
-    """b(t): 0 before t1, rises to 1 on [t1, t_on], 1 on the hold [t_on, t_off], 0 after t2."""
-    return smooth_step((t - t1) / (t_on - t1), ops) - smooth_step((t - t_off) / (t2 - t_off), ops)
+    """b(t): 0 before t1, rises to 1 on [t1, t_on], 1 on the hold [t_on, t_off], 0 after t2.
+
+    On a span of :func:`casadi_on` each of the two steps is its constant where it is constant (a
+    bump that is then 1 is the span's ``one``); a span that reaches +inf (and so holds NaN, where
+    both steps are 0) uses the constant b = 0 only when both steps are 1 on it, and the full
+    expression otherwise.
+    """
+    rise, fall = _step_on(t, t1, t_on, ops), _step_on(t, t_off, t2, ops)
+    span = _span(ops)
+    if span is None:
+        return rise - fall
+    constant = isinstance(rise, float) and isinstance(fall, float)
+    if span[1] == np.inf and not constant:
+        rise, fall = _step_on(t, t1, t_on, CASADI), _step_on(t, t_off, t2, CASADI)
+    if constant and rise - fall == 1.0:
+        return ops.one
+    return rise - fall
 
 
 def tanh_step(t, v: float, ops=NUMPY):

@@ -3,12 +3,19 @@
 A tube variant only says how γ_L is built (``_lower``) and, for adaptive tubes, how its internal
 state evolves (``_rhs``); the upper bound is always γ_U = γ_L + w (paper eq. (gamma_add)), and the
 derivatives along the tube's own flow, the sampling and the CasADi Functions are derived here once.
+
+A variant may also describe itself piece by piece in time (:meth:`Tube.pieces`): on each piece a
+*form* whose value equals the tube's expression bit for bit, with only that piece's operations
+(no tanh where the tube does not bend, one spline segment instead of all). :func:`piecewise_function`
+turns a law built on the bounds into one CasADi Function that looks the piece up and evaluates
+only its form; the certifier and the sampled-data kinematics keep the tube's own expression.
 """
 
 from __future__ import annotations
 
 import itertools
 from abc import ABC, abstractmethod
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from functools import cached_property
 
@@ -18,7 +25,7 @@ import numpy as np
 from stt_sym.plan.detours import Plan
 from stt_sym.task.systems import rk4_states
 
-__all__ = ["Tube", "TubeSamples"]
+__all__ = ["Pieces", "Piecewise", "Tube", "TubeSamples", "piecewise_function"]
 
 
 @dataclass(frozen=True)
@@ -31,6 +38,44 @@ class TubeSamples:
     upper: np.ndarray
     dlower: np.ndarray
     ddlower: np.ndarray
+
+
+@dataclass(frozen=True, eq=False)
+class Pieces:
+    """A tube piece by piece in time: on piece i, (γ_L, γ_U) = ``forms[form_of[i]](τ, params[i])``.
+
+    Piece 0 is t < breaks[0] (down to -inf), piece i is breaks[i-1] ≤ t < breaks[i], and the last
+    piece is t ≥ breaks[-1] together with +inf and NaN. τ is t, or the constant ``hold[i]`` where
+    that is finite (a piece on which the tube is at rest, so that a NaN t gives its values too).
+    A form maps SX (τ, p) to the (n, 1) expressions (γ_L, γ_U); on its pieces it equals the tube's
+    own expression in value, bit for bit (up to the sign of zeros), not only to rounding.
+    Compared by identity (it holds arrays).
+    """
+
+    breaks: np.ndarray
+    forms: tuple[Callable, ...]
+    form_of: np.ndarray
+    params: np.ndarray
+    hold: np.ndarray
+
+    @property
+    def count(self) -> int:
+        return int(self.form_of.size)
+
+    def span(self, i: int) -> tuple[float, float]:
+        """Piece i as [lo, hi) (-inf and inf at the ends; the last piece also holds NaN)."""
+        b = np.asarray(self.breaks, dtype=float)
+        return (float(b[i - 1]) if i else -np.inf, float(b[i]) if i < b.size else np.inf)
+
+
+@dataclass(frozen=True, eq=False)
+class Piecewise:
+    """A Function built by :func:`piecewise_function` with what it is made of: ``forms[k]`` is the
+    SX Function of form k, evaluated on the pieces ``pieces.form_of == k``."""
+
+    function: ca.Function
+    forms: tuple[ca.Function, ...]
+    pieces: Pieces
 
 
 class Tube(ABC):
@@ -102,6 +147,14 @@ class Tube(ABC):
     def _rhs(self, t: ca.SX, z: ca.SX) -> ca.SX:
         """ż(t, z) as an (nz, 1) expression."""
         return ca.SX.zeros(self.nz, 1)
+
+    def pieces(self) -> Pieces | None:
+        """The tube piece by piece in time (:class:`Pieces`), or None when it has no such form.
+
+        Only static tubes (nz = 0) have one: a piece is a span of time, and an adaptive tube's
+        bounds depend on its state as well.
+        """
+        return None
 
     # --- symbolic pieces, built once ----------------------------------------------------------
 
@@ -239,6 +292,93 @@ class Tube(ABC):
         lo, dlo, ddlo = (np.asarray(a.full()).T for a in f(ts[None, :], zs.T))
         up = np.asarray(self.bounds.map(ts.size)(ts[None, :], zs.T)[1].full()).T
         return TubeSamples(ts, zs, lo, up, dlo, ddlo)
+
+
+def _column(table: np.ndarray, j: ca.MX) -> ca.MX:
+    """Column j (an MX holding an integer in range) of a constant table: in generated C a pointer
+    into the table, no copy and no loop."""
+    return ca.MX(ca.DM(table))[:, j]
+
+
+def _piece_index(t: ca.MX, breaks: np.ndarray) -> ca.MX:
+    """The piece of t (:class:`Pieces`) as an MX expression: 0 … len(breaks), NaN in the last.
+
+    Equally spaced breaks (a spline's knots) are looked up in O(1): a guess from t's position, off
+    by at most one, is corrected by comparing t with the breaks on either side of it. Otherwise
+    the count of breaks above t is subtracted from the last index (a NaN compares false), one
+    comparison per break.
+    """
+    nb = breaks.size
+    if nb == 0:
+        return ca.MX(0.0)
+    if nb >= 4:
+        inv = 1.0 / ((breaks[-1] - breaks[0]) / (nb - 1))
+        guess = (breaks - breaks[0]) * inv + 1.0  # index of the piece that starts at each break
+        if np.all(np.abs(guess - np.arange(1, nb + 1)) <= 0.25):
+            # fmin first: a NaN t goes to the last guess (fmin/fmax return the non-NaN operand).
+            i0 = ca.floor(ca.fmax(ca.fmin((t - breaks[0]) * inv + 1.0, nb - 1.0), 0.0))
+            near = _column(np.vstack([np.r_[-np.inf, breaks[:-1]], breaks]), i0)  # below, above
+            return i0 + 1.0 - (t < near[1]) - (t < near[0])
+    i = ca.MX(float(nb))
+    for b in breaks:
+        i = i - (t < float(b))
+    return i
+
+
+def piecewise_function(
+    name: str,
+    pieces: Pieces,
+    inputs: Sequence[ca.SX],
+    build: Callable,
+    names_in: Sequence[str],
+    names_out: Sequence[str],
+    *,
+    cse: bool = False,
+) -> Piecewise:
+    """A Function of ``inputs`` (the first is t) that evaluates ``build(γ_L, γ_U)`` piece by piece.
+
+    ``build`` maps the tube's bounds, expressions of the SX ``inputs[0]``, to a list of output
+    expressions of ``inputs`` (the law, its derivatives, ...). Each form of ``pieces`` becomes one
+    SX Function; the returned MX Function looks up the piece of t, takes that piece's column of a
+    constant table (its parameters, its form, whether it holds t) and calls its form only (a
+    ``switch`` in generated C when there are several forms). Its value is ``build`` applied to
+    the tube's own expression, since every form equals that expression on its pieces.
+
+    The forms are built without common-subexpression elimination by default: merging the two
+    copies of γ_L that γ_L and γ_U are built from would let CasADi simplify (γ_L + w) - γ_L to w
+    when the graph is rebuilt, which is not the double the tube's own expression evaluates (the
+    C compiler merges repeated pure operations such as tanh by itself).
+    """
+    t = inputs[0]
+    params = np.asarray(pieces.params, dtype=float).reshape(pieces.count, -1)
+    m = params.shape[1]
+    held = np.isfinite(pieces.hold)
+    several = len(pieces.forms) > 1
+    columns = [params]
+    if several:
+        columns.append(np.asarray(pieces.form_of, dtype=float)[:, None])
+    if held.any():
+        columns.append(np.column_stack([held, np.where(held, pieces.hold, 0.0)]))
+    table = np.hstack(columns).T  # one column per piece
+    w = table.shape[0]
+    p = ca.SX.sym("p", w)
+    forms = [
+        ca.Function(f"{name}_form{k}", [*inputs, p], list(build(*form(t, p[:m]))), {"cse": cse})
+        for k, form in enumerate(pieces.forms)
+    ]
+    mx = [ca.MX.sym(nm, v.sparsity()) for nm, v in zip(names_in, inputs)]
+    T = mx[0]
+    i = _piece_index(T, np.asarray(pieces.breaks, dtype=float))
+    row = _column(table, i) if w else ca.MX(0, 1)
+    if held.any():
+        T = ca.if_else(row[w - 2], row[w - 1], T)
+    args = [T, *mx[1:], row]
+    if several:
+        outs = ca.Function.conditional(f"{name}_switch", forms[:-1], forms[-1])(row[m], *args)
+    else:
+        outs = forms[0](*args)
+    outs = [outs] if isinstance(outs, ca.MX) else list(outs)
+    return Piecewise(ca.Function(name, mx, outs, list(names_in), list(names_out)), tuple(forms), pieces)
 
 
 def _merge(intervals):

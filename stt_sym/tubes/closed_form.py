@@ -9,13 +9,50 @@ whose transitions use the symmetric tanh warp of :func:`stt_sym.task.geometry.sm
 from __future__ import annotations
 
 import casadi as ca
+import numpy as np
 
 from stt_sym.task import geometry as geo
-from stt_sym.tubes.base import Tube
+from stt_sym.tubes.base import Pieces, Tube
 
 
 class ClosedFormTube(Tube):
     kind = "closed-form"
 
-    def _lower(self, t, z):
-        return ca.vertcat(*self.plan.closed_form_lower(t, geo.CASADI))
+    def _lower(self, t, z, ops=geo.CASADI):
+        return ca.vertcat(*self.plan.closed_form_lower(t, ops))
+
+    def pieces(self) -> Pieces:
+        """Pieces between the times at which a warp starts or stops being constant in double.
+
+        Those are the ends of every transition's tanh ramp (:func:`stt_sym.task.geometry.smooth_step_breaks`)
+        and the time from which ρ is constant (:func:`stt_sym.task.geometry.progress_saturation_time`);
+        on each piece γ_L is built with :func:`stt_sym.task.geometry.casadi_on`, so a bump that is 0
+        there costs nothing, and one that is 1 costs a product with the piece's parameter 1.0 (a
+        constant 1 would be simplified away, see there). Pieces with the same expression share a form.
+        """
+        breaks = [geo.progress_saturation_time(self.t_c)]
+        for d in self.plan.detours:
+            breaks.extend((*geo.smooth_step_breaks(d.t1, d.t_on), *geo.smooth_step_breaks(d.t_off, d.t2)))
+        breaks = np.unique(breaks)
+        spans = zip([-np.inf, *breaks], [*breaks, np.inf])
+        width = ca.DM(self.width)
+        one = ca.SX.sym("one")
+        exprs, forms, form_of = [], [], []
+        for a, b in spans:
+            lower = self._lower(self._t, None, geo.casadi_on(a, b, one))
+            same = [k for k, e in enumerate(exprs) if ca.is_equal(e, lower, 64)]
+            if same:
+                form_of.append(same[0])
+                continue
+            form_of.append(len(exprs))
+            exprs.append(lower)
+
+            def form(t, p, a=a, b=b):
+                # Two graphs, as lower_expr and upper_expr are: γ_U - γ_L in the law is then
+                # evaluated as the tube's own expression evaluates it, not simplified to w.
+                ops = geo.casadi_on(a, b, p[0])
+                return self._lower(t, None, ops), self._lower(t, None, ops) + width
+
+            forms.append(form)
+        n = len(form_of)
+        return Pieces(breaks, tuple(forms), np.array(form_of), np.ones((n, 1)), np.full(n, np.nan))

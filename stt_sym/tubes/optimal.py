@@ -6,8 +6,10 @@ c is a uniform cubic B-spline with K segments on [0, t_c] (knots τ_i = i t_c / 
 value after t_c. As an expression, every knot interval's cubic is evaluated by Horner's rule in its
 own local time and a chain of ``if_else`` on t selects the value of the interval t lies in. The last
 three control points are equal, so ċ = c̈ = 0 at t_c and c is C² on the whole real line. The
-expression is elementary (+, *, comparisons, if_else), so the control law, the certifier, the
-derivatives and the C export use it as they use every other tube.
+expression is elementary (+, *, comparisons, if_else), so the control law, the certifier and the
+derivatives use it as they use every other tube. The exported controller evaluates the same
+numbers segment by segment (:meth:`OptimalTube.pieces`): the segment of t is looked up and only its
+cubic is evaluated, with the coefficients read from a table.
 
 Synthesis (see docs/design.md, "minimum-effort tube"):
 
@@ -44,6 +46,7 @@ from __future__ import annotations
 import itertools
 from collections.abc import Callable
 from dataclasses import dataclass, field
+from functools import cached_property
 
 import casadi as ca
 import numpy as np
@@ -51,7 +54,7 @@ import scipy.sparse as sp
 
 from stt_sym.plan.bounds import shortest_path_to_box
 from stt_sym.plan.detours import Plan
-from stt_sym.tubes.base import Tube
+from stt_sym.tubes.base import Pieces, Tube
 
 __all__ = [
     "CentreSpline",
@@ -170,34 +173,105 @@ class OptimalTube(Tube):
         self._built.append((t, expr))
         return expr
 
+    @cached_property
+    def _moving(self) -> list[int]:
+        """Dimensions whose control points are not all equal (the others are constants)."""
+        Q = self.centre.points
+        return [d for d in range(self.n) if np.any(Q[:, d] != Q[0, d])]
+
+    @cached_property
+    def _local_coefficients(self) -> np.ndarray:
+        """Per-segment coefficients in the local time u = t - τ_i of the moving dimensions, (K, 4, m).
+
+        In u rather than s = u/h: a product of constants such as (s = u/h) · a_3 would be folded
+        into one constant when the expression is built, so the table form of :meth:`pieces`, whose
+        coefficients are symbols, could not perform the same operations.
+        """
+        c = self.centre
+        h = c.t_c / c.segments
+        scale = (1.0 / h) ** np.arange(4)
+        return c.coefficients()[:, :, self._moving] * scale[None, :, None]
+
+    def _segment(self, t, knot, coef):
+        """A segment's cubic in the moving dimensions by Horner's rule in u = t - knot.
+
+        ``coef``: the four coefficient vectors, numbers (the chain) or symbols (the table form of
+        :meth:`pieces`, which so performs the same operations in the same order).
+        """
+        u = t - knot
+        return coef[0] + u * (coef[1] + u * (coef[2] + u * coef[3]))
+
+    def _numeric_segment(self, t, i: int):
+        return self._segment(t, self.centre.knots[i], [ca.DM(a) for a in self._local_coefficients[i]])
+
+    def _entries(self, moving_values):
+        """The centre as an (n, 1) expression: constants where the centre does not move."""
+        Q = self.centre.points
+        entries = [ca.SX(Q[0, d]) for d in range(self.n)]
+        for m, d in enumerate(self._moving):
+            entries[d] = moving_values[m]
+        return ca.vertcat(*entries)
+
     def _build_centre(self, t):
-        # One cubic per knot interval, each in its own local time s_i = (t - τ_i)/h, selected by a
+        # One cubic per knot interval, each in its own local time u_i = t - τ_i, selected by a
         # chain of comparisons. Selecting *values* (not coefficients) keeps interval enclosures
         # tight: on a time cell that straddles a knot the enclosure is the hull of the two
         # neighbouring pieces, which agree there (C²), instead of a mix of their coefficients.
         # A dimension with equal control points is the constant it is.
         c = self.centre
-        K, h = c.segments, c.t_c / c.segments
-        Q = c.points
-        moving = [d for d in range(self.n) if np.any(Q[:, d] != Q[0, d])]
-        coef = c.coefficients()[:, :, moving]
         knots = c.knots
-        out = ca.DM(Q[-1, moving])  # held after t_c (the last piece's value at s = 1)
-        for i in range(K - 1, -1, -1):
-            s = (t - knots[i]) * (1.0 / h)
-            a = coef[i]
-            poly = ca.DM(a[0]) + s * (ca.DM(a[1]) + s * (ca.DM(a[2]) + s * ca.DM(a[3])))
-            out = ca.if_else(t < knots[i + 1], poly, out)
-        entries = [ca.SX(Q[0, d]) for d in range(self.n)]
-        for m, d in enumerate(moving):
-            entries[d] = out[m]
-        return ca.vertcat(*entries)
+        out = ca.DM(c.points[-1, self._moving])  # held after t_c (the last piece's value at u = h)
+        for i in range(c.segments - 1, -1, -1):
+            out = ca.if_else(t < knots[i + 1], self._numeric_segment(t, i), out)
+        return self._entries(out)
 
     def _lower(self, t, z):
         return self._centre_expr(t) - ca.DM(self.half_width)
 
     def _upper(self, t, z):
         return self._centre_expr(t) + ca.DM(self.half_width)
+
+    def pieces(self) -> Pieces | None:
+        """One piece per segment and one for the hold after t_c (and for NaN), in one table form.
+
+        The pieces are the intervals the ``if_else`` chain selects (t < τ_1, τ_i ≤ t < τ_{i+1},
+        t ≥ t_c or NaN), looked up in O(1) since the knots are equally spaced. Every piece
+        evaluates the one form: Horner's rule on (τ_i, b_0..b_3) read from a table, the operations
+        of the chain's own piece. On the hold the row is (t_c, c(t_c), 0, 0, 0) at τ = t_c, which
+        is the held value exactly, for a NaN t too. Constant coefficients that are exactly zero are
+        folded away in the chain but not in the table; that changes nothing for a finite local
+        time u, and for u = -inf (t = -inf in the first segment) the chain's own first segment is
+        used as a second form when its cubic coefficient is zero.
+        """
+        c = self.centre
+        moving = self._moving
+        m = len(moving)
+        if not m:
+            return None
+        K = c.segments
+        coef = self._local_coefficients  # (K, 4, m)
+        rows = np.zeros((K + 1, 1 + 4 * m))
+        rows[:K, 0] = c.knots[:K]
+        rows[:K, 1:] = coef.reshape(K, 4 * m)
+        rows[K, 0] = c.t_c
+        rows[K, 1 : 1 + m] = c.points[-1, moving]
+        hold = np.full(K + 1, np.nan)
+        hold[K] = c.t_c
+        r = ca.DM(self.half_width)
+
+        def bounds(centre):
+            centre = self._entries(centre)
+            return centre - r, centre + r
+
+        def table(t, p):
+            return bounds(self._segment(t, p[0], [p[1 + k * m : 1 + (k + 1) * m] for k in range(4)]))
+
+        forms = [table]
+        form_of = np.zeros(K + 1, dtype=int)
+        if np.any(coef[0, 3] == 0.0):
+            forms.append(lambda t, _p: bounds(self._numeric_segment(t, 0)))
+            form_of[0] = 1
+        return Pieces(c.knots[1:].copy(), tuple(forms), form_of, rows, hold)
 
 
 # --- synthesis ---------------------------------------------------------------------------------
