@@ -3,8 +3,13 @@
     python -m stt_sym.bench.codegen
 
 Measured in one run on the paper's case study at a time when a detour is active (t = 30 s, the
-tube bent in x2 over U2/U3). The C figure is a 10⁶-call loop in a compiled program; Python figures
-are medians over repeated calls.
+tube bent in x2 over U2/U3): the closed-form and the smooth tube with the paper's law, and the
+minimum-effort tube with its default law and with the feedforward law that the sampled-data design
+picks at a 0.1 s tick. The C figure is the median over 9 loops of 10⁶ ``stt_control`` calls in a
+compiled program, in CPU time of the thread (time-slicing with other jobs does not count; the
+fastest loop beside it); Python figures are medians of wall time over repeated calls.
+The code size is the machine code (``.text`` sections) of the compiled generated file
+``sttgen.c``, which holds every exported function (controller, tick, tube, Jacobians, plant).
 """
 
 from __future__ import annotations
@@ -31,21 +36,17 @@ int main(void) {
   struct timespec a, b;
   long i, n = 1000000L;
   int rep;
-  double best = 1e300;
-  for (rep = 0; rep < 5; ++rep) {
-    clock_gettime(CLOCK_MONOTONIC, &a);
+  for (rep = 0; rep < %(loops)d; ++rep) {
+    clock_gettime(CLOCK_THREAD_CPUTIME_ID, &a);
     for (i = 0; i < n; ++i) {
       t = %(t)r + 1e-9 * (double)(i & 1023);
       stt_control(t, x, z, u, NULL);
       acc += u[0];
     }
-    clock_gettime(CLOCK_MONOTONIC, &b);
-    {
-      double ns = ((double)(b.tv_sec - a.tv_sec) * 1e9 + (double)(b.tv_nsec - a.tv_nsec)) / (double)n;
-      if (ns < best) best = ns;
-    }
+    clock_gettime(CLOCK_THREAD_CPUTIME_ID, &b);
+    printf("%%.3f\n", ((double)(b.tv_sec - a.tv_sec) * 1e9 + (double)(b.tv_nsec - a.tv_nsec)) / (double)n);
   }
-  printf("%%.3f %%g\n", best, acc);
+  printf("# %%g\n", acc);
   return 0;
 }
 """
@@ -65,11 +66,16 @@ def numpy_controller(plan, kappa):
     return u
 
 
-def c_call_ns(syn, t: float, x: np.ndarray, z: np.ndarray) -> float:
-    """Nanoseconds per ``stt_control`` call in a compiled 10⁶-call loop (best of 5 loops)."""
+def c_call_times(syn, t: float, x: np.ndarray, z: np.ndarray, loops: int = 9) -> np.ndarray:
+    """Nanoseconds per ``stt_control`` call in each of ``loops`` compiled 10⁶-call loops."""
     with tempfile.TemporaryDirectory() as d:
         codegen.compile_code(codegen.generate(syn, d))
-        src = _BENCH_C % {"x": codegen._c_array(x), "z": codegen._c_array(z) if z.size else "{0.0}", "t": t}
+        src = _BENCH_C % {
+            "x": codegen._c_array(x),
+            "z": codegen._c_array(z) if z.size else "{0.0}",
+            "t": t,
+            "loops": loops,
+        }
         Path(d, "bench.c").write_text(src)
         subprocess.run(
             ["cc", *codegen.CFLAGS, "bench.c", "stt_api.c", "sttgen.c", "-o", "bench", "-lm"],
@@ -77,7 +83,19 @@ def c_call_ns(syn, t: float, x: np.ndarray, z: np.ndarray) -> float:
             check=True,
         )
         out = subprocess.run([str(Path(d, "bench"))], capture_output=True, text=True, check=True).stdout
-    return float(out.split()[0])
+    return np.array([float(v) for v in out.split() if not v.startswith("#")][:loops])
+
+
+def c_call_ns(syn, t: float, x: np.ndarray, z: np.ndarray) -> float:
+    """Median nanoseconds per ``stt_control`` call over 9 compiled 10⁶-call loops."""
+    return float(np.median(c_call_times(syn, t, x, z)))
+
+
+def code_size(syn) -> dict[str, int]:
+    """Bytes of the compiled generated file ``sttgen.c`` by kind of section (text, data)."""
+    with tempfile.TemporaryDirectory() as d:
+        code = codegen.generate(syn, d)
+        return codegen.object_sizes(code)
 
 
 def _median_call(fn, repeat=20000) -> float:
@@ -90,29 +108,40 @@ def _median_call(fn, repeat=20000) -> float:
     return float(np.median(ts))
 
 
+def _case(spec, t: float, **kw):
+    syn = synthesize(spec, check=False, **kw)
+    z = syn.tube.integrate_z(np.array([0.0, t]))[-1]
+    lo, up = (np.asarray(a).ravel() for a in syn.tube.bounds(t, z))
+    return syn, 0.5 * (lo + up) + 0.1 * (up - lo), z
+
+
 def main() -> None:
     spec = load_spec(builtin_spec_path("paper_case"))
     t = 30.0
     print(f"one controller call on {spec.name} at t = {t:g} s (detour active)")
-    rows = []
-    for kind in ("smooth", "closed-form"):
-        syn = synthesize(spec, kind=kind, check=False)
-        z = syn.tube.integrate_z(np.array([0.0, t]))[-1]
-        lo, up = (np.asarray(a).ravel() for a in syn.tube.bounds(t, z))
-        x = 0.5 * (lo + up) + 0.1 * (up - lo)
-        ns_c = c_call_ns(syn, t, x, z)
+    cases = (
+        ("closed-form", {"kind": "closed-form"}),
+        ("smooth", {"kind": "smooth"}),
+        ("optimal", {"kind": "optimal"}),
+        ("optimal, 0.1 s tick", {"kind": "optimal", "period": 0.1}),
+    )
+    for name, kw in cases:
+        syn, x, z = _case(spec, t, **kw)
+        times = c_call_times(syn, t, x, z)
         f = syn.controller.function
         ns_py = 1e9 * _median_call(lambda f=f, x=x, z=z: f(t, x, z))
-        rows.append((syn.label, ns_c, ns_py))
-    np_u = numpy_controller(synthesize(spec, kind="closed-form", check=False).plan, spec.controller.kappa)
-    ns_np = 1e9 * _median_call(lambda: np_u(t, x))
-    for label, ns_c, ns_py in rows:
+        size = code_size(syn)
+        ns = float(np.median(times))
         print(
-            f"  {label:<18s} C {ns_c:8.1f} ns   CasADi Function from Python {ns_py / 1e3:7.2f} us "
-            f"({ns_py / ns_c:6.0f}x C)"
+            f"  {name:<20s} {syn.controller.law:<11s} C {ns:7.1f} ns (fastest loop {times.min():6.1f})   "
+            f"CasADi from Python {ns_py / 1e3:6.2f} us ({ns_py / ns:5.0f}x C)   "
+            f"sttgen.o text {size['text'] / 1024:5.1f} KB"
         )
-    print(f"  closed-form        plain NumPy {ns_np / 1e3:7.2f} us ({ns_np / rows[1][1]:6.0f}x C)")
-    print("  target: <= 100 ns per C call for the 3-state omni robot with a detour active")
+    syn, x, _ = _case(spec, t, kind="closed-form")
+    np_u = numpy_controller(syn.plan, spec.controller.kappa)
+    ns_np = 1e9 * _median_call(lambda: np_u(t, x))
+    print(f"  closed-form          plain NumPy {ns_np / 1e3:7.2f} us")
+    print("  targets: closed-form <= 60 ns; optimal (both laws) <= 150 ns and <= 32 KB of machine code")
 
 
 if __name__ == "__main__":
