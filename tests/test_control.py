@@ -50,13 +50,15 @@ def test_on_and_beyond_the_boundary_is_finite_and_flagged(ctrl, offset):
 
 @pytest.mark.parametrize("bad", [np.nan, np.inf, -np.inf])
 def test_non_finite_state_is_flagged_not_propagated(ctrl, bad):
-    u, _e, v = _eval(ctrl, 10.0, [bad, 0.2, 0.0])
-    assert np.all(np.isfinite(u)) and v == 1.0
+    u, e, v = _eval(ctrl, 10.0, [bad, 0.2, 0.0])
+    # Every output is finite, the reported e too (clipped to ±1e300, far outside the tube).
+    assert np.all(np.isfinite(u)) and np.all(np.isfinite(e)) and v == 1.0
+    assert abs(float(np.ravel(e)[0])) >= 1.0
 
 
 def test_nan_time_is_finite(ctrl):
-    u, _e, v = _eval(ctrl, np.nan, [0.2, 0.2, 0.0])
-    assert np.all(np.isfinite(u)) and v == 1.0
+    u, e, v = _eval(ctrl, np.nan, [0.2, 0.2, 0.0])
+    assert np.all(np.isfinite(u)) and np.all(np.isfinite(e)) and v == 1.0
 
 
 @pytest.mark.parametrize("width", [1e-3, 1e-9, 1e-15, 0.0, -1.0])

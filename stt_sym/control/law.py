@@ -41,7 +41,16 @@ __all__ = [
 
 _GAMMA_D_MIN = 1e-12
 _FINITE_MAX = float(np.finfo(float).max)
+#: The reported e is clipped to ±E_REPORT_MAX: equal to e wherever |e| is below it (every state a
+#: robot can be in), finite for every input. A NaN e is reported as -E_REPORT_MAX (fmax returns
+#: the non-NaN operand); the violation flag is computed from e itself, so such an input is flagged.
+E_REPORT_MAX = 1e300
 LAW_SHAPES = ("paper", "bounded", "feedforward")
+
+
+def _reported(e):
+    """e as the controller reports it: finite for every input (:data:`E_REPORT_MAX`)."""
+    return ca.fmin(ca.fmax(e, -E_REPORT_MAX), E_REPORT_MAX)
 
 
 def control_law(x, gamma_l, gamma_u, kappa: float, e_max: float):
@@ -55,7 +64,7 @@ def control_law(x, gamma_l, gamma_u, kappa: float, e_max: float):
     u = -kappa * xi * eps
     inside = ca.fabs(e) < 1  # false for NaN
     violation = 1 - ca.mmin(inside) if x.numel() else ca.DM(0)
-    return u, e, violation
+    return u, _reported(e), violation
 
 
 def bounded_law(x, gamma_l, gamma_u, kappa: float, e_max: float):
@@ -72,7 +81,7 @@ def bounded_law(x, gamma_l, gamma_u, kappa: float, e_max: float):
     u = -kappa * (0.5 * gamma_d) * e_sat
     inside = ca.fabs(e) < 1
     violation = 1 - ca.mmin(inside) if x.numel() else ca.DM(0)
-    return u, e, violation
+    return u, _reported(e), violation
 
 
 def law_expr(shape: str, x, gamma_l, gamma_u, kappa: float, e_max: float, cdot=None):
