@@ -227,6 +227,10 @@ def cmd_run(args) -> int:
         write_json(tmp / "result.json", data)
         write_trajectory(tmp / "trajectory.csv", result.trajectory)
         _figures(spec, [result], tmp)
+        if args.animate:
+            from stt_sym.study import plotting
+
+            plotting.animate_run(spec, result, tmp / "animation.gif")
     from stt_sym.study.report import RUN_COLUMNS, to_markdown
 
     held = syn.period is not None and not args.continuous
@@ -550,6 +554,11 @@ def build_parser() -> argparse.ArgumentParser:
     tube_opts(q)
     period_opts(q)
     q.add_argument("--continuous", action="store_true", help="simulate in continuous time even with a period")
+    q.add_argument(
+        "--animate",
+        action="store_true",
+        help="also write animation.gif (robot, tube box, obstacles over time)",
+    )
     q.set_defaults(func=cmd_run)
 
     q = sub.add_parser("demo", help="the paper's case study with every tube variant")

@@ -9,10 +9,12 @@ import tomllib
 
 import numpy as np
 import pytest
+from PIL import Image
 
 from stt_sym import PlanError, simulate, synthesize
 from stt_sym.errors import SpecError
 from stt_sym.plan.bounds import effort_lower_bound
+from stt_sym.study import plotting
 from stt_sym.synthesis.routes import build_tube, plan_for, plan_for_kind
 from stt_sym.task.obstacles import Obstacle
 from stt_sym.task.spec import builtin_spec_path, load_spec, spec_from_dict
@@ -76,7 +78,7 @@ def test_disks_leave_a_gap_that_their_bounding_boxes_close():
         build_tube(plan_for_kind(balls, "closed-form"), "closed-form")
 
 
-def test_a_disk_crossing_the_route_is_passed_in_time_by_the_optimal_tube():
+def test_a_disk_crossing_the_route_is_passed_in_time_by_the_optimal_tube(tmp_path):
     spec = load_spec(builtin_spec_path("crossing_disk"))
     assert spec.unsafe[0].moving
     syn = synthesize(spec, kind="optimal")
@@ -84,6 +86,12 @@ def test_a_disk_crossing_the_route_is_passed_in_time_by_the_optimal_tube():
     assert syn.certificate.certified and "after (moving U)" in cond.description
     res = simulate(spec, syn.controller)
     assert res.satisfied and res.metrics.min_clearance > 0
+    # Figures: the plane with the disk's path, the space-time bands, an animation of the run.
+    plotting.save(plotting.plot_plane(spec, [res]), tmp_path / "plane")
+    plotting.save(plotting.plot_dimensions(spec, res), tmp_path / "dims")
+    plotting.animate_run(spec, res, tmp_path / "run.gif", frames=6)
+    with Image.open(tmp_path / "run.gif") as gif:
+        assert gif.n_frames == 6
     # The crossing disk sweeps the straight route: the detour tubes refuse it with one line.
     for kind in ("closed-form", "smooth", "circumvent"):
         with pytest.raises(PlanError, match=r"U1 moves .*--tube optimal"):

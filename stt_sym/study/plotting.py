@@ -13,6 +13,7 @@ import matplotlib
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt
 import numpy as np
+from matplotlib.animation import FuncAnimation, PillowWriter
 from matplotlib.patches import Circle, Rectangle
 
 from stt_sym.sim.simulate import SimulationResult
@@ -43,7 +44,7 @@ def _finite_box(lo, hi, limits):
     return lo, hi
 
 
-def draw_sets(ax, spec: Spec, dims=(0, 1)):
+def draw_sets(ax, spec: Spec, dims=(0, 1), *, obstacles: bool = True):
     i, j = dims
     xs = [spec.initial.lo[i], spec.initial.hi[i], spec.target.lo[i], spec.target.hi[i]]
     ys = [spec.initial.lo[j], spec.initial.hi[j], spec.target.lo[j], spec.target.hi[j]]
@@ -66,7 +67,7 @@ def draw_sets(ax, spec: Spec, dims=(0, 1)):
             )
         )
     t_end = spec.simulation.horizon * spec.t_c
-    for k, u in enumerate(spec.unsafe):
+    for k, u in enumerate(spec.unsafe if obstacles else ()):
         # A moving obstacle: faded at four later times of the run and along its path, solid at t = 0.
         for t in np.linspace(t_end, 0.0, 5) if u.moving else ():
             if t > 0:
@@ -148,15 +149,19 @@ def draw_dimension(ax, spec: Spec, result: SimulationResult, i: int, *, legend: 
         )
         ax.plot(tr.t, tr.gamma_l[:, i], color="tab:blue", lw=0.8)
         ax.plot(tr.t, tr.gamma_u[:, i], color="tab:blue", lw=0.8)
-    for k, (ulo, uhi) in enumerate(spec.obstacle_boxes):  # each obstacle's extent over the run
-        if np.isfinite(ulo[i]) and np.isfinite(uhi[i]):
-            ax.axhspan(
-                ulo[i],
-                uhi[i],
-                color="tab:red",
-                alpha=0.12,
-                label="obstacle projections" if k == 0 else None,
+    for k, u in enumerate(spec.unsafe):  # each obstacle's extent in x_i over time: a band
+        label = "obstacle projections" if k == 0 else None
+        if u.moving:
+            ts = np.unique(
+                np.r_[tr.t, u.motion_times()[(u.motion_times() >= tr.t[0]) & (u.motion_times() <= tr.t[-1])]]
             )
+            lo, hi = u.swept_box(ts, ts)
+            if np.all(np.isfinite(lo[:, i])) and np.all(np.isfinite(hi[:, i])):
+                ax.fill_between(ts, lo[:, i], hi[:, i], color="tab:red", alpha=0.18, lw=0, label=label)
+            continue
+        ulo, uhi = u.box_at(0.0)
+        if np.isfinite(ulo[i]) and np.isfinite(uhi[i]):
+            ax.axhspan(ulo[i], uhi[i], color="tab:red", alpha=0.12, label=label)
     ax.axhspan(spec.target.lo[i], spec.target.hi[i], color="tab:green", alpha=0.2, label="T")
     ax.plot(tr.t, tr.x[:, i], color="black", lw=1.2, label=f"x{i + 1}(t)")
     ax.axvline(spec.t_c, color="gray", ls="--", lw=0.8)
@@ -164,6 +169,35 @@ def draw_dimension(ax, spec: Spec, result: SimulationResult, i: int, *, legend: 
     ax.grid(alpha=0.3)
     if legend:
         ax.legend(loc="upper left", fontsize=7, ncol=2)
+
+
+def animate_run(spec: Spec, result: SimulationResult, path, *, dims=(0, 1), frames: int = 80, fps: int = 15):
+    """An animated GIF of a run on the plane ``dims``: the robot, its tube box and the obstacles
+    where they are at each frame's time (matplotlib's Pillow writer)."""
+    tr = result.trajectory
+    i, j = dims
+    fig, ax = plt.subplots(figsize=(5.5, 5.0))
+    idx = np.unique(np.linspace(0, tr.t.size - 1, frames).astype(int))
+
+    def draw(k):
+        ax.clear()
+        draw_sets(ax, spec, dims, obstacles=False)
+        t = float(tr.t[k])
+        limits = (ax.get_xlim(), ax.get_ylim())
+        for u in spec.unsafe:
+            _draw_obstacle(ax, u, t, dims, limits, alpha=0.6)
+        if tr.gamma_l is not None and np.all(np.isfinite(tr.gamma_l[k])):
+            lo, hi = tr.gamma_l[k], tr.gamma_u[k]
+            ax.add_patch(
+                Rectangle((lo[i], lo[j]), hi[i] - lo[i], hi[j] - lo[j], fc="none", ec="tab:cyan", lw=1.5)
+            )
+        ax.plot(tr.x[: k + 1, i], tr.x[: k + 1, j], color="black", lw=1.0)
+        ax.plot([tr.x[k, i]], [tr.x[k, j]], "o", color="black", ms=4)
+        ax.set_title(f"{spec.name}: t = {t:.2f} s")
+
+    anim = FuncAnimation(fig, draw, frames=idx, interval=1000 / fps)
+    anim.save(str(path), writer=PillowWriter(fps=fps))
+    plt.close(fig)
 
 
 def draw_input_norms(ax, spec: Spec, results: Sequence[SimulationResult], *, log: bool = True):
