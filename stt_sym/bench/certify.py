@@ -30,7 +30,11 @@ def bench_builtin(repeat: int = 7) -> None:
         spec = load_spec(builtin_spec_path(name))
         plan = plan_for(spec)
         for kind in KINDS:
-            tube = build_tube(plan, kind)
+            try:
+                tube = build_tube(plan, kind)
+            except PlanError:  # a moving obstacle no detour clears: only the optimal tube is built
+                print(f"  {name:<20s} {kind:<12s} {'refused':<14s}")
+                continue
             cert = certify(tube)  # builds the interval functions once
             times = []
             for _ in range(repeat):
@@ -52,7 +56,11 @@ def census(seeds: int, points: int) -> None:
             counts["refused"] += 1
             continue
         for kind in KINDS:
-            tube = build_tube(plan, kind)
+            try:
+                tube = build_tube(plan, kind)
+            except PlanError:  # a moving obstacle no detour clears: only the optimal tube is built
+                counts[f"{kind}: refused"] = counts.get(f"{kind}: refused", 0) + 1
+                continue
             cert = certify(tube)
             key = f"{kind}: {cert.status}"
             counts[key] = counts.get(key, 0) + 1

@@ -1,4 +1,4 @@
-"""Adversarial tasks for the certifier: thin and near-touching obstacles, v ≪ δt ≪ Δ ≪ t_c.
+"""Adversarial tasks for the certifier: thin, near-touching, round and moving obstacles, v ≪ δt ≪ Δ ≪ t_c.
 
 Used by the certifier's property test and by ``python -m stt_sym.bench.certify``; each case is a
 valid :class:`~stt_sym.task.spec.Spec` built from a seed, so every outcome can be reproduced.
@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from stt_sym.task.obstacles import Obstacle
 from stt_sym.task.spec import TUBE_KINDS, Box, ControllerSettings, Spec, SystemSettings, TubeSettings
 
 __all__ = ["adversarial_spec", "dense_check"]
@@ -25,7 +26,7 @@ def adversarial_spec(seed: int) -> Spec:
     v = min(v, 0.5 * delta_t)
     initial = Box((0.0, 0.0), (1.0, 1.0), name="initial")
     target = Box((9.0, 9.0), (10.0, 10.0), name="target")
-    unsafe: list[Box] = []
+    unsafe: list[Box | Obstacle] = []
 
     def add(lo, hi):
         box = Box(tuple(lo), tuple(hi), name=f"U{len(unsafe) + 1}")
@@ -43,11 +44,22 @@ def adversarial_spec(seed: int) -> Spec:
     offset = corner + rng.uniform(0.02, 0.6, size=2) * rng.choice([-1.0, 1.0], size=2)
     w, h = (thick, long) if rng.uniform() < 0.5 else (long, thick)
     add(offset - np.array([w, h]) / 2, offset + np.array([w, h]) / 2)
-    # ... and sometimes one more anywhere.
+    # ... and sometimes one more anywhere: a box, a disk, or either moving across the route.
     if rng.uniform() < 0.5:
         cx, cy = rng.uniform(2.0, 8.0, size=2)
         w, h = rng.uniform(0.001, 1.0, size=2)
-        add((cx - w, cy - h), (cx + w, cy + h))
+        shape = "disk" if rng.uniform() < 0.4 else "box"
+        velocity = tuple(rng.uniform(-1.0, 1.0, size=2) * 8.0 / t_c) if rng.uniform() < 0.4 else None
+        if shape == "box" and velocity is None:
+            add((cx - w, cy - h), (cx + w, cy + h))
+        else:
+            extra = {"velocity": velocity} if velocity is not None else {}
+            if shape == "disk":
+                ob = Obstacle("disk", center=(cx, cy), radius=float(max(w, 0.01)), **extra)
+            else:
+                ob = Obstacle("box", (cx - w, cy - h), (cx + w, cy + h), **extra)
+            if not (ob.meets_box(initial.lo, initial.hi, 0.0) or ob.meets_box(target.lo, target.hi, t_c)):
+                unsafe.append(ob)
     tube = TubeSettings(delta=delta, delta_t=delta_t, v=v, d_u=float(rng.uniform(0.01, 0.1)))
     return Spec(
         t_c=t_c,
@@ -79,8 +91,14 @@ def dense_check(tube, points: int = 1_000_000) -> dict:
     f = tube.bounds.map(ts.size)
     lo, up = (np.asarray(a.full()).T for a in f(ts[None, :], zs.T))
     gap = np.inf
+    t_end = max(spec.simulation.horizon, 1.0) * t_c
+    stay = np.linspace(t_c, t_end, max(points // 10, 2))  # after t_c the tube is Γ(t_c)
     for u in spec.unsafe:
         gap = min(gap, float(u.separation(lo, up, ts, ts).min()))
+        if u.moving:
+            n_stay = stay.size
+            sep = u.separation(np.tile(lo[-1], (n_stay, 1)), np.tile(up[-1], (n_stay, 1)), stay, stay)
+            gap = min(gap, float(sep.min()))
     end = np.minimum(lo[-1] - spec.target.lo_array, spec.target.hi_array - up[-1]).min()
     return {"gap": gap, "target_margin": float(end), "width": float((up - lo).min()), "points": ts.size}
 
