@@ -130,3 +130,10 @@ def test_built_in_tubes_are_certified_with_a_proven_clearance(safe_plan):
         bound = cert.condition("(iii)").bound
         # The proven bound is below the sampled clearance and above zero.
         assert 0 < bound <= cert.condition("(iii)").margin + 1e-12
+
+
+def test_the_grid_cannot_prove_the_sweeping_bend():
+    from stt_sym.plan.detours import grid_proves_clearance
+
+    plan = plan_for(_plate_spec(30.0, 5.001, delta=0.004, delta_t=0.001, v=0.0002))
+    assert not grid_proves_clearance(_bend_x1(plan))

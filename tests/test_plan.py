@@ -118,3 +118,38 @@ def test_plan_table_names_intervals_and_detours(safe_plan):
     text = safe_plan.table()
     assert "U1" in text and "detour" in text and "x2" in text
     assert "[t_lower, t_upper]" in text
+
+
+def test_the_closed_form_speed_bound_holds_on_every_grid_step(safe_plan):
+    from stt_sym.plan.detours import _grid, closed_form_speed_bound
+
+    t = _grid(safe_plan.spec, safe_plan.detours)
+    bound = closed_form_speed_bound(safe_plan, t)
+    tube = build_tube(safe_plan, "closed-form")
+    # Twenty points per grid step, against the bound of the step they fall in.
+    fine = np.unique(np.concatenate([t, np.linspace(0.0, safe_plan.spec.t_c, 20 * t.size)]))
+    speed = np.abs(tube.sample(fine).dlower).T  # (n, N)
+    step = np.clip(np.searchsorted(t, fine, side="right") - 1, 0, t.size - 2)
+    assert np.all(speed <= bound[:, step] + 1e-12)
+    assert bound.max() < 10.0  # and it is not vacuous: the bends move at about 2 m/s
+
+
+def test_the_grid_proves_a_route_only_where_the_certifier_agrees():
+    """Every candidate the grid proves clear is certified (the sweeping bend it cannot prove is in
+    tests/test_certify.py)."""
+    from stt_sym.bench.sampled import random_task
+    from stt_sym.plan.detours import detour_candidates, grid_proves_clearance
+
+    rng = np.random.default_rng(11)
+    proven = 0
+    while proven < 12:
+        spec = random_task(rng)
+        if spec is None:
+            continue
+        system = plan_for(spec).system
+        for k, (cand, hit) in enumerate(detour_candidates(spec, "safe", system, [])):
+            if k == 3:
+                break
+            if grid_proves_clearance(cand):
+                proven += 1
+                assert not hit and certify(build_tube(cand, "closed-form")).certified, cand.table()

@@ -2,13 +2,16 @@
 
     python -m stt_sym.bench.simulation
 
-1. planning + building a tube for the paper's case study (target: well under 50 ms);
+1. planning + building a tube for the paper's case study (target: 10 ms), in this process
+   (``cache=False``) and as the first plan of fresh processes (imports excluded);
 2. one closed-loop simulation to 1.1 t_c (target: under 1 s on one core), against a SciPy
    ``solve_ivp`` reference integrating the same right-hand side with the same tolerances.
 """
 
 from __future__ import annotations
 
+import subprocess
+import sys
 import time
 
 import casadi as ca
@@ -40,7 +43,29 @@ def bench_plan_and_build(spec, repeat: int = 21) -> None:
             tube.rhs  # noqa: B018
 
         t = _median_time(job, repeat)
-        print(f"  {kind:<12s} {mode or '':<8s} {1e3 * t:7.2f} ms   ({t / 0.05:.2f} of the 50 ms budget)")
+        print(f"  {kind:<12s} {mode or '':<8s} {1e3 * t:7.2f} ms   ({t / 0.01:.2f} of the 10 ms budget)")
+
+
+_FRESH = """
+import time
+from stt_sym import builtin_spec_path, load_spec, plan_for
+from stt_sym.synthesis.routes import build_tube
+spec = load_spec(builtin_spec_path("paper_case"))
+t0 = time.perf_counter()
+tube = build_tube(plan_for(spec, cache=False), "closed-form")
+tube.bounds, tube.rhs
+print(time.perf_counter() - t0)
+"""
+
+
+def bench_plan_fresh(repeat: int = 7) -> None:
+    """The first plan + closed-form tube of a fresh process (what a one-shot CLI call pays)."""
+    run = [sys.executable, "-c", _FRESH]
+    times = [
+        float(subprocess.run(run, capture_output=True, text=True, check=True).stdout) for _ in range(repeat)
+    ]
+    t = float(np.median(times))
+    print(f"  first plan + closed-form tube of a fresh process (median of {repeat}): {1e3 * t:7.2f} ms")
 
 
 def _scipy_reference(spec, syn, t_end, rtol, atol, max_step):
@@ -103,6 +128,7 @@ def _integrate(spec, syn, t_end, rtol, atol):
 def main() -> None:
     spec = load_spec(builtin_spec_path("paper_case"))
     bench_plan_and_build(spec)
+    bench_plan_fresh()
     bench_simulation(spec)
 
 

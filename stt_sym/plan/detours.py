@@ -39,6 +39,7 @@ __all__ = [
     "ObstacleAnalysis",
     "Plan",
     "detour_candidates",
+    "grid_proves_clearance",
     "overlap_interval",
 ]
 
@@ -307,6 +308,94 @@ def _clearance(plan_like: Plan, spec: Spec, t: np.ndarray) -> tuple[float, list[
     return worst, bad
 
 
+#: 1 - b(t) on a hold is at most ½(1 - tanh(24.49)) < 1e-21 (σ is clamped at τ = 0.98); bounded by this.
+_HOLD_RESIDUE = 1e-12
+
+
+def closed_form_speed_bound(plan: Plan, t: np.ndarray) -> np.ndarray | None:
+    """Proven bounds L_ik ≥ |γ̇_L,i| of the combined closed-form tube on each grid step [t_k, t_k+1].
+
+    γ_L,i = ρ_i + b (ψ - ρ_i) on the support of each bump b of dimension i (the supports of one
+    dimension are disjoint: closer holds are merged), ρ_i elsewhere, so
+    |γ̇_L,i| ≤ (1 - b)|ρ̇_i| + |ḃ| |ψ - ρ_i|, with
+
+    * ρ̇_i = (T̂lo_i - Ŝlo_i) r'(t), r' = (1 + a)² sech²(a) / t_c for a = t / (t_c - t) (0 where the
+      argument is clamped): cosh a ≥ 1 + a²/2 gives (1 + a)/cosh a ≤ (√3 + 1)/2, so r' ≤ 1.87 / t_c;
+    * ḃ = 0 outside the transitions [t1, t_on] and [t_off, t2]; on them σ' = ½ sech²(u) u' with
+      s = τ(1 - τ) ≤ ¼, u' = (1 - 2s)/(2s²) and sech² u ≤ 1/(1 + u²), so σ' ≤ 1/(1 - 2s) ≤ 2 and
+      |ḃ| ≤ 2 / (the transition's length);
+    * on the hold 1 - b < 1e-21 (:data:`_HOLD_RESIDUE` bounds it), elsewhere 1 - b ≤ 1;
+    * ρ_i is monotone between Ŝlo_i and T̂lo_i, so |ψ - ρ_i| ≤ max(|ψ - Ŝlo_i|, |ψ - T̂lo_i|).
+
+    Returns an (n, len(t) - 1) array, or ``None`` when the plan is not of that form (overlapping
+    bumps of one dimension, or a transition of zero length): nothing is claimed then.
+    """
+    t_c = plan.spec.t_c
+    s_lo, t_lo = np.array(plan.s_lo, dtype=float), np.array(plan.t_lo, dtype=float)
+    a, b = t[:-1], t[1:]
+    rho_dot = np.abs(t_lo - s_lo) * (2.0 / t_c)  # 1.87 / t_c, rounded up
+    out = np.empty((plan.n, a.size))
+    for k in range(plan.n):
+        ds = sorted((d for d in plan.detours if d.dim == k), key=lambda d: d.t1)
+        if any(d.t1 < prev.t2 for prev, d in itertools.pairwise(ds)):
+            return None
+        flow = np.ones(a.size)  # bound of 1 - b
+        bend = np.zeros(a.size)  # bound of |ḃ| |ψ - ρ|
+        for d in ds:
+            rise, fall = d.t_on - d.t1, d.t2 - d.t_off
+            if not (rise > 0 and fall > 0 and d.t_on <= d.t_off):
+                return None
+            reach = max(abs(d.psi - s_lo[k]), abs(d.psi - t_lo[k]))
+            for lo, hi, length in ((d.t1, d.t_on, rise), (d.t_off, d.t2, fall)):
+                meets = (a < hi) & (b > lo)
+                bend = np.where(meets, np.maximum(bend, 2.0 / length * reach), bend)
+            flow = np.where((a >= d.t_on) & (b <= d.t_off), _HOLD_RESIDUE, flow)
+        out[k] = flow * rho_dot[k] + bend
+    return out * (1.0 + 1e-9)
+
+
+def _lower_bound_between(values: np.ndarray, speed: np.ndarray, h: np.ndarray) -> np.ndarray:
+    """Lower bound of an L-Lipschitz function on [t_k, t_k+1] from its values at both ends."""
+    with np.errstate(invalid="ignore"):
+        out = 0.5 * (values[..., :-1] + values[..., 1:] - speed * h)
+    return np.where(np.isnan(out), -np.inf, out)
+
+
+def grid_proves_clearance(plan: Plan) -> bool:
+    """Whether the search grid alone proves the combined closed-form tube clear of every obstacle.
+
+    Each dimension's signed distance to an obstacle face (and to the model's region) changes at
+    most at the rate L_ik of :func:`closed_form_speed_bound` on a grid step of length h_k, so on
+    that step it is at least the mean of its two end values minus L_ik h_k / 2. When for every
+    obstacle and step some dimension's bound is positive (with a margin for the rounding of the
+    grid values), condition (iii) holds on all of [0, t_c]; likewise the model's region. (i) and
+    (ii) are checked at t = 0 and t_c (grid points); (iv) holds by construction (constant
+    positive width). False when the margins are too small to tell: the certifier decides those.
+    """
+    spec = plan.spec
+    t = _grid(spec, plan.detours)
+    speed = closed_form_speed_bound(plan, t)
+    if speed is None or min(plan.width) <= 0:
+        return False
+    h = np.diff(t)
+    lower = np.array(plan.closed_form_lower(t))
+    upper = lower + np.array(plan.width)[:, None]
+    for i, box in ((0, spec.initial), (-1, spec.target)):  # (i) and (ii)
+        if not (np.all(lower[:, i] >= box.lo_array) and np.all(upper[:, i] <= box.hi_array)):
+            return False
+    tol = 1e-9 * (1.0 + float(np.abs(upper).max()))
+    for u in spec.unsafe:
+        ulo, uhi = np.array(u.lo, dtype=float)[:, None], np.array(u.hi, dtype=float)[:, None]
+        with np.errstate(invalid="ignore"):
+            sep = np.maximum(ulo - upper, lower - uhi)  # (n, N): > 0 where dimension i separates
+        if not np.all(_lower_bound_between(sep, speed, h).max(axis=0) > tol):
+            return False
+    rlo = np.array(plan.system.region_lo, dtype=float)[:, None]
+    rhi = np.array(plan.system.region_hi, dtype=float)[:, None]
+    inside = np.minimum(lower - rlo, rhi - upper)  # +inf where the region is unbounded
+    return bool(np.all(_lower_bound_between(inside, speed, h).min(axis=0) > tol))
+
+
 def detour_candidates(spec: Spec, rule: str, system: ControlAffineSystem, failures: list[PlanError]):
     """Candidate plans of a task, best first, each with the obstacles its grid clearance meets.
 
@@ -329,7 +418,16 @@ def detour_candidates(spec: Spec, rule: str, system: ControlAffineSystem, failur
     s_lo, t_lo, w = spec.s_hat_lo, spec.t_hat_lo, spec.width
     _check_assumption_3(spec)
     region = (system.region_lo, system.region_hi)
-    base = dict(spec=spec, rule=rule, s_lo=tuple(s_lo), t_lo=tuple(t_lo), width=tuple(w), system=system)
+    # Plain floats: NumPy scalars would make every CasADi operation of the tubes built on the plan
+    # go through NumPy's array conversion (several times slower).
+    base = dict(
+        spec=spec,
+        rule=rule,
+        s_lo=tuple(map(float, s_lo)),
+        t_lo=tuple(map(float, t_lo)),
+        width=tuple(map(float, w)),
+        system=system,
+    )
     sides_forced = spec.tube.sides or ("auto",) * len(spec.unsafe)
 
     deltas = [spec.tube.delta * f for f in (1.0, 0.5, 0.25)]

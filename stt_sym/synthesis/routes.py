@@ -5,7 +5,10 @@ The planner (:mod:`stt_sym.plan.detours`) and the minimum-effort program
 certifier (:mod:`stt_sym.verify.certify`) and decides between them:
 
 * :func:`plan_for` — the first detour plan, best first, whose combined closed-form tube is clear of
-  every obstacle on the search grid *and* certified (the grid can step over a fast bend);
+  every obstacle on the search grid *and* proven clear: by the grid itself when its clearance
+  exceeds what the tube's proven speed can lose between two grid points
+  (:func:`stt_sym.plan.detours.grid_proves_clearance`), by the certifier otherwise (the grid can
+  step over a fast bend);
 * :func:`route_alternatives` — the plan, then every distinct plan with forced sides;
 * :func:`optimal_tube` — the minimum-effort tube: the shortest centre path, then the planner's
   certified routes, each solved as a QP and certified; the cheapest certified one is kept;
@@ -26,7 +29,7 @@ from collections.abc import Callable
 import numpy as np
 
 from stt_sym.errors import PlanError, SpecError
-from stt_sym.plan.detours import Plan, detour_candidates
+from stt_sym.plan.detours import Plan, detour_candidates, grid_proves_clearance
 from stt_sym.task.spec import TUBE_KINDS, Spec
 from stt_sym.task.systems import ControlAffineSystem, system_for
 from stt_sym.tubes import ClosedFormTube, Tube, detour_tube
@@ -117,6 +120,8 @@ def _search_plan(spec: Spec, rule: str, system: ControlAffineSystem) -> Plan:
         if rule == "paper":
             return candidate  # the paper's rule, reproduced as stated (it is not certified)
         if not hit:
+            if grid_proves_clearance(candidate):
+                return candidate  # the grid values and the tube's speed bound prove it clear
             # The search grid can step over a fast bend: the sound certifier decides.
             hit = _uncertified_obstacles(candidate)
             if not hit:
