@@ -333,3 +333,17 @@ def test_codegen_at_the_certified_tick_meets_the_task_with_the_disturbance_and_m
     for h in (float("nan"), -0.01, 0.2):
         assert lib.stt_tick(0.0, x, z, h, u, None) == 2 and all(np.isfinite(list(u)))
     assert lib.stt_tick(0.0, x, z, 0.1, u, None) == 0
+
+
+def test_the_certificate_does_not_depend_on_an_earlier_longer_horizon(safe_plan, omni):
+    """The tube-kinematics grid of a longer t_end has other cells: it is not reused for a shorter one."""
+    law = Law("feedforward", 10.0)
+
+    def numbers(c):
+        return c.status, c.reason, c.e_bar, c.u_peak, c.d_bound, c.max_tube_speed
+
+    fresh = certify_sampled(build_tube(safe_plan, "closed-form"), omni, 0.1, 1.0, law)
+    tube = build_tube(safe_plan, "closed-form")
+    long = kinematics(tube, 300.007)  # 24081 cells of 12.4998 ms instead of 7120 of 12.5 ms
+    assert numbers(certify_sampled(tube, omni, 0.1, 1.0, law)) == numbers(fresh)
+    assert kinematics(tube).tau != long.tau and kinematics(tube, 300.007) is long

@@ -192,12 +192,7 @@ class _Enclosures:
 
     def z_at(self, ts: np.ndarray) -> np.ndarray:
         """z at the sorted times ``ts`` (nz, N), integrated from z(0)."""
-        tube = self.tube
-        if not tube.nz:
-            return np.zeros((0, ts.size))
-        grid = np.concatenate([[0.0], ts]) if ts[0] > 0 else ts
-        zs = tube.integrate_z(grid).T
-        return zs[:, -ts.size :]
+        return z_at(self.tube, ts)
 
     def evaluate(self, a: np.ndarray, b: np.ndarray):
         """Enclosures over the cells [a, b] and exact values at their midpoints.
@@ -206,41 +201,68 @@ class _Enclosures:
         pairs of shape (n, N), ``mid_*`` (n, N), and ``ok`` (N,) is False for cells whose Picard
         iteration did not close (their enclosures are the whole line).
         """
-        tube = self.tube
         m = 0.5 * (a + b)
-        h = b - a
         N = a.size
         t_box = (a, b)  # the cell ends are exact floats: the cell itself needs no widening
-        ok = np.ones(N, dtype=bool)
-        if tube.nz:
-            times = np.unique(np.concatenate([a, m, b]))
-            zs = self.z_at(times)
-            za, zm, zb = (zs[:, np.searchsorted(times, x)] for x in (a, m, b))
-            za_box = widen(za - Z_TOLERANCE * (1 + np.abs(za)), za + Z_TOLERANCE * (1 + np.abs(za)))
-            guess = hull(hull(za_box, (zm, zm)), (zb, zb))
-            pad = Z_TOLERANCE * (1 + np.abs(guess[0]))
-            enclosure, ok = picard(
-                self.rhs, a, b, za_box, (guess[0] - pad, guess[1] + pad), iterations=_PICARD_ITERATIONS
-            )
-            z_box = enclosure
-            z_mid = zm
-        else:
-            z_box = (np.zeros((0, N)), np.zeros((0, N)))
-            z_mid = np.zeros((0, N))
+        z_box, z_mid, ok = z_enclosures(self.tube, self.rhs, a, b)
         lo_n, up_n, dlo, dup = self._boxes(t_box, z_box)
         mid_lo, mid_up, mid_dd = (np.asarray(v.full()) for v in self.point.map(N)(m[None, :], z_mid))
-        if not tube.nz:  # mean-value form, intersected with the natural extension
+        if not self.tube.nz:  # mean-value form, intersected with the natural extension
             # The midpoint values are enclosed too (a floating-point evaluation of a long
             # expression can be off by more than a few ulps), then the increments added.
             at_lo, at_up, _, _ = self._boxes((m, m), z_box)
-            half = (-0.5 * h, 0.5 * h)
-            lo_c = mul_rows(dlo, half)
-            up_c = mul_rows(dup, half)
-            lo_m = widen(at_lo[0] + lo_c[0], at_lo[1] + lo_c[1])
-            up_m = widen(at_up[0] + up_c[0], at_up[1] + up_c[1])
-            lo_n = (np.maximum(lo_n[0], lo_m[0]), np.minimum(lo_n[1], lo_m[1]))
-            up_n = (np.maximum(up_n[0], up_m[0]), np.minimum(up_n[1], up_m[1]))
+            lo_n = intersect(lo_n, mean_value(at_lo, dlo, a, b))
+            up_n = intersect(up_n, mean_value(at_up, dup, a, b))
         return lo_n, up_n, dlo, mid_lo, mid_up, mid_dd, ok
+
+
+# --- the cell enclosures shared with the tube kinematics (verify/kinematics.py) -------------------
+
+
+def z_at(tube: Tube, ts: np.ndarray) -> np.ndarray:
+    """The tube ODE's state z at the sorted times ``ts`` (nz, N), integrated from z(0)."""
+    if not tube.nz:
+        return np.zeros((0, ts.size))
+    grid = np.concatenate([[0.0], ts]) if ts[0] > 0 else ts
+    return tube.integrate_z(grid).T[:, -ts.size :]
+
+
+def z_enclosures(tube: Tube, rhs: IntervalFunction | None, a: np.ndarray, b: np.ndarray):
+    """Picard enclosures Z ⊇ z([a, b]) of the tube ODE over the cells, and z at their midpoints.
+
+    z(a) comes from CVODES and is widened by :data:`Z_TOLERANCE`; the iteration
+    Z ← z(a) + [0, h] · ż([a, b], Z) starts from the hull of z at a, the midpoint and b.
+    Returns (z_box, z_mid, ok): ``ok`` (N,) is False where the iteration did not close (the
+    enclosure is the whole line there). Tubes without ODE state get empty boxes, all ok.
+    """
+    N = a.size
+    m = 0.5 * (a + b)
+    if not tube.nz:
+        empty = np.zeros((0, N))
+        return (empty, empty), empty, np.ones(N, dtype=bool)
+    times = np.unique(np.concatenate([a, m, b]))
+    zs = z_at(tube, times)
+    za, zm, zb = (zs[:, np.searchsorted(times, x)] for x in (a, m, b))
+    pad_a = Z_TOLERANCE * (1 + np.abs(za))
+    za_box = widen(za - pad_a, za + pad_a)
+    guess = hull(hull(za_box, (zm, zm)), (zb, zb))
+    pad = Z_TOLERANCE * (1 + np.abs(guess[0]))
+    z_box, ok = picard(rhs, a, b, za_box, (guess[0] - pad, guess[1] + pad), iterations=_PICARD_ITERATIONS)
+    return z_box, zm, ok
+
+
+def mean_value(at_mid, slope, a: np.ndarray, b: np.ndarray):
+    """Mean-value form over [a, b]: the enclosure of the value at m = (a + b)/2 (as computed)
+    plus slope · [-r, r], r ≥ max(m - a, b - m) rounded up."""
+    m = 0.5 * (a + b)
+    r = np.maximum(m - a, b - m) * (1.0 + 1e-15)
+    inc = mul_rows(slope, (-r, r))
+    return widen(at_mid[0] + inc[0], at_mid[1] + inc[1])
+
+
+def intersect(x, y):
+    """The intersection of two enclosures of one quantity (both hold, so does their overlap)."""
+    return np.maximum(x[0], y[0]), np.minimum(x[1], y[1])
 
 
 @dataclass

@@ -17,8 +17,8 @@ import casadi as ca
 import numpy as np
 
 from stt_sym.tubes.base import Tube
-from stt_sym.verify.certify import _PICARD_ITERATIONS, Z_TOLERANCE
-from stt_sym.verify.intervals import IntervalFunction, hull, mul_rows, picard, widen
+from stt_sym.verify.certify import intersect, mean_value, z_enclosures
+from stt_sym.verify.intervals import IntervalFunction
 
 # --- tube kinematics ---------------------------------------------------------------------------
 
@@ -80,7 +80,9 @@ class TubeKinematics:
         return tuple(out)
 
 
+#: Per tube (weakly): {t_end: TubeKinematics}, at most _KIN_PER_TUBE horizons each.
 _KIN_CACHE: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()
+_KIN_PER_TUBE = 4
 
 
 def _flow_functions(tube: Tube) -> tuple[ca.Function, ca.Function]:
@@ -120,7 +122,7 @@ def _cell_enclosures(tube: Tube, a: np.ndarray, b: np.ndarray, depth: int = 0):
 
     The natural interval extension of the CasADi expressions (:mod:`stt_sym.verify.intervals`) with
     t ranging over the cell and, for adaptive tubes, z over a Picard enclosure of the tube ODE's
-    solution from the integrated z(a) (the certifier's construction, :mod:`stt_sym.verify.certify`);
+    solution from the integrated z(a) (the certifier's :func:`stt_sym.verify.certify.z_enclosures`);
     c, r and ṙ are also enclosed in mean-value form (value at the midpoint ± half the cell times
     the derivative's enclosure) and the two are intersected. Cells whose Picard iteration does
     not close are split in ``_SPLIT`` (16), up to 4 levels (a 65536-fold refinement: the adaptive
@@ -128,33 +130,16 @@ def _cell_enclosures(tube: Tube, a: np.ndarray, b: np.ndarray, depth: int = 0):
     whole line.
     """
 
-    n_cells = a.size
     fun, at = _interval_flow(tube)
-    mid = 0.5 * (a + b)
-    ok = np.ones(n_cells, dtype=bool)
-    if tube.nz:
-        rhs = _interval_rhs(tube)
-        times = np.unique(np.concatenate([a, mid, b]))
-        zs = tube.integrate_z(np.concatenate([[0.0], times]) if times[0] > 0 else times).T[:, -times.size :]
-        za, zm, zb = (zs[:, np.searchsorted(times, x)] for x in (a, mid, b))
-        pad_a = Z_TOLERANCE * (1 + np.abs(za))
-        za_box = widen(za - pad_a, za + pad_a)
-        guess = hull(hull(za_box, (zm, zm)), (zb, zb))
-        pad = Z_TOLERANCE * (1 + np.abs(guess[0]))
-        z_box, ok = picard(rhs, a, b, za_box, (guess[0] - pad, guess[1] + pad), iterations=_PICARD_ITERATIONS)
-        z_mid = (zm, zm)
-    else:
-        z_box = z_mid = (np.zeros((0, n_cells)), np.zeros((0, n_cells)))
-    out = list(fun(widen(a, b), z_box))
+    z_box, zm, ok = z_enclosures(tube, _interval_rhs(tube) if tube.nz else None, a, b)
+    out = list(fun((a, b), z_box))  # the cell ends are exact floats: no widening needed
     if len(out) == 5:  # r̈ not enclosed (see _flow_functions)
         out.append((np.full_like(out[1][0], -np.inf), np.full_like(out[1][1], np.inf)))
     if not tube.nz:  # mean-value form at the exact midpoint (z is exact there only without ODE)
-        at_mid = at(widen(mid, mid), z_mid)  # (c, r, ṙ)
-        half = (-0.5 * (b - a), 0.5 * (b - a))
+        mid = 0.5 * (a + b)
+        at_mid = at((mid, mid), (zm, zm))  # (c, r, ṙ)
         for j, dj, k in ((0, 2, 0), (1, 3, 1), (3, 5, 2)):  # c via ċ, r via ṙ, ṙ via r̈
-            inc = mul_rows(out[dj], half)
-            mv = widen(at_mid[k][0] + inc[0], at_mid[k][1] + inc[1], 2)
-            out[j] = (np.maximum(out[j][0], mv[0]), np.minimum(out[j][1], mv[1]))
+            out[j] = intersect(out[j], mean_value(at_mid[k], out[dj], a, b))
     bad = np.flatnonzero(~ok)
     if bad.size:
         if depth >= _SPLIT_LEVELS:
@@ -194,7 +179,7 @@ def _interval_flow(tube: Tube):
 
 
 def kinematics(tube: Tube, t_end: float | None = None) -> TubeKinematics:
-    """Proven per-cell bounds of the tube's centre, half-width and speeds (cached per tube).
+    """Proven per-cell bounds of the tube's centre, half-width and speeds (cached per tube and t_end).
 
     The grid spacing τ is an eighth of the tube's shortest time scale (v, δt), at most 0.02 s:
     small cells keep the interval enclosures (:func:`_cell_enclosures`) tight. Every bound holds
@@ -202,9 +187,11 @@ def kinematics(tube: Tube, t_end: float | None = None) -> TubeKinematics:
     """
     spec = tube.plan.spec
     t_end = float(t_end if t_end is not None else spec.simulation.horizon * spec.t_c)
-    cached = _KIN_CACHE.get(tube)
-    if cached is not None and cached.t[-1] >= t_end:
-        return cached
+    # Per (tube, t_end): the grid's cells depend on t_end, so a grid built for a longer horizon
+    # would give other (equally sound) bounds, and results would depend on the call order.
+    per_tube = _KIN_CACHE.setdefault(tube, {})
+    if t_end in per_tube:
+        return per_tube[t_end]
     c0 = time.perf_counter()
     o = spec.tube
     scale = float(getattr(tube, "time_scale", min(o.v, o.delta_t)))
@@ -231,5 +218,7 @@ def kinematics(tube: Tube, t_end: float | None = None) -> TubeKinematics:
     kin = TubeKinematics(
         ts, c_min, c_max, r_min, r_max, mag(cd), mag(rd), mag(cdd), cd_lo, cd_hi, e0, time.perf_counter() - c0
     )
-    _KIN_CACHE[tube] = kin
+    per_tube[t_end] = kin
+    while len(per_tube) > _KIN_PER_TUBE:
+        per_tube.pop(next(iter(per_tube)))  # the oldest horizon
     return kin
