@@ -262,3 +262,41 @@ def test_trackable_by_a_10_hz_sampled_loop(paper_spec, case_tube):
     # of this slow tube is e ≈ 0.14 of r = 0.225 m; 0.5 leaves over 3× that for the hold overshoot.
     res = simulate(paper_spec, STTController(case_tube, kappa=0.1), sampled=True, dt=0.1)
     assert res.satisfied and res.metrics.max_abs_e < 0.5
+
+
+def test_qp_patterns_are_cached_by_their_integers_and_bounded():
+    from stt_sym.tubes import optimal
+
+    optimal._STRUCTURES.clear()
+    a = optimal._structure(2, 6, 3, 5.0)
+    for h in np.linspace(0.5, 9.5, 30):  # the segment length only scales the Hessian
+        optimal._structure(2, 6, 3, float(h))
+    assert len(optimal._STRUCTURES) == 1
+    b = optimal._structure(2, 6, 3, 2.5)
+    assert b.solver is a.solver and np.array_equal(b.H_effort, 2.0 * a.H_effort)
+    for K in range(3, 3 + optimal._STRUCTURES_SIZE + 4):
+        optimal._structure(2, K, 1, 1.0)
+    assert len(optimal._STRUCTURES) == optimal._STRUCTURES_SIZE
+
+
+def test_the_result_cache_tells_systems_and_rules_apart():
+    import casadi as ca
+
+    from stt_sym.synthesis import routes
+    from stt_sym.task.systems import ControlAffineSystem, constant_bounds
+
+    spec = load_spec(builtin_spec_path("skewed_integrator"))
+    n = spec.n
+    mine = ControlAffineSystem(
+        "slow-integrator", n, lambda x: 0.1 * ca.sin(x), lambda x: 0.8 * ca.DM.eye(n),
+        (-np.inf,) * n, (np.inf,) * n, "user model", constant_bounds(n, (0.8, 0.8), 0.0, 0.1),
+    )  # fmt: skip
+    builtin = optimal_tube(plan_for(spec))
+    custom = optimal_tube(plan_for(spec, system=mine))
+    for tube, system in ((builtin, builtin.plan.system), (custom, mine)):
+        assert tube.plan.system is system
+        # The certificate is the one made for this system (its region), not a cached other one.
+        assert repr(system.name) in tube.certificate.condition("model").description
+    keys = {(k[1], k[2]) for k in routes._OPTIMAL._d}
+    assert {("safe", builtin.plan.system), ("safe", mine)} <= keys
+    assert optimal_tube(plan_for(spec, system=mine)).certificate is custom.certificate  # a hit

@@ -347,3 +347,19 @@ def test_the_certificate_does_not_depend_on_an_earlier_longer_horizon(safe_plan,
     long = kinematics(tube, 300.007)  # 24081 cells of 12.4998 ms instead of 7120 of 12.5 ms
     assert numbers(certify_sampled(tube, omni, 0.1, 1.0, law)) == numbers(fresh)
     assert kinematics(tube).tau != long.tau and kinematics(tube, 300.007) is long
+
+
+def test_held_steps_are_cached_by_value_and_bounded(paper_spec, closed, omni):
+    from stt_sym.sim import held
+
+    law = Law("feedforward", 10.0)
+    held._STEP_CACHE.clear()
+    for _ in range(3):  # equal disturbances, new objects (and new bound methods) every time
+        w = disturbance_for(DisturbanceSettings("random", 1.0, 0.2, 4), 3)
+        simulate_held(paper_spec, closed, law, omni, 0.1, w_max=1.0, disturbance=w, t_end=0.5)
+    assert len(held._STEP_CACHE) == 1
+    other = disturbance_for(DisturbanceSettings("random", 1.0, 0.2, 5), 3)  # another seed: its own step
+    assert held._held_step(omni, 8, other) is not held._held_step(omni, 8, w)
+    for k in range(held._STEP_CACHE_SIZE + 5):
+        held._held_step(omni, 1 + k)
+    assert len(held._STEP_CACHE) == held._STEP_CACHE_SIZE

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import itertools
+from collections import OrderedDict
 from dataclasses import dataclass
 
 import casadi as ca
@@ -10,6 +11,7 @@ import numpy as np
 
 from stt_sym.control.law import Law, STTController
 from stt_sym.sim.metrics import evaluate
+from stt_sym.task.disturbances import Disturbance
 from stt_sym.task.systems import ControlAffineSystem, rk4_states
 from stt_sym.tubes.base import Tube
 
@@ -27,25 +29,41 @@ class HeldRun:
     finite: bool
 
 
-_STEP_CACHE: dict = {}
+#: Compiled held steps by value: (system, substeps, the disturbance's numbers), least recently used
+#: dropped beyond _STEP_CACHE_SIZE.
+_STEP_CACHE: OrderedDict = OrderedDict()
+_STEP_CACHE_SIZE = 32
 
 
-def _held_step(system: ControlAffineSystem, substeps: int, w_fun=None):
-    """F(t, x, u, w, h) -> (n, substeps) states after each RK4 substep, u and w held (w_fun: w(t))."""
+def _disturbance_key(disturbance: Disturbance | None):
+    if disturbance is None:
+        return None
+    d = disturbance
+    arrays = (np.asarray(d.amplitudes, float), np.asarray(d.omegas, float), np.asarray(d.phases, float))
+    return (d.kind, float(d.bound), *((a.shape, a.tobytes()) for a in arrays))
 
-    key = (id(system), substeps, id(w_fun))
+
+def _held_step(system: ControlAffineSystem, substeps: int, disturbance: Disturbance | None = None):
+    """F(t, x, u, w, h) -> (n, substeps) states after each RK4 substep, u and w held.
+
+    With ``disturbance`` the plant sees its w(t) within the tick instead of the held w.
+    """
+    key = (system, int(substeps), _disturbance_key(disturbance))
     if key in _STEP_CACHE:
-        return _STEP_CACHE[key][1]
+        _STEP_CACHE.move_to_end(key)
+        return _STEP_CACHE[key]
     n = system.n
     t, h = ca.SX.sym("t"), ca.SX.sym("h")
     x, u, w = ca.SX.sym("x", n), ca.SX.sym("u", n), ca.SX.sym("w", n)
 
     def rhs(tt, xx):
-        return system.xdot(xx, u, w if w_fun is None else w_fun(tt))
+        return system.xdot(xx, u, w if disturbance is None else disturbance.expr(tt))
 
     states = rk4_states(rhs, t, x, h, substeps)
     f = ca.Function("held_step", [t, x, u, w, h], [ca.horzcat(*states)])
-    _STEP_CACHE[key] = (system, f, w_fun)  # keep the objects alive so their ids stay unique
+    _STEP_CACHE[key] = f
+    while len(_STEP_CACHE) > _STEP_CACHE_SIZE:
+        _STEP_CACHE.popitem(last=False)
     return f
 
 
@@ -73,7 +91,7 @@ def simulate_held(
     n_ticks = max(1, round(t_end / period))
     ctrl = STTController(tube, kappa=law.kappa, e_max=law.e_max, law=law.shape)
     smooth_w = disturbance if (disturbance is not None and not isinstance(disturbance, str)) else None
-    step = _held_step(system, substeps, smooth_w.expr if smooth_w is not None else None)
+    step = _held_step(system, substeps, smooth_w)
     ts_fine = np.arange(n_ticks * substeps + 1) * (period / substeps)
     zs = tube.integrate_z(ts_fine) if tube.nz else np.zeros((ts_fine.size, 0))
     lo, up = (np.asarray(a.full()).T for a in tube.bounds.map(ts_fine.size)(ts_fine[None, :], zs.T))

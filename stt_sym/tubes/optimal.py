@@ -42,6 +42,7 @@ Synthesis (see docs/design.md, "minimum-effort tube"):
 from __future__ import annotations
 
 import itertools
+from collections import OrderedDict
 from collections.abc import Callable
 from dataclasses import dataclass, field
 
@@ -220,8 +221,9 @@ def _sparse_dm(M) -> ca.DM:
 
 @dataclass(frozen=True)
 class _Structure:
-    """The QP's matrices that depend only on (n, K, m): Hessian, start and speed rows, and the
-    sparsity of the obstacle rows (one row per (segment, obstacle, control point), n entries)."""
+    """The QP's matrices: Hessian (the only part that depends on the segment length h), start and
+    speed rows, and the sparsity of the obstacle rows (one row per (segment, obstacle, control
+    point), n entries)."""
 
     H: ca.DM
     H_effort: np.ndarray
@@ -232,13 +234,26 @@ class _Structure:
     a_sparsity: ca.Sparsity
 
 
-def _structure(n: int, K: int, m: int, h: float) -> _Structure:
-    """Build (once per n, K, m, h) the QP of the module docstring in matrix form.
+@dataclass(frozen=True)
+class _Pattern:
+    """What depends only on the integers (n, K, m): the Hessian's parts before scaling by h, the
+    constraint rows, their sparsity and the QP solver built on it."""
 
-    Variables x = (Q_0, …, Q_K) row by row (x[p n + d] = Q_{p,d}); Q_{K+1} = Q_{K+2} = Q_K.
-    """
-    key = (n, K, m, h)
+    H1: np.ndarray  # kron(Σ Cᵀ G1 C, I): ∫‖ċ‖² = xᵀ H1 x / h
+    H2: np.ndarray  # kron(Σ Cᵀ G2 C, I): the smoothing term, xᵀ H2 x / h³
+    h_sparsity: ca.Sparsity
+    fixed_rows: sp.csr_matrix
+    obs_rows: np.ndarray
+    obs_cols: np.ndarray
+    solver: ca.Function
+    a_sparsity: ca.Sparsity
+
+
+def _pattern(n: int, K: int, m: int) -> _Pattern:
+    """Build (once per n, K, m; bounded cache) the parts of the QP that do not depend on h."""
+    key = (int(n), int(K), int(m))
     if key in _STRUCTURES:
+        _STRUCTURES.move_to_end(key)
         return _STRUCTURES[key]
     sel = np.zeros((K + 3, K + 1))
     sel[np.arange(K + 3), np.minimum(np.arange(K + 3), K)] = 1.0
@@ -248,10 +263,8 @@ def _structure(n: int, K: int, m: int, h: float) -> _Structure:
         C = _M @ sel[i : i + 4]  # monomial coefficients of segment i from the free points
         H1 += C.T @ _G1 @ C
         H2 += C.T @ _G2 @ C
-    lam = _SMOOTH_WEIGHT * h**2
     eye = np.eye(n)
-    H_effort = np.kron(H1 / h, eye)  # ∫‖ċ‖² = xᵀ H_effort x
-    H = sp.csc_matrix(2.0 * (H_effort + np.kron(lam * H2 / h**3, eye)))
+    H1, H2 = np.kron(H1, eye), np.kron(H2, eye)
     start = np.zeros((1, K + 1))
     start[0, :3] = np.array([1.0, 4.0, 1.0]) / 6.0  # c(0) = (Q_0 + 4 Q_1 + Q_2) / 6
     D = np.zeros((K, K + 1))
@@ -277,15 +290,33 @@ def _structure(n: int, K: int, m: int, h: float) -> _Structure:
         ]
     )
     a_sp = _sparse_dm(pattern).sparsity()
-    H_dm = _sparse_dm(H)
+    h_sp = _sparse_dm(((H1 != 0) | (H2 != 0)).astype(float)).sparsity()
     opts = {"error_on_fail": False, "highs": {"output_flag": False, "log_to_console": False}}
-    solver = ca.conic(f"optimal_tube_qp_{n}_{K}_{m}", "highs", {"h": H_dm.sparsity(), "a": a_sp}, opts)
-    out = _Structure(H_dm, H_effort, fixed, rows, cols, solver, a_sp)
+    solver = ca.conic(f"optimal_tube_qp_{n}_{K}_{m}", "highs", {"h": h_sp, "a": a_sp}, opts)
+    out = _Pattern(H1, H2, h_sp, fixed, rows, cols, solver, a_sp)
     _STRUCTURES[key] = out
+    while len(_STRUCTURES) > _STRUCTURES_SIZE:
+        _STRUCTURES.popitem(last=False)
     return out
 
 
-_STRUCTURES: dict = {}
+def _structure(n: int, K: int, m: int, h: float) -> _Structure:
+    """The QP of the module docstring in matrix form, for segments of length h.
+
+    Variables x = (Q_0, …, Q_K) row by row (x[p n + d] = Q_{p,d}); Q_{K+1} = Q_{K+2} = Q_K.
+    """
+    pat = _pattern(n, K, m)
+    lam = _SMOOTH_WEIGHT * h**2
+    H_effort = pat.H1 / h  # ∫‖ċ‖² = xᵀ H_effort x
+    H = 2.0 * (H_effort + lam * pat.H2 / h**3)
+    rows, cols = pat.h_sparsity.get_triplet()
+    H_dm = ca.DM(pat.h_sparsity, H[np.array(rows), np.array(cols)])
+    return _Structure(H_dm, H_effort, pat.fixed_rows, pat.obs_rows, pat.obs_cols, pat.solver, pat.a_sparsity)
+
+
+#: QP patterns by (n, K, m), least recently used dropped beyond _STRUCTURES_SIZE.
+_STRUCTURES: OrderedDict = OrderedDict()
+_STRUCTURES_SIZE = 32
 
 
 @dataclass(frozen=True)
