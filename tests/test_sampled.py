@@ -123,11 +123,11 @@ def test_a_tube_of_varying_width_is_certified_soundly(paper_spec, safe_plan, omn
     tube = _BreathingTube(safe_plan)
     kin = kinematics(tube)
     assert kin.rdot.max() > 0.01  # the width really moves
+    # Measured: the designed feed-forward law certifies all three (margins 0.019, 7e-4 and 2e-5:
+    # at 10 Hz with w̄ = 1 the breathing tube is just inside what the certificate can prove).
     for h, w in ((0.02, 0.5), (0.05, 1.0), (0.1, 1.0)):
         law, cert = design_law(tube, omni, h, w)
-        assert cert.certified or h > 0.02, cert.reason  # 50 Hz certifies; slower ticks may not
-        if not cert.certified:
-            continue
+        assert cert.status == "certified" and law.shape == "feedforward", (h, w, cert.reason)
         for d in ("outward", "greedy"):
             run = simulate_held(paper_spec, tube, law, omni, h, w_max=w, disturbance=d)
             assert run.satisfied and np.all(run.max_abs_e <= np.array(cert.e_bar) + RK4_TOL), (h, w, d)
@@ -155,15 +155,21 @@ def test_ten_hertz_with_one_metre_per_second(paper_spec, closed, omni):
 
 def test_property_certified_runs_stay_within_the_level():
     """Random tasks, tubes, h ∈ [0.001, 0.2], w̄: certified ⇒ every run within ē and the task met."""
-    certified = 0
+    # Measured for seed 5: cases 1 (integrator, closed-form, h = 19 ms, w̄ = 0) and 3 (omni,
+    # closed-form, h = 5.4 ms, w̄ = 1.2) certify with the paper's law; the other six (circumvent
+    # tubes, or a skewed-integrator closed-form tube at 29 ms) are refused because the held step of
+    # the feed-forward law overshoots (condition B). Both verdicts are checked, not skipped.
+    expected = ["not certified", "certified"] * 2 + ["not certified"] * 4
+    statuses = []
     for k, (spec, tube, system, law, h, w, cert) in enumerate(property_cases(8, seed=5)):
-        if not cert.certified:
+        statuses.append(cert.status)
+        if cert.status != "certified":
+            assert "condition B" in cert.reason and all(np.isnan(cert.e_bar)), (k, cert.reason)
             continue
-        certified += 1
         for label, run in run_property(spec, tube, system, law, h, w, k):
             assert run.satisfied, (label, h, w)
             assert np.all(run.max_abs_e <= np.array(cert.e_bar) + RK4_TOL), (label, h, w)
-    assert certified >= 1  # the seed gives certified cases: the loop above is not empty
+    assert statuses == expected
 
 
 def test_largest_period_and_disturbance_are_limits(closed, omni):
@@ -205,8 +211,9 @@ def test_a_users_system_is_planned_certified_simulated_and_exported(tmp_path):
     system = _user_system(3)
     syn = synthesize(spec, system=system, period=0.05, w_max=0.5)
     assert syn.system is system and syn.sampled.certified
-    # κ of the bounded variants is designed from the stated gain 0.8: κ h g = 1 dead-beat.
-    assert syn.controller.law == "paper" or np.isclose(syn.controller.kappa * 0.05 * 0.8, 1.0, rtol=0.5)
+    # The feed-forward law is chosen here, its κ designed from the stated gain 0.8: κ h g = 1 (dead-beat).
+    assert syn.controller.law == "feedforward"
+    assert np.isclose(syn.controller.kappa * 0.05 * 0.8, 1.0, rtol=1e-9)
     res = simulate(spec, syn.controller, system=system, sampled=True, dt=0.05)
     assert res.satisfied
     step = codegen.export_functions(syn)["sttgen_plant_step"]
@@ -245,9 +252,12 @@ def test_declared_bounds_in_the_task_replace_the_models(tmp_path, closed):
     assert np.allclose(mb.g_diag_lo, 0.8) and np.allclose(mb.g_off, 0.6 * (1 - np.eye(3)))
     syn = synthesize(spec, kind="closed-form", check=False, fit=False)
     assert syn.period == 0.05 and syn.controller.law == "feedforward"
-    # Weaker stated bounds (|g_12| ≤ 0.6 everywhere instead of sin of the heading tube) cost level.
+    # Weaker stated bounds (|g_12| ≤ 0.6 everywhere instead of sin of the heading tube) cost the
+    # certificate: with the model's own bounds the same law and period certify (ē = 0.112); with
+    # the declared ones the held step overshoots (condition B).
     builtin = certify_sampled(closed, make_system("omni", 3), 0.05, 0.0, syn.controller.law_spec)
-    assert syn.sampled.status != "certified" or max(syn.sampled.e_bar) > max(builtin.e_bar)
+    assert builtin.status == "certified" and max(builtin.e_bar) < 0.2
+    assert syn.sampled.status == "not certified" and "condition B" in syn.sampled.reason
 
 
 def test_python_tick_rejects_bad_steps(closed):
