@@ -222,7 +222,9 @@ class MPCSettings:
         Impose the obstacle rows at the interior RK4 states too.
     solver : {"fatrop", "ipopt"}
     jit : bool
-        JIT-compile the NLP functions (cached on disk).
+        JIT-compile the NLP functions (cached on disk). Default: True, unless the environment
+        variable ``STT_SYM_MPC_JIT`` is ``0`` (the test suite sets it: on a machine without the
+        cache each NLP takes 10–30 s to compile, far more than the interpreted solves cost).
     warm_start : bool
         Start each solve from the previous plan (False: from the cold guess every time).
     reference : {"tube", "target"}
@@ -263,7 +265,7 @@ class MPCSettings:
     rk4_substeps: int = 2
     interior_checks: bool = True
     solver: str = "fatrop"
-    jit: bool = True
+    jit: bool = field(default_factory=lambda: os.environ.get("STT_SYM_MPC_JIT", "1") != "0")
     warm_start: bool = True
     reference: str = "tube"
     arrival: float = 0.75

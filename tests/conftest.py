@@ -2,9 +2,15 @@
 
 from __future__ import annotations
 
+import os
+
 import pytest
 
 from stt_sym import builtin_spec_path, load_spec, plan_for
+
+# MPC solves interpreted in the tests (workers inherit it): a JIT compile costs 10–30 s per NLP on a
+# machine without the solver cache, more than it saves here; tests/test_mpc.py compiles one itself.
+os.environ.setdefault("STT_SYM_MPC_JIT", "0")
 
 
 @pytest.fixture(scope="session")

@@ -293,7 +293,7 @@ def test_re_solves_at_the_solve_period_and_tracks_in_between(paper_spec):
 def test_jit_solver_is_cached_and_equal(tmp_path, monkeypatch):
     monkeypatch.setenv("STT_SYM_CACHE", str(tmp_path))
     spec = _integrator_spec()
-    st = MPCSettings(intervals=3, horizon=3.0, rk4_substeps=1, reference="target", guess="line")
+    st = MPCSettings(intervals=3, horizon=3.0, rk4_substeps=1, reference="target", guess="line", jit=True)
     a = MPCController(spec, st)
     b = MPCController(spec, st)
     plain = MPCController(spec, dataclasses.replace(st, jit=False))
