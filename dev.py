@@ -52,7 +52,11 @@ def main(argv: list[str]) -> int:
             rc = subprocess.run([str(PY), "-m", "ruff", *lint, *code], cwd=ROOT, env=env).returncode
             if rc != 0:
                 return rc
-        return subprocess.run([str(PY), "-m", "pytest", *rest], cwd=ROOT, env=env).returncode
+        # One worker per core, whole test files per worker (their module fixtures are built once);
+        # `-n 0` (or any -n / -p no:xdist given) runs it in this process instead.
+        chosen = any(a == "-n" or a.startswith(("-n", "--numprocesses")) or a == "no:xdist" for a in rest)
+        par = [] if chosen else ["-n", "auto", "--dist", "loadfile"]
+        return subprocess.run([str(PY), "-m", "pytest", *par, *rest], cwd=ROOT, env=env).returncode
     cmd = ["demo", *rest] if job == "demo" else rest
     return subprocess.run([str(BIN / "stt-sym"), *cmd], cwd=ROOT, env=env).returncode
 

@@ -13,6 +13,16 @@ from stt_sym import builtin_spec_path, load_spec, plan_for
 os.environ.setdefault("STT_SYM_MPC_JIT", "0")
 
 
+#: Files that take longest, run first: with one worker per core (``dev.py test``) each starts on one
+#: of them and the shorter files fill in around them.
+LONGEST_FIRST = ("test_paper.py", "test_cli.py", "test_runner.py", "test_sampled.py", "test_cbf_qp.py")
+
+
+def pytest_collection_modifyitems(config, items):
+    rank = {name: k for k, name in enumerate(LONGEST_FIRST)}
+    items.sort(key=lambda item: rank.get(item.path.name, len(rank)))  # stable: file order kept otherwise
+
+
 @pytest.fixture(scope="session")
 def paper_spec():
     return load_spec(builtin_spec_path("paper_case"))

@@ -119,9 +119,9 @@ def test_effort_is_divided_by_the_per_x0_lower_bound(small_spec, monkeypatch):
 
 
 @pytest.mark.slow
-def test_dask_local_cluster_gives_identical_results(paper_spec):
+def test_dask_local_cluster_gives_identical_results(small_spec):
     distributed = pytest.importorskip("distributed")
-    tasks = st.make_tasks(paper_spec, ["stt-closed-form", "stt-circumvent"], 2, bound=1.0, period=0.1)
+    tasks = st.make_tasks(small_spec, ["stt-closed-form", "stt-circumvent"], 2, bound=0.3, period=0.1)
     local = st.run_study(tasks, workers=2)
     with distributed.LocalCluster(
         n_workers=2, threads_per_worker=1, processes=True, host="127.0.0.1", dashboard_address=None
