@@ -270,11 +270,11 @@ def test_compare_bad_input_exits_2_and_writes_nothing(tmp_path, capsys, extra, n
 
 
 @pytest.mark.parametrize("period", [0.1, 0.02])  # 10 tube steps per tick; 2 (the fused tick)
-def test_lock_step_batch_gives_the_same_numbers_as_the_one_loop(paper_spec, period):
+def test_lock_step_batch_gives_the_same_numbers_as_the_one_loop(small_spec, period):
     from stt_sym.sim.batch import simulate_stt_batch
     from stt_sym.sim.simulate import simulate
 
-    tasks = st.make_tasks(paper_spec, ["stt-smooth"], 2, bound=1.0, period=period, u_max=2.0)
+    tasks = st.make_tasks(small_spec, ["stt-smooth"], 2, bound=0.3, period=period, u_max=2.0)
     specs = [st.task_spec(t) for t in tasks]
     batch = simulate_stt_batch(
         specs, [make_method("stt-smooth", s, period=period, u_max=2.0) for s in specs], dt=period
