@@ -34,6 +34,14 @@ def case_tube(safe_plan):
     return optimal_tube(safe_plan)
 
 
+@pytest.fixture(scope="module")
+def case_run(case_tube, paper_spec):
+    """The nominal closed loop on the minimum-effort tube (its proof between samples is the costly
+    part), shared by the tests that need it."""
+    ctrl = STTController(case_tube, kappa=paper_spec.controller.kappa, e_max=paper_spec.controller.e_max)
+    return simulate(paper_spec, ctrl)
+
+
 def _centre_path_effort(spec: Spec) -> float:
     """ℓ²/t_c of the shortest centre path, recomputed here from the inflated boxes directly.
 
@@ -61,7 +69,7 @@ def test_certified_on_every_builtin_task(name):
     assert certify(tube).certified
 
 
-def test_case_study_effort_is_within_the_stated_ratio_of_the_lower_bound(case_tube, paper_spec):
+def test_case_study_effort_is_within_the_stated_ratio_of_the_lower_bound(case_tube, case_run, paper_spec):
     bound = effort_lower_bound(paper_spec)
     centre = case_tube.centre.effort
     floor = _centre_path_effort(paper_spec)
@@ -69,8 +77,7 @@ def test_case_study_effort_is_within_the_stated_ratio_of_the_lower_bound(case_tu
     assert bound.effort <= floor <= centre
     # The stated goal: nominal effort ≤ 1.3 L*²/t_c on the case study.
     assert centre / bound.effort <= 1.3
-    ctrl = STTController(case_tube, kappa=paper_spec.controller.kappa, e_max=paper_spec.controller.e_max)
-    res = simulate(paper_spec, ctrl)
+    res = case_run
     assert res.satisfied
     # The closed loop tracks the centre with gain 4κ/r² (≈ 79 s⁻¹ here): its effort is the
     # centre's up to the lag transients, well within 1 %.
@@ -78,12 +85,18 @@ def test_case_study_effort_is_within_the_stated_ratio_of_the_lower_bound(case_tu
     assert res.metrics.effort_l2 / bound.effort <= 1.3
 
 
-def test_lower_bound_is_below_every_method_nominal_effort(paper_spec, safe_plan, case_tube):
+def test_lower_bound_is_below_every_method_nominal_effort(paper_spec, safe_plan, case_tube, case_run):
     bound = effort_lower_bound(paper_spec)
     assert bound.valid
-    for kind, mode in (("closed-form", None), ("circumvent", None), ("optimal", None)):
-        syn = synthesize(paper_spec, kind=kind, mode=mode, plan=safe_plan, check=False)
-        res = simulate(paper_spec, syn.controller)
+    optimal = synthesize(paper_spec, kind="optimal", plan=safe_plan, check=False).controller
+    # The synthesised controller is the one of case_run: the same tube (cached), κ and ē.
+    assert optimal.tube.centre is case_tube.centre
+    assert (optimal.kappa, optimal.e_max) == (paper_spec.controller.kappa, paper_spec.controller.e_max)
+    runs = {"optimal": case_run}
+    for kind in ("closed-form", "circumvent"):
+        syn = synthesize(paper_spec, kind=kind, plan=safe_plan, check=False)
+        runs[kind] = simulate(paper_spec, syn.controller)
+    for kind, res in runs.items():
         assert res.satisfied, kind
         assert bound.effort <= res.metrics.effort_l2, kind
 
