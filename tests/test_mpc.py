@@ -302,7 +302,7 @@ def test_jit_solver_is_cached_and_equal(tmp_path, monkeypatch):
 
     monkeypatch.setattr(os, "chdir", no_chdir)
     spec = _integrator_spec()
-    st = MPCSettings(intervals=3, horizon=3.0, rk4_substeps=1, reference="target", guess="line")
+    st = MPCSettings(intervals=3, horizon=3.0, rk4_substeps=1, reference="target", guess="line", jit=True)
     a = MPCController(spec, st)
     b = MPCController(spec, st)
     plain = MPCController(spec, dataclasses.replace(st, jit=False))

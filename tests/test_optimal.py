@@ -34,6 +34,14 @@ def case_tube(safe_plan):
     return optimal_tube(safe_plan)
 
 
+@pytest.fixture(scope="module")
+def case_run(case_tube, paper_spec):
+    """The nominal closed loop on the minimum-effort tube (its proof between samples is the costly
+    part), shared by the tests that need it."""
+    ctrl = STTController(case_tube, kappa=paper_spec.controller.kappa, e_max=paper_spec.controller.e_max)
+    return simulate(paper_spec, ctrl)
+
+
 def _centre_path_effort(spec: Spec) -> float:
     """ℓ²/t_c of the shortest centre path, recomputed here from the inflated boxes directly.
 
@@ -61,7 +69,7 @@ def test_certified_on_every_builtin_task(name):
     assert certify(tube).certified
 
 
-def test_case_study_effort_is_within_the_stated_ratio_of_the_lower_bound(case_tube, paper_spec):
+def test_case_study_effort_is_within_the_stated_ratio_of_the_lower_bound(case_tube, case_run, paper_spec):
     bound = effort_lower_bound(paper_spec)
     centre = case_tube.centre.effort
     floor = _centre_path_effort(paper_spec)
@@ -69,8 +77,7 @@ def test_case_study_effort_is_within_the_stated_ratio_of_the_lower_bound(case_tu
     assert bound.effort <= floor <= centre
     # The stated goal: nominal effort ≤ 1.3 L*²/t_c on the case study.
     assert centre / bound.effort <= 1.3
-    ctrl = STTController(case_tube, kappa=paper_spec.controller.kappa, e_max=paper_spec.controller.e_max)
-    res = simulate(paper_spec, ctrl)
+    res = case_run
     assert res.satisfied
     # The closed loop tracks the centre with gain 4κ/r² (≈ 79 s⁻¹ here): its effort is the
     # centre's up to the lag transients, well within 1 %.
@@ -78,12 +85,18 @@ def test_case_study_effort_is_within_the_stated_ratio_of_the_lower_bound(case_tu
     assert res.metrics.effort_l2 / bound.effort <= 1.3
 
 
-def test_lower_bound_is_below_every_method_nominal_effort(paper_spec, safe_plan, case_tube):
+def test_lower_bound_is_below_every_method_nominal_effort(paper_spec, safe_plan, case_tube, case_run):
     bound = effort_lower_bound(paper_spec)
     assert bound.valid
-    for kind, mode in (("closed-form", None), ("circumvent", None), ("optimal", None)):
-        syn = synthesize(paper_spec, kind=kind, mode=mode, plan=safe_plan, check=False)
-        res = simulate(paper_spec, syn.controller)
+    optimal = synthesize(paper_spec, kind="optimal", plan=safe_plan, check=False).controller
+    # The synthesised controller is the one of case_run: the same tube (cached), κ and ē.
+    assert optimal.tube.centre is case_tube.centre
+    assert (optimal.kappa, optimal.e_max) == (paper_spec.controller.kappa, paper_spec.controller.e_max)
+    runs = {"optimal": case_run}
+    for kind in ("closed-form", "circumvent"):
+        syn = synthesize(paper_spec, kind=kind, plan=safe_plan, check=False)
+        runs[kind] = simulate(paper_spec, syn.controller)
+    for kind, res in runs.items():
         assert res.satisfied, kind
         assert bound.effort <= res.metrics.effort_l2, kind
 
@@ -262,3 +275,41 @@ def test_trackable_by_a_10_hz_sampled_loop(paper_spec, case_tube):
     # of this slow tube is e ≈ 0.14 of r = 0.225 m; 0.5 leaves over 3× that for the hold overshoot.
     res = simulate(paper_spec, STTController(case_tube, kappa=0.1), sampled=True, dt=0.1)
     assert res.satisfied and res.metrics.max_abs_e < 0.5
+
+
+def test_qp_patterns_are_cached_by_their_integers_and_bounded():
+    from stt_sym.tubes import optimal
+
+    optimal._STRUCTURES.clear()
+    a = optimal._structure(2, 6, 3, 5.0)
+    for h in np.linspace(0.5, 9.5, 30):  # the segment length only scales the Hessian
+        optimal._structure(2, 6, 3, float(h))
+    assert len(optimal._STRUCTURES) == 1
+    b = optimal._structure(2, 6, 3, 2.5)
+    assert b.solver is a.solver and np.array_equal(b.H_effort, 2.0 * a.H_effort)
+    for K in range(3, 3 + optimal._STRUCTURES_SIZE + 4):
+        optimal._structure(2, K, 1, 1.0)
+    assert len(optimal._STRUCTURES) == optimal._STRUCTURES_SIZE
+
+
+def test_the_result_cache_tells_systems_and_rules_apart():
+    import casadi as ca
+
+    from stt_sym.synthesis import routes
+    from stt_sym.task.systems import ControlAffineSystem, constant_bounds
+
+    spec = load_spec(builtin_spec_path("skewed_integrator"))
+    n = spec.n
+    mine = ControlAffineSystem(
+        "slow-integrator", n, lambda x: 0.1 * ca.sin(x), lambda x: 0.8 * ca.DM.eye(n),
+        (-np.inf,) * n, (np.inf,) * n, "user model", constant_bounds(n, (0.8, 0.8), 0.0, 0.1),
+    )  # fmt: skip
+    builtin = optimal_tube(plan_for(spec))
+    custom = optimal_tube(plan_for(spec, system=mine))
+    for tube, system in ((builtin, builtin.plan.system), (custom, mine)):
+        assert tube.plan.system is system
+        # The certificate is the one made for this system (its region), not a cached other one.
+        assert repr(system.name) in tube.certificate.condition("model").description
+    keys = {(k[1], k[2]) for k in routes._OPTIMAL._d}
+    assert {("safe", builtin.plan.system), ("safe", mine)} <= keys
+    assert optimal_tube(plan_for(spec, system=mine)).certificate is custom.certificate  # a hit
