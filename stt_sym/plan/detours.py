@@ -410,8 +410,8 @@ def grid_proves_clearance(plan: Plan) -> bool:
         if not (np.all(lower[:, i] >= box.lo_array) and np.all(upper[:, i] <= box.hi_array)):
             return False
     tol = 1e-9 * (1.0 + float(np.abs(upper).max()))
-    for u in spec.unsafe:
-        ulo, uhi = np.array(u.lo, dtype=float)[:, None], np.array(u.hi, dtype=float)[:, None]
+    for box_lo, box_hi in spec.obstacle_boxes:  # each obstacle's box over the run (sound)
+        ulo, uhi = np.asarray(box_lo, dtype=float)[:, None], np.asarray(box_hi, dtype=float)[:, None]
         with np.errstate(invalid="ignore"):
             sep = np.maximum(ulo - upper, lower - uhi)  # (n, N): > 0 where dimension i separates
         if not np.all(_lower_bound_between(sep, speed, h).max(axis=0) > tol):
