@@ -45,27 +45,45 @@ def solve_on_grid(dae: dict, t0: float, grid, x0, opts: dict, name: str = "ode")
     if "max_step_size" in opts:
         opts["max_step_size"] = opts["max_step_size"] / span
     taus = (grid - t0) / span
-    keep = np.zeros(taus.size, dtype=bool)
-    last = 0.0
-    for k, s in enumerate(taus):
-        if k == taus.size - 1 or (s - last >= MIN_GAP and taus[-1] - s >= MIN_GAP):
-            keep[k] = True
-            last = s
+    keep = _spaced(taus)
     integ = ca.integrator(name, "cvodes", scaled, 0.0, taus[keep].tolist(), opts)
     solved = np.asarray(integ(x0=x0)["xf"].full()).T
     out = np.empty((taus.size, solved.shape[1]))
     out[keep] = solved
     if not keep.all():
+        # Each near-duplicate time from the last kept output before it (x0 at t0 if none), in one
+        # mapped evaluation of the right-hand side.
         f = ca.Function("f", [t, x], [ode])
-        prev_t, prev_x = t0, np.asarray(x0, dtype=float).ravel()
-        j = 0
-        for k in range(taus.size):
-            if keep[k]:
-                prev_t, prev_x = float(grid[k]), solved[j]
-                j += 1
-            else:
-                out[k] = prev_x + (float(grid[k]) - prev_t) * np.asarray(f(prev_t, prev_x)).ravel()
+        last = np.maximum.accumulate(np.where(keep, np.arange(taus.size), -1))
+        fill = np.flatnonzero(~keep)
+        src = last[fill]
+        base_t = np.where(src >= 0, grid[np.maximum(src, 0)], t0)
+        x0v = np.asarray(x0, dtype=float).ravel()
+        base_x = np.where((src >= 0)[:, None], out[np.maximum(src, 0)], x0v[None, :])
+        slope = np.asarray(f.map(fill.size)(base_t[None, :], base_x.T).full()).T
+        out[fill] = base_x + (grid[fill] - base_t)[:, None] * slope
     return out
+
+
+def _spaced(taus: np.ndarray) -> np.ndarray:
+    """Outputs to hand to the integrator: each at least MIN_GAP after the previous one kept (and
+    after 0), the last always, none within MIN_GAP before it. Greedy in time order; an output
+    already MIN_GAP after its predecessor is kept without a look back (it is at least that far from
+    the last one kept), so the loop runs only over the near-duplicates."""
+    n = taus.size
+    keep = np.diff(np.r_[0.0, taus]) >= MIN_GAP
+    keep &= taus[-1] - taus >= MIN_GAP
+    keep[-1] = True
+    # The last output kept so far before each index, among the ones kept without a look back.
+    idx = np.maximum.accumulate(np.where(keep, np.arange(n), -1))
+    added = -np.inf  # the last near-duplicate kept
+    for k in np.flatnonzero(~keep):
+        j = idx[k - 1] if k else -1
+        last = max(taus[j] if j >= 0 else 0.0, added)
+        if taus[k] - last >= MIN_GAP and taus[-1] - taus[k] >= MIN_GAP:
+            keep[k] = True
+            added = taus[k]
+    return keep
 
 
 def first_line(exc: BaseException) -> str:
