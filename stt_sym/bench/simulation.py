@@ -38,7 +38,7 @@ def bench_plan_and_build(spec, repeat: int = 21) -> None:
     for kind, mode in (("closed-form", None), ("smooth", "guarded"), ("circumvent", None)):
 
         def job(kind=kind, mode=mode):
-            tube = build_tube(plan_for(spec, cache=False), kind, mode=mode)
+            tube = build_tube(plan_for(spec, cache=False), kind, mode=mode, cache=False)
             tube.bounds  # noqa: B018 - forces the CasADi expressions and Functions to be built
             tube.rhs  # noqa: B018
 
@@ -52,7 +52,7 @@ from stt_sym import builtin_spec_path, load_spec, plan_for
 from stt_sym.synthesis.routes import build_tube
 spec = load_spec(builtin_spec_path("paper_case"))
 t0 = time.perf_counter()
-tube = build_tube(plan_for(spec, cache=False), "closed-form")
+tube = build_tube(plan_for(spec, cache=False), "closed-form", cache=False)
 tube.bounds, tube.rhs
 print(time.perf_counter() - t0)
 """

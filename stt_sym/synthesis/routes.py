@@ -31,7 +31,7 @@ import numpy as np
 
 from stt_sym.errors import PlanError, SpecError
 from stt_sym.plan.detours import Plan, bare_plan, detour_candidates, grid_proves_clearance, reindexed
-from stt_sym.task.spec import TUBE_KINDS, Spec
+from stt_sym.task.spec import TUBE_KINDS, ControllerSettings, DisturbanceSettings, Spec
 from stt_sym.task.systems import ControlAffineSystem, system_for
 from stt_sym.tubes import ClosedFormTube, Tube, detour_tube
 from stt_sym.tubes.optimal import (
@@ -60,11 +60,13 @@ class _Memo:
             return self._d[key]
         return None
 
-    def put(self, key, value) -> None:
+    def put(self, key, value):
+        """Store ``value`` under ``key`` and return it."""
         self._d[key] = value
         self._d.move_to_end(key)
         while len(self._d) > self.size:
             self._d.popitem(last=False)
+        return value
 
     def clear(self) -> None:
         self._d.clear()
@@ -75,6 +77,11 @@ class _Memo:
 _PLANS = _Memo(256)
 #: Minimum-effort centres and their certificates, by (spec, rule, system, segments).
 _OPTIMAL = _Memo(16)
+#: Tubes already built, by (plan, kind, mode): a tube is immutable and builds its CasADi
+#: expressions, certificate and kinematics once, so every run on the same plan shares them.
+_TUBES = _Memo(64)
+#: The planning view of each spec seen (:func:`_planning_view`).
+_VIEWS = _Memo(256)
 
 
 def plan_for(
@@ -104,13 +111,26 @@ def plan_for(
     """
     rule = rule or spec.tube.rule
     system = system or system_for(spec)
-    key = (spec, rule, system)
+    key = (_planning_view(spec), rule, system)
     plan = _PLANS.get(key) if cache else None
     if plan is None:
         plan = _plan_with_moving(spec, rule, system)
         if cache:
             _PLANS.put(key, plan)
-    return plan
+    # The plan of an equal task that differs only in what planning does not read: stated for
+    # this spec (its disturbance and controller settings travel with the plan to later stages).
+    return plan if plan.spec == spec else dataclasses.replace(plan, spec=spec)
+
+
+def _planning_view(spec: Spec) -> Spec:
+    """The spec with what planning, tubes and certificates never read (the disturbance, the
+    controller settings, the name) set to defaults: the memo key of a plan."""
+    return _VIEWS.get(spec) or _VIEWS.put(
+        spec,
+        dataclasses.replace(
+            spec, disturbance=DisturbanceSettings(), controller=ControllerSettings(), name="task"
+        ),
+    )
 
 
 def plan_for_kind(
@@ -350,15 +370,26 @@ def _search_optimal(plan: Plan, segments, warm_start, say: Callable[[str], None]
     return best
 
 
-def build_tube(plan: Plan, kind: str | None = None, *, mode: str | None = None) -> Tube:
+def build_tube(plan: Plan, kind: str | None = None, *, mode: str | None = None, cache: bool = True) -> Tube:
     """The tube of ``kind`` (default: the spec's) on an avoidance plan.
 
     The detour tubes (smooth, closed-form, circumvent) follow from the plan directly; the
-    minimum-effort tube is searched and certified (:func:`optimal_tube`).
+    minimum-effort tube is searched and certified (:func:`optimal_tube`). Memoised per process by
+    (plan, kind, mode) unless ``cache`` is False (e.g. to time the build).
     """
     kind = kind or plan.spec.tube.kind
+    if not cache:
+        return _new_tube(plan, kind, mode, cache=False)
+    key = (plan, kind, mode)
+    tube = _TUBES.get(key)
+    if tube is None:
+        tube = _TUBES.put(key, _new_tube(plan, kind, mode))
+    return tube
+
+
+def _new_tube(plan: Plan, kind: str, mode: str | None, cache: bool = True) -> Tube:
     if kind == "optimal":
-        return optimal_tube(plan)
+        return optimal_tube(plan, use_cache=cache)
     if kind not in TUBE_KINDS:
         raise SpecError(f"tube.kind={kind!r}: expected one of {', '.join(map(repr, TUBE_KINDS))}")
     if plan.unplanned and plan.why:
