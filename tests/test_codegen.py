@@ -210,13 +210,15 @@ def test_exported_functions_match_the_tube_expressions_to_1e_15(case):
 
 
 def test_pieces_are_what_the_export_uses(case):
-    # Piecewise exactly for the tubes with pieces (static tubes only): the controller is then an
-    # MX Function that looks up the piece of t, the reference an SX expression.
+    # Piecewise where the pieces skip most of the work (the spline tube: one segment of many), and
+    # the reference expression where they would not (the closed-form tube, whose costliest piece
+    # needs 121 of the reference's 140 operations): the controller is then an MX Function that
+    # looks up the piece of t, else the reference SX expression.
     syn = case
     pieces = syn.tube.pieces()
     f = codegen.export_functions(syn)["sttgen_controller"]
     assert (pieces is not None) == (syn.tube.kind in ("closed-form", "optimal"))
-    assert f.is_a("MXFunction") == (pieces is not None)
+    assert f.is_a("MXFunction") == (syn.tube.kind == "optimal")
     if pieces is not None:
         assert pieces.count == pieces.breaks.size + 1 and np.all(np.diff(pieces.breaks) > 0)
 

@@ -144,7 +144,8 @@ def export_functions(syn: Synthesis) -> dict[str, ca.Function]:
     """The CasADi Functions that are written to C, by their C name.
 
     For a tube with pieces (:meth:`stt_sym.tubes.Tube.pieces`: the closed-form and the optimal
-    tube) the controller and the tick look up the piece of t and evaluate only its form: the law
+    tube) whose costliest piece needs at most :data:`PIECES_GAIN` of the reference's operations
+    (the spline tube), the controller and the tick look up the piece of t and evaluate only its form: the law
     built on that form by the same code as on the tube's own expression
     (:meth:`stt_sym.control.law.STTController.law_on`), so the operations and the numbers are those
     of :func:`reference_functions` on that piece, without the work of the other pieces. The tube
@@ -180,6 +181,12 @@ def _exports(syn: Synthesis) -> tuple[dict[str, ca.Function], dict[str, CallCost
         costs = {name: CallCost(None, (operation_counts(f),)) for name, f in ref.items()}
         return ref, costs
     pw = _piecewise_functions(syn, pieces)
+    control = f"{_PREFIX}controller"
+    worst = max(_piecewise_cost(pw[control]).totals())
+    if worst > PIECES_GAIN * sum(operation_counts(ref[control]).values()):
+        # The pieces skip too little (a lookup and a dispatch are not free): the reference it is.
+        costs = {name: CallCost(None, (operation_counts(f),)) for name, f in ref.items()}
+        return ref, costs
     fns, costs = {}, {}
     for name, f in ref.items():
         p = pw.get(name)
@@ -191,6 +198,13 @@ def _exports(syn: Synthesis) -> tuple[dict[str, ca.Function], dict[str, CallCost
         else:
             fns[name], costs[name] = f, CallCost(None, (operation_counts(f),))
     return fns, costs
+
+
+#: The piece-by-piece controller is exported only when its costliest piece needs at most this
+#: fraction of the reference expression's operations (measured on the case study: the spline tube
+#: needs 102 of 1395, the closed-form tube 121 of 140, where the lookup and the dispatch cost more
+#: than the 19 operations they save).
+PIECES_GAIN = 0.5
 
 
 def _size(f) -> int:
