@@ -160,19 +160,47 @@ class Tube(ABC):
     # --- symbolic pieces, built once ----------------------------------------------------------
 
     def lower_expr(self, t: ca.SX, z: ca.SX) -> ca.SX:
-        return self._lower(t, z)
+        return self._on(self._sym[0], t, z, self._lower)
 
     def upper_expr(self, t: ca.SX, z: ca.SX) -> ca.SX:
-        return self._upper(t, z)
+        return self._on(self._sym[1], t, z, self._upper)
 
     def rhs_expr(self, t: ca.SX, z: ca.SX) -> ca.SX:
-        return self._rhs(t, z)
+        return self._on(self._sym[2], t, z, self._rhs)
+
+    #: Whether expressions on other symbols reuse the graph built on the tube's own (a variant
+    #: that caches its expression per time symbol itself builds its own).
+    _share_graph = True
+
+    @cached_property
+    def _sym(self):
+        """(γ_L, γ_U, ż) on the tube's own symbols, each built once."""
+        t, z = self._t, self._z
+        lo = self._lower(t, z)
+        # γ_U = γ_L + w reuses γ_L's graph unless the variant defines its own upper bound.
+        up = lo + ca.DM(self.width) if type(self)._upper is Tube._upper else self._upper(t, z)
+        return lo, up, self._rhs(t, z)
+
+    def _on(self, expr, t, z, build):
+        """``expr`` (on the tube's symbols) on symbols (t, z): the same graph with its leaves renamed,
+        the same operations; built afresh for other arguments (numbers, expressions)."""
+        if t is self._t and z is self._z:
+            return expr
+        if (
+            self._share_graph
+            and isinstance(t, ca.SX)
+            and isinstance(z, ca.SX)
+            and t.is_valid_input()
+            and z.is_valid_input()
+        ):
+            if z.numel() == self.nz and t.numel() == 1:
+                return ca.substitute(expr, ca.vertcat(self._t, self._z), ca.vertcat(t, z))
+        return build(t, z)
 
     @cached_property
     def _exprs(self):
         t, z = self._t, self._z
-        lo = self._lower(t, z)
-        zdot = self._rhs(t, z)
+        lo, _up, zdot = self._sym
         # Derivatives along the tube's own flow: d/dt γ = ∂γ/∂t + ∂γ/∂z ż, and again.
         dlo = ca.jacobian(lo, t) + (ca.jtimes(lo, z, zdot) if self.nz else 0)
         ddlo = ca.jacobian(dlo, t) + (ca.jtimes(dlo, z, zdot) if self.nz else 0)
@@ -181,11 +209,11 @@ class Tube(ABC):
     @cached_property
     def bounds(self) -> ca.Function:
         """``bounds(t, z) -> (gamma_l, gamma_u)``."""
-        lo = self._exprs[0]
+        lo, up, _ = self._sym
         return ca.Function(
             "tube_bounds",
             [self._t, self._z],
-            [lo, self._upper(self._t, self._z)],
+            [lo, up],
             ["t", "z"],
             ["gamma_l", "gamma_u"],
         )
@@ -193,7 +221,7 @@ class Tube(ABC):
     @cached_property
     def rhs(self) -> ca.Function:
         """``rhs(t, z) -> zdot``: the tube's internal dynamics (empty for static tubes)."""
-        return ca.Function("tube_rhs", [self._t, self._z], [self._exprs[1]], ["t", "z"], ["zdot"])
+        return ca.Function("tube_rhs", [self._t, self._z], [self._sym[2]], ["t", "z"], ["zdot"])
 
     @cached_property
     def derivatives(self) -> ca.Function:

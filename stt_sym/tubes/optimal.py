@@ -165,6 +165,8 @@ class OptimalTube(Tube):
     def feature_times(self) -> np.ndarray:
         return self.centre.knots
 
+    _share_graph = False  # the centre is built once per time symbol (_centre_expr)
+
     def _centre_expr(self, t):
         """c(t) as an (n, 1) expression; built once per time symbol (γ_L and γ_U share it)."""
         for sym, expr in self._built:
