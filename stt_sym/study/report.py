@@ -37,6 +37,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+import numpy as np
+
 __all__ = [
     "DEMO_COLUMNS",
     "PAPER_COLUMNS",
@@ -316,13 +318,17 @@ def write_trajectory(path: Path, traj) -> None:
     """
     t, x, u = traj.t, traj.x, traj.u
     n, m = x.shape[1], u.shape[1]
-    tube = [traj.e, traj.gamma_l, traj.gamma_u]
+    blocks = [t[:, None], x, u]
+    fields = ["%r"] * (1 + n + m)
+    for a in (traj.e, traj.gamma_l, traj.gamma_u):
+        if a is None:
+            fields += [""] * n  # empty cells: no tube
+        else:
+            blocks.append(a)
+            fields += ["%r"] * n
+    row = ",".join(fields) + "\n"
+    values = np.hstack([np.asarray(b, dtype=float) for b in blocks]).tolist()  # Python floats: repr
     buf = io.StringIO()
-    w = csv.writer(buf, lineterminator="\n")
-    w.writerow(trajectory_header(n, m))
-    for k in range(t.size):
-        cells = [repr(float(t[k]))] + [repr(float(v)) for v in x[k]] + [repr(float(v)) for v in u[k]]
-        for a in tube:
-            cells += [repr(float(v)) for v in a[k]] if a is not None else [""] * n
-        w.writerow(cells)
+    buf.write(",".join(trajectory_header(n, m)) + "\n")
+    buf.writelines(row % tuple(r) for r in values)
     Path(path).write_text(buf.getvalue())
