@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+import shutil
 import subprocess
 import sys
 import tomllib
@@ -13,6 +14,7 @@ from PIL import Image
 
 from stt_sym import PlanError, simulate, synthesize
 from stt_sym.errors import SpecError
+from stt_sym.export import codegen
 from stt_sym.plan.bounds import effort_lower_bound
 from stt_sym.study import plotting
 from stt_sym.synthesis.routes import build_tube, plan_for, plan_for_kind
@@ -157,3 +159,18 @@ def test_property_no_certified_tube_meets_a_moving_obstacle():
             sep = u.separation(smp.lower, smp.upper, ts, ts)
             assert sep.min() > 0, (u.describe(), float(sep.min()), float(ts[np.argmin(sep)]))
     assert certified >= 4  # the property is exercised, not vacuous
+
+
+@pytest.mark.skipif(shutil.which("cc") is None and shutil.which("gcc") is None, reason="no C compiler")
+def test_the_c_closed_loop_judges_collisions_with_the_moving_disk_where_it_is(tmp_path):
+    spec = load_spec(builtin_spec_path("crossing_disk"))
+    syn = synthesize(spec, kind="optimal")
+    code = codegen.compile_code(codegen.generate(syn, tmp_path, step=0.02))
+    clearance = codegen.load_library(code.library)["clearance"]
+    rng = np.random.default_rng(3)
+    for _ in range(50):  # the exported distance is the obstacle model's, moving disk included
+        t, x = float(rng.uniform(0, 11)), rng.uniform([0, 0, -0.5], [3, 3, 0.5])
+        assert float(clearance(t, x)) == pytest.approx(float(spec.unsafe[0].distance(x, t)), abs=1e-12)
+    # The route crosses where the disk passes later: judged at each time, not by the swept box.
+    rc, report = codegen.run_closed_loop(code)
+    assert rc == 0 and report["satisfied"] and not report["collided"]

@@ -136,8 +136,19 @@ def reference_functions(syn: Synthesis) -> dict[str, ca.Function]:
             ["du_dx", "du_dt", "dgamma_dt"],
         ),
         _plant_step(syn),
+        _clearance(syn),
     ]
     return {f.name(): f for f in fns}
+
+
+def _clearance(syn: Synthesis) -> ca.Function:
+    """``clearance(t, x)``: the signed distance of x to the nearest obstacle at time t (the task's
+    one obstacle model, :meth:`stt_sym.task.obstacles.Obstacle.distance_expr`; 1e300 without any)."""
+    t, x = ca.SX.sym("t"), ca.SX.sym("x", syn.spec.n)
+    dist = ca.SX(1e300)
+    for u in syn.spec.unsafe:
+        dist = ca.fmin(dist, u.distance_expr(x, t))
+    return _fn(f"{_PREFIX}clearance", [t, x], [dist], ["t", "x"], ["clearance"])
 
 
 def export_functions(syn: Synthesis) -> dict[str, ca.Function]:
@@ -473,6 +484,11 @@ void stt_jacobians(double t, const double x[], const double z[], double du_dx[],
  * (4 substeps) of x' = f(x) + g(x) u + w(t) from t to t + h with u held. For simulation only. */
 void stt_plant_step(double t, const double x[], const double u[], double h, double x_next[]);
 
+/* Signed distance of x to the nearest obstacle at time t (moving obstacles where they are at t;
+ * boxes by their L-infinity gap, disks by the Euclidean distance to their surface): <= 0 is a
+ * collision. For simulation and monitoring. */
+double stt_clearance(double t, const double x[]);
+
 #endif
 """
 
@@ -533,6 +549,11 @@ void stt_jacobians(double t, const double x[], const double z[], double du_dx[],
 
 void stt_plant_step(double t, const double x[], const double u[], double h, double x_next[]) {{
 {call(p + "plant_step", ["&t", "x", "u", "&h"], ["x_next"])}}}
+
+double stt_clearance(double t, const double x[]) {{
+  double d;
+{call(p + "clearance", ["&t", "x"], ["&d"])}  return d;
+}}
 """
 
 
@@ -540,11 +561,6 @@ def _closed_loop_source(syn: Synthesis, step: float) -> str:
     spec = syn.spec
     t_end = spec.simulation.horizon * spec.t_c
     n_steps = round(t_end / step)
-    nu = max(len(spec.unsafe), 1)
-    # The demo's collision check uses each obstacle's static box (Spec.obstacle_boxes: exact for a
-    # static box, conservative for a disk or a moving obstacle).
-    u_lo = [list(lo) for lo, _ in spec.obstacle_boxes] or [[0.0] * spec.n]
-    u_hi = [list(hi) for _, hi in spec.obstacle_boxes] or [[0.0] * spec.n]
     return f"""/* stt_closed_loop.c: the built-in model in closed loop with the generated controller.
  * Prints the final state and the task outcome (as JSON); exit code 0 when the task was met.
  * Outcome as in stt_sym.sim.metrics: reached T by t_c and stays in it from some time <= t_c to the end,
@@ -554,13 +570,10 @@ def _closed_loop_source(syn: Synthesis, step: float) -> str:
 #include "stt_api.h"
 
 #define N_STEPS {n_steps}L
-#define N_UNSAFE {len(spec.unsafe)}
 
 static const double x0[STT_NX] = {_c_array(spec.x0)};
 static const double target_lo[STT_NX] = {_c_array(spec.target.lo)};
 static const double target_hi[STT_NX] = {_c_array(spec.target.hi)};
-static const double unsafe_lo[{nu}][STT_NX] = {{{", ".join(_c_array(r) for r in u_lo)}}};
-static const double unsafe_hi[{nu}][STT_NX] = {{{", ".join(_c_array(r) for r in u_hi)}}};
 
 static int in_box(const double x[], const double lo[], const double hi[]) {{
   int i;
@@ -572,7 +585,7 @@ int main(void) {{
   double x[STT_NX], z[STT_NZ_ALLOC], u[STT_NX], e[STT_NX], xn[STT_NX];
   double t = 0.0, h = STT_STEP, reach_time = -1.0, stay_time = 0.0, max_e = 0.0;
   long k;
-  int i, j, collided = 0, violated = 0, finite = 1, was_in = 0, satisfied;
+  int i, collided = 0, violated = 0, finite = 1, was_in = 0, satisfied;
   for (i = 0; i < STT_NX; ++i) x[i] = x0[i];
   stt_reset(z);
   for (k = 0; k <= N_STEPS; ++k) {{
@@ -582,7 +595,7 @@ int main(void) {{
       if (fabs(e[i]) > max_e) max_e = fabs(e[i]);
       if (!isfinite(x[i]) || !isfinite(u[i])) finite = 0;
     }}
-    for (j = 0; j < N_UNSAFE; ++j) if (in_box(x, unsafe_lo[j], unsafe_hi[j])) collided = 1;
+    if (stt_clearance(t, x) <= 0.0) collided = 1;
     if (in_box(x, target_lo, target_hi)) {{
       if (reach_time < 0.0 && t <= STT_T_C) reach_time = t;
       if (!was_in) stay_time = t;
@@ -695,7 +708,7 @@ def run_closed_loop(code: GeneratedCode) -> tuple[int, dict]:
 
 def load_library(path: str | Path) -> dict[str, ca.Function]:
     """The compiled functions as CasADi ``external`` Functions, by name without prefix."""
-    names = ("controller", "tube", "tube_rhs", "step", "jacobians", "plant_step")
+    names = ("controller", "tube", "tube_rhs", "step", "jacobians", "plant_step", "clearance")
     return {n: ca.external(f"{_PREFIX}{n}", str(Path(path).resolve())) for n in names}
 
 
