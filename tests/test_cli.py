@@ -106,8 +106,10 @@ def test_console_script_is_installed():
 
 @pytest.mark.slow
 def test_demo_runs_every_variant_and_writes_the_comparison(tmp_path, capsys):
+    # The demo's machinery on the figure-1 task (22 s instead of 62 s on two cores); the case
+    # study's own numbers are checked by tests/test_paper.py and tests/test_simulate.py.
     out = tmp_path / "demo"
-    code = main(["demo", "--out", str(out), "--quiet"])
+    code = main(["demo", "--spec", "figure1", "--out", str(out), "--quiet"])
     rows = json.loads((out / "summary.json").read_text())
     # Exit 0 exactly when every ideal (continuous-time) row of a guaranteed mode is satisfied.
     ideal = [r for r in rows if r["control_period_s"] == 0 and r["settings"]["mode"] != "paper"]
