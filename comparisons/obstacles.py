@@ -83,7 +83,7 @@ class Superellipse:
         """The centre as CasADi expressions of t (a list over dims)."""
         if self.obstacle is None:
             return [float(c) for c in self.center]
-        d = self.obstacle._displacement_expr(t)
+        d = self.obstacle.displacement_expr(t)
         return [float(c) + d[i] for c, i in zip(self.center, self.dims)]
 
     def expr(self, x, t=0.0, center=None):

@@ -29,7 +29,6 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from typing import Any
 
 import casadi as ca
 import numpy as np
@@ -42,10 +41,6 @@ __all__ = ["MOTIONS", "SHAPES", "Obstacle"]
 
 SHAPES = ("box", "disk")
 MOTIONS = ("static", "velocity", "path")
-
-
-def _numbers(where: str, value: Any, *, allow_inf: bool = False) -> tuple[float, ...]:
-    return vector(where, value, allow_inf=allow_inf)
 
 
 @dataclass(frozen=True)
@@ -85,8 +80,8 @@ class Obstacle:
         if self.shape not in SHAPES:
             raise SpecError(f"{w}.shape={self.shape!r}: expected one of {', '.join(map(repr, SHAPES))}")
         if self.shape == "box":
-            lo = _numbers(f"{w}.lo", self.lo, allow_inf=True)
-            hi = _numbers(f"{w}.hi", self.hi, allow_inf=True)
+            lo = vector(f"{w}.lo", self.lo, allow_inf=True)
+            hi = vector(f"{w}.hi", self.hi, allow_inf=True)
             if len(lo) != len(hi):
                 raise SpecError(f"{w}: lo has {len(lo)} entries but hi has {len(hi)}; expected equal lengths")
             for i, (a, b) in enumerate(zip(lo, hi)):
@@ -105,7 +100,7 @@ class Obstacle:
         else:
             if self.lo or self.hi:
                 raise SpecError(f"{w}: lo/hi given for a disk; expected center and radius")
-            c = _numbers(f"{w}.center", self.center)
+            c = vector(f"{w}.center", self.center)
             if not c:
                 raise SpecError(f"{w}.center: missing; expected a list of 1 to n numbers")
             r = self.radius
@@ -123,7 +118,7 @@ class Obstacle:
         if self.velocity is not None and self.path is not None:
             raise SpecError(f"{w}: both velocity and path given; expected one motion at most")
         if self.velocity is not None:
-            v = _numbers(f"{w}.velocity", self.velocity)
+            v = vector(f"{w}.velocity", self.velocity)
             if len(v) != k:
                 raise SpecError(
                     f"{w}.velocity: has {len(v)} entries, expected {k} (one per dimension of the obstacle)"
@@ -135,7 +130,7 @@ class Obstacle:
                 raise SpecError(f"{w}.path={rows!r}: expected rows [t, d_1, ..., d_{k}]")
             parsed = []
             for j, row in enumerate(rows):
-                r = _numbers(f"{w}.path[{j}]", row)  # entry i is "x{i+1}" of the row
+                r = vector(f"{w}.path[{j}]", row)  # entry i is "x{i+1}" of the row
                 if len(r) != k + 1:
                     raise SpecError(
                         f"{w}.path[{j}]: has {len(r)} entries, expected {k + 1} (t and {k} displacements)"
@@ -283,7 +278,7 @@ class Obstacle:
         ball's is sqrt(‖x − c(t)‖² ) − r (constraints that need smoothness use
         :meth:`squared_clearance_expr`).
         """
-        d = self._displacement_expr(t)
+        d = self.displacement_expr(t)
         if self.shape == "box":
             terms = []
             for i in range(self.n):
@@ -305,12 +300,12 @@ class Obstacle:
         """A ball's ‖x − c(t)‖² − (r + margin)²: smooth, ≥ 0 exactly where the distance is ≥ margin."""
         if self.shape != "disk":
             raise ValueError(f"{self.name}: squared_clearance_expr is for a disk, this is a box")
-        d = self._displacement_expr(t)
+        d = self.displacement_expr(t)
         diff = ca.vertcat(*[x[i] - self.center[i] - d[i] for i in range(self.k)])
         return ca.sumsqr(diff) - (self.radius + margin) ** 2
 
-    def _displacement_expr(self, t):
-        """d(t) as CasADi expressions (a list of k), piecewise linear with if_else on t."""
+    def displacement_expr(self, t):
+        """d(t) as CasADi expressions of t (a list of k), piecewise linear with if_else on t."""
         times, disp = self._knots()
         tail = self._tail()
         out = []
