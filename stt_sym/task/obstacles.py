@@ -100,7 +100,7 @@ class Obstacle:
         else:
             if self.lo or self.hi:
                 raise SpecError(f"{w}: lo/hi given for a disk; expected center and radius")
-            c = vector(f"{w}.center", self.center)
+            c = vector(f"{w}.center", self.center, allow_inf=False)
             if not c:
                 raise SpecError(f"{w}.center: missing; expected a list of 1 to n numbers")
             r = self.radius
@@ -118,7 +118,7 @@ class Obstacle:
         if self.velocity is not None and self.path is not None:
             raise SpecError(f"{w}: both velocity and path given; expected one motion at most")
         if self.velocity is not None:
-            v = vector(f"{w}.velocity", self.velocity)
+            v = vector(f"{w}.velocity", self.velocity, allow_inf=False)
             if len(v) != k:
                 raise SpecError(
                     f"{w}.velocity: has {len(v)} entries, expected {k} (one per dimension of the obstacle)"
@@ -130,7 +130,7 @@ class Obstacle:
                 raise SpecError(f"{w}.path={rows!r}: expected rows [t, d_1, ..., d_{k}]")
             parsed = []
             for j, row in enumerate(rows):
-                r = vector(f"{w}.path[{j}]", row)  # entry i is "x{i+1}" of the row
+                r = vector(f"{w}.path[{j}]", row, allow_inf=False)  # entry i is "x{i+1}" of the row
                 if len(r) != k + 1:
                     raise SpecError(
                         f"{w}.path[{j}]: has {len(r)} entries, expected {k + 1} (t and {k} displacements)"
