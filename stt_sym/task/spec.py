@@ -151,6 +151,18 @@ def _optional_number(name: str, value: Any, *, allow_inf: bool = False) -> float
     return v
 
 
+def gain_range(name: str, value: Any) -> tuple[float, float]:
+    """A model range [lo, hi] of input-gain factors: two finite numbers with 0 < lo <= hi."""
+    if isinstance(value, (str, bytes)) or not hasattr(value, "__len__") or len(value) != 2:
+        raise SpecError(f"{name}={value!r}: expected [lo, hi], two numbers with 0 < lo <= hi")
+    lo, hi = (_positive(name, v) for v in value)
+    if lo > hi:
+        raise SpecError(f"{name}=[{lo:g}, {hi:g}]: expected lo <= hi")
+    if hi / lo > 1e6:
+        raise SpecError(f"{name}=[{lo:g}, {hi:g}]: expected hi / lo <= 1e6 (no gain certifies a wider range)")
+    return (lo, hi)
+
+
 @dataclass(frozen=True)
 class SystemSettings:
     """Which built-in model the task is posed for, and optionally its stated bounds.
@@ -160,6 +172,11 @@ class SystemSettings:
     |g_ij| ≤ ``g_offdiag_max`` (j ≠ i) and |f_i| ≤ ``drift_max``. Built-in models declare their own
     (tighter, over each box the tube visits); stating them here replaces those. The controller
     never uses them.
+
+    ``gain_range = [lo, hi]`` declares the model's uncertainty: the plant's g is the model's g times
+    a factor in [lo, hi] per input (default [1, 1]: the model as stated). The sampled-data
+    certificate and the law's gain hold over the whole range (:meth:`ControlAffineSystem.with_gain_range`);
+    the baselines keep the nominal model and may use the range for their margins.
     """
 
     model: str = "omni"
@@ -167,9 +184,11 @@ class SystemSettings:
     g_diag_max: float | None = None
     g_offdiag_max: float | None = None
     drift_max: float | None = None
+    gain_range: tuple[float, float] = (1.0, 1.0)
 
     def __post_init__(self) -> None:
         _choice("system.model", self.model, SYSTEM_NAMES)
+        object.__setattr__(self, "gain_range", gain_range("system.gain_range", self.gain_range))
         for name in ("g_diag_min", "g_diag_max", "g_offdiag_max", "drift_max"):
             object.__setattr__(self, name, _optional_number(f"system.{name}", getattr(self, name)))
         lo, hi = self.g_diag_min, self.g_diag_max
@@ -275,12 +294,17 @@ class ControllerSettings:
         ``feedforward``: the bounded-gain law plus the tube centre's velocity ċ_i; ``auto``: the
         paper law in continuous time, and with a period the paper law if it certifies, else the
         certified variant with the smallest invariant level.
+    u_max : float
+        Input box |u_i| <= u_max (default inf: none). With a period, the law, its gain and the
+        minimum-effort tube's speed are chosen so that the held-loop certificate's peak |u_i| stays
+        within the box (:func:`stt_sym.synthesis.pipeline.synthesize`).
     """
 
     kappa: float = 1.0
     e_max: float = 1.0 - 1e-9
     period: float | None = None
     law: str = "auto"
+    u_max: float = math.inf
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "kappa", _positive("controller.kappa", self.kappa))
@@ -295,6 +319,10 @@ class ControllerSettings:
         if self.period is not None:
             object.__setattr__(self, "period", _positive("controller.period", self.period))
         _choice("controller.law", self.law, LAWS)
+        u = self.u_max
+        if isinstance(u, bool) or not isinstance(u, (int, float, np.integer, np.floating)) or not u > 0:
+            raise SpecError(f"controller.u_max={u!r}: expected an input bound > 0 (inf: none)")
+        object.__setattr__(self, "u_max", float(u))
 
 
 @dataclass(frozen=True)

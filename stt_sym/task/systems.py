@@ -104,6 +104,9 @@ class ControlAffineSystem:
         ``bounds_on(lo, hi) -> ModelBounds``: sound bounds of g's entries and of the drift f over
         the boxes [lo, hi] (arrays (..., n)). ``None``: the model states none, and no sampled-data
         certificate can be given for it.
+    gain_range : (float, float)
+        The declared input-gain uncertainty already folded into ``bounds_on``
+        (:meth:`with_gain_range`); (1, 1): none.
     """
 
     name: str
@@ -114,6 +117,7 @@ class ControlAffineSystem:
     region_hi: tuple[float, ...]
     description: str = ""
     bounds_on: Callable[[np.ndarray, np.ndarray], ModelBounds] | None = None
+    gain_range: tuple[float, float] = (1.0, 1.0)
 
     def model_bounds(self, lo, hi) -> ModelBounds | None:
         """The stated bounds over the boxes [lo, hi] (shape (..., n)), or None if none are stated."""
@@ -124,6 +128,27 @@ class ControlAffineSystem:
     def with_bounds(self, bounds_on: Callable[[np.ndarray, np.ndarray], ModelBounds]) -> ControlAffineSystem:
         """A copy of this system with other stated bounds (e.g. a task's ``[system]`` declarations)."""
         return replace(self, bounds_on=bounds_on)
+
+    def with_gain_range(self, lo: float, hi: float) -> ControlAffineSystem:
+        """This model with its input gain declared uncertain: the plant's g is this g times a factor
+        in [lo, hi] per input (g(x) diag(s), s_j ∈ [lo, hi]).
+
+        The stated bounds become g_ii ∈ [lo g_ii,lo, hi g_ii,hi] and |g_ij| ≤ hi ḡ_ij, so every
+        certificate that uses them (:mod:`stt_sym.verify.sampled`) holds for every plant in the
+        range; f, g themselves (the nominal model the baselines use) are unchanged. A model without
+        stated bounds stays without. Assumption 2 (g_s positive definite) is kept by any positive
+        diagonal scaling of a diagonally dominant g, which is what the built-in models have.
+        """
+        lo, hi = float(lo), float(hi)
+        if (lo, hi) == (1.0, 1.0) or self.bounds_on is None:
+            return replace(self, gain_range=(lo, hi))
+        inner = self.bounds_on
+
+        def bounds(box_lo: np.ndarray, box_hi: np.ndarray) -> ModelBounds:
+            mb = inner(box_lo, box_hi)
+            return ModelBounds(mb.g_diag_lo * lo, mb.g_diag_hi * hi, mb.g_off * hi, mb.drift)
+
+        return replace(self, bounds_on=bounds, gain_range=(lo, hi))
 
     def xdot(self, x, u, w=None):
         """The one place the dynamics are written: f(x) + g(x) u + w."""
@@ -344,4 +369,6 @@ def system_for(spec: Spec) -> ControlAffineSystem:
     if declared is not None:
         g_lo, g_hi, g_off, drift = declared
         system = system.with_bounds(constant_bounds(spec.n, (g_lo, g_hi), g_off, drift))
+    if spec.system.gain_range != (1.0, 1.0):
+        system = system.with_gain_range(*spec.system.gain_range)
     return system
