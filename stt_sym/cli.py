@@ -20,8 +20,9 @@ from pathlib import Path
 
 from stt_sym.errors import PlanError, SpecError
 from stt_sym.study.report import write_json, write_trajectory
-from stt_sym.task.checks import check_bound, check_period
+from stt_sym.task.checks import check_bound, check_period, check_u_max
 from stt_sym.task.spec import (
+    LAWS,
     SMOOTH_MODES,
     TUBE_KINDS,
     DisturbanceSettings,
@@ -166,11 +167,33 @@ def _period_args(args, spec: Spec) -> tuple[float | None, float]:
     return period, (spec.disturbance.bound if w is None else w)
 
 
+def _controller_args(args, spec: Spec) -> Spec:
+    """The spec with --u-max / --law applied to its [controller] section."""
+    changes = {}
+    if getattr(args, "u_max", None) is not None:
+        changes["u_max"] = check_u_max(args.u_max, "--u-max")
+    if getattr(args, "law", None) is not None:
+        changes["law"] = args.law
+    return (
+        dataclasses.replace(spec, controller=dataclasses.replace(spec.controller, **changes))
+        if changes
+        else spec
+    )
+
+
+def _box_needs_period(spec: Spec, period: float | None) -> None:
+    if period is None and math.isfinite(spec.controller.u_max):
+        raise SpecError(
+            f"--u-max={spec.controller.u_max:g}: the input box is designed for the held loop; give --period H"
+        )
+
+
 def cmd_check(args) -> int:
     from stt_sym.synthesis.pipeline import synthesize
 
-    spec = resolve_spec(args.spec)
+    spec = _controller_args(args, resolve_spec(args.spec))
     period, w = _period_args(args, spec)
+    _box_needs_period(spec, period)
     syn = synthesize(spec, kind=args.tube, mode=args.mode, rule=args.rule, period=period, w_max=w)
     print(syn.plan.table())
     cert = syn.certificate
@@ -206,10 +229,11 @@ def cmd_check(args) -> int:
 def cmd_run(args) -> int:
     from stt_sym.sim.simulate import check_sample_count
 
-    spec = resolve_spec(args.spec)
+    spec = _controller_args(args, resolve_spec(args.spec))
     if args.rule:
         spec = spec.with_options(rule=args.rule)
     period, w = _period_args(args, spec)
+    _box_needs_period(spec, period)
     step = period if period is not None and not args.continuous else spec.simulation.dt
     check_sample_count(spec.t_end, step)
     _check_out(Path(args.out))
@@ -412,7 +436,7 @@ def cmd_codegen(args) -> int:
     from stt_sym.export import codegen
     from stt_sym.synthesis.pipeline import synthesize
 
-    spec = resolve_spec(args.spec)
+    spec = _controller_args(args, resolve_spec(args.spec))
     check_period(args.step, "--step")
     _, w = _period_args(args, spec)
     syn = synthesize(spec, kind=args.tube, mode=args.mode, rule=args.rule, period=args.step, w_max=w)
@@ -540,6 +564,13 @@ def build_parser() -> argparse.ArgumentParser:
         q.add_argument(
             "--w-max", type=float, metavar="W", help="disturbance bound w̄ (default: [disturbance] bound)"
         )
+        q.add_argument(
+            "--u-max",
+            type=float,
+            metavar="U",
+            help="input box |u_i| <= U that the sampled-data design must fit (default: [controller] u_max)",
+        )
+        q.add_argument("--law", choices=LAWS, help="control law (default: [controller] law)")
 
     q = sub.add_parser("check", help="print the avoidance plan and the tube's certificate")
     q.add_argument("spec")

@@ -124,10 +124,17 @@ def test_a_tube_of_varying_width_is_certified_soundly(paper_spec, safe_plan, omn
     kin = kinematics(tube)
     assert kin.rdot.max() > 0.01  # the width really moves
     # Measured: the designed feed-forward law certifies all three (margins 0.019, 7e-4 and 2e-5:
-    # at 10 Hz with w̄ = 1 the breathing tube is just inside what the certificate can prove).
-    for h, w in ((0.02, 0.5), (0.05, 1.0), (0.1, 1.0)):
-        law, cert = design_law(tube, omni, h, w)
-        assert cert.status == "certified" and law.shape == "feedforward", (h, w, cert.reason)
+    # at 10 Hz with w̄ = 1 the breathing tube is just inside what the certificate can prove); with
+    # the soft law admitted too it is preferred where it certifies (a disturbance is present).
+    # auto: the soft law certifies at 20 Hz, not at 10 Hz (there the feed-forward law is kept).
+    cases = (
+        (0.02, 0.5, "feedforward", "feedforward"),
+        (0.05, 1.0, "auto", "soft"),
+        (0.1, 1.0, "auto", "feedforward"),
+    )
+    for h, w, shape, want in cases:
+        law, cert = design_law(tube, omni, h, w, shape)
+        assert cert.status == "certified" and law.shape == want, (h, w, cert.reason)
         for d in ("outward", "greedy"):
             run = simulate_held(paper_spec, tube, law, omni, h, w_max=w, disturbance=d)
             assert run.satisfied and np.all(run.max_abs_e <= np.array(cert.e_bar) + RK4_TOL), (h, w, d)
@@ -211,9 +218,10 @@ def test_a_users_system_is_planned_certified_simulated_and_exported(tmp_path):
     system = _user_system(3)
     syn = synthesize(spec, system=system, period=0.05, w_max=0.5)
     assert syn.system is system and syn.sampled.certified
-    # The feed-forward law is chosen here, its κ designed from the stated gain 0.8: κ h g = 1 (dead-beat).
-    assert syn.controller.law == "feedforward"
-    assert np.isclose(syn.controller.kappa * 0.05 * 0.8, 1.0, rtol=1e-9)
+    # With a disturbance the soft law is chosen, its κ designed from the stated gain 0.8: κ h g is
+    # one of the designed fractions of the dead-beat step (the weakest that certifies).
+    assert syn.controller.law == "soft"
+    assert min(abs(syn.controller.kappa * 0.05 * 0.8 - f) for f in (0.2, 0.3, 0.5, 0.75, 1.0)) < 1e-9
     res = simulate(spec, syn.controller, system=system, sampled=True, dt=0.05)
     assert res.satisfied
     step = codegen.export_functions(syn)["sttgen_plant_step"]

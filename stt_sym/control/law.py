@@ -36,6 +36,7 @@ __all__ = [
     "bounded_law",
     "control_law",
     "law_expr",
+    "soft_law",
     "tube_schedule",
 ]
 
@@ -45,7 +46,9 @@ _FINITE_MAX = float(np.finfo(float).max)
 #: robot can be in), finite for every input. A NaN e is reported as -E_REPORT_MAX (fmax returns
 #: the non-NaN operand); the violation flag is computed from e itself, so such an input is flagged.
 E_REPORT_MAX = 1e300
-LAW_SHAPES = ("paper", "bounded", "feedforward")
+LAW_SHAPES = ("paper", "bounded", "feedforward", "soft")
+#: Interior slope φ'(0) of the soft law (relative to the boundary's): the default of :class:`Law`.
+SOFT_INTERIOR = 0.2
 
 
 def _reported(e):
@@ -84,12 +87,33 @@ def bounded_law(x, gamma_l, gamma_u, kappa: float, e_max: float):
     return u, _reported(e), violation
 
 
-def law_expr(shape: str, x, gamma_l, gamma_u, kappa: float, e_max: float, cdot=None):
+def soft_law(x, gamma_l, gamma_u, kappa: float, interior: float):
+    """Feedback of the soft law: -κ r_i φ(e_i), φ(e) = a e + (1 - a) e³ on [-1, 1], sat beyond.
+
+    φ is odd and increasing, φ(±1) = ±1 (so |u_i| ≤ κ r_i as for the bounded law), with slope a
+    (``interior``) at e = 0 rising to 3 - 2a at the boundary: weak feedback inside the tube, where
+    a zero-mean disturbance may be left to average out, full strength near its wall.
+    """
+    gamma_d = ca.fmax(gamma_u - gamma_l, _GAMMA_D_MIN)
+    e = (2 * x - (gamma_u + gamma_l)) / gamma_d
+    e_sat = ca.fmin(ca.fmax(e, -1.0), 1.0)
+    phi = e_sat * (interior + (1.0 - interior) * e_sat**2)
+    u = -kappa * (0.5 * gamma_d) * phi
+    inside = ca.fabs(e) < 1
+    violation = 1 - ca.mmin(inside) if x.numel() else ca.DM(0)
+    return u, _reported(e), violation
+
+
+def law_expr(
+    shape: str, x, gamma_l, gamma_u, kappa: float, e_max: float, cdot=None, interior: float = SOFT_INTERIOR
+):
     """The law of ``shape`` as symbolic (u, e, violation).
 
     ``feedforward`` is the bounded-gain law plus the tube centre's own velocity,
     u_i = ċ_i - κ r_i sat(e_i): still free of f and g (ċ is the tube's), it leaves feedback to
-    chase only the part of the tube's motion that the unknown gain g distorts. ``cdot`` is ċ; where
+    chase only the part of the tube's motion that the unknown gain g distorts. ``soft`` is the same
+    feedforward with the soft feedback of :func:`soft_law` (slope ``interior`` at e = 0).
+    ``cdot`` is ċ; where
     it is not finite (t = ±inf or NaN, a spline centre extrapolated until it overflows) it adds
     nothing, so u stays finite for every input as the other laws' u does.
     """
@@ -97,8 +121,11 @@ def law_expr(shape: str, x, gamma_l, gamma_u, kappa: float, e_max: float, cdot=N
         return control_law(x, gamma_l, gamma_u, kappa, e_max)
     if shape == "bounded":
         return bounded_law(x, gamma_l, gamma_u, kappa, e_max)
-    if shape == "feedforward":
-        u, e, viol = bounded_law(x, gamma_l, gamma_u, kappa, e_max)
+    if shape in ("feedforward", "soft"):
+        if shape == "soft":
+            u, e, viol = soft_law(x, gamma_l, gamma_u, kappa, interior)
+        else:
+            u, e, viol = bounded_law(x, gamma_l, gamma_u, kappa, e_max)
         cdot = ca.if_else(ca.fabs(cdot) <= _FINITE_MAX, cdot, 0.0)  # false for NaN
         return u + cdot, e, viol
     raise ValueError(f"law={shape!r}: expected one of {', '.join(LAW_SHAPES)}")
@@ -111,22 +138,26 @@ class Law:
     Per dimension |u_i| = scale(r_i) ψ(|e_i|) with sign opposite to e_i, where r_i is the tube's
     half-width: paper law scale = κ / r, ψ(e) = 4 atanh(e) / (1 - e²) (ψ'(0) = 4); bounded law
     scale = κ r, ψ(e) = min(e, 1). Both ψ are increasing and convex on [0, 1). The feedforward
-    law is the bounded law's feedback plus ċ (:attr:`feedforward`).
+    law is the bounded law's feedback plus ċ (:attr:`feedforward`); the soft law is ċ plus
+    scale = κ r, ψ(e) = a e + (1 - a) e³ on [0, 1] (a = ``interior``), also convex.
     """
 
     shape: str = "paper"
     kappa: float = 1.0
     e_max: float = 1.0 - 1e-9
+    interior: float = SOFT_INTERIOR
 
     def __post_init__(self):
         if self.shape not in LAW_SHAPES:
             raise ValueError(f"law={self.shape!r}: expected one of {', '.join(LAW_SHAPES)}")
         if not (np.isfinite(self.kappa) and self.kappa > 0):
             raise ValueError(f"kappa={self.kappa!r}: expected a finite gain > 0")
+        if not (0 < self.interior <= 1):
+            raise ValueError(f"interior={self.interior!r}: expected a slope in (0, 1]")
 
     @property
     def feedforward(self) -> bool:
-        return self.shape == "feedforward"
+        return self.shape in ("feedforward", "soft")
 
     def scale(self, r):
         r = np.asarray(r, dtype=float)
@@ -137,13 +168,18 @@ class Law:
         e = np.asarray(e, dtype=float)
         if self.shape == "paper":
             return 4.0 * np.arctanh(e) / (1.0 - e**2)
-        return np.minimum(e, 1.0)
+        e = np.minimum(e, 1.0)
+        if self.shape == "soft":
+            return e * (self.interior + (1.0 - self.interior) * e**2)
+        return e
 
     def dpsi_max(self, e_bar):
         """max of ψ' over [0, e_bar] (ψ' is increasing: the paper law's ψ has a positive series)."""
         e = np.asarray(e_bar, dtype=float)
         if self.shape == "paper":
             return 4.0 * (1.0 + 2.0 * e * np.arctanh(e)) / (1.0 - e**2) ** 2
+        if self.shape == "soft":
+            return self.interior + 3.0 * (1.0 - self.interior) * np.minimum(e, 1.0) ** 2
         return np.ones_like(e)
 
     def magnitude(self, e, r):
@@ -155,6 +191,11 @@ class Law:
             return f"paper law u = -κ ξ ε, κ = {self.kappa:.4g}"
         if self.shape == "feedforward":
             return f"bounded-gain law with tube feedforward u = ċ - κ r sat(e), κ = {self.kappa:.4g} 1/s"
+        if self.shape == "soft":
+            return (
+                f"soft law u = ċ - κ r φ(e), φ(e) = a e + (1-a) e³, a = {self.interior:.3g}, "
+                f"κ = {self.kappa:.4g} 1/s"
+            )
         return f"bounded-gain law u = -κ r sat(e), κ = {self.kappa:.4g} 1/s"
 
 
@@ -169,6 +210,7 @@ class STTSettings:
     tube_step: float
     law: str = "paper"
     period: float | None = None
+    interior: float = SOFT_INTERIOR
 
 
 def tube_schedule(t_from, t, t_rest, tube_step):
@@ -197,7 +239,8 @@ class STTController:
     ``settings``, ``decisions`` — empty, a decision is one evaluation of the law and the simulator
     times those calls — and ``notes()``).
 
-    ``law`` is "paper" (default), "bounded" (:func:`bounded_law`) or "feedforward"; ``period`` is
+    ``law`` is "paper" (default), "bounded" (:func:`bounded_law`), "feedforward" or "soft"
+    (:func:`soft_law`, interior slope ``interior``); ``period`` is
     the control period the law was designed and certified for (None: continuous time).
     :meth:`tick` is the sampled-data call, with the same checks of h as the generated C ``stt_tick``.
     """
@@ -208,10 +251,11 @@ class STTController:
     tube_step: float = 0.01
     law: str = "paper"
     period: float | None = None
+    interior: float = SOFT_INTERIOR
 
     @property
     def law_spec(self) -> Law:
-        return Law(self.law, self.kappa, self.e_max)
+        return Law(self.law, self.kappa, self.e_max, self.interior)
 
     def __post_init__(self):
         self.name = f"STT {self.tube.label}"
@@ -233,10 +277,10 @@ class STTController:
         it to the tube piece by piece (:meth:`stt_sym.tubes.Tube.pieces`), with the same operations.
         """
         cdot = None
-        if self.law == "feedforward":  # the centre's velocity along the tube's own flow
+        if self.law in ("feedforward", "soft"):  # the centre's velocity along the tube's own flow
             c = 0.5 * (lo + up)
             cdot = ca.jacobian(c, t) + (ca.jtimes(c, z, zdot) if self.tube.nz else 0)
-        return law_expr(self.law, x, lo, up, self.kappa, self.e_max, cdot)
+        return law_expr(self.law, x, lo, up, self.kappa, self.e_max, cdot, self.interior)
 
     @cached_property
     def function(self) -> ca.Function:
@@ -261,6 +305,7 @@ class STTController:
             self.tube_step,
             self.law,
             self.period,
+            self.interior,
         )
 
     def notes(self) -> list[str]:

@@ -89,7 +89,7 @@ def simulate_held(
     t_end = float(t_end if t_end is not None else spec.t_end)
     n = spec.n
     n_ticks = max(1, round(t_end / period))
-    ctrl = STTController(tube, kappa=law.kappa, e_max=law.e_max, law=law.shape)
+    ctrl = STTController(tube, kappa=law.kappa, e_max=law.e_max, law=law.shape, interior=law.interior)
     smooth_w = disturbance if (disturbance is not None and not isinstance(disturbance, str)) else None
     step = _held_step(system, substeps, smooth_w)
     ts_fine = np.arange(n_ticks * substeps + 1) * (period / substeps)

@@ -34,7 +34,7 @@ import casadi as ca
 import numpy as np
 
 from stt_sym.control.law import STTController
-from stt_sym.errors import SpecError
+from stt_sym.errors import PlanError, SpecError
 from stt_sym.synthesis.pipeline import synthesize
 from stt_sym.task.checks import check_bound, check_period, check_u_max
 from stt_sym.task.spec import SMOOTH_MODES, TUBE_KINDS, Spec
@@ -318,16 +318,20 @@ def _stt_factory(kind: str, continuous: bool) -> Factory:
             spec = dataclasses.replace(spec, controller=dataclasses.replace(spec.controller, **gains))
         # Sampled: the law and its gain are designed for this period and w̄ (the same information
         # every method gets); ideal: the paper's law in continuous time.
-        syn = synthesize(
-            spec,
-            kind=kind,
-            mode=mode,
-            rule=overrides.get("rule"),
-            system=system,
-            period=None if continuous else period,
-            w_max=w_max,
-            check=False,
+        # Sampled under a box: the law, κ and the tube are designed to fit it (the certified peak
+        # |u_i| ≤ u_max). When no design fits, the design without the box is run clipped, and its
+        # held-loop certificate says it does not hold under the box.
+        common = dict(
+            kind=kind, mode=mode, rule=overrides.get("rule"), system=system, w_max=w_max, check=False
         )
+        box_note = None
+        try:
+            syn = synthesize(spec, period=None if continuous else period, u_max=u_max, **common)
+        except PlanError as exc:
+            if continuous or not math.isfinite(u_max) or "controller.u_max" not in str(exc):
+                raise
+            box_note = str(exc)
+            syn = synthesize(spec, period=period, u_max=math.inf, **common)
         base = syn.controller
         kw = {
             "kappa": base.kappa,
@@ -335,8 +339,9 @@ def _stt_factory(kind: str, continuous: bool) -> Factory:
             "tube_step": float(overrides.get("tube_step", 0.01)),
             "law": base.law,
             "period": base.period,
+            "interior": base.interior,
         }
-        held = _within_input_box(syn.sampled, u_max)  # None in continuous time
+        held = _within_input_box(syn.sampled, u_max, box_note)  # None in continuous time
         if math.isfinite(u_max):
             ctrl = SaturatedSTTController(syn.tube, u_max=u_max, sampled_certificate=held, **kw)
         else:
@@ -348,7 +353,7 @@ def _stt_factory(kind: str, continuous: bool) -> Factory:
     return factory
 
 
-def _within_input_box(cert, u_max: float):
+def _within_input_box(cert, u_max: float, why: str | None = None):
     """The held-loop certificate of the law as run under the input box |u_i| <= u_max.
 
     The certificate is of the unsaturated law; it carries over only when its proven peak |u_i|
@@ -357,6 +362,8 @@ def _within_input_box(cert, u_max: float):
     """
     if cert is None or not cert.certified or not math.isfinite(u_max):
         return cert
+    if why is not None:
+        return dataclasses.replace(cert, status="not certified", reason=why)
     peak = max(cert.u_peak)
     if peak <= u_max:
         return cert

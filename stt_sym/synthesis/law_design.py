@@ -4,7 +4,7 @@ period / disturbance a law certifies (:func:`stt_sym.verify.sampled.certify_samp
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 
@@ -35,49 +35,81 @@ def design_law(
     kappa0: float = 1.0,
     *,
     t_end: float | None = None,
+    u_max: float = math.inf,
 ) -> tuple[Law, SampledCertificate]:
-    """Choose the law and κ for a control period h and disturbance bound w̄ (rate-aware law).
+    """Choose the law and κ for a control period h, disturbance bound w̄ and input box u_max.
 
-    ``auto`` keeps the paper law with κ = ``kappa0`` when it certifies, else takes the bounded-gain
-    law; ``paper``/``bounded`` fix the shape. κ is searched around the dead-beat gain of the shape
-    (bounded: κ h (g_lo + g_hi)/2 = 1, the minimiser of the one-step contraction max|1 - κ h g|;
-    paper: 4 κ h g/r² ≈ 1, the same small-signal step) and the certified candidate with the
-    smallest max ē is kept. Returns the law and its certificate (not certified when none is).
+    Candidates (per shape, κ from the dead-beat gain down):
+
+    * ``paper`` with κ = ``kappa0``, then around its small-signal dead-beat gain 4 κ h g/r² ≈ 1;
+    * ``feedforward`` / ``bounded`` at κ h (g_lo + g_hi)/2 = 1 (the minimiser of the one-step
+      contraction max|1 - κ h g| over the model range) and below;
+    * ``soft`` (weak interior feedback) at the same gains.
+
+    A candidate is admissible when the held-loop certificate holds *and* its certified peak
+    |u_i| ≤ u_max, so the clip of the input box never acts on the certified loop. ``auto`` keeps
+    the paper law with κ = ``kappa0`` when it is admissible and there is no disturbance; with a
+    disturbance it takes the soft law at the smallest admissible gain (its feedback is weaker than
+    the bounded law's at every |e| < 1, so a zero-mean push is left to average out inside the
+    tube); else the admissible candidate with the smallest max ē. A fixed ``shape`` keeps the same
+    rules within that shape. Returns the law and its certificate; when nothing is admissible, the
+    most informative failure (``extras["u_needed"]``: the smallest certified peak |u| seen, when a
+    candidate certified but needed more than u_max).
     """
     g_lo, g_hi = _gain_range(tube, system, t_end)
     kin = kinematics(tube, t_end)
     r = float(kin.r_min.min())
-    candidates: list[Law] = []
-    if shape in ("auto", "paper"):
-        candidates.append(Law("paper", kappa0))
     k_dead = 2.0 / (period * (g_lo + g_hi))
-    for s in ("feedforward", "bounded"):
-        if shape in ("auto", s):
-            candidates += [Law(s, k_dead * f) for f in (1.0, 0.75, 0.5, 0.3)]
+    groups: list[list[Law]] = []
     if shape in ("auto", "paper"):
         k_star = r**2 / (4.0 * period * g_hi)
-        candidates += [Law("paper", k_star * f) for f in (1.0, 0.5, 0.25)]
-    best, report = None, None
-    done: set[str] = set()  # shapes whose best gain is found
-    for j, law in enumerate(candidates):
-        if law.shape in done and j > 0:
-            continue
-        cert = certify_sampled(tube, system, period, w_max, law, t_end=t_end)
-        if cert.status == "refused":
-            return law, cert
-        if j == 0 or (law.shape != "paper" and report.law.shape == "paper"):
-            report = cert  # reported when nothing certifies: the paper law, else the first variant
-        if cert.certified and shape == "auto" and j == 0:
-            return law, cert  # the paper's law as given certifies: keep it
-        if cert.certified and j > 0:
-            # A shape's gains are tried from the dead-beat one down: the one-step contraction
-            # max|1 - κ h g| only worsens below it, so the first certified gain has the smallest ē
-            # of its shape and the lower ones are skipped.
-            done.add(law.shape)
-        if cert.certified and (best is None or max(cert.e_bar) < max(best.e_bar)):
-            best = cert
-    if best is not None:
+        groups.append([Law("paper", kappa0)] + [Law("paper", k_star * f) for f in (1.0, 0.5, 0.25)])
+    for s_ in ("feedforward", "bounded"):
+        if shape in ("auto", s_):
+            groups.append([Law(s_, k_dead * f) for f in (1.0, 0.75, 0.5, 0.3)])
+    if shape in ("auto", "soft"):
+        groups.append([Law("soft", k_dead * f) for f in (0.2, 0.3, 0.5, 0.75, 1.0)])
+    admissible: list[SampledCertificate] = []
+    report: SampledCertificate | None = None
+    u_needed = math.inf
+    for group in groups:
+        for law in group:
+            cert = certify_sampled(tube, system, period, w_max, law, t_end=t_end)
+            if cert.status == "refused":
+                return law, cert
+            if report is None or (law.shape != "paper" and report.law.shape == "paper"):
+                report = cert  # reported when nothing certifies: the paper law, else the first variant
+            if not cert.certified:
+                continue
+            peak = max(cert.u_peak)
+            if peak > u_max:
+                u_needed = min(u_needed, peak)
+                continue
+            admissible.append(cert)
+            if law.shape == "paper" and law.kappa == kappa0 and (shape == "paper" or w_max == 0):
+                return law, cert  # the paper's law as given is admissible: keep it
+            if law.shape != "soft":
+                # From the dead-beat gain down the one-step contraction only worsens: the first
+                # admissible gain of a shape has its smallest ē.
+                break
+            # soft: gains are tried from the weakest up; the first admissible one is kept.
+            break
+    soft = [c for c in admissible if c.law.shape == "soft"]
+    if soft and shape in ("auto", "soft") and w_max > 0:
+        return soft[0].law, soft[0]
+    if admissible:
+        best = min(admissible, key=lambda c: max(c.e_bar))
         return best.law, best
+    extras = dict(report.extras)
+    if math.isfinite(u_needed):
+        extras["u_needed"] = u_needed
+        report = replace(
+            report,
+            status="not certified",
+            reason=f"every certified law needs |u| up to {u_needed:.3g} > u_max = {u_max:g}",
+            e_bar=(math.nan,) * tube.n,
+            extras=extras,
+        )
     return report.law, report
 
 

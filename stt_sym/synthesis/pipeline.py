@@ -11,16 +11,21 @@ the C export its dynamics); by default the task's built-in model, or a user's ow
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
+
+import numpy as np
 
 from stt_sym.control.law import STTController
 from stt_sym.errors import PlanError
 from stt_sym.plan.detours import Plan
 from stt_sym.synthesis.law_design import design_law
 from stt_sym.synthesis.routes import build_tube, plan_for, plan_for_kind
+from stt_sym.task.checks import check_u_max
 from stt_sym.task.spec import Spec
 from stt_sym.task.systems import ControlAffineSystem, system_for
 from stt_sym.tubes import Tube
+from stt_sym.tubes.optimal import required_speed
 from stt_sym.verify.certify import Certificate, certify
 from stt_sym.verify.kinematics import kinematics
 from stt_sym.verify.sampled import SampledCertificate
@@ -63,6 +68,7 @@ def synthesize(
     period: float | None = None,
     w_max: float | None = None,
     fit: bool = True,
+    u_max: float | None = None,
 ) -> Synthesis:
     """Plan, build, (optionally) certify a tube and wrap it in the STT controller.
 
@@ -79,11 +85,23 @@ def synthesize(
     fit : bool
         When the period does not certify, let the planner lengthen the transitions Δ (slower
         bends, smaller max|ċ|) and keep the first plan that certifies; ``notes`` says what it did.
+    u_max : float, optional
+        Input box |u_i| ≤ u_max (default: ``spec.controller.u_max``). With a period, only laws whose
+        certified peak |u_i| fits the box are admissible (:func:`design_law`), and the
+        minimum-effort tube's speed is chosen from the box's budget (:func:`_speed_budget`).
+
+    Raises
+    ------
+    PlanError
+        With a finite u_max: when no controller can hold a tube against the disturbance
+        (u_max·g_min ≤ w̄ + drift bound), or when no design fits the box (the line gives the
+        smallest certified peak |u| found).
     """
     own_model = system is None
     system = system or system_for(spec)
     period = period if period is not None else spec.controller.period
     c = spec.controller
+    u_max = float(c.u_max if u_max is None else check_u_max(u_max))
     if period is None:
         shape = "paper" if c.law in ("auto", "paper") else c.law
         plan = plan or plan_for_kind(spec, kind, rule=rule, system=system)
@@ -94,15 +112,31 @@ def synthesize(
     w = spec.disturbance.bound if w_max is None else w_max
     plan = plan or plan_for_kind(spec, kind, rule=rule, system=system)
     tube = build_tube(plan, kind, mode=mode)
-    law, scert = design_law(tube, system, period, w, c.law, c.kappa)
     notes: list[str] = []
-    if not scert.certified and fit and scert.status != "refused":
-        found = _lengthen_transitions(spec, plan, tube, scert, kind, mode, rule, system, period, w)
+    if math.isfinite(u_max):
+        _hold_condition(tube, system, w, u_max)
+    law, scert = design_law(tube, system, period, w, c.law, c.kappa, u_max=u_max)
+    if not scert.certified and math.isfinite(u_max) and scert.status != "refused":
+        found = _fit_input_box(spec, plan, tube, kind, mode, rule, system, period, w, u_max)
         if found is not None:
             plan, tube, law, scert, note = found
             notes.append(note)
+    if not scert.certified and fit and scert.status != "refused":
+        found = _lengthen_transitions(spec, plan, tube, scert, kind, mode, rule, system, period, w, u_max)
+        if found is not None:
+            plan, tube, law, scert, note = found
+            notes.append(note)
+    if math.isfinite(u_max) and not scert.certified and "u_needed" in scert.extras:
+        raise PlanError(
+            f"controller.u_max={u_max:g}: no certified design of the {tube.label} tube at h = {period:g} s, "
+            f"w̄ = {w:g} fits the input box; the smallest certified peak |u| found is "
+            f"{scert.extras['u_needed']:.3g}"
+            + ("" if tube.kind == "optimal" else "; the minimum-effort tube (--tube optimal) slows to fit")
+        )
     cert = _certificate(tube, system, own_model) if check else None
-    ctrl = STTController(tube, kappa=law.kappa, e_max=c.e_max, law=law.shape, period=period)
+    ctrl = STTController(
+        tube, kappa=law.kappa, e_max=c.e_max, law=law.shape, period=period, interior=law.interior
+    )
     return Synthesis(spec, plan, tube, ctrl, cert, system, scert, tuple(notes))
 
 
@@ -113,7 +147,121 @@ def _certificate(tube, system: ControlAffineSystem, own_model: bool):
     return own if own is not None and own_model else certify(tube, system=system)
 
 
-def _lengthen_transitions(spec, plan, tube0, cert0, kind, mode, rule, system, period, w):
+def _box_bounds(tube: Tube, system: ControlAffineSystem, *, centre: bool = False):
+    """The model's stated bounds over the box the tube visits, per tick window of the kinematics
+    grid (``centre``: over the centre's path only); None when the model states none."""
+    kin = kinematics(tube)
+    r = 0.0 if centre else kin.r_max
+    return system.model_bounds(kin.c_min - r, kin.c_max + r)
+
+
+def _hold_condition(tube: Tube, system: ControlAffineSystem, w: float, u_max: float) -> None:
+    """Refuse when the box cannot hold the state even on the tube's centre line: u_max·g_ii,min ≤
+    w̄ + F̄_i there (the worst disturbance then pushes x_i outward faster than any admissible u_i
+    can push back, whatever the tube's width)."""
+    mb = _box_bounds(tube, system, centre=True)
+    if mb is None:
+        return
+    spare = u_max * mb.g_diag_lo - (w + mb.drift)  # (W, n)
+    k, i = np.unravel_index(int(np.argmin(spare)), spare.shape)
+    if spare[k, i] <= 0:
+        raise PlanError(
+            f"controller.u_max={u_max:g}: u_max·g_min = {u_max * mb.g_diag_lo[k, i]:.3g} ≤ w̄ + drift bound "
+            f"= {w + mb.drift[k, i]:.3g} in x{i + 1}: no controller holds any tube against the "
+            "worst disturbance"
+        )
+
+
+def _gain_arguments(tube: Tube, system: ControlAffineSystem) -> list[int]:
+    """Dimensions j on which the model's stated input-gain bounds of *other* dimensions depend
+    (a robot's heading): narrowing the tube in j tightens g_ii and the coupling |g_ij| elsewhere."""
+    kin = kinematics(tube)
+    lo, hi = (kin.c_min - kin.r_max).min(axis=0), (kin.c_max + kin.r_max).max(axis=0)
+    base = system.model_bounds(lo[None], hi[None])
+    if base is None:
+        return []
+    out = []
+    for j in range(tube.n):
+        lo_j, hi_j = lo.copy(), hi.copy()
+        lo_j[j] = hi_j[j] = 0.5 * (lo[j] + hi[j])
+        mb = system.model_bounds(lo_j[None], hi_j[None])
+        others = np.arange(tube.n) != j
+        if np.any(mb.g_diag_lo[0, others] > base.g_diag_lo[0, others] * (1 + 1e-9)) or np.any(
+            mb.g_off[0, others] < base.g_off[0, others] * (1 - 1e-9)
+        ):
+            out.append(j)
+    return out
+
+
+def _speed_budget(tube: Tube, system: ControlAffineSystem, w: float, u_max: float) -> float:
+    """What the box leaves for the tube's own motion: min u_max·g_ii,min - w̄ - F̄_i - coupling.
+
+    The feedforward laws apply ċ_i plus feedback that must dominate w̄, the drift and the
+    coupling; the part of the box the worst case does not need is the most the tube may move at."""
+    mb = _box_bounds(tube, system)
+    if mb is None:
+        return u_max
+    spare = u_max * mb.g_diag_lo - u_max * mb.g_off.sum(axis=2) - w - mb.drift
+    return float(spare.min())
+
+
+#: Caps of the tube's half-width in the gain's argument dimensions, as fractions of the task's
+#: half-width, and fractions of the box's speed budget for the minimum-effort tube's max|ċ_i|.
+WIDTH_FRACTIONS = (1.0, 0.5, 0.25, 0.12)
+SPEED_FRACTIONS = (None, 0.8, 0.5, 0.3)
+
+
+def _fit_input_box(spec, plan, tube0, kind, mode, rule, system, period, w, u_max):
+    """A tube whose certified law fits the input box: narrower in the dimensions the input gain
+    depends on (less coupling, a larger g_min), and for the minimum-effort tube slower (more of the
+    box left to the feedback). Variants are tried from the least change on; None: none fits.
+    """
+    args = _gain_arguments(tube0, system)
+    half = 0.5 * np.asarray(spec.width, dtype=float)
+    speeds = SPEED_FRACTIONS if tube0.kind == "optimal" else (None,)
+    need = required_speed(plan) if tube0.kind == "optimal" else 0.0
+    for fw in WIDTH_FRACTIONS if args else (1.0,):
+        caps = tuple(float(half[j] * fw) if j in args else math.inf for j in range(spec.n))
+        for fs in speeds:
+            if fw == 1.0 and fs is None:
+                continue  # the task's own tube: already tried
+            opts = {"max_half_width": caps} if fw < 1.0 else {}
+            budget = None
+            if fs is not None:
+                budget = _speed_budget(tube0, system, w, u_max)
+                v = min(fs * budget, spec.tube.max_speed)
+                if v <= need * 1.05:
+                    continue
+                opts["max_speed"] = v
+            try:
+                p = plan_for_kind(spec.with_options(**opts), kind, rule=rule, system=system)
+                tube = build_tube(p, kind, mode=mode)
+            except PlanError:
+                continue
+            c = spec.controller
+            law, scert = design_law(tube, system, period, w, c.law, c.kappa, u_max=u_max)
+            if scert.certified:
+                what = []
+                if fw < 1.0:
+                    dims = ", ".join(f"x{j + 1}" for j in args)
+                    what.append(
+                        f"narrowed the tube to {fw:g}× the task's half-width in {dims} (the gain's arguments)"
+                    )
+                if fs is not None:
+                    what.append(
+                        f"limited its speed to max|ċ_i| ≤ {opts['max_speed']:.3g} ({fs:g} of the budget)"
+                    )
+                return (
+                    p,
+                    tube,
+                    law,
+                    scert,
+                    " and ".join(what) + f" so that the certified law fits |u_i| ≤ {u_max:g}",
+                )
+    return None
+
+
+def _lengthen_transitions(spec, plan, tube0, cert0, kind, mode, rule, system, period, w, u_max=math.inf):
     """The first longer Δ whose plan's tube certifies at the period (None: none does).
 
     The search stops as soon as a longer Δ leaves the failure where it was (same dimension,
@@ -134,7 +282,8 @@ def _lengthen_transitions(spec, plan, tube0, cert0, kind, mode, rule, system, pe
             continue
         tried.add(longer.delta)
         tube = build_tube(longer, kind, mode=mode)
-        law, scert = design_law(tube, system, period, w, spec.controller.law, spec.controller.kappa)
+        c = spec.controller
+        law, scert = design_law(tube, system, period, w, c.law, c.kappa, u_max=u_max)
         if scert.certified:
             before = float(kinematics(tube0).cdot.max())
             after = float(kinematics(tube).cdot.max())

@@ -55,7 +55,7 @@ DISTURBANCE_KINDS = ("none", "sinusoidal", "random")
 #: Built-in plant models (built in :mod:`stt_sym.task.systems`; listed here so the spec needs no model).
 SYSTEM_NAMES = ("omni", "integrator", "skewed-integrator", "van-der-pol")
 #: Control laws: the paper's barrier law, its bounded-gain variant, or chosen from the period.
-LAWS = ("auto", "paper", "bounded", "feedforward")
+LAWS = ("auto", "paper", "bounded", "feedforward", "soft")
 
 
 def max_disturbance(t_end: float) -> float:
@@ -238,6 +238,10 @@ class TubeSettings:
     max_speed : float
         Bound on every |γ̇_i| [state units/s] kept by ``kind="optimal"`` (inf: none), e.g. to fit
         a control period.
+    max_half_width : tuple of float
+        Cap on the tube's half-width per dimension (one entry for all, or one per dimension; empty:
+        none), for every kind: w_i = min(2 min(d_S,i, d_T,i), 2 cap_i). A narrower tube in a
+        dimension the input gain depends on (a robot's heading) bounds the gain's coupling there.
     """
 
     kind: str = "smooth"
@@ -250,9 +254,21 @@ class TubeSettings:
     target_margin: float = 0.1
     sides: tuple[str, ...] = ()
     max_speed: float = math.inf
+    max_half_width: tuple[float, ...] = ()
 
     def __post_init__(self) -> None:
         _choice("tube.kind", self.kind, TUBE_KINDS)
+        caps = self.max_half_width
+        if isinstance(caps, (int, float)) and not isinstance(caps, bool):
+            caps = (caps,)
+        if isinstance(caps, (str, bytes)) or not hasattr(caps, "__iter__"):
+            raise SpecError(f"tube.max_half_width={caps!r}: expected a list of numbers > 0")
+        out = []
+        for i, c in enumerate(caps):
+            if isinstance(c, bool) or not isinstance(c, (int, float, np.integer, np.floating)) or not c > 0:
+                raise SpecError(f"tube.max_half_width[{i}]={c!r}: expected a number > 0 (inf: no cap)")
+            out.append(float(c))
+        object.__setattr__(self, "max_half_width", tuple(out))
         vmax = self.max_speed
         if isinstance(vmax, bool) or not isinstance(vmax, (int, float, np.integer, np.floating)):
             raise SpecError(f"tube.max_speed: expected a number, got {vmax!r}")
@@ -412,6 +428,10 @@ class Spec:
                 raise SpecError(
                     f"U{j + 1}: meets the target set at t_c={self.t_c:g} s; expected T and U disjoint"
                 )
+        if len(self.tube.max_half_width) not in (0, 1, self.n):
+            raise SpecError(
+                f"tube.max_half_width: has {len(self.tube.max_half_width)} entries, expected 1 or {self.n}"
+            )
         if self.tube.sides and len(self.tube.sides) != len(unsafe):
             raise SpecError(
                 f"tube.sides: has {len(self.tube.sides)} entries, expected one per obstacle ({len(unsafe)})"
@@ -499,8 +519,11 @@ class Spec:
 
     @property
     def width(self) -> np.ndarray:
-        """Tube width w_i = 2 min(d_S,i, d_T,i) (paper eq. (gamma_add))."""
-        return 2.0 * np.minimum(self.d_s, self.d_t)
+        """Tube width w_i = 2 min(d_S,i, d_T,i) (paper eq. (gamma_add)), capped at 2
+        ``tube.max_half_width``."""
+        w = 2.0 * np.minimum(self.d_s, self.d_t)
+        caps = self.tube.max_half_width
+        return w if not caps else np.minimum(w, 2.0 * np.broadcast_to(np.asarray(caps, dtype=float), w.shape))
 
     @property
     def s_hat_lo(self) -> np.ndarray:

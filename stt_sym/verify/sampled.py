@@ -149,9 +149,11 @@ _PAPER_DPSI = Law("paper").dpsi_max(_PAPER_E)  # ψ' of the paper law, increasin
 def _phi(law: Law, k: np.ndarray, e_bar: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Sound bounds over e ∈ [0, ē] of q(e) = e - k ψ(e): (upper bound of max q, lower bound of min q).
 
-    ψ is convex on [0, 1) for both laws (the paper law's ψ = 4 atanh(e)/(1 - e²) is a power series
-    with non-negative coefficients; the bounded law's ψ is linear there), so q is concave: its
-    minimum over an interval is at an end, and every tangent line lies above it. The maximum is
+    ψ is convex on [0, 1) for every law (the paper law's ψ = 4 atanh(e)/(1 - e²) is a power series
+    with non-negative coefficients; the bounded law's ψ is linear there; the soft law's
+    a e + (1 - a) e³ has ψ'' = 6 (1 - a) e ≥ 0), so q is concave: its minimum over an interval is
+    at an end, and every tangent line lies above it. For the soft law the stationary point has a
+    closed form and the maximum is exact; for the paper law the maximum is
     bounded by the tangent at any point a: max q ≤ q(a) + max(q'(a)(0 - a), q'(a)(ē - a)), exact
     when a is the stationary point; the smaller of the bounds at the two table points that bracket
     it (ψ'(a) = 1/k, a clipped to [0, ē]) is taken.
@@ -160,6 +162,14 @@ def _phi(law: Law, k: np.ndarray, e_bar: np.ndarray) -> tuple[np.ndarray, np.nda
     e_bar = np.broadcast_to(e_bar, k.shape)
     q_end = e_bar - k * law.psi(e_bar)
     q_min = np.minimum(0.0, q_end)
+    if law.shape == "soft" and law.interior < 1:
+        # ψ(e) = a e + (1 - a) e³: q'(e) = 1 - k (a + 3 (1 - a) e²) vanishes at one e* ≥ 0 (if
+        # 1/k > a), where the concave q takes its maximum; clipped to [0, ē] it is exact.
+        a = law.interior
+        e_star = np.sqrt(np.maximum(1.0 / np.maximum(k, 1e-300) - a, 0.0) / (3.0 * (1.0 - a)))
+        e_star = np.minimum(e_star, e_bar)
+        q_star = e_star - k * law.psi(e_star)
+        return np.maximum(0.0, np.maximum(q_star, q_end)), q_min
     if law.shape != "paper":  # ψ(e) = e: q is linear, its maximum is at an end
         return np.maximum(0.0, q_end), q_min
     j = np.searchsorted(_PAPER_DPSI, 1.0 / np.maximum(k, 1e-300))
