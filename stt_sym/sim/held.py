@@ -27,6 +27,7 @@ class HeldRun:
     collided: bool
     reached: bool
     finite: bool
+    max_abs_u: np.ndarray | None = None
 
 
 #: Compiled held steps by value: (system, substeps, the disturbance's numbers), least recently used
@@ -81,8 +82,10 @@ def simulate_held(
 ) -> HeldRun:
     """Held-input loop of the law on the tube, checked between ticks at every RK4 substep.
 
-    ``disturbance``: ``"outward"`` (bang-bang w_i = w̄ sign(e_i(t_k)) held over the tick, pushing
-    away from the centre), ``"greedy"`` (per tick the sign pattern of ±w̄ that maximises
+    ``system`` is the plant simulated (it may differ from the model the law was designed for, e.g.
+    :meth:`ControlAffineSystem.with_input_scale`); ``max_abs_u`` of the result is the largest
+    |u_i| applied. ``disturbance``: ``"outward"`` (bang-bang w_i = w̄ sign(e_i(t_k)) held over the
+    tick, pushing away from the centre), ``"greedy"`` (per tick the sign pattern of ±w̄ that maximises
     max_i |e_i(t_{k+1})|, a one-step worst case), ``None``, or a
     :class:`stt_sym.task.disturbances.Disturbance` (w(t) varying within the tick).
     """
@@ -130,4 +133,5 @@ def simulate_held(
     e = (xs - cen) / rad
     m = evaluate(spec, ts_fine, xs, us, e, np.zeros(0))
     max_e = np.nanmax(np.abs(e), axis=0) if m.finite else np.full(n, np.inf)
-    return HeldRun(max_e, m.satisfied, m.collided, m.reached, m.finite)
+    max_u = np.nanmax(np.abs(us), axis=0) if m.finite else np.full(n, np.inf)
+    return HeldRun(max_e, m.satisfied, m.collided, m.reached, m.finite, max_u)

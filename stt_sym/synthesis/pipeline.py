@@ -17,7 +17,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from stt_sym.control.law import STTController
-from stt_sym.errors import PlanError
+from stt_sym.errors import PlanError, SpecError
 from stt_sym.plan.detours import Plan
 from stt_sym.synthesis.law_design import design_law
 from stt_sym.synthesis.routes import build_tube, plan_for, plan_for_kind
@@ -276,7 +276,7 @@ def _lengthen_transitions(spec, plan, tube0, cert0, kind, mode, rule, system, pe
         delta = spec.tube.delta * f
         try:
             longer = plan_for(spec.with_options(delta=delta), rule=rule, system=system)
-        except PlanError:
+        except (PlanError, SpecError):  # no plan, or a Δ too long for this task's t_c
             continue
         if longer.delta in tried:  # the planner fell back to a Δ already tried
             continue

@@ -150,6 +150,26 @@ class ControlAffineSystem:
 
         return replace(self, bounds_on=bounds, gain_range=(lo, hi))
 
+    def with_input_scale(self, factors) -> ControlAffineSystem:
+        """The plant g(x) diag(s): each input's effect scaled by s_j > 0 (an actuator stronger or
+        weaker than the model). Stated bounds scale likewise; f is unchanged."""
+        s = np.broadcast_to(np.asarray(factors, dtype=float), (self.n,)).copy()
+        if not np.all(np.isfinite(s) & (s > 0)):
+            raise SpecError(f"input scale={s.tolist()}: expected finite factors > 0")
+        g0, S = self.g, ca.DM(np.diag(s))
+        scaled = replace(
+            self, g=lambda x: ca.mtimes(g0(x), S), name=f"{self.name}×{'/'.join(f'{v:g}' for v in s)}"
+        )
+        if self.bounds_on is None:
+            return scaled
+        inner = self.bounds_on
+
+        def bounds(lo: np.ndarray, hi: np.ndarray) -> ModelBounds:
+            mb = inner(lo, hi)
+            return ModelBounds(mb.g_diag_lo * s, mb.g_diag_hi * s, mb.g_off * s[None, :], mb.drift)
+
+        return replace(scaled, bounds_on=bounds)
+
     def xdot(self, x, u, w=None):
         """The one place the dynamics are written: f(x) + g(x) u + w."""
         out = self.f(x) + ca.mtimes(self.g(x), u)
