@@ -428,13 +428,15 @@ def cmd_codegen(args) -> int:
             file=sys.stderr,
         )
         return EXIT_FAILED
+    single = args.precision == "single"
     with staged_output(Path(args.out)) as tmp:
-        code = codegen.generate(syn, tmp, step=args.step)
+        code = codegen.generate(syn, tmp, step=args.step, precision=args.precision)
         report = {
             "task": spec.name,
             "tube": syn.label,
             "tube_certified": syn.certificate.certified,
             "step": args.step,
+            "precision": args.precision,
             "law": syn.controller.law,
             "kappa": syn.controller.kappa,
             "sampled_certificate": syn.sampled.to_dict(),
@@ -444,15 +446,55 @@ def cmd_codegen(args) -> int:
         }
         if args.compile:
             codegen.compile_code(code)
-            _rc, outcome = codegen.run_closed_loop(code)
+            if single:
+                study = codegen.single_precision_study(syn, code)
+                outcome = study["closed_loop"]
+                report.update(float_vs_double=study["vs_double"], float_error=study["error"])
+            else:
+                _rc, outcome = codegen.run_closed_loop(code)
             report.update(compiled=[" ".join(c) for c in code.compile_commands], closed_loop=outcome)
         write_json(tmp / "codegen.json", report)
-    print(f"wrote {', '.join(report['files'])} to {args.out}/ ({syn.label}, tick {args.step:g} s)")
+    print(
+        f"wrote {', '.join(report['files'])} to {args.out}/ ({syn.label}, tick {args.step:g} s, "
+        f"{args.precision} precision)"
+    )
     if args.compile:
-        print("built libstt_controller.so and stt_closed_loop with: " + " ".join(codegen.CFLAGS))
+        print("built libstt_controller.so and stt_closed_loop with: " + " ".join(code.cflags))
         print("stt_closed_loop: " + json.dumps(report["closed_loop"]))
+        if single:
+            for line in _float_summary(report["float_vs_double"], report["float_error"]):
+                print(line)
         return EXIT_OK if report["closed_loop"]["satisfied"] else EXIT_FAILED
     return EXIT_OK
+
+
+def _float_summary(vs: dict, err: dict) -> list[str]:
+    """The float-vs-double lines of ``codegen --precision single --compile``."""
+
+    def vec(v):
+        return "[" + ", ".join(f"{a:.2e}" for a in v) + "]"
+
+    lines = [
+        f"float vs double closed loop: max |du| = {vs['max_abs_du']:.3g} (max |u| {vs['max_abs_u']:.3g}), "
+        f"max |de| = {vs['max_abs_de']:.3g}, max |dx| = {vs['max_abs_dx']:.3g}"
+        + (f", max |dz| = {vs['max_abs_dz']:.3g}" if vs["max_abs_dz_per_dim"] else ""),
+        f"float error in u at the same state: bound {vec(err['du_bound'])}, "
+        f"measured {vec(err['du_measured'])}",
+    ]
+    c = err["certificate"]
+    if "covered" not in c:
+        lines.append(f"held-loop certificate: {c['status']}")
+    elif c["covered"]:
+        lines.append(
+            f"held-loop certificate with w = {c['w_max']:g} + {c['w_float']:.3g} (g du): still certified, "
+            f"e_bar {', '.join(f'{v:.3f}' for v in c['e_bar'])}: the margin covers the float error"
+        )
+    else:
+        lines.append(
+            f"held-loop certificate with w = {c['w_max']:g} + {c['w_float']:.3g} (g du): NOT certified; "
+            f"it certifies w up to {c['largest_certified_w']:.3g}, short by {c['shortfall_w']:.3g}"
+        )
+    return lines
 
 
 def cmd_derivatives(args) -> int:
@@ -578,6 +620,12 @@ def build_parser() -> argparse.ArgumentParser:
         help="build the shared library and the closed-loop program, and run it",
     )
     q.add_argument("--force", action="store_true", help="export even when the tick is not certified")
+    q.add_argument(
+        "--precision",
+        choices=("double", "single"),
+        default="double",
+        help="arithmetic of the controller: double (default) or single (float, float libm calls)",
+    )
     tube_opts(q)
     period_opts(q, period=False)
     q.set_defaults(func=cmd_codegen)
