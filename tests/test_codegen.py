@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+import re
 import shutil
 
 import casadi as ca
@@ -293,3 +294,124 @@ def test_optimal_controller_machine_code_is_at_most_32_kb(compiled):
         pytest.skip("the size bound is the minimum-effort tube's")
     sizes = codegen.object_sizes(code)
     assert 0 < sizes["text"] <= 32 * 1024, sizes
+
+
+# --- single precision ---------------------------------------------------------------------------
+
+
+@pytest.fixture(scope="module")
+def single(tmp_path_factory, paper_spec, safe_plan):
+    """The case study's default tube (smooth, with a tube state) at a 0.01 s tick, in float."""
+    syn = synthesize(paper_spec, kind="smooth", mode="guarded", plan=safe_plan, check=False, period=0.01)
+    out = tmp_path_factory.mktemp("single")
+    return syn, codegen.compile_code(codegen.generate(syn, out, step=0.01, precision="single"))
+
+
+def test_single_precision_builds_with_float_only_flags(single):
+    # -Wdouble-promotion rejects every float promoted to double (a double libm call on a float, a
+    # double literal in float arithmetic), -Wfloat-conversion every implicit double -> float.
+    _, code = single
+    assert {"-Werror", "-Wdouble-promotion", "-Wfloat-conversion"} <= set(code.compile_commands[0])
+    header = (code.out_dir / "stt_api.h").read_text()
+    assert "typedef float stt_real;" in header and "#define STT_STEP 0.00999999978f" in header
+    src = (code.out_dir / "sttgen.c").read_text()
+    assert "#define casadi_real float" in src and "tanhf(" in src and "logf(" in src
+    double_call = re.compile(r"(?<![\w.])(tanh|log|exp|sqrt|floor|fabs|sin|cos|pow)\s*\(")
+    for name in ("sttgen.c", "stt_api.c"):
+        assert not double_call.search((code.out_dir / name).read_text()), name
+    # The plant (the robot) stays double, in its own file.
+    assert "#define casadi_real double" in (code.out_dir / "sttplant.c").read_text()
+
+
+def _inside(syn, n, seed, e_max=0.9):
+    """t in [0, 1.1 t_c], z on the tube, x inside it with |e_i| <= e_max."""
+    rng = np.random.default_rng(seed)
+    ts = np.sort(rng.uniform(0, 1.1 * syn.spec.t_c, n))
+    zs = syn.tube.integrate_z(np.concatenate([[0.0], ts]))[1:]
+    lo, up = (np.asarray(a.full()).T for a in syn.tube.bounds.map(n)(ts[None, :], zs.T))
+    return ts, 0.5 * (lo + up) + 0.5 * (up - lo) * rng.uniform(-e_max, e_max, lo.shape), zs
+
+
+def test_float_controller_matches_double_within_tolerance(single):
+    syn, code = single
+    ts, xs, zs = _inside(syn, 2000, seed=2)
+    u_f, e_f = codegen.c_controller(code)(ts, xs, zs)
+    ref = codegen.reference_functions(syn)["sttgen_controller"]
+    u_d, e_d = (np.asarray(a).T for a in ref.map(ts.size)(ts[None, :], xs.T, zs.T)[:2])
+    du = np.abs(u_f - u_d)
+    # Typically 1e-5 relative (measured median 1.5e-6); e (normalised, order 1) to 5e-5.
+    assert np.median(du / np.abs(u_d)) <= 1e-5
+    assert np.abs(e_f - e_d).max() <= 5e-5
+    # The worst points lose more (rounding x, |x| ~ 10, against the tube's half-width ~ 0.2): the
+    # first-order bound, times its safety factor, covers every one.
+    syn_f = codegen.for_precision(syn, "single")
+    bound = codegen.rounding_error_bound(codegen.reference_functions(syn_f)["sttgen_controller"])
+    b = np.asarray(bound.map(ts.size)(ts[None, :], xs.T, np.float32(zs).T)).T
+    assert np.all(b > 0) and np.all(du <= codegen.SAFETY * b)
+
+
+def test_float_closed_loop_meets_the_task_and_the_certificate_covers_it(single):
+    syn, code = single
+    study = codegen.single_precision_study(syn, code)
+    loop = study["closed_loop"]
+    assert loop["precision"] == "single" and loop["satisfied"] and loop["inside_tube"]
+    assert study["closed_loop_double"]["satisfied"]
+    vs = study["vs_double"]
+    assert 0 < vs["max_abs_du"] <= 1e-3 * vs["max_abs_u"] and 0 < vs["max_abs_de"] <= 1e-4
+    assert 0 < vs["max_abs_dz"] <= 1e-4  # the tube state, integrated in float
+    err = study["error"]
+    assert err["bound_holds"] and np.all(np.array(err["du_measured"]) <= np.array(err["du_bound"]))
+    cert = err["certificate"]
+    assert cert["covered"] and cert["w_float"] > 0 and cert["w_with_float"] == cert["w_max"] + cert["w_float"]
+
+
+def test_float_controller_is_finite_for_every_input(single):
+    # 1 - 1e-9 is 1.0f: the float law saturates e below 1 in float, so u stays finite.
+    syn, code = single
+    control = codegen.c_controller(code)
+    inf, nan = float("inf"), float("nan")
+    xs = np.array([[nan, 0.2, 0.0], [inf, -inf, 0.0], [1e30, -1e30, 1e-30], [0.0, 0.0, 0.0]])
+    for t in (-inf, 0.0, syn.spec.t_c, 1e30, inf, nan):
+        u, e = control(np.full(len(xs), t), xs, np.tile(syn.tube.z0, (len(xs), 1)))
+        assert np.all(np.isfinite(u)) and np.all(np.isfinite(e)), t
+
+
+def test_to_single_rewrites_calls_and_literals_not_comments():
+    src = '/* exp(1.5) */ a=exp(1.5)+fabs(x)*2.; b=-1.0000000000000001e+300; s="log(2.0)";\n#if X < 1.5\n'
+    out = codegen.to_single(src)
+    assert out == (
+        '/* exp(1.5) */ a=expf(1.5f)+fabsf(x)*2.f; b=-3.40282347e+38f; s="log(2.0)";\n#if X < 1.5\n'
+    )
+    with pytest.raises(ValueError, match="below the single-precision range"):
+        codegen.to_single("a=1e-300;")
+
+
+def test_rounding_error_bound_of_a_small_expression():
+    # y = x*y + 3 (3 exact in float): first order, u (|xy| (1 + 1 + 1) + |xy + 3|) from the
+    # rounding of x, of y, of the product and of the sum; tanh adds 2 LIBM_ULPS u |tanh x|.
+    x, y = ca.SX.sym("x"), ca.SX.sym("y")
+    f = ca.Function("f", [x, y], [x * y + 3.0, ca.tanh(x)])
+    u = codegen.UNIT_ROUNDOFF
+    b = float(codegen.rounding_error_bound(f)(0.7, -2.0))
+    assert b == pytest.approx(u * (3 * 1.4 + 1.6), rel=1e-12)
+    g = codegen.rounding_error_bound(f, out=1)
+    dtanh = 1 - np.tanh(0.7) ** 2
+    want = u * 0.7 * dtanh + 2 * codegen.LIBM_ULPS * u * np.tanh(0.7)
+    assert float(g(0.7, -2.0)) == pytest.approx(want, rel=1e-12)
+    # An input with a stated absolute error instead of rounding: |dy/dx| * 1e-3 for x.
+    h = codegen.rounding_error_bound(f, absolute={0: [1e-3]})
+    assert float(h(0.7, -2.0)) == pytest.approx(2.0 * 1e-3 + u * (2 * 1.4 + 1.6), rel=1e-12)
+
+
+def test_precision_is_validated(tmp_path, capsys, paper_spec, safe_plan):
+    from stt_sym.cli import main
+    from stt_sym.errors import SpecError
+
+    with pytest.raises(SystemExit) as exc:
+        main(["codegen", "paper_case", "--out", str(tmp_path / "o"), "--precision", "half"])
+    err = capsys.readouterr().err
+    assert exc.value.code == 2 and err.count("\n") == 1 and "--precision" in err and "'half'" in err
+    assert not (tmp_path / "o").exists()
+    syn = synthesize(paper_spec, kind="closed-form", plan=safe_plan, check=False)
+    with pytest.raises(SpecError, match=r"precision='half': expected one of double, single"):
+        codegen.generate(syn, tmp_path / "g", precision="half")

@@ -10,6 +10,9 @@ compiled program, in CPU time of the thread (time-slicing with other jobs does n
 fastest loop beside it); Python figures are medians of wall time over repeated calls.
 The code size is the machine code (``.text`` sections) of the compiled generated file
 ``sttgen.c``, which holds every exported function (controller, tick, tube, Jacobians, plant).
+Each case is timed in double and in single precision (``codegen --precision single``: float
+arithmetic and float libm calls; on a desktop x86-64 CPU both are hardware, so the figure shows
+the libm and conversion costs, not the ~10x of an MCU that emulates double).
 """
 
 from __future__ import annotations
@@ -32,21 +35,21 @@ _BENCH_C = r"""
 #include "stt_api.h"
 
 int main(void) {
-  double x[STT_NX] = %(x)s, z[STT_NZ_ALLOC] = %(z)s, u[STT_NX], acc = 0.0, t;
+  stt_real x[STT_NX] = %(x)s, z[STT_NZ_ALLOC] = %(z)s, u[STT_NX], acc = %(zero)s, t;
   struct timespec a, b;
   long i, n = 1000000L;
   int rep;
   for (rep = 0; rep < %(loops)d; ++rep) {
     clock_gettime(CLOCK_THREAD_CPUTIME_ID, &a);
     for (i = 0; i < n; ++i) {
-      t = %(t)r + 1e-9 * (double)(i & 1023);
+      t = %(t)s + %(dt)s * (stt_real)(i & 1023);
       stt_control(t, x, z, u, NULL);
       acc += u[0];
     }
     clock_gettime(CLOCK_THREAD_CPUTIME_ID, &b);
     printf("%%.3f\n", ((double)(b.tv_sec - a.tv_sec) * 1e9 + (double)(b.tv_nsec - a.tv_nsec)) / (double)n);
   }
-  printf("# %%g\n", acc);
+  printf("# %%g\n", (double)acc);
   return 0;
 }
 """
@@ -66,19 +69,25 @@ def numpy_controller(plan, kappa):
     return u
 
 
-def c_call_times(syn, t: float, x: np.ndarray, z: np.ndarray, loops: int = 9) -> np.ndarray:
+def c_call_times(
+    syn, t: float, x: np.ndarray, z: np.ndarray, loops: int = 9, precision: str = "double"
+) -> np.ndarray:
     """Nanoseconds per ``stt_control`` call in each of ``loops`` compiled 10⁶-call loops."""
+    real = codegen._Real(precision == "single")
     with tempfile.TemporaryDirectory() as d:
-        codegen.compile_code(codegen.generate(syn, d))
+        code = codegen.compile_code(codegen.generate(syn, d, precision=precision))
         src = _BENCH_C % {
-            "x": codegen._c_array(x),
-            "z": codegen._c_array(z) if z.size else "{0.0}",
-            "t": t,
+            "x": codegen._c_array(x, real),
+            "z": codegen._c_array(z if z.size else [0.0], real),
+            "zero": real.lit(0.0),
+            "t": real.lit(t),
+            # t moves by a few units in the last place, so the compiler cannot hoist the call.
+            "dt": real.lit(2e-6 if real.single else 1e-9),
             "loops": loops,
         }
         Path(d, "bench.c").write_text(src)
         subprocess.run(
-            ["cc", *codegen.CFLAGS, "bench.c", "stt_api.c", "sttgen.c", "-o", "bench", "-lm"],
+            ["cc", *code.cflags, "bench.c", *code.sources, "-o", "bench", "-lm"],
             cwd=d,
             check=True,
         )
@@ -136,6 +145,12 @@ def main() -> None:
             f"  {name:<20s} {syn.controller.law:<11s} C {ns:7.1f} ns (fastest loop {times.min():6.1f})   "
             f"CasADi from Python {ns_py / 1e3:6.2f} us ({ns_py / ns:5.0f}x C)   "
             f"sttgen.o text {size['text'] / 1024:5.1f} KB"
+        )
+        times_f = c_call_times(syn, t, x, z, precision="single")
+        ns_f = float(np.median(times_f))
+        print(
+            f"  {'':<20s} {'':<11s} C float {ns_f:7.1f} ns (fastest loop {times_f.min():6.1f}; "
+            f"{ns_f / ns:4.2f}x double)"
         )
     syn, x, _ = _case(spec, t, kind="closed-form")
     np_u = numpy_controller(syn.plan, spec.controller.kappa)
