@@ -321,6 +321,8 @@ def test_single_precision_builds_with_float_only_flags(single):
         assert not double_call.search((code.out_dir / name).read_text()), name
     # The plant (the robot) stays double, in its own file.
     assert "#define casadi_real double" in (code.out_dir / "sttplant.c").read_text()
+    with pytest.raises(RuntimeError, match="single-precision code"):
+        codegen.load_library(code.library)  # CasADi would pass doubles
 
 
 def _inside(syn, n, seed, e_max=0.9):
@@ -363,6 +365,11 @@ def test_float_closed_loop_meets_the_task_and_the_certificate_covers_it(single):
     assert err["bound_holds"] and np.all(np.array(err["du_measured"]) <= np.array(err["du_bound"]))
     cert = err["certificate"]
     assert cert["covered"] and cert["w_float"] > 0 and cert["w_with_float"] == cert["w_max"] + cert["w_float"]
+    from stt_sym.cli import _float_summary  # what codegen --precision single --compile prints
+
+    lines = _float_summary(vs, err)
+    assert lines[0].startswith("float vs double closed loop: max |du| = ") and "max |dz|" in lines[0]
+    assert "the margin covers the float error" in lines[-1]
 
 
 def test_float_controller_is_finite_for_every_input(single):

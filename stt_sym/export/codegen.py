@@ -911,7 +911,13 @@ def run_closed_loop(code: GeneratedCode) -> tuple[int, dict]:
 
 
 def load_library(path: str | Path) -> dict[str, ca.Function]:
-    """The compiled functions as CasADi ``external`` Functions, by name without prefix."""
+    """The compiled functions as CasADi ``external`` Functions, by name without prefix.
+
+    Double-precision code only (CasADi calls them with doubles); a single-precision library is
+    refused: :func:`c_controller` calls its ``stt_control`` with floats."""
+    real_size = getattr(ctypes.CDLL(str(Path(path).resolve())), f"{_PREFIX}casadi_real_size")
+    if real_size() != ctypes.sizeof(ctypes.c_double):
+        raise RuntimeError(f"{path} is single-precision code: use c_controller, not CasADi external")
     names = ("controller", "tube", "tube_rhs", "step", "jacobians", "plant_step", "clearance")
     return {n: ca.external(f"{_PREFIX}{n}", str(Path(path).resolve())) for n in names}
 
