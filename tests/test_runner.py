@@ -323,10 +323,12 @@ def test_the_held_loop_certificate_covers_the_input_box_only_when_the_law_stays_
     free = make_method("stt-closed-form", small_spec, period=0.05)
     assert free.sampled_certificate.certified
     peak = max(free.sampled_certificate.u_peak)
-    # A box the certified law never reaches changes nothing; a smaller one makes the run's
-    # (saturated) loop one that was not certified.
-    assert make_method(
-        "stt-closed-form", small_spec, period=0.05, u_max=2 * peak
-    ).sampled_certificate.certified
-    boxed = make_method("stt-closed-form", small_spec, period=0.05, u_max=0.5 * peak).sampled_certificate
+    # A box the certified law never reaches changes nothing.
+    roomy = make_method("stt-closed-form", small_spec, period=0.05, u_max=2 * peak)
+    assert roomy.sampled_certificate.certified and roomy.kappa == free.kappa and roomy.law == free.law
+    # A smaller box is designed for: a weaker law whose certified peak fits it.
+    fitted = make_method("stt-closed-form", small_spec, period=0.05, u_max=0.5 * peak).sampled_certificate
+    assert fitted.certified and max(fitted.u_peak) <= 0.5 * peak
+    # A box no design fits: the design without it runs clipped, and its certificate says so.
+    boxed = make_method("stt-closed-form", small_spec, period=0.05, u_max=0.05 * peak).sampled_certificate
     assert boxed.status == "not certified" and "u_max" in boxed.reason
