@@ -335,7 +335,9 @@ class Escape:
 
 @dataclass(frozen=True, slots=True)
 class Decision:
-    """One QP: time, how it was solved, the active barriers, δ, compute time, leg and escape flag."""
+    """One QP: time, how it was solved, the active barriers, δ, compute time, leg and escape flag,
+    and the QP solver's own time of its solves in this decision [s] (``qp_time``; OSQP: update +
+    solve, cvxpy: the solver's ``solve_time``; NaN when the solver did not report one)."""
 
     t: float
     status: str
@@ -344,6 +346,7 @@ class Decision:
     solve_time: float
     leg: int
     escaping: bool
+    qp_time: float = math.nan
 
 
 # --- QP backends ---------------------------------------------------------------------------------
@@ -392,6 +395,7 @@ class _OSQPBackend:
         self.dense = np.zeros((rows, m + 1))
         self.dense[0, m] = -1.0
         self.solver = osqp.OSQP()
+        self.native_s = math.nan  # OSQP's own time of the last solve [s]
         self.inf = float(self.solver.constant("OSQP_INFTY"))
         self.l = np.full(rows, -self.inf)
         self.u = np.full(rows, self.inf)
@@ -451,6 +455,8 @@ class _OSQPBackend:
             info, x = res.info, res.x
         ok = int(info.status_val) in self.status_ok and all(map(math.isfinite, x.tolist()))
         sol = (x[:m], max(float(x[m]), 0.0) if with_clf else 0.0) if ok else None
+        # OSQP's own timers of this call (the setup, once, is not a decision's work).
+        self.native_s = float(info.update_time) + float(info.solve_time) + float(info.polish_time)
         return sol, info.status
 
 
@@ -462,6 +468,7 @@ class _CvxpyBackend:
 
         self.cp = cp
         self.solver = solver
+        self.native_s = math.nan  # the solver's own time of the last solve [s] (solver_stats)
         # Clarabel's equilibration makes it cycle to its iteration limit on some of these QPs
         # (paper case, nominal: 37 of 4401 closed-loop QPs near a waypoint, every barrier row far
         # from active); the rows are already scaled (the CLF row is normalised, the barriers are
@@ -497,7 +504,9 @@ class _CvxpyBackend:
             self.a_h.value = terms.a_h
             self.b_h.value = terms.b_h
         problem = self.problem if with_clf else self.safe_problem
+        self.native_s = math.nan
         if problem is None:  # no barrier and no bound: the safe QP is u = u_esc
+            self.native_s = 0.0
             return (self.u_esc.value.copy(), 0.0), "trivial"
         with warnings.catch_warnings(record=True) as caught:  # recorded as a failure, never escapes
             warnings.simplefilter("always")
@@ -505,6 +514,9 @@ class _CvxpyBackend:
                 problem.solve(solver=self.solver, warm_start=True, **self.options)
             except cp.error.SolverError as exc:
                 return None, f"solver error: {str(exc).splitlines()[0]}"
+        stats = problem.solver_stats
+        if stats is not None and stats.solve_time is not None:
+            self.native_s = float(stats.solve_time)
         status = problem.status
         if caught:
             status = f"{status} ({caught[0].category.__name__}: {str(caught[0].message).splitlines()[0]})"
@@ -802,6 +814,7 @@ class CBFQPController:
         self._ref = None  # (t, distance) of the last progress on the current leg
         self._escape: Escape | None = None
         self._t_last = -np.inf
+        self.qp_time = math.nan
 
     def solve(self, terms: QPTerms, *, with_clf: bool = True) -> tuple[np.ndarray, float, str]:
         """(u, δ, how) for given QP data: how ∈ {"qp", "escape", "safe", "bound", "zero"}.
@@ -810,12 +823,17 @@ class CBFQPController:
         barriers and the box only; "safe", "bound" and "zero" are the fallbacks of a failed QP.
         """
         sol, status = self._qp.solve(terms, with_clf=with_clf)
+        self.qp_time = self._qp.native_s
         if sol is not None:
             return sol[0], sol[1], "qp" if with_clf else "escape"
         self.qp_failures += 1
         if self.first_failure is None:
             self.first_failure = (float(self.last.get("t", np.nan)), str(status))
-        sol, status = self._qp.solve(terms, with_clf=False) if with_clf else (None, status)
+        if with_clf:  # the fallback: the safe QP (its solver time counts too)
+            sol, status = self._qp.solve(terms, with_clf=False)
+            self.qp_time += self._qp.native_s
+        else:
+            sol = None
         if sol is not None:
             return sol[0], 0.0, "safe"
         self.safe_failures += 1
@@ -842,6 +860,7 @@ class CBFQPController:
         x = np.asarray(x, dtype=float).reshape(-1)
         t = float(t)
         self.calls += 1
+        self.qp_time = math.nan  # the QP solver's own time of this call's solves (set by solve)
         self.last = {"t": t}
         xl = x.tolist()
         if not (math.isfinite(t) and all(map(math.isfinite, xl))):
@@ -863,7 +882,7 @@ class CBFQPController:
         # Active barrier rows: residual r = A_h u - b_h <= 1e-6 max(1, |r|), i.e. r <= 1e-6.
         r = (terms.a_h @ u - terms.b_h).tolist()
         active = tuple(b.name for b, rj in zip(self.barriers, r) if rj <= 1e-6)
-        self.decisions.append(Decision(t, how, active, delta, solve_s, self.leg, escaping))
+        self.decisions.append(Decision(t, how, active, delta, solve_s, self.leg, escaping, self.qp_time))
         self.last.update(how=how, V=terms.V, lam=terms.lam, delta=delta, solve_s=solve_s, leg=self.leg)
         self._track_deadlock(t, x, delta, terms, self._in_target(xl))
         self._t_last = t

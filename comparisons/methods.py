@@ -29,8 +29,10 @@ class Baseline:
     """A baseline controller behind the :class:`~stt_sym.study.methods.Method` interface.
 
     ``records`` maps the controller to its own decision records (MPC's NLP solves); without it,
-    every call is a decision and is timed here. ``deadlocked`` tells from the controller whether
-    its run ended stuck (the CBF-QP's deadlock); without it, never.
+    every call is a decision and is timed here, and ``native`` reads from the controller the
+    compiled solver's own time of the call just made (None: not known). ``native_what`` says what
+    that time is. ``deadlocked`` tells from the controller whether its run ended stuck (the
+    CBF-QP's deadlock); without it, never.
     """
 
     def __init__(
@@ -39,12 +41,16 @@ class Baseline:
         settings,
         records: Callable[[Any], list[Decision]] | None = None,
         deadlocked: Callable[[Any], bool] | None = None,
+        native: Callable[[Any], float | None] | None = None,
+        native_what: str | None = None,
     ):
         self.controller = controller
         self.name = controller.name
         self._settings = settings
         self._records = records
         self._deadlocked = deadlocked
+        self._native = native
+        self.native_what = native_what
         self._calls: list[Decision] = []
 
     @property
@@ -64,7 +70,11 @@ class Baseline:
             return self.controller(t, x)
         c0 = time.perf_counter()
         u = self.controller(t, x)
-        self._calls.append(Decision(float(t), time.perf_counter() - c0))
+        dt = time.perf_counter() - c0
+        native = self._native(self.controller) if self._native else None
+        if native is not None and not math.isfinite(native):
+            native = None
+        self._calls.append(Decision(float(t), dt, native_s=native))
         return u
 
     def notes(self) -> list[str]:
@@ -75,7 +85,13 @@ class Baseline:
 
     def report(self) -> MethodReport:
         stuck = bool(self._deadlocked(self.controller)) if self._deadlocked else False
-        return MethodReport(self.name, settings_dict(self.settings), tuple(self.decisions), deadlocked=stuck)
+        return MethodReport(
+            self.name,
+            settings_dict(self.settings),
+            tuple(self.decisions),
+            deadlocked=stuck,
+            native_what=self.native_what,
+        )
 
 
 #: Settings fields that mean "the control period the method is sampled at".
@@ -106,8 +122,17 @@ def _build(
 
 
 def _records(controller) -> list[Decision]:
-    """MPC's own decision records (one per NLP solve) as :class:`Decision`."""
-    return [Decision(float(d.t), float(d.solve_time), str(d.status)) for d in controller.decisions]
+    """MPC's own decision records (one per NLP solve) as :class:`Decision`, with the solvers' own
+    time of the solve (every attempt of it) as ``native_s``."""
+    return [
+        Decision(
+            float(d.t),
+            float(d.solve_time),
+            str(d.status),
+            float(d.native_time) if math.isfinite(d.native_time) else None,
+        )
+        for d in controller.decisions
+    ]
 
 
 def _mpc(spec, *, system, w_max, period, u_max, overrides):
@@ -125,7 +150,8 @@ def _mpc(spec, *, system, w_max, period, u_max, overrides):
         overrides=overrides,
         fixed={},
     )
-    return Baseline(ctrl, settings, records=_records)
+    what = "fatrop's own time_total" if settings.solver == "fatrop" else "IPOPT t_wall_total"
+    return Baseline(ctrl, settings, records=_records, native_what=f"{what} per solve (retries included)")
 
 
 def _cbf(backend: str, token: str):
@@ -144,7 +170,14 @@ def _cbf(backend: str, token: str):
             overrides=overrides,
             fixed={"backend": backend},
         )
-        return Baseline(ctrl, settings, deadlocked=lambda c: c.deadlocked)
+        what = "OSQP update + solve" if backend == "osqp" else f"{settings.cvxpy_solver} solve_time (cvxpy)"
+        return Baseline(
+            ctrl,
+            settings,
+            deadlocked=lambda c: c.deadlocked,
+            native=lambda c: c.qp_time,
+            native_what=what,
+        )
 
     return factory
 

@@ -157,10 +157,12 @@ FATROP_OPTIONS: dict[str, Any] = {
 #: Merged over the fatrop options for the solves warm-started from the previous plan (see the
 #: module docstring; ``MPCSettings.warm_solver_options`` replaces it).
 FATROP_WARM_OPTIONS: dict[str, Any] = {"fatrop": {"mu_init": 1e-3, "bound_push": 1e-6, "bound_frac": 1e-6}}
-#: nlpsol options for IPOPT.
+#: nlpsol options for IPOPT (``record_time``: CasADi's own ``t_wall_total`` of each solve in
+#: ``stats()``; fatrop reports its own ``time_total`` without it).
 IPOPT_OPTIONS: dict[str, Any] = {
     "expand": True,
     "print_time": False,
+    "record_time": True,
     "ipopt": {"print_level": 0, "sb": "yes", "max_iter": 300, "tol": 1e-6},
 }
 #: Extra options when the NLP functions are JIT-compiled.
@@ -346,7 +348,9 @@ class MPCSettings:
 
 class Decision(NamedTuple):
     """One re-solve: time [s], final status, success, wall time incl. retries [s], retries, iterations,
-    and the process CPU time of the solve [s] (less sensitive than wall time to a loaded machine)."""
+    the process CPU time of the solve [s] (less sensitive than wall time to a loaded machine), and
+    the solvers' own time of it [s] (``native_time``: fatrop's ``time_total``, IPOPT's CasADi
+    ``t_wall_total``, summed over the attempts; NaN when an attempt reported none)."""
 
     t: float
     status: str
@@ -355,6 +359,18 @@ class Decision(NamedTuple):
     retries: int
     iterations: int
     cpu_time: float = math.nan
+    native_time: float = math.nan
+
+
+def _solver_time(stats: Mapping) -> float:
+    """The solver's own time of the solve whose ``stats()`` these are [s]: fatrop's ``time_total``
+    (its own timer), else CasADi's ``t_wall_total`` (with ``record_time``); NaN when neither is
+    there (a solver called through a buffer leaves CasADi's total at 0, so fatrop's comes first)."""
+    own = stats.get("fatrop")
+    if isinstance(own, Mapping) and "time_total" in own:
+        return float(own["time_total"])
+    total = stats.get("t_wall_total")
+    return float(total) if total else math.nan
 
 
 def prediction_grid(intervals: int, horizon: float, first: float) -> np.ndarray:
@@ -1017,8 +1033,10 @@ class MPCController:
             else:
                 res = solver(x0=w0, p=p, lbg=self._lbg, ubg=self._ubg)
         except RuntimeError as exc:  # e.g. a non-finite evaluation: a failure like any other
+            self._native = math.nan
             return False, f"{kind}: exception {str(exc).strip().splitlines()[-1][:100]}", None, 0
         stats = solver.stats()
+        self._native = _solver_time(stats)
         status = str(stats.get("return_status", "unknown"))
         if kind.startswith("fatrop"):
             status = f"{status} ({stats.get('unified_return_status', '?')})"
@@ -1047,7 +1065,7 @@ class MPCController:
             if primary != "ipopt":
                 attempts.append(("ipopt", warm))
         c0, p0 = time.perf_counter(), time.process_time()
-        ok, status, w, iters, retries = False, "", None, 0, -1
+        ok, status, w, iters, retries, native = False, "", None, 0, -1, 0.0
         for kind, w0 in attempts:
             retries += 1
             if w0 is None:
@@ -1060,10 +1078,11 @@ class MPCController:
             label = kind + (" (cold)" if cold else "")
             ok, status, w, it = self._run(solver, w0, p, label)
             iters += it
+            native += self._native
             if ok:
                 break
         dt, cpu = time.perf_counter() - c0, time.process_time() - p0
-        self.decisions.append(Decision(float(t), status, ok, dt, retries, iters, cpu))
+        self.decisions.append(Decision(float(t), status, ok, dt, retries, iters, cpu, native))
         if ok:
             self._w, self._t_plan = w, float(t)
             self._XU = self._unpack(w)  # unpacked once: the tracking calls read it at every sample

@@ -14,42 +14,14 @@ The code size is the machine code (``.text`` sections) of the compiled generated
 
 from __future__ import annotations
 
-import subprocess
 import tempfile
 import time
-from pathlib import Path
 
 import numpy as np
 
 from stt_sym import builtin_spec_path, load_spec, synthesize
 from stt_sym.export import codegen
 from stt_sym.task import geometry as geo
-
-_BENCH_C = r"""
-#define _POSIX_C_SOURCE 199309L
-#include <stdio.h>
-#include <time.h>
-#include "stt_api.h"
-
-int main(void) {
-  double x[STT_NX] = %(x)s, z[STT_NZ_ALLOC] = %(z)s, u[STT_NX], acc = 0.0, t;
-  struct timespec a, b;
-  long i, n = 1000000L;
-  int rep;
-  for (rep = 0; rep < %(loops)d; ++rep) {
-    clock_gettime(CLOCK_THREAD_CPUTIME_ID, &a);
-    for (i = 0; i < n; ++i) {
-      t = %(t)r + 1e-9 * (double)(i & 1023);
-      stt_control(t, x, z, u, NULL);
-      acc += u[0];
-    }
-    clock_gettime(CLOCK_THREAD_CPUTIME_ID, &b);
-    printf("%%.3f\n", ((double)(b.tv_sec - a.tv_sec) * 1e9 + (double)(b.tv_nsec - a.tv_nsec)) / (double)n);
-  }
-  printf("# %%g\n", acc);
-  return 0;
-}
-"""
 
 
 def numpy_controller(plan, kappa):
@@ -66,29 +38,9 @@ def numpy_controller(plan, kappa):
     return u
 
 
-def c_call_times(syn, t: float, x: np.ndarray, z: np.ndarray, loops: int = 9) -> np.ndarray:
-    """Nanoseconds per ``stt_control`` call in each of ``loops`` compiled 10⁶-call loops."""
-    with tempfile.TemporaryDirectory() as d:
-        codegen.compile_code(codegen.generate(syn, d))
-        src = _BENCH_C % {
-            "x": codegen._c_array(x),
-            "z": codegen._c_array(z) if z.size else "{0.0}",
-            "t": t,
-            "loops": loops,
-        }
-        Path(d, "bench.c").write_text(src)
-        subprocess.run(
-            ["cc", *codegen.CFLAGS, "bench.c", "stt_api.c", "sttgen.c", "-o", "bench", "-lm"],
-            cwd=d,
-            check=True,
-        )
-        out = subprocess.run([str(Path(d, "bench"))], capture_output=True, text=True, check=True).stdout
-    return np.array([float(v) for v in out.split() if not v.startswith("#")][:loops])
-
-
 def c_call_ns(syn, t: float, x: np.ndarray, z: np.ndarray) -> float:
     """Median nanoseconds per ``stt_control`` call over 9 compiled 10⁶-call loops."""
-    return float(np.median(c_call_times(syn, t, x, z)))
+    return float(np.median(codegen.call_times_ns(syn, t, x, z)))
 
 
 def code_size(syn) -> dict[str, int]:
@@ -127,7 +79,7 @@ def main() -> None:
     )
     for name, kw in cases:
         syn, x, z = _case(spec, t, **kw)
-        times = c_call_times(syn, t, x, z)
+        times = codegen.call_times_ns(syn, t, x, z)
         f = syn.controller.function
         ns_py = 1e9 * _median_call(lambda f=f, x=x, z=z: f(t, x, z))
         size = code_size(syn)

@@ -25,6 +25,7 @@ import re
 import shutil
 import struct
 import subprocess
+import tempfile
 from collections import Counter
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -41,6 +42,7 @@ __all__ = [
     "CFLAGS",
     "CallCost",
     "GeneratedCode",
+    "call_times_ns",
     "compile_code",
     "export_functions",
     "generate",
@@ -698,6 +700,76 @@ def _elf_section_sizes(elf: bytes) -> dict[str, int]:
         if flags & 0x2:  # SHF_ALLOC
             out["text" if flags & 0x4 else "data"] += size  # SHF_EXECINSTR
     return out
+
+
+#: The timing program of :func:`call_times_ns`: ``loops`` loops of ``calls`` calls, each loop's
+#: CPU time of the thread per call (time-slicing with other jobs does not count).
+_TIMING_C = r"""
+#define _POSIX_C_SOURCE 199309L
+#include <stdio.h>
+#include <time.h>
+#include "stt_api.h"
+
+int main(void) {
+  double x[STT_NX] = %(x)s, z0[STT_NZ_ALLOC] = %(z)s, z[STT_NZ_ALLOC], u[STT_NX], acc = 0.0, t;
+  struct timespec a, b;
+  long i, n = %(calls)dL;
+  int rep, k;
+  for (rep = 0; rep < %(loops)d; ++rep) {
+    clock_gettime(CLOCK_THREAD_CPUTIME_ID, &a);
+    for (i = 0; i < n; ++i) {
+      t = %(t)r + 1e-9 * (double)(i & 1023);
+      for (k = 0; k < STT_NZ; ++k) z[k] = z0[k];
+      %(call)s;
+      acc += u[0];
+    }
+    clock_gettime(CLOCK_THREAD_CPUTIME_ID, &b);
+    printf("%%.3f\n", ((double)(b.tv_sec - a.tv_sec) * 1e9 + (double)(b.tv_nsec - a.tv_nsec)) / (double)n);
+  }
+  printf("# %%g\n", acc);
+  return 0;
+}
+"""
+
+
+def call_times_ns(
+    syn: Synthesis,
+    t: float,
+    x,
+    z,
+    *,
+    tick: float | None = None,
+    loops: int = 9,
+    calls: int = 1_000_000,
+    cc: str | None = None,
+) -> np.ndarray:
+    """Nanoseconds per call of the generated controller in each of ``loops`` compiled loops of
+    ``calls`` calls at (t, x, z): ``stt_control``, or with ``tick`` the whole control tick
+    ``stt_tick`` of that length (u, then z advanced; z is reset before every call, which adds
+    STT_NZ copies). Built with :data:`CFLAGS` in a temporary folder."""
+    cc = cc or shutil.which("cc") or shutil.which("gcc")
+    if not cc:
+        raise RuntimeError("no C compiler found (looked for cc and gcc)")
+    z = np.asarray(z, dtype=float).ravel()
+    with tempfile.TemporaryDirectory() as d:
+        step = 0.01 if tick is None else float(tick)
+        generate(syn, d, step=step)
+        call = "stt_control(t, x, z, u, NULL)" if tick is None else "stt_tick(t, x, z, STT_STEP, u, NULL)"
+        src = _TIMING_C % {
+            "x": _c_array(np.asarray(x, dtype=float).ravel()),
+            "z": _c_array(z) if z.size else "{0.0}",
+            "t": float(t),
+            "loops": int(loops),
+            "calls": int(calls),
+            "call": call,
+        }
+        Path(d, "timing.c").write_text(src)
+        cmd = [cc, *CFLAGS, "timing.c", "stt_api.c", "sttgen.c", "-o", "timing", "-lm"]
+        r = subprocess.run(cmd, cwd=d, capture_output=True, text=True)
+        if r.returncode != 0:
+            raise RuntimeError(f"C compilation failed: {' '.join(cmd)}\n{r.stderr}")
+        out = subprocess.run([str(Path(d, "timing"))], capture_output=True, text=True, check=True).stdout
+    return np.array([float(v) for v in out.split() if not v.startswith("#")][:loops])
 
 
 def run_closed_loop(code: GeneratedCode) -> tuple[int, dict]:

@@ -20,24 +20,33 @@ by the per-x0 lower bound L*²/t_c (``stt_sym.plan.bounds.effort_lower_bound``) 
 from __future__ import annotations
 
 import dataclasses
+import hashlib
 import itertools
+import json
 import math
+import multiprocessing
+import os
+import signal
+import tempfile
 import time
 import weakref
+from collections import deque
 from collections.abc import Callable, Sequence
-from concurrent.futures import ProcessPoolExecutor
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from functools import lru_cache
+from multiprocessing.connection import wait as wait_for
 from pathlib import Path
 
 import casadi as ca
 import numpy as np
 
 from stt_sym.errors import SpecError
+from stt_sym.export.codegen import call_times_ns
 from stt_sym.plan.bounds import effort_lower_bound
 from stt_sym.sim.batch import simulate_batch
 from stt_sym.sim.simulate import SimulationResult, simulate
-from stt_sym.study.methods import Method, MethodReport, make_method, method_info
+from stt_sym.study.methods import Method, MethodReport, is_stt_token, make_method, method_info, stt_synthesis
 from stt_sym.study.report import (
     ROW_COLUMNS,
     SUMMARY_COLUMNS,
@@ -56,10 +65,13 @@ from stt_sym.verify.certify import certify as certify_tube
 
 __all__ = [
     "DEFAULT_METHODS",
+    "JOURNAL",
     "SWEEP_KEYS",
     "TIMING_FIELDS",
     "RunTask",
+    "StudyJournal",
     "StudyResult",
+    "error_row",
     "make_row",
     "make_tasks",
     "mismatched_plant",
@@ -72,6 +84,8 @@ __all__ = [
     "seeded_spec",
     "summarise",
     "task_spec",
+    "tasks_fingerprint",
+    "time_native_stt",
     "trajectory_path",
     "tube_certified",
     "wilson_interval",
@@ -255,6 +269,7 @@ def make_row(
     info = method_info(task.method)
     u_max = float(task.u_max)
     n_dec, dec_med, dec_p99 = _decision_times(report, result)
+    native = [d.native_s for d in report.decisions if getattr(d, "native_s", None) is not None]
     bound_value, bound_note = _effort_bound(spec, float(task.gain_error), float(task.drift))
     tr = result.trajectory
     if math.isfinite(u_max) and tr.u.shape[0] > 1:
@@ -302,6 +317,53 @@ def make_row(
         held_certificate=None if held is None or info.continuous else held.status,
         settings=dict(report.settings),
         notes=tuple(notes),
+        compute_native_us=float(np.median(native)) * 1e6 if native else None,
+        compute_native_what=report.native_what if native else None,
+    )
+
+
+def error_row(task: RunTask, message: str) -> Row:
+    """The row of a task whose unit of work failed on every attempt: what was to be run, status
+    "error" and the message; no outcome (not satisfied, NaN metrics, no decisions)."""
+    spec = task_spec(task)
+    nan = math.nan
+    return Row(
+        method=task.method,
+        label=task.method,
+        case=_case(task) if task.case is None else task.case,
+        seed=task.seed,
+        x0=tuple(float(v) for v in spec.x0),
+        control_period_s=0.0 if method_info(task.method).continuous else float(task.period),
+        bound=float(spec.disturbance.bound),
+        u_max=float(task.u_max),
+        gain_error=float(task.gain_error),
+        drift=float(task.drift),
+        disturbance=dataclasses.asdict(spec.disturbance),
+        satisfied=False,
+        reached=False,
+        reach_time=None,
+        stayed=False,
+        collided=False,
+        between_samples="not run",
+        min_clearance=nan,
+        max_abs_e=None,
+        inside_tube=None,
+        deadlock=False,
+        late=False,
+        effort_l2=nan,
+        effort_bound=None,
+        effort_ratio=None,
+        w_energy=nan,
+        peak_u=nan,
+        saturated_fraction=nan,
+        decisions=0,
+        decision_time_median_us=None,
+        decision_time_p99_us=None,
+        wall_time_s=0.0,
+        settings=dict(task.settings),
+        notes=(message,),
+        status="error",
+        error=message,
     )
 
 
@@ -546,6 +608,186 @@ class StudyResult:
         return summarise(self.rows)
 
 
+#: Attempts of a unit of work before its tasks are run one by one (each once more) and a task
+#: that fails again becomes an error row.
+ATTEMPTS = 2
+
+
+@dataclass(frozen=True)
+class _Work:
+    """Task indices run as one unit, and the attempts it has left."""
+
+    indices: tuple[int, ...]
+    tries: int = ATTEMPTS
+
+
+def _one_line(exc: BaseException) -> str:
+    lines = [ln.strip() for ln in str(exc).splitlines() if ln.strip()]
+    return f"{type(exc).__name__}: {lines[-1] if lines else 'no message'}"[:300]
+
+
+def _died(code: int | None) -> str:
+    """What became of a worker process that closed its pipe, from its exit code."""
+    if code is not None and code < 0:
+        try:
+            name = signal.Signals(-code).name
+        except ValueError:
+            name = f"signal {-code}"
+        return f"worker process killed by {name}"
+    return f"worker process exited with code {code} before returning its unit"
+
+
+def _worker_main(conn) -> None:
+    """A pool process: run the units it is sent until told to stop (None) or its pipe closes."""
+    while True:
+        try:
+            tasks = conn.recv()
+        except (EOFError, OSError):
+            return
+        if tasks is None:
+            return
+        try:
+            reply = ("ok", run_unit(tasks))
+        except SpecError as exc:  # bad input (e.g. a method's settings): the study stops, exit 2
+            reply = ("spec", str(exc))
+        except Exception as exc:  # a failure of this unit: reported, retried by the parent
+            reply = ("error", _one_line(exc))
+        try:
+            conn.send(reply)
+        except Exception as exc:  # e.g. an output that does not pickle
+            conn.send(("error", _one_line(exc)))
+
+
+class _Retry:
+    """The retry rule of :func:`run_study`: a failed unit is run again (in a fresh process on a
+    pool); failing again, its tasks are run one by one, once each; a task that still fails gives
+    an error row."""
+
+    def __init__(self, queue: deque, fail: Callable[[tuple[int, ...], str], None]):
+        self.queue, self.fail = queue, fail
+
+    def __call__(self, work: _Work, message: str) -> None:
+        if work.tries > 1:
+            self.queue.appendleft(_Work(work.indices, work.tries - 1))
+        elif len(work.indices) > 1:
+            self.queue.extendleft(_Work((i,), 1) for i in reversed(work.indices))
+        else:
+            self.fail(work.indices, f"{message} (failed on every attempt)")
+
+
+def _run_serial(queue: deque, tasks, done: Callable, retry: _Retry) -> None:
+    while queue:
+        work = queue.popleft()
+        try:
+            res = run_unit([tasks[i] for i in work.indices])
+        except SpecError:
+            raise
+        except Exception as exc:
+            retry(work, _one_line(exc))
+            continue
+        done(work.indices, res)
+
+
+def _run_pool(queue: deque, tasks, workers: int, done: Callable, retry: _Retry) -> None:
+    """Units on ``workers`` processes of our own, one pipe each, so that a process that dies
+    (SIGKILL, a segfault in a solver, the OOM killer) costs only the unit it was running: that
+    unit is retried (:class:`_Retry`) and a fresh process takes the dead one's place."""
+    ctx = multiprocessing.get_context()
+    idle: list = []
+    busy: dict = {}  # connection -> (process, work)
+    procs: dict = {}  # connection -> process
+
+    def spawn():
+        parent, child = ctx.Pipe()
+        proc = ctx.Process(target=_worker_main, args=(child,), daemon=True)
+        proc.start()
+        child.close()
+        procs[parent] = proc
+        return parent
+
+    def retire(conn) -> None:
+        proc = procs.pop(conn)
+        conn.close()
+        proc.join(timeout=5)
+
+    def fill() -> None:
+        while queue and len(busy) < workers:
+            conn = idle.pop() if idle else spawn()
+            work = queue.popleft()
+            try:
+                conn.send([tasks[i] for i in work.indices])
+            except OSError:  # the idle process died in between: a fresh one takes the unit
+                queue.appendleft(work)
+                retire(conn)
+                continue
+            busy[conn] = (procs[conn], work)
+
+    try:
+        fill()
+        while busy:
+            for conn in wait_for(list(busy)):
+                proc, work = busy.pop(conn)
+                try:
+                    kind, payload = conn.recv()
+                except (EOFError, OSError):
+                    proc.join(timeout=5)
+                    message = _died(proc.exitcode)
+                    retire(conn)
+                    retry(work, message)
+                    continue
+                idle.append(conn)
+                if kind == "ok":
+                    done(work.indices, payload)
+                elif kind == "spec":
+                    raise SpecError(payload)
+                else:
+                    retry(work, payload)
+            fill()
+    finally:
+        for conn in list(procs):
+            try:
+                conn.send(None)
+            except OSError:
+                pass
+        for conn, proc in list(procs.items()):
+            proc.join(timeout=2)
+            if proc.is_alive():
+                proc.kill()
+                proc.join()
+            conn.close()
+
+
+def _run_dask(queue: deque, tasks, address: str, done: Callable, retry: _Retry) -> None:
+    """Units on a Dask cluster: Dask's own ``retries=`` for the retry of a unit (and its
+    scheduler for workers that die), then the same rule as the pool for what still fails."""
+    from distributed import Client, as_completed
+
+    with Client(address) as client:
+        pending = as_completed()
+        works: dict = {}
+
+        def submit() -> None:
+            while queue:
+                work = queue.popleft()
+                fut = client.submit(
+                    run_unit, [tasks[i] for i in work.indices], pure=False, retries=work.tries - 1
+                )
+                works[fut.key] = work
+                pending.add(fut)
+
+        submit()
+        for fut in pending:
+            work = works.pop(fut.key)
+            if fut.status == "finished":
+                done(work.indices, fut.result())
+                continue
+            exc = fut.exception()
+            if isinstance(exc, SpecError):
+                raise SpecError(str(exc))
+            retry(_Work(work.indices, 1), _one_line(exc))  # Dask used the unit's retries
+            submit()
+
+
 def run_study(
     tasks: Sequence[RunTask],
     *,
@@ -553,55 +795,251 @@ def run_study(
     dask_address: str | None = None,
     batch: int = 25,
     progress: Callable[[int, int], None] | None = None,
+    finished: dict[int, RunOutput] | None = None,
+    on_unit: Callable[[list[int], list[RunOutput]], None] | None = None,
+    native: bool = False,
 ) -> StudyResult:
     """Run every task on a local process pool (default), serially, or on an existing Dask cluster.
 
     Tasks of a sampled method that differ only in their seed run in lock step, ``batch`` at a
     time (1: every task alone); the rows are the same either way.
     Work is handed out in units (:func:`_units`), the same on every executor.
+
+    A unit that fails (its worker process dies, or it raises) is run once more, in a fresh
+    process on the pool; failing again, its tasks are run one by one, and a task that still fails
+    becomes an :func:`error_row` (status "error", the message): the study completes. A
+    :class:`~stt_sym.errors.SpecError` (bad input) stops it. ``finished``: outputs by task index
+    already at hand (a resumed study, :class:`StudyJournal`), not run again; ``on_unit(indices,
+    outputs)`` is called as each unit completes (in the parent process). ``native``: time the
+    generated C call of the STT rows (:func:`time_native_stt`).
     """
     t0 = time.perf_counter()
-    units = _units(tasks, batch)
-    unit_tasks = [[tasks[i] for i in u] for u in units]
     outs: list[RunOutput | None] = [None] * len(tasks)
-    done_count = 0
+    for i, o in (finished or {}).items():
+        outs[i] = o
+    todo = [i for i in range(len(tasks)) if outs[i] is None]
+    units = [tuple(todo[j] for j in u) for u in _units([tasks[i] for i in todo], batch)]
+    done_count = len(tasks) - len(todo)
+    if progress and done_count:
+        progress(done_count, len(tasks))
 
-    def collect(u: list[int], res: list[RunOutput]) -> None:
+    def collect(u: tuple[int, ...], res: list[RunOutput]) -> None:
         nonlocal done_count
         for i, o in zip(u, res):
             outs[i] = o
         done_count += len(u)
+        if on_unit:
+            on_unit(list(u), list(res))
         if progress:
             progress(done_count, len(tasks))
 
-    if dask_address:
-        from distributed import Client, as_completed
+    def fail(u: tuple[int, ...], message: str) -> None:
+        collect(u, [RunOutput(error_row(tasks[i], message), ()) for i in u])
 
-        with Client(dask_address) as client:
-            futures = client.map(run_unit, unit_tasks, pure=False)
-            index = {f.key: k for k, f in enumerate(futures)}
-            for fut in as_completed(futures):
-                collect(units[index[fut.key]], fut.result())
+    # Longest units first: a batch of STT runs or an MPC run should not start last.
+    queue = deque(_Work(u) for u in sorted(units, key=len, reverse=True))
+    retry = _Retry(queue, fail)
+    if dask_address:
+        _run_dask(queue, tasks, dask_address, collect, retry)
         executor = f"dask ({dask_address})"
     elif workers <= 1:
-        for u, ts in zip(units, unit_tasks):
-            collect(u, run_unit(ts))
+        _run_serial(queue, tasks, collect, retry)
         executor = "serial"
     else:
-        # Longest units first: a batch of STT runs or an MPC run should not start last.
-        order = sorted(range(len(units)), key=lambda k: -len(units[k]))
-        with ProcessPoolExecutor(max_workers=workers) as pool:
-            for k, res in zip(order, pool.map(run_unit, [unit_tasks[k] for k in order], chunksize=1)):
-                collect(units[k], res)
+        _run_pool(queue, tasks, workers, collect, retry)
         executor = f"process pool ({workers} workers)"
     done = [o for o in outs if o is not None]
+    rows = [o.row for o in done]
+    if native:
+        rows = time_native_stt([t for t, o in zip(tasks, outs) if o is not None], rows, workers=workers)
     return StudyResult(
-        [o.row for o in done],
+        rows,
         [o.xy for o in done],
         time.perf_counter() - t0,
         executor,
         [o.result for o in done],
     )
+
+
+#: Loops × calls of the generated C code per STT method and sweep point of a study.
+_NATIVE_LOOPS, _NATIVE_CALLS = 5, 200_000
+
+
+def _native_point(syn):
+    """(t, x, z) the C call is timed at: t_c / 2 (a detour is usually active), x inside the
+    tube off its centre by a tenth of its width, z the tube state there."""
+    tube = syn.tube
+    t = 0.5 * syn.spec.t_c
+    z = tube.integrate_z(np.array([0.0, t]))[-1] if tube.nz else np.zeros(0)
+    lo, up = (np.asarray(a, dtype=float).ravel() for a in tube.bounds(t, z))
+    return t, 0.5 * (lo + up) + 0.1 * (up - lo), z
+
+
+def time_native_stt(tasks: Sequence[RunTask], rows: Sequence[Row], *, workers: int = 1) -> list[Row]:
+    """``rows`` with the STT rows' ``compute_native_us``: the generated C call of the law each ran
+    (:func:`stt_sym.export.codegen.call_times_ns`: ``stt_tick`` at the row's period, ``stt_control``
+    for a continuous-time row), timed once per method, settings, period and w̄ of the study on the
+    synthesis of its first task, in CPU time of the thread (median of 5 loops of 2·10⁵ calls).
+    Not per run: the call's cost depends on the tube kind and law, not on the seed. Without a C
+    compiler the rows say so in ``compute_native_what``."""
+    groups: dict[tuple, list[int]] = {}
+    for k, (t, r) in enumerate(zip(tasks, rows)):
+        if r.status == "ok" and is_stt_token(t.method):
+            groups.setdefault((t.method, t.settings, t.period, t.bound), []).append(k)
+    if not groups:
+        return list(rows)
+    jobs = []
+    for (token, settings, period, _bound), idx in groups.items():
+        task = tasks[idx[0]]
+        spec = task_spec(task)
+        w = spec.disturbance.bound
+        syn = stt_synthesis(token, spec, w_max=w, period=period, overrides=dict(settings))
+        tick = None if method_info(token).continuous else float(period)
+        jobs.append((syn, tick, *_native_point(syn)))
+
+    def run(job):
+        syn, tick, t, x, z = job
+        try:
+            ns = call_times_ns(syn, t, x, z, tick=tick, loops=_NATIVE_LOOPS, calls=_NATIVE_CALLS)
+        except (RuntimeError, OSError) as exc:  # no compiler, or it failed: say so, no number
+            return None, f"generated C: not timed ({str(exc).splitlines()[0][:120]})"
+        call = "stt_control" if tick is None else f"stt_tick (h = {tick:g} s)"
+        return float(np.median(ns)) / 1e3, f"generated C {call}, once per study point"
+
+    with ThreadPoolExecutor(max_workers=max(1, workers)) as pool:  # the compiler runs outside the GIL
+        timed = list(pool.map(run, jobs))
+    out = list(rows)
+    for idx, (us, what) in zip(groups.values(), timed):
+        for k in idx:
+            r = out[k]
+            clip = " (without the u_max clip)" if us is not None and math.isfinite(r.u_max) else ""
+            out[k] = dataclasses.replace(r, compute_native_us=us, compute_native_what=what + clip)
+    return out
+
+
+#: The journal of a study in its output folder: one JSON line per finished unit.
+JOURNAL = "runs.jsonl"
+_JOURNAL_FORMAT = "stt-sym study journal 1"
+
+
+def tasks_fingerprint(tasks: Sequence[RunTask]) -> str:
+    """SHA-256 of every task (its full repr: spec, method, seed, sweep point, settings, flags)."""
+    h = hashlib.sha256()
+    for t in tasks:
+        h.update(repr(t).encode())
+        h.update(b"\n")
+    return h.hexdigest()
+
+
+def _fsync_append(fh, line: str) -> None:
+    fh.write(line + "\n")
+    fh.flush()
+    os.fsync(fh.fileno())
+
+
+def _write_atomic(path: Path, write: Callable[[Path], None]) -> None:
+    """``write(tmp)`` to a unique temporary name beside ``path``, fsync it, then rename it over
+    ``path`` (a reader never sees a partial file)."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", dir=path.parent)
+    os.close(fd)
+    try:
+        write(Path(tmp))
+        with open(tmp, "rb") as fh:
+            os.fsync(fh.fileno())
+        os.replace(tmp, path)
+    finally:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+
+
+class StudyJournal:
+    """A study's progress in ``folder/runs.jsonl``, written as the units finish.
+
+    The first line holds the study's ``settings`` (a plain dict, compared on resume) and the
+    fingerprint of its task list (:func:`tasks_fingerprint`); every later line one finished unit:
+    its task indices and per task the row and the plane trajectory (Python's JSON: non-finite
+    numbers as ``Infinity``/``NaN``, so a row reads back exactly). Each line is flushed and
+    fsynced before the next unit is recorded, so a crash of anything — a worker, the parent, the
+    machine — loses at most the units still running. A task that kept its result
+    (``--save-trajectories``) has its CSV written at once, to a temporary name and renamed.
+
+    ``resume=True`` reads an existing journal: :attr:`finished` maps task index → output (the
+    error rows of a previous attempt are not kept: they are run again). A journal of other
+    settings or tasks is refused with one :class:`~stt_sym.errors.SpecError` line.
+    """
+
+    def __init__(self, folder, settings: dict, tasks: Sequence[RunTask], *, resume: bool = False):
+        self.folder = Path(folder)
+        self.path = self.folder / JOURNAL
+        self.tasks = tasks
+        self.settings = json.loads(json.dumps(settings))  # as it reads back
+        self.finished: dict[int, RunOutput] = {}
+        head = {"format": _JOURNAL_FORMAT, "settings": settings, "tasks": len(tasks)}
+        head["fingerprint"] = tasks_fingerprint(tasks)
+        if resume:
+            self._load(head)
+        else:
+            line = json.dumps(head)
+            _write_atomic(self.path, lambda p: p.write_text(line + "\n"))
+        self._fh = open(self.path, "a")  # kept open for the study; close() closes it
+
+    def _refuse(self, why: str) -> SpecError:
+        return SpecError(f"--resume {self.folder}: {why}; expected the folder of the same study")
+
+    def _load(self, head: dict) -> None:
+        if not self.path.is_file():
+            raise self._refuse(f"no study journal ({JOURNAL}) there")
+        lines = self.path.read_text().splitlines()
+        try:
+            stored = json.loads(lines[0]) if lines else None
+        except json.JSONDecodeError:
+            stored = None
+        if not isinstance(stored, dict) or stored.get("format") != _JOURNAL_FORMAT:
+            raise self._refuse(f"{JOURNAL} is not a study journal")
+        old, new = stored.get("settings") or {}, self.settings
+        for key in dict.fromkeys([*old, *new]):
+            if old.get(key) != new.get(key):
+                raise self._refuse(
+                    f"the stored study has {key}={old.get(key)!r}, this command {key}={new.get(key)!r}"
+                )
+        if stored.get("fingerprint") != head["fingerprint"]:
+            raise self._refuse("the stored study's tasks differ from this command's (same settings)")
+        rows = {f.name for f in dataclasses.fields(Row)}
+        for k, text in enumerate(lines[1:], start=2):
+            try:
+                entry = json.loads(text)
+            except json.JSONDecodeError:
+                if k == len(lines):  # the line being written when the study stopped
+                    break
+                raise self._refuse(f"line {k} of {JOURNAL} is not JSON") from None
+            if entry.get("status") != "ok":
+                continue
+            for i, o in zip(entry["tasks"], entry["outputs"]):
+                data = {key: v for key, v in o["row"].items() if key in rows}
+                data["x0"], data["notes"] = tuple(data["x0"]), tuple(data["notes"])
+                row = Row(**data)
+                t = self.tasks[i]
+                if (row.method, row.seed) != (t.method, t.seed):
+                    raise self._refuse(f"line {k} of {JOURNAL} is not this study's task {i}")
+                self.finished[i] = RunOutput(row, tuple(map(tuple, o["xy"])))
+
+    def record(self, indices: list[int], outputs: list[RunOutput]) -> None:
+        """Append one finished unit (and write the trajectories it kept)."""
+        for o in outputs:
+            if o.result is not None:
+                path = self.folder / trajectory_path(o.row)
+                _write_atomic(path, lambda p, tr=o.result.trajectory: write_trajectory(p, tr))
+        ok = all(o.row.status == "ok" for o in outputs)
+        entry = {
+            "tasks": indices,
+            "status": "ok" if ok else "error",
+            "outputs": [{"row": o.row.to_dict(), "xy": [list(p) for p in o.xy]} for o in outputs],
+        }
+        _fsync_append(self._fh, json.dumps(entry))
+
+    def close(self) -> None:
+        self._fh.close()
 
 
 def _median(values) -> float | None:
@@ -616,32 +1054,38 @@ def _p90(values) -> float | None:
 
 def summarise(rows: Sequence[Row]) -> list[dict]:
     """One line per method and sweep point: success with its 95 % Wilson interval, failures,
-    effort (and ÷ L*²/t_c), ∫‖w‖², saturation, clearance and compute per decision."""
+    effort (and ÷ L*²/t_c), ∫‖w‖², saturation, clearance and compute per decision.
+
+    A run in error (:func:`error_row`) counts as a run that did not succeed and in ``errors``;
+    the metrics are those of the other runs."""
     groups: dict[tuple, list[Row]] = {}
     for r in rows:
         key = (r.method, r.control_period_s, r.bound, r.u_max, r.gain_error, r.drift)
         groups.setdefault(key, []).append(r)
     out = []
-    for (method, period, bound, u_max, ge, dr), rs in groups.items():
-        k = sum(r.satisfied for r in rs)
-        lo, hi = wilson_interval(k, len(rs))
+    for (method, period, bound, u_max, ge, dr), every in groups.items():
+        k = sum(r.satisfied for r in every)
+        lo, hi = wilson_interval(k, len(every))
+        rs = [r for r in every if r.status != "error"]
         reach = [r.reach_time for r in rs if r.reach_time is not None]
         dec_med = [r.decision_time_median_us for r in rs if r.decision_time_median_us is not None]
         dec_p99 = [r.decision_time_p99_us for r in rs if r.decision_time_p99_us is not None]
+        native = [r.compute_native_us for r in rs if r.compute_native_us is not None]
         out.append(
             {
                 "method": method,
-                "label": rs[0].label,
+                "label": (rs or every)[0].label,
                 "control_period_s": period,
                 "bound": bound,
                 "u_max": u_max,
                 "gain_error": ge,
                 "drift": dr,
-                "runs": len(rs),
+                "runs": len(every),
                 "successes": k,
-                "success_rate": k / len(rs),
+                "success_rate": k / len(every),
                 "wilson_lo": lo,
                 "wilson_hi": hi,
+                "errors": len(every) - len(rs),
                 "collisions": sum(r.collided for r in rs),
                 # Sampled STT rows: how many runs' held loop (law, κ, h, w̄) was certified.
                 "held_certified": (
@@ -657,12 +1101,14 @@ def summarise(rows: Sequence[Row]) -> list[dict]:
                 "effort_ratio_median": _median(r.effort_ratio for r in rs),
                 "w_energy_median": _median(r.w_energy for r in rs),
                 "peak_u_mean": float(np.mean([r.peak_u for r in rs if np.isfinite(r.peak_u)] or [np.inf])),
-                "saturated_fraction_mean": float(np.mean([r.saturated_fraction for r in rs])),
-                "min_clearance_min": min(r.min_clearance for r in rs),
+                "saturated_fraction_mean": float(np.mean([r.saturated_fraction for r in rs])) if rs else None,
+                "min_clearance_min": min((r.min_clearance for r in rs), default=None),
                 "reach_time_mean": float(np.mean(reach)) if reach else None,
                 "decision_time_median_us": float(np.median(dec_med)) if dec_med else None,
                 "decision_time_p99_us": float(np.percentile(dec_p99, 99)) if dec_p99 else None,
-                "wall_time_per_run_s": float(np.mean([r.wall_time_s for r in rs])),
+                "compute_native_us": float(np.median(native)) if native else None,
+                "compute_native_what": next((r.compute_native_what for r in rs if r.compute_native_us), None),
+                "wall_time_per_run_s": float(np.mean([r.wall_time_s for r in rs])) if rs else None,
             }
         )
     return out
@@ -683,6 +1129,7 @@ def write_study(study: StudyResult, folder) -> list[str]:
             "executor": study.executor,
             "wall_time_s": study.wall_time_s,
             "runs": len(study.rows),
+            "errors": sum(r.status == "error" for r in study.rows),
             "wall_time_per_method_s": {
                 m: sum(r.wall_time_s for r in study.rows if r.method == m)
                 for m in dict.fromkeys(r.method for r in study.rows)

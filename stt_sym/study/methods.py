@@ -49,10 +49,12 @@ __all__ = [
     "STTMethod",
     "Saturated",
     "SaturatedSTTController",
+    "is_stt_token",
     "make_method",
     "method_info",
     "method_tokens",
     "register_method",
+    "stt_synthesis",
     "unknown_settings",
 ]
 
@@ -62,11 +64,13 @@ ENTRY_POINT_GROUP = "stt_sym.methods"
 
 @dataclass(frozen=True)
 class Decision:
-    """One decision of a method: when, the compute it took [s], and how it ended."""
+    """One decision of a method: when, the compute it took [s] as called from Python, and how it
+    ended; ``native_s``: the part of it the compiled solver measured itself (None: not known)."""
 
     t: float
     compute_s: float
     status: str = "ok"
+    native_s: float | None = None
 
 
 @dataclass(frozen=True)
@@ -76,7 +80,8 @@ class MethodReport:
 
     ``tube``: the tube of a tube method (None otherwise); ``held_certificate``: the sampled-data
     certificate of the law at the run's period (sampled STT runs; None in continuous time and for
-    the baselines); ``deadlocked``: the method ended stuck (e.g. a CBF-QP at a saddle of its barriers).
+    the baselines); ``deadlocked``: the method ended stuck (e.g. a CBF-QP at a saddle of its barriers);
+    ``native_what``: what the decisions' ``native_s`` measure (e.g. "OSQP update + solve").
     """
 
     label: str
@@ -85,6 +90,7 @@ class MethodReport:
     tube: Any = None
     held_certificate: Any = None
     deadlocked: bool = False
+    native_what: str | None = None
 
 
 def settings_dict(settings) -> dict:
@@ -302,32 +308,45 @@ _STT_KINDS = TUBE_KINDS
 _STT_SETTINGS = ("mode", "rule", "kappa", "e_max", "tube_step")
 
 
+def is_stt_token(token: str) -> bool:
+    """Whether ``token`` is one of the core's STT tokens (``stt-KIND`` or ``stt-KIND-ideal``)."""
+    return token.startswith("stt-") and token.removeprefix("stt-").removesuffix("-ideal") in _STT_KINDS
+
+
+def stt_synthesis(token: str, spec: Spec, *, system=None, w_max: float, period: float, overrides: Mapping):
+    """The synthesis an STT token runs on: its tube and the law designed for ``period`` and w̄
+    (``-ideal`` tokens: the paper's law in continuous time); the one place the STT factories and
+    a study's timing of the generated C code (:mod:`stt_sym.study.engine`) get it from."""
+    info = method_info(token)
+    kind = token.removeprefix("stt-").removesuffix("-ideal")
+    if not is_stt_token(token):
+        raise SpecError(f"method {token!r}: not an STT token; expected stt-KIND or stt-KIND-ideal")
+    unknown_settings(token, overrides, _STT_SETTINGS)
+    mode = overrides.get("mode")
+    if mode is not None and mode not in SMOOTH_MODES:
+        raise SpecError(f"settings of {token!r}: mode={mode!r}; expected one of {', '.join(SMOOTH_MODES)}")
+    gains = {k: float(overrides[k]) for k in ("kappa", "e_max") if k in overrides}
+    if gains:
+        spec = dataclasses.replace(spec, controller=dataclasses.replace(spec.controller, **gains))
+    # Sampled: the law and its gain are designed for this period and w̄ (the same information
+    # every method gets); ideal: the paper's law in continuous time.
+    return synthesize(
+        spec,
+        kind=kind,
+        mode=mode,
+        rule=overrides.get("rule"),
+        system=system,
+        period=None if info.continuous else period,
+        w_max=w_max,
+        check=False,
+    )
+
+
 def _stt_factory(kind: str, continuous: bool) -> Factory:
     token = f"stt-{kind}" + ("-ideal" if continuous else "")
 
     def factory(spec, *, system, w_max, period, u_max, overrides) -> STTMethod:
-
-        unknown_settings(token, overrides, _STT_SETTINGS)
-        mode = overrides.get("mode")
-        if mode is not None and mode not in SMOOTH_MODES:
-            raise SpecError(
-                f"settings of {token!r}: mode={mode!r}; expected one of {', '.join(SMOOTH_MODES)}"
-            )
-        gains = {k: float(overrides[k]) for k in ("kappa", "e_max") if k in overrides}
-        if gains:
-            spec = dataclasses.replace(spec, controller=dataclasses.replace(spec.controller, **gains))
-        # Sampled: the law and its gain are designed for this period and w̄ (the same information
-        # every method gets); ideal: the paper's law in continuous time.
-        syn = synthesize(
-            spec,
-            kind=kind,
-            mode=mode,
-            rule=overrides.get("rule"),
-            system=system,
-            period=None if continuous else period,
-            w_max=w_max,
-            check=False,
-        )
+        syn = stt_synthesis(token, spec, system=system, w_max=w_max, period=period, overrides=overrides)
         base = syn.controller
         kw = {
             "kappa": base.kappa,

@@ -311,7 +311,7 @@ def write_study_figures(study, spec: Spec | None, folder) -> list[Path]:
     if spec is not None:
         draw_sets(ax, spec)
     r0 = rows[0]
-    first = [(r, xy) for r, xy in zip(rows, study.xy) if r.case == r0.case and r.seed == r0.seed]
+    first = [(r, xy) for r, xy in zip(rows, study.xy) if r.case == r0.case and r.seed == r0.seed and xy]
     for k, (r, xy) in enumerate(first):
         xy = np.array(xy)
         ax.plot(

@@ -19,6 +19,14 @@ Conventions of the schema:
 * ``saturated_fraction`` is the fraction of control ticks with some |u_i| at u_max;
 * ``between_samples``: "proven", "violated" or "undecided" (:mod:`stt_sym.verify.intersample`); a run is
   ``satisfied`` only when proven between its samples;
+* ``decision_time_median_us`` / ``_p99_us``: compute per decision as called from Python (the
+  call the simulator makes: STT law evaluation, CBF-QP call, MPC re-solve with its retries);
+  ``compute_native_us``: the median per decision of the same work in compiled code, as the
+  compiled code itself measures it, and ``compute_native_what`` says what was timed (STT: the
+  generated C ``stt_tick``, timed once per method and sweep point of a study; CBF-QP: OSQP's own
+  update + solve time; MPC: fatrop's own ``time_total`` or IPOPT's ``t_wall_total``);
+* ``status``: "ok", or "error" for a run whose unit of work failed twice (its worker process died
+  or it raised); ``error`` holds the message and the outcome fields hold no result (False, NaN);
 * ``held_certificate``: for a sampled STT row, the status of the sampled-data certificate of the
   law it ran (:func:`stt_sym.verify.sampled.certify_sampled` at the row's period and w̄: "certified",
   "not certified" or "refused"); None for the baselines and the continuous-time rows. It comes
@@ -58,7 +66,7 @@ __all__ = [
 ]
 
 #: Row fields that depend on the machine's load, excluded when two executions are compared.
-TIMING_FIELDS = ("decision_time_median_us", "decision_time_p99_us", "wall_time_s")
+TIMING_FIELDS = ("decision_time_median_us", "decision_time_p99_us", "compute_native_us", "wall_time_s")
 
 
 @dataclass(frozen=True)
@@ -101,6 +109,10 @@ class Row:
     held_certificate: str | None = None
     settings: dict = field(default_factory=dict)
     notes: tuple[str, ...] = ()
+    compute_native_us: float | None = None
+    compute_native_what: str | None = None
+    status: str = "ok"
+    error: str | None = None
 
     def to_dict(self) -> dict:
         out = dataclasses.asdict(self)
@@ -123,6 +135,7 @@ ROW_COLUMNS = (
     Column("method", "method"),
     Column("label", "label"),
     Column("seed", "seed"),
+    Column("status", "status"),
     Column("control_period_s", "period [s]"),
     Column("bound", "w̄"),
     Column("u_max", "u_max"),
@@ -139,8 +152,11 @@ ROW_COLUMNS = (
     Column("w_energy", "∫‖w‖²dt"),
     Column("peak_u", "peak ‖u‖"),
     Column("saturated_fraction", "saturated", "pct"),
-    Column("decision_time_median_us", "decision median [µs]"),
-    Column("decision_time_p99_us", "decision p99 [µs]"),
+    Column("decision_time_median_us", "from Python median [µs]"),
+    Column("decision_time_p99_us", "from Python p99 [µs]"),
+    Column("compute_native_us", "compiled median [µs]"),
+    Column("compute_native_what", "compiled: what"),
+    Column("error", "error"),
 )
 #: The demo: every STT variant, sampled at the control period and ideal, nominal and disturbed.
 DEMO_COLUMNS = (
@@ -199,8 +215,11 @@ SUMMARY_COLUMNS = (
     Column("peak_u_mean", "peak ‖u‖ mean"),
     Column("saturated_fraction_mean", "saturated", "pct"),
     Column("min_clearance_min", "min clearance"),
-    Column("decision_time_median_us", "decision median [µs]"),
-    Column("decision_time_p99_us", "decision p99 [µs]"),
+    Column("decision_time_median_us", "from Python median [µs]"),
+    Column("decision_time_p99_us", "from Python p99 [µs]"),
+    Column("compute_native_us", "compiled median [µs]"),
+    Column("compute_native_what", "compiled: what"),
+    Column("errors", "errors"),
     Column("wall_time_per_run_s", "wall per run [s]"),
 )
 
