@@ -2,7 +2,8 @@
 
 Exit codes: 0 success (tube certified and, for ``run``, task satisfied); 1 valid input but no
 certified plan, the tube not certified (or undecided), the integration failed or the task not
-met; 2 invalid input. Every failure is one line on stderr, and nothing is written.
+met, or (``compare``) some runs ended in error; 2 invalid input. Every failure is one line on
+stderr, and nothing is written (``compare`` keeps the journal of the runs that finished).
 A SPEC argument is a TOML file or the name of a built-in task (``stt-sym specs`` lists them).
 """
 
@@ -471,6 +472,18 @@ def cmd_derivatives(args) -> int:
     return EXIT_OK if report.passed else EXIT_FAILED
 
 
+def _compare_folder(args) -> tuple[Path, bool]:
+    """The study's folder and whether it is resumed: ``--out DIR``, or ``--resume DIR`` (with an
+    ``--out``, the same folder)."""
+    if args.resume is None:
+        if args.out is None:
+            raise SpecError("--out: missing; expected the output folder (or --resume DIR)")
+        return Path(args.out), False
+    if args.out is not None and Path(args.out).resolve() != Path(args.resume).resolve():
+        raise SpecError(f"--out={args.out} with --resume={args.resume}: expected one folder (or no --out)")
+    return Path(args.resume), True
+
+
 def cmd_compare(args) -> int:
     from tqdm import tqdm
 
@@ -478,10 +491,12 @@ def cmd_compare(args) -> int:
     from stt_sym.study import plotting
     from stt_sym.study.report import SUMMARY_COLUMNS, to_markdown
 
+    out, resume = _compare_folder(args)
     spec = resolve_spec(args.spec)
     methods = [m.strip() for m in args.methods.split(",") if m.strip()]
     if not methods:
         raise SpecError("--methods: expected a comma-separated list of methods")
+    sweep = study.parse_sweep(args.sweep or [])
     tasks = study.make_tasks(
         spec,
         methods,
@@ -489,7 +504,7 @@ def cmd_compare(args) -> int:
         period=args.period,
         bound=args.bound,
         u_max=args.u_max,
-        sweep=study.parse_sweep(args.sweep or []),
+        sweep=sweep,
         gain_error=args.gain_error,
         drift=args.drift,
         seed0=args.seed,
@@ -498,16 +513,54 @@ def cmd_compare(args) -> int:
         tasks = [dataclasses.replace(t, keep=True) for t in tasks]
     if args.workers < 1:
         raise SpecError(f"--workers={args.workers}: expected at least 1")
+    _check_out(out)
+    # What a resumed study must share with the stored one (how it runs may differ: workers, Dask).
+    settings = {
+        "spec": spec.name,
+        "methods": methods,
+        "runs": args.runs,
+        "period": args.period,
+        "bound": args.bound,
+        "u_max": args.u_max,
+        "sweep": {k: list(v) for k, v in sweep.items()},
+        "gain_error": args.gain_error,
+        "drift": args.drift,
+        "seed": args.seed,
+        "save_trajectories": bool(args.save_trajectories),
+    }
+    if not resume:
+        out.mkdir(parents=True, exist_ok=True)
+    journal = study.StudyJournal(out, settings, tasks, resume=resume)
     bar = tqdm(total=len(tasks), desc="runs", file=sys.stderr, leave=False, disable=args.quiet)
-    result = study.run_study(
-        tasks, workers=args.workers, dask_address=args.dask, progress=lambda k, n: bar.update(k - bar.n)
-    )
-    bar.close()
-    with staged_output(Path(args.out)) as tmp:
+    try:
+        result = study.run_study(
+            tasks,
+            workers=args.workers,
+            dask_address=args.dask,
+            progress=lambda k, n: bar.update(k - bar.n),
+            finished=journal.finished,
+            on_unit=journal.record,
+            native=not args.no_native_timing,
+        )
+    finally:
+        bar.close()
+        journal.close()
+    result.results = [None] * len(result.rows)  # the journal wrote the kept trajectories already
+    with staged_output(out) as tmp:
         study.write_study(result, tmp)
         plotting.write_study_figures(result, spec, tmp)
     print(to_markdown(result.summary(), SUMMARY_COLUMNS), end="")
-    print(f"{len(tasks)} runs in {result.wall_time_s:.1f} s on {result.executor}; results in {args.out}/")
+    again = f", {len(journal.finished)} of them from the journal" if resume else ""
+    print(f"{len(tasks)} runs{again} in {result.wall_time_s:.1f} s on {result.executor}; results in {out}/")
+    errors = [r for r in result.rows if r.status == "error"]
+    if errors:
+        e = errors[0]
+        print(
+            f"stt-sym: {len(errors)} of {len(tasks)} runs ended in error (first: {e.method}, seed {e.seed}: "
+            f"{e.error}); their rows have status error (--resume {out} runs them again)",
+            file=sys.stderr,
+        )
+        return EXIT_FAILED
     return EXIT_OK
 
 
@@ -597,7 +650,12 @@ def build_parser() -> argparse.ArgumentParser:
         help="comma-separated method tokens (`stt-sym methods` lists them)",
     )
     q.add_argument("--runs", type=int, default=10, help="seeds per method (random x0 and disturbance)")
-    q.add_argument("--out", required=True, help="output folder")
+    q.add_argument("--out", help="output folder (its runs.jsonl journal is written as runs finish)")
+    q.add_argument(
+        "--resume",
+        metavar="DIR",
+        help="continue the study in DIR: skip the runs its journal holds (same settings, or exit 2)",
+    )
     q.add_argument("--period", type=float, default=0.02, help="control period of every method [s]")
     q.add_argument("--bound", type=float, default=0.0, help="disturbance bound ‖w‖∞ (0: none)")
     q.add_argument("--u-max", type=float, default=math.inf, help="input box |u_i| <= u_max (default inf)")
@@ -616,6 +674,11 @@ def build_parser() -> argparse.ArgumentParser:
         "--save-trajectories",
         action="store_true",
         help="also write every run's samples to trajectories/<method>/<case>/seed<k>.csv",
+    )
+    q.add_argument(
+        "--no-native-timing",
+        action="store_true",
+        help="do not time the generated C call of the STT rows (a C compile per STT method and sweep point)",
     )
     q.add_argument("--quiet", action="store_true", help="no progress bar")
     q.set_defaults(func=cmd_compare)

@@ -608,8 +608,8 @@ class StudyResult:
         return summarise(self.rows)
 
 
-#: Attempts of a unit of work before its tasks are run one by one (each once more) and a task
-#: that fails again becomes an error row.
+#: Attempts of a unit of work (one retry) before its tasks are run one by one, each as a unit
+#: of its own with the same attempts; a task that fails on both of its own becomes an error row.
 ATTEMPTS = 2
 
 
@@ -660,8 +660,8 @@ def _worker_main(conn) -> None:
 
 class _Retry:
     """The retry rule of :func:`run_study`: a failed unit is run again (in a fresh process on a
-    pool); failing again, its tasks are run one by one, once each; a task that still fails gives
-    an error row."""
+    pool); failing again, its tasks are run one by one, each with the same rule; a task that fails
+    twice alone gives an error row. Retries go to the front of the queue."""
 
     def __init__(self, queue: deque, fail: Callable[[tuple[int, ...], str], None]):
         self.queue, self.fail = queue, fail
@@ -670,7 +670,7 @@ class _Retry:
         if work.tries > 1:
             self.queue.appendleft(_Work(work.indices, work.tries - 1))
         elif len(work.indices) > 1:
-            self.queue.extendleft(_Work((i,), 1) for i in reversed(work.indices))
+            self.queue.extendleft(_Work((i,)) for i in reversed(work.indices))
         else:
             self.fail(work.indices, f"{message} (failed on every attempt)")
 
@@ -806,8 +806,9 @@ def run_study(
     Work is handed out in units (:func:`_units`), the same on every executor.
 
     A unit that fails (its worker process dies, or it raises) is run once more, in a fresh
-    process on the pool; failing again, its tasks are run one by one, and a task that still fails
-    becomes an :func:`error_row` (status "error", the message): the study completes. A
+    process on the pool; failing again, its tasks are run one by one under the same rule, and a
+    task that fails twice alone becomes an :func:`error_row` (status "error", the message): the
+    study completes, and the other tasks of the unit keep their rows. A
     :class:`~stt_sym.errors.SpecError` (bad input) stops it. ``finished``: outputs by task index
     already at hand (a resumed study, :class:`StudyJournal`), not run again; ``on_unit(indices,
     outputs)`` is called as each unit completes (in the parent process). ``native``: time the
