@@ -638,7 +638,9 @@ def _died(code: int | None) -> str:
 
 
 def _worker_main(conn) -> None:
-    """A pool process: run the units it is sent until told to stop (None) or its pipe closes."""
+    """A pool process: run the units it is sent until told to stop (None) or its pipe closes.
+    Ctrl-C is the parent's to handle (it stops the workers); a worker ignores it."""
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
     while True:
         try:
             tasks = conn.recv()
@@ -691,7 +693,8 @@ def _run_serial(queue: deque, tasks, done: Callable, retry: _Retry) -> None:
 def _run_pool(queue: deque, tasks, workers: int, done: Callable, retry: _Retry) -> None:
     """Units on ``workers`` processes of our own, one pipe each, so that a process that dies
     (SIGKILL, a segfault in a solver, the OOM killer) costs only the unit it was running: that
-    unit is retried (:class:`_Retry`) and a fresh process takes the dead one's place."""
+    unit is retried (:class:`_Retry`) and a fresh process takes the dead one's place (also the
+    place of a process whose unit raised: its state is not trusted with the retry)."""
     ctx = multiprocessing.get_context()
     idle: list = []
     busy: dict = {}  # connection -> (process, work)
@@ -735,12 +738,17 @@ def _run_pool(queue: deque, tasks, workers: int, done: Callable, retry: _Retry) 
                     retire(conn)
                     retry(work, message)
                     continue
-                idle.append(conn)
-                if kind == "ok":
-                    done(work.indices, payload)
-                elif kind == "spec":
+                if kind == "spec":
                     raise SpecError(payload)
-                else:
+                if kind == "ok":
+                    idle.append(conn)
+                    done(work.indices, payload)
+                else:  # it raised: the retry, too, gets a fresh process
+                    try:
+                        conn.send(None)
+                    except OSError:
+                        pass
+                    retire(conn)
                     retry(work, payload)
             fill()
     finally:
