@@ -230,6 +230,7 @@ def test_compare_command_writes_tables_and_figures(tmp_path, capsys):
     out = tmp_path / "study"
     argv = ["compare", "figure1", "--methods", "stt-closed-form,stt-smooth", "--runs", "2"]
     argv += ["--sweep", "period=0.05,0.1", "--bound", "0.3", "--out", str(out), "--quiet", "--workers", "1"]
+    argv += ["--no-native-timing"]  # timed in tests/test_study_failures.py
     assert main(argv) == 0
     summary = json.loads((out / "summary.json").read_text())
     assert [(s["method"], s["control_period_s"]) for s in summary] == [

@@ -28,6 +28,7 @@ import multiprocessing
 import os
 import signal
 import tempfile
+import threading
 import time
 import weakref
 from collections import deque
@@ -639,8 +640,17 @@ def _died(code: int | None) -> str:
 
 def _worker_main(conn) -> None:
     """A pool process: run the units it is sent until told to stop (None) or its pipe closes.
-    Ctrl-C is the parent's to handle (it stops the workers); a worker ignores it."""
+    Ctrl-C is the parent's to handle (it stops the workers); a worker ignores it. A worker whose
+    parent died (the study was killed) exits within a second instead of finishing its unit."""
     signal.signal(signal.SIGINT, signal.SIG_IGN)
+    parent = os.getppid()
+
+    def orphaned() -> None:
+        while os.getppid() == parent:
+            time.sleep(1.0)
+        os._exit(1)
+
+    threading.Thread(target=orphaned, daemon=True).start()
     while True:
         try:
             tasks = conn.recv()
