@@ -519,18 +519,42 @@ _WORK_DIR: list[str] = []
 _WORK_LOCK = threading.Lock()
 
 
+def _libraries(folder: Path) -> dict[Path, tuple[int, int]]:
+    """The shared libraries in the sub-folders of ``folder``, with their inode and mtime."""
+    out = {}
+    for lib in folder.glob("*/*.so"):
+        try:
+            st = lib.stat()
+        except FileNotFoundError:
+            continue
+        out[lib] = (st.st_ino, st.st_mtime_ns)
+    return out
+
+
 def _load(path: Path) -> ca.Function:
-    """Load a serialised solver (its compiled library is embedded in the file)."""
-    with _WORK_LOCK:
+    """Load a serialised solver (its compiled library is embedded in the file).
+
+    CasADi writes the embedded library to the path it had when it was compiled (a folder of the
+    cache, recreated) and maps it; the next process to load the same solver would rewrite that
+    file in place under the first one's mapping (SIGBUS). So every load holds the cache's load
+    lock and unlinks the library it wrote once it is mapped: the mapping keeps its inode, and the
+    next load writes a new file.
+    """
+    with _WORK_LOCK, open(path.parent / "loads.lock", "w") as lock:
+        fcntl.flock(lock, fcntl.LOCK_EX)
         if not _WORK_DIR:
             _WORK_DIR.append(tempfile.mkdtemp(prefix="stt_sym_casadi_"))
             atexit.register(shutil.rmtree, _WORK_DIR[0], True)
         before = ca.GlobalOptions.getTempWorkDir()
         ca.GlobalOptions.setTempWorkDir(f"{_WORK_DIR[0]}{os.sep}")
+        libs = _libraries(path.parent)
         try:
             return ca.Function.load(str(path))
         finally:
             ca.GlobalOptions.setTempWorkDir(before)
+            for lib, stamp in _libraries(path.parent).items():
+                if libs.get(lib) != stamp:  # written by this load (no other load runs now)
+                    lib.unlink(missing_ok=True)
 
 
 class _FastCall:

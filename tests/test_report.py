@@ -79,3 +79,30 @@ def test_csv_and_json_keep_every_key_in_full_precision(tmp_path):
     data = json.loads((tmp_path / "t.json").read_text())
     assert data[0]["u_max"] is None and data[1]["u_max"] == 3.0  # inf → null
     assert data[1]["seed"] == 4 and data[0]["notes"] == ["a | b"]
+
+
+def test_the_tables_put_the_compiled_time_beside_the_python_call_and_show_errors():
+    from stt_sym.study.report import ROW_COLUMNS, SUMMARY_COLUMNS
+
+    for cols in (ROW_COLUMNS, SUMMARY_COLUMNS):
+        keys = [c.key for c in cols]
+        k = keys.index("decision_time_median_us")
+        assert keys[k : k + 4] == [
+            "decision_time_median_us",
+            "decision_time_p99_us",
+            "compute_native_us",
+            "compute_native_what",
+        ]
+        assert [c.header for c in cols][k : k + 4] == [
+            "from Python median [µs]",
+            "from Python p99 [µs]",
+            "compiled median [µs]",
+            "compiled: what",
+        ]
+    ok = _row(compute_native_us=0.145, compute_native_what="generated C stt_tick (h = 0.05 s)")
+    bad = _row(seed=4, satisfied=False, status="error", error="worker process killed by SIGKILL")
+    md = to_markdown([ok, bad], ROW_COLUMNS).splitlines()
+    assert "| 40 | – | 0.145 | generated C stt_tick (h = 0.05 s) | – |" in md[2]
+    assert "| 4 | error |" in md[3]
+    assert md[3].endswith("| 40 | – | – | – | worker process killed by SIGKILL |")
+    assert "status" in [c.key for c in ROW_COLUMNS] and "errors" in [c.key for c in SUMMARY_COLUMNS]

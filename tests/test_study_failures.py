@@ -197,7 +197,7 @@ def test_two_processes_building_the_same_jit_solver_at_once_neither_corrupt_nor_
 
     env = {**os.environ, "STT_SYM_CACHE": str(tmp_path / "cache"), "PYTHONPATH": str(ROOT)}
     start = str(time.time() + 4.0)  # both are past their imports by then
-    procs = [
+    procs = [  # four: two build at once, and the loads overlap
         subprocess.Popen(
             [sys.executable, "-c", _BUILD, start],
             env=env,
@@ -206,21 +206,21 @@ def test_two_processes_building_the_same_jit_solver_at_once_neither_corrupt_nor_
             stderr=subprocess.PIPE,
             text=True,
         )
-        for _ in range(2)
+        for _ in range(4)
     ]
     outs = [p.communicate(timeout=300) for p in procs]
-    assert [p.returncode for p in procs] == [0, 0], [e for _, e in outs]
+    assert [p.returncode for p in procs] == [0] * 4, [e for _, e in outs]  # e.g. -7: SIGBUS
     hows = sorted(o.split()[0] for o, _ in outs)
-    assert hows == ["cached", "compiled"], outs  # one compiled under the lock, the other loaded its file
-    for o, _ in outs:  # minimum of (x0-1)² + (x1-2)² + x0 x1: x = (0, 2) ... solved by both alike
-        assert np.allclose([float(v) for v in o.split()[1:]], [float(v) for v in outs[0][0].split()[1:]])
+    assert hows == ["cached"] * 3 + ["compiled"], outs  # one compiled under the lock, the others loaded it
+    for o, _ in outs:  # the minimum of (x0 - 1)² + (x1 - 2)² + x0 x1 is x = (0, 2), inside the bounds
+        assert np.allclose([float(v) for v in o.split()[1:]], [0.0, 2.0], atol=1e-6)
     cache = tmp_path / "cache"
     files = sorted(p.name for p in cache.iterdir() if p.is_file())
-    assert [Path(n).suffix for n in files] == [".casadi", ".lock"], files
-    # No compile input or partial artefact is left; a load writes its copy of the embedded library
-    # into the compile's folder (CasADi's embedded JIT), nothing else is there.
-    left = [p.name for d in cache.iterdir() if d.is_dir() for p in d.iterdir()]
-    assert all(n.startswith("tmp_casadi_compiler_shell") and n.endswith(".so") for n in left), left
+    assert sorted(Path(n).suffix for n in files) == [".casadi", ".lock", ".lock"], files
+    assert "loads.lock" in files
+    # No compile input, partial artefact or library copy is left (each load unlinks its copy of
+    # the embedded library once mapped, so no load rewrites a file another process has mapped).
+    assert [p for d in cache.iterdir() if d.is_dir() for p in d.iterdir()] == []
 
 
 def test_every_method_reports_its_compiled_time_beside_the_python_call(small_spec):
