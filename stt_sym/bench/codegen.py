@@ -17,42 +17,14 @@ the libm and conversion costs, not the ~10x of an MCU that emulates double).
 
 from __future__ import annotations
 
-import subprocess
 import tempfile
 import time
-from pathlib import Path
 
 import numpy as np
 
 from stt_sym import builtin_spec_path, load_spec, synthesize
 from stt_sym.export import codegen
 from stt_sym.task import geometry as geo
-
-_BENCH_C = r"""
-#define _POSIX_C_SOURCE 199309L
-#include <stdio.h>
-#include <time.h>
-#include "stt_api.h"
-
-int main(void) {
-  stt_real x[STT_NX] = %(x)s, z[STT_NZ_ALLOC] = %(z)s, u[STT_NX], acc = %(zero)s, t;
-  struct timespec a, b;
-  long i, n = 1000000L;
-  int rep;
-  for (rep = 0; rep < %(loops)d; ++rep) {
-    clock_gettime(CLOCK_THREAD_CPUTIME_ID, &a);
-    for (i = 0; i < n; ++i) {
-      t = %(t)s + %(dt)s * (stt_real)(i & 1023);
-      stt_control(t, x, z, u, NULL);
-      acc += u[0];
-    }
-    clock_gettime(CLOCK_THREAD_CPUTIME_ID, &b);
-    printf("%%.3f\n", ((double)(b.tv_sec - a.tv_sec) * 1e9 + (double)(b.tv_nsec - a.tv_nsec)) / (double)n);
-  }
-  printf("# %%g\n", (double)acc);
-  return 0;
-}
-"""
 
 
 def numpy_controller(plan, kappa):
@@ -69,35 +41,9 @@ def numpy_controller(plan, kappa):
     return u
 
 
-def c_call_times(
-    syn, t: float, x: np.ndarray, z: np.ndarray, loops: int = 9, precision: str = "double"
-) -> np.ndarray:
-    """Nanoseconds per ``stt_control`` call in each of ``loops`` compiled 10⁶-call loops."""
-    real = codegen._Real(precision == "single")
-    with tempfile.TemporaryDirectory() as d:
-        code = codegen.compile_code(codegen.generate(syn, d, precision=precision))
-        src = _BENCH_C % {
-            "x": codegen._c_array(x, real),
-            "z": codegen._c_array(z if z.size else [0.0], real),
-            "zero": real.lit(0.0),
-            "t": real.lit(t),
-            # t moves by a few units in the last place, so the compiler cannot hoist the call.
-            "dt": real.lit(2e-6 if real.single else 1e-9),
-            "loops": loops,
-        }
-        Path(d, "bench.c").write_text(src)
-        subprocess.run(
-            ["cc", *code.cflags, "bench.c", *code.sources, "-o", "bench", "-lm"],
-            cwd=d,
-            check=True,
-        )
-        out = subprocess.run([str(Path(d, "bench"))], capture_output=True, text=True, check=True).stdout
-    return np.array([float(v) for v in out.split() if not v.startswith("#")][:loops])
-
-
 def c_call_ns(syn, t: float, x: np.ndarray, z: np.ndarray) -> float:
     """Median nanoseconds per ``stt_control`` call over 9 compiled 10⁶-call loops."""
-    return float(np.median(c_call_times(syn, t, x, z)))
+    return float(np.median(codegen.call_times_ns(syn, t, x, z)))
 
 
 def code_size(syn) -> dict[str, int]:
@@ -136,7 +82,7 @@ def main() -> None:
     )
     for name, kw in cases:
         syn, x, z = _case(spec, t, **kw)
-        times = c_call_times(syn, t, x, z)
+        times = codegen.call_times_ns(syn, t, x, z)
         f = syn.controller.function
         ns_py = 1e9 * _median_call(lambda f=f, x=x, z=z: f(t, x, z))
         size = code_size(syn)
@@ -146,7 +92,7 @@ def main() -> None:
             f"CasADi from Python {ns_py / 1e3:6.2f} us ({ns_py / ns:5.0f}x C)   "
             f"sttgen.o text {size['text'] / 1024:5.1f} KB"
         )
-        times_f = c_call_times(syn, t, x, z, precision="single")
+        times_f = codegen.call_times_ns(syn, t, x, z, precision="single")
         ns_f = float(np.median(times_f))
         print(
             f"  {'':<20s} {'':<11s} C float {ns_f:7.1f} ns (fastest loop {times_f.min():6.1f}; "

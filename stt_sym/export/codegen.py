@@ -59,6 +59,7 @@ __all__ = [
     "CallCost",
     "GeneratedCode",
     "c_controller",
+    "call_times_ns",
     "compare_precisions",
     "compile_code",
     "export_functions",
@@ -902,6 +903,81 @@ def _elf_section_sizes(elf: bytes) -> dict[str, int]:
         if flags & 0x2:  # SHF_ALLOC
             out["text" if flags & 0x4 else "data"] += size  # SHF_EXECINSTR
     return out
+
+
+#: The timing program of :func:`call_times_ns`: ``loops`` loops of ``calls`` calls, each loop's
+#: CPU time of the thread per call (time-slicing with other jobs does not count).
+_TIMING_C = r"""
+#define _POSIX_C_SOURCE 199309L
+#include <stdio.h>
+#include <time.h>
+#include "stt_api.h"
+
+int main(void) {
+  stt_real x[STT_NX] = %(x)s, z0[STT_NZ_ALLOC] = %(z)s, z[STT_NZ_ALLOC], u[STT_NX], acc = %(zero)s, t;
+  struct timespec a, b;
+  long i, n = %(calls)dL;
+  int rep, k;
+  for (rep = 0; rep < %(loops)d; ++rep) {
+    clock_gettime(CLOCK_THREAD_CPUTIME_ID, &a);
+    for (i = 0; i < n; ++i) {
+      t = %(t)s + %(dt)s * (stt_real)(i & 1023);
+      for (k = 0; k < STT_NZ; ++k) z[k] = z0[k];
+      %(call)s;
+      acc += u[0];
+    }
+    clock_gettime(CLOCK_THREAD_CPUTIME_ID, &b);
+    printf("%%.3f\n", ((double)(b.tv_sec - a.tv_sec) * 1e9 + (double)(b.tv_nsec - a.tv_nsec)) / (double)n);
+  }
+  printf("# %%g\n", (double)acc);
+  return 0;
+}
+"""
+
+
+def call_times_ns(
+    syn: Synthesis,
+    t: float,
+    x,
+    z,
+    *,
+    tick: float | None = None,
+    loops: int = 9,
+    calls: int = 1_000_000,
+    cc: str | None = None,
+    precision: str = "double",
+) -> np.ndarray:
+    """Nanoseconds per call of the generated controller in each of ``loops`` compiled loops of
+    ``calls`` calls at (t, x, z): ``stt_control``, or with ``tick`` the whole control tick
+    ``stt_tick`` of that length (u, then z advanced; z is reset before every call, which adds
+    STT_NZ copies). Built with the precision's flags in a temporary folder; t moves by a few
+    units in the last place between calls, so the compiler cannot hoist the call."""
+    cc = cc or shutil.which("cc") or shutil.which("gcc")
+    if not cc:
+        raise RuntimeError("no C compiler found (looked for cc and gcc)")
+    z = np.asarray(z, dtype=float).ravel()
+    with tempfile.TemporaryDirectory() as d:
+        step = 0.01 if tick is None else float(tick)
+        code = generate(syn, d, step=step, precision=precision)
+        real = _Real(precision == "single")
+        call = "stt_control(t, x, z, u, NULL)" if tick is None else "stt_tick(t, x, z, STT_STEP, u, NULL)"
+        src = _TIMING_C % {
+            "x": _c_array(np.asarray(x, dtype=float).ravel(), real),
+            "z": _c_array(z, real) if z.size else "{0}",
+            "zero": real.lit(0.0),
+            "t": real.lit(float(t)),
+            "dt": real.lit(2e-6 if real.single else 1e-9),
+            "loops": int(loops),
+            "calls": int(calls),
+            "call": call,
+        }
+        Path(d, "timing.c").write_text(src)
+        cmd = [cc, *code.cflags, "timing.c", "stt_api.c", "sttgen.c", "-o", "timing", "-lm"]
+        r = subprocess.run(cmd, cwd=d, capture_output=True, text=True)
+        if r.returncode != 0:
+            raise RuntimeError(f"C compilation failed: {' '.join(cmd)}\n{r.stderr}")
+        out = subprocess.run([str(Path(d, "timing"))], capture_output=True, text=True, check=True).stdout
+    return np.array([float(v) for v in out.split() if not v.startswith("#")][:loops])
 
 
 def run_closed_loop(code: GeneratedCode) -> tuple[int, dict]:

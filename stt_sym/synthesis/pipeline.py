@@ -46,6 +46,8 @@ class Synthesis:
     system: ControlAffineSystem | None = None
     sampled: SampledCertificate | None = None
     notes: tuple[str, ...] = ()
+    #: Set by a caller that asked for an input box no design fits and took the design without it.
+    box_refusal: str | None = None
 
     @property
     def label(self) -> str:
