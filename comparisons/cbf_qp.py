@@ -799,6 +799,7 @@ class CBFQPController:
         self.leg = 0
         self.last: dict = {}
         self.max_delta = 0.0
+        self.min_h = math.inf  # smallest barrier value h_j(t_k, x_k) over the run's ticks
         self._ref = None  # (t, distance) of the last progress on the current leg
         self._escape: Escape | None = None
         self._t_last = -np.inf
@@ -853,6 +854,8 @@ class CBFQPController:
         c0 = time.perf_counter()
         self._advance_leg(t, xl)
         terms = self.terms(t, x)
+        if terms.h.size:
+            self.min_h = min(self.min_h, float(terms.h.min()))
         escaping = self._escape is not None
         if escaping:
             terms = dataclasses.replace(terms, u_esc=self._escape_input(t, x, terms))

@@ -30,7 +30,8 @@ class Baseline:
 
     ``records`` maps the controller to its own decision records (MPC's NLP solves); without it,
     every call is a decision and is timed here. ``deadlocked`` tells from the controller whether
-    its run ended stuck (the CBF-QP's deadlock); without it, never.
+    its run ended stuck (the CBF-QP's deadlock); without it, never. ``guarantee`` gives, from the
+    controller, (what it guarantees of itself, whether the run kept it, its solver failures).
     """
 
     def __init__(
@@ -39,12 +40,14 @@ class Baseline:
         settings,
         records: Callable[[Any], list[Decision]] | None = None,
         deadlocked: Callable[[Any], bool] | None = None,
+        guarantee: Callable[[Any], tuple[str, bool, int]] | None = None,
     ):
         self.controller = controller
         self.name = controller.name
         self._settings = settings
         self._records = records
         self._deadlocked = deadlocked
+        self._guarantee = guarantee
         self._calls: list[Decision] = []
 
     @property
@@ -75,7 +78,16 @@ class Baseline:
 
     def report(self) -> MethodReport:
         stuck = bool(self._deadlocked(self.controller)) if self._deadlocked else False
-        return MethodReport(self.name, settings_dict(self.settings), tuple(self.decisions), deadlocked=stuck)
+        what, kept, failures = self._guarantee(self.controller) if self._guarantee else (None, None, None)
+        return MethodReport(
+            self.name,
+            settings_dict(self.settings),
+            tuple(self.decisions),
+            deadlocked=stuck,
+            guarantee=what,
+            guarantee_kept=kept,
+            solver_failures=failures,
+        )
 
 
 #: Settings fields that mean "the control period the method is sampled at".
@@ -110,6 +122,23 @@ def _records(controller) -> list[Decision]:
     return [Decision(float(d.t), float(d.solve_time), str(d.status)) for d in controller.decisions]
 
 
+#: A slack of an accepted MPC plan at most this large counts as zero (the interior-point solvers'
+#: own tolerance on an inactive constraint).
+SLACK_TOL = 1e-6
+
+
+def _mpc_guarantee(c) -> tuple[str, bool, int]:
+    """MPC's own guarantee: every solve succeeded and its plan kept the tightened constraints
+    (every slack zero); and how many solves failed after their retries."""
+    kept = c.failures == 0 and bool(c.decisions) and max(c.max_slack, default=0.0) <= SLACK_TOL
+    return "tightened constraints respected", kept, int(c.failures)
+
+
+def _cbf_guarantee(c) -> tuple[str, bool, int]:
+    """The CBF-QP's own guarantee: every barrier h_j ≥ 0 at every tick; and its infeasible QPs."""
+    return "h >= 0 at every tick", bool(c.min_h >= 0), int(c.qp_failures)
+
+
 def _mpc(spec, *, system, w_max, period, u_max, overrides):
     from comparisons import mpc
 
@@ -125,7 +154,7 @@ def _mpc(spec, *, system, w_max, period, u_max, overrides):
         overrides=overrides,
         fixed={},
     )
-    return Baseline(ctrl, settings, records=_records)
+    return Baseline(ctrl, settings, records=_records, guarantee=_mpc_guarantee)
 
 
 def _cbf(backend: str, token: str):
@@ -144,7 +173,7 @@ def _cbf(backend: str, token: str):
             overrides=overrides,
             fixed={"backend": backend},
         )
-        return Baseline(ctrl, settings, deadlocked=lambda c: c.deadlocked)
+        return Baseline(ctrl, settings, deadlocked=lambda c: c.deadlocked, guarantee=_cbf_guarantee)
 
     return factory
 

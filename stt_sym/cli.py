@@ -475,25 +475,39 @@ def cmd_compare(args) -> int:
     from tqdm import tqdm
 
     from stt_sym.study import engine as study
-    from stt_sym.study import plotting
+    from stt_sym.study import matrix, plotting
     from stt_sym.study.report import SUMMARY_COLUMNS, to_markdown
 
     spec = resolve_spec(args.spec)
     methods = [m.strip() for m in args.methods.split(",") if m.strip()]
     if not methods:
         raise SpecError("--methods: expected a comma-separated list of methods")
-    tasks = study.make_tasks(
-        spec,
-        methods,
-        args.runs,
-        period=args.period,
-        bound=args.bound,
-        u_max=args.u_max,
-        sweep=study.parse_sweep(args.sweep or []),
-        gain_error=args.gain_error,
-        drift=args.drift,
-        seed0=args.seed,
-    )
+    if args.grid and not args.matrix:
+        raise SpecError("--grid: only with --matrix; expected --matrix --grid KEY=v1,v2,...")
+    if args.matrix:
+        if args.sweep:
+            raise SpecError("--sweep: not with --matrix; expected --grid KEY=v1,v2,... to change the matrix")
+        runs = matrix.DEFAULT_RUNS if args.runs is None else args.runs
+        for m in methods:
+            study.method_info(m)
+        if runs < 1:
+            raise SpecError(f"--runs={runs}: expected at least 1")
+        tasks = matrix.matrix_tasks(spec, methods, runs, grid=matrix.parse_grid(args.grid or []), seed0=args.seed)
+    else:
+        tasks = study.make_tasks(
+            spec,
+            methods,
+            10 if args.runs is None else args.runs,
+            period=args.period,
+            bound=args.bound,
+            u_max=args.u_max,
+            sweep=study.parse_sweep(args.sweep or []),
+            gain_error=args.gain_error,
+            drift=args.drift,
+            seed0=args.seed,
+            disturbance=args.disturbance,
+            gain_scale=args.gain_scale,
+        )
     if args.save_trajectories:
         tasks = [dataclasses.replace(t, keep=True) for t in tasks]
     if args.workers < 1:
@@ -506,7 +520,12 @@ def cmd_compare(args) -> int:
     with staged_output(Path(args.out)) as tmp:
         study.write_study(result, tmp)
         plotting.write_study_figures(result, spec, tmp)
-    print(to_markdown(result.summary(), SUMMARY_COLUMNS), end="")
+        if args.matrix:
+            matrix.write_matrix(result.rows, tmp)
+    if args.matrix:
+        print(to_markdown(matrix.matrix_table(result.rows), matrix.MATRIX_COLUMNS), end="")
+    else:
+        print(to_markdown(result.summary(), SUMMARY_COLUMNS), end="")
     print(f"{len(tasks)} runs in {result.wall_time_s:.1f} s on {result.executor}; results in {args.out}/")
     return EXIT_OK
 
@@ -596,7 +615,9 @@ def build_parser() -> argparse.ArgumentParser:
         default="stt-smooth,stt-closed-form,stt-circumvent,mpc,cbf-qp",
         help="comma-separated method tokens (`stt-sym methods` lists them)",
     )
-    q.add_argument("--runs", type=int, default=10, help="seeds per method (random x0 and disturbance)")
+    q.add_argument(
+        "--runs", type=int, default=None, help="seeds per method (random x0 and disturbance; default 10, --matrix 20)"
+    )
     q.add_argument("--out", required=True, help="output folder")
     q.add_argument("--period", type=float, default=0.02, help="control period of every method [s]")
     q.add_argument("--bound", type=float, default=0.0, help="disturbance bound ‖w‖∞ (0: none)")
@@ -607,8 +628,33 @@ def build_parser() -> argparse.ArgumentParser:
         metavar="KEY=V1,V2,...",
         help="sweep period, bound or u_max (repeatable; the grid is their product)",
     )
-    q.add_argument("--gain-error", type=float, default=0.0, help="plant g scaled by (1 + this)")
+    q.add_argument(
+        "--disturbance",
+        default="random",
+        metavar="CLASS",
+        help="disturbance class of every seed: random (default), bias, gust, bang-bang, adversarial",
+    )
+    q.add_argument(
+        "--gain-scale",
+        default="1,1",
+        metavar="LO,HI",
+        help="plant g scaled per input by a factor drawn per seed in [LO, HI], the range declared to every method",
+    )
+    q.add_argument(
+        "--gain-error", type=float, default=0.0, help="plant g scaled by (1 + this), told to no method"
+    )
     q.add_argument("--drift", type=float, default=0.0, help="unmodelled plant drift amplitude")
+    q.add_argument(
+        "--matrix",
+        action="store_true",
+        help="run every method over the scenario matrix (disturbance class x rate x u_max x gain range)",
+    )
+    q.add_argument(
+        "--grid",
+        action="append",
+        metavar="KEY=V1,V2,...",
+        help="with --matrix: replace an axis (disturbance, period, u_max, gain_scale as LO:HI, bound)",
+    )
     q.add_argument("--seed", type=int, default=0, help="first seed")
     q.add_argument("--workers", type=int, default=2, help="local processes (default 2)")
     q.add_argument("--dask", metavar="ADDRESS", help="run on an existing Dask cluster instead")

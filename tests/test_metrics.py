@@ -44,11 +44,13 @@ def test_entering_an_obstacle_is_a_collision_with_negative_clearance():
     assert m.collided and m.min_clearance == -0.5 and not m.satisfied
 
 
-def test_leaving_the_tube_fails_and_non_finite_state_is_reported():
+def test_leaving_the_tube_is_reported_apart_from_the_task_and_non_finite_state_fails():
     xs = [0.5, 2, 3, 6, 8, 9.5, 9.5, 9.5, 9.5, 9.5, 9.5, 9.5, 9.5]
     e = np.zeros((T.size, 1))
     e[3] = 1.0
     m = run(xs, e)
-    assert m.inside_tube is False and not m.satisfied
+    # One success rule, the task's: the run met it, and it left its tube (its own guarantee).
+    assert m.inside_tube is False and m.max_abs_e == 1.0 and m.satisfied
+    assert run(xs, np.zeros((T.size, 1))).inside_tube is True
     xs[4] = np.nan
     assert not run(xs).finite and not run(xs).satisfied

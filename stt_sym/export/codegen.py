@@ -97,7 +97,7 @@ def _plant_step(syn: Synthesis) -> ca.Function:
     """The simulator's sampled-data plant step (same Function, so C and Python match exactly)."""
     spec = syn.spec
     system = syn.system or system_for(spec)
-    step = system.step_function(disturbance_for(spec.disturbance, spec.n).expr)
+    step = system.step_function(disturbance_for(spec.disturbance, spec.n, spec=spec).expr)
     t, x, u, h = (ca.SX.sym(k, m) for k, m in (("t", 1), ("x", spec.n), ("u", spec.n), ("h", 1)))
     return _fn(f"{_PREFIX}plant_step", [t, x, u, h], [step(t, x, u, h)], ["t", "x", "u", "h"], ["x_next"])
 

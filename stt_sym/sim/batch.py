@@ -32,8 +32,8 @@ import numpy as np
 
 from stt_sym.control.law import STTController, tube_schedule
 from stt_sym.sim.metrics import evaluate
-from stt_sym.sim.simulate import TIMING_EVERY, SimulationResult, Trajectory
-from stt_sym.task.disturbances import disturbance_for
+from stt_sym.sim.simulate import TIMING_EVERY, SimulationResult, Trajectory, with_disturbance
+from stt_sym.task.disturbances import disturbance_of
 from stt_sym.task.spec import Spec
 from stt_sym.task.systems import ControlAffineSystem, system_for
 from stt_sym.verify.intersample import check_between_samples
@@ -120,13 +120,15 @@ def _grid_and_plants(specs, systems, dt):
     n_steps = max(1, round(t_end / dt))
     ts = np.linspace(0.0, n_steps * dt, n_steps + 1)
     plants = [sys or system_for(s) for sys, s in zip(systems, specs)]
-    dists = [disturbance_for(s.disturbance, n) for s in specs]
+    dists = [disturbance_of(s) for s in specs]
     steps = [p.step_function(d.expr) for p, d in zip(plants, dists)]
     return ts, plants, dists, steps
 
 
 def _finish(spec, plant, dist, method, traj, step_times, notes, wall) -> SimulationResult:
-    """What simulate does after its loop: the run between its samples, then the metrics."""
+    """What simulate does after its loop: the realisation of w, the run between its samples, then
+    the metrics."""
+    traj = with_disturbance(traj, dist)
     between = check_between_samples(spec, plant, dist, method, traj, sampled=True)
     if between.undecided is not None and np.all(np.isfinite(traj.x)):
         a, b = between.undecided

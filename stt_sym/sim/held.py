@@ -36,17 +36,13 @@ _STEP_CACHE_SIZE = 32
 
 
 def _disturbance_key(disturbance: Disturbance | None):
-    if disturbance is None:
-        return None
-    d = disturbance
-    arrays = (np.asarray(d.amplitudes, float), np.asarray(d.omegas, float), np.asarray(d.phases, float))
-    return (d.kind, float(d.bound), *((a.shape, a.tobytes()) for a in arrays))
+    return None if disturbance is None else disturbance.key()
 
 
 def _held_step(system: ControlAffineSystem, substeps: int, disturbance: Disturbance | None = None):
     """F(t, x, u, w, h) -> (n, substeps) states after each RK4 substep, u and w held.
 
-    With ``disturbance`` the plant sees its w(t) within the tick instead of the held w.
+    With ``disturbance`` the plant sees its w(t, x) within the tick instead of the held w.
     """
     key = (system, int(substeps), _disturbance_key(disturbance))
     if key in _STEP_CACHE:
@@ -57,7 +53,7 @@ def _held_step(system: ControlAffineSystem, substeps: int, disturbance: Disturba
     x, u, w = ca.SX.sym("x", n), ca.SX.sym("u", n), ca.SX.sym("w", n)
 
     def rhs(tt, xx):
-        return system.xdot(xx, u, w if disturbance is None else disturbance.expr(tt))
+        return system.xdot(xx, u, w if disturbance is None else disturbance.expr(tt, xx))
 
     states = rk4_states(rhs, t, x, h, substeps)
     f = ca.Function("held_step", [t, x, u, w, h], [ca.horzcat(*states)])
@@ -84,7 +80,7 @@ def simulate_held(
     ``disturbance``: ``"outward"`` (bang-bang w_i = w̄ sign(e_i(t_k)) held over the tick, pushing
     away from the centre), ``"greedy"`` (per tick the sign pattern of ±w̄ that maximises
     max_i |e_i(t_{k+1})|, a one-step worst case), ``None``, or a
-    :class:`stt_sym.task.disturbances.Disturbance` (w(t) varying within the tick).
+    :class:`stt_sym.task.disturbances.Disturbance` (w(t, x) varying within the tick).
     """
     t_end = float(t_end if t_end is not None else spec.t_end)
     n = spec.n

@@ -1,4 +1,9 @@
-"""What "works" means for a run (docs/design.md §3), computed the same way for every method."""
+"""What "works" means for a run (docs/design.md §3), computed the same way for every method.
+
+One success rule for every method, the task's: reached T by t_c, stayed in T from then on, never
+entered an obstacle (at the samples and, proven, between them), no non-finite value. What a
+method guarantees of itself (the STT: staying in its tube) is reported beside it, never folded in.
+"""
 
 from __future__ import annotations
 
@@ -16,16 +21,19 @@ class Metrics:
     """Outcome of one closed-loop run.
 
     ``satisfied``: reached T by t_c, stayed in T from some time ≤ t_c until the end, never entered
-    any U, no non-finite value, and (for tube methods) stayed strictly inside the tube (max |e_i| < 1).
+    any U (proven between samples when they were checked) and no non-finite value — the task,
+    the same rule for every method. ``inside_tube`` (tube methods; None otherwise): the run
+    stayed strictly inside its tube (max |e_i| < 1 at every point checked), reported apart;
+    ``tube_between``: "proven" / "violated" / "undecided" for |e| < 1 between samples (None
+    without a tube or a between-sample check).
     ``reach_time`` is the first entry into T; ``stay_time`` the time from which x stays in T (a
     disturbance may push x out of T again before t_c while the tube still allows it).
     ``min_clearance`` is the signed L∞ distance to the nearest obstacle (negative: inside one).
     ``effort_l2`` = ∫_0^{t_c} ‖u‖² dt (trapezoidal rule on the output grid).
-    ``between_samples``: "proven" when the run was shown free of collisions and tube exits over
-    every output interval (:mod:`stt_sym.verify.intersample`), "violated" when a point between samples
-    collides or leaves the tube, "undecided" when refinement could not decide some interval; a
-    run is satisfied only when it is "proven". Collisions, clearance and max |e| include the
-    points re-simulated between samples.
+    ``between_samples``: "proven" when the run was shown free of collisions over every output
+    interval (:mod:`stt_sym.verify.intersample`), "violated" when a point between samples collides,
+    "undecided" when refinement could not decide some interval; a run is satisfied only when it
+    is "proven". Collisions, clearance and max |e| include the points re-simulated between samples.
     """
 
     satisfied: bool
@@ -42,6 +50,7 @@ class Metrics:
     finite: bool
     step_time_us: dict
     between_samples: str = "not checked"
+    tube_between: str | None = None
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -90,6 +99,7 @@ def evaluate(
         else {"median": None, "p99": None}
     )
     verdict = "not checked"
+    tube_verdict = None
     if between is not None:
         collided = collided or between.collided
         if finite:
@@ -97,14 +107,12 @@ def evaluate(
         if between.max_abs_e is not None and max_e is not None and finite:
             max_e = max(max_e, between.max_abs_e)
             inside = bool(max_e < 1) and not between.left_tube
-        verdict = (
-            "proven"
-            if between.proven
-            else "violated"
-            if (between.collided or between.left_tube)
-            else "undecided"
-        )
-    satisfied = bool(reached and stayed and not collided and finite and (inside is not False))
+        verdict = "proven" if between.proven else "violated" if between.collided else "undecided"
+        if inside is not None:
+            tube_verdict = (
+                "proven" if between.tube_proven else "violated" if inside is False else "undecided"
+            )
+    satisfied = bool(reached and stayed and not collided and finite)
     if between is not None:
         satisfied = satisfied and verdict == "proven"
     return Metrics(
@@ -122,4 +130,5 @@ def evaluate(
         finite,
         steps,
         verdict,
+        tube_verdict,
     )

@@ -12,6 +12,7 @@ Controller compute time per step is measured on the same calls in both paths.
 
 from __future__ import annotations
 
+import dataclasses
 import itertools
 import time
 from collections.abc import Callable
@@ -25,17 +26,20 @@ from stt_sym.control.law import STTController
 from stt_sym.errors import SpecError
 from stt_sym.ode import first_line, solve_on_grid
 from stt_sym.sim.metrics import Metrics, evaluate
-from stt_sym.task.disturbances import Disturbance, disturbance_for
+from stt_sym.task.disturbances import Disturbance, disturbance_of
 from stt_sym.task.spec import Spec
 from stt_sym.task.systems import ControlAffineSystem, system_for
 from stt_sym.verify.intersample import check_between_samples
 
-__all__ = ["MAX_SAMPLES", "SimulationResult", "Trajectory", "check_sample_count", "simulate"]
+__all__ = ["MAX_SAMPLES", "SimulationResult", "Trajectory", "check_sample_count", "simulate", "with_disturbance"]
 
 
 @dataclass(frozen=True)
 class Trajectory:
-    """Sampled closed-loop run; arrays are (N, n) except ``t`` (N,). Tube fields None if no tube."""
+    """Sampled closed-loop run; arrays are (N, n) except ``t`` (N,). Tube fields None if no tube.
+
+    ``w``: the disturbance's realisation w(t_k, x_k) at the samples (None when not recorded).
+    """
 
     t: np.ndarray
     x: np.ndarray
@@ -44,6 +48,7 @@ class Trajectory:
     gamma_u: np.ndarray | None
     e: np.ndarray | None
     z: np.ndarray | None
+    w: np.ndarray | None = None
 
 
 @dataclass(frozen=True)
@@ -102,7 +107,7 @@ def simulate(
         Called as the run advances (for progress bars).
     """
     system = system or system_for(spec)
-    disturbance = disturbance or disturbance_for(spec.disturbance, spec.n)
+    disturbance = disturbance or disturbance_of(spec)
     t_end = t_end if t_end is not None else spec.t_end
     dt = dt or spec.simulation.dt
     n_steps = max(1, round(t_end / dt))
@@ -118,6 +123,7 @@ def simulate(
     else:
         traj, step_times, notes = _continuous(spec, controller, system, disturbance, ts, progress, rtol, atol)
         path = "continuous (CVODES)"
+    traj = with_disturbance(traj, disturbance)
     between = check_between_samples(spec, system, disturbance, controller, traj, sampled=use_sampled)
     if between.undecided is not None and np.all(np.isfinite(traj.x)):
         a, b = between.undecided
@@ -125,6 +131,18 @@ def simulate(
     wall = time.perf_counter() - t0
     metrics = evaluate(spec, traj.t, traj.x, traj.u, traj.e, step_times, between=between)
     return SimulationResult(name, traj, metrics, wall, path, tuple(notes))
+
+
+def with_disturbance(traj: Trajectory, disturbance: Disturbance) -> Trajectory:
+    """``traj`` with its disturbance realisation w(t_k, x_k) at every sample (a state-dependent
+    kind: NaN where x is not finite)."""
+    if not disturbance.state_dependent:
+        return dataclasses.replace(traj, w=np.asarray(disturbance(traj.t), dtype=float).reshape(traj.x.shape))
+    good = np.all(np.isfinite(traj.x), axis=1)
+    w = np.full(traj.x.shape, np.nan)
+    if good.any():
+        w[good] = disturbance(traj.t[good], traj.x[good])
+    return dataclasses.replace(traj, w=w)
 
 
 #: Continuous-time runs time the law on every TIMING_EVERY-th sample (its values come from one call).
@@ -153,7 +171,7 @@ def _tube_fields(controller: STTController, ts, zs):
 def _continuous(spec, ctrl: STTController, system, dist, ts, progress, rtol, atol):
     t, x, z, u, *_ = ctrl.symbols
     tube = ctrl.tube
-    xdot = system.xdot(x, u, dist.expr(t))
+    xdot = system.xdot(x, u, dist.expr(t, x))
     zdot = tube.rhs_expr(t, z)
     X = ca.vertcat(x, z)
     dae = {"x": X, "t": t, "ode": ca.vertcat(xdot, zdot)}

@@ -1,10 +1,19 @@
 """Comparison studies: methods × seeds × sweep points on one task, through one loop and one row schema.
 
 Each run draws, from its seed, an initial state x0 in the central half of S (a tube needs room
-around x0: d_S > 0) and a disturbance realisation (seeded random, ‖w‖∞ ≤ ``bound``); the
-realisation is a function of the seed only (its shape) times the bound, so at a given seed every
-method, every control period and every input bound sees the same w(t). Optionally model mismatch
-is applied to the *plant* (a gain error in g and an unmodelled drift), which no method is told.
+around x0: d_S > 0) and a disturbance realisation of the study's class (``random``, ``bias``,
+``gust``, ``bang-bang`` or ``adversarial``, :mod:`stt_sym.task.disturbances`; ‖w‖∞ ≤ ``bound``);
+the realisation is a function of the seed only (its shape) times the bound, so at a given seed
+every method, every control period and every input bound sees the same w(t) (the adversarial
+class: the same rule w(t, x)). Optionally model mismatch is applied to the *plant*: a gain range
+``gain_scale = (lo, hi)`` (g scaled per input by factors drawn per seed in [lo, hi], and the range
+declared to every method as the task's ``system.gain_range``), and, told to no method, a gain
+error (g scaled by 1 + gain_error) and an unmodelled drift.
+
+One success rule for every method, the task's (:mod:`stt_sym.sim.metrics`); what each method
+guarantees of itself is a separate column (the STT: stayed in its tube, and its held-loop
+certificate; MPC: its tightened constraints respected, solves failed; CBF-QP: h ≥ 0 at every
+tick, QPs infeasible).
 
 Every method runs through :func:`stt_sym.sim.simulate.simulate` on the sampled-data path (ZOH at the
 control period, the same plant integration and output grid for all); the ``-ideal`` STT tokens are
@@ -48,7 +57,7 @@ from stt_sym.study.report import (
     write_trajectory,
 )
 from stt_sym.task.checks import BOUND, PERIOD, U_MAX, check_bound, check_period, check_u_max
-from stt_sym.task.disturbances import disturbance_for
+from stt_sym.task.disturbances import disturbance_of
 from stt_sym.task.spec import DisturbanceSettings, Spec
 from stt_sym.task.systems import ControlAffineSystem, system_for
 from stt_sym.tubes.optimal import OptimalTube
@@ -80,6 +89,8 @@ __all__ = [
 
 #: The methods of ``stt-sym compare`` by default.
 DEFAULT_METHODS = ("stt-smooth", "stt-closed-form", "stt-circumvent", "mpc", "cbf-qp")
+#: The disturbance classes of a study (``--disturbance``), :mod:`stt_sym.task.disturbances`.
+DISTURBANCE_CLASSES = ("random", "bias", "gust", "bang-bang", "adversarial")
 #: Keys ``--sweep`` accepts, and what each value must be.
 SWEEP_KEYS = {"period": PERIOD.expected, "bound": BOUND.expected, "u_max": U_MAX.expected}
 #: z of the two-sided 95 % normal quantile, Φ⁻¹(0.975).
@@ -170,6 +181,8 @@ class RunTask:
     case: str | None = None
     certify: bool = False
     keep: bool = False
+    disturbance: str = "random"
+    gain_scale: tuple[float, float] = (1.0, 1.0)
 
 
 @dataclass(frozen=True)
@@ -182,51 +195,92 @@ class RunOutput:
     result: SimulationResult | None = None
 
 
-def mismatched_plant(system: ControlAffineSystem, gain_error: float, drift: float) -> ControlAffineSystem:
-    """The plant with g scaled by (1 + gain_error) and an unmodelled drift ``drift``·sin(x) added."""
-    if gain_error == 0 and drift == 0:
+def mismatched_plant(
+    system: ControlAffineSystem, gain_error: float, drift: float, factors: Sequence[float] | None = None
+) -> ControlAffineSystem:
+    """The plant: g(x) diag(``factors``) scaled by (1 + gain_error), and an unmodelled drift
+    ``drift``·sin(x) added (``factors`` None or all 1: no per-input scaling)."""
+    scale = None if factors is None or all(f == 1 for f in factors) else ca.diag(ca.DM(list(map(float, factors))))
+    if gain_error == 0 and drift == 0 and scale is None:
         return system
     return dataclasses.replace(
         system,
         name=f"{system.name}+mismatch",
         f=lambda x: system.f(x) + drift * ca.sin(x),
-        g=lambda x: (1 + gain_error) * system.g(x),
+        g=lambda x: (1 + gain_error) * (system.g(x) if scale is None else ca.mtimes(system.g(x), scale)),
     )
 
 
-def seeded_spec(spec: Spec, seed: int, bound: float) -> Spec:
-    """The task of one seed: x0 uniform in the central half of S (a tube needs room around x0)
-    and a seeded random disturbance with ‖w‖∞ ≤ ``bound`` (none when 0). The one draw every study,
-    tuning search and test uses."""
+def gain_factors(seed: int | None, n: int, gain_scale: tuple[float, float]) -> tuple[float, ...]:
+    """The plant's per-input gain factors of one seed, uniform in [lo, hi] (all 1 for (1, 1)).
+
+    Drawn from the seed's own stream, so x0 and the disturbance do not depend on the range."""
+    lo, hi = map(float, gain_scale)
+    if (lo, hi) == (1.0, 1.0) or seed is None:
+        return (1.0,) * n
+    rng = np.random.default_rng([seed, 7])
+    return tuple(rng.uniform(lo, hi, size=n).tolist())
+
+
+def seeded_spec(
+    spec: Spec,
+    seed: int,
+    bound: float,
+    kind: str = "random",
+    gain_scale: tuple[float, float] = (1.0, 1.0),
+) -> Spec:
+    """The task of one seed: x0 uniform in the central half of S (a tube needs room around x0),
+    a seeded disturbance of class ``kind`` with ‖w‖∞ ≤ ``bound`` (none when 0) and, when a gain
+    range other than (1, 1) is studied, that range declared as ``system.gain_range``. The one draw
+    every study, tuning search and test uses."""
     rng = np.random.default_rng(seed)
     lo, hi = spec.initial.lo_array, spec.initial.hi_array
     c, half = 0.5 * (lo + hi), 0.5 * (hi - lo)
     x0 = c + rng.uniform(-0.5, 0.5, size=spec.n) * half
-    dist = DisturbanceSettings(kind="random", bound=bound, seed=seed) if bound > 0 else DisturbanceSettings()
-    return dataclasses.replace(spec, x0=tuple(x0.tolist()), disturbance=dist)
+    near = spec.disturbance.near
+    dist = DisturbanceSettings(kind=kind, bound=bound, seed=seed, near=near) if bound > 0 else DisturbanceSettings()
+    out = dataclasses.replace(spec, x0=tuple(x0.tolist()), disturbance=dist)
+    if tuple(map(float, gain_scale)) != (1.0, 1.0):
+        system = dataclasses.replace(spec.system, gain_range=tuple(map(float, gain_scale)))
+        out = dataclasses.replace(out, system=system)
+    return out
 
 
 def task_spec(task: RunTask) -> Spec:
     """The task's spec with the seed's x0 and disturbance (the spec itself without a seed)."""
-    return task.spec if task.seed is None else seeded_spec(task.spec, task.seed, task.bound)
+    if task.seed is None:
+        return task.spec
+    return seeded_spec(task.spec, task.seed, task.bound, task.disturbance, task.gain_scale)
+
+
+def task_plant(task: RunTask, spec: Spec) -> ControlAffineSystem:
+    """The plant a task's run is simulated on (the nominal model when there is no mismatch)."""
+    factors = gain_factors(task.seed, spec.n, task.gain_scale)
+    return mismatched_plant(system_for(spec), task.gain_error, task.drift, factors)
 
 
 @lru_cache(maxsize=256)
-def _effort_bound(spec: Spec, gain_error: float, drift: float) -> tuple[float | None, str | None]:
+def _effort_bound(
+    spec: Spec, gain_error: float, drift: float, factors: tuple[float, ...] | None = None
+) -> tuple[float | None, str | None]:
     """(L*²/t_c, None) for the run's x0 and plant, or (None, why not)."""
-    plant = mismatched_plant(system_for(spec), gain_error, drift)
+    plant = mismatched_plant(system_for(spec), gain_error, drift, factors)
     b = effort_lower_bound(spec, system=plant)
     if not b.valid:
         return None, f"effort bound: {b.reason}"
     return float(b.effort), None
 
 
-def _w_energy(spec: Spec, t: np.ndarray) -> float:
-    """∫_0^{t_c} ‖w‖² dt of the spec's disturbance realisation on the output grid ``t``."""
+def _w_energy(spec: Spec, traj) -> float:
+    """∫_0^{t_c} ‖w‖² dt of the run's disturbance realisation on its output grid (the recorded
+    w(t_k, x_k); inf when the state became non-finite)."""
     if spec.disturbance.kind == "none":
         return 0.0
+    t = traj.t
     m = t <= spec.t_c + 1e-12
-    w = disturbance_for(spec.disturbance, spec.n)(t[m])
+    w = traj.w[m] if traj.w is not None else disturbance_of(spec)(t[m], traj.x[m])
+    if not np.all(np.isfinite(w)):
+        return math.inf
     return float(np.trapezoid(np.sum(w**2, axis=1), t[m]))
 
 
@@ -255,7 +309,10 @@ def make_row(
     info = method_info(task.method)
     u_max = float(task.u_max)
     n_dec, dec_med, dec_p99 = _decision_times(report, result)
-    bound_value, bound_note = _effort_bound(spec, float(task.gain_error), float(task.drift))
+    factors = gain_factors(task.seed, spec.n, task.gain_scale)
+    bound_value, bound_note = _effort_bound(
+        spec, float(task.gain_error), float(task.drift), None if all(f == 1 for f in factors) else factors
+    )
     tr = result.trajectory
     if math.isfinite(u_max) and tr.u.shape[0] > 1:
         at_bound = np.max(np.abs(tr.u[:-1]), axis=1) >= u_max * (1 - _SATURATION_RTOL)
@@ -265,6 +322,12 @@ def make_row(
     notes = list(result.notes) + ([bound_note] if bound_note else [])
     ratio = m.effort_l2 / bound_value if bound_value and math.isfinite(m.effort_l2) else None
     held = report.held_certificate
+    if report.tube is not None:  # a tube method's own guarantee: it stayed in its tube
+        guarantee, kept = "stayed in the tube", m.inside_tube
+        if m.tube_between == "undecided" and kept:
+            kept = None  # inside at every point checked, not proven between samples
+    else:
+        guarantee, kept = report.guarantee, report.guarantee_kept
     return Row(
         method=task.method,
         label=report.label,
@@ -291,7 +354,7 @@ def make_row(
         effort_l2=m.effort_l2,
         effort_bound=bound_value,
         effort_ratio=ratio,
-        w_energy=_w_energy(spec, tr.t),
+        w_energy=_w_energy(spec, tr),
         peak_u=m.peak_u,
         saturated_fraction=saturated,
         decisions=n_dec,
@@ -302,6 +365,12 @@ def make_row(
         held_certificate=None if held is None or info.continuous else held.status,
         settings=dict(report.settings),
         notes=tuple(notes),
+        gain_scale=tuple(map(float, task.gain_scale)),
+        gain_factors=factors,
+        guarantee=guarantee,
+        guarantee_kept=kept,
+        solver_failures=report.solver_failures,
+        tube_between=m.tube_between,
     )
 
 
@@ -333,7 +402,7 @@ def _prepare(task: RunTask) -> tuple[Spec, ControlAffineSystem | None, Method]:
     """The task's spec, its plant (None: the nominal model) and a fresh method, built once."""
     spec = task_spec(task)
     nominal = system_for(spec)
-    plant = mismatched_plant(nominal, task.gain_error, task.drift)
+    plant = task_plant(task, spec)
     method = make_method(
         task.method,
         spec,
@@ -448,7 +517,7 @@ def _units(tasks: Sequence[RunTask], batch: int) -> list[list[int]]:
         if batch <= 1 or method_info(t.method).continuous:
             units.append([i])
             continue
-        key = (t.spec, t.period, t.bound, t.u_max, t.gain_error, t.drift)
+        key = (t.spec, t.period, t.bound, t.u_max, t.gain_error, t.drift, t.disturbance, t.gain_scale)
         cur = open_.get(key)
         if cur is None or len({tasks[j].seed for j in cur} | {t.seed}) > batch:
             cur = []
@@ -471,9 +540,35 @@ def _units(tasks: Sequence[RunTask], batch: int) -> list[list[int]]:
 
 def _case(task: RunTask) -> str:
     parts = [f"period={task.period:g}", f"bound={task.bound:g}", f"u_max={task.u_max:g}"]
+    if task.disturbance != "random" and task.bound > 0:
+        parts.append(f"disturbance={task.disturbance}")
+    if tuple(task.gain_scale) != (1.0, 1.0):
+        parts.append(f"gain_scale={task.gain_scale[0]:g},{task.gain_scale[1]:g}")
     if task.gain_error or task.drift:
         parts += [f"gain_error={task.gain_error:g}", f"drift={task.drift:g}"]
     return " ".join(parts)
+
+
+def check_disturbance(kind: str, name: str = "--disturbance") -> str:
+    """A study's disturbance class, or a one-line SpecError listing the classes."""
+    if kind not in DISTURBANCE_CLASSES:
+        raise SpecError(f"{name}={kind!r}: expected one of {', '.join(DISTURBANCE_CLASSES)}")
+    return kind
+
+
+def parse_gain_scale(text, name: str = "--gain-scale") -> tuple[float, float]:
+    """``"LO,HI"`` (or a pair) → (lo, hi) with 0 < lo <= hi, finite; else a one-line SpecError."""
+    expected = "LO,HI: two finite numbers with 0 < LO <= HI (e.g. 0.8,1.25)"
+    parts = text.split(",") if isinstance(text, str) else list(text)
+    try:
+        lo, hi = (float(v) for v in parts)
+    except (TypeError, ValueError):
+        raise SpecError(f"{name}={text!r}: expected {expected}") from None
+    if not (math.isfinite(lo) and math.isfinite(hi) and 0 < lo <= hi):
+        raise SpecError(f"{name}={text!r}: expected {expected}")
+    if hi / lo > 1e6:
+        raise SpecError(f"{name}={text!r}: expected HI / LO <= 1e6")
+    return (lo, hi)
 
 
 def make_tasks(
@@ -489,11 +584,17 @@ def make_tasks(
     drift: float = 0.0,
     seed0: int = 0,
     settings: dict[str, dict] | None = None,
+    disturbance: str = "random",
+    gain_scale: tuple[float, float] | str = (1.0, 1.0),
 ) -> list[RunTask]:
     """Every (sweep point, seed, method) task; ``sweep`` values replace the scalar of their key.
 
-    ``settings`` maps a method token to its settings overrides. Bad input: one-line SpecError.
+    ``settings`` maps a method token to its settings overrides; ``disturbance`` is the class of
+    every seed's realisation, ``gain_scale`` the plant's gain range (declared to the methods).
+    Bad input: one-line SpecError.
     """
+    check_disturbance(disturbance)
+    gain_scale = parse_gain_scale(gain_scale)
     for m in methods:
         method_info(m)  # unknown token: one line listing the tokens
     if runs < 1:
@@ -524,6 +625,8 @@ def make_tasks(
             period=float(h),
             u_max=float(um),
             settings=tuple(sorted(settings.get(m, {}).items())),
+            disturbance=disturbance,
+            gain_scale=gain_scale,
         )
         for h, b, um in itertools.product(periods, bounds, u_maxes)
         for i in range(runs)
@@ -615,14 +718,17 @@ def _p90(values) -> float | None:
 
 
 def summarise(rows: Sequence[Row]) -> list[dict]:
-    """One line per method and sweep point: success with its 95 % Wilson interval, failures,
-    effort (and ÷ L*²/t_c), ∫‖w‖², saturation, clearance and compute per decision."""
+    """One line per method and study point (sweep point, disturbance class, gain range): success
+    (the task, the one rule) with its 95 % Wilson interval, failures, the method's own guarantee
+    (runs that kept it; solver failures), effort (and ÷ L*²/t_c), ∫‖w‖², saturation, clearance
+    and compute per decision."""
     groups: dict[tuple, list[Row]] = {}
     for r in rows:
-        key = (r.method, r.control_period_s, r.bound, r.u_max, r.gain_error, r.drift)
+        kind = r.disturbance.get("kind", "none")
+        key = (r.method, r.control_period_s, r.bound, r.u_max, r.gain_error, r.drift, kind, r.gain_scale)
         groups.setdefault(key, []).append(r)
     out = []
-    for (method, period, bound, u_max, ge, dr), rs in groups.items():
+    for (method, period, bound, u_max, ge, dr, kind, gs), rs in groups.items():
         k = sum(r.satisfied for r in rs)
         lo, hi = wilson_interval(k, len(rs))
         reach = [r.reach_time for r in rs if r.reach_time is not None]
@@ -637,6 +743,8 @@ def summarise(rows: Sequence[Row]) -> list[dict]:
                 "u_max": u_max,
                 "gain_error": ge,
                 "drift": dr,
+                "disturbance": kind,
+                "gain_scale": gs,
                 "runs": len(rs),
                 "successes": k,
                 "success_rate": k / len(rs),
@@ -649,12 +757,23 @@ def summarise(rows: Sequence[Row]) -> list[dict]:
                     if any(r.held_certificate is not None for r in rs)
                     else None
                 ),
+                # The method's own guarantee, apart from the task: how many runs kept it.
+                "guarantee": rs[0].guarantee,
+                "guarantee_kept": (
+                    sum(r.guarantee_kept is True for r in rs) if any(r.guarantee for r in rs) else None
+                ),
+                "solver_failures": (
+                    sum(r.solver_failures for r in rs if r.solver_failures is not None)
+                    if any(r.solver_failures is not None for r in rs)
+                    else None
+                ),
                 "undecided": sum(r.between_samples == "undecided" for r in rs),
                 "deadlocks": sum(r.deadlock for r in rs),
                 "late_or_missed": sum(r.late for r in rs),
                 "effort_median": _median(r.effort_l2 for r in rs),
                 "effort_p90": _p90(r.effort_l2 for r in rs),
                 "effort_ratio_median": _median(r.effort_ratio for r in rs),
+                "effort_ratio_p90": _p90(r.effort_ratio for r in rs),
                 "w_energy_median": _median(r.w_energy for r in rs),
                 "peak_u_mean": float(np.mean([r.peak_u for r in rs if np.isfinite(r.peak_u)] or [np.inf])),
                 "saturated_fraction_mean": float(np.mean([r.saturated_fraction for r in rs])),

@@ -77,6 +77,10 @@ class MethodReport:
     ``tube``: the tube of a tube method (None otherwise); ``held_certificate``: the sampled-data
     certificate of the law at the run's period (sampled STT runs; None in continuous time and for
     the baselines); ``deadlocked``: the method ended stuck (e.g. a CBF-QP at a saddle of its barriers).
+    ``guarantee`` / ``guarantee_kept``: what a method without a tube guarantees of itself, and
+    whether the run kept it (MPC: its tightened constraints; CBF-QP: h ≥ 0 at every tick; a tube
+    method's is judged from the run: stayed in the tube); ``solver_failures``: its optimiser's
+    failures (MPC solves, CBF-QP QPs; None for a method without one).
     """
 
     label: str
@@ -85,6 +89,9 @@ class MethodReport:
     tube: Any = None
     held_certificate: Any = None
     deadlocked: bool = False
+    guarantee: str | None = None
+    guarantee_kept: bool | None = None
+    solver_failures: int | None = None
 
 
 def settings_dict(settings) -> dict:

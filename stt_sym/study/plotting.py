@@ -17,6 +17,7 @@ from matplotlib.animation import FuncAnimation, PillowWriter
 from matplotlib.patches import Circle, Rectangle
 
 from stt_sym.sim.simulate import SimulationResult
+from stt_sym.study.engine import wilson_interval
 from stt_sym.task.spec import Spec
 
 __all__ = [
@@ -26,7 +27,9 @@ __all__ = [
     "draw_trajectories",
     "draw_tube_boxes",
     "plot_dimensions",
+    "plot_effort_distribution",
     "plot_input_norms",
+    "plot_matrix",
     "plot_plane",
     "render",
     "save",
@@ -292,9 +295,83 @@ def save(fig, path_stem, *, formats=("png",)) -> list[str]:
     return paths
 
 
+def _success_text(k: int, n: int, lo: float, hi: float) -> str:
+    return f"{k}/{n} [{100 * lo:.0f}, {100 * hi:.0f}] %"
+
+
+def plot_effort_distribution(rows, *, colors: dict | None = None, title: str | None = None):
+    """Effort per method over all runs of a study (box plot, log scale): ∫‖u‖²dt ÷ L*²/t_c where
+    every run has its bound, else ∫‖u‖²dt; beside each box the method's success (the task) with
+    its 95 % Wilson interval."""
+    methods = list(dict.fromkeys(r.method for r in rows))
+    colors = colors or {m: COLORS[k % len(COLORS)] for k, m in enumerate(methods)}
+    use_ratio = all(r.effort_ratio is not None for r in rows)
+    fig, ax = plt.subplots(figsize=(8, 0.7 * len(methods) + 1.8), constrained_layout=True)
+    labels = []
+    for k, m in enumerate(methods):
+        rs = [r for r in rows if r.method == m]
+        v = np.array([r.effort_ratio if use_ratio else r.effort_l2 for r in rs], dtype=float)
+        v = v[np.isfinite(v) & (v > 0)]
+        if v.size:
+            bp = ax.boxplot(v, positions=[k], vert=False, widths=0.6, patch_artist=True, showfliers=True)
+            for patch in bp["boxes"]:
+                patch.set(facecolor=colors[m], alpha=0.45)
+        ok = sum(r.satisfied for r in rs)
+        lo, hi = wilson_interval(ok, len(rs))
+        labels.append(f"{rs[0].label}\ntask met {_success_text(ok, len(rs), lo, hi)}")
+    ax.set_yticks(range(len(methods)), labels, fontsize=7)
+    ax.set_ylim(-0.6, len(methods) - 0.4)
+    ax.invert_yaxis()
+    ax.set_xscale("log")
+    ax.set_xlabel("∫‖u‖²dt ÷ L*²/t_c (per run)" if use_ratio else "∫‖u‖²dt (per run)")
+    ax.set_title(title or f"effort per method over {len(rows)} runs (success: the task, 95 % Wilson interval)")
+    ax.grid(alpha=0.3, which="both", axis="x")
+    return fig
+
+
+def plot_matrix(cells: Sequence[dict], methods: Sequence[str], *, colors: dict | None = None):
+    """Where each method wins: one square per scenario cell (rows: disturbance class; columns:
+    control period × u_max × gain range), coloured by the cell's best method — highest success
+    (the task), ties broken by the lower median effort ÷ L*²/t_c — and labelled with it and its
+    success; grey when no method met the task in any run. ``cells``: the matrix's best-method
+    records (:func:`stt_sym.study.matrix.best_per_cell`)."""
+    colors = colors or {m: COLORS[k % len(COLORS)] for k, m in enumerate(methods)}
+    kinds = list(dict.fromkeys(c["disturbance"] for c in cells))
+    cols = list(dict.fromkeys((c["control_period_s"], c["u_max"], tuple(c["gain_scale"])) for c in cells))
+    fig, ax = plt.subplots(figsize=(1.5 * len(cols) + 2.5, 0.75 * len(kinds) + 2.2), constrained_layout=True)
+    for c in cells:
+        i = kinds.index(c["disturbance"])
+        j = cols.index((c["control_period_s"], c["u_max"], tuple(c["gain_scale"])))
+        best = c["best"]
+        face = colors.get(best, "lightgray") if best else "lightgray"
+        ax.add_patch(Rectangle((j - 0.5, i - 0.5), 1, 1, fc=face, ec="white", lw=2, alpha=0.8))
+        text = "none met\nthe task" if not best else f"{best}\n{100 * c['success_rate']:.0f} %"
+        ax.text(j, i, text, ha="center", va="center", fontsize=7)
+    ax.set_xlim(-0.5, len(cols) - 0.5)
+    ax.set_ylim(len(kinds) - 0.5, -0.5)
+    ax.set_yticks(range(len(kinds)), kinds)
+    gain = lambda g: "nominal" if tuple(g) == (1.0, 1.0) else f"g×[{g[0]:g}, {g[1]:g}]"  # noqa: E731
+    ax.set_xticks(
+        range(len(cols)),
+        [f"{1 / h:g} Hz\nu_max={um:g}\n{gain(g)}" for h, um, g in cols],
+        fontsize=7,
+    )
+    for m in methods:
+        ax.add_patch(Rectangle((np.nan, np.nan), 0, 0, fc=colors[m], label=m))
+    ax.legend(loc="upper left", bbox_to_anchor=(1.01, 1), fontsize=7)
+    ax.set_title("best method per cell: success (the task), then effort ÷ L*²/t_c")
+    return fig
+
+
+def _sweep_points(rows) -> int:
+    return len({(r.control_period_s, r.bound, r.u_max, r.disturbance.get("kind"), r.gain_scale) for r in rows})
+
+
 def write_study_figures(study, spec: Spec | None, folder) -> list[Path]:
-    """Trajectories (first seed and sweep point); success vs w̄ per control period with Wilson
-    intervals (one panel per u_max); effort ÷ L*²/t_c against success (Pareto); compute per decision.
+    """Trajectories (first seed and sweep point); the effort distribution per method with its
+    success (every study); where the study has more than one sweep point, success vs w̄ per
+    control period with Wilson intervals (one panel per u_max) and effort ÷ L*²/t_c against
+    success (Pareto); compute per decision.
 
     ``study`` is a :class:`~stt_sym.study.engine.StudyResult`."""
     folder = Path(folder)
@@ -322,6 +399,17 @@ def write_study_figures(study, spec: Spec | None, folder) -> list[Path]:
     save(fig, folder / "trajectories")
     written.append(folder / "trajectories.png")
 
+    save(plot_effort_distribution(rows, colors=color), folder / "effort_distribution")
+    written.append(folder / "effort_distribution.png")
+    if _sweep_points(rows) > 1:
+        written += _sweep_figures(summary, methods, color, periods, marker, style, folder)
+    written += _compute_figure(rows, methods, periods, folder)
+    return written
+
+
+def _sweep_figures(summary, methods, color, periods, marker, style, folder: Path) -> list[Path]:
+    """success_vs_bound.png and pareto.png (studies with more than one sweep point)."""
+    written = []
     u_maxes = sorted({s["u_max"] for s in summary})
     fig, axes = plt.subplots(
         1, len(u_maxes), figsize=(5.5 * len(u_maxes), 4.2), squeeze=False, constrained_layout=True
@@ -349,10 +437,11 @@ def write_study_figures(study, spec: Spec | None, folder) -> list[Path]:
                     lw=1.1,
                     ms=4,
                     label=f"{m} ({period})",
+                    clip_on=False,
                 )
         ax.set_xlabel("disturbance bound w̄ = ‖w‖∞")
-        ax.set_ylabel("success rate (95 % Wilson interval)")
-        ax.set_ylim(-0.03, 1.03)
+        ax.set_ylabel("success rate: the task (95 % Wilson interval)")
+        ax.set_ylim(0.0, 1.0)  # a rate: the axis never leaves [0, 1]
         ax.set_title(f"u_max = {um:g}")
         ax.grid(alpha=0.3)
     axes[0][-1].legend(fontsize=7, loc="best")
@@ -370,14 +459,20 @@ def write_study_figures(study, spec: Spec | None, folder) -> list[Path]:
     for m in methods:
         ax.scatter([], [], color=color[m], label=m)
     ax.set_yscale("log")
-    ax.set_xlabel("success rate")
+    ax.set_xlim(0.0, 1.0)
+    ax.set_xlabel("success rate (the task)")
     ax.set_ylabel("median ∫‖u‖²dt ÷ L*²/t_c" if use_ratio else "median ∫‖u‖²dt")
     ax.set_title("effort against success, one point per method and sweep point")
     ax.grid(alpha=0.3, which="both")
     ax.legend(fontsize=8)
     save(fig, folder / "pareto")
     written.append(folder / "pareto.png")
+    return written
 
+
+def _compute_figure(rows, methods, periods, folder: Path) -> list[Path]:
+    """compute_per_decision.png: the median compute per decision of every run, per method and period."""
+    written = []
     fig, ax = plt.subplots(figsize=(max(6, 1.2 * len(methods) * len(periods)), 4.2), constrained_layout=True)
     data, labels = [], []
     for m in methods:

@@ -17,8 +17,17 @@ Conventions of the schema:
   Under a disturbance the bound is not a bound of the disturbed effort (w moves x too), which is
   why ``w_energy`` is reported beside it;
 * ``saturated_fraction`` is the fraction of control ticks with some |u_i| at u_max;
-* ``between_samples``: "proven", "violated" or "undecided" (:mod:`stt_sym.verify.intersample`); a run is
-  ``satisfied`` only when proven between its samples;
+* ``satisfied`` is the task, one rule for every method: reached T by t_c, stayed, no collision
+  (at the samples and, proven, between them), finite (:mod:`stt_sym.sim.metrics`);
+* ``between_samples``: "proven", "violated" (a collision) or "undecided" for the obstacles between
+  samples (:mod:`stt_sym.verify.intersample`); a run is ``satisfied`` only when proven;
+* ``guarantee`` / ``guarantee_kept``: what the method guarantees of itself and whether this run
+  kept it, apart from the task — STT: "stayed in the tube" (|e| < 1 at every point checked; None
+  when not decided between samples, ``tube_between`` says which); MPC: "tightened constraints
+  respected" (every solve succeeded with its slacks at zero); CBF-QP: "h >= 0 at every tick";
+  ``solver_failures``: MPC solves failed after retries, CBF-QP QPs infeasible (None otherwise);
+* ``gain_scale`` is the studied gain range [lo, hi] declared to the methods and ``gain_factors``
+  the plant's per-input factors drawn from it for the seed;
 * ``held_certificate``: for a sampled STT row, the status of the sampled-data certificate of the
   law it ran (:func:`stt_sym.verify.sampled.certify_sampled` at the row's period and w̄: "certified",
   "not certified" or "refused"); None for the baselines and the continuous-time rows. It comes
@@ -101,11 +110,19 @@ class Row:
     held_certificate: str | None = None
     settings: dict = field(default_factory=dict)
     notes: tuple[str, ...] = ()
+    gain_scale: tuple[float, float] = (1.0, 1.0)
+    gain_factors: tuple[float, ...] = ()
+    guarantee: str | None = None
+    guarantee_kept: bool | None = None
+    solver_failures: int | None = None
+    tube_between: str | None = None
 
     def to_dict(self) -> dict:
         out = dataclasses.asdict(self)
         out["x0"] = list(self.x0)
         out["notes"] = list(self.notes)
+        out["gain_scale"] = list(self.gain_scale)
+        out["gain_factors"] = list(self.gain_factors)
         return out
 
 
@@ -126,13 +143,16 @@ ROW_COLUMNS = (
     Column("control_period_s", "period [s]"),
     Column("bound", "w̄"),
     Column("u_max", "u_max"),
-    Column("satisfied", "satisfied"),
+    Column("satisfied", "task met"),
     Column("reach_time", "reach time [s]"),
     Column("collided", "collided"),
     Column("between_samples", "between samples"),
     Column("min_clearance", "min clearance"),
+    Column("guarantee", "own guarantee"),
+    Column("guarantee_kept", "kept"),
     Column("max_abs_e", "max abs e"),
     Column("held_certificate", "held-loop certificate"),
+    Column("solver_failures", "solver failures"),
     Column("effort_l2", "∫‖u‖²dt"),
     Column("effort_bound", "L*²/t_c"),
     Column("effort_ratio", "÷ bound"),
@@ -184,12 +204,17 @@ SUMMARY_COLUMNS = (
     Column("control_period_s", "period [s]"),
     Column("bound", "w̄"),
     Column("u_max", "u_max"),
+    Column("disturbance", "w class"),
+    Column("gain_scale", "gain range"),
     Column("runs", "runs"),
-    Column("success_rate", "success", "pct"),
+    Column("success_rate", "task met", "pct"),
     Column("wilson_lo", "95% lo", "pct"),
     Column("wilson_hi", "95% hi", "pct"),
     Column("collisions", "collisions"),
+    Column("guarantee", "own guarantee"),
+    Column("guarantee_kept", "kept it"),
     Column("held_certified", "held loop certified"),
+    Column("solver_failures", "solver failures"),
     Column("undecided", "undecided"),
     Column("deadlocks", "deadlocks"),
     Column("late_or_missed", "late/missed"),

@@ -1,24 +1,90 @@
-"""Additive disturbances w(t) with a stated bound ‖w‖∞ ≤ bound, as CasADi expressions of t.
+"""Additive disturbances w(t, x) with a stated bound ‖w‖∞ ≤ bound, as CasADi expressions.
 
-Each is smooth in t (so variable-step integrators see no jumps) and deterministic: the random
-kind is a seeded random Fourier series normalised so that the bound holds exactly.
+Every kind is deterministic given its settings (the seed draws its shape), is written once as a
+CasADi expression of t and x (:meth:`Disturbance.expr`) — the plant step, the continuous-time
+closed loop, the between-sample checks and the C export all integrate that one expression — and
+is evaluated on samples by :meth:`Disturbance.__call__` (the simulator records the realisation
+w(t_k, x_k) of every run). The kinds (docs/design.md §3, "Disturbance classes"):
+
+* ``sinusoidal``: w_i(t) = w̄ sin(2π f t + iπ/2);
+* ``random``: a seeded random Fourier series, w_i(t) = w̄ Σ_k a_ik sin(ω_k t + φ_ik) / Σ_k |a_ik|
+  (smooth, zero-mean, |w_i| ≤ w̄);
+* ``bias``: a constant w = w̄ s with s ∈ {−1, 1}ⁿ drawn per seed (a corner of the box);
+* ``gust``: calm (w = 0) and gusts (w = w̄ s_k, s_k ∈ {−1, 1}ⁿ drawn per gust) alternating at the
+  events of a Poisson process of rate f (mean 1/f s between switches), calm first;
+* ``bang-bang``: w_i = ±w̄ on every axis, the sign drawn per seed and flipped at the events of an
+  independent Poisson process of rate f per axis;
+* ``adversarial``: state feedback, w(t, x) = w̄ v / ‖v‖∞ with v the direction from x to the nearest
+  point of the nearest obstacle while that obstacle's signed distance is below ``near``, and
+  v = x − c_T (away from the target's centre) otherwise; the same rule for every method.
+
+The time-driven kinds (all but ``adversarial``) are the same function of t for every method of a
+seed; the adversarial one is the same function of (t, x).
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
+from functools import cached_property
 
 import casadi as ca
 import numpy as np
 
+from stt_sym.errors import SpecError
 from stt_sym.task.spec import DisturbanceSettings
 
-__all__ = ["Disturbance", "disturbance_for"]
+__all__ = ["Adversarial", "Disturbance", "Fourier", "Steps", "disturbance_for", "disturbance_of"]
+
+#: Switch times are drawn up to this time when the task's horizon is not given [s].
+DEFAULT_HORIZON = 1000.0
 
 
-@dataclass(frozen=True)
 class Disturbance:
-    """w(t) = bound · Σ_k a_ik sin(ω_k t + φ_ik) / Σ_k |a_ik| per dimension i."""
+    """w(t, x) with ‖w‖∞ ≤ ``bound`` on an n-dimensional state (subclasses below).
+
+    ``state_dependent``: w depends on x (then :meth:`__call__` needs the states).
+    ``exact_enclosure``: interval arithmetic on :meth:`expr` encloses w over a box of (t, x);
+    otherwise (piecewise-constant or state-feedback kinds) the between-sample checks enclose w by
+    the whole box [−w̄, w̄]ⁿ, which every kind satisfies.
+    """
+
+    kind: str
+    bound: float
+    state_dependent: bool = False
+    exact_enclosure: bool = True
+
+    @property
+    def n(self) -> int:
+        raise NotImplementedError
+
+    def expr(self, t, x=None):
+        """w(t, x) as an (n, 1) CasADi expression."""
+        raise NotImplementedError
+
+    def key(self) -> tuple:
+        """A hashable value that identifies the realisation (for caches of compiled steps)."""
+        raise NotImplementedError
+
+    @cached_property
+    def function(self) -> ca.Function:
+        """``w(t, x) -> (n, 1)`` as a CasADi Function."""
+        t, x = ca.SX.sym("t"), ca.SX.sym("x", self.n)
+        return ca.Function("w", [t, x], [ca.DM.zeros(self.n, 1) + self.expr(t, x)])
+
+    def __call__(self, t, x=None) -> np.ndarray:
+        """w at times t (N,) and, for a state-dependent kind, states x (N, n): shape (N, n)."""
+        t = np.atleast_1d(np.asarray(t, dtype=float))
+        if x is None:
+            if self.state_dependent:
+                raise ValueError(f"disturbance {self.kind!r} depends on the state: pass x")
+            x = np.zeros((t.size, self.n))
+        x = np.asarray(x, dtype=float).reshape(t.size, self.n)
+        return np.asarray(self.function.map(t.size)(t[None, :], x.T).full()).T
+
+
+@dataclass(frozen=True, eq=False)
+class Fourier(Disturbance):
+    """w_i(t) = bound · Σ_k a_ik sin(ω_k t + φ_ik) / Σ_k |a_ik| (``none``, ``sinusoidal``, ``random``)."""
 
     kind: str
     bound: float
@@ -30,8 +96,11 @@ class Disturbance:
     def n(self) -> int:
         return self.amplitudes.shape[0]
 
-    def expr(self, t):
-        """w(t) as an (n, 1) CasADi expression."""
+    def key(self) -> tuple:
+        arrays = (np.asarray(a, float) for a in (self.amplitudes, self.omegas, self.phases))
+        return (self.kind, float(self.bound), *((a.shape, a.tobytes()) for a in arrays))
+
+    def expr(self, t, x=None):
         if self.kind == "none":
             return ca.DM.zeros(self.n, 1)
         # One matrix expression (n, K): built in a few CasADi calls whatever n and K are.
@@ -40,7 +109,7 @@ class Disturbance:
         scale = ca.DM(self.bound / np.abs(self.amplitudes).sum(axis=1))
         return scale * ca.sum2(a * ca.sin(arg))
 
-    def __call__(self, t) -> np.ndarray:
+    def __call__(self, t, x=None) -> np.ndarray:
         t = np.asarray(t, dtype=float)
         if self.kind == "none":
             return np.zeros((*t.shape, self.n))
@@ -48,16 +117,164 @@ class Disturbance:
         return self.bound * (s * self.amplitudes).sum(-1) / np.abs(self.amplitudes).sum(-1)
 
 
-def disturbance_for(settings: DisturbanceSettings, n: int) -> Disturbance:
-    """Build the disturbance a task asks for (``none``, ``sinusoidal`` or seeded ``random``)."""
+@dataclass(frozen=True, eq=False)
+class Steps(Disturbance):
+    """Piecewise-constant w_i(t): ``values[i][j]`` on [times[i][j-1], times[i][j]) (right-continuous)
+    (``bias``, ``gust``, ``bang-bang``)."""
+
+    kind: str
+    bound: float
+    times: tuple[np.ndarray, ...]  # per axis, increasing switch times
+    values: tuple[np.ndarray, ...]  # per axis, one more entry than its times
+
+    @property
+    def n(self) -> int:
+        return len(self.values)
+
+    @property
+    def exact_enclosure(self) -> bool:  # a constant is enclosed exactly; a jump is not
+        return all(ts.size == 0 for ts in self.times)
+
+    def key(self) -> tuple:
+        return (self.kind, float(self.bound), *((a.tobytes(), b.tobytes()) for a, b in zip(self.times, self.values)))
+
+    def expr(self, t, x=None):
+        rows = [
+            float(v[0]) + 0 * t if ts.size == 0 else ca.pw_const(t, ca.DM(ts), ca.DM(v))
+            for ts, v in zip(self.times, self.values)
+        ]
+        return ca.vertcat(*rows)
+
+    def __call__(self, t, x=None) -> np.ndarray:
+        t = np.asarray(t, dtype=float)
+        cols = [v[np.searchsorted(ts, t, side="right")] for ts, v in zip(self.times, self.values)]
+        return np.stack(cols, axis=-1)
+
+
+@dataclass(frozen=True, eq=False)
+class Adversarial(Disturbance):
+    """w(t, x) = bound · v / ‖v‖∞: toward the nearest obstacle within ``near``, else away from T."""
+
+    kind: str
+    bound: float
+    dim: int
+    obstacles: tuple = ()
+    target_centre: tuple[float, ...] = ()
+    near: float = 0.5
+    state_dependent: bool = field(default=True, init=False)
+    exact_enclosure: bool = field(default=False, init=False)
+
+    @property
+    def n(self) -> int:
+        return self.dim
+
+    def key(self) -> tuple:
+        return (self.kind, float(self.bound), self.obstacles, self.target_centre, float(self.near))
+
+    def expr(self, t, x=None):
+        if x is None:
+            raise ValueError("the adversarial disturbance depends on the state: pass x")
+        n = self.n
+        away = x - ca.DM(self.target_centre)
+        v = away
+        if self.obstacles:
+            best_d, best_v = None, None
+            for u in self.obstacles:
+                d, toward = u.distance_expr(x, t), _toward(u, x, t, n)
+                if best_d is None:
+                    best_d, best_v = d, toward
+                else:
+                    closer = d < best_d
+                    best_d = ca.if_else(closer, d, best_d)
+                    best_v = ca.if_else(closer, toward, best_v)
+            v = ca.if_else(best_d < self.near, best_v, away)
+        return self.bound * v / ca.fmax(ca.mmax(ca.fabs(v)), 1e-12)
+
+
+def _toward(u, x, t, n: int):
+    """The direction from x to the nearest point of obstacle ``u`` at t (to the centre of its
+    bounded dimensions when x is inside it), zero in the dimensions the obstacle does not bound."""
+    d = u.displacement_expr(t)
+    if u.shape == "disk":
+        return ca.vertcat(*[u.center[i] + d[i] - x[i] if i < u.k else 0 * x[i] for i in range(n)])
+    out, inside = [], []
+    for i in range(n):
+        lo, hi = u.lo[i], u.hi[i]
+        di = d[i] if i < u.k else 0.0
+        if np.isinf(lo) and np.isinf(hi):
+            out.append(0 * x[i])
+            inside.append(0 * x[i])
+            continue
+        out.append(ca.fmin(ca.fmax(x[i], lo + di), hi + di) - x[i])
+        inside.append(0.5 * (lo + hi) + di - x[i] if np.isfinite(lo) and np.isfinite(hi) else 0 * x[i])
+    return ca.if_else(u.distance_expr(x, t) > 0, ca.vertcat(*out), ca.vertcat(*inside))
+
+
+def _poisson_times(rng: np.random.Generator, rate: float, horizon: float) -> np.ndarray:
+    """Event times of a Poisson process of ``rate`` on [0, horizon] (drawn one by one, so the
+    times below any horizon do not depend on the horizon)."""
+    out, t = [], 0.0
+    while True:
+        t += rng.exponential(1.0 / rate)
+        if t > horizon:
+            return np.array(out)
+        out.append(t)
+
+
+def _signs(rng: np.random.Generator, size) -> np.ndarray:
+    return np.where(rng.random(size) < 0.5, -1.0, 1.0)
+
+
+def disturbance_for(settings: DisturbanceSettings, n: int, *, spec=None) -> Disturbance:
+    """Build the disturbance a task asks for (module docstring for the kinds).
+
+    ``spec``: the task (the adversarial kind needs its obstacles and target; the switching kinds
+    draw their switch times up to its horizon, else up to :data:`DEFAULT_HORIZON`, the same times
+    below either).
+    """
+    kind, w = settings.kind, settings.bound
     omega0 = 2 * np.pi * settings.frequency
-    if settings.kind in ("none", "sinusoidal"):
+    if kind in ("none", "sinusoidal"):
         amps = np.ones((n, 1))
         phases = np.arange(n, dtype=float)[:, None] * (np.pi / 2)
-        return Disturbance(settings.kind, settings.bound, amps, np.array([omega0]), phases)
-    rng = np.random.default_rng(settings.seed)
-    k = 6
-    amps = rng.uniform(0.2, 1.0, size=(n, k))
-    omegas = omega0 * rng.uniform(0.2, 2.0, size=k)
-    phases = rng.uniform(0, 2 * np.pi, size=(n, k))
-    return Disturbance("random", settings.bound, amps, omegas, phases)
+        return Fourier(kind, w, amps, np.array([omega0]), phases)
+    if kind == "random":
+        rng = np.random.default_rng(settings.seed)
+        k = 6
+        amps = rng.uniform(0.2, 1.0, size=(n, k))
+        omegas = omega0 * rng.uniform(0.2, 2.0, size=k)
+        phases = rng.uniform(0, 2 * np.pi, size=(n, k))
+        return Fourier("random", w, amps, omegas, phases)
+    horizon = float(spec.t_end) if spec is not None else DEFAULT_HORIZON
+    # Each class its own stream of the seed: the draws of one class never shift another's.
+    stream = {"bias": 1, "gust": 2, "bang-bang": 3}
+    if kind == "bias":
+        rng = np.random.default_rng([settings.seed, stream[kind]])
+        s = _signs(rng, n)
+        return Steps(kind, w, tuple(np.zeros(0) for _ in range(n)), tuple(np.array([w * si]) for si in s))
+    if kind == "gust":
+        rng = np.random.default_rng([settings.seed, stream[kind]])
+        ts = _poisson_times(rng, settings.frequency, horizon)
+        vals = np.zeros((ts.size + 1, n))  # segment 0 calm, then gust, calm, gust, ...
+        vals[1::2] = w * _signs(rng, vals[1::2].shape)
+        return Steps(kind, w, tuple(ts.copy() for _ in range(n)), tuple(vals[:, i].copy() for i in range(n)))
+    if kind == "bang-bang":
+        times, values = [], []
+        for i in range(n):
+            rng = np.random.default_rng([settings.seed, stream[kind], i])
+            s0 = _signs(rng, 1)[0]
+            ts = _poisson_times(rng, settings.frequency, horizon)
+            times.append(ts)
+            values.append(w * s0 * (-1.0) ** np.arange(ts.size + 1))
+        return Steps(kind, w, tuple(times), tuple(values))
+    if kind == "adversarial":
+        if spec is None:
+            raise SpecError("disturbance.kind='adversarial': needs the task (its obstacles and target)")
+        centre = tuple(0.5 * (spec.target.lo_array + spec.target.hi_array))
+        return Adversarial(kind, w, n, tuple(spec.unsafe), centre, float(settings.near))
+    raise SpecError(f"disturbance.kind={kind!r}: no realisation for it")  # pragma: no cover
+
+
+def disturbance_of(spec) -> Disturbance:
+    """The disturbance of the task ``spec`` (its ``[disturbance]`` settings)."""
+    return disturbance_for(spec.disturbance, spec.n, spec=spec)

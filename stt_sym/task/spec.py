@@ -51,7 +51,7 @@ MAX_KAPPA = 1e6
 SMOOTH_MODES = ("guarded", "paper")
 DIMENSION_RULES = ("safe", "paper")
 SIDES = ("auto", "L", "U")
-DISTURBANCE_KINDS = ("none", "sinusoidal", "random")
+DISTURBANCE_KINDS = ("none", "sinusoidal", "random", "bias", "gust", "bang-bang", "adversarial")
 #: Built-in plant models (built in :mod:`stt_sym.task.systems`; listed here so the spec needs no model).
 SYSTEM_NAMES = ("omni", "integrator", "skewed-integrator", "van-der-pol")
 #: Control laws: the paper's barrier law, its bounded-gain variant, or chosen from the period.
@@ -327,17 +327,24 @@ class ControllerSettings:
 
 @dataclass(frozen=True)
 class DisturbanceSettings:
-    """Additive disturbance w(t) with ‖w‖∞ ≤ ``bound`` (see :mod:`stt_sym.task.disturbances`)."""
+    """Additive disturbance w(t, x) with ‖w‖∞ ≤ ``bound`` (see :mod:`stt_sym.task.disturbances`).
+
+    ``frequency`` [Hz]: of the sinusoid, the random series' base, and the mean switching rate of
+    ``gust`` and ``bang-bang``; ``near``: the signed distance [task length units] below which the
+    ``adversarial`` kind pushes toward the nearest obstacle instead of away from the target.
+    """
 
     kind: str = "none"
     bound: float = 0.0
     frequency: float = 0.2
     seed: int = 0
+    near: float = 0.5
 
     def __post_init__(self) -> None:
         _choice("disturbance.kind", self.kind, DISTURBANCE_KINDS)
         object.__setattr__(self, "bound", _positive("disturbance.bound", self.bound, allow_zero=True))
         object.__setattr__(self, "frequency", _positive("disturbance.frequency", self.frequency))
+        object.__setattr__(self, "near", _positive("disturbance.near", self.near))
         if isinstance(self.seed, bool) or not isinstance(self.seed, (int, np.integer)):
             raise SpecError(f"disturbance.seed={self.seed!r}: expected an integer")
         if self.kind != "none" and self.bound == 0:

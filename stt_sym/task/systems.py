@@ -164,7 +164,11 @@ class ControlAffineSystem:
     def step_function(
         self, w: Callable | None = None, substeps: int = 4, name: str = "plant_step"
     ) -> ca.Function:
-        """``name(t, x, u, h) -> x_next``: RK4 (``substeps``) from t to t + h with u held and w(t) added."""
+        """``name(t, x, u, h) -> x_next``: RK4 (``substeps``) from t to t + h with u held and w added.
+
+        ``w(t, x)`` builds the disturbance's expression (it may depend on the state: a feedback
+        disturbance is evaluated at every RK4 stage).
+        """
         t, x, u, h = ca.SX.sym("t"), ca.SX.sym("x", self.n), ca.SX.sym("u", self.n), ca.SX.sym("h")
         # The model and w are traced once as Functions and inlined at every RK4 stage (tracing the
         # Python expressions 4·substeps times costs more than the whole step's evaluation).
@@ -175,9 +179,9 @@ class ControlAffineSystem:
         else:
             ws = ca.SX.sym("ws", self.n)
             model = ca.Function("model", [xs, us, ws], [self.xdot(xs, us, ws)])
-            ts = ca.SX.sym("ts")
-            wf = ca.Function("w", [ts], [w(ts)])
-            rhs = lambda tt, xx: model(xx, u, wf(tt))  # noqa: E731
+            ts, xw = ca.SX.sym("ts"), ca.SX.sym("xw", self.n)
+            wf = ca.Function("w", [ts, xw], [ca.DM.zeros(self.n, 1) + w(ts, xw)])
+            rhs = lambda tt, xx: model(xx, u, wf(tt, xx))  # noqa: E731
         x_next = rk4_states(rhs, t, x, h, substeps)[-1]
         return ca.Function(name, [t, x, u, h], [x_next], ["t", "x", "u", "h"], ["x_next"])
 

@@ -7,13 +7,19 @@ Picard a-priori enclosure of the simulated dynamics (:func:`stt_sym.verify.inter
 * sampled-data runs: ẋ = f(x) + g(x) u_k + w(t) with the held input u_k;
 * continuous runs: the closed loop [ẋ; ż] = [f + g u(t, x, z) + w; ż(t, z)],
 
-and decides, per interval, "clear" (the enclosure misses every obstacle and, for tube methods,
-|e| < 1 on all of it), or "undecided". Undecided intervals are simulated again from their start
-state on :data:`SPLIT` sub-intervals (the same plant step, or CVODES, on a finer grid), the new
-points are checked exactly and the sub-intervals enclosed again, down to :data:`MAX_DEPTH` levels.
-A point that collides or leaves the tube is a violation; an interval still undecided at the end
-makes the run "not proven" (never "satisfied"). The argument is in docs/design.md, "Run metrics
-between samples".
+and decides, per interval, two things apart: whether the enclosure misses every obstacle (the
+task) and, for tube methods, whether |e| < 1 on all of it (the tube, the STT's own guarantee).
+Intervals undecided on either are simulated again from their start state on :data:`SPLIT`
+sub-intervals (the same plant step, or CVODES, on a finer grid), the new points are checked
+exactly and the sub-intervals enclosed again, down to :data:`MAX_DEPTH` levels. A point inside an
+obstacle is a collision (the task is violated, nothing more needs deciding); a point with
+|e| ≥ 1 shows the run left its tube (then only the obstacles still need deciding). An interval
+still undecided on the obstacles at the end makes the run "not proven" (never "satisfied"). The
+argument is in docs/design.md, "Run metrics between samples".
+
+The disturbance enters the enclosure as its own expression w(t, x) when interval arithmetic
+encloses it (the smooth and constant kinds), and otherwise as the whole box [−w̄, w̄]ⁿ, which every
+kind satisfies (piecewise-constant and state-feedback kinds): sound either way.
 
 The enclosure assumes the simulated sample states are the run's states (it bounds the motion
 *between* them, not the integrator's own error, which the simulator keeps at rtol 1e-8 or fixed
@@ -46,14 +52,17 @@ class InterSample:
     """Outcome of the between-samples check of one run.
 
     ``collided`` / ``left_tube``: some point (sample or re-simulated) is inside an obstacle / has
-    |e_i| ≥ 1. ``proven`` is True when every interval was shown clear. ``min_clearance`` and
+    |e_i| ≥ 1. ``proven`` is True when every interval was shown free of obstacles (the task
+    between samples); ``tube_proven`` when every interval was shown to keep |e| < 1 (None for a
+    method without a tube; False when it left, or could not be decided). ``min_clearance`` and
     ``max_abs_e`` are over all points checked, ``points`` their number, ``undecided`` the first
-    time window that could not be decided (None when none).
+    time window whose obstacles could not be decided (None when none).
     """
 
     collided: bool
     left_tube: bool
     proven: bool
+    tube_proven: bool | None
     min_clearance: float
     max_abs_e: float | None
     points: int
@@ -72,17 +81,23 @@ class _Problem:
         self.tube = getattr(controller, "tube", None)
         nz = self.tube.nz if self.tube is not None else 0
         self.nz = nz
-        w = disturbance.expr(t)
+        # w in the enclosure: its own expression, or an interval input boxed by [-w̄, w̄]^n.
+        self.exact_w = disturbance.exact_enclosure
+        self.w_bound = float(disturbance.bound)
+        ws = ca.SX.sym("w", n)
+        w_in = [] if self.exact_w else [ws]
         if sampled:
             u = ca.SX.sym("u", n)
-            self.rhs = IntervalFunction(ca.Function("held", [t, x, u], [system.xdot(x, u, w)]))
+            w = disturbance.expr(t, x) if self.exact_w else ws
+            self.rhs = IntervalFunction(ca.Function("held", [t, x, u, *w_in], [system.xdot(x, u, w)]))
             self._plant = (system, disturbance)  # its step is built only if a refinement needs it
         else:
             tt, xx, zz, uu, *_ = controller.symbols
-            xdot = system.xdot(xx, uu, disturbance.expr(tt))
+            xdot = system.xdot(xx, uu, disturbance.expr(tt, xx))
             zdot = self.tube.rhs_expr(tt, zz)
             X = ca.vertcat(xx, zz)
-            self.rhs = IntervalFunction(ca.Function("closed", [tt, X], [ca.vertcat(xdot, zdot)]))
+            xdot_box = xdot if self.exact_w else system.xdot(xx, uu, ws)
+            self.rhs = IntervalFunction(ca.Function("closed", [tt, X, *w_in], [ca.vertcat(xdot_box, zdot)]))
             h = ca.SX.sym("h")
             f = ca.Function("closed_rhs", [tt, X], [ca.vertcat(xdot, zdot)])
             X_next = rk4_states(f, tt, X, h, 4)[-1]
@@ -117,25 +132,31 @@ class _Problem:
     def enclose(self, a, b, xa, xb, ua, za, zb):
         """(x box, z box, ok) over the intervals [a, b] from the states at their ends."""
         n = self.spec.n
+        w_box = () if self.exact_w else ((np.full((n, a.size), -self.w_bound), np.full((n, a.size), self.w_bound)),)
         if self.sampled:
             start = (xa.T, xa.T)
             guess = hull(start, (xb.T, xb.T))
-            box, ok = picard(self.rhs, a, b, start, guess, (ua.T, ua.T))
+            box, ok = picard(self.rhs, a, b, start, guess, (ua.T, ua.T), *w_box)
             zbox = hull((za.T, za.T), (zb.T, zb.T))
             return box, zbox, ok
         Xa = np.hstack([xa, za]).T
         Xb = np.hstack([xb, zb]).T
-        box, ok = picard(self.rhs, a, b, (Xa, Xa), hull((Xa, Xa), (Xb, Xb)))
+        box, ok = picard(self.rhs, a, b, (Xa, Xa), hull((Xa, Xa), (Xb, Xb)), *w_box)
         return (box[0][:n], box[1][:n]), (box[0][n:], box[1][n:]), ok
 
-    def clear(self, a, b, xbox, zbox, ok):
-        """Intervals proven free of obstacles and (tube methods) with |e| < 1."""
+    def clear_of_obstacles(self, a, b, xbox, ok):
+        """Intervals proven free of obstacles."""
         good = ok.copy()
         for u in self.obstacles:  # the state box of each interval against the obstacle over it
             with np.errstate(invalid="ignore"):
                 sep = u.separation(xbox[0].T, xbox[1].T, a, b)
             good &= np.where(np.isnan(sep), -np.inf, sep) > 0
-        if self.tube is not None and good.any():
+        return good
+
+    def inside_tube(self, a, b, xbox, zbox, ok):
+        """Intervals proven to keep |e| < 1 (tube methods)."""
+        good = ok.copy()
+        if good.any():
             (elo, ehi), *_ = self.e_box((a, b), xbox, zbox)
             good &= np.all((elo > -1) & (ehi < 1), axis=0)
         return good
@@ -182,16 +203,18 @@ def check_between_samples(spec, system, disturbance, controller, traj, *, sample
     """
     t, x, u = traj.t, traj.x, traj.u
     if not (np.all(np.isfinite(x)) and np.all(np.isfinite(u))):
-        return InterSample(True, True, False, -np.inf, np.inf, t.size, 0, (float(t[0]), float(t[-1])))
+        tube = None if getattr(controller, "tube", None) is None else False
+        return InterSample(True, True, False, tube, -np.inf, np.inf, t.size, 0, (float(t[0]), float(t[-1])))
     prob = _Problem(spec, system, disturbance, controller, sampled)
     nz = prob.nz
+    has_tube = prob.tube is not None
     z = traj.z if traj.z is not None and nz else np.zeros((t.size, 0))
     clear_pts = prob.clearance(x, t)
     min_clear = float(clear_pts.min())
     collided = bool(min_clear <= 0)
     max_e = None
     left = False
-    if prob.tube is not None:
+    if has_tube:
         ae = prob.abs_e(t, x, z)
         max_e = float(ae.max())
         left = bool(max_e >= 1)
@@ -201,14 +224,21 @@ def check_between_samples(spec, system, disturbance, controller, traj, *, sample
     za, zb = z[:-1], z[1:]
     depth = 0
     refined = 0
-    undecided = None
-    while a.size:
+    undecided = None  # obstacles not decided on this window
+    tube_open = False  # some interval's |e| < 1 not decided
+    while a.size and not collided:
         xbox, zbox, ok = prob.enclose(a, b, xa, xb, ua, za, zb)
-        bad = np.flatnonzero(~prob.clear(a, b, xbox, zbox, ok))
+        obs_ok = prob.clear_of_obstacles(a, b, xbox, ok)
+        # Once the run has left its tube, only the obstacles still need deciding.
+        tube_ok = prob.inside_tube(a, b, xbox, zbox, ok) if has_tube and not left else np.ones_like(ok)
+        bad = np.flatnonzero(~(obs_ok & tube_ok))
         if bad.size == 0:
             break
         if depth >= MAX_DEPTH or refined + bad.size > MAX_REFINED:
-            undecided = (float(a[bad].min()), float(b[bad].max()))
+            obs_bad = bad[~obs_ok[bad]]
+            if obs_bad.size:
+                undecided = (float(a[obs_bad].min()), float(b[obs_bad].max()))
+            tube_open = bool(np.any(~tube_ok[bad]))
             break
         refined += bad.size
         a, b, xa, ua, za = a[bad], b[bad], xa[bad], ua[bad], za[bad]
@@ -218,19 +248,17 @@ def check_between_samples(spec, system, disturbance, controller, traj, *, sample
         ts[:, -1] = b
         flat_x = xs.reshape(a.size * SPLIT, xs.shape[-1])
         flat_z = zs.reshape(a.size * SPLIT, zs.shape[-1])
-        cl = prob.clearance(flat_x, ts.ravel())
         if not np.all(np.isfinite(flat_x)):
             collided = left = True
             break
+        cl = prob.clearance(flat_x, ts.ravel())
         min_clear = min(min_clear, float(cl.min()))
         collided |= bool(cl.min() <= 0)
-        if prob.tube is not None:
+        if has_tube:
             ae = prob.abs_e(ts.ravel(), flat_x, flat_z)
             max_e = max(max_e, float(ae.max()))
             left |= bool(ae.max() >= 1)
         points += flat_x.shape[0]
-        if collided or left:  # a violation is established; no need to decide the rest
-            break
         starts = np.concatenate([a[:, None], ts[:, :-1]], axis=1)
         x_starts = np.concatenate([xa[:, None, :], xs[:, :-1]], axis=1)
         z_starts = np.concatenate([za[:, None, :], zs[:, :-1]], axis=1)
@@ -239,5 +267,7 @@ def check_between_samples(spec, system, disturbance, controller, traj, *, sample
         ua = np.repeat(ua, SPLIT, axis=0)
         za, zb = z_starts.reshape(flat_z.shape), flat_z
         depth += 1
-    proven = undecided is None and not collided and not left
-    return InterSample(collided, left, proven, min_clear, max_e, points, refined, undecided)
+    proven = undecided is None and not collided
+    # A collision ends the check: the tube is then proven only if nothing was left to decide.
+    tube_proven = None if not has_tube else bool(not left and not tube_open and (not collided or a.size == 0))
+    return InterSample(collided, left, proven, tube_proven, min_clear, max_e, points, refined, undecided)

@@ -1,0 +1,271 @@
+"""The scenario matrix of ``stt-sym compare --matrix``: where each method wins.
+
+Every method runs over a grid of scenario cells — disturbance class × control period × input box
+u_max × declared gain range, at one disturbance bound — with the same seeds in every cell (so the
+same x0, disturbance shape and plant gain factors). Per cell and method the table gives the task's
+success with its 95 % Wilson interval, collisions, the median effort ÷ L*²/t_c, the smallest
+clearance, the median compute per decision and how many runs kept the method's own guarantee;
+the cell's best method is the one with the highest success, ties broken by the lower median
+effort ÷ L*²/t_c (:func:`best_per_cell`). The default grid (:data:`DEFAULT_GRID`) is chosen so
+that the default methods × 20 seeds run in about ten minutes on two cores.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import itertools
+import math
+from collections.abc import Sequence
+from pathlib import Path
+
+import numpy as np
+
+from stt_sym.errors import SpecError
+from stt_sym.study.engine import (
+    DISTURBANCE_CLASSES,
+    RunTask,
+    check_disturbance,
+    make_tasks,
+    parse_gain_scale,
+    wilson_interval,
+)
+from stt_sym.study.plotting import COLORS, plot_matrix, save
+from stt_sym.study.report import Column, Row, write_table
+from stt_sym.task.checks import BOUND, PERIOD, U_MAX
+from stt_sym.task.spec import Spec
+
+__all__ = [
+    "DEFAULT_BOUND",
+    "DEFAULT_GRID",
+    "DEFAULT_RUNS",
+    "GRID_KEYS",
+    "MATRIX_COLUMNS",
+    "best_per_cell",
+    "cell_label",
+    "matrix_table",
+    "matrix_tasks",
+    "parse_grid",
+    "write_matrix",
+]
+
+#: The default scenario grid: every disturbance class × 50 Hz and 10 Hz × no box and |u_i| ≤ 1 ×
+#: the nominal gain and a declared range [0.7, 1.4].
+DEFAULT_GRID: dict[str, tuple] = {
+    "disturbance": DISTURBANCE_CLASSES,
+    "period": (0.02, 0.1),
+    "u_max": (math.inf, 1.0),
+    "gain_scale": ((1.0, 1.0), (0.7, 1.4)),
+    "bound": (0.5,),
+}
+#: The matrix's disturbance bound ‖w‖∞ ≤ w̄ (every cell) and seeds per cell by default.
+DEFAULT_BOUND = 0.5
+DEFAULT_RUNS = 20
+#: Keys ``--grid`` accepts and what their values are.
+GRID_KEYS = {
+    "disturbance": f"one of {', '.join(DISTURBANCE_CLASSES)}",
+    "period": PERIOD.expected,
+    "u_max": U_MAX.expected,
+    "gain_scale": "LO:HI with 0 < LO <= HI",
+    "bound": BOUND.expected,
+}
+_QUANTITY = {"period": PERIOD, "u_max": U_MAX, "bound": BOUND}
+
+
+def _grid_value(key: str, text: str, item: str):
+    if key == "disturbance":
+        return check_disturbance(text, f"--grid {item}: disturbance")
+    if key == "gain_scale":
+        return parse_gain_scale(text.replace(":", ","), f"--grid {item}: gain_scale")
+    try:
+        v = float(text)
+    except ValueError:
+        raise SpecError(f"--grid {item}: {text!r} is not a number; expected {GRID_KEYS[key]}") from None
+    if not _QUANTITY[key].valid(v):
+        raise SpecError(f"--grid {item}: {key}={text}; expected {GRID_KEYS[key]}")
+    return v
+
+
+def parse_grid(items: Sequence[str]) -> dict[str, tuple]:
+    """The default grid with the axes named in ``items`` (``KEY=v1,v2,...``) replaced.
+
+    ``gain_scale`` values are ``LO:HI``. Each key at most once, values distinct; bad input is a
+    one-line :class:`SpecError`.
+    """
+    grid = dict(DEFAULT_GRID)
+    seen = set()
+    for item in items:
+        key, sep, values = item.partition("=")
+        key = key.strip().replace("-", "_")
+        if not sep:
+            raise SpecError(f"--grid {item!r}: expected KEY=v1,v2,... with KEY one of {', '.join(GRID_KEYS)}")
+        if key not in GRID_KEYS:
+            raise SpecError(f"--grid {item}: unknown key {key!r}; expected one of {', '.join(GRID_KEYS)}")
+        if key in seen:
+            raise SpecError(f"--grid {item}: {key} is given twice; expected each key once")
+        seen.add(key)
+        texts = [v.strip() for v in values.split(",") if v.strip()]
+        if not texts:
+            raise SpecError(f"--grid {item}: no values; expected {key}=v1,v2,...")
+        vals = tuple(_grid_value(key, v, item) for v in texts)
+        if len(set(vals)) != len(vals):
+            raise SpecError(f"--grid {item}: repeated value; expected distinct values")
+        grid[key] = vals
+    return grid
+
+
+def _gain_text(g) -> str:
+    return "nominal gain" if tuple(g) == (1.0, 1.0) else f"gain [{g[0]:g}, {g[1]:g}]"
+
+
+def cell_label(kind: str, period: float, u_max: float, gain_scale, bound: float) -> str:
+    """A cell's name: e.g. ``adversarial w̄=0.5, 10 Hz, u_max=1, gain [0.7, 1.4]``."""
+    return f"{kind} w̄={bound:g}, {1 / period:g} Hz, u_max={u_max:g}, {_gain_text(gain_scale)}"
+
+
+def matrix_tasks(
+    spec: Spec,
+    methods: Sequence[str],
+    runs: int,
+    *,
+    grid: dict[str, tuple] | None = None,
+    seed0: int = 0,
+    settings: dict[str, dict] | None = None,
+) -> list[RunTask]:
+    """Every (cell, seed, method) task of the grid (default :data:`DEFAULT_GRID`), the cell's name
+    as the rows' ``case``."""
+    grid = {**DEFAULT_GRID, **(grid or {})}
+    tasks: list[RunTask] = []
+    for kind, h, um, g, b in itertools.product(
+        grid["disturbance"], grid["period"], grid["u_max"], grid["gain_scale"], grid["bound"]
+    ):
+        cell = make_tasks(
+            spec,
+            methods,
+            runs,
+            period=h,
+            bound=b,
+            u_max=um,
+            disturbance=kind,
+            gain_scale=g,
+            seed0=seed0,
+            settings=settings,
+        )
+        label = cell_label(kind, h, um, g, b)
+        tasks += [_with_case(t, label) for t in cell]
+    return tasks
+
+
+def _with_case(task: RunTask, case: str) -> RunTask:
+    return dataclasses.replace(task, case=case)
+
+
+def _cell_key(r: Row) -> tuple:
+    return (r.case, r.disturbance.get("kind", "none"), r.control_period_s, r.u_max, tuple(r.gain_scale), r.bound)
+
+
+def _median(values) -> float | None:
+    v = np.array([x for x in values if x is not None and np.isfinite(x)], dtype=float)
+    return float(np.median(v)) if v.size else None
+
+
+#: The matrix table: one line per cell and method.
+MATRIX_COLUMNS = (
+    Column("cell", "cell"),
+    Column("label", "method"),
+    Column("success", "task met"),
+    Column("wilson_lo", "95% lo", "pct"),
+    Column("wilson_hi", "95% hi", "pct"),
+    Column("collisions", "collisions"),
+    Column("effort_ratio_median", "effort ÷ L*²/t_c (median)"),
+    Column("min_clearance_min", "min clearance"),
+    Column("decision_time_median_us", "decision median [µs]"),
+    Column("guarantee_kept", "own guarantee kept"),
+    Column("best", "best"),
+)
+
+
+def matrix_table(rows: Sequence[Row]) -> list[dict]:
+    """One record per cell and method (cells and methods in the rows' order), the best method of
+    each cell marked (:func:`best_per_cell`)."""
+    groups: dict[tuple, dict[str, list[Row]]] = {}
+    for r in rows:
+        groups.setdefault(_cell_key(r), {}).setdefault(r.method, []).append(r)
+    out = []
+    for (cell, kind, period, u_max, gain, bound), by_method in groups.items():
+        recs = []
+        for method, rs in by_method.items():
+            k = sum(r.satisfied for r in rs)
+            lo, hi = wilson_interval(k, len(rs))
+            dec = [r.decision_time_median_us for r in rs]
+            kept = [r.guarantee_kept for r in rs]
+            recs.append(
+                {
+                    "cell": cell,
+                    "disturbance": kind,
+                    "control_period_s": period,
+                    "u_max": u_max,
+                    "gain_scale": list(gain),
+                    "bound": bound,
+                    "method": method,
+                    "label": rs[0].label,
+                    "runs": len(rs),
+                    "successes": k,
+                    "success": f"{k}/{len(rs)}",
+                    "success_rate": k / len(rs),
+                    "wilson_lo": lo,
+                    "wilson_hi": hi,
+                    "collisions": sum(r.collided for r in rs),
+                    "effort_ratio_median": _median(r.effort_ratio for r in rs),
+                    "min_clearance_min": min(r.min_clearance for r in rs),
+                    "decision_time_median_us": _median(dec),
+                    "guarantee": rs[0].guarantee,
+                    "guarantee_kept": (
+                        f"{sum(v is True for v in kept)}/{len(rs)}" if rs[0].guarantee else None
+                    ),
+                }
+            )
+        best = _best(recs)
+        for rec in recs:
+            rec["best"] = rec["method"] == best
+        out += recs
+    return out
+
+
+def _best(recs: Sequence[dict]) -> str | None:
+    """Highest success, then the lower median effort ÷ L*²/t_c; None when no run met the task."""
+    if not recs or max(r["successes"] for r in recs) == 0:
+        return None
+
+    def rank(r):
+        effort = r["effort_ratio_median"]
+        return (-r["success_rate"], math.inf if effort is None else effort)
+
+    return min(recs, key=rank)["method"]
+
+
+def best_per_cell(table: Sequence[dict]) -> list[dict]:
+    """One record per cell: its axes, the best method (None if no run met the task) and its success."""
+    cells: dict[str, dict] = {}
+    for rec in table:
+        c = cells.setdefault(
+            rec["cell"],
+            {k: rec[k] for k in ("cell", "disturbance", "control_period_s", "u_max", "gain_scale", "bound")}
+            | {"best": None, "success_rate": 0.0},
+        )
+        if rec["best"]:
+            c["best"] = rec["method"]
+            c["success_rate"] = rec["success_rate"]
+            c["effort_ratio_median"] = rec["effort_ratio_median"]
+    return list(cells.values())
+
+
+def write_matrix(rows: Sequence[Row], folder) -> list[str]:
+    """``matrix.{md,csv,json}`` (the table) and ``matrix.png`` (the best method per cell) in ``folder``."""
+    folder = Path(folder)
+    table = matrix_table(rows)
+    written = write_table(table, folder, "matrix", MATRIX_COLUMNS)
+    methods = list(dict.fromkeys(r.method for r in rows))
+    colors = {m: COLORS[k % len(COLORS)] for k, m in enumerate(methods)}
+    save(plot_matrix(best_per_cell(table), methods, colors=colors), folder / "matrix")
+    written.append(folder / "matrix.png")
+    return [str(p.relative_to(folder)) for p in written]
