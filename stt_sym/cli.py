@@ -492,7 +492,9 @@ def cmd_compare(args) -> int:
             study.method_info(m)
         if runs < 1:
             raise SpecError(f"--runs={runs}: expected at least 1")
-        tasks = matrix.matrix_tasks(spec, methods, runs, grid=matrix.parse_grid(args.grid or []), seed0=args.seed)
+        tasks = matrix.matrix_tasks(
+            spec, methods, runs, grid=matrix.parse_grid(args.grid or []), seed0=args.seed
+        )
     else:
         tasks = study.make_tasks(
             spec,
@@ -616,7 +618,10 @@ def build_parser() -> argparse.ArgumentParser:
         help="comma-separated method tokens (`stt-sym methods` lists them)",
     )
     q.add_argument(
-        "--runs", type=int, default=None, help="seeds per method (random x0 and disturbance; default 10, --matrix 20)"
+        "--runs",
+        type=int,
+        default=None,
+        help="seeds per method (random x0 and disturbance; default 10, --matrix 20)",
     )
     q.add_argument("--out", required=True, help="output folder")
     q.add_argument("--period", type=float, default=0.02, help="control period of every method [s]")
@@ -638,7 +643,7 @@ def build_parser() -> argparse.ArgumentParser:
         "--gain-scale",
         default="1,1",
         metavar="LO,HI",
-        help="plant g scaled per input by a factor drawn per seed in [LO, HI], the range declared to every method",
+        help="plant g scaled per input by a factor drawn per seed in [LO, HI], declared to every method",
     )
     q.add_argument(
         "--gain-error", type=float, default=0.0, help="plant g scaled by (1 + this), told to no method"

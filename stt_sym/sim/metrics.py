@@ -109,9 +109,7 @@ def evaluate(
             inside = bool(max_e < 1) and not between.left_tube
         verdict = "proven" if between.proven else "violated" if between.collided else "undecided"
         if inside is not None:
-            tube_verdict = (
-                "proven" if between.tube_proven else "violated" if inside is False else "undecided"
-            )
+            tube_verdict = "proven" if between.tube_proven else "violated" if inside is False else "undecided"
     satisfied = bool(reached and stayed and not collided and finite)
     if between is not None:
         satisfied = satisfied and verdict == "proven"

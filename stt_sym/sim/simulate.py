@@ -31,7 +31,14 @@ from stt_sym.task.spec import Spec
 from stt_sym.task.systems import ControlAffineSystem, system_for
 from stt_sym.verify.intersample import check_between_samples
 
-__all__ = ["MAX_SAMPLES", "SimulationResult", "Trajectory", "check_sample_count", "simulate", "with_disturbance"]
+__all__ = [
+    "MAX_SAMPLES",
+    "SimulationResult",
+    "Trajectory",
+    "check_sample_count",
+    "simulate",
+    "with_disturbance",
+]
 
 
 @dataclass(frozen=True)

@@ -200,7 +200,9 @@ def mismatched_plant(
 ) -> ControlAffineSystem:
     """The plant: g(x) diag(``factors``) scaled by (1 + gain_error), and an unmodelled drift
     ``drift``·sin(x) added (``factors`` None or all 1: no per-input scaling)."""
-    scale = None if factors is None or all(f == 1 for f in factors) else ca.diag(ca.DM(list(map(float, factors))))
+    scale = (
+        None if factors is None or all(f == 1 for f in factors) else ca.diag(ca.DM(list(map(float, factors))))
+    )
     if gain_error == 0 and drift == 0 and scale is None:
         return system
     return dataclasses.replace(
@@ -238,7 +240,11 @@ def seeded_spec(
     c, half = 0.5 * (lo + hi), 0.5 * (hi - lo)
     x0 = c + rng.uniform(-0.5, 0.5, size=spec.n) * half
     near = spec.disturbance.near
-    dist = DisturbanceSettings(kind=kind, bound=bound, seed=seed, near=near) if bound > 0 else DisturbanceSettings()
+    dist = (
+        DisturbanceSettings(kind=kind, bound=bound, seed=seed, near=near)
+        if bound > 0
+        else DisturbanceSettings()
+    )
     out = dataclasses.replace(spec, x0=tuple(x0.tolist()), disturbance=dist)
     if tuple(map(float, gain_scale)) != (1.0, 1.0):
         system = dataclasses.replace(spec.system, gain_range=tuple(map(float, gain_scale)))
@@ -263,12 +269,17 @@ def task_plant(task: RunTask, spec: Spec) -> ControlAffineSystem:
 def _effort_bound(
     spec: Spec, gain_error: float, drift: float, factors: tuple[float, ...] | None = None
 ) -> tuple[float | None, str | None]:
-    """(L*²/t_c, None) for the run's x0 and plant, or (None, why not)."""
-    plant = mismatched_plant(system_for(spec), gain_error, drift, factors)
+    """(L*²/t_c, None) for the run's x0 and plant, or (None, why not).
+
+    Per-input gain factors s divide the bound by max(s)²: where the model's bound holds
+    (drift-free, ‖g‖ ≤ 1 on the position block, so ‖ẋ‖ ≤ ‖u‖ there), the plant g diag(s) has
+    ‖ẋ‖ ≤ ‖g‖ ‖diag(s) u‖ ≤ max(s) ‖u‖, hence ∫‖u‖² ≥ L*²/(max(s)² t_c)."""
+    plant = mismatched_plant(system_for(spec), gain_error, drift)
     b = effort_lower_bound(spec, system=plant)
     if not b.valid:
         return None, f"effort bound: {b.reason}"
-    return float(b.effort), None
+    scale = 1.0 if factors is None else max(factors) ** 2
+    return float(b.effort) / scale, None
 
 
 def _w_energy(spec: Spec, traj) -> float:

@@ -75,7 +75,12 @@ def _grid_value(key: str, text: str, item: str):
     if key == "disturbance":
         return check_disturbance(text, f"--grid {item}: disturbance")
     if key == "gain_scale":
-        return parse_gain_scale(text.replace(":", ","), f"--grid {item}: gain_scale")
+        try:
+            return parse_gain_scale(text.replace(":", ","))
+        except SpecError:
+            raise SpecError(
+                f"--grid {item}: expected gain_scale=LO:HI,... with 0 < LO <= HI, finite, HI / LO <= 1e6"
+            ) from None
     try:
         v = float(text)
     except ValueError:
@@ -160,7 +165,14 @@ def _with_case(task: RunTask, case: str) -> RunTask:
 
 
 def _cell_key(r: Row) -> tuple:
-    return (r.case, r.disturbance.get("kind", "none"), r.control_period_s, r.u_max, tuple(r.gain_scale), r.bound)
+    return (
+        r.case,
+        r.disturbance.get("kind", "none"),
+        r.control_period_s,
+        r.u_max,
+        tuple(r.gain_scale),
+        r.bound,
+    )
 
 
 def _median(values) -> float | None:

@@ -313,7 +313,7 @@ def plot_effort_distribution(rows, *, colors: dict | None = None, title: str | N
         v = np.array([r.effort_ratio if use_ratio else r.effort_l2 for r in rs], dtype=float)
         v = v[np.isfinite(v) & (v > 0)]
         if v.size:
-            bp = ax.boxplot(v, positions=[k], vert=False, widths=0.6, patch_artist=True, showfliers=True)
+            bp = ax.boxplot(v, positions=[k], orientation="horizontal", widths=0.6, patch_artist=True)
             for patch in bp["boxes"]:
                 patch.set(facecolor=colors[m], alpha=0.45)
         ok = sum(r.satisfied for r in rs)
@@ -324,7 +324,9 @@ def plot_effort_distribution(rows, *, colors: dict | None = None, title: str | N
     ax.invert_yaxis()
     ax.set_xscale("log")
     ax.set_xlabel("∫‖u‖²dt ÷ L*²/t_c (per run)" if use_ratio else "∫‖u‖²dt (per run)")
-    ax.set_title(title or f"effort per method over {len(rows)} runs (success: the task, 95 % Wilson interval)")
+    ax.set_title(
+        title or f"effort per method over {len(rows)} runs (success: the task, 95 % Wilson interval)"
+    )
     ax.grid(alpha=0.3, which="both", axis="x")
     return fig
 
@@ -364,7 +366,9 @@ def plot_matrix(cells: Sequence[dict], methods: Sequence[str], *, colors: dict |
 
 
 def _sweep_points(rows) -> int:
-    return len({(r.control_period_s, r.bound, r.u_max, r.disturbance.get("kind"), r.gain_scale) for r in rows})
+    return len(
+        {(r.control_period_s, r.bound, r.u_max, r.disturbance.get("kind"), r.gain_scale) for r in rows}
+    )
 
 
 def write_study_figures(study, spec: Spec | None, folder) -> list[Path]:

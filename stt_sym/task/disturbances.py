@@ -136,7 +136,11 @@ class Steps(Disturbance):
         return all(ts.size == 0 for ts in self.times)
 
     def key(self) -> tuple:
-        return (self.kind, float(self.bound), *((a.tobytes(), b.tobytes()) for a, b in zip(self.times, self.values)))
+        return (
+            self.kind,
+            float(self.bound),
+            *((a.tobytes(), b.tobytes()) for a, b in zip(self.times, self.values)),
+        )
 
     def expr(self, t, x=None):
         rows = [

@@ -132,7 +132,11 @@ class _Problem:
     def enclose(self, a, b, xa, xb, ua, za, zb):
         """(x box, z box, ok) over the intervals [a, b] from the states at their ends."""
         n = self.spec.n
-        w_box = () if self.exact_w else ((np.full((n, a.size), -self.w_bound), np.full((n, a.size), self.w_bound)),)
+        w_box = (
+            ()
+            if self.exact_w
+            else ((np.full((n, a.size), -self.w_bound), np.full((n, a.size), self.w_bound)),)
+        )
         if self.sampled:
             start = (xa.T, xa.T)
             guess = hull(start, (xb.T, xb.T))
