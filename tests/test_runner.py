@@ -42,7 +42,7 @@ def test_every_method_runs_at_the_same_period_with_the_same_disturbance(small_sp
     assert ideal.control_period_s == 0.0 and ideal.label.endswith("ideal (continuous time)")
     # One realisation per seed: the same settings (so the same w(t)), x0 and ∫‖w‖² for every method.
     assert all(r.disturbance == rows[0].disturbance for r in rows)
-    assert rows[0].disturbance == {"kind": "random", "bound": 0.3, "frequency": 0.2, "seed": 4}
+    assert rows[0].disturbance == {"kind": "random", "bound": 0.3, "frequency": 0.2, "seed": 4, "near": 0.5}
     assert len({r.x0 for r in rows}) == 1
     assert rows[0].w_energy > 0
     # Same output grid for every method, so ∫‖w‖² agrees to rounding.
@@ -94,7 +94,7 @@ def test_every_method_saturates_at_the_same_box(small_spec, token):
         assert row.saturated_fraction > 0
 
 
-def _straight_line_bound(spec, gain_error, drift):
+def _straight_line_bound(spec, gain_error, drift, factors=None):
     """L*²/t_c for ẋ = u without obstacles: L* is the Euclidean distance from x0 to the box T."""
     x0 = spec.x0_array
     gap = np.maximum(0.0, np.maximum(spec.target.lo_array - x0, x0 - spec.target.hi_array))
@@ -252,7 +252,7 @@ def test_compare_command_writes_tables_and_figures(tmp_path, capsys):
         "pareto.png",
         "compute_per_decision.png",
     }
-    assert "| STT closed-form | 0.05 | 0.3 | inf | 2 |" in capsys.readouterr().out
+    assert "| STT closed-form | 0.05 | 0.3 | inf | random | nominal | 2 |" in capsys.readouterr().out
 
 
 @pytest.mark.parametrize(

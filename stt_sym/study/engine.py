@@ -756,6 +756,7 @@ def summarise(rows: Sequence[Row]) -> list[dict]:
                 "drift": dr,
                 "disturbance": kind,
                 "gain_scale": gs,
+                "gain_range": "nominal" if tuple(gs) == (1.0, 1.0) else f"[{gs[0]:g}, {gs[1]:g}]",
                 "runs": len(rs),
                 "successes": k,
                 "success_rate": k / len(rs),

@@ -205,7 +205,7 @@ SUMMARY_COLUMNS = (
     Column("bound", "w̄"),
     Column("u_max", "u_max"),
     Column("disturbance", "w class"),
-    Column("gain_scale", "gain range"),
+    Column("gain_range", "gain range"),
     Column("runs", "runs"),
     Column("success_rate", "task met", "pct"),
     Column("wilson_lo", "95% lo", "pct"),
