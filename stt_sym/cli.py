@@ -254,8 +254,6 @@ def _why_not(result) -> str:
     reasons = []
     if m.collided:
         reasons.append(f"collided (clearance {m.min_clearance:.3g})")
-    if m.inside_tube is False:
-        reasons.append(f"left the tube (max|e| = {m.max_abs_e:.3g})")
     if not m.reached:
         reasons.append("did not reach T by t_c")
     elif not m.stayed:
