@@ -20,7 +20,7 @@ import numpy as np
 from stt_sym import builtin_spec_path, load_spec, plan_for, simulate, synthesize
 from stt_sym.sim.simulate import _continuous
 from stt_sym.synthesis.routes import build_tube
-from stt_sym.task.disturbances import disturbance_for
+from stt_sym.task.disturbances import disturbance_of
 from stt_sym.task.systems import system_for
 
 
@@ -121,7 +121,7 @@ def _integrate(spec, syn, t_end, rtol, atol):
     n_steps = round(t_end / spec.simulation.dt)
     ts = np.linspace(0.0, n_steps * spec.simulation.dt, n_steps + 1)
     system = syn.system or system_for(spec)
-    dist = disturbance_for(spec.disturbance, spec.n)
+    dist = disturbance_of(spec)
     return _continuous(spec, syn.controller, system, dist, ts, None, rtol, atol)
 
 

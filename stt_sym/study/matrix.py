@@ -6,8 +6,8 @@ same x0, disturbance shape and plant gain factors). Per cell and method the tabl
 success with its 95 % Wilson interval, collisions, the median effort ÷ L*²/t_c, the smallest
 clearance, the median compute per decision and how many runs kept the method's own guarantee;
 the cell's best method is the one with the highest success, ties broken by the lower median
-effort ÷ L*²/t_c (:func:`best_per_cell`). The default grid (:data:`DEFAULT_GRID`) is chosen so
-that the default methods × 20 seeds run in about ten minutes on two cores.
+effort ÷ L*²/t_c (:func:`best_per_cell`). The default grid (:data:`DEFAULT_GRID`) is sized for the
+default methods × 20 seeds on two cores.
 """
 
 from __future__ import annotations
@@ -48,13 +48,16 @@ __all__ = [
     "write_matrix",
 ]
 
-#: The default scenario grid: every disturbance class × 50 Hz and 10 Hz × no box and |u_i| ≤ 1 ×
-#: the nominal gain and a declared range [0.7, 1.4].
+#: The default scenario grid: four disturbance classes (random, bias, bang-bang, adversarial; gust
+#: by ``--grid``) × 50 Hz and 10 Hz × the input box |u_i| ≤ 1 × the declared gain range
+#: [0.8, 1.25], at w̄ = 0.5: eight cells. Measured: a cell of the default methods × 20 seeds costs
+#: about 190 s of CPU (MPC, re-solved every 0.1 s, a third of it), so the eight take about 12.5 min
+#: on two free cores. Widen an axis with ``--grid`` (e.g. ``u_max=inf,1``, ``gain_scale=1:1,0.8:1.25``).
 DEFAULT_GRID: dict[str, tuple] = {
-    "disturbance": DISTURBANCE_CLASSES,
+    "disturbance": ("random", "bias", "bang-bang", "adversarial"),
     "period": (0.02, 0.1),
-    "u_max": (math.inf, 1.0),
-    "gain_scale": ((1.0, 1.0), (0.7, 1.4)),
+    "u_max": (1.0,),
+    "gain_scale": ((0.8, 1.25),),
     "bound": (0.5,),
 }
 #: The matrix's disturbance bound ‖w‖∞ ≤ w̄ (every cell) and seeds per cell by default.
