@@ -32,7 +32,8 @@ class Baseline:
     every call is a decision and is timed here, and ``native`` reads from the controller the
     compiled solver's own time of the call just made (None: not known). ``native_what`` says what
     that time is. ``deadlocked`` tells from the controller whether its run ended stuck (the
-    CBF-QP's deadlock); without it, never.
+    CBF-QP's deadlock); without it, never. ``guarantee`` gives, from the controller, (what it
+    guarantees of itself, whether the run kept it, its solver failures).
     """
 
     def __init__(
@@ -43,6 +44,7 @@ class Baseline:
         deadlocked: Callable[[Any], bool] | None = None,
         native: Callable[[Any], float | None] | None = None,
         native_what: str | None = None,
+        guarantee: Callable[[Any], tuple[str, bool, int]] | None = None,
     ):
         self.controller = controller
         self.name = controller.name
@@ -51,6 +53,7 @@ class Baseline:
         self._deadlocked = deadlocked
         self._native = native
         self.native_what = native_what
+        self._guarantee = guarantee
         self._calls: list[Decision] = []
 
     @property
@@ -85,12 +88,16 @@ class Baseline:
 
     def report(self) -> MethodReport:
         stuck = bool(self._deadlocked(self.controller)) if self._deadlocked else False
+        what, kept, failures = self._guarantee(self.controller) if self._guarantee else (None, None, None)
         return MethodReport(
             self.name,
             settings_dict(self.settings),
             tuple(self.decisions),
             deadlocked=stuck,
             native_what=self.native_what,
+            guarantee=what,
+            guarantee_kept=kept,
+            solver_failures=failures,
         )
 
 
@@ -135,6 +142,23 @@ def _records(controller) -> list[Decision]:
     ]
 
 
+#: A slack of an accepted MPC plan at most this large counts as zero (the interior-point solvers'
+#: own tolerance on an inactive constraint).
+SLACK_TOL = 1e-6
+
+
+def _mpc_guarantee(c) -> tuple[str, bool, int]:
+    """MPC's own guarantee: every solve succeeded and its plan kept the tightened constraints
+    (every slack zero); and how many solves failed after their retries."""
+    kept = c.failures == 0 and bool(c.decisions) and max(c.max_slack, default=0.0) <= SLACK_TOL
+    return "tightened constraints respected", kept, int(c.failures)
+
+
+def _cbf_guarantee(c) -> tuple[str, bool, int]:
+    """The CBF-QP's own guarantee: every barrier h_j ≥ 0 at every tick; and its infeasible QPs."""
+    return "h >= 0 at every tick", bool(c.min_h >= 0), int(c.qp_failures)
+
+
 def _mpc(spec, *, system, w_max, period, u_max, overrides):
     from comparisons import mpc
 
@@ -151,7 +175,13 @@ def _mpc(spec, *, system, w_max, period, u_max, overrides):
         fixed={},
     )
     what = "fatrop's own time_total" if settings.solver == "fatrop" else "IPOPT t_wall_total"
-    return Baseline(ctrl, settings, records=_records, native_what=f"{what} per solve (retries included)")
+    return Baseline(
+        ctrl,
+        settings,
+        records=_records,
+        native_what=f"{what} per solve (retries included)",
+        guarantee=_mpc_guarantee,
+    )
 
 
 def _cbf(backend: str, token: str):
@@ -177,6 +207,7 @@ def _cbf(backend: str, token: str):
             deadlocked=lambda c: c.deadlocked,
             native=lambda c: c.qp_time,
             native_what=what,
+            guarantee=_cbf_guarantee,
         )
 
     return factory

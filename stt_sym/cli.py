@@ -279,8 +279,6 @@ def _why_not(result) -> str:
     reasons = []
     if m.collided:
         reasons.append(f"collided (clearance {m.min_clearance:.3g})")
-    if m.inside_tube is False:
-        reasons.append(f"left the tube (max|e| = {m.max_abs_e:.3g})")
     if not m.reached:
         reasons.append("did not reach T by t_c")
     elif not m.stayed:
@@ -554,7 +552,7 @@ def cmd_compare(args) -> int:
     from tqdm import tqdm
 
     from stt_sym.study import engine as study
-    from stt_sym.study import plotting
+    from stt_sym.study import matrix, plotting
     from stt_sym.study.report import SUMMARY_COLUMNS, to_markdown
 
     out, resume = _compare_folder(args)
@@ -562,19 +560,34 @@ def cmd_compare(args) -> int:
     methods = [m.strip() for m in args.methods.split(",") if m.strip()]
     if not methods:
         raise SpecError("--methods: expected a comma-separated list of methods")
-    sweep = study.parse_sweep(args.sweep or [])
-    tasks = study.make_tasks(
-        spec,
-        methods,
-        args.runs,
-        period=args.period,
-        bound=args.bound,
-        u_max=args.u_max,
-        sweep=sweep,
-        gain_error=args.gain_error,
-        drift=args.drift,
-        seed0=args.seed,
-    )
+    if args.grid and not args.matrix:
+        raise SpecError("--grid: only with --matrix; expected --matrix --grid KEY=v1,v2,...")
+    if args.matrix:
+        if args.sweep:
+            raise SpecError("--sweep: not with --matrix; expected --grid KEY=v1,v2,... to change the matrix")
+        runs = matrix.DEFAULT_RUNS if args.runs is None else args.runs
+        for m in methods:
+            study.method_info(m)
+        if runs < 1:
+            raise SpecError(f"--runs={runs}: expected at least 1")
+        tasks = matrix.matrix_tasks(
+            spec, methods, runs, grid=matrix.parse_grid(args.grid or []), seed0=args.seed
+        )
+    else:
+        tasks = study.make_tasks(
+            spec,
+            methods,
+            10 if args.runs is None else args.runs,
+            period=args.period,
+            bound=args.bound,
+            u_max=args.u_max,
+            sweep=study.parse_sweep(args.sweep or []),
+            gain_error=args.gain_error,
+            drift=args.drift,
+            seed0=args.seed,
+            disturbance=args.disturbance,
+            gain_scale=args.gain_scale,
+        )
     if args.save_trajectories:
         tasks = [dataclasses.replace(t, keep=True) for t in tasks]
     if args.workers < 1:
@@ -588,11 +601,15 @@ def cmd_compare(args) -> int:
         "period": args.period,
         "bound": args.bound,
         "u_max": args.u_max,
-        "sweep": {k: list(v) for k, v in sweep.items()},
+        "sweep": {k: list(v) for k, v in study.parse_sweep(args.sweep or []).items()},
         "gain_error": args.gain_error,
         "drift": args.drift,
         "seed": args.seed,
         "save_trajectories": bool(args.save_trajectories),
+        "disturbance": args.disturbance,
+        "gain_scale": args.gain_scale,
+        "matrix": bool(args.matrix),
+        "grid": list(args.grid or []),
     }
     if not resume:
         out.mkdir(parents=True, exist_ok=True)
@@ -615,7 +632,12 @@ def cmd_compare(args) -> int:
     with staged_output(out) as tmp:
         study.write_study(result, tmp)
         plotting.write_study_figures(result, spec, tmp)
-    print(to_markdown(result.summary(), SUMMARY_COLUMNS), end="")
+        if args.matrix:
+            matrix.write_matrix(result.rows, tmp)
+    if args.matrix:
+        print(to_markdown(matrix.matrix_table(result.rows), matrix.MATRIX_COLUMNS), end="")
+    else:
+        print(to_markdown(result.summary(), SUMMARY_COLUMNS), end="")
     again = f", {len(journal.finished)} of them from the journal" if resume else ""
     print(f"{len(tasks)} runs{again} in {result.wall_time_s:.1f} s on {result.executor}; results in {out}/")
     errors = [r for r in result.rows if r.status == "error"]
@@ -728,7 +750,12 @@ def build_parser() -> argparse.ArgumentParser:
         default="stt-smooth,stt-closed-form,stt-circumvent,mpc,cbf-qp",
         help="comma-separated method tokens (`stt-sym methods` lists them)",
     )
-    q.add_argument("--runs", type=int, default=10, help="seeds per method (random x0 and disturbance)")
+    q.add_argument(
+        "--runs",
+        type=int,
+        default=None,
+        help="seeds per method (random x0 and disturbance; default 10, --matrix 20)",
+    )
     q.add_argument("--out", help="output folder (its runs.jsonl journal is written as runs finish)")
     q.add_argument(
         "--resume",
@@ -744,8 +771,33 @@ def build_parser() -> argparse.ArgumentParser:
         metavar="KEY=V1,V2,...",
         help="sweep period, bound or u_max (repeatable; the grid is their product)",
     )
-    q.add_argument("--gain-error", type=float, default=0.0, help="plant g scaled by (1 + this)")
+    q.add_argument(
+        "--disturbance",
+        default="random",
+        metavar="CLASS",
+        help="disturbance class of every seed: random (default), bias, gust, bang-bang, adversarial",
+    )
+    q.add_argument(
+        "--gain-scale",
+        default="1,1",
+        metavar="LO,HI",
+        help="plant g scaled per input by a factor drawn per seed in [LO, HI], declared to every method",
+    )
+    q.add_argument(
+        "--gain-error", type=float, default=0.0, help="plant g scaled by (1 + this), told to no method"
+    )
     q.add_argument("--drift", type=float, default=0.0, help="unmodelled plant drift amplitude")
+    q.add_argument(
+        "--matrix",
+        action="store_true",
+        help="run every method over the scenario matrix (disturbance class x rate x u_max x gain range)",
+    )
+    q.add_argument(
+        "--grid",
+        action="append",
+        metavar="KEY=V1,V2,...",
+        help="with --matrix: replace an axis (disturbance, period, u_max, gain_scale as LO:HI, bound)",
+    )
     q.add_argument("--seed", type=int, default=0, help="first seed")
     q.add_argument("--workers", type=int, default=2, help="local processes (default 2)")
     q.add_argument("--dask", metavar="ADDRESS", help="run on an existing Dask cluster instead")

@@ -82,6 +82,10 @@ class MethodReport:
     certificate of the law at the run's period (sampled STT runs; None in continuous time and for
     the baselines); ``deadlocked``: the method ended stuck (e.g. a CBF-QP at a saddle of its barriers);
     ``native_what``: what the decisions' ``native_s`` measure (e.g. "OSQP update + solve").
+    ``guarantee`` / ``guarantee_kept``: what a method without a tube guarantees of itself, and
+    whether the run kept it (MPC: its tightened constraints; CBF-QP: h ≥ 0 at every tick; a tube
+    method's is judged from the run: stayed in the tube); ``solver_failures``: its optimiser's
+    failures (MPC solves, CBF-QP QPs; None for a method without one).
     """
 
     label: str
@@ -91,6 +95,9 @@ class MethodReport:
     held_certificate: Any = None
     deadlocked: bool = False
     native_what: str | None = None
+    guarantee: str | None = None
+    guarantee_kept: bool | None = None
+    solver_failures: int | None = None
 
 
 def settings_dict(settings) -> dict:
