@@ -161,7 +161,7 @@ def test_sweep_parsing():
         (["period=inf"], "period=inf; expected a finite control period"),
         (["bound=-1"], "bound=-1; expected a finite disturbance bound >= 0"),
         (["u_max=0"], "u_max=0; expected an input bound > 0"),
-        (["bound=1", "bound=2"], "bound is swept twice"),
+        (["bound=1", "bound=2"], "bound is given twice"),
         (["bound="], "no values"),
         (["bound=1,1"], "repeated value"),
     ],

@@ -41,12 +41,13 @@ import threading
 import time
 import weakref
 from collections import deque
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from functools import lru_cache
 from multiprocessing.connection import wait as wait_for
 from pathlib import Path
+from typing import Any
 
 import casadi as ca
 import numpy as np
@@ -147,31 +148,38 @@ def _sweep_value(key: str, text: str, item: str) -> float:
     return v
 
 
+def parse_key_values(
+    items: Sequence[str], option: str, keys: Mapping[str, str], value: Callable[[str, str, str], Any]
+) -> dict[str, tuple]:
+    """``["KEY=v1,v2", ...]`` of a command-line ``option`` → {KEY: (v1, v2)}: each key of ``keys``
+    (name → what a value is) at most once, values parsed by ``value(key, text, item)`` in the given
+    order, distinct. Bad input is a one-line :class:`SpecError` naming the option and the item."""
+    out: dict[str, tuple] = {}
+    for item in items:
+        key, sep, values = item.partition("=")
+        key = key.strip().replace("-", "_")
+        if not sep:
+            raise SpecError(f"{option} {item!r}: expected KEY=v1,v2,... with KEY one of {', '.join(keys)}")
+        if key not in keys:
+            raise SpecError(f"{option} {item}: unknown key {key!r}; expected one of {', '.join(keys)}")
+        if key in out:
+            raise SpecError(f"{option} {item}: {key} is given twice; expected each key once")
+        texts = [v.strip() for v in values.split(",") if v.strip()]
+        if not texts:
+            raise SpecError(f"{option} {item}: no values; expected {key}=v1,v2,...")
+        vals = tuple(value(key, v, item) for v in texts)
+        if len(set(vals)) != len(vals):
+            raise SpecError(f"{option} {item}: repeated value; expected distinct values")
+        out[key] = vals
+    return out
+
+
 def parse_sweep(items: Sequence[str]) -> dict[str, tuple[float, ...]]:
     """``["period=0.01,0.02", "u_max=inf,3"]`` → {"period": (0.01, 0.02), "u_max": (inf, 3.0)}.
 
     Each key at most once; values in the given order, duplicates refused.
     """
-    out: dict[str, tuple[float, ...]] = {}
-    for item in items:
-        key, sep, values = item.partition("=")
-        key = key.strip().replace("-", "_")
-        if not sep:
-            raise SpecError(
-                f"--sweep {item!r}: expected KEY=v1,v2,... with KEY one of {', '.join(SWEEP_KEYS)}"
-            )
-        if key not in SWEEP_KEYS:
-            raise SpecError(f"--sweep {item}: unknown key {key!r}; expected one of {', '.join(SWEEP_KEYS)}")
-        if key in out:
-            raise SpecError(f"--sweep {item}: {key} is swept twice; expected each key once")
-        texts = [v.strip() for v in values.split(",") if v.strip()]
-        if not texts:
-            raise SpecError(f"--sweep {item}: no values; expected {key}=v1,v2,...")
-        vals = tuple(_sweep_value(key, v, item) for v in texts)
-        if len(set(vals)) != len(vals):
-            raise SpecError(f"--sweep {item}: repeated value; expected distinct values")
-        out[key] = vals
-    return out
+    return parse_key_values(items, "--sweep", SWEEP_KEYS, _sweep_value)
 
 
 @dataclass(frozen=True)

@@ -27,6 +27,7 @@ from stt_sym.study.engine import (
     check_disturbance,
     make_tasks,
     parse_gain_scale,
+    parse_key_values,
     wilson_interval,
 )
 from stt_sym.study.plotting import COLORS, plot_matrix, save
@@ -99,26 +100,7 @@ def parse_grid(items: Sequence[str]) -> dict[str, tuple]:
     ``gain_scale`` values are ``LO:HI``. Each key at most once, values distinct; bad input is a
     one-line :class:`SpecError`.
     """
-    grid = dict(DEFAULT_GRID)
-    seen = set()
-    for item in items:
-        key, sep, values = item.partition("=")
-        key = key.strip().replace("-", "_")
-        if not sep:
-            raise SpecError(f"--grid {item!r}: expected KEY=v1,v2,... with KEY one of {', '.join(GRID_KEYS)}")
-        if key not in GRID_KEYS:
-            raise SpecError(f"--grid {item}: unknown key {key!r}; expected one of {', '.join(GRID_KEYS)}")
-        if key in seen:
-            raise SpecError(f"--grid {item}: {key} is given twice; expected each key once")
-        seen.add(key)
-        texts = [v.strip() for v in values.split(",") if v.strip()]
-        if not texts:
-            raise SpecError(f"--grid {item}: no values; expected {key}=v1,v2,...")
-        vals = tuple(_grid_value(key, v, item) for v in texts)
-        if len(set(vals)) != len(vals):
-            raise SpecError(f"--grid {item}: repeated value; expected distinct values")
-        grid[key] = vals
-    return grid
+    return {**DEFAULT_GRID, **parse_key_values(items, "--grid", GRID_KEYS, _grid_value)}
 
 
 def _gain_text(g) -> str:
