@@ -1159,7 +1159,9 @@ class StudyJournal:
                 continue
             for i, o in zip(entry["tasks"], entry["outputs"]):
                 data = {key: v for key, v in o["row"].items() if key in rows}
-                data["x0"], data["notes"] = tuple(data["x0"]), tuple(data["notes"])
+                for key in ("x0", "notes", "gain_scale", "gain_factors"):  # JSON lists back to tuples
+                    if key in data:
+                        data[key] = tuple(data[key])
                 row = Row(**data)
                 t = self.tasks[i]
                 if (row.method, row.seed) != (t.method, t.seed):
