@@ -45,16 +45,17 @@ def case_run(case_tube, paper_spec):
 def _centre_path_effort(spec: Spec) -> float:
     """ℓ²/t_c of the shortest centre path, recomputed here from the inflated boxes directly.
 
-    Every tube of half-width r that keeps d_U has its centre outside the obstacles inflated by
-    r + d_U, so ∫‖ċ‖² ≥ ℓ²/t_c (Cauchy–Schwarz): the least effort a constant-width tube can have.
+    Every tube of half-width r(t) ≥ r_min that keeps d_U has its centre outside the obstacles
+    inflated by r_min + d_U and ends within d_T - r_min of η, so ∫‖ċ‖² ≥ ℓ²/t_c (Cauchy–Schwarz):
+    the least effort such a tube can have.
     """
-    r = 0.5 * spec.width
+    r = spec.half_width_range[0]
     obstacles = [
         (lo[:2] - r[:2] - spec.tube.d_u, hi[:2] + r[:2] + spec.tube.d_u) for lo, hi in spec.obstacle_boxes
     ]
     slack = spec.d_t[:2] - r[:2]
     length, _ = shortest_path_to_box(spec.x0_array[:2], spec.eta[:2] - slack, spec.eta[:2] + slack, obstacles)
-    # The tube's r is w/2 shrunk by 1e-9 relative (rounding guard): ℓ moves by less than that.
+    # r_min is at most w/2 shrunk by 1e-9 relative (rounding guard): ℓ moves by less than that.
     assert length**2 / spec.t_c == pytest.approx(centre_effort_floor(plan_for(spec)), rel=1e-8)
     return length**2 / spec.t_c
 
@@ -137,7 +138,7 @@ def test_tube_holds_in_the_target_after_t_c_and_is_c2(case_tube, paper_spec):
 
 def test_peak_speed_is_far_below_the_closed_form_tube(case_tube, safe_plan):
     ts = np.linspace(0, case_tube.t_c, 8001)
-    opt = np.linalg.norm(case_tube.sample(ts).dlower, axis=1).max()
+    opt = np.linalg.norm(case_tube.centre.evaluate(ts, 1), axis=1).max()  # the centre's speed
     cf = np.linalg.norm(build_tube(safe_plan, "closed-form").sample(ts).dlower, axis=1).max()
     # Constant-speed travel: peak speed near ℓ / t_c, not the closed-form tube's sprints.
     floor = math.sqrt(_centre_path_effort(safe_plan.spec) * case_tube.t_c) / case_tube.t_c
@@ -150,15 +151,21 @@ def test_max_speed_is_kept(paper_spec):
     floor = math.sqrt(_centre_path_effort(paper_spec) * paper_spec.t_c) / paper_spec.t_c
     spec = paper_spec.with_options(max_speed=1.2 * floor)
     tube = optimal_tube(plan_for(spec))
-    s = tube.sample(np.linspace(0, spec.t_c, 16001))
-    # Convex hull of the derivative's control points: the bound holds everywhere, to rounding.
-    assert np.abs(s.dlower).max() <= spec.tube.max_speed * (1 + 1e-9)
+    ts = np.linspace(0, spec.t_c, 16001)
+    s = tube.sample(ts)
+    # The centre (γ_L + γ_U)/2, from the tube's expression: its speed, the convex hull of the
+    # derivative's control points, holds the bound everywhere, to rounding.
+    centre = 0.5 * (s.lower + s.upper)
+    assert np.allclose(centre, tube.centre.evaluate(ts), rtol=0, atol=1e-12)
+    assert np.abs(tube.centre.evaluate(ts, 1)).max() <= spec.tube.max_speed * (1 + 1e-9)
+    assert np.abs(np.diff(centre, axis=0)).max() <= spec.tube.max_speed * (ts[1] - ts[0]) * (1 + 1e-9)
     assert tube.certificate.certified
 
 
 def test_refuses_with_a_reason_when_the_speed_bound_makes_it_impossible(paper_spec):
-    spec = paper_spec.with_options(max_speed=0.05)  # 80 s × 0.05 m/s = 4 m < the 11 m to go in x1
-    with pytest.raises(PlanError, match=r"tube\.max_speed=0\.05: .* expected at least 0\.1375"):
+    # 80 s × 0.05 m/s = 4 m < the 10.89 m from x0 to the nearest final centre in x1 (11.25 - d_T + r_min).
+    spec = paper_spec.with_options(max_speed=0.05)
+    with pytest.raises(PlanError, match=r"tube\.max_speed=0\.05: .* expected at least 0\.1361"):
         optimal_tube(plan_for(spec))
     # Fast enough for the distance per dimension, too slow for the detour: the QP refuses.
     spec = paper_spec.with_options(max_speed=0.14)
@@ -167,23 +174,43 @@ def test_refuses_with_a_reason_when_the_speed_bound_makes_it_impossible(paper_sp
     assert "\n" not in str(err.value) and "QP" in str(err.value)
 
 
-def test_refuses_when_the_tube_does_not_fit_through_the_gap():
-    # A wall with a 0.6 m slit; the tube is 0.9 m wide (+ 2 d_U): only the slit leads to T.
+def _slit_plan(**tube):
+    # A wall with a 0.6 m slit; only the slit leads to T. w = 0.9 m, d_U = 0.05 m.
     spec = Spec(
         t_c=30.0,
         initial=Box((0, 0), (1, 1)),
         target=Box((9, 0), (10, 1)),
         unsafe=(Box((4, -np.inf), (5, 0.2), allow_inf=True), Box((4, 0.8), (5, np.inf), allow_inf=True)),
         system=SystemSettings("integrator"),
+        tube=TubeSettings(**tube),
     )
     try:
-        plan = plan_for(spec)
-    except PlanError:  # the planner refuses too; the optimal tube must refuse on its own
-        plan = Plan(
+        return plan_for(spec)
+    except PlanError:  # the planner refuses too; the optimal tube must decide on its own
+        return Plan(
             spec, "safe", 4.0, tuple(spec.s_hat_lo), tuple(spec.t_hat_lo), tuple(spec.width), (), (), 0.0, 0
         )
+
+
+@pytest.mark.parametrize("tube", [{"width": "constant"}, {"min_half_width": 0.3}])
+def test_refuses_when_the_tube_does_not_fit_through_the_gap(tube):
+    # 2 r_min + 2 d_U = 1.0 m (constant) or 0.7 m (r_min = 0.3) > 0.6 m: no tube fits.
     with pytest.raises(PlanError, match=r"optimal.*no certified"):
-        optimal_tube(plan)
+        optimal_tube(_slit_plan(**tube))
+
+
+def test_variable_width_narrows_through_the_gap_and_widens_beyond_it():
+    # r_min = w/4 = 0.225: 2 r_min + 2 d_U = 0.55 m < 0.6 m. The tube narrows in the slit (x1 in
+    # [4, 5]) to at most 0.25 in x2 and is wider on either side of it.
+    tube = optimal_tube(_slit_plan())
+    assert tube.certificate.certified, tube.certificate.summary()
+    ts = np.linspace(0.0, tube.t_c, 3001)
+    c, r = tube.centre.evaluate(ts), tube.centre.evaluate(ts, which="half-width")
+    in_slit = (c[:, 0] + r[:, 0] > 4.0) & (c[:, 0] - r[:, 0] < 5.0)
+    assert in_slit.any() and r[in_slit, 1].max() <= 0.25 + 1e-9
+    assert r[~in_slit, 1].max() > 0.3
+    assert np.all(c[in_slit, 1] - r[in_slit, 1] >= 0.25 - 1e-9)
+    assert np.all(c[in_slit, 1] + r[in_slit, 1] <= 0.75 + 1e-9)
 
 
 @pytest.mark.parametrize("value", [0, -1.0, float("nan"), "fast", True])
@@ -270,10 +297,14 @@ def test_effort_converges_to_the_width_floor_as_the_knots_refine(safe_plan, pape
     assert gaps[1] <= 0.6 * gaps[0] and gaps[2] <= 0.6 * gaps[1]
 
 
-def test_trackable_by_a_10_hz_sampled_loop(paper_spec, case_tube):
-    # κ = 0.1: held-input loop stable at h = 0.1 s (4κh/r² ≈ 0.8 < 2); the lag |ċ| r²/(4κ) ≈ 0.03 m
-    # of this slow tube is e ≈ 0.14 of r = 0.225 m; 0.5 leaves over 3× that for the hold overshoot.
-    res = simulate(paper_spec, STTController(case_tube, kappa=0.1), sampled=True, dt=0.1)
+def test_trackable_by_a_10_hz_sampled_loop(paper_spec):
+    # κ = 0.1 at h = 0.1 s: the held-input loop is stable where 4κh/r² < 2, r > 0.141 m, so the rate
+    # sets the least half-width (as a rate-aware law design does): r_min = 0.2 m, 4κh/r² ≤ 1. The lag
+    # |ċ| r²/(4κ) of this slow tube is e ≲ 0.14 of r; 0.5 leaves over 3× that for the hold overshoot.
+    spec = paper_spec.with_options(min_half_width=(0.2, 0.2, 0.45))
+    tube = optimal_tube(plan_for(spec))
+    assert tube.centre.half_width_range[0] == pytest.approx([0.2, 0.2, 0.45], rel=1e-9)
+    res = simulate(spec, STTController(tube, kappa=0.1), sampled=True, dt=0.1)
     assert res.satisfied and res.metrics.max_abs_e < 0.5
 
 

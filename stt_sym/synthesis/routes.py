@@ -317,24 +317,26 @@ def _optimal_candidates(plan: Plan, segments, warm_start, failures: list[str]):
     The planner's routes are fallbacks: tried only while no other route is certified."""
     if warm_start is not None:
         c = warm_start.centre if isinstance(warm_start, OptimalTube) else warm_start
-        yield "warm start", c.points.shape[0] - 3, c.points, False
+        if c.radii.shape == c.points.shape and c.points.shape[1] == plan.spec.n:
+            yield "warm start", c.segments, c.points, c.radii, False
     route, why = shortest_route(plan)
     if why is not None:
         failures.append(why)
     if route is not None:
-        yield "shortest centre path", *route_guess(plan.spec, route, segments), False
+        yield "shortest centre path", *route_guess(plan.spec, route, segments), None, False
     if route is not None and plan.spec.has_moving_obstacles:
         # A space-time search along the route: pass each moving obstacle before or after it crosses.
         for timing, when in _TIMINGS:
-            yield f"shortest centre path, {when}", *route_guess(plan.spec, route, segments, timing), False
+            guess = route_guess(plan.spec, route, segments, timing)
+            yield f"shortest centre path, {when}", *guess, None, False
     if any(not u.is_box and not u.moving for u in plan.spec.unsafe):
         # Balls as their bounding boxes may close a gap the balls leave open: the route among the
         # boxes only, bent around the balls by their tangent half-spaces.
         direct, _ = shortest_route(plan, balls=False)
         if direct is not None:
-            yield "route between the balls", *route_guess(plan.spec, direct, segments), False
+            yield "route between the balls", *route_guess(plan.spec, direct, segments), None, False
     for label, centre in _planner_routes(plan):
-        yield label, *route_guess(plan.spec, centre, segments), True
+        yield label, *route_guess(plan.spec, centre, segments), None, True
 
 
 def _search_optimal(plan: Plan, segments, warm_start, say: Callable[[str], None]):
@@ -343,12 +345,13 @@ def _search_optimal(plan: Plan, segments, warm_start, say: Callable[[str], None]
     best = None
     # The visibility route is the shortest one only among static boxes (balls enter as boxes).
     exact = all(u.is_box and not u.moving for u in plan.spec.unsafe)
-    for k, (label, K, Q0, fallback) in enumerate(_optimal_candidates(plan, segments, warm_start, failures)):
+    candidates = _optimal_candidates(plan, segments, warm_start, failures)
+    for k, (label, K, Q0, R0, fallback) in enumerate(candidates):
         if fallback and best is not None:
             break
         if k:
             say(f"route {k + 1} ({label})")
-        centre, status = fit_centre(plan, K, Q0, label)
+        centre, status = fit_centre(plan, K, Q0, label, R0)
         if centre is None:
             failures.append(f"{label}: QP {status}")
             continue

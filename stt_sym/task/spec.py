@@ -51,6 +51,12 @@ MAX_KAPPA = 1e6
 SMOOTH_MODES = ("guarded", "paper")
 DIMENSION_RULES = ("safe", "paper")
 SIDES = ("auto", "L", "U")
+#: Half-width of the minimum-effort tube: a spline of its own (``variable``) or w/2 throughout.
+WIDTH_MODES = ("variable", "constant")
+#: Defaults of ``tube.min_half_width`` and ``tube.max_half_width`` as multiples of w/2
+#: (docs/design.md §8: the effort these buy and the disturbance they leave room for).
+MIN_HALF_WIDTH_FRACTION = 0.5
+MAX_HALF_WIDTH_FACTOR = 2.0
 DISTURBANCE_KINDS = ("none", "sinusoidal", "random")
 #: Built-in plant models (built in :mod:`stt_sym.task.systems`; listed here so the spec needs no model).
 SYSTEM_NAMES = ("omni", "integrator", "skewed-integrator", "van-der-pol")
@@ -83,6 +89,17 @@ def _choice(name: str, value: Any, options: tuple[str, ...]) -> str:
         hint = f" (did you mean {near[0]!r}?)" if near else ""
         raise SpecError(f"{name}={value!r}: expected one of {', '.join(map(repr, options))}{hint}")
     return value
+
+
+def _half_widths(name: str, value: Any) -> float | tuple[float, ...] | None:
+    """None, one finite number > 0, or a non-empty list of them (as a tuple)."""
+    if value is None:
+        return None
+    if isinstance(value, (list, tuple)):
+        if not value:
+            raise SpecError(f"{name}=[]: expected a number > 0 or one per dimension")
+        return tuple(_positive(f"{name}[{i}]", v) for i, v in enumerate(value))
+    return _positive(name, value)
 
 
 @dataclass(frozen=True)
@@ -217,8 +234,21 @@ class TubeSettings:
     sides : tuple of {"auto", "L", "U"}
         Forced side per obstacle (empty: all "auto").
     max_speed : float
-        Bound on every |γ̇_i| [state units/s] kept by ``kind="optimal"`` (inf: none), e.g. to fit
-        a control period.
+        Bound on every |ċ_i| [state units/s], the speed of the centre of ``kind="optimal"`` (inf:
+        none), e.g. to fit a control period or an input box.
+    width : {"variable", "constant"}
+        Only for ``kind="optimal"``: its half-width r(t) is a spline of its own (``variable``: wide
+        where the space allows, narrow at corners) or w/2 throughout (``constant``).
+    min_half_width : float or tuple of float, optional
+        ``width="variable"``: the least half-width r_i(t), one number or one per dimension, at most
+        w_i/2 (default: MIN_HALF_WIDTH_FRACTION · w/2), e.g. from a sampled-data certificate.
+    max_half_width : float or tuple of float, optional
+        ``width="variable"``: the largest half-width (default: MAX_HALF_WIDTH_FACTOR · w/2).
+    max_width_rate : float
+        ``width="variable"``: bound on every |ṙ_i| [state units/s] (inf: none).
+    width_reward : float
+        ``width="variable"``: the width's reward, as the fraction of the straight-line effort
+        ‖η - x0‖²/t_c by which it may raise the centre's effort at most (docs/design.md §8).
     """
 
     kind: str = "smooth"
@@ -231,15 +261,28 @@ class TubeSettings:
     target_margin: float = 0.1
     sides: tuple[str, ...] = ()
     max_speed: float = math.inf
+    width: str = "variable"
+    min_half_width: float | tuple[float, ...] | None = None
+    max_half_width: float | tuple[float, ...] | None = None
+    max_width_rate: float = math.inf
+    width_reward: float = 0.05
 
     def __post_init__(self) -> None:
         _choice("tube.kind", self.kind, TUBE_KINDS)
-        vmax = self.max_speed
-        if isinstance(vmax, bool) or not isinstance(vmax, (int, float, np.integer, np.floating)):
-            raise SpecError(f"tube.max_speed: expected a number, got {vmax!r}")
-        if math.isnan(vmax) or vmax <= 0:
-            raise SpecError(f"tube.max_speed={vmax!r}: expected a number > 0 (inf: no bound)")
-        object.__setattr__(self, "max_speed", float(vmax))
+        for name in ("max_speed", "max_width_rate"):
+            vmax = getattr(self, name)
+            if isinstance(vmax, bool) or not isinstance(vmax, (int, float, np.integer, np.floating)):
+                raise SpecError(f"tube.{name}: expected a number, got {vmax!r}")
+            if math.isnan(vmax) or vmax <= 0:
+                raise SpecError(f"tube.{name}={vmax!r}: expected a number > 0 (inf: no bound)")
+            object.__setattr__(self, name, float(vmax))
+        _choice("tube.width", self.width, WIDTH_MODES)
+        for name in ("min_half_width", "max_half_width"):
+            object.__setattr__(self, name, _half_widths(f"tube.{name}", getattr(self, name)))
+        reward = _positive("tube.width_reward", self.width_reward)
+        if reward > 1:
+            raise SpecError(f"tube.width_reward={reward:g}: expected a fraction in (0, 1]")
+        object.__setattr__(self, "width_reward", reward)
         _choice("tube.mode", self.mode, SMOOTH_MODES)
         _choice("tube.rule", self.rule, DIMENSION_RULES)
         for name in ("delta", "delta_t", "v", "d_u"):
@@ -398,7 +441,49 @@ class Spec:
                     f"x0 (x{i + 1})={x0[i]:g}: lies on the boundary of the tube at t=0 (d_S={d_s[i]:g} >= "
                     f"width {w:g}); expected x0 closer to the centre of initial or a larger target"
                 )
+        self._check_half_widths()
         self._check_numerics()
+
+    def _check_half_widths(self) -> None:
+        """``tube.min_half_width`` / ``max_half_width``: one entry or n, r_min ≤ w/2, r_min ≤ r_max."""
+        o, n = self.tube, self.n
+        for name in ("min_half_width", "max_half_width"):
+            value = getattr(o, name)
+            if isinstance(value, tuple) and len(value) not in (1, n):
+                raise SpecError(
+                    f"tube.{name}: has {len(value)} entries, expected one number or {n} (one per dimension)"
+                )
+        lo, hi = self.half_width_range
+        half = 0.5 * self.width
+        for i in range(n):
+            if lo[i] > half[i]:
+                raise SpecError(
+                    f"tube.min_half_width={lo[i]:g} in x{i + 1}: expected at most w/2 = {half[i]:.4g} "
+                    f"(the half-width that Γ(0) ⊂ S and Γ(t_c) ⊂ T̂ leave in x{i + 1})"
+                )
+            if hi[i] < lo[i]:
+                raise SpecError(
+                    f"tube.max_half_width={hi[i]:g} in x{i + 1}: expected at least the least half-width "
+                    f"{lo[i]:.4g} (tube.min_half_width)"
+                )
+
+    @property
+    def half_width_range(self) -> tuple[np.ndarray, np.ndarray]:
+        """(r_min, r_max) per dimension of the minimum-effort tube's half-width (both w/2 when
+        ``tube.width`` is constant; defaults MIN_HALF_WIDTH_FRACTION and MAX_HALF_WIDTH_FACTOR
+        times w/2)."""
+        half = 0.5 * self.width
+        if self.tube.width == "constant":
+            return half, half.copy()
+
+        def per_dim(value, default):
+            if value is None:
+                return default * half
+            return np.broadcast_to(np.asarray(value, dtype=float), (self.n,)).copy()
+
+        return per_dim(self.tube.min_half_width, MIN_HALF_WIDTH_FRACTION), per_dim(
+            self.tube.max_half_width, MAX_HALF_WIDTH_FACTOR
+        )
 
     def _check_numerics(self) -> None:
         """Refuse parameters whose ratios leave the tube without meaning in double precision."""
@@ -416,6 +501,13 @@ class Spec:
                     f"x0 (x{i + 1})={self.x0[i]:g}: the tube would be {w[i]:.3g} wide in x{i + 1} (twice the "
                     f"distance of x0 to the edge of initial or half the width of target), expected at least "
                     f"{MIN_RELATIVE_WIDTH:g} × (1 + largest |coordinate|) = {MIN_RELATIVE_WIDTH * scale:.3g}"
+                )
+        r_min = self.half_width_range[0]
+        for i in range(self.n):
+            if 2 * r_min[i] < MIN_RELATIVE_WIDTH * scale:
+                raise SpecError(
+                    f"tube.min_half_width={r_min[i]:g} in x{i + 1}: expected at least {MIN_RELATIVE_WIDTH:g} "
+                    f"× (1 + largest |coordinate|) / 2 = {MIN_RELATIVE_WIDTH * scale / 2:.3g}"
                 )
         for name in ("v", "delta_t", "delta"):
             value = getattr(o, name)

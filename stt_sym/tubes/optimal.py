@@ -85,14 +85,16 @@ _MAX_ROUNDS = 8
 
 @dataclass(frozen=True, eq=False)
 class CentreSpline:
-    """A solved centre: control points ``points`` (K+3, n) of a uniform cubic B-spline on [0, t_c].
+    """A solved tube: control points ``points`` Q (K+3, n) of the centre and ``radii`` R (K+3, n)
+    of the half-width, both uniform cubic B-splines on [0, t_c] on the same knots.
 
     ``effort`` is ∫₀^{t_c}‖ċ‖² of the centre (the nominal effort of a perfectly tracking run),
     ``route`` names where the initial guess came from, ``rounds`` the QP solves, ``status`` the QP
-    solver's last return status. Compared by identity (it holds an array).
+    solver's last return status. Compared by identity (it holds arrays).
     """
 
     points: np.ndarray = field(repr=False)
+    radii: np.ndarray = field(repr=False)
     t_c: float
     effort: float
     route: str
@@ -107,19 +109,27 @@ class CentreSpline:
     def knots(self) -> np.ndarray:
         return np.linspace(0.0, self.t_c, self.segments + 1)
 
-    def coefficients(self) -> np.ndarray:
-        """Per-segment monomial coefficients in s = (t - τ_i)/h, shape (K, 4, n)."""
-        Q = self.points
-        return np.stack([_M @ Q[i : i + 4] for i in range(self.segments)])
+    @property
+    def stacked(self) -> np.ndarray:
+        """[Q | R] (K+3, 2n): the centre's and the half-width's control points side by side."""
+        return np.hstack([self.points, self.radii])
 
-    def evaluate(self, t: np.ndarray, derivative: int = 0) -> np.ndarray:
-        """c(t) (or its first/second derivative) with NumPy, shape (N, n); held after t_c."""
+    def coefficients(self, which: str = "centre") -> np.ndarray:
+        """Per-segment monomial coefficients in s = (t - τ_i)/h, shape (K, 4, n) (``which``:
+        "centre", "half-width" or "both", the latter (K, 4, 2n) as :attr:`stacked`)."""
+        P = {"centre": self.points, "half-width": self.radii, "both": None}[which]
+        P = self.stacked if P is None else P
+        return np.stack([_M @ P[i : i + 4] for i in range(self.segments)])
+
+    def evaluate(self, t: np.ndarray, derivative: int = 0, which: str = "centre") -> np.ndarray:
+        """c(t) (or r(t), ``which="half-width"``), or a first/second derivative, with NumPy, shape
+        (N, n); held after t_c."""
         t = np.asarray(t, dtype=float)
         K, h = self.segments, self.t_c / self.segments
         i = np.clip(np.floor(t / h).astype(int), 0, K - 1)
         s = np.clip(t / h - i, None, 1.0)
         s = np.where(t >= self.t_c, 1.0, s)
-        A = self.coefficients()[i]  # (N, 4, n)
+        A = self.coefficients(which)[i]  # (N, 4, n)
         if derivative == 0:
             b = np.stack([np.ones_like(s), s, s**2, s**3], axis=1)
         elif derivative == 1:
@@ -131,13 +141,18 @@ class CentreSpline:
             out[t >= self.t_c] = 0.0
         return out
 
+    @property
+    def half_width_range(self) -> tuple[np.ndarray, np.ndarray]:
+        """(min, max) over the control points R per dimension: bounds of r(t) for every t."""
+        return self.radii.min(axis=0), self.radii.max(axis=0)
+
 
 class OptimalTube(Tube):
-    """Tube with an optimised spline centre and constant half-width r = w/2 (module docstring).
+    """Tube Γ(t) = Π_i [c_i(t) - r_i(t), c_i(t) + r_i(t)] of an optimised spline centre and
+    half-width (module docstring).
 
-    Build it with :func:`stt_sym.synthesis.routes.optimal_tube` (route search, QP, certification); the
-    constructor only
-    turns a solved :class:`CentreSpline` into CasADi expressions.
+    Build it with :func:`stt_sym.synthesis.routes.optimal_tube` (route search, QP, certification);
+    the constructor only turns a solved :class:`CentreSpline` into CasADi expressions.
     """
 
     kind = "optimal"
@@ -146,7 +161,6 @@ class OptimalTube(Tube):
         super().__init__(plan)
         self.centre = centre
         self.certificate = certificate
-        self.half_width = half_width(plan.spec)
         self._built: list = []
 
     @property
@@ -154,12 +168,18 @@ class OptimalTube(Tube):
         return self.t_c
 
     def describe(self) -> str:
-        """One line on the solved centre (used by ``stt-sym check``)."""
+        """One line on the solved tube (used by ``stt-sym check``)."""
         c = self.centre
+        lo, hi = c.half_width_range
+        if np.array_equal(lo, hi):
+            width = f"half-width r = {np.array2string(lo, precision=4)}"
+        else:
+            lo, hi = (np.array2string(v, precision=4) for v in (lo, hi))
+            width = f"half-width r(t) from {lo} to {hi}"
         return (
             f"optimal tube: {c.segments} cubic segments (C², knots every {c.t_c / c.segments:.4g} s), route "
             f"from the {c.route}, {c.rounds} QP solve(s) ({c.status}), centre effort ∫‖ċ‖² = {c.effort:.4g}, "
-            f"half-width r = {np.array2string(self.half_width, precision=4)}"
+            + width
         )
 
     def feature_times(self) -> np.ndarray:
@@ -168,7 +188,7 @@ class OptimalTube(Tube):
     _share_graph = False  # the centre is built once per time symbol (_centre_expr)
 
     def _centre_expr(self, t):
-        """c(t) as an (n, 1) expression; built once per time symbol (γ_L and γ_U share it)."""
+        """(c(t), r(t)) as (n, 1) expressions; built once per time symbol (γ_L and γ_U share them)."""
         for sym, expr in self._built:
             if ca.is_equal(sym, t):
                 return expr
@@ -178,13 +198,14 @@ class OptimalTube(Tube):
 
     @cached_property
     def _moving(self) -> list[int]:
-        """Dimensions whose control points are not all equal (the others are constants)."""
-        Q = self.centre.points
-        return [d for d in range(self.n) if np.any(Q[:, d] != Q[0, d])]
+        """Columns of [Q | R] (:attr:`CentreSpline.stacked`) whose control points are not all equal:
+        the centre's and the half-width's dimensions that vary (the others are constants)."""
+        P = self.centre.stacked
+        return [d for d in range(P.shape[1]) if np.any(P[:, d] != P[0, d])]
 
     @cached_property
     def _local_coefficients(self) -> np.ndarray:
-        """Per-segment coefficients in the local time u = t - τ_i of the moving dimensions, (K, 4, m).
+        """Per-segment coefficients in the local time u = t - τ_i of the moving columns, (K, 4, m).
 
         In u rather than s = u/h: a product of constants such as (s = u/h) · a_3 would be folded
         into one constant when the expression is built, so the table form of :meth:`pieces`, whose
@@ -193,10 +214,10 @@ class OptimalTube(Tube):
         c = self.centre
         h = c.t_c / c.segments
         scale = (1.0 / h) ** np.arange(4)
-        return c.coefficients()[:, :, self._moving] * scale[None, :, None]
+        return c.coefficients("both")[:, :, self._moving] * scale[None, :, None]
 
     def _segment(self, t, knot, coef):
-        """A segment's cubic in the moving dimensions by Horner's rule in u = t - knot.
+        """A segment's cubics in the moving columns by Horner's rule in u = t - knot.
 
         ``coef``: the four coefficient vectors, numbers (the chain) or symbols (the table form of
         :meth:`pieces`, which so performs the same operations in the same order).
@@ -208,31 +229,33 @@ class OptimalTube(Tube):
         return self._segment(t, self.centre.knots[i], [ca.DM(a) for a in self._local_coefficients[i]])
 
     def _entries(self, moving_values):
-        """The centre as an (n, 1) expression: constants where the centre does not move."""
-        Q = self.centre.points
-        entries = [ca.SX(Q[0, d]) for d in range(self.n)]
+        """(c, r) as (n, 1) expressions: constants where the centre or the half-width does not vary."""
+        P = self.centre.stacked
+        entries = [ca.SX(P[0, d]) for d in range(P.shape[1])]
         for m, d in enumerate(self._moving):
             entries[d] = moving_values[m]
-        return ca.vertcat(*entries)
+        return ca.vertcat(*entries[: self.n]), ca.vertcat(*entries[self.n :])
 
     def _build_centre(self, t):
         # One cubic per knot interval, each in its own local time u_i = t - τ_i, selected by a
         # chain of comparisons. Selecting *values* (not coefficients) keeps interval enclosures
         # tight: on a time cell that straddles a knot the enclosure is the hull of the two
         # neighbouring pieces, which agree there (C²), instead of a mix of their coefficients.
-        # A dimension with equal control points is the constant it is.
+        # A column with equal control points is the constant it is.
         c = self.centre
         knots = c.knots
-        out = ca.DM(c.points[-1, self._moving])  # held after t_c (the last piece's value at u = h)
+        out = ca.DM(c.stacked[-1, self._moving])  # held after t_c (the last piece's value at u = h)
         for i in range(c.segments - 1, -1, -1):
             out = ca.if_else(t < knots[i + 1], self._numeric_segment(t, i), out)
         return self._entries(out)
 
     def _lower(self, t, z):
-        return self._centre_expr(t) - ca.DM(self.half_width)
+        c, r = self._centre_expr(t)
+        return c - r
 
     def _upper(self, t, z):
-        return self._centre_expr(t) + ca.DM(self.half_width)
+        c, r = self._centre_expr(t)
+        return c + r
 
     def pieces(self) -> Pieces | None:
         """One piece per segment and one for the hold after t_c (and for NaN), in one table form.
@@ -240,11 +263,12 @@ class OptimalTube(Tube):
         The pieces are the intervals the ``if_else`` chain selects (t < τ_1, τ_i ≤ t < τ_{i+1},
         t ≥ t_c or NaN), looked up in O(1) since the knots are equally spaced. Every piece
         evaluates the one form: Horner's rule on (τ_i, b_0..b_3) read from a table, the operations
-        of the chain's own piece. On the hold the row is (t_c, c(t_c), 0, 0, 0) at τ = t_c, which
-        is the held value exactly, for a NaN t too. Constant coefficients that are exactly zero are
-        folded away in the chain but not in the table; that changes nothing for a finite local
-        time u, and for u = -inf (t = -inf in the first segment) the chain's own first segment is
-        used as a second form when its cubic coefficient is zero.
+        of the chain's own piece, for the centre's and the half-width's moving columns alike. On
+        the hold the row is (t_c, [c(t_c), r(t_c)], 0, 0, 0) at τ = t_c, which is the held value
+        exactly, for a NaN t too. Constant coefficients that are exactly zero are folded away in
+        the chain but not in the table; that changes nothing for a finite local time u, and for
+        u = -inf (t = -inf in the first segment) the chain's own first segment is used as a second
+        form when one of its cubic coefficients is zero.
         """
         c = self.centre
         moving = self._moving
@@ -257,13 +281,12 @@ class OptimalTube(Tube):
         rows[:K, 0] = c.knots[:K]
         rows[:K, 1:] = coef.reshape(K, 4 * m)
         rows[K, 0] = c.t_c
-        rows[K, 1 : 1 + m] = c.points[-1, moving]
+        rows[K, 1 : 1 + m] = c.stacked[-1, moving]
         hold = np.full(K + 1, np.nan)
         hold[K] = c.t_c
-        r = ca.DM(self.half_width)
 
-        def bounds(centre):
-            centre = self._entries(centre)
+        def bounds(values):
+            centre, r = self._entries(values)
             return centre - r, centre + r
 
         def table(t, p):
@@ -282,11 +305,24 @@ class OptimalTube(Tube):
 #: Relative shrink of r = w/2. With x0 near a side of S, r = d_S and Γ(0) touches ∂S; the guard
 #: keeps Γ(0) ⊂ S through the rounding of c(0) = x0 (the QP meets it to rounding, not exactly).
 _WIDTH_GUARD = 1e-9
+#: Weight β of ∫‖ṙ‖² relative to ∫‖ċ‖² (module docstring): a width that changes costs the law
+#: (ṙ enters the certificates' lumped disturbance), so it changes slowly where nothing forces it.
+_RATE_WEIGHT = 0.1
 
 
 def half_width(spec) -> np.ndarray:
-    """The tube's constant half-width r = (1 - 10⁻⁹) w/2, w = 2 min(d_S, d_T) as every tube."""
+    """The constant tube's half-width r = (1 - 10⁻⁹) w/2, w = 2 min(d_S, d_T) as every tube."""
     return 0.5 * spec.width * (1.0 - _WIDTH_GUARD)
+
+
+def half_width_bounds(spec) -> tuple[np.ndarray, np.ndarray]:
+    """(r_min, r_max) the program keeps r(t) in: ``spec.half_width_range`` with r_min at most
+    the guarded w/2 (:func:`half_width`); both equal it for ``tube.width = "constant"``."""
+    lo, hi = spec.half_width_range
+    lo = np.minimum(lo, half_width(spec))
+    if spec.tube.width == "constant":
+        return lo, lo.copy()
+    return lo, np.maximum(hi, lo)
 
 
 def _sparse_dm(M) -> ca.DM:
@@ -297,12 +333,13 @@ def _sparse_dm(M) -> ca.DM:
 
 @dataclass(frozen=True)
 class _Structure:
-    """The QP's matrices: Hessian (the only part that depends on the segment length h), start and
-    speed rows, and the sparsity of the obstacle rows (one row per (segment, obstacle, control
-    point), n entries)."""
+    """The QP's matrices for a segment length h: Hessian, the effort's quadratic form, the
+    integral of Σ_i r_i (a linear form), the fixed rows and the sparsity of the obstacle rows (one
+    row per (segment, obstacle, control point), 2n entries)."""
 
     H: ca.DM
     H_effort: np.ndarray
+    width_integral: np.ndarray
     fixed_rows: sp.csr_matrix
     obs_rows: np.ndarray
     obs_cols: np.ndarray
@@ -315,8 +352,10 @@ class _Pattern:
     """What depends only on the integers (n, K, m): the Hessian's parts before scaling by h, the
     constraint rows, their sparsity and the QP solver built on it."""
 
-    H1: np.ndarray  # kron(Σ Cᵀ G1 C, I): ∫‖ċ‖² = xᵀ H1 x / h
-    H2: np.ndarray  # kron(Σ Cᵀ G2 C, I): the smoothing term, xᵀ H2 x / h³
+    H1: np.ndarray  # ∫‖ċ‖² = xᵀ H1 x / h
+    H1r: np.ndarray  # ∫‖ṙ‖² = xᵀ H1r x / h
+    H2: np.ndarray  # the smoothing term ∫‖c̈‖² + ‖r̈‖² = xᵀ H2 x / h³
+    w1: np.ndarray  # ∫₀^{t_c} Σ_i r_i = h w1 · x
     h_sparsity: ca.Sparsity
     fixed_rows: sp.csr_matrix
     obs_rows: np.ndarray
@@ -326,50 +365,79 @@ class _Pattern:
 
 
 def _pattern(n: int, K: int, m: int) -> _Pattern:
-    """Build (once per n, K, m; bounded cache) the parts of the QP that do not depend on h."""
+    """Build (once per n, K, m; bounded cache) the parts of the QP that do not depend on h.
+
+    Variables x = (Q_0, R_0, Q_1, R_1, …, Q_K, R_K) (x[2 n p + d] = Q_{p,d}, x[2 n p + n + d] =
+    R_{p,d}); Q_{K+1} = Q_{K+2} = Q_K and likewise R. Fixed rows, in order: c(0) (n), r(0) (n),
+    Q_{p+1} - Q_p (n K), R_{p+1} - R_p (n K), Q_K - R_K and Q_K + R_K (2n), Q_p - R_p and
+    Q_p + R_p for every p (2n (K+1)); then the obstacle rows.
+    """
     key = (int(n), int(K), int(m))
     if key in _STRUCTURES:
         _STRUCTURES.move_to_end(key)
         return _STRUCTURES[key]
     sel = np.zeros((K + 3, K + 1))
     sel[np.arange(K + 3), np.minimum(np.arange(K + 3), K)] = 1.0
-    H1 = np.zeros((K + 1, K + 1))
-    H2 = np.zeros((K + 1, K + 1))
+    G1 = np.zeros((K + 1, K + 1))
+    G2 = np.zeros((K + 1, K + 1))
+    w1 = np.zeros(K + 1)
+    mean = np.array([1.0, 1 / 2, 1 / 3, 1 / 4])  # ∫₀¹ [1, s, s², s³] ds
     for i in range(K):
         C = _M @ sel[i : i + 4]  # monomial coefficients of segment i from the free points
-        H1 += C.T @ _G1 @ C
-        H2 += C.T @ _G2 @ C
-    eye = np.eye(n)
-    H1, H2 = np.kron(H1, eye), np.kron(H2, eye)
+        G1 += C.T @ _G1 @ C
+        G2 += C.T @ _G2 @ C
+        w1 += mean @ C
+    eye, zero = np.eye(n), np.zeros((n, n))
+    Pq, Pr = np.hstack([eye, zero]), np.hstack([zero, eye])  # Q_p, R_p out of point p's block
+    Pm, Pp = np.hstack([eye, -eye]), np.hstack([eye, eye])  # Q_p - R_p, Q_p + R_p
+    H1 = np.kron(G1, Pq.T @ Pq)
+    H1r = np.kron(G1, Pr.T @ Pr)
+    H2 = np.kron(G2, np.eye(2 * n))
     start = np.zeros((1, K + 1))
     start[0, :3] = np.array([1.0, 4.0, 1.0]) / 6.0  # c(0) = (Q_0 + 4 Q_1 + Q_2) / 6
     D = np.zeros((K, K + 1))
     D[np.arange(K), np.arange(K)] = -1.0
     D[np.arange(K), np.arange(K) + 1] = 1.0
-    fixed = sp.csr_matrix(np.vstack([np.kron(start, eye), np.kron(D, eye)]))
+    last = np.zeros((1, K + 1))
+    last[0, K] = 1.0
+    every = np.eye(K + 1)
+    fixed = sp.csr_matrix(
+        np.vstack(
+            [
+                np.kron(start, Pq),
+                np.kron(start, Pr),
+                np.kron(D, Pq),
+                np.kron(D, Pr),
+                np.kron(last, Pm),
+                np.kron(last, Pp),
+                np.kron(every, Pm),
+                np.kron(every, Pp),
+            ]
+        )
+    )
     rows, cols = [], []
     r = fixed.shape[0]
     for i in range(K):
         for _j in range(m):
             for p in range(i, i + 4):
                 q = min(p, K)
-                rows.extend([r] * n)
-                cols.extend(q * n + d for d in range(n))
+                rows.extend([r] * (2 * n))
+                cols.extend(q * 2 * n + d for d in range(2 * n))
                 r += 1
     rows, cols = np.array(rows, dtype=int), np.array(cols, dtype=int)
+    N = 2 * n * (K + 1)
     pattern = sp.vstack(
         [
             fixed,
-            sp.csr_matrix(
-                (np.ones(rows.size), (rows - fixed.shape[0], cols)), shape=(r - fixed.shape[0], n * (K + 1))
-            ),
+            sp.csr_matrix((np.ones(rows.size), (rows - fixed.shape[0], cols)), shape=(r - fixed.shape[0], N)),
         ]
     )
     a_sp = _sparse_dm(pattern).sparsity()
-    h_sp = _sparse_dm(((H1 != 0) | (H2 != 0)).astype(float)).sparsity()
+    h_sp = _sparse_dm(((H1 != 0) | (H1r != 0) | (H2 != 0)).astype(float)).sparsity()
     opts = {"error_on_fail": False, "highs": {"output_flag": False, "log_to_console": False}}
     solver = ca.conic(f"optimal_tube_qp_{n}_{K}_{m}", "highs", {"h": h_sp, "a": a_sp}, opts)
-    out = _Pattern(H1, H2, h_sp, fixed, rows, cols, solver, a_sp)
+    w1 = np.kron(w1, np.r_[np.zeros(n), np.ones(n)])  # on the R entries only
+    out = _Pattern(H1, H1r, H2, w1, h_sp, fixed, rows, cols, solver, a_sp)
     _STRUCTURES[key] = out
     while len(_STRUCTURES) > _STRUCTURES_SIZE:
         _STRUCTURES.popitem(last=False)
@@ -377,17 +445,16 @@ def _pattern(n: int, K: int, m: int) -> _Pattern:
 
 
 def _structure(n: int, K: int, m: int, h: float) -> _Structure:
-    """The QP of the module docstring in matrix form, for segments of length h.
-
-    Variables x = (Q_0, …, Q_K) row by row (x[p n + d] = Q_{p,d}); Q_{K+1} = Q_{K+2} = Q_K.
-    """
+    """The QP of the module docstring in matrix form, for segments of length h (:func:`_pattern`)."""
     pat = _pattern(n, K, m)
     lam = _SMOOTH_WEIGHT * h**2
     H_effort = pat.H1 / h  # ∫‖ċ‖² = xᵀ H_effort x
-    H = 2.0 * (H_effort + lam * pat.H2 / h**3)
+    H = 2.0 * (H_effort + _RATE_WEIGHT * pat.H1r / h + lam * pat.H2 / h**3)
     rows, cols = pat.h_sparsity.get_triplet()
     H_dm = ca.DM(pat.h_sparsity, H[np.array(rows), np.array(cols)])
-    return _Structure(H_dm, H_effort, pat.fixed_rows, pat.obs_rows, pat.obs_cols, pat.solver, pat.a_sparsity)
+    return _Structure(
+        H_dm, H_effort, h * pat.w1, pat.fixed_rows, pat.obs_rows, pat.obs_cols, pat.solver, pat.a_sparsity
+    )
 
 
 #: QP patterns by (n, K, m), least recently used dropped beyond _STRUCTURES_SIZE.
@@ -403,21 +470,27 @@ class _Problem:
     K: int
     h: float
     x0: np.ndarray
-    r: np.ndarray
-    end_lo: np.ndarray
+    r_min: np.ndarray  # bounds of every R_p
+    r_max: np.ndarray
+    r_start: np.ndarray  # r(0) ≤ d_S (guarded): Γ(0) ⊂ Ŝ with c(0) = x0
+    t_lo: np.ndarray  # T̂: Q_K - R_K ≥ t_lo, Q_K + R_K ≤ t_hi
+    t_hi: np.ndarray
+    end_lo: np.ndarray  # admissible final centres of the narrowest tube (routes, required speed)
     end_hi: np.ndarray
-    point_lo: np.ndarray
-    point_hi: np.ndarray
+    region_lo: np.ndarray  # the model's region, a rounding-size distance inside
+    region_hi: np.ndarray
     v_max: float
-    obstacles: tuple  # per obstacle a _Keepout: its per-segment sets inflated by r + d_U
-    route_boxes: tuple  # (lo, hi, is a ball) of the static obstacles' boxes inflated by r + d_U
+    rate_max: float
+    mu: float  # reward per unit of ∫ Σ_i r_i (module docstring)
+    obstacles: tuple  # per obstacle a _Keepout: its per-segment sets inflated by d_U
+    route_boxes: tuple  # (lo, hi, is a ball) of the static obstacles' boxes inflated by r_min + d_U
 
 
 @dataclass(frozen=True, eq=False)
 class _Keepout:
     """One obstacle as segment i's spline must avoid it over the segment's time window.
 
-    ``lo``, ``hi`` (K, n): the box the obstacle sweeps over the window, inflated by r + d_U (its
+    ``lo``, ``hi`` (K, n): the box the obstacle sweeps over the window, inflated by d_U (its
     axis half-spaces); for a ball also ``clo``, ``chi`` (K, k): the box of its centre over the
     window, and ``reach`` = radius + d_U (its tangent half-space, module docstring).
     """
@@ -435,14 +508,14 @@ class _Keepout:
 
 def _problem(plan: Plan, K: int) -> _Problem:
     spec, system = plan.spec, plan.system
-    r = half_width(spec)
+    r_min, r_max = half_width_bounds(spec)
     d_u = spec.tube.d_u
-    # Admissible final centres: Γ ⊂ T̂ ⟺ |c - η| ≤ d_T - r (≥ 0, since r ≤ d_T).
-    slack = np.maximum(spec.d_t - r, 0.0)
+    # Admissible final centres of the narrowest tube: |c - η| ≤ d_T - r_min (≥ 0, since r_min ≤ d_T).
+    slack = np.maximum(spec.d_t - r_min, 0.0)
     end_lo, end_hi = spec.eta - slack, spec.eta + slack
     # The region is open: keep the tube a rounding-size distance inside it.
-    lo = np.array(system.region_lo, dtype=float) + r
-    hi = np.array(system.region_hi, dtype=float) - r
+    lo = np.array(system.region_lo, dtype=float)
+    hi = np.array(system.region_hi, dtype=float)
     with np.errstate(invalid="ignore"):
         lo = np.where(np.isfinite(lo), lo + 1e-9 * np.maximum(1.0, np.abs(lo)), -np.inf)
         hi = np.where(np.isfinite(hi), hi - 1e-9 * np.maximum(1.0, np.abs(hi)), np.inf)
@@ -453,7 +526,7 @@ def _problem(plan: Plan, K: int) -> _Problem:
     keepouts = []
     for u in spec.unsafe:
         slo, shi = u.swept_box(a, b)
-        inflated = (slo - r - d_u, shi + r + d_u)
+        inflated = (slo - d_u, shi + d_u)
         if u.is_box:
             keepouts.append(_Keepout(*inflated))
         else:
@@ -461,44 +534,62 @@ def _problem(plan: Plan, K: int) -> _Problem:
             c = np.array(u.center)
             keepouts.append(_Keepout(*inflated, c + dlo, c + dhi, u.radius + d_u))
     route_boxes = tuple(
-        (lo - r - d_u, hi + r + d_u, not u.is_box)
+        (lo - r_min - d_u, hi + r_min + d_u, not u.is_box)
         for u, (lo, hi) in zip(spec.unsafe, spec.obstacle_boxes)
         if not u.moving
     )
+    # The width's reward μ: with R at its cap everywhere it would be α E_ref, E_ref the effort of
+    # the straight line from x0 to η (at least that of one half-width), so it can buy at most
+    # that much centre effort (module docstring).
+    x0 = spec.x0_array
+    room = float(np.sum(r_max - r_min))
+    e_ref = max(float(np.sum((spec.eta - x0) ** 2)), float(np.sum((0.5 * spec.width) ** 2))) / spec.t_c
+    mu = spec.tube.width_reward * e_ref / (spec.t_c * room) if room > 0 else 0.0
     return _Problem(
         spec.n,
         K,
         h,
-        spec.x0_array,
-        r,
+        x0,
+        r_min,
+        r_max,
+        np.maximum(spec.d_s * (1.0 - _WIDTH_GUARD), r_min),
+        spec.eta - spec.d_t,
+        spec.eta + spec.d_t,
         end_lo,
         end_hi,
         lo,
         hi,
         spec.tube.max_speed,
+        spec.tube.max_width_rate,
+        mu,
         tuple(keepouts),
         route_boxes,
     )
 
 
-def _options(pr: _Problem, Q: np.ndarray, i: int, ko: _Keepout):
-    """The half-spaces a·Q_p ≤ b that keep segment i off an obstacle, with their clearance at Q.
+def _options(pr: _Problem, Q: np.ndarray, R: np.ndarray, i: int, ko: _Keepout):
+    """The half-spaces aQ·Q_p + aR·R_p ≤ b that keep segment i off an obstacle, with their
+    clearance at (Q, R).
 
-    Axis half-spaces of the swept box (2n: below / above in each dimension; none on an unbounded
-    side), and for a ball one tangent half-space whose normal points from the ball's centre box to
-    the segment's control points (chosen from Q, module docstring). Returns (A (o, n), b (o,),
-    clearance (o,)), clearance = min over the segment's four points of (b - a·Q_p) / ‖a‖.
+    Axis half-spaces of the swept box (2n: below / above in each dimension, c_k + r_k ≤ lo_k or
+    c_k - r_k ≥ hi_k; none on an unbounded side), and for a ball one tangent half-space whose
+    normal ν points from the ball's centre box to the segment's control points (chosen from Q,
+    module docstring): ν·c - Σ|ν_i| r_i ≥ ν·m + Σ|ν_i| half_i + reach, the tube box's support
+    function. Returns (AQ (o, n), AR (o, n), b (o,), clearance (o,)), clearance = min over the
+    segment's four points of (b - aQ·Q_p - aR·R_p) / ‖aQ‖.
     """
     n = pr.n
-    seg = Q[i : i + 4]
-    A, bs = [], []
+    seg, rad = Q[i : i + 4], R[i : i + 4]
+    AQ, AR, bs = [], [], []
     for k in range(n):
         e = np.zeros(n)
         e[k] = 1.0
-        A.append(e.copy())
-        bs.append(ko.lo[i, k])  # Q_k ≤ lo_k: below
-        A.append(-e)
-        bs.append(-ko.hi[i, k])  # Q_k ≥ hi_k: above
+        AQ.append(e.copy())
+        AR.append(e.copy())
+        bs.append(ko.lo[i, k])  # Q_k + R_k ≤ lo_k: below
+        AQ.append(-e)
+        AR.append(e.copy())
+        bs.append(-ko.hi[i, k])  # Q_k - R_k ≥ hi_k: above
     if ko.ball:
         kd = ko.clo.shape[1]
         mid, half = 0.5 * (ko.clo[i] + ko.chi[i]), 0.5 * (ko.chi[i] - ko.clo[i])
@@ -506,28 +597,32 @@ def _options(pr: _Problem, Q: np.ndarray, i: int, ko: _Keepout):
         norm = float(np.linalg.norm(g))
         nrm = g / norm if norm > 1e-12 else np.eye(kd)[0]
         a = np.zeros(n)
-        a[:kd] = -nrm  # -n·Q ≤ -(n·mid + Σ|n_i| (half_i + r_i) + reach)
-        A.append(a)
-        bs.append(-(nrm @ mid + np.abs(nrm) @ (half + pr.r[:kd]) + ko.reach))
-    A, bs = np.array(A), np.array(bs)
+        a[:kd] = -nrm  # -ν·Q + Σ|ν_i| R_i ≤ -(ν·m + Σ|ν_i| half_i + reach)
+        ar = np.zeros(n)
+        ar[:kd] = np.abs(nrm)
+        AQ.append(a)
+        AR.append(ar)
+        bs.append(-(nrm @ mid + np.abs(nrm) @ half + ko.reach))
+    AQ, AR, bs = np.array(AQ), np.array(AR), np.array(bs)
     with np.errstate(invalid="ignore"):
-        clear = (bs[:, None] - A @ seg.T).min(axis=1) / np.linalg.norm(A, axis=1)
+        clear = (bs[:, None] - AQ @ seg.T - AR @ rad.T).min(axis=1) / np.linalg.norm(AQ, axis=1)
     clear = np.where(np.isfinite(bs), clear, -np.inf)
-    return A, bs, clear
+    return AQ, AR, bs, clear
 
 
-def _choice(pr: _Problem, Q: np.ndarray):
-    """The best half-space per (segment, obstacle): (index (K, m), A (K, m, n), b (K, m))."""
+def _choice(pr: _Problem, Q: np.ndarray, R: np.ndarray):
+    """The best half-space per (segment, obstacle): (index (K, m), AQ, AR (K, m, n), b (K, m))."""
     K, m, n = pr.K, len(pr.obstacles), pr.n
     idx = np.zeros((K, m), dtype=int)
-    A = np.zeros((K, m, n))
+    AQ = np.zeros((K, m, n))
+    AR = np.zeros((K, m, n))
     b = np.zeros((K, m))
     for i in range(K):
         for j, ko in enumerate(pr.obstacles):
-            Ai, bi, clear = _options(pr, Q, i, ko)
+            Ai, Ri, bi, clear = _options(pr, Q, R, i, ko)
             best = int(np.argmax(clear))  # first maximum: deterministic
-            idx[i, j], A[i, j], b[i, j] = best, Ai[best], bi[best]
-    return idx, A, b
+            idx[i, j], AQ[i, j], AR[i, j], b[i, j] = best, Ai[best], Ri[best], bi[best]
+    return idx, AQ, AR, b
 
 
 def _same_choice(a, b) -> bool:
@@ -538,33 +633,53 @@ def _same_choice(a, b) -> bool:
 def _constraints(pr: _Problem, st: _Structure, choice):
     """A (with the fixed sparsity), lbA, ubA for a choice of half-spaces (:func:`_choice`)."""
     K, m, n = pr.K, len(pr.obstacles), pr.n
-    _idx, normals, levels = choice
-    vals = np.zeros(st.obs_rows.size)
-    b = np.zeros(K * m * 4)
-    r = 0
-    for i in range(K):
-        for j in range(m):
-            for _p in range(4):
-                vals[r * n : (r + 1) * n] = normals[i, j]
-                b[r] = levels[i, j]
-                r += 1
+    _idx, AQ, AR, levels = choice
+    rows = np.concatenate([AQ, AR], axis=2)  # (K, m, 2n): the row of each of a segment's points
+    vals = np.repeat(rows[:, :, None, :], 4, axis=2).ravel()
+    b = np.repeat(levels[:, :, None], 4, axis=2).ravel()
     nf = st.fixed_rows.shape[0]
-    obs = sp.csr_matrix((vals, (st.obs_rows - nf, st.obs_cols)), shape=(K * m * 4, n * (K + 1)))
+    obs = sp.csr_matrix((vals, (st.obs_rows - nf, st.obs_cols)), shape=(K * m * 4, 2 * n * (K + 1)))
     A = sp.vstack([st.fixed_rows, obs]).tocsc()
     A.sort_indices()
     # The explicit zeros of the pattern must stay: rebuild the values on the fixed sparsity.
     dense_vals = _values_on(st.a_sparsity, A)
-    vh = pr.v_max * pr.h
-    lba = np.concatenate([pr.x0, np.full(n * K, -vh), np.full(K * m * 4, -np.inf)])
-    uba = np.concatenate([pr.x0, np.full(n * K, vh), b])
+    vh, rh = pr.v_max * pr.h, pr.rate_max * pr.h
+    inf = np.full(n, np.inf)
+    lba = np.concatenate(
+        [
+            pr.x0,  # c(0) = x0
+            -inf,  # r(0) ≤ d_S
+            np.full(n * K, -vh),
+            np.full(n * K, -rh),
+            pr.t_lo,  # Q_K - R_K ≥ T̂lo
+            -inf,  # Q_K + R_K ≤ T̂hi
+            np.tile(pr.region_lo, K + 1),
+            np.tile(-inf, K + 1),
+            np.full(K * m * 4, -np.inf),
+        ]
+    )
+    uba = np.concatenate(
+        [
+            pr.x0,
+            pr.r_start,
+            np.full(n * K, vh),
+            np.full(n * K, rh),
+            inf,
+            pr.t_hi,
+            np.tile(inf, K + 1),
+            np.tile(pr.region_hi, K + 1),
+            b,
+        ]
+    )
     return ca.DM(st.a_sparsity, dense_vals), lba, uba
 
 
 def _values_on(sparsity: ca.Sparsity, A: sp.spmatrix) -> np.ndarray:
     """Values of A at the nonzeros of ``sparsity`` (column-major), zeros where A has none."""
+    A = sp.csc_matrix(A)
     colind, row = np.array(sparsity.colind()), np.array(sparsity.row())
     col = np.repeat(np.arange(sparsity.size2()), np.diff(colind))
-    return np.asarray(A.toarray()[row, col]).ravel()
+    return np.asarray(A[row, col]).ravel()
 
 
 def _finite(v: np.ndarray) -> np.ndarray:
@@ -572,19 +687,17 @@ def _finite(v: np.ndarray) -> np.ndarray:
     return np.clip(v, -1e20, 1e20)
 
 
-def _solve(pr: _Problem, Q0: np.ndarray, choice: np.ndarray):
-    """One QP solve with a fixed separating choice; Q0 (K+3, n) is a (clipped) starting point."""
+def _solve(pr: _Problem, Q0: np.ndarray, R0: np.ndarray, choice):
+    """One QP solve with a fixed separating choice from a (clipped) starting point (Q0, R0)."""
     K, n, m = pr.K, pr.n, len(pr.obstacles)
     st = _structure(n, K, m, pr.h)
-    lbx = np.tile(pr.point_lo, (K + 1, 1))
-    ubx = np.tile(pr.point_hi, (K + 1, 1))
-    lbx[K] = np.maximum(lbx[K], pr.end_lo)
-    ubx[K] = np.minimum(ubx[K], pr.end_hi)
+    lbx = np.hstack([np.full((K + 1, n), -np.inf), np.tile(pr.r_min, (K + 1, 1))])
+    ubx = np.hstack([np.full((K + 1, n), np.inf), np.tile(pr.r_max, (K + 1, 1))])
     A, lba, uba = _constraints(pr, st, choice)
-    x0 = np.clip(Q0[: K + 1], lbx, ubx).ravel()
+    x0 = np.clip(np.hstack([Q0[: K + 1], R0[: K + 1]]), lbx, ubx).ravel()
     sol = st.solver(
         h=st.H,
-        g=np.zeros(n * (K + 1)),
+        g=-pr.mu * st.width_integral,
         a=A,
         lba=_finite(lba),
         uba=_finite(uba),
@@ -594,32 +707,33 @@ def _solve(pr: _Problem, Q0: np.ndarray, choice: np.ndarray):
     )
     stats = st.solver.stats()
     x = sol["x"].full().ravel()
-    X = x.reshape(K + 1, n)
-    Q = np.vstack([X, X[K], X[K]])
+    X = x.reshape(K + 1, 2 * n)
+    X = np.vstack([X, X[K], X[K]])
     effort = float(x @ st.H_effort @ x)
-    return Q, effort, bool(stats.get("success", False)), str(stats.get("return_status", ""))
+    return X[:, :n], X[:, n:], effort, bool(stats.get("success", False)), str(stats.get("return_status", ""))
 
 
-def _optimise(pr: _Problem, Q0: np.ndarray):
+def _optimise(pr: _Problem, Q0: np.ndarray, R0: np.ndarray):
     """Solve, re-choose the separating half-spaces from the solution, repeat until stable."""
-    choice = _choice(pr, Q0)
-    Q, status, ok, effort = Q0, "", False, np.inf
+    choice = _choice(pr, Q0, R0)
+    Q, R, status, ok, effort = Q0, R0, "", False, np.inf
     rounds = 0
     while rounds < _MAX_ROUNDS:
         rounds += 1
-        Q, effort, ok, status = _solve(pr, Q, choice)
+        Q, R, effort, ok, status = _solve(pr, Q, R, choice)
         if not ok:
             break
-        new = _choice(pr, Q)
+        new = _choice(pr, Q, R)
         if _same_choice(new, choice):
             break
         choice = new
-    return Q, effort, ok, status, rounds
+    return Q, R, effort, ok, status, rounds
 
 
 def _snap_constant(Q: np.ndarray) -> np.ndarray:
-    """Dimensions whose control points agree to 1e-12 (e.g. a heading that need not turn) are set
-    exactly equal, so the centre is constant there and its expression a constant, not a chain."""
+    """Columns whose control points agree to 1e-12 (e.g. a heading that need not turn, a width at
+    its bound throughout) are set exactly equal, so they are constants in the expression, not a
+    chain."""
     Q = Q.copy()
     spread = Q.max(axis=0) - Q.min(axis=0)
     scale = np.maximum(1.0, np.abs(Q).max(axis=0))
@@ -690,8 +804,9 @@ def _visibility_route(spec, pr: _Problem, balls: bool = True):
 
 
 def centre_effort_floor(plan: Plan) -> float | None:
-    """ℓ²/t_c, ℓ the shortest centre path (module docstring): no tube of half-width r = w/2 that
-    keeps d_U from the obstacles has ∫₀^{t_c}‖ċ‖² below it (Cauchy–Schwarz, as in
+    """ℓ²/t_c, ℓ the shortest centre path (module docstring): no tube of half-width r(t) ≥ r_min
+    (w/2 for a constant width) that keeps d_U from the obstacles has ∫₀^{t_c}‖ċ‖² below it (its
+    centre keeps r_min + d_U from them and ends within d_T - r_min of η; Cauchy–Schwarz, as in
     :mod:`stt_sym.plan.bounds`). ``None`` when the task has no position plane.
 
     Its ratio to :func:`stt_sym.plan.bounds.effort_lower_bound` is the price of the tube's width alone.
@@ -714,7 +829,7 @@ def _segments(spec, length: float) -> int:
     The per-segment half-spaces are conservative by about the distance travelled in a segment,
     and the expression (certification, C code) grows linearly in K, hence the cap.
     """
-    r_min = float(np.min(0.5 * spec.width))
+    r_min = float(np.min(half_width_bounds(spec)[0]))
     return int(np.clip(np.ceil(2.0 * length / r_min), 16, 64))
 
 
@@ -742,7 +857,10 @@ def shortest_route(plan: Plan, *, balls: bool = True) -> tuple[np.ndarray | None
     spec = plan.spec
     route = _visibility_route(spec, _problem(plan, 16), balls)
     if route is None and _plane(spec) is not None:
-        return None, "no path for the tube's centre: the obstacles inflated by r + d_U close every way to T̂"
+        return None, (
+            "no path for the tube's centre: the obstacles inflated by the least half-width + d_U close every "
+            "way to T̂"
+        )
     return route, None
 
 
@@ -752,9 +870,17 @@ def required_speed(plan: Plan) -> float:
     return float(np.max(np.maximum(pr.end_lo - pr.x0, pr.x0 - pr.end_hi).clip(0.0))) / plan.spec.t_c
 
 
-def fit_centre(plan: Plan, K: int, Q0: np.ndarray, label: str) -> tuple[CentreSpline | None, str]:
-    """Solve the program (module docstring) from the guess Q0: (centre, status); None if it failed."""
-    Q, effort, ok, status, rounds = _optimise(_problem(plan, K), np.asarray(Q0, dtype=float))
+def fit_centre(
+    plan: Plan, K: int, Q0: np.ndarray, label: str, R0: np.ndarray | None = None
+) -> tuple[CentreSpline | None, str]:
+    """Solve the program (module docstring) from the guess (Q0, R0): (tube, status); None if it
+    failed. Without R0 the guess is the narrowest tube, r = r_min (the routes are made for it)."""
+    pr = _problem(plan, K)
+    Q0 = np.asarray(Q0, dtype=float)
+    R0 = np.tile(pr.r_min, (Q0.shape[0], 1)) if R0 is None else np.asarray(R0, dtype=float)
+    Q, R, effort, ok, status, rounds = _optimise(pr, Q0, R0)
     if not ok:
         return None, status
-    return CentreSpline(_snap_constant(Q), plan.spec.t_c, effort, label, rounds, status), status
+    P = _snap_constant(np.hstack([Q, R]))
+    n = plan.spec.n
+    return CentreSpline(P[:, :n], P[:, n:], plan.spec.t_c, effort, label, rounds, status), status
