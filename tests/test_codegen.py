@@ -223,17 +223,20 @@ def test_pieces_are_what_the_export_uses(case):
         assert pieces.count == pieces.breaks.size + 1 and np.all(np.diff(pieces.breaks) > 0)
 
 
-def test_optimal_first_segment_with_a_zero_cubic_coefficient_keeps_minus_infinity(safe_plan, paper_spec):
+def test_optimal_first_segment_with_a_zero_cubic_coefficient_matches_down_to_minus_infinity(
+    safe_plan, paper_spec
+):
     # A first segment whose cubic coefficient is exactly 0 (set here; a solved centre rarely has
-    # one): the tube's expression folds u * 0 away, where the export's table form would compute
-    # -inf * 0 = NaN at t = -inf; the first segment then has a form of its own.
+    # one): the tube's expression folds u * 0 away, where the export's table form computes it. The
+    # tube is held at Γ(0) for t < 0 (one piece of zero slopes at τ = 0), so no form ever sees
+    # u = -inf (-inf * 0 = NaN), and the one table form serves every piece.
     syn = synthesize(paper_spec, kind="optimal", plan=safe_plan, check=False)
     tube = OptimalTube(safe_plan, syn.tube.centre)
     coef = tube._local_coefficients.copy()
     coef[0, 3] = 0.0
     tube.__dict__["_local_coefficients"] = coef  # before any expression is built
     pieces = tube.pieces()
-    assert len(pieces.forms) == 2 and pieces.form_of[0] == 1 and np.all(pieces.form_of[1:] == 0)
+    assert len(pieces.forms) == 1 and pieces.breaks[0] == 0.0 and pieces.hold[0] == 0.0
     syn = dataclasses.replace(syn, tube=tube, controller=STTController(tube, kappa=1.0))
     ex, ref = codegen.export_functions(syn), codegen.reference_functions(syn)
     for t in (-np.inf, -1e300, -1.0, 0.0, 1.0, 1.25, paper_spec.t_c, np.inf, np.nan):

@@ -15,7 +15,7 @@ from stt_sym.export import codegen
 from stt_sym.export.derivatives import check_derivatives
 from stt_sym.plan.bounds import effort_lower_bound, shortest_path_to_box
 from stt_sym.plan.detours import Plan
-from stt_sym.synthesis.routes import build_tube, optimal_tube
+from stt_sym.synthesis.routes import build_tube, optimal_tube, plan_for_kind
 from stt_sym.task.spec import (
     Box,
     Spec,
@@ -74,16 +74,17 @@ def test_case_study_effort_is_within_the_stated_ratio_of_the_lower_bound(case_tu
     bound = effort_lower_bound(paper_spec)
     centre = case_tube.centre.effort
     floor = _centre_path_effort(paper_spec)
-    # Lower bounds first: no tube of this width can beat ℓ²/t_c, no run at all L*²/t_c.
+    # Lower bounds first: no tube of half-width ≥ r_min can beat ℓ²/t_c, no run at all L*²/t_c.
     assert bound.effort <= floor <= centre
-    # The stated goal: nominal effort ≤ 1.3 L*²/t_c on the case study.
-    assert centre / bound.effort <= 1.3
+    # The stated goal: nominal effort ≤ 1.2 L*²/t_c on the case study (1.10 measured; 1.16 with
+    # the constant width).
+    assert centre / bound.effort <= 1.2
     res = case_run
     assert res.satisfied
-    # The closed loop tracks the centre with gain 4κ/r² (≈ 79 s⁻¹ here): its effort is the
+    # The closed loop tracks the centre with gain 4κ/r² (≥ 79 s⁻¹ here): its effort is the
     # centre's up to the lag transients, well within 1 %.
     assert res.metrics.effort_l2 == pytest.approx(centre, rel=1e-2)
-    assert res.metrics.effort_l2 / bound.effort <= 1.3
+    assert res.metrics.effort_l2 / bound.effort <= 1.2
 
 
 def test_lower_bound_is_below_every_method_nominal_effort(paper_spec, safe_plan, case_tube, case_run):
@@ -286,6 +287,163 @@ def test_random_tasks_certified_and_between_the_bounds():
         # The point of the tube: far cheaper than the closed-form tube's centre, ∫‖γ̇‖² of the same width.
         cf = build_tube(plan_for(spec), "closed-form").sample(np.linspace(0, spec.t_c, 20001))
         assert tube.centre.effort < np.trapezoid(np.sum(cf.dlower**2, axis=1), cf.t), spec.name
+        # The stated goal, ≤ 1.2 L*²/t_c (1.08-1.09 measured; 1.14-1.56 with the constant width).
+        assert tube.centre.effort / bound <= 1.2, spec.name
+
+
+def test_figure1_nominal_effort_within_1_2_of_the_bound_where_the_constant_width_needs_1_33():
+    spec = load_spec(builtin_spec_path("figure1"))
+    bound = effort_lower_bound(spec).effort
+    variable = optimal_tube(plan_for(spec))
+    constant = optimal_tube(plan_for(spec.with_options(width="constant")))
+    assert variable.certificate.certified and constant.certificate.certified
+    ratio_c = constant.centre.effort / bound
+    assert 1.3 <= ratio_c <= 1.35  # the price of keeping w/2 + d_U from the corner throughout
+    res = simulate(spec, STTController(variable, kappa=spec.controller.kappa))
+    assert res.satisfied
+    assert res.metrics.effort_l2 / bound <= 1.2 and variable.centre.effort / bound <= 1.2
+    # The reward's price is bounded by α L*²/t_c over the least effort of a tube with r ≥ r_min.
+    assert variable.centre.effort <= centre_effort_floor(variable.plan) * 1.05 + 0.05 * bound
+
+
+def _dense(tube, points=200_001):
+    """Bounds on a dense grid of [0, t_c] plus both sides of every knot, and the hold after t_c."""
+    spec = tube.plan.spec
+    knots = tube.feature_times()
+    ts = np.concatenate(
+        [np.linspace(0.0, spec.t_c, points), *(k + np.array([-1e-9, 0.0, 1e-9]) for k in knots)]
+    )
+    ts = np.unique(np.clip(ts, 0.0, spec.t_c))
+    lo, up = (np.asarray(a.full()).T for a in tube.bounds.map(ts.size)(ts[None, :], np.zeros((0, ts.size))))
+    return ts, lo, up
+
+
+@pytest.mark.parametrize("name", builtin_specs())
+def test_dense_sampling_the_variable_width_tube_keeps_d_u_fits_s_and_holds_in_t(name):
+    spec = load_spec(builtin_spec_path(name))
+    tube = build_tube(plan_for_kind(spec, "optimal"), "optimal")
+    assert spec.tube.width == "variable"
+    ts, lo, up = _dense(tube)
+    r = 0.5 * (up - lo)
+    r_min, r_max = spec.half_width_range
+    # Half-widths within [r_min, r_max] (r_min may be the guarded w/2), never below r_min.
+    assert np.all(r >= r_min * (1 - 1e-8)) and np.all(r <= np.maximum(r_max, r_min) * (1 + 1e-9))
+    assert np.any(r.max(axis=0) > r.min(axis=0) + 1e-3)  # the width does vary
+    # Every obstacle at least d_U away at every sampled time (the program's margin), and after t_c
+    # over the whole run (the tube is at rest there).
+    for u in spec.unsafe:
+        assert float(u.separation(lo, up, ts, ts).min()) >= spec.tube.d_u * (1 - 1e-6), (name, u.name)
+        stay = np.linspace(spec.t_c, spec.t_end, 2001)
+        k = stay.size
+        sep = u.separation(np.tile(lo[-1], (k, 1)), np.tile(up[-1], (k, 1)), stay, stay)
+        assert float(sep.min()) >= spec.tube.d_u * (1 - 1e-6), (name, u.name)
+    # Γ(0) ⊂ Ŝ ⊂ S with x0 its centre; Γ(t) = Γ(t_c) ⊂ T̂ ⊂ T for t ≥ t_c.
+    assert np.all(lo[0] >= spec.s_hat_lo) and np.all(up[0] <= spec.x0_array + spec.d_s)
+    assert np.allclose(0.5 * (lo[0] + up[0]), spec.x0_array, rtol=0, atol=1e-12)
+    after = np.array([spec.t_c, 1.5 * spec.t_c, spec.t_end, 1e6 * spec.t_c])
+    a_lo, a_up = (
+        np.asarray(v.full()).T for v in tube.bounds.map(after.size)(after[None, :], np.zeros((0, 4)))
+    )
+    assert np.all(a_lo == a_lo[0]) and np.all(a_up == a_up[0])
+    assert np.all(a_lo[0] >= spec.t_hat_lo) and np.all(a_up[0] <= spec.eta + spec.d_t)
+    # The NumPy spline is the expression: the same tube.
+    c = tube.centre.evaluate(ts)
+    assert np.allclose(0.5 * (lo + up), c, rtol=0, atol=1e-12)
+    assert np.allclose(r, tube.centre.evaluate(ts, which="half-width"), rtol=0, atol=1e-12)
+
+
+def test_case_study_half_width_narrows_at_the_corners_and_widens_in_the_open(case_tube, paper_spec):
+    # w/2 = (0.225, 0.225, 0.45); r_min = w/4, r_max = w. In the plane the tube passes the corners of
+    # U1-U3 at r_min and is up to the cap wide between them.
+    ts = np.linspace(0, paper_spec.t_c, 8001)
+    r = case_tube.centre.evaluate(ts, which="half-width")
+    half = 0.5 * paper_spec.width
+    assert np.allclose(r.min(axis=0)[:2], 0.5 * half[:2], rtol=1e-6)
+    assert np.all(r.max(axis=0) > 1.5 * half)
+    assert "half-width r(t) from" in case_tube.describe()
+
+
+def test_constant_width_is_the_tube_of_half_width_w_over_2(safe_plan, paper_spec):
+    spec = paper_spec.with_options(width="constant")
+    tube = optimal_tube(plan_for(spec))
+    assert tube.certificate.certified
+    lo, hi = tube.centre.half_width_range
+    assert np.array_equal(lo, hi) and np.allclose(lo, 0.5 * spec.width, rtol=1e-8)
+    assert tube.centre.effort / effort_lower_bound(spec).effort == pytest.approx(1.16, abs=0.01)
+    assert len(tube._moving) == 2  # x1, x2 of the centre: r and the heading are constants
+
+
+def test_max_width_rate_is_kept(paper_spec):
+    spec = paper_spec.with_options(max_width_rate=0.01)
+    tube = optimal_tube(plan_for(spec))
+    assert tube.certificate.certified
+    ts = np.linspace(0, spec.t_c, 16001)
+    rdot = tube.centre.evaluate(ts, 1, which="half-width")
+    assert np.abs(rdot).max() <= 0.01 * (1 + 1e-9)
+    free = optimal_tube(plan_for(paper_spec)).centre.evaluate(ts, 1, which="half-width")
+    assert np.abs(free).max() > 0.02  # the bound acts
+
+
+def test_min_half_width_is_a_synthesis_parameter_and_part_of_the_cache_key(safe_plan, case_tube):
+    from stt_sym.synthesis import routes
+
+    wide = optimal_tube(safe_plan, min_half_width=0.2)
+    assert wide.plan.spec.tube.min_half_width == 0.2
+    least = wide.centre.half_width_range[0]
+    assert np.allclose(least[:2], 0.2, rtol=1e-9) and least[2] >= 0.2  # the heading meets no corner
+    assert wide.centre is not case_tube.centre
+    assert optimal_tube(safe_plan, min_half_width=0.2).centre is wide.centre  # a hit
+    assert optimal_tube(safe_plan).centre is case_tube.centre
+    # The same through the spec; the plan (detours) does not depend on it: for the same system
+    # it is the memoised one, stated for this spec.
+    spec = safe_plan.spec.with_options(min_half_width=0.2)
+    plan = plan_for(spec, system=safe_plan.system)
+    assert plan.spec == spec and plan.detours == safe_plan.detours
+    assert routes._planning_view(spec) == routes._planning_view(safe_plan.spec)
+    assert optimal_tube(plan).centre is wide.centre
+    # A narrower tube costs less effort at the corners: the larger r_min, the larger the effort.
+    assert case_tube.centre.effort < wide.centre.effort
+    with pytest.raises(SpecError, match=r"tube\.min_half_width=0\.3 in x1: expected at most w/2 = 0\.225"):
+        optimal_tube(safe_plan, min_half_width=0.3)
+
+
+@pytest.mark.parametrize(
+    "options, match",
+    [
+        ({"width": "wide"}, r"tube\.width='wide': expected one of 'variable', 'constant'"),
+        ({"min_half_width": 0}, r"tube\.min_half_width=0: expected a finite number > 0"),
+        ({"min_half_width": float("nan")}, r"tube\.min_half_width=nan"),
+        ({"min_half_width": "thin"}, r"tube\.min_half_width: expected a number"),
+        ({"min_half_width": []}, r"tube\.min_half_width=\[\]"),
+        ({"min_half_width": [0.1, -1]}, r"tube\.min_half_width\[1\]=-1"),
+        ({"max_half_width": True}, r"tube\.max_half_width: expected a number"),
+        ({"max_width_rate": 0}, r"tube\.max_width_rate=0: expected a number > 0"),
+        ({"width_reward": 0}, r"tube\.width_reward=0: expected a finite number > 0"),
+        ({"width_reward": 2}, r"tube\.width_reward=2: expected a fraction in \(0, 1\]"),
+    ],
+)
+def test_width_options_validation(options, match):
+    with pytest.raises(SpecError, match=match):
+        TubeSettings(**options)
+
+
+def test_width_options_checked_against_the_task_and_read_from_toml(tmp_path, paper_spec):
+    with pytest.raises(SpecError, match=r"tube\.min_half_width: has 2 entries, expected one number or 3"):
+        paper_spec.with_options(min_half_width=(0.1, 0.1))
+    with pytest.raises(SpecError, match=r"tube\.min_half_width=0\.5 in x3: expected at most w/2 = 0\.45"):
+        paper_spec.with_options(min_half_width=(0.1, 0.1, 0.5))
+    with pytest.raises(SpecError, match=r"tube\.max_half_width=0\.1 in x1: expected at least .* 0\.1125"):
+        paper_spec.with_options(max_half_width=0.1)
+    text = builtin_spec_path("figure1").read_text()
+    extra = '[tube]\nwidth = "variable"\nmin_half_width = [0.3, 0.2]\nmax_half_width = 1.0\n'
+    extra += "max_width_rate = 0.5\n"
+    (tmp_path / "t.toml").write_text(text.replace("[tube]\n", extra))
+    spec = load_spec(tmp_path / "t.toml")
+    assert spec.tube.min_half_width == (0.3, 0.2) and spec.tube.max_half_width == 1.0
+    assert np.array_equal(spec.half_width_range[0], [0.3, 0.2]) and spec.tube.max_width_rate == 0.5
+    (tmp_path / "b.toml").write_text(text.replace("[tube]\n", "[tube]\nmin_half_width = [0.3, 0.2, 0.1]\n"))
+    with pytest.raises(SpecError, match=r"tube\.min_half_width: has 3 entries"):
+        load_spec(tmp_path / "b.toml")
 
 
 def test_effort_converges_to_the_width_floor_as_the_knots_refine(safe_plan, paper_spec):

@@ -5,12 +5,14 @@
 * the synthesis time of ``kind="optimal"`` on the case study (route search + QP + certification),
   the median of several uncached runs, cold (first, including the QP's construction) and warm;
 * one table over every built-in task and a few random 2-D integrator tasks: L*²/t_c
-  (:func:`stt_sym.plan.bounds.effort_lower_bound`), ℓ²/t_c (the least effort of any tube of the task's
-  width, :func:`stt_sym.tubes.optimal.centre_effort_floor`, and its ratio to L*²/t_c: the price of
-  the width), the nominal closed-loop effort ∫‖u‖² of the
-  closed-form and the optimal tube and its ratio to the bound, and the peak tube speed max_t ‖γ̇‖;
-* on the case study with ‖w‖∞ ≤ 1 (seeded random disturbances): success and effort of both tubes;
-* on the case study with a 10 Hz zero-order-hold loop (κ = 0.1): whether each tube can be tracked.
+  (:func:`stt_sym.plan.bounds.effort_lower_bound`), ℓ²/t_c (the least effort of any tube of
+  half-width ≥ r_min, :func:`stt_sym.tubes.optimal.centre_effort_floor`, and its ratio to L*²/t_c:
+  the price of the least width), the nominal closed-loop effort ∫‖u‖² of the closed-form tube and
+  of the optimal tube with a constant and with a variable width and its ratio to the bound, the
+  peak centre speed max_t ‖ċ‖ and the variable tube's range of half-widths;
+* on the case study with ‖w‖∞ ≤ 1 (seeded random disturbances): success and effort of the tubes;
+* on the case study with a 10 Hz zero-order-hold loop (κ = 0.1): whether each tube can be tracked
+  (the variable width also with the least half-width that rate needs, r_min = 0.2 m).
 
 Timings depend on the machine's load; ratios and efforts do not.
 """
@@ -28,7 +30,7 @@ from stt_sym.control.law import STTController
 from stt_sym.errors import PlanError
 from stt_sym.plan.bounds import effort_lower_bound
 from stt_sym.sim.simulate import simulate
-from stt_sym.synthesis.routes import build_tube, optimal_tube, plan_for
+from stt_sym.synthesis.routes import build_tube, optimal_tube, plan_for, plan_for_kind
 from stt_sym.task.spec import (
     Box,
     DisturbanceSettings,
@@ -39,10 +41,17 @@ from stt_sym.task.spec import (
     builtin_specs,
     load_spec,
 )
-from stt_sym.tubes.optimal import centre_effort_floor
+from stt_sym.tubes.optimal import OptimalTube, centre_effort_floor
 from stt_sym.verify.certify import certify
 
 __all__ = ["peak_speed", "random_tasks", "run_table", "synthesis_times"]
+
+#: The tubes compared: (label, tube kind, tube options).
+_TUBES = (
+    ("closed-form", "closed-form", {}),
+    ("optimal, constant width", "optimal", {"width": "constant"}),
+    ("optimal", "optimal", {"width": "variable"}),
+)
 
 
 def random_tasks(count: int = 3, seed: int = 2024) -> list[Spec]:
@@ -80,9 +89,12 @@ def random_tasks(count: int = 3, seed: int = 2024) -> list[Spec]:
 
 
 def peak_speed(tube, samples: int = 8001) -> float:
-    """max over [0, t_c] of ‖γ̇(t)‖₂ (γ̇_L = γ̇_U for constant-width tubes), on a dense grid."""
-    s = tube.sample(np.linspace(0.0, tube.t_c, samples))
-    return float(np.linalg.norm(s.dlower, axis=1).max())
+    """max over [0, t_c] of the centre's speed ‖ċ(t)‖₂ on a dense grid (γ̇_L = ċ for the
+    constant-width tubes; the spline's own derivative for the optimal tube)."""
+    ts = np.linspace(0.0, tube.t_c, samples)
+    if isinstance(tube, OptimalTube):
+        return float(np.linalg.norm(tube.centre.evaluate(ts, 1), axis=1).max())
+    return float(np.linalg.norm(tube.sample(ts).dlower, axis=1).max())
 
 
 def synthesis_times(spec: Spec, repeats: int = 5) -> dict:
@@ -102,61 +114,78 @@ def synthesis_times(spec: Spec, repeats: int = 5) -> dict:
     return {"first": times[0], "median": med(times[1:]), "with_plan": med(with_plan)}
 
 
-def _run(spec: Spec, kind: str):
-    plan = plan_for(spec)
-    tube = build_tube(plan, kind)
+def _tube(spec: Spec, kind: str, options: dict):
+    spec = spec.with_options(**options)
+    return spec, build_tube(plan_for_kind(spec, kind), kind)
+
+
+def _run(spec: Spec, kind: str, options: dict):
+    spec, tube = _tube(spec, kind, options)
     ctrl = STTController(tube, kappa=spec.controller.kappa, e_max=spec.controller.e_max)
     return tube, simulate(spec, ctrl)
 
 
 def run_table(specs: list[Spec]) -> list[dict]:
-    """One row per task: bound, nominal efforts and ratios, peak tube speeds."""
+    """One row per task: bound, nominal efforts and ratios, peak centre speeds, half-widths."""
     rows = []
     for spec in specs:
         bound = effort_lower_bound(spec)
-        floor = centre_effort_floor(plan_for(spec))
+        floor = centre_effort_floor(plan_for_kind(spec, "optimal"))
         row = {"task": spec.name, "bound": bound.effort, "valid": bound.valid, "floor": floor}
-        for kind in ("closed-form", "optimal"):
-            tube, res = _run(spec, kind)
-            row[kind] = {
+        for label, kind, options in _TUBES:
+            try:
+                tube, res = _run(spec, kind, options)
+            except PlanError:  # the detour tubes have no plan for some tasks (moving obstacles)
+                row[label] = None
+                continue
+            row[label] = {
                 "effort": res.metrics.effort_l2,
                 "ratio": res.metrics.effort_l2 / bound.effort,
                 "speed": peak_speed(tube),
                 "satisfied": res.satisfied,
             }
+            if isinstance(tube, OptimalTube):
+                r = tube.centre.evaluate(np.linspace(0.0, spec.t_c, 8001), which="half-width")
+                row[label]["half_width"] = (r.min(axis=0), r.max(axis=0))
         rows.append(row)
     return rows
 
 
 def _print_table(rows: list[dict]) -> None:
     print(
-        "| task | L*²/t_c | ℓ²/t_c (width) | closed-form effort | ratio | optimal effort | ratio | "
-        "peak tube speed closed-form | optimal |"
+        "| task | L*²/t_c | ℓ²/t_c (r ≥ r_min) | closed-form effort (÷) | optimal, constant width (÷) | "
+        "optimal (÷) | peak centre speed closed-form / constant / optimal | optimal half-widths |"
     )
-    print("|---|---|---|---|---|---|---|---|---|")
+    print("|---|---|---|---|---|---|---|---|")
     for r in rows:
         mark = "" if r["valid"] else " (not a bound: model)"
-        cf, op = r["closed-form"], r["optimal"]
         floor = "-" if r["floor"] is None else f"{r['floor']:.4g} ({r['floor'] / r['bound']:.3g})"
+        cells, speeds = [], []
+        for label, _, _ in _TUBES:
+            m = r[label]
+            cells.append("-" if m is None else f"{m['effort']:.4g} ({m['ratio']:.3g})")
+            speeds.append("-" if m is None else f"{m['speed']:.3g}")
+        op = r["optimal"]
+        widths = "-" if op is None else f"{op['half_width'][0].min():.3g} – {op['half_width'][1].max():.3g}"
         print(
-            f"| {r['task']} | {r['bound']:.4g}{mark} | {floor} | {cf['effort']:.4g} | {cf['ratio']:.3g} | "
-            f"{op['effort']:.4g} | {op['ratio']:.3g} | {cf['speed']:.3g} | {op['speed']:.3g} |"
+            f"| {r['task']} | {r['bound']:.4g}{mark} | {floor} | {' | '.join(cells)} | "
+            f"{' / '.join(speeds)} | {widths} |"
         )
 
 
 def disturbed(spec: Spec, seeds: int = 20) -> dict:
-    """Success count and efforts of both tubes under ‖w‖∞ ≤ 1, seeds 0..seeds-1."""
+    """Success count and efforts of the tubes under ‖w‖∞ ≤ 1, seeds 0..seeds-1."""
     out = {}
-    for kind in ("closed-form", "optimal"):
-        tube = build_tube(plan_for(spec), kind)
+    for label, kind, options in _TUBES:
+        spec_k, tube = _tube(spec, kind, options)
         ctrl = STTController(tube, kappa=spec.controller.kappa, e_max=spec.controller.e_max)
         ok, efforts = 0, []
         for seed in range(seeds):
-            s = dataclasses.replace(spec, disturbance=DisturbanceSettings("random", 1.0, seed=seed))
+            s = dataclasses.replace(spec_k, disturbance=DisturbanceSettings("random", 1.0, seed=seed))
             res = simulate(s, ctrl)
             ok += res.satisfied
             efforts.append(res.metrics.effort_l2)
-        out[kind] = {
+        out[label] = {
             "satisfied": ok,
             "runs": seeds,
             "effort_median": float(np.median(efforts)),
@@ -167,16 +196,23 @@ def disturbed(spec: Spec, seeds: int = 20) -> dict:
 
 
 def sampled(spec: Spec, period: float = 0.1, kappa: float = 0.1) -> dict:
-    """Both tubes under a zero-order-hold loop of ``period`` with gain κ (no disturbance).
+    """The tubes under a zero-order-hold loop of ``period`` with gain κ (no disturbance).
 
     The law's gain near e = 0 is 4κ/r²; κ must make the held-input loop stable at the period
     (4κ h / r² < 2), and the tube must then be slow enough for the lag |ċ| r²/(4κ) to stay inside.
+    The variable width is also run with r_min = 0.2 m in the plane (4κh/r² = 1), as a rate-aware
+    design sets it.
     """
     out = {}
-    for kind in ("closed-form", "optimal"):
-        tube = build_tube(plan_for(spec), kind)
-        res = simulate(spec, STTController(tube, kappa=kappa), sampled=True, dt=period)
-        out[kind] = {
+    rate_aware = (
+        "optimal, r_min = 0.2 m",
+        "optimal",
+        {"width": "variable", "min_half_width": (0.2, 0.2, 0.45)},
+    )
+    for label, kind, options in (*_TUBES, rate_aware):
+        spec_k, tube = _tube(spec, kind, options)
+        res = simulate(spec_k, STTController(tube, kappa=kappa), sampled=True, dt=period)
+        out[label] = {
             "satisfied": res.satisfied,
             "max_abs_e": res.metrics.max_abs_e,
             "effort": res.metrics.effort_l2,
@@ -204,18 +240,18 @@ def main(argv=None) -> int:
         print(f"\npaper_case, ‖w‖∞ ≤ 1 (random, seeds 0..{args.disturbed - 1}):")
         print("| tube | satisfied | effort median | min | max |")
         print("|---|---|---|---|---|")
-        for kind, r in d.items():
+        for label, r in d.items():
             print(
-                f"| {kind} | {r['satisfied']}/{r['runs']} | {r['effort_median']:.4g} | "
+                f"| {label} | {r['satisfied']}/{r['runs']} | {r['effort_median']:.4g} | "
                 f"{r['effort_min']:.4g} | {r['effort_max']:.4g} |"
             )
     period, kappa = 0.1, 0.1
     print(f"\npaper_case, sampled-data loop at {1 / period:g} Hz, κ = {kappa:g}, no disturbance:")
     print("| tube | satisfied | max abs e | effort |")
     print("|---|---|---|---|")
-    for kind, r in sampled(case, period, kappa).items():
+    for label, r in sampled(case, period, kappa).items():
         e = r["max_abs_e"]
-        print(f"| {kind} | {r['satisfied']} | {e:.3g} | {r['effort']:.4g} |")
+        print(f"| {label} | {r['satisfied']} | {e:.3g} | {r['effort']:.4g} |")
     return 0
 
 

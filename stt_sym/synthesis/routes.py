@@ -31,7 +31,7 @@ import numpy as np
 
 from stt_sym.errors import PlanError, SpecError
 from stt_sym.plan.detours import Plan, bare_plan, detour_candidates, grid_proves_clearance, reindexed
-from stt_sym.task.spec import TUBE_KINDS, ControllerSettings, DisturbanceSettings, Spec
+from stt_sym.task.spec import TUBE_KINDS, ControllerSettings, DisturbanceSettings, Spec, TubeSettings
 from stt_sym.task.systems import ControlAffineSystem, system_for
 from stt_sym.tubes import ClosedFormTube, Tube, detour_tube
 from stt_sym.tubes.optimal import (
@@ -122,15 +122,21 @@ def plan_for(
     return plan if plan.spec == spec else dataclasses.replace(plan, spec=spec)
 
 
+#: Tube settings only the minimum-effort program reads (its speed and width options): a plan
+#: does not depend on them.
+_PROGRAM_ONLY = ("max_speed", "width", "min_half_width", "max_half_width", "max_width_rate", "width_reward")
+
+
 def _planning_view(spec: Spec) -> Spec:
-    """The spec with what planning, tubes and certificates never read (the disturbance, the
-    controller settings, the name) set to defaults: the memo key of a plan."""
-    return _VIEWS.get(spec) or _VIEWS.put(
-        spec,
-        dataclasses.replace(
-            spec, disturbance=DisturbanceSettings(), controller=ControllerSettings(), name="task"
-        ),
-    )
+    """The spec with what planning never reads (the disturbance, the controller settings, the
+    name, the minimum-effort program's options) set to defaults: the memo key of a plan."""
+    view = _VIEWS.get(spec)
+    if view is None:
+        plain = TubeSettings()
+        tube = dataclasses.replace(spec.tube, **{k: getattr(plain, k) for k in _PROGRAM_ONLY})
+        defaults = {"disturbance": DisturbanceSettings(), "controller": ControllerSettings(), "name": "task"}
+        view = _VIEWS.put(spec, dataclasses.replace(spec, tube=tube, **defaults))
+    return view
 
 
 def plan_for_kind(
@@ -252,6 +258,7 @@ def optimal_tube(
     warm_start: OptimalTube | CentreSpline | None = None,
     progress: Callable[[str], None] | None = None,
     use_cache: bool = True,
+    min_half_width: float | tuple[float, ...] | None = None,
 ) -> OptimalTube:
     """Synthesise and certify the minimum-effort tube of a plan's task (:mod:`stt_sym.tubes.optimal`).
 
@@ -269,14 +276,22 @@ def optimal_tube(
     use_cache : bool
         Reuse the result of an identical earlier call (same spec, rule, system and segments); the
         synthesis is deterministic, so the cached tube is the one a fresh call would build.
+    min_half_width : float or tuple of float, optional
+        The least half-width r_min (one number or one per dimension), e.g. from a sampled-data
+        certificate: replaces ``tube.min_half_width`` of the plan's spec (so it is part of the
+        cache key, and the tube's plan states it). Only for ``tube.width = "variable"``.
 
     Raises
     ------
+    SpecError
+        When ``min_half_width`` is not a valid least half-width for the task (at most w/2).
     PlanError
         When no candidate is certified: one line with why each route failed (the QP's status,
         or the certificate's failed conditions and the obstacles they name), or when
         ``tube.max_speed`` is too low to reach T̂ by t_c at all.
     """
+    if min_half_width is not None:
+        plan = dataclasses.replace(plan, spec=plan.spec.with_options(min_half_width=min_half_width))
     spec = plan.spec
     key = (spec, plan.rule, plan.system, segments)
     if use_cache and warm_start is None:

@@ -248,7 +248,7 @@ class TubeSettings:
         ``width="variable"``: bound on every |ṙ_i| [state units/s] (inf: none).
     width_reward : float
         ``width="variable"``: the width's reward, as the fraction of the straight-line effort
-        ‖η - x0‖²/t_c by which it may raise the centre's effort at most (docs/design.md §8).
+        dist(x0, T)²/t_c by which it may raise the centre's effort at most (docs/design.md §8).
     """
 
     kind: str = "smooth"

@@ -1,41 +1,57 @@
-"""Minimum-effort tube: the centre is an optimised C² cubic spline, the width is constant.
+"""Minimum-effort tube: an optimised C² cubic spline centre with a spline half-width of its own.
 
-    Γ(t) = Π_i [c_i(t) - r_i, c_i(t) + r_i],   r ≈ w / 2,  w = 2 min(d_S, d_T) (paper eq. (gamma_add))
+    Γ(t) = Π_i [c_i(t) - r_i(t), c_i(t) + r_i(t)],   r_min ≤ r_i(t) ≤ r_max
 
-c is a uniform cubic B-spline with K segments on [0, t_c] (knots τ_i = i t_c / K), held at its last
-value after t_c. As an expression, every knot interval's cubic is evaluated by Horner's rule in its
-own local time and a chain of ``if_else`` on t selects the value of the interval t lies in. The last
-three control points are equal, so ċ = c̈ = 0 at t_c and c is C² on the whole real line. The
-expression is elementary (+, *, comparisons, if_else), so the control law, the certifier and the
-derivatives use it as they use every other tube. The exported controller evaluates the same
-numbers segment by segment (:meth:`OptimalTube.pieces`): the segment of t is looked up and only its
-cubic is evaluated, with the coefficients read from a table.
+c and r are uniform cubic B-splines on the same K segments of [0, t_c] (knots τ_i = i t_c / K),
+with control points Q and R, held at their last values after t_c. ``tube.width = "constant"``
+fixes R = w/2 (w = 2 min(d_S, d_T), paper eq. (gamma_add)); ``"variable"`` (the default) lets r
+be wide where the space allows and narrow at the obstacles' corners, down to
+``tube.min_half_width``. As an expression, every knot interval's cubics are evaluated by Horner's
+rule in their own local time and a chain of ``if_else`` on t selects the value of the interval t
+lies in. The last three control points are equal, so ċ = c̈ = ṙ = r̈ = 0 at t_c and c, r are C² on
+the whole real line. The expression is elementary (+, *, comparisons, if_else), so the control
+law, the certifier and the derivatives use it as they use every other tube. The exported
+controller evaluates the same numbers segment by segment (:meth:`OptimalTube.pieces`): the
+segment of t is looked up and only its cubics are evaluated, with the coefficients read from a
+table.
 
 Synthesis (see docs/design.md, "minimum-effort tube"):
 
 * **Route.** For a fixed arrival time, ∫₀^{t_c}‖ċ‖² ≥ ℓ²/t_c for a centre path of length ℓ, with
-  equality at constant speed, so the cheapest route is the shortest path of the *centre* from x0
-  to the box of admissible final centres [T̂lo + r, T̂hi - r] around the obstacles inflated by
-  r + d_U. In the position plane (omni: x1, x2; any 2-D model; an n-D task whose obstacles are all
-  unbounded outside two dimensions) that path is exact, from the visibility graph of
-  :mod:`stt_sym.plan.bounds`; otherwise, and as a fallback, the routes come from the planner's certified
-  closed-form tubes (one per forced side of every detoured obstacle).
-* **Program.** The route, traversed at constant speed, is the initial guess of a convex QP over the
-  control points Q, solved through CasADi's ``conic`` interface by HiGHS (active set: the linear
-  constraints hold to rounding; the QP is assembled as matrices, so building it costs next to
-  nothing): minimise ∫‖ċ‖² + λ ∫‖c̈‖² (exact quadratic forms of Q, λ = 10⁻² h², h = t_c/K, a
-  smoothness term small against the effort) subject to
-  c(0) = x0 (so x0 is the centre of Γ(0) ⊂ Ŝ ⊂ S), Q_K ∈ [T̂lo + r, T̂hi - r] (so Γ(t) ⊂ T̂ ⊂ T
-  for t ≥ t_c), |Q_{p+1} - Q_p| ≤ v_max h (so |ċ_i| ≤ v_max, ``tube.max_speed``), every control
-  point inside the model's region shrunk by r, and, for every segment i and obstacle j, one
-  *separating* half-space: all four control points Q_i..Q_{i+3} of the segment satisfy
-  Q_k + r_k ≤ Ulo_k - d_U (below U in dimension k) or Q_k - r_k ≥ Uhi_k + d_U (above). By the
-  convex-hull property of B-splines the segment then lies in that half-space for every t in the
-  segment, not only at sample times, so the tube keeps d_U from every obstacle in continuous time.
+  equality at constant speed, so the cheapest route is the shortest path of the *centre* of the
+  narrowest tube from x0 to the box of its admissible final centres [T̂lo + r_min, T̂hi - r_min]
+  around the obstacles inflated by r_min + d_U. In the position plane (omni: x1, x2; any 2-D
+  model; an n-D task whose obstacles are all unbounded outside two dimensions) that path is
+  exact, from the visibility graph of :mod:`stt_sym.plan.bounds`; otherwise, and as a fallback,
+  the routes come from the planner's certified closed-form tubes (one per forced side of every
+  detoured obstacle).
+* **Program.** The route, traversed at constant speed with r = r_min, is the initial guess of a
+  convex QP over (Q, R), solved through CasADi's ``conic`` interface by HiGHS (active set: the
+  linear constraints hold to rounding; the QP is assembled as matrices, so building it costs next
+  to nothing): minimise
+
+      ∫‖ċ‖² + β ∫‖ṙ‖² + λ ∫(‖c̈‖² + ‖r̈‖²) - μ ∫ Σ_i r_i
+
+  (exact quadratic and linear forms of (Q, R); λ = 10⁻² h², h = t_c/K, a smoothness term small
+  against the effort; β = 0.1: a width that changes costs the law, since ṙ enters the
+  certificates' lumped disturbance; μ = α E_ref / (t_c Σ_i (r_max,i - r_min,i)), α =
+  ``tube.width_reward``, E_ref = max(dist(x0, T)², ‖w/2‖²)/t_c) subject to
+  c(0) = x0 and r(0) ≤ d_S (so Γ(0) ⊂ Ŝ ⊂ S), Q_K - R_K ≥ T̂lo and Q_K + R_K ≤ T̂hi (so Γ(t) ⊂ T̂ ⊂ T
+  for t ≥ t_c), r_min ≤ R_p ≤ r_max, |Q_{p+1} - Q_p| ≤ v_max h (so |ċ_i| ≤ v_max,
+  ``tube.max_speed``), |R_{p+1} - R_p| ≤ ρ h (so |ṙ_i| ≤ ρ, ``tube.max_width_rate``), Q_p ± R_p
+  inside the model's region, and, for every segment i and obstacle j, one *separating*
+  half-space on all four points (Q_p, R_p), p = i..i+3, of the segment: Q_k + R_k ≤ Ulo_k - d_U
+  (below U in dimension k), Q_k - R_k ≥ Uhi_k + d_U (above), or for a ball a tangent plane
+  ν·Q - Σ_i |ν_i| R_i ≥ b (the support function of the tube's box). c ± r is the B-spline with
+  control points Q ± R, and ν·c - Σ|ν_i| r_i is one with control points ν·Q_p - Σ|ν_i| R_p,i: by
+  the convex-hull property of B-splines the segment then lies in that half-space for every t in
+  the segment, not only at sample times, so the tube keeps d_U from every obstacle in continuous
+  time. Comparing with the tube r = r_min of the same separating choice, the reward can raise the
+  centre's effort by at most α E_ref over the least effort of a tube of half-width ≥ r_min.
 * **Re-timing.** The separating (dimension, side) of every (segment, obstacle) is the one with the
   largest clearance of the current solution; after each solve it is re-chosen and the QP solved
   again until the choice is stable. The current solution stays feasible for the new choice, so the
-  effort never increases, and the times at which the tube passes each obstacle move freely.
+  objective never increases, and the times at which the tube passes each obstacle move freely.
 * **Certification.** The route search above this layer (:func:`stt_sym.synthesis.routes.optimal_tube`)
   certifies every candidate with :func:`stt_sym.verify.certify.certify`, keeps the cheapest certified
   one, and raises :class:`PlanError`, naming the obstacles, when none is.
@@ -62,6 +78,7 @@ __all__ = [
     "OptimalTube",
     "centre_effort_floor",
     "fit_centre",
+    "half_width_bounds",
     "required_speed",
     "route_guess",
     "shortest_route",
@@ -247,6 +264,9 @@ class OptimalTube(Tube):
         out = ca.DM(c.stacked[-1, self._moving])  # held after t_c (the last piece's value at u = h)
         for i in range(c.segments - 1, -1, -1):
             out = ca.if_else(t < knots[i + 1], self._numeric_segment(t, i), out)
+        # Held before 0 too, at the first cubic's value at u = 0: an extrapolated half-width would
+        # leave [r_min, r_max] (and overflow towards t = -inf, where c - r is inf - inf).
+        out = ca.if_else(t < 0.0, ca.DM(self._local_coefficients[0, 0]), out)
         return self._entries(out)
 
     def _lower(self, t, z):
@@ -258,17 +278,18 @@ class OptimalTube(Tube):
         return c + r
 
     def pieces(self) -> Pieces | None:
-        """One piece per segment and one for the hold after t_c (and for NaN), in one table form.
+        """One piece per segment, one for the hold before 0 and one for the hold after t_c (and
+        for NaN), in one table form.
 
-        The pieces are the intervals the ``if_else`` chain selects (t < τ_1, τ_i ≤ t < τ_{i+1},
+        The pieces are the intervals the ``if_else`` chain selects (t < 0, τ_i ≤ t < τ_{i+1},
         t ≥ t_c or NaN), looked up in O(1) since the knots are equally spaced. Every piece
         evaluates the one form: Horner's rule on (τ_i, b_0..b_3) read from a table, the operations
-        of the chain's own piece, for the centre's and the half-width's moving columns alike. On
-        the hold the row is (t_c, [c(t_c), r(t_c)], 0, 0, 0) at τ = t_c, which is the held value
-        exactly, for a NaN t too. Constant coefficients that are exactly zero are folded away in
-        the chain but not in the table; that changes nothing for a finite local time u, and for
-        u = -inf (t = -inf in the first segment) the chain's own first segment is used as a second
-        form when one of its cubic coefficients is zero.
+        of the chain's own piece, for the centre's and the half-width's moving columns alike. The
+        holds evaluate a row of zero slopes at a fixed τ, so that value and time derivatives are the
+        chain's constants: before 0 the row (0, b_0, 0, 0, 0) of the first segment's value b_0 at
+        τ = 0, after t_c the row (t_c, [c(t_c), r(t_c)], 0, 0, 0) at τ = t_c, for a NaN t too. Constant
+        coefficients that are exactly zero are folded away in the chain but not in the table;
+        that changes nothing, since the local time u of a piece that is not held is finite.
         """
         c = self.centre
         moving = self._moving
@@ -277,13 +298,14 @@ class OptimalTube(Tube):
             return None
         K = c.segments
         coef = self._local_coefficients  # (K, 4, m)
-        rows = np.zeros((K + 1, 1 + 4 * m))
-        rows[:K, 0] = c.knots[:K]
-        rows[:K, 1:] = coef.reshape(K, 4 * m)
-        rows[K, 0] = c.t_c
-        rows[K, 1 : 1 + m] = c.stacked[-1, moving]
-        hold = np.full(K + 1, np.nan)
-        hold[K] = c.t_c
+        rows = np.zeros((K + 2, 1 + 4 * m))
+        rows[1 : K + 1, 0] = c.knots[:K]
+        rows[1 : K + 1, 1:] = coef.reshape(K, 4 * m)
+        rows[0, 1 : 1 + m] = coef[0, 0]  # before 0: (0, b_0, 0, 0, 0), the held value, ∂/∂t = 0
+        rows[K + 1, 0] = c.t_c
+        rows[K + 1, 1 : 1 + m] = c.stacked[-1, moving]
+        hold = np.full(K + 2, np.nan)
+        hold[0], hold[K + 1] = 0.0, c.t_c
 
         def bounds(values):
             centre, r = self._entries(values)
@@ -292,12 +314,7 @@ class OptimalTube(Tube):
         def table(t, p):
             return bounds(self._segment(t, p[0], [p[1 + k * m : 1 + (k + 1) * m] for k in range(4)]))
 
-        forms = [table]
-        form_of = np.zeros(K + 1, dtype=int)
-        if np.any(coef[0, 3] == 0.0):
-            forms.append(lambda t, _p: bounds(self._numeric_segment(t, 0)))
-            form_of[0] = 1
-        return Pieces(c.knots[1:].copy(), tuple(forms), form_of, rows, hold)
+        return Pieces(c.knots.copy(), (table,), np.zeros(K + 2, dtype=int), rows, hold)
 
 
 # --- synthesis ---------------------------------------------------------------------------------
@@ -539,11 +556,12 @@ def _problem(plan: Plan, K: int) -> _Problem:
         if not u.moving
     )
     # The width's reward μ: with R at its cap everywhere it would be α E_ref, E_ref the effort of
-    # the straight line from x0 to η (at least that of one half-width), so it can buy at most
+    # the straight line from x0 to T (at least that of one half-width), so it can buy at most
     # that much centre effort (module docstring).
     x0 = spec.x0_array
     room = float(np.sum(r_max - r_min))
-    e_ref = max(float(np.sum((spec.eta - x0) ** 2)), float(np.sum((0.5 * spec.width) ** 2))) / spec.t_c
+    to_target = x0 - np.clip(x0, spec.target.lo_array, spec.target.hi_array)
+    e_ref = max(float(np.sum(to_target**2)), float(np.sum((0.5 * spec.width) ** 2))) / spec.t_c
     mu = spec.tube.width_reward * e_ref / (spec.t_c * room) if room > 0 else 0.0
     return _Problem(
         spec.n,
@@ -553,8 +571,8 @@ def _problem(plan: Plan, K: int) -> _Problem:
         r_min,
         r_max,
         np.maximum(spec.d_s * (1.0 - _WIDTH_GUARD), r_min),
-        spec.eta - spec.d_t,
-        spec.eta + spec.d_t,
+        spec.eta - spec.d_t * (1.0 - _WIDTH_GUARD),  # guarded as r(0) ≤ d_S: met to rounding
+        spec.eta + spec.d_t * (1.0 - _WIDTH_GUARD),
         end_lo,
         end_hi,
         lo,
