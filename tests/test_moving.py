@@ -68,9 +68,13 @@ def _gap(boxes: bool):
 def test_disks_leave_a_gap_that_their_bounding_boxes_close():
     balls, boxes = _gap(False), _gap(True)
     assert [u.shape for u in balls.unsafe] == ["disk", "disk", "box", "box"]
-    for kind in ("optimal", "closed-form", "smooth"):
+    # A tube of width w does not pass between the boxes (the optimal one with a constant width); the
+    # optimal tube of variable width narrows to r_min = w/4 there and passes.
+    constant = boxes.with_options(width="constant")
+    for spec, kind in ((constant, "optimal"), (boxes, "closed-form"), (boxes, "smooth")):
         with pytest.raises(PlanError):
-            build_tube(plan_for_kind(boxes, kind), kind)
+            build_tube(plan_for_kind(spec, kind), kind)
+    assert build_tube(plan_for_kind(boxes, "optimal"), "optimal").certificate.certified
     syn = synthesize(balls, kind="optimal")
     assert syn.certificate.certified, syn.certificate.summary()
     res = simulate(balls, syn.controller)
@@ -164,7 +168,9 @@ def test_property_no_certified_tube_meets_a_moving_obstacle():
 @pytest.mark.skipif(shutil.which("cc") is None and shutil.which("gcc") is None, reason="no C compiler")
 def test_the_c_closed_loop_judges_collisions_with_the_moving_disk_where_it_is(tmp_path):
     spec = load_spec(builtin_spec_path("crossing_disk"))
-    syn = synthesize(spec, kind="optimal")
+    # The tick's law designed for its period: the tube narrows to r_min = w/4 at the disk, where the
+    # paper law's gain 4κ/r² at κ = 1 needs a faster tick than 0.02 s.
+    syn = synthesize(spec, kind="optimal", period=0.02)
     code = codegen.compile_code(codegen.generate(syn, tmp_path, step=0.02))
     clearance = codegen.load_library(code.library)["clearance"]
     rng = np.random.default_rng(3)
