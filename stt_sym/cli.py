@@ -2,7 +2,8 @@
 
 Exit codes: 0 success (tube certified and, for ``run``, task satisfied); 1 valid input but no
 certified plan, the tube not certified (or undecided), the integration failed or the task not
-met; 2 invalid input. Every failure is one line on stderr, and nothing is written.
+met, or (``compare``) some runs ended in error; 2 invalid input. Every failure is one line on
+stderr, and nothing is written (``compare`` keeps the journal of the runs that finished).
 A SPEC argument is a TOML file or the name of a built-in task (``stt-sym specs`` lists them).
 """
 
@@ -20,8 +21,9 @@ from pathlib import Path
 
 from stt_sym.errors import PlanError, SpecError
 from stt_sym.study.report import write_json, write_trajectory
-from stt_sym.task.checks import check_bound, check_period
+from stt_sym.task.checks import check_bound, check_period, check_u_max
 from stt_sym.task.spec import (
+    LAWS,
     SMOOTH_MODES,
     TUBE_KINDS,
     DisturbanceSettings,
@@ -166,11 +168,33 @@ def _period_args(args, spec: Spec) -> tuple[float | None, float]:
     return period, (spec.disturbance.bound if w is None else w)
 
 
+def _controller_args(args, spec: Spec) -> Spec:
+    """The spec with --u-max / --law applied to its [controller] section."""
+    changes = {}
+    if getattr(args, "u_max", None) is not None:
+        changes["u_max"] = check_u_max(args.u_max, "--u-max")
+    if getattr(args, "law", None) is not None:
+        changes["law"] = args.law
+    return (
+        dataclasses.replace(spec, controller=dataclasses.replace(spec.controller, **changes))
+        if changes
+        else spec
+    )
+
+
+def _box_needs_period(spec: Spec, period: float | None) -> None:
+    if period is None and math.isfinite(spec.controller.u_max):
+        raise SpecError(
+            f"--u-max={spec.controller.u_max:g}: the input box is designed for the held loop; give --period H"
+        )
+
+
 def cmd_check(args) -> int:
     from stt_sym.synthesis.pipeline import synthesize
 
-    spec = resolve_spec(args.spec)
+    spec = _controller_args(args, resolve_spec(args.spec))
     period, w = _period_args(args, spec)
+    _box_needs_period(spec, period)
     syn = synthesize(spec, kind=args.tube, mode=args.mode, rule=args.rule, period=period, w_max=w)
     print(syn.plan.table())
     cert = syn.certificate
@@ -206,10 +230,11 @@ def cmd_check(args) -> int:
 def cmd_run(args) -> int:
     from stt_sym.sim.simulate import check_sample_count
 
-    spec = resolve_spec(args.spec)
+    spec = _controller_args(args, resolve_spec(args.spec))
     if args.rule:
         spec = spec.with_options(rule=args.rule)
     period, w = _period_args(args, spec)
+    _box_needs_period(spec, period)
     step = period if period is not None and not args.continuous else spec.simulation.dt
     check_sample_count(spec.t_end, step)
     _check_out(Path(args.out))
@@ -412,7 +437,7 @@ def cmd_codegen(args) -> int:
     from stt_sym.export import codegen
     from stt_sym.synthesis.pipeline import synthesize
 
-    spec = resolve_spec(args.spec)
+    spec = _controller_args(args, resolve_spec(args.spec))
     check_period(args.step, "--step")
     _, w = _period_args(args, spec)
     syn = synthesize(spec, kind=args.tube, mode=args.mode, rule=args.rule, period=args.step, w_max=w)
@@ -428,13 +453,15 @@ def cmd_codegen(args) -> int:
             file=sys.stderr,
         )
         return EXIT_FAILED
+    single = args.precision == "single"
     with staged_output(Path(args.out)) as tmp:
-        code = codegen.generate(syn, tmp, step=args.step)
+        code = codegen.generate(syn, tmp, step=args.step, precision=args.precision)
         report = {
             "task": spec.name,
             "tube": syn.label,
             "tube_certified": syn.certificate.certified,
             "step": args.step,
+            "precision": args.precision,
             "law": syn.controller.law,
             "kappa": syn.controller.kappa,
             "sampled_certificate": syn.sampled.to_dict(),
@@ -444,15 +471,55 @@ def cmd_codegen(args) -> int:
         }
         if args.compile:
             codegen.compile_code(code)
-            _rc, outcome = codegen.run_closed_loop(code)
+            if single:
+                study = codegen.single_precision_study(syn, code)
+                outcome = study["closed_loop"]
+                report.update(float_vs_double=study["vs_double"], float_error=study["error"])
+            else:
+                _rc, outcome = codegen.run_closed_loop(code)
             report.update(compiled=[" ".join(c) for c in code.compile_commands], closed_loop=outcome)
         write_json(tmp / "codegen.json", report)
-    print(f"wrote {', '.join(report['files'])} to {args.out}/ ({syn.label}, tick {args.step:g} s)")
+    print(
+        f"wrote {', '.join(report['files'])} to {args.out}/ ({syn.label}, tick {args.step:g} s, "
+        f"{args.precision} precision)"
+    )
     if args.compile:
-        print("built libstt_controller.so and stt_closed_loop with: " + " ".join(codegen.CFLAGS))
+        print("built libstt_controller.so and stt_closed_loop with: " + " ".join(code.cflags))
         print("stt_closed_loop: " + json.dumps(report["closed_loop"]))
+        if single:
+            for line in _float_summary(report["float_vs_double"], report["float_error"]):
+                print(line)
         return EXIT_OK if report["closed_loop"]["satisfied"] else EXIT_FAILED
     return EXIT_OK
+
+
+def _float_summary(vs: dict, err: dict) -> list[str]:
+    """The float-vs-double lines of ``codegen --precision single --compile``."""
+
+    def vec(v):
+        return "[" + ", ".join(f"{a:.2e}" for a in v) + "]"
+
+    lines = [
+        f"float vs double closed loop: max |du| = {vs['max_abs_du']:.3g} (max |u| {vs['max_abs_u']:.3g}), "
+        f"max |de| = {vs['max_abs_de']:.3g}, max |dx| = {vs['max_abs_dx']:.3g}"
+        + (f", max |dz| = {vs['max_abs_dz']:.3g}" if vs["max_abs_dz_per_dim"] else ""),
+        f"float error in u at the same state: bound {vec(err['du_bound'])}, "
+        f"measured {vec(err['du_measured'])}",
+    ]
+    c = err["certificate"]
+    if "covered" not in c:
+        lines.append(f"held-loop certificate: {c['status']}")
+    elif c["covered"]:
+        lines.append(
+            f"held-loop certificate with w = {c['w_max']:g} + {c['w_float']:.3g} (g du): still certified, "
+            f"e_bar {', '.join(f'{v:.3f}' for v in c['e_bar'])}: the margin covers the float error"
+        )
+    else:
+        lines.append(
+            f"held-loop certificate with w = {c['w_max']:g} + {c['w_float']:.3g} (g du): NOT certified; "
+            f"it certifies w up to {c['largest_certified_w']:.3g}, short by {c['shortfall_w']:.3g}"
+        )
+    return lines
 
 
 def cmd_derivatives(args) -> int:
@@ -471,6 +538,18 @@ def cmd_derivatives(args) -> int:
     return EXIT_OK if report.passed else EXIT_FAILED
 
 
+def _compare_folder(args) -> tuple[Path, bool]:
+    """The study's folder and whether it is resumed: ``--out DIR``, or ``--resume DIR`` (with an
+    ``--out``, the same folder)."""
+    if args.resume is None:
+        if args.out is None:
+            raise SpecError("--out: missing; expected the output folder (or --resume DIR)")
+        return Path(args.out), False
+    if args.out is not None and Path(args.out).resolve() != Path(args.resume).resolve():
+        raise SpecError(f"--out={args.out} with --resume={args.resume}: expected one folder (or no --out)")
+    return Path(args.resume), True
+
+
 def cmd_compare(args) -> int:
     from tqdm import tqdm
 
@@ -478,10 +557,12 @@ def cmd_compare(args) -> int:
     from stt_sym.study import plotting
     from stt_sym.study.report import SUMMARY_COLUMNS, to_markdown
 
+    out, resume = _compare_folder(args)
     spec = resolve_spec(args.spec)
     methods = [m.strip() for m in args.methods.split(",") if m.strip()]
     if not methods:
         raise SpecError("--methods: expected a comma-separated list of methods")
+    sweep = study.parse_sweep(args.sweep or [])
     tasks = study.make_tasks(
         spec,
         methods,
@@ -489,7 +570,7 @@ def cmd_compare(args) -> int:
         period=args.period,
         bound=args.bound,
         u_max=args.u_max,
-        sweep=study.parse_sweep(args.sweep or []),
+        sweep=sweep,
         gain_error=args.gain_error,
         drift=args.drift,
         seed0=args.seed,
@@ -498,16 +579,54 @@ def cmd_compare(args) -> int:
         tasks = [dataclasses.replace(t, keep=True) for t in tasks]
     if args.workers < 1:
         raise SpecError(f"--workers={args.workers}: expected at least 1")
+    _check_out(out)
+    # What a resumed study must share with the stored one (how it runs may differ: workers, Dask).
+    settings = {
+        "spec": spec.name,
+        "methods": methods,
+        "runs": args.runs,
+        "period": args.period,
+        "bound": args.bound,
+        "u_max": args.u_max,
+        "sweep": {k: list(v) for k, v in sweep.items()},
+        "gain_error": args.gain_error,
+        "drift": args.drift,
+        "seed": args.seed,
+        "save_trajectories": bool(args.save_trajectories),
+    }
+    if not resume:
+        out.mkdir(parents=True, exist_ok=True)
+    journal = study.StudyJournal(out, settings, tasks, resume=resume)
     bar = tqdm(total=len(tasks), desc="runs", file=sys.stderr, leave=False, disable=args.quiet)
-    result = study.run_study(
-        tasks, workers=args.workers, dask_address=args.dask, progress=lambda k, n: bar.update(k - bar.n)
-    )
-    bar.close()
-    with staged_output(Path(args.out)) as tmp:
+    try:
+        result = study.run_study(
+            tasks,
+            workers=args.workers,
+            dask_address=args.dask,
+            progress=lambda k, n: bar.update(k - bar.n),
+            finished=journal.finished,
+            on_unit=journal.record,
+            native=not args.no_native_timing,
+        )
+    finally:
+        bar.close()
+        journal.close()
+    result.results = [None] * len(result.rows)  # the journal wrote the kept trajectories already
+    with staged_output(out) as tmp:
         study.write_study(result, tmp)
         plotting.write_study_figures(result, spec, tmp)
     print(to_markdown(result.summary(), SUMMARY_COLUMNS), end="")
-    print(f"{len(tasks)} runs in {result.wall_time_s:.1f} s on {result.executor}; results in {args.out}/")
+    again = f", {len(journal.finished)} of them from the journal" if resume else ""
+    print(f"{len(tasks)} runs{again} in {result.wall_time_s:.1f} s on {result.executor}; results in {out}/")
+    errors = [r for r in result.rows if r.status == "error"]
+    if errors:
+        e = errors[0]
+        print(
+            f"stt-sym: {len(errors)} of {len(tasks)} runs ended in error (first: {e.method}, seed {e.seed}: "
+            f"{e.error}); their rows have status error (--resume {out} runs them again)",
+            file=sys.stderr,
+        )
+        return EXIT_FAILED
     return EXIT_OK
 
 
@@ -540,6 +659,13 @@ def build_parser() -> argparse.ArgumentParser:
         q.add_argument(
             "--w-max", type=float, metavar="W", help="disturbance bound w̄ (default: [disturbance] bound)"
         )
+        q.add_argument(
+            "--u-max",
+            type=float,
+            metavar="U",
+            help="input box |u_i| <= U that the sampled-data design must fit (default: [controller] u_max)",
+        )
+        q.add_argument("--law", choices=LAWS, help="control law (default: [controller] law)")
 
     q = sub.add_parser("check", help="print the avoidance plan and the tube's certificate")
     q.add_argument("spec")
@@ -578,6 +704,12 @@ def build_parser() -> argparse.ArgumentParser:
         help="build the shared library and the closed-loop program, and run it",
     )
     q.add_argument("--force", action="store_true", help="export even when the tick is not certified")
+    q.add_argument(
+        "--precision",
+        choices=("double", "single"),
+        default="double",
+        help="arithmetic of the controller: double (default) or single (float, float libm calls)",
+    )
     tube_opts(q)
     period_opts(q, period=False)
     q.set_defaults(func=cmd_codegen)
@@ -597,7 +729,12 @@ def build_parser() -> argparse.ArgumentParser:
         help="comma-separated method tokens (`stt-sym methods` lists them)",
     )
     q.add_argument("--runs", type=int, default=10, help="seeds per method (random x0 and disturbance)")
-    q.add_argument("--out", required=True, help="output folder")
+    q.add_argument("--out", help="output folder (its runs.jsonl journal is written as runs finish)")
+    q.add_argument(
+        "--resume",
+        metavar="DIR",
+        help="continue the study in DIR: skip the runs its journal holds (same settings, or exit 2)",
+    )
     q.add_argument("--period", type=float, default=0.02, help="control period of every method [s]")
     q.add_argument("--bound", type=float, default=0.0, help="disturbance bound ‖w‖∞ (0: none)")
     q.add_argument("--u-max", type=float, default=math.inf, help="input box |u_i| <= u_max (default inf)")
@@ -616,6 +753,11 @@ def build_parser() -> argparse.ArgumentParser:
         "--save-trajectories",
         action="store_true",
         help="also write every run's samples to trajectories/<method>/<case>/seed<k>.csv",
+    )
+    q.add_argument(
+        "--no-native-timing",
+        action="store_true",
+        help="do not time the generated C call of the STT rows (a C compile per STT method and sweep point)",
     )
     q.add_argument("--quiet", action="store_true", help="no progress bar")
     q.set_defaults(func=cmd_compare)

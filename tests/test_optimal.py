@@ -416,7 +416,7 @@ def test_min_half_width_is_a_synthesis_parameter_and_part_of_the_cache_key(safe_
         ({"min_half_width": "thin"}, r"tube\.min_half_width: expected a number"),
         ({"min_half_width": []}, r"tube\.min_half_width=\[\]"),
         ({"min_half_width": [0.1, -1]}, r"tube\.min_half_width\[1\]=-1"),
-        ({"max_half_width": True}, r"tube\.max_half_width: expected a number"),
+        ({"max_width_rate": "fast"}, r"tube\.max_width_rate: expected a number"),
         ({"max_width_rate": 0}, r"tube\.max_width_rate=0: expected a number > 0"),
         ({"width_reward": 0}, r"tube\.width_reward=0: expected a finite number > 0"),
         ({"width_reward": 2}, r"tube\.width_reward=2: expected a fraction in \(0, 1\]"),
@@ -432,14 +432,18 @@ def test_width_options_checked_against_the_task_and_read_from_toml(tmp_path, pap
         paper_spec.with_options(min_half_width=(0.1, 0.1))
     with pytest.raises(SpecError, match=r"tube\.min_half_width=0\.5 in x3: expected at most w/2 = 0\.45"):
         paper_spec.with_options(min_half_width=(0.1, 0.1, 0.5))
-    with pytest.raises(SpecError, match=r"tube\.max_half_width=0\.1 in x1: expected at least .* 0\.1125"):
-        paper_spec.with_options(max_half_width=0.1)
+    # tube.max_half_width caps w itself, so the least half-width must fit under it too.
+    with pytest.raises(SpecError, match=r"tube\.min_half_width=0\.15 in x1: expected at most w/2 = 0\.1"):
+        paper_spec.with_options(max_half_width=0.1, min_half_width=0.15)
+    capped = paper_spec.with_options(max_half_width=(0.3, 0.3, 0.1))
+    lo, hi = capped.half_width_range
+    assert np.allclose(lo, [0.1125, 0.1125, 0.05]) and np.allclose(hi, [0.3, 0.3, 0.1])
     text = builtin_spec_path("figure1").read_text()
     extra = '[tube]\nwidth = "variable"\nmin_half_width = [0.3, 0.2]\nmax_half_width = 1.0\n'
     extra += "max_width_rate = 0.5\n"
     (tmp_path / "t.toml").write_text(text.replace("[tube]\n", extra))
     spec = load_spec(tmp_path / "t.toml")
-    assert spec.tube.min_half_width == (0.3, 0.2) and spec.tube.max_half_width == 1.0
+    assert spec.tube.min_half_width == (0.3, 0.2) and spec.tube.max_half_width == (1.0,)
     assert np.array_equal(spec.half_width_range[0], [0.3, 0.2]) and spec.tube.max_width_rate == 0.5
     (tmp_path / "b.toml").write_text(text.replace("[tube]\n", "[tube]\nmin_half_width = [0.3, 0.2, 0.1]\n"))
     with pytest.raises(SpecError, match=r"tube\.min_half_width: has 3 entries"):

@@ -10,46 +10,21 @@ compiled program, in CPU time of the thread (time-slicing with other jobs does n
 fastest loop beside it); Python figures are medians of wall time over repeated calls.
 The code size is the machine code (``.text`` sections) of the compiled generated file
 ``sttgen.c``, which holds every exported function (controller, tick, tube, Jacobians, plant).
+Each case is timed in double and in single precision (``codegen --precision single``: float
+arithmetic and float libm calls; on a desktop x86-64 CPU both are hardware, so the figure shows
+the libm and conversion costs, not the ~10x of an MCU that emulates double).
 """
 
 from __future__ import annotations
 
-import subprocess
 import tempfile
 import time
-from pathlib import Path
 
 import numpy as np
 
 from stt_sym import builtin_spec_path, load_spec, synthesize
 from stt_sym.export import codegen
 from stt_sym.task import geometry as geo
-
-_BENCH_C = r"""
-#define _POSIX_C_SOURCE 199309L
-#include <stdio.h>
-#include <time.h>
-#include "stt_api.h"
-
-int main(void) {
-  double x[STT_NX] = %(x)s, z[STT_NZ_ALLOC] = %(z)s, u[STT_NX], acc = 0.0, t;
-  struct timespec a, b;
-  long i, n = 1000000L;
-  int rep;
-  for (rep = 0; rep < %(loops)d; ++rep) {
-    clock_gettime(CLOCK_THREAD_CPUTIME_ID, &a);
-    for (i = 0; i < n; ++i) {
-      t = %(t)r + 1e-9 * (double)(i & 1023);
-      stt_control(t, x, z, u, NULL);
-      acc += u[0];
-    }
-    clock_gettime(CLOCK_THREAD_CPUTIME_ID, &b);
-    printf("%%.3f\n", ((double)(b.tv_sec - a.tv_sec) * 1e9 + (double)(b.tv_nsec - a.tv_nsec)) / (double)n);
-  }
-  printf("# %%g\n", acc);
-  return 0;
-}
-"""
 
 
 def numpy_controller(plan, kappa):
@@ -66,29 +41,9 @@ def numpy_controller(plan, kappa):
     return u
 
 
-def c_call_times(syn, t: float, x: np.ndarray, z: np.ndarray, loops: int = 9) -> np.ndarray:
-    """Nanoseconds per ``stt_control`` call in each of ``loops`` compiled 10⁶-call loops."""
-    with tempfile.TemporaryDirectory() as d:
-        codegen.compile_code(codegen.generate(syn, d))
-        src = _BENCH_C % {
-            "x": codegen._c_array(x),
-            "z": codegen._c_array(z) if z.size else "{0.0}",
-            "t": t,
-            "loops": loops,
-        }
-        Path(d, "bench.c").write_text(src)
-        subprocess.run(
-            ["cc", *codegen.CFLAGS, "bench.c", "stt_api.c", "sttgen.c", "-o", "bench", "-lm"],
-            cwd=d,
-            check=True,
-        )
-        out = subprocess.run([str(Path(d, "bench"))], capture_output=True, text=True, check=True).stdout
-    return np.array([float(v) for v in out.split() if not v.startswith("#")][:loops])
-
-
 def c_call_ns(syn, t: float, x: np.ndarray, z: np.ndarray) -> float:
     """Median nanoseconds per ``stt_control`` call over 9 compiled 10⁶-call loops."""
-    return float(np.median(c_call_times(syn, t, x, z)))
+    return float(np.median(codegen.call_times_ns(syn, t, x, z)))
 
 
 def code_size(syn) -> dict[str, int]:
@@ -127,7 +82,7 @@ def main() -> None:
     )
     for name, kw in cases:
         syn, x, z = _case(spec, t, **kw)
-        times = c_call_times(syn, t, x, z)
+        times = codegen.call_times_ns(syn, t, x, z)
         f = syn.controller.function
         ns_py = 1e9 * _median_call(lambda f=f, x=x, z=z: f(t, x, z))
         size = code_size(syn)
@@ -136,6 +91,12 @@ def main() -> None:
             f"  {name:<20s} {syn.controller.law:<11s} C {ns:7.1f} ns (fastest loop {times.min():6.1f})   "
             f"CasADi from Python {ns_py / 1e3:6.2f} us ({ns_py / ns:5.0f}x C)   "
             f"sttgen.o text {size['text'] / 1024:5.1f} KB"
+        )
+        times_f = codegen.call_times_ns(syn, t, x, z, precision="single")
+        ns_f = float(np.median(times_f))
+        print(
+            f"  {'':<20s} {'':<11s} C float {ns_f:7.1f} ns (fastest loop {times_f.min():6.1f}; "
+            f"{ns_f / ns:4.2f}x double)"
         )
     syn, x, _ = _case(spec, t, kind="closed-form")
     np_u = numpy_controller(syn.plan, spec.controller.kappa)

@@ -123,8 +123,8 @@ def plan_for(
 
 
 #: Tube settings only the minimum-effort program reads (its speed and width options): a plan
-#: does not depend on them.
-_PROGRAM_ONLY = ("max_speed", "width", "min_half_width", "max_half_width", "max_width_rate", "width_reward")
+#: does not depend on them (``max_half_width`` caps w itself, so it is not among them).
+_PROGRAM_ONLY = ("max_speed", "width", "min_half_width", "max_width_rate", "width_reward")
 
 
 def _planning_view(spec: Spec) -> Spec:

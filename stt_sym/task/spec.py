@@ -61,7 +61,7 @@ DISTURBANCE_KINDS = ("none", "sinusoidal", "random")
 #: Built-in plant models (built in :mod:`stt_sym.task.systems`; listed here so the spec needs no model).
 SYSTEM_NAMES = ("omni", "integrator", "skewed-integrator", "van-der-pol")
 #: Control laws: the paper's barrier law, its bounded-gain variant, or chosen from the period.
-LAWS = ("auto", "paper", "bounded", "feedforward")
+LAWS = ("auto", "paper", "bounded", "feedforward", "soft")
 
 
 def max_disturbance(t_end: float) -> float:
@@ -168,6 +168,18 @@ def _optional_number(name: str, value: Any, *, allow_inf: bool = False) -> float
     return v
 
 
+def gain_range(name: str, value: Any) -> tuple[float, float]:
+    """A model range [lo, hi] of input-gain factors: two finite numbers with 0 < lo <= hi."""
+    if isinstance(value, (str, bytes)) or not hasattr(value, "__len__") or len(value) != 2:
+        raise SpecError(f"{name}={value!r}: expected [lo, hi], two numbers with 0 < lo <= hi")
+    lo, hi = (_positive(name, v) for v in value)
+    if lo > hi:
+        raise SpecError(f"{name}=[{lo:g}, {hi:g}]: expected lo <= hi")
+    if hi / lo > 1e6:
+        raise SpecError(f"{name}=[{lo:g}, {hi:g}]: expected hi / lo <= 1e6 (no gain certifies a wider range)")
+    return (lo, hi)
+
+
 @dataclass(frozen=True)
 class SystemSettings:
     """Which built-in model the task is posed for, and optionally its stated bounds.
@@ -177,6 +189,11 @@ class SystemSettings:
     |g_ij| ≤ ``g_offdiag_max`` (j ≠ i) and |f_i| ≤ ``drift_max``. Built-in models declare their own
     (tighter, over each box the tube visits); stating them here replaces those. The controller
     never uses them.
+
+    ``gain_range = [lo, hi]`` declares the model's uncertainty: the plant's g is the model's g times
+    a factor in [lo, hi] per input (default [1, 1]: the model as stated). The sampled-data
+    certificate and the law's gain hold over the whole range (:meth:`ControlAffineSystem.with_gain_range`);
+    the baselines keep the nominal model and may use the range for their margins.
     """
 
     model: str = "omni"
@@ -184,9 +201,11 @@ class SystemSettings:
     g_diag_max: float | None = None
     g_offdiag_max: float | None = None
     drift_max: float | None = None
+    gain_range: tuple[float, float] = (1.0, 1.0)
 
     def __post_init__(self) -> None:
         _choice("system.model", self.model, SYSTEM_NAMES)
+        object.__setattr__(self, "gain_range", gain_range("system.gain_range", self.gain_range))
         for name in ("g_diag_min", "g_diag_max", "g_offdiag_max", "drift_max"):
             object.__setattr__(self, name, _optional_number(f"system.{name}", getattr(self, name)))
         lo, hi = self.g_diag_min, self.g_diag_max
@@ -236,14 +255,18 @@ class TubeSettings:
     max_speed : float
         Bound on every |ċ_i| [state units/s], the speed of the centre of ``kind="optimal"`` (inf:
         none), e.g. to fit a control period or an input box.
+    max_half_width : tuple of float
+        Cap on the tube's half-width per dimension (one entry for all, or one per dimension; empty:
+        none), for every kind: w_i = min(2 min(d_S,i, d_T,i), 2 cap_i). A narrower tube in a
+        dimension the input gain depends on (a robot's heading) bounds the gain's coupling there.
+        The variable width of ``kind="optimal"`` keeps r_i(t) ≤ min(cap_i, MAX_HALF_WIDTH_FACTOR ·
+        w_i/2).
     width : {"variable", "constant"}
         Only for ``kind="optimal"``: its half-width r(t) is a spline of its own (``variable``: wide
         where the space allows, narrow at corners) or w/2 throughout (``constant``).
     min_half_width : float or tuple of float, optional
         ``width="variable"``: the least half-width r_i(t), one number or one per dimension, at most
         w_i/2 (default: MIN_HALF_WIDTH_FRACTION · w/2), e.g. from a sampled-data certificate.
-    max_half_width : float or tuple of float, optional
-        ``width="variable"``: the largest half-width (default: MAX_HALF_WIDTH_FACTOR · w/2).
     max_width_rate : float
         ``width="variable"``: bound on every |ṙ_i| [state units/s] (inf: none).
     width_reward : float
@@ -261,14 +284,25 @@ class TubeSettings:
     target_margin: float = 0.1
     sides: tuple[str, ...] = ()
     max_speed: float = math.inf
+    max_half_width: tuple[float, ...] = ()
     width: str = "variable"
     min_half_width: float | tuple[float, ...] | None = None
-    max_half_width: float | tuple[float, ...] | None = None
     max_width_rate: float = math.inf
     width_reward: float = 0.05
 
     def __post_init__(self) -> None:
         _choice("tube.kind", self.kind, TUBE_KINDS)
+        caps = self.max_half_width
+        if isinstance(caps, (int, float)) and not isinstance(caps, bool):
+            caps = (caps,)
+        if isinstance(caps, (str, bytes)) or not hasattr(caps, "__iter__"):
+            raise SpecError(f"tube.max_half_width={caps!r}: expected a list of numbers > 0")
+        out = []
+        for i, c in enumerate(caps):
+            if isinstance(c, bool) or not isinstance(c, (int, float, np.integer, np.floating)) or not c > 0:
+                raise SpecError(f"tube.max_half_width[{i}]={c!r}: expected a number > 0 (inf: no cap)")
+            out.append(float(c))
+        object.__setattr__(self, "max_half_width", tuple(out))
         for name in ("max_speed", "max_width_rate"):
             vmax = getattr(self, name)
             if isinstance(vmax, bool) or not isinstance(vmax, (int, float, np.integer, np.floating)):
@@ -277,8 +311,7 @@ class TubeSettings:
                 raise SpecError(f"tube.{name}={vmax!r}: expected a number > 0 (inf: no bound)")
             object.__setattr__(self, name, float(vmax))
         _choice("tube.width", self.width, WIDTH_MODES)
-        for name in ("min_half_width", "max_half_width"):
-            object.__setattr__(self, name, _half_widths(f"tube.{name}", getattr(self, name)))
+        object.__setattr__(self, "min_half_width", _half_widths("tube.min_half_width", self.min_half_width))
         reward = _positive("tube.width_reward", self.width_reward)
         if reward > 1:
             raise SpecError(f"tube.width_reward={reward:g}: expected a fraction in (0, 1]")
@@ -318,12 +351,17 @@ class ControllerSettings:
         ``feedforward``: the bounded-gain law plus the tube centre's velocity ċ_i; ``auto``: the
         paper law in continuous time, and with a period the paper law if it certifies, else the
         certified variant with the smallest invariant level.
+    u_max : float
+        Input box |u_i| <= u_max (default inf: none). With a period, the law, its gain and the
+        minimum-effort tube's speed are chosen so that the held-loop certificate's peak |u_i| stays
+        within the box (:func:`stt_sym.synthesis.pipeline.synthesize`).
     """
 
     kappa: float = 1.0
     e_max: float = 1.0 - 1e-9
     period: float | None = None
     law: str = "auto"
+    u_max: float = math.inf
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "kappa", _positive("controller.kappa", self.kappa))
@@ -338,6 +376,10 @@ class ControllerSettings:
         if self.period is not None:
             object.__setattr__(self, "period", _positive("controller.period", self.period))
         _choice("controller.law", self.law, LAWS)
+        u = self.u_max
+        if isinstance(u, bool) or not isinstance(u, (int, float, np.integer, np.floating)) or not u > 0:
+            raise SpecError(f"controller.u_max={u!r}: expected an input bound > 0 (inf: none)")
+        object.__setattr__(self, "u_max", float(u))
 
 
 @dataclass(frozen=True)
@@ -427,6 +469,10 @@ class Spec:
                 raise SpecError(
                     f"U{j + 1}: meets the target set at t_c={self.t_c:g} s; expected T and U disjoint"
                 )
+        if len(self.tube.max_half_width) not in (0, 1, self.n):
+            raise SpecError(
+                f"tube.max_half_width: has {len(self.tube.max_half_width)} entries, expected 1 or {self.n}"
+            )
         if self.tube.sides and len(self.tube.sides) != len(unsafe):
             raise SpecError(
                 f"tube.sides: has {len(self.tube.sides)} entries, expected one per obstacle ({len(unsafe)})"
@@ -445,45 +491,37 @@ class Spec:
         self._check_numerics()
 
     def _check_half_widths(self) -> None:
-        """``tube.min_half_width`` / ``max_half_width``: one entry or n, r_min ≤ w/2, r_min ≤ r_max."""
-        o, n = self.tube, self.n
-        for name in ("min_half_width", "max_half_width"):
-            value = getattr(o, name)
-            if isinstance(value, tuple) and len(value) not in (1, n):
-                raise SpecError(
-                    f"tube.{name}: has {len(value)} entries, expected one number or {n} (one per dimension)"
-                )
-        lo, hi = self.half_width_range
+        """``tube.min_half_width``: one entry or n, and at most w/2 in every dimension."""
+        value, n = self.tube.min_half_width, self.n
+        if isinstance(value, tuple) and len(value) not in (1, n):
+            raise SpecError(
+                f"tube.min_half_width: has {len(value)} entries, expected one number or {n} "
+                "(one per dimension)"
+            )
+        lo = self.half_width_range[0]
         half = 0.5 * self.width
         for i in range(n):
             if lo[i] > half[i]:
                 raise SpecError(
                     f"tube.min_half_width={lo[i]:g} in x{i + 1}: expected at most w/2 = {half[i]:.4g} "
-                    f"(the half-width that Γ(0) ⊂ S and Γ(t_c) ⊂ T̂ leave in x{i + 1})"
-                )
-            if hi[i] < lo[i]:
-                raise SpecError(
-                    f"tube.max_half_width={hi[i]:g} in x{i + 1}: expected at least the least half-width "
-                    f"{lo[i]:.4g} (tube.min_half_width)"
+                    f"(the half-width that Γ(0) ⊂ S, Γ(t_c) ⊂ T̂ and tube.max_half_width leave in x{i + 1})"
                 )
 
     @property
     def half_width_range(self) -> tuple[np.ndarray, np.ndarray]:
-        """(r_min, r_max) per dimension of the minimum-effort tube's half-width (both w/2 when
-        ``tube.width`` is constant; defaults MIN_HALF_WIDTH_FRACTION and MAX_HALF_WIDTH_FACTOR
-        times w/2)."""
+        """(r_min, r_max) per dimension of the minimum-effort tube's half-width: both w/2 when
+        ``tube.width`` is constant; else ``tube.min_half_width`` (default MIN_HALF_WIDTH_FRACTION
+        · w/2) and MAX_HALF_WIDTH_FACTOR · w/2, at most ``tube.max_half_width``."""
         half = 0.5 * self.width
         if self.tube.width == "constant":
             return half, half.copy()
-
-        def per_dim(value, default):
-            if value is None:
-                return default * half
-            return np.broadcast_to(np.asarray(value, dtype=float), (self.n,)).copy()
-
-        return per_dim(self.tube.min_half_width, MIN_HALF_WIDTH_FRACTION), per_dim(
-            self.tube.max_half_width, MAX_HALF_WIDTH_FACTOR
-        )
+        lo = MIN_HALF_WIDTH_FRACTION * half
+        if self.tube.min_half_width is not None:
+            lo = np.broadcast_to(np.asarray(self.tube.min_half_width, dtype=float), (self.n,)).copy()
+        hi = MAX_HALF_WIDTH_FACTOR * half
+        if self.tube.max_half_width:
+            hi = np.minimum(hi, np.broadcast_to(np.asarray(self.tube.max_half_width, dtype=float), (self.n,)))
+        return lo, np.maximum(hi, lo)
 
     def _check_numerics(self) -> None:
         """Refuse parameters whose ratios leave the tube without meaning in double precision."""
@@ -563,8 +601,11 @@ class Spec:
 
     @property
     def width(self) -> np.ndarray:
-        """Tube width w_i = 2 min(d_S,i, d_T,i) (paper eq. (gamma_add))."""
-        return 2.0 * np.minimum(self.d_s, self.d_t)
+        """Tube width w_i = 2 min(d_S,i, d_T,i) (paper eq. (gamma_add)), capped at 2
+        ``tube.max_half_width``."""
+        w = 2.0 * np.minimum(self.d_s, self.d_t)
+        caps = self.tube.max_half_width
+        return w if not caps else np.minimum(w, 2.0 * np.broadcast_to(np.asarray(caps, dtype=float), w.shape))
 
     @property
     def s_hat_lo(self) -> np.ndarray:
