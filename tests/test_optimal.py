@@ -322,7 +322,7 @@ def _dense(tube, points=200_001):
 def test_dense_sampling_the_variable_width_tube_keeps_d_u_fits_s_and_holds_in_t(name):
     spec = load_spec(builtin_spec_path(name))
     tube = build_tube(plan_for_kind(spec, "optimal"), "optimal")
-    assert spec.tube.width == "variable"
+    assert spec.tube.width == "auto"  # the default: variable in continuous time
     ts, lo, up = _dense(tube)
     r = 0.5 * (up - lo)
     r_min, r_max = spec.half_width_range
@@ -410,7 +410,7 @@ def test_min_half_width_is_a_synthesis_parameter_and_part_of_the_cache_key(safe_
 @pytest.mark.parametrize(
     "options, match",
     [
-        ({"width": "wide"}, r"tube\.width='wide': expected one of 'variable', 'constant'"),
+        ({"width": "wide"}, r"tube\.width='wide': expected one of 'auto', 'variable', 'constant'"),
         ({"min_half_width": 0}, r"tube\.min_half_width=0: expected a finite number > 0"),
         ({"min_half_width": float("nan")}, r"tube\.min_half_width=nan"),
         ({"min_half_width": "thin"}, r"tube\.min_half_width: expected a number"),
@@ -432,12 +432,12 @@ def test_width_options_checked_against_the_task_and_read_from_toml(tmp_path, pap
         paper_spec.with_options(min_half_width=(0.1, 0.1))
     with pytest.raises(SpecError, match=r"tube\.min_half_width=0\.5 in x3: expected at most w/2 = 0\.45"):
         paper_spec.with_options(min_half_width=(0.1, 0.1, 0.5))
-    # tube.max_half_width caps w itself, so the least half-width must fit under it too.
-    with pytest.raises(SpecError, match=r"tube\.min_half_width=0\.15 in x1: expected at most w/2 = 0\.1"):
-        paper_spec.with_options(max_half_width=0.1, min_half_width=0.15)
+    # tube.max_half_width caps w itself, and every half-width: r_min is lowered to the cap.
     capped = paper_spec.with_options(max_half_width=(0.3, 0.3, 0.1))
     lo, hi = capped.half_width_range
     assert np.allclose(lo, [0.1125, 0.1125, 0.05]) and np.allclose(hi, [0.3, 0.3, 0.1])
+    lo, hi = paper_spec.with_options(max_half_width=0.1, min_half_width=0.15).half_width_range
+    assert np.allclose(lo, 0.1) and np.allclose(hi, 0.1)
     text = builtin_spec_path("figure1").read_text()
     extra = '[tube]\nwidth = "variable"\nmin_half_width = [0.3, 0.2]\nmax_half_width = 1.0\n'
     extra += "max_width_rate = 0.5\n"
@@ -506,3 +506,18 @@ def test_the_result_cache_tells_systems_and_rules_apart():
     keys = {(k[1], k[2]) for k in routes._OPTIMAL._d}
     assert {("safe", builtin.plan.system), ("safe", mine)} <= keys
     assert optimal_tube(plan_for(spec, system=mine)).certificate is custom.certificate  # a hit
+
+
+def test_auto_width_is_variable_in_continuous_time_and_constant_for_a_sampled_design(paper_spec, safe_plan):
+    # The held-loop and input-box designs are made for the constant width (docs/design.md §8).
+    assert paper_spec.tube.width == "auto"
+    continuous = synthesize(paper_spec, kind="optimal", plan=safe_plan, check=False)
+    lo, hi = continuous.tube.centre.half_width_range
+    assert np.any(hi > lo)
+    sampled = synthesize(paper_spec, kind="optimal", plan=safe_plan, period=0.1, check=False)
+    assert sampled.spec.tube.width == "constant" and sampled.plan.spec.tube.width == "constant"
+    lo, hi = sampled.tube.centre.half_width_range
+    assert np.array_equal(lo, hi) and sampled.sampled.certified
+    # An explicit width is kept.
+    variable = paper_spec.with_options(width="variable")
+    assert variable.for_sampled_design() is variable

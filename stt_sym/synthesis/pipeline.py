@@ -11,6 +11,7 @@ the C export its dynamics); by default the task's built-in model, or a user's ow
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from dataclasses import dataclass
 
@@ -112,6 +113,10 @@ def synthesize(
         ctrl = STTController(tube, kappa=c.kappa, e_max=c.e_max, law=shape)
         return Synthesis(spec, plan, tube, ctrl, cert, system)
     w = spec.disturbance.bound if w_max is None else w_max
+    # The minimum-effort tube's width "auto" is constant for a sampled-data design.
+    spec = spec.for_sampled_design()
+    if plan is not None and plan.spec.tube.width != spec.tube.width:
+        plan = dataclasses.replace(plan, spec=plan.spec.for_sampled_design())
     plan = plan or plan_for_kind(spec, kind, rule=rule, system=system)
     tube = build_tube(plan, kind, mode=mode)
     notes: list[str] = []

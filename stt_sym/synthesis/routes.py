@@ -279,7 +279,7 @@ def optimal_tube(
     min_half_width : float or tuple of float, optional
         The least half-width r_min (one number or one per dimension), e.g. from a sampled-data
         certificate: replaces ``tube.min_half_width`` of the plan's spec (so it is part of the
-        cache key, and the tube's plan states it). Only for ``tube.width = "variable"``.
+        cache key, and the tube's plan states it). Not for ``tube.width = "constant"``.
 
     Raises
     ------

@@ -51,8 +51,10 @@ MAX_KAPPA = 1e6
 SMOOTH_MODES = ("guarded", "paper")
 DIMENSION_RULES = ("safe", "paper")
 SIDES = ("auto", "L", "U")
-#: Half-width of the minimum-effort tube: a spline of its own (``variable``) or w/2 throughout.
-WIDTH_MODES = ("variable", "constant")
+#: Half-width of the minimum-effort tube: a spline of its own (``variable``), w/2 throughout
+#: (``constant``), or ``auto``: variable in continuous time, constant for a sampled-data design
+#: (:meth:`Spec.for_sampled_design`; docs/design.md §8).
+WIDTH_MODES = ("auto", "variable", "constant")
 #: Defaults of ``tube.min_half_width`` and ``tube.max_half_width`` as multiples of w/2
 #: (docs/design.md §8: the effort these buy and the disturbance they leave room for).
 MIN_HALF_WIDTH_FRACTION = 0.5
@@ -261,12 +263,14 @@ class TubeSettings:
         dimension the input gain depends on (a robot's heading) bounds the gain's coupling there.
         The variable width of ``kind="optimal"`` keeps r_i(t) ≤ min(cap_i, MAX_HALF_WIDTH_FACTOR ·
         w_i/2).
-    width : {"variable", "constant"}
+    width : {"auto", "variable", "constant"}
         Only for ``kind="optimal"``: its half-width r(t) is a spline of its own (``variable``: wide
-        where the space allows, narrow at corners) or w/2 throughout (``constant``).
+        where the space allows, narrow at corners) or w/2 throughout (``constant``); ``auto``:
+        variable in continuous time, constant for a design with a control period.
     min_half_width : float or tuple of float, optional
         ``width="variable"``: the least half-width r_i(t), one number or one per dimension, at most
-        w_i/2 (default: MIN_HALF_WIDTH_FRACTION · w/2), e.g. from a sampled-data certificate.
+        min(d_S,i, d_T,i) (default: MIN_HALF_WIDTH_FRACTION · w/2), e.g. from a sampled-data
+        certificate; lowered to ``max_half_width`` where that is smaller.
     max_width_rate : float
         ``width="variable"``: bound on every |ṙ_i| [state units/s] (inf: none).
     width_reward : float
@@ -285,7 +289,7 @@ class TubeSettings:
     sides: tuple[str, ...] = ()
     max_speed: float = math.inf
     max_half_width: tuple[float, ...] = ()
-    width: str = "variable"
+    width: str = "auto"
     min_half_width: float | tuple[float, ...] | None = None
     max_width_rate: float = math.inf
     width_reward: float = 0.05
@@ -491,33 +495,38 @@ class Spec:
         self._check_numerics()
 
     def _check_half_widths(self) -> None:
-        """``tube.min_half_width``: one entry or n, and at most w/2 in every dimension."""
+        """``tube.min_half_width``: one entry or n, and at most min(d_S, d_T) in every dimension
+        (``tube.max_half_width`` below it lowers r_min to the cap, :attr:`half_width_range`)."""
         value, n = self.tube.min_half_width, self.n
+        if value is None:
+            return
         if isinstance(value, tuple) and len(value) not in (1, n):
             raise SpecError(
                 f"tube.min_half_width: has {len(value)} entries, expected one number or {n} "
                 "(one per dimension)"
             )
-        lo = self.half_width_range[0]
-        half = 0.5 * self.width
+        lo = np.broadcast_to(np.asarray(value, dtype=float), (n,))
+        half = np.minimum(self.d_s, self.d_t)
         for i in range(n):
             if lo[i] > half[i]:
                 raise SpecError(
                     f"tube.min_half_width={lo[i]:g} in x{i + 1}: expected at most w/2 = {half[i]:.4g} "
-                    f"(the half-width that Γ(0) ⊂ S, Γ(t_c) ⊂ T̂ and tube.max_half_width leave in x{i + 1})"
+                    f"(the half-width that Γ(0) ⊂ S and Γ(t_c) ⊂ T̂ leave in x{i + 1})"
                 )
 
     @property
     def half_width_range(self) -> tuple[np.ndarray, np.ndarray]:
         """(r_min, r_max) per dimension of the minimum-effort tube's half-width: both w/2 when
         ``tube.width`` is constant; else ``tube.min_half_width`` (default MIN_HALF_WIDTH_FRACTION
-        · w/2) and MAX_HALF_WIDTH_FACTOR · w/2, at most ``tube.max_half_width``."""
+        · w/2) and MAX_HALF_WIDTH_FACTOR · w/2, both at most ``tube.max_half_width`` (which caps
+        w/2 too)."""
         half = 0.5 * self.width
         if self.tube.width == "constant":
             return half, half.copy()
         lo = MIN_HALF_WIDTH_FRACTION * half
         if self.tube.min_half_width is not None:
-            lo = np.broadcast_to(np.asarray(self.tube.min_half_width, dtype=float), (self.n,)).copy()
+            lo = np.broadcast_to(np.asarray(self.tube.min_half_width, dtype=float), (self.n,))
+            lo = np.minimum(lo, half)
         hi = MAX_HALF_WIDTH_FACTOR * half
         if self.tube.max_half_width:
             hi = np.minimum(hi, np.broadcast_to(np.asarray(self.tube.max_half_width, dtype=float), (self.n,)))
@@ -628,6 +637,12 @@ class Spec:
     @property
     def has_moving_obstacles(self) -> bool:
         return any(u.moving for u in self.unsafe)
+
+    def for_sampled_design(self) -> Spec:
+        """The spec a sampled-data design (a control period) builds its tube for: ``tube.width =
+        "auto"`` resolved to ``"constant"``, the width the held-loop and input-box designs are
+        measured on (docs/design.md §8); otherwise the spec itself."""
+        return self.with_options(width="constant") if self.tube.width == "auto" else self
 
     def with_options(self, **tube_options: Any) -> Spec:
         """A copy with some tube settings replaced (e.g. ``kind="circumvent"``)."""

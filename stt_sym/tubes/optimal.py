@@ -4,7 +4,8 @@
 
 c and r are uniform cubic B-splines on the same K segments of [0, t_c] (knots τ_i = i t_c / K),
 with control points Q and R, held at their last values after t_c. ``tube.width = "constant"``
-fixes R = w/2 (w = 2 min(d_S, d_T), paper eq. (gamma_add)); ``"variable"`` (the default) lets r
+fixes R = w/2 (w = 2 min(d_S, d_T), paper eq. (gamma_add)); ``"variable"`` (and ``"auto"``, the
+default, except for a sampled-data design, :meth:`stt_sym.task.spec.Spec.for_sampled_design`) lets r
 be wide where the space allows and narrow at the obstacles' corners, down to
 ``tube.min_half_width``. As an expression, every knot interval's cubics are evaluated by Horner's
 rule in their own local time and a chain of ``if_else`` on t selects the value of the interval t
