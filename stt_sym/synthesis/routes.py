@@ -31,7 +31,7 @@ import numpy as np
 
 from stt_sym.errors import PlanError, SpecError
 from stt_sym.plan.detours import Plan, bare_plan, detour_candidates, grid_proves_clearance, reindexed
-from stt_sym.task.spec import TUBE_KINDS, ControllerSettings, DisturbanceSettings, Spec
+from stt_sym.task.spec import TUBE_KINDS, ControllerSettings, DisturbanceSettings, Spec, TubeSettings
 from stt_sym.task.systems import ControlAffineSystem, system_for
 from stt_sym.tubes import ClosedFormTube, Tube, detour_tube
 from stt_sym.tubes.optimal import (
@@ -122,15 +122,21 @@ def plan_for(
     return plan if plan.spec == spec else dataclasses.replace(plan, spec=spec)
 
 
+#: Tube settings only the minimum-effort program reads (its speed and width options): a plan
+#: does not depend on them (``max_half_width`` caps w itself, so it is not among them).
+_PROGRAM_ONLY = ("max_speed", "width", "min_half_width", "max_width_rate", "width_reward")
+
+
 def _planning_view(spec: Spec) -> Spec:
-    """The spec with what planning, tubes and certificates never read (the disturbance, the
-    controller settings, the name) set to defaults: the memo key of a plan."""
-    return _VIEWS.get(spec) or _VIEWS.put(
-        spec,
-        dataclasses.replace(
-            spec, disturbance=DisturbanceSettings(), controller=ControllerSettings(), name="task"
-        ),
-    )
+    """The spec with what planning never reads (the disturbance, the controller settings, the
+    name, the minimum-effort program's options) set to defaults: the memo key of a plan."""
+    view = _VIEWS.get(spec)
+    if view is None:
+        plain = TubeSettings()
+        tube = dataclasses.replace(spec.tube, **{k: getattr(plain, k) for k in _PROGRAM_ONLY})
+        defaults = {"disturbance": DisturbanceSettings(), "controller": ControllerSettings(), "name": "task"}
+        view = _VIEWS.put(spec, dataclasses.replace(spec, tube=tube, **defaults))
+    return view
 
 
 def plan_for_kind(
@@ -252,6 +258,7 @@ def optimal_tube(
     warm_start: OptimalTube | CentreSpline | None = None,
     progress: Callable[[str], None] | None = None,
     use_cache: bool = True,
+    min_half_width: float | tuple[float, ...] | None = None,
 ) -> OptimalTube:
     """Synthesise and certify the minimum-effort tube of a plan's task (:mod:`stt_sym.tubes.optimal`).
 
@@ -269,14 +276,22 @@ def optimal_tube(
     use_cache : bool
         Reuse the result of an identical earlier call (same spec, rule, system and segments); the
         synthesis is deterministic, so the cached tube is the one a fresh call would build.
+    min_half_width : float or tuple of float, optional
+        The least half-width r_min (one number or one per dimension), e.g. from a sampled-data
+        certificate: replaces ``tube.min_half_width`` of the plan's spec (so it is part of the
+        cache key, and the tube's plan states it). Not for ``tube.width = "constant"``.
 
     Raises
     ------
+    SpecError
+        When ``min_half_width`` is not a valid least half-width for the task (at most w/2).
     PlanError
         When no candidate is certified: one line with why each route failed (the QP's status,
         or the certificate's failed conditions and the obstacles they name), or when
         ``tube.max_speed`` is too low to reach T̂ by t_c at all.
     """
+    if min_half_width is not None:
+        plan = dataclasses.replace(plan, spec=plan.spec.with_options(min_half_width=min_half_width))
     spec = plan.spec
     key = (spec, plan.rule, plan.system, segments)
     if use_cache and warm_start is None:
@@ -317,24 +332,26 @@ def _optimal_candidates(plan: Plan, segments, warm_start, failures: list[str]):
     The planner's routes are fallbacks: tried only while no other route is certified."""
     if warm_start is not None:
         c = warm_start.centre if isinstance(warm_start, OptimalTube) else warm_start
-        yield "warm start", c.points.shape[0] - 3, c.points, False
+        if c.radii.shape == c.points.shape and c.points.shape[1] == plan.spec.n:
+            yield "warm start", c.segments, c.points, c.radii, False
     route, why = shortest_route(plan)
     if why is not None:
         failures.append(why)
     if route is not None:
-        yield "shortest centre path", *route_guess(plan.spec, route, segments), False
+        yield "shortest centre path", *route_guess(plan.spec, route, segments), None, False
     if route is not None and plan.spec.has_moving_obstacles:
         # A space-time search along the route: pass each moving obstacle before or after it crosses.
         for timing, when in _TIMINGS:
-            yield f"shortest centre path, {when}", *route_guess(plan.spec, route, segments, timing), False
+            guess = route_guess(plan.spec, route, segments, timing)
+            yield f"shortest centre path, {when}", *guess, None, False
     if any(not u.is_box and not u.moving for u in plan.spec.unsafe):
         # Balls as their bounding boxes may close a gap the balls leave open: the route among the
         # boxes only, bent around the balls by their tangent half-spaces.
         direct, _ = shortest_route(plan, balls=False)
         if direct is not None:
-            yield "route between the balls", *route_guess(plan.spec, direct, segments), False
+            yield "route between the balls", *route_guess(plan.spec, direct, segments), None, False
     for label, centre in _planner_routes(plan):
-        yield label, *route_guess(plan.spec, centre, segments), True
+        yield label, *route_guess(plan.spec, centre, segments), None, True
 
 
 def _search_optimal(plan: Plan, segments, warm_start, say: Callable[[str], None]):
@@ -343,12 +360,13 @@ def _search_optimal(plan: Plan, segments, warm_start, say: Callable[[str], None]
     best = None
     # The visibility route is the shortest one only among static boxes (balls enter as boxes).
     exact = all(u.is_box and not u.moving for u in plan.spec.unsafe)
-    for k, (label, K, Q0, fallback) in enumerate(_optimal_candidates(plan, segments, warm_start, failures)):
+    candidates = _optimal_candidates(plan, segments, warm_start, failures)
+    for k, (label, K, Q0, R0, fallback) in enumerate(candidates):
         if fallback and best is not None:
             break
         if k:
             say(f"route {k + 1} ({label})")
-        centre, status = fit_centre(plan, K, Q0, label)
+        centre, status = fit_centre(plan, K, Q0, label, R0)
         if centre is None:
             failures.append(f"{label}: QP {status}")
             continue
