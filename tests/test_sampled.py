@@ -218,10 +218,11 @@ def test_a_users_system_is_planned_certified_simulated_and_exported(tmp_path):
     system = _user_system(3)
     syn = synthesize(spec, system=system, period=0.05, w_max=0.5)
     assert syn.system is system and syn.sampled.certified
-    # With a disturbance the soft law is chosen, its κ designed from the stated gain 0.8: κ h g is
-    # one of the designed fractions of the dead-beat step (the weakest that certifies).
+    # With a disturbance the soft law is chosen, its force κ designed from the stated gain 0.8: a
+    # designed fraction of the dead-beat push (κ h g = 1) at the tube's narrowest half-width.
     assert syn.controller.law == "soft"
-    assert min(abs(syn.controller.kappa * 0.05 * 0.8 - f) for f in (0.2, 0.3, 0.5, 0.75, 1.0)) < 1e-9
+    push = kinematics(syn.tube).r_min.min() / (0.05 * 0.8)
+    assert min(abs(syn.controller.kappa / push - f) for f in (0.2, 0.3, 0.5, 0.75, 1.0)) < 1e-9
     res = simulate(spec, syn.controller, system=system, sampled=True, dt=0.05)
     assert res.satisfied
     step = codegen.export_functions(syn)["sttgen_plant_step"]

@@ -88,17 +88,18 @@ def bounded_law(x, gamma_l, gamma_u, kappa: float, e_max: float):
 
 
 def soft_law(x, gamma_l, gamma_u, kappa: float, interior: float):
-    """Feedback of the soft law: -κ r_i φ(e_i), φ(e) = a e + (1 - a) e³ on [-1, 1], sat beyond.
+    """Feedback of the soft law: -κ φ(e_i), φ(e) = a e + (1 - a) e³ on [-1, 1], sat beyond.
 
-    φ is odd and increasing, φ(±1) = ±1 (so |u_i| ≤ κ r_i as for the bounded law), with slope a
-    (``interior``) at e = 0 rising to 3 - 2a at the boundary: weak feedback inside the tube, where
-    a zero-mean disturbance may be left to average out, full strength near its wall.
+    φ is odd and increasing, φ(±1) = ±1, with slope a (``interior``) at e = 0 rising to 3 - 2a at
+    the boundary. κ is a force (input units), not a gain per width: |u_i - ċ_i| ≤ κ everywhere,
+    the wall pushes with κ wherever it is, and the small-signal gain κ a / r_i is weak where the
+    tube is wide, so a zero-mean disturbance may be left to average out there.
     """
     gamma_d = ca.fmax(gamma_u - gamma_l, _GAMMA_D_MIN)
     e = (2 * x - (gamma_u + gamma_l)) / gamma_d
     e_sat = ca.fmin(ca.fmax(e, -1.0), 1.0)
     phi = e_sat * (interior + (1.0 - interior) * e_sat**2)
-    u = -kappa * (0.5 * gamma_d) * phi
+    u = -kappa * phi
     inside = ca.fabs(e) < 1
     violation = 1 - ca.mmin(inside) if x.numel() else ca.DM(0)
     return u, _reported(e), violation
@@ -139,7 +140,8 @@ class Law:
     half-width: paper law scale = κ / r, ψ(e) = 4 atanh(e) / (1 - e²) (ψ'(0) = 4); bounded law
     scale = κ r, ψ(e) = min(e, 1). Both ψ are increasing and convex on [0, 1). The feedforward
     law is the bounded law's feedback plus ċ (:attr:`feedforward`); the soft law is ċ plus
-    scale = κ r, ψ(e) = a e + (1 - a) e³ on [0, 1] (a = ``interior``), also convex.
+    scale = κ (a force, independent of the width), ψ(e) = a e + (1 - a) e³ on [0, 1]
+    (a = ``interior``), also convex.
     """
 
     shape: str = "paper"
@@ -161,6 +163,8 @@ class Law:
 
     def scale(self, r):
         r = np.asarray(r, dtype=float)
+        if self.shape == "soft":
+            return np.full_like(r, self.kappa)
         return self.kappa / r if self.shape == "paper" else self.kappa * r
 
     def psi(self, e):
@@ -193,8 +197,8 @@ class Law:
             return f"bounded-gain law with tube feedforward u = ċ - κ r sat(e), κ = {self.kappa:.4g} 1/s"
         if self.shape == "soft":
             return (
-                f"soft law u = ċ - κ r φ(e), φ(e) = a e + (1-a) e³, a = {self.interior:.3g}, "
-                f"κ = {self.kappa:.4g} 1/s"
+                f"soft law u = ċ - κ φ(e), φ(e) = a e + (1-a) e³, a = {self.interior:.3g}, "
+                f"κ = {self.kappa:.4g}"
             )
         return f"bounded-gain law u = -κ r sat(e), κ = {self.kappa:.4g} 1/s"
 

@@ -44,7 +44,8 @@ def design_law(
     * ``paper`` with κ = ``kappa0``, then around its small-signal dead-beat gain 4 κ h g/r² ≈ 1;
     * ``feedforward`` / ``bounded`` at κ h (g_lo + g_hi)/2 = 1 (the minimiser of the one-step
       contraction max|1 - κ h g| over the model range) and below;
-    * ``soft`` (weak interior feedback) at the same gains.
+    * ``soft`` (weak interior feedback) with the force κ = (fractions of) the bounded law's
+      dead-beat push κ_dead r_min at the tube's narrowest.
 
     A candidate is admissible when the held-loop certificate holds *and* its certified peak
     |u_i| ≤ u_max, so the clip of the input box never acts on the certified loop. ``auto`` keeps
@@ -68,7 +69,8 @@ def design_law(
         if shape in ("auto", s_):
             groups.append([Law(s_, k_dead * f) for f in (1.0, 0.75, 0.5, 0.3)])
     if shape in ("auto", "soft"):
-        groups.append([Law("soft", k_dead * f) for f in (0.2, 0.3, 0.5, 0.75, 1.0)])
+        # A force: the bounded law's dead-beat push at the tube's narrowest, and fractions of it.
+        groups.append([Law("soft", k_dead * r * f) for f in (0.2, 0.3, 0.5, 0.75, 1.0)])
     admissible: list[SampledCertificate] = []
     report: SampledCertificate | None = None
     u_needed = math.inf
