@@ -425,3 +425,14 @@ def test_precision_is_validated(tmp_path, capsys, paper_spec, safe_plan):
     syn = synthesize(paper_spec, kind="closed-form", plan=safe_plan, check=False)
     with pytest.raises(SpecError, match=r"precision='half': expected one of double, single"):
         codegen.generate(syn, tmp_path / "g", precision="half")
+
+
+def test_operation_counts_number_values_instead_of_nesting_them():
+    """A deep shared expression (each step uses the previous value twice) is counted in its
+    algorithm: 2 operations a step. Keys built from nested operand trees grow as 2^depth here."""
+    x = ca.SX.sym("x")
+    y = x
+    for _ in range(80):
+        y = y * y + y
+    counts = codegen.operation_counts(ca.Function("deep", [x], [y]))
+    assert counts["ops"] == 160

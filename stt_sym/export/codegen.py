@@ -339,8 +339,10 @@ def operation_counts(f: ca.Function) -> Counter:
     """
     out: Counter = Counter()
     if f.is_a("SXFunction"):
-        slot: dict[int, object] = {}
-        seen: set = set()
+        # Value numbering: every distinct value gets a small integer, so an operation's key is
+        # (op, operand numbers) and costs O(1) whatever the depth of the expression behind it.
+        slot: dict[int, int] = {}
+        number: dict[tuple, int] = {}
         for k in range(f.n_instructions()):
             op = f.instruction_id(k)
             if op == ca.OP_OUTPUT:
@@ -352,12 +354,11 @@ def operation_counts(f: ca.Function) -> Counter:
             else:
                 args = [slot[i] for i in f.instruction_input(k)]
                 if op in _COMMUTATIVE:
-                    args = sorted(args, key=repr)
+                    args.sort()
                 value = (op, *args)
-                if value not in seen:
-                    seen.add(value)
+                if value not in number:
                     out[_LIBM.get(op, "ops")] += 1
-            slot[f.instruction_output(k)[0]] = value
+            slot[f.instruction_output(k)[0]] = number.setdefault(value, len(number))
         return out
     for k in range(f.n_instructions()):
         op = f.instruction_id(k)
