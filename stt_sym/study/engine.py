@@ -138,14 +138,21 @@ def wilson_interval(successes: int, runs: int, z: float = Z95) -> tuple[float, f
 _QUANTITY = {"period": PERIOD, "bound": BOUND, "u_max": U_MAX}
 
 
-def _sweep_value(key: str, text: str, item: str) -> float:
+def quantity_value(option: str, key: str, text: str, item: str) -> float:
+    """One value of a run quantity (period, bound, u_max) in ``option``'s ``item``: a number its
+    validator accepts, else a one-line SpecError."""
+    expected = _QUANTITY[key].expected
     try:
         v = float(text)
     except ValueError:
-        raise SpecError(f"--sweep {item}: {text!r} is not a number; expected {SWEEP_KEYS[key]}") from None
+        raise SpecError(f"{option} {item}: {text!r} is not a number; expected {expected}") from None
     if not _QUANTITY[key].valid(v):
-        raise SpecError(f"--sweep {item}: {key}={text}; expected {SWEEP_KEYS[key]}")
+        raise SpecError(f"{option} {item}: {key}={text}; expected {expected}")
     return v
+
+
+def _sweep_value(key: str, text: str, item: str) -> float:
+    return quantity_value("--sweep", key, text, item)
 
 
 def parse_key_values(

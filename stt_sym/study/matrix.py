@@ -28,6 +28,7 @@ from stt_sym.study.engine import (
     make_tasks,
     parse_gain_scale,
     parse_key_values,
+    quantity_value,
     wilson_interval,
 )
 from stt_sym.study.plotting import COLORS, plot_matrix, save
@@ -72,7 +73,6 @@ GRID_KEYS = {
     "gain_scale": "LO:HI with 0 < LO <= HI",
     "bound": BOUND.expected,
 }
-_QUANTITY = {"period": PERIOD, "u_max": U_MAX, "bound": BOUND}
 
 
 def _grid_value(key: str, text: str, item: str):
@@ -85,13 +85,7 @@ def _grid_value(key: str, text: str, item: str):
             raise SpecError(
                 f"--grid {item}: expected gain_scale=LO:HI,... with 0 < LO <= HI, finite, HI / LO <= 1e6"
             ) from None
-    try:
-        v = float(text)
-    except ValueError:
-        raise SpecError(f"--grid {item}: {text!r} is not a number; expected {GRID_KEYS[key]}") from None
-    if not _QUANTITY[key].valid(v):
-        raise SpecError(f"--grid {item}: {key}={text}; expected {GRID_KEYS[key]}")
-    return v
+    return quantity_value("--grid", key, text, item)
 
 
 def parse_grid(items: Sequence[str]) -> dict[str, tuple]:
