@@ -153,16 +153,29 @@ class Plan:
     def n(self) -> int:
         return len(self.s_lo)
 
-    def rho(self, t, ops=geo.NUMPY):
-        """ρ_i(t) for every dimension, as a list."""
-        return [geo.rho(t, self.s_lo[i], self.t_lo[i], self.spec.t_c, ops) for i in range(self.n)]
+    def rho(self, t, ops=geo.NUMPY, r=None):
+        """ρ_i(t) for every dimension, as a list, on one progress r(t) (given, or computed once)."""
+        if r is None:
+            r = geo.progress_on(t, self.spec.t_c, ops)
+        return [geo.rho(t, self.s_lo[i], self.t_lo[i], self.spec.t_c, ops, r) for i in range(self.n)]
 
-    def closed_form_lower(self, t, ops=geo.NUMPY):
-        """γ_L,i(t) of the closed-form tube (docs/design.md §2.8): ρ_k + Σ b_j (ψ_j - ρ_k) per dimension."""
-        lower = self.rho(t, ops)
-        for d in self.detours:
-            r = lower[d.dim]
-            lower[d.dim] = r + geo.bump(t, d.t1, d.t_on, d.t_off, d.t2, ops) * (d.psi - r)
+    def time_features(self, t, ops=geo.NUMPY) -> tuple:
+        """The functions of t alone that the closed-form tube is built from: the progress r(t)
+        and each detour's bump b_j(t). Built once and passed to :meth:`closed_form_lower`, they
+        are shared by every dimension and by both copies of the bounds (one tanh each in the
+        generated code instead of one per use)."""
+        r = geo.progress_on(t, self.spec.t_c, ops)
+        bumps = tuple(geo.bump(t, d.t1, d.t_on, d.t_off, d.t2, ops) for d in self.detours)
+        return r, bumps
+
+    def closed_form_lower(self, t, ops=geo.NUMPY, features=None):
+        """γ_L,i(t) of the closed-form tube (docs/design.md §2.8): ρ_k + Σ b_j (ψ_j - ρ_k) per
+        dimension, on :meth:`time_features` (given, or computed here)."""
+        r, bumps = self.time_features(t, ops) if features is None else features
+        lower = self.rho(t, ops, r)
+        for d, b in zip(self.detours, bumps):
+            rk = lower[d.dim]
+            lower[d.dim] = rk + b * (d.psi - rk)
         return lower
 
     def bent_dims(self) -> tuple[int, ...]:

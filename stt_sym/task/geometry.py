@@ -82,17 +82,26 @@ def progress_saturation_time(t_c: float) -> float:
     return float(t)
 
 
-def rho(t, s_lo, t_lo, t_c: float, ops=NUMPY):
-    """Reachability margin ρ_i(t) = Ŝlo_i + (T̂lo_i - Ŝlo_i) r(t) (docs/design.md §2.1, paper eq. (rho)).
-
-    On a span of :func:`casadi_on` that starts at or after :func:`progress_saturation_time`, r is
-    the constant 1.0: the argument of tanh is non-decreasing in t for t > 0 (rounding is monotone)
-    and at least 22 from that time on.
-    """
+def progress_on(t, t_c: float, ops=NUMPY):
+    """r(t) of :func:`progress`, or the constant 1.0 on a span of :func:`casadi_on` that starts at
+    or after :func:`progress_saturation_time`: the argument of tanh is non-decreasing in t for
+    t > 0 (rounding is monotone) and at least 22 from that time on."""
     span = _span(ops)
     if span is not None and span[0] >= progress_saturation_time(t_c):
-        return s_lo + (t_lo - s_lo) * 1.0
-    return s_lo + (t_lo - s_lo) * progress(t, t_c, ops)
+        return 1.0
+    return progress(t, t_c, ops)
+
+
+def rho(t, s_lo, t_lo, t_c: float, ops=NUMPY, r=None):
+    """Reachability margin ρ_i(t) = Ŝlo_i + (T̂lo_i - Ŝlo_i) r(t) (docs/design.md §2.1, paper eq. (rho)).
+
+    ``r`` is :func:`progress_on` of (t, t_c, ops) when the caller has it already: one r for every
+    dimension and every copy of the tube's bounds, so the generated code evaluates its tanh once
+    (a C compiler does not merge libm calls); the value is the same double either way.
+    """
+    if r is None:
+        r = progress_on(t, t_c, ops)
+    return s_lo + (t_lo - s_lo) * r
 
 
 def rho_dot_paper(t, s_lo, t_lo, t_c: float):

@@ -18,8 +18,8 @@ from stt_sym.tubes.base import Pieces, Tube
 class ClosedFormTube(Tube):
     kind = "closed-form"
 
-    def _lower(self, t, z, ops=geo.CASADI):
-        return ca.vertcat(*self.plan.closed_form_lower(t, ops))
+    def _lower(self, t, z, ops=geo.CASADI, features=None):
+        return ca.vertcat(*self.plan.closed_form_lower(t, ops, features))
 
     def pieces(self) -> Pieces:
         """Pieces between the times at which a warp starts or stops being constant in double.
@@ -50,8 +50,10 @@ class ClosedFormTube(Tube):
             def form(t, p, a=a, b=b):
                 # Two graphs, as lower_expr and upper_expr are: γ_U - γ_L in the law is then
                 # evaluated as the tube's own expression evaluates it, not simplified to w.
+                # ... on one set of the time features (r(t), the bumps): their tanh once.
                 ops = geo.casadi_on(a, b, p[0])
-                return self._lower(t, None, ops), self._lower(t, None, ops) + width
+                feats = self.plan.time_features(t, ops)
+                return self._lower(t, None, ops, feats), self._lower(t, None, ops, feats) + width
 
             forms.append(form)
         n = len(form_of)
