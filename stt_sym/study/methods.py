@@ -26,7 +26,7 @@ import dataclasses
 import math
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass
-from functools import cached_property
+from functools import cached_property, lru_cache
 from importlib import metadata
 from typing import Any, Protocol, runtime_checkable
 
@@ -337,11 +337,21 @@ def stt_synthesis(
     Sampled under a box, the law, κ and the tube are designed to fit it (certified peak
     |u_i| ≤ u_max). When no design fits, the design without the box is returned, to be run
     clipped, with the refusal in ``box_refusal`` (its held-loop certificate does not hold then)."""
-    info = method_info(token)
-    kind = token.removeprefix("stt-").removesuffix("-ideal")
     if not is_stt_token(token):
         raise SpecError(f"method {token!r}: not an STT token; expected stt-KIND or stt-KIND-ideal")
     unknown_settings(token, overrides, _STT_SETTINGS)
+    key = tuple(sorted((str(k), v) for k, v in overrides.items()))
+    return _stt_synthesis(token, spec, system, float(w_max), float(period), key, float(u_max))
+
+
+@lru_cache(maxsize=8)
+def _stt_synthesis(token, spec, system, w_max, period, overrides, u_max):
+    """:func:`stt_synthesis` memoised by value (a synthesis is a pure function of its arguments
+    and is not changed once returned): a run and the study's timing of its generated C code in the
+    same process share one design instead of repeating the search."""
+    overrides = dict(overrides)
+    info = method_info(token)
+    kind = token.removeprefix("stt-").removesuffix("-ideal")
     mode = overrides.get("mode")
     if mode is not None and mode not in SMOOTH_MODES:
         raise SpecError(f"settings of {token!r}: mode={mode!r}; expected one of {', '.join(SMOOTH_MODES)}")

@@ -74,6 +74,14 @@ def design_law(
     admissible: list[SampledCertificate] = []
     report: SampledCertificate | None = None
     u_needed = math.inf
+    if shape == "auto" and w_max > 0:
+        # An admissible soft law is the answer whatever the other shapes give: try it first.
+        for law in groups[-1]:
+            cert = certify_sampled(tube, system, period, w_max, law, t_end=t_end)
+            if cert.status == "refused":
+                return law, cert
+            if cert.certified and max(cert.u_peak) <= u_max:
+                return law, cert
     for group in groups:
         for law in group:
             cert = certify_sampled(tube, system, period, w_max, law, t_end=t_end)

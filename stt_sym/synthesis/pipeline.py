@@ -128,7 +128,9 @@ def synthesize(
         if found is not None:
             plan, tube, law, scert, note = found
             notes.append(note)
-    if not scert.certified and fit and scert.status != "refused":
+    if not scert.certified and fit and scert.status != "refused" and tube.kind != "optimal":
+        # (The minimum-effort tube does not follow the plan's transitions: Δ shapes only its
+        # fallback routes, and its speed is set by tube.max_speed, which the box fitting lowers.)
         found = _lengthen_transitions(spec, plan, tube, scert, kind, mode, rule, system, period, w, u_max)
         if found is not None:
             plan, tube, law, scert, note = found

@@ -32,6 +32,7 @@ from __future__ import annotations
 
 import math
 import time
+import weakref
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -353,12 +354,31 @@ def certify_sampled(
     t_end : float, optional
         Horizon (default: the task's simulation horizon).
     """
-    c0 = time.perf_counter()
     law = law or Law()
     spec = tube.plan.spec
     check_period(period)
     t_end = float(t_end if t_end is not None else spec.t_end)
     check_bound(w_max, "w_max", t_end=t_end)
+    # The certificate is a function of its arguments' values (the tube by identity: a tube is
+    # immutable once built); designs that try the same candidate twice get it once.
+    memo = _CERTIFICATES.setdefault(tube, {})
+    key = (system, float(period), float(w_max), law, t_end)
+    hit = memo.get(key)
+    if hit is None:
+        hit = _certify_sampled(tube, system, float(period), float(w_max), law, t_end)
+        if len(memo) >= _CERTIFICATES_PER_TUBE:
+            memo.pop(next(iter(memo)))
+        memo[key] = hit
+    return hit
+
+
+#: Held-loop certificates per tube (weakly keyed: gone with the tube), at most this many each.
+_CERTIFICATES: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()
+_CERTIFICATES_PER_TUBE = 256
+
+
+def _certify_sampled(tube, system, period: float, w_max: float, law: Law, t_end: float) -> SampledCertificate:
+    c0 = time.perf_counter()
     n = tube.n
     kin = kinematics(tube, t_end)
     n_ticks = max(1, round(t_end / period))
