@@ -37,9 +37,14 @@ def widen(lo: np.ndarray, hi: np.ndarray, ulps: int = 1) -> Interval:
     if ulps == 0:
         return lo, hi
     # One ulp of a normal x is at most 2^-52 |x|; the absolute term covers the subnormals.
-    rel, tiny = ulps * 2.3e-16, ulps * 5e-324
     with np.errstate(invalid="ignore", over="ignore"):
-        return lo - (np.abs(lo) * rel + tiny), hi + (np.abs(hi) * rel + tiny)
+        return _widen(lo, hi, ulps)
+
+
+def _widen(lo: np.ndarray, hi: np.ndarray, ulps: int = 1) -> Interval:
+    """:func:`widen` without its floating-point error state (callers set it)."""
+    rel, tiny = ulps * 2.3e-16, ulps * 5e-324
+    return lo - (np.abs(lo) * rel + tiny), hi + (np.abs(hi) * rel + tiny)
 
 
 def hull(a: Interval, b: Interval) -> Interval:
@@ -47,21 +52,20 @@ def hull(a: Interval, b: Interval) -> Interval:
 
 
 def _clean(lo, hi) -> Interval:
-    """Replace NaN ends by the whole line (an undefined value bounds nothing)."""
-    lo = np.where(np.isnan(lo), -_INF, lo)
-    hi = np.where(np.isnan(hi), _INF, hi)
-    return lo, hi
+    """Replace NaN ends by the whole line (an undefined value bounds nothing): fmax/fmin return
+    the other operand where one is NaN, and the number itself otherwise."""
+    return np.fmax(lo, -_INF), np.fmin(hi, _INF)
 
 
 def _mul(a: Interval, b: Interval) -> Interval:
-    with np.errstate(invalid="ignore", over="ignore"):
-        p = (a[0] * b[0], a[0] * b[1], a[1] * b[0], a[1] * b[1])
+    # (Error state: set by the callers, IntervalFunction.__call__ and mul_rows.)
+    p = (a[0] * b[0], a[0] * b[1], a[1] * b[0], a[1] * b[1])
     lo = np.minimum(np.minimum(p[0], p[1]), np.minimum(p[2], p[3]))
     hi = np.maximum(np.maximum(p[0], p[1]), np.maximum(p[2], p[3]))
     if np.isnan(lo).any() or np.isnan(hi).any():  # 0 · ±inf somewhere: real factors, product 0
         c = np.where(np.isnan(np.stack(p)), 0.0, np.stack(p))
         lo, hi = c.min(0), c.max(0)
-    return widen(lo, hi)
+    return _widen(lo, hi)
 
 
 def _inv(a: Interval) -> Interval:
@@ -149,8 +153,8 @@ def _truth(a: Interval) -> Interval:
     """Truth value of a number as an interval in {0, 1}: 1 when nonzero, 0 when zero."""
     lo, hi = a
     sure_true = (lo > 0) | (hi < 0)
-    sure_false = (lo == 0) & (hi == 0)
-    return np.where(sure_true, 1.0, 0.0), np.where(sure_false, 0.0, 1.0)
+    maybe_true = (lo != 0) | (hi != 0)  # not surely false
+    return sure_true.astype(float), maybe_true.astype(float)
 
 
 def _less(a: Interval, b: Interval, strict: bool) -> Interval:
@@ -175,13 +179,11 @@ def _if_else_zero(c: Interval, x: Interval) -> Interval:
 
 
 def _add(a, b):
-    with np.errstate(invalid="ignore"):
-        return widen(*_clean(a[0] + b[0], a[1] + b[1]))
+    return _widen(*_clean(a[0] + b[0], a[1] + b[1]))
 
 
 def _sub(a, b):
-    with np.errstate(invalid="ignore"):
-        return widen(*_clean(a[0] - b[1], a[1] - b[0]))
+    return _widen(*_clean(a[0] - b[1], a[1] - b[0]))
 
 
 _UNARY = {
@@ -349,6 +351,13 @@ class IntervalFunction:
         ]  # structural zeros stay [0, 0]
         ones = np.ones(cols)
         kept: dict[int, tuple] = {}
+        # One floating-point error state for the whole replay (every operation handles its own
+        # infinities and NaN explicitly), instead of one per operation.
+        with np.errstate(all="ignore"):
+            self._replay(boxes, work, outs, ones, kept, cols)
+        return outs
+
+    def _replay(self, boxes, work, outs, ones, kept, cols) -> None:
         for k, (op, arg, res, const, tag) in enumerate(self._code):
             if op == ca.OP_CONST:
                 work[res[0]] = (const * ones, const * ones)
@@ -368,9 +377,8 @@ class IntervalFunction:
             elif tag[0] == "scale":
                 lo, hi = work[arg[tag[1]]]
                 v = tag[2]
-                with np.errstate(invalid="ignore"):
-                    lo, hi = (v * lo, v * hi) if v >= 0 else (v * hi, v * lo)
-                work[res[0]] = widen(*_clean(np.where(v == 0, 0.0, lo), np.where(v == 0, 0.0, hi)))
+                lo, hi = (v * lo, v * hi) if v >= 0 else (v * hi, v * lo)
+                work[res[0]] = _widen(*_clean(np.where(v == 0, 0.0, lo), np.where(v == 0, 0.0, hi)))
             elif tag[0] == "keep":  # if_else_zero of a selection: remember the condition and value
                 kept[k] = (_truth(work[arg[0]]), work[arg[1]])
                 work[res[0]] = _if_else_zero(work[arg[0]], work[arg[1]])
@@ -385,7 +393,6 @@ class IntervalFunction:
             else:  # at_least_one: a sum of complementary comparisons
                 lo, hi = _add(work[arg[0]], work[arg[1]])
                 work[res[0]] = (np.maximum(lo, 1.0), hi)
-        return outs
 
 
 def point(values: Sequence[float] | np.ndarray) -> Interval:
@@ -396,7 +403,8 @@ def point(values: Sequence[float] | np.ndarray) -> Interval:
 
 def mul_rows(a: Interval, s: Interval) -> Interval:
     """Interval product of rows a = (lo, hi), shape (k, N), with scalar intervals s, shape (N,)."""
-    return _mul(a, s)
+    with np.errstate(invalid="ignore", over="ignore"):
+        return _mul(a, s)
 
 
 def picard(rhs: IntervalFunction, a, b, start: Interval, guess: Interval, *extra, iterations: int = 3):

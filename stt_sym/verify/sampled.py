@@ -217,8 +217,13 @@ def _phi_windows(law: Law, k: np.ndarray, E: np.ndarray, *, up: bool) -> tuple[n
     return np.take_along_axis(q_max, off, axis=1), np.take_along_axis(q_min, off, axis=1)
 
 
-def _evaluate(e_bar: np.ndarray, win: _Window, system, law: Law, h: float, w_max: float) -> _Eval:
-    """Conditions (A), (B) for candidate levels ``e_bar`` (C, n) on every window (W, n)."""
+def _evaluate(
+    e_bar: np.ndarray, win: _Window, system, law: Law, h: float, w_max: float, dim: int | None = None
+) -> _Eval:
+    """Conditions (A), (B) for candidate levels ``e_bar`` (C, n) on every window (W, n).
+
+    With ``dim`` the conditions are decided for that dimension only (the other columns of ``ok``
+    are False, of ``margin`` -inf): the search varies one level at a time and reads its column."""
     E = np.asarray(e_bar, dtype=float)[:, None, :]  # (C, 1, n)
     # The box is inflated by a hair so that the state cannot leave it within a tick unseen (the
     # first-exit argument of docs/design.md needs the invariant set strictly inside the box).
@@ -245,20 +250,29 @@ def _evaluate(e_bar: np.ndarray, win: _Window, system, law: Law, h: float, w_max
         refuse = "the model's drift bound is unbounded over the tube"
     elif np.any(mb.g_diag_lo <= 0):
         refuse = "the model's input gain g_ii is not bounded away from 0 over the tube"
-    gain_r = np.stack([law.scale(win.r_min) / win.r_min, law.scale(win.r_max) / win.r_max])
-    k_lo = h * mb.g_diag_lo * gain_r.min(axis=0)[None]
-    k_hi = h * mb.g_diag_hi * gain_r.max(axis=0)[None]
-    delta = h * d / win.r_min[None]
-    q_max, _ = _phi_windows(law, k_lo, E, up=False)
-    _, q_min = _phi_windows(law, k_hi, E, up=True)
-    m_a = E - (q_max + delta)  # (A): max q + δ ≤ ē
-    m_b = E - (delta - q_min)  # (B): min q - δ ≥ -ē
+    u_peak, d_max = u_max.max(axis=1), d.max(axis=1)
+    cols = slice(None) if dim is None else slice(dim, dim + 1)
+    gain_r = np.stack([law.scale(win.r_min) / win.r_min, law.scale(win.r_max) / win.r_max])[..., cols]
+    k_lo = h * mb.g_diag_lo[..., cols] * gain_r.min(axis=0)[None]
+    k_hi = h * mb.g_diag_hi[..., cols] * gain_r.max(axis=0)[None]
+    Ec = E[..., cols]
+    delta = h * d[..., cols] / win.r_min[None, :, cols]
+    q_max, _ = _phi_windows(law, k_lo, Ec, up=False)
+    _, q_min = _phi_windows(law, k_hi, Ec, up=True)
+    m_a = Ec - (q_max + delta)  # (A): max q + δ ≤ ē
+    m_b = Ec - (delta - q_min)  # (B): min q - δ ≥ -ē
     m = np.minimum(m_a, m_b)
-    where = np.argmin(m, axis=1)  # (C, n)
+    where = np.argmin(m, axis=1)  # (C, n) or (C, 1)
     margin = np.take_along_axis(m, where[:, None, :], axis=1)[:, 0, :]
     cond = np.take_along_axis(m_a <= m_b, where[:, None, :], axis=1)[:, 0, :]
+    if dim is not None:  # back to (C, n): the other dimensions undecided
+        full = np.full(u_peak.shape, -np.inf)
+        full[:, dim] = margin[:, 0]
+        margin = full
+        where = np.repeat(where, u_peak.shape[1], axis=1)
+        cond = np.repeat(cond, u_peak.shape[1], axis=1)
     # 1e-12: floating-point slack of the few operations per margin (values of order 1).
-    return _Eval(margin >= 1e-12, margin, where, cond, u_max.max(axis=1), d.max(axis=1), refuse)
+    return _Eval(margin >= 1e-12, margin, where, cond, u_peak, d_max, refuse)
 
 
 def _grouped(win: _Window, groups: int) -> tuple[_Window, int]:
@@ -289,7 +303,7 @@ def _grouped(win: _Window, groups: int) -> tuple[_Window, int]:
 def _trial(e_bar, i, cands, win, system, law, h, w_max) -> _Eval:
     trial = np.repeat(e_bar[None, :], cands.size, axis=0)
     trial[:, i] = cands
-    return _evaluate(trial, win, system, law, h, w_max)
+    return _evaluate(trial, win, system, law, h, w_max, dim=i)
 
 
 def _search(e_start: np.ndarray, win: _Window, system, law, h, w_max):
