@@ -630,7 +630,50 @@ def _options(pr: _Problem, Q: np.ndarray, R: np.ndarray, i: int, ko: _Keepout):
 
 
 def _choice(pr: _Problem, Q: np.ndarray, R: np.ndarray):
-    """The best half-space per (segment, obstacle): (index (K, m), AQ, AR (K, m, n), b (K, m))."""
+    """The best half-space per (segment, obstacle): (index (K, m), AQ, AR (K, m, n), b (K, m)).
+
+    :func:`_options` for every segment at once (the same half-spaces in the same order, the same
+    clearances; the first maximum is kept, so the choice is deterministic)."""
+    K, m, n = pr.K, len(pr.obstacles), pr.n
+    idx = np.zeros((K, m), dtype=int)
+    AQ = np.zeros((K, m, n))
+    AR = np.zeros((K, m, n))
+    b = np.zeros((K, m))
+    seg = np.lib.stride_tricks.sliding_window_view(Q[: K + 3], 4, axis=0).transpose(0, 2, 1)  # (K, 4, n)
+    rad = np.lib.stride_tricks.sliding_window_view(R[: K + 3], 4, axis=0).transpose(0, 2, 1)
+    eye = np.eye(n)
+    for j, ko in enumerate(pr.obstacles):
+        options = 2 * n + (1 if ko.ball else 0)
+        oq = np.zeros((K, options, n))
+        orr = np.zeros((K, options, n))
+        ob = np.zeros((K, options))
+        oq[:, 0 : 2 * n : 2], orr[:, 0 : 2 * n : 2] = eye, eye  # Q_k + R_k ≤ lo_k: below
+        oq[:, 1 : 2 * n : 2], orr[:, 1 : 2 * n : 2] = -eye, eye  # Q_k - R_k ≥ hi_k: above
+        ob[:, 0 : 2 * n : 2], ob[:, 1 : 2 * n : 2] = ko.lo[:K], -ko.hi[:K]
+        if ko.ball:
+            kd = ko.clo.shape[1]
+            mid, half = 0.5 * (ko.clo[:K] + ko.chi[:K]), 0.5 * (ko.chi[:K] - ko.clo[:K])
+            g = seg[:, :, :kd].mean(axis=1) - mid
+            norm = np.sqrt(np.einsum("kd,kd->k", g, g))
+            safe = np.where(norm > 1e-12, norm, 1.0)[:, None]
+            nrm = np.where(norm[:, None] > 1e-12, g / safe, np.eye(kd)[0])
+            oq[:, -1, :kd] = -nrm
+            orr[:, -1, :kd] = np.abs(nrm)
+            support = np.einsum("kd,kd->k", nrm, mid) + np.einsum("kd,kd->k", np.abs(nrm), half)
+            ob[:, -1] = -(support + ko.reach)
+        with np.errstate(invalid="ignore"):
+            lhs = np.einsum("kon,kpn->kop", oq, seg) + np.einsum("kon,kpn->kop", orr, rad)
+            clear = (ob[:, :, None] - lhs).min(axis=2) / np.linalg.norm(oq, axis=2)
+        clear = np.where(np.isfinite(ob), clear, -np.inf)
+        best = np.argmax(clear, axis=1)  # first maximum: deterministic
+        rows = np.arange(K)
+        idx[:, j], AQ[:, j], AR[:, j], b[:, j] = best, oq[rows, best], orr[rows, best], ob[rows, best]
+    return idx, AQ, AR, b
+
+
+def _choice_loop(pr: _Problem, Q: np.ndarray, R: np.ndarray):
+    """:func:`_choice` one segment and obstacle at a time through :func:`_options` (the reference
+    the vectorised form is tested against)."""
     K, m, n = pr.K, len(pr.obstacles), pr.n
     idx = np.zeros((K, m), dtype=int)
     AQ = np.zeros((K, m, n))
@@ -639,7 +682,7 @@ def _choice(pr: _Problem, Q: np.ndarray, R: np.ndarray):
     for i in range(K):
         for j, ko in enumerate(pr.obstacles):
             Ai, Ri, bi, clear = _options(pr, Q, R, i, ko)
-            best = int(np.argmax(clear))  # first maximum: deterministic
+            best = int(np.argmax(clear))
             idx[i, j], AQ[i, j], AR[i, j], b[i, j] = best, Ai[best], Ri[best], bi[best]
     return idx, AQ, AR, b
 

@@ -32,6 +32,7 @@ import numpy as np
 from stt_sym.task.systems import ControlAffineSystem
 from stt_sym.tubes.base import Tube
 from stt_sym.verify.intervals import IntervalFunction, hull, mul_rows, picard, widen
+from stt_sym.verify.pieces import PieceIntervals, by_pieces
 
 __all__ = ["Certificate", "Condition", "certify"]
 
@@ -175,18 +176,35 @@ class _Enclosures:
         # γ_U = γ_L + w by construction: enclose γ_L and its derivative only, add w exactly after.
         constant = type(tube)._upper is Tube._upper
         self.width = np.asarray(tube.width, dtype=float)[:, None] if constant else None
-        if self.width is not None:
+        self.box = None
+        if by_pieces(tube):
+            pass  # each cell enclosed by its own segment's form (self.pieces below)
+        elif self.width is not None:
             self.box = IntervalFunction(ca.Function("tube_box", [t, z], [lo, dlo]))
         else:
             dup = ca.jacobian(up, t) + (ca.jtimes(up, z, zdot) if tube.nz else 0)
             self.box = IntervalFunction(ca.Function("tube_box", [t, z], [lo, up, dlo, dup]))
         self.rhs = IntervalFunction(ca.Function("tube_rhs_box", [t, z], [zdot])) if tube.nz else None
+        # A spline tube: each cell enclosed by its own segment's form (stt_sym.verify.pieces).
+        self.pieces = None
+        if by_pieces(tube):
+            if self.width is not None:
+                build, rates = (lambda tt, lo, up: [lo, ca.jacobian(lo, tt)]), (False, True)
+            else:
+                build = lambda tt, lo, up: [lo, up, ca.jacobian(lo, tt), ca.jacobian(up, tt)]  # noqa: E731
+                rates = (False, False, True, True)
+            self.pieces = PieceIntervals(tube, build, rates, "tube_box")
+
+    def _box(self, t_box, z_box):
+        if self.pieces is not None:
+            return self.pieces(t_box[0], t_box[1])
+        return self.box(t_box, z_box)
 
     def _boxes(self, t_box, z_box):
         """Enclosures (lo, up, dlo, dup) of γ_L, γ_U and their time derivatives over the boxes."""
         if self.width is None:
-            return self.box(t_box, z_box)
-        lo, dlo = self.box(t_box, z_box)
+            return self._box(t_box, z_box)
+        lo, dlo = self._box(t_box, z_box)
         return lo, widen(lo[0] + self.width, lo[1] + self.width), dlo, dlo
 
     def z_at(self, ts: np.ndarray) -> np.ndarray:

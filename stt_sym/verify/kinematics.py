@@ -19,6 +19,7 @@ import numpy as np
 from stt_sym.tubes.base import Tube
 from stt_sym.verify.certify import intersect, mean_value, z_enclosures
 from stt_sym.verify.intervals import IntervalFunction
+from stt_sym.verify.pieces import PieceIntervals, by_pieces
 
 # --- tube kinematics ---------------------------------------------------------------------------
 
@@ -130,6 +131,8 @@ def _cell_enclosures(tube: Tube, a: np.ndarray, b: np.ndarray, depth: int = 0):
     whole line.
     """
 
+    if by_pieces(tube):
+        return _piece_enclosures(tube, a, b)
     fun, at = _interval_flow(tube)
     z_box, zm, ok = z_enclosures(tube, _interval_rhs(tube) if tube.nz else None, a, b)
     out = list(fun((a, b), z_box))  # the cell ends are exact floats: no widening needed
@@ -155,6 +158,51 @@ def _cell_enclosures(tube: Tube, a: np.ndarray, b: np.ndarray, depth: int = 0):
     return out
 
 
+def _flow_builders(tube: Tube):
+    """:func:`_flow_functions` as builders on a piece's form: (cells, rates), (midpoint, rates)."""
+    constant = type(tube)._upper is Tube._upper
+    half_w = ca.DM(0.5 * np.asarray(tube.width, dtype=float).reshape(-1, 1))
+    zero = ca.DM.zeros(tube.n, 1)
+
+    def cells(t, lo, up):
+        c = 0.5 * (lo + up)
+        cd = ca.jacobian(c, t)
+        if constant:  # r = w/2, ṙ = r̈ = 0 exactly (as in _flow_functions)
+            return [c, half_w, cd, zero, ca.jacobian(cd, t), zero]
+        r = 0.5 * (up - lo)
+        rd = ca.jacobian(r, t)
+        return [c, r, cd, rd, ca.jacobian(cd, t), ca.jacobian(rd, t)]
+
+    def mid(t, lo, up):
+        c = 0.5 * (lo + up)
+        if constant:
+            return [c, half_w, zero]
+        r = 0.5 * (up - lo)
+        return [c, r, ca.jacobian(r, t)]
+
+    return (cells, (False, False, True, True, True, True)), (mid, (False, False, True))
+
+
+def _piece_enclosures(tube: Tube, a: np.ndarray, b: np.ndarray):
+    """:func:`_cell_enclosures` for a tube with pieces and no ODE state: each cell enclosed by the
+    forms of the pieces it meets only (:class:`stt_sym.verify.pieces.PieceIntervals`), with the
+    same mean-value intersection at the exact midpoint."""
+    if tube not in _PIECE_CACHE:
+        (cells, rc), (mid, rm) = _flow_builders(tube)
+        _PIECE_CACHE[tube] = (
+            PieceIntervals(tube, cells, rc, "tube_kin"),
+            PieceIntervals(tube, mid, rm, "tube_kin_mid"),
+        )
+    fun, at = _PIECE_CACHE[tube]
+    out = list(fun(a, b))
+    m = 0.5 * (a + b)
+    at_mid = at(m, m)  # (c, r, ṙ)
+    for j, dj, k in ((0, 2, 0), (1, 3, 1), (3, 5, 2)):  # c via ċ, r via ṙ, ṙ via r̈
+        out[j] = intersect(out[j], mean_value(at_mid[k], out[dj], a, b))
+    return out
+
+
+_PIECE_CACHE: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()
 _IFUN_CACHE: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()
 
 

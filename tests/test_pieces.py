@@ -1,0 +1,92 @@
+"""Enclosures piece by piece (stt_sym.verify.pieces) and the vectorised choice of separating
+half-spaces of the minimum-effort tube: sound, and the same as the per-segment forms."""
+
+from __future__ import annotations
+
+import casadi as ca
+import numpy as np
+import pytest
+
+from stt_sym import builtin_spec_path, load_spec
+from stt_sym.synthesis.routes import build_tube, plan_for_kind
+from stt_sym.tubes import optimal as opt
+from stt_sym.verify import kinematics as kin_mod
+from stt_sym.verify.certify import certify
+from stt_sym.verify.pieces import PieceIntervals, by_pieces
+
+
+@pytest.fixture(scope="module")
+def spline_tube():
+    spec = load_spec(builtin_spec_path("disk_field"))
+    return build_tube(plan_for_kind(spec, "optimal"), "optimal")
+
+
+def _values_and_rates(tube):
+    """γ_L, γ_U and their time derivatives of the tube's own expression, numerically."""
+    t, z = tube._t, tube._z
+    lo, up = tube.lower_expr(t, z), tube.upper_expr(t, z)
+    return ca.Function("f", [t], [lo, up, ca.jacobian(lo, t), ca.jacobian(up, t)])
+
+
+def test_piece_enclosures_contain_the_tube_on_cells_that_straddle_knots_and_holds(spline_tube):
+    tube = spline_tube
+    assert by_pieces(tube)
+    enc = PieceIntervals(
+        tube,
+        lambda tt, lo, up: [lo, up, ca.jacobian(lo, tt), ca.jacobian(up, tt)],
+        (False, False, True, True),
+    )
+    knots = np.asarray(tube.pieces().breaks)
+    rng = np.random.default_rng(3)
+    # Cells of every kind: random ones over [-1, t_c + 2] (many cross a knot), cells ending
+    # exactly on knots, point cells on knots, cells inside the holds before 0 and after t_c.
+    a = rng.uniform(-1.0, tube.t_c + 2.0, 300)
+    b = a + rng.uniform(0.0, 0.3, a.size)
+    a = np.concatenate([a, knots[:-1], knots, [-0.5, tube.t_c + 0.1]])
+    b = np.concatenate([b, knots[1:], knots, [-0.1, tube.t_c + 3.0]])
+    out = enc(a, b)
+    f = _values_and_rates(tube)
+    fm = f.map(41)
+    for i in range(a.size):
+        ts = np.linspace(a[i], b[i], 41)
+        vals = [np.asarray(v) for v in fm(ts[None, :])]
+        for (lo, hi), v in zip(out, vals):
+            inside = np.all(lo[:, i : i + 1] <= v + 1e-12) and np.all(v <= hi[:, i : i + 1] + 1e-12)
+            assert inside, (a[i], b[i])
+
+
+def test_piece_kinematics_are_sound_and_no_looser_than_the_whole_expression(spline_tube):
+    tube = spline_tube
+    cells = np.linspace(0.0, tube.plan.spec.t_end + 1.0, 2001)
+    fun, _at = kin_mod._interval_flow(tube)  # the whole expression's interval extension
+    ref = fun((cells[:-1], cells[1:]), (np.zeros((0, cells.size - 1)),) * 2)
+    by = kin_mod._piece_enclosures(tube, cells[:-1], cells[1:])
+    for j in (0, 2, 4):  # c, ċ, c̈: each segment's own form is at least as tight as the chain
+        assert np.all(by[j][0] >= ref[j][0] - 1e-9) and np.all(by[j][1] <= ref[j][1] + 1e-9)
+    # The centre's speed, sampled densely, lies inside the proven per-cell bounds.
+    new = kin_mod.kinematics(tube)
+    t = np.linspace(0.0, tube.t_c, 4001)
+    _lo, _up, dlo, dup = (np.asarray(v) for v in _values_and_rates(tube).map(t.size)(t[None, :]))
+    cdot = np.abs(0.5 * (dlo + dup)).T
+    cell = np.minimum(np.searchsorted(new.t, t, side="right") - 1, new.cdot.shape[0] - 1)
+    assert np.all(cdot <= new.cdot[cell] + 1e-9)
+
+
+def test_certificates_of_the_spline_tube_are_the_same_by_pieces(spline_tube, monkeypatch):
+    fast = certify(spline_tube)
+    monkeypatch.setattr("stt_sym.verify.certify.by_pieces", lambda tube: False)
+    slow = certify(spline_tube)
+    assert fast.certified == slow.certified
+    for a, b in zip(fast.conditions, slow.conditions):
+        assert a.holds == b.holds and a.margin == pytest.approx(b.margin, rel=1e-6, abs=1e-9)
+
+
+def test_vectorised_half_space_choice_equals_the_per_segment_one(spline_tube):
+    pr = opt._problem(spline_tube.plan, 32)
+    rng = np.random.default_rng(0)
+    for _ in range(5):
+        Q = rng.uniform(-1.0, 4.0, (pr.K + 3, pr.n))
+        R = rng.uniform(0.05, 0.4, (pr.K + 3, pr.n))
+        a, b = opt._choice(pr, Q, R), opt._choice_loop(pr, Q, R)
+        for x, y in zip(a, b):
+            np.testing.assert_array_equal(x, y)
