@@ -9,7 +9,7 @@ figures).
 from __future__ import annotations
 
 from paper.settings import BASELINES, PERIOD, STT_VARIANTS, Context
-from stt_sym.study.engine import run_method
+from stt_sym.study.engine import RunTask, run_method, time_native_stt
 
 
 def _spec(ctx: Context, case: str):
@@ -30,8 +30,26 @@ def table_runs(ctx: Context, case: str = "nominal") -> list[tuple]:
             runs.append(run_method(spec, token, period=PERIOD, settings=settings, case=case))
         for kind, mode in STT_VARIANTS:
             runs.append(_run(spec, f"stt-{kind}-ideal", mode, case))
+        if not ctx.fast:
+            runs = _with_compiled_times(spec, runs)
         ctx.cache[key] = runs
     return ctx.cache[key]
+
+
+def _with_compiled_times(spec, runs):
+    """The STT rows with the time of their generated C call (the baselines' rows carry their
+    solvers' own times already), so the table compares compiled code with compiled code."""
+    tasks = [
+        RunTask(spec, row.method, None, period=PERIOD, settings=tuple(sorted(_stt_settings(row).items())))
+        for _m, _r, row in runs
+    ]
+    rows = time_native_stt(tasks, [row for _m, _r, row in runs])
+    return [(m, r, row) for (m, r, _old), row in zip(runs, rows)]
+
+
+def _stt_settings(row) -> dict:
+    mode = row.settings.get("mode") if row.method.startswith("stt-") else None
+    return {"mode": mode} if mode else {}
 
 
 def _run(spec, token: str, mode: str | None, case: str):

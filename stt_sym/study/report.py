@@ -212,8 +212,10 @@ PAPER_COLUMNS = (
     Column("effort_ratio", "÷ bound"),
     Column("w_energy", "∫‖w‖²dt"),
     Column("peak_u", "peak ‖u‖"),
-    Column("decision_time_median_us", "decision median [µs]"),
-    Column("decision_time_p99_us", "decision p99 [µs]"),
+    Column("decision_time_median_us", "decision median [µs] (from Python)"),
+    Column("decision_time_p99_us", "decision p99 [µs] (from Python)"),
+    Column("compute_native_us", "compiled [µs]"),
+    Column("compute_native_what", "compiled: what is timed"),
     Column("notes", "notes"),
 )
 #: One line per method and sweep point (see :func:`stt_sym.study.engine.summarise`).
