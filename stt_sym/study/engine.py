@@ -371,17 +371,8 @@ def make_row(
     else:
         guarantee, kept = report.guarantee, report.guarantee_kept
     return Row(
-        method=task.method,
+        **_identity(task, spec),
         label=report.label,
-        case=_case(task) if task.case is None else task.case,
-        seed=task.seed,
-        x0=tuple(float(v) for v in spec.x0),
-        control_period_s=0.0 if info.continuous else float(task.period),
-        bound=float(spec.disturbance.bound),
-        u_max=u_max,
-        gain_error=float(task.gain_error),
-        drift=float(task.drift),
-        disturbance=dataclasses.asdict(spec.disturbance),
         satisfied=m.satisfied,
         reached=m.reached,
         reach_time=m.reach_time,
@@ -409,7 +400,6 @@ def make_row(
         notes=tuple(notes),
         compute_native_us=float(np.median(native)) * 1e6 if native else None,
         compute_native_what=report.native_what if native else None,
-        gain_scale=tuple(map(float, task.gain_scale)),
         gain_factors=factors,
         guarantee=guarantee,
         guarantee_kept=kept,
@@ -421,20 +411,10 @@ def make_row(
 def error_row(task: RunTask, message: str) -> Row:
     """The row of a task whose unit of work failed on every attempt: what was to be run, status
     "error" and the message; no outcome (not satisfied, NaN metrics, no decisions)."""
-    spec = task_spec(task)
     nan = math.nan
     return Row(
-        method=task.method,
+        **_identity(task, task_spec(task)),
         label=task.method,
-        case=_case(task) if task.case is None else task.case,
-        seed=task.seed,
-        x0=tuple(float(v) for v in spec.x0),
-        control_period_s=0.0 if method_info(task.method).continuous else float(task.period),
-        bound=float(spec.disturbance.bound),
-        u_max=float(task.u_max),
-        gain_error=float(task.gain_error),
-        drift=float(task.drift),
-        disturbance=dataclasses.asdict(spec.disturbance),
         satisfied=False,
         reached=False,
         reach_time=None,
@@ -460,6 +440,22 @@ def error_row(task: RunTask, message: str) -> Row:
         notes=(message,),
         status="error",
         error=message,
+    )
+
+
+def _identity(task: RunTask, spec: Spec) -> dict:
+    """The fields of a row that say what was run (the same for a finished run and an error)."""
+    return dict(
+        method=task.method,
+        case=_case(task) if task.case is None else task.case,
+        seed=task.seed,
+        x0=tuple(float(v) for v in spec.x0),
+        control_period_s=0.0 if method_info(task.method).continuous else float(task.period),
+        bound=float(spec.disturbance.bound),
+        u_max=float(task.u_max),
+        gain_error=float(task.gain_error),
+        drift=float(task.drift),
+        disturbance=dataclasses.asdict(spec.disturbance),
         gain_scale=tuple(map(float, task.gain_scale)),
     )
 
