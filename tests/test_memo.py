@@ -8,6 +8,7 @@ import sys
 import numpy as np
 
 from stt_sym.control.law import Law
+from stt_sym.study.engine import make_tasks, mark_native, run_study, run_task
 from stt_sym.study.methods import stt_synthesis
 from stt_sym.synthesis.law_design import design_law
 from stt_sym.task.systems import system_for
@@ -66,3 +67,15 @@ def test_a_study_and_its_native_timing_share_one_synthesis(paper_spec):
     assert stt_synthesis("stt-closed-form", paper_spec, **kw) is a
     b = stt_synthesis("stt-closed-form", paper_spec, **{**kw, "w_max": 0.3})
     assert b is not a and b.sampled.w_max == 0.3
+
+
+def test_the_worker_that_runs_a_study_points_first_stt_task_times_its_c_call(paper_spec):
+    tasks = make_tasks(paper_spec, ["stt-closed-form", "cbf-qp"], runs=2, period=0.1, bound=0.2)
+    marked = mark_native(tasks)
+    native = [t for t in marked if t.native]
+    assert [t.method for t in native] == ["stt-closed-form"]  # one per STT group, no baseline
+    row = run_task(native[0]).row  # timed where it ran, on that run's synthesis
+    assert row.compute_native_us is not None and row.compute_native_what.startswith("generated C stt_tick")
+    rows = run_study(tasks, workers=1, native=True).rows
+    stt = [r for r in rows if r.method == "stt-closed-form"]
+    assert len({(r.compute_native_us, r.compute_native_what) for r in stt}) == 1  # shared by the group

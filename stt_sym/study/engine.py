@@ -213,6 +213,9 @@ class RunTask:
     keep: bool = False
     disturbance: str = "random"
     gain_scale: tuple[float, float] = (1.0, 1.0)
+    #: Time the generated C call of this STT run's law in the process that ran it (the study
+    #: marks the first task of each method and sweep point, :func:`time_native_stt`).
+    native: bool = False
 
 
 @dataclass(frozen=True)
@@ -503,6 +506,9 @@ def _prepare(task: RunTask) -> tuple[Spec, ControlAffineSystem | None, Method]:
 def _output(task: RunTask, spec: Spec, method: Method, result, wall: float) -> RunOutput:
     report = method.report()
     row = make_row(task, spec, result, report, wall_time_s=wall, certified=_certified(task, report))
+    if task.native and is_stt_token(task.method):  # the run's own synthesis, memoised here
+        us, what = _time_native(_native_job(task))
+        row = dataclasses.replace(row, compute_native_us=us, compute_native_what=_clip_note(row, us, what))
     every = max(1, round(0.5 / task.period))
     xy = tuple(map(tuple, result.trajectory.x[::every, :2].tolist()))
     return RunOutput(row, xy, result if task.keep else None)
@@ -959,6 +965,8 @@ def run_study(
     generated C call of the STT rows (:func:`time_native_stt`).
     """
     t0 = time.perf_counter()
+    if native:
+        tasks = mark_native(tasks)
     outs: list[RunOutput | None] = [None] * len(tasks)
     for i, o in (finished or {}).items():
         outs[i] = o
@@ -1027,39 +1035,74 @@ def time_native_stt(tasks: Sequence[RunTask], rows: Sequence[Row], *, workers: i
     synthesis of its first task, in CPU time of the thread (median of 5 loops of 2·10⁵ calls).
     Not per run: the call's cost depends on the tube kind and law, not on the seed. Without a C
     compiler the rows say so in ``compute_native_what``."""
-    groups: dict[tuple, list[int]] = {}
-    for k, (t, r) in enumerate(zip(tasks, rows)):
-        if r.status == "ok" and is_stt_token(t.method):
-            groups.setdefault((t.method, t.settings, t.period, t.bound, t.u_max), []).append(k)
+    groups = _native_groups(tasks, [r.status == "ok" for r in rows])
     if not groups:
         return list(rows)
-    jobs = []
-    for (token, settings, period, _bound, u_max), idx in groups.items():
-        task = tasks[idx[0]]
-        spec = task_spec(task)
-        w = spec.disturbance.bound
-        syn = stt_synthesis(token, spec, w_max=w, period=period, u_max=u_max, overrides=dict(settings))
-        tick = None if method_info(token).continuous else float(period)
-        jobs.append((syn, tick, *_native_point(syn)))
-
-    def run(job):
-        syn, tick, t, x, z = job
-        try:
-            ns = call_times_ns(syn, t, x, z, tick=tick, loops=_NATIVE_LOOPS, calls=_NATIVE_CALLS)
-        except (RuntimeError, OSError) as exc:  # no compiler, or it failed: say so, no number
-            return None, f"generated C: not timed ({str(exc).splitlines()[0][:120]})"
-        call = "stt_control" if tick is None else f"stt_tick (h = {tick:g} s)"
-        return float(np.median(ns)) / 1e3, f"generated C {call}, once per study point"
-
-    with ThreadPoolExecutor(max_workers=max(1, workers)) as pool:  # the compiler runs outside the GIL
-        timed = list(pool.map(run, jobs))
     out = list(rows)
-    for idx, (us, what) in zip(groups.values(), timed):
+    todo = []
+    for idx in groups.values():
+        timed = next((out[k] for k in idx if tasks[k].native and out[k].compute_native_what), None)
+        if timed is not None:  # timed by the worker that ran it, on that run's synthesis
+            us, what = timed.compute_native_us, timed.compute_native_what
+            for k in idx:
+                out[k] = dataclasses.replace(out[k], compute_native_us=us, compute_native_what=what)
+        else:
+            todo.append(idx)
+    jobs = [_native_job(tasks[idx[0]]) for idx in todo]
+    with ThreadPoolExecutor(max_workers=max(1, workers)) as pool:  # the compiler runs outside the GIL
+        timed = list(pool.map(_time_native, jobs))
+    for idx, (us, what) in zip(todo, timed):
         for k in idx:
             r = out[k]
-            clip = " (without the u_max clip)" if us is not None and math.isfinite(r.u_max) else ""
-            out[k] = dataclasses.replace(r, compute_native_us=us, compute_native_what=what + clip)
+            out[k] = dataclasses.replace(r, compute_native_us=us, compute_native_what=_clip_note(r, us, what))
     return out
+
+
+def _native_groups(tasks: Sequence[RunTask], ok: Sequence[bool]) -> dict[tuple, list[int]]:
+    """Task indices of the STT runs by (method, settings, period, w̄, u_max): one C timing each."""
+    groups: dict[tuple, list[int]] = {}
+    for k, (t, good) in enumerate(zip(tasks, ok)):
+        if good and is_stt_token(t.method):
+            groups.setdefault((t.method, t.settings, t.period, t.bound, t.u_max), []).append(k)
+    return groups
+
+
+def mark_native(tasks: Sequence[RunTask]) -> list[RunTask]:
+    """The tasks with the first of each group of :func:`_native_groups` marked ``native``: its
+    worker times the generated C call on the synthesis it has just run (no second synthesis)."""
+    out = list(tasks)
+    for idx in _native_groups(tasks, [True] * len(tasks)).values():
+        out[idx[0]] = dataclasses.replace(out[idx[0]], native=True)
+    return out
+
+
+def _native_job(task: RunTask):
+    """(synthesis, tick, t, x, z) of the C timing of an STT task's law (memoised synthesis)."""
+    spec = task_spec(task)
+    syn = stt_synthesis(
+        task.method,
+        spec,
+        w_max=spec.disturbance.bound,
+        period=task.period,
+        u_max=task.u_max,
+        overrides=dict(task.settings),
+    )
+    tick = None if method_info(task.method).continuous else float(task.period)
+    return (syn, tick, *_native_point(syn))
+
+
+def _time_native(job) -> tuple[float | None, str]:
+    syn, tick, t, x, z = job
+    try:
+        ns = call_times_ns(syn, t, x, z, tick=tick, loops=_NATIVE_LOOPS, calls=_NATIVE_CALLS)
+    except (RuntimeError, OSError) as exc:  # no compiler, or it failed: say so, no number
+        return None, f"generated C: not timed ({str(exc).splitlines()[0][:120]})"
+    call = "stt_control" if tick is None else f"stt_tick (h = {tick:g} s)"
+    return float(np.median(ns)) / 1e3, f"generated C {call}, once per study point"
+
+
+def _clip_note(row: Row, us: float | None, what: str) -> str:
+    return what + (" (without the u_max clip)" if us is not None and math.isfinite(row.u_max) else "")
 
 
 #: The journal of a study in its output folder: one JSON line per finished unit.
