@@ -155,9 +155,11 @@ def test_gain_range_scales_the_stated_bounds():
 # --- property: every certified design holds under its worst cases -------------------------------------
 
 
-def _designs(count: int, seed: int):
+def _designs(count: int, seed: int, only: frozenset[int] | None = None):
     """Random tasks × tube kinds × periods × w̄ × u_max × declared gain ranges, each designed by
-    :func:`synthesize` (the input box fitted as the pipeline does); refusals are yielded too."""
+    :func:`synthesize` (the input box fitted as the pipeline does); refusals are yielded too.
+    With ``only``, just the designs of those indices (0-based) are synthesised and yielded; the
+    others are drawn all the same, so design k is the same whatever ``only`` is."""
     rng = np.random.default_rng(seed)
     made = tries = 0
     while made < count and tries < 20 * count:
@@ -175,6 +177,8 @@ def _designs(count: int, seed: int):
         w = float(rng.uniform(0.0, 1.0))
         u_max = float(rng.choice([math.inf, rng.uniform(1.0, 4.0)]))
         made += 1
+        if only is not None and made - 1 not in only:
+            continue
         try:
             syn = synthesize(spec, kind=kind, period=h, w_max=w, u_max=u_max, check=False)
         except PlanError as exc:
@@ -183,12 +187,12 @@ def _designs(count: int, seed: int):
         yield spec, syn, h, w, u_max, (lo, hi), syn.sampled
 
 
-def test_property_every_certified_design_holds_under_outward_and_greedy_pushes():
-    """Measured for seed 12: 5 of the 10 designs certify (two under a finite box), three are refused
-    by the input box with one line; each certified design is run on the plants at both ends of its
-    declared range against both worst-case pushes."""
+def _check_designs(only: frozenset[int]) -> tuple[int, int, int]:
+    """(certified, certified under a finite box, refused) over designs ``only`` of the 10 of seed
+    12, each certified design run on the plants at both ends of its declared range against both
+    worst-case pushes."""
     certified = boxed = refused = 0
-    for spec, syn, _h, w, u_max, (lo, hi), cert in _designs(10, seed=12):
+    for spec, syn, _h, w, u_max, (lo, hi), cert in _designs(10, seed=12, only=only):
         if syn is None:
             refused += 1
             assert cert.startswith("controller.u_max=") and "\n" not in cert
@@ -203,4 +207,21 @@ def test_property_every_certified_design_holds_under_outward_and_greedy_pushes()
         )
         for s in sorted({lo, hi}):
             _check_held(spec, syn, nominal.with_input_scale(s), w, u_max=u_max)
-    assert (certified, boxed, refused) == (5, 2, 3)
+    return certified, boxed, refused
+
+
+#: Designs of the quick test (one of each verdict, the boxed ones among them); the rest are ``slow``.
+QUICK_DESIGNS = frozenset({1, 3, 4, 7})
+
+
+def test_property_every_certified_design_holds_under_outward_and_greedy_pushes():
+    """Measured for seed 12: 5 of the 10 designs certify (two under a finite box), three are refused
+    by the input box with one line. This test checks designs 2, 4, 5 and 8 of the 10 (one not
+    certified, the two certified under a box, one refused); the next, ``slow``, the other six."""
+    assert _check_designs(QUICK_DESIGNS) == (2, 2, 1)
+
+
+@pytest.mark.slow
+def test_property_every_certified_design_holds_on_the_other_designs():
+    """Designs 1, 3, 6, 7, 9 and 10 of seed 12: three certified without a box, two refused."""
+    assert _check_designs(frozenset(range(10)) - QUICK_DESIGNS) == (3, 0, 2)

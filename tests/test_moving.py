@@ -65,6 +65,7 @@ def _gap(boxes: bool):
     return spec_from_dict(tomllib.loads(text))
 
 
+@pytest.mark.slow
 def test_disks_leave_a_gap_that_their_bounding_boxes_close():
     balls, boxes = _gap(False), _gap(True)
     assert [u.shape for u in balls.unsafe] == ["disk", "disk", "box", "box"]
@@ -84,6 +85,7 @@ def test_disks_leave_a_gap_that_their_bounding_boxes_close():
         build_tube(plan_for_kind(balls, "closed-form"), "closed-form")
 
 
+@pytest.mark.slow
 def test_a_disk_crossing_the_route_is_passed_in_time_by_the_optimal_tube(tmp_path):
     spec = load_spec(builtin_spec_path("crossing_disk"))
     assert spec.unsafe[0].moving
@@ -142,14 +144,18 @@ def _random_moving_task(rng):
     return dataclasses.replace(spec, unsafe=tuple(unsafe), name="random_moving")
 
 
-def test_property_no_certified_tube_meets_a_moving_obstacle():
-    """Dense sampling in time: every certified tube keeps off every moving obstacle to the run's end."""
+def _certified_tubes_keep_off_moving_obstacles(draws: frozenset[int]) -> int:
+    """Dense sampling in time: every certified tube of the draws ``draws`` (0-based) of seed 7 keeps
+    off every moving obstacle to the run's end; returns how many were certified. The other draws
+    are made all the same (the generator's state), just not synthesised."""
     rng = np.random.default_rng(7)
     certified = 0
-    for _ in range(12):
+    for k in range(max(draws) + 1):
         try:
             spec = _random_moving_task(rng)
         except SpecError:  # a draw whose obstacle meets S at 0 or T at t_c is not a task
+            continue
+        if k not in draws:
             continue
         try:
             tube = build_tube(plan_for_kind(spec, "optimal"), "optimal")
@@ -162,7 +168,24 @@ def test_property_no_certified_tube_meets_a_moving_obstacle():
         for u in spec.unsafe:
             sep = u.separation(smp.lower, smp.upper, ts, ts)
             assert sep.min() > 0, (u.describe(), float(sep.min()), float(ts[np.argmin(sep)]))
-    assert certified >= 4  # the property is exercised, not vacuous
+    return certified
+
+
+#: Draws of the quick test: the two cheapest certified ones, one refused, one not a task (measured).
+QUICK_DRAWS = frozenset({0, 1, 2, 8})
+
+
+def test_property_no_certified_tube_meets_a_moving_obstacle():
+    """The property on draws 1, 2, 3 and 9 of the 12 of seed 7 (measured: one refused, one not a
+    task, two certified); the other 8 are ``slow`` (the next test). Each moving-obstacle search
+    solves and certifies up to five timed routes (3-10 s a draw)."""
+    assert _certified_tubes_keep_off_moving_obstacles(QUICK_DRAWS) >= 2  # exercised, not vacuous
+
+
+@pytest.mark.slow
+def test_property_no_certified_tube_meets_a_moving_obstacle_on_the_other_draws():
+    """The other 8 draws of seed 7 (measured: all certified); with the test above, all 12."""
+    assert _certified_tubes_keep_off_moving_obstacles(frozenset(range(12)) - QUICK_DRAWS) >= 4
 
 
 @pytest.mark.skipif(shutil.which("cc") is None and shutil.which("gcc") is None, reason="no C compiler")

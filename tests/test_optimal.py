@@ -307,23 +307,30 @@ def test_figure1_nominal_effort_within_1_2_of_the_bound_where_the_constant_width
 
 
 def _dense(tube, points=200_001):
-    """Bounds on a dense grid of [0, t_c] plus both sides of every knot, and the hold after t_c."""
+    """A dense grid of [0, t_c] plus both sides of every knot, and the bounds on it from the NumPy
+    spline (``centre.evaluate``), with the indices of the points where the CasADi expression is
+    compared with it: every 10th point and every knot side (the mapped CasADi call costs ~30 µs a
+    point, the spline 0.5 µs)."""
     spec = tube.plan.spec
     knots = tube.feature_times()
-    ts = np.concatenate(
-        [np.linspace(0.0, spec.t_c, points), *(k + np.array([-1e-9, 0.0, 1e-9]) for k in knots)]
-    )
-    ts = np.unique(np.clip(ts, 0.0, spec.t_c))
-    lo, up = (np.asarray(a.full()).T for a in tube.bounds.map(ts.size)(ts[None, :], np.zeros((0, ts.size))))
-    return ts, lo, up
+    sides = np.concatenate([k + np.array([-1e-9, 0.0, 1e-9]) for k in knots])
+    ts = np.unique(np.clip(np.concatenate([np.linspace(0.0, spec.t_c, points), sides]), 0.0, spec.t_c))
+    c, r = tube.centre.evaluate(ts), tube.centre.evaluate(ts, which="half-width")
+    at_knot = np.isin(ts, np.clip(sides, 0.0, spec.t_c))
+    check = np.flatnonzero(at_knot | (np.arange(ts.size) % 10 == 0))
+    return ts, c - r, c + r, check
 
 
 @pytest.mark.parametrize("name", builtin_specs())
 def test_dense_sampling_the_variable_width_tube_keeps_d_u_fits_s_and_holds_in_t(name):
+    """The tube's properties on 200 001 points of [0, t_c] and both sides of every knot; the CasADi
+    expression (what the controller and the certificate use) equals the NumPy spline to 1e-12 on
+    every knot side and every 10th of those points (20 001 of them)."""
     spec = load_spec(builtin_spec_path(name))
     tube = build_tube(plan_for_kind(spec, "optimal"), "optimal")
     assert spec.tube.width == "auto"  # the default: variable in continuous time
-    ts, lo, up = _dense(tube)
+    ts, lo, up, check = _dense(tube)
+    assert check.size > 20_000
     r = 0.5 * (up - lo)
     r_min, r_max = spec.half_width_range
     # Half-widths within [r_min, r_max] (r_min may be the guarded w/2), never below r_min.
@@ -346,10 +353,14 @@ def test_dense_sampling_the_variable_width_tube_keeps_d_u_fits_s_and_holds_in_t(
     )
     assert np.all(a_lo == a_lo[0]) and np.all(a_up == a_up[0])
     assert np.all(a_lo[0] >= spec.t_hat_lo) and np.all(a_up[0] <= spec.eta + spec.d_t)
-    # The NumPy spline is the expression: the same tube.
-    c = tube.centre.evaluate(ts)
-    assert np.allclose(0.5 * (lo + up), c, rtol=0, atol=1e-12)
-    assert np.allclose(r, tube.centre.evaluate(ts, which="half-width"), rtol=0, atol=1e-12)
+    # The CasADi expression is the NumPy spline: the same tube.
+    tc = ts[check]
+    x_lo, x_up = (
+        np.asarray(a.full()).T for a in tube.bounds.map(tc.size)(tc[None, :], np.zeros((0, tc.size)))
+    )
+    assert np.allclose(x_lo, lo[check], rtol=0, atol=1e-12) and np.allclose(
+        x_up, up[check], rtol=0, atol=1e-12
+    )
 
 
 def test_case_study_half_width_narrows_at_the_corners_and_widens_in_the_open(case_tube, paper_spec):
