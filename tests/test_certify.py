@@ -13,6 +13,11 @@ from stt_sym.task.spec import spec_from_dict
 from stt_sym.verify.adversarial import dense_check
 from stt_sym.verify.intervals import IntervalFunction, picard
 
+#: Uniform points of the dense cross-checks (dense_check's default is 10⁶): each check also samples
+#: 20 000 points around every feature time, where a bend sweeps, which is where these tubes cross or
+#: pass the plates; the uniform grid adds little there and costs most of the time.
+DENSE = 100_000
+
 
 def test_interval_extension_contains_every_sampled_value():
     t, x = ca.SX.sym("t"), ca.SX.sym("x", 2)
@@ -89,7 +94,7 @@ def test_a_bend_sweeping_through_a_thin_plate_is_not_certified(kind):
     assert cert.status == "not certified" and "U2" in cert.extras["intersected"], cert.summary()
     depth, when = cert.extras["intersected"]["U2"]
     assert depth < -0.3 and 7.78 < when < 7.80  # the plate is crossed 0.45 m deep at the bend
-    assert dense_check(tube)["gap"] < -0.3
+    assert dense_check(tube, DENSE)["gap"] < -0.3
 
 
 def test_the_planner_refuses_the_sweeping_bend_and_bends_x2_instead():
@@ -97,7 +102,7 @@ def test_the_planner_refuses_the_sweeping_bend_and_bends_x2_instead():
     assert plan.detours[0].dim == 1
     for kind in ("closed-form", "circumvent", "smooth"):
         tube = build_tube(plan, kind)
-        assert certify(tube).certified and dense_check(tube)["gap"] > 0
+        assert certify(tube).certified and dense_check(tube, DENSE)["gap"] > 0
 
 
 def test_a_circumvent_sweep_past_a_sub_millimetre_plate_at_t_c_30000():
@@ -106,7 +111,7 @@ def test_a_circumvent_sweep_past_a_sub_millimetre_plate_at_t_c_30000():
     tube = build_tube(plan, "circumvent")
     cert = certify(tube)
     assert not cert.certified and "U2" in cert.extras["intersected"], cert.summary()
-    assert dense_check(tube)["gap"] < 0
+    assert dense_check(tube, DENSE)["gap"] < 0
 
 
 def test_the_speed_bound_is_proven_not_sampled(safe_plan):
