@@ -2,6 +2,7 @@
 
     python3 dev.py demo [ARGS]   # stt-sym demo: the paper's case study with every tube variant
     python3 dev.py test [ARGS]   # ruff check + the test suite
+    python3 dev.py test --quick  # the same without the tests marked slow (-m "not slow"): the daily loop
     python3 dev.py run ARGS      # any stt-sym command, e.g.  python3 dev.py run check FILE.toml
 
 The environment lives in .venv (override with STT_SYM_VENV) and is (re)installed whenever
@@ -47,6 +48,8 @@ def main(argv: list[str]) -> int:
     job, rest = argv[0], argv[1:]
     env = dict(os.environ, MPLBACKEND="Agg")
     if job == "test":
+        if "--quick" in rest:  # every test but the long whole-pipeline and property ones (CI runs all)
+            rest = ["-m", "not slow", *(a for a in rest if a != "--quick")]
         code = ["stt_sym", "comparisons", "paper", "tests", "dev.py"]
         for lint in (["check"], ["format", "--check", "--quiet"]):
             rc = subprocess.run([str(PY), "-m", "ruff", *lint, *code], cwd=ROOT, env=env).returncode

@@ -15,7 +15,18 @@ os.environ.setdefault("STT_SYM_MPC_JIT", "0")
 
 #: Files that take longest, run first: with one worker per core (``dev.py test``) each starts on one
 #: of them and the shorter files fill in around them.
-LONGEST_FIRST = ("test_paper.py", "test_cli.py", "test_runner.py", "test_sampled.py", "test_cbf_qp.py")
+LONGEST_FIRST = (
+    "test_paper.py",
+    "test_moving.py",
+    "test_optimal.py",
+    "test_cli.py",
+    "test_runner.py",
+    "test_sampled.py",
+    "test_codegen.py",
+    "test_design.py",
+    "test_study_failures.py",
+    "test_cbf_qp.py",
+)
 
 
 def pytest_collection_modifyitems(config, items):

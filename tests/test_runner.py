@@ -292,6 +292,7 @@ def test_lock_step_batch_gives_the_same_numbers_as_the_one_loop(small_spec, peri
         )
 
 
+@pytest.mark.slow
 def test_study_rows_are_the_same_batched_or_not(small_spec):
     kw = {"period": 0.05, "bound": 0.3, "u_max": 2.0, "gain_error": 0.1}
     tasks = st.make_tasks(small_spec, ["stt-smooth", "stt-circumvent", "cbf-qp"], 3, **kw)
