@@ -87,7 +87,7 @@ def test_soft_law_expression_matches_its_certificate_form(paper_spec):
 # --- the input box ----------------------------------------------------------------------------------
 
 
-@pytest.mark.parametrize(("h", "w"), [(0.1, 0.5), (0.02, 0.6)])
+@pytest.mark.parametrize(("h", "w"), [(0.1, 0.5), pytest.param(0.02, 0.6, marks=pytest.mark.slow)])
 def test_case_study_certified_and_met_under_a_unit_input_box(paper_spec, h, w):
     syn = synthesize(paper_spec, kind="optimal", period=h, w_max=w, u_max=1.0, check=False)
     cert = syn.sampled
@@ -129,6 +129,7 @@ def test_bad_u_max_is_one_line(capsys):
 # --- the declared model range -------------------------------------------------------------------------
 
 
+@pytest.mark.slow
 def test_an_actuator_twice_the_model_is_certified_over_the_declared_range(paper_spec):
     spec = dataclasses.replace(
         paper_spec, system=dataclasses.replace(paper_spec.system, gain_range=(0.5, 2.0))

@@ -171,20 +171,20 @@ def _certified_tubes_keep_off_moving_obstacles(draws: frozenset[int]) -> int:
     return certified
 
 
-#: Draws of the quick test: the two cheapest certified ones, one refused, one not a task (measured).
-QUICK_DRAWS = frozenset({0, 1, 2, 8})
+#: Draws of the quick test: the cheapest certified one, one refused, one not a task (measured).
+QUICK_DRAWS = frozenset({0, 1, 8})
 
 
 def test_property_no_certified_tube_meets_a_moving_obstacle():
-    """The property on draws 1, 2, 3 and 9 of the 12 of seed 7 (measured: one refused, one not a
-    task, two certified); the other 8 are ``slow`` (the next test). Each moving-obstacle search
-    solves and certifies up to five timed routes (3-10 s a draw)."""
-    assert _certified_tubes_keep_off_moving_obstacles(QUICK_DRAWS) >= 2  # exercised, not vacuous
+    """The property on draws 1, 2 and 9 of the 12 of seed 7 (measured: one refused, one not a task,
+    one certified); the other 9 are ``slow`` (the next test). Each moving-obstacle search solves
+    and certifies up to five timed routes (3-10 s a draw)."""
+    assert _certified_tubes_keep_off_moving_obstacles(QUICK_DRAWS) >= 1  # exercised, not vacuous
 
 
 @pytest.mark.slow
 def test_property_no_certified_tube_meets_a_moving_obstacle_on_the_other_draws():
-    """The other 8 draws of seed 7 (measured: all certified); with the test above, all 12."""
+    """The other 9 draws of seed 7 (measured: all certified); with the test above, all 12."""
     assert _certified_tubes_keep_off_moving_obstacles(frozenset(range(12)) - QUICK_DRAWS) >= 4
 
 

@@ -64,8 +64,8 @@ def test_the_realisation_depends_on_the_seed_and_scales_with_the_bound(small_spe
     assert by[0, 0.3] != pytest.approx(by[1, 0.3], rel=1e-3)
 
 
-def test_runs_are_seeded_and_serial_equals_the_pool(paper_spec):
-    tasks = st.make_tasks(paper_spec, ["stt-closed-form"], 3, bound=1.0, period=0.1)
+def test_runs_are_seeded_and_serial_equals_the_pool(small_spec):
+    tasks = st.make_tasks(small_spec, ["stt-closed-form"], 3, bound=1.0, period=0.1)
     a = st.run_study(tasks, workers=1)
     b = st.run_study(tasks, workers=2)
     assert _strip(a.rows) == _strip(b.rows)
