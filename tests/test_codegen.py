@@ -19,14 +19,25 @@ pytestmark = pytest.mark.skipif(
 )
 
 
-@pytest.fixture(
-    scope="module", params=[("smooth", "guarded"), ("closed-form", None)], ids=["smooth", "closed"]
-)
-def built(request, tmp_path_factory, paper_spec, safe_plan):
-    kind, mode = request.param
-    syn = synthesize(paper_spec, kind=kind, mode=mode, plan=safe_plan, check=False)
-    code = codegen.compile_code(codegen.generate(syn, tmp_path_factory.mktemp(kind), step=0.01))
-    return syn, code
+@pytest.fixture(scope="module")
+def build(tmp_path_factory, paper_spec, safe_plan):
+    """``build(name)``: the synthesis of ``_CASES[name]`` and its C code compiled at a 0.01 s tick,
+    made once per module (the compiler is the cost; ``built`` and ``compiled`` share them)."""
+    made = {}
+
+    def get(name):
+        if name not in made:
+            syn = synthesize(paper_spec, plan=safe_plan, check=False, **_CASES[name])
+            code = codegen.generate(syn, tmp_path_factory.mktemp(name), step=0.01)
+            made[name] = (syn, codegen.compile_code(code))
+        return made[name]
+
+    return get
+
+
+@pytest.fixture(scope="module", params=["smooth", "closed"])
+def built(request, build):
+    return build(request.param)
 
 
 def _points(syn, n=10_000, seed=0):
@@ -256,10 +267,8 @@ def test_operation_counts_count_each_distinct_operation_once():
 
 
 @pytest.fixture(scope="module", params=["optimal", "optimal-ff", "closed", "smooth"])
-def compiled(request, tmp_path_factory, paper_spec, safe_plan):
-    syn = synthesize(paper_spec, plan=safe_plan, check=False, **_CASES[request.param])
-    code = codegen.compile_code(codegen.generate(syn, tmp_path_factory.mktemp(request.param)))
-    return request.param, syn, code
+def compiled(request, build):
+    return request.param, *build(request.param)
 
 
 def test_compiled_controller_is_finite_for_every_time_and_state(compiled):

@@ -28,6 +28,10 @@ from stt_sym.task.spec import (
 from stt_sym.tubes.optimal import OptimalTube, centre_effort_floor
 from stt_sym.verify.certify import certify
 
+#: Every built-in task; the one with a moving disk is ``slow`` (its minimum-effort search solves and
+#: certifies five timed routes, 12 s; the quick moving-obstacle tests are in tests/test_moving.py).
+BUILTINS = [pytest.param(n, marks=pytest.mark.slow) if n == "crossing_disk" else n for n in builtin_specs()]
+
 
 @pytest.fixture(scope="module")
 def case_tube(safe_plan):
@@ -60,7 +64,7 @@ def _centre_path_effort(spec: Spec) -> float:
     return length**2 / spec.t_c
 
 
-@pytest.mark.parametrize("name", builtin_specs())
+@pytest.mark.parametrize("name", BUILTINS)
 def test_certified_on_every_builtin_task(name):
     spec = load_spec(builtin_spec_path(name))
     tube = build_tube(plan_for(spec), "optimal")
@@ -231,7 +235,7 @@ def test_max_speed_accepts_inf_and_toml(tmp_path):
         load_spec(tmp_path / "b.toml")
 
 
-@pytest.mark.parametrize("name", builtin_specs())
+@pytest.mark.parametrize("name", BUILTINS)
 def test_derivative_checks_pass(name):
     syn = synthesize(load_spec(builtin_spec_path(name)), kind="optimal", check=False)
     report = check_derivatives(syn, points=60)
@@ -321,7 +325,7 @@ def _dense(tube, points=200_001):
     return ts, c - r, c + r, check
 
 
-@pytest.mark.parametrize("name", builtin_specs())
+@pytest.mark.parametrize("name", BUILTINS)
 def test_dense_sampling_the_variable_width_tube_keeps_d_u_fits_s_and_holds_in_t(name):
     """The tube's properties on 200 001 points of [0, t_c] and both sides of every knot; the CasADi
     expression (what the controller and the certificate use) equals the NumPy spline to 1e-12 on
