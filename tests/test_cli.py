@@ -191,6 +191,7 @@ def _trajectory(path):
     return rows[0], rows[1:]
 
 
+@pytest.mark.slow
 def test_run_writes_the_trajectory_as_csv(tmp_path):
     out = tmp_path / "run"
     assert main(["run", "paper_case", "--out", str(out), "--quiet"]) == 0

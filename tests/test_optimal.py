@@ -91,6 +91,7 @@ def test_case_study_effort_is_within_the_stated_ratio_of_the_lower_bound(case_tu
     assert res.metrics.effort_l2 / bound.effort <= 1.2
 
 
+@pytest.mark.slow
 def test_lower_bound_is_below_every_method_nominal_effort(paper_spec, safe_plan, case_tube, case_run):
     bound = effort_lower_bound(paper_spec)
     assert bound.valid

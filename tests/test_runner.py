@@ -226,6 +226,7 @@ def test_the_core_never_imports_comparisons():
     assert r.stdout.strip().endswith("0")
 
 
+@pytest.mark.slow
 def test_compare_command_writes_tables_and_figures(tmp_path, capsys):
     out = tmp_path / "study"
     argv = ["compare", "figure1", "--methods", "stt-closed-form,stt-smooth", "--runs", "2"]

@@ -119,6 +119,7 @@ class _BreathingTube(ClosedFormTube):
         return lo + ca.DM(self.width) * (1.0 + 0.25 * ca.sin(0.5 * t) ** 2)
 
 
+@pytest.mark.slow
 def test_a_tube_of_varying_width_is_certified_soundly(paper_spec, safe_plan, omni):
     tube = _BreathingTube(safe_plan)
     kin = kinematics(tube)
@@ -276,6 +277,7 @@ def test_python_tick_rejects_bad_steps(closed):
     assert ctrl.tick(0.0, [0.25, 0.25, 0.0], 0.1)[1] == 0
 
 
+@pytest.mark.slow
 def test_cli_check_prints_the_sampled_certificate(capsys):
     assert main(["check", "paper_case", "--tube", "closed-form", "--period", "0.01", "--w-max", "0"]) == 0
     out = capsys.readouterr().out
@@ -325,6 +327,7 @@ def disturbed_toml(tmp_path_factory):
     return path
 
 
+@pytest.mark.slow
 @pytest.mark.skipif(not has_cc, reason="no C compiler")
 def test_codegen_at_the_certified_tick_meets_the_task_with_the_disturbance_and_matches_python(
     tmp_path, capsys, disturbed_toml

@@ -153,6 +153,7 @@ def test_bad_classes_and_gain_ranges_exit_2_with_one_line(tmp_path, capsys, extr
     assert needle in err and err.count("\n") == 1 and not (tmp_path / "x").exists()
 
 
+@pytest.mark.slow
 def test_matrix_on_a_tiny_grid_writes_the_table_and_the_figure(tmp_path, capsys):
     out = tmp_path / "m"
     argv = ["compare", "figure1", "--matrix", "--methods", "stt-closed-form,cbf-qp", "--runs", "2"]

@@ -138,6 +138,7 @@ def _compare(out, *extra):
     return main([*argv, *extra, *(["--out", str(out)] if out else [])])
 
 
+@pytest.mark.slow
 def test_resume_runs_only_what_the_journal_lacks_and_refuses_other_settings(tmp_path, capsys, monkeypatch):
     out = tmp_path / "study"
     assert _compare(out, "--save-trajectories") == 0
