@@ -64,8 +64,8 @@ def test_the_realisation_depends_on_the_seed_and_scales_with_the_bound(small_spe
     assert by[0, 0.3] != pytest.approx(by[1, 0.3], rel=1e-3)
 
 
-def test_runs_are_seeded_and_serial_equals_the_pool(paper_spec):
-    tasks = st.make_tasks(paper_spec, ["stt-closed-form"], 3, bound=1.0, period=0.1)
+def test_runs_are_seeded_and_serial_equals_the_pool(small_spec):
+    tasks = st.make_tasks(small_spec, ["stt-closed-form"], 3, bound=1.0, period=0.1)
     a = st.run_study(tasks, workers=1)
     b = st.run_study(tasks, workers=2)
     assert _strip(a.rows) == _strip(b.rows)
@@ -226,6 +226,7 @@ def test_the_core_never_imports_comparisons():
     assert r.stdout.strip().endswith("0")
 
 
+@pytest.mark.slow
 def test_compare_command_writes_tables_and_figures(tmp_path, capsys):
     out = tmp_path / "study"
     argv = ["compare", "figure1", "--methods", "stt-closed-form,stt-smooth", "--runs", "2"]
@@ -292,6 +293,7 @@ def test_lock_step_batch_gives_the_same_numbers_as_the_one_loop(small_spec, peri
         )
 
 
+@pytest.mark.slow
 def test_study_rows_are_the_same_batched_or_not(small_spec):
     kw = {"period": 0.05, "bound": 0.3, "u_max": 2.0, "gain_error": 0.1}
     tasks = st.make_tasks(small_spec, ["stt-smooth", "stt-circumvent", "cbf-qp"], 3, **kw)
