@@ -353,6 +353,9 @@ def write_demo(folder: Path, study) -> None:
     for row, result in zip(study.rows, study.results):
         sub = folder / _demo_folder(row)
         sub.mkdir(parents=True)
+        if result is None:  # a run that failed: its row (status "error", the message), no samples
+            write_json(sub / "result.json", row.to_dict())
+            continue
         write_json(sub / "result.json", result.to_dict(**row.to_dict()))
         write_trajectory(sub / "trajectory.csv", result.trajectory)
     write_table(study.rows, folder, "summary", DEMO_COLUMNS)
@@ -366,6 +369,8 @@ def demo_figures(folder: Path, tasks, study, period: float, *, workers: int = 2)
     jobs = []
     by_case: dict[tuple, tuple] = {}
     for task, row, result in zip(tasks, study.rows, study.results):
+        if result is None:  # failed: nothing to draw
+            continue
         sub = folder / _demo_folder(row)
         jobs.append(("plot_plane", (task.spec, [result]), {}, sub / "plane"))
         jobs.append(("plot_dimensions", (task.spec, result), {}, sub / "tube_per_dimension"))

@@ -79,7 +79,7 @@ def design_law(
         for law in groups[-1]:
             cert = certify_sampled(tube, system, period, w_max, law, t_end=t_end)
             if cert.status == "refused":
-                return law, cert
+                break  # reported below, by the first law of the usual order
             if cert.certified and max(cert.u_peak) <= u_max:
                 return law, cert
     for group in groups:

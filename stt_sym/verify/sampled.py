@@ -240,7 +240,9 @@ def _evaluate(
         gain_err = np.maximum(1.0 - mb.g_diag_lo, mb.g_diag_hi - 1.0)
         # |ċ_i(t_k) - ċ_i(t)| ≤ min(h max|c̈_i|, max ċ_i - min ċ_i) over the window.
         spread = np.minimum(h * win.cddot, win.cdot_hi - win.cdot_lo)
-        chase = gain_err * win.cdot[None] + spread[None]
+        with np.errstate(invalid="ignore"):  # 0 · inf where the tube's speed is not bounded
+            chase = gain_err * win.cdot[None] + spread[None]
+        chase = np.where(np.isnan(chase), np.inf, chase)  # unbounded: refused below
     else:
         chase = win.cdot[None]
     coupling = np.einsum("cwij,cwj->cwi", mb.g_off, u_max)
