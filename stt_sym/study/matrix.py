@@ -52,9 +52,10 @@ __all__ = [
 
 #: The default scenario grid: four disturbance classes (random, bias, bang-bang, adversarial; gust
 #: by ``--grid``) × 50 Hz and 10 Hz × the input box |u_i| ≤ 1 × the declared gain range
-#: [0.8, 1.25], at w̄ = 0.5: eight cells. Measured: a cell of the default methods × 20 seeds costs
-#: about 190 s of CPU (MPC, re-solved every 0.1 s, a third of it), so the eight take about 12.5 min
-#: on two free cores. Widen an axis with ``--grid`` (e.g. ``u_max=inf,1``, ``gain_scale=1:1,0.8:1.25``).
+#: [0.8, 1.25], at w̄ = 0.5: eight cells. Measured: with the methods stt-optimal, stt-closed-form,
+#: mpc and cbf-qp × 20 seeds the eight cells (640 runs) take 15.4 min on two free cores, most of it
+#: the per-seed design of the tubes under the box. Widen an axis with ``--grid`` (e.g.
+#: ``u_max=inf,1``, ``gain_scale=1:1,0.8:1.25``).
 DEFAULT_GRID: dict[str, tuple] = {
     "disturbance": ("random", "bias", "bang-bang", "adversarial"),
     "period": (0.02, 0.1),
