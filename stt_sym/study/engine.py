@@ -595,11 +595,6 @@ def run_unit(tasks: Sequence[RunTask]) -> list[RunOutput]:
     return out
 
 
-def _unit_ticks(tasks: Sequence[RunTask], unit) -> float:
-    """A unit's work for ordering: the control ticks (or output steps) of its runs."""
-    return sum(tasks[i].spec.t_end / tasks[i].period for i in unit)
-
-
 def _units(tasks: Sequence[RunTask], batch: int) -> list[list[int]]:
     """Task indices grouped into units: the sampled tasks of one sweep point (every method), in
     chunks of at most ``batch`` seeds; continuous-time tasks alone. Deterministic (same units
@@ -994,9 +989,8 @@ def run_study(
     def fail(u: tuple[int, ...], message: str) -> None:
         collect(u, [RunOutput(error_row(tasks[i], message), ()) for i in u])
 
-    # Longest units first (by their control ticks: a 50 Hz unit is five times a 10 Hz one), so
-    # that no long unit starts last and leaves the other workers idle at the end.
-    queue = deque(_Work(u) for u in sorted(units, key=lambda u: _unit_ticks(tasks, u), reverse=True))
+    # Longest units first: a batch of STT runs or an MPC run should not start last.
+    queue = deque(_Work(u) for u in sorted(units, key=len, reverse=True))
     retry = _Retry(queue, fail)
     if dask_address:
         _run_dask(queue, tasks, dask_address, collect, retry)
