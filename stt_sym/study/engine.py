@@ -492,15 +492,14 @@ def _prepare(task: RunTask) -> tuple[Spec, ControlAffineSystem | None, Method]:
     spec = task_spec(task)
     nominal = system_for(spec)
     plant = task_plant(task, spec)
-    method = make_method(
-        task.method,
-        spec,
-        w_max=spec.disturbance.bound,
-        period=task.period,
-        u_max=task.u_max,
-        settings_overrides=dict(task.settings),
-    )
+    overrides = dict(task.settings)
+    method = make_method(task.method, spec, settings_overrides=overrides, **_design_info(task, spec))
     return spec, (None if plant is nominal else plant), method
+
+
+def _design_info(task: RunTask, spec: Spec) -> dict:
+    """What every method's design is told of a task: w̄, the control period and the input box."""
+    return dict(w_max=spec.disturbance.bound, period=task.period, u_max=task.u_max)
 
 
 def _output(task: RunTask, spec: Spec, method: Method, result, wall: float) -> RunOutput:
@@ -1079,14 +1078,7 @@ def mark_native(tasks: Sequence[RunTask]) -> list[RunTask]:
 def _native_job(task: RunTask):
     """(synthesis, tick, t, x, z) of the C timing of an STT task's law (memoised synthesis)."""
     spec = task_spec(task)
-    syn = stt_synthesis(
-        task.method,
-        spec,
-        w_max=spec.disturbance.bound,
-        period=task.period,
-        u_max=task.u_max,
-        overrides=dict(task.settings),
-    )
+    syn = stt_synthesis(task.method, spec, overrides=dict(task.settings), **_design_info(task, spec))
     tick = None if method_info(task.method).continuous else float(task.period)
     return (syn, tick, *_native_point(syn))
 
