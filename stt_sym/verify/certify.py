@@ -176,24 +176,20 @@ class _Enclosures:
         # γ_U = γ_L + w by construction: enclose γ_L and its derivative only, add w exactly after.
         constant = type(tube)._upper is Tube._upper
         self.width = np.asarray(tube.width, dtype=float)[:, None] if constant else None
-        self.box = None
-        if by_pieces(tube):
-            pass  # each cell enclosed by its own segment's form (self.pieces below)
-        elif self.width is not None:
-            self.box = IntervalFunction(ca.Function("tube_box", [t, z], [lo, dlo]))
-        else:
-            dup = ca.jacobian(up, t) + (ca.jtimes(up, z, zdot) if tube.nz else 0)
-            self.box = IntervalFunction(ca.Function("tube_box", [t, z], [lo, up, dlo, dup]))
+        self.box = self.pieces = None
         self.rhs = IntervalFunction(ca.Function("tube_rhs_box", [t, z], [zdot])) if tube.nz else None
-        # A spline tube: each cell enclosed by its own segment's form (stt_sym.verify.pieces).
-        self.pieces = None
-        if by_pieces(tube):
+        if by_pieces(tube):  # a spline tube: each cell by its own segment's form (verify.pieces)
             if self.width is not None:
                 build, rates = (lambda tt, lo, up: [lo, ca.jacobian(lo, tt)]), (False, True)
             else:
                 build = lambda tt, lo, up: [lo, up, ca.jacobian(lo, tt), ca.jacobian(up, tt)]  # noqa: E731
                 rates = (False, False, True, True)
             self.pieces = PieceIntervals(tube, build, rates, "tube_box")
+        elif self.width is not None:
+            self.box = IntervalFunction(ca.Function("tube_box", [t, z], [lo, dlo]))
+        else:
+            dup = ca.jacobian(up, t) + (ca.jtimes(up, z, zdot) if tube.nz else 0)
+            self.box = IntervalFunction(ca.Function("tube_box", [t, z], [lo, up, dlo, dup]))
 
     def _box(self, t_box, z_box):
         if self.pieces is not None:

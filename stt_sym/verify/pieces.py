@@ -17,6 +17,7 @@ sub-cells encloses it over the cell.
 
 from __future__ import annotations
 
+import weakref
 from collections.abc import Callable, Sequence
 
 import casadi as ca
@@ -33,10 +34,13 @@ def by_pieces(tube: Tube) -> bool:
     table-driven form (the spline tube: one segment's polynomial instead of all of them per cell).
     A tube with a form per piece (the closed-form tube) costs about the same either way and keeps
     the whole expression."""
-    if tube.nz:
-        return False
-    pieces = tube.pieces()
-    return pieces is not None and len(pieces.forms) == 1 and pieces.count > 2
+    if tube not in _BY_PIECES:  # (pieces() builds the forms: decided once per tube)
+        pieces = None if tube.nz else tube.pieces()
+        _BY_PIECES[tube] = pieces is not None and len(pieces.forms) == 1 and pieces.count > 2
+    return _BY_PIECES[tube]
+
+
+_BY_PIECES: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()
 
 
 class PieceIntervals:
