@@ -64,7 +64,8 @@ def test_design_after_other_designs_equals_the_design_in_a_fresh_process(paper_s
 def test_a_study_and_its_native_timing_share_one_synthesis(paper_spec):
     kw = dict(w_max=0.2, period=0.1, overrides={}, u_max=np.inf)
     a = stt_synthesis("stt-closed-form", paper_spec, **kw)
-    assert stt_synthesis("stt-closed-form", paper_spec, **kw) is a
+    again = stt_synthesis("stt-closed-form", paper_spec, **kw)
+    assert again.tube is a.tube and again.sampled is a.sampled  # the same design, not a new one
     b = stt_synthesis("stt-closed-form", paper_spec, **{**kw, "w_max": 0.3})
     assert b is not a and b.sampled.w_max == 0.3
 
@@ -79,3 +80,22 @@ def test_the_worker_that_runs_a_study_points_first_stt_task_times_its_c_call(pap
     rows = run_study(tasks, workers=1, native=True).rows
     stt = [r for r in rows if r.method == "stt-closed-form"]
     assert len({(r.compute_native_us, r.compute_native_what) for r in stt}) == 1  # shared by the group
+
+
+def test_the_seeds_of_every_disturbance_class_share_one_unit_and_one_design(paper_spec):
+    """The design sees the bound w̄ only, so a seed's runs under two disturbance classes share a
+    unit, and in it one tube; the synthesis is stated for each run's own spec."""
+    from stt_sym.study import engine as st
+
+    tasks = []
+    for kind in ("bias", "adversarial"):
+        tasks += make_tasks(paper_spec, ["stt-closed-form"], 2, period=0.1, bound=0.2, disturbance=kind)
+    assert [len(u) for u in st._units(tasks, 25)] == [4]  # one unit: 2 seeds × 2 classes
+    specs = [st.task_spec(t) for t in tasks]
+    assert specs[0].x0 == specs[2].x0 and specs[0].disturbance != specs[2].disturbance
+    kw = dict(w_max=0.2, period=0.1, overrides={}, u_max=np.inf)
+    a, b = (stt_synthesis("stt-closed-form", s, **kw) for s in (specs[0], specs[2]))
+    assert a.tube is b.tube and a.controller is b.controller  # one design for both classes
+    assert a.spec == specs[0] and b.spec == specs[2]  # each stated for its own task
+    other = stt_synthesis("stt-closed-form", specs[1], **kw)  # another seed: another x0
+    assert other.sampled is not a.sampled

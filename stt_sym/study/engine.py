@@ -57,7 +57,15 @@ from stt_sym.export.codegen import call_times_ns
 from stt_sym.plan.bounds import effort_lower_bound
 from stt_sym.sim.batch import simulate_batch
 from stt_sym.sim.simulate import SimulationResult, simulate
-from stt_sym.study.methods import Method, MethodReport, is_stt_token, make_method, method_info, stt_synthesis
+from stt_sym.study.methods import (
+    Method,
+    MethodReport,
+    STTMethod,
+    is_stt_token,
+    make_method,
+    method_info,
+    stt_synthesis,
+)
 from stt_sym.study.report import (
     ROW_COLUMNS,
     SUMMARY_COLUMNS,
@@ -505,8 +513,9 @@ def _design_info(task: RunTask, spec: Spec) -> dict:
 def _output(task: RunTask, spec: Spec, method: Method, result, wall: float) -> RunOutput:
     report = method.report()
     row = make_row(task, spec, result, report, wall_time_s=wall, certified=_certified(task, report))
-    if task.native and is_stt_token(task.method):  # the run's own synthesis, memoised here
-        us, what = _time_native(_native_job(task))
+    if task.native and is_stt_token(task.method):  # the run's own synthesis
+        own = method.synthesis if isinstance(method, STTMethod) else None
+        us, what = _time_native(_native_job(task, own))
         row = dataclasses.replace(row, compute_native_us=us, compute_native_what=_clip_note(row, us, what))
     every = max(1, round(0.5 / task.period))
     xy = tuple(map(tuple, result.trajectory.x[::every, :2].tolist()))
@@ -533,11 +542,20 @@ def run_batch(tasks: Sequence[RunTask]) -> list[RunOutput]:
     the batch's wall time shared equally.
     """
     t0 = time.perf_counter()
-    prepared = [_prepare(t) for t in tasks]
+    # Made method by method and seed by seed: the runs of one seed under several disturbance
+    # classes (a scenario matrix) follow each other and share one design (methods.design_view).
+    order = sorted(range(len(tasks)), key=lambda i: _design_order(tasks[i], i))
+    prepared: list = [None] * len(tasks)
+    for i in order:
+        prepared[i] = _prepare(tasks[i])
     specs, plants, methods = (list(v) for v in zip(*prepared))
     results = simulate_batch(specs, methods, dt=tasks[0].period, systems=plants)
     share = (time.perf_counter() - t0) / len(tasks)
     return [_output(t, *p[::2], r, share) for t, p, r in zip(tasks, prepared, results)]
+
+
+def _design_order(task: RunTask, i: int) -> tuple:
+    return task.method, str(task.settings), -1 if task.seed is None else int(task.seed), i
 
 
 def run_method(
@@ -595,9 +613,9 @@ def run_unit(tasks: Sequence[RunTask]) -> list[RunOutput]:
 
 
 def _units(tasks: Sequence[RunTask], batch: int) -> list[list[int]]:
-    """Task indices grouped into units: the sampled tasks of one sweep point (every method), in
-    chunks of at most ``batch`` seeds; continuous-time tasks alone. Deterministic (same units
-    everywhere).
+    """Task indices grouped into units: the sampled tasks of one sweep point (every method and
+    disturbance class), in chunks of at most ``batch`` seeds; continuous-time tasks alone.
+    Deterministic (same units everywhere).
 
     Each group's last chunk is cut into pieces of ``batch // 5``: a pool runs the longest units
     first, so the small pieces come last and the workers finish together.
@@ -608,7 +626,9 @@ def _units(tasks: Sequence[RunTask], batch: int) -> list[list[int]]:
         if batch <= 1 or method_info(t.method).continuous:
             units.append([i])
             continue
-        key = (t.spec, t.period, t.bound, t.u_max, t.gain_error, t.drift, t.disturbance, t.gain_scale)
+        # Not the disturbance class: the runs of a seed under every class share a unit (and so
+        # its designs, which see the bound only).
+        key = (t.spec, t.period, t.bound, t.u_max, t.gain_error, t.drift, t.gain_scale)
         cur = open_.get(key)
         if cur is None or len({tasks[j].seed for j in cur} | {t.seed}) > batch:
             cur = []
@@ -1075,10 +1095,12 @@ def mark_native(tasks: Sequence[RunTask]) -> list[RunTask]:
     return out
 
 
-def _native_job(task: RunTask):
-    """(synthesis, tick, t, x, z) of the C timing of an STT task's law (memoised synthesis)."""
-    spec = task_spec(task)
-    syn = stt_synthesis(task.method, spec, overrides=dict(task.settings), **_design_info(task, spec))
+def _native_job(task: RunTask, syn=None):
+    """(synthesis, tick, t, x, z) of the C timing of an STT task's law: ``syn``, the synthesis
+    the run was made from, or else the task's (memoised) synthesis."""
+    if syn is None:
+        spec = task_spec(task)
+        syn = stt_synthesis(task.method, spec, overrides=dict(task.settings), **_design_info(task, spec))
     tick = None if method_info(task.method).continuous else float(task.period)
     return (syn, tick, *_native_point(syn))
 

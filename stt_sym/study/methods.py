@@ -37,7 +37,7 @@ from stt_sym.control.law import STTController
 from stt_sym.errors import PlanError, SpecError
 from stt_sym.synthesis.pipeline import synthesize
 from stt_sym.task.checks import check_bound, check_period, check_u_max
-from stt_sym.task.spec import SMOOTH_MODES, TUBE_KINDS, Spec
+from stt_sym.task.spec import SMOOTH_MODES, TUBE_KINDS, DisturbanceSettings, Spec
 from stt_sym.task.systems import ControlAffineSystem
 
 __all__ = [
@@ -281,6 +281,9 @@ class STTMethod(STTController):
     (``sampled_certificate``, None in continuous time), reported with every run."""
 
     sampled_certificate: Any = None
+    #: The synthesis the controller was made from (its tube, law and certificates), kept so that a
+    #: study times the generated C code of the very design that ran.
+    synthesis: Any = None
 
     def report(self) -> MethodReport:
         return MethodReport(
@@ -341,14 +344,24 @@ def stt_synthesis(
         raise SpecError(f"method {token!r}: not an STT token; expected stt-KIND or stt-KIND-ideal")
     unknown_settings(token, overrides, _STT_SETTINGS)
     key = tuple(sorted((str(k), v) for k, v in overrides.items()))
-    return _stt_synthesis(token, spec, system, float(w_max), float(period), key, float(u_max))
+    syn = _stt_synthesis(token, design_view(spec), system, float(w_max), float(period), key, float(u_max))
+    return syn if syn.spec == spec else dataclasses.replace(syn, spec=spec)
+
+
+def design_view(spec: Spec) -> Spec:
+    """The spec as an STT design reads it: without its disturbance realisation (kind, seed,
+    frequency), which the design never sees (it is told the bound w̄ only). Runs of one seed under
+    different disturbance classes — the cells of a scenario matrix — so share one design."""
+    plain = DisturbanceSettings()
+    return spec if spec.disturbance == plain else dataclasses.replace(spec, disturbance=plain)
 
 
 @lru_cache(maxsize=8)
 def _stt_synthesis(token, spec, system, w_max, period, overrides, u_max):
     """:func:`stt_synthesis` memoised by value (a synthesis is a pure function of its arguments
     and is not changed once returned): a run and the study's timing of its generated C code in the
-    same process share one design instead of repeating the search."""
+    same process share one design instead of repeating the search, and so do the runs of one seed
+    in the disturbance classes of a unit (:func:`design_view`)."""
     overrides = dict(overrides)
     info = method_info(token)
     kind = token.removeprefix("stt-").removesuffix("-ideal")
@@ -390,10 +403,11 @@ def _stt_factory(kind: str, continuous: bool) -> Factory:
             "interior": base.interior,
         }
         held = _within_input_box(syn.sampled, u_max, syn.box_refusal)  # None in continuous time
+        kw.update(sampled_certificate=held, synthesis=syn)
         if math.isfinite(u_max):
-            ctrl = SaturatedSTTController(syn.tube, u_max=u_max, sampled_certificate=held, **kw)
+            ctrl = SaturatedSTTController(syn.tube, u_max=u_max, **kw)
         else:
-            ctrl = STTMethod(syn.tube, sampled_certificate=held, **kw)
+            ctrl = STTMethod(syn.tube, **kw)
         if continuous:
             ctrl.name = f"{ctrl.name}, ideal (continuous time)"
         return ctrl
