@@ -34,7 +34,6 @@ def test_piece_enclosures_contain_the_tube_on_cells_that_straddle_knots_and_hold
     enc = PieceIntervals(
         tube,
         lambda tt, lo, up: [lo, up, ca.jacobian(lo, tt), ca.jacobian(up, tt)],
-        (False, False, True, True),
     )
     knots = np.asarray(tube.pieces().breaks)
     rng = np.random.default_rng(3)
@@ -90,3 +89,49 @@ def test_vectorised_half_space_choice_equals_the_per_segment_one(spline_tube):
         a, b = opt._choice(pr, Q, R), opt._choice_loop(pr, Q, R)
         for x, y in zip(a, b):
             np.testing.assert_array_equal(x, y)
+
+
+def test_piece_values_are_the_whole_expressions_values(spline_tube):
+    from stt_sym.verify.pieces import PieceValues
+
+    tube = spline_tube
+    f = _values_and_rates(tube)
+    vals = PieceValues(tube, lambda tt, lo, up: [lo, up, ca.jacobian(lo, tt), ca.jacobian(up, tt)])
+    knots = np.asarray(tube.pieces().breaks)
+    t = np.concatenate([np.random.default_rng(5).uniform(-1.0, tube.t_c + 2.0, 200), knots, [np.nan]])
+    ref = [np.asarray(v) for v in f.map(t.size)(t[None, :])]
+    for got, want in zip(vals(t), ref):
+        assert np.allclose(got, want, rtol=1e-14, atol=1e-15, equal_nan=True)
+
+
+@pytest.mark.parametrize("sampled", [False, True])
+def test_between_samples_by_pieces_is_the_check_on_the_whole_expression(spline_tube, sampled, monkeypatch):
+    """A clipped law under a disturbance (continuous or held loop) on the spline tube: the check
+    piece by piece gives the outcome, the clearance and |e| of the check on the whole expression."""
+    import dataclasses
+
+    from stt_sym.sim.simulate import simulate
+    from stt_sym.study.methods import SaturatedSTTController
+    from stt_sym.task.disturbances import disturbance_of
+    from stt_sym.task.spec import DisturbanceSettings
+    from stt_sym.task.systems import system_for
+    from stt_sym.verify import intersample
+
+    tube = spline_tube
+    spec = dataclasses.replace(
+        tube.plan.spec, disturbance=DisturbanceSettings(kind="random", bound=0.3, seed=2)
+    )
+    ctrl = SaturatedSTTController(tube, kappa=2.0, u_max=1.5, law="paper", period=0.05 if sampled else None)
+    run = simulate(spec, ctrl, sampled=sampled, dt=0.05)
+    system, dist = system_for(spec), disturbance_of(spec)
+    fast = intersample.check_between_samples(spec, system, dist, ctrl, run.trajectory, sampled=sampled)
+    monkeypatch.setattr(intersample, "by_pieces", lambda tube: False)
+    whole = intersample.check_between_samples(spec, system, dist, ctrl, run.trajectory, sampled=sampled)
+    assert fast.proven == whole.proven and fast.tube_proven == whole.tube_proven
+    assert (fast.collided, fast.left_tube) == (whole.collided, whole.left_tube)
+    # Enclosures by pieces are tighter, so no more intervals are re-simulated, and the points
+    # checked are among the whole expression's (the same re-simulation of fewer intervals).
+    assert fast.refined_intervals <= whole.refined_intervals and fast.points <= whole.points
+    assert whole.min_clearance - 1e-12 <= fast.min_clearance
+    assert fast.max_abs_e <= whole.max_abs_e + 1e-12
+    assert fast.refined_intervals > 0 or sampled  # the continuous loop needs its refinements

@@ -26,7 +26,7 @@ import dataclasses
 import math
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass
-from functools import cached_property, lru_cache
+from functools import lru_cache
 from importlib import metadata
 from typing import Any, Protocol, runtime_checkable
 
@@ -299,18 +299,17 @@ class STTMethod(STTController):
 class SaturatedSTTController(STTMethod):
     """The STT law clipped to |u_i| ≤ ``u_max`` inside its expression.
 
-    The clip is part of the one CasADi expression, so the sampled loop (``__call__``) and the
-    continuous-time closed loop (``symbols``) apply the same saturated law. Outside the box the
-    tube's guarantee no longer holds; the runs measure what is left of it.
+    The clip is part of the law's expression (:meth:`law_on`), so the sampled loop (``__call__``),
+    the continuous-time closed loop (``symbols``) and the law applied to the tube piece by piece
+    apply the same saturated law. Outside the box the tube's guarantee no longer holds; the runs
+    measure what is left of it.
     """
 
     u_max: float = math.inf
 
-    @cached_property
-    def symbols(self):
-        t, x, z, u, e, viol, lo, up = STTController.symbols.func(self)
-        u = ca.fmin(ca.fmax(u, -self.u_max), self.u_max)
-        return t, x, z, u, e, viol, lo, up
+    def law_on(self, t, x, z, lo, up, zdot):
+        u, e, viol = STTMethod.law_on(self, t, x, z, lo, up, zdot)
+        return ca.fmin(ca.fmax(u, -self.u_max), self.u_max), e, viol
 
 
 #: Every tube kind the core builds is a method (a new kind registers itself).

@@ -180,11 +180,10 @@ class _Enclosures:
         self.rhs = IntervalFunction(ca.Function("tube_rhs_box", [t, z], [zdot])) if tube.nz else None
         if by_pieces(tube):  # a spline tube: each cell by its own segment's form (verify.pieces)
             if self.width is not None:
-                build, rates = (lambda tt, lo, up: [lo, ca.jacobian(lo, tt)]), (False, True)
+                build = lambda tt, lo, up: [lo, ca.jacobian(lo, tt)]  # noqa: E731
             else:
                 build = lambda tt, lo, up: [lo, up, ca.jacobian(lo, tt), ca.jacobian(up, tt)]  # noqa: E731
-                rates = (False, False, True, True)
-            self.pieces = PieceIntervals(tube, build, rates, "tube_box")
+            self.pieces = PieceIntervals(tube, build, "tube_box")
         elif self.width is not None:
             self.box = IntervalFunction(ca.Function("tube_box", [t, z], [lo, dlo]))
         else:

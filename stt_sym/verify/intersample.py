@@ -36,6 +36,7 @@ import numpy as np
 
 from stt_sym.task.systems import rk4_states
 from stt_sym.verify.intervals import IntervalFunction, hull, picard
+from stt_sym.verify.pieces import PieceIntervals, PieceValues, by_pieces, piece_of
 
 __all__ = ["InterSample", "check_between_samples"]
 
@@ -68,6 +69,17 @@ class InterSample:
     points: int
     refined_intervals: int
     undecided: tuple[float, float] | None
+
+
+class _TimeBox:
+    """A :class:`~stt_sym.verify.pieces.PieceIntervals` called as an IntervalFunction of
+    (t box, *boxes): the time box gives the cells, an empty box (no tube state) is dropped."""
+
+    def __init__(self, pieces: PieceIntervals):
+        self.pieces = pieces
+
+    def __call__(self, t_box, *boxes):
+        return self.pieces(t_box[0], t_box[1], *(b for b in boxes if np.shape(b[0])[0]))
 
 
 class _Problem:
@@ -106,7 +118,44 @@ class _Problem:
             tt, xx, zz, _u, e, *_ = controller.symbols
             self.e_box = IntervalFunction(ca.Function("e_box", [tt, xx, zz], [e]))
             self.e_point = ca.Function("e_point", [tt, xx, zz], [e])
+        self.by_pieces = self.tube is not None and by_pieces(self.tube)
+        if self.by_pieces:  # a spline tube: each interval by its own segment (verify.pieces)
+            self._piecewise(system, disturbance, controller, ws)
         self.obstacles = spec.unsafe
+
+    def _piecewise(self, system, disturbance, controller, ws):
+        """The same Functions of a tube without ODE state built on its pieces' forms
+        (:mod:`stt_sym.verify.pieces`): the law is applied to the form of the piece each time lies
+        in, not to the whole chain of pieces."""
+        n = self.spec.n
+        x, h = ca.SX.sym("x", n), ca.SX.sym("h")
+        none = ca.SX(0, 1)
+
+        def law(t, lo, up, xx):
+            return controller.law_on(t, xx, none, lo, up, none)
+
+        def error(t, lo, up, xx):
+            return [law(t, lo, up, xx)[1]]
+
+        self.e_box = _TimeBox(PieceIntervals(self.tube, error, "e_box", [x]))
+        self.e_point = PieceValues(self.tube, error, "e_point", [x])
+        if self.sampled:
+            return
+
+        def rhs(t, lo, up, xx, *w):
+            return [system.xdot(xx, law(t, lo, up, xx)[0], w[0] if w else disturbance.expr(t, xx))]
+
+        w_in = [] if self.exact_w else [ws]
+        self.rhs = _TimeBox(PieceIntervals(self.tube, rhs, "closed", [x, *w_in]))
+
+        def step(t, lo, up, xx, hh):
+            # RK4 of the closed loop on this piece: its right-hand side at (t, x), evaluated at
+            # the stage times and states by substitution (a held piece's form has no t in it).
+            (r,) = rhs(t, lo, up, xx)
+            at = ca.vertcat(t, xx)
+            return [rk4_states(lambda tk, xk: ca.substitute(r, at, ca.vertcat(tk, xk)), t, xx, hh, 4)[-1]]
+
+        self.piece_step = PieceValues(self.tube, step, "closed_step", [x, h])
 
     @cached_property
     def step(self) -> ca.Function:
@@ -123,6 +172,9 @@ class _Problem:
         return np.min([u.distance(x, t) for u in self.obstacles], axis=0)
 
     def abs_e(self, t, x, z) -> np.ndarray:
+        if self.by_pieces:
+            (e,) = self.e_point(t, x.T)
+            return np.abs(e).max(axis=0)
         zz = z.T if self.nz else np.zeros((0, t.size))
         e = np.asarray(self.e_point.map(t.size)(t[None, :], x.T, zz).full())
         return np.abs(e).max(axis=0)
@@ -184,12 +236,30 @@ class _Problem:
                 xs.append(x.T)
                 zs.append(za)
             return np.stack(xs, axis=1), np.stack(zs, axis=1)
-        fn = self.closed_step.map(M)
         X = np.hstack([xa, za]).T
         out = []
-        for j in range(m):
-            X = np.asarray(fn((a + j * h)[None, :], X, h[None, :]).full())
-            out.append(X.T)
+        if self.by_pieces:
+            # Intervals inside one piece (every stage time too) step on that piece's form; the
+            # few that a break cuts, on the whole expression.
+            pieces = self.piece_step.pieces
+            inside = piece_of(pieces, a) == piece_of(pieces, b + 8 * np.spacing(np.abs(b)))
+            cut = np.flatnonzero(~inside)
+            fn = self.closed_step.map(cut.size) if cut.size else None
+            for j in range(m):
+                tj = a + j * h
+                nxt = np.empty_like(X)
+                if cut.size < M:
+                    sel = np.flatnonzero(inside)
+                    nxt[:, sel] = self.piece_step(tj[sel], X[:, sel], h[None, sel])[0]
+                if cut.size:
+                    nxt[:, cut] = np.asarray(fn(tj[None, cut], X[:, cut], h[None, cut]).full())
+                X = nxt
+                out.append(X.T)
+        else:
+            fn = self.closed_step.map(M)
+            for j in range(m):
+                X = np.asarray(fn((a + j * h)[None, :], X, h[None, :]).full())
+                out.append(X.T)
         out = np.stack(out, axis=1)
         n = self.spec.n
         return out[:, :, :n], out[:, :, n:]

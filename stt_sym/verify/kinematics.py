@@ -159,7 +159,7 @@ def _cell_enclosures(tube: Tube, a: np.ndarray, b: np.ndarray, depth: int = 0):
 
 
 def _flow_builders(tube: Tube):
-    """:func:`_flow_functions` as builders on a piece's form: (cells, rates), (midpoint, rates)."""
+    """:func:`_flow_functions` as builders on a piece's form: for the cells, for the midpoint."""
     constant = type(tube)._upper is Tube._upper
     half_w = ca.DM(0.5 * np.asarray(tube.width, dtype=float).reshape(-1, 1))
     zero = ca.DM.zeros(tube.n, 1)
@@ -180,7 +180,7 @@ def _flow_builders(tube: Tube):
         r = 0.5 * (up - lo)
         return [c, r, ca.jacobian(r, t)]
 
-    return (cells, (False, False, True, True, True, True)), (mid, (False, False, True))
+    return cells, mid
 
 
 def _piece_enclosures(tube: Tube, a: np.ndarray, b: np.ndarray):
@@ -188,10 +188,10 @@ def _piece_enclosures(tube: Tube, a: np.ndarray, b: np.ndarray):
     forms of the pieces it meets only (:class:`stt_sym.verify.pieces.PieceIntervals`), with the
     same mean-value intersection at the exact midpoint."""
     if tube not in _PIECE_CACHE:
-        (cells, rc), (mid, rm) = _flow_builders(tube)
+        cells, mid = _flow_builders(tube)
         _PIECE_CACHE[tube] = (
-            PieceIntervals(tube, cells, rc, "tube_kin"),
-            PieceIntervals(tube, mid, rm, "tube_kin_mid"),
+            PieceIntervals(tube, cells, "tube_kin"),
+            PieceIntervals(tube, mid, "tube_kin_mid"),
         )
     fun, at = _PIECE_CACHE[tube]
     out = list(fun(a, b))
