@@ -352,7 +352,7 @@ def write_demo(folder: Path, study) -> None:
 
     for row, result in zip(study.rows, study.results):
         sub = folder / _demo_folder(row)
-        sub.mkdir(parents=True)
+        sub.mkdir(parents=True, exist_ok=True)
         if result is None:  # a run that failed: its row (status "error", the message), no samples
             write_json(sub / "result.json", row.to_dict())
             continue
@@ -361,9 +361,10 @@ def write_demo(folder: Path, study) -> None:
     write_table(study.rows, folder, "summary", DEMO_COLUMNS)
 
 
-def demo_figures(folder: Path, tasks, study, period: float, *, workers: int = 2) -> None:
+def demo_figures(folder: Path, tasks, study, period: float, *, workers: int = 2, meanwhile=None) -> None:
     """Per run: plane and tube per dimension; per case and time model: every variant on the plane
-    (the guarded smooth tube and the optimal tube drawn) and the input norms."""
+    (the guarded smooth tube and the optimal tube drawn) and the input norms. ``meanwhile()`` is
+    called while the figures are drawn in ``workers`` processes."""
     from stt_sym.study import plotting
 
     jobs = []
@@ -372,6 +373,7 @@ def demo_figures(folder: Path, tasks, study, period: float, *, workers: int = 2)
         if result is None:  # failed: nothing to draw
             continue
         sub = folder / _demo_folder(row)
+        sub.mkdir(parents=True, exist_ok=True)
         jobs.append(("plot_plane", (task.spec, [result]), {}, sub / "plane"))
         jobs.append(("plot_dimensions", (task.spec, result), {}, sub / "tube_per_dimension"))
         by_case.setdefault((row.case, row.control_period_s == 0), (task.spec, []))[1].append(result)
@@ -385,7 +387,7 @@ def demo_figures(folder: Path, tasks, study, period: float, *, workers: int = 2)
             ("plot_plane", (spec, results), {"tube_of": tubes, "title": title}, folder / f"{stem}_plane_all")
         )
         jobs.append(("plot_input_norms", (spec, results), {}, folder / f"{stem}_input_norms"))
-    plotting.render(jobs, workers=workers)
+    plotting.render(jobs, workers=workers, meanwhile=meanwhile)
 
 
 def demo_report(rows, period: float, out) -> None:
@@ -429,9 +431,8 @@ def cmd_demo(args) -> int:
     bar = tqdm(total=len(tasks), desc="demo runs", file=sys.stderr, leave=False, disable=args.quiet)
     study = run_study(tasks, workers=2, progress=lambda k, n: bar.update(k - bar.n))
     bar.close()
-    with staged_output(Path(args.out)) as tmp:
-        write_demo(tmp, study)
-        demo_figures(tmp, tasks, study, period)
+    with staged_output(Path(args.out)) as tmp:  # the files are written while the figures are drawn
+        demo_figures(tmp, tasks, study, period, meanwhile=lambda: write_demo(tmp, study))
     demo_report(study.rows, period, args.out)
     return demo_exit_code(study.rows)
 

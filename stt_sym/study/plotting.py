@@ -220,11 +220,23 @@ def draw_input_norms(ax, spec: Spec, results: Sequence[SimulationResult], *, log
         norms = [np.linalg.norm(r.trajectory.u, axis=1) for r in results]
         finite = [n[np.isfinite(n)] for n in norms]
         peak = max((float(n.max()) for n in finite if n.size), default=1.0)
-        ax.set_ylim(bottom=max(peak, 1e-12) * 1e-4)  # the tail below is the exact decay to rest
+        top = max(peak, 1e-12)
+        ax.set_ylim(top * 1e-4, top * 3)  # the tail below is the exact decay to rest
     ax.set_xlabel("t [s]")
     ax.set_ylabel("‖u(t)‖")
     ax.grid(alpha=0.3, which="both")
     ax.legend(fontsize=8)
+
+
+def _margins(fig, *, left=0.8, right=0.2, top=0.4, bottom=0.55, gap=0.25) -> None:
+    """Fixed margins in inches for the figures drawn once per run (plane, tube per dimension,
+    input norm): their sizes and labels are fixed, and the constrained layout engine measured a
+    third of their drawing time."""
+    w, h = fig.get_size_inches()
+    rows = len(fig.axes)
+    fig.subplots_adjust(
+        left=left / w, right=1 - right / w, top=1 - top / h, bottom=bottom / h, hspace=gap * rows / h
+    )
 
 
 def plot_plane(
@@ -236,7 +248,8 @@ def plot_plane(
     n_boxes: int = 70,
 ):
     """Plane (x1, x2) with S, T, U, trajectories and the projection of one or several results' tubes."""
-    fig, ax = plt.subplots(figsize=(7, 5.2), constrained_layout=True)
+    fig, ax = plt.subplots(figsize=(7, 5.2))
+    _margins(fig)
     draw_sets(ax, spec)
     which = [] if tube_of is None else [tube_of] if isinstance(tube_of, int) else list(tube_of)
     for m, k in enumerate(which):
@@ -250,7 +263,8 @@ def plot_plane(
 def plot_dimensions(spec: Spec, result: SimulationResult, *, dims: Sequence[int] | None = None):
     """γ_L, γ_U and x_i versus time, one panel per dimension."""
     dims = list(range(spec.n)) if dims is None else list(dims)
-    fig, axes = plt.subplots(len(dims), 1, figsize=(8, 2.3 * len(dims)), sharex=True, constrained_layout=True)
+    fig, axes = plt.subplots(len(dims), 1, figsize=(8, 2.3 * len(dims)), sharex=True)
+    _margins(fig)
     axes = np.atleast_1d(axes)
     for k, (ax, i) in enumerate(zip(axes, dims)):
         draw_dimension(ax, spec, result, i, legend=k == 0)
@@ -261,7 +275,8 @@ def plot_dimensions(spec: Spec, result: SimulationResult, *, dims: Sequence[int]
 
 def plot_input_norms(spec: Spec, results: Sequence[SimulationResult], *, log: bool = True):
     """‖u(t)‖ of every result on one axis."""
-    fig, ax = plt.subplots(figsize=(8, 3.6), constrained_layout=True)
+    fig, ax = plt.subplots(figsize=(8, 3.6))
+    _margins(fig)
     draw_input_norms(ax, spec, results, log=log)
     ax.set_title("control input norm")
     return fig
@@ -272,16 +287,22 @@ def _render(job) -> list[str]:
     return save(globals()[name](*args, **kwargs), stem)
 
 
-def render(jobs, *, workers: int = 1) -> list[str]:
+def render(jobs, *, workers: int = 1, meanwhile=None) -> list[str]:
     """Draw and save figures: each job is (name of a ``plot_*`` function here, args, kwargs, path
-    stem), on ``workers`` processes (figures are independent; the files are the same)."""
+    stem), on ``workers`` processes (figures are independent; the files are the same).
+    ``meanwhile()``, if given, is called in this process while the workers draw."""
     jobs = list(jobs)
     if workers <= 1 or len(jobs) < 2:
+        if meanwhile is not None:
+            meanwhile()
         return [p for job in jobs for p in _render(job)]
     from concurrent.futures import ProcessPoolExecutor
 
     with ProcessPoolExecutor(max_workers=workers) as pool:
-        return [p for paths in pool.map(_render, jobs, chunksize=2) for p in paths]
+        drawn = pool.map(_render, jobs, chunksize=2)  # every job is submitted here
+        if meanwhile is not None:
+            meanwhile()
+        return [p for paths in drawn for p in paths]
 
 
 def save(fig, path_stem, *, formats=("png",)) -> list[str]:

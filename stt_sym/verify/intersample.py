@@ -41,11 +41,11 @@ from stt_sym.verify.pieces import PieceIntervals, PieceValues, by_pieces, piece_
 __all__ = ["InterSample", "check_between_samples"]
 
 #: Sub-intervals per refinement of an undecided interval.
-SPLIT = 8
+SPLIT = 2
 #: Refinement levels: the finest sub-interval is dt / SPLIT**MAX_DEPTH.
-MAX_DEPTH = 5
+MAX_DEPTH = 15
 #: At most this many intervals are re-simulated per run (then the rest stay undecided).
-MAX_REFINED = 20_000
+MAX_REFINED = 40_000
 
 
 @dataclass(frozen=True)
