@@ -86,7 +86,7 @@ def test_vectorised_half_space_choice_equals_the_per_segment_one(spline_tube):
     for _ in range(5):
         Q = rng.uniform(-1.0, 4.0, (pr.K + 3, pr.n))
         R = rng.uniform(0.05, 0.4, (pr.K + 3, pr.n))
-        a, b = opt._choice(pr, Q, R), opt._choice_loop(pr, Q, R)
+        a, b = opt._choice(pr, Q, R), _choice_loop(pr, Q, R)
         for x, y in zip(a, b):
             np.testing.assert_array_equal(x, y)
 
@@ -135,3 +135,64 @@ def test_between_samples_by_pieces_is_the_check_on_the_whole_expression(spline_t
     assert whole.min_clearance - 1e-12 <= fast.min_clearance
     assert fast.max_abs_e <= whole.max_abs_e + 1e-12
     assert fast.refined_intervals > 0 or sampled  # the continuous loop needs its refinements
+
+
+# --- the per-segment reference of the vectorised half-space choice (tubes.optimal._choice) -------
+
+
+def _options(pr, Q: np.ndarray, R: np.ndarray, i: int, ko):
+    """The half-spaces aQ·Q_p + aR·R_p ≤ b that keep segment i off an obstacle, with their
+    clearance at (Q, R).
+
+    Axis half-spaces of the swept box (2n: below / above in each dimension, c_k + r_k ≤ lo_k or
+    c_k - r_k ≥ hi_k; none on an unbounded side), and for a ball one tangent half-space whose
+    normal ν points from the ball's centre box to the segment's control points (chosen from Q):
+    ν·c - Σ|ν_i| r_i ≥ ν·m + Σ|ν_i| half_i + reach, the tube box's support
+    function. Returns (AQ (o, n), AR (o, n), b (o,), clearance (o,)), clearance = min over the
+    segment's four points of (b - aQ·Q_p - aR·R_p) / ‖aQ‖.
+    """
+    n = pr.n
+    seg, rad = Q[i : i + 4], R[i : i + 4]
+    AQ, AR, bs = [], [], []
+    for k in range(n):
+        e = np.zeros(n)
+        e[k] = 1.0
+        AQ.append(e.copy())
+        AR.append(e.copy())
+        bs.append(ko.lo[i, k])  # Q_k + R_k ≤ lo_k: below
+        AQ.append(-e)
+        AR.append(e.copy())
+        bs.append(-ko.hi[i, k])  # Q_k - R_k ≥ hi_k: above
+    if ko.ball:
+        kd = ko.clo.shape[1]
+        mid, half = 0.5 * (ko.clo[i] + ko.chi[i]), 0.5 * (ko.chi[i] - ko.clo[i])
+        g = seg[:, :kd].mean(axis=0) - mid
+        norm = float(np.linalg.norm(g))
+        nrm = g / norm if norm > 1e-12 else np.eye(kd)[0]
+        a = np.zeros(n)
+        a[:kd] = -nrm  # -ν·Q + Σ|ν_i| R_i ≤ -(ν·m + Σ|ν_i| half_i + reach)
+        ar = np.zeros(n)
+        ar[:kd] = np.abs(nrm)
+        AQ.append(a)
+        AR.append(ar)
+        bs.append(-(nrm @ mid + np.abs(nrm) @ half + ko.reach))
+    AQ, AR, bs = np.array(AQ), np.array(AR), np.array(bs)
+    with np.errstate(invalid="ignore"):
+        clear = (bs[:, None] - AQ @ seg.T - AR @ rad.T).min(axis=1) / np.linalg.norm(AQ, axis=1)
+    clear = np.where(np.isfinite(bs), clear, -np.inf)
+    return AQ, AR, bs, clear
+
+
+def _choice_loop(pr, Q: np.ndarray, R: np.ndarray):
+    """``opt._choice`` one segment and obstacle at a time through :func:`_options`."""
+    K, m, n = pr.K, len(pr.obstacles), pr.n
+    idx = np.zeros((K, m), dtype=int)
+    AQ = np.zeros((K, m, n))
+    AR = np.zeros((K, m, n))
+    b = np.zeros((K, m))
+    for i in range(K):
+        for j, ko in enumerate(pr.obstacles):
+            Ai, Ri, bi, clear = _options(pr, Q, R, i, ko)
+            best = int(np.argmax(clear))
+            idx[i, j], AQ[i, j], AR[i, j], b[i, j] = best, Ai[best], Ri[best], bi[best]
+    return idx, AQ, AR, b

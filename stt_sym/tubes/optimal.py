@@ -586,54 +586,18 @@ def _problem(plan: Plan, K: int) -> _Problem:
     )
 
 
-def _options(pr: _Problem, Q: np.ndarray, R: np.ndarray, i: int, ko: _Keepout):
-    """The half-spaces aQ·Q_p + aR·R_p ≤ b that keep segment i off an obstacle, with their
-    clearance at (Q, R).
-
-    Axis half-spaces of the swept box (2n: below / above in each dimension, c_k + r_k ≤ lo_k or
-    c_k - r_k ≥ hi_k; none on an unbounded side), and for a ball one tangent half-space whose
-    normal ν points from the ball's centre box to the segment's control points (chosen from Q,
-    module docstring): ν·c - Σ|ν_i| r_i ≥ ν·m + Σ|ν_i| half_i + reach, the tube box's support
-    function. Returns (AQ (o, n), AR (o, n), b (o,), clearance (o,)), clearance = min over the
-    segment's four points of (b - aQ·Q_p - aR·R_p) / ‖aQ‖.
-    """
-    n = pr.n
-    seg, rad = Q[i : i + 4], R[i : i + 4]
-    AQ, AR, bs = [], [], []
-    for k in range(n):
-        e = np.zeros(n)
-        e[k] = 1.0
-        AQ.append(e.copy())
-        AR.append(e.copy())
-        bs.append(ko.lo[i, k])  # Q_k + R_k ≤ lo_k: below
-        AQ.append(-e)
-        AR.append(e.copy())
-        bs.append(-ko.hi[i, k])  # Q_k - R_k ≥ hi_k: above
-    if ko.ball:
-        kd = ko.clo.shape[1]
-        mid, half = 0.5 * (ko.clo[i] + ko.chi[i]), 0.5 * (ko.chi[i] - ko.clo[i])
-        g = seg[:, :kd].mean(axis=0) - mid
-        norm = float(np.linalg.norm(g))
-        nrm = g / norm if norm > 1e-12 else np.eye(kd)[0]
-        a = np.zeros(n)
-        a[:kd] = -nrm  # -ν·Q + Σ|ν_i| R_i ≤ -(ν·m + Σ|ν_i| half_i + reach)
-        ar = np.zeros(n)
-        ar[:kd] = np.abs(nrm)
-        AQ.append(a)
-        AR.append(ar)
-        bs.append(-(nrm @ mid + np.abs(nrm) @ half + ko.reach))
-    AQ, AR, bs = np.array(AQ), np.array(AR), np.array(bs)
-    with np.errstate(invalid="ignore"):
-        clear = (bs[:, None] - AQ @ seg.T - AR @ rad.T).min(axis=1) / np.linalg.norm(AQ, axis=1)
-    clear = np.where(np.isfinite(bs), clear, -np.inf)
-    return AQ, AR, bs, clear
-
-
 def _choice(pr: _Problem, Q: np.ndarray, R: np.ndarray):
     """The best half-space per (segment, obstacle): (index (K, m), AQ, AR (K, m, n), b (K, m)).
 
-    :func:`_options` for every segment at once (the same half-spaces in the same order, the same
-    clearances; the first maximum is kept, so the choice is deterministic)."""
+    The candidates aQ·Q_p + aR·R_p ≤ b that keep segment i (control points p = i..i+3) off an
+    obstacle: the axis half-spaces of its swept box (2n, in this order: below / above in each
+    dimension, c_k + r_k ≤ lo_k or c_k - r_k ≥ hi_k; none on an unbounded side), and for a ball
+    one tangent half-space whose normal ν points from the ball's centre box to the mean of the
+    segment's control points (module docstring): ν·c - Σ|ν_i| r_i ≥ ν·m + Σ|ν_i| half_i + reach,
+    the tube box's support function. Each candidate's clearance at (Q, R) is the minimum over the
+    segment's four points of (b - aQ·Q_p - aR·R_p) / ‖aQ‖; the candidate of largest clearance is
+    kept (the first maximum, so the choice is deterministic). Every segment at once (a reference
+    one segment at a time is in the tests)."""
     K, m, n = pr.K, len(pr.obstacles), pr.n
     idx = np.zeros((K, m), dtype=int)
     AQ = np.zeros((K, m, n))
@@ -668,22 +632,6 @@ def _choice(pr: _Problem, Q: np.ndarray, R: np.ndarray):
         best = np.argmax(clear, axis=1)  # first maximum: deterministic
         rows = np.arange(K)
         idx[:, j], AQ[:, j], AR[:, j], b[:, j] = best, oq[rows, best], orr[rows, best], ob[rows, best]
-    return idx, AQ, AR, b
-
-
-def _choice_loop(pr: _Problem, Q: np.ndarray, R: np.ndarray):
-    """:func:`_choice` one segment and obstacle at a time through :func:`_options` (the reference
-    the vectorised form is tested against)."""
-    K, m, n = pr.K, len(pr.obstacles), pr.n
-    idx = np.zeros((K, m), dtype=int)
-    AQ = np.zeros((K, m, n))
-    AR = np.zeros((K, m, n))
-    b = np.zeros((K, m))
-    for i in range(K):
-        for j, ko in enumerate(pr.obstacles):
-            Ai, Ri, bi, clear = _options(pr, Q, R, i, ko)
-            best = int(np.argmax(clear))
-            idx[i, j], AQ[i, j], AR[i, j], b[i, j] = best, Ai[best], Ri[best], bi[best]
     return idx, AQ, AR, b
 
 

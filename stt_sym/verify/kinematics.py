@@ -99,6 +99,13 @@ def _flow_functions(tube: Tube) -> tuple[ca.Function, ca.Function]:
     def along(e):  # d/dt along the tube's own flow
         return ca.jacobian(e, t) + (ca.jtimes(e, z, zd) if tube.nz else 0)
 
+    cells, mid = _flow(tube, lo, up, along)
+    return ca.Function("tube_kin", [t, z], cells), ca.Function("tube_kin_mid", [t, z], mid)
+
+
+def _flow(tube: Tube, lo, up, along) -> tuple[list, list]:
+    """The outputs of :func:`_flow_functions` from γ_L, γ_U and ``along`` (d/dt of an expression):
+    on the tube's own expressions, or on a piece's form (:func:`_flow_builders`)."""
     c = 0.5 * (lo + up)
     cd = along(c)
     if type(tube)._upper is Tube._upper:
@@ -106,12 +113,10 @@ def _flow_functions(tube: Tube) -> tuple[ca.Function, ca.Function]:
         # of r and its derivatives are not evaluated at all.
         r = ca.DM(0.5 * np.asarray(tube.width, dtype=float).reshape(-1, 1))
         zero = ca.DM.zeros(tube.n, 1)
-        cells = ca.Function("tube_kin", [t, z], [c, r, cd, zero, along(cd), zero])
-        return cells, ca.Function("tube_kin_mid", [t, z], [c, r, zero])
+        return [c, r, cd, zero, along(cd), zero], [c, r, zero]
     r = 0.5 * (up - lo)
     rd = along(r)
-    outs = [c, r, cd, rd, along(cd)] + ([] if tube.nz else [along(rd)])
-    return ca.Function("tube_kin", [t, z], outs), ca.Function("tube_kin_mid", [t, z], [c, r, rd])
+    return [c, r, cd, rd, along(cd)] + ([] if tube.nz else [along(rd)]), [c, r, rd]
 
 
 #: Sub-cells per split and split levels of a cell whose Picard enclosure does not close.
@@ -159,26 +164,14 @@ def _cell_enclosures(tube: Tube, a: np.ndarray, b: np.ndarray, depth: int = 0):
 
 
 def _flow_builders(tube: Tube):
-    """:func:`_flow_functions` as builders on a piece's form: for the cells, for the midpoint."""
-    constant = type(tube)._upper is Tube._upper
-    half_w = ca.DM(0.5 * np.asarray(tube.width, dtype=float).reshape(-1, 1))
-    zero = ca.DM.zeros(tube.n, 1)
+    """:func:`_flow_functions` as builders on a piece's form (no ODE state: d/dt is ∂/∂t): for
+    the cells, for the midpoint."""
 
     def cells(t, lo, up):
-        c = 0.5 * (lo + up)
-        cd = ca.jacobian(c, t)
-        if constant:  # r = w/2, ṙ = r̈ = 0 exactly (as in _flow_functions)
-            return [c, half_w, cd, zero, ca.jacobian(cd, t), zero]
-        r = 0.5 * (up - lo)
-        rd = ca.jacobian(r, t)
-        return [c, r, cd, rd, ca.jacobian(cd, t), ca.jacobian(rd, t)]
+        return _flow(tube, lo, up, lambda e: ca.jacobian(e, t))[0]
 
     def mid(t, lo, up):
-        c = 0.5 * (lo + up)
-        if constant:
-            return [c, half_w, zero]
-        r = 0.5 * (up - lo)
-        return [c, r, ca.jacobian(r, t)]
+        return _flow(tube, lo, up, lambda e: ca.jacobian(e, t))[1]
 
     return cells, mid
 
