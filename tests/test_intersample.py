@@ -53,3 +53,48 @@ def test_stt_runs_are_proven_inside_the_tube(paper_spec, safe_plan):
     res = simulate(paper_spec, syn.controller, sampled=True, dt=0.01)
     assert res.satisfied and res.metrics.between_samples == "proven"
     assert res.metrics.max_abs_e < 1
+
+
+_STIFF_TASK = {  # a 1 m arena: the minimum-effort tube is narrow, its continuous loop stiff
+    "name": "tiny",
+    "t_c": 4.0,
+    "initial": {"lo": [0.0, 0.0, -0.3], "hi": [0.2, 0.2, 0.3]},
+    "target": {"lo": [0.8, 0.8, -0.3], "hi": [1.0, 1.0, 0.3]},
+    "system": {"model": "omni"},
+    "tube": {"delta": 0.5, "delta_t": 0.1, "d_u": 0.02},
+    "unsafe": [{"shape": "disk", "center": [0.5, 0.5], "radius": 0.1}],
+}
+
+
+def _stiff_run():
+    from stt_sym import synthesize
+
+    spec = spec_from_dict(_STIFF_TASK)
+    syn = synthesize(spec, kind="optimal")
+    return spec, syn.controller, simulate(spec, syn.controller)
+
+
+def test_a_stiff_loop_is_proven_between_samples_on_steps_that_reproduce_the_run():
+    """Fixed steps that diverge on the stiff loop (x ≈ -2e8 after one 0.01 s step) are taken again
+    shorter until the re-simulation ends at the run's own samples: a clean run stays clean."""
+    _spec, _ctrl, res = _stiff_run()
+    m = res.metrics
+    assert not m.collided and m.between_samples == "proven" and res.satisfied
+    assert 0.05 < m.min_clearance < 0.1 and m.max_abs_e < 0.01
+
+
+def test_a_re_simulation_that_does_not_reproduce_the_run_decides_nothing(monkeypatch):
+    """With no shorter steps allowed, the diverging re-simulation is not the run: its points are
+    never taken for a collision or a tube exit, the intervals stay undecided."""
+    from stt_sym.task.disturbances import disturbance_of
+    from stt_sym.task.systems import system_for
+    from stt_sym.verify import intersample
+
+    spec, ctrl, res = _stiff_run()
+    monkeypatch.setattr(intersample, "MAX_STEPS_PER_SUB", 1)
+    out = intersample.check_between_samples(
+        spec, system_for(spec), disturbance_of(spec), ctrl, res.trajectory, sampled=False
+    )
+    assert not out.collided and not out.left_tube
+    assert not out.proven and out.undecided is not None and out.tube_proven is False
+    assert out.min_clearance > 0.05 and out.max_abs_e < 0.01

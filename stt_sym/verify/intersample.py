@@ -44,8 +44,20 @@ __all__ = ["InterSample", "check_between_samples"]
 SPLIT = 2
 #: Refinement levels: the finest sub-interval is dt / SPLIT**MAX_DEPTH.
 MAX_DEPTH = 15
-#: At most this many intervals are re-simulated per run (then the rest stay undecided).
+#: At most this many intervals are re-simulated per run, or REFINED_PER_INTERVAL per output
+#: interval where that is more (then the rest stay undecided): enough to halve every interval of
+#: a run four times (a stiff closed loop whose Picard enclosure needs 1/16 of the output step).
 MAX_REFINED = 40_000
+REFINED_PER_INTERVAL = 16
+#: The re-simulation of an output interval must end at the run's own sample there to RESIM_TOL,
+#: relative to 1 + |x| (far above the simulator's error, rtol 1e-8, far below a divergence);
+#: otherwise it is stepped again with 4× as many steps, up to MAX_STEPS_PER_SUB RK4 steps per
+#: sub-interval, and left undecided if it still misses. A deeper level keeps the steps of the
+#: interval it refines (so its steps are shorter) and is held to DIVERGED_TOL against the coarser
+#: re-simulation's states, whose own error is of order RESIM_TOL: it catches a divergence.
+RESIM_TOL = 1e-5
+DIVERGED_TOL = 1e-3
+MAX_STEPS_PER_SUB = 256
 
 
 @dataclass(frozen=True)
@@ -219,22 +231,24 @@ class _Problem:
 
     # --- re-simulation ------------------------------------------------------------------------
 
-    def fine_states(self, a, b, xa, ua, za, m: int):
+    def fine_states(self, a, b, xa, ua, za, m: int, k: int = 1):
         """States (and z) at m equally spaced times in (a, b] for every interval, shape (M, m, ·).
 
-        One RK4 step of (b - a)/m (4 substeps) per sub-interval from the interval's start state,
-        for all intervals at once: a finer simulation of the same run.
+        k RK4 steps of (b - a)/(m k) (4 substeps each) per sub-interval from the interval's start
+        state, for all intervals at once: a finer simulation of the same run.
         """
-        h = (b - a) / m
+        steps = m * k
+        h = (b - a) / steps
         M = a.size
         if self.sampled:
             fn = self.step.map(M)
             xs, zs = [], []
             x = xa.T
-            for j in range(m):
+            for j in range(steps):
                 x = np.asarray(fn((a + j * h)[None, :], x, ua.T, h[None, :]).full())
-                xs.append(x.T)
-                zs.append(za)
+                if (j + 1) % k == 0:
+                    xs.append(x.T)
+                    zs.append(za)
             return np.stack(xs, axis=1), np.stack(zs, axis=1)
         X = np.hstack([xa, za]).T
         out = []
@@ -244,25 +258,60 @@ class _Problem:
             pieces = self.piece_step.pieces
             inside = piece_of(pieces, a) == piece_of(pieces, b + 8 * np.spacing(np.abs(b)))
             cut = np.flatnonzero(~inside)
+            sel = np.flatnonzero(inside)
             fn = self.closed_step.map(cut.size) if cut.size else None
-            for j in range(m):
+            for j in range(steps):
                 tj = a + j * h
                 nxt = np.empty_like(X)
-                if cut.size < M:
-                    sel = np.flatnonzero(inside)
+                if sel.size:
                     nxt[:, sel] = self.piece_step(tj[sel], X[:, sel], h[None, sel])[0]
                 if cut.size:
                     nxt[:, cut] = np.asarray(fn(tj[None, cut], X[:, cut], h[None, cut]).full())
                 X = nxt
-                out.append(X.T)
+                if (j + 1) % k == 0:
+                    out.append(X.T)
         else:
             fn = self.closed_step.map(M)
-            for j in range(m):
+            for j in range(steps):
                 X = np.asarray(fn((a + j * h)[None, :], X, h[None, :]).full())
-                out.append(X.T)
+                if (j + 1) % k == 0:
+                    out.append(X.T)
         out = np.stack(out, axis=1)
         n = self.spec.n
         return out[:, :, :n], out[:, :, n:]
+
+    def faithful_states(self, a, b, xa, ua, za, xb, zb, m: int, k, tol: float):
+        """:meth:`fine_states` that reproduce the run, and the steps per sub-interval they took.
+
+        Interval i is stepped with k[i] steps per sub-interval; its re-simulated end must meet the
+        state it refines (xb, zb) to ``tol`` relative to 1 + |x|. An interval that misses it (a
+        fixed step too long for a stiff closed loop diverges) is stepped again with 4× as many
+        steps, up to :data:`MAX_STEPS_PER_SUB`. Returns (xs, zs, faithful (M,) bool, k (M,)).
+        """
+        k = np.broadcast_to(np.asarray(k, dtype=int), a.shape).copy()
+        xs = np.empty((a.size, m, xa.shape[1]))
+        zs = np.empty((a.size, m, za.shape[1]))
+        ref = np.hstack([xb, zb])
+        todo = np.arange(a.size)
+        ok = np.zeros(a.size, dtype=bool)
+        while todo.size:
+            for kk in np.unique(k[todo]):
+                sel = todo[k[todo] == kk]
+                xs[sel], zs[sel] = self.fine_states(a[sel], b[sel], xa[sel], ua[sel], za[sel], m, int(kk))
+            end = np.concatenate([xs[todo, -1], zs[todo, -1]], axis=1)
+            with np.errstate(invalid="ignore"):
+                hit = np.all(np.abs(end - ref[todo]) <= tol * (1.0 + np.abs(ref[todo])), axis=1)
+                hit &= np.all(np.isfinite(xs[todo]), axis=(1, 2))
+            ok[todo] = hit
+            todo = todo[~hit & (4 * k[todo] <= MAX_STEPS_PER_SUB)]
+            k[todo] *= 4
+        return xs, zs, ok, k
+
+
+def _window(win, a, b):
+    """The time window ``win`` (or None) grown to hold the intervals [a_i, b_i]."""
+    lo, hi = float(np.min(a)), float(np.max(b))
+    return (lo, hi) if win is None else (min(win[0], lo), max(win[1], hi))
 
 
 def check_between_samples(spec, system, disturbance, controller, traj, *, sampled: bool) -> InterSample:
@@ -298,6 +347,8 @@ def check_between_samples(spec, system, disturbance, controller, traj, *, sample
     za, zb = z[:-1], z[1:]
     depth = 0
     refined = 0
+    budget = max(MAX_REFINED, REFINED_PER_INTERVAL * a.size)
+    steps = np.ones(a.size, dtype=int)  # RK4 steps per sub-interval of each interval's re-simulation
     undecided = None  # obstacles not decided on this window
     tube_open = False  # some interval's |e| < 1 not decided
     while a.size and not collided:
@@ -308,23 +359,32 @@ def check_between_samples(spec, system, disturbance, controller, traj, *, sample
         bad = np.flatnonzero(~(obs_ok & tube_ok))
         if bad.size == 0:
             break
-        if depth >= MAX_DEPTH or refined + bad.size > MAX_REFINED:
+        if depth >= MAX_DEPTH or refined + bad.size > budget:
             obs_bad = bad[~obs_ok[bad]]
             if obs_bad.size:
-                undecided = (float(a[obs_bad].min()), float(b[obs_bad].max()))
-            tube_open = bool(np.any(~tube_ok[bad]))
+                undecided = _window(undecided, a[obs_bad], b[obs_bad])
+            tube_open |= bool(np.any(~tube_ok[bad]))
             break
         refined += bad.size
-        a, b, xa, ua, za = a[bad], b[bad], xa[bad], ua[bad], za[bad]
-        xs, zs = prob.fine_states(a, b, xa, ua, za, SPLIT)  # (M, SPLIT, ·)
+        a, b, xa, xb, ua, za, zb, steps = (v[bad] for v in (a, b, xa, xb, ua, za, zb, steps))
+        tol = RESIM_TOL if depth == 0 else DIVERGED_TOL
+        xs, zs, faithful, steps = prob.faithful_states(a, b, xa, ua, za, xb, zb, SPLIT, steps, tol)
+        if not faithful.all():
+            # The re-simulation does not reproduce the run there (the fixed steps diverge on a
+            # stiff loop even at MAX_STEPS_PER_SUB): its points are not the run's, so nothing is
+            # concluded from them; those intervals stay undecided.
+            lost = np.flatnonzero(~faithful)
+            undecided = _window(undecided, a[lost], b[lost])
+            tube_open = has_tube
+            keep = (a, b, xa, xb, ua, za, zb, xs, zs, steps)
+            a, b, xa, xb, ua, za, zb, xs, zs, steps = (v[faithful] for v in keep)
+            if not a.size:
+                break
         frac = np.arange(1, SPLIT + 1) / SPLIT
         ts = a[:, None] + (b - a)[:, None] * frac[None, :]
         ts[:, -1] = b
         flat_x = xs.reshape(a.size * SPLIT, xs.shape[-1])
         flat_z = zs.reshape(a.size * SPLIT, zs.shape[-1])
-        if not np.all(np.isfinite(flat_x)):
-            collided = left = True
-            break
         cl = prob.clearance(flat_x, ts.ravel())
         min_clear = min(min_clear, float(cl.min()))
         collided |= bool(cl.min() <= 0)
@@ -339,6 +399,7 @@ def check_between_samples(spec, system, disturbance, controller, traj, *, sample
         a, b = starts.ravel(), ts.ravel()
         xa, xb = x_starts.reshape(flat_x.shape), flat_x
         ua = np.repeat(ua, SPLIT, axis=0)
+        steps = np.repeat(steps, SPLIT)
         za, zb = z_starts.reshape(flat_z.shape), flat_z
         depth += 1
     proven = undecided is None and not collided
