@@ -99,6 +99,13 @@ CASES = [
     ),
     ("NaN bound", lambda s: s.replace("lo = [4.0, 4.0]", "lo = [4.0, nan]"), "check", 2, "U1.lo (x2): NaN"),
     (
+        "negative disturbance seed",
+        lambda s: s + '[disturbance]\nkind = "random"\nbound = 0.1\nseed = -1\n',
+        "run",
+        2,
+        "disturbance.seed=-1: expected an integer >= 0",
+    ),
+    (
         "disturbance bound 1e300",
         lambda s: s + '[disturbance]\nkind = "random"\nbound = 1e300\n',
         "run",
@@ -193,3 +200,23 @@ def test_half_infinite_obstacles_keep_d_u_on_their_finite_face():
         assert len(plan.detours) == 1  # 0.03 from the tube: inside d_U, so it needs a detour
         cert = certify(build_tube(plan, "closed-form"))
         assert cert.certified and cert.condition("(iii)").margin >= 0.05 - 1e-9
+
+
+@pytest.mark.parametrize(
+    ("argv", "needle"),
+    [
+        (
+            ["compare", "paper_case", "--methods", "cbf-qp", "--runs", "1", "--seed", "-3"],
+            "--seed=-3: expected",
+        ),
+        (["compare", "paper_case", "--matrix", "--runs", "1", "--seed", "-1"], "--seed=-1: expected"),
+        (["derivatives", "paper_case", "--seed", "-2"], "--seed=-2: expected an integer >= 0"),
+    ],
+)
+def test_a_negative_seed_exits_2_with_one_line(tmp_path, capsys, argv, needle):
+    out = tmp_path / "out"
+    extra = ["--out", str(out), "--quiet"] if argv[0] == "compare" else []
+    assert main([*argv, *extra]) == 2
+    lines = [ln for ln in capsys.readouterr().err.splitlines() if ln.strip()]
+    assert len(lines) == 1 and needle in lines[0], lines
+    assert not out.exists() and list(tmp_path.iterdir()) == []

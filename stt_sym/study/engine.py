@@ -710,6 +710,8 @@ def make_tasks(
         method_info(m)  # unknown token: one line listing the tokens
     if runs < 1:
         raise SpecError(f"--runs={runs}: expected at least 1")
+    if seed0 < 0:
+        raise SpecError(f"--seed={seed0}: expected an integer >= 0")
     check_period(period, "--period")
     check_bound(bound, "--bound", t_end=spec.t_end)
     check_u_max(u_max, "--u-max")

@@ -406,8 +406,8 @@ class DisturbanceSettings:
         object.__setattr__(self, "bound", _positive("disturbance.bound", self.bound, allow_zero=True))
         object.__setattr__(self, "frequency", _positive("disturbance.frequency", self.frequency))
         object.__setattr__(self, "near", _positive("disturbance.near", self.near))
-        if isinstance(self.seed, bool) or not isinstance(self.seed, (int, np.integer)):
-            raise SpecError(f"disturbance.seed={self.seed!r}: expected an integer")
+        if isinstance(self.seed, bool) or not isinstance(self.seed, (int, np.integer)) or self.seed < 0:
+            raise SpecError(f"disturbance.seed={self.seed!r}: expected an integer >= 0")
         if self.kind != "none" and self.bound == 0:
             raise SpecError(f"disturbance.bound=0 with kind={self.kind!r}: expected a bound > 0")
 
