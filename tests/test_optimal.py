@@ -537,3 +537,27 @@ def test_auto_width_is_variable_in_continuous_time_and_constant_for_a_sampled_de
     # An explicit width is kept.
     variable = paper_spec.with_options(width="variable")
     assert variable.for_sampled_design() is variable
+
+
+def test_start_and_end_rows_are_met_to_rounding_not_to_the_solver_tolerance(safe_plan, case_tube):
+    """A solution that misses c(0) = x0, r(0) ≤ r_start and the end rows by a solver-sized 1e-8
+    is moved onto them (so Γ(0) ⊂ S keeps its guard); one met to rounding is left bit for bit."""
+    from stt_sym.tubes import optimal as opt
+
+    K = case_tube.centre.segments
+    pr = opt._problem(safe_plan, K)
+    Q, R = case_tube.centre.points.copy(), case_tube.centre.radii.copy()
+    same_Q, same_R = opt._meet_ends(pr, Q, R)
+    assert np.array_equal(same_Q, Q) and np.array_equal(same_R, R)
+    bad_Q, bad_R = Q.copy(), R.copy()
+    bad_Q[:3] += 1e-8  # c(0) off x0
+    bad_R[:3] = pr.r_start + 1e-8  # r(0) above its guarded bound
+    bad_Q[K:] = pr.t_hi - bad_R[K] + 1e-8  # the end past T̂
+    fixed_Q, fixed_R = opt._meet_ends(pr, bad_Q, bad_R)
+    c0 = (fixed_Q[0] + 4 * fixed_Q[1] + fixed_Q[2]) / 6
+    r0 = (fixed_R[0] + 4 * fixed_R[1] + fixed_R[2]) / 6
+    ulp = 4 * np.spacing(1.0)  # met to rounding, far inside the guard (1e-9 of the half-width)
+    assert np.allclose(c0, pr.x0, rtol=0, atol=ulp) and np.all(r0 <= pr.r_start + ulp)
+    assert np.all(fixed_Q[K] + fixed_R[K] <= pr.t_hi + 8 * ulp)
+    assert np.all(fixed_Q[K] - fixed_R[K] >= pr.t_lo - 8 * ulp)
+    assert np.max(np.abs(fixed_Q - bad_Q)) <= 2e-8 and np.max(np.abs(fixed_R - bad_R)) <= 2e-8

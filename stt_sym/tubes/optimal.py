@@ -740,6 +740,29 @@ def _optimise(pr: _Problem, Q0: np.ndarray, R0: np.ndarray):
     return Q, R, effort, ok, status, rounds
 
 
+def _meet_ends(pr: _Problem, Q: np.ndarray, R: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(Q, R) with the start and end rows met to rounding, not to the solver's tolerance.
+
+    HiGHS meets its rows to its feasibility tolerance (1e-7), far more than the guard that keeps
+    Γ(0) ⊂ S and Γ(t_c) ⊂ T open (1e-9 relative): a solution with r(0) = d_S in full was seen,
+    Γ(0) ⊄ S by 2.5e-14. Here c(0) = (Q_0 + 4 Q_1 + Q_2)/6 is moved onto x0 and r(0) onto
+    r(0) ≤ r_start by shifting the first three control points (the curve moves by the same small
+    amount on the first segment only), and Q_K into [t_lo + R_K, t_hi - R_K] (the end is Q_K, held
+    after t_c). A change of the order of the tolerance; the certifier checks the result as always.
+    """
+    Q, R = Q.copy(), R.copy()
+    K = pr.K
+
+    def beyond_rounding(miss, scale):  # only what the solver left unmet moves: a solution met
+        return np.where(np.abs(miss) > 4 * np.spacing(1.0 + np.abs(scale)), miss, 0.0)  # to rounding stays
+
+    Q[:3] += beyond_rounding(pr.x0 - (Q[0] + 4.0 * Q[1] + Q[2]) / 6.0, pr.x0)
+    R[:3] -= beyond_rounding(np.maximum((R[0] + 4.0 * R[1] + R[2]) / 6.0 - pr.r_start, 0.0), pr.r_start)
+    end = np.minimum(np.maximum(Q[K], pr.t_lo + R[K]), pr.t_hi - R[K])
+    Q[K:] += beyond_rounding(end - Q[K], Q[K])  # Q_{K+1} = Q_{K+2} = Q_K
+    return Q, R
+
+
 def _snap_constant(Q: np.ndarray) -> np.ndarray:
     """Columns whose control points agree to 1e-12 (e.g. a heading that need not turn, a width at
     its bound throughout) are set exactly equal, so they are constants in the expression, not a
@@ -891,6 +914,7 @@ def fit_centre(
     Q, R, effort, ok, status, rounds = _optimise(pr, Q0, R0)
     if not ok:
         return None, status
+    Q, R = _meet_ends(pr, Q, R)
     P = _snap_constant(np.hstack([Q, R]))
     n = plan.spec.n
     return CentreSpline(P[:, :n], P[:, n:], plan.spec.t_c, effort, label, rounds, status), status

@@ -49,8 +49,10 @@ MAX_DEPTH = 15
 #: a run four times (a stiff closed loop whose Picard enclosure needs 1/16 of the output step).
 MAX_REFINED = 40_000
 REFINED_PER_INTERVAL = 16
-#: The re-simulation of an output interval must end at the run's own sample there to RESIM_TOL,
-#: relative to 1 + |x| (far above the simulator's error, rtol 1e-8, far below a divergence);
+#: The re-simulation of an output interval of a continuous run must end at the run's own sample
+#: there to RESIM_TOL, relative to 1 + |x| (far above the simulator's error, rtol 1e-8, far below
+#: a divergence; a held-input run, whose fixed steps are the simulator's own and which a
+#: discontinuous w makes differ from finer ones by more, is held to DIVERGED_TOL);
 #: otherwise it is stepped again with 4× as many steps, up to MAX_STEPS_PER_SUB RK4 steps per
 #: sub-interval, and left undecided if it still misses. A deeper level keeps the steps of the
 #: interval it refines (so its steps are shorter) and is held to DIVERGED_TOL against the coarser
@@ -367,7 +369,10 @@ def check_between_samples(spec, system, disturbance, controller, traj, *, sample
             break
         refined += bad.size
         a, b, xa, xb, ua, za, zb, steps = (v[bad] for v in (a, b, xa, xb, ua, za, zb, steps))
-        tol = RESIM_TOL if depth == 0 else DIVERGED_TOL
+        # The continuous closed loop's first re-simulation must meet the run's samples; a held
+        # input has no feedback inside its interval (nothing stiff to diverge), and a deeper level
+        # refines a re-simulation: there only a divergence is caught.
+        tol = RESIM_TOL if depth == 0 and not sampled else DIVERGED_TOL
         xs, zs, faithful, steps = prob.faithful_states(a, b, xa, ua, za, xb, zb, SPLIT, steps, tol)
         if not faithful.all():
             # The re-simulation does not reproduce the run there (the fixed steps diverge on a
