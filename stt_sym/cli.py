@@ -260,11 +260,17 @@ def cmd_run(args) -> int:
 
     held = syn.period is not None and not args.continuous
     print(to_markdown([_run_row(spec, syn, result, held=held)], RUN_COLUMNS), end="")
+    # Exit 0 only for what `check` would pass and the run then showed: the tube certified, with a
+    # period the held loop too, and the task met.
+    held_ok = not held or (syn.sampled is not None and syn.sampled.certified)
     if not syn.certificate.certified:
         print(f"stt-sym: tube not certified: {syn.certificate.reason}", file=sys.stderr)
+    elif not held_ok:
+        why = syn.sampled.reason if syn.sampled is not None else "no held-loop certificate"
+        print(f"stt-sym: not certified at h = {syn.period:g} s: {why}", file=sys.stderr)
     elif not result.satisfied:
         print(f"stt-sym: task not met: {_why_not(result)}", file=sys.stderr)
-    return EXIT_OK if result.satisfied and syn.certificate.certified else EXIT_FAILED
+    return EXIT_OK if result.satisfied and syn.certificate.certified and held_ok else EXIT_FAILED
 
 
 def _check_out(out: Path) -> None:

@@ -183,6 +183,18 @@ def test_run_with_a_period_prints_the_held_loop_row(tmp_path, capsys):
     assert row["certified (tube; sampled rows: and the held loop)"] == "yes"
 
 
+def test_run_with_a_period_whose_held_loop_is_not_certified_exits_1(tmp_path, capsys):
+    """No law holds the closed-form tube at a 0.3 s tick: as `check` does, `run` exits 1 with the
+    certificate's reason in one line (its files are written)."""
+    out = tmp_path / "r"
+    argv = ["run", "paper_case", "--tube", "closed-form", "--period", "0.3", "--law", "paper"]
+    assert main([*argv, "--out", str(out), "--quiet"]) == 1
+    err = [ln for ln in capsys.readouterr().err.splitlines() if ln.strip()]
+    assert len(err) == 1 and err[0].startswith("stt-sym: not certified at h = 0.3 s:"), err
+    data = json.loads((out / "result.json").read_text())
+    assert not data["sampled_certificate"]["certified"]
+
+
 def _trajectory(path):
     import csv
 
