@@ -5,6 +5,7 @@ from __future__ import annotations
 import math
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from stt_sym import Box, PlanError, Spec, SpecError, builtin_spec_path, load_spec, plan_for
@@ -63,10 +64,6 @@ def test_builtin_case_study_matches_the_paper(paper_spec):
         (lambda: simple(unsafe=(box([0.5, 0.5], [2, 2], "U1"),)), r"U1: meets the initial"),
         (lambda: simple(unsafe=(box([8, 8], [9.5, 9.5], "U1"),)), r"U1: meets the target"),
         (lambda: simple(unsafe=(box([4, 4, 4], [5, 5, 5], "U1"),)), r"U1: has 3 dimensions"),
-        (
-            lambda: simple(target=box([9, 9], [9.2, 9.2], "target")),
-            r"x0 \(x1\)=0.5: lies on the boundary of the tube at t=0",
-        ),
     ],
 )
 def test_bad_values_give_one_line_errors_naming_the_field(make, pattern):
@@ -143,3 +140,22 @@ def test_unreachable_target_violates_assumption_3():
     blocked = simple(unsafe=(box([0.1, 5], [0.9, 6], "U1"), box([5, 0.1], [6, 0.9], "U2")))
     with pytest.raises(PlanError, match=r"initial: no dimension of its inner box .*Assumption 3"):
         plan_for(blocked)
+
+
+def test_a_start_set_over_twice_the_target_width_starts_the_tube_centred_at_x0():
+    """S = [0, 1]², T 0.2 wide: the paper's Ŝ (half-width 0.5) would put x0 outside Γ(0), whose
+    width is 2 d_T; Ŝ is shrunk to d_T around x0, so x0 is Γ(0)'s centre and the tube certifies.
+    A start set less than twice as wide keeps the paper's Ŝ."""
+    from stt_sym import plan_for
+    from stt_sym.tubes import ClosedFormTube
+    from stt_sym.verify.certify import certify
+
+    spec = simple(target=box([9, 9], [9.2, 9.2], "target"))
+    assert np.allclose(spec.d_s, spec.d_t) and np.all(spec.d_s < spec.width)
+    tube = ClosedFormTube(plan_for(spec))
+    lo, up = (np.asarray(v, dtype=float).ravel() for v in tube.bounds(0.0, np.zeros(0)))
+    assert np.allclose(0.5 * (lo + up), spec.x0_array)
+    assert np.all(lo >= spec.initial.lo_array) and np.all(up <= spec.initial.hi_array)
+    assert certify(tube).certified
+    wide = simple(target=box([9, 9], [9.8, 9.8], "target"))  # d_S = 0.5 < 2 d_T: the paper's Ŝ
+    assert np.allclose(wide.d_s, 0.5)

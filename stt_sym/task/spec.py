@@ -600,9 +600,16 @@ class Spec:
 
     @property
     def d_s(self) -> np.ndarray:
-        """Half-widths d_S of Ŝ, the largest box centred at x0 inside S (paper eq. (initial reg))."""
+        """Half-widths d_S of Ŝ, the largest box centred at x0 inside S (paper eq. (initial reg)).
+
+        Where that box is at least twice as wide as T̂ (d_S ≥ 2 d_T), the tube's width
+        w = 2 min(d_S, d_T) = 2 d_T cannot hold x0 strictly inside Γ(0) = [x0 − d_S, x0 − d_S + w]:
+        Ŝ is then the box of half-width d_T around x0 (still inside S), so that x0 is the centre
+        of Γ(0). Elsewhere Ŝ is the paper's (docs/design.md §2.2)."""
         x0 = self.x0_array
-        return np.minimum(x0 - self.initial.lo_array, self.initial.hi_array - x0)
+        d = np.minimum(x0 - self.initial.lo_array, self.initial.hi_array - x0)
+        d_t = self.d_t
+        return np.where(d >= 2 * d_t, np.minimum(d, d_t), d)
 
     @property
     def eta(self) -> np.ndarray:
