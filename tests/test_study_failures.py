@@ -139,6 +139,22 @@ def _compare(out, *extra):
 
 
 @pytest.mark.slow
+def test_a_method_without_a_design_for_the_task_gives_error_rows_and_the_study_goes_on(tmp_path, capsys):
+    """The smooth tube has no plan around crossing_disk's moving disk (a PlanError): its runs are
+    error rows saying why, the optimal tube's runs are there, every file is written, exit 1."""
+    out = tmp_path / "study"
+    argv = ["compare", "crossing_disk", "--methods", "stt-smooth,stt-optimal", "--runs", "2"]
+    assert main([*argv, "--out", str(out), "--quiet"]) == 1
+    rows = json.loads((out / "results.json").read_text())
+    smooth = [r for r in rows if r["method"] == "stt-smooth"]
+    optimal = [r for r in rows if r["method"] == "stt-optimal"]
+    assert len(smooth) == 2 and all(r["status"] == "error" and "no design" in r["error"] for r in smooth)
+    assert len(optimal) == 2 and all(r["status"] == "ok" for r in optimal)
+    summary = {r["method"]: r for r in json.loads((out / "summary.json").read_text())}
+    assert summary["stt-smooth"]["errors"] == 2 and summary["stt-smooth"]["successes"] == 0
+    assert (out / "summary.md").is_file() and (out / "effort_distribution.png").is_file()
+
+
 def test_resume_runs_only_what_the_journal_lacks_and_refuses_other_settings(tmp_path, capsys, monkeypatch):
     out = tmp_path / "study"
     assert _compare(out, "--save-trajectories") == 0

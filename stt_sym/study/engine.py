@@ -52,7 +52,7 @@ from typing import Any
 import casadi as ca
 import numpy as np
 
-from stt_sym.errors import SpecError
+from stt_sym.errors import PlanError, SpecError
 from stt_sym.export.codegen import call_times_ns
 from stt_sym.plan.bounds import effort_lower_bound
 from stt_sym.sim.batch import simulate_batch
@@ -531,8 +531,17 @@ def _run(task: RunTask, progress: Callable | None = None) -> tuple[Method, RunOu
 
 
 def run_task(task: RunTask) -> RunOutput:
-    """Run one task (picklable in and out, for process pools and Dask)."""
-    return _run(task)[1]
+    """Run one task (picklable in and out, for process pools and Dask). A method that cannot be
+    designed for the task (a :class:`PlanError`: no plan, no law that fits) gives its error row;
+    the study goes on with the other methods."""
+    try:
+        return _run(task)[1]
+    except PlanError as exc:
+        return _no_design(task, exc)
+
+
+def _no_design(task: RunTask, exc: PlanError) -> RunOutput:
+    return RunOutput(error_row(task, f"no design: {exc}"), ())
 
 
 def run_batch(tasks: Sequence[RunTask]) -> list[RunOutput]:
@@ -546,12 +555,20 @@ def run_batch(tasks: Sequence[RunTask]) -> list[RunOutput]:
     # classes (a scenario matrix) follow each other and share one design (methods.design_view).
     order = sorted(range(len(tasks)), key=lambda i: _design_order(tasks[i], i))
     prepared: list = [None] * len(tasks)
+    out: list[RunOutput | None] = [None] * len(tasks)
     for i in order:
-        prepared[i] = _prepare(tasks[i])
-    specs, plants, methods = (list(v) for v in zip(*prepared))
-    results = simulate_batch(specs, methods, dt=tasks[0].period, systems=plants)
-    share = (time.perf_counter() - t0) / len(tasks)
-    return [_output(t, *p[::2], r, share) for t, p, r in zip(tasks, prepared, results)]
+        try:
+            prepared[i] = _prepare(tasks[i])
+        except PlanError as exc:  # no design for this task: its error row (run_task)
+            out[i] = _no_design(tasks[i], exc)
+    ready = [i for i in range(len(tasks)) if prepared[i] is not None]
+    if ready:
+        specs, plants, methods = ([prepared[i][k] for i in ready] for k in range(3))
+        results = simulate_batch(specs, methods, dt=tasks[0].period, systems=plants)
+        share = (time.perf_counter() - t0) / len(ready)
+        for i, r in zip(ready, results):
+            out[i] = _output(tasks[i], *prepared[i][::2], r, share)
+    return out
 
 
 def _design_order(task: RunTask, i: int) -> tuple:
@@ -1306,7 +1323,7 @@ def summarise(rows: Sequence[Row]) -> list[dict]:
                     else None
                 ),
                 # The method's own guarantee, apart from the task: how many runs kept it.
-                "guarantee": rs[0].guarantee,
+                "guarantee": rs[0].guarantee if rs else None,
                 "guarantee_kept": (
                     sum(r.guarantee_kept is True for r in rs) if any(r.guarantee for r in rs) else None
                 ),
@@ -1323,7 +1340,11 @@ def summarise(rows: Sequence[Row]) -> list[dict]:
                 "effort_ratio_median": _median(r.effort_ratio for r in rs),
                 "effort_ratio_p90": _p90(r.effort_ratio for r in rs),
                 "w_energy_median": _median(r.w_energy for r in rs),
-                "peak_u_mean": float(np.mean([r.peak_u for r in rs if np.isfinite(r.peak_u)] or [np.inf])),
+                "peak_u_mean": (
+                    float(np.mean([r.peak_u for r in rs if np.isfinite(r.peak_u)] or [np.inf]))
+                    if rs
+                    else None
+                ),
                 "saturated_fraction_mean": float(np.mean([r.saturated_fraction for r in rs])) if rs else None,
                 "min_clearance_min": min((r.min_clearance for r in rs), default=None),
                 "reach_time_mean": float(np.mean(reach)) if reach else None,
