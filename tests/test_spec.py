@@ -159,3 +159,18 @@ def test_a_start_set_over_twice_the_target_width_starts_the_tube_centred_at_x0()
     assert certify(tube).certified
     wide = simple(target=box([9, 9], [9.8, 9.8], "target"))  # d_S = 0.5 < 2 d_T: the paper's Ŝ
     assert np.allclose(wide.d_s, 0.5)
+
+
+def test_unset_transition_timing_is_the_papers_where_it_fits_and_scaled_for_a_short_deadline():
+    from stt_sym.task.spec import TubeSettings
+
+    wall = (box([4, 4], [5, 5], "U1"),)
+    assert (simple(t_c=80.0, unsafe=wall).tube.delta, simple(t_c=80.0).tube.delta_t) == (4.0, 0.5)
+    short = simple(t_c=5.0, unsafe=wall).tube  # Δ = 4 would not fit twice into 5 s
+    assert (short.delta, short.delta_t, short.v) == (0.25, 0.25 / 8, 0.25 / 40)
+    given = simple(t_c=80.0, unsafe=wall, tube=TubeSettings(delta=2.0)).tube
+    assert (given.delta, given.delta_t, given.v) == (2.0, 0.5, 0.1)  # the paper's δt fits below 2
+    small = simple(t_c=80.0, unsafe=wall, tube=TubeSettings(delta=0.3)).tube
+    assert (small.delta, small.delta_t, small.v) == (0.3, 0.3 / 8, 0.3 / 40)  # 0.5 would not
+    with pytest.raises(SpecError, match=r"tube.delta=3: .* below t_c/2 = 2.5"):  # given: refused
+        simple(t_c=5.0, unsafe=wall, tube=TubeSettings(delta=3.0))

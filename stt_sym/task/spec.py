@@ -230,6 +230,10 @@ class SystemSettings:
         return (self.g_diag_min, self.g_diag_max, self.g_offdiag_max or 0.0, self.drift_max or 0.0)
 
 
+#: The paper's transition timing (Δ, δt, v) [s], the default of a task that leaves it unset.
+DEFAULT_TIMING = (4.0, 0.5, 0.1)
+
+
 @dataclass(frozen=True)
 class TubeSettings:
     """Tube construction parameters; the paper leaves most of them unstated (paper/NOTES.md).
@@ -281,9 +285,9 @@ class TubeSettings:
     kind: str = "smooth"
     mode: str = "guarded"
     rule: str = "safe"
-    delta: float = 4.0
-    delta_t: float = 0.5
-    v: float = 0.1
+    delta: float | None = None  # None: DEFAULT_TIMING, scaled to t_c where it does not fit (Spec)
+    delta_t: float | None = None
+    v: float | None = None
     d_u: float = 0.05
     target_margin: float = 0.1
     sides: tuple[str, ...] = ()
@@ -323,11 +327,32 @@ class TubeSettings:
         _choice("tube.mode", self.mode, SMOOTH_MODES)
         _choice("tube.rule", self.rule, DIMENSION_RULES)
         for name in ("delta", "delta_t", "v", "d_u"):
-            object.__setattr__(self, name, _positive(f"tube.{name}", getattr(self, name)))
-        if self.delta_t >= self.delta:
+            if getattr(self, name) is not None:
+                object.__setattr__(self, name, _positive(f"tube.{name}", getattr(self, name)))
+        if self.delta is not None and self.delta_t is not None and self.delta_t >= self.delta:
             raise SpecError(
                 f"tube.delta_t={self.delta_t:g}: expected a value below tube.delta={self.delta:g}"
             )
+
+    def timed(self, t_c: float, detours: bool = True) -> TubeSettings:
+        """These settings with Δ, δt and v resolved for a deadline t_c: each one given is kept;
+        one left unset is the paper's (:data:`DEFAULT_TIMING`: 4, 0.5, 0.1 s) where that fits
+        — Δ below t_c/2 when there are detours to make, δt below Δ — and otherwise scaled in the
+        paper's proportions, Δ = t_c/20, δt = Δ/8, v = δt/5 (a short deadline)."""
+        d0, dt0, v0 = DEFAULT_TIMING
+        delta = self.delta
+        scaled = False
+        if delta is None:
+            scaled = detours and 2 * d0 >= t_c
+            delta = t_c / 20 if scaled else d0
+        delta_t = self.delta_t
+        if delta_t is None:
+            delta_t = delta / 8 if scaled or dt0 >= delta else dt0
+            scaled = scaled or dt0 >= delta
+        v = self.v if self.v is not None else (delta_t / 5 if scaled else v0)
+        if (delta, delta_t, v) == (self.delta, self.delta_t, self.v):
+            return self
+        return replace(self, delta=delta, delta_t=delta_t, v=v)
         m = _positive("tube.target_margin", self.target_margin, allow_zero=True)
         if m >= 1:
             raise SpecError(f"tube.target_margin={m:g}: expected a fraction in [0, 1)")
@@ -462,6 +487,7 @@ class Spec:
             raise SpecError(f"target: has {self.target.n} dimensions, initial has {n}")
         unsafe = tuple(_as_obstacle(u, f"U{j + 1}", n) for j, u in enumerate(self.unsafe))
         object.__setattr__(self, "unsafe", unsafe)
+        object.__setattr__(self, "tube", self.tube.timed(self.t_c, detours=bool(unsafe)))
         if self.x0 is None:
             object.__setattr__(self, "x0", tuple(self.initial.center.tolist()))
         x0 = _vector("x0", self.x0, allow_inf=False)
