@@ -13,6 +13,7 @@ import argparse
 import dataclasses
 import json
 import math
+import os
 import shutil
 import sys
 import tempfile
@@ -274,8 +275,21 @@ def cmd_run(args) -> int:
 
 
 def _check_out(out: Path) -> None:
+    """Refuse an --out the command could not write, before any work: an existing file, or a path
+    whose nearest existing folder is not writable."""
     if out.exists() and not out.is_dir():
         raise SpecError(f"--out={out}: exists and is not a folder; expected a folder to write into")
+    base = out.resolve()
+    while not base.exists():
+        base = base.parent
+    try:  # the real test: permissions alone say nothing for root, or on /proc
+        if not base.is_dir():
+            raise NotADirectoryError(20, "not a folder")
+        os.rmdir(tempfile.mkdtemp(prefix=".stt-sym-probe.", dir=base))
+    except OSError as exc:
+        raise SpecError(
+            f"--out={out}: cannot write in {base} ({exc.strerror}); expected a writable folder"
+        ) from None
 
 
 def _why_not(result) -> str:
@@ -449,6 +463,7 @@ def cmd_codegen(args) -> int:
 
     spec = _controller_args(args, resolve_spec(args.spec))
     check_period(args.step, "--step")
+    _check_out(Path(args.out))
     _, w = _period_args(args, spec)
     syn = synthesize(spec, kind=args.tube, mode=args.mode, rule=args.rule, period=args.step, w_max=w)
     if not syn.sampled.certified and not args.force:

@@ -220,3 +220,17 @@ def test_a_negative_seed_exits_2_with_one_line(tmp_path, capsys, argv, needle):
     lines = [ln for ln in capsys.readouterr().err.splitlines() if ln.strip()]
     assert len(lines) == 1 and needle in lines[0], lines
     assert not out.exists() and list(tmp_path.iterdir()) == []
+
+
+@pytest.mark.parametrize("command", ["run", "codegen", "compare"])
+def test_an_out_folder_that_cannot_be_written_is_refused_before_any_work(tmp_path, capsys, command):
+    blocked = tmp_path / "blocked"
+    blocked.write_text("a file, so nothing can be created under it")
+    out = blocked / "deeper" / "out"
+    extra = {"compare": ["--methods", "cbf-qp", "--runs", "1", "--quiet"], "run": ["--quiet"]}.get(
+        command, []
+    )
+    assert main([command, "paper_case", *extra, "--out", str(out)]) == 2
+    lines = [ln for ln in capsys.readouterr().err.splitlines() if ln.strip()]
+    assert len(lines) == 1 and f"--out={out}: cannot write in {blocked}" in lines[0], lines
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["blocked"]
