@@ -71,7 +71,15 @@ class Condition:
         mark = {"holds": "ok  ", "violated": "FAIL", "undecided": "UNDECIDED"}[self.status]
         where = f" at t={self.at_time:.6g} s" if np.isfinite(self.at_time) else ""
         extra = f" ({self.detail})" if self.detail else ""
-        return f"{mark} {self.name:<10s} {self.description:<44s} margin {self.margin:+.4g}{where}{extra}"
+        # An unbounded margin (a model whose region is the whole space) is said, not printed as inf.
+        margin = (
+            f"margin {self.margin:+.4g}"
+            if np.isfinite(self.margin)
+            else "no bound to keep"
+            if self.margin == np.inf
+            else "margin not decided"
+        )
+        return f"{mark} {self.name:<10s} {self.description:<44s} {margin}{where}{extra}"
 
 
 @dataclass(frozen=True)
