@@ -156,7 +156,9 @@ def plan_for_kind(
         return plan_for(spec, rule=rule, system=system)
     except PlanError as exc:
         if (kind or spec.tube.kind) != "optimal":
-            raise
+            if "--tube optimal" in str(exc):
+                raise
+            raise PlanError(f"{exc}; --tube optimal needs no detour plan and may still find a tube") from None
         return bare_plan(spec, rule or spec.tube.rule, system or system_for(spec), str(exc))
 
 
