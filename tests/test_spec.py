@@ -174,3 +174,14 @@ def test_unset_transition_timing_is_the_papers_where_it_fits_and_scaled_for_a_sh
     assert (small.delta, small.delta_t, small.v) == (0.3, 0.3 / 8, 0.3 / 40)  # 0.5 would not
     with pytest.raises(SpecError, match=r"tube.delta=3: .* below t_c/2 = 2.5"):  # given: refused
         simple(t_c=5.0, unsafe=wall, tube=TubeSettings(delta=3.0))
+
+
+def test_an_unnamed_model_is_the_omni_robot_in_3d_and_a_point_elsewhere():
+    two = Spec(t_c=10.0, initial=box([0, 0], [1, 1], "initial"), target=box([9, 9], [10, 10], "target"))
+    assert two.system.model == "integrator"
+    three = Spec(
+        t_c=10.0, initial=box([0, 0, -0.5], [1, 1, 0.5], "initial"), target=box([9, 9, -0.5], [10, 10, 0.5])
+    )
+    assert three.system.model == "omni"
+    with pytest.raises(SpecError, match=r"system.model='omni': has 3 states"):  # named: kept, refused
+        plan_for(Spec(t_c=10.0, initial=two.initial, target=two.target, system=SystemSettings("omni")))

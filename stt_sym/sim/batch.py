@@ -131,8 +131,7 @@ def _finish(spec, plant, dist, method, traj, step_times, notes, wall) -> Simulat
     traj = with_disturbance(traj, dist)
     between = check_between_samples(spec, plant, dist, method, traj, sampled=True)
     if between.undecided is not None and np.all(np.isfinite(traj.x)):
-        a, b = between.undecided
-        notes.append(f"between samples: undecided on t ∈ [{a:.6g}, {b:.6g}] s (refinement budget exhausted)")
+        notes.append(between.note())
     metrics = evaluate(spec, traj.t, traj.x, traj.u, traj.e, np.asarray(step_times), between=between)
     name = getattr(method, "name", type(method).__name__)
     return SimulationResult(name, traj, metrics, wall, "sampled-data (ZOH, RK4)", tuple(notes))

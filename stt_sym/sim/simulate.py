@@ -133,8 +133,7 @@ def simulate(
     traj = with_disturbance(traj, disturbance)
     between = check_between_samples(spec, system, disturbance, controller, traj, sampled=use_sampled)
     if between.undecided is not None and np.all(np.isfinite(traj.x)):
-        a, b = between.undecided
-        notes.append(f"between samples: undecided on t ∈ [{a:.6g}, {b:.6g}] s (refinement budget exhausted)")
+        notes.append(between.note())
     wall = time.perf_counter() - t0
     metrics = evaluate(spec, traj.t, traj.x, traj.u, traj.e, step_times, between=between)
     return SimulationResult(name, traj, metrics, wall, path, tuple(notes))

@@ -198,7 +198,7 @@ class SystemSettings:
     the baselines keep the nominal model and may use the range for their margins.
     """
 
-    model: str = "omni"
+    model: str | None = None  # None: "omni" for 3-D sets (the paper's robot), else "integrator"
     g_diag_min: float | None = None
     g_diag_max: float | None = None
     g_offdiag_max: float | None = None
@@ -206,7 +206,8 @@ class SystemSettings:
     gain_range: tuple[float, float] = (1.0, 1.0)
 
     def __post_init__(self) -> None:
-        _choice("system.model", self.model, SYSTEM_NAMES)
+        if self.model is not None:
+            _choice("system.model", self.model, SYSTEM_NAMES)
         object.__setattr__(self, "gain_range", gain_range("system.gain_range", self.gain_range))
         for name in ("g_diag_min", "g_diag_max", "g_offdiag_max", "drift_max"):
             object.__setattr__(self, name, _optional_number(f"system.{name}", getattr(self, name)))
@@ -488,6 +489,8 @@ class Spec:
         unsafe = tuple(_as_obstacle(u, f"U{j + 1}", n) for j, u in enumerate(self.unsafe))
         object.__setattr__(self, "unsafe", unsafe)
         object.__setattr__(self, "tube", self.tube.timed(self.t_c, detours=bool(unsafe)))
+        if self.system.model is None:  # unnamed: the paper's omni robot in 3-D, a point elsewhere
+            object.__setattr__(self, "system", replace(self.system, model="omni" if n == 3 else "integrator"))
         if self.x0 is None:
             object.__setattr__(self, "x0", tuple(self.initial.center.tolist()))
         x0 = _vector("x0", self.x0, allow_inf=False)

@@ -10,8 +10,11 @@ Picard a-priori enclosure of the simulated dynamics (:func:`stt_sym.verify.inter
 and decides, per interval, two things apart: whether the enclosure misses every obstacle (the
 task) and, for tube methods, whether |e| < 1 on all of it (the tube, the STT's own guarantee).
 Intervals undecided on either are simulated again from their start state on :data:`SPLIT`
-sub-intervals (the same plant step, or CVODES, on a finer grid), the new points are checked
-exactly and the sub-intervals enclosed again, down to :data:`MAX_DEPTH` levels. A point inside an
+sub-intervals (fixed RK4 steps of the same plant or closed loop, on a finer grid), the new points
+are checked exactly and the sub-intervals enclosed again, down to :data:`MAX_DEPTH` levels. A
+re-simulation must reproduce the run (end at its samples, :data:`RESIM_TOL`); one that does not
+(a fixed step too long for a stiff loop) is stepped again with shorter steps, and where it still
+does not, its intervals stay undecided: points that are not the run's decide nothing. A point inside an
 obstacle is a collision (the task is violated, nothing more needs deciding); a point with
 |e| ≥ 1 shows the run left its tube (then only the obstacles still need deciding). An interval
 still undecided on the obstacles at the end makes the run "not proven" (never "satisfied"). The
@@ -40,10 +43,14 @@ from stt_sym.verify.pieces import PieceIntervals, PieceValues, by_pieces, piece_
 
 __all__ = ["InterSample", "check_between_samples"]
 
-#: Sub-intervals per refinement of an undecided interval.
-SPLIT = 2
-#: Refinement levels: the finest sub-interval is dt / SPLIT**MAX_DEPTH.
-MAX_DEPTH = 15
+#: Sub-intervals per refinement of an undecided interval and refinement levels (the finest
+#: sub-interval is dt / SPLIT**MAX_DEPTH = dt/32 768 either way), for the continuous closed loop
+#: and for a held-input run. The continuous loop's intervals are halved: most are decided one
+#: level down, and each re-simulation is of the whole closed loop. A held-input run keeps 8: its
+#: re-simulation is a plant step only, and the finer points keep its smallest clearance (a
+#: minimum over the points checked) as close to the true one as before.
+SPLIT, MAX_DEPTH = 2, 15
+SPLIT_HELD, MAX_DEPTH_HELD = 8, 5
 #: At most this many intervals are re-simulated per run, or REFINED_PER_INTERVAL per output
 #: interval where that is more (then the rest stay undecided): enough to halve every interval of
 #: a run four times (a stiff closed loop whose Picard enclosure needs 1/16 of the output step).
@@ -83,6 +90,14 @@ class InterSample:
     points: int
     refined_intervals: int
     undecided: tuple[float, float] | None
+    why: str = ""  # why the undecided window stayed undecided
+
+    def note(self) -> str | None:
+        """The run's note on an undecided window (None when every interval was decided)."""
+        if self.undecided is None:
+            return None
+        a, b = self.undecided
+        return f"between samples: undecided on t ∈ [{a:.6g}, {b:.6g}] s ({self.why or 'not decided'})"
 
 
 class _TimeBox:
@@ -350,8 +365,10 @@ def check_between_samples(spec, system, disturbance, controller, traj, *, sample
     depth = 0
     refined = 0
     budget = max(MAX_REFINED, REFINED_PER_INTERVAL * a.size)
+    split, max_depth = (SPLIT_HELD, MAX_DEPTH_HELD) if sampled else (SPLIT, MAX_DEPTH)
     steps = np.ones(a.size, dtype=int)  # RK4 steps per sub-interval of each interval's re-simulation
     undecided = None  # obstacles not decided on this window
+    whys: list[str] = []
     tube_open = False  # some interval's |e| < 1 not decided
     while a.size and not collided:
         xbox, zbox, ok = prob.enclose(a, b, xa, xb, ua, za, zb)
@@ -361,10 +378,15 @@ def check_between_samples(spec, system, disturbance, controller, traj, *, sample
         bad = np.flatnonzero(~(obs_ok & tube_ok))
         if bad.size == 0:
             break
-        if depth >= MAX_DEPTH or refined + bad.size > budget:
+        if depth >= max_depth or refined + bad.size > budget:
             obs_bad = bad[~obs_ok[bad]]
             if obs_bad.size:
                 undecided = _window(undecided, a[obs_bad], b[obs_bad])
+                whys.append(
+                    f"refinement depth reached: intervals of dt/{split**max_depth}"
+                    if depth >= max_depth
+                    else f"refinement budget exhausted: {budget} intervals re-simulated"
+                )
             tube_open |= bool(np.any(~tube_ok[bad]))
             break
         refined += bad.size
@@ -373,23 +395,24 @@ def check_between_samples(spec, system, disturbance, controller, traj, *, sample
         # input has no feedback inside its interval (nothing stiff to diverge), and a deeper level
         # refines a re-simulation: there only a divergence is caught.
         tol = RESIM_TOL if depth == 0 and not sampled else DIVERGED_TOL
-        xs, zs, faithful, steps = prob.faithful_states(a, b, xa, ua, za, xb, zb, SPLIT, steps, tol)
+        xs, zs, faithful, steps = prob.faithful_states(a, b, xa, ua, za, xb, zb, split, steps, tol)
         if not faithful.all():
             # The re-simulation does not reproduce the run there (the fixed steps diverge on a
             # stiff loop even at MAX_STEPS_PER_SUB): its points are not the run's, so nothing is
             # concluded from them; those intervals stay undecided.
             lost = np.flatnonzero(~faithful)
             undecided = _window(undecided, a[lost], b[lost])
+            whys.append("the re-simulation did not reproduce the run")
             tube_open = has_tube
             keep = (a, b, xa, xb, ua, za, zb, xs, zs, steps)
             a, b, xa, xb, ua, za, zb, xs, zs, steps = (v[faithful] for v in keep)
             if not a.size:
                 break
-        frac = np.arange(1, SPLIT + 1) / SPLIT
+        frac = np.arange(1, split + 1) / split
         ts = a[:, None] + (b - a)[:, None] * frac[None, :]
         ts[:, -1] = b
-        flat_x = xs.reshape(a.size * SPLIT, xs.shape[-1])
-        flat_z = zs.reshape(a.size * SPLIT, zs.shape[-1])
+        flat_x = xs.reshape(a.size * split, xs.shape[-1])
+        flat_z = zs.reshape(a.size * split, zs.shape[-1])
         cl = prob.clearance(flat_x, ts.ravel())
         min_clear = min(min_clear, float(cl.min()))
         collided |= bool(cl.min() <= 0)
@@ -403,11 +426,12 @@ def check_between_samples(spec, system, disturbance, controller, traj, *, sample
         z_starts = np.concatenate([za[:, None, :], zs[:, :-1]], axis=1)
         a, b = starts.ravel(), ts.ravel()
         xa, xb = x_starts.reshape(flat_x.shape), flat_x
-        ua = np.repeat(ua, SPLIT, axis=0)
-        steps = np.repeat(steps, SPLIT)
+        ua = np.repeat(ua, split, axis=0)
+        steps = np.repeat(steps, split)
         za, zb = z_starts.reshape(flat_z.shape), flat_z
         depth += 1
     proven = undecided is None and not collided
     # A collision ends the check: the tube is then proven only if nothing was left to decide.
     tube_proven = None if not has_tube else bool(not left and not tube_open and (not collided or a.size == 0))
-    return InterSample(collided, left, proven, tube_proven, min_clear, max_e, points, refined, undecided)
+    why = "; ".join(dict.fromkeys(whys))
+    return InterSample(collided, left, proven, tube_proven, min_clear, max_e, points, refined, undecided, why)
