@@ -127,6 +127,9 @@ class _Problem:
         self.w_bound = float(disturbance.bound)
         ws = ca.SX.sym("w", n)
         w_in = [] if self.exact_w else [ws]
+        # A spline tube: each interval by its own segment (verify.pieces), the whole expression
+        # only for the re-simulation of the few intervals a knot cuts.
+        self.by_pieces = self.tube is not None and by_pieces(self.tube)
         if sampled:
             u = ca.SX.sym("u", n)
             w = disturbance.expr(t, x) if self.exact_w else ws
@@ -137,19 +140,21 @@ class _Problem:
             xdot = system.xdot(xx, uu, disturbance.expr(tt, xx))
             zdot = self.tube.rhs_expr(tt, zz)
             X = ca.vertcat(xx, zz)
-            xdot_box = xdot if self.exact_w else system.xdot(xx, uu, ws)
-            self.rhs = IntervalFunction(ca.Function("closed", [tt, X, *w_in], [ca.vertcat(xdot_box, zdot)]))
+            if not self.by_pieces:
+                xdot_box = xdot if self.exact_w else system.xdot(xx, uu, ws)
+                self.rhs = IntervalFunction(
+                    ca.Function("closed", [tt, X, *w_in], [ca.vertcat(xdot_box, zdot)])
+                )
             h = ca.SX.sym("h")
             f = ca.Function("closed_rhs", [tt, X], [ca.vertcat(xdot, zdot)])
             X_next = rk4_states(f, tt, X, h, 4)[-1]
             self.closed_step = ca.Function("closed_step", [tt, X, h], [X_next])
-        if self.tube is not None:
+        if self.by_pieces:
+            self._piecewise(system, disturbance, controller, ws)
+        elif self.tube is not None:
             tt, xx, zz, _u, e, *_ = controller.symbols
             self.e_box = IntervalFunction(ca.Function("e_box", [tt, xx, zz], [e]))
             self.e_point = ca.Function("e_point", [tt, xx, zz], [e])
-        self.by_pieces = self.tube is not None and by_pieces(self.tube)
-        if self.by_pieces:  # a spline tube: each interval by its own segment (verify.pieces)
-            self._piecewise(system, disturbance, controller, ws)
         self.obstacles = spec.unsafe
 
     def _piecewise(self, system, disturbance, controller, ws):
@@ -256,44 +261,41 @@ class _Problem:
         """
         steps = m * k
         h = (b - a) / steps
-        M = a.size
         if self.sampled:
-            fn = self.step.map(M)
-            xs, zs = [], []
-            x = xa.T
-            for j in range(steps):
-                x = np.asarray(fn((a + j * h)[None, :], x, ua.T, h[None, :]).full())
-                if (j + 1) % k == 0:
-                    xs.append(x.T)
-                    zs.append(za)
-            return np.stack(xs, axis=1), np.stack(zs, axis=1)
-        X = np.hstack([xa, za]).T
-        out = []
-        if self.by_pieces:
+            fn = self.step.map(a.size)
+            X = xa.T
+
+            def advance(tj, X):
+                return np.asarray(fn(tj[None, :], X, ua.T, h[None, :]).full())
+
+        else:
+            X = np.hstack([xa, za]).T
             # Intervals inside one piece (every stage time too) step on that piece's form; the
-            # few that a break cuts, on the whole expression.
-            pieces = self.piece_step.pieces
-            inside = piece_of(pieces, a) == piece_of(pieces, b + 8 * np.spacing(np.abs(b)))
-            cut = np.flatnonzero(~inside)
-            sel = np.flatnonzero(inside)
+            # few that a break cuts (all of them without pieces), on the whole expression.
+            if self.by_pieces:
+                pieces = self.piece_step.pieces
+                inside = piece_of(pieces, a) == piece_of(pieces, b + 8 * np.spacing(np.abs(b)))
+            else:
+                inside = np.zeros(a.size, dtype=bool)
+            sel, cut = np.flatnonzero(inside), np.flatnonzero(~inside)
             fn = self.closed_step.map(cut.size) if cut.size else None
-            for j in range(steps):
-                tj = a + j * h
+
+            def advance(tj, X):
                 nxt = np.empty_like(X)
                 if sel.size:
                     nxt[:, sel] = self.piece_step(tj[sel], X[:, sel], h[None, sel])[0]
                 if cut.size:
                     nxt[:, cut] = np.asarray(fn(tj[None, cut], X[:, cut], h[None, cut]).full())
-                X = nxt
-                if (j + 1) % k == 0:
-                    out.append(X.T)
-        else:
-            fn = self.closed_step.map(M)
-            for j in range(steps):
-                X = np.asarray(fn((a + j * h)[None, :], X, h[None, :]).full())
-                if (j + 1) % k == 0:
-                    out.append(X.T)
+                return nxt
+
+        out = []
+        for j in range(steps):
+            X = advance(a + j * h, X)
+            if (j + 1) % k == 0:
+                out.append(X.T)
         out = np.stack(out, axis=1)
+        if self.sampled:  # z is held between ticks
+            return out, np.repeat(za[:, None, :], m, axis=1)
         n = self.spec.n
         return out[:, :, :n], out[:, :, n:]
 
