@@ -547,11 +547,6 @@ def _float_summary(vs: dict, err: dict) -> list[str]:
     return lines
 
 
-def _check_seed(seed: int) -> None:
-    if seed < 0:
-        raise SpecError(f"--seed={seed}: expected an integer >= 0")
-
-
 def cmd_derivatives(args) -> int:
     from stt_sym.export.derivatives import check_derivatives
     from stt_sym.synthesis.pipeline import synthesize
@@ -559,7 +554,8 @@ def cmd_derivatives(args) -> int:
     spec = resolve_spec(args.spec)
     if args.points < 1:
         raise SpecError(f"--points={args.points}: expected a positive number of points")
-    _check_seed(args.seed)
+    if args.seed < 0:
+        raise SpecError(f"--seed={args.seed}: expected an integer >= 0")
     # The closed forms checked are the paper law's: derive in continuous time even with a period.
     continuous = dataclasses.replace(spec.controller, period=None, law="paper")
     spec = dataclasses.replace(spec, controller=continuous)
@@ -595,7 +591,6 @@ def cmd_compare(args) -> int:
         raise SpecError("--methods: expected a comma-separated list of methods")
     if args.grid and not args.matrix:
         raise SpecError("--grid: only with --matrix; expected --matrix --grid KEY=v1,v2,...")
-    _check_seed(args.seed)
     if args.matrix:
         if args.sweep:
             raise SpecError("--sweep: not with --matrix; expected --grid KEY=v1,v2,... to change the matrix")

@@ -638,7 +638,7 @@ class Spec:
         x0 = self.x0_array
         d = np.minimum(x0 - self.initial.lo_array, self.initial.hi_array - x0)
         d_t = self.d_t
-        return np.where(d >= 2 * d_t, np.minimum(d, d_t), d)
+        return np.where(d >= 2 * d_t, d_t, d)
 
     @property
     def eta(self) -> np.ndarray:
