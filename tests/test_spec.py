@@ -185,3 +185,13 @@ def test_an_unnamed_model_is_the_omni_robot_in_3d_and_a_point_elsewhere():
     assert three.system.model == "omni"
     with pytest.raises(SpecError, match=r"system.model='omni': has 3 states"):  # named: kept, refused
         plan_for(Spec(t_c=10.0, initial=two.initial, target=two.target, system=SystemSettings("omni")))
+
+
+def test_tube_settings_validate_every_field_with_one_line_errors():
+    from stt_sym.task.spec import TubeSettings
+
+    with pytest.raises(SpecError, match=r"tube.target_margin=1: expected a fraction in \[0, 1\)"):
+        TubeSettings(target_margin=1.0)
+    with pytest.raises(SpecError, match=r"tube.sides\[1\]='X'"):
+        TubeSettings(sides=["L", "X"])
+    assert TubeSettings(sides=["L", "U"]).sides == ("L", "U")  # a list from TOML becomes a tuple

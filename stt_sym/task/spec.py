@@ -334,6 +334,14 @@ class TubeSettings:
             raise SpecError(
                 f"tube.delta_t={self.delta_t:g}: expected a value below tube.delta={self.delta:g}"
             )
+        m = _positive("tube.target_margin", self.target_margin, allow_zero=True)
+        if m >= 1:
+            raise SpecError(f"tube.target_margin={m:g}: expected a fraction in [0, 1)")
+        object.__setattr__(self, "target_margin", m)
+        sides = tuple(self.sides)
+        for j, s in enumerate(sides):
+            _choice(f"tube.sides[{j}]", s, SIDES)
+        object.__setattr__(self, "sides", sides)
 
     def timed(self, t_c: float, detours: bool = True) -> TubeSettings:
         """These settings with Δ, δt and v resolved for a deadline t_c: each one given is kept;
@@ -354,14 +362,6 @@ class TubeSettings:
         if (delta, delta_t, v) == (self.delta, self.delta_t, self.v):
             return self
         return replace(self, delta=delta, delta_t=delta_t, v=v)
-        m = _positive("tube.target_margin", self.target_margin, allow_zero=True)
-        if m >= 1:
-            raise SpecError(f"tube.target_margin={m:g}: expected a fraction in [0, 1)")
-        object.__setattr__(self, "target_margin", m)
-        sides = tuple(self.sides)
-        for j, s in enumerate(sides):
-            _choice(f"tube.sides[{j}]", s, SIDES)
-        object.__setattr__(self, "sides", sides)
 
 
 @dataclass(frozen=True)
