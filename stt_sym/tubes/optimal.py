@@ -753,8 +753,9 @@ def _meet_ends(pr: _Problem, Q: np.ndarray, R: np.ndarray) -> tuple[np.ndarray, 
     Q, R = Q.copy(), R.copy()
     K = pr.K
 
-    def beyond_rounding(miss, scale):  # only what the solver left unmet moves: a solution met
-        return np.where(np.abs(miss) > 4 * np.spacing(1.0 + np.abs(scale)), miss, 0.0)  # to rounding stays
+    # Only what the solver left unmet beyond rounding moves: a solution met to rounding stays.
+    def beyond_rounding(miss, scale):
+        return np.where(np.abs(miss) > 4 * np.spacing(1.0 + np.abs(scale)), miss, 0.0)
 
     Q[:3] += beyond_rounding(pr.x0 - (Q[0] + 4.0 * Q[1] + Q[2]) / 6.0, pr.x0)
     R[:3] -= beyond_rounding(np.maximum((R[0] + 4.0 * R[1] + R[2]) / 6.0 - pr.r_start, 0.0), pr.r_start)
