@@ -24,6 +24,7 @@ from stt_sym.errors import PlanError, SpecError
 from stt_sym.study.report import write_json, write_trajectory
 from stt_sym.task.checks import check_bound, check_period, check_u_max
 from stt_sym.task.spec import (
+    INPUT_MAPS,
     LAWS,
     SMOOTH_MODES,
     TUBE_KINDS,
@@ -170,12 +171,14 @@ def _period_args(args, spec: Spec) -> tuple[float | None, float]:
 
 
 def _controller_args(args, spec: Spec) -> Spec:
-    """The spec with --u-max / --law applied to its [controller] section."""
+    """The spec with --u-max / --law / --input-map applied to its [controller] section."""
     changes = {}
     if getattr(args, "u_max", None) is not None:
         changes["u_max"] = check_u_max(args.u_max, "--u-max")
     if getattr(args, "law", None) is not None:
         changes["law"] = args.law
+    if getattr(args, "input_map", None) is not None:
+        changes["input_map"] = args.input_map
     return (
         dataclasses.replace(spec, controller=dataclasses.replace(spec.controller, **changes))
         if changes
@@ -585,7 +588,7 @@ def cmd_compare(args) -> int:
     from stt_sym.study.report import SUMMARY_COLUMNS, to_markdown
 
     out, resume = _compare_folder(args)
-    spec = resolve_spec(args.spec)
+    spec = _controller_args(argparse.Namespace(input_map=args.input_map), resolve_spec(args.spec))
     methods = [m.strip() for m in args.methods.split(",") if m.strip()]
     if not methods:
         raise SpecError("--methods: expected a comma-separated list of methods")
@@ -640,6 +643,8 @@ def cmd_compare(args) -> int:
         "matrix": bool(args.matrix),
         "grid": list(args.grid or []),
     }
+    if spec.controller.input_map != "identity":  # (absent otherwise: older studies stay resumable)
+        settings["input_map"] = spec.controller.input_map
     if not resume:
         out.mkdir(parents=True, exist_ok=True)
     journal = study.StudyJournal(out, settings, tasks, resume=resume)
@@ -717,6 +722,15 @@ def build_parser() -> argparse.ArgumentParser:
             help="input box |u_i| <= U that the sampled-data design must fit (default: [controller] u_max)",
         )
         q.add_argument("--law", choices=LAWS, help="control law (default: [controller] law)")
+        input_map_opt(q)
+
+    def input_map_opt(q):
+        q.add_argument(
+            "--input-map",
+            choices=INPUT_MAPS,
+            help="u = v (identity, model-free) or u = ĝ(x)⁻¹ v through the model's input matrix "
+            "(inverse; the heading no longer couples the positions) (default: [controller] input_map)",
+        )
 
     q = sub.add_parser("check", help="print the avoidance plan and the tube's certificate")
     q.add_argument("spec")
@@ -794,6 +808,7 @@ def build_parser() -> argparse.ArgumentParser:
     q.add_argument("--period", type=float, default=0.02, help="control period of every method [s]")
     q.add_argument("--bound", type=float, default=0.0, help="disturbance bound ‖w‖∞ (0: none)")
     q.add_argument("--u-max", type=float, default=math.inf, help="input box |u_i| <= u_max (default inf)")
+    input_map_opt(q)
     q.add_argument(
         "--sweep",
         action="append",

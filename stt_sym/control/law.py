@@ -186,6 +186,13 @@ class Law:
             return self.interior + 3.0 * (1.0 - self.interior) * np.minimum(e, 1.0) ** 2
         return np.ones_like(e)
 
+    def interior_gain(self, r):
+        """Small-signal gain d|u_i|/d|x_i - c_i| at the tube's centre, scale(r) ψ'(0) / r, on a tube
+        of half-width r: how much of a slow zero-mean push the law cancels while the state is
+        inside (paper law 4κ/r², bounded and feedforward κ, soft κ a / r)."""
+        r = np.asarray(r, dtype=float)
+        return self.scale(r) * self.dpsi_max(np.zeros_like(r)) / r
+
     def magnitude(self, e, r):
         """|u_i| at |e_i| = e on a tube of half-width r."""
         return self.scale(r) * self.psi(e)
@@ -277,6 +284,9 @@ class STTController:
     def law_on(self, t, x, z, lo, up, zdot):
         """(u, e, violation) of this law on tube bounds ``lo``, ``up`` given as expressions of (t, z).
 
+        The law's output goes through the plan's model's input map (u = ĝ(x)⁻¹ v under
+        ``controller.input_map = "inverse"``, :meth:`stt_sym.task.systems.ControlAffineSystem.map_input`).
+
         :attr:`symbols` applies it to the tube's own expressions; the exported controller applies
         it to the tube piece by piece (:meth:`stt_sym.tubes.Tube.pieces`), with the same operations.
         """
@@ -284,7 +294,9 @@ class STTController:
         if self.law in ("feedforward", "soft"):  # the centre's velocity along the tube's own flow
             c = 0.5 * (lo + up)
             cdot = ca.jacobian(c, t) + (ca.jtimes(c, z, zdot) if self.tube.nz else 0)
-        return law_expr(self.law, x, lo, up, self.kappa, self.e_max, cdot, self.interior)
+        v, e, viol = law_expr(self.law, x, lo, up, self.kappa, self.e_max, cdot, self.interior)
+        system = self.tube.plan.system
+        return (v if system is None else system.map_input(x, v)), e, viol
 
     @cached_property
     def function(self) -> ca.Function:

@@ -1195,7 +1195,7 @@ def _input_gain(syn: Synthesis, du: np.ndarray) -> float:
     system = syn.system or system_for(syn.spec)
     kin = kinematics(syn.tube, syn.spec.t_end)
     lo, hi = kin.c_min - kin.r_max, kin.c_max + kin.r_max
-    mb = system.model_bounds(lo, hi)
+    mb = system.input_bounds(lo, hi)  # Δu is in the applied input, whatever the input map
     if mb is None:
         return float("nan")
     g_abs = np.maximum(np.abs(mb.g_diag_lo), np.abs(mb.g_diag_hi))

@@ -429,8 +429,8 @@ def grid_proves_clearance(plan: Plan) -> bool:
             sep = np.maximum(ulo - upper, lower - uhi)  # (n, N): > 0 where dimension i separates
         if not np.all(_lower_bound_between(sep, speed, h).max(axis=0) > tol):
             return False
-    rlo = np.array(plan.system.region_lo, dtype=float)[:, None]
-    rhi = np.array(plan.system.region_hi, dtype=float)[:, None]
+    rlo = np.array(plan.system.region[0], dtype=float)[:, None]
+    rhi = np.array(plan.system.region[1], dtype=float)[:, None]
     inside = np.minimum(lower - rlo, rhi - upper)  # +inf where the region is unbounded
     return bool(np.all(_lower_bound_between(inside, speed, h).min(axis=0) > tol))
 
@@ -456,7 +456,7 @@ def detour_candidates(spec: Spec, rule: str, system: ControlAffineSystem, failur
     n = spec.n
     s_lo, t_lo, w = spec.s_hat_lo, spec.t_hat_lo, spec.width
     _check_assumption_3(spec)
-    region = (system.region_lo, system.region_hi)
+    region = system.region
     # Plain floats: NumPy scalars would make every CasADi operation of the tubes built on the plan
     # go through NumPy's array conversion (several times slower).
     base = dict(

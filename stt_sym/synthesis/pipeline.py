@@ -113,7 +113,9 @@ def synthesize(
         ctrl = STTController(tube, kappa=c.kappa, e_max=c.e_max, law=shape)
         return Synthesis(spec, plan, tube, ctrl, cert, system)
     w = spec.disturbance.bound if w_max is None else w_max
-    # The minimum-effort tube's width "auto" is constant for a sampled-data design.
+    # The minimum-effort tube's width "auto" is constant for a sampled-data design (and, under a
+    # disturbance, the wide variable width when its law is weaker: _wide_design).
+    auto_width = spec.tube.width == "auto"
     spec = spec.for_sampled_design()
     if plan is not None and plan.spec.tube.width != spec.tube.width:
         plan = dataclasses.replace(plan, spec=plan.spec.for_sampled_design())
@@ -142,11 +144,74 @@ def synthesize(
             f"{scert.extras['u_needed']:.3g}"
             + ("" if tube.kind == "optimal" else "; the minimum-effort tube (--tube optimal) slows to fit")
         )
+    wide = None
+    if auto_width:
+        wide = _wide_design(spec, plan, tube, law, scert, kind, mode, rule, system, period, w, u_max)
+    if wide is not None:
+        plan, tube, law, scert, note = wide
+        notes.append(note)
     cert = _certificate(tube, system, own_model) if check else None
     ctrl = STTController(
         tube, kappa=law.kappa, e_max=c.e_max, law=law.shape, period=period, interior=law.interior
     )
     return Synthesis(spec, plan, tube, ctrl, cert, system, scert, tuple(notes))
+
+
+#: The wide variable width a sampled design under a disturbance also tries for the minimum-effort
+#: tube with ``tube.width = "auto"`` (docs/design.md §8): half-widths up to WIDE_FACTOR · w/2
+#: where the space allows, at the largest width reward (the centre's effort may double).
+WIDE_FACTOR = 6.0
+WIDE_REWARD = 1.0
+
+
+def mean_interior_gain(tube: Tube, law) -> float:
+    """The law's small-signal gain at the tube's centre (:meth:`Law.interior_gain`), averaged over
+    the kinematics windows and dimensions: the part of a slow zero-mean push the law cancels."""
+    kin = kinematics(tube)
+    return float(np.mean(law.interior_gain(0.5 * (kin.r_min + kin.r_max))))
+
+
+def _wide_design(spec, plan, tube0, law0, cert0, kind, mode, rule, system, period, w, u_max):
+    """A wide variable-width minimum-effort tube, when it certifies (inside the box) with a law of
+    smaller mean interior gain than the constant-width design's: (plan, tube, law, certificate,
+    note), else None.
+
+    Only for ``tube.width = "auto"`` (the caller's test) with a disturbance bound w̄ > 0: a wider
+    tube lets more of a zero-mean push pass, but only a weaker law lets it (a dead-beat law on a
+    wide tube cancels as much). In the dimensions the model's gain bounds depend on (a robot's
+    heading, under the identity input map) the width stays w/2, so the coupling is what the
+    constant tube has.
+    """
+    if tube0.kind != "optimal" or not w > 0:
+        return None
+    args = _gain_arguments(tube0, system)
+    half = 0.5 * np.asarray(spec.width, dtype=float)
+    caps = tuple(float(half[j]) if j in args else math.inf for j in range(spec.n))
+    opts = {"width": "variable", "max_width_factor": WIDE_FACTOR, "width_reward": WIDE_REWARD}
+    if args:
+        old = spec.tube.max_half_width
+        if old:
+            caps = tuple(min(a, b) for a, b in zip(caps, np.broadcast_to(np.asarray(old, float), (spec.n,))))
+        opts["max_half_width"] = caps
+    try:
+        wide_spec = spec.with_options(**opts)
+        p = plan_for_kind(wide_spec, kind, rule=rule, system=system)
+        tube = build_tube(p, kind, mode=mode)
+    except (PlanError, SpecError):
+        return None
+    c = spec.controller
+    law, scert = design_law(tube, system, period, w, c.law, c.kappa, u_max=u_max)
+    if not scert.certified:
+        return None
+    before = mean_interior_gain(tube0, law0) if cert0.certified else math.inf
+    after = mean_interior_gain(tube, law)
+    if not after < before:
+        return None
+    note = (
+        f"took the wide variable-width tube (up to {WIDE_FACTOR:g}× w/2 where the space allows): its "
+        f"certified law's mean interior gain is {after:.3g} against {before:.3g} on the constant width"
+    )
+    return p, tube, law, scert, note
 
 
 def _certificate(tube, system: ControlAffineSystem, own_model: bool):
@@ -169,7 +234,7 @@ def _hold_condition(tube: Tube, system: ControlAffineSystem, w: float, u_max: fl
     w̄ + F̄_i there (the worst disturbance then pushes x_i outward faster than any admissible u_i
     can push back, whatever the tube's width)."""
     mb = _box_bounds(tube, system, centre=True)
-    if mb is None:
+    if mb is None or mb.u_of_v is not None:  # through ĝ⁻¹ the box bounds u, not v: no quick test
         return
     spare = u_max * mb.g_diag_lo - (w + mb.drift)  # (W, n)
     k, i = np.unravel_index(int(np.argmin(spare)), spare.shape)
@@ -210,6 +275,8 @@ def _speed_budget(tube: Tube, system: ControlAffineSystem, w: float, u_max: floa
     mb = _box_bounds(tube, system)
     if mb is None:
         return u_max
+    if mb.u_of_v is not None:  # |u| ≤ u_of_v |v|: the law's output v may use u_max / (row sum)
+        u_max = u_max / float(mb.u_of_v.sum(axis=-1).max())
     spare = u_max * mb.g_diag_lo - u_max * mb.g_off.sum(axis=2) - w - mb.drift
     return float(spare.min())
 

@@ -59,11 +59,16 @@ WIDTH_MODES = ("auto", "variable", "constant")
 #: (docs/design.md §8: the effort these buy and the disturbance they leave room for).
 MIN_HALF_WIDTH_FRACTION = 0.5
 MAX_HALF_WIDTH_FACTOR = 2.0
+#: Largest ``tube.max_width_factor`` accepted.
+MAX_WIDTH_FACTOR_LIMIT = 100.0
 DISTURBANCE_KINDS = ("none", "sinusoidal", "random", "bias", "gust", "bang-bang", "adversarial")
 #: Built-in plant models (built in :mod:`stt_sym.task.systems`; listed here so the spec needs no model).
 SYSTEM_NAMES = ("omni", "integrator", "skewed-integrator", "van-der-pol")
 #: Control laws: the paper's barrier law, its bounded-gain variant, or chosen from the period.
 LAWS = ("auto", "paper", "bounded", "feedforward", "soft")
+#: How the STT law's output v becomes the input u: ``identity`` (u = v, model-free: the paper's
+#: law) or ``inverse`` (u = ĝ(x)⁻¹ v through the nominal model's input matrix).
+INPUT_MAPS = ("identity", "inverse")
 
 
 def max_disturbance(t_end: float) -> float:
@@ -266,7 +271,7 @@ class TubeSettings:
         Cap on the tube's half-width per dimension (one entry for all, or one per dimension; empty:
         none), for every kind: w_i = min(2 min(d_S,i, d_T,i), 2 cap_i). A narrower tube in a
         dimension the input gain depends on (a robot's heading) bounds the gain's coupling there.
-        The variable width of ``kind="optimal"`` keeps r_i(t) ≤ min(cap_i, MAX_HALF_WIDTH_FACTOR ·
+        The variable width of ``kind="optimal"`` keeps r_i(t) ≤ min(cap_i, max_width_factor ·
         w_i/2).
     width : {"auto", "variable", "constant"}
         Only for ``kind="optimal"``: its half-width r(t) is a spline of its own (``variable``: wide
@@ -281,6 +286,9 @@ class TubeSettings:
     width_reward : float
         ``width="variable"``: the width's reward, as the fraction of the straight-line effort
         dist(x0, T)²/t_c by which it may raise the centre's effort at most (docs/design.md §8).
+    max_width_factor : float
+        ``width="variable"``: the widest half-width as a multiple of w/2 (default
+        MAX_HALF_WIDTH_FACTOR), further capped by ``max_half_width``.
     """
 
     kind: str = "smooth"
@@ -298,6 +306,7 @@ class TubeSettings:
     min_half_width: float | tuple[float, ...] | None = None
     max_width_rate: float = math.inf
     width_reward: float = 0.05
+    max_width_factor: float = MAX_HALF_WIDTH_FACTOR
 
     def __post_init__(self) -> None:
         _choice("tube.kind", self.kind, TUBE_KINDS)
@@ -325,6 +334,13 @@ class TubeSettings:
         if reward > 1:
             raise SpecError(f"tube.width_reward={reward:g}: expected a fraction in (0, 1]")
         object.__setattr__(self, "width_reward", reward)
+        factor = _positive("tube.max_width_factor", self.max_width_factor)
+        if not 1 <= factor <= MAX_WIDTH_FACTOR_LIMIT:
+            raise SpecError(
+                f"tube.max_width_factor={factor:g}: expected a multiple of w/2 in "
+                f"[1, {MAX_WIDTH_FACTOR_LIMIT:g}]"
+            )
+        object.__setattr__(self, "max_width_factor", factor)
         _choice("tube.mode", self.mode, SMOOTH_MODES)
         _choice("tube.rule", self.rule, DIMENSION_RULES)
         for name in ("delta", "delta_t", "v", "d_u"):
@@ -385,6 +401,12 @@ class ControllerSettings:
         Input box |u_i| <= u_max (default inf: none). With a period, the law, its gain and the
         minimum-effort tube's speed are chosen so that the held-loop certificate's peak |u_i| stays
         within the box (:func:`stt_sym.synthesis.pipeline.synthesize`).
+    input_map : {"identity", "inverse"}
+        ``identity`` (default): u is the law's output, which uses neither f nor g (the paper's
+        model-free law). ``inverse``: u = ĝ(x)⁻¹ v through the nominal model's input matrix (for the
+        omnidirectional robot, the world-frame command rotated into the robot's frame), so the
+        heading no longer couples the position inputs and its tube may be wide; the certificate
+        covers the declared gain range (:meth:`stt_sym.task.systems.ControlAffineSystem.with_input_map`).
     """
 
     kappa: float = 1.0
@@ -392,6 +414,7 @@ class ControllerSettings:
     period: float | None = None
     law: str = "auto"
     u_max: float = math.inf
+    input_map: str = "identity"
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "kappa", _positive("controller.kappa", self.kappa))
@@ -410,6 +433,7 @@ class ControllerSettings:
         if isinstance(u, bool) or not isinstance(u, (int, float, np.integer, np.floating)) or not u > 0:
             raise SpecError(f"controller.u_max={u!r}: expected an input bound > 0 (inf: none)")
         object.__setattr__(self, "u_max", float(u))
+        _choice("controller.input_map", self.input_map, INPUT_MAPS)
 
 
 @dataclass(frozen=True)
@@ -554,7 +578,7 @@ class Spec:
     def half_width_range(self) -> tuple[np.ndarray, np.ndarray]:
         """(r_min, r_max) per dimension of the minimum-effort tube's half-width: both w/2 when
         ``tube.width`` is constant; else ``tube.min_half_width`` (default MIN_HALF_WIDTH_FRACTION
-        · w/2) and MAX_HALF_WIDTH_FACTOR · w/2, both at most ``tube.max_half_width`` (which caps
+        · w/2) and ``tube.max_width_factor`` · w/2, both at most ``tube.max_half_width`` (which caps
         w/2 too)."""
         half = 0.5 * self.width
         if self.tube.width == "constant":
@@ -563,7 +587,7 @@ class Spec:
         if self.tube.min_half_width is not None:
             lo = np.broadcast_to(np.asarray(self.tube.min_half_width, dtype=float), (self.n,))
             lo = np.minimum(lo, half)
-        hi = MAX_HALF_WIDTH_FACTOR * half
+        hi = self.tube.max_width_factor * half
         if self.tube.max_half_width:
             hi = np.minimum(hi, np.broadcast_to(np.asarray(self.tube.max_half_width, dtype=float), (self.n,)))
         return lo, np.maximum(hi, lo)

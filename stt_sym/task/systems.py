@@ -3,6 +3,12 @@
 The controller never sees f or g: they exist here only to *simulate* the plant, to state the
 assumption the guarantee needs (Assumption 2: the symmetric part g_s(x) is uniformly positive
 definite on the region the tube can visit) and to export the model to python-control and C.
+
+The one exception is chosen by the user: with the input map ``"inverse"``
+(:meth:`ControlAffineSystem.with_input_map`, ``[controller] input_map``) the STT law's output v is
+applied as u = ĝ(x)⁻¹ v through the nominal model's input matrix ĝ, so the loop the law sees is
+ẋ = f + g ĝ⁻¹ v + w: the identity for the nominal model, whatever the robot's heading. The stated
+bounds and the region are then those of M = g ĝ⁻¹ (the model declares them: :attr:`inverse_bounds_on`).
 """
 
 from __future__ import annotations
@@ -16,12 +22,13 @@ import casadi as ca
 import numpy as np
 
 from stt_sym.errors import SpecError
-from stt_sym.task.spec import SYSTEM_NAMES
+from stt_sym.task.spec import INPUT_MAPS, SYSTEM_NAMES
 
 if TYPE_CHECKING:
     from stt_sym.task.spec import Spec
 
 __all__ = [
+    "INPUT_MAPS",
     "SYSTEM_NAMES",
     "ControlAffineSystem",
     "ModelBounds",
@@ -46,6 +53,9 @@ class ModelBounds:
     g_diag_hi: np.ndarray
     g_off: np.ndarray
     drift: np.ndarray
+    #: Under the input map ``"inverse"``: |(ĝ⁻¹)_ij| ≤ ``u_of_v[..., i, j]`` over the box, so the
+    #: applied input obeys |u_i| ≤ Σ_j u_of_v_ij |v_j|; None: u = v.
+    u_of_v: np.ndarray | None = None
 
 
 def constant_bounds(
@@ -107,6 +117,21 @@ class ControlAffineSystem:
     gain_range : (float, float)
         The declared input-gain uncertainty already folded into ``bounds_on``
         (:meth:`with_gain_range`); (1, 1): none.
+    inverse : callable, optional
+        ``inverse(x) -> (n, n)``: ĝ(x)⁻¹ of this (nominal) model, finite for every finite x; None:
+        the model declares none, and the input map ``"inverse"`` is refused.
+    inverse_bounds_on : callable, optional
+        ``inverse_bounds_on(lo, hi, s_lo, s_hi) -> ModelBounds``: sound bounds of
+        M(x) = g(x) diag(s) ĝ(x)⁻¹ over the boxes [lo, hi] for every s with s_lo ≤ s ≤ s_hi (arrays
+        (n,): the plant's per-input gain factors), of the drift, and of |ĝ⁻¹| (``u_of_v``).
+    inverse_region : (tuple, tuple), optional
+        The open box on which M's symmetric part is positive definite (Assumption 2 for the mapped
+        loop; default: :attr:`region_lo`, :attr:`region_hi`).
+    input_map : {"identity", "inverse"}
+        What the STT law's output goes through (:meth:`with_input_map`). With ``"inverse"``,
+        :meth:`model_bounds` and the region describe M, and the controller applies ĝ⁻¹.
+    input_scale : tuple of float, optional
+        The plant's exact per-input factors s (:meth:`with_input_scale`), applied to g; None: 1.
     """
 
     name: str
@@ -118,16 +143,78 @@ class ControlAffineSystem:
     description: str = ""
     bounds_on: Callable[[np.ndarray, np.ndarray], ModelBounds] | None = None
     gain_range: tuple[float, float] = (1.0, 1.0)
+    inverse: Callable[[ca.SX], ca.SX] | None = None
+    inverse_bounds_on: Callable[..., ModelBounds] | None = None
+    inverse_region: tuple[tuple[float, ...], tuple[float, ...]] | None = None
+    input_map: str = "identity"
+    input_scale: tuple[float, ...] | None = None
 
     def model_bounds(self, lo, hi) -> ModelBounds | None:
-        """The stated bounds over the boxes [lo, hi] (shape (..., n)), or None if none are stated."""
+        """The stated bounds of the loop the STT law drives, over the boxes [lo, hi] (shape (..., n)):
+        of g itself (input map ``identity``, :meth:`input_bounds`) or of M = g diag(s) ĝ⁻¹ over the
+        declared gain range and the plant's factors (``inverse``); None if none are stated."""
+        if self.input_map == "identity":
+            return self.input_bounds(lo, hi)
+        scale = np.ones(self.n) if self.input_scale is None else np.asarray(self.input_scale, dtype=float)
+        lo_s, hi_s = self.gain_range
+        return self.inverse_bounds_on(
+            np.asarray(lo, dtype=float), np.asarray(hi, dtype=float), lo_s * scale, hi_s * scale
+        )
+
+    def input_bounds(self, lo, hi) -> ModelBounds | None:
+        """The stated bounds of g and f themselves over the boxes [lo, hi], whatever the input map
+        (an error Δu in the applied input moves ẋ by g Δu); None if none are stated."""
         if self.bounds_on is None:
             return None
         return self.bounds_on(np.asarray(lo, dtype=float), np.asarray(hi, dtype=float))
 
     def with_bounds(self, bounds_on: Callable[[np.ndarray, np.ndarray], ModelBounds]) -> ControlAffineSystem:
-        """A copy of this system with other stated bounds (e.g. a task's ``[system]`` declarations)."""
-        return replace(self, bounds_on=bounds_on)
+        """A copy of this system with other stated bounds (e.g. a task's ``[system]`` declarations).
+
+        Bounds stated for g say nothing of g ĝ⁻¹, so the model's bounds of its input map are dropped
+        (the input map ``"inverse"`` is then refused)."""
+        if self.input_map != "identity":
+            raise SpecError(
+                "system: stated bounds of g cannot be combined with controller.input_map='inverse' "
+                "(they do not bound g ĝ⁻¹); remove one of them"
+            )
+        return replace(self, bounds_on=bounds_on, inverse_bounds_on=None)
+
+    def with_input_map(self, input_map: str) -> ControlAffineSystem:
+        """This model with the STT law's output applied through ``input_map`` (:data:`INPUT_MAPS`).
+
+        ``"inverse"``: u = ĝ(x)⁻¹ v. The law stays free of f and of the plant's deviation from the
+        model, but it uses the model's input matrix; the certificate then holds for the mapped loop
+        ẋ = f + g ĝ⁻¹ v + w over the declared gain range. Refused (:class:`SpecError`) for a model
+        that declares no inverse with bounds, or whose bounds were replaced by a task's."""
+        if input_map not in INPUT_MAPS:
+            raise SpecError(f"controller.input_map={input_map!r}: expected one of {', '.join(INPUT_MAPS)}")
+        if input_map == self.input_map:
+            return self
+        if input_map == "inverse" and (self.inverse is None or self.inverse_bounds_on is None):
+            why = "declares no inverse input map" if self.inverse is None else "has task-stated bounds of g"
+            raise SpecError(
+                f"controller.input_map='inverse': model {self.name!r} {why}; use input_map='identity'"
+            )
+        return replace(self, input_map=input_map)
+
+    @property
+    def region(self) -> tuple[tuple[float, ...], tuple[float, ...]]:
+        """(lo, hi) of the open box on which the loop the law drives meets Assumption 2: the
+        model's region, or under the input map ``"inverse"`` the region of M = g ĝ⁻¹."""
+        if self.input_map == "inverse" and self.inverse_region is not None:
+            return tuple(self.inverse_region[0]), tuple(self.inverse_region[1])
+        return tuple(self.region_lo), tuple(self.region_hi)
+
+    def map_input(self, x, v):
+        """The applied input for the law's output v at state x (expressions): v itself, or
+        ĝ(x)⁻¹ v with x's non-finite entries read as 0 (the law flags such a state; u stays finite)."""
+        if self.input_map == "identity":
+            return v
+        finite = float(np.finfo(float).max)
+        x_safe = ca.if_else(ca.fabs(x) <= finite, x, 0.0)  # false for NaN
+        u = ca.mtimes(self.inverse(x_safe), v)
+        return ca.fmin(ca.fmax(u, -finite), finite)
 
     def with_gain_range(self, lo: float, hi: float) -> ControlAffineSystem:
         """This model with its input gain declared uncertain: the plant's g is this g times a factor
@@ -157,8 +244,12 @@ class ControlAffineSystem:
         if not np.all(np.isfinite(s) & (s > 0)):
             raise SpecError(f"input scale={s.tolist()}: expected finite factors > 0")
         g0, S = self.g, ca.DM(np.diag(s))
+        prior = np.ones(self.n) if self.input_scale is None else np.asarray(self.input_scale, dtype=float)
         scaled = replace(
-            self, g=lambda x: ca.mtimes(g0(x), S), name=f"{self.name}×{'/'.join(f'{v:g}' for v in s)}"
+            self,
+            g=lambda x: ca.mtimes(g0(x), S),
+            name=f"{self.name}×{'/'.join(f'{v:g}' for v in s)}",
+            input_scale=tuple((prior * s).tolist()),
         )
         if self.bounds_on is None:
             return scaled
@@ -217,9 +308,10 @@ class ControlAffineSystem:
             raise SpecError(
                 f"system.model={self.name!r}: has {self.n} states but the sets have {spec.n} dimensions"
             )
+        region_lo, region_hi = self.region
         for label, box in (("initial", spec.initial), ("target", spec.target)):
             for i in range(self.n):
-                lo, hi = self.region_lo[i], self.region_hi[i]
+                lo, hi = region_lo[i], region_hi[i]
                 if not (lo < box.lo[i] and box.hi[i] < hi):
                     raise SpecError(
                         f"{label}: [{box.lo[i]:g}, {box.hi[i]:g}] in x{i + 1} leaves the region "
@@ -265,7 +357,69 @@ def _omni(n: int) -> ControlAffineSystem:
         (np.inf, np.inf, half_pi),
         "omnidirectional robot (paper eq. (omni_dyn)); g_s = diag(cos x3, cos x3, 1) > 0 for |x3| < π/2",
         _omni_bounds,
+        inverse=lambda x: g(x).T,  # R(x3)ᵀ ⊕ 1: the world-frame command in the robot's frame
+        inverse_bounds_on=_omni_inverse_bounds,
+        inverse_region=((-np.inf,) * 3, (np.inf,) * 3),
     )
+
+
+def _abs_trig_max(a: np.ndarray, b: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(max |cos|, max |sin|) over each interval [a, b] (1 where it holds a peak or is unbounded)."""
+    with np.errstate(invalid="ignore"):
+        finite = np.isfinite(a) & np.isfinite(b)
+        a0, b0 = np.where(finite, a, 0.0), np.where(finite, b, 0.0)
+        ends_cos = np.maximum(np.abs(np.cos(a0)), np.abs(np.cos(b0)))
+        ends_sin = np.maximum(np.abs(np.sin(a0)), np.abs(np.sin(b0)))
+        # |cos| peaks at kπ, |sin| at π/2 + kπ: is one of them inside [a, b]?
+        cos_peak = np.floor(b0 / np.pi) >= np.ceil(a0 / np.pi)
+        sin_peak = np.floor((b0 - np.pi / 2) / np.pi) >= np.ceil((a0 - np.pi / 2) / np.pi)
+    cos_max = np.where(finite & ~cos_peak, ends_cos, 1.0)
+    sin_max = np.where(finite & ~sin_peak, ends_sin, 1.0)
+    return cos_max, sin_max
+
+
+def _omni_inverse_bounds(lo: np.ndarray, hi: np.ndarray, s_lo: np.ndarray, s_hi: np.ndarray) -> ModelBounds:
+    """M = R diag(s1, s2) Rᵀ ⊕ s3 for u = (R(x3)ᵀ ⊕ 1) v on the plant g diag(s), any heading.
+
+    M11 = s1 cos² + s2 sin² and M22 lie between s1 and s2 (convex combinations), M33 = s3, and
+    |M12| = |M21| = |s1 - s2| |sin 2x3| / 2 ≤ max|s1 - s2| / 2: for s1 = s2 the mapped loop is
+    decoupled. The applied input is |u| ≤ |R|ᵀ |v| entrywise, with |cos x3|, |sin x3| bounded over
+    the heading interval."""
+    shape = lo.shape[:-1]
+    d_lo = np.array([min(s_lo[0], s_lo[1]), min(s_lo[0], s_lo[1]), s_lo[2]], dtype=float)
+    d_hi = np.array([max(s_hi[0], s_hi[1]), max(s_hi[0], s_hi[1]), s_hi[2]], dtype=float)
+    spread = 0.5 * max(s_hi[0] - s_lo[1], s_hi[1] - s_lo[0], 0.0)
+    off = np.zeros((*shape, 3, 3))
+    off[..., 0, 1] = off[..., 1, 0] = spread
+    cos_max, sin_max = _abs_trig_max(lo[..., 2], hi[..., 2])
+    u_of_v = np.zeros((*shape, 3, 3))
+    u_of_v[..., 0, 0] = u_of_v[..., 1, 1] = cos_max
+    u_of_v[..., 0, 1] = u_of_v[..., 1, 0] = sin_max
+    u_of_v[..., 2, 2] = 1.0
+    return ModelBounds(
+        np.broadcast_to(d_lo, (*shape, 3)).copy(),
+        np.broadcast_to(d_hi, (*shape, 3)).copy(),
+        off,
+        np.zeros((*shape, 3)),
+        u_of_v,
+    )
+
+
+def _diagonal_inverse_bounds(inv_abs_max: float, drift=None):
+    """Bounds of M = g diag(s) ĝ⁻¹ = diag(s) for a diagonal g (diagonal matrices commute), with
+    |ĝ⁻¹_ii| ≤ ``inv_abs_max`` and the drift bound ``drift(lo, hi)`` (None: no drift)."""
+
+    def bounds(lo: np.ndarray, hi: np.ndarray, s_lo: np.ndarray, s_hi: np.ndarray) -> ModelBounds:
+        shape, n = lo.shape[:-1], lo.shape[-1]
+        return ModelBounds(
+            np.broadcast_to(np.asarray(s_lo, dtype=float), (*shape, n)).copy(),
+            np.broadcast_to(np.asarray(s_hi, dtype=float), (*shape, n)).copy(),
+            np.zeros((*shape, n, n)),
+            np.zeros((*shape, n)) if drift is None else drift(lo, hi),
+            np.broadcast_to(inv_abs_max * np.eye(n), (*shape, n, n)).copy(),
+        )
+
+    return bounds
 
 
 def _omni_bounds(lo: np.ndarray, hi: np.ndarray) -> ModelBounds:
@@ -300,6 +454,8 @@ def _integrator(n: int) -> ControlAffineSystem:
         (np.inf,) * n,
         f"{n}-D single integrator ẋ = u + w",
         constant_bounds(n, (1.0, 1.0)),
+        inverse=lambda x: ca.DM.eye(n),
+        inverse_bounds_on=_diagonal_inverse_bounds(1.0),
     )
 
 
@@ -344,6 +500,10 @@ def _van_der_pol(n: int) -> ControlAffineSystem:
         (np.inf,) * 2,
         "Van der Pol oscillator (μ = 1) with state-dependent input gain; drift unknown to the controller",
         _van_der_pol_bounds,
+        inverse=lambda x: ca.diag(1.0 / ca.diag(g(x))),  # g_ii ≥ 0.7: finite everywhere
+        inverse_bounds_on=_diagonal_inverse_bounds(
+            1.0 / 0.7, lambda lo, hi: _van_der_pol_bounds(lo, hi).drift
+        ),
     )
 
 
@@ -382,7 +542,8 @@ def make_system(name: str, n: int) -> ControlAffineSystem:
 
 @lru_cache(maxsize=256)
 def system_for(spec: Spec) -> ControlAffineSystem:
-    """The built-in system a task is posed for, with the task's ``[system]`` declared bounds if any.
+    """The built-in system a task is posed for, with the task's ``[system]`` declared bounds if any
+    and its ``controller.input_map``.
 
     Call it once where a run starts (:func:`stt_sym.synthesis.pipeline.synthesize`, the CLI); every later
     stage takes the system object, so a user's own :class:`ControlAffineSystem` flows the same way.
@@ -395,4 +556,4 @@ def system_for(spec: Spec) -> ControlAffineSystem:
         system = system.with_bounds(constant_bounds(spec.n, (g_lo, g_hi), g_off, drift))
     if spec.system.gain_range != (1.0, 1.0):
         system = system.with_gain_range(*spec.system.gain_range)
-    return system
+    return system.with_input_map(spec.controller.input_map)

@@ -532,8 +532,8 @@ def _problem(plan: Plan, K: int) -> _Problem:
     slack = np.maximum(spec.d_t - r_min, 0.0)
     end_lo, end_hi = spec.eta - slack, spec.eta + slack
     # The region is open: keep the tube a rounding-size distance inside it.
-    lo = np.array(system.region_lo, dtype=float)
-    hi = np.array(system.region_hi, dtype=float)
+    lo = np.array(system.region[0], dtype=float)
+    hi = np.array(system.region[1], dtype=float)
     with np.errstate(invalid="ignore"):
         lo = np.where(np.isfinite(lo), lo + 1e-9 * np.maximum(1.0, np.abs(lo)), -np.inf)
         hi = np.where(np.isfinite(hi), hi - 1e-9 * np.maximum(1.0, np.abs(hi)), np.inf)

@@ -325,8 +325,8 @@ class _Checks:
     def __init__(self, tube: Tube, system: ControlAffineSystem):
         spec = tube.plan.spec
         self.obstacles = spec.unsafe
-        self.rlo = np.array(system.region_lo, dtype=float)[:, None]
-        self.rhi = np.array(system.region_hi, dtype=float)[:, None]
+        self.rlo = np.array(system.region[0], dtype=float)[:, None]
+        self.rhi = np.array(system.region[1], dtype=float)[:, None]
 
     def avoidance(self, lo, up, a, b):
         """Per obstacle: a lower bound over the cell [a, b] of the tube box's distance to it, (n_obs, N).

@@ -252,7 +252,9 @@ def _evaluate(
         refuse = "the model's drift bound is unbounded over the tube"
     elif np.any(mb.g_diag_lo <= 0):
         refuse = "the model's input gain g_ii is not bounded away from 0 over the tube"
-    u_peak, d_max = u_max.max(axis=1), d.max(axis=1)
+    # The applied input: the law's output itself, or ĝ⁻¹ of it under the input map "inverse".
+    u_applied = u_max if mb.u_of_v is None else np.einsum("cwij,cwj->cwi", mb.u_of_v, u_max)
+    u_peak, d_max = u_applied.max(axis=1), d.max(axis=1)
     cols = slice(None) if dim is None else slice(dim, dim + 1)
     gain_r = np.stack([law.scale(win.r_min) / win.r_min, law.scale(win.r_max) / win.r_max])[..., cols]
     k_lo = h * mb.g_diag_lo[..., cols] * gain_r.min(axis=0)[None]
