@@ -198,3 +198,13 @@ def test_mapped_controller_exports_to_c_and_meets_the_task(tmp_path):
     want = np.asarray(syn.controller.function.map(n)(ts[None, :], xs, np.zeros((0, n)))[0])
     assert np.all(np.isfinite(got))
     np.testing.assert_allclose(got, want, rtol=1e-12, atol=1e-12 * np.abs(want).max())
+
+
+def test_a_study_design_that_cannot_fit_the_box_runs_on_the_constant_width():
+    from stt_sym.study.methods import stt_synthesis
+
+    spec = load_spec(builtin_spec_path("paper_case")).with_options(kind="optimal")
+    syn = stt_synthesis("stt-optimal", spec, w_max=0.5, period=0.02, overrides={}, u_max=0.6)
+    assert syn.box_refusal is not None and "controller.u_max=0.6" in syn.box_refusal
+    # The unboxed design it runs clipped keeps the constant width (no wide tube to clip more).
+    assert syn.tube.plan.spec.tube.width == "constant" and syn.spec == spec

@@ -337,8 +337,9 @@ def stt_synthesis(
     factories and a study's timing of the generated C code (:mod:`stt_sym.study.engine`) get it from.
 
     Sampled under a box, the law, κ and the tube are designed to fit it (certified peak
-    |u_i| ≤ u_max). When no design fits, the design without the box is returned, to be run
-    clipped, with the refusal in ``box_refusal`` (its held-loop certificate does not hold then)."""
+    |u_i| ≤ u_max). When no design fits, the design without the box (on the constant width, when
+    the width is the design's to choose) is returned, to be run clipped, with the refusal in
+    ``box_refusal`` (its held-loop certificate does not hold then)."""
     if not is_stt_token(token):
         raise SpecError(f"method {token!r}: not an STT token; expected stt-KIND or stt-KIND-ideal")
     unknown_settings(token, overrides, _STT_SETTINGS)
@@ -380,7 +381,12 @@ def _stt_synthesis(token, spec, system, w_max, period, overrides, u_max):
     except PlanError as exc:
         if not math.isfinite(u_max) or "controller.u_max" not in str(exc):
             raise
-        syn = synthesize(spec, period=period, u_max=math.inf, **common)
+        # The unboxed design runs clipped: on the constant width when the task leaves the width to
+        # the design (a wide variable tube moves faster and needs larger peaks, so it clips more).
+        unboxed = spec.with_options(width="constant") if spec.tube.width == "auto" else spec
+        syn = synthesize(unboxed, period=period, u_max=math.inf, **common)
+        if syn.spec != spec:
+            syn = dataclasses.replace(syn, spec=spec)
         syn.box_refusal = str(exc)
         return syn
 
