@@ -222,6 +222,7 @@ class STTSettings:
     law: str = "paper"
     period: float | None = None
     interior: float = SOFT_INTERIOR
+    input_map: str = "identity"
 
 
 def tube_schedule(t_from, t, t_rest, tube_step):
@@ -322,12 +323,20 @@ class STTController:
             self.law,
             self.period,
             self.interior,
+            self.input_map,
         )
 
+    @property
+    def input_map(self) -> str:
+        """What the law's output goes through: the plan's model's input map (``identity``: u = v)."""
+        system = self.tube.plan.system
+        return "identity" if system is None else system.input_map
+
     def notes(self) -> list[str]:
+        through = [] if self.input_map == "identity" else ["u = ĝ(x)⁻¹ v through the model's input matrix"]
         if self.period is None:
-            return []
-        return [f"{self.law_spec.describe()}, designed for a period of {self.period:g} s"]
+            return through
+        return [f"{self.law_spec.describe()}, designed for a period of {self.period:g} s", *through]
 
     def reset(self) -> None:
         self.decisions: list = []

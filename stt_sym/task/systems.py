@@ -382,15 +382,16 @@ def _omni_inverse_bounds(lo: np.ndarray, hi: np.ndarray, s_lo: np.ndarray, s_hi:
     """M = R diag(s1, s2) Rᵀ ⊕ s3 for u = (R(x3)ᵀ ⊕ 1) v on the plant g diag(s), any heading.
 
     M11 = s1 cos² + s2 sin² and M22 lie between s1 and s2 (convex combinations), M33 = s3, and
-    |M12| = |M21| = |s1 - s2| |sin 2x3| / 2 ≤ max|s1 - s2| / 2: for s1 = s2 the mapped loop is
-    decoupled. The applied input is |u| ≤ |R|ᵀ |v| entrywise, with |cos x3|, |sin x3| bounded over
-    the heading interval."""
+    |M12| = |M21| = |s1 - s2| |sin 2x3| / 2 ≤ max|s1 - s2| max|sin 2x3| / 2 over the heading
+    interval: for s1 = s2 the mapped loop is decoupled. The applied input is |u| ≤ |R|ᵀ |v|
+    entrywise, with |cos x3|, |sin x3| bounded over the heading interval."""
     shape = lo.shape[:-1]
     d_lo = np.array([min(s_lo[0], s_lo[1]), min(s_lo[0], s_lo[1]), s_lo[2]], dtype=float)
     d_hi = np.array([max(s_hi[0], s_hi[1]), max(s_hi[0], s_hi[1]), s_hi[2]], dtype=float)
     spread = 0.5 * max(s_hi[0] - s_lo[1], s_hi[1] - s_lo[0], 0.0)
+    _, sin2_max = _abs_trig_max(2.0 * lo[..., 2], 2.0 * hi[..., 2])
     off = np.zeros((*shape, 3, 3))
-    off[..., 0, 1] = off[..., 1, 0] = spread
+    off[..., 0, 1] = off[..., 1, 0] = spread * sin2_max
     cos_max, sin_max = _abs_trig_max(lo[..., 2], hi[..., 2])
     u_of_v = np.zeros((*shape, 3, 3))
     u_of_v[..., 0, 0] = u_of_v[..., 1, 1] = cos_max
