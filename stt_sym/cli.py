@@ -27,7 +27,7 @@ from stt_sym.task.spec import (
     INPUT_MAPS,
     LAWS,
     SMOOTH_MODES,
-    TUBE_KINDS,
+    TUBE_KIND_CHOICES,
     DisturbanceSettings,
     Spec,
     builtin_spec_path,
@@ -210,6 +210,8 @@ def cmd_check(args) -> int:
     if not cert.certified:
         print(f"stt-sym: not certified: {cert.reason}", file=sys.stderr)
     if period is None:
+        for note in syn.notes:
+            print(f"planner: {note}")
         return EXIT_OK if cert.certified else EXIT_FAILED
     from stt_sym.synthesis.law_design import largest_disturbance, largest_period, scaled_family
 
@@ -705,7 +707,7 @@ def build_parser() -> argparse.ArgumentParser:
     sub = p.add_subparsers(dest="command", required=True, parser_class=_Parser)
 
     def tube_opts(q):
-        q.add_argument("--tube", choices=TUBE_KINDS, help="tube variant (default: the spec's)")
+        q.add_argument("--tube", choices=TUBE_KIND_CHOICES, help="tube variant (default: the spec's)")
         q.add_argument("--mode", choices=SMOOTH_MODES, help="smooth tube mode (default: the spec's)")
         q.add_argument("--rule", choices=("safe", "paper"), help="dimension rule (default: the spec's)")
 

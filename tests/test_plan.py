@@ -153,3 +153,25 @@ def test_the_grid_proves_a_route_only_where_the_certifier_agrees():
             if grid_proves_clearance(cand):
                 proven += 1
                 assert not hit and certify(build_tube(cand, "closed-form")).certified, cand.table()
+
+
+def test_kind_auto_is_smooth_with_a_detour_plan_and_optimal_without():
+    import dataclasses
+
+    from stt_sym.synthesis.pipeline import synthesize
+    from stt_sym.task.spec import TubeSettings, builtin_spec_path, load_spec
+
+    assert TubeSettings().kind == "auto"
+    paper = load_spec(builtin_spec_path("paper_case"))
+    auto = dataclasses.replace(paper, tube=dataclasses.replace(paper.tube, kind="auto"))
+    syn = synthesize(auto, check=False)
+    assert syn.tube.kind == "smooth" and syn.notes == ()
+    # A disk crossing the route that no detour hold clears: the minimum-effort tube, said so.
+    crossing = load_spec(builtin_spec_path("crossing_disk"))
+    assert crossing.tube.kind == "auto"
+    syn = synthesize(crossing)
+    assert syn.tube.kind == "optimal" and syn.certificate.certified
+    assert any("tube.kind auto" in n for n in syn.notes)
+    # A task that names its kind keeps it, refusal included.
+    with pytest.raises(PlanError, match="--tube optimal"):
+        synthesize(crossing.with_options(kind="smooth"), check=False)

@@ -111,7 +111,7 @@ def synthesize(
         tube = build_tube(plan, kind, mode=mode)
         cert = _certificate(tube, system, own_model) if check else None
         ctrl = STTController(tube, kappa=c.kappa, e_max=c.e_max, law=shape)
-        return Synthesis(spec, plan, tube, ctrl, cert, system)
+        return Synthesis(spec, plan, tube, ctrl, cert, system, notes=_kind_note(spec, kind, plan, tube))
     w = spec.disturbance.bound if w_max is None else w_max
     # The minimum-effort tube's width "auto" is constant for a sampled-data design (and, under a
     # disturbance, the wide variable width when its law is weaker: _wide_design).
@@ -121,7 +121,8 @@ def synthesize(
         plan = dataclasses.replace(plan, spec=plan.spec.for_sampled_design())
     plan = plan or plan_for_kind(spec, kind, rule=rule, system=system)
     tube = build_tube(plan, kind, mode=mode)
-    notes: list[str] = []
+    notes = list(_kind_note(spec, kind, plan, tube))
+    kind = tube.kind  # "auto" resolved once: every variant below is of this kind
     if math.isfinite(u_max):
         _hold_condition(tube, system, w, u_max)
     law, scert = design_law(tube, system, period, w, c.law, c.kappa, u_max=u_max)
@@ -212,6 +213,14 @@ def _wide_design(spec, plan, tube0, law0, cert0, kind, mode, rule, system, perio
         f"certified law's mean interior gain is {after:.3g} against {before:.3g} on the constant width"
     )
     return p, tube, law, scert, note
+
+
+def _kind_note(spec: Spec, kind: str | None, plan: Plan, tube: Tube) -> tuple[str, ...]:
+    """What ``tube.kind = "auto"`` chose, when it is not the smooth tube."""
+    if (kind or spec.tube.kind) != "auto" or tube.kind == "smooth":
+        return ()
+    why = f" ({plan.why})" if plan.why else ""
+    return (f"tube.kind auto: no detour clears every obstacle{why}; took the minimum-effort tube",)
 
 
 def _certificate(tube, system: ControlAffineSystem, own_model: bool):

@@ -150,12 +150,13 @@ def plan_for_kind(
 
     The minimum-effort tube needs no detours: when the planner has none for the task, it is built
     on the bare plan (:func:`stt_sym.plan.detours.bare_plan`) and keeps clear of every obstacle by
-    its own program; the detour tubes get the planner's PlanError.
+    its own program; the detour tubes get the planner's PlanError. Kind ``auto`` takes the bare
+    plan too (:func:`resolve_kind` then builds the minimum-effort tube on it).
     """
     try:
         return plan_for(spec, rule=rule, system=system)
     except PlanError as exc:
-        if (kind or spec.tube.kind) != "optimal":
+        if (kind or spec.tube.kind) not in ("optimal", "auto"):
             if "--tube optimal" in str(exc):
                 raise
             raise PlanError(f"{exc}; --tube optimal needs no detour plan and may still find a tube") from None
@@ -397,7 +398,7 @@ def build_tube(plan: Plan, kind: str | None = None, *, mode: str | None = None, 
     minimum-effort tube is searched and certified (:func:`optimal_tube`). Memoised per process by
     (plan, kind, mode) unless ``cache`` is False (e.g. to time the build).
     """
-    kind = kind or plan.spec.tube.kind
+    kind = resolve_kind(plan, kind)
     if not cache:
         return _new_tube(plan, kind, mode, cache=False)
     key = (plan, kind, mode)
@@ -405,6 +406,16 @@ def build_tube(plan: Plan, kind: str | None = None, *, mode: str | None = None, 
     if tube is None:
         tube = _TUBES.put(key, _new_tube(plan, kind, mode))
     return tube
+
+
+def resolve_kind(plan: Plan, kind: str | None = None) -> str:
+    """The tube kind built on ``plan``: ``kind``, else the task's ``tube.kind``; ``auto`` is the
+    smooth tube on a plan whose detours clear every obstacle and the minimum-effort tube on a plan
+    that leaves some unplanned (no detour plan, or moving obstacles no hold of a detour clears)."""
+    kind = kind or plan.spec.tube.kind
+    if kind == "auto":
+        return "optimal" if plan.unplanned else "smooth"
+    return kind
 
 
 def _new_tube(plan: Plan, kind: str, mode: str | None, cache: bool = True) -> Tube:

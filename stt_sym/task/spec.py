@@ -40,6 +40,9 @@ __all__ = [
 ]
 
 TUBE_KINDS = ("smooth", "closed-form", "circumvent", "optimal")
+#: ``tube.kind`` may also be "auto": the smooth tube where the detour planner has a plan for the
+#: task, else the minimum-effort tube, which keeps clear of every obstacle by itself.
+TUBE_KIND_CHOICES = ("auto", *TUBE_KINDS)
 #: Deadlines outside this range [s] are refused (subnormal or astronomically long).
 MIN_T_C, MAX_T_C = 1e-6, 1e9
 #: A tube narrower than this times (1 + the largest |coordinate| of S, T) is numerically meaningless.
@@ -246,7 +249,10 @@ class TubeSettings:
 
     Attributes
     ----------
-    kind : {"smooth", "closed-form", "circumvent", "optimal"}
+    kind : {"auto", "smooth", "closed-form", "circumvent", "optimal"}
+        ``auto`` (default): the smooth tube when the detour planner finds a plan for the task,
+        otherwise the minimum-effort tube (e.g. around moving disks no detour clears); a task that
+        names a kind gets that kind, or its refusal.
     mode : {"guarded", "paper"}
         Only for ``kind="smooth"``: the paper's adaptive ODE literally, or with the guards of
         docs/design.md §2.7.
@@ -291,7 +297,7 @@ class TubeSettings:
         MAX_HALF_WIDTH_FACTOR), further capped by ``max_half_width``.
     """
 
-    kind: str = "smooth"
+    kind: str = "auto"
     mode: str = "guarded"
     rule: str = "safe"
     delta: float | None = None  # None: DEFAULT_TIMING, scaled to t_c where it does not fit (Spec)
@@ -309,7 +315,7 @@ class TubeSettings:
     max_width_factor: float = MAX_HALF_WIDTH_FACTOR
 
     def __post_init__(self) -> None:
-        _choice("tube.kind", self.kind, TUBE_KINDS)
+        _choice("tube.kind", self.kind, TUBE_KIND_CHOICES)
         caps = self.max_half_width
         if isinstance(caps, (int, float)) and not isinstance(caps, bool):
             caps = (caps,)
