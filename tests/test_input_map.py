@@ -208,3 +208,103 @@ def test_a_study_design_that_cannot_fit_the_box_runs_on_the_constant_width():
     assert syn.box_refusal is not None and "controller.u_max=0.6" in syn.box_refusal
     # The unboxed design it runs clipped keeps the constant width (no wide tube to clip more).
     assert syn.tube.plan.spec.tube.width == "constant" and syn.spec == spec
+
+
+def _mapped_designs(count: int, seed: int):
+    """Random tasks (omni with a random target heading, or the integrator) × tube kinds × periods
+    × w̄ × u_max × declared gain ranges under the input map "inverse", each designed by
+    :func:`synthesize`; refusals are yielded with their line."""
+    from stt_sym.bench.sampled import random_task
+    from stt_sym.errors import PlanError
+
+    rng = np.random.default_rng(seed)
+    made = 0
+    while made < count:
+        spec = random_task(rng)
+        if spec is None or spec.system.model == "skewed-integrator":
+            continue
+        if spec.system.model == "omni":  # a turn the identity map could not make
+            lo3 = float(rng.uniform(-3.0, 2.5))
+            target = dataclasses.replace(
+                spec.target, lo=(*spec.target.lo[:2], lo3), hi=(*spec.target.hi[:2], lo3 + 0.5)
+            )
+            spec = dataclasses.replace(spec, target=target)
+        lo = float(rng.choice([1.0, rng.uniform(0.6, 1.0)]))
+        hi = float(rng.choice([1.0, rng.uniform(1.0, 1.8)]))
+        spec = dataclasses.replace(
+            spec,
+            system=dataclasses.replace(spec.system, gain_range=(lo, hi)),
+            controller=dataclasses.replace(spec.controller, input_map="inverse"),
+        )
+        kind = str(rng.choice(["closed-form", "optimal"]))
+        h = float(np.exp(rng.uniform(np.log(1e-2), np.log(0.2))))
+        w = float(rng.uniform(0.0, 0.8))
+        u_max = float(rng.choice([np.inf, rng.uniform(1.5, 4.0)]))
+        made += 1
+        try:
+            syn = synthesize(spec, kind=kind, period=h, w_max=w, u_max=u_max, check=False)
+        except (PlanError, SpecError) as exc:
+            yield spec, None, h, w, u_max, (lo, hi), str(exc)
+            continue
+        yield spec, syn, h, w, u_max, (lo, hi), syn.sampled
+
+
+def test_property_mapped_designs_hold_on_unequal_plants_under_worst_pushes():
+    """Every certified mapped design, run on plants whose per-input factors sit at opposite ends of
+    the declared range (the mapped loop's coupling is largest there), stays within ē under outward
+    bang-bang and greedy pushes, with |u| ≤ its certified peak ≤ u_max (never clipped)."""
+    certified = 0
+    for spec, syn, h, w, u_max, (lo, hi), cert in _mapped_designs(6, seed=5):
+        if syn is None:
+            assert "\n" not in cert
+            continue
+        if not cert.certified:
+            continue
+        certified += 1
+        assert max(cert.u_peak) <= u_max
+        nominal = system_for(
+            dataclasses.replace(spec, system=dataclasses.replace(spec.system, gain_range=(1.0, 1.0)))
+        )
+        n = spec.n
+        for s in {lo, hi} if lo == hi else [(lo, hi, lo)[:n], (hi, lo, hi)[:n]]:
+            plant = nominal.with_input_scale(s)
+            for d in ("outward", "greedy"):
+                run = simulate_held(spec, syn.tube, syn.controller.law_spec, plant, h, w_max=w, disturbance=d)
+                assert run.satisfied, (spec.name, s, d)
+                assert np.all(run.max_abs_e <= np.array(cert.e_bar) + RK4_TOL), (s, d, run.max_abs_e)
+                assert np.all(run.max_abs_u <= np.array(cert.u_peak) * (1 + 1e-9) + 1e-12), (s, d)
+                assert np.all(run.max_abs_u <= u_max)
+    assert certified >= 2  # the draw must exercise certified designs, not only refusals
+
+
+def test_disturbance_jumps_are_located_per_interval():
+    from stt_sym.task.disturbances import Steps
+
+    d = Steps(
+        "bang-bang", 0.5, (np.array([1.0, 2.5]), np.array([])), (np.array([0.5, -0.5, 0.5]), np.array([0.5]))
+    )
+    got = d.jumps_in(np.array([0.0, 1.0, 2.0, 2.4]), np.array([1.0, 2.0, 2.4, 3.0]))
+    np.testing.assert_array_equal(got, [[1.0, 0.0], [0.0, 0.0], [0.0, 0.0], [1.0, 0.0]])  # (a, b]
+
+
+def test_a_held_run_through_bang_bang_switches_is_decided_between_samples():
+    """Bang-bang pushes switch inside ticks; the run's fixed RK4 steps cross each jump with an
+    error up to h·|Δw|, so a finer re-simulation cannot end exactly at the next sample. Allowed that
+    much there, the case study's 10 Hz mapped run is decided (it was "undecided" before)."""
+    from stt_sym.study import engine as st
+
+    spec = load_spec(builtin_spec_path("paper_case")).with_options(kind="optimal")
+    spec = dataclasses.replace(spec, controller=dataclasses.replace(spec.controller, input_map="inverse"))
+    task = st.RunTask(
+        spec,
+        "stt-optimal",
+        3,
+        bound=0.5,
+        period=0.1,
+        u_max=1.0,
+        disturbance="bang-bang",
+        gain_scale=(0.8, 1.25),
+    )
+    row = st.run_task(task).row
+    assert row.between_samples == "proven" and row.satisfied and not row.collided
+    assert row.max_abs_e < 1

@@ -71,6 +71,12 @@ class Disturbance:
         t, x = ca.SX.sym("t"), ca.SX.sym("x", self.n)
         return ca.Function("w", [t, x], [ca.DM.zeros(self.n, 1) + self.expr(t, x)])
 
+    def jumps_in(self, a, b) -> np.ndarray:
+        """Per interval (a_k, b_k]: the largest jump |Δw_i| the realisation makes in time there, per
+        dimension (shape (K, n)); 0 for a kind continuous in t (the state-feedback kind is judged
+        by its state, not here)."""
+        return np.zeros((np.size(a), self.n))
+
     def __call__(self, t, x=None) -> np.ndarray:
         """w at times t (N,) and, for a state-dependent kind, states x (N, n): shape (N, n)."""
         t = np.atleast_1d(np.asarray(t, dtype=float))
@@ -153,6 +159,21 @@ class Steps(Disturbance):
         t = np.asarray(t, dtype=float)
         cols = [v[np.searchsorted(ts, t, side="right")] for ts, v in zip(self.times, self.values)]
         return np.stack(cols, axis=-1)
+
+    def jumps_in(self, a, b) -> np.ndarray:
+        a, b = np.atleast_1d(np.asarray(a, dtype=float)), np.atleast_1d(np.asarray(b, dtype=float))
+        out = np.zeros((a.size, self.n))
+        for i, (ts, v) in enumerate(zip(self.times, self.values)):
+            if ts.size == 0:
+                continue
+            steps = np.abs(np.diff(v))  # the jump at ts[j]
+            first = np.searchsorted(ts, a, side="right")  # switches in (a, b]
+            last = np.searchsorted(ts, b, side="right")
+            has = last > first
+            if np.any(has):
+                # the largest jump in each interval (few switches per interval: a short loop)
+                out[has, i] = [steps[lo:hi].max() for lo, hi in zip(first[has], last[has])]
+        return out
 
 
 @dataclass(frozen=True, eq=False)

@@ -116,7 +116,7 @@ class _Problem:
 
     def __init__(self, spec, system, disturbance, controller, sampled: bool):
         n = spec.n
-        self.spec, self.sampled = spec, sampled
+        self.spec, self.sampled, self.disturbance = spec, sampled, disturbance
         t = ca.SX.sym("t")
         x = ca.SX.sym("x", n)
         self.tube = getattr(controller, "tube", None)
@@ -306,11 +306,18 @@ class _Problem:
         state it refines (xb, zb) to ``tol`` relative to 1 + |x|. An interval that misses it (a
         fixed step too long for a stiff closed loop diverges) is stepped again with 4× as many
         steps, up to :data:`MAX_STEPS_PER_SUB`. Returns (xs, zs, faithful (M,) bool, k (M,)).
+
+        Where the disturbance jumps in time inside an interval, the state refined was itself
+        stepped across the jump by fixed RK4 steps no longer than the interval, which moves it by
+        up to (b - a)·|Δw_i| in x_i however fine the re-simulation is; that much more is allowed
+        there (a diverging re-simulation misses it by far more).
         """
         k = np.broadcast_to(np.asarray(k, dtype=int), a.shape).copy()
         xs = np.empty((a.size, m, xa.shape[1]))
         zs = np.empty((a.size, m, za.shape[1]))
         ref = np.hstack([xb, zb])
+        jump = self.disturbance.jumps_in(a, b) * (b - a)[:, None]
+        slack = np.hstack([jump, np.zeros_like(zb)])
         todo = np.arange(a.size)
         ok = np.zeros(a.size, dtype=bool)
         while todo.size:
@@ -319,7 +326,8 @@ class _Problem:
                 xs[sel], zs[sel] = self.fine_states(a[sel], b[sel], xa[sel], ua[sel], za[sel], m, int(kk))
             end = np.concatenate([xs[todo, -1], zs[todo, -1]], axis=1)
             with np.errstate(invalid="ignore"):
-                hit = np.all(np.abs(end - ref[todo]) <= tol * (1.0 + np.abs(ref[todo])), axis=1)
+                err = np.abs(end - ref[todo])
+                hit = np.all(err <= tol * (1.0 + np.abs(ref[todo])) + slack[todo], axis=1)
                 hit &= np.all(np.isfinite(xs[todo]), axis=(1, 2))
             ok[todo] = hit
             todo = todo[~hit & (4 * k[todo] <= MAX_STEPS_PER_SUB)]
