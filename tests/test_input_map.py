@@ -140,7 +140,7 @@ def test_a_heading_beyond_the_model_free_region_is_certified_and_met():
             assert np.all(run.max_abs_e <= np.array(syn.sampled.e_bar) + RK4_TOL), (s, d, run.max_abs_e)
 
 
-@pytest.mark.parametrize("period,w", [(0.02, 1.0), (0.1, 0.3)])
+@pytest.mark.parametrize("period,w", [pytest.param(0.02, 1.0, marks=pytest.mark.slow), (0.1, 0.3)])
 def test_mapped_design_holds_on_plants_across_the_declared_range(period, w):
     base = load_spec(builtin_spec_path("paper_case")).with_options(kind="optimal")
     spec = dataclasses.replace(
@@ -249,6 +249,7 @@ def _mapped_designs(count: int, seed: int):
         yield spec, syn, h, w, u_max, (lo, hi), syn.sampled
 
 
+@pytest.mark.slow
 def test_property_mapped_designs_hold_on_unequal_plants_under_worst_pushes():
     """Every certified mapped design, run on plants whose per-input factors sit at opposite ends of
     the declared range (the mapped loop's coupling is largest there), stays within ē under outward

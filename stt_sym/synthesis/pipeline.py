@@ -201,7 +201,10 @@ def _wide_design(spec, plan, tube0, law0, cert0, kind, mode, rule, system, perio
     except (PlanError, SpecError):
         return None
     c = spec.controller
-    law, scert = design_law(tube, system, period, w, c.law, c.kappa, u_max=u_max)
+    # Under "auto" only the soft law is tried there: the other shapes are designed near their
+    # dead-beat gain, about 1/h inside the tube whatever its width, so they never come out weaker.
+    shape = "soft" if c.law == "auto" else c.law
+    law, scert = design_law(tube, system, period, w, shape, c.kappa, u_max=u_max)
     if not scert.certified:
         return None
     before = mean_interior_gain(tube0, law0) if cert0.certified else math.inf
