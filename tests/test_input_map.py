@@ -23,15 +23,17 @@ from stt_sym.task.systems import constant_bounds, make_system, system_for
 RK4_TOL = 1e-6
 
 
-def _matrix(fun, x):
-    xs = ca.SX.sym("x", len(x))
-    return np.asarray(ca.Function("m", [xs], [fun(xs)])(np.asarray(x, dtype=float)).full())
+def _function(fun, n):
+    xs = ca.SX.sym("x", n)
+    f = ca.Function("m", [xs], [ca.densify(ca.SX(fun(xs)))])
+    return lambda x: np.asarray(f(np.asarray(x, dtype=float)).full())
 
 
 @pytest.mark.parametrize("name,n", [("omni", 3), ("integrator", 2), ("van-der-pol", 2)])
 def test_mapped_bounds_hold_at_random_states_and_gains(name, n):
     rng = np.random.default_rng(3)
     base = make_system(name, n).with_input_map("inverse")
+    g_of, inv_of, f_of = (_function(fun, n) for fun in (base.g, base.inverse, base.f))
     for _ in range(40):
         centre = rng.uniform(-4, 4, n)
         half = rng.choice([0.01, 0.3, 1.0, 4.0], n)
@@ -42,14 +44,14 @@ def test_mapped_bounds_hold_at_random_states_and_gains(name, n):
         for _ in range(25):
             x = rng.uniform(lo, hi)
             s = rng.uniform(s_lo, s_hi)
-            g, ginv = _matrix(base.g, x), _matrix(base.inverse, x)
+            g, ginv = g_of(x), inv_of(x)
             np.testing.assert_allclose(g @ ginv, np.eye(n), atol=1e-12)  # ĝ⁻¹ is the inverse
             m = g @ np.diag(s) @ ginv
             d, off = np.diag(m), m - np.diag(np.diag(m))
             assert np.all(d >= mb.g_diag_lo[0] - 1e-12) and np.all(d <= mb.g_diag_hi[0] + 1e-12)
             assert np.all(np.abs(off) <= mb.g_off[0] + 1e-12)
             assert np.all(np.abs(ginv) <= mb.u_of_v[0] + 1e-12)
-            drift = _matrix(lambda y: base.f(y), x).ravel()
+            drift = f_of(x).ravel()
             assert np.all(np.abs(drift) <= mb.drift[0] + 1e-12)
 
 
