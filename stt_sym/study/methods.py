@@ -385,8 +385,6 @@ def _stt_synthesis(token, spec, system, w_max, period, overrides, u_max):
         # the design (a wide variable tube moves faster and needs larger peaks, so it clips more).
         unboxed = spec.with_options(width="constant") if spec.tube.width == "auto" else spec
         syn = synthesize(unboxed, period=period, u_max=math.inf, **common)
-        if syn.spec != spec:
-            syn = dataclasses.replace(syn, spec=spec)
         syn.box_refusal = str(exc)
         return syn
 
