@@ -104,7 +104,8 @@ def test_piece_values_are_the_whole_expressions_values(spline_tube):
         assert np.allclose(got, want, rtol=1e-14, atol=1e-15, equal_nan=True)
 
 
-@pytest.mark.parametrize("sampled", [False, True])
+# The continuous loop re-simulates many intervals (slow: CI runs it); the held loop is quick.
+@pytest.mark.parametrize("sampled", [pytest.param(False, marks=pytest.mark.slow), True])
 def test_between_samples_by_pieces_is_the_check_on_the_whole_expression(spline_tube, sampled, monkeypatch):
     """A clipped law under a disturbance (continuous or held loop) on the spline tube: the check
     piece by piece gives the outcome, the clearance and |e| of the check on the whole expression."""

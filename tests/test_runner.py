@@ -271,7 +271,8 @@ def test_compare_bad_input_exits_2_and_writes_nothing(tmp_path, capsys, extra, n
     assert needle in err and err.count("\n") == 1 and not (tmp_path / "x").exists()
 
 
-@pytest.mark.parametrize("period", [0.1, 0.02])  # 10 tube steps per tick; 2 (the fused tick)
+# 10 tube steps per tick (slow: CI runs it); 2, the fused tick
+@pytest.mark.parametrize("period", [pytest.param(0.1, marks=pytest.mark.slow), 0.02])
 def test_lock_step_batch_gives_the_same_numbers_as_the_one_loop(small_spec, period):
     from stt_sym.sim.batch import simulate_stt_batch
     from stt_sym.sim.simulate import simulate
