@@ -219,6 +219,21 @@ def test_variable_width_narrows_through_the_gap_and_widens_beyond_it():
     assert np.all(c[in_slit, 1] + r[in_slit, 1] <= 0.75 + 1e-9)
 
 
+def test_a_sampled_design_takes_the_variable_width_where_the_constant_width_has_no_room():
+    # width auto is the constant w/2 at a control period; through the 0.6 m slit only the variable
+    # width fits, so the design falls back to it, says so, and the held loop is certified and met.
+    spec = _slit_plan().spec
+    assert spec.tube.width == "auto"
+    with pytest.raises(PlanError, match=r"optimal.*no certified"):
+        synthesize(spec.with_options(width="constant"), period=0.1)
+    syn = synthesize(spec, period=0.1)
+    assert syn.tube.plan.spec.tube.width == "variable"
+    assert any("constant width w/2 leaves the minimum-effort tube no room" in n for n in syn.notes)
+    assert syn.sampled.certified, syn.sampled.reason
+    run = simulate(spec, syn.controller, sampled=True)
+    assert run.metrics.satisfied and run.metrics.inside_tube, run.metrics
+
+
 @pytest.mark.parametrize("value", [0, -1.0, float("nan"), "fast", True])
 def test_max_speed_validation(value):
     with pytest.raises(SpecError, match=r"tube\.max_speed"):

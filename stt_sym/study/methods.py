@@ -383,8 +383,14 @@ def _stt_synthesis(token, spec, system, w_max, period, overrides, u_max):
             raise
         # The unboxed design runs clipped: on the constant width when the task leaves the width to
         # the design (a wide variable tube moves faster and needs larger peaks, so it clips more).
-        unboxed = spec.with_options(width="constant") if spec.tube.width == "auto" else spec
-        syn = synthesize(unboxed, period=period, u_max=math.inf, **common)
+        # (Where the constant width leaves no room, the design's own fallback, the variable width.)
+        try:
+            unboxed = spec.with_options(width="constant") if spec.tube.width == "auto" else spec
+            syn = synthesize(unboxed, period=period, u_max=math.inf, **common)
+        except PlanError:
+            if spec.tube.width != "auto":
+                raise
+            syn = synthesize(spec.with_options(width="variable"), period=period, u_max=math.inf, **common)
         syn.box_refusal = str(exc)
         return syn
 

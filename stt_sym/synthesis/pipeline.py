@@ -21,7 +21,7 @@ from stt_sym.control.law import STTController
 from stt_sym.errors import PlanError, SpecError
 from stt_sym.plan.detours import Plan
 from stt_sym.synthesis.law_design import design_law
-from stt_sym.synthesis.routes import build_tube, plan_for, plan_for_kind
+from stt_sym.synthesis.routes import build_tube, plan_for, plan_for_kind, resolve_kind
 from stt_sym.task.checks import check_u_max
 from stt_sym.task.spec import Spec
 from stt_sym.task.systems import ControlAffineSystem, system_for
@@ -116,12 +116,8 @@ def synthesize(
     # The minimum-effort tube's width "auto" is constant for a sampled-data design (and, under a
     # disturbance, the wide variable width when its law is weaker: _wide_design).
     auto_width = spec.tube.width == "auto"
-    spec = spec.for_sampled_design()
-    if plan is not None and plan.spec.tube.width != spec.tube.width:
-        plan = dataclasses.replace(plan, spec=plan.spec.for_sampled_design())
-    plan = plan or plan_for_kind(spec, kind, rule=rule, system=system)
-    tube = build_tube(plan, kind, mode=mode)
-    notes = list(_kind_note(spec, kind, plan, tube))
+    plan, tube, spec, width_note = _sampled_tube(spec, plan, kind, mode, rule, system)
+    notes = [*_kind_note(spec, kind, plan, tube), *width_note]
     kind = tube.kind  # "auto" resolved once: every variant below is of this kind
     if math.isfinite(u_max):
         _hold_condition(tube, system, w, u_max)
@@ -156,6 +152,34 @@ def synthesize(
         tube, kappa=law.kappa, e_max=c.e_max, law=law.shape, period=period, interior=law.interior
     )
     return Synthesis(spec, plan, tube, ctrl, cert, system, scert, tuple(notes))
+
+
+def _sampled_tube(spec: Spec, plan: Plan | None, kind, mode, rule, system):
+    """The tube a sampled-data design starts from: (plan, tube, spec, notes).
+
+    ``tube.width = "auto"`` is the constant width w/2 there (:meth:`Spec.for_sampled_design`).
+    Where that width leaves the minimum-effort tube no room (obstacles closer together than w, a
+    crowd of moving disks), the design is made on the variable width, which narrows to pass, and
+    says so; the held-loop certificate covers either width. Any other failure is raised as it is.
+    """
+    auto_width = spec.tube.width == "auto"
+    constant = spec.for_sampled_design()
+    if plan is not None and plan.spec.tube.width != constant.tube.width:
+        plan = dataclasses.replace(plan, spec=plan.spec.for_sampled_design())
+    plan = plan or plan_for_kind(constant, kind, rule=rule, system=system)
+    try:
+        return plan, build_tube(plan, kind, mode=mode), constant, ()
+    except PlanError:
+        if not auto_width or resolve_kind(plan, kind) != "optimal":
+            raise
+    variable = spec.with_options(width="variable")
+    plan = dataclasses.replace(plan, spec=plan.spec.with_options(width="variable"))
+    tube = build_tube(plan, kind, mode=mode)
+    note = (
+        "tube.width auto: the constant width w/2 leaves the minimum-effort tube no room; "
+        "designed on the variable width"
+    )
+    return plan, tube, variable, (note,)
 
 
 #: The wide variable width a sampled design under a disturbance also tries for the minimum-effort

@@ -282,7 +282,8 @@ class TubeSettings:
     width : {"auto", "variable", "constant"}
         Only for ``kind="optimal"``: its half-width r(t) is a spline of its own (``variable``: wide
         where the space allows, narrow at corners) or w/2 throughout (``constant``); ``auto``:
-        variable in continuous time, constant for a design with a control period.
+        variable in continuous time, constant for a design with a control period (variable there
+        too where the constant width leaves the tube no room).
     min_half_width : float or tuple of float, optional
         ``width="variable"``: the least half-width r_i(t), one number or one per dimension, at most
         min(d_S,i, d_T,i) (default: MIN_HALF_WIDTH_FRACTION · w/2), e.g. from a sampled-data
