@@ -227,3 +227,42 @@ def test_compare_saves_every_trajectory_and_leaves_tube_cells_empty_for_baseline
         assert header[:5] == ["t", "x1", "x2", "u1", "u2"] and header[-1] == "gamma_u2"
         tube = [v for v in rows[0][5:]]
         assert all(v == "" for v in tube) == (r["method"] == "cbf-qp")
+
+
+ONE_DIM_TASK = """t_c = 10.0
+[initial]
+lo = [0.0]
+hi = [1.0]
+[target]
+lo = [9.0]
+hi = [10.0]
+[system]
+model = "integrator"
+[[unsafe]]
+shape = "disk"
+center = [5.0]
+radius = 0.5
+velocity = [2.0]
+"""
+
+
+def test_a_one_dimensional_task_runs_compares_and_draws_x1_against_time(tmp_path):
+    # A task of one dimension has no (x1, x2) plane: its figures draw x1 against t.
+    task = tmp_path / "line.toml"
+    task.write_text(ONE_DIM_TASK)
+    out = tmp_path / "run"
+    assert main(["run", str(task), "--out", str(out), "--quiet"]) == 0
+    for name in ("plane.png", "tube_per_dimension.png", "input_norm.png", "trajectory.csv"):
+        assert (out / name).stat().st_size > 0, name
+    assert json.loads((out / "result.json").read_text())["satisfied"]
+    cmp = tmp_path / "cmp"
+    assert main(["compare", str(task), "--methods", "stt-optimal", "--runs", "1", "--out", str(cmp)]) == 0
+    assert (cmp / "trajectories.png").stat().st_size > 0
+    # run --animate's GIF (a few frames here: the GIF writer takes ~0.1 s per frame)
+    from stt_sym import load_spec, simulate, synthesize
+    from stt_sym.study import plotting
+
+    spec = load_spec(task)
+    result = simulate(spec, synthesize(spec).controller)
+    plotting.animate_run(spec, result, tmp_path / "line.gif", frames=4)
+    assert (tmp_path / "line.gif").stat().st_size > 0

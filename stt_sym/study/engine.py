@@ -517,9 +517,16 @@ def _output(task: RunTask, spec: Spec, method: Method, result, wall: float) -> R
         own = method.synthesis if isinstance(method, STTMethod) else None
         us, what = _time_native(_native_job(task, own))
         row = dataclasses.replace(row, compute_native_us=us, compute_native_what=_clip_note(row, us, what))
-    every = max(1, round(0.5 / task.period))
-    xy = tuple(map(tuple, result.trajectory.x[::every, :2].tolist()))
+    xy = plane_points(result.trajectory, max(1, round(0.5 / task.period)))
     return RunOutput(row, xy, result if task.keep else None)
+
+
+def plane_points(trajectory, every: int) -> tuple[tuple[float, float], ...]:
+    """Every ``every``-th point of a run on the plane its figures draw: (x1, x2), or (t, x1) for
+    a task of one dimension."""
+    x, t = trajectory.x[::every], trajectory.t[::every]
+    pts = x[:, :2] if x.shape[1] >= 2 else np.column_stack([t, x[:, 0]])
+    return tuple(map(tuple, pts.tolist()))
 
 
 def _run(task: RunTask, progress: Callable | None = None) -> tuple[Method, RunOutput]:

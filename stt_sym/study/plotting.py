@@ -21,6 +21,7 @@ from stt_sym.study.engine import wilson_interval
 from stt_sym.task.spec import Spec
 
 __all__ = [
+    "draw_bands",
     "draw_dimension",
     "draw_input_norms",
     "draw_sets",
@@ -143,21 +144,15 @@ def draw_trajectories(ax, results: Sequence[SimulationResult]):
         ax.plot(x[0, 0], x[0, 1], "o", color=color, ms=4, zorder=4)
 
 
-def draw_dimension(ax, spec: Spec, result: SimulationResult, i: int, *, legend: bool = True):
-    """γ_L,i, γ_U,i and x_i versus time, with the obstacles' and the target's projections."""
-    tr = result.trajectory
-    if tr.gamma_l is not None:
-        ax.fill_between(
-            tr.t, tr.gamma_l[:, i], tr.gamma_u[:, i], color="tab:cyan", alpha=0.35, label="tube [γ_L, γ_U]"
-        )
-        ax.plot(tr.t, tr.gamma_l[:, i], color="tab:blue", lw=0.8)
-        ax.plot(tr.t, tr.gamma_u[:, i], color="tab:blue", lw=0.8)
+def draw_bands(ax, spec: Spec, i: int, ts_run):
+    """The obstacles' extents in x_i over the times ``ts_run`` (bands; a moving one follows its
+    motion) and the target's, on an axis of t against x_i."""
+    ts_run = np.asarray(ts_run, dtype=float)
     for k, u in enumerate(spec.unsafe):  # each obstacle's extent in x_i over time: a band
         label = "obstacle projections" if k == 0 else None
         if u.moving:
-            ts = np.unique(
-                np.r_[tr.t, u.motion_times()[(u.motion_times() >= tr.t[0]) & (u.motion_times() <= tr.t[-1])]]
-            )
+            knots = u.motion_times()
+            ts = np.unique(np.r_[ts_run, knots[(knots >= ts_run[0]) & (knots <= ts_run[-1])]])
             lo, hi = u.swept_box(ts, ts)
             if np.all(np.isfinite(lo[:, i])) and np.all(np.isfinite(hi[:, i])):
                 ax.fill_between(ts, lo[:, i], hi[:, i], color="tab:red", alpha=0.18, lw=0, label=label)
@@ -166,7 +161,22 @@ def draw_dimension(ax, spec: Spec, result: SimulationResult, i: int, *, legend: 
         if np.isfinite(ulo[i]) and np.isfinite(uhi[i]):
             ax.axhspan(ulo[i], uhi[i], color="tab:red", alpha=0.12, label=label)
     ax.axhspan(spec.target.lo[i], spec.target.hi[i], color="tab:green", alpha=0.2, label="T")
-    ax.plot(tr.t, tr.x[:, i], color="black", lw=1.2, label=f"x{i + 1}(t)")
+
+
+def draw_dimension(
+    ax, spec: Spec, result: SimulationResult, i: int, *, legend: bool = True, state: bool = True
+):
+    """γ_L,i, γ_U,i and x_i versus time (``state``), with the obstacles' and the target's projections."""
+    tr = result.trajectory
+    if tr.gamma_l is not None:
+        ax.fill_between(
+            tr.t, tr.gamma_l[:, i], tr.gamma_u[:, i], color="tab:cyan", alpha=0.35, label="tube [γ_L, γ_U]"
+        )
+        ax.plot(tr.t, tr.gamma_l[:, i], color="tab:blue", lw=0.8)
+        ax.plot(tr.t, tr.gamma_u[:, i], color="tab:blue", lw=0.8)
+    draw_bands(ax, spec, i, tr.t)
+    if state:
+        ax.plot(tr.t, tr.x[:, i], color="black", lw=1.2, label=f"x{i + 1}(t)")
     ax.axvline(spec.t_c, color="gray", ls="--", lw=0.8)
     ax.set_ylabel(f"x{i + 1}")
     ax.grid(alpha=0.3)
@@ -176,11 +186,29 @@ def draw_dimension(ax, spec: Spec, result: SimulationResult, i: int, *, legend: 
 
 def animate_run(spec: Spec, result: SimulationResult, path, *, dims=(0, 1), frames: int = 80, fps: int = 15):
     """An animated GIF of a run on the plane ``dims``: the robot, its tube box and the obstacles
-    where they are at each frame's time (matplotlib's Pillow writer)."""
+    where they are at each frame's time (matplotlib's Pillow writer); x1 against t for a task of
+    one dimension."""
     tr = result.trajectory
     i, j = dims
     fig, ax = plt.subplots(figsize=(5.5, 5.0))
     idx = np.unique(np.linspace(0, tr.t.size - 1, frames).astype(int))
+
+    if spec.n < 2:  # one dimension: x1 against t, drawn once; each frame moves the run's artists
+        draw_bands(ax, spec, 0, tr.t)
+        ax.set_xlim(float(tr.t[0]), float(tr.t[-1]))
+        ax.set_xlabel("t [s]")
+        ax.set_ylabel("x1")
+        (tube_bar,) = ax.plot([], [], color="tab:cyan", lw=4, alpha=0.8)
+        (trail,) = ax.plot([], [], color="black", lw=1.0)
+        (dot,) = ax.plot([], [], "o", color="black", ms=4)
+
+    def draw_line(k):
+        t = float(tr.t[k])
+        if tr.gamma_l is not None and np.all(np.isfinite(tr.gamma_l[k])):
+            tube_bar.set_data([t, t], [tr.gamma_l[k, 0], tr.gamma_u[k, 0]])
+        trail.set_data(tr.t[: k + 1], tr.x[: k + 1, 0])
+        dot.set_data([t], [tr.x[k, 0]])
+        ax.set_title(f"{spec.name}: t = {t:.2f} s")
 
     def draw(k):
         ax.clear()
@@ -198,7 +226,7 @@ def animate_run(spec: Spec, result: SimulationResult, path, *, dims=(0, 1), fram
         ax.plot([tr.x[k, i]], [tr.x[k, j]], "o", color="black", ms=4)
         ax.set_title(f"{spec.name}: t = {t:.2f} s")
 
-    anim = FuncAnimation(fig, draw, frames=idx, interval=1000 / fps)
+    anim = FuncAnimation(fig, draw if spec.n >= 2 else draw_line, frames=idx, interval=1000 / fps)
     anim.save(str(path), writer=PillowWriter(fps=fps))
     plt.close(fig)
 
@@ -247,11 +275,26 @@ def plot_plane(
     title: str | None = None,
     n_boxes: int = 70,
 ):
-    """Plane (x1, x2) with S, T, U, trajectories and the projection of one or several results' tubes."""
+    """Plane (x1, x2) with S, T, U, trajectories and the projection of one or several results' tubes.
+
+    A task of one dimension has no plane: x1 is drawn against t there, with the first tube, the
+    obstacles' and the target's extents (:func:`draw_dimension`) and every result's x1(t)."""
     fig, ax = plt.subplots(figsize=(7, 5.2))
     _margins(fig)
-    draw_sets(ax, spec)
     which = [] if tube_of is None else [tube_of] if isinstance(tube_of, int) else list(tube_of)
+    if spec.n < 2:
+        draw_dimension(ax, spec, results[which[0] if which else 0], 0, legend=False, state=False)
+        ax.plot(
+            [0.0, 0.0], [spec.initial.lo[0], spec.initial.hi[0]], color="tab:blue", lw=5, alpha=0.5, label="S"
+        )
+        for k, r in enumerate(results):
+            color = "black" if len(results) == 1 else COLORS[k % len(COLORS)]
+            ax.plot(r.trajectory.t, r.trajectory.x[:, 0], color=color, lw=1.2, label=r.method, zorder=4)
+        ax.set_xlabel("t [s]")
+        ax.legend(loc="upper left", fontsize=8, framealpha=0.9)
+        ax.set_title(title or f"{spec.name}: trajectories, t_c = {spec.t_c:g} s")
+        return fig
+    draw_sets(ax, spec)
     for m, k in enumerate(which):
         draw_tube_boxes(ax, spec, results[k], n_boxes=n_boxes, color=TUBE_COLORS[m % len(TUBE_COLORS)])
     draw_trajectories(ax, results)
@@ -410,10 +453,16 @@ def write_study_figures(study, spec: Spec | None, folder) -> list[Path]:
     written = []
 
     fig, ax = plt.subplots(figsize=(7, 5.2), constrained_layout=True)
-    if spec is not None:
-        draw_sets(ax, spec)
     r0 = rows[0]
     first = [(r, xy) for r, xy in zip(rows, study.xy) if r.case == r0.case and r.seed == r0.seed and xy]
+    if spec is not None and spec.n >= 2:
+        draw_sets(ax, spec)
+    elif spec is not None:  # one dimension: the points are (t, x1) (engine.plane_points)
+        ends = [p[0] for _, xy in first for p in (xy[0], xy[-1])] or [0.0, spec.t_c]
+        draw_bands(ax, spec, 0, np.linspace(min(ends), max(ends), 200))
+        ax.axvline(spec.t_c, color="gray", ls="--", lw=0.8)
+        ax.set_xlabel("t [s]")
+        ax.set_ylabel("x1")
     for k, (r, xy) in enumerate(first):
         xy = np.array(xy)
         ax.plot(
