@@ -98,3 +98,26 @@ def test_a_re_simulation_that_does_not_reproduce_the_run_decides_nothing(monkeyp
     assert not out.collided and not out.left_tube
     assert not out.proven and out.undecided is not None and out.tube_proven is False
     assert out.min_clearance > 0.05 and out.max_abs_e < 0.01
+
+
+SHORT_DEADLINE = {
+    "t_c": 0.5,
+    "initial": {"lo": [0.0, 0.0], "hi": [1.0, 1.0]},
+    "target": {"lo": [9.0, 9.0], "hi": [10.0, 10.0]},
+    "unsafe": [{"shape": "disk", "center": [5.0, 5.0], "radius": 1.0}],
+}
+
+
+def test_an_unset_output_step_scales_with_a_short_deadline_and_decides_the_run():
+    # 13 m in 0.5 s: sampled every 0.02 s (26 samples to t_c) the fast bends stay undecided
+    # between samples; an unset simulation.dt is t_c / 250 there, and the run is decided and met.
+    from stt_sym import synthesize
+    from stt_sym.task.spec import DEFAULT_DT, MIN_SAMPLES_TO_T_C
+
+    spec = spec_from_dict(SHORT_DEADLINE)
+    assert spec.simulation.dt == SHORT_DEADLINE["t_c"] / MIN_SAMPLES_TO_T_C
+    stated = spec_from_dict({**SHORT_DEADLINE, "simulation": {"dt": 0.01}})
+    assert stated.simulation.dt == 0.01  # a stated step is kept
+    assert spec_from_dict({**SHORT_DEADLINE, "t_c": 80.0}).simulation.dt == DEFAULT_DT
+    run = simulate(spec, synthesize(spec).controller)
+    assert run.metrics.between_samples == "proven" and run.metrics.satisfied, run.notes

@@ -471,17 +471,39 @@ class DisturbanceSettings:
 
 @dataclass(frozen=True)
 class SimulationSettings:
-    """Closed-loop simulation horizon (as a multiple of t_c) and output sampling."""
+    """Closed-loop simulation horizon (as a multiple of t_c) and output sampling.
+
+    ``dt`` unset (None) is resolved with the deadline (:meth:`timed`): :data:`DEFAULT_DT` where
+    the run has at least :data:`MIN_SAMPLES_TO_T_C` samples up to t_c, else t_c /
+    MIN_SAMPLES_TO_T_C (a short deadline: a tube that crosses 10 m in 0.2 s is not followed, nor
+    decided between samples, from 11 samples).
+    """
 
     horizon: float = 1.1
-    dt: float = 0.02
+    dt: float | None = None
 
     def __post_init__(self) -> None:
         h = _positive("simulation.horizon", self.horizon)
         if h < 1:
             raise SpecError(f"simulation.horizon={h:g}: expected a multiple of t_c that is >= 1")
         object.__setattr__(self, "horizon", h)
-        object.__setattr__(self, "dt", _positive("simulation.dt", self.dt))
+        if self.dt is not None:
+            object.__setattr__(self, "dt", _positive("simulation.dt", self.dt))
+
+    def timed(self, t_c: float) -> SimulationSettings:
+        """These settings with an unset ``dt`` resolved for the deadline t_c."""
+        if self.dt is not None:
+            return self
+        dt = min(DEFAULT_DT, t_c / MIN_SAMPLES_TO_T_C)
+        # (A deadline too short for any sampling is refused by its own check, on t_c.)
+        return replace(self, dt=dt if dt > 0 else DEFAULT_DT)
+
+
+#: Output sampling [s] of a run whose task sets no ``simulation.dt`` (and a deadline of at least
+#: DEFAULT_DT · MIN_SAMPLES_TO_T_C = 5 s).
+DEFAULT_DT = 0.02
+#: The fewest output samples up to t_c of a run whose task sets no ``simulation.dt``.
+MIN_SAMPLES_TO_T_C = 250
 
 
 @dataclass(frozen=True)
@@ -520,6 +542,7 @@ class Spec:
         unsafe = tuple(_as_obstacle(u, f"U{j + 1}", n) for j, u in enumerate(self.unsafe))
         object.__setattr__(self, "unsafe", unsafe)
         object.__setattr__(self, "tube", self.tube.timed(self.t_c, detours=bool(unsafe)))
+        object.__setattr__(self, "simulation", self.simulation.timed(self.t_c))
         if self.system.model is None:  # unnamed: the paper's omni robot in 3-D, a point elsewhere
             object.__setattr__(self, "system", replace(self.system, model="omni" if n == 3 else "integrator"))
         if self.x0 is None:
