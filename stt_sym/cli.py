@@ -591,7 +591,13 @@ def cmd_compare(args) -> int:
 
     out, resume = _compare_folder(args)
     spec = _controller_args(argparse.Namespace(input_map=args.input_map), resolve_spec(args.spec))
-    methods = [m.strip() for m in args.methods.split(",") if m.strip()]
+    if args.methods is None:
+        methods, note = study.default_methods(spec)
+        methods = list(methods)
+        if note:
+            print(f"compare: {note}", file=sys.stderr)
+    else:
+        methods = [m.strip() for m in args.methods.split(",") if m.strip()]
     if not methods:
         raise SpecError("--methods: expected a comma-separated list of methods")
     if args.grid and not args.matrix:
@@ -792,8 +798,10 @@ def build_parser() -> argparse.ArgumentParser:
     q.add_argument("spec")
     q.add_argument(
         "--methods",
-        default="stt-smooth,stt-closed-form,stt-circumvent,mpc,cbf-qp",
-        help="comma-separated method tokens (`stt-sym methods` lists them)",
+        default=None,
+        help="comma-separated method tokens (`stt-sym methods` lists them; default: "
+        "stt-smooth,stt-closed-form,stt-circumvent,mpc,cbf-qp, or stt-optimal,mpc,cbf-qp on a task "
+        "whose obstacles no detour plan clears)",
     )
     q.add_argument(
         "--runs",

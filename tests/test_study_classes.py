@@ -209,3 +209,14 @@ def test_grid_parsing_replaces_only_the_named_axes():
     assert g["disturbance"] == ("gust",) and g["u_max"] == mx.DEFAULT_GRID["u_max"]
     with pytest.raises(SpecError, match="repeated value"):
         mx.parse_grid(["period=0.1,0.1"])
+
+
+def test_the_default_methods_are_the_tubes_that_have_a_design_for_the_task():
+    # The case study's detour plan clears every obstacle: the three detour tubes, MPC, CBF-QP.
+    methods, note = st.default_methods(load_spec(builtin_spec_path("paper_case")))
+    assert methods == st.DEFAULT_METHODS and note is None
+    # A disk crossing the route that no detour hold clears: the minimum-effort tube instead,
+    # which tube.kind auto takes there too, and the note says why.
+    methods, note = st.default_methods(load_spec(builtin_spec_path("crossing_disk")))
+    assert methods == st.DEFAULT_METHODS_NO_DETOURS == ("stt-optimal", "mpc", "cbf-qp")
+    assert "no detour plan clears every obstacle" in note and "--methods" in note

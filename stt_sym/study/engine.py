@@ -75,6 +75,7 @@ from stt_sym.study.report import (
     write_table,
     write_trajectory,
 )
+from stt_sym.synthesis.routes import plan_for_kind, resolve_kind
 from stt_sym.task.checks import BOUND, PERIOD, U_MAX, check_bound, check_period, check_u_max
 from stt_sym.task.disturbances import disturbance_of
 from stt_sym.task.spec import DisturbanceSettings, Spec
@@ -84,12 +85,14 @@ from stt_sym.verify.certify import certify as certify_tube
 
 __all__ = [
     "DEFAULT_METHODS",
+    "DEFAULT_METHODS_NO_DETOURS",
     "JOURNAL",
     "SWEEP_KEYS",
     "TIMING_FIELDS",
     "RunTask",
     "StudyJournal",
     "StudyResult",
+    "default_methods",
     "error_row",
     "make_row",
     "make_tasks",
@@ -111,8 +114,25 @@ __all__ = [
     "write_study",
 ]
 
-#: The methods of ``stt-sym compare`` by default.
+#: The methods of ``stt-sym compare`` by default, on a task whose detour plan clears every obstacle.
 DEFAULT_METHODS = ("stt-smooth", "stt-closed-form", "stt-circumvent", "mpc", "cbf-qp")
+#: ... and on a task it does not clear (no detour plan, a moving obstacle no hold clears): there the
+#: detour tubes have no design, and the minimum-effort tube is the one ``tube.kind = "auto"`` takes.
+DEFAULT_METHODS_NO_DETOURS = ("stt-optimal", "mpc", "cbf-qp")
+
+
+def default_methods(spec: Spec) -> tuple[tuple[str, ...], str | None]:
+    """The methods ``compare`` runs when none are named, and a note when they are not
+    :data:`DEFAULT_METHODS`: the STT tubes that have a design for the task (the choice of
+    ``tube.kind = "auto"``, :func:`stt_sym.synthesis.routes.resolve_kind`), MPC and the CBF-QP."""
+    plan = plan_for_kind(spec.with_options(kind="auto"), "auto")
+    if resolve_kind(plan, "auto") == "smooth":
+        return DEFAULT_METHODS, None
+    why = f" ({plan.why})" if plan.why else ""
+    return DEFAULT_METHODS_NO_DETOURS, (
+        f"no detour plan clears every obstacle{why}: the detour tubes have no design, so the "
+        f"methods are {','.join(DEFAULT_METHODS_NO_DETOURS)} (--methods names others)"
+    )
 #: The disturbance classes of a study (``--disturbance``), :mod:`stt_sym.task.disturbances`.
 DISTURBANCE_CLASSES = ("random", "bias", "gust", "bang-bang", "adversarial")
 #: Keys ``--sweep`` accepts, and what each value must be.
