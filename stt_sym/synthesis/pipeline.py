@@ -113,6 +113,7 @@ def synthesize(
         ctrl = STTController(tube, kappa=c.kappa, e_max=c.e_max, law=shape)
         return Synthesis(spec, plan, tube, ctrl, cert, system, notes=_kind_note(spec, kind, plan, tube))
     w = spec.disturbance.bound if w_max is None else w_max
+    asked, spec0, plan0 = kind or spec.tube.kind, spec, plan
     # The minimum-effort tube's width "auto" is constant for a sampled-data design (and, under a
     # disturbance, the wide variable width when its law is weaker: _wide_design).
     auto_width = spec.tube.width == "auto"
@@ -134,6 +135,30 @@ def synthesize(
         if found is not None:
             plan, tube, law, scert, note = found
             notes.append(note)
+    if not scert.certified and asked == "auto" and kind != "optimal" and plan0 is None:
+        # tube.kind auto: the tube that has a design. The detour tube's held loop is not certified
+        # at this period (or in this box); the minimum-effort tube, which keeps its own speed, may be.
+        try:
+            alt = synthesize(
+                spec0,
+                kind="optimal",
+                mode=mode,
+                rule=rule,
+                check=check,
+                system=None if own_model else system,
+                period=period,
+                w_max=w,
+                fit=fit,
+                u_max=u_max,
+            )
+        except PlanError:
+            alt = None
+        if alt is not None and alt.sampled is not None and alt.sampled.certified:
+            note = (
+                f"tube.kind auto: the {tube.label} tube's held loop is not certified at h = {period:g} s "
+                f"({scert.reason}); took the minimum-effort tube"
+            )
+            return dataclasses.replace(alt, notes=(*notes, *alt.notes, note))
     if math.isfinite(u_max) and not scert.certified and "u_needed" in scert.extras:
         raise PlanError(
             f"controller.u_max={u_max:g}: no certified design of the {tube.label} tube at h = {period:g} s, "
