@@ -201,3 +201,25 @@ def test_kind_auto_takes_the_minimum_effort_tube_where_the_smooth_held_loop_is_n
     assert any("held loop is not certified at h = 0.05 s" in n for n in syn.notes)
     # In continuous time the smooth tube stays the choice.
     assert synthesize(spec, check=False).tube.kind == "smooth"
+
+
+def test_a_longer_transition_that_leaves_a_moving_disk_unplanned_is_skipped_not_raised():
+    # A disk zig-zagging at 2-3 m/s across the route: the smooth tube's held loop is not certified
+    # at 20 Hz, and the longer transitions tried to slow it leave the disk with no clearing hold.
+    # Those are skipped (before: their PlanError ended the design), and auto takes the optimal tube.
+    from stt_sym.synthesis.pipeline import synthesize
+    from stt_sym.task.spec import spec_from_dict
+
+    path = [[0.0, 0.0, 0.0]] + [[2.0 * k, 3.0 * (-1) ** (k + 1), 3.0 * (-1) ** k] for k in range(1, 9)]
+    spec = spec_from_dict(
+        {
+            "t_c": 20.0,
+            "initial": {"lo": [0.0, 0.0], "hi": [1.0, 1.0]},
+            "target": {"lo": [9.0, 9.0], "hi": [10.0, 10.0]},
+            "unsafe": [{"shape": "disk", "center": [5.0, 5.0], "radius": 0.5, "path": path}],
+        }
+    )
+    smooth = synthesize(spec.with_options(kind="smooth"), period=0.05, check=False)
+    assert smooth.tube.kind == "smooth" and not smooth.sampled.certified
+    syn = synthesize(spec, period=0.05, check=False)
+    assert syn.tube.kind == "optimal" and syn.sampled.certified, syn.sampled.reason

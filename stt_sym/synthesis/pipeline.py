@@ -418,7 +418,10 @@ def _lengthen_transitions(spec, plan, tube0, cert0, kind, mode, rule, system, pe
         if longer.delta in tried:  # the planner fell back to a Δ already tried
             continue
         tried.add(longer.delta)
-        tube = build_tube(longer, kind, mode=mode)
+        try:  # a longer Δ may leave a moving obstacle that no hold clears: no tube of this kind
+            tube = build_tube(longer, kind, mode=mode)
+        except PlanError:
+            continue
         c = spec.controller
         law, scert = design_law(tube, system, period, w, c.law, c.kappa, u_max=u_max)
         if scert.certified:
