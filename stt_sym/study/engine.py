@@ -133,6 +133,8 @@ def default_methods(spec: Spec) -> tuple[tuple[str, ...], str | None]:
         f"no detour plan clears every obstacle{why}: the detour tubes have no design, so the "
         f"methods are {','.join(DEFAULT_METHODS_NO_DETOURS)} (--methods names others)"
     )
+
+
 #: The disturbance classes of a study (``--disturbance``), :mod:`stt_sym.task.disturbances`.
 DISTURBANCE_CLASSES = ("random", "bias", "gust", "bang-bang", "adversarial")
 #: Keys ``--sweep`` accepts, and what each value must be.
