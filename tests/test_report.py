@@ -106,3 +106,14 @@ def test_the_tables_put_the_compiled_time_beside_the_python_call_and_show_errors
     assert "| 4 | error |" in md[3]
     assert md[3].endswith("| 40 | – | – | – | worker process killed by SIGKILL |")
     assert "status" in [c.key for c in ROW_COLUMNS] and "errors" in [c.key for c in SUMMARY_COLUMNS]
+
+
+def test_no_nan_reaches_a_table_a_missing_value_is_a_dash_or_an_empty_cell():
+    # An error row's outcome fields hold NaN (no result): "–" in Markdown, an empty CSV cell,
+    # null in JSON; an infinite clearance (no obstacle) stays inf.
+    recs = [{"method": "a", "min_clearance": float("nan"), "effort": math.inf}]
+    cols = [Column("method", "method"), Column("min_clearance", "min clearance"), Column("effort", "e")]
+    md = to_markdown(recs, cols)
+    assert "nan" not in md.lower() and "| a | – | inf |" in md
+    rows = list(csv.reader(io.StringIO(to_csv(recs))))
+    assert rows[1] == ["a", "", "inf"]

@@ -258,14 +258,15 @@ def _record(r: Row | Mapping) -> Mapping:
 
 
 def format_value(v: Any, fmt: str = ".3g") -> str:
-    """A cell: – for None, yes/no for booleans, ``fmt`` for numbers, ``; ``-joined sequences."""
-    if v is None:
+    """A cell: – for None and NaN (no value: an error row's outcome), yes/no for booleans, ``fmt``
+    for numbers (±inf as such: no obstacle is infinitely far), ``; ``-joined sequences."""
+    if v is None or (isinstance(v, float) and math.isnan(v)):
         return "–"
     if isinstance(v, bool):
         return "yes" if v else "no"
     if isinstance(v, (int, float)) and not isinstance(v, bool):
         if isinstance(v, float) and not math.isfinite(v):
-            return "inf" if v > 0 else ("-inf" if v < 0 else "nan")
+            return "inf" if v > 0 else "-inf"
         if fmt == "pct":
             return f"{100 * v:.1f}%"
         if isinstance(v, int):
@@ -290,7 +291,8 @@ def to_markdown(records: Sequence[Row | Mapping], columns: Sequence[Column]) -> 
 def to_csv(records: Sequence[Row | Mapping], columns: Sequence[Column] | None = None) -> str:
     """CSV with one column per key (all keys of the first record if ``columns`` is None).
 
-    Numbers are written in full precision (``repr``), sequences and dicts as JSON.
+    Numbers are written in full precision (``repr``), sequences and dicts as JSON, a missing
+    value (None, NaN) as an empty cell.
     """
     recs = [_record(r) for r in records]
     keys = [c.key for c in columns] if columns is not None else list(recs[0]) if recs else []
@@ -300,11 +302,16 @@ def to_csv(records: Sequence[Row | Mapping], columns: Sequence[Column] | None = 
     for r in recs:
         w.writerow(
             [
-                json.dumps(json_safe(v)) if isinstance(v, (list, tuple, dict)) else ("" if v is None else v)
+                json.dumps(json_safe(v)) if isinstance(v, (list, tuple, dict)) else _csv_cell(v)
                 for v in (r.get(k) for k in keys)
             ]
         )
     return buf.getvalue()
+
+
+def _csv_cell(v):
+    """A CSV cell: empty for None and NaN (no value), the value otherwise (±inf as ``inf``)."""
+    return "" if v is None or (isinstance(v, float) and math.isnan(v)) else v
 
 
 def json_safe(obj):
