@@ -308,8 +308,8 @@ def _why_not(result) -> str:
         reasons.append("did not reach T by t_c")
     elif not m.stayed:
         reasons.append("did not stay in T")
-    if m.between_samples == "undecided":
-        reasons.append("undecided between samples")
+    if m.between_samples == "undecided" and not any(n.startswith("between samples") for n in result.notes):
+        reasons.append("undecided between samples")  # (the check's own note says where and why)
     return ", ".join(reasons + list(result.notes)) or "not satisfied"
 
 

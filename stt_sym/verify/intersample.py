@@ -444,6 +444,8 @@ def check_between_samples(spec, system, disturbance, controller, traj, *, sample
     # A collision ends the check: the tube is then proven only if nothing was left to decide.
     tube_proven = None if not has_tube else bool(not left and not tube_open and (not collided or a.size == 0))
     why = "; ".join(dict.fromkeys(whys))
-    if undecided is not None and not sampled:  # shorter output intervals are what decides them
+    # Shorter output intervals decide what stayed undecided at the depth limit or was not
+    # reproduced (steps too long for a stiff loop); they do not help a check out of budget.
+    if undecided is not None and not sampled and "budget" not in why:
         why += f"; a smaller simulation.dt than {float(np.median(np.diff(t))):.3g} s may decide it"
     return InterSample(collided, left, proven, tube_proven, min_clear, max_e, points, refined, undecided, why)
