@@ -26,8 +26,32 @@ delta_t = 0.2
 v = 0.05
 """
 
+_PATH_DISK = '[[unsafe]]\nshape = "disk"\ncenter = [5.0, 5.0]\nradius = 0.2\n'
+
 CASES = [
     # (name, edit of BASE, command, exit code, needle in the one stderr line)
+    # A path row's first entry is its time, named so; values are spelt as in the task file.
+    (
+        "path time NaN",
+        lambda s: s + _PATH_DISK + "path = [[0.0, 0.0, 0.0], [nan, 1.0, 1.0]]\n",
+        "check",
+        2,
+        "U2.path[1] (t): NaN is not a valid value",
+    ),
+    (
+        "path empty",
+        lambda s: s + _PATH_DISK + "path = []\n",
+        "check",
+        2,
+        "U2.path=[]: expected rows [t, d_1, d_2]",
+    ),
+    (
+        "t_c true",
+        lambda s: s.replace("t_c = 10.0", "t_c = true"),
+        "check",
+        2,
+        "t_c: expected a number, got true",
+    ),
     (
         "x0 next to the edge",
         lambda s: s.replace("t_c = 10.0", "t_c = 10.0\nx0 = [1e-12, 0.5]"),
@@ -97,7 +121,13 @@ CASES = [
         2,
         "U1: lo=7 > hi=6 in x1",
     ),
-    ("NaN bound", lambda s: s.replace("lo = [4.0, 4.0]", "lo = [4.0, nan]"), "check", 2, "U1.lo (x2): NaN"),
+    (
+        "NaN bound",
+        lambda s: s.replace("lo = [4.0, 4.0]", "lo = [4.0, nan]"),
+        "check",
+        2,
+        "U1.lo (x2): NaN",
+    ),
     (
         "negative disturbance seed",
         lambda s: s + '[disturbance]\nkind = "random"\nbound = 0.1\nseed = -1\n',

@@ -35,7 +35,7 @@ import numpy as np
 
 from stt_sym.errors import SpecError
 from stt_sym.task.geometry import signed_gap
-from stt_sym.task.values import vector
+from stt_sym.task.values import shown, vector
 
 __all__ = ["MOTIONS", "SHAPES", "Obstacle"]
 
@@ -126,11 +126,12 @@ class Obstacle:
             object.__setattr__(self, "velocity", v)
         if self.path is not None:
             rows = self.path
+            labels = ("t", *(f"d_{i + 1}" for i in range(k)))
             if isinstance(rows, (str, bytes)) or not hasattr(rows, "__len__") or len(rows) == 0:
-                raise SpecError(f"{w}.path={rows!r}: expected rows [t, d_1, ..., d_{k}]")
+                raise SpecError(f"{w}.path={shown(rows)}: expected rows [{', '.join(labels)}]")
             parsed = []
             for j, row in enumerate(rows):
-                r = vector(f"{w}.path[{j}]", row, allow_inf=False)  # entry i is "x{i+1}" of the row
+                r = vector(f"{w}.path[{j}]", row, allow_inf=False, labels=labels)
                 if len(r) != k + 1:
                     raise SpecError(
                         f"{w}.path[{j}]: has {len(r)} entries, expected {k + 1} (t and {k} displacements)"

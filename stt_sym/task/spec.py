@@ -21,7 +21,7 @@ import numpy as np
 
 from stt_sym.errors import SpecError
 from stt_sym.task.obstacles import Obstacle
-from stt_sym.task.values import MAX_COORDINATE
+from stt_sym.task.values import MAX_COORDINATE, shown
 from stt_sym.task.values import vector as _vector
 
 __all__ = [
@@ -85,7 +85,7 @@ def max_disturbance(t_end: float) -> float:
 
 def _positive(name: str, value: Any, *, allow_zero: bool = False) -> float:
     if isinstance(value, bool) or not isinstance(value, (int, float, np.integer, np.floating)):
-        raise SpecError(f"{name}: expected a number, got {value!r}")
+        raise SpecError(f"{name}: expected a number, got {shown(value)}")
     v = float(value)
     if not math.isfinite(v) or v < 0 or (v == 0 and not allow_zero):
         expected = "a finite number >= 0" if allow_zero else "a finite number > 0"
@@ -171,7 +171,7 @@ def _optional_number(name: str, value: Any, *, allow_inf: bool = False) -> float
     if value is None:
         return None
     if isinstance(value, bool) or not isinstance(value, (int, float, np.integer, np.floating)):
-        raise SpecError(f"{name}: expected a number, got {value!r}")
+        raise SpecError(f"{name}: expected a number, got {shown(value)}")
     v = float(value)
     if math.isnan(v) or v < 0 or (math.isinf(v) and not allow_inf):
         raise SpecError(f"{name}={value!r}: expected a finite number >= 0")
@@ -331,7 +331,7 @@ class TubeSettings:
         for name in ("max_speed", "max_width_rate"):
             vmax = getattr(self, name)
             if isinstance(vmax, bool) or not isinstance(vmax, (int, float, np.integer, np.floating)):
-                raise SpecError(f"tube.{name}: expected a number, got {vmax!r}")
+                raise SpecError(f"tube.{name}: expected a number, got {shown(vmax)}")
             if math.isnan(vmax) or vmax <= 0:
                 raise SpecError(f"tube.{name}={vmax!r}: expected a number > 0 (inf: no bound)")
             object.__setattr__(self, name, float(vmax))
@@ -818,7 +818,7 @@ def _obstacle(where: str, table: Any, n: int) -> Obstacle:
                 raise SpecError(f"{where}.{key}: missing; a disk needs center and radius")
     path = table.get("path")
     if path is not None and (isinstance(path, (str, bytes)) or not isinstance(path, list)):
-        raise SpecError(f"{where}.path={path!r}: expected rows [t, d_1, ..., d_k]")
+        raise SpecError(f"{where}.path={shown(path)}: expected rows [t, d_1, ..., d_k]")
     return Obstacle(
         shape=shape,
         lo=table.get("lo", ()),

@@ -9,27 +9,40 @@ import numpy as np
 
 from stt_sym.errors import SpecError
 
-__all__ = ["MAX_COORDINATE", "vector"]
+__all__ = ["MAX_COORDINATE", "shown", "vector"]
 
 #: Largest |coordinate| of a finite set bound (beyond it a tube's width has too few bits).
 MAX_COORDINATE = 1e12
 
 
-def vector(name: str, value: Any, *, allow_inf: bool) -> tuple[float, ...]:
+def shown(value: Any) -> str:
+    """A value as the task file spells it (TOML): true/false, [a, b] for lists and tuples."""
+    if isinstance(value, bool):
+        return "true" if value else "false"
+    if isinstance(value, (list, tuple)):
+        return "[" + ", ".join(shown(v) for v in value) + "]"
+    return repr(value)
+
+
+def vector(
+    name: str, value: Any, *, allow_inf: bool, labels: tuple[str, ...] | None = None
+) -> tuple[float, ...]:
+    """The numbers of a list field; entry i is named ``labels[i]`` in errors (default x{i+1})."""
     if isinstance(value, (str, bytes)) or not hasattr(value, "__len__"):
-        raise SpecError(f"{name}: expected a list of numbers, got {value!r}")
+        raise SpecError(f"{name}: expected a list of numbers, got {shown(value)}")
     out = []
     for i, v in enumerate(value):
+        label = labels[i] if labels is not None and i < len(labels) else f"x{i + 1}"
         if isinstance(v, bool) or not isinstance(v, (int, float, np.integer, np.floating)):
-            raise SpecError(f"{name} (x{i + 1}): expected a number, got {v!r}")
+            raise SpecError(f"{name} ({label}): expected a number, got {shown(v)}")
         v = float(v)
         if math.isnan(v):
-            raise SpecError(f"{name} (x{i + 1}): NaN is not a valid bound")
+            raise SpecError(f"{name} ({label}): NaN is not a valid value; expected a number")
         if math.isinf(v) and not allow_inf:
-            raise SpecError(f"{name} (x{i + 1})={v}: expected a finite number")
+            raise SpecError(f"{name} ({label})={v}: expected a finite number")
         if math.isfinite(v) and abs(v) > MAX_COORDINATE:
             raise SpecError(
-                f"{name} (x{i + 1})={v:g}: expected |value| <= {MAX_COORDINATE:g} (beyond it doubles lose "
+                f"{name} ({label})={v:g}: expected |value| <= {MAX_COORDINATE:g} (beyond it doubles lose "
                 f"the resolution a tube needs)"
             )
         out.append(v)
