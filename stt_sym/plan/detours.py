@@ -241,10 +241,11 @@ class Plan:
                 f"{names}: moving where no detour hold clears the box it sweeps; not planned here "
                 "(the minimum-effort tube times its passage)"
             )
-        if not self.detours:
+        planned = len(sp.unsafe) - len(set(self.unplanned))
+        if not self.detours and (planned or not sp.unsafe):
             others = " of the planned obstacles" if self.unplanned else ""
             lines.append(f"no detour needed: the reachability tube avoids every obstacle{others}")
-        else:
+        elif self.detours:
             lines.append("detour  obstacles  dim  side  ψ         t1       t_on     t_off    t2")
             for m, d in enumerate(self.detours):
                 obs = ",".join(f"U{j + 1}" for j in d.obstacles)
