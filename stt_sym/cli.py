@@ -476,9 +476,13 @@ def cmd_codegen(args) -> int:
 
         fam = auto_family(syn.tube, syn.system, spec.controller.kappa)
         best = largest_period(syn.tube, syn.system, w, fam)
-        limit = f"the largest certified step is {best.value:.4g} s" if best.value > 0 else "no step certifies"
+        limit = (
+            f"the largest certified step of this tube is {best.value:.4g} s"
+            if best.value > 0
+            else "no step certifies this tube"
+        )
         print(
-            f"stt-sym: error: tick {args.step:g} s is not certified for {syn.label} with |w| <= {w:g} "
+            f"stt-sym: not certified at h = {args.step:g} s: the {syn.label} tube with |w| <= {w:g} "
             f"({syn.sampled.status}); {limit} (--force to export anyway)",
             file=sys.stderr,
         )

@@ -306,7 +306,7 @@ def test_codegen_refuses_an_uncertified_tick_and_writes_nothing(tmp_path, capsys
     out = tmp_path / "c"
     assert main(["codegen", "paper_case", "--tube", "circumvent", "--step", "0.05", "--out", str(out)]) == 1
     err = capsys.readouterr().err
-    assert err.count("\n") == 1 and "largest certified step is" in err and not out.exists()
+    assert err.count("\n") == 1 and "largest certified step of this tube is" in err and not out.exists()
     assert (
         main(
             ["codegen", "paper_case", "--tube", "circumvent", "--step", "0.05", "--out", str(out), "--force"]
