@@ -7,6 +7,8 @@ import numpy as np
 from stt_sym import simulate
 from stt_sym.task.spec import spec_from_dict
 
+INF = float("inf")
+
 
 def _wall_task(thickness: float):
     return spec_from_dict(
@@ -120,4 +122,37 @@ def test_an_unset_output_step_scales_with_a_short_deadline_and_decides_the_run()
     assert stated.simulation.dt == 0.01  # a stated step is kept
     assert spec_from_dict({**SHORT_DEADLINE, "t_c": 80.0}).simulation.dt == DEFAULT_DT
     run = simulate(spec, synthesize(spec).controller)
+    assert run.metrics.between_samples == "proven" and run.metrics.satisfied, run.notes
+
+
+OMNI_MIX = {
+    "t_c": 25.0,
+    "initial": {"lo": [0.0, 0.0, -0.5], "hi": [0.5, 0.5, 0.5]},
+    "target": {"lo": [5.5, 5.5, -0.5], "hi": [6.0, 6.0, 0.5]},
+    "system": {"model": "omni"},
+    "unsafe": [
+        {"lo": [1.5, 0.0, -INF], "hi": [2.0, 2.5, INF]},
+        {"lo": [3.5, 3.0, -INF], "hi": [4.0, 6.0, INF]},
+        {"lo": [4.5, 1.0, -INF], "hi": [5.5, 1.5, INF]},
+        {"shape": "disk", "center": [1.2, 3.5], "radius": 0.4},
+        {"shape": "disk", "center": [3.0, 1.5], "radius": 0.35},
+        {"shape": "disk", "center": [2.8, 4.5], "radius": 0.3},
+        {"shape": "disk", "center": [5.0, 3.0], "radius": 0.3, "velocity": [0.0, 0.1]},
+    ],
+}
+
+
+def test_a_held_run_is_reproduced_on_x_while_the_tube_state_moves_by_a_tick():
+    # The smooth tube's z moves by up to 0.12 per 0.02 s tick here. The held re-simulation steps
+    # the plant only (z is taken in the hull of its tick values between ticks), so it is compared
+    # with the run on x alone; compared on z as well it "did not reproduce the run" on [17.2, 17.5] s
+    # and a certified, met run was reported undecided.
+    from stt_sym import synthesize
+
+    spec = spec_from_dict(OMNI_MIX)
+    syn = synthesize(spec, kind="smooth", period=0.02, check=False)
+    assert syn.sampled.certified, syn.sampled.reason
+    run = simulate(spec, syn.controller, sampled=True, dt=0.02)
+    z = run.trajectory.z[:, 0]
+    assert np.max(np.abs(np.diff(z))) > 0.1  # the tube state moves fast between ticks
     assert run.metrics.between_samples == "proven" and run.metrics.satisfied, run.notes

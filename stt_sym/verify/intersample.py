@@ -315,16 +315,20 @@ class _Problem:
         k = np.broadcast_to(np.asarray(k, dtype=int), a.shape).copy()
         xs = np.empty((a.size, m, xa.shape[1]))
         zs = np.empty((a.size, m, za.shape[1]))
-        ref = np.hstack([xb, zb])
+        # A held-input re-simulation steps the plant only: z is defined at the ticks and taken in
+        # the hull of its tick values between them, so only x is compared there (the run's z moves
+        # by a tick's ż, which on a fast tube is far more than the tolerance).
+        z_ref = zb if not self.sampled else zb[:, :0]
+        ref = np.hstack([xb, z_ref])
         jump = self.disturbance.jumps_in(a, b) * (b - a)[:, None]
-        slack = np.hstack([jump, np.zeros_like(zb)])
+        slack = np.hstack([jump, np.zeros_like(z_ref)])
         todo = np.arange(a.size)
         ok = np.zeros(a.size, dtype=bool)
         while todo.size:
             for kk in np.unique(k[todo]):
                 sel = todo[k[todo] == kk]
                 xs[sel], zs[sel] = self.fine_states(a[sel], b[sel], xa[sel], ua[sel], za[sel], m, int(kk))
-            end = np.concatenate([xs[todo, -1], zs[todo, -1]], axis=1)
+            end = np.concatenate([xs[todo, -1], zs[todo, -1, : z_ref.shape[1]]], axis=1)
             with np.errstate(invalid="ignore"):
                 err = np.abs(end - ref[todo])
                 hit = np.all(err <= tol * (1.0 + np.abs(ref[todo])) + slack[todo], axis=1)
