@@ -142,6 +142,14 @@ CASES = [
         2,
         "disturbance.bound=1e+300: expected a bound <= 9.09e+10",
     ),
+    (
+        # 1.1e9 s at 20 Hz: 2.2e10 ticks, whose certificate would allocate 164 GiB (a traceback).
+        "held-loop ticks over the cap",
+        lambda s: s.replace("t_c = 10.0", "t_c = 1e9") + "[controller]\nperiod = 0.05\n",
+        "check",
+        2,
+        "2.2e+10 ticks exceeds the cap of 2e+06",
+    ),
 ]
 
 

@@ -22,7 +22,7 @@ from stt_sym.errors import PlanError, SpecError
 from stt_sym.plan.detours import Plan
 from stt_sym.synthesis.law_design import design_law
 from stt_sym.synthesis.routes import build_tube, plan_for, plan_for_kind, resolve_kind
-from stt_sym.task.checks import check_u_max
+from stt_sym.task.checks import check_period, check_u_max
 from stt_sym.task.spec import Spec
 from stt_sym.task.systems import ControlAffineSystem, system_for
 from stt_sym.tubes import Tube
@@ -112,6 +112,7 @@ def synthesize(
         cert = _certificate(tube, system, own_model) if check else None
         ctrl = STTController(tube, kappa=c.kappa, e_max=c.e_max, law=shape)
         return Synthesis(spec, plan, tube, ctrl, cert, system, notes=_kind_note(spec, kind, plan, tube))
+    check_period(period, "period", t_end=spec.t_end)
     w = spec.disturbance.bound if w_max is None else w_max
     asked, spec0, plan0 = kind or spec.tube.kind, spec, plan
     # The minimum-effort tube's width "auto" is constant for a sampled-data design (and, under a

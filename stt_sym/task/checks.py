@@ -22,6 +22,7 @@ from stt_sym.task.spec import MAX_COORDINATE, max_disturbance
 
 __all__ = [
     "BOUND",
+    "MAX_TICKS",
     "PERIOD",
     "U_MAX",
     "Quantity",
@@ -68,9 +69,21 @@ BOUND = Quantity("bound", "a finite disturbance bound >= 0")
 U_MAX = Quantity("u_max", "an input bound > 0 (inf: none)")
 
 
-def check_period(value, field: str = "period") -> float:
-    """A control period h: finite and > 0 [s]."""
-    return PERIOD.check(value, field)
+#: Most control ticks a held-loop design is certified over (the run's own sample cap): beyond it
+#: the certificate's per-tick windows alone would take gigabytes.
+MAX_TICKS = 2_000_000
+
+
+def check_period(value, field: str = "period", *, t_end: float | None = None) -> float:
+    """A control period h: finite and > 0 [s]; over a run of ``t_end`` s at most :data:`MAX_TICKS`
+    ticks."""
+    v = PERIOD.check(value, field)
+    if t_end is not None and not t_end / v <= MAX_TICKS:
+        raise SpecError(
+            f"{field}={value!r}: {t_end:.6g} s / {v:g} s = {t_end / v:.3g} ticks exceeds the cap of "
+            f"{MAX_TICKS:.0e}; expected a longer period or a shorter simulation.horizon · t_c"
+        )
+    return v
 
 
 def check_u_max(value, field: str = "u_max") -> float:
