@@ -203,3 +203,20 @@ def test_the_c_closed_loop_judges_collisions_with_the_moving_disk_where_it_is(tm
     # The route crosses where the disk passes later: judged at each time, not by the swept box.
     rc, report = codegen.run_closed_loop(code)
     assert rc == 0 and report["satisfied"] and not report["collided"]
+
+
+def test_a_refusal_names_the_moving_disk_that_sweeps_the_target_after_the_deadline():
+    # A disk of radius 1 crosses T from t ≈ 20.2 s (after t_c = 20 s, inside the run to 22 s):
+    # the tube cannot stay there; every route's QP is infeasible, and the line names the disk.
+    from stt_sym.task.spec import spec_from_dict
+
+    spec = spec_from_dict(
+        {
+            "t_c": 20.0,
+            "initial": {"lo": [0.0, 0.0], "hi": [1.0, 1.0]},
+            "target": {"lo": [9.0, 9.0], "hi": [10.0, 10.0]},
+            "unsafe": [{"shape": "disk", "center": [31.2, 9.5], "radius": 1.0, "velocity": [-1.0, 0.0]}],
+        }
+    )
+    with pytest.raises(PlanError, match=r"U1 meets T from t ≈ 20\.2 s, where the tube must stay"):
+        synthesize(spec, kind="optimal", check=False)

@@ -386,9 +386,30 @@ def _search_optimal(plan: Plan, segments, warm_start, say: Callable[[str], None]
         raise PlanError(
             "tube.kind='optimal': no certified minimum-effort tube ("
             + " | ".join(failures or ["no route found"])
-            + "); expected a task whose obstacles leave room for the tube"
+            + ")"
+            + "".join(f"; {s}" for s in moving_suspects(plan.spec))
+            + "; expected a task whose obstacles leave room for the tube"
         )
     return best
+
+
+def moving_suspects(spec) -> list[str]:
+    """Moving obstacles that meet S after t = 0 (while the tube leaves it) or T after t_c (where
+    the tube must stay until the run's end), with the first such time on a grid of 1000 cells per
+    window: the obstacles a refusal names, since no route's QP can (each fails on all of them)."""
+    out = []
+    windows = (("S", spec.initial, 0.0, spec.t_c, "while the tube leaves it"),)
+    windows += (("T", spec.target, spec.t_c, spec.t_end, "where the tube must stay until the run's end"),)
+    for j, u in enumerate(spec.unsafe):
+        if not u.moving:
+            continue
+        for name, box, a, b, why in windows:
+            ts = np.linspace(a, b, 1001)
+            gap = u.separation(np.tile(box.lo, (1000, 1)), np.tile(box.hi, (1000, 1)), ts[:-1], ts[1:])
+            hit = np.flatnonzero(gap <= 0.0)
+            if hit.size:
+                out.append(f"U{j + 1} meets {name} from t ≈ {ts[hit[0]]:.3g} s, {why}")
+    return out
 
 
 def build_tube(plan: Plan, kind: str | None = None, *, mode: str | None = None, cache: bool = True) -> Tube:
