@@ -197,6 +197,14 @@ class _Problem:
         system, disturbance = self._plant
         return system.step_function(disturbance.expr)
 
+    @cached_property
+    def z_step(self) -> ca.Function:
+        """One RK4 step (4 substeps) of the tube's own ODE ż(t, z), for re-simulating the tube
+        state of a held run between its ticks."""
+        t, z, h = ca.SX.sym("t"), ca.SX.sym("z", self.nz), ca.SX.sym("h")
+        f = ca.Function("zdot", [t, z], [self.tube.rhs_expr(t, z)])
+        return ca.Function("z_step", [t, z, h], [rk4_states(f, t, z, h, 4)[-1]])
+
     # --- exact checks at points ---------------------------------------------------------------
 
     def clearance(self, x: np.ndarray, t: np.ndarray) -> np.ndarray:
@@ -263,10 +271,17 @@ class _Problem:
         h = (b - a) / steps
         if self.sampled:
             fn = self.step.map(a.size)
-            X = xa.T
+            zfn = self.z_step.map(a.size) if self.nz else None
+            n = self.spec.n
+            X = np.hstack([xa, za]).T
 
             def advance(tj, X):
-                return np.asarray(fn(tj[None, :], X, ua.T, h[None, :]).full())
+                # The plant with u held; the tube state by its own ODE (the tube is a function
+                # of time: between ticks it is where the tube's ODE has it, as at the ticks).
+                x_next = np.asarray(fn(tj[None, :], X[:n], ua.T, h[None, :]).full())
+                if zfn is None:
+                    return x_next
+                return np.vstack([x_next, np.asarray(zfn(tj[None, :], X[n:], h[None, :]).full())])
 
         else:
             X = np.hstack([xa, za]).T
@@ -294,8 +309,6 @@ class _Problem:
             if (j + 1) % k == 0:
                 out.append(X.T)
         out = np.stack(out, axis=1)
-        if self.sampled:  # z is held between ticks
-            return out, np.repeat(za[:, None, :], m, axis=1)
         n = self.spec.n
         return out[:, :, :n], out[:, :, n:]
 
@@ -315,20 +328,16 @@ class _Problem:
         k = np.broadcast_to(np.asarray(k, dtype=int), a.shape).copy()
         xs = np.empty((a.size, m, xa.shape[1]))
         zs = np.empty((a.size, m, za.shape[1]))
-        # A held-input re-simulation steps the plant only: z is defined at the ticks and taken in
-        # the hull of its tick values between them, so only x is compared there (the run's z moves
-        # by a tick's ż, which on a fast tube is far more than the tolerance).
-        z_ref = zb if not self.sampled else zb[:, :0]
-        ref = np.hstack([xb, z_ref])
+        ref = np.hstack([xb, zb])
         jump = self.disturbance.jumps_in(a, b) * (b - a)[:, None]
-        slack = np.hstack([jump, np.zeros_like(z_ref)])
+        slack = np.hstack([jump, np.zeros_like(zb)])
         todo = np.arange(a.size)
         ok = np.zeros(a.size, dtype=bool)
         while todo.size:
             for kk in np.unique(k[todo]):
                 sel = todo[k[todo] == kk]
                 xs[sel], zs[sel] = self.fine_states(a[sel], b[sel], xa[sel], ua[sel], za[sel], m, int(kk))
-            end = np.concatenate([xs[todo, -1], zs[todo, -1, : z_ref.shape[1]]], axis=1)
+            end = np.concatenate([xs[todo, -1], zs[todo, -1]], axis=1)
             with np.errstate(invalid="ignore"):
                 err = np.abs(end - ref[todo])
                 hit = np.all(err <= tol * (1.0 + np.abs(ref[todo])) + slack[todo], axis=1)
