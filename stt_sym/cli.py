@@ -226,7 +226,10 @@ def cmd_check(args) -> int:
         lp = largest_period(syn.tube, syn.system, w, scaled_family(law, period, spec.controller.kappa))
         ld = largest_disturbance(syn.tube, syn.system, period, law)
         flag = {True: "", False: " (non-monotone)"}
-        print(f"  largest certified period at w̄ = {w:g}: {lp.value:.4g} s{flag[lp.monotone]}")
+        if lp.certificate is None and "ticks" in lp.note:  # a deadline too long to scan periods
+            print(f"  largest certified period at w̄ = {w:g}: not scanned ({lp.note})")
+        else:
+            print(f"  largest certified period at w̄ = {w:g}: {lp.value:.4g} s{flag[lp.monotone]}")
         print(f"  largest certified w̄ at h = {period:g} s: {ld.value:.4g}{flag[ld.monotone]}")
     if not sc.certified:
         print(f"stt-sym: not certified at h = {period:g} s: {sc.reason}", file=sys.stderr)

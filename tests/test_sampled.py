@@ -385,3 +385,12 @@ def test_held_steps_are_cached_by_value_and_bounded(paper_spec, closed, omni):
     for k in range(held._STEP_CACHE_SIZE + 5):
         held._held_step(omni, 1 + k)
     assert len(held._STEP_CACHE) == held._STEP_CACHE_SIZE
+
+
+def test_the_period_scan_never_asks_for_more_ticks_than_the_cap(closed, omni):
+    # Over a run of 1e7 s every period up to 0.5 s has more than MAX_TICKS ticks: nothing is
+    # scanned (a certificate over 1e10 ticks would allocate tens of GiB), and the result says why.
+    from stt_sym.task.checks import MAX_TICKS
+
+    res = largest_period(closed, omni, 0.0, Law("paper", 1.0), t_end=1e7)
+    assert res.value == 0.0 and res.certificate is None and f"{MAX_TICKS:.0e} ticks" in res.note

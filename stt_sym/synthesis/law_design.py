@@ -9,6 +9,7 @@ from dataclasses import dataclass, replace
 import numpy as np
 
 from stt_sym.control.law import Law
+from stt_sym.task.checks import MAX_TICKS
 from stt_sym.task.systems import ControlAffineSystem
 from stt_sym.tubes.base import Tube
 from stt_sym.verify.kinematics import kinematics
@@ -208,8 +209,14 @@ def largest_period(
     """Largest certified control period for w̄.
 
     ``law``: a fixed :class:`Law`; a callable h ↦ candidate laws (certified when one is, e.g.
-    :func:`scaled_family`, :func:`auto_family`); or a shape name, designed at every h.
+    :func:`scaled_family`, :func:`auto_family`); or a shape name, designed at every h. Periods
+    with more than :data:`~stt_sym.task.checks.MAX_TICKS` ticks over the run are not scanned (a
+    certificate over them would not fit in memory): a long deadline starts the scan there.
     """
+    run = float(t_end if t_end is not None else tube.plan.spec.t_end)
+    h_min = max(h_min, run / MAX_TICKS)
+    if not h_min < h_max:
+        return LimitResult(0.0, None, True, f"every period up to {h_max:g} s has over {MAX_TICKS:.0e} ticks")
     return _largest(lambda h: _pred(tube, system, law, kappa0, t_end, h, w_max), h_min, h_max, geometric=True)
 
 
