@@ -91,7 +91,7 @@ def test_bad_values_give_one_line_errors_naming_the_field(make, pattern):
             lambda s: s.replace("lo = [1.5, 0.5, -inf]", "lo = [1.5, 0.5, -inf]\nlow = 1"),
             r"unknown key 'U1.low'; did you mean 'lo'",
         ),
-        (lambda s: s.replace("delta = 4.0", 'delta = "big"'), r"tube.delta: expected a number, got 'big'"),
+        (lambda s: s.replace("delta = 4.0", 'delta = "big"'), r'tube.delta: expected a number, got "big"'),
         (lambda s: s.replace("kappa = 1.0", "period = -0.1"), r"controller.period=-0.1: expected"),
         (lambda s: s.replace("kappa = 1.0", 'law = "fast"'), r"controller.law='fast': expected one of"),
         (

@@ -152,8 +152,9 @@ def synthesize(
                 fit=fit,
                 u_max=u_max,
             )
-        except PlanError:
+        except PlanError as exc:
             alt = None
+            notes.append(f"tube.kind auto: the minimum-effort tube was tried too: {exc}")
         if alt is not None and alt.sampled is not None and alt.sampled.certified:
             note = (
                 f"tube.kind auto: the {tube.label} tube's held loop is not certified at h = {period:g} s "

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import math
 from typing import Any
 
@@ -21,6 +22,8 @@ def shown(value: Any) -> str:
         return "true" if value else "false"
     if isinstance(value, (list, tuple)):
         return "[" + ", ".join(shown(v) for v in value) + "]"
+    if isinstance(value, str):
+        return json.dumps(value, ensure_ascii=False)
     return repr(value)
 
 
@@ -32,7 +35,10 @@ def vector(
         raise SpecError(f"{name}: expected a list of numbers, got {shown(value)}")
     out = []
     for i, v in enumerate(value):
-        label = labels[i] if labels is not None and i < len(labels) else f"x{i + 1}"
+        if labels is None:
+            label = f"x{i + 1}"
+        else:
+            label = labels[i] if i < len(labels) else f"entry {i + 1} of {len(labels)} expected"
         if isinstance(v, bool) or not isinstance(v, (int, float, np.integer, np.floating)):
             raise SpecError(f"{name} ({label}): expected a number, got {shown(v)}")
         v = float(v)

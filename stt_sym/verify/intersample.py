@@ -460,5 +460,8 @@ def check_between_samples(spec, system, disturbance, controller, traj, *, sample
     # Shorter output intervals decide what stayed undecided at the depth limit or was not
     # reproduced (steps too long for a stiff loop); they do not help a check out of budget.
     if undecided is not None and not sampled and "budget" not in why:
-        why += f"; a smaller simulation.dt than {float(np.median(np.diff(t))):.3g} s may decide it"
+        why += (
+            f"; a smaller output step than {float(np.median(np.diff(t))):.3g} s may decide it "
+            "(simulation.dt; a study's continuous rows use its period)"
+        )
     return InterSample(collided, left, proven, tube_proven, min_clear, max_e, points, refined, undecided, why)
