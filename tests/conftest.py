@@ -35,6 +35,25 @@ def pytest_collection_modifyitems(config, items):
 
 
 @pytest.fixture(scope="session")
+def narrow_gap_spec():
+    """Two disks leaving a 0.15 m gap on the diagonal of a 10 m task (t_c = 20 s): the detour plan
+    clears them, but the smooth tube's bend there is fast for a held input."""
+    from stt_sym.task.spec import spec_from_dict
+
+    return spec_from_dict(
+        {
+            "t_c": 20.0,
+            "initial": {"lo": [0.0, 0.0], "hi": [1.0, 1.0]},
+            "target": {"lo": [9.0, 9.0], "hi": [10.0, 10.0]},
+            "unsafe": [
+                {"shape": "disk", "center": [4.2, 5.8], "radius": 1.05},
+                {"shape": "disk", "center": [5.8, 4.2], "radius": 1.05},
+            ],
+        }
+    )
+
+
+@pytest.fixture(scope="session")
 def paper_spec():
     return load_spec(builtin_spec_path("paper_case"))
 

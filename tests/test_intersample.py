@@ -158,23 +158,13 @@ def test_a_held_run_is_reproduced_on_x_while_the_tube_state_moves_by_a_tick():
     assert run.metrics.between_samples == "proven" and run.metrics.satisfied, run.notes
 
 
-def test_between_ticks_the_tube_state_is_the_tubes_own_not_the_last_ticks():
+def test_between_ticks_the_tube_state_is_the_tubes_own_not_the_last_ticks(narrow_gap_spec):
     # Two disks 0.15 m apart, the smooth tube held at 0.1 s: z moves by up to 0.6 per tick. The
     # points re-simulated between ticks take z from the tube's own ODE; held at the tick's value,
     # they put |e| at 1.27 where the run's own samples have at most 0.147 ("left the tube").
     from stt_sym import synthesize
 
-    spec = spec_from_dict(
-        {
-            "t_c": 20.0,
-            "initial": {"lo": [0.0, 0.0], "hi": [1.0, 1.0]},
-            "target": {"lo": [9.0, 9.0], "hi": [10.0, 10.0]},
-            "unsafe": [
-                {"shape": "disk", "center": [4.2, 5.8], "radius": 1.05},
-                {"shape": "disk", "center": [5.8, 4.2], "radius": 1.05},
-            ],
-        }
-    )
+    spec = narrow_gap_spec
     syn = synthesize(spec, kind="smooth", period=0.1, check=False)
     run = simulate(spec, syn.controller, sampled=True, dt=0.1)
     at_samples = float(np.nanmax(np.abs(run.trajectory.e)))

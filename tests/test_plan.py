@@ -177,23 +177,12 @@ def test_kind_auto_is_smooth_with_a_detour_plan_and_optimal_without():
         synthesize(crossing.with_options(kind="smooth"), check=False)
 
 
-def test_kind_auto_takes_the_minimum_effort_tube_where_the_smooth_held_loop_is_not_certified():
+def test_kind_auto_takes_the_minimum_effort_tube_where_the_smooth_held_loop_is_not_certified(narrow_gap_spec):
     # Two disks leave a 0.15 m gap on the diagonal: the detour plan clears them, but at h = 0.05 s
     # the smooth tube's bend is too fast for any held law; the minimum-effort tube keeps its speed.
     from stt_sym.synthesis.pipeline import synthesize
-    from stt_sym.task.spec import spec_from_dict
 
-    spec = spec_from_dict(
-        {
-            "t_c": 20.0,
-            "initial": {"lo": [0.0, 0.0], "hi": [1.0, 1.0]},
-            "target": {"lo": [9.0, 9.0], "hi": [10.0, 10.0]},
-            "unsafe": [
-                {"shape": "disk", "center": [4.2, 5.8], "radius": 1.05},
-                {"shape": "disk", "center": [5.8, 4.2], "radius": 1.05},
-            ],
-        }
-    )
+    spec = narrow_gap_spec
     smooth = synthesize(spec.with_options(kind="smooth"), period=0.05, check=False)
     assert not smooth.sampled.certified  # a task that names its kind keeps it
     syn = synthesize(spec, period=0.05, check=False)
