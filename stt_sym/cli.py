@@ -193,6 +193,17 @@ def _box_needs_period(spec: Spec, period: float | None) -> None:
         )
 
 
+def _note_sample_cap(spec: Spec) -> None:
+    """check certifies a tube and simulates nothing; where `run` would refuse the task's sampling
+    (more samples than the cap), it says so beside the certificate."""
+    from stt_sym.sim.simulate import check_sample_count
+
+    try:
+        check_sample_count(spec.t_end, spec.simulation.dt)
+    except SpecError as exc:
+        print(f"note: run refuses this task's sampling: {exc}")
+
+
 def cmd_check(args) -> int:
     from stt_sym.synthesis.pipeline import synthesize
 
@@ -209,6 +220,7 @@ def cmd_check(args) -> int:
     print(cert.summary())
     if not cert.certified:
         print(f"stt-sym: not certified: {cert.reason}", file=sys.stderr)
+    _note_sample_cap(spec)
     if period is None:
         for note in syn.notes:
             print(f"planner: {note}")

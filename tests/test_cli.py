@@ -266,3 +266,15 @@ def test_a_one_dimensional_task_runs_compares_and_draws_x1_against_time(tmp_path
     result = simulate(spec, synthesize(spec).controller)
     plotting.animate_run(spec, result, tmp_path / "line.gif", frames=4)
     assert (tmp_path / "line.gif").stat().st_size > 0
+
+
+def test_check_says_when_run_would_refuse_the_tasks_sampling(tmp_path, capsys):
+    # t_c = 1e6 s at dt = 0.02 s: 5.5e7 samples, over run's cap; check certifies and says so.
+    task = tmp_path / "long.toml"
+    task.write_text(
+        "t_c = 1e6\n[initial]\nlo = [0.0, 0.0]\nhi = [1.0, 1.0]\n"
+        "[target]\nlo = [9.0, 9.0]\nhi = [10.0, 10.0]\n"
+    )
+    assert main(["check", str(task)]) == 0
+    out = capsys.readouterr().out
+    assert "note: run refuses this task's sampling" in out and "exceeds the cap of 2e+06" in out
