@@ -6,6 +6,7 @@ import subprocess
 import sys
 
 import numpy as np
+import pytest
 
 from stt_sym.control.law import Law
 from stt_sym.study.engine import make_tasks, mark_native, run_study, run_task
@@ -70,6 +71,7 @@ def test_a_study_and_its_native_timing_share_one_synthesis(paper_spec):
     assert b is not a and b.sampled.w_max == 0.3
 
 
+@pytest.mark.slow  # compiles and times C code (CI runs it)
 def test_the_worker_that_runs_a_study_points_first_stt_task_times_its_c_call(paper_spec):
     tasks = make_tasks(paper_spec, ["stt-closed-form", "cbf-qp"], runs=2, period=0.1, bound=0.2)
     marked = mark_native(tasks)

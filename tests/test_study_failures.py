@@ -209,6 +209,7 @@ _BUILD = textwrap.dedent(
 )
 
 
+@pytest.mark.slow  # two processes compile one solver (CI runs it)
 def test_two_processes_building_the_same_jit_solver_at_once_neither_corrupt_nor_crash(tmp_path):
     import time
 
