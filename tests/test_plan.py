@@ -212,3 +212,13 @@ def test_a_longer_transition_that_leaves_a_moving_disk_unplanned_is_skipped_not_
     assert smooth.tube.kind == "smooth" and not smooth.sampled.certified
     syn = synthesize(spec, period=0.05, check=False)
     assert syn.tube.kind == "optimal" and syn.sampled.certified, syn.sampled.reason
+
+
+def test_a_plan_that_plans_no_obstacle_does_not_say_no_detour_is_needed():
+    # The crossing disk is left to the minimum-effort tube: the table says so, and not that the
+    # reachability tube avoids "every obstacle of the planned obstacles" (there are none).
+    from stt_sym.synthesis.routes import plan_for_kind
+    from stt_sym.task.spec import builtin_spec_path, load_spec
+
+    table = plan_for_kind(load_spec(builtin_spec_path("crossing_disk")), "auto").table()
+    assert "minimum-effort tube" in table and "no detour needed" not in table
