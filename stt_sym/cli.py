@@ -238,7 +238,7 @@ def cmd_check(args) -> int:
         lp = largest_period(syn.tube, syn.system, w, scaled_family(law, period, spec.controller.kappa))
         ld = largest_disturbance(syn.tube, syn.system, period, law)
         flag = {True: "", False: " (non-monotone)"}
-        if lp.certificate is None and "ticks" in lp.note:  # a deadline too long to scan periods
+        if not lp.scanned:  # a deadline too long to scan periods
             print(f"  largest certified period at w̄ = {w:g}: not scanned ({lp.note})")
         else:
             print(f"  largest certified period at w̄ = {w:g}: {lp.value:.4g} s{flag[lp.monotone]}")

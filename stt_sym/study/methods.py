@@ -381,16 +381,9 @@ def _stt_synthesis(token, spec, system, w_max, period, overrides, u_max):
     except PlanError as exc:
         if not math.isfinite(u_max) or "controller.u_max" not in str(exc):
             raise
-        # The unboxed design runs clipped: on the constant width when the task leaves the width to
-        # the design (a wide variable tube moves faster and needs larger peaks, so it clips more).
-        # (Where the constant width leaves no room, the design's own fallback, the variable width.)
-        try:
-            unboxed = spec.with_options(width="constant") if spec.tube.width == "auto" else spec
-            syn = synthesize(unboxed, period=period, u_max=math.inf, **common)
-        except PlanError:
-            if spec.tube.width != "auto":
-                raise
-            syn = synthesize(spec.with_options(width="variable"), period=period, u_max=math.inf, **common)
+        # The unboxed design runs clipped, without the wide width (a wide variable tube moves
+        # faster and needs larger peaks, so it clips more).
+        syn = synthesize(spec, period=period, u_max=math.inf, wide=False, **common)
         syn.box_refusal = str(exc)
         return syn
 

@@ -135,6 +135,8 @@ class LimitResult:
     certificate: SampledCertificate | None
     monotone: bool
     note: str
+    #: False when no value of the range could be tried (every period has too many ticks).
+    scanned: bool = True
 
 
 def _largest(pred, lo: float, hi: float, *, geometric: bool, scan: int = 16, bisect: int = 10):
@@ -216,7 +218,8 @@ def largest_period(
     run = float(t_end if t_end is not None else tube.plan.spec.t_end)
     h_min = max(h_min, run / MAX_TICKS)
     if not h_min < h_max:
-        return LimitResult(0.0, None, True, f"every period up to {h_max:g} s has over {MAX_TICKS:.0e} ticks")
+        note = f"every period up to {h_max:g} s has over {MAX_TICKS:.0e} ticks"
+        return LimitResult(0.0, None, True, note, scanned=False)
     return _largest(lambda h: _pred(tube, system, law, kappa0, t_end, h, w_max), h_min, h_max, geometric=True)
 
 

@@ -72,6 +72,7 @@ def synthesize(
     w_max: float | None = None,
     fit: bool = True,
     u_max: float | None = None,
+    wide: bool = True,
 ) -> Synthesis:
     """Plan, build, (optionally) certify a tube and wrap it in the STT controller.
 
@@ -92,6 +93,11 @@ def synthesize(
         Input box |u_i| ≤ u_max (default: ``spec.controller.u_max``). With a period, only laws whose
         certified peak |u_i| fits the box are admissible (:func:`design_law`), and the
         minimum-effort tube's speed is chosen from the box's budget (:func:`_speed_budget`).
+
+    wide : bool
+        With a period, a disturbance and ``tube.width = "auto"``, also try the wide variable width
+        of the minimum-effort tube (:func:`_wide_design`); False keeps the width w/2 (the variable
+        width only where w/2 leaves no room).
 
     Raises
     ------
@@ -151,6 +157,7 @@ def synthesize(
                 w_max=w,
                 fit=fit,
                 u_max=u_max,
+                wide=wide,
             )
         except PlanError as exc:
             alt = None
@@ -168,11 +175,11 @@ def synthesize(
             f"{scert.extras['u_needed']:.3g}"
             + ("" if tube.kind == "optimal" else "; the minimum-effort tube (--tube optimal) slows to fit")
         )
-    wide = None
-    if auto_width:
-        wide = _wide_design(spec, plan, tube, law, scert, kind, mode, rule, system, period, w, u_max)
-    if wide is not None:
-        plan, tube, law, scert, note = wide
+    widened = None
+    if auto_width and wide:
+        widened = _wide_design(spec, plan, tube, law, scert, kind, mode, rule, system, period, w, u_max)
+    if widened is not None:
+        plan, tube, law, scert, note = widened
         notes.append(note)
     cert = _certificate(tube, system, own_model) if check else None
     ctrl = STTController(

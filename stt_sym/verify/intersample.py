@@ -202,8 +202,7 @@ class _Problem:
         """One RK4 step (4 substeps) of the tube's own ODE ż(t, z), for re-simulating the tube
         state of a held run between its ticks."""
         t, z, h = ca.SX.sym("t"), ca.SX.sym("z", self.nz), ca.SX.sym("h")
-        f = ca.Function("zdot", [t, z], [self.tube.rhs_expr(t, z)])
-        return ca.Function("z_step", [t, z, h], [rk4_states(f, t, z, h, 4)[-1]])
+        return ca.Function("z_step", [t, z, h], [rk4_states(self.tube.rhs, t, z, h, 4)[-1]])
 
     # --- exact checks at points ---------------------------------------------------------------
 
