@@ -187,3 +187,37 @@ def test_omni_tasks_are_unchanged_by_the_robot_fields():
     spec = load_spec(builtin_spec_path("paper_case"))
     assert spec.state0 is None and spec.target_heading is None and as_task(spec).robot is None
     assert dataclasses.replace(spec).controller.per_input is False
+
+
+def test_the_robotarium_task_is_certified_at_30_hz_inside_its_limits():
+    """The Robotarium-sized built-in (3.2 m × 2 m walls, |v| ≤ 0.2, |ω| ≤ 3.6, body 0.055 m): the
+    held loop at its 30 Hz period and its ‖w‖∞ ≤ 0.02 is certified with the certified peak inside
+    the loop's box, so the clip never acts; a run meets the task with (v, ω) inside the box."""
+    spec = load_spec(builtin_spec_path("robotarium"))
+    task = as_task(spec)
+    syn = synthesize(task, period=spec.controller.period, w_max=spec.disturbance.bound)
+    assert syn.sampled.certified
+    assert max(syn.sampled.u_peak) <= task.robot.loop_u_max
+    result = simulate_robot(task, RobotController(syn.controller, task.robot))
+    assert result.satisfied and result.metrics.between_samples == "proven"
+    u = np.asarray(result.trajectory.u)
+    assert np.all(np.abs(u[:, 0]) <= 0.2 + 1e-12) and np.all(np.abs(u[:, 1]) <= 3.6 + 1e-12)
+    assert np.all(np.array(result.metrics.max_abs_e_dims) <= np.array(syn.sampled.e_bar) + 1e-6)
+
+
+def test_the_dynamic_arena_keeps_the_body_clear_of_the_moving_disks():
+    """The public arena's dynamic variant (t_c = 5 s, two disks moving across): continuous tube
+    certified, the run meets the task, and the body's distance to every disk where it is at each
+    sample (exact disk distance minus the body radius) stays positive."""
+    spec = load_spec(builtin_spec_path("unicycle_dynamic"))
+    assert sum(u.moving for u in spec.unsafe) == 2
+    task = as_task(spec)
+    syn = synthesize(task)
+    assert syn.certificate.certified
+    result = simulate_robot(task, RobotController(syn.controller, task.robot))
+    assert result.satisfied
+    t, x = result.trajectory.t, result.trajectory.x
+    for u in spec.unsafe:
+        centres = np.array(u.center)[None] + np.array([u.displacement(tt) for tt in t]).reshape(t.size, 2)
+        gap = np.linalg.norm(x[:, :2] - centres, axis=1) - u.radius - task.robot.body_radius
+        assert gap.min() > 0
