@@ -56,18 +56,26 @@ class RobotController:
     @cached_property
     def symbols(self):
         """(t, x, z, u, e, violation): the composed law on symbols (x the robot's state)."""
+        t, z = ca.SX.sym("t"), ca.SX.sym("z", self.stt.tube.nz)
+        x = ca.SX.sym("x", self.robot.n)
+        tube = self.stt.tube
+        u, e, viol = self.law_on(t, x, z, tube.lower_expr(t, z), tube.upper_expr(t, z), tube.rhs_expr(t, z))
+        return t, x, z, u, e, viol
+
+    def law_on(self, t, x, z, lo, up, zdot):
+        """(u, e, violation) of the composed law on tube bounds ``lo``, ``up`` given as expressions
+        of (t, z), x the robot's state: :attr:`symbols` applies it to the tube's own expressions,
+        the C export (:mod:`stt_sym.export.robot`) to the tube piece by piece, with the same
+        operations (:meth:`stt_sym.control.law.STTController.law_on`)."""
         r, stt = self.robot, self.stt
-        t, z = ca.SX.sym("t"), ca.SX.sym("z", stt.tube.nz)
-        x = ca.SX.sym("x", r.n)
         finite = float(np.finfo(float).max)
         x_safe = ca.if_else(ca.fabs(x) <= finite, x, 0.0)  # false for NaN: the law flags y instead
         y = ca.if_else(ca.fabs(x[: r.k]) <= finite, r.output(x_safe), x[: r.k])
-        lo, up = stt.tube.lower_expr(t, z), stt.tube.upper_expr(t, z)
-        v, e, viol = stt.law_on(t, y, z, lo, up, stt.tube.rhs_expr(t, z))
+        v, e, viol = stt.law_on(t, y, z, lo, up, zdot)
         u = r.to_input(x_safe, v)
         u = ca.fmin(ca.fmax(u, ca.DM(r.u_lo)), ca.DM(r.u_hi))
         u = ca.fmin(ca.fmax(u, -finite), finite)
-        return t, x, z, u, e, viol
+        return u, e, viol
 
     @cached_property
     def function(self) -> ca.Function:

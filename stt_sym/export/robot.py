@@ -1,0 +1,578 @@
+"""C export of a robot's STT controller: the unicycle's (v, ω) from (t, x, y, θ) and the tube state.
+
+The controller is :class:`~stt_sym.control.robot.RobotController`: the output's STT law at the
+look-ahead point p = (x, y) + ℓ (cos θ, sin θ), through (v, ω) = G(θ)⁻¹ p̂, clipped to the robot's
+box, finite for every input. The same CasADi expressions the robot's run simulates are written by
+the code generator of the first-order export (:mod:`~stt_sym.export.templates`: strict C99, the
+single-precision rewrite), behind the same API (``stt_api.h``) with the robot's dimensions:
+
+* ``stt_control(t, x, z, u, e)``: x = (x, y, θ) (``STT_NX`` = 3), u = (v, ω) (``STT_NU`` = 2),
+  e the normalised error of the output (``STT_NY`` = 2); returns the violation flag,
+* ``stt_tick(t, x, z, h, u, e)``: u, then z advanced to t + h (h checked as for a plant),
+* ``stt_tube``, ``stt_tube_rhs``, ``stt_jacobians`` (du_dx is STT_NU × STT_NX),
+* ``stt_plant_step(t, x, u, h, x_next)``: the robot's own model held on a tick, RK4 with 4
+  substeps and the task's disturbance (:meth:`stt_sym.task.robots.Robot.step_function`, the
+  simulator's Function), in double in either precision,
+* ``stt_clearance(t, x)``: the body's signed distance to the nearest obstacle (the obstacles grown
+  by the body radius, :func:`stt_sym.task.robots.metric_spec`, as a run is judged).
+
+For a tube with pieces the controller and the tick evaluate only the piece of t, by the rule of
+the first-order export (:data:`~stt_sym.export.functions.PIECES_GAIN`), the composed law built on
+each piece's form by :meth:`RobotController.law_on`, so the operations are the reference's.
+
+``stt_closed_loop.c`` runs the robot's model in closed loop with the exported controller (held
+input at the tick, the controller fed the state as ``stt_real``) and judges it as ``run`` does
+(:func:`stt_sym.sim.robot.robot_between`): T reached by t_c and stayed in from some time ≤ t_c,
+the body clear of every obstacle at the samples and, by the Lipschitz bound of a tick, between
+them; staying in T proven between samples as well; every value finite.
+
+Single precision: the float error in (v, ω) is measured (the compiled float controller against
+the double expression) at the float run's ticks and at random points of the certified set with
+every heading, beside a sampled first-order estimate (:func:`~stt_sym.export.precision.rounding_error_bound`,
+times :data:`~stt_sym.export.precision.SAFETY`). Neither is a proof: the proven analysis of the
+first-order export (:func:`~stt_sym.export.precision.proven_float_error`) needs a box of the
+controller's inputs, and the certificate bounds the output p, not the heading θ, whose rounding
+(≤ 2⁻²⁴ |θ|) grows with the turns the robot has made.
+"""
+
+from __future__ import annotations
+
+import subprocess
+import tempfile
+from pathlib import Path
+
+import casadi as ca
+import numpy as np
+
+from stt_sym.control.robot import RobotController
+from stt_sym.errors import SpecError
+from stt_sym.export.compile import c_controller, compile_code, find_compiler, time_calls
+from stt_sym.export.functions import (
+    _PREFIX,
+    PIECES_GAIN,
+    CallCost,
+    _fn,
+    _piecewise_cost,
+    _size,
+    check_precision,
+    for_precision,
+    operation_counts,
+)
+from stt_sym.export.precision import LIBM_ULPS, SAFETY, rounding_error_bound
+from stt_sym.export.templates import (
+    GeneratedCode,
+    _api_source,
+    _c_array,
+    _cost_comment,
+    _law_comment,
+    _plant_source,
+    _precision_comment,
+    _Real,
+    write_casadi_sources,
+)
+from stt_sym.sim.robot import _obstacle_speed
+from stt_sym.task.disturbances import disturbance_for
+from stt_sym.tubes.base import Piecewise, piecewise_function
+
+__all__ = [
+    "robot_call_times_ns",
+    "robot_controller",
+    "robot_export_functions",
+    "robot_float_error",
+    "robot_generate",
+    "robot_reference_functions",
+    "robot_run_trace",
+    "robot_vs_python",
+]
+
+#: Tolerance of the double C controller against the CasADi expression it is generated from:
+#: |u_C − u_py| ≤ DOUBLE_TOLERANCE (1 + |u_py|) (the same operations, in the same order, the same libm).
+DOUBLE_TOLERANCE = 1e-12
+
+
+def robot_controller(syn, task, precision: str = "double") -> RobotController:
+    """The robot's controller of ``syn`` as it is exported in ``precision`` (the single-precision
+    law saturates e at the largest float below 1, :func:`~stt_sym.export.functions.for_precision`)."""
+    return RobotController(for_precision(syn, precision).controller, task.robot)
+
+
+def _disturbance(task):
+    problem = task.stated_spec
+    dist = disturbance_for(problem.disturbance, task.robot.n, spec=None)
+    if dist.state_dependent:
+        raise SpecError(
+            f"disturbance.kind={problem.disturbance.kind!r}: a robot's model takes a disturbance of time only "
+            "(none, sinusoidal, random, bias, gust, bang-bang)"
+        )
+    return dist
+
+
+def robot_reference_functions(syn, task, precision: str = "double") -> dict[str, ca.Function]:
+    """The exported Functions as the composed law on the tube's own expressions, by C name (the
+    controller is :attr:`RobotController.function`'s expression; the plant the simulator's step)."""
+    rc = robot_controller(syn, task, precision)
+    robot, tube = task.robot, syn.tube
+    t, x, z, u, e, viol = rc.symbols
+    h = ca.SX.sym("h")
+    lo, up = tube.lower_expr(t, z), tube.upper_expr(t, z)
+    du_dt = ca.jacobian(u, t) + (ca.jtimes(u, z, tube.rhs_expr(t, z)) if tube.nz else 0)
+    step = robot.step_function(_disturbance(task).expr)
+    ts, xs, us, hs = ca.SX.sym("t"), ca.SX.sym("x", robot.n), ca.SX.sym("u", robot.m), ca.SX.sym("h")
+    pos = ca.SX.sym("x", robot.n)
+    clear = ca.SX(1e300)
+    for obstacle in task.metrics_spec.unsafe:
+        clear = ca.fmin(clear, obstacle.distance_expr(pos[: robot.k], ts))
+    fns = [
+        ca.Function(f"{_PREFIX}controller", [t, x, z], [u, e, viol], ["t", "x", "z"], ["u", "e", "violation"]),
+        _fn(f"{_PREFIX}tube", [t, z], [lo, up], ["t", "z"], ["gamma_l", "gamma_u"]),
+        _fn(f"{_PREFIX}tube_rhs", [t, z], [tube.rhs_expr(t, z)], ["t", "z"], ["zdot"]),
+        ca.Function(
+            f"{_PREFIX}step", [t, x, z, h], [u, e, viol, tube.stepper(t, z, h)], ["t", "x", "z", "h"],
+            ["u", "e", "violation", "z_next"],
+        ),
+        ca.Function(
+            f"{_PREFIX}jacobians", [t, x, z], [ca.jacobian(u, x), du_dt, tube.derivatives(t, z)[1]],
+            ["t", "x", "z"], ["du_dx", "du_dt", "dgamma_dt"],
+        ),
+        _fn(f"{_PREFIX}plant_step", [ts, xs, us, hs], [step(ts, xs, us, hs)], ["t", "x", "u", "h"], ["x_next"]),
+        _fn(f"{_PREFIX}clearance", [ts, pos], [clear], ["t", "x"], ["clearance"]),
+    ]  # fmt: skip
+    return {f.name(): f for f in fns}
+
+
+def _piecewise(rc: RobotController, pieces) -> dict[str, Piecewise]:
+    robot = rc.robot
+    t, x, z = ca.SX.sym("t"), ca.SX.sym("x", robot.n), ca.SX.sym("z", 0)
+    zdot = ca.SX.zeros(0, 1)
+
+    def law(lo, up):
+        return list(rc.law_on(t, x, z, lo, up, zdot))
+
+    def jacobians(lo, up):
+        u = law(lo, up)[0]
+        return [ca.jacobian(u, x), ca.jacobian(u, t), ca.jacobian(lo, t)]
+
+    def pw(name, ins, build, names_in, names_out):
+        return piecewise_function(f"{_PREFIX}{name}", pieces, ins, build, names_in, names_out)
+
+    controller = pw("controller", [t, x, z], law, ["t", "x", "z"], ["u", "e", "violation"])
+    T, X, Z, H = ca.MX.sym("t"), ca.MX.sym("x", robot.n), ca.MX.sym("z", 0), ca.MX.sym("h")
+    step = ca.Function(
+        f"{_PREFIX}step", [T, X, Z, H], [*controller.function(T, X, Z), Z], ["t", "x", "z", "h"],
+        ["u", "e", "violation", "z_next"],
+    )  # fmt: skip
+    return {
+        f"{_PREFIX}controller": controller,
+        f"{_PREFIX}tube": pw("tube", [t, z], lambda lo, up: [lo, up], ["t", "z"], ["gamma_l", "gamma_u"]),
+        f"{_PREFIX}step": Piecewise(step, controller.forms, pieces),
+        f"{_PREFIX}jacobians": pw(
+            "jacobians", [t, x, z], jacobians, ["t", "x", "z"], ["du_dx", "du_dt", "dgamma_dt"]
+        ),
+    }
+
+
+def _robot_exports(syn, task, precision: str = "double"):
+    """(Functions, costs) written to C, by the first-order export's rule
+    (:func:`stt_sym.export.functions.export_functions`): the piece of t only, where that is cheaper."""
+    ref = robot_reference_functions(syn, task, precision)
+    whole = {name: CallCost(None, (operation_counts(f),)) for name, f in ref.items()}
+    pieces = syn.tube.pieces()
+    if pieces is None:
+        return ref, whole
+    pw = _piecewise(robot_controller(syn, task, precision), pieces)
+    control = f"{_PREFIX}controller"
+    if max(_piecewise_cost(pw[control]).totals()) > PIECES_GAIN * sum(operation_counts(ref[control]).values()):
+        return ref, whole
+    fns, costs = {}, {}
+    for name, f in ref.items():
+        p = pw.get(name)
+        if p is not None and (name in (control, f"{_PREFIX}step") or _size(p) <= _size(f)):
+            fns[name] = p.function
+            costs[name] = costs[control] if name == f"{_PREFIX}step" else _piecewise_cost(p)
+        else:
+            fns[name], costs[name] = f, whole[name]
+    return fns, costs
+
+
+def robot_export_functions(syn, task, precision: str = "double") -> dict[str, ca.Function]:
+    """The CasADi Functions the robot's C code is generated from, by C name."""
+    return _robot_exports(syn, task, precision)[0]
+
+
+def _header(syn, task, step: float, costs, real: _Real) -> str:
+    robot, problem, tube = task.robot, task.stated_spec, syn.tube
+    box = ", ".join(f"{n} in [{lo:g}, {hi:g}]" for n, lo, hi in zip(robot.input_names, robot.u_lo, robot.u_hi))
+    return f"""/* stt_api.h: STT controller of the {robot.name} for task '{problem.name}' (tube: {tube.label}),
+ * generated by stt_sym.
+ *
+ * The tube Gamma(t) = [gamma_l(t), gamma_u(t)] is over the robot's look-ahead point
+ * p = (x, y) + l (cos theta, sin theta), l = {robot.offset:.6g} m. The output's law gives p_hat; the input is
+ * (v, omega) = G(theta)^-1 p_hat: v = cos(theta) p_hat_1 + sin(theta) p_hat_2,
+ * omega = (-sin(theta) p_hat_1 + cos(theta) p_hat_2) / l, clipped to the robot's box ({box}).
+ * The obstacles of the output's task are the task's grown by l + body radius ({robot.body_radius:g} m).
+{_law_comment(syn, step)}{_precision_comment(real)} *
+ * Dimensions: the state x = (x, y, theta) has STT_NX entries, the input u = (v, omega) STT_NU,
+ * e, gamma_l, gamma_u (the look-ahead point's) STT_NY; the tube state z has STT_NZ (0 for static
+ * tubes: pass NULL). Times in seconds, angles in radians. No function allocates memory; all are
+ * reentrant apart from sharing read-only constants. Every output is finite for every input
+ * (NaN and infinities included).
+ *
+{_cost_comment(costs)} *
+ * A control loop, one call per tick of length STT_STEP:
+ *     stt_real z[STT_NZ_ALLOC], u[STT_NU];
+ *     stt_reset(z);
+ *     for (;;) {{ read x; if (stt_tick(t, x, z, STT_STEP, u, NULL)) {{ the point left the tube }}
+ *               apply (v, omega) = u; t += STT_STEP; }}
+ */
+#ifndef STT_API_H
+#define STT_API_H
+
+typedef {real.type} stt_real;
+
+#define STT_NX {robot.n}
+#define STT_NU {robot.m}
+#define STT_NY {robot.k}
+#define STT_NZ {tube.nz}
+#define STT_NZ_ALLOC {max(tube.nz, 1)}
+#define STT_T_C {real.lit(problem.t_c)}
+#define STT_STEP {real.lit(step)}
+#define STT_KAPPA {real.lit(syn.controller.kappa)}
+#define STT_LOOKAHEAD {real.lit(robot.offset)}
+/* Longest tick stt_tick accepts: the tick the code was generated for, plus rounding. */
+#define STT_MAX_STEP {real.lit(step * (1 + (2.0**-22 if real.single else 1e-9)))}
+
+/* Reset the tube state to z(0). */
+void stt_reset(stt_real z[]);
+
+/* (v, omega) at (t, x, z); e (STT_NY, may be NULL) receives the look-ahead point's normalised error.
+ * Returns 1 when some |e_i| >= 1 or an input is not finite (u is still finite), else 0. */
+int stt_control(stt_real t, const stt_real x[], const stt_real z[], stt_real u[], stt_real e[]);
+
+/* The tube bounds (STT_NY each) at (t, z). */
+void stt_tube(stt_real t, const stt_real z[], stt_real gamma_l[], stt_real gamma_u[]);
+
+/* The tube's internal dynamics zdot(t, z) (nothing for static tubes). */
+void stt_tube_rhs(stt_real t, const stt_real z[], stt_real zdot[]);
+
+/* One control tick: u (and e, may be NULL) at (t, x, z), then z advanced in place to t + h with
+ * the implicit trapezoidal step of the tube ODE (left unchanged when t is not finite).
+ * Returns the violation flag of stt_control (0 or 1), or 2 when h is rejected: not finite,
+ * negative or longer than STT_MAX_STEP (u is still computed at t; z is left unchanged). */
+int stt_tick(stt_real t, const stt_real x[], stt_real z[], stt_real h, stt_real u[], stt_real e[]);
+
+/* Exact derivatives: du_dx (STT_NU x STT_NX, column-major), du_dt (STT_NU, along the tube's own
+ * flow) and dgamma_dt (STT_NY). Any output may be NULL. */
+void stt_jacobians(stt_real t, const stt_real x[], const stt_real z[], stt_real du_dx[], stt_real du_dt[],
+                   stt_real dgamma_dt[]);
+
+/* The {robot.description}, with the task's disturbance on every state: one RK4 step (4 substeps)
+ * from t to t + h with u = (v, omega) held. For simulation only; in double in either precision. */
+void stt_plant_step(double t, const double x[], const double u[], double h, double x_next[]);
+
+/* Signed distance of the robot's body (a disk of radius {robot.body_radius:g} m around (x, y)) to the
+ * nearest obstacle at time t: the obstacles grown by the body radius (disks exactly, boxes by their
+ * L-infinity gap). <= 0 is a collision. For simulation and monitoring. */
+stt_real stt_clearance(stt_real t, const stt_real x[]);
+
+#endif
+"""
+
+
+def _closed_loop(syn, task, step: float, real: _Real) -> str:
+    robot, problem = task.robot, task.stated_spec
+    spec = task.metrics_spec
+    t_end = problem.t_end
+    n_steps = max(1, round(t_end / step))
+    dist = _disturbance(task)
+    obs = max((_obstacle_speed(u, float(n_steps * step)) for u in spec.unsafe), default=0.0)
+    k = robot.k
+    return f"""/* stt_closed_loop.c: the {robot.name} in closed loop with the generated controller, judged as
+ * `stt-sym run` judges a robot's run (stt_sym.sim.robot): T reached at a sample by t_c and every
+ * sample in T from some time <= t_c on; the body clear of every obstacle at the samples and, by the
+ * Lipschitz bound of a tick (the position moves at most h (s_hi |v_k| + sqrt(2) w_bar), an obstacle
+ * at most h times its speed), between them; staying in T proven between samples by the same bound;
+ * every value finite. inside_tube: every sample strictly inside the tube (|e_i| < 1).
+ * Prints the outcome as JSON; exit code 0 when the task was met inside the tube.
+ * The robot's model runs in double; the controller sees the state and the time as stt_real.
+ * With --trace, one line per tick before the JSON: k t x[STT_NX] u[STT_NU] e[STT_NY] z[STT_NZ]
+ * (z as the tick used it). */
+#include <math.h>
+#include <stdio.h>
+#include <string.h>
+#include "stt_api.h"
+
+#define N_STEPS {n_steps}L
+#define PLANT_STEP {step!r}
+#define T_C {problem.t_c!r}
+#define GAIN_HI {float(robot.loop.gain_range[1])!r}
+#define W_BAR {float(dist.bound)!r}
+#define OBSTACLE_SPEED {float(obs)!r}
+
+static const double x0[STT_NX] = {_c_array(problem.state0)};
+static const double target_lo[{k}] = {_c_array(spec.target.lo)};
+static const double target_hi[{k}] = {_c_array(spec.target.hi)};
+
+/* The position's smallest margin to T's faces (< 0: outside T). */
+static double target_margin(const double x[]) {{
+  double m = INFINITY;
+  int i;
+  for (i = 0; i < {k}; ++i) {{
+    if (!(x[i] - target_lo[i] >= m)) m = x[i] - target_lo[i];
+    if (!(target_hi[i] - x[i] >= m)) m = target_hi[i] - x[i];
+  }}
+  return m;
+}}
+
+int main(int argc, char **argv) {{
+  double x[STT_NX], ud[STT_NU], xn[STT_NX];
+  double t = 0.0, reach_time = -1.0, max_e = 0.0, max_v = 0.0, max_w = 0.0;
+  double clear, clear_prev = 0.0, min_clear = INFINITY, min_between = INFINITY;
+  double margin, margin_prev = 0.0, v_prev = 0.0, stay_time = -1.0, stay_proven_time = -1.0;
+  stt_real xc[STT_NX], z[STT_NZ_ALLOC], z_used[STT_NZ_ALLOC], u[STT_NU], e[STT_NY];
+  const stt_real h = STT_STEP;
+  const int trace = argc > 1 && strcmp(argv[1], "--trace") == 0;
+  long k, settle = 0, stay_start = 0;
+  int i, violated = 0, finite = 1, collided, between_proven, stay_proven, satisfied;
+  for (i = 0; i < STT_NX; ++i) x[i] = x0[i];
+  stt_reset(z);
+  for (k = 0; k <= N_STEPS; ++k) {{
+    t = (double)k * PLANT_STEP;
+    for (i = 0; i < STT_NX; ++i) xc[i] = (stt_real)x[i];
+    for (i = 0; i < STT_NZ; ++i) z_used[i] = z[i];
+    violated |= stt_tick((stt_real)t, xc, z, h, u, e) != 0;
+    for (i = 0; i < STT_NU; ++i) {{
+      ud[i] = (double)u[i];
+      if (!isfinite(ud[i])) finite = 0;
+    }}
+    for (i = 0; i < STT_NX; ++i) if (!isfinite(x[i])) finite = 0;
+    for (i = 0; i < STT_NY; ++i) if (fabs((double)e[i]) > max_e) max_e = fabs((double)e[i]);
+    if (fabs(ud[0]) > max_v) max_v = fabs(ud[0]);
+    if (fabs(ud[1]) > max_w) max_w = fabs(ud[1]);
+    if (trace) {{
+      printf("%ld %.17g", k, t);
+      for (i = 0; i < STT_NX; ++i) printf(" %.17g", x[i]);
+      for (i = 0; i < STT_NU; ++i) printf(" %.17g", ud[i]);
+      for (i = 0; i < STT_NY; ++i) printf(" %.17g", (double)e[i]);
+      for (i = 0; i < STT_NZ; ++i) printf(" %.17g", (double)z_used[i]);
+      printf("\\n");
+    }}
+    clear = (double)stt_clearance((stt_real)t, xc);
+    if (!(clear >= min_clear)) min_clear = clear;
+    margin = target_margin(x);
+    if (k > 0) {{
+      const double speed = GAIN_HI * fabs(v_prev) + sqrt(2.0) * W_BAR;
+      const double lower = 0.5 * (clear_prev + clear - (speed + OBSTACLE_SPEED) * PLANT_STEP);
+      if (!(lower >= min_between)) min_between = lower;
+      if (!(margin >= 0.0)) stay_start = k + 1;
+      else if (!(0.5 * (margin_prev + margin - speed * PLANT_STEP) > 0.0)) stay_start = k;
+    }} else if (!(margin >= 0.0)) {{
+      stay_start = 1;
+    }}
+    if (!(margin >= 0.0)) settle = k + 1;
+    if (margin >= 0.0 && reach_time < 0.0 && t <= T_C + 1e-12) reach_time = t;
+    clear_prev = clear;
+    margin_prev = margin;
+    v_prev = ud[0];
+    if (k == N_STEPS) break;
+    stt_plant_step(t, x, ud, PLANT_STEP, xn);
+    for (i = 0; i < STT_NX; ++i) x[i] = xn[i];
+  }}
+  if (settle <= N_STEPS && (double)settle * PLANT_STEP <= T_C + 1e-12) stay_time = (double)settle * PLANT_STEP;
+  if (stay_start <= N_STEPS && (double)stay_start * PLANT_STEP <= T_C + 1e-12)
+    stay_proven_time = (double)stay_start * PLANT_STEP;
+  collided = !finite || !(min_clear > 0.0);
+  between_proven = !collided && min_between > 0.0;
+  stay_proven = stay_proven_time >= 0.0;
+  satisfied = finite && reach_time >= 0.0 && stay_time >= 0.0 && !collided && between_proven && stay_proven;
+  printf("{{\\"final_state\\": [");
+  for (i = 0; i < STT_NX; ++i) printf("%s%.17g", i ? ", " : "", x[i]);
+  printf("], \\"t_end\\": %.17g, \\"satisfied\\": %s, \\"reached\\": %s, \\"reach_time\\": %.17g, ",
+         t, satisfied ? "true" : "false", reach_time >= 0.0 ? "true" : "false", reach_time);
+  printf("\\"stay_time\\": %.17g, \\"stay_proven\\": %s, \\"collided\\": %s, \\"min_clearance\\": %.17g, ",
+         stay_time, stay_proven ? "true" : "false", collided ? "true" : "false", min_clear);
+  printf("\\"between_samples\\": \\"%s\\", \\"clearance_bound\\": %.17g, ",
+         between_proven ? "proven" : collided ? "violated" : "undecided",
+         between_proven ? (min_between < min_clear ? min_between : min_clear) : -1.0);
+  printf("\\"inside_tube\\": %s, \\"max_abs_e\\": %.17g, \\"peak_abs_v\\": %.17g, \\"peak_abs_omega\\": %.17g, ",
+         violated ? "false" : "true", max_e, max_v, max_w);
+  printf("\\"finite\\": %s, \\"precision\\": \\"{"single" if real.single else "double"}\\"}}\\n", finite ? "true" : "false");
+  return satisfied && !violated ? 0 : 1;
+}}
+"""
+
+
+def robot_generate(syn, task, out_dir, *, step: float, precision: str = "double") -> GeneratedCode:
+    """Write the C sources of the robot's controller of ``syn`` (designed on ``task``'s output)
+    into ``out_dir`` (created): the files of :func:`stt_sym.export.codegen.generate`."""
+    check_precision(precision)
+    real = _Real(precision == "single")
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    fns, costs = _robot_exports(syn, task, precision)
+    fns = dict(fns)
+    names = ["sttgen.c", "sttgen.h", "stt_api.h", "stt_api.c"]
+    if real.single:  # the robot's model stays double, in files of its own
+        write_casadi_sources([fns.pop(f"{_PREFIX}plant_step")], out, name="sttplant")
+        (out / "stt_plant.c").write_text(_plant_source())
+        names += ["sttplant.c", "sttplant.h", "stt_plant.c"]
+    write_casadi_sources(fns.values(), out, _cost_comment(costs), precision=precision)
+    (out / "stt_api.h").write_text(_header(syn, task, step, costs, real))
+    (out / "stt_api.c").write_text(_api_source(syn, real))
+    (out / "stt_closed_loop.c").write_text(_closed_loop(syn, task, step, real))
+    return GeneratedCode(out, [out / n for n in [*names, "stt_closed_loop.c"]], step, precision=precision)
+
+
+def robot_run_trace(code: GeneratedCode, robot) -> tuple[int, dict, dict[str, np.ndarray]]:
+    """Run the robot's closed-loop program with ``--trace``: (exit code, JSON report, per-tick
+    arrays ``t``, ``x`` (N, n), ``u`` (N, m), ``e`` (N, k), ``z`` (N, nz))."""
+    import json
+
+    r = subprocess.run([str(code.program), "--trace"], capture_output=True, text=True, check=False)
+    lines = r.stdout.strip().splitlines()
+    report = json.loads(lines[-1])
+    data = np.array([[float(v) for v in line.split()] for line in lines[:-1]])
+    n, m, k = robot.n, robot.m, robot.k
+    cols = {"t": data[:, 1], "x": data[:, 2 : 2 + n], "u": data[:, 2 + n : 2 + n + m]}
+    cols["e"] = data[:, 2 + n + m : 2 + n + m + k]
+    cols["z"] = data[:, 2 + n + m + k :]
+    return r.returncode, report, cols
+
+
+def robot_vs_python(task, syn, trace: dict[str, np.ndarray]) -> dict:
+    """The compiled closed loop against the robot's Python run (:func:`stt_sym.sim.robot.simulate_robot`,
+    the same design, model, tick and disturbance): the largest differences of x, u, e over the
+    ticks and the Python run's verdict."""
+    from stt_sym.sim.robot import simulate_robot
+
+    result = simulate_robot(task, RobotController(syn.controller, task.robot))
+    tr = result.trajectory
+    n = min(tr.t.size, trace["t"].size)
+
+    def worst(a, b):
+        return float(np.max(np.abs(np.asarray(a)[:n] - np.asarray(b)[:n]))) if n else 0.0
+
+    m = result.metrics
+    return {
+        "ticks": int(n),
+        "same_ticks": bool(tr.t.size == trace["t"].size),
+        "max_abs_dx": worst(trace["x"], tr.x),
+        "max_abs_du": worst(trace["u"], tr.u),
+        "max_abs_de": worst(trace["e"], tr.e),
+        "python_satisfied": bool(result.satisfied),
+        "python_min_clearance": float(m.min_clearance),
+        "python_between_samples": m.between_samples,
+        "python_reach_time": m.reach_time,
+    }
+
+
+def _set_points(syn, task, e_bar, count: int, rng):
+    """Random robot states whose look-ahead point is in the certified set (t in [0, t_end],
+    |e_i| ≤ ē_i), every heading in [−4π, 4π]: (ts, xs (count, n), zs)."""
+    tube, robot = syn.tube, task.robot
+    ts = np.sort(rng.uniform(0.0, task.stated_spec.t_end, count))
+    zs = tube.integrate_z(np.concatenate([[0.0], ts]))[1:] if tube.nz else np.zeros((count, 0))
+    lo, up = (np.asarray(a.full()).T for a in tube.bounds.map(count)(ts[None, :], zs.T))
+    e = rng.uniform(-1.0, 1.0, lo.shape) * np.asarray(e_bar, dtype=float)[None, :]
+    p = 0.5 * (lo + up) + 0.5 * (up - lo) * e
+    theta = rng.uniform(-4 * np.pi, 4 * np.pi, count)
+    xy = p - robot.offset * np.column_stack([np.cos(theta), np.sin(theta)])
+    return ts, np.column_stack([xy, theta]), zs
+
+
+def robot_float_error(syn, task, single: GeneratedCode, trace_s, trace_d, *, samples: int = 4000, seed: int = 0):
+    """The float controller's error in (v, ω), measured and estimated (module docstring): at the
+    float run's ticks and ``samples`` random states of the certified set (every heading), the
+    compiled float ``stt_control`` against the double expression (``du_measured``), and
+    :data:`SAFETY` × the first-order rounding bound at the same points (``du_estimate``, the tube
+    state's measured float drift included). Neither is proven; ``proven`` is None and says why."""
+    ref = RobotController(syn.controller, task.robot).function
+    dz = np.abs(trace_s["z"] - trace_d["z"]).max(axis=0) if syn.tube.nz else np.zeros(0)
+    bound_fn = rounding_error_bound(
+        robot_controller(syn, task, "single").function, absolute={2: dz} if syn.tube.nz else None
+    )
+    sc = syn.sampled
+    certified = sc is not None and sc.certified
+    e_bar = np.asarray(sc.e_bar, dtype=float) if certified else np.full(task.robot.k, 0.5)
+    ts_s, xs_s, zs_s = _set_points(syn, task, e_bar, samples, np.random.default_rng(seed))
+
+    def on(f, ts, xs, zs):
+        return np.asarray(f.map(ts.size)(ts[None, :], xs.T, zs.T)).T
+
+    args = ref.mx_in()
+    u_ref = ca.Function("u", args, [ref(*args)[0]])
+    du_run = np.abs(trace_s["u"] - on(u_ref, trace_s["t"], trace_s["x"], trace_d["z"])).max(axis=0)
+    u_c, _ = c_controller(single)(ts_s, xs_s, zs_s)
+    du_set = np.abs(u_c[:, : task.robot.m] - on(u_ref, ts_s, xs_s, zs_s)).max(axis=0)
+    b_run = on(bound_fn, trace_s["t"], trace_s["x"], trace_d["z"]).max(axis=0)
+    b_set = on(bound_fn, ts_s, xs_s, zs_s).max(axis=0)
+    estimate = SAFETY * np.maximum(b_run, b_set)
+    measured = np.maximum(du_run, du_set)
+    ell, s_hi = task.robot.offset, float(task.robot.loop.gain_range[1])
+    return {
+        "du_measured": measured.tolist(),
+        "du_measured_run": du_run.tolist(),
+        "du_measured_set": du_set.tolist(),
+        "du_estimate": estimate.tolist(),
+        "estimate_holds": bool(np.all(measured <= estimate)),
+        # The loop sees G(θ) diag(s) Δu: |Δp̂_i| ≤ s̄ (|Δv| + ℓ |Δω|).
+        "dp_estimate": float(s_hi * (estimate[0] + ell * estimate[1])),
+        "method": (
+            f"measured: the compiled float stt_control against the double expression at {trace_s['t'].size} "
+            f"ticks of the float run and {samples} random states of the certified set (|e_i| <= e_bar_i, "
+            f"headings in [-4 pi, 4 pi]); estimate: {SAFETY:g} x the first-order rounding bound (u = 2^-24, "
+            f"libm {LIBM_ULPS:g} ulp) at the same points. Measured and estimated, not proven"
+        ),
+        "proven": None,
+        "why_not_proven": (
+            "the proven analysis needs a box of the controller's inputs; the certificate bounds the "
+            "look-ahead point, not the heading, whose float rounding grows with |theta|"
+        ),
+        "z_drift": dz.tolist(),
+    }
+
+
+def robot_call_times_ns(
+    syn, task, t: float, x, z, *, tick: bool = True, loops: int = 9, calls: int = 1_000_000,
+    cc: str | None = None, precision: str = "double",
+) -> np.ndarray:
+    """Nanoseconds per call (thread CPU time) of the robot's ``stt_tick`` (or ``stt_control``)
+    at (t, x, z) in each of ``loops`` compiled loops of ``calls`` calls
+    (:func:`stt_sym.export.compile.time_calls`); the code is generated at the design's period."""
+    cc = find_compiler(cc)
+    with tempfile.TemporaryDirectory() as d:
+        step = float(syn.period if syn.period is not None else 0.01)
+        code = robot_generate(syn, task, d, step=step, precision=precision)
+        return time_calls(code, t, x, z, tick=tick, loops=loops, calls=calls, cc=cc)
+
+
+def robot_codegen(syn, task, out_dir, *, step: float, precision: str = "double", build: bool = False):
+    """Generate (and with ``build`` compile, run and compare) the robot's controller: (the code,
+    the report of ``stt-sym codegen`` on a robot task, ``codegen.json``'s robot part)."""
+    code = robot_generate(syn, task, out_dir, step=step, precision=precision)
+    robot = task.robot
+    report = {
+        "robot": robot.name,
+        "lookahead": robot.offset,
+        "body_radius": robot.body_radius,
+        "input_box": [list(robot.u_lo), list(robot.u_hi)],
+        "files": [f.name for f in code.files],
+    }
+    if not build:
+        return code, report
+    compile_code(code)
+    _rc, outcome, trace = robot_run_trace(code, robot)
+    report.update(compiled=[" ".join(c) for c in code.compile_commands], closed_loop=outcome)
+    if precision == "double":
+        report["vs_python"] = robot_vs_python(task, syn, trace)
+    else:
+        with tempfile.TemporaryDirectory() as d:
+            double = compile_code(robot_generate(syn, task, d, step=step, precision="double"))
+            _rc_d, outcome_d, trace_d = robot_run_trace(double, robot)
+        report["closed_loop_double"] = outcome_d
+        report["float_vs_double"] = {
+            f"max_abs_d{key}": float(np.abs(trace[key] - trace_d[key]).max(initial=0.0))
+            for key in ("u", "e", "x", "z")
+        }
+        report["float_error"] = robot_float_error(syn, task, code, trace, trace_d)
+    return code, report
+
