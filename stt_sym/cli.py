@@ -627,7 +627,9 @@ def cmd_codegen(args) -> int:
     from stt_sym.export import codegen
     from stt_sym.synthesis.pipeline import synthesize
 
-    spec = _controller_args(args, _no_robot(resolve_spec(args.spec), "codegen"))
+    spec = _controller_args(args, resolve_spec(args.spec))
+    if spec.system.robot:
+        return _codegen_robot(args, spec)
     check_period(args.step, "--step")
     _check_out(Path(args.out))
     _, w = _period_args(args, spec)
@@ -686,6 +688,94 @@ def cmd_codegen(args) -> int:
                 print(line)
         return EXIT_OK if report["closed_loop"]["satisfied"] else EXIT_FAILED
     return EXIT_OK
+
+
+def _codegen_robot(args, spec: Spec) -> int:
+    """``stt-sym codegen`` on a robot task: the robot's controller (the output's law through its
+    input transform) in C, with its own model; ``--compile`` runs it against the model in C and
+    compares with the robot's Python run (double) or measures the float error (single)."""
+    from stt_sym.export.robot import robot_codegen, robot_disturbance
+    from stt_sym.synthesis.law_design import auto_family, largest_period
+    from stt_sym.synthesis.pipeline import synthesize
+    from stt_sym.task.task import as_task
+
+    check_period(args.step, "--step")
+    _check_out(Path(args.out))
+    _, w = _period_args(args, spec)
+    task = as_task(spec)
+    robot_disturbance(task)  # a disturbance of time only, refused before any work
+    syn = synthesize(task, kind=args.tube, mode=args.mode, rule=args.rule, period=args.step, w_max=w)
+    if not syn.sampled.certified and not args.force:
+        fam = auto_family(syn.tube, syn.system, task.spec.controller.kappa)
+        best = largest_period(
+            syn.tube, syn.system, w * task.robot.w_gain, fam, u_max=task.spec.controller.u_max
+        )
+        limit = (
+            f"the largest certified step of this tube is {best.value:.4g} s"
+            if best.value > 0
+            else "no step certifies this tube"
+        )
+        print(
+            f"stt-sym: not certified at h = {args.step:g} s: the {syn.label} tube of the {task.robot.name}'s "
+            f"look-ahead point with |w| <= {w:g} ({syn.sampled.status}); {limit} (--force to export anyway)",
+            file=sys.stderr,
+        )
+        return EXIT_FAILED
+    with staged_output(Path(args.out)) as tmp:
+        code, robot_report = robot_codegen(
+            syn, task, tmp, step=args.step, precision=args.precision, build=args.compile
+        )
+        report = {
+            "task": spec.name,
+            "tube": syn.label,
+            "tube_certified": syn.certificate.certified,
+            "step": args.step,
+            "precision": args.precision,
+            "law": syn.controller.law,
+            "kappa": syn.controller.kappa,
+            "sampled_certificate": syn.sampled.to_dict(),
+            "forced": bool(args.force and not syn.sampled.certified),
+            "planner_notes": list(syn.notes),
+            **robot_report,
+        }
+        write_json(tmp / "codegen.json", report)
+    print(
+        f"wrote {', '.join(report['files'])} to {args.out}/ ({syn.label}, {task.robot.name}, tick "
+        f"{args.step:g} s, {args.precision} precision)"
+    )
+    print(_robot_line(task.robot, w))
+    if not args.compile:
+        return EXIT_OK
+    loop = report["closed_loop"]
+    print("built libstt_controller.so and stt_closed_loop with: " + " ".join(code.cflags))
+    print("stt_closed_loop: " + json.dumps(loop))
+    print(
+        f"compiled closed loop: task met: {'yes' if loop['satisfied'] else 'no'}; reached T at "
+        f"{loop['reach_time']:.4g} s; min clearance of the body {loop['clearance_bound']:.4g} m (between "
+        f"samples: {loop['between_samples']}); max |e| {loop['max_abs_e']:.4g}; inside the tube: "
+        f"{'yes' if loop['inside_tube'] else 'no'}"
+    )
+    if "vs_python" in report:
+        vs = report["vs_python"]
+        print(
+            f"vs the Python run ({vs['ticks']} ticks): max |dx| = {vs['max_abs_dx']:.3g}, max |du| = "
+            f"{vs['max_abs_du']:.3g}, max |de| = {vs['max_abs_de']:.3g}; Python: task met "
+            f"{'yes' if vs['python_satisfied'] else 'no'}, min clearance {vs['python_min_clearance']:.4g} m"
+        )
+    else:
+        vs, err = report["float_vs_double"], report["float_error"]
+        print(
+            f"float vs double closed loop: max |du| = {vs['max_abs_du']:.3g}, max |de| = {vs['max_abs_de']:.3g}, "
+            f"max |dx| = {vs['max_abs_dx']:.3g}"
+        )
+        print(
+            "float error in (v, omega) at the same state, MEASURED (not proven): "
+            + ", ".join(f"{a:.2e}" for a in err["du_measured"])
+            + "; sampled first-order estimate (not proven): "
+            + ", ".join(f"{a:.2e}" for a in err["du_estimate"])
+            + f"; no proven bound: {err['why_not_proven']}"
+        )
+    return EXIT_OK if loop["satisfied"] and loop["inside_tube"] else EXIT_FAILED
 
 
 def _float_summary(vs: dict, err: dict) -> list[str]:
@@ -1018,7 +1108,9 @@ def build_parser() -> argparse.ArgumentParser:
     q = sub.add_parser("codegen", help="export the controller, tube and model as C99")
     q.add_argument("spec")
     q.add_argument("--out", required=True, help="output folder")
-    q.add_argument("--step", type=float, default=0.01, help="control tick of the generated loop [s]")
+    q.add_argument(
+        "--step", "--period", dest="step", type=float, default=0.01, help="control tick of the generated loop [s]"
+    )
     q.add_argument(
         "--compile",
         action="store_true",

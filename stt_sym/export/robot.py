@@ -96,7 +96,7 @@ def robot_controller(syn, task, precision: str = "double") -> RobotController:
     return RobotController(for_precision(syn, precision).controller, task.robot)
 
 
-def _disturbance(task):
+def robot_disturbance(task):
     problem = task.stated_spec
     dist = disturbance_for(problem.disturbance, task.robot.n, spec=None)
     if dist.state_dependent:
@@ -116,7 +116,7 @@ def robot_reference_functions(syn, task, precision: str = "double") -> dict[str,
     h = ca.SX.sym("h")
     lo, up = tube.lower_expr(t, z), tube.upper_expr(t, z)
     du_dt = ca.jacobian(u, t) + (ca.jtimes(u, z, tube.rhs_expr(t, z)) if tube.nz else 0)
-    step = robot.step_function(_disturbance(task).expr)
+    step = robot.step_function(robot_disturbance(task).expr)
     ts, xs, us, hs = ca.SX.sym("t"), ca.SX.sym("x", robot.n), ca.SX.sym("u", robot.m), ca.SX.sym("h")
     pos = ca.SX.sym("x", robot.n)
     clear = ca.SX(1e300)
@@ -283,7 +283,7 @@ def _closed_loop(syn, task, step: float, real: _Real) -> str:
     spec = task.metrics_spec
     t_end = problem.t_end
     n_steps = max(1, round(t_end / step))
-    dist = _disturbance(task)
+    dist = robot_disturbance(task)
     obs = max((_obstacle_speed(u, float(n_steps * step)) for u in spec.unsafe), default=0.0)
     k = robot.k
     return f"""/* stt_closed_loop.c: the {robot.name} in closed loop with the generated controller, judged as
@@ -479,6 +479,43 @@ def _set_points(syn, task, e_bar, count: int, rng):
     return ts, np.column_stack([xy, theta]), zs
 
 
+def _rounding_bound(syn, task, dz):
+    """``bound(ts, xs, zs) -> (N, m)``: the first-order rounding bound of the float controller the
+    C runs: the composed expression, or on the piecewise export the form of t's piece with its
+    float table column as a rounded input (the lookup's choice taken as exact)."""
+    fns = robot_export_functions(syn, task, "single")
+    control = fns[f"{_PREFIX}controller"]
+    if control.is_a("SXFunction"):
+        f = rounding_error_bound(control, absolute={2: dz} if syn.tube.nz else None)
+        return lambda ts, xs, zs: np.asarray(f.map(ts.size)(ts[None, :], xs.T, zs.T)).T
+    pw = _piecewise(robot_controller(syn, task, "single"), syn.tube.pieces())[f"{_PREFIX}controller"]
+    pieces = pw.pieces
+    params = np.asarray(pieces.params, dtype=float).reshape(pieces.count, -1)
+    hold = np.asarray(pieces.hold, dtype=float)
+    columns = [params]  # the table of piecewise_function, one column per piece
+    if len(pieces.forms) > 1:
+        columns.append(np.asarray(pieces.form_of, dtype=float)[:, None])
+    if np.isfinite(hold).any():
+        columns.append(np.column_stack([np.isfinite(hold), np.where(np.isfinite(hold), hold, 0.0)]))
+    table = np.hstack(columns).T
+    bounds = [rounding_error_bound(form) for form in pw.forms]
+    breaks = np.asarray(pieces.breaks, dtype=float)
+
+    def bound(ts, xs, zs):
+        idx = np.searchsorted(breaks, ts, side="right")
+        out = np.zeros((ts.size, task.robot.m))
+        for k, f in enumerate(bounds):
+            sel = np.flatnonzero(np.asarray(pieces.form_of)[idx] == k)
+            if sel.size:
+                i = idx[sel]
+                tau = np.where(np.isfinite(hold[i]), hold[i], ts[sel])
+                args = (tau[None, :], xs[sel].T, np.zeros((0, sel.size)), table[:, i])
+                out[sel] = np.asarray(f.map(sel.size)(*args)).T
+        return out
+
+    return bound
+
+
 def robot_float_error(syn, task, single: GeneratedCode, trace_s, trace_d, *, samples: int = 4000, seed: int = 0):
     """The float controller's error in (v, ω), measured and estimated (module docstring): at the
     float run's ticks and ``samples`` random states of the certified set (every heading), the
@@ -487,9 +524,7 @@ def robot_float_error(syn, task, single: GeneratedCode, trace_s, trace_d, *, sam
     state's measured float drift included). Neither is proven; ``proven`` is None and says why."""
     ref = RobotController(syn.controller, task.robot).function
     dz = np.abs(trace_s["z"] - trace_d["z"]).max(axis=0) if syn.tube.nz else np.zeros(0)
-    bound_fn = rounding_error_bound(
-        robot_controller(syn, task, "single").function, absolute={2: dz} if syn.tube.nz else None
-    )
+    bound_of = _rounding_bound(syn, task, dz)
     sc = syn.sampled
     certified = sc is not None and sc.certified
     e_bar = np.asarray(sc.e_bar, dtype=float) if certified else np.full(task.robot.k, 0.5)
@@ -503,8 +538,8 @@ def robot_float_error(syn, task, single: GeneratedCode, trace_s, trace_d, *, sam
     du_run = np.abs(trace_s["u"] - on(u_ref, trace_s["t"], trace_s["x"], trace_d["z"])).max(axis=0)
     u_c, _ = c_controller(single)(ts_s, xs_s, zs_s)
     du_set = np.abs(u_c[:, : task.robot.m] - on(u_ref, ts_s, xs_s, zs_s)).max(axis=0)
-    b_run = on(bound_fn, trace_s["t"], trace_s["x"], trace_d["z"]).max(axis=0)
-    b_set = on(bound_fn, ts_s, xs_s, zs_s).max(axis=0)
+    b_run = bound_of(trace_s["t"], trace_s["x"], trace_d["z"]).max(axis=0)
+    b_set = bound_of(ts_s, xs_s, zs_s).max(axis=0)
     estimate = SAFETY * np.maximum(b_run, b_set)
     measured = np.maximum(du_run, du_set)
     ell, s_hi = task.robot.offset, float(task.robot.loop.gain_range[1])
@@ -520,7 +555,8 @@ def robot_float_error(syn, task, single: GeneratedCode, trace_s, trace_d, *, sam
             f"measured: the compiled float stt_control against the double expression at {trace_s['t'].size} "
             f"ticks of the float run and {samples} random states of the certified set (|e_i| <= e_bar_i, "
             f"headings in [-4 pi, 4 pi]); estimate: {SAFETY:g} x the first-order rounding bound (u = 2^-24, "
-            f"libm {LIBM_ULPS:g} ulp) at the same points. Measured and estimated, not proven"
+            f"libm {LIBM_ULPS:g} ulp) of the code the C runs (on the piecewise export the piece's form with "
+            "its float table column) at the same points. Measured and estimated, not proven"
         ),
         "proven": None,
         "why_not_proven": (
