@@ -98,8 +98,11 @@ def robot_controller(syn, task, precision: str = "double") -> RobotController:
 
 def robot_disturbance(task):
     problem = task.stated_spec
-    dist = disturbance_for(problem.disturbance, task.robot.n, spec=None)
-    if dist.state_dependent:
+    try:  # a kind that needs the task's sets (push) is one of those that depend on the state
+        dist = disturbance_for(problem.disturbance, task.robot.n, spec=None)
+    except SpecError:
+        dist = None
+    if dist is None or dist.state_dependent:
         raise SpecError(
             f"disturbance.kind={problem.disturbance.kind!r}: a robot's model takes a disturbance of time only "
             "(none, sinusoidal, random, bias, gust, bang-bang)"
