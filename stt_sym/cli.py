@@ -765,8 +765,8 @@ def _codegen_robot(args, spec: Spec) -> int:
     else:
         vs, err = report["float_vs_double"], report["float_error"]
         print(
-            f"float vs double closed loop: max |du| = {vs['max_abs_du']:.3g}, max |de| = {vs['max_abs_de']:.3g}, "
-            f"max |dx| = {vs['max_abs_dx']:.3g}"
+            f"float vs double closed loop: max |du| = {vs['max_abs_du']:.3g}, "
+            f"max |de| = {vs['max_abs_de']:.3g}, max |dx| = {vs['max_abs_dx']:.3g}"
         )
         print(
             "float error in (v, omega) at the same state, MEASURED (not proven): "
@@ -1109,7 +1109,12 @@ def build_parser() -> argparse.ArgumentParser:
     q.add_argument("spec")
     q.add_argument("--out", required=True, help="output folder")
     q.add_argument(
-        "--step", "--period", dest="step", type=float, default=0.01, help="control tick of the generated loop [s]"
+        "--step",
+        "--period",
+        dest="step",
+        type=float,
+        default=0.01,
+        help="control tick of the generated loop [s]",
     )
     q.add_argument(
         "--compile",

@@ -107,7 +107,9 @@ def test_c_matches_the_casadi_controller_on_random_and_non_finite_states(design,
         for a, b in zip(out_c, out_py):
             a, b = np.asarray(a), np.asarray(b)
             # The Jacobians are compared on the random (finite) states; one block of columns per point.
-            cols = slice(None) if name != "jacobians" else np.repeat(np.arange(n) < n - tn.size, a.shape[1] // n)
+            cols = (
+                slice(None) if name != "jacobians" else np.repeat(np.arange(n) < n - tn.size, a.shape[1] // n)
+            )
             assert np.all(np.isfinite(a[:, cols])), name
             assert np.all(np.abs(a - b)[:, cols] <= rx.DOUBLE_TOLERANCE * (1 + np.abs(b[:, cols]))), name
     u_c = np.asarray(ext["controller"].map(n)(ts[None, :], xs.T, z)[0])
@@ -161,9 +163,10 @@ def test_c_clearance_is_the_body_s_distance_to_the_obstacles(design, built):
     n = xs.shape[0]
     got = np.asarray(ext["clearance"].map(n)(np.zeros((1, n)), xs.T)).ravel()
     disks = task.stated_spec.unsafe
-    want = np.min(
-        [np.linalg.norm(xs[:, :2] - np.array(u.center), axis=1) - u.radius for u in disks], axis=0
-    ) - task.robot.body_radius
+    want = (
+        np.min([np.linalg.norm(xs[:, :2] - np.array(u.center), axis=1) - u.radius for u in disks], axis=0)
+        - task.robot.body_radius
+    )
     assert np.allclose(got, want, atol=1e-14)
     assert np.any(got < 0) and np.any(got > 0)
 
@@ -236,7 +239,14 @@ def test_an_adaptive_tube_exports_its_state_and_the_c_loop_reports_leaving_the_t
 def test_cli_exports_a_robot_task_and_refuses_bad_input_in_one_line(tmp_path, capsys):
     path = tmp_path / "wide.toml"
     lines = [f"t_c = {WIDE['t_c']}", f"x0 = {WIDE['x0']}"]
-    lines += ["[initial]", "lo = [0.2, 0.2]", "hi = [0.5, 0.5]", "[target]", "lo = [2.5, 2.5]", "hi = [2.8, 2.8]"]
+    lines += [
+        "[initial]",
+        "lo = [0.2, 0.2]",
+        "hi = [0.5, 0.5]",
+        "[target]",
+        "lo = [2.5, 2.5]",
+        "hi = [2.8, 2.8]",
+    ]
     for u in WIDE["unsafe"]:
         lines += ["[[unsafe]]", 'shape = "disk"', f"center = {u['center']}", "radius = 0.25"]
     lines += ["[system]", 'model = "unicycle"', "body_radius = 0.05"]
@@ -267,3 +277,10 @@ def test_cli_exports_a_robot_task_and_refuses_bad_input_in_one_line(tmp_path, ca
     assert main(["codegen", "unicycle_arena", "--out", str(bad)]) == 1
     err = capsys.readouterr().err
     assert "fits the input box" in err and err.count("\n") == 1 and not bad.exists()
+
+
+def test_the_tick_benchmark_times_the_exported_robot_tick(design):
+    """The benchmark's timing program builds and runs on the robot's code (stt_tick, x = (x, y, θ))."""
+    task, syn = design
+    times = rx.robot_call_times_ns(syn, task, 5.0, [1.0, 1.0, 0.7], np.zeros(0), loops=3, calls=20_000)
+    assert times.shape == (3,) and np.all(np.isfinite(times)) and np.all(times > 0)

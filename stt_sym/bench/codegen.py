@@ -13,12 +13,20 @@ The code size is the machine code (``.text`` sections) of the compiled generated
 Each case is timed in double and in single precision (``codegen --precision single``: float
 arithmetic and float libm calls; on a desktop x86-64 CPU both are hardware, so the figure shows
 the libm and conversion costs, not the ~10x of an MCU that emulates double).
+
+The unicycle (``python -m stt_sym.bench.codegen unicycle`` for this part alone): the public arena's
+disks with a box wide enough for a certified 100 Hz design (v in [-1, 1] m/s, |ω| <= 10 rad/s; the
+arena's own box certifies no held design), the minimum-effort tube of the look-ahead point; one
+``stt_tick`` of the exported robot controller (the output's law, (v, ω) = G(θ)⁻¹ p̂, the clip) at
+t = 5 s, the look-ahead point inside the tube, in double and in single precision, timed as above.
 """
 
 from __future__ import annotations
 
+import sys
 import tempfile
 import time
+import tomllib
 
 import numpy as np
 
@@ -105,5 +113,46 @@ def main() -> None:
     print("  targets: closed-form <= 60 ns; optimal (both laws) <= 150 ns and <= 32 KB of machine code")
 
 
+def unicycle_design(period: float = 0.01):
+    """(task, synthesis) of the unicycle case of this benchmark (module docstring)."""
+    from stt_sym.task.spec import spec_from_dict
+    from stt_sym.task.task import as_task
+
+    data = tomllib.loads(builtin_spec_path("unicycle_arena").read_text())
+    data["controller"] = {"u_min": [-1.0, -10.0], "u_max": [1.0, 10.0]}
+    task = as_task(spec_from_dict(data, name="unicycle_arena (wide box)"))
+    return task, synthesize(task, period=period, w_max=0.0)
+
+
+def unicycle_main() -> None:
+    from stt_sym.control.robot import RobotController
+    from stt_sym.export import robot as rx
+
+    task, syn = unicycle_design()
+    t, theta, ell = 5.0, 0.7, task.robot.offset
+    lo, up = (np.asarray(a).ravel() for a in syn.tube.bounds(t, np.zeros(0)))
+    p = 0.5 * (lo + up) + 0.1 * (up - lo)
+    x = np.array([p[0] - ell * np.cos(theta), p[1] - ell * np.sin(theta), theta])
+    z = np.zeros(0)
+    f = RobotController(syn.controller, task.robot).function
+    ns_py = 1e9 * _median_call(lambda: f(t, x, z))
+    print(
+        f"one stt_tick of the unicycle's controller on {task.stated_spec.name} at t = {t:g} s "
+        f"({syn.label} tube, {syn.controller.law} law, h = {syn.period:g} s, "
+        f"held loop {'certified' if syn.sampled.certified else 'NOT certified'})"
+    )
+    for precision in ("double", "single"):
+        times = rx.robot_call_times_ns(syn, task, t, x, z, precision=precision)
+        ns = float(np.median(times))
+        print(
+            f"  {precision:<7s} C {ns:7.1f} ns median per tick (fastest loop {times.min():6.1f}; thread CPU "
+            f"time, 9 x 10^6 ticks)"
+            + (f"   CasADi from Python {ns_py / 1e3:6.2f} us" if precision == "double" else "")
+        )
+    print("  target: <= 200 ns per tick")
+
+
 if __name__ == "__main__":
-    main()
+    if sys.argv[1:] != ["unicycle"]:
+        main()
+    unicycle_main()
