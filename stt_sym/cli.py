@@ -775,6 +775,13 @@ def _codegen_robot(args, spec: Spec) -> int:
             + ", ".join(f"{a:.2e}" for a in err["du_estimate"])
             + f"; no proven bound: {err['why_not_proven']}"
         )
+    if not loop["satisfied"]:
+        print("stt-sym: the compiled closed loop does not meet the task", file=sys.stderr)
+    elif not loop["inside_tube"]:
+        print(
+            f"stt-sym: the compiled closed loop left the tube (max |e| = {loop['max_abs_e']:.4g})",
+            file=sys.stderr,
+        )
     return EXIT_OK if loop["satisfied"] and loop["inside_tube"] else EXIT_FAILED
 
 
