@@ -99,6 +99,8 @@ class TubeOptions:
     max_width_rate: float
     width_reward: float
     max_width_factor: float
+    max_accel: float = float("inf")
+    start_velocity: tuple[float, ...] = ()
 
     @classmethod
     def of(cls, spec: Spec) -> TubeOptions:

@@ -263,6 +263,10 @@ def robot_for(spec: Spec) -> Robot:
     """The robot a robot task names, with its body, look-ahead and input box (one line on bad
     values). Called where a task is made (:func:`stt_sym.task.task.as_task`)."""
     s = spec.system
+    if s.model == "double_integrator":  # a second-order robot (its own module)
+        from stt_sym.task.second_order import second_order_for
+
+        return second_order_for(spec)
     if s.model != "unicycle":  # pragma: no cover - the spec validates the robot names
         raise SpecError(f"system.model={s.model!r}: not a robot model")
     lo, hi = _box_of(spec, 2)
@@ -322,7 +326,10 @@ def _start_box(spec: Spec, centre: np.ndarray, unsafe, what: str) -> Box:
 def output_spec(spec: Spec, robot: Robot) -> Spec:
     """The task of the robot's output (module docstring): S grown and T shrunk by ℓ, obstacles
     grown by ℓ + body radius, x0 the output at the initial state, the loop's disturbance bound
-    w_gain · w̄ and its input box; the sets' model named as the loop's integrator-like form."""
+    w_gain · w̄ and its input box; the sets' model named as the loop's integrator-like form.
+    A robot with a task of its own (``output_task``, e.g. a second-order robot) makes it."""
+    if hasattr(robot, "output_task"):
+        return robot.output_task(spec)
     ell = robot.offset
     x0 = np.asarray(ca.DM(robot.output(ca.DM(spec.state0))).full()).ravel()
     t_lo, t_hi = spec.target.lo_array + ell, spec.target.hi_array - ell
@@ -349,7 +356,7 @@ def output_spec(spec: Spec, robot: Robot) -> Spec:
 
 
 _PLAIN_SYSTEM = {"model": "integrator", "body_radius": 0.0, "lookahead": None, "wheel_radius": None,
-                 "axle_length": None, "wheel_speed_max": None, "gain_range": (1.0, 1.0)}  # fmt: skip
+                 "axle_length": None, "wheel_speed_max": None, "gain_range": (1.0, 1.0), "v_max": None}  # fmt: skip
 
 
 def _rebuilt(spec: Spec, initial: Box, target: Box, unsafe, x0, **settings) -> Spec:

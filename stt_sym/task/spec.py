@@ -101,12 +101,24 @@ def disturbance_kind(kind):
 #: Built-in plant models (built in :mod:`stt_sym.task.systems`; listed here so the spec needs no model).
 SYSTEM_NAMES = ("omni", "integrator", "skewed-integrator", "van-der-pol")
 #: Robots whose task is over an output of a larger state (:mod:`stt_sym.task.robots`): the sets,
-#: obstacles and tube are over the position; the state adds the heading, the inputs are (v, ω).
-ROBOT_MODELS = ("unicycle",)
+#: obstacles and tube are over the position; the state adds the heading (the unicycle's inputs are
+#: (v, ω)) or the velocities (the double integrator q″ = u, one input per position,
+#: :mod:`stt_sym.task.second_order`).
+ROBOT_MODELS = ("unicycle", "double_integrator")
 #: State dimension of each robot model for its k-dimensional position sets.
-ROBOT_STATES = {"unicycle": lambda k: k + 1}
-#: Input names of each robot model (for messages and trajectory columns).
+ROBOT_STATES = {"unicycle": lambda k: k + 1, "double_integrator": lambda k: 2 * k}
+#: Input names of each robot model (for messages and trajectory columns); the double integrator's
+#: are u1 … uk, one per position (:func:`robot_inputs`).
 ROBOT_INPUTS = {"unicycle": ("v", "omega")}
+#: Robot models whose state holds velocities (``system.v_max`` bounds them).
+VELOCITY_MODELS = ("double_integrator",)
+
+
+def robot_inputs(model: str, k: int) -> tuple[str, ...]:
+    """The input names of robot ``model`` over k-dimensional positions."""
+    if model == "double_integrator":
+        return tuple(f"u{i + 1}" for i in range(k))
+    return ROBOT_INPUTS[model]
 #: Control laws: the paper's barrier law, its bounded-gain variant, or chosen from the period.
 LAWS = ("auto", "paper", "bounded", "feedforward", "soft")
 #: How the STT law's output v becomes the input u: ``identity`` (u = v, model-free: the paper's
@@ -281,6 +293,9 @@ class SystemSettings:
     wheel_radius: float | None = None
     axle_length: float | None = None
     wheel_speed_max: float | None = None
+    #: A second-order robot's speed limit |q′_i| ≤ v_max (one number, or one per position), kept
+    #: by the certificate (:mod:`stt_sym.task.second_order`); models with velocities only.
+    v_max: float | tuple[float, ...] | None = None
 
     @property
     def robot(self) -> bool:
@@ -305,6 +320,19 @@ class SystemSettings:
         robot_only = [k for k in ("lookahead", "wheel_radius") if getattr(self, k) is not None]
         if self.body_radius > 0:
             robot_only.insert(0, "body_radius")
+        if self.v_max is not None:
+            if isinstance(self.v_max, (list, tuple)):
+                if not self.v_max:
+                    raise SpecError("system.v_max: expected a number > 0 or a list of them")
+                v = tuple(_positive(f"system.v_max[{i}]", x) for i, x in enumerate(self.v_max))
+            else:
+                v = _positive("system.v_max", self.v_max)
+            object.__setattr__(self, "v_max", v)
+            if self.model is not None and self.model not in VELOCITY_MODELS:
+                raise SpecError(
+                    f"system.v_max: model {self.model!r} has no velocities in its state; expected v_max "
+                    f"only for {', '.join(VELOCITY_MODELS)}"
+                )
         if robot_only and self.model is not None and not self.robot:
             raise SpecError(
                 f"system.{robot_only[0]}: only for a robot model ({', '.join(ROBOT_MODELS)}); "
@@ -377,6 +405,13 @@ class TubeSettings:
     max_speed : float
         Bound on every |ċ_i| [state units/s], the speed of the centre of ``kind="optimal"`` (inf:
         none), e.g. to fit a control period or an input box.
+    max_accel : float
+        Bound on every |c̈_i| [state units/s²] of ``kind="optimal"`` (inf: none), through the
+        centre spline's second differences |Q_{p+2} − 2 Q_{p+1} + Q_p| ≤ max_accel h_knot² (c̈ is
+        linear on each segment between those values), e.g. a second-order robot's acceleration.
+    start_velocity : tuple of float
+        ``kind="optimal"``: the centre's velocity ċ(0), one per dimension (empty: free), e.g. a
+        second-order robot's initial velocity, so its tube starts where the robot moves.
     max_half_width : tuple of float
         Cap on the tube's half-width per dimension (one entry for all, or one per dimension; empty:
         none), for every kind: w_i = min(2 min(d_S,i, d_T,i), 2 cap_i). A narrower tube in a
@@ -412,6 +447,8 @@ class TubeSettings:
     target_margin: float = 0.1
     sides: tuple[str, ...] = ()
     max_speed: float = math.inf
+    max_accel: float = math.inf
+    start_velocity: tuple[float, ...] = ()
     max_half_width: tuple[float, ...] = ()
     width: str = "auto"
     min_half_width: float | tuple[float, ...] | None = None
@@ -432,7 +469,11 @@ class TubeSettings:
                 raise SpecError(f"tube.max_half_width[{i}]={c!r}: expected a number > 0 (inf: no cap)")
             out.append(float(c))
         object.__setattr__(self, "max_half_width", tuple(out))
-        for name in ("max_speed", "max_width_rate"):
+        start = self.start_velocity
+        if isinstance(start, (str, bytes)) or not hasattr(start, "__iter__"):
+            raise SpecError(f"tube.start_velocity={shown(start)}: expected a list of numbers (ċ(0))")
+        object.__setattr__(self, "start_velocity", _vector("tube.start_velocity", tuple(start), allow_inf=False) if start else ())
+        for name in ("max_speed", "max_accel", "max_width_rate"):
             vmax = getattr(self, name)
             if isinstance(vmax, bool) or not isinstance(vmax, (int, float, np.integer, np.floating)):
                 raise SpecError(f"tube.{name}: expected a number, got {shown(vmax)}")
@@ -719,6 +760,11 @@ class Spec:
                 raise SpecError(
                     f"U{j + 1}: meets the target set at t_c={self.t_c:g} s; expected T and U disjoint"
                 )
+        if len(self.tube.start_velocity) not in (0, self.n):
+            raise SpecError(
+                f"tube.start_velocity: has {len(self.tube.start_velocity)} entries, expected {self.n} "
+                "(one per dimension)"
+            )
         if len(self.tube.max_half_width) not in (0, 1, self.n):
             raise SpecError(
                 f"tube.max_half_width: has {len(self.tube.max_half_width)} entries, expected 1 or {self.n}"
@@ -761,6 +807,9 @@ class Spec:
                 )
             return
         n_state = ROBOT_STATES[model](self.n)
+        if model == "double_integrator":
+            self._check_second_order(n_state)
+            return
         if self.n != 2:
             raise SpecError(
                 f"initial: a {model}'s sets are over its position (x, y): expected 2 dimensions, got {self.n}"
@@ -787,6 +836,48 @@ class Spec:
                 "state the box; expected no u_min / u_max beside them"
             )
         c.input_box(m)  # lengths and order, one line
+
+    def _check_second_order(self, n_state: int) -> None:
+        """A double integrator's task: x0 the positions then the velocities (the velocities 0 when
+        x0 has no more entries than the sets' dimension is not given), a speed limit that x0's
+        velocities meet, a finite input box of one number or one per position, no heading."""
+        k, s, c = self.n, self.system, self.controller
+        given = self.state0 if self.state0 is not None else (*self.x0, *([0.0] * k))
+        state = _vector("x0", given, allow_inf=False)
+        if len(state) != n_state:
+            raise SpecError(
+                f"x0: has {len(state)} entries, expected {n_state} (positions, then velocities)"
+            )
+        object.__setattr__(self, "state0", state)
+        if self.target_heading is not None:
+            raise SpecError("target.heading: a double integrator has no heading; expected no target.heading")
+        if s.v_max is None:
+            raise SpecError(
+                "system.v_max: missing; a double integrator's task states its speed limit |q'_i| <= v_max "
+                "(the certificate keeps it, and the tube's output sits up to β v_max ahead of the position)"
+            )
+        if s.lookahead is not None or s.wheel_radius is not None:
+            raise SpecError(
+                f"system.{'lookahead' if s.lookahead is not None else 'wheel_radius'}: the unicycle's; a "
+                "double integrator has none"
+            )
+        v = np.broadcast_to(np.asarray(s.v_max, dtype=float), (np.size(s.v_max),))
+        if v.size not in (1, k):
+            raise SpecError(f"system.v_max: has {v.size} entries, expected 1 or {k} (one per position)")
+        v = np.broadcast_to(v, (k,))
+        for i, (q, vi) in enumerate(zip(state[k:], v)):
+            if not abs(q) <= vi:
+                raise SpecError(
+                    f"x0 (velocity q'{i + 1})={q:g}: expected |q'{i + 1}(0)| <= system.v_max={vi:g}"
+                )
+        if c.u_min is not None:
+            raise SpecError("controller.u_min: a double integrator's box is symmetric; expected u_max only")
+        lo, hi = c.input_box(k)
+        if not np.all(np.isfinite(hi)):
+            raise SpecError(
+                "controller.u_max: a double integrator's held loop is certified inside a finite input box; "
+                "expected a number > 0 (or one per position)"
+            )
 
     def _check_half_widths(self) -> None:
         """``tube.min_half_width``: one entry or n, and at most min(d_S, d_T) in every dimension

@@ -386,18 +386,21 @@ class _Pattern:
     a_sparsity: ca.Sparsity
 
 
-def _pattern(n: int, K: int, m: int) -> _Pattern:
+def _pattern(n: int, K: int, m: int, extra: tuple[bool, bool] = (False, False)) -> _Pattern:
     """Build (once per n, K, m; bounded cache) the parts of the QP that do not depend on h.
 
     Variables x = (Q_0, R_0, Q_1, R_1, …, Q_K, R_K) (x[2 n p + d] = Q_{p,d}, x[2 n p + n + d] =
     R_{p,d}); Q_{K+1} = Q_{K+2} = Q_K and likewise R. Fixed rows, in order: c(0) (n), r(0) (n),
     Q_{p+1} - Q_p (n K), R_{p+1} - R_p (n K), Q_K - R_K and Q_K + R_K (2n), Q_p - R_p and
-    Q_p + R_p for every p (2n (K+1)); then the obstacle rows.
+    Q_p + R_p for every p (2n (K+1)); ``extra`` (start velocity, acceleration) adds
+    Q_2 - Q_0 (n: ċ(0) = (Q_2 - Q_0)/(2h)) and the second differences Q_p - 2 Q_{p+1} + Q_{p+2},
+    p < K (n K: c̈ at the knots, times h²); then the obstacle rows.
     """
-    return _STRUCTURES.get_or_make((int(n), int(K), int(m)), lambda: _new_pattern(n, K, m))
+    extra = (bool(extra[0]), bool(extra[1]))
+    return _STRUCTURES.get_or_make((int(n), int(K), int(m), extra), lambda: _new_pattern(n, K, m, extra))
 
 
-def _new_pattern(n: int, K: int, m: int) -> _Pattern:
+def _new_pattern(n: int, K: int, m: int, extra: tuple[bool, bool] = (False, False)) -> _Pattern:
     sel = np.zeros((K + 3, K + 1))
     sel[np.arange(K + 3), np.minimum(np.arange(K + 3), K)] = 1.0
     G1 = np.zeros((K + 1, K + 1))
@@ -423,20 +426,24 @@ def _new_pattern(n: int, K: int, m: int) -> _Pattern:
     last = np.zeros((1, K + 1))
     last[0, K] = 1.0
     every = np.eye(K + 1)
-    fixed = sp.csr_matrix(
-        np.vstack(
-            [
-                np.kron(start, Pq),
-                np.kron(start, Pr),
-                np.kron(D, Pq),
-                np.kron(D, Pr),
-                np.kron(last, Pm),
-                np.kron(last, Pp),
-                np.kron(every, Pm),
-                np.kron(every, Pp),
-            ]
-        )
-    )
+    blocks = [
+        np.kron(start, Pq),
+        np.kron(start, Pr),
+        np.kron(D, Pq),
+        np.kron(D, Pr),
+        np.kron(last, Pm),
+        np.kron(last, Pp),
+        np.kron(every, Pm),
+        np.kron(every, Pp),
+    ]
+    if extra[0]:  # ċ(0) = (Q_2 - Q_0) / (2h)
+        slope = np.zeros((1, K + 1))
+        slope[0, 0], slope[0, 2] = -1.0, 1.0
+        blocks.append(np.kron(slope, Pq))
+    if extra[1]:  # h² c̈(τ_p) = Q_p - 2 Q_{p+1} + Q_{p+2} on the extended points (Q_{K+1} = Q_K)
+        D2 = sel[:K] - 2.0 * sel[1 : K + 1] + sel[2 : K + 2]
+        blocks.append(np.kron(D2, Pq))
+    fixed = sp.csr_matrix(np.vstack(blocks))
     rows, cols = [], []
     r = fixed.shape[0]
     for i in range(K):
@@ -457,14 +464,15 @@ def _new_pattern(n: int, K: int, m: int) -> _Pattern:
     a_sp = _sparse_dm(pattern).sparsity()
     h_sp = _sparse_dm(((H1 != 0) | (H1r != 0) | (H2 != 0)).astype(float)).sparsity()
     opts = {"error_on_fail": False, "highs": {"output_flag": False, "log_to_console": False}}
-    solver = ca.conic(f"optimal_tube_qp_{n}_{K}_{m}", "highs", {"h": h_sp, "a": a_sp}, opts)
+    tag = "".join("va"[i] for i in range(2) if extra[i])
+    solver = ca.conic(f"optimal_tube_qp_{n}_{K}_{m}{tag}", "highs", {"h": h_sp, "a": a_sp}, opts)
     w1 = np.kron(w1, np.r_[np.zeros(n), np.ones(n)])  # on the R entries only
     return _Pattern(H1, H1r, H2, w1, h_sp, fixed, rows, cols, solver, a_sp)
 
 
-def _structure(n: int, K: int, m: int, h: float) -> _Structure:
+def _structure(n: int, K: int, m: int, h: float, extra: tuple[bool, bool] = (False, False)) -> _Structure:
     """The QP of the module docstring in matrix form, for segments of length h (:func:`_pattern`)."""
-    pat = _pattern(n, K, m)
+    pat = _pattern(n, K, m, extra)
     lam = _SMOOTH_WEIGHT * h**2
     H_effort = pat.H1 / h  # ∫‖ċ‖² = xᵀ H_effort x
     H = 2.0 * (H_effort + _RATE_WEIGHT * pat.H1r / h + lam * pat.H2 / h**3)
@@ -501,6 +509,13 @@ class _Problem:
     mu: float  # reward per unit of ∫ Σ_i r_i (module docstring)
     obstacles: tuple  # per obstacle a _Keepout: its per-segment sets inflated by d_U
     route_boxes: tuple  # (lo, hi, is a ball) of the static obstacles' boxes inflated by r_min + d_U
+    a_max: float = np.inf  # |c̈_i| ≤ a_max (tube.max_accel)
+    v_start: np.ndarray | None = None  # ċ(0) (tube.start_velocity), None: free
+
+    @property
+    def extra(self) -> tuple[bool, bool]:
+        """Which optional rows the QP has: (ċ(0) fixed, |c̈| bounded) (:func:`_pattern`)."""
+        return (self.v_start is not None, bool(np.isfinite(self.a_max)))
 
 
 @dataclass(frozen=True, eq=False)
@@ -582,6 +597,8 @@ def _problem(plan: Plan, K: int) -> _Problem:
         mu,
         tuple(keepouts),
         route_boxes,
+        spec.tube.max_accel,
+        np.array(spec.tube.start_velocity, dtype=float) if spec.tube.start_velocity else None,
     )
 
 
@@ -648,6 +665,14 @@ def _constraints(pr: _Problem, st: _Structure, choice):
     b = np.repeat(levels[:, :, None], 4, axis=2).ravel()
     nf = st.fixed_rows.shape[0]
     obs = sp.csr_matrix((vals, (st.obs_rows - nf, st.obs_cols)), shape=(K * m * 4, 2 * n * (K + 1)))
+    lo_x, hi_x = [], []  # the optional rows (_pattern's extra), after the fixed ones
+    if pr.v_start is not None:
+        lo_x.append(2.0 * pr.h * pr.v_start)
+        hi_x.append(2.0 * pr.h * pr.v_start)
+    if np.isfinite(pr.a_max):
+        ah = pr.a_max * pr.h**2
+        lo_x.append(np.full(n * K, -ah))
+        hi_x.append(np.full(n * K, ah))
     A = sp.vstack([st.fixed_rows, obs]).tocsc()
     A.sort_indices()
     # The explicit zeros of the pattern must stay: rebuild the values on the fixed sparsity.
@@ -664,6 +689,7 @@ def _constraints(pr: _Problem, st: _Structure, choice):
             -inf,  # Q_K + R_K ≤ T̂hi
             np.tile(pr.region_lo, K + 1),
             np.tile(-inf, K + 1),
+            *lo_x,
             np.full(K * m * 4, -np.inf),
         ]
     )
@@ -677,6 +703,7 @@ def _constraints(pr: _Problem, st: _Structure, choice):
             pr.t_hi,
             np.tile(inf, K + 1),
             np.tile(pr.region_hi, K + 1),
+            *hi_x,
             b,
         ]
     )
@@ -699,7 +726,7 @@ def _finite(v: np.ndarray) -> np.ndarray:
 def _solve(pr: _Problem, Q0: np.ndarray, R0: np.ndarray, choice):
     """One QP solve with a fixed separating choice from a (clipped) starting point (Q0, R0)."""
     K, n, m = pr.K, pr.n, len(pr.obstacles)
-    st = _structure(n, K, m, pr.h)
+    st = _structure(n, K, m, pr.h, pr.extra)
     lbx = np.hstack([np.full((K + 1, n), -np.inf), np.tile(pr.r_min, (K + 1, 1))])
     ubx = np.hstack([np.full((K + 1, n), np.inf), np.tile(pr.r_max, (K + 1, 1))])
     A, lba, uba = _constraints(pr, st, choice)
