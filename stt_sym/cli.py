@@ -239,6 +239,8 @@ def cmd_check(args) -> int:
     from stt_sym.synthesis.pipeline import synthesize
 
     spec = _controller_args(args, resolve_spec(args.spec))
+    if spec.system.model == "double_integrator":
+        return _check_second_order(args, spec)
     period, w = _period_args(args, spec)
     _box_needs_period(spec, period)
     syn = synthesize(spec, kind=args.tube, mode=args.mode, rule=args.rule, period=period, w_max=w)
@@ -290,6 +292,176 @@ def cmd_check(args) -> int:
     if not sc.certified:
         print(f"stt-sym: not certified at h = {period:g} s: {sc.reason}", file=sys.stderr)
     return EXIT_OK if cert.certified and sc.certified else EXIT_FAILED
+
+
+def _second_order_design(args, spec: Spec):
+    """(spec, design) of a double-integrator task with --period / --w-max applied; one line when
+    it cannot be designed (SpecError: exit 2) or nothing is proven (PlanError: exit 1)."""
+    from stt_sym.synthesis.second_order import design_second_order, second_order_spec
+
+    if getattr(args, "tube", None) not in (None, "auto", "optimal"):
+        raise SpecError(
+            f"--tube={args.tube}: a double integrator's tube is the minimum-effort tube (started at its "
+            "velocity, its acceleration bounded); expected optimal or auto"
+        )
+    period, w = _period_args(args, spec)
+    spec = second_order_spec(spec, period, w)
+    if spec.controller.period is None:
+        raise SpecError(
+            "system.model='double_integrator': its velocity and input bounds are proven for the held loop "
+            "(continuous time has no certified bound of v'); expected [controller] period or --period H"
+        )
+    return spec, design_second_order(spec, rule=getattr(args, "rule", None))
+
+
+def _second_order_line(robot, w: float) -> str:
+    ell = ", ".join(f"{a:.4g}" for a in robot.ell)
+    return (
+        f"robot: double integrator over {robot.m} positions; the tube is over y = q + β q′ (β = h/2 = "
+        f"{robot.beta:.4g} s), u = (v − q′)/λ (λ = h = {robot.lam:.4g} s): obstacles grown and T shrunk by "
+        f"ℓ = β v_max = ({ell}) (+ body radius {robot.body_radius:g}), the loop's drift |δ| <= h u_max/2 + h w̄ = "
+        f"{robot.drift:.4g}, its w̄_y = β w̄ = {w * robot.w_gain:.4g}, its box |v_i| <= v_max − λw̄ = "
+        f"{robot.loop_u_max:.4g}"
+    )
+
+
+def _check_second_order(args, spec: Spec) -> int:
+    """``stt-sym check`` on a double-integrator task: the tube, its certificates and the extra
+    proven checks (velocity, input, offset), or the one-line refusal."""
+    spec, design = _second_order_design(args, spec)
+    robot = design.robot
+    print(_second_order_line(robot, robot.w_bar))
+    print(f"design: {design.tried} laws tried in {design.time_s:.3g} s")
+    if not design.certified:
+        print(f"stt-sym: not certified: {design.reason}", file=sys.stderr)
+        return EXIT_FAILED
+    syn = design.synthesis
+    print(syn.plan.table())
+    print()
+    print(syn.tube.describe())
+    print()
+    print(syn.certificate.summary())
+    print()
+    for note in syn.notes:
+        print(f"planner: {note}")
+    print(syn.sampled.summary())
+    print(design.check.summary())
+    _note_sample_cap(spec)
+    return EXIT_OK
+
+
+def _run_second_order(args, spec: Spec) -> int:
+    """``stt-sym run`` on a double-integrator task: the held design, the robot simulated in its own
+    state (q, q′) at the period, judged at its position; an independent check that q′ and u stayed
+    in their boxes (u from the law before the actuator's clip) and |e| within ē."""
+    import numpy as np
+
+    from stt_sym.control.robot import RobotController
+    from stt_sym.sim.robot import simulate_robot, write_robot_trajectory
+    from stt_sym.sim.simulate import check_sample_count
+
+    if args.continuous:
+        raise SpecError("--continuous: a double integrator's bounds are proven for the held loop only")
+    period, _ = _period_args(args, spec)
+    check_sample_count(spec.t_end, period if period is not None else spec.simulation.dt)
+    _check_out(Path(args.out))
+    spec, design = _second_order_design(args, spec)
+    robot = design.robot
+    if not design.certified:
+        print(_second_order_line(robot, robot.w_bar))
+        print(f"stt-sym: not certified: {design.reason}", file=sys.stderr)
+        return EXIT_FAILED
+    syn, chk = design.synthesis, design.check
+    task = design.task
+    ctrl = RobotController(syn.controller, robot)
+    bar = _progress_bar(f"simulating {syn.label} ({robot.name})", not args.quiet)
+    try:
+        result = simulate_robot(
+            task, ctrl, progress=(lambda f: bar.update(round(100 * f) - bar.n)) if bar else None
+        )
+    finally:
+        if bar:
+            bar.close()
+    m, traj = result.metrics, result.trajectory
+    k, h = robot.m, robot.period
+    q, qd, u = traj.x[:, :k], traj.x[:, k:], traj.u
+    # The law's command and the input before the clip, from the samples (independent of the sim).
+    y = q + robot.beta * qd
+    F = syn.controller.function.map(traj.t.size)
+    v = np.asarray(F(traj.t[None, :], y.T, traj.z.T)[0].full()).T
+    u_raw = (v - qd) / robot.lam
+    # Between samples q′ is (1 − τ/h) q′_k + (τ/h)(q′_k + h u_k) + ∫w (a straight line plus ∫w).
+    qd_between = np.maximum(np.abs(qd), np.abs(qd + h * u)) + h * robot.w_bar
+    peak = {
+        "velocity_samples": np.nanmax(np.abs(qd), axis=0).tolist(),
+        "velocity_between_samples": np.nanmax(qd_between[:-1], axis=0).tolist(),
+        "input_before_clip": np.nanmax(np.abs(u_raw), axis=0).tolist(),
+        "input_applied": np.nanmax(np.abs(u), axis=0).tolist(),
+        "offset": np.nanmax(np.abs(q - y), axis=0).tolist(),
+        "e": np.nanmax(np.abs(traj.e), axis=0).tolist(),
+    }
+    v_max, u_max = np.asarray(robot.v_max), np.asarray(robot.u_max)
+    violated = None
+    checks = (
+        ("|q'", peak["velocity_between_samples"], v_max, "v_max"),
+        ("|u", peak["input_before_clip"], u_max, "u_max"),
+        ("|u", peak["input_before_clip"], np.asarray(chk.u_bound) + 1e-9, "the certified ū"),
+        ("|q'", peak["velocity_samples"], np.asarray(chk.v_bound) + 1e-9, "the certified v̄"),
+        ("|e", peak["e"], np.asarray(syn.sampled.e_bar) + 1e-6, "ē"),
+    )
+    for name, got, bound, what in checks:
+        for i, (g, b) in enumerate(zip(got, bound)):
+            if not g <= b:
+                violated = f"{name}{i + 1}| = {g:.4g} > {what} = {b:.4g}"
+                break
+        if violated:
+            break
+    data = result.to_dict(
+        task=spec.name,
+        robot=robot.name,
+        period=h,
+        beta=robot.beta,
+        lam=robot.lam,
+        ell=list(robot.ell),
+        body_radius=robot.body_radius,
+        tube=syn.tube.kind,
+        tube_certified=syn.certificate.certified,
+        certificate=syn.certificate.to_dict(),
+        held_certificate=syn.sampled.summary(),
+        held_certified=syn.sampled.certified,
+        e_bar=list(syn.sampled.e_bar),
+        second_order=chk.to_dict(),
+        measured=peak,
+        design_time_s=design.time_s,
+        certificate_violated=violated,
+    )
+    with staged_output(Path(args.out)) as tmp:
+        write_json(tmp / "result.json", data)
+        write_robot_trajectory(tmp / "trajectory.csv", traj, robot)
+        from stt_sym.study import plotting
+
+        plotting.save(plotting.plot_second_order(spec, result, robot, chk), tmp / "plane")
+
+    def f(xs):
+        return "(" + ", ".join(f"{x:.3f}" for x in xs) + ")"
+
+    print(_second_order_line(robot, robot.w_bar))
+    print(design.check.summary())
+    print(
+        f"{result.method}: task met: {'yes' if result.satisfied else 'no'}; reached T at "
+        f"{'-' if m.reach_time is None else f'{m.reach_time:.4g} s'}; min clearance of the body "
+        f"{m.min_clearance:.4g} m (between samples: {m.between_samples}); max |e| {f(peak['e'])} <= ē "
+        f"{f(syn.sampled.e_bar)}; max |q'| {f(peak['velocity_between_samples'])} (between samples) <= "
+        f"{f(chk.v_bound)}; max |u| {f(peak['input_before_clip'])} <= {f(chk.u_bound)}"
+    )
+    for note in result.notes:
+        print(f"note: {note}")
+    if violated:
+        print(f"stt-sym: certificate violated: {violated}", file=sys.stderr)
+        return EXIT_FAILED
+    if not result.satisfied:
+        print(f"stt-sym: task not met: {_why_not(result)}", file=sys.stderr)
+    return EXIT_OK if result.satisfied else EXIT_FAILED
 
 
 def _robot_line(robot, w: float) -> str:
@@ -392,6 +564,8 @@ def cmd_run(args) -> int:
     if spec.system.robot:
         if args.rule:
             spec = spec.with_options(rule=args.rule)
+        if spec.system.model == "double_integrator":
+            return _run_second_order(args, spec)
         return _run_robot(args, spec)
     if args.rule:
         spec = spec.with_options(rule=args.rule)

@@ -28,7 +28,8 @@ class RobotController:
     robot: object  # stt_sym.task.robots.Robot
 
     def __post_init__(self) -> None:
-        self.name = f"{self.stt.name} ({self.robot.name}, look-ahead {self.robot.offset:.3g} m)"
+        what = "offset" if hasattr(self.robot, "loop_note") else "look-ahead"
+        self.name = f"{self.stt.name} ({self.robot.name}, {what} {self.robot.offset:.3g} m)"
         self.decisions: list = []
 
     @property
@@ -46,6 +47,8 @@ class RobotController:
     def notes(self) -> list[str]:
         r = self.robot
         law = [n for n in self.stt.notes() if not n.startswith("u = ĝ(x)⁻¹ v")]  # the loop's map is 1
+        if hasattr(r, "loop_note"):  # a robot that states its own loop (a second-order robot)
+            return [*law, r.loop_note()]
         return [
             *law,
             f"{r.name}: tube over the look-ahead point at ℓ = {r.offset:.4g} m; (v, ω) = G(θ)⁻¹ v, "

@@ -191,11 +191,14 @@ def simulate_robot(
     traj = Trajectory(ts, xs, us, lo, up, es, zs, w)
     spec = task.metrics_spec
     pos = xs[:, : robot.k]
-    if held:
+    w_between = dist.bound
+    if held and hasattr(robot, "tick_speed"):  # a robot that bounds its positions' speed itself
+        v_fwd, w_between = robot.tick_speed(xs, us, dist.bound, h), 0.0
+    elif held:
         v_fwd = us[:, 0]
     else:  # between samples the law's v is known only through the actuator's clip
         v_fwd = np.full(ts.size, max(-robot.u_lo[0], robot.u_hi[0]))
-    between = robot_between(spec, ts, pos, v_fwd, dist.bound, robot.loop.gain_range[1])
+    between = robot_between(spec, ts, pos, v_fwd, w_between, robot.loop.gain_range[1])
     notes = [*controller.notes(), *notes]
     if between.note() is not None:
         notes.append(between.note())

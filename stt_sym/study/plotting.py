@@ -202,6 +202,53 @@ def plot_robot(spec: Spec, result: SimulationResult, robot, *, bodies: int = 12)
     return fig
 
 
+def plot_second_order(spec: Spec, result: SimulationResult, robot, check):
+    """A second-order robot's run: the position plane (S, T and the obstacles as stated, the tube of
+    its output y = q + β q′ as boxes, the positions' and the output's paths; the first two
+    positions), and per position q′ and u against time with their certified bounds and boxes."""
+    k = robot.m
+    traj = result.trajectory
+    q, qd, u = traj.x[:, :k], traj.x[:, k:], traj.u
+    fig, axes = plt.subplots(1, 3, figsize=(14, 4.6), gridspec_kw={"width_ratios": [1.3, 1, 1]})
+    _margins(fig)
+    ax = axes[0]
+    if k >= 2:
+        draw_sets(ax, spec)
+        for i in np.linspace(0, q.shape[0] - 1, 40).astype(int):
+            lo, up = traj.gamma_l[i], traj.gamma_u[i]
+            ax.add_patch(
+                Rectangle((lo[0], lo[1]), up[0] - lo[0], up[1] - lo[1], fill=False, color="tab:cyan", lw=0.5)
+            )
+        y = q + robot.beta * qd
+        ax.plot(q[:, 0], q[:, 1], color="k", lw=1.2, label="position q")
+        ax.plot(y[:, 0], y[:, 1], color="tab:orange", lw=0.8, ls="--", label=f"output y = q + {robot.beta:.3g} q′")
+        ax.set_aspect("equal")
+        ax.set_xlabel("q1")
+        ax.set_ylabel("q2")
+        ax.legend(loc="best", fontsize=7)
+    else:
+        ax.plot(traj.t, q[:, 0], color="k")
+        ax.fill_between(traj.t, traj.gamma_l[:, 0], traj.gamma_u[:, 0], color="tab:cyan", alpha=0.3)
+        ax.set_xlabel("t [s]")
+        ax.set_ylabel("q1")
+    ax.set_title(f"{spec.name}: {result.method}", fontsize=8)
+    for ax, data, bound, box, name in (
+        (axes[1], qd, check.v_bound, robot.v_max, "q′"),
+        (axes[2], u, check.u_bound, robot.u_max, "u"),
+    ):
+        for i in range(k):
+            ax.plot(traj.t, data[:, i], lw=0.9, label=f"{name}{i + 1}")
+        for i in range(k):
+            ax.axhline(bound[i], color="tab:red", ls="--", lw=0.7)
+            ax.axhline(-bound[i], color="tab:red", ls="--", lw=0.7)
+        ax.axhline(max(box), color="k", lw=0.7)
+        ax.axhline(-max(box), color="k", lw=0.7)
+        ax.set_xlabel("t [s]")
+        ax.set_title(f"{name}: certified bound (dashed), box (solid)", fontsize=8)
+        ax.legend(loc="best", fontsize=7)
+    return fig
+
+
 def plot_dimensions(spec: Spec, result: SimulationResult, *, dims: Sequence[int] | None = None):
     """γ_L, γ_U and x_i versus time, one panel per dimension."""
     dims = list(range(spec.n)) if dims is None else list(dims)
