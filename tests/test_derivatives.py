@@ -10,7 +10,7 @@ from stt_sym.task.spec import builtin_specs
 
 #: Built-in tasks the detour tubes handle (crossing_disk is for the minimum-effort tube only).
 DETOUR_TASKS = [
-    n for n in builtin_specs() if n not in ("crossing_disk", "unicycle_arena")
+    n for n in builtin_specs() if n not in ("crossing_disk", "unicycle_arena") and not n.startswith("double_integrator")
 ]  # (a robot: its own tests)
 
 

@@ -33,8 +33,9 @@ from stt_sym.verify.second_order import SecondOrderCheck, check_second_order
 
 __all__ = ["SecondOrderDesign", "design_second_order", "second_order_spec"]
 
-#: The tube's caps, as fractions of the speed budget v_max − λ w̄ and of u_max − w̄, tried in turn.
-RUNGS = ((0.9, 0.6), (0.75, 0.4), (0.6, 0.25))
+#: The tube's caps, as fractions of the speed budget v_max − λ w̄ and of u_max − w̄, tried in turn
+#: (slower and gentler for the input bound; the last, harder one for a deadline the others miss).
+RUNGS = ((0.9, 0.6), (0.75, 0.4), (0.6, 0.25), (0.95, 0.85))
 #: Candidate laws (shape, κ): the feedforward law's κ [1/s], the soft law's force κ [m/s].
 CANDIDATES = (
     ("feedforward", (0.3, 0.5, 0.8, 1.2, 2.0)),
@@ -138,11 +139,14 @@ def design_second_order(spec: Spec, *, rule: str | None = None) -> SecondOrderDe
             plan = plan_for_kind(y_spec, "optimal", rule=rule, system=robot.loop)
             tube = build_tube(plan, "optimal")
         except PlanError as exc:
+            why = "QP infeasible" if "Infeasible" in str(exc) else str(exc).split(";")[0]
             msg = (
-                f"no minimum-effort tube with |ċ| <= {v_cap:.3g} and |c̈| <= {a_cap:.3g} from the robot's "
-                f"start ({str(exc)[:160]})"
+                f"u_max = {min(robot.u_max):g}, v_max = {min(robot.v_max):g}: no minimum-effort tube with "
+                f"|ċ| <= {v_cap:.3g} and |c̈| <= {a_cap:.3g} from the robot's start reaches T̂ by t_c = {t_c:g} s "
+                f"({why})"
             )
-            best_fail = best_fail or (math.inf, msg)
+            if best_fail is None or best_fail[0] == math.inf:
+                best_fail = (math.inf, msg)
             continue
         cert = getattr(tube, "certificate", None) or certify(tube, system=robot.loop)
         if not cert.certified:
