@@ -580,3 +580,17 @@ def test_start_and_end_rows_are_met_to_rounding_not_to_the_solver_tolerance(safe
     assert np.all(fixed_Q[K] + fixed_R[K] <= pr.t_hi + 8 * ulp)
     assert np.all(fixed_Q[K] - fixed_R[K] >= pr.t_lo - 8 * ulp)
     assert np.max(np.abs(fixed_Q - bad_Q)) <= 2e-8 and np.max(np.abs(fixed_R - bad_R)) <= 2e-8
+
+
+def test_an_acceleration_bound_is_met_where_the_constant_speed_sides_leave_no_room():
+    """The public unicycle arena with |c̈| ≤ 0.5: the sides chosen from the constant-speed guess
+    turn its corners at once and leave the bounded program infeasible; solved first without the
+    bound and tightened from the smoother solutions, the tube exists, is certified, and its
+    c̈ (the spline's own, on a fine grid) stays within the bound."""
+    spec = load_spec(builtin_spec_path("unicycle_arena"))
+    spec = dataclasses.replace(spec, tube=dataclasses.replace(spec.tube, kind="optimal", max_accel=0.5))
+    syn = synthesize(as_task(spec))
+    assert syn.certificate.certified
+    spline = syn.tube.centre
+    t = np.linspace(0.0, spec.t_c, 4001)
+    assert np.max(np.abs(spline.evaluate(t, 2))) <= 0.5 * (1 + 1e-6)

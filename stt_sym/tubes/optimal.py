@@ -62,7 +62,7 @@ from __future__ import annotations
 
 import itertools
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from functools import cached_property
 
 import casadi as ca
@@ -749,8 +749,36 @@ def _solve(pr: _Problem, Q0: np.ndarray, R0: np.ndarray, choice):
     return X[:, :n], X[:, n:], effort, bool(stats.get("success", False)), str(stats.get("return_status", ""))
 
 
+#: Factor by which the acceleration bound is tightened per step of :func:`_optimise`'s homotopy.
+_ACCEL_STEP = 0.6
+
+
 def _optimise(pr: _Problem, Q0: np.ndarray, R0: np.ndarray):
-    """Solve, re-choose the separating half-spaces from the solution, repeat until stable."""
+    """Solve, re-choose the separating half-spaces from the solution, repeat until stable.
+
+    With an acceleration bound the sides chosen from a constant-speed guess (which turns its
+    corners at once) may leave no room to turn within the bound. The program is then solved
+    first without it and the bound tightened in steps (``_ACCEL_STEP``) from the solution's own
+    max |c̈| down to ``a_max``, each step's sides chosen from the previous smoother solution; only
+    the last step's solution, which meets ``a_max``, is returned."""
+    if not np.isfinite(pr.a_max):
+        return _optimise_fixed(pr, Q0, R0)
+    out = _optimise_fixed(replace(pr, a_max=np.inf), Q0, R0)
+    rounds, a, bounded = out[5], _max_accel(out[0], pr.h), False
+    while out[3] and (a > pr.a_max or not bounded):
+        a, bounded = max(pr.a_max, a * _ACCEL_STEP), True
+        out = _optimise_fixed(replace(pr, a_max=a), out[0], out[1])
+        rounds += out[5]
+    return (*out[:5], rounds)
+
+
+def _max_accel(Q: np.ndarray, h: float) -> float:
+    """max |c̈_i| of the spline with control points Q: the largest second difference over h²."""
+    return float(np.max(np.abs(Q[2:] - 2.0 * Q[1:-1] + Q[:-2]))) / h**2 if len(Q) > 2 else 0.0
+
+
+def _optimise_fixed(pr: _Problem, Q0: np.ndarray, R0: np.ndarray):
+    """:func:`_optimise` at the problem's own bounds: solve, re-choose, until the choice is stable."""
     choice = _choice(pr, Q0, R0)
     Q, R, status, ok, effort = Q0, R0, "", False, np.inf
     rounds = 0
