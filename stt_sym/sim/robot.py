@@ -76,6 +76,30 @@ def _held(robot, controller, dist, ts, x0, progress):
     return xs, us, es, zs, times
 
 
+def _held_method(robot, method, dist, ts, x0, progress):
+    """The held loop of a method without a tube (a baseline): u_k = method(t_k, x_k), clipped to
+    the robot's box (the actuator's own limit), held on the tick; each call timed in CPU time."""
+    step = robot.step_function(dist.expr)
+    lo, hi = np.asarray(robot.u_lo, dtype=float), np.asarray(robot.u_hi, dtype=float)
+    xs = np.zeros((ts.size, robot.n))
+    us = np.zeros((ts.size, robot.m))
+    times = np.zeros(ts.size)
+    xs[0] = x0
+    every = max(1, ts.size // 50)
+    for k in range(ts.size):
+        c0 = time.thread_time()
+        u = np.asarray(method(float(ts[k]), xs[k].copy()), dtype=float).reshape(-1)
+        times[k] = time.thread_time() - c0
+        if u.shape != (robot.m,):
+            raise ValueError(f"controller returned shape {u.shape}, expected ({robot.m},)")
+        us[k] = np.clip(np.where(np.isfinite(u), u, 0.0), lo, hi)
+        if k + 1 < ts.size:
+            xs[k + 1] = step(ts[k], xs[k], us[k], ts[k + 1] - ts[k]).full().ravel()
+        if progress and k % every == 0:
+            progress(k / (ts.size - 1))
+    return xs, us, times
+
+
 def _continuous(robot, controller, dist, ts, x0, progress):
     """The closed loop (x, z) by CVODES on 20 segments (the progress bar's)."""
     t, x, z, u, *_ = controller.symbols
@@ -151,9 +175,10 @@ def robot_between(spec, t, pos, v_fwd, w_bar: float, gain_hi: float) -> InterSam
 def simulate_robot(
     task, controller, *, disturbance=None, dt: float | None = None, progress=None
 ) -> SimulationResult:
-    """Simulate ``controller`` (a :class:`~stt_sym.control.robot.RobotController`) on the robot of
-    ``task`` (module docstring); the result's trajectory holds the robot's whole state and inputs,
-    its e and tube bounds those of the output."""
+    """Simulate ``controller`` (a :class:`~stt_sym.control.robot.RobotController`, or any method
+    ``u = method(t, x)`` of the robot's state, held at ``dt``: a baseline) on the robot of ``task``
+    (module docstring); the result's trajectory holds the robot's whole state and inputs, its e
+    and tube bounds those of the output (None for a method without a tube)."""
     robot, problem = task.robot, task.stated_spec
     dist = disturbance or disturbance_for(problem.disturbance, robot.n, spec=None)
     if dist.state_dependent:
@@ -161,16 +186,21 @@ def simulate_robot(
             f"disturbance.kind={problem.disturbance.kind!r}: a robot run takes a disturbance of time only "
             "(none, sinusoidal, random, bias, gust, bang-bang)"
         )
-    held = controller.period is not None
-    h = dt or controller.period or problem.simulation.dt
+    tubed = hasattr(controller, "tube") and hasattr(controller, "function")
+    held = not tubed or controller.period is not None
+    h = dt or getattr(controller, "period", None) or problem.simulation.dt
     t_end = problem.t_end
     n_steps = max(1, round(t_end / h))
     check_sample_count(t_end, h)
     ts = np.linspace(0.0, n_steps * h, n_steps + 1)
     controller.reset()
-    F = controller.function
     t0 = time.perf_counter()
     notes: list[str] = []
+    if not tubed:
+        xs, us, times = _held_method(robot, controller, dist, ts, problem.state0, progress)
+        w = np.asarray(dist(ts), dtype=float).reshape(xs.shape)
+        return _robot_result(task, controller, ts, xs, us, None, None, None, None, w, times, held, h, notes, t0, dist.bound)
+    F = controller.function
     if held:
         xs, us, es, zs, times = _held(robot, controller, dist, ts, problem.state0, progress)
     else:
@@ -188,25 +218,31 @@ def simulate_robot(
     f = controller.tube.bounds.map(ts.size)
     lo, up = (np.asarray(a.full()).T for a in f(ts[None, :], zs.T))
     w = np.asarray(dist(ts), dtype=float).reshape(xs.shape)
+    return _robot_result(task, controller, ts, xs, us, lo, up, es, zs, w, times, held, h, notes, t0, dist.bound)
+
+
+def _robot_result(task, controller, ts, xs, us, lo, up, es, zs, w, times, held, h, notes, t0, dist_bound):
+    """The run's result: judged at the position and body, proven between samples (module docstring)."""
+    robot = task.robot
     traj = Trajectory(ts, xs, us, lo, up, es, zs, w)
     spec = task.metrics_spec
     pos = xs[:, : robot.k]
-    w_between = dist.bound
+    w_between = dist_bound
     if held and hasattr(robot, "tick_speed"):  # a robot that bounds its positions' speed itself
-        v_fwd, w_between = robot.tick_speed(xs, us, dist.bound, h), 0.0
+        v_fwd, w_between = robot.tick_speed(xs, us, dist_bound, h), 0.0
     elif held:
         v_fwd = us[:, 0]
     else:  # between samples the law's v is known only through the actuator's clip
         v_fwd = np.full(ts.size, max(-robot.u_lo[0], robot.u_hi[0]))
     between = robot_between(spec, ts, pos, v_fwd, w_between, robot.loop.gain_range[1])
-    notes = [*controller.notes(), *notes]
+    own = getattr(controller, "notes", None)
+    notes = [*(own() if callable(own) else own or []), *notes]
     if between.note() is not None:
         notes.append(between.note())
     metrics = evaluate(spec, ts, pos, us, es, times, between=between)
     path = f"held input (RK4) at h = {h:g} s" if held else "continuous (CVODES)"
-    return SimulationResult(
-        controller.name, traj, metrics, time.perf_counter() - t0, path, tuple(notes), spec=spec
-    )
+    name = getattr(controller, "name", type(controller).__name__)
+    return SimulationResult(name, traj, metrics, time.perf_counter() - t0, path, tuple(notes), spec=spec)
 
 
 def write_robot_trajectory(path, traj: Trajectory, robot) -> None:

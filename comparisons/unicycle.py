@@ -1,0 +1,688 @@
+"""The baselines on the unicycle itself: nonlinear MPC and a look-ahead CBF-QP, as their communities run them.
+
+A robot task (:mod:`stt_sym.task.robots`) states a differential drive, state (x, y, θ), inputs
+(v, ω), ẋ = v cos θ + w₁, ẏ = v sin θ + w₂, θ̇ = ω + w₃ with ‖w‖∞ ≤ w̄, a body disk of radius r_b,
+the box u_lo ≤ (v, ω) ≤ u_hi, and S, T and the obstacles over the position. The STT designs a tube
+of the look-ahead point's loop; the two baselines here work on the same robot with the same
+information (the model, the box, w̄, the obstacles and their motion, the control period) and run
+through the same held loop (:func:`stt_sym.sim.robot.simulate_robot`).
+
+**Nonlinear MPC** (:class:`UnicycleMPC`). Multiple shooting on N = 25 intervals of 0.1 s (the
+setting of the public arena's MPC, arXiv 2512.05495), the first interval the control period, the
+others max(0.1 s, period); on each the input is held and the model is integrated by 4 RK4 steps,
+the plant's own scheme. The stage cost h_k (q ‖p_k − c_T‖² + (u_k − u_ss)ᵀ R (u_k − u_ss)) and the
+terminal cost q_f ‖p_N − c_T‖² pull the position p toward T's centre c_T; every node whose time
+is ≥ t_c must lie in T shrunk by ``target_margin`` of its half-widths (the terminal set, from the
+moment the deadline enters the horizon). Obstacles are constraints at every node and every
+interior RK4 state: the cover of :mod:`comparisons.obstacles` (a disk exactly, a box by its
+corner-covering superellipse) grown by the body radius, ``obstacle_margin`` and the tightening
+r(τ) = √2 w̄ min(τ, δ) (the position drift of the one hold the next solve does not see, δ the
+control period; a first-order margin, not a recursive-feasibility argument). A moving
+obstacle's cover is where it will be at each row's time (its centre an NLP parameter), as the
+first-order MPC predicts it. Every state row has its own slack (L1 + L2 penalty); only the input
+box is hard. Re-solved at every control call from the measured state, warm-started from the
+previous plan moved onto the new grid; on a failure retried cold, then with IPOPT, then the
+previous plan's next input is applied.
+
+*Offset-free* (``observer``, on for the token ``mpc``, off for ``mpc-nominal``): as the
+first-order ``mpc``, a lumped disturbance estimate d̂ ∈ R³ on all three states enters the
+prediction (ẋ = g(x) u + d̂, d̂ an NLP parameter), estimated from the one-tick residual of the
+model's own RK4 step with the applied input, filtered with a time constant of
+``observer_periods`` control periods; the input cost is taken about the least-squares
+steady-state input u_ss = −g(x)⁺ d̂ = (−(cos θ d̂₁ + sin θ d̂₂), −d̂₃).
+
+**Look-ahead CBF-QP** (:class:`UnicycleCBFQP`). The standard barrier for the unicycle: the point
+p = (x, y) + ℓ (cos θ, sin θ) moves as ṗ = G(θ) u + D(θ) w, G = [[cos θ, −ℓ sin θ], [sin θ,
+ℓ cos θ]] invertible, so every barrier of p has relative degree 1 in (v, ω). Each obstacle's cover
+grown by r_b + ℓ (p clear of it keeps the body clear: ‖position − p‖ = ℓ) plus ``margin`` and the
+hold margin (v̄_p + √2 (1 + ℓ) w̄) δ/2, v̄_p = √(v̄² + ℓ² ω̄²) the box's largest speed of p (the
+simulator's between-sample proof clears a tick whose two samples are each that far out), gives
+h_j(t, p) ≥ 0; the QP at every sample, in (v, ω, δ_V),
+
+    minimise    vᵀ H v + p δ_V²        (H = diag(1, ℓ²): the look-ahead point's speed)
+    subject to  ∇h_j G u + ∂h_j/∂t ≥ −α h_j + κ_h ‖Dᵀ ∇h_j‖₁ w̄          (robust CBFs, hard)
+                ∇V G u + σ(V) κ_V ‖Dᵀ ∇V‖₁ w̄ ≤ −λ(t, V) V + δ_V           (robust CLF, relaxed)
+                u_lo ≤ u ≤ u_hi
+
+with V = ‖p − c_T‖² / ρ² (ρ: T's smallest half-width less ℓ, so V ≤ 1 puts the position in T),
+σ(V) = min(1, √V / φ) the boundary layer, and the deadline-aware rate of the first-order CBF-QP,
+λ = 2 (1 − √(V_aim/V))₊ / max(t_d − t, τ), t_d = ``arrival`` · t_c. The time constants are
+fractions of t_c, bounded by the sampling as there: α = min(``alpha_tc``/t_c, ``alpha_period``/δ) (½/δ: h_{k+1} ≥ (1 − αδ) h_k with room
+for the second-order terms of a held tick), τ =
+max(``tau_tc`` t_c, 2δ), λ ≥ 1/t_c. ‖Dᵀ ∇h‖₁ w̄ is the worst ∇h · D w over ‖w‖∞ ≤ w̄ (Hölder).
+OSQP through its Python interface; an infeasible QP is solved again without the CLF row, and if
+that fails too the robot stops (u = 0) for the tick (both counted).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import os
+import time
+from dataclasses import dataclass, field
+
+import casadi as ca
+import numpy as np
+import scipy.sparse as sp
+
+from comparisons.mpc import (
+    FATROP_OPTIONS,
+    FATROP_WARM_OPTIONS,
+    IPOPT_OPTIONS,
+    Decision,
+    _FastCall,
+    _merge,
+    _nlp_serialized,
+    _nlpsol,
+    _solver_time,
+)
+from comparisons.obstacles import obstacle_covers
+from stt_sym.errors import SpecError
+from stt_sym.memo import memo
+from stt_sym.task.spec import Spec
+from stt_sym.task.systems import rk4_states
+from stt_sym.task.task import as_task
+
+__all__ = ["UnicycleCBFQP", "UnicycleCBFSettings", "UnicycleMPC", "UnicycleMPCSettings"]
+
+SOLVERS = ("fatrop", "ipopt")
+
+
+def _check_settings(obj, positive=(), nonneg=(), fraction=()) -> None:
+    name = type(obj).__name__
+    for key in positive:
+        v = getattr(obj, key)
+        if v is not None and not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
+            raise SpecError(f"{name}.{key}={v!r}: expected a finite number > 0")
+    for key in nonneg:
+        v = getattr(obj, key)
+        if not (isinstance(v, (int, float)) and math.isfinite(v) and v >= 0):
+            raise SpecError(f"{name}.{key}={v!r}: expected a finite number >= 0")
+    for key in fraction:
+        v = getattr(obj, key)
+        if not (isinstance(v, (int, float)) and 0 < v <= 1):
+            raise SpecError(f"{name}.{key}={v!r}: expected a fraction in (0, 1]")
+
+
+def _robot_of(spec: Spec):
+    task = as_task(spec)
+    if task.robot is None or task.robot.name != "unicycle":
+        raise SpecError(f"system.model={spec.system.model!r}: the unicycle baselines need a unicycle task")
+    return task.robot
+
+
+def _g(x):
+    c, s = ca.cos(x[2]), ca.sin(x[2])
+    return ca.vertcat(ca.horzcat(c, 0), ca.horzcat(s, 0), ca.horzcat(0, 1))
+
+
+# --- nonlinear MPC --------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class UnicycleMPCSettings:
+    """The unicycle MPC's parameters (module docstring). ``dt`` is the prediction step beyond the
+    first interval (which is the control period); ``control_period`` is set by the study."""
+
+    intervals: int = 25
+    dt: float = 0.1
+    control_period: float | None = None
+    rk4_substeps: int = 4
+    q: float = 1.0
+    r_v: float = 0.1
+    r_omega: float = 0.01
+    q_terminal: float = 10.0
+    target_margin: float = 0.2
+    obstacle_margin: float = 0.02
+    hold_margin: bool = True
+    tighten: bool = True
+    interior_checks: bool = True
+    slack_l1: float = 1e3
+    slack_l2: float = 1e2
+    observer: bool = False
+    observer_periods: float = 3.0
+    solver: str = "fatrop"
+    jit: bool = field(default_factory=lambda: os.environ.get("STT_SYM_MPC_JIT", "1") != "0")
+    warm_start: bool = True
+    retry: bool = True
+    u_max: float | None = None  # the study's componentwise bound (unused: the robot's box is the task's)
+
+    def __post_init__(self) -> None:
+        if isinstance(self.intervals, bool) or not isinstance(self.intervals, int) or self.intervals < 2:
+            raise SpecError(f"UnicycleMPCSettings.intervals={self.intervals!r}: expected an integer >= 2")
+        if isinstance(self.rk4_substeps, bool) or not isinstance(self.rk4_substeps, int) or self.rk4_substeps < 1:
+            raise SpecError(f"UnicycleMPCSettings.rk4_substeps={self.rk4_substeps!r}: expected an integer >= 1")
+        _check_settings(
+            self,
+            positive=("dt", "control_period", "r_v", "r_omega", "observer_periods"),
+            nonneg=("q", "q_terminal", "obstacle_margin", "slack_l1", "slack_l2"),
+        )
+        if not 0 <= self.target_margin < 1:
+            raise SpecError(f"UnicycleMPCSettings.target_margin={self.target_margin!r}: expected a fraction in [0, 1)")
+        if self.solver not in SOLVERS:
+            raise SpecError(f"UnicycleMPCSettings.solver={self.solver!r}: expected one of {', '.join(SOLVERS)}")
+
+    def to_dict(self) -> dict:
+        return dataclasses.asdict(self)
+
+
+#: Symbolic NLPs by structure (one per arena and grid in a process).
+_UNI_NLPS = memo("unicycle-mpc-nlps", 8, "symbolic unicycle MPC NLPs by structure")
+
+
+class UnicycleMPC:
+    """Nonlinear MPC ``u = mpc(t, x)`` of a unicycle task (module docstring)."""
+
+    name = "MPC (unicycle)"
+
+    def __init__(self, spec: Spec, settings: UnicycleMPCSettings | None = None, w_max: float | None = None):
+        st = settings or UnicycleMPCSettings()
+        self.spec, self.settings = spec, st
+        self.robot = r = _robot_of(spec)
+        self.w_max = float(spec.disturbance.bound if w_max is None else w_max)
+        self.period = float(st.control_period or spec.simulation.dt)
+        self.N = N = st.intervals
+        self.h = np.array([self.period] + [max(st.dt, self.period)] * (N - 1))
+        self.tau = np.concatenate([[0.0], np.cumsum(self.h)])
+        self.u_lo, self.u_hi = np.array(r.u_lo, dtype=float), np.array(r.u_hi, dtype=float)
+        self.centre = spec.target.center
+        half = 0.5 * (spec.target.hi_array - spec.target.lo_array)
+        self.t_lo = spec.target.lo_array + st.target_margin * half
+        self.t_hi = spec.target.hi_array - st.target_margin * half
+        v_bar = float(max(abs(self.u_lo[0]), abs(self.u_hi[0])))
+        speed = v_bar + math.sqrt(2.0) * self.w_max
+        self.hold = 0.5 * speed * self.period if (st.hold_margin and math.isfinite(speed)) else 0.0
+        self.grow = r.body_radius + st.obstacle_margin + self.hold
+        self.covers = obstacle_covers(spec, margin=self.grow, p=8)
+        self.observer_time = st.observer_periods * self.period
+        if st.observer:
+            self.name = "MPC (unicycle), offset-free"
+        S = st.rk4_substeps
+        self._checks = S - 1 if (st.interior_checks and S > 1) else 0
+        self._build()
+        self.reset()
+
+    # --- the NLP --------------------------------------------------------------------------------
+
+    def radius(self, tau) -> np.ndarray:
+        """The tightening r(τ) = √2 w̄ min(τ, δ) (module docstring)."""
+        tau = np.asarray(tau, dtype=float)
+        if not self.settings.tighten or self.w_max == 0:
+            return np.zeros_like(tau)
+        return math.sqrt(2.0) * self.w_max * np.minimum(tau, self.period)
+
+    def _n_rows(self, k: int) -> int:
+        """Obstacle rows of stage k: its node (k ≥ 1) and the interior RK4 states of its interval (k < N)."""
+        return (1 if k >= 1 else 0) + (self._checks if k < self.N else 0)
+
+    def _row_times(self) -> np.ndarray:
+        """Prediction times of every obstacle row, in the NLP's order."""
+        S, out = self.settings.rk4_substeps, []
+        for k in range(self.N + 1):
+            if k >= 1:
+                out.append(self.tau[k])
+            if k < self.N:
+                out += [self.tau[k] + i * self.h[k] / S for i in range(1, self._checks + 1)]
+        return np.array(out)
+
+    def _build(self) -> None:
+        st, N = self.settings, self.N
+        n_obs, rows = len(self.covers), self._row_times().size
+        key = (
+            N,
+            st.rk4_substeps,
+            self._checks,
+            tuple((c.dims, tuple(c.axes), float(c.p)) for c in self.covers),
+            tuple(self.u_lo),
+            tuple(self.u_hi),
+        )
+        built = _UNI_NLPS.get_or_make(key, lambda: self._symbolic(n_obs))
+        self._nlp, self._lbg, self._ubg, self._eq = built["nlp"], built["lbg"], built["ubg"], built["eq"]
+        self._layout = built["layout"]
+        self.n_rows = rows
+        base = FATROP_OPTIONS if st.solver == "fatrop" else IPOPT_OPTIONS
+        opts = dict(base)
+        if st.solver == "fatrop":
+            opts["equality"] = self._eq
+        warm = _merge(opts, FATROP_WARM_OPTIONS) if st.solver == "fatrop" else opts
+        if built.get("serialized") is None and st.jit:
+            built["serialized"] = _nlp_serialized(self._nlp)
+        c0 = time.perf_counter()
+        solver, how = _nlpsol("unicycle_mpc", st.solver, self._nlp, opts, st.jit, built.get("serialized"))
+        self._cold = self._fast(solver)
+        self._warm = self._cold if warm == opts else self._fast(
+            _nlpsol("unicycle_mpc", st.solver, self._nlp, warm, st.jit, built.get("serialized"))[0]
+        )
+        self.build_note = f"{st.solver} solver {how} in {time.perf_counter() - c0:.2f} s"
+        self._ipopt = None
+        # the model's one-tick step (the observer) and the static parameters
+        x, u, h, d = ca.SX.sym("x", 3), ca.SX.sym("u", 2), ca.SX.sym("h"), ca.SX.sym("d", 3)
+        xf = rk4_states(lambda _t, xx: ca.mtimes(_g(xx), u) + d, 0.0, x, h, st.rk4_substeps)[-1]
+        self._step = ca.Function("uni_step", [x, u, h, d], [xf])
+
+    def _fast(self, solver) -> _FastCall:
+        f = _FastCall(solver)
+        f.arg("lbg")[:] = self._lbg
+        f.arg("ubg")[:] = self._ubg
+        return f
+
+    def _symbolic(self, n_obs: int) -> dict:
+        st, N, S = self.settings, self.N, self.settings.rk4_substeps
+        checks = self._checks
+        x_init, dhat = ca.SX.sym("x_init", 3), ca.SX.sym("dhat", 3)
+        active = ca.SX.sym("active", N + 1)
+        hs = ca.SX.sym("h", N)
+        wts = ca.SX.sym("w", 7)  # q, r_v, r_omega, q_f, l1, l2, (unused)
+        goal = ca.SX.sym("goal", 2)
+        tlo, thi = ca.SX.sym("tlo", 2), ca.SX.sym("thi", 2)
+        n_rows = [self._n_rows(k) for k in range(N + 1)]
+        cen = [
+            [[ca.SX.sym(f"c{k}_{i}_{o}", len(c.dims)) for o, c in enumerate(self.covers)] for i in range(n_rows[k])]
+            for k in range(N + 1)
+        ]
+        grow = [[ca.SX.sym(f"g{k}_{i}") for i in range(n_rows[k])] for k in range(N + 1)]
+        flat_c = [c for k in range(N + 1) for i in range(n_rows[k]) for c in cen[k][i]]
+        flat_g = [g for k in range(N + 1) for g in grow[k]]
+        P = ca.vertcat(x_init, dhat, active, hs, wts, goal, tlo, thi, *flat_c, *flat_g)
+        q, rv, rw, qf, l1, l2 = (wts[i] for i in range(6))
+        xs, us, hh = ca.SX.sym("xs", 3), ca.SX.sym("us", 2), ca.SX.sym("hh")
+        ds = ca.SX.sym("ds", 3)
+        states = rk4_states(lambda _t, xx: ca.mtimes(_g(xx), us) + ds, 0.0, xs, hh, S)
+        F = ca.Function("F", [xs, us, hh, ds], [states[-1], ca.horzcat(*states[1 : 1 + max(checks, 1)])])
+        n_s = [2 + n_obs * n_rows[k] for k in range(N + 1)]
+        X = [ca.SX.sym(f"x{k}", 3) for k in range(N + 1)]
+        U = [ca.SX.sym(f"u{k}", 2) for k in range(N)]
+        Sl = [ca.SX.sym(f"s{k}", n_s[k]) for k in range(N + 1)]
+        g_parts, lbg, ubg, eq = [], [], [], []
+
+        def add(expr, lo, hi):
+            expr = ca.vec(expr)
+            m = expr.numel()
+            lo, hi = np.broadcast_to(np.asarray(lo, float), (m,)), np.broadcast_to(np.asarray(hi, float), (m,))
+            g_parts.append(expr)
+            lbg.extend(lo.tolist())
+            ubg.extend(hi.tolist())
+            eq.extend((lo == hi).tolist())
+
+        def h_cover(cover, p, c, grow_by):
+            acc = 0
+            for j, i in enumerate(cover.dims):
+                a = float(cover.axes[j]) + grow_by
+                acc = acc + (((p[i] - c[j]) / a) ** 2) ** (cover.p / 2)
+            return (acc + 1e-16) ** (1.0 / cover.p) - 1.0
+
+        def path(k, inner):
+            xk, sk = X[k], Sl[k]
+            for i in range(2):  # terminal set from t_c on: active·(lo − p) ≤ s, active·(p − hi) ≤ s
+                add(active[k] * (tlo[i] - xk[i]) - sk[i], -np.inf, 0.0)
+                add(active[k] * (xk[i] - thi[i]) - sk[i], -np.inf, 0.0)
+            pts = ([xk] if k >= 1 else []) + ([inner[:, i] for i in range(checks)] if k < N else [])
+            j = 2
+            for o, cover in enumerate(self.covers):
+                for i, pt in enumerate(pts):
+                    add(h_cover(cover, pt, cen[k][i][o], grow[k][i]) + sk[j], 0.0, np.inf)
+                    j += 1
+            add(sk, 0.0, np.inf)
+
+        J = 0
+        w_parts, layout = [], {"x": [], "u": [], "s": []}
+        off = 0
+        for k in range(N):
+            w_parts += [X[k], U[k], Sl[k]]
+            layout["x"].append(np.arange(off, off + 3))
+            layout["u"].append(np.arange(off + 3, off + 5))
+            layout["s"].append(np.arange(off + 5, off + 5 + n_s[k]))
+            off += 5 + n_s[k]
+            xf, inner = F(X[k], U[k], hs[k], dhat)
+            add(X[k + 1] - xf, 0.0, 0.0)  # gap closing first (fatrop's structure detection)
+            if k == 0:
+                add(X[0] - x_init, 0.0, 0.0)
+            path(k, inner)
+            add(U[k], self.u_lo, self.u_hi)
+            c, s_ = ca.cos(X[k][2]), ca.sin(X[k][2])
+            uss = ca.vertcat(-(c * dhat[0] + s_ * dhat[1]), -dhat[2])
+            du = U[k] - uss
+            e = X[k][:2] - goal
+            J += hs[k] * (q * ca.dot(e, e) + rv * du[0] ** 2 + rw * du[1] ** 2)
+            J += l1 * ca.sum1(Sl[k]) + l2 * ca.dot(Sl[k], Sl[k])
+        w_parts += [X[N], Sl[N]]
+        layout["x"].append(np.arange(off, off + 3))
+        layout["s"].append(np.arange(off + 3, off + 3 + n_s[N]))
+        path(N, None)
+        e = X[N][:2] - goal
+        J += qf * ca.dot(e, e) + l1 * ca.sum1(Sl[N]) + l2 * ca.dot(Sl[N], Sl[N])
+        nlp = {"x": ca.vertcat(*w_parts), "p": P, "f": J, "g": ca.vertcat(*g_parts)}
+        layout = {k: np.array(v) if k != "s" else np.concatenate(v) for k, v in layout.items()}
+        return {"nlp": nlp, "lbg": np.array(lbg, float), "ubg": np.array(ubg, float), "eq": eq, "layout": layout}
+
+    # --- the loop ---------------------------------------------------------------------------------
+
+    def reset(self) -> None:
+        self._w = None
+        self._t_plan = None
+        self.decisions: list[Decision] = []
+        self.max_slack: list[float] = []
+        self.fallbacks: list[tuple[float, str]] = []
+        self.dhat = np.zeros(3)
+        self._prev = None
+
+    @property
+    def failures(self) -> int:
+        return sum(not d.success for d in self.decisions)
+
+    def _unpack(self, w):
+        return w[self._layout["x"]], w[self._layout["u"]]
+
+    def _pack(self, X, U):
+        w = np.zeros(self._nlp["x"].numel())
+        w[self._layout["x"]], w[self._layout["u"]] = X, U
+        return w
+
+    def _parameters(self, t: float, x: np.ndarray) -> np.ndarray:
+        st = self.settings
+        active = ((t + self.tau) >= self.spec.t_c - 1e-9).astype(float)
+        times = t + self._row_times()
+        cen = [c.center_at(tt) for tt in times for c in self.covers]
+        grow = self.radius(self._row_times())
+        wts = [st.q, st.r_v, st.r_omega, st.q_terminal, st.slack_l1, st.slack_l2, 0.0]
+        parts = [x, self.dhat, active, self.h, wts, self.centre, self.t_lo, self.t_hi, *cen, grow]
+        return np.concatenate([np.asarray(p, dtype=float).ravel() for p in parts])
+
+    def cold_guess(self, t: float, x: np.ndarray) -> np.ndarray:
+        """At rest at the measured state (no guess through an obstacle)."""
+        X = np.tile(x, (self.N + 1, 1))
+        return self._pack(X, np.zeros((self.N, 2)))
+
+    def _shifted(self, t: float, x: np.ndarray) -> np.ndarray:
+        X, U = self._unpack(self._w)
+        old, new = self._t_plan + self.tau, t + self.tau
+        Xn = np.column_stack([np.interp(new, old, X[:, i]) for i in range(3)])
+        mid = t + 0.5 * (self.tau[:-1] + self.tau[1:])
+        idx = np.clip(np.searchsorted(old, mid, side="right") - 1, 0, self.N - 1)
+        Xn[0] = x
+        return self._pack(Xn, U[idx])
+
+    def _run(self, fast, w0, p, label):
+        try:
+            if fast is None:
+                if self._ipopt is None:
+                    self._ipopt = ca.nlpsol("unicycle_mpc_ipopt", "ipopt", self._nlp, IPOPT_OPTIONS)
+                res = self._ipopt(x0=w0, p=p, lbg=self._lbg, ubg=self._ubg)
+                stats = self._ipopt.stats()
+                w = np.asarray(res["x"].full()).ravel()
+            else:
+                fast.arg("x0")[:] = w0
+                fast.arg("p")[:] = p
+                fast()
+                stats = fast.stats()
+                w = fast.out("x").copy()
+        except RuntimeError as exc:
+            return False, f"{label}: exception {str(exc).strip().splitlines()[-1][:80]}", None, math.nan
+        ok = bool(stats.get("success", False)) and bool(np.all(np.isfinite(w)))
+        return ok, f"{label}: {stats.get('return_status', '?')}", w, _solver_time(stats)
+
+    def solve(self, t: float, x: np.ndarray) -> bool:
+        st = self.settings
+        have = self._w is not None
+        warm = self._shifted(t, x) if (have and st.warm_start) else None
+        p = self._parameters(t, x)
+        attempts = [(self._warm if warm is not None else self._cold, warm, st.solver)]
+        if st.retry:
+            if warm is not None:
+                attempts.append((self._cold, None, f"{st.solver} (cold)"))
+            if st.solver != "ipopt":
+                attempts.append((None, warm, "ipopt"))
+        c0, p0 = time.perf_counter(), time.process_time()
+        ok, status, native, tries = False, "", 0.0, -1
+        for fast, w0, label in attempts:
+            tries += 1
+            ok, status, w, nat = self._run(fast, self.cold_guess(t, x) if w0 is None else w0, p, label)
+            native += nat
+            if ok:
+                break
+        self.decisions.append(
+            Decision(float(t), status, ok, time.perf_counter() - c0, tries, 0, time.process_time() - p0, native)
+        )
+        if ok:
+            self._w, self._t_plan = w, float(t)
+            self.max_slack.append(float(w[self._layout["s"]].max()))
+            return True
+        self.fallbacks.append((float(t), status))
+        return False
+
+    def _observe(self, t: float, x: np.ndarray) -> None:
+        if self._prev is None:
+            return
+        t0, x0, u0 = self._prev
+        dt = t - t0
+        if dt <= 1e-12:
+            return
+        pred = np.asarray(self._step(x0, u0, dt, np.zeros(3)).full()).ravel()
+        resid = (x - pred) / dt
+        a = 1.0 - math.exp(-dt / self.observer_time)
+        self.dhat = self.dhat + a * (resid - self.dhat)
+
+    def __call__(self, t: float, x) -> np.ndarray:
+        t, x = float(t), np.asarray(x, dtype=float).ravel()
+        if not np.all(np.isfinite(x)):
+            return np.zeros(2)
+        if self.settings.observer:
+            self._observe(t, x)
+        self.solve(t, x)
+        if self._w is None:
+            u = np.zeros(2)
+        else:
+            X, U = self._unpack(self._w)
+            k = int(np.clip(np.searchsorted(self._t_plan + self.tau, t + 1e-9, side="right") - 1, 0, self.N - 1))
+            u = U[k].copy()
+        u = np.clip(u, self.u_lo, self.u_hi)
+        self._prev = (t, x.copy(), u.copy())
+        return u
+
+    def notes(self) -> list[str]:
+        st = self.settings
+        out = [
+            f"unicycle MPC: N = {self.N}, first interval {self.h[0]:g} s then {self.h[1]:g} s (horizon "
+            f"{self.tau[-1]:g} s), {st.rk4_substeps} RK4 steps per interval, {st.solver}; obstacles grown by "
+            f"the body {self.robot.body_radius:g} m + {st.obstacle_margin:g} m + hold {self.hold:.3g} m + r(τ) ≤ "
+            f"{float(self.radius(1e9)):.3g} m"
+        ]
+        if st.observer:
+            out.append(f"offset-free: d̂ on (x, y, θ), final estimate {np.array2string(self.dhat, precision=3)}")
+        if self.fallbacks:
+            out.append(f"MPC: {len(self.fallbacks)} of {len(self.decisions)} solves failed (previous plan kept)")
+        return out
+
+
+# --- look-ahead CBF-QP -------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class UnicycleCBFSettings:
+    """The look-ahead CBF-QP's parameters (module docstring); ``lookahead`` None: the robot's ℓ."""
+
+    lookahead: float | None = None
+    alpha_tc: float = 800.0
+    alpha_period: float = 0.5
+    margin: float = 0.02
+    hold_margin: bool = True
+    barrier_robust: float = 1.0
+    clf_robust: float = 1.0
+    clf_layer: float = 0.5
+    relax_weight: float = 100.0
+    v_aim: float = 0.25
+    tau_tc: float = 0.0125
+    arrival: float = 0.75
+    period: float | None = None
+    u_max: float | None = None  # the study's componentwise bound (unused: the robot's box is the task's)
+
+    def __post_init__(self) -> None:
+        _check_settings(
+            self,
+            positive=("lookahead", "alpha_tc", "alpha_period", "clf_layer", "relax_weight", "v_aim", "tau_tc", "period"),
+            nonneg=("margin", "barrier_robust", "clf_robust"),
+            fraction=("arrival",),
+        )
+
+    def to_dict(self) -> dict:
+        return dataclasses.asdict(self)
+
+
+class UnicycleCBFQP:
+    """The look-ahead CLF-CBF-QP ``u = cbf(t, x)`` of a unicycle task (module docstring)."""
+
+    name = "CBF-QP (unicycle, look-ahead)"
+
+    def __init__(self, spec: Spec, settings: UnicycleCBFSettings | None = None, w_max: float | None = None):
+        import osqp
+
+        st = settings or UnicycleCBFSettings()
+        self.spec, self.settings = spec, st
+        self.robot = r = _robot_of(spec)
+        self.w_max = float(spec.disturbance.bound if w_max is None else w_max)
+        self.period = T = float(st.period or spec.simulation.dt)
+        self.ell = ell = float(st.lookahead or r.offset)
+        self.u_lo, self.u_hi = np.array(r.u_lo, dtype=float), np.array(r.u_hi, dtype=float)
+        t_c = spec.t_c
+        self.alpha = min(st.alpha_tc / t_c, st.alpha_period / T)
+        self.tau = max(st.tau_tc * t_c, 2.0 * T)
+        self.lam_min = 1.0 / t_c
+        self.deadline = st.arrival * t_c
+        v_bar = float(max(abs(self.u_lo[0]), abs(self.u_hi[0])))
+        w_bar = float(max(abs(self.u_lo[1]), abs(self.u_hi[1])))
+        speed = math.hypot(v_bar, ell * w_bar) if math.isfinite(v_bar) and math.isfinite(w_bar) else 0.0
+        self.hold = 0.5 * (speed + math.sqrt(2.0) * (1 + ell) * self.w_max) * T if st.hold_margin else 0.0
+        self.grow = r.body_radius + ell + st.margin + self.hold
+        self.covers = obstacle_covers(spec, margin=self.grow, p=8)
+        half = 0.5 * (spec.target.hi_array - spec.target.lo_array)
+        self.rho = float(half.min() - ell)
+        if self.rho <= 0:
+            raise SpecError(f"target: narrower than 2ℓ = {2 * ell:g} m; expected a smaller lookahead")
+        self.centre = spec.target.center
+        self._build_terms()
+        # OSQP: z = (v, ω, δ); rows: CLF, barriers, box (v, ω)
+        J = len(self.covers)
+        self.J = J
+        self.P = sp.csc_matrix(np.diag([2.0, 2.0 * ell**2, 2.0 * st.relax_weight]))
+        dense = np.zeros((1 + J + 2, 3))
+        dense[0, :] = 1.0
+        dense[1 : 1 + J, :2] = 1.0
+        dense[1 + J, 0] = dense[1 + J + 1, 1] = 1.0
+        self._mask = dense != 0
+        A = sp.csc_matrix(dense)
+        A.sort_indices()
+        self._cols = np.repeat(np.arange(3), np.diff(A.indptr))
+        self._rows = A.indices.copy()
+        self._dense = dense
+        self.l = np.full(1 + J + 2, -np.inf)
+        self.u = np.full(1 + J + 2, np.inf)
+        self.l[1 + J :], self.u[1 + J :] = self.u_lo, self.u_hi
+        self.solver = osqp.OSQP()
+        self.inf = float(self.solver.constant("OSQP_INFTY"))
+        self.l = np.clip(self.l, -self.inf, self.inf)
+        self.u = np.clip(self.u, -self.inf, self.inf)
+        self.solver.setup(
+            self.P, np.zeros(3), A, self.l, self.u, verbose=False, polishing=False, warm_starting=True,
+            eps_abs=1e-9, eps_rel=1e-9, max_iter=20000,
+        )  # fmt: skip
+        self._ok = {int(osqp.SolverStatus.OSQP_SOLVED), int(osqp.SolverStatus.OSQP_SOLVED_INACCURATE)}
+        self.reset()
+
+    def _build_terms(self) -> None:
+        ell, st = self.ell, self.settings
+        t, x, ps = ca.SX.sym("t"), ca.SX.sym("x", 3), ca.SX.sym("p", 2)
+        c, s = ca.cos(x[2]), ca.sin(x[2])
+        p = ca.vertcat(x[0] + ell * c, x[1] + ell * s)
+
+        def at_p(expr_of_ps):  # d/dp of an expression of the point, evaluated at p(x)
+            f = ca.Function("at_p", [t, ps], [expr_of_ps, ca.jacobian(expr_of_ps, ps), ca.jacobian(expr_of_ps, t)])
+            return f(t, p)
+
+        G = ca.vertcat(ca.horzcat(c, -ell * s), ca.horzcat(s, ell * c))
+        D = ca.vertcat(ca.horzcat(1, 0, -ell * s), ca.horzcat(0, 1, ell * c))
+        w = self.w_max
+        hs, a_h, b_h, m_h = [], [], [], []
+        for cover in self.covers:
+            h, dh, dt_h = at_p(cover.expr(ps, t))
+            hs.append(h)
+            a_h.append(ca.mtimes(dh, G))
+            b_h.append(dt_h)
+            m_h.append(st.barrier_robust * w * ca.sum2(ca.fabs(ca.mtimes(dh, D))))
+        e = ps - ca.DM(self.centre)
+        V, dV, _ = at_p(ca.dot(e, e) / self.rho**2)
+        sigma = ca.fmin(1.0, ca.sqrt(V + 1e-300) / st.clf_layer)
+        m_V = st.clf_robust * sigma * w * ca.sum2(ca.fabs(ca.mtimes(dV, D)))
+        J = len(self.covers)
+        cat = (lambda xs, shape: ca.vertcat(*xs) if xs else ca.DM.zeros(*shape))
+        self._terms = ca.Function(
+            "uni_cbf_terms",
+            [t, x],
+            [cat(hs, (0, 1)), cat(a_h, (0, 2)), cat(b_h, (0, 1)), cat(m_h, (0, 1)), V, ca.mtimes(dV, G), m_V],
+        )
+        self._J = J
+
+    def reset(self) -> None:
+        self.min_h = math.inf
+        self.qp_failures = 0
+        self.stops = 0
+        self.qp_time = math.nan
+        self.decisions_n = 0
+
+    @property
+    def deadlocked(self) -> bool:
+        return False
+
+    def rate(self, t: float, V: float) -> float:
+        t_go = max(self.deadline - t, self.tau)
+        if V <= 0:
+            return self.lam_min
+        return max(2.0 * max(0.0, 1.0 - math.sqrt(self.settings.v_aim / V)) / t_go, self.lam_min)
+
+    def _solve(self, a_V, b_V, a_h, b_h, with_clf: bool):
+        J = self.J
+        d = self._dense
+        d[0, :2], d[0, 2] = a_V, -1.0
+        if J:
+            d[1 : 1 + J, :2] = a_h
+        self.u[0] = b_V if with_clf else self.inf
+        self.l[1 : 1 + J] = b_h
+        ax = d[self._rows, self._cols]
+        self.solver.update(Ax=ax, l=self.l, u=self.u)
+        res = self.solver.solve(raise_error=False)
+        info = res.info
+        self.qp_time += float(info.update_time) + float(info.solve_time)
+        ok = int(info.status_val) in self._ok and np.all(np.isfinite(res.x))
+        return (np.asarray(res.x[:2], dtype=float) if ok else None), info.status
+
+    def __call__(self, t: float, x) -> np.ndarray:
+        t, x = float(t), np.asarray(x, dtype=float).ravel()
+        self.qp_time = 0.0
+        if not np.all(np.isfinite(x)):
+            return np.zeros(2)
+        h, a_h, b_h, m_h, V, a_V, m_V = (np.asarray(v.full(), dtype=float) for v in self._terms(t, x))
+        h = h.ravel()
+        if h.size:
+            self.min_h = min(self.min_h, float(h.min()))
+        V = float(V.ravel()[0])
+        lam = self.rate(t, V)
+        b_V = -lam * V - float(m_V.ravel()[0])
+        lo_h = -self.alpha * h - b_h.ravel() + m_h.ravel()
+        u, _ = self._solve(a_V.ravel(), b_V, a_h.reshape(-1, 2), lo_h, True)
+        if u is None:
+            self.qp_failures += 1
+            u, _ = self._solve(a_V.ravel(), b_V, a_h.reshape(-1, 2), lo_h, False)
+        if u is None:
+            self.stops += 1
+            u = np.zeros(2)
+        return np.clip(u, self.u_lo, self.u_hi)
+
+    def notes(self) -> list[str]:
+        out = [
+            f"unicycle CBF-QP: look-ahead ℓ = {self.ell:.3g} m, covers grown by r_b + ℓ + margin + hold = "
+            f"{self.grow:.3g} m (hold margin {self.hold:.3g} m), α = {self.alpha:.3g} 1/s, τ = {self.tau:.3g} s, "
+            f"deadline {self.deadline:.3g} s; min h at the samples {self.min_h:.3g}"
+        ]
+        if self.qp_failures:
+            out.append(f"CBF-QP: {self.qp_failures} QPs infeasible with the CLF row, {self.stops} stops (u = 0)")
+        return out
