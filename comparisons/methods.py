@@ -174,6 +174,8 @@ def _mpc(token: str, offset_free: bool):
     def factory(spec, *, system, w_max, period, u_max, overrides):
         from comparisons import mpc
 
+        if spec.system.robot:  # the robot's own model (comparisons.unicycle)
+            return _unicycle_mpc(token, offset_free, spec, w_max, period, overrides)
         if offset_free:
             overrides = {**mpc.offset_free(period), **overrides}
         ctrl, settings = _build(
@@ -191,6 +193,63 @@ def _mpc(token: str, offset_free: bool):
         return _mpc_baseline(ctrl, settings)
 
     return factory
+
+
+def _unicycle_mpc_guarantee(c) -> tuple[str, bool, int]:
+    """The unicycle MPC's own guarantee: every solve succeeded with every slack zero."""
+    kept = c.failures == 0 and bool(c.decisions) and max(c.max_slack, default=0.0) <= SLACK_TOL
+    return "obstacle and terminal rows respected", kept, int(c.failures)
+
+
+def _unicycle_mpc(token, offset_free, spec, w_max, period, overrides) -> Baseline:
+    from comparisons import unicycle
+
+    fixed = {"observer": True} if offset_free else {}
+    ctrl, settings = _build(
+        unicycle.UnicycleMPC,
+        unicycle.UnicycleMPCSettings,
+        token,
+        spec,
+        system=None,
+        w_max=w_max,
+        period=period,
+        u_max=math.inf,
+        overrides=overrides,
+        fixed=fixed,
+    )
+    what = "fatrop's own time_total" if settings.solver == "fatrop" else "IPOPT t_wall_total"
+    return Baseline(
+        ctrl,
+        settings,
+        records=_records,
+        native_what=f"{what} per solve (retries included)",
+        guarantee=_unicycle_mpc_guarantee,
+    )
+
+
+def _unicycle_cbf(token, spec, w_max, period, overrides) -> Baseline:
+    from comparisons import unicycle
+
+    ctrl, settings = _build(
+        unicycle.UnicycleCBFQP,
+        unicycle.UnicycleCBFSettings,
+        token,
+        spec,
+        system=None,
+        w_max=w_max,
+        period=period,
+        u_max=math.inf,
+        overrides=overrides,
+        fixed={},
+    )
+    return Baseline(
+        ctrl,
+        settings,
+        deadlocked=lambda c: c.deadlocked,
+        native=lambda c: c.qp_time,
+        native_what="OSQP update + solve",
+        guarantee=_cbf_guarantee,
+    )
 
 
 def _mpc_baseline(ctrl, settings) -> Baseline:
@@ -211,6 +270,8 @@ def _cbf(backend: str, token: str, preset: str | None = None):
     def factory(spec, *, system, w_max, period, u_max, overrides):
         from comparisons import cbf_qp
 
+        if spec.system.robot and backend == "osqp" and preset is None:  # the look-ahead CBF-QP
+            return _unicycle_cbf(token, spec, w_max, period, overrides)
         if preset == "nominal":
             overrides = {**cbf_qp.NOMINAL, **overrides}
         ctrl, settings = _build(
@@ -293,17 +354,23 @@ def register() -> None:
     register_method(
         "mpc",
         _mpc("mpc", True),
-        description="offset-free tube MPC: disturbance observer, gain range, input share (comparisons.mpc)",
+        description="offset-free tube MPC: disturbance observer, gain range, input share (comparisons.mpc); "
+        "robots: offset-free nonlinear MPC of the unicycle (comparisons.unicycle)",
+        robot=True,
     )
     register_method(
         "mpc-nominal",
         _mpc("mpc-nominal", False),
-        description="receding-horizon NLP on the nominal model, no disturbance model (comparisons.mpc)",
+        description="receding-horizon NLP on the nominal model, no disturbance model (comparisons.mpc); "
+        "robots: the unicycle's nonlinear MPC without the estimate",
+        robot=True,
     )
     register_method(
         "cbf-qp",
         _cbf("osqp", "cbf-qp"),
-        description="CLF-CBF-QP on the nominal model, OSQP (comparisons.cbf_qp)",
+        description="CLF-CBF-QP on the nominal model, OSQP (comparisons.cbf_qp); robots: the look-ahead "
+        "CBF-QP of the unicycle (comparisons.unicycle)",
+        robot=True,
     )
     register_method(
         "cbf-qp-cvxpy",

@@ -1090,9 +1090,7 @@ def cmd_compare(args) -> int:
 
     args.disturbance = check_disturbance(args.disturbance)  # an earlier class name: the current one
     out, resume = _compare_folder(args)
-    spec = _controller_args(
-        argparse.Namespace(input_map=args.input_map), _no_robot(resolve_spec(args.spec), "compare")
-    )
+    spec = _controller_args(argparse.Namespace(input_map=args.input_map), resolve_spec(args.spec))
     if args.methods is None:
         methods, note = default_methods(spec)
         methods = list(methods)
@@ -1102,6 +1100,16 @@ def cmd_compare(args) -> int:
         methods = [m.strip() for m in args.methods.split(",") if m.strip()]
     if not methods:
         raise SpecError("--methods: expected a comma-separated list of methods")
+    if spec.system.robot:  # what a robot study takes, in one line each, before any work
+        from stt_sym.study.methods import check_robot_methods
+        from stt_sym.study.tasks import check_robot_study
+
+        check_robot_methods(spec, methods)
+        if not args.matrix:
+            check_robot_study(
+                spec, u_maxes=(args.u_max,), disturbance=args.disturbance, gain_scale=args.gain_scale,
+                gain_error=args.gain_error, drift=args.drift,
+            )  # fmt: skip
     if args.grid and not args.matrix:
         raise SpecError("--grid: only with --matrix; expected --matrix --grid KEY=v1,v2,...")
     if args.matrix:
@@ -1113,7 +1121,7 @@ def cmd_compare(args) -> int:
         if runs < 1:
             raise SpecError(f"--runs={runs}: expected at least 1")
         tasks = matrix.matrix_tasks(
-            spec, methods, runs, grid=matrix.parse_grid(args.grid or []), seed0=args.seed
+            spec, methods, runs, grid=matrix.parse_grid(args.grid or [], robot=spec.system.robot), seed0=args.seed
         )
     else:
         tasks = make_tasks(

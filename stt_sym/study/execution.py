@@ -54,9 +54,13 @@ def _prepare(task: RunTask) -> tuple[Spec, ControlAffineSystem | None, Method, f
     """The task's spec, its plant, a fresh method, and the wall time its design took [s] (the
     synthesis or the solver build; near 0 where this process already made the same design)."""
     spec = task_spec(task)
+    overrides = dict(task.settings)
+    if spec.system.robot:  # the robot's model is its own (every design reads it from the spec)
+        d0 = time.perf_counter()
+        method = make_method(task.method, spec, system=None, settings_overrides=overrides, **design_info(task, spec))
+        return spec, None, method, time.perf_counter() - d0
     model = task_model(task, spec)
     plant = task_plant(task, spec, model)
-    overrides = dict(task.settings)
     d0 = time.perf_counter()
     method = make_method(
         task.method, spec, system=model, settings_overrides=overrides, **design_info(task, spec)
@@ -68,7 +72,7 @@ def _output(task: RunTask, spec: Spec, method: Method, result, wall: float, desi
     report = method.report()
     row = make_row(task, spec, result, report, wall_time_s=wall, certified=row_certified(task, report))
     row = dataclasses.replace(row, design_s=float(design_s))
-    if task.native and is_stt_token(task.method):  # the run's own synthesis
+    if task.native and is_stt_token(task.method) and not spec.system.robot:  # the run's own synthesis
         row = timed_row(task, row, method.synthesis if isinstance(method, STTMethod) else None)
     xy = plane_points(result.trajectory, max(1, round(0.5 / task.period)))
     return RunOutput(row, xy, result if task.keep else None)
@@ -82,6 +86,9 @@ def run_one(task: RunTask, progress: Callable | None = None) -> tuple[Method, Ru
     ``progress(fraction)`` is called as the simulation advances."""
     t0 = time.perf_counter()
     spec, plant, method, design_s = _prepare(task)
+    if spec.system.robot:
+        result = _robot_run(task, spec, method, progress)
+        return method, _output(task, spec, method, result, time.perf_counter() - t0, design_s)
     continuous = method_info(task.method).continuous
     # The worst case is each method's own: its push is made from the method (stt_sym.task.disturbances).
     dist = worst_for(method, spec) if spec.disturbance.kind == "worst" else None
@@ -95,6 +102,24 @@ def run_one(task: RunTask, progress: Callable | None = None) -> tuple[Method, Ru
         progress=progress,
     )
     return method, _output(task, spec, method, result, time.perf_counter() - t0, design_s)
+
+
+def _robot_run(task: RunTask, spec: Spec, method: Method, progress: Callable | None):
+    """A robot task's run (:func:`stt_sym.sim.robot.simulate_robot`): an STT method drives the
+    robot's output loop through its input map (:class:`~stt_sym.control.robot.RobotController`),
+    a baseline the robot's own inputs; both held at the task's period (an ``-ideal`` STT token in
+    continuous time), under the same disturbance on every state, judged at the body."""
+    from stt_sym.control.robot import RobotController
+    from stt_sym.sim.robot import simulate_robot
+    from stt_sym.task.task import as_task
+
+    robot_task = as_task(spec)
+    if isinstance(method, STTMethod):
+        ctrl = RobotController(method, robot_task.robot)
+        if method_info(task.method).continuous:
+            return simulate_robot(robot_task, ctrl, dt=task.period, progress=progress)
+        return simulate_robot(robot_task, ctrl, progress=progress)
+    return simulate_robot(robot_task, method, dt=task.period, progress=progress)
 
 
 def run_task(task: RunTask) -> RunOutput:
@@ -117,7 +142,7 @@ def run_batch(tasks: Sequence[RunTask]) -> list[RunOutput]:
     The rows are those :func:`run_task` gives, task by task (timings aside); ``wall_time_s`` is
     the batch's wall time shared equally.
     """
-    if any(t.disturbance == "worst" for t in tasks):  # each run's own push: one by one
+    if any(t.disturbance == "worst" or t.spec.system.robot for t in tasks):  # one by one
         return [run_task(t) for t in tasks]
     t0 = time.perf_counter()
     # Made method by method and seed by seed: the runs of one seed under several disturbance

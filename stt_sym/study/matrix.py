@@ -39,6 +39,7 @@ __all__ = [
     "DEFAULT_GRID",
     "DEFAULT_RUNS",
     "GRID_KEYS",
+    "ROBOT_GRID",
     "MATRIX_COLUMNS",
     "best_per_cell",
     "cell_label",
@@ -61,6 +62,15 @@ DEFAULT_GRID: dict[str, tuple] = {
     "u_max": (1.0,),
     "gain_scale": ((0.8, 1.25),),
     "bound": (0.5,),
+}
+#: The default grid of a robot task (:mod:`stt_sym.task.robots`): the classes of time a robot run
+#: takes × 10 Hz, the robot's own box (no study-wide u_max), its stated gain, at w̄ = 0.1.
+ROBOT_GRID: dict[str, tuple] = {
+    "disturbance": ("random", "bias", "gust", "bang-bang"),
+    "period": (0.1,),
+    "u_max": (math.inf,),
+    "gain_scale": ((1.0, 1.0),),
+    "bound": (0.1,),
 }
 #: The matrix's disturbance bound ‖w‖∞ ≤ w̄ (every cell) and seeds per cell by default.
 DEFAULT_BOUND = 0.5
@@ -88,13 +98,15 @@ def _grid_value(key: str, text: str, item: str):
     return quantity_value("--grid", key, text, item)
 
 
-def parse_grid(items: Sequence[str]) -> dict[str, tuple]:
-    """The default grid with the axes named in ``items`` (``KEY=v1,v2,...``) replaced.
+def parse_grid(items: Sequence[str], *, robot: bool = False) -> dict[str, tuple]:
+    """The default grid (``robot``: :data:`ROBOT_GRID`) with the axes named in ``items``
+    (``KEY=v1,v2,...``) replaced.
 
     ``gain_scale`` values are ``LO:HI``. Each key at most once, values distinct; bad input is a
     one-line :class:`SpecError`.
     """
-    return {**DEFAULT_GRID, **parse_key_values(items, "--grid", GRID_KEYS, _grid_value)}
+    base = ROBOT_GRID if robot else DEFAULT_GRID
+    return {**base, **parse_key_values(items, "--grid", GRID_KEYS, _grid_value)}
 
 
 def _gain_text(g) -> str:
@@ -117,7 +129,7 @@ def matrix_tasks(
 ) -> list[RunTask]:
     """Every (cell, seed, method) task of the grid (default :data:`DEFAULT_GRID`), the cell's name
     as the rows' ``case``."""
-    grid = {**DEFAULT_GRID, **(grid or {})}
+    grid = {**(ROBOT_GRID if spec.system.robot else DEFAULT_GRID), **(grid or {})}
     tasks: list[RunTask] = []
     for kind, h, um, g, b in itertools.product(
         grid["disturbance"], grid["period"], grid["u_max"], grid["gain_scale"], grid["bound"]

@@ -51,6 +51,7 @@ __all__ = [
     "STTMethod",
     "Saturated",
     "SaturatedSTTController",
+    "check_robot_methods",
     "is_stt_token",
     "make_method",
     "method_info",
@@ -144,6 +145,8 @@ class MethodInfo:
     (:mod:`stt_sym.sim.batch`, same numbers); methods of one ``family`` (the sampled STT
     variants) also with each other's runs. ``tube_kind``: the STT tube a core STT token runs on
     ("auto": the one ``tube.kind = "auto"`` takes for the task; None for every other method).
+    ``robot``: the token has a design for a robot task (:mod:`stt_sym.task.robots`): the STT on
+    the robot's output loop, or a baseline of the robot's own model (:mod:`comparisons.unicycle`).
     """
 
     token: str
@@ -153,6 +156,7 @@ class MethodInfo:
     saturates: bool = False
     family: str | None = None
     tube_kind: str | None = None
+    robot: bool = False
 
 
 _REGISTRY: dict[str, MethodInfo] = {}
@@ -168,11 +172,25 @@ def register_method(
     saturates: bool = False,
     family: str | None = None,
     tube_kind: str | None = None,
+    robot: bool = False,
 ) -> None:
     """Register (or replace) the method ``token`` (flags: :class:`MethodInfo`)."""
     if not token or token != token.strip().lower() or "," in token or " " in token:
         raise ValueError(f"token={token!r}: expected a lower-case name without commas or spaces")
-    _REGISTRY[token] = MethodInfo(token, factory, description, continuous, saturates, family, tube_kind)
+    _REGISTRY[token] = MethodInfo(token, factory, description, continuous, saturates, family, tube_kind, robot)
+
+
+def check_robot_methods(spec: Spec, methods) -> None:
+    """On a robot task, refuse in one line a method with no design for robots (:attr:`MethodInfo.robot`)."""
+    if not spec.system.robot:
+        return
+    for token in methods:
+        if not method_info(token).robot:
+            ok = ", ".join(t for t in method_tokens() if _REGISTRY[t].robot)
+            raise SpecError(
+                f"method {token!r}: no design for a robot task (system.model={spec.system.model!r}); "
+                f"expected one of {ok}"
+            )
 
 
 def _load_plugins() -> None:
@@ -415,10 +433,12 @@ def _stt_synthesis(token, design, system, w_max, period, overrides, u_max):
     common = dict(kind=kind, mode=mode, rule=overrides.get("rule"), system=system, w_max=w_max, check=False)
     if info.continuous:
         return _scaled_gain(synthesize(spec, period=None, **common), factor, None, w_max)
+    if spec.system.robot and not math.isfinite(u_max):
+        u_max = None  # a robot's box is its own: the loop's box the output spec states
     try:
         syn = synthesize(spec, period=period, u_max=u_max, **common)
     except InputBoxError as exc:
-        if not math.isfinite(u_max):
+        if u_max is None or not math.isfinite(u_max):
             raise
         # The unboxed design runs clipped, without the wide width (a wide variable tube moves
         # faster and needs larger peaks, so it clips more).
@@ -533,6 +553,7 @@ for _kind in (*_STT_KINDS, "auto"):
         saturates=True,
         family="stt",
         tube_kind=_kind,
+        robot=True,
     )
 for _kind in (*_STT_KINDS, "auto"):
     register_method(
@@ -542,4 +563,5 @@ for _kind in (*_STT_KINDS, "auto"):
         continuous=True,
         saturates=True,
         tube_kind=_kind,
+        robot=True,
     )

@@ -252,6 +252,8 @@ def _audit(task: RunTask, spec: Spec, result, held, continuous: bool) -> Certifi
     if not math.isclose(float(task.period), float(held.period), rel_tol=1e-9):
         return not_applicable("the row's period is not the certificate's")
     between = getattr(result.metrics, "max_abs_e_dims", None)
+    if spec.system.robot:  # the run's inputs are (v, ω), the certificate's peaks the loop's: e only
+        return audit_run(held, tr.t, tr.e, np.zeros_like(tr.e), between_e=between)
     return audit_run(held, tr.t, tr.e, tr.u, between_e=between)
 
 
@@ -272,7 +274,7 @@ def _tick_cpu(result, period: float, continuous: bool) -> dict:
 def _arrival(spec: Spec, tr) -> dict:
     """When the run first entered T at a sample, at any time (None: never): "late" split into a
     run that arrived after t_c and one that never arrived."""
-    x = tr.x
+    x = tr.x[:, : spec.n]  # a robot's position (its state adds the heading)
     in_t = np.all((x >= spec.target.lo_array) & (x <= spec.target.hi_array), axis=1) & np.all(
         np.isfinite(x), axis=1
     )

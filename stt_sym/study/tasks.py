@@ -28,7 +28,7 @@ import casadi as ca
 import numpy as np
 
 from stt_sym.errors import SpecError
-from stt_sym.study.methods import method_info, stt_synthesis
+from stt_sym.study.methods import check_robot_methods, method_info, stt_synthesis
 from stt_sym.synthesis.routes import plan_for_kind, resolve_kind
 from stt_sym.task.checks import BOUND, PERIOD, U_MAX, check_bound, check_period, check_u_max
 from stt_sym.task.spec import DisturbanceSettings, Spec, disturbance_kind
@@ -38,10 +38,13 @@ from stt_sym.task.task import Task, as_task
 __all__ = [
     "DEFAULT_METHODS",
     "DEFAULT_METHODS_NO_DETOURS",
+    "DEFAULT_ROBOT_METHODS",
     "DISTURBANCE_CLASSES",
+    "ROBOT_DISTURBANCES",
     "SWEEP_KEYS",
     "RunTask",
     "check_disturbance",
+    "check_robot_study",
     "default_methods",
     "design_info",
     "gain_factors",
@@ -69,7 +72,12 @@ DEFAULT_METHODS_NO_DETOURS = ("stt-optimal", "mpc", "cbf-qp")
 def default_methods(spec: Spec) -> tuple[tuple[str, ...], str | None]:
     """The methods ``compare`` runs when none are named, and a note when they are not
     :data:`DEFAULT_METHODS`: the STT tubes that have a design for the task (the choice of
-    ``tube.kind = "auto"``, :func:`stt_sym.synthesis.routes.resolve_kind`), MPC and the CBF-QP."""
+    ``tube.kind = "auto"``, :func:`stt_sym.synthesis.routes.resolve_kind`), MPC and the CBF-QP
+    (a robot task: :data:`DEFAULT_ROBOT_METHODS`)."""
+    if spec.system.robot:
+        return DEFAULT_ROBOT_METHODS, (
+            f"a {spec.system.model} task: the methods are {','.join(DEFAULT_ROBOT_METHODS)} (--methods names others)"
+        )
     plan = plan_for_kind(spec.with_options(kind="auto"), "auto")
     if resolve_kind(plan, "auto") == "smooth":
         return DEFAULT_METHODS, None
@@ -78,6 +86,44 @@ def default_methods(spec: Spec) -> tuple[tuple[str, ...], str | None]:
         f"no detour plan clears every obstacle{why}: the detour tubes have no design, so the "
         f"methods are {','.join(DEFAULT_METHODS_NO_DETOURS)} (--methods names others)"
     )
+
+
+#: The methods of ``compare`` on a robot task by default (:mod:`stt_sym.task.robots`): the STT
+#: on the robot's output loop (its minimum-effort tube) and the baselines on the robot's own model.
+DEFAULT_ROBOT_METHODS = ("stt-optimal", "mpc", "cbf-qp")
+#: The disturbance classes a robot run takes (functions of time only, on every state).
+ROBOT_DISTURBANCES = ("random", "bias", "gust", "bang-bang")
+
+
+def check_robot_study(
+    spec: Spec,
+    *,
+    u_maxes=(math.inf,),
+    disturbance: str = "random",
+    gain_scale=(1.0, 1.0),
+    gain_error: float = 0.0,
+    drift: float = 0.0,
+) -> None:
+    """On a robot task, refuse in one line what a robot study does not take: a study-wide input
+    bound (the robot's box is its task's, per input), a gain range or mismatch of the plant, and a
+    disturbance that depends on the state (push, worst)."""
+    if not spec.system.robot:
+        return
+    model = spec.system.model
+    if any(math.isfinite(u) for u in u_maxes):
+        raise SpecError(
+            f"--u-max: a {model}'s box is its task's own ([controller] u_min, u_max per input); expected no --u-max"
+        )
+    if disturbance not in ROBOT_DISTURBANCES:
+        raise SpecError(
+            f"--disturbance={disturbance!r}: a {model} run takes a disturbance of time only; expected one of "
+            f"{', '.join(ROBOT_DISTURBANCES)}"
+        )
+    if parse_gain_scale(gain_scale) != (1.0, 1.0) or gain_error or drift:
+        raise SpecError(
+            f"--gain-scale/--gain-error/--drift: the {model} plant is simulated on its stated model; "
+            "expected none of them on a robot task"
+        )
 
 
 #: The disturbance classes of a study (``--disturbance``), :mod:`stt_sym.task.disturbances`.
@@ -229,7 +275,11 @@ def seeded_spec(
         if bound > 0
         else DisturbanceSettings()
     )
-    out = dataclasses.replace(spec, x0=tuple(x0.tolist()), disturbance=dist)
+    if spec.system.robot:  # a robot's position drawn as above, its heading the task's
+        state = (*x0.tolist(), *spec.state0[spec.n :])
+        out = dataclasses.replace(spec, x0=tuple(x0.tolist()), state0=state, disturbance=dist)
+    else:
+        out = dataclasses.replace(spec, x0=tuple(x0.tolist()), disturbance=dist)
     if tuple(map(float, gain_scale)) != (1.0, 1.0):
         system = dataclasses.replace(spec.system, gain_range=tuple(map(float, gain_scale)))
         out = dataclasses.replace(out, system=system)
@@ -364,6 +414,10 @@ def make_tasks(
     for b in bounds:  # the upper limit depends on the task's horizon
         check_bound(b, "--sweep bound" if "bound" in sweep else "--bound", t_end=spec.t_end)
     u_maxes = tuple(sweep.get("u_max", (u_max,)))
+    check_robot_study(
+        spec, u_maxes=u_maxes, disturbance=disturbance, gain_scale=gain_scale, gain_error=gain_error, drift=drift
+    )
+    check_robot_methods(spec, methods)
     settings = settings or {}
     return [
         RunTask(

@@ -67,7 +67,7 @@ def _native_groups(tasks: Sequence[RunTask], ok: Sequence[bool]) -> dict[tuple, 
     each."""
     groups: dict[tuple, list[int]] = {}
     for k, (t, good) in enumerate(zip(tasks, ok)):
-        if good and is_stt_token(t.method):
+        if good and is_stt_token(t.method) and not t.spec.system.robot:  # a robot's C code: not yet
             groups.setdefault((t.method, t.settings, t.period, t.bound, t.w_max, t.u_max), []).append(k)
     return groups
 
