@@ -167,7 +167,7 @@ def test_the_cli_runs_a_robot_task_and_refuses_it_where_it_has_no_path(tmp_path,
     assert (out / "plane.png").is_file() and (out / "result.json").is_file()
     capsys.readouterr()
     missing = tmp_path / "nothing"
-    assert main(["compare", str(ARENA), "--out", str(missing)]) == 2
+    assert main(["derivatives", str(ARENA)]) == 2
     assert "does not take robot tasks yet" in capsys.readouterr().err
     assert not missing.exists()
     bad = tmp_path / "bad.toml"
