@@ -356,21 +356,21 @@ def register() -> None:
         _mpc("mpc", True),
         description="offset-free tube MPC: disturbance observer, gain range, input share (comparisons.mpc); "
         "robots: offset-free nonlinear MPC of the unicycle (comparisons.unicycle)",
-        robot=True,
+        robot=("unicycle",),
     )
     register_method(
         "mpc-nominal",
         _mpc("mpc-nominal", False),
         description="receding-horizon NLP on the nominal model, no disturbance model (comparisons.mpc); "
         "robots: the unicycle's nonlinear MPC without the estimate",
-        robot=True,
+        robot=("unicycle",),
     )
     register_method(
         "cbf-qp",
         _cbf("osqp", "cbf-qp"),
         description="CLF-CBF-QP on the nominal model, OSQP (comparisons.cbf_qp); robots: the look-ahead "
         "CBF-QP of the unicycle (comparisons.unicycle)",
-        robot=True,
+        robot=("unicycle",),
     )
     register_method(
         "cbf-qp-cvxpy",

@@ -803,6 +803,8 @@ def cmd_codegen(args) -> int:
 
     spec = _controller_args(args, resolve_spec(args.spec))
     if spec.system.robot:
+        if spec.system.model != "unicycle":
+            _no_robot(spec, "codegen")
         return _codegen_robot(args, spec)
     check_period(args.step, "--step")
     _check_out(Path(args.out))

@@ -145,8 +145,9 @@ class MethodInfo:
     (:mod:`stt_sym.sim.batch`, same numbers); methods of one ``family`` (the sampled STT
     variants) also with each other's runs. ``tube_kind``: the STT tube a core STT token runs on
     ("auto": the one ``tube.kind = "auto"`` takes for the task; None for every other method).
-    ``robot``: the token has a design for a robot task (:mod:`stt_sym.task.robots`): the STT on
-    the robot's output loop, or a baseline of the robot's own model (:mod:`comparisons.unicycle`).
+    ``robot``: the robot models (``system.model``) the token has a design for
+    (:mod:`stt_sym.task.robots`): the STT on the robot's output loop, or a baseline of the robot's
+    own model (:mod:`comparisons.unicycle`); empty: none.
     """
 
     token: str
@@ -156,7 +157,7 @@ class MethodInfo:
     saturates: bool = False
     family: str | None = None
     tube_kind: str | None = None
-    robot: bool = False
+    robot: tuple[str, ...] = ()
 
 
 _REGISTRY: dict[str, MethodInfo] = {}
@@ -172,25 +173,26 @@ def register_method(
     saturates: bool = False,
     family: str | None = None,
     tube_kind: str | None = None,
-    robot: bool = False,
+    robot: tuple[str, ...] = (),
 ) -> None:
     """Register (or replace) the method ``token`` (flags: :class:`MethodInfo`)."""
     if not token or token != token.strip().lower() or "," in token or " " in token:
         raise ValueError(f"token={token!r}: expected a lower-case name without commas or spaces")
+    robot = (robot,) if isinstance(robot, str) else tuple(robot)
     _REGISTRY[token] = MethodInfo(token, factory, description, continuous, saturates, family, tube_kind, robot)
 
 
 def check_robot_methods(spec: Spec, methods) -> None:
-    """On a robot task, refuse in one line a method with no design for robots (:attr:`MethodInfo.robot`)."""
+    """On a robot task, refuse in one line a method with no design for the task's robot model
+    (:attr:`MethodInfo.robot`)."""
     if not spec.system.robot:
         return
+    model = spec.system.model
     for token in methods:
-        if not method_info(token).robot:
-            ok = ", ".join(t for t in method_tokens() if _REGISTRY[t].robot)
-            raise SpecError(
-                f"method {token!r}: no design for a robot task (system.model={spec.system.model!r}); "
-                f"expected one of {ok}"
-            )
+        if model not in method_info(token).robot:
+            ok = ", ".join(t for t in method_tokens() if model in _REGISTRY[t].robot)
+            expected = f"expected one of {ok}" if ok else "no method has one yet (`stt-sym check` and `run` do)"
+            raise SpecError(f"method {token!r}: no design for a robot task (system.model={model!r}); {expected}")
 
 
 def _load_plugins() -> None:
@@ -553,7 +555,7 @@ for _kind in (*_STT_KINDS, "auto"):
         saturates=True,
         family="stt",
         tube_kind=_kind,
-        robot=True,
+        robot=("unicycle",),
     )
 for _kind in (*_STT_KINDS, "auto"):
     register_method(
@@ -563,5 +565,5 @@ for _kind in (*_STT_KINDS, "auto"):
         continuous=True,
         saturates=True,
         tube_kind=_kind,
-        robot=True,
+        robot=("unicycle",),
     )

@@ -75,6 +75,9 @@ def default_methods(spec: Spec) -> tuple[tuple[str, ...], str | None]:
     ``tube.kind = "auto"``, :func:`stt_sym.synthesis.routes.resolve_kind`), MPC and the CBF-QP
     (a robot task: :data:`DEFAULT_ROBOT_METHODS`)."""
     if spec.system.robot:
+        from stt_sym.study.methods import check_robot_methods  # (methods imports this module)
+
+        check_robot_methods(spec, DEFAULT_ROBOT_METHODS)  # one line where the model has none of them
         return DEFAULT_ROBOT_METHODS, (
             f"a {spec.system.model} task: the methods are {','.join(DEFAULT_ROBOT_METHODS)} (--methods names others)"
         )

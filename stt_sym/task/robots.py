@@ -47,7 +47,7 @@ from stt_sym.task.obstacles import Obstacle
 from stt_sym.task.spec import ROBOT_INPUTS, Box, Spec
 from stt_sym.task.systems import ControlAffineSystem, ModelBounds, held_step_function
 
-__all__ = ["Robot", "metric_spec", "output_spec", "robot_for", "unicycle"]
+__all__ = ["Robot", "metric_spec", "output_spec", "unicycle_for", "unicycle"]
 
 
 @dataclass(frozen=True, eq=False)
@@ -259,14 +259,10 @@ def _box_of(spec: Spec, m: int) -> tuple[np.ndarray, np.ndarray]:
     return spec.controller.input_box(m)
 
 
-def robot_for(spec: Spec) -> Robot:
-    """The robot a robot task names, with its body, look-ahead and input box (one line on bad
-    values). Called where a task is made (:func:`stt_sym.task.task.as_task`)."""
+def unicycle_for(spec: Spec) -> Robot:
+    """The unicycle a robot task names, with its body, look-ahead and input box (one line on bad
+    values); :func:`stt_sym.task.task.robot_for` dispatches the robot models."""
     s = spec.system
-    if s.model == "double_integrator":  # a second-order robot (its own module)
-        from stt_sym.task.second_order import second_order_for
-
-        return second_order_for(spec)
     if s.model != "unicycle":  # pragma: no cover - the spec validates the robot names
         raise SpecError(f"system.model={s.model!r}: not a robot model")
     lo, hi = _box_of(spec, 2)

@@ -15,7 +15,8 @@ from pathlib import Path
 
 from stt_sym.errors import SpecError
 from stt_sym.task.options import Problem
-from stt_sym.task.robots import Robot, metric_spec, output_spec, robot_for
+from stt_sym.task.robots import Robot, metric_spec, output_spec, unicycle_for
+from stt_sym.task.second_order import second_order_for
 from stt_sym.task.spec import Spec, load_spec
 from stt_sym.task.systems import ControlAffineSystem, system_for
 
@@ -69,6 +70,15 @@ class Task:
     def problem(self) -> Problem:
         """The problem alone (S, T, the obstacles, t_c, x0): :class:`~stt_sym.task.options.Problem`."""
         return Problem.of(self.spec)
+
+
+#: The robot models and what makes each robot from its task (``system.model``).
+_ROBOTS = {"unicycle": unicycle_for, "double_integrator": second_order_for}
+
+
+def robot_for(spec: Spec) -> Robot:
+    """The robot a robot task names, with its body, offset and input box (one line on bad values)."""
+    return _ROBOTS[spec.system.model](spec)
 
 
 def as_task(spec: Spec | Task, system: ControlAffineSystem | None = None) -> Task:
