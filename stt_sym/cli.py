@@ -802,6 +802,10 @@ def cmd_codegen(args) -> int:
     from stt_sym.synthesis.pipeline import synthesize
 
     spec = _controller_args(args, resolve_spec(args.spec))
+    if spec.system.model == "double_integrator":
+        return _codegen_second_order(args, spec)
+    if args.step is None:
+        args.step = 0.01
     if spec.system.robot:
         return _codegen_robot(args, spec)
     check_period(args.step, "--step")
@@ -957,6 +961,115 @@ def _codegen_robot(args, spec: Spec) -> int:
             file=sys.stderr,
         )
     return EXIT_OK if loop["satisfied"] and loop["inside_tube"] else EXIT_FAILED
+
+
+def _codegen_second_order(args, spec: Spec) -> int:
+    """``stt-sym codegen`` on a double-integrator task: the held design of ``check`` at the tick
+    (``--step``, else the task's period), its controller u(t, q, q′) in C with the model; with
+    ``--compile`` the compiled closed loop, its velocity and input checked against their boxes and
+    the certified bounds, and the Python run (double) or the float error (single). A design that is
+    not proven is not exported (there is no law to export)."""
+    from stt_sym.export.robot import robot_codegen, robot_disturbance
+    from stt_sym.synthesis.second_order import design_second_order, second_order_spec
+
+    if args.step is not None:
+        check_period(args.step, "--step")
+    _check_out(Path(args.out))
+    _, w = _period_args(args, spec)
+    spec = second_order_spec(spec, args.step, w)
+    if spec.controller.period is None:
+        raise SpecError(
+            "system.model='double_integrator': its controller is designed for the held loop; expected "
+            "[controller] period or --step H"
+        )
+    step = float(spec.controller.period)
+    from stt_sym.task.task import as_task
+
+    robot_disturbance(as_task(spec))  # a disturbance of time only, refused before any work
+    design = design_second_order(spec, rule=args.rule)
+    robot = design.robot
+    if not design.certified:
+        print(f"stt-sym: not certified at h = {step:g} s: {design.reason}; nothing exported", file=sys.stderr)
+        return EXIT_FAILED
+    syn, chk, task = design.synthesis, design.check, design.task
+    with staged_output(Path(args.out)) as tmp:
+        code, robot_report = robot_codegen(
+            syn, task, tmp, step=step, precision=args.precision, build=args.compile, check=chk
+        )
+        report = {
+            "task": spec.name,
+            "tube": syn.label,
+            "tube_certified": syn.certificate.certified,
+            "step": step,
+            "precision": args.precision,
+            "law": syn.controller.law,
+            "kappa": syn.controller.kappa,
+            "sampled_certificate": syn.sampled.to_dict(),
+            "forced": False,
+            "planner_notes": list(syn.notes),
+            "design_time_s": design.time_s,
+            **robot_report,
+        }
+        write_json(tmp / "codegen.json", report)
+    print(
+        f"wrote {', '.join(report['files'])} to {args.out}/ ({syn.label}, {robot.name}, tick {step:g} s, "
+        f"{args.precision} precision)"
+    )
+    print(_second_order_line(robot, robot.w_bar))
+    print(chk.summary())
+    if not args.compile:
+        return EXIT_OK
+    loop = report["closed_loop"]
+
+    def f(xs):
+        return "(" + ", ".join(f"{x:.3f}" for x in xs) + ")"
+
+    print("built libstt_controller.so and stt_closed_loop with: " + " ".join(code.cflags))
+    print("stt_closed_loop: " + json.dumps(loop))
+    print(
+        f"compiled closed loop: task met: {'yes' if loop['satisfied'] else 'no'}; reached T at "
+        f"{loop['reach_time']:.4g} s; min clearance of the body {loop['clearance_bound']:.4g} m (between "
+        f"samples: {loop['between_samples']}); max |e| {loop['max_abs_e']:.4g}; inside the tube: "
+        f"{'yes' if loop['inside_tube'] else 'no'}; max |q'| {f(loop['peak_abs_qd_between'])} (between "
+        f"samples) <= v_max {f(loop['v_max'])}: {'yes' if loop['velocity_in_box'] else 'NO'}; max |u| "
+        f"{f(loop['peak_abs_u'])} <= certified {f(loop['u_bound'])} < u_max {f(loop['u_max'])}: "
+        f"{'yes' if loop['input_within_certified'] and not loop['input_clipped'] else 'NO'}"
+    )
+    if "vs_python" in report:
+        vs = report["vs_python"]
+        print(
+            f"vs the Python run ({vs['ticks']} ticks): max |dx| = {vs['max_abs_dx']:.3g}, max |du| = "
+            f"{vs['max_abs_du']:.3g}, max |de| = {vs['max_abs_de']:.3g}; Python: task met "
+            f"{'yes' if vs['python_satisfied'] else 'no'}, min clearance {vs['python_min_clearance']:.4g} m"
+        )
+    else:
+        vs, err = report["float_vs_double"], report["float_error"]
+        print(
+            f"float vs double closed loop: max |du| = {vs['max_abs_du']:.3g}, "
+            f"max |de| = {vs['max_abs_de']:.3g}, max |dx| = {vs['max_abs_dx']:.3g}"
+        )
+        print(
+            "float error in u at the same state, MEASURED (not proven): "
+            + ", ".join(f"{a:.2e}" for a in err["du_measured"])
+            + "; sampled first-order estimate (not proven): "
+            + ", ".join(f"{a:.2e}" for a in err["du_estimate"])
+            + f"; no proven bound: {err['why_not_proven']}"
+        )
+    bad = None
+    if not loop["satisfied"]:
+        bad = "the compiled closed loop does not meet the task"
+    elif not loop["inside_tube"]:
+        bad = f"the compiled closed loop left the tube (max |e| = {loop['max_abs_e']:.4g})"
+    elif not loop["velocity_in_box"]:
+        bad = f"the compiled closed loop left the velocity box (max |q'| {f(loop['peak_abs_qd_between'])})"
+    elif not loop["velocity_within_certified"]:
+        bad = f"the compiled closed loop exceeded the certified |q'| bound {f(loop['v_bound'])}"
+    elif loop["input_clipped"] or not loop["input_within_certified"]:
+        bad = f"the compiled closed loop's input exceeded the certified bound {f(loop['u_bound'])}"
+    if bad:
+        print(f"stt-sym: {bad}", file=sys.stderr)
+        return EXIT_FAILED
+    return EXIT_OK
 
 
 def _float_summary(vs: dict, err: dict) -> list[str]:
@@ -1294,8 +1407,8 @@ def build_parser() -> argparse.ArgumentParser:
         "--period",
         dest="step",
         type=float,
-        default=0.01,
-        help="control tick of the generated loop [s]",
+        default=None,
+        help="control tick of the generated loop [s] (default 0.01; a double integrator's: its task's period)",
     )
     q.add_argument(
         "--compile",

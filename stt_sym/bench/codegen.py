@@ -19,6 +19,10 @@ disks with a box wide enough for a certified 100 Hz design (v in [-1, 1] m/s, |�
 arena's own box certifies no held design), the minimum-effort tube of the look-ahead point; one
 ``stt_tick`` of the exported robot controller (the output's law, (v, ω) = G(θ)⁻¹ p̂, the clip) at
 t = 5 s, the look-ahead point inside the tube, in double and in single precision, timed as above.
+
+The double integrator (``python -m stt_sym.bench.codegen double_integrator``): the built-in
+reach-avoid task held at 10 Hz, one ``stt_tick`` of the exported controller (y = q + β q′, the
+output's law, u = (v − q′)/λ, the clip) at t = 7 s, the output inside the tube, timed as above.
 """
 
 from __future__ import annotations
@@ -152,7 +156,50 @@ def unicycle_main() -> None:
     print("  target: <= 200 ns per tick")
 
 
+def double_integrator_design():
+    """(task, design) of the double-integrator case of this benchmark: the built-in reach-avoid
+    task held at its 10 Hz period (:func:`stt_sym.synthesis.second_order.design_second_order`)."""
+    from stt_sym.synthesis.second_order import design_second_order
+
+    design = design_second_order(load_spec(builtin_spec_path("double_integrator_reach_avoid")))
+    return design.task, design
+
+
+def double_integrator_main() -> None:
+    from stt_sym.control.robot import RobotController
+    from stt_sym.export import robot as rx
+
+    task, design = double_integrator_design()
+    syn, robot = design.synthesis, task.robot
+    t = 7.0
+    lo, up = (np.asarray(a).ravel() for a in syn.tube.bounds(t, np.zeros(0)))
+    y = 0.5 * (lo + up) + 0.1 * (up - lo)
+    qd = np.full(robot.m, 0.5)
+    x = np.concatenate([y - robot.beta * qd, qd])
+    z = np.zeros(0)
+    f = RobotController(syn.controller, robot).function
+    ns_py = 1e9 * _median_call(lambda: f(t, x, z))
+    print(
+        f"one stt_tick of the double integrator's controller on {task.stated_spec.name} at t = {t:g} s "
+        f"({syn.label} tube, {syn.controller.law} law, h = {syn.period:g} s, "
+        f"held loop {'certified' if design.certified else 'NOT certified'})"
+    )
+    for precision in ("double", "single"):
+        times = rx.robot_call_times_ns(syn, task, t, x, z, precision=precision)
+        ns = float(np.median(times))
+        print(
+            f"  {precision:<7s} C {ns:7.1f} ns median per tick (fastest loop {times.min():6.1f}; thread CPU "
+            f"time, 9 x 10^6 ticks)"
+            + (f"   CasADi from Python {ns_py / 1e3:6.2f} us" if precision == "double" else "")
+        )
+    print("  target: <= 200 ns per tick")
+
+
 if __name__ == "__main__":
-    if sys.argv[1:] != ["unicycle"]:
+    part = sys.argv[1:]
+    if part not in (["unicycle"], ["double_integrator"]):
         main()
-    unicycle_main()
+    if part != ["double_integrator"]:
+        unicycle_main()
+    if part != ["unicycle"]:
+        double_integrator_main()
