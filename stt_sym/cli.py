@@ -241,6 +241,8 @@ def cmd_check(args) -> int:
     spec = _controller_args(args, resolve_spec(args.spec))
     if spec.system.model == "double_integrator":
         return _check_second_order(args, spec)
+    if spec.system.model == "planar_arm":
+        return _check_arm(args, spec)
     period, w = _period_args(args, spec)
     _box_needs_period(spec, period)
     syn = synthesize(spec, kind=args.tube, mode=args.mode, rule=args.rule, period=period, w_max=w)
@@ -464,6 +466,70 @@ def _run_second_order(args, spec: Spec) -> int:
     return EXIT_OK if result.satisfied else EXIT_FAILED
 
 
+def _arm_design(args, spec: Spec):
+    """(spec, design) of a planar-arm task with --period / --w-max applied."""
+    from stt_sym.synthesis.planar_arm import design_arm
+    from stt_sym.synthesis.second_order import second_order_spec
+
+    if getattr(args, "tube", None) not in (None, "auto", "optimal"):
+        raise SpecError(f"--tube={args.tube}: a planar arm's tube is the minimum-effort tube; expected optimal or auto")
+    period, w = _period_args(args, spec)
+    spec = second_order_spec(spec, getattr(args, "period", None), getattr(args, "w_max", None))
+    return spec, design_arm(spec, rule=getattr(args, "rule", None))
+
+
+def _check_arm(args, spec: Spec) -> int:
+    """``stt-sym check`` on a planar-arm task: the model's bounds over the tube's joint box and
+    the model-free certificate's verdict; a refusal is one line on stderr (exit 1)."""
+    spec, design = _arm_design(args, spec)
+    if design.bounds is not None:
+        print(design.summary())
+    if not design.certified:
+        print(f"stt-sym: not certified: {design.reason}", file=sys.stderr)
+        return EXIT_FAILED
+    return EXIT_OK  # pragma: no cover - design_arm certifies nothing yet
+
+
+def _run_arm(args, spec: Spec) -> int:
+    """``stt-sym run`` on a planar-arm task: refused as ``check`` refuses, unless ``--force``; then
+    the design's law, uncertified, on the arm with masses × ``--mass-scale``, in continuous time,
+    judged at the samples (nothing proven between them)."""
+    if getattr(args, "mass_scale", None) is not None:
+        check_bound(args.mass_scale, "--mass-scale", t_end=spec.t_end)
+    _check_out(Path(args.out))
+    spec, design = _arm_design(args, spec)
+    if design.robot is None or (not design.certified and not args.force):
+        print(
+            f"stt-sym: not certified: {design.reason}" + ("" if design.robot is None else " (--force to run anyway)"),
+            file=sys.stderr,
+        )
+        return EXIT_FAILED
+    from stt_sym.synthesis.planar_arm import simulate_arm
+
+    scale = 1.0 if args.mass_scale is None else float(args.mass_scale)
+    lo, hi = spec.system.gain_range
+    if not lo <= scale <= hi:
+        raise SpecError(f"--mass-scale={scale:g}: outside the declared mass range [{lo:g}, {hi:g}] (system.gain_range)")
+    out = simulate_arm(design, scale=scale, dt=spec.simulation.dt)
+    data = {"task": spec.name, "certified": design.certified, "forced": True, "refusal": design.reason,
+            "design": design.summary(), **out}  # fmt: skip
+    with staged_output(Path(args.out)) as tmp:
+        write_json(tmp / "result.json", data)
+    print(design.summary())
+    reach = "-" if out["reach_time"] is None else f"{out['reach_time']:.4g} s"
+    print(
+        f"UNCERTIFIED run (--force), masses x{scale:g}, {out['disturbance']}: task met at the samples (every "
+        f"{out['dt']:g} s): {'yes' if out['met_at_samples'] else 'no'}; reached T at "
+        f"{reach}; min clearance "
+        f"{out['min_clearance_at_samples']:.4g} rad (at the samples; not proven between them); max |tau| "
+        f"({', '.join(f'{a:.3g}' for a in out['max_abs_tau'])}) N m; max |q'| "
+        f"({', '.join(f'{a:.3g}' for a in out['max_abs_qd'])}) rad/s; max |v - q'| "
+        f"({', '.join(f'{a:.3g}' for a in out['max_abs_s_after_0_05s'])}) rad/s after 0.05 s"
+    )
+    print(f"stt-sym: not certified: {design.reason}", file=sys.stderr)
+    return EXIT_OK if out["met_at_samples"] else EXIT_FAILED
+
+
 def _robot_line(robot, w: float) -> str:
     r = robot
     return (
@@ -566,6 +632,8 @@ def cmd_run(args) -> int:
             spec = spec.with_options(rule=args.rule)
         if spec.system.model == "double_integrator":
             return _run_second_order(args, spec)
+        if spec.system.model == "planar_arm":
+            return _run_arm(args, spec)
         return _run_robot(args, spec)
     if args.rule:
         spec = spec.with_options(rule=args.rule)
@@ -1389,6 +1457,12 @@ def build_parser() -> argparse.ArgumentParser:
         "--animate",
         action="store_true",
         help="also write animation.gif (robot, tube box, obstacles over time)",
+    )
+    q.add_argument(
+        "--force", action="store_true", help="planar arm: run the law even when the design is not certified"
+    )
+    q.add_argument(
+        "--mass-scale", type=float, default=None, help="planar arm: the plant's masses x this (in system.gain_range)"
     )
     q.set_defaults(func=cmd_run)
 

@@ -267,6 +267,10 @@ def robot_for(spec: Spec) -> Robot:
         from stt_sym.task.second_order import second_order_for
 
         return second_order_for(spec)
+    if s.model == "planar_arm":  # a second-order robot with a model-free torque law (its own module)
+        from stt_sym.task.planar_arm import planar_arm_for
+
+        return planar_arm_for(spec)
     if s.model != "unicycle":  # pragma: no cover - the spec validates the robot names
         raise SpecError(f"system.model={s.model!r}: not a robot model")
     lo, hi = _box_of(spec, 2)
@@ -356,7 +360,8 @@ def output_spec(spec: Spec, robot: Robot) -> Spec:
 
 
 _PLAIN_SYSTEM = {"model": "integrator", "body_radius": 0.0, "lookahead": None, "wheel_radius": None,
-                 "axle_length": None, "wheel_speed_max": None, "gain_range": (1.0, 1.0), "v_max": None}  # fmt: skip
+                 "axle_length": None, "wheel_speed_max": None, "gain_range": (1.0, 1.0), "v_max": None, "lengths": None, "masses": None,
+                 "gravity": None}  # fmt: skip
 
 
 def _rebuilt(spec: Spec, initial: Box, target: Box, unsafe, x0, **settings) -> Spec:

@@ -104,14 +104,19 @@ SYSTEM_NAMES = ("omni", "integrator", "skewed-integrator", "van-der-pol")
 #: obstacles and tube are over the position; the state adds the heading (the unicycle's inputs are
 #: (v, ω)) or the velocities (the double integrator q″ = u, one input per position,
 #: :mod:`stt_sym.task.second_order`).
-ROBOT_MODELS = ("unicycle", "double_integrator")
+ROBOT_MODELS = ("unicycle", "double_integrator", "planar_arm")
 #: State dimension of each robot model for its k-dimensional position sets.
-ROBOT_STATES = {"unicycle": lambda k: k + 1, "double_integrator": lambda k: 2 * k}
+ROBOT_STATES = {"unicycle": lambda k: k + 1, "double_integrator": lambda k: 2 * k, "planar_arm": lambda k: 2 * k}
 #: Input names of each robot model (for messages and trajectory columns); the double integrator's
 #: are u1 … uk, one per position (:func:`robot_inputs`).
-ROBOT_INPUTS = {"unicycle": ("v", "omega")}
+ROBOT_INPUTS = {"unicycle": ("v", "omega"), "planar_arm": ("tau1", "tau2")}
 #: Robot models whose state holds velocities (``system.v_max`` bounds them).
-VELOCITY_MODELS = ("double_integrator",)
+VELOCITY_MODELS = ("double_integrator", "planar_arm")
+#: The planar arm's keys (:mod:`stt_sym.task.planar_arm`): two links, their lengths and the point
+#: masses at their ends, gravity along −y of the arm's plane.
+ARM_KEYS = ("lengths", "masses", "gravity")
+#: Standard gravity [m/s²], the planar arm's default.
+GRAVITY = 9.81
 
 
 def robot_inputs(model: str, k: int) -> tuple[str, ...]:
@@ -296,6 +301,11 @@ class SystemSettings:
     #: A second-order robot's speed limit |q′_i| ≤ v_max (one number, or one per position), kept
     #: by the certificate (:mod:`stt_sym.task.second_order`); models with velocities only.
     v_max: float | tuple[float, ...] | None = None
+    #: The planar arm's links [m], the point masses at their ends [kg] (two each) and gravity
+    #: [m/s²] (None: 9.81; 0: a horizontal arm); ``gain_range`` is the declared range of the masses.
+    lengths: tuple[float, ...] | None = None
+    masses: tuple[float, ...] | None = None
+    gravity: float | None = None
 
     @property
     def robot(self) -> bool:
@@ -317,6 +327,22 @@ class SystemSettings:
             raise SpecError(
                 "system: wheel limits need wheel_radius, axle_length and wheel_speed_max together"
             )
+        arm = [k for k in ARM_KEYS if getattr(self, k) is not None]
+        if arm and self.model != "planar_arm":
+            raise SpecError(f"system.{arm[0]}: only for model 'planar_arm'; model {self.model!r} has none")
+        for name in ("lengths", "masses"):
+            value = getattr(self, name)
+            if self.model == "planar_arm" and value is None:
+                raise SpecError(f"system.{name}: missing; a planar_arm states its two links' {name}")
+            if value is not None:
+                if isinstance(value, (str, bytes)) or not isinstance(value, (list, tuple)):
+                    raise SpecError(f"system.{name}={shown(value)}: expected a list of two numbers > 0")
+                if len(value) != 2:
+                    raise SpecError(f"system.{name}: planar_arm has {len(value)} joints, expected 2")
+                v = tuple(_positive(f"system.{name}[{i}]", x) for i, x in enumerate(value))
+                object.__setattr__(self, name, v)
+        if self.gravity is not None:
+            object.__setattr__(self, "gravity", _positive("system.gravity", self.gravity, allow_zero=True))
         robot_only = [k for k in ("lookahead", "wheel_radius") if getattr(self, k) is not None]
         if self.body_radius > 0:
             robot_only.insert(0, "body_radius")
@@ -807,7 +833,9 @@ class Spec:
                 )
             return
         n_state = ROBOT_STATES[model](self.n)
-        if model == "double_integrator":
+        if model == "planar_arm" and self.n != 2:
+            raise SpecError(f"initial: planar_arm has {self.n} joints, expected 2 (its sets are over (q1, q2))")
+        if model in ("double_integrator", "planar_arm"):
             self._check_second_order(n_state)
             return
         if self.n != 2:
