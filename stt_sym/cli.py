@@ -241,6 +241,8 @@ def cmd_check(args) -> int:
     spec = _controller_args(args, resolve_spec(args.spec))
     if spec.system.model == "double_integrator":
         return _check_second_order(args, spec)
+    if spec.system.model == "planar_arm":
+        return _check_arm(args, spec)
     period, w = _period_args(args, spec)
     _box_needs_period(spec, period)
     syn = synthesize(spec, kind=args.tube, mode=args.mode, rule=args.rule, period=period, w_max=w)
@@ -464,6 +466,70 @@ def _run_second_order(args, spec: Spec) -> int:
     return EXIT_OK if result.satisfied else EXIT_FAILED
 
 
+def _arm_design(args, spec: Spec):
+    """(spec, design) of a planar-arm task with --period / --w-max applied."""
+    from stt_sym.synthesis.planar_arm import design_arm
+    from stt_sym.synthesis.second_order import second_order_spec
+
+    if getattr(args, "tube", None) not in (None, "auto", "optimal"):
+        raise SpecError(f"--tube={args.tube}: a planar arm's tube is the minimum-effort tube; expected optimal or auto")
+    period, w = _period_args(args, spec)
+    spec = second_order_spec(spec, getattr(args, "period", None), getattr(args, "w_max", None))
+    return spec, design_arm(spec, rule=getattr(args, "rule", None))
+
+
+def _check_arm(args, spec: Spec) -> int:
+    """``stt-sym check`` on a planar-arm task: the model's bounds over the tube's joint box and
+    the model-free certificate's verdict; a refusal is one line on stderr (exit 1)."""
+    spec, design = _arm_design(args, spec)
+    if design.bounds is not None:
+        print(design.summary())
+    if not design.certified:
+        print(f"stt-sym: not certified: {design.reason}", file=sys.stderr)
+        return EXIT_FAILED
+    return EXIT_OK  # pragma: no cover - design_arm certifies nothing yet
+
+
+def _run_arm(args, spec: Spec) -> int:
+    """``stt-sym run`` on a planar-arm task: refused as ``check`` refuses, unless ``--force``; then
+    the design's law, uncertified, on the arm with masses × ``--mass-scale``, in continuous time,
+    judged at the samples (nothing proven between them)."""
+    if getattr(args, "mass_scale", None) is not None:
+        check_bound(args.mass_scale, "--mass-scale", t_end=spec.t_end)
+    _check_out(Path(args.out))
+    spec, design = _arm_design(args, spec)
+    if design.robot is None or (not design.certified and not args.force):
+        print(
+            f"stt-sym: not certified: {design.reason}" + ("" if design.robot is None else " (--force to run anyway)"),
+            file=sys.stderr,
+        )
+        return EXIT_FAILED
+    from stt_sym.synthesis.planar_arm import simulate_arm
+
+    scale = 1.0 if args.mass_scale is None else float(args.mass_scale)
+    lo, hi = spec.system.gain_range
+    if not lo <= scale <= hi:
+        raise SpecError(f"--mass-scale={scale:g}: outside the declared mass range [{lo:g}, {hi:g}] (system.gain_range)")
+    out = simulate_arm(design, scale=scale, dt=spec.simulation.dt)
+    data = {"task": spec.name, "certified": design.certified, "forced": True, "refusal": design.reason,
+            "design": design.summary(), **out}  # fmt: skip
+    with staged_output(Path(args.out)) as tmp:
+        write_json(tmp / "result.json", data)
+    print(design.summary())
+    reach = "-" if out["reach_time"] is None else f"{out['reach_time']:.4g} s"
+    print(
+        f"UNCERTIFIED run (--force), masses x{scale:g}, {out['disturbance']}: task met at the samples (every "
+        f"{out['dt']:g} s): {'yes' if out['met_at_samples'] else 'no'}; reached T at "
+        f"{reach}; min clearance "
+        f"{out['min_clearance_at_samples']:.4g} rad (at the samples; not proven between them); max |tau| "
+        f"({', '.join(f'{a:.3g}' for a in out['max_abs_tau'])}) N m; max |q'| "
+        f"({', '.join(f'{a:.3g}' for a in out['max_abs_qd'])}) rad/s; max |v - q'| "
+        f"({', '.join(f'{a:.3g}' for a in out['max_abs_s_after_0_05s'])}) rad/s after 0.05 s"
+    )
+    print(f"stt-sym: not certified: {design.reason}", file=sys.stderr)
+    return EXIT_OK if out["met_at_samples"] else EXIT_FAILED
+
+
 def _robot_line(robot, w: float) -> str:
     r = robot
     return (
@@ -566,6 +632,8 @@ def cmd_run(args) -> int:
             spec = spec.with_options(rule=args.rule)
         if spec.system.model == "double_integrator":
             return _run_second_order(args, spec)
+        if spec.system.model == "planar_arm":
+            return _run_arm(args, spec)
         return _run_robot(args, spec)
     if args.rule:
         spec = spec.with_options(rule=args.rule)
@@ -802,6 +870,10 @@ def cmd_codegen(args) -> int:
     from stt_sym.synthesis.pipeline import synthesize
 
     spec = _controller_args(args, resolve_spec(args.spec))
+    if spec.system.model == "double_integrator":
+        return _codegen_second_order(args, spec)
+    if args.step is None:
+        args.step = 0.01
     if spec.system.robot:
         if spec.system.model != "unicycle":
             _no_robot(spec, "codegen")
@@ -959,6 +1031,115 @@ def _codegen_robot(args, spec: Spec) -> int:
             file=sys.stderr,
         )
     return EXIT_OK if loop["satisfied"] and loop["inside_tube"] else EXIT_FAILED
+
+
+def _codegen_second_order(args, spec: Spec) -> int:
+    """``stt-sym codegen`` on a double-integrator task: the held design of ``check`` at the tick
+    (``--step``, else the task's period), its controller u(t, q, q′) in C with the model; with
+    ``--compile`` the compiled closed loop, its velocity and input checked against their boxes and
+    the certified bounds, and the Python run (double) or the float error (single). A design that is
+    not proven is not exported (there is no law to export)."""
+    from stt_sym.export.robot import robot_codegen, robot_disturbance
+    from stt_sym.synthesis.second_order import design_second_order, second_order_spec
+
+    if args.step is not None:
+        check_period(args.step, "--step")
+    _check_out(Path(args.out))
+    _, w = _period_args(args, spec)
+    spec = second_order_spec(spec, args.step, w)
+    if spec.controller.period is None:
+        raise SpecError(
+            "system.model='double_integrator': its controller is designed for the held loop; expected "
+            "[controller] period or --step H"
+        )
+    step = float(spec.controller.period)
+    from stt_sym.task.task import as_task
+
+    robot_disturbance(as_task(spec))  # a disturbance of time only, refused before any work
+    design = design_second_order(spec, rule=args.rule)
+    robot = design.robot
+    if not design.certified:
+        print(f"stt-sym: not certified at h = {step:g} s: {design.reason}; nothing exported", file=sys.stderr)
+        return EXIT_FAILED
+    syn, chk, task = design.synthesis, design.check, design.task
+    with staged_output(Path(args.out)) as tmp:
+        code, robot_report = robot_codegen(
+            syn, task, tmp, step=step, precision=args.precision, build=args.compile, check=chk
+        )
+        report = {
+            "task": spec.name,
+            "tube": syn.label,
+            "tube_certified": syn.certificate.certified,
+            "step": step,
+            "precision": args.precision,
+            "law": syn.controller.law,
+            "kappa": syn.controller.kappa,
+            "sampled_certificate": syn.sampled.to_dict(),
+            "forced": False,
+            "planner_notes": list(syn.notes),
+            "design_time_s": design.time_s,
+            **robot_report,
+        }
+        write_json(tmp / "codegen.json", report)
+    print(
+        f"wrote {', '.join(report['files'])} to {args.out}/ ({syn.label}, {robot.name}, tick {step:g} s, "
+        f"{args.precision} precision)"
+    )
+    print(_second_order_line(robot, robot.w_bar))
+    print(chk.summary())
+    if not args.compile:
+        return EXIT_OK
+    loop = report["closed_loop"]
+
+    def f(xs):
+        return "(" + ", ".join(f"{x:.3f}" for x in xs) + ")"
+
+    print("built libstt_controller.so and stt_closed_loop with: " + " ".join(code.cflags))
+    print("stt_closed_loop: " + json.dumps(loop))
+    print(
+        f"compiled closed loop: task met: {'yes' if loop['satisfied'] else 'no'}; reached T at "
+        f"{loop['reach_time']:.4g} s; min clearance of the body {loop['clearance_bound']:.4g} m (between "
+        f"samples: {loop['between_samples']}); max |e| {loop['max_abs_e']:.4g}; inside the tube: "
+        f"{'yes' if loop['inside_tube'] else 'no'}; max |q'| {f(loop['peak_abs_qd_between'])} (between "
+        f"samples) <= v_max {f(loop['v_max'])}: {'yes' if loop['velocity_in_box'] else 'NO'}; max |u| "
+        f"{f(loop['peak_abs_u'])} <= certified {f(loop['u_bound'])} < u_max {f(loop['u_max'])}: "
+        f"{'yes' if loop['input_within_certified'] and not loop['input_clipped'] else 'NO'}"
+    )
+    if "vs_python" in report:
+        vs = report["vs_python"]
+        print(
+            f"vs the Python run ({vs['ticks']} ticks): max |dx| = {vs['max_abs_dx']:.3g}, max |du| = "
+            f"{vs['max_abs_du']:.3g}, max |de| = {vs['max_abs_de']:.3g}; Python: task met "
+            f"{'yes' if vs['python_satisfied'] else 'no'}, min clearance {vs['python_min_clearance']:.4g} m"
+        )
+    else:
+        vs, err = report["float_vs_double"], report["float_error"]
+        print(
+            f"float vs double closed loop: max |du| = {vs['max_abs_du']:.3g}, "
+            f"max |de| = {vs['max_abs_de']:.3g}, max |dx| = {vs['max_abs_dx']:.3g}"
+        )
+        print(
+            "float error in u at the same state, MEASURED (not proven): "
+            + ", ".join(f"{a:.2e}" for a in err["du_measured"])
+            + "; sampled first-order estimate (not proven): "
+            + ", ".join(f"{a:.2e}" for a in err["du_estimate"])
+            + f"; no proven bound: {err['why_not_proven']}"
+        )
+    bad = None
+    if not loop["satisfied"]:
+        bad = "the compiled closed loop does not meet the task"
+    elif not loop["inside_tube"]:
+        bad = f"the compiled closed loop left the tube (max |e| = {loop['max_abs_e']:.4g})"
+    elif not loop["velocity_in_box"]:
+        bad = f"the compiled closed loop left the velocity box (max |q'| {f(loop['peak_abs_qd_between'])})"
+    elif not loop["velocity_within_certified"]:
+        bad = f"the compiled closed loop exceeded the certified |q'| bound {f(loop['v_bound'])}"
+    elif loop["input_clipped"] or not loop["input_within_certified"]:
+        bad = f"the compiled closed loop's input exceeded the certified bound {f(loop['u_bound'])}"
+    if bad:
+        print(f"stt-sym: {bad}", file=sys.stderr)
+        return EXIT_FAILED
+    return EXIT_OK
 
 
 def _float_summary(vs: dict, err: dict) -> list[str]:
@@ -1287,6 +1468,12 @@ def build_parser() -> argparse.ArgumentParser:
         action="store_true",
         help="also write animation.gif (robot, tube box, obstacles over time)",
     )
+    q.add_argument(
+        "--force", action="store_true", help="planar arm: run the law even when the design is not certified"
+    )
+    q.add_argument(
+        "--mass-scale", type=float, default=None, help="planar arm: the plant's masses x this (in system.gain_range)"
+    )
     q.set_defaults(func=cmd_run)
 
     q = sub.add_parser("demo", help="the paper's case study with every tube variant")
@@ -1304,8 +1491,8 @@ def build_parser() -> argparse.ArgumentParser:
         "--period",
         dest="step",
         type=float,
-        default=0.01,
-        help="control tick of the generated loop [s]",
+        default=None,
+        help="control tick of the generated loop [s] (default 0.01; a double integrator's: its task's period)",
     )
     q.add_argument(
         "--compile",

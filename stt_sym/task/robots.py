@@ -352,7 +352,8 @@ def output_spec(spec: Spec, robot: Robot) -> Spec:
 
 
 _PLAIN_SYSTEM = {"model": "integrator", "body_radius": 0.0, "lookahead": None, "wheel_radius": None,
-                 "axle_length": None, "wheel_speed_max": None, "gain_range": (1.0, 1.0), "v_max": None}  # fmt: skip
+                 "axle_length": None, "wheel_speed_max": None, "gain_range": (1.0, 1.0), "v_max": None, "lengths": None, "masses": None,
+                 "gravity": None}  # fmt: skip
 
 
 def _rebuilt(spec: Spec, initial: Box, target: Box, unsafe, x0, **settings) -> Spec:
