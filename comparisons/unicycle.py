@@ -47,9 +47,10 @@ h_j(t, p) ≥ 0; the QP at every sample, in (v, ω, δ_V),
 with V = ‖p − c_T‖² / ρ² (ρ: T's smallest half-width less ℓ, so V ≤ 1 puts the position in T),
 σ(V) = min(1, √V / φ) the boundary layer, and the deadline-aware rate of the first-order CBF-QP,
 λ = 2 (1 − √(V_aim/V))₊ / max(t_d − t, τ), t_d = ``arrival`` · t_c. The time constants are
-fractions of t_c, bounded by the sampling as there: α = min(``alpha_tc``/t_c, ``alpha_period``/δ) (½/δ: h_{k+1} ≥ (1 − αδ) h_k with room
-for the second-order terms of a held tick), τ =
-max(``tau_tc`` t_c, 2δ), λ ≥ 1/t_c. ‖Dᵀ ∇h‖₁ w̄ is the worst ∇h · D w over ‖w‖∞ ≤ w̄ (Hölder).
+fractions of t_c, bounded by the sampling as there: α = min(``alpha_tc``/t_c, ``alpha_period``/δ)
+(½/δ: h_{k+1} ≥ (1 − αδ) h_k with room for the second-order terms of a held tick),
+τ = max(``tau_tc`` t_c, 2δ), λ ≥ 1/t_c. ‖Dᵀ ∇h‖₁ w̄ is the worst ∇h · D w over ‖w‖∞ ≤ w̄
+(Hölder).
 OSQP through its Python interface; an infeasible QP is solved again without the CLF row, and if
 that fails too the robot stops (u = 0) for the tick (both counted).
 """
@@ -151,17 +152,27 @@ class UnicycleMPCSettings:
     def __post_init__(self) -> None:
         if isinstance(self.intervals, bool) or not isinstance(self.intervals, int) or self.intervals < 2:
             raise SpecError(f"UnicycleMPCSettings.intervals={self.intervals!r}: expected an integer >= 2")
-        if isinstance(self.rk4_substeps, bool) or not isinstance(self.rk4_substeps, int) or self.rk4_substeps < 1:
-            raise SpecError(f"UnicycleMPCSettings.rk4_substeps={self.rk4_substeps!r}: expected an integer >= 1")
+        if (
+            isinstance(self.rk4_substeps, bool)
+            or not isinstance(self.rk4_substeps, int)
+            or self.rk4_substeps < 1
+        ):
+            raise SpecError(
+                f"UnicycleMPCSettings.rk4_substeps={self.rk4_substeps!r}: expected an integer >= 1"
+            )
         _check_settings(
             self,
             positive=("dt", "control_period", "r_v", "r_omega", "observer_periods"),
             nonneg=("q", "q_terminal", "obstacle_margin", "slack_l1", "slack_l2"),
         )
         if not 0 <= self.target_margin < 1:
-            raise SpecError(f"UnicycleMPCSettings.target_margin={self.target_margin!r}: expected a fraction in [0, 1)")
+            raise SpecError(
+                f"UnicycleMPCSettings.target_margin={self.target_margin!r}: expected a fraction in [0, 1)"
+            )
         if self.solver not in SOLVERS:
-            raise SpecError(f"UnicycleMPCSettings.solver={self.solver!r}: expected one of {', '.join(SOLVERS)}")
+            raise SpecError(
+                f"UnicycleMPCSettings.solver={self.solver!r}: expected one of {', '.join(SOLVERS)}"
+            )
 
     def to_dict(self) -> dict:
         return dataclasses.asdict(self)
@@ -251,8 +262,12 @@ class UnicycleMPC:
         c0 = time.perf_counter()
         solver, how = _nlpsol("unicycle_mpc", st.solver, self._nlp, opts, st.jit, built.get("serialized"))
         self._cold = self._fast(solver)
-        self._warm = self._cold if warm == opts else self._fast(
-            _nlpsol("unicycle_mpc", st.solver, self._nlp, warm, st.jit, built.get("serialized"))[0]
+        self._warm = (
+            self._cold
+            if warm == opts
+            else self._fast(
+                _nlpsol("unicycle_mpc", st.solver, self._nlp, warm, st.jit, built.get("serialized"))[0]
+            )
         )
         self.build_note = f"{st.solver} solver {how} in {time.perf_counter() - c0:.2f} s"
         self._ipopt = None
@@ -268,7 +283,7 @@ class UnicycleMPC:
         return f
 
     def _symbolic(self, n_obs: int) -> dict:
-        st, N, S = self.settings, self.N, self.settings.rk4_substeps
+        _st, N, S = self.settings, self.N, self.settings.rk4_substeps
         checks = self._checks
         x_init, dhat = ca.SX.sym("x_init", 3), ca.SX.sym("dhat", 3)
         active = ca.SX.sym("active", N + 1)
@@ -278,7 +293,10 @@ class UnicycleMPC:
         tlo, thi = ca.SX.sym("tlo", 2), ca.SX.sym("thi", 2)
         n_rows = [self._n_rows(k) for k in range(N + 1)]
         cen = [
-            [[ca.SX.sym(f"c{k}_{i}_{o}", len(c.dims)) for o, c in enumerate(self.covers)] for i in range(n_rows[k])]
+            [
+                [ca.SX.sym(f"c{k}_{i}_{o}", len(c.dims)) for o, c in enumerate(self.covers)]
+                for i in range(n_rows[k])
+            ]
             for k in range(N + 1)
         ]
         grow = [[ca.SX.sym(f"g{k}_{i}") for i in range(n_rows[k])] for k in range(N + 1)]
@@ -299,7 +317,10 @@ class UnicycleMPC:
         def add(expr, lo, hi):
             expr = ca.vec(expr)
             m = expr.numel()
-            lo, hi = np.broadcast_to(np.asarray(lo, float), (m,)), np.broadcast_to(np.asarray(hi, float), (m,))
+            lo, hi = (
+                np.broadcast_to(np.asarray(lo, float), (m,)),
+                np.broadcast_to(np.asarray(hi, float), (m,)),
+            )
             g_parts.append(expr)
             lbg.extend(lo.tolist())
             ubg.extend(hi.tolist())
@@ -354,7 +375,13 @@ class UnicycleMPC:
         J += qf * ca.dot(e, e) + l1 * ca.sum1(Sl[N]) + l2 * ca.dot(Sl[N], Sl[N])
         nlp = {"x": ca.vertcat(*w_parts), "p": P, "f": J, "g": ca.vertcat(*g_parts)}
         layout = {k: np.array(v) if k != "s" else np.concatenate(v) for k, v in layout.items()}
-        return {"nlp": nlp, "lbg": np.array(lbg, float), "ubg": np.array(ubg, float), "eq": eq, "layout": layout}
+        return {
+            "nlp": nlp,
+            "lbg": np.array(lbg, float),
+            "ubg": np.array(ubg, float),
+            "eq": eq,
+            "layout": layout,
+        }
 
     # --- the loop ---------------------------------------------------------------------------------
 
@@ -442,7 +469,9 @@ class UnicycleMPC:
             if ok:
                 break
         self.decisions.append(
-            Decision(float(t), status, ok, time.perf_counter() - c0, tries, 0, time.process_time() - p0, native)
+            Decision(
+                float(t), status, ok, time.perf_counter() - c0, tries, 0, time.process_time() - p0, native
+            )
         )
         if ok:
             self._w, self._t_plan = w, float(t)
@@ -473,8 +502,10 @@ class UnicycleMPC:
         if self._w is None:
             u = np.zeros(2)
         else:
-            X, U = self._unpack(self._w)
-            k = int(np.clip(np.searchsorted(self._t_plan + self.tau, t + 1e-9, side="right") - 1, 0, self.N - 1))
+            _X, U = self._unpack(self._w)
+            k = int(
+                np.clip(np.searchsorted(self._t_plan + self.tau, t + 1e-9, side="right") - 1, 0, self.N - 1)
+            )
             u = U[k].copy()
         u = np.clip(u, self.u_lo, self.u_hi)
         self._prev = (t, x.copy(), u.copy())
@@ -485,13 +516,18 @@ class UnicycleMPC:
         out = [
             f"unicycle MPC: N = {self.N}, first interval {self.h[0]:g} s then {self.h[1]:g} s (horizon "
             f"{self.tau[-1]:g} s), {st.rk4_substeps} RK4 steps per interval, {st.solver}; obstacles grown by "
-            f"the body {self.robot.body_radius:g} m + {st.obstacle_margin:g} m + hold {self.hold:.3g} m + r(τ) ≤ "
+            f"the body {self.robot.body_radius:g} m + {st.obstacle_margin:g} m + hold "
+            f"{self.hold:.3g} m + r(τ) ≤ "
             f"{float(self.radius(1e9)):.3g} m"
         ]
         if st.observer:
-            out.append(f"offset-free: d̂ on (x, y, θ), final estimate {np.array2string(self.dhat, precision=3)}")
+            out.append(
+                f"offset-free: d̂ on (x, y, θ), final estimate {np.array2string(self.dhat, precision=3)}"
+            )
         if self.fallbacks:
-            out.append(f"MPC: {len(self.fallbacks)} of {len(self.decisions)} solves failed (previous plan kept)")
+            out.append(
+                f"MPC: {len(self.fallbacks)} of {len(self.decisions)} solves failed (previous plan kept)"
+            )
         return out
 
 
@@ -520,7 +556,16 @@ class UnicycleCBFSettings:
     def __post_init__(self) -> None:
         _check_settings(
             self,
-            positive=("lookahead", "alpha_tc", "alpha_period", "clf_layer", "relax_weight", "v_aim", "tau_tc", "period"),
+            positive=(
+                "lookahead",
+                "alpha_tc",
+                "alpha_period",
+                "clf_layer",
+                "relax_weight",
+                "v_aim",
+                "tau_tc",
+                "period",
+            ),
             nonneg=("margin", "barrier_robust", "clf_robust"),
             fraction=("arrival",),
         )
@@ -596,7 +641,9 @@ class UnicycleCBFQP:
         p = ca.vertcat(x[0] + ell * c, x[1] + ell * s)
 
         def at_p(expr_of_ps):  # d/dp of an expression of the point, evaluated at p(x)
-            f = ca.Function("at_p", [t, ps], [expr_of_ps, ca.jacobian(expr_of_ps, ps), ca.jacobian(expr_of_ps, t)])
+            f = ca.Function(
+                "at_p", [t, ps], [expr_of_ps, ca.jacobian(expr_of_ps, ps), ca.jacobian(expr_of_ps, t)]
+            )
             return f(t, p)
 
         G = ca.vertcat(ca.horzcat(c, -ell * s), ca.horzcat(s, ell * c))
@@ -614,7 +661,10 @@ class UnicycleCBFQP:
         sigma = ca.fmin(1.0, ca.sqrt(V + 1e-300) / st.clf_layer)
         m_V = st.clf_robust * sigma * w * ca.sum2(ca.fabs(ca.mtimes(dV, D)))
         J = len(self.covers)
-        cat = (lambda xs, shape: ca.vertcat(*xs) if xs else ca.DM.zeros(*shape))
+
+        def cat(xs, shape):
+            return ca.vertcat(*xs) if xs else ca.DM.zeros(*shape)
+
         self._terms = ca.Function(
             "uni_cbf_terms",
             [t, x],
@@ -680,9 +730,12 @@ class UnicycleCBFQP:
     def notes(self) -> list[str]:
         out = [
             f"unicycle CBF-QP: look-ahead ℓ = {self.ell:.3g} m, covers grown by r_b + ℓ + margin + hold = "
-            f"{self.grow:.3g} m (hold margin {self.hold:.3g} m), α = {self.alpha:.3g} 1/s, τ = {self.tau:.3g} s, "
+            f"{self.grow:.3g} m (hold margin {self.hold:.3g} m), α = {self.alpha:.3g} 1/s, τ = "
+            f"{self.tau:.3g} s, "
             f"deadline {self.deadline:.3g} s; min h at the samples {self.min_h:.3g}"
         ]
         if self.qp_failures:
-            out.append(f"CBF-QP: {self.qp_failures} QPs infeasible with the CLF row, {self.stops} stops (u = 0)")
+            out.append(
+                f"CBF-QP: {self.qp_failures} QPs infeasible with the CLF row, {self.stops} stops (u = 0)"
+            )
         return out

@@ -321,7 +321,8 @@ def _second_order_line(robot, w: float) -> str:
     return (
         f"robot: double integrator over {robot.m} positions; the tube is over y = q + β q′ (β = h/2 = "
         f"{robot.beta:.4g} s), u = (v − q′)/λ (λ = h = {robot.lam:.4g} s): obstacles grown and T shrunk by "
-        f"ℓ = β v_max = ({ell}) (+ body radius {robot.body_radius:g}), the loop's drift |δ| <= h u_max/2 + h w̄ = "
+        f"ℓ = β v_max = ({ell}) (+ body radius {robot.body_radius:g}), the loop's drift |δ| <= h "
+        "u_max/2 + h w̄ = "
         f"{robot.drift:.4g}, its w̄_y = β w̄ = {w * robot.w_gain:.4g}, its box |v_i| <= v_max − λw̄ = "
         f"{robot.loop_u_max:.4g}"
     )
@@ -472,8 +473,10 @@ def _arm_design(args, spec: Spec):
     from stt_sym.synthesis.second_order import second_order_spec
 
     if getattr(args, "tube", None) not in (None, "auto", "optimal"):
-        raise SpecError(f"--tube={args.tube}: a planar arm's tube is the minimum-effort tube; expected optimal or auto")
-    period, w = _period_args(args, spec)
+        raise SpecError(
+            f"--tube={args.tube}: a planar arm's tube is the minimum-effort tube; expected optimal or auto"
+        )
+    _period, _w = _period_args(args, spec)
     spec = second_order_spec(spec, getattr(args, "period", None), getattr(args, "w_max", None))
     return spec, design_arm(spec, rule=getattr(args, "rule", None))
 
@@ -500,16 +503,19 @@ def _run_arm(args, spec: Spec) -> int:
     spec, design = _arm_design(args, spec)
     if design.robot is None or (not design.certified and not args.force):
         print(
-            f"stt-sym: not certified: {design.reason}" + ("" if design.robot is None else " (--force to run anyway)"),
+            f"stt-sym: not certified: {design.reason}"
+            + ("" if design.robot is None else " (--force to run anyway)"),
             file=sys.stderr,
         )
         return EXIT_FAILED
-    from stt_sym.synthesis.planar_arm import simulate_arm
+    from stt_sym.sim.arm import simulate_arm
 
     scale = 1.0 if args.mass_scale is None else float(args.mass_scale)
     lo, hi = spec.system.gain_range
     if not lo <= scale <= hi:
-        raise SpecError(f"--mass-scale={scale:g}: outside the declared mass range [{lo:g}, {hi:g}] (system.gain_range)")
+        raise SpecError(
+            f"--mass-scale={scale:g}: outside the declared mass range [{lo:g}, {hi:g}] (system.gain_range)"
+        )
     out = simulate_arm(design, scale=scale, dt=spec.simulation.dt)
     data = {"task": spec.name, "certified": design.certified, "forced": True, "refusal": design.reason,
             "design": design.summary(), **out}  # fmt: skip
@@ -1304,7 +1310,11 @@ def cmd_compare(args) -> int:
         if runs < 1:
             raise SpecError(f"--runs={runs}: expected at least 1")
         tasks = matrix.matrix_tasks(
-            spec, methods, runs, grid=matrix.parse_grid(args.grid or [], robot=spec.system.robot), seed0=args.seed
+            spec,
+            methods,
+            runs,
+            grid=matrix.parse_grid(args.grid or [], robot=spec.system.robot),
+            seed0=args.seed,
         )
     else:
         tasks = make_tasks(
@@ -1472,7 +1482,10 @@ def build_parser() -> argparse.ArgumentParser:
         "--force", action="store_true", help="planar arm: run the law even when the design is not certified"
     )
     q.add_argument(
-        "--mass-scale", type=float, default=None, help="planar arm: the plant's masses x this (in system.gain_range)"
+        "--mass-scale",
+        type=float,
+        default=None,
+        help="planar arm: the plant's masses x this (in system.gain_range)",
     )
     q.set_defaults(func=cmd_run)
 
@@ -1492,7 +1505,7 @@ def build_parser() -> argparse.ArgumentParser:
         dest="step",
         type=float,
         default=None,
-        help="control tick of the generated loop [s] (default 0.01; a double integrator's: its task's period)",
+        help="control tick of the generated loop [s] (default 0.01; a double integrator: its task's period)",
     )
     q.add_argument(
         "--compile",

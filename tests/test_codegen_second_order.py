@@ -34,7 +34,9 @@ def design():
 def built(design, tmp_path_factory):
     out = tmp_path_factory.mktemp("double")
     h = design.robot.period
-    return codegen.compile_code(rx.robot_generate(design.synthesis, design.task, out, step=h, check=design.check))
+    return codegen.compile_code(
+        rx.robot_generate(design.synthesis, design.task, out, step=h, check=design.check)
+    )
 
 
 def _states(n, seed):

@@ -12,7 +12,8 @@ import casadi as ca
 import numpy as np
 import pytest
 
-from stt_sym.synthesis.planar_arm import design_arm, simulate_arm
+from stt_sym.sim.arm import simulate_arm
+from stt_sym.synthesis.planar_arm import design_arm
 from stt_sym.task.planar_arm import arm_bounds, cos_range, planar_arm_for
 from stt_sym.task.spec import builtin_spec_path, load_spec
 
@@ -20,7 +21,9 @@ ARM = builtin_spec_path("planar_arm")
 
 
 def run_cli(*args):
-    return subprocess.run([sys.executable, "-m", "stt_sym.cli", *map(str, args)], capture_output=True, text=True)
+    return subprocess.run(
+        [sys.executable, "-m", "stt_sym.cli", *map(str, args)], capture_output=True, text=True
+    )
 
 
 @pytest.fixture(scope="module")

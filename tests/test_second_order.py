@@ -40,7 +40,9 @@ def task_dict(**over):
 
 
 def run_cli(*args):
-    return subprocess.run([sys.executable, "-m", "stt_sym.cli", *map(str, args)], capture_output=True, text=True)
+    return subprocess.run(
+        [sys.executable, "-m", "stt_sym.cli", *map(str, args)], capture_output=True, text=True
+    )
 
 
 def test_the_model_its_output_input_map_and_loop_bounds():
@@ -134,7 +136,9 @@ def test_refusals_are_one_line():
     with pytest.raises(PlanError, match=r"u_max = 0.04 <= w̄ = 0.05"):
         design_second_order(weak)
     short = spec_from_dict(task_dict(t_c=7.0, system={"model": "double_integrator", "v_max": 2.0}))
-    with pytest.raises(PlanError, match=r"u_max = 0\.5 cannot reach: 6\.5 m in 7 s needs a tube acceleration"):
+    with pytest.raises(
+        PlanError, match=r"u_max = 0\.5 cannot reach: 6\.5 m in 7 s needs a tube acceleration"
+    ):
         design_second_order(short)
     d = task_dict()
     del d["controller"]["period"]
@@ -147,8 +151,14 @@ def test_refusals_are_one_line():
     "over, message",
     [
         ({"x0": [1.0, 2.0]}, r"x0: has 2 entries, expected 4 \(positions, then velocities\)"),
-        ({"system": {"model": "double_integrator", "v_max": -1.0}}, r"system.v_max=-1.0: expected a finite number > 0"),
-        ({"system": {"model": "integrator", "v_max": 1.0}}, r"system.v_max: model 'integrator' has no velocities"),
+        (
+            {"system": {"model": "double_integrator", "v_max": -1.0}},
+            r"system.v_max=-1.0: expected a finite number > 0",
+        ),
+        (
+            {"system": {"model": "integrator", "v_max": 1.0}},
+            r"system.v_max: model 'integrator' has no velocities",
+        ),
         ({"system": {"model": "double_integrator", "v_max": None}}, r"system.v_max: missing"),
         ({"x0": [1.0, 2.0, 1.5, 0.0]}, r"expected \|q'1\(0\)\| <= system.v_max=1"),
     ],
@@ -172,7 +182,10 @@ def test_cli_refuses_in_one_line(tmp_path, two_entry_x0):
     r = run_cli("run", two_entry_x0, "--out", out, "--quiet")
     assert r.returncode == 2 and len(r.stderr.strip().splitlines()) == 1 and "x0: has 2 entries" in r.stderr
     assert not out.exists()
-    for cmd in (("compare", REACH, "--out", out), ("codegen", two_entry_x0, "--out", out)):  # codegen: exported elsewhere
+    for cmd in (
+        ("compare", REACH, "--out", out),
+        ("codegen", two_entry_x0, "--out", out),
+    ):  # codegen: exported elsewhere
         r = run_cli(*cmd)
         assert r.returncode == 2 and len(r.stderr.strip().splitlines()) == 1, r.stderr
         assert not out.exists()

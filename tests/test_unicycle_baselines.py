@@ -8,13 +8,13 @@ import numpy as np
 import pytest
 
 from comparisons.unicycle import UnicycleCBFQP, UnicycleCBFSettings, UnicycleMPC, UnicycleMPCSettings
+from stt_sym import builtin_spec_path
 from stt_sym.cli import main
 from stt_sym.sim.robot import simulate_robot
 from stt_sym.study.execution import run_one
 from stt_sym.study.tasks import make_tasks, seeded_spec
 from stt_sym.task.spec import load_spec
 from stt_sym.task.task import as_task
-from stt_sym import builtin_spec_path
 
 ARENA = builtin_spec_path("unicycle_arena")
 PERIOD = 0.1
@@ -77,7 +77,9 @@ def test_the_look_ahead_barrier_has_relative_degree_one(arena):
 
 
 def test_a_study_on_the_robot_gives_a_row_for_each_method(arena):
-    tasks = make_tasks(arena, ["stt-optimal", "mpc", "cbf-qp"], 1, period=PERIOD, bound=0.1, disturbance="random")
+    tasks = make_tasks(
+        arena, ["stt-optimal", "mpc", "cbf-qp"], 1, period=PERIOD, bound=0.1, disturbance="random"
+    )
     rows = [run_one(t)[1].row for t in tasks]
     assert [r.method for r in rows] == ["stt-optimal", "mpc", "cbf-qp"]
     for r in rows:
@@ -123,6 +125,8 @@ def test_the_matrix_of_a_robot_task_takes_the_robot_grid():
     from stt_sym.study import matrix
 
     grid = matrix.parse_grid(["disturbance=random,bias"], robot=True)
-    assert grid["u_max"] == (float("inf"),) and grid["gain_scale"] == ((1.0, 1.0),) and grid["period"] == (0.1,)
+    assert (
+        grid["u_max"] == (float("inf"),) and grid["gain_scale"] == ((1.0, 1.0),) and grid["period"] == (0.1,)
+    )
     tasks = matrix.matrix_tasks(load_spec(ARENA), ["mpc", "cbf-qp"], 2, grid=grid)
     assert len(tasks) == 2 * 2 * 2 and {t.disturbance for t in tasks} == {"random", "bias"}

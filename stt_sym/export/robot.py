@@ -215,14 +215,14 @@ def _header(syn, task, step: float, costs, real: _Real) -> str:
     box = ", ".join(f"{n} in [{lo:g}, {hi:g}]" for n, (lo, hi) in zip(names, lo_hi))
     if _second_order(robot):
         k = robot.k
-        about = f""" * The tube Gamma(t) = [gamma_l(t), gamma_u(t)] is over the output y = q + beta q' of the double
- * integrator q'' = u + w ({k} positions), beta = h/2 = {robot.beta!r} s. The output's law gives v; the input
- * is u = (v - q') / lambda, lambda = h = {robot.lam!r} s, clipped to the box ({box}).
+        about = f""" * The tube Gamma(t) = [gamma_l(t), gamma_u(t)] is over the output y = q + beta q' of the
+ * double integrator q'' = u + w ({k} positions), beta = h/2 = {robot.beta!r} s. The output's law
+ * gives v; the input is u = (v - q') / lambda, lambda = h = {robot.lam!r} s, clipped to the box ({box}).
  * The obstacles of the output's task are the task's grown by l = beta v_max + body radius
  * ({robot.body_radius:g} m), its target shrunk by l.
 """
-        dims = f""" * Dimensions: the state x = (q, q') has STT_NX entries (positions, then velocities), the input
- * u (accelerations) STT_NU, e, gamma_l, gamma_u (the output's) STT_NY; the tube state z has STT_NZ
+        dims = """ * Dimensions: the state x = (q, q') has STT_NX entries (positions, then velocities),
+ * the input u (accelerations) STT_NU, e, gamma_l, gamma_u (the output's) STT_NY; the tube state z has STT_NZ
  * (0 for static tubes: pass NULL). Times in seconds. No function allocates memory; all are
  * reentrant apart from sharing read-only constants. Every output is finite for every input
  * (NaN and infinities included).
@@ -235,11 +235,11 @@ def _header(syn, task, step: float, costs, real: _Real) -> str:
  * omega = (-sin(theta) p_hat_1 + cos(theta) p_hat_2) / l, clipped to the robot's box ({box}).
  * The obstacles of the output's task are the task's grown by l + body radius ({robot.body_radius:g} m).
 """
-        dims = """ * Dimensions: the state x = (x, y, theta) has STT_NX entries, the input u = (v, omega) STT_NU,
- * e, gamma_l, gamma_u (the look-ahead point's) STT_NY; the tube state z has STT_NZ (0 for static
- * tubes: pass NULL). Times in seconds, angles in radians. No function allocates memory; all are
- * reentrant apart from sharing read-only constants. Every output is finite for every input
- * (NaN and infinities included).
+        dims = """ * Dimensions: the state x = (x, y, theta) has STT_NX entries, the input
+ * u = (v, omega) STT_NU, e, gamma_l, gamma_u (the look-ahead point's) STT_NY; the tube state z
+ * has STT_NZ (0 for static tubes: pass NULL). Times in seconds, angles in radians. No function
+ * allocates memory; all are reentrant apart from sharing read-only constants. Every output is
+ * finite for every input (NaN and infinities included).
 """
         apply = "(v, omega) = u"
     return f"""/* stt_api.h: STT controller of the {robot.name} for task '{problem.name}'
@@ -814,7 +814,8 @@ def _second_order_float_error(robot, trace_s, samples, measured, du_run, du_set,
             f"measured: the compiled float stt_control against the double expression at {trace_s['t'].size} "
             f"ticks of the float run and {samples} random states of the certified set (|e_i| <= e_bar_i, "
             f"|q'_i| <= v_max,i); estimate: {SAFETY:g} x the first-order rounding bound (u = 2^-24, libm "
-            f"{LIBM_ULPS:g} ulp) of the code the C runs at the same points. Measured and estimated, not proven"
+            f"{LIBM_ULPS:g} ulp) of the code the C runs at the same points. Measured and estimated, "
+            "not proven"
         ),
         "proven": None,
         "why_not_proven": (

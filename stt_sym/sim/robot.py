@@ -199,7 +199,9 @@ def simulate_robot(
     if not tubed:
         xs, us, times = _held_method(robot, controller, dist, ts, problem.state0, progress)
         w = np.asarray(dist(ts), dtype=float).reshape(xs.shape)
-        return _robot_result(task, controller, ts, xs, us, None, None, None, None, w, times, held, h, notes, t0, dist.bound)
+        return _robot_result(
+            task, controller, ts, xs, us, None, None, None, None, w, times, held, h, notes, t0, dist.bound
+        )
     F = controller.function
     if held:
         xs, us, es, zs, times = _held(robot, controller, dist, ts, problem.state0, progress)
@@ -218,7 +220,9 @@ def simulate_robot(
     f = controller.tube.bounds.map(ts.size)
     lo, up = (np.asarray(a.full()).T for a in f(ts[None, :], zs.T))
     w = np.asarray(dist(ts), dtype=float).reshape(xs.shape)
-    return _robot_result(task, controller, ts, xs, us, lo, up, es, zs, w, times, held, h, notes, t0, dist.bound)
+    return _robot_result(
+        task, controller, ts, xs, us, lo, up, es, zs, w, times, held, h, notes, t0, dist.bound
+    )
 
 
 def _robot_result(task, controller, ts, xs, us, lo, up, es, zs, w, times, held, h, notes, t0, dist_bound):

@@ -57,7 +57,9 @@ def _prepare(task: RunTask) -> tuple[Spec, ControlAffineSystem | None, Method, f
     overrides = dict(task.settings)
     if spec.system.robot:  # the robot's model is its own (every design reads it from the spec)
         d0 = time.perf_counter()
-        method = make_method(task.method, spec, system=None, settings_overrides=overrides, **design_info(task, spec))
+        method = make_method(
+            task.method, spec, system=None, settings_overrides=overrides, **design_info(task, spec)
+        )
         return spec, None, method, time.perf_counter() - d0
     model = task_model(task, spec)
     plant = task_plant(task, spec, model)

@@ -179,7 +179,9 @@ def register_method(
     if not token or token != token.strip().lower() or "," in token or " " in token:
         raise ValueError(f"token={token!r}: expected a lower-case name without commas or spaces")
     robot = (robot,) if isinstance(robot, str) else tuple(robot)
-    _REGISTRY[token] = MethodInfo(token, factory, description, continuous, saturates, family, tube_kind, robot)
+    _REGISTRY[token] = MethodInfo(
+        token, factory, description, continuous, saturates, family, tube_kind, robot
+    )
 
 
 def check_robot_methods(spec: Spec, methods) -> None:
@@ -191,8 +193,12 @@ def check_robot_methods(spec: Spec, methods) -> None:
     for token in methods:
         if model not in method_info(token).robot:
             ok = ", ".join(t for t in method_tokens() if model in _REGISTRY[t].robot)
-            expected = f"expected one of {ok}" if ok else "no method has one yet (`stt-sym check` and `run` do)"
-            raise SpecError(f"method {token!r}: no design for a robot task (system.model={model!r}); {expected}")
+            expected = (
+                f"expected one of {ok}" if ok else "no method has one yet (`stt-sym check` and `run` do)"
+            )
+            raise SpecError(
+                f"method {token!r}: no design for a robot task (system.model={model!r}); {expected}"
+            )
 
 
 def _load_plugins() -> None:

@@ -221,7 +221,9 @@ def plot_second_order(spec: Spec, result: SimulationResult, robot, check):
             )
         y = q + robot.beta * qd
         ax.plot(q[:, 0], q[:, 1], color="k", lw=1.2, label="position q")
-        ax.plot(y[:, 0], y[:, 1], color="tab:orange", lw=0.8, ls="--", label=f"output y = q + {robot.beta:.3g} q′")
+        ax.plot(
+            y[:, 0], y[:, 1], color="tab:orange", lw=0.8, ls="--", label=f"output y = q + {robot.beta:.3g} q′"
+        )
         ax.set_aspect("equal")
         ax.set_xlabel("q1")
         ax.set_ylabel("q2")

@@ -79,7 +79,8 @@ def default_methods(spec: Spec) -> tuple[tuple[str, ...], str | None]:
 
         check_robot_methods(spec, DEFAULT_ROBOT_METHODS)  # one line where the model has none of them
         return DEFAULT_ROBOT_METHODS, (
-            f"a {spec.system.model} task: the methods are {','.join(DEFAULT_ROBOT_METHODS)} (--methods names others)"
+            f"a {spec.system.model} task: the methods are {','.join(DEFAULT_ROBOT_METHODS)} "
+            "(--methods names others)"
         )
     plan = plan_for_kind(spec.with_options(kind="auto"), "auto")
     if resolve_kind(plan, "auto") == "smooth":
@@ -115,7 +116,8 @@ def check_robot_study(
     model = spec.system.model
     if any(math.isfinite(u) for u in u_maxes):
         raise SpecError(
-            f"--u-max: a {model}'s box is its task's own ([controller] u_min, u_max per input); expected no --u-max"
+            f"--u-max: a {model}'s box is its task's own ([controller] u_min, u_max per input); "
+            "expected no --u-max"
         )
     if disturbance not in ROBOT_DISTURBANCES:
         raise SpecError(
@@ -418,7 +420,12 @@ def make_tasks(
         check_bound(b, "--sweep bound" if "bound" in sweep else "--bound", t_end=spec.t_end)
     u_maxes = tuple(sweep.get("u_max", (u_max,)))
     check_robot_study(
-        spec, u_maxes=u_maxes, disturbance=disturbance, gain_scale=gain_scale, gain_error=gain_error, drift=drift
+        spec,
+        u_maxes=u_maxes,
+        disturbance=disturbance,
+        gain_scale=gain_scale,
+        gain_error=gain_error,
+        drift=drift,
     )
     check_robot_methods(spec, methods)
     settings = settings or {}

@@ -14,7 +14,7 @@ design says so and certifies nothing. A held (sampled) torque loop has no certif
 
 The design still chooses a gain, K_v = √3 c_C v̄ + √cond Φ/S* for |s| ≤ S* = 0.2 rad/s with
 Φ from the tube's acceleration and the law's feedback (not a proof), so the law can be run
-uncertified (``stt-sym run --force``, :func:`simulate_arm`).
+uncertified (``stt-sym run --force``, :func:`stt_sym.sim.arm.simulate_arm`).
 """
 
 from __future__ import annotations
@@ -27,7 +27,6 @@ from dataclasses import dataclass
 import numpy as np
 
 from stt_sym.control.law import STTController
-from stt_sym.control.robot import RobotController
 from stt_sym.errors import PlanError
 from stt_sym.synthesis.routes import build_tube, plan_for_kind
 from stt_sym.task.planar_arm import ArmBounds, PlanarArm, arm_bounds, planar_arm_for
@@ -37,7 +36,7 @@ from stt_sym.task.task import Task
 from stt_sym.verify.certify import certify
 from stt_sym.verify.kinematics import kinematics
 
-__all__ = ["ArmDesign", "design_arm", "simulate_arm"]
+__all__ = ["ArmDesign", "design_arm"]
 
 #: The inner loop's target |s| ≤ S* [rad/s] the run's gain is chosen for.
 S_TARGET = 0.2
@@ -69,10 +68,12 @@ class ArmDesign:
             return f"planar arm: no tube ({self.reason})"
         lo, hi = self.box
         return (
-            f"planar arm over the tube's joint box [{lo[0]:.3f}, {hi[0]:.3f}] x [{lo[1]:.3f}, {hi[1]:.3f}] rad, "
+            f"planar arm over the tube's joint box [{lo[0]:.3f}, {hi[0]:.3f}] x [{lo[1]:.3f}, "
+            f"{hi[1]:.3f}] rad, "
             f"masses x[{self.spec.system.gain_range[0]:g}, {self.spec.system.gain_range[1]:g}]: eig M in "
             f"[{b.lam_min:.4g}, {b.lam_max:.4g}] kg m^2 (cond {b.cond:.4g}), |G| <= ({b.gravity[0]:.4g}, "
-            f"{b.gravity[1]:.4g}) N m, |C| <= {math.sqrt(3) * b.coriolis:.4g} |q'|; the model-free certificate's "
+            f"{b.gravity[1]:.4g}) N m, |C| <= {math.sqrt(3) * b.coriolis:.4g} |q'|; the model-free "
+            "certificate's "
             f"torque bound is at least sqrt(cond) (|G| + |w|) = {self.torque_floor:.4g} N m for every gain; "
             f"run gain K_v = {self.robot.k_v:.4g} N m s/rad (for |s| <= {S_TARGET:g} rad/s, not proven)"
         )
@@ -95,7 +96,7 @@ def design_arm(spec: Spec, *, rule: str | None = None) -> ArmDesign:
     period = spec.controller.period
     y_spec = output_task(spec, base_robot).for_sampled_design()
     v_max = min(base_robot.v_max)
-    qd0 = np.asarray(spec.state0[2:], dtype=float)
+    np.asarray(spec.state0[2:], dtype=float)
     tube, plan, why = None, None, "no tube"
     for fv, fa in RUNGS:
         try:
@@ -113,7 +114,7 @@ def design_arm(spec: Spec, *, rule: str | None = None) -> ArmDesign:
         return _refuse(spec, f"planar_arm: {why}", t0)
     t_end = spec.t_end
     kin = kinematics(tube, t_end)
-    c_min, c_max, r_min, r_max, cdot, _rdot, cddot, *_ = kin.windows(t_end / 64, 64)
+    c_min, c_max, _r_min, r_max, cdot, _rdot, cddot, *_ = kin.windows(t_end / 64, 64)
     lo = tuple((c_min - r_max).min(axis=0).tolist())
     hi = tuple((c_max + r_max).max(axis=0).tolist())
     arm = base_robot
@@ -138,7 +139,8 @@ def design_arm(spec: Spec, *, rule: str | None = None) -> ArmDesign:
             spec,
             f"planar_arm at h = {period:g} s: a held model-free torque loop has no certificate here (its "
             f"inner loop is stable only for K_v h / lambda_min(M) < 2, K_v < {2 * b.lam_min / period:.3g} "
-            f"N m s/rad, against K_v = {k_v:.4g} for |s| <= {S_TARGET:g} rad/s); expected no [controller] period",
+            f"N m s/rad, against K_v = {k_v:.4g} for |s| <= {S_TARGET:g} rad/s); expected no "
+            "[controller] period",
             t0, **kw,
         )  # fmt: skip
     if floor > u_max:
@@ -146,7 +148,8 @@ def design_arm(spec: Spec, *, rule: str | None = None) -> ArmDesign:
             spec,
             f"planar_arm: the model-free certificate's torque bound is at least sqrt(cond M) (|G| + |w|) = "
             f"{floor:.4g} N m for every gain > u_max = {u_max:g} N m (cond M = {b.cond:.4g} over the tube's "
-            f"joint box and masses x[{arm.mass_range[0]:g}, {arm.mass_range[1]:g}], |G| <= ({b.gravity[0]:.3g}, "
+            f"joint box and masses x[{arm.mass_range[0]:g}, {arm.mass_range[1]:g}], |G| <= "
+            f"({b.gravity[0]:.3g}, "
             f"{b.gravity[1]:.3g}) N m)",
             t0, **kw,
         )  # fmt: skip
@@ -157,54 +160,3 @@ def design_arm(spec: Spec, *, rule: str | None = None) -> ArmDesign:
         "the fixed point of S) is not built; nothing is certified",
         t0, **kw,
     )  # fmt: skip
-
-
-def simulate_arm(design: ArmDesign, *, scale: float = 1.0, kind: str | None = None, dt: float = 0.002) -> dict:
-    """Run the design's law (uncertified) on the arm whose masses are the model's × ``scale``, in
-    continuous time (CVODES), sampled every ``dt``, with the task's disturbance settings (``kind``:
-    another kind at the same bound): the run's verdict at the samples (T reached
-    by t_c and stayed in, no obstacle entered; nothing is proven between samples) and the peaks."""
-    from stt_sym.sim.metrics import evaluate
-    from stt_sym.sim.robot import _continuous
-    from stt_sym.task.disturbances import disturbance_for
-
-    spec = design.spec
-    robot = design.robot.with_plant(scale)
-    ctrl = RobotController(design.controller, robot)
-    settings = spec.disturbance if kind is None else dataclasses.replace(spec.disturbance, kind=kind)
-    dist = disturbance_for(settings, robot.n, spec=None)
-    t_end = spec.t_end
-    n = max(1, round(t_end / dt))
-    ts = np.linspace(0.0, n * dt, n + 1)
-    ctrl.reset()
-    t0 = time.perf_counter()
-    xs, zs, notes = _continuous(robot, ctrl, dist, ts, spec.state0, None)
-    F = ctrl.function.map(ts.size)
-    good = np.all(np.isfinite(xs), axis=1)
-    u, e, _ = F(ts[None, :], np.nan_to_num(xs).T, np.nan_to_num(zs).T)
-    u, e = np.asarray(u.full()).T, np.asarray(e.full()).T
-    v = np.asarray(design.controller.function.map(ts.size)(ts[None, :], np.nan_to_num(xs[:, :2]).T,
-                                                            np.nan_to_num(zs).T)[0].full()).T  # fmt: skip
-    s = v - xs[:, 2:]
-    m = evaluate(spec, ts, xs[:, :2], u, e, np.zeros(ts.size))
-    late = ts > 0.05
-    return {
-        "mass_scale": float(scale),
-        "disturbance": f"{settings.kind}, |w| <= {settings.bound:g} N m",
-        "met_at_samples": bool(m.satisfied and good.all()),
-        "reached": bool(m.reached),
-        "reach_time": m.reach_time,
-        "collided_at_samples": bool(m.collided),
-        "min_clearance_at_samples": float(m.min_clearance),
-        "between_samples": "not proven (continuous run, sampled every dt)",
-        "max_abs_tau": np.abs(u).max(axis=0).tolist(),
-        "tau_clipped": bool(np.any(np.abs(u) >= np.asarray(robot.u_max) * (1 - 1e-12))),
-        "max_abs_qd": np.abs(xs[:, 2:]).max(axis=0).tolist(),
-        "max_abs_s_after_0_05s": np.abs(s[late]).max(axis=0).tolist(),
-        "max_abs_e": np.abs(e).max(axis=0).tolist(),
-        "final_q": xs[-1, :2].tolist(),
-        "k_v": float(robot.k_v),
-        "dt": dt,
-        "notes": list(notes),
-        "time_s": time.perf_counter() - t0,
-    }

@@ -90,7 +90,9 @@ def _refuse_early(spec: Spec, robot) -> None:
     w = robot.w_bar
     for i, u in enumerate(robot.u_max):
         if not u > w:
-            raise PlanError(f"u_max = {u:g} <= w̄ = {w:g}: the disturbance can out-push every input (u{i + 1})")
+            raise PlanError(
+                f"u_max = {u:g} <= w̄ = {w:g}: the disturbance can out-push every input (u{i + 1})"
+            )
 
 
 def design_second_order(spec: Spec, *, rule: str | None = None) -> SecondOrderDesign:
@@ -120,7 +122,8 @@ def design_second_order(spec: Spec, *, rule: str | None = None) -> SecondOrderDe
         )
     if not np.any(np.asarray(spec.state0[robot.m :])) and 4 * dist / t_c**2 >= a_budget:
         raise PlanError(
-            f"u_max = {min(robot.u_max):g} cannot reach: {dist:.3g} m in {t_c:g} s needs a tube acceleration of "
+            f"u_max = {min(robot.u_max):g} cannot reach: {dist:.3g} m in {t_c:g} s needs a tube "
+            "acceleration of "
             f"{4 * dist / t_c**2:.3g} >= {a_budget:.3g} = u_max − w̄ (rest to rest: 4L/t_c²)"
         )
     wy = w * robot.w_gain
@@ -142,7 +145,8 @@ def design_second_order(spec: Spec, *, rule: str | None = None) -> SecondOrderDe
             why = "QP infeasible" if "Infeasible" in str(exc) else str(exc).split(";")[0]
             msg = (
                 f"u_max = {min(robot.u_max):g}, v_max = {min(robot.v_max):g}: no minimum-effort tube with "
-                f"|ċ| <= {v_cap:.3g} and |c̈| <= {a_cap:.3g} from the robot's start reaches T̂ by t_c = {t_c:g} s "
+                f"|ċ| <= {v_cap:.3g} and |c̈| <= {a_cap:.3g} from the robot's start reaches T̂ by "
+                f"t_c = {t_c:g} s "
                 f"({why})"
             )
             if best_fail is None or best_fail[0] == math.inf:
@@ -159,7 +163,7 @@ def design_second_order(spec: Spec, *, rule: str | None = None) -> SecondOrderDe
                 tried += 1
                 sc = certify_sampled(tube, robot.loop, h, wy, law)
                 if not sc.certified:
-                    if best_fail is None or best_fail[0] == math.inf and sc.status != "refused":
+                    if best_fail is None or (best_fail[0] == math.inf and sc.status != "refused"):
                         best_fail = (math.inf, f"output loop at h = {h:g} s not certified: {sc.reason}")
                     continue
                 ctrl = STTController(tube, kappa=kappa, law=shape, period=h, interior=law.interior)

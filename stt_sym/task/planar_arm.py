@@ -154,7 +154,8 @@ class PlanarArm(SecondOrderRobot):
 
     def loop_note(self) -> str:
         return (
-            f"{self.name}: tube over y = q, τ = K_v (v − q′) with K_v = {self.k_v:.4g} N m s/rad (no M, C, G), "
+            f"{self.name}: tube over y = q, τ = K_v (v − q′) with K_v = {self.k_v:.4g} N m s/rad "
+            "(no M, C, G), "
             f"clipped to |τ_i| ≤ {', '.join(f'{b:g}' for b in self.u_max)}"
         )
 
@@ -179,7 +180,9 @@ def planar_arm(
     masses = tuple(float(v) for v in masses)
     key = ("planar_arm", lengths, masses, float(gravity), tuple(mass_range), tuple(v_max), tuple(u_max),
            float(w_bar), float(k_v), float(body_radius))  # fmt: skip
-    loop = make_system("integrator", 2).with_bounds(constant_bounds(2, (1.0, 1.0), 0.0, 0.0), declared=(1, 1, 0, 0))
+    loop = make_system("integrator", 2).with_bounds(
+        constant_bounds(2, (1.0, 1.0), 0.0, 0.0), declared=(1, 1, 0, 0)
+    )
 
     def f(x):  # the arm is not control-affine with a constant g: f, g at the model's masses
         return ca.vertcat(x[2:], ca.DM.zeros(2, 1)) + 0 * x
@@ -196,7 +199,8 @@ def planar_arm(
     return PlanarArm(
         "planar_arm", 4, 2, f, g, output, to_input, 0.0, float(body_radius), 1.0,
         tuple(-a for a in u_max), tuple(u_max), loop, ("tau1", "tau2"), ("q1", "q2", "dq1", "dq2"),
-        f"planar two-link arm (links {lengths[0]:g}, {lengths[1]:g} m; masses {masses[0]:g}, {masses[1]:g} kg; "
+        f"planar two-link arm (links {lengths[0]:g}, {lengths[1]:g} m; masses {masses[0]:g}, "
+        f"{masses[1]:g} kg; "
         f"g = {gravity:g}): M(q) q'' + C q' + G = tau + w", key,
         period=None, lam=0.0, beta=0.0, w_bar=float(w_bar), v_max=tuple(v_max), u_max=tuple(u_max), drift=0.0,
         lengths=lengths, masses=masses, gravity=float(gravity), mass_range=tuple(mass_range), k_v=float(k_v),

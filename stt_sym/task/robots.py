@@ -47,7 +47,7 @@ from stt_sym.task.obstacles import Obstacle
 from stt_sym.task.spec import ROBOT_INPUTS, Box, Spec
 from stt_sym.task.systems import ControlAffineSystem, ModelBounds, held_step_function
 
-__all__ = ["Robot", "metric_spec", "output_spec", "unicycle_for", "unicycle"]
+__all__ = ["Robot", "metric_spec", "output_spec", "unicycle", "unicycle_for"]
 
 
 @dataclass(frozen=True, eq=False)
@@ -352,8 +352,8 @@ def output_spec(spec: Spec, robot: Robot) -> Spec:
 
 
 _PLAIN_SYSTEM = {"model": "integrator", "body_radius": 0.0, "lookahead": None, "wheel_radius": None,
-                 "axle_length": None, "wheel_speed_max": None, "gain_range": (1.0, 1.0), "v_max": None, "lengths": None, "masses": None,
-                 "gravity": None}  # fmt: skip
+                 "axle_length": None, "wheel_speed_max": None, "gain_range": (1.0, 1.0), "v_max": None,
+                 "lengths": None, "masses": None, "gravity": None}  # fmt: skip
 
 
 def _rebuilt(spec: Spec, initial: Box, target: Box, unsafe, x0, **settings) -> Spec:

@@ -127,7 +127,15 @@ def double_integrator(
             f"ẏ = v + δ + w_y, |δ_i| ≤ {drift:.4g}, |w_y,i| ≤ β w̄"
         ),
     )
-    key = ("double_integrator", k, None if period is None else float(period), float(w_bar), v, u, float(body_radius))
+    key = (
+        "double_integrator",
+        k,
+        None if period is None else float(period),
+        float(w_bar),
+        v,
+        u,
+        float(body_radius),
+    )
 
     def f(x):
         return ca.vertcat(x[k:], ca.DM.zeros(k, 1)) + 0 * x
@@ -210,7 +218,9 @@ def output_task(spec: Spec, robot) -> Spec:
             "expected a target wider than 2 β v_max"
         )
     unsafe = [_grown(u, ell, robot.body_radius) for u in spec.unsafe]
-    initial = _start_box(spec, x0, unsafe, f"the output y = q + β q′ (obstacles grown by ℓ = {max(ell):.4g} + r)")
+    initial = _start_box(
+        spec, x0, unsafe, f"the output y = q + β q′ (obstacles grown by ℓ = {max(ell):.4g} + r)"
+    )
     box = robot.loop_u_max
     if not box > 0:
         raise PlanError(
@@ -220,7 +230,7 @@ def output_task(spec: Spec, robot) -> Spec:
     controller = replace(spec.controller, u_max=box, u_min=None, input_map="identity")
     disturbance = replace(spec.disturbance, bound=spec.disturbance.bound * robot.w_gain)
     out = _rebuilt(
-        spec, initial, Box(tuple(t_lo.tolist()), tuple(t_hi.tolist()), name="target"), unsafe, tuple(x0.tolist()),
-        controller=controller, disturbance=disturbance,
+        spec, initial, Box(tuple(t_lo.tolist()), tuple(t_hi.tolist()), name="target"), unsafe,
+        tuple(x0.tolist()), controller=controller, disturbance=disturbance,
     )  # fmt: skip
     return out.with_options(kind="optimal", start_velocity=tuple(state[k:].tolist()))

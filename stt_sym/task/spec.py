@@ -106,7 +106,11 @@ SYSTEM_NAMES = ("omni", "integrator", "skewed-integrator", "van-der-pol")
 #: :mod:`stt_sym.task.second_order`).
 ROBOT_MODELS = ("unicycle", "double_integrator", "planar_arm")
 #: State dimension of each robot model for its k-dimensional position sets.
-ROBOT_STATES = {"unicycle": lambda k: k + 1, "double_integrator": lambda k: 2 * k, "planar_arm": lambda k: 2 * k}
+ROBOT_STATES = {
+    "unicycle": lambda k: k + 1,
+    "double_integrator": lambda k: 2 * k,
+    "planar_arm": lambda k: 2 * k,
+}
 #: Input names of each robot model (for messages and trajectory columns); the double integrator's
 #: are u1 … uk, one per position (:func:`robot_inputs`).
 ROBOT_INPUTS = {"unicycle": ("v", "omega"), "planar_arm": ("tau1", "tau2")}
@@ -124,6 +128,8 @@ def robot_inputs(model: str, k: int) -> tuple[str, ...]:
     if model == "double_integrator":
         return tuple(f"u{i + 1}" for i in range(k))
     return ROBOT_INPUTS[model]
+
+
 #: Control laws: the paper's barrier law, its bounded-gain variant, or chosen from the period.
 LAWS = ("auto", "paper", "bounded", "feedforward", "soft")
 #: How the STT law's output v becomes the input u: ``identity`` (u = v, model-free: the paper's
@@ -498,7 +504,11 @@ class TubeSettings:
         start = self.start_velocity
         if isinstance(start, (str, bytes)) or not hasattr(start, "__iter__"):
             raise SpecError(f"tube.start_velocity={shown(start)}: expected a list of numbers (ċ(0))")
-        object.__setattr__(self, "start_velocity", _vector("tube.start_velocity", tuple(start), allow_inf=False) if start else ())
+        object.__setattr__(
+            self,
+            "start_velocity",
+            _vector("tube.start_velocity", tuple(start), allow_inf=False) if start else (),
+        )
         for name in ("max_speed", "max_accel", "max_width_rate"):
             vmax = getattr(self, name)
             if isinstance(vmax, bool) or not isinstance(vmax, (int, float, np.integer, np.floating)):
@@ -834,7 +844,9 @@ class Spec:
             return
         n_state = ROBOT_STATES[model](self.n)
         if model == "planar_arm" and self.n != 2:
-            raise SpecError(f"initial: planar_arm has {self.n} joints, expected 2 (its sets are over (q1, q2))")
+            raise SpecError(
+                f"initial: planar_arm has {self.n} joints, expected 2 (its sets are over (q1, q2))"
+            )
         if model in ("double_integrator", "planar_arm"):
             self._check_second_order(n_state)
             return
@@ -873,9 +885,7 @@ class Spec:
         given = self.state0 if self.state0 is not None else (*self.x0, *([0.0] * k))
         state = _vector("x0", given, allow_inf=False)
         if len(state) != n_state:
-            raise SpecError(
-                f"x0: has {len(state)} entries, expected {n_state} (positions, then velocities)"
-            )
+            raise SpecError(f"x0: has {len(state)} entries, expected {n_state} (positions, then velocities)")
         object.__setattr__(self, "state0", state)
         if self.target_heading is not None:
             raise SpecError("target.heading: a double integrator has no heading; expected no target.heading")
@@ -900,7 +910,7 @@ class Spec:
                 )
         if c.u_min is not None:
             raise SpecError("controller.u_min: a double integrator's box is symmetric; expected u_max only")
-        lo, hi = c.input_box(k)
+        _lo, hi = c.input_box(k)
         if not np.all(np.isfinite(hi)):
             raise SpecError(
                 "controller.u_max: a double integrator's held loop is certified inside a finite input box; "

@@ -15,8 +15,8 @@ from pathlib import Path
 
 from stt_sym.errors import SpecError
 from stt_sym.task.options import Problem
-from stt_sym.task.robots import Robot, metric_spec, output_spec, unicycle_for
 from stt_sym.task.planar_arm import planar_arm_for
+from stt_sym.task.robots import Robot, metric_spec, output_spec, unicycle_for
 from stt_sym.task.second_order import second_order_for
 from stt_sym.task.spec import Spec, load_spec
 from stt_sym.task.systems import ControlAffineSystem, system_for

@@ -92,7 +92,7 @@ def check_second_order(
     e = np.asarray(sampled.e_bar, dtype=float)
     t_end = float(t_end if t_end is not None else tube.plan.spec.t_end)
     ticks = max(1, math.ceil(t_end / h - 1e-9)) + 1
-    c_min, c_max, r_min, r_max, cdot, rdot, cddot, *_ = kinematics(tube, t_end).windows(h, ticks)
+    _c_min, _c_max, r_min, r_max, cdot, rdot, cddot, *_ = kinematics(tube, t_end).windows(h, ticks)
     sigma = np.maximum(law.scale(r_min), law.scale(r_max))  # the law's scale on the tick (K, k)
     psi, dpsi = law.psi(e), law.dpsi_max(e)
     V = np.maximum((cdot + sigma * psi).max(axis=0), np.asarray(sampled.u_peak, dtype=float))
@@ -119,7 +119,8 @@ def check_second_order(
             if u_bar[i] > u_max[i]:
                 if u_start[i] >= dv[:, i].max() + w:
                     reason = (
-                        f"start velocity |q'{i + 1}(0)| needs |s(0)|/λ = {u_start[i]:.3g} > u_max = {u_max[i]:g}: "
+                        f"start velocity |q'{i + 1}(0)| needs |s(0)|/λ = {u_start[i]:.3g} > u_max = "
+                        f"{u_max[i]:g}: "
                         "the tube does not start at the robot's velocity"
                     )
                 else:
@@ -150,4 +151,3 @@ def check_second_order(
         tuple(cddot.max(axis=0).tolist()),
         worst,
     )
-
