@@ -221,3 +221,22 @@ def test_the_dynamic_arena_keeps_the_body_clear_of_the_moving_disks():
         centres = np.array(u.center)[None] + np.array([u.displacement(tt) for tt in t]).reshape(t.size, 2)
         gap = np.linalg.norm(x[:, :2] - centres, axis=1) - u.radius - task.robot.body_radius
         assert gap.min() > 0
+
+
+def test_a_start_facing_a_close_obstacle_gets_a_shorter_look_ahead():
+    """The look-ahead point starts ℓ along the heading and the obstacles grow by ℓ: a start in S
+    that faces the first disk has no clear output start at the default ℓ; a shorter ℓ (a
+    fraction of it) gives it one, and the tube is certified in continuous time. The stated
+    start keeps the default ℓ."""
+    arena = load_spec(ARENA)
+    default = as_task(arena).robot.offset
+    spec = dataclasses.replace(arena, x0=(0.41, 0.41), state0=(0.41, 0.41, 0.5236))
+    fixed = dataclasses.replace(spec, system=dataclasses.replace(spec.system, lookahead=default))
+    with pytest.raises((SpecError, PlanError)):
+        synthesize(as_task(fixed))
+    task = as_task(spec)
+    assert task.robot.offset < default
+    p0 = np.array(task.spec.x0)
+    assert all(float(u.distance(p0, 0.0)) > 0 for u in task.spec.unsafe)
+    assert synthesize(task).certificate.certified
+    assert as_task(load_spec(ARENA)).robot.offset == pytest.approx(0.075)

@@ -44,7 +44,7 @@ import numpy as np
 from stt_sym.errors import PlanError, SpecError
 from stt_sym.memo import memoised
 from stt_sym.task.obstacles import Obstacle
-from stt_sym.task.spec import ROBOT_INPUTS, Box, Spec
+from stt_sym.task.spec import MIN_HALF_WIDTH_FRACTION, ROBOT_INPUTS, Box, Spec
 from stt_sym.task.systems import ControlAffineSystem, ModelBounds, held_step_function
 
 __all__ = ["Robot", "metric_spec", "output_spec", "unicycle", "unicycle_for"]
@@ -280,7 +280,33 @@ def unicycle_for(spec: Spec) -> Robot:
         # smallest half-width, and without limits a quarter of it.
         ell = float(a[0] / a[1]) if np.all(np.isfinite(a)) and np.all(a > 0) else math.inf
         ell = min(ell, 0.5 * float(d_t.min())) if math.isfinite(ell) else 0.25 * float(d_t.min())
+        ell = _clear_lookahead(spec, ell)
     return unicycle(ell, s.body_radius, tuple(lo.tolist()), tuple(hi.tolist()), s.gain_range)
+
+
+#: Look-ahead lengths tried at a start close to an obstacle, as fractions of the default ℓ.
+_LOOKAHEAD_FRACTIONS = (1.0, 0.5, 0.25, 0.125, 0.0625)
+
+
+def _clear_lookahead(spec: Spec, ell: float) -> float:
+    """The largest of ``ell`` × :data:`_LOOKAHEAD_FRACTIONS` whose look-ahead point at the initial
+    state keeps d_U plus the least half-width of the tube (its default, a fraction of
+    min(d_S, d_T) per dimension, as a Euclidean length) from every obstacle grown by ℓ + body
+    radius (the room its start and tube need), else ``ell``. The point starts ℓ along the
+    heading and the obstacles grow by ℓ, so a start that faces a close obstacle loses 2ℓ of its
+    clearance: a shorter look-ahead gives such a start its design back."""
+    x0 = np.asarray(spec.state0, dtype=float)
+    d_s = np.minimum(spec.x0_array - spec.initial.lo_array, spec.initial.hi_array - spec.x0_array)
+    t_half = 0.5 * (spec.target.hi_array - spec.target.lo_array)
+    for f in _LOOKAHEAD_FRACTIONS:
+        cand = ell * f
+        d_t = (1.0 - spec.tube.target_margin) * (t_half - cand)  # T shrunk by ℓ, less its margin
+        need = spec.tube.d_u + MIN_HALF_WIDTH_FRACTION * float(np.linalg.norm(np.minimum(d_s, d_t)))
+        p0 = x0[:2] + cand * np.array([math.cos(x0[2]), math.sin(x0[2])])
+        gaps = [float(u.distance(p0, 0.0)) for u in spec.unsafe]
+        if min(gaps, default=math.inf) - cand - spec.system.body_radius >= need:
+            return cand
+    return ell
 
 
 def _grown(u: Obstacle, by: float) -> Obstacle:
