@@ -604,6 +604,8 @@ def _run_robot(args, spec: Spec) -> int:
         from stt_sym.study import plotting
 
         plotting.save(plotting.plot_robot(spec, result, task.robot), tmp / "plane")
+        if args.animate:
+            plotting.animate_run(spec, result, tmp / "animation.gif", robot=task.robot)
     print(_robot_line(task.robot, w))
     print(
         f"{result.method}: task met: {'yes' if result.satisfied else 'no'}; reached T at "

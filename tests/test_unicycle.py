@@ -161,10 +161,14 @@ def test_a_robot_that_cannot_reverse_is_refused_in_one_line():
 
 def test_the_cli_runs_a_robot_task_and_refuses_it_where_it_has_no_path(tmp_path, capsys):
     out = tmp_path / "run"
-    assert main(["run", str(ARENA), "--out", str(out), "--quiet"]) == 0
+    assert main(["run", str(ARENA), "--out", str(out), "--quiet", "--animate"]) == 0
     header = (out / "trajectory.csv").read_text().splitlines()[0]
     assert header.startswith("t,x,y,theta,v,omega,e1,e2")
     assert (out / "plane.png").is_file() and (out / "result.json").is_file()
+    from PIL import Image
+
+    with Image.open(out / "animation.gif") as gif:  # the robot as an oriented disk, frame by frame
+        assert gif.n_frames > 10
     capsys.readouterr()
     missing = tmp_path / "nothing"
     assert main(["derivatives", str(ARENA)]) == 2

@@ -57,10 +57,14 @@ __all__ = [
 ]
 
 
-def animate_run(spec: Spec, result: SimulationResult, path, *, dims=(0, 1), frames: int = 80, fps: int = 15):
+def animate_run(
+    spec: Spec, result: SimulationResult, path, *, dims=(0, 1), frames: int = 80, fps: int = 15, robot=None
+):
     """An animated GIF of a run on the plane ``dims``: the robot, its tube box and the obstacles
     where they are at each frame's time (matplotlib's Pillow writer); x1 against t for a task of
-    one dimension."""
+    one dimension. With a unicycle ``robot`` (:mod:`stt_sym.task.robots`) the robot is drawn as
+    an oriented disk of its body radius (its heading the state's third entry) and the tube box is
+    its look-ahead point's."""
     tr = result.trajectory
     i, j = dims
     fig, ax = plt.subplots(figsize=(5.5, 5.0))
@@ -96,7 +100,20 @@ def animate_run(spec: Spec, result: SimulationResult, path, *, dims=(0, 1), fram
                 Rectangle((lo[i], lo[j]), hi[i] - lo[i], hi[j] - lo[j], fc="none", ec="tab:cyan", lw=1.5)
             )
         ax.plot(tr.x[: k + 1, i], tr.x[: k + 1, j], color="black", lw=1.0)
-        ax.plot([tr.x[k, i]], [tr.x[k, j]], "o", color="black", ms=4)
+        if robot is not None and tr.x.shape[1] >= 3:
+            from matplotlib.patches import Circle
+
+            r, th = max(robot.body_radius, 1e-3), float(tr.x[k, 2])
+            ax.add_patch(Circle((tr.x[k, 0], tr.x[k, 1]), r, fc="tab:red", ec="black", alpha=0.6, lw=0.8))
+            ax.plot(
+                [tr.x[k, 0], tr.x[k, 0] + r * np.cos(th)],
+                [tr.x[k, 1], tr.x[k, 1] + r * np.sin(th)],
+                "k-",
+                lw=1.5,
+            )
+            ax.set_aspect("equal")
+        else:
+            ax.plot([tr.x[k, i]], [tr.x[k, j]], "o", color="black", ms=4)
         ax.set_title(f"{spec.name}: t = {t:.2f} s")
 
     anim = FuncAnimation(fig, draw if spec.n >= 2 else draw_line, frames=idx, interval=1000 / fps)
