@@ -4,6 +4,8 @@
 
 * the synthesis time of ``kind="optimal"`` on the case study (route search + QP + certification),
   the median of several uncached runs, cold (first, including the QP's construction) and warm;
+  likewise the unicycle's look-ahead tube on the public arena and the double integrator's held
+  design on the narrow passage (every cache cleared before each run);
 * one table over every built-in task and a few random 2-D integrator tasks: L*²/t_c
   (:func:`stt_sym.plan.bounds.effort_lower_bound`), ℓ²/t_c (the least effort of any tube of
   half-width ≥ r_min, :func:`stt_sym.tubes.optimal.centre_effort_floor`, and its ratio to L*²/t_c:
@@ -44,7 +46,7 @@ from stt_sym.task.spec import (
 from stt_sym.tubes.optimal import OptimalTube, centre_effort_floor
 from stt_sym.verify.certify import certify
 
-__all__ = ["peak_speed", "random_tasks", "run_table", "synthesis_times"]
+__all__ = ["peak_speed", "random_tasks", "robot_synthesis_times", "run_table", "synthesis_times"]
 
 #: The tubes compared: (label, tube kind, tube options).
 _TUBES = (
@@ -112,6 +114,37 @@ def synthesis_times(spec: Spec, repeats: int = 5) -> dict:
         with_plan.append(time.perf_counter() - t0)
     med = statistics.median
     return {"first": times[0], "median": med(times[1:]), "with_plan": med(with_plan)}
+
+
+def robot_synthesis_times(repeats: int = 5) -> list[tuple[str, str, list[float]]]:
+    """Wall times [s] of the robots' designs with every cache cleared before each run: the
+    unicycle's synthesis on the public arena (its look-ahead point's plan, minimum-effort tube and
+    continuous certificate) and the double integrator's held design on the narrow
+    passage (tube, law search and the velocity, input and offset proofs)."""
+    from stt_sym.memo import clear_caches
+    from stt_sym.synthesis.pipeline import synthesize
+    from stt_sym.synthesis.second_order import design_second_order
+    from stt_sym.task.task import as_task
+
+    out = []
+    arena = load_spec(builtin_spec_path("unicycle_arena"))
+    passage = load_spec(builtin_spec_path("double_integrator_narrow_passage"))
+    for name, what, run in (
+        ("unicycle_arena", "unicycle look-ahead tube synthesis", lambda: synthesize(as_task(arena))),
+        (
+            "double_integrator_narrow_passage",
+            "double-integrator held design",
+            lambda: design_second_order(passage),
+        ),
+    ):
+        times = []
+        for _ in range(repeats + 1):
+            clear_caches()
+            t0 = time.perf_counter()
+            run()
+            times.append(time.perf_counter() - t0)
+        out.append((name, what, times))
+    return out
 
 
 def _tube(spec: Spec, kind: str, options: dict):
@@ -233,7 +266,11 @@ def main(argv=None) -> int:
         f"median of {args.repeats} further runs {t['median']:.3f} s, with plan_for {t['with_plan']:.3f} s "
         "(measured under the machine's current load)"
     )
-    specs = [load_spec(builtin_spec_path(n)) for n in builtin_specs()] + random_tasks(args.random)
+    for name, what, times in robot_synthesis_times(args.repeats):
+        print(f"{what} on {name}: first {times[0]:.3f} s, median of {len(times) - 1} further runs "
+              f"{statistics.median(times[1:]):.3f} s (target ≤ 2 s)")  # fmt: skip
+    specs = [s for s in (load_spec(builtin_spec_path(n)) for n in builtin_specs()) if not s.system.robot]
+    specs += random_tasks(args.random)
     _print_table(run_table(specs))
     if args.disturbed:
         d = disturbed(case, args.disturbed)
