@@ -44,7 +44,12 @@ h_j(t, p) ≥ 0; the QP at every sample, in (v, ω, δ_V),
                 ∇V G u + σ(V) κ_V ‖Dᵀ ∇V‖₁ w̄ ≤ −λ(t, V) V + δ_V           (robust CLF, relaxed)
                 u_lo ≤ u ≤ u_hi
 
-with V = ‖p − c_T‖² / ρ² (ρ: T's smallest half-width less ℓ, so V ≤ 1 puts the position in T),
+with V = ‖p − g‖² / ρ² toward the current goal g: the corners of the shortest route of the
+look-ahead point around the static obstacles (the route the STT's minimum-effort tube starts
+from; moving obstacles are left to the barriers, ``waypoints = "route"``), each passed within
+``waypoint_radius`` of the route's length (ρ that radius, its deadline the constant-speed schedule
+along the route), then T's centre c_T (ρ: T's smallest half-width less ℓ, so V ≤ 1 puts the
+position in T; ``waypoints = "none"``: c_T only, the textbook controller),
 σ(V) = min(1, √V / φ) the boundary layer, and the deadline-aware rate of the first-order CBF-QP,
 λ = 2 (1 − √(V_aim/V))₊ / max(t_d − t, τ), t_d = ``arrival`` · t_c. The time constants are
 fractions of t_c, bounded by the sampling as there: α = min(``alpha_tc``/t_c, ``alpha_period``/δ)
@@ -52,7 +57,10 @@ fractions of t_c, bounded by the sampling as there: α = min(``alpha_tc``/t_c, `
 τ = max(``tau_tc`` t_c, 2δ), λ ≥ 1/t_c. ‖Dᵀ ∇h‖₁ w̄ is the worst ∇h · D w over ‖w‖∞ ≤ w̄
 (Hölder).
 OSQP through its Python interface; an infeasible QP is solved again without the CLF row, and if
-that fails too the robot stops (u = 0) for the tick (both counted).
+that fails too (the box cannot keep every barrier's decay, e.g. a disk that moves in faster than
+the robot can leave) with one slack s ≥ 0 on the barrier rows, weighted ``barrier_slack_weight``:
+the input that violates the decay least, as the soft-constrained CBF-QPs do, instead of stopping
+(all counted; a tick with s > 0 does not keep the barrier's guarantee).
 """
 
 from __future__ import annotations
@@ -547,9 +555,12 @@ class UnicycleCBFSettings:
     clf_robust: float = 1.0
     clf_layer: float = 0.5
     relax_weight: float = 100.0
+    barrier_slack_weight: float = 1e6
     v_aim: float = 0.25
     tau_tc: float = 0.0125
     arrival: float = 0.75
+    waypoints: str = "route"
+    waypoint_radius: float = 0.05
     period: float | None = None
     u_max: float | None = None  # the study's componentwise bound (unused: the robot's box is the task's)
 
@@ -562,13 +573,19 @@ class UnicycleCBFSettings:
                 "alpha_period",
                 "clf_layer",
                 "relax_weight",
+                "barrier_slack_weight",
                 "v_aim",
                 "tau_tc",
                 "period",
             ),
             nonneg=("margin", "barrier_robust", "clf_robust"),
-            fraction=("arrival",),
+            fraction=("arrival", "waypoint_radius"),
         )
+        if self.waypoints not in ("route", "none"):
+            raise SpecError(
+                f"UnicycleCBFSettings.waypoints={self.waypoints!r}: expected 'route' (the shortest route's "
+                "corners) or 'none' (the target only)"
+            )
 
     def to_dict(self) -> dict:
         return dataclasses.asdict(self)
@@ -605,6 +622,7 @@ class UnicycleCBFQP:
         if self.rho <= 0:
             raise SpecError(f"target: narrower than 2ℓ = {2 * ell:g} m; expected a smaller lookahead")
         self.centre = spec.target.center
+        self.goals, self.radii, self.deadlines = self._route()
         self._build_terms()
         # OSQP: z = (v, ω, δ); rows: CLF, barriers, box (v, ω)
         J = len(self.covers)
@@ -632,7 +650,56 @@ class UnicycleCBFQP:
             eps_abs=1e-9, eps_rel=1e-9, max_iter=20000,
         )  # fmt: skip
         self._ok = {int(osqp.SolverStatus.OSQP_SOLVED), int(osqp.SolverStatus.OSQP_SOLVED_INACCURATE)}
+        # The fallback: z = (v, ω, s), rows: barriers + s, box (v, ω), s ≥ 0.
+        soft = np.zeros((J + 3, 3))
+        soft[:J, :] = 1.0
+        soft[J, 0] = soft[J + 1, 1] = soft[J + 2, 2] = 1.0
+        S = sp.csc_matrix(soft)
+        S.sort_indices()
+        self._soft = soft
+        self._soft_cols = np.repeat(np.arange(3), np.diff(S.indptr))
+        self._soft_rows = S.indices.copy()
+        self.soft_l = np.full(J + 3, -self.inf)
+        self.soft_u = np.full(J + 3, self.inf)
+        self.soft_l[J : J + 2] = np.clip(self.u_lo, -self.inf, self.inf)
+        self.soft_u[J : J + 2] = np.clip(self.u_hi, -self.inf, self.inf)
+        self.soft_l[J + 2] = 0.0
+        self.soft_solver = osqp.OSQP()
+        self.soft_solver.setup(
+            sp.csc_matrix(np.diag([2.0, 2.0 * ell**2, 2.0 * st.barrier_slack_weight])), np.zeros(3), S,
+            self.soft_l, self.soft_u, verbose=False, polishing=False, warm_starting=True,
+            eps_abs=1e-9, eps_rel=1e-9, max_iter=20000,
+        )  # fmt: skip
         self.reset()
+
+    def _route(self):
+        """The goals of the CLF: the corners of the shortest route of the look-ahead point around
+        the static obstacles (the STT's own route, :func:`stt_sym.tubes.optimal.shortest_route`;
+        moving ones are left to the barriers), then T's centre; each with its switching radius and
+        its deadline (the constant-speed schedule along the route over ``arrival`` · t_c)."""
+        centre = np.asarray(self.centre, dtype=float)
+        goals, radii, deadlines = [centre], [self.rho], [self.deadline]
+        if self.settings.waypoints == "none" or not self.spec.unsafe:
+            return goals, radii, deadlines
+        from stt_sym.synthesis.routes import plan_for_kind
+        from stt_sym.tubes.optimal import shortest_route
+
+        task = as_task(self.spec)
+        try:
+            route, _ = shortest_route(plan_for_kind(task.spec.with_options(kind="optimal"), "optimal"))
+        except Exception:  # no route: the textbook CLF toward T
+            route = None
+        if route is None or len(route) < 3:
+            return goals, radii, deadlines
+        pts = np.asarray(route, dtype=float)[:, :2]
+        arc = np.r_[0.0, np.cumsum(np.linalg.norm(np.diff(pts, axis=0), axis=1))]
+        radius = self.settings.waypoint_radius * float(arc[-1])
+        corners = [(pts[i], self.deadline * arc[i] / arc[-1]) for i in range(1, len(pts) - 1)]
+        return (
+            [c for c, _ in corners] + goals,
+            [radius] * len(corners) + radii,
+            [d for _, d in corners] + deadlines,
+        )
 
     def _build_terms(self) -> None:
         ell, st = self.ell, self.settings
@@ -640,11 +707,15 @@ class UnicycleCBFQP:
         c, s = ca.cos(x[2]), ca.sin(x[2])
         p = ca.vertcat(x[0] + ell * c, x[1] + ell * s)
 
+        goal, scale = ca.SX.sym("goal", 2), ca.SX.sym("scale")
+
         def at_p(expr_of_ps):  # d/dp of an expression of the point, evaluated at p(x)
             f = ca.Function(
-                "at_p", [t, ps], [expr_of_ps, ca.jacobian(expr_of_ps, ps), ca.jacobian(expr_of_ps, t)]
+                "at_p",
+                [t, ps, goal, scale],
+                [expr_of_ps, ca.jacobian(expr_of_ps, ps), ca.jacobian(expr_of_ps, t)],
             )
-            return f(t, p)
+            return f(t, p, goal, scale)
 
         G = ca.vertcat(ca.horzcat(c, -ell * s), ca.horzcat(s, ell * c))
         D = ca.vertcat(ca.horzcat(1, 0, -ell * s), ca.horzcat(0, 1, ell * c))
@@ -656,8 +727,8 @@ class UnicycleCBFQP:
             a_h.append(ca.mtimes(dh, G))
             b_h.append(dt_h)
             m_h.append(st.barrier_robust * w * ca.sum2(ca.fabs(ca.mtimes(dh, D))))
-        e = ps - ca.DM(self.centre)
-        V, dV, _ = at_p(ca.dot(e, e) / self.rho**2)
+        e = ps - goal
+        V, dV, _ = at_p(ca.dot(e, e) / scale**2)
         sigma = ca.fmin(1.0, ca.sqrt(V + 1e-300) / st.clf_layer)
         m_V = st.clf_robust * sigma * w * ca.sum2(ca.fabs(ca.mtimes(dV, D)))
         J = len(self.covers)
@@ -667,14 +738,16 @@ class UnicycleCBFQP:
 
         self._terms = ca.Function(
             "uni_cbf_terms",
-            [t, x],
+            [t, x, goal, scale],
             [cat(hs, (0, 1)), cat(a_h, (0, 2)), cat(b_h, (0, 1)), cat(m_h, (0, 1)), V, ca.mtimes(dV, G), m_V],
         )
         self._J = J
 
     def reset(self) -> None:
+        self.leg = 0
         self.min_h = math.inf
         self.qp_failures = 0
+        self.relaxed = 0
         self.stops = 0
         self.qp_time = math.nan
         self.decisions_n = 0
@@ -683,8 +756,8 @@ class UnicycleCBFQP:
     def deadlocked(self) -> bool:
         return False
 
-    def rate(self, t: float, V: float) -> float:
-        t_go = max(self.deadline - t, self.tau)
+    def rate(self, t: float, V: float, deadline: float | None = None) -> float:
+        t_go = max((self.deadline if deadline is None else deadline) - t, self.tau)
         if V <= 0:
             return self.lam_min
         return max(2.0 * max(0.0, 1.0 - math.sqrt(self.settings.v_aim / V)) / t_go, self.lam_min)
@@ -710,12 +783,18 @@ class UnicycleCBFQP:
         self.qp_time = 0.0
         if not np.all(np.isfinite(x)):
             return np.zeros(2)
-        h, a_h, b_h, m_h, V, a_V, m_V = (np.asarray(v.full(), dtype=float) for v in self._terms(t, x))
+        last = len(self.goals) - 1
+        p = x[:2] + self.ell * np.array([math.cos(x[2]), math.sin(x[2])])
+        while self.leg < last and np.linalg.norm(p - self.goals[self.leg]) <= self.radii[self.leg]:
+            self.leg += 1  # the next corner once within its radius
+        k = self.leg
+        terms = self._terms(t, x, self.goals[k], self.radii[k])
+        h, a_h, b_h, m_h, V, a_V, m_V = (np.asarray(v.full(), dtype=float) for v in terms)
         h = h.ravel()
         if h.size:
             self.min_h = min(self.min_h, float(h.min()))
         V = float(V.ravel()[0])
-        lam = self.rate(t, V)
+        lam = self.rate(t, V, self.deadlines[k])
         b_V = -lam * V - float(m_V.ravel()[0])
         lo_h = -self.alpha * h - b_h.ravel() + m_h.ravel()
         u, _ = self._solve(a_V.ravel(), b_V, a_h.reshape(-1, 2), lo_h, True)
@@ -723,19 +802,36 @@ class UnicycleCBFQP:
             self.qp_failures += 1
             u, _ = self._solve(a_V.ravel(), b_V, a_h.reshape(-1, 2), lo_h, False)
         if u is None:
+            self.relaxed += 1
+            u = self._solve_soft(a_h.reshape(-1, 2), lo_h)
+        if u is None:
             self.stops += 1
             u = np.zeros(2)
         return np.clip(u, self.u_lo, self.u_hi)
+
+    def _solve_soft(self, a_h, lo_h):
+        """The barrier rows with one slack s ≥ 0 (module docstring), or None if even that fails."""
+        J = self.J
+        self._soft[:J, :2] = a_h
+        self.soft_l[:J] = np.clip(lo_h, -self.inf, self.inf)
+        ax = self._soft[self._soft_rows, self._soft_cols]
+        self.soft_solver.update(Ax=ax, l=self.soft_l, u=self.soft_u)
+        res = self.soft_solver.solve(raise_error=False)
+        self.qp_time += float(res.info.update_time) + float(res.info.solve_time)
+        ok = int(res.info.status_val) in self._ok and np.all(np.isfinite(res.x))
+        return np.asarray(res.x[:2], dtype=float) if ok else None
 
     def notes(self) -> list[str]:
         out = [
             f"unicycle CBF-QP: look-ahead ℓ = {self.ell:.3g} m, covers grown by r_b + ℓ + margin + hold = "
             f"{self.grow:.3g} m (hold margin {self.hold:.3g} m), α = {self.alpha:.3g} 1/s, τ = "
             f"{self.tau:.3g} s, "
-            f"deadline {self.deadline:.3g} s; min h at the samples {self.min_h:.3g}"
+            f"deadline {self.deadline:.3g} s; min h at the samples {self.min_h:.3g}",
+            f"CLF goals: {len(self.goals) - 1} route corner(s), then T's centre",
         ]
         if self.qp_failures:
             out.append(
-                f"CBF-QP: {self.qp_failures} QPs infeasible with the CLF row, {self.stops} stops (u = 0)"
+                f"CBF-QP: {self.qp_failures} QPs infeasible with the CLF row, {self.relaxed} with the "
+                f"barriers kept exactly (solved with their slack), {self.stops} stops (u = 0)"
             )
         return out

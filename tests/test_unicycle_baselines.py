@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 
 import numpy as np
@@ -72,7 +73,10 @@ def test_cbf_qp_never_violates_its_barriers_on_the_samples(arena, kind, seed):
 def test_the_look_ahead_barrier_has_relative_degree_one(arena):
     cbf = UnicycleCBFQP(arena, UnicycleCBFSettings(period=PERIOD), w_max=0.0)
     for theta in np.linspace(-np.pi, np.pi, 7):
-        _, a_h, *_ = (np.asarray(v.full()) for v in cbf._terms(0.0, np.array([1.2, 0.4, theta])))
+        _, a_h, *_ = (
+            np.asarray(v.full())
+            for v in cbf._terms(0.0, np.array([1.2, 0.4, theta]), cbf.goals[-1], cbf.radii[-1])
+        )
         assert np.all(np.linalg.norm(a_h, axis=1) > 1e-6)  # (v, ω) acts on every barrier at any heading
 
 
@@ -130,3 +134,25 @@ def test_the_matrix_of_a_robot_task_takes_the_robot_grid():
     )
     tasks = matrix.matrix_tasks(load_spec(ARENA), ["mpc", "cbf-qp"], 2, grid=grid)
     assert len(tasks) == 2 * 2 * 2 and {t.disturbance for t in tasks} == {"random", "bias"}
+
+
+def test_the_cbf_qp_follows_the_route_past_moving_disks():
+    """On the dynamic arena the CBF-QP's CLF follows the corners of the look-ahead point's shortest
+    route around the static disks (the STT's own route) before T's centre; without them (the
+    textbook CLF toward T) it is pushed into the static disks by the moving ones. One seed each."""
+    spec = load_spec(builtin_spec_path("unicycle_dynamic"))
+    spec = dataclasses.replace(
+        spec, disturbance=dataclasses.replace(spec.disturbance, kind="none", bound=0.1)
+    )
+    task = as_task(spec)
+    routed = UnicycleCBFQP(spec, UnicycleCBFSettings(period=0.1))
+    assert len(routed.goals) > 1 and np.allclose(routed.goals[-1], spec.target.center)
+    assert all(a <= b for a, b in zip(routed.deadlines, routed.deadlines[1:]))
+    straight = UnicycleCBFQP(spec, UnicycleCBFSettings(period=0.1, waypoints="none"))
+    assert len(straight.goals) == 1
+    met = {}
+    for name, ctrl in (("route", routed), ("none", straight)):
+        result = simulate_robot(task, ctrl, dt=0.1)
+        met[name] = (result.satisfied, result.metrics.collided)
+    assert met["route"] == (True, False)
+    assert met["none"] != (True, False)
