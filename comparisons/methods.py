@@ -201,13 +201,28 @@ def _unicycle_mpc_guarantee(c) -> tuple[str, bool, int]:
     return "obstacle and terminal rows respected", kept, int(c.failures)
 
 
-def _unicycle_mpc(token, offset_free, spec, w_max, period, overrides) -> Baseline:
-    from comparisons import unicycle
+def _robot_classes(spec, kind: str):
+    """The baseline classes of the robot model a task names: the unicycle's
+    (:mod:`comparisons.unicycle`) or the double integrator's (:mod:`comparisons.second_order`)."""
+    if spec.system.model == "double_integrator":
+        from comparisons import second_order as mod
 
+        prefix = "DoubleIntegrator"
+    else:
+        from comparisons import unicycle as mod
+
+        prefix = "Unicycle"
+    if kind == "mpc":
+        return getattr(mod, f"{prefix}MPC"), getattr(mod, f"{prefix}MPCSettings")
+    return getattr(mod, f"{prefix}CBFQP"), getattr(mod, f"{prefix}CBFSettings")
+
+
+def _unicycle_mpc(token, offset_free, spec, w_max, period, overrides) -> Baseline:
+    cls, settings_cls = _robot_classes(spec, "mpc")
     fixed = {"observer": True} if offset_free else {}
     ctrl, settings = _build(
-        unicycle.UnicycleMPC,
-        unicycle.UnicycleMPCSettings,
+        cls,
+        settings_cls,
         token,
         spec,
         system=None,
@@ -217,7 +232,8 @@ def _unicycle_mpc(token, offset_free, spec, w_max, period, overrides) -> Baselin
         overrides=overrides,
         fixed=fixed,
     )
-    what = "fatrop's own time_total" if settings.solver == "fatrop" else "IPOPT t_wall_total"
+    solver = getattr(ctrl, "solver_name", settings.solver)
+    what = "fatrop's own time_total" if solver == "fatrop" else "IPOPT t_wall_total"
     return Baseline(
         ctrl,
         settings,
@@ -228,11 +244,10 @@ def _unicycle_mpc(token, offset_free, spec, w_max, period, overrides) -> Baselin
 
 
 def _unicycle_cbf(token, spec, w_max, period, overrides) -> Baseline:
-    from comparisons import unicycle
-
+    cls, settings_cls = _robot_classes(spec, "cbf")
     ctrl, settings = _build(
-        unicycle.UnicycleCBFQP,
-        unicycle.UnicycleCBFSettings,
+        cls,
+        settings_cls,
         token,
         spec,
         system=None,
@@ -355,22 +370,24 @@ def register() -> None:
         "mpc",
         _mpc("mpc", True),
         description="offset-free tube MPC: disturbance observer, gain range, input share (comparisons.mpc); "
-        "robots: offset-free nonlinear MPC of the unicycle (comparisons.unicycle)",
-        robot=("unicycle",),
+        "robots: offset-free nonlinear MPC of the unicycle (comparisons.unicycle), offset-free MPC of the "
+        "double integrator (comparisons.second_order)",
+        robot=("unicycle", "double_integrator"),
     )
     register_method(
         "mpc-nominal",
         _mpc("mpc-nominal", False),
         description="receding-horizon NLP on the nominal model, no disturbance model (comparisons.mpc); "
-        "robots: the unicycle's nonlinear MPC without the estimate",
-        robot=("unicycle",),
+        "robots: the unicycle's and the double integrator's MPC without the estimate",
+        robot=("unicycle", "double_integrator"),
     )
     register_method(
         "cbf-qp",
         _cbf("osqp", "cbf-qp"),
         description="CLF-CBF-QP on the nominal model, OSQP (comparisons.cbf_qp); robots: the look-ahead "
-        "CBF-QP of the unicycle (comparisons.unicycle)",
-        robot=("unicycle",),
+        "CBF-QP of the unicycle (comparisons.unicycle), the HOCBF-QP of the double integrator "
+        "(comparisons.second_order)",
+        robot=("unicycle", "double_integrator"),
     )
     register_method(
         "cbf-qp-cvxpy",

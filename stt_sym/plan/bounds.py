@@ -13,6 +13,13 @@ outside P are ignored, which only shortens L* and keeps the bound valid. Every c
 P with its own input (g = I there) adds its straight distance d_k from x0_k to [T.lo_k, T.hi_k]:
 ∫ u_k² ≥ d_k²/t_c by the same argument, on disjoint inputs.
 
+**Second order** (``system.model = "double_integrator"``, q″ = u per position, from rest). Along
+the run's path of arc length s(t), |s̈| ≤ ‖q̈‖ = ‖u‖; the least ∫ s̈² that moves s from 0 to L at
+rest at both ends in t_c is 12 L²/t_c³ (the cubic of the rest-to-rest minimum-energy transfer),
+so 12 (L*² + Σ d_k²)/t_c³ bounds the effort of a run that is at rest when it arrives. With the end
+velocity free the least is 3 L²/t_c³, a quarter: a run that enters T still moving may go below
+the bound, and the ratio says so. Not a bound when the robot starts moving (``valid=False``).
+
 Models (see :mod:`stt_sym.task.systems`):
 
 * ``integrator`` (g = I): every pair of dimensions is a valid position block; n = 1 uses the
@@ -209,7 +216,8 @@ def _planar_bound(spec: Spec, dims: tuple[int, int]) -> tuple[float, list[np.nda
 
 
 def effort_lower_bound(spec: Spec, system=None) -> EffortBound:
-    """The effort lower bound L*²/t_c of a task (module docstring for the hypothesis and the models).
+    """The effort lower bound L*²/t_c of a task, 12 L*²/t_c³ for a double integrator (module
+    docstring for the hypothesis and the models).
 
     Parameters
     ----------
@@ -241,7 +249,23 @@ def effort_lower_bound(spec: Spec, system=None) -> EffortBound:
             "obstacles unbounded in the others, plus their straight distances"
         )
     effort = (length**2 + rest) / t_c
-    if model in ("integrator", "omni"):
+    second = spec.system.model == "double_integrator"
+    if second:  # q'' = u: the rest-to-rest bound 12 L²/t_c³ (module docstring)
+        effort = 12.0 * (length**2 + rest) / t_c**3
+        qd0 = np.asarray(spec.state0[n:], dtype=float) if spec.state0 is not None else np.zeros(0)
+    if second and np.any(qd0 != 0):
+        valid = False
+        reason = (
+            "double_integrator: the robot starts moving (q'(0) != 0); the rest-to-rest bound does not apply"
+        )
+    elif second:
+        valid = True
+        reason = (
+            "double_integrator: q'' = u from rest, |s''| <= ‖q''‖ along the path (s its arc length), so "
+            "∫‖u‖² >= 12 L*²/t_c³ for a run at rest on arrival (a run still moving when it enters T can "
+            f"spend down to a quarter of it, 3 L*²/t_c³); {how}"
+        )
+    elif model in ("integrator", "omni"):
         valid = True
         reason = f"{model}: drift-free, ‖g u‖ ≤ ‖u‖ on the position block; {how}"
     elif model == "skewed-integrator":

@@ -36,7 +36,7 @@ from stt_sym.sim.simulate import SimulationResult, Trajectory, check_sample_coun
 from stt_sym.task.disturbances import disturbance_for
 from stt_sym.verify.intersample import InterSample
 
-__all__ = ["robot_between", "simulate_robot", "write_robot_trajectory"]
+__all__ = ["robot_between", "second_order_limits", "simulate_robot", "write_robot_trajectory"]
 
 
 def _obstacle_speed(u, t_end: float) -> float:
@@ -83,6 +83,7 @@ def _held_method(robot, method, dist, ts, x0, progress):
     lo, hi = np.asarray(robot.u_lo, dtype=float), np.asarray(robot.u_hi, dtype=float)
     xs = np.zeros((ts.size, robot.n))
     us = np.zeros((ts.size, robot.m))
+    raw = np.zeros((ts.size, robot.m))
     times = np.zeros(ts.size)
     xs[0] = x0
     every = max(1, ts.size // 50)
@@ -92,12 +93,57 @@ def _held_method(robot, method, dist, ts, x0, progress):
         times[k] = time.thread_time() - c0
         if u.shape != (robot.m,):
             raise ValueError(f"controller returned shape {u.shape}, expected ({robot.m},)")
+        raw[k] = u
         us[k] = np.clip(np.where(np.isfinite(u), u, 0.0), lo, hi)
         if k + 1 < ts.size:
             xs[k + 1] = step(ts[k], xs[k], us[k], ts[k + 1] - ts[k]).full().ravel()
         if progress and k % every == 0:
             progress(k / (ts.size - 1))
-    return xs, us, times
+    return xs, us, times, raw
+
+
+def second_order_limits(robot, ts, xs, us_raw, w_bar: float, held: bool) -> dict | None:
+    """A second-order robot's limits as run, the same count for every method (None for another
+    robot or a run in continuous time). On a held tick q′(t_k + τ) = q′_k + τ u_k + ∫₀^τ w, which
+    departs from the straight line between its two samples by at most h w̄/2 (2τ(1 − τ/h) w̄), so
+    max_tick |q′_i| ≤ max(|q′_k,i|, |q′_k+1,i|) + h w̄/2: a tick counts as a *velocity violation*
+    when that proven bound exceeds v_max,i for some i (it may count a tick that stayed inside by
+    less than h w̄/2; never misses one). An *input violation* is a tick whose commanded input
+    (the method's output, before the actuator's clip to the box) has some |u_i| > u_max,i."""
+    if not held or not hasattr(robot, "v_max") or not robot.v_max:
+        return None
+    k = robot.m
+    qd = np.abs(xs[:, k:])
+    h = np.diff(ts)[:, None]
+    v_max, u_max = np.asarray(robot.v_max, dtype=float), np.asarray(robot.u_max, dtype=float)
+    tick = np.maximum(qd[:-1], qd[1:]) + 0.5 * h * w_bar
+    tol = 1 + 1e-9
+    vel = np.any(tick > v_max * tol, axis=1) | ~np.all(np.isfinite(tick), axis=1)
+    raw = np.abs(np.asarray(us_raw, dtype=float)[:-1])
+    inp = np.any(raw > u_max * tol, axis=1) | ~np.all(np.isfinite(raw), axis=1)
+    return {
+        "velocity_violations": int(vel.sum()),
+        "input_violations": int(inp.sum()),
+        "peak_velocity_between": float(np.nanmax(tick)) if tick.size else 0.0,
+        "peak_velocity_samples": float(np.nanmax(qd)),
+        "peak_input_commanded": float(np.nanmax(raw)) if raw.size else 0.0,
+        "v_max": v_max.tolist(),
+        "u_max": u_max.tolist(),
+    }
+
+
+def _commanded(controller, ts, xs, zs) -> np.ndarray | None:
+    """An STT robot controller's input before the actuator's clip, from the samples: the law's
+    command v at the output and the robot's own map (second-order robots: u = (v − q′)/λ)."""
+    robot = getattr(controller, "robot", None)
+    if robot is None or not hasattr(robot, "lam") or zs is None:
+        return None
+    k = robot.m
+    q, qd = xs[:, :k], xs[:, k:]
+    y = q + robot.beta * qd
+    F = controller.stt.function.map(ts.size)
+    v = np.asarray(F(ts[None, :], np.nan_to_num(y).T, np.nan_to_num(zs).T)[0].full()).T
+    return (v - qd) / robot.lam
 
 
 def _continuous(robot, controller, dist, ts, x0, progress):
@@ -197,11 +243,12 @@ def simulate_robot(
     t0 = time.perf_counter()
     notes: list[str] = []
     if not tubed:
-        xs, us, times = _held_method(robot, controller, dist, ts, problem.state0, progress)
+        xs, us, times, raw = _held_method(robot, controller, dist, ts, problem.state0, progress)
         w = np.asarray(dist(ts), dtype=float).reshape(xs.shape)
         return _robot_result(
-            task, controller, ts, xs, us, None, None, None, None, w, times, held, h, notes, t0, dist.bound
-        )
+            task, controller, ts, xs, us, None, None, None, None, w, times, held, h, notes, t0, dist.bound,
+            raw,
+        )  # fmt: skip
     F = controller.function
     if held:
         xs, us, es, zs, times = _held(robot, controller, dist, ts, problem.state0, progress)
@@ -225,9 +272,15 @@ def simulate_robot(
     )
 
 
-def _robot_result(task, controller, ts, xs, us, lo, up, es, zs, w, times, held, h, notes, t0, dist_bound):
+def _robot_result(
+    task, controller, ts, xs, us, lo, up, es, zs, w, times, held, h, notes, t0, dist_bound, raw=None
+):
     """The run's result: judged at the position and body, proven between samples (module docstring)."""
     robot = task.robot
+    limits = None
+    if held and hasattr(robot, "v_max"):
+        commanded = raw if raw is not None else _commanded(controller, ts, xs, zs)
+        limits = second_order_limits(robot, ts, xs, us if commanded is None else commanded, dist_bound, held)
     traj = Trajectory(ts, xs, us, lo, up, es, zs, w)
     spec = task.metrics_spec
     pos = xs[:, : robot.k]
@@ -246,7 +299,9 @@ def _robot_result(task, controller, ts, xs, us, lo, up, es, zs, w, times, held, 
     metrics = evaluate(spec, ts, pos, us, es, times, between=between)
     path = f"held input (RK4) at h = {h:g} s" if held else "continuous (CVODES)"
     name = getattr(controller, "name", type(controller).__name__)
-    return SimulationResult(name, traj, metrics, time.perf_counter() - t0, path, tuple(notes), spec=spec)
+    return SimulationResult(
+        name, traj, metrics, time.perf_counter() - t0, path, tuple(notes), spec=spec, limits=limits
+    )
 
 
 def write_robot_trajectory(path, traj: Trajectory, robot) -> None:

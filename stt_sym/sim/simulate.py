@@ -82,6 +82,10 @@ class SimulationResult:
     path: str
     notes: tuple[str, ...] = ()
     spec: Spec | None = dataclasses.field(default=None, repr=False, compare=False)
+    #: A second-order robot's limits as run (:func:`stt_sym.sim.robot.second_order_limits`): ticks
+    #: with |q′| over v_max between samples, ticks whose commanded input left the box, peaks; None
+    #: for every other run.
+    limits: dict | None = dataclasses.field(default=None, compare=False)
 
     @property
     def satisfied(self) -> bool:

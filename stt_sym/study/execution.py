@@ -115,9 +115,14 @@ def _robot_run(task: RunTask, spec: Spec, method: Method, progress: Callable | N
     from stt_sym.sim.robot import simulate_robot
     from stt_sym.task.task import as_task
 
+    if spec.system.model == "double_integrator":  # the robot held at the study's period
+        from stt_sym.synthesis.second_order import second_order_spec
+
+        spec = second_order_spec(spec, task.period, None)
     robot_task = as_task(spec)
     if isinstance(method, STTMethod):
-        ctrl = RobotController(method, robot_task.robot)
+        design = getattr(method, "second_order", None)  # the held design's own robot (its β, λ, w̄)
+        ctrl = RobotController(method, robot_task.robot if design is None else design.robot)
         if method_info(task.method).continuous:
             return simulate_robot(robot_task, ctrl, dt=task.period, progress=progress)
         return simulate_robot(robot_task, ctrl, progress=progress)

@@ -33,8 +33,8 @@ import casadi as ca
 import numpy as np
 
 from stt_sym.control.law import Law, STTController
-from stt_sym.errors import InputBoxError, SpecError
-from stt_sym.memo import memoised
+from stt_sym.errors import InputBoxError, PlanError, SpecError
+from stt_sym.memo import memo, memoised
 from stt_sym.synthesis.pipeline import synthesize
 from stt_sym.task.checks import check_bound, check_period, check_u_max
 from stt_sym.task.options import LawOptions, PlanOptions, Problem, SimOptions, TubeOptions, spec_of
@@ -501,6 +501,8 @@ def _stt_factory(kind: str, continuous: bool) -> Factory:
     token = f"stt-{kind}" + ("-ideal" if continuous else "")
 
     def factory(spec, *, system, w_max, period, u_max, overrides) -> STTMethod:
+        if spec.system.model == "double_integrator":
+            return _second_order_stt(token, spec, w_max, period, overrides)
         syn = stt_synthesis(
             token, spec, system=system, w_max=w_max, period=period, u_max=u_max, overrides=overrides
         )
@@ -524,6 +526,48 @@ def _stt_factory(kind: str, continuous: bool) -> Factory:
         return ctrl
 
     return factory
+
+
+#: Held designs of double-integrator tasks by (design key, w̄, rule): the runs of one seed under
+#: several disturbance classes share one design.
+_SECOND_ORDER_DESIGNS = memo("second-order-study-designs", 16, "double-integrator designs of a study")
+
+
+def _second_order_stt(token: str, spec: Spec, w_max: float, period: float, overrides: Mapping) -> STTMethod:
+    """The STT of a double-integrator task in a study: the held design of
+    :func:`stt_sym.synthesis.second_order.design_second_order` at the study's period, which must be
+    the task's own ``[controller] period`` when it states one (the design `stt-sym run` makes);
+    refused in one line in continuous time or at another period, a :class:`PlanError` (the row's
+    "no design") when nothing is proven."""
+    from stt_sym.synthesis.second_order import design_second_order, second_order_spec
+
+    info = method_info(token)
+    if info.continuous or info.tube_kind not in ("optimal", "auto"):
+        raise SpecError(
+            f"method {token!r}: a double integrator's design is the held minimum-effort tube; expected "
+            "stt-optimal or stt-auto"
+        )
+    unknown_settings(token, overrides, ("rule",))
+    own = spec.controller.period
+    if own is not None and not math.isclose(float(period), float(own), rel_tol=1e-9):
+        raise SpecError(
+            f"--period={period:g}: a double-integrator task is designed and certified at its own "
+            f"[controller] period = {own:g} s; expected --period {own:g}"
+        )
+    s2 = second_order_spec(spec, period, w_max)
+    rule = overrides.get("rule")
+    key = (design_key(s2), float(s2.disturbance.bound), rule)
+    design = _SECOND_ORDER_DESIGNS.get_or_make(key, lambda: design_second_order(s2, rule=rule))
+    if not design.certified:
+        raise PlanError(design.reason)
+    syn = design.synthesis
+    base = syn.controller
+    ctrl = STTMethod(
+        syn.tube, kappa=base.kappa, e_max=base.e_max, law=base.law, period=base.period,
+        interior=base.interior, sampled_certificate=syn.sampled, synthesis=syn, overrides=dict(overrides),
+    )  # fmt: skip
+    ctrl.second_order = design  # the run drives design.robot (its β, λ) through the robot loop
+    return ctrl
 
 
 def _within_input_box(cert, u_max: float, why: str | None = None):
@@ -561,7 +605,7 @@ for _kind in (*_STT_KINDS, "auto"):
         saturates=True,
         family="stt",
         tube_kind=_kind,
-        robot=("unicycle",),
+        robot=("unicycle", "double_integrator") if _kind in ("optimal", "auto") else ("unicycle",),
     )
 for _kind in (*_STT_KINDS, "auto"):
     register_method(

@@ -168,6 +168,12 @@ class Row:
     #: Every decision's compute time as a log-scale histogram ((bin, count), …;
     #: :func:`stt_sym.sim.metrics.time_histogram`), pooled by the study's statistics.
     decision_time_hist: tuple[tuple[int, int], ...] = ()
+    #: A second-order robot's limits (:func:`stt_sym.sim.robot.second_order_limits`): ticks whose
+    #: proven between-sample |q′| exceeds v_max, ticks whose commanded input left the box, and the
+    #: largest proven |q′|; None for every other run.
+    velocity_violations: int | None = None
+    input_violations: int | None = None
+    peak_velocity: float | None = None
 
     def to_dict(self) -> dict:
         out = dataclasses.asdict(self)
@@ -294,6 +300,8 @@ SUMMARY_COLUMNS = (
     Column("effort_ratio_median", "÷ L*²/t_c median"),
     Column("w_energy_median", "∫‖w‖² median"),
     Column("peak_u_mean", "peak ‖u‖ mean"),
+    Column("velocity_violations", "|q′| > v_max ticks"),
+    Column("input_violations", "|u| > u_max ticks"),
     Column("saturated_fraction_mean", "saturated", "pct"),
     Column("min_clearance_min", "min clearance"),
     Column("decision_time_median_us", "from Python median [µs]"),

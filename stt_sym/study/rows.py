@@ -233,7 +233,20 @@ def make_row(
         tube_between=m.tube_between,
         certificate_violated=audit.violated if audit.applies else None,
         **_tick_cpu(result, task.period, info.continuous),
+        **_limits(result),
     )
+
+
+def _limits(result) -> dict:
+    """A second-order robot's limits as run (:func:`stt_sym.sim.robot.second_order_limits`)."""
+    lim = getattr(result, "limits", None)
+    if not lim:
+        return {}
+    return {
+        "velocity_violations": lim["velocity_violations"],
+        "input_violations": lim["input_violations"],
+        "peak_velocity": lim["peak_velocity_between"],
+    }
 
 
 def _audit(task: RunTask, spec: Spec, result, held, continuous: bool) -> CertificateAudit:
@@ -247,7 +260,12 @@ def _audit(task: RunTask, spec: Spec, result, held, continuous: bool) -> Certifi
         return not_applicable("no tube error recorded")
     if task.gain_error or task.drift:
         return not_applicable("the plant is outside the declared model (gain error or drift)")
-    if spec.disturbance.bound > held.w_max * (1 + 1e-12):
+    gain = 1.0
+    if spec.system.robot:  # the certificate's w̄ is the loop's: the robot's w̄ times its gain
+        from stt_sym.task.task import as_task
+
+        gain = as_task(spec).robot.w_gain
+    if spec.disturbance.bound * gain > held.w_max * (1 + 1e-12):
         return not_applicable(f"the disturbance bound {spec.disturbance.bound:g} exceeds w̄ = {held.w_max:g}")
     if not math.isclose(float(task.period), float(held.period), rel_tol=1e-9):
         return not_applicable("the row's period is not the certificate's")

@@ -120,7 +120,19 @@ def group_stats(every: Sequence[Row]) -> dict:
         if (cpu := finite(r.cpu_per_control_s for r in rs)).size
         else None,
         "design_s_max": max((r.design_s for r in rs if r.design_s is not None), default=None),
+        "velocity_violations": _total(rs, "velocity_violations"),
+        "input_violations": _total(rs, "input_violations"),
+        "peak_velocity_max": max(
+            (r.peak_velocity for r in rs if getattr(r, "peak_velocity", None) is not None), default=None
+        ),
     }
+
+
+def _total(rs: Sequence[Row], key: str) -> int | None:
+    """The sum of a count over the rows that have it (None where none has)."""
+    vals = [getattr(r, key, None) for r in rs]
+    vals = [v for v in vals if v is not None]
+    return int(sum(vals)) if vals else None
 
 
 def summarise(rows: Sequence[Row]) -> list[dict]:

@@ -107,13 +107,23 @@ def check_robot_study(
     gain_scale=(1.0, 1.0),
     gain_error: float = 0.0,
     drift: float = 0.0,
+    periods=(),
 ) -> None:
     """On a robot task, refuse in one line what a robot study does not take: a study-wide input
-    bound (the robot's box is its task's, per input), a gain range or mismatch of the plant, and a
-    disturbance that depends on the state (push, worst)."""
+    bound (the robot's box is its task's, per input), a gain range or mismatch of the plant, a
+    disturbance that depends on the state (push, worst), and for a double integrator that states
+    its ``[controller] period`` another period (its design is certified at its own)."""
     if not spec.system.robot:
         return
     model = spec.system.model
+    own = spec.controller.period
+    if model == "double_integrator" and own is not None:
+        for h in periods:
+            if not math.isclose(float(h), float(own), rel_tol=1e-9):
+                raise SpecError(
+                    f"--period={h:g}: a double-integrator task is designed and certified at its own "
+                    f"[controller] period = {own:g} s, and every method runs at it; expected --period {own:g}"
+                )
     if any(math.isfinite(u) for u in u_maxes):
         raise SpecError(
             f"--u-max: a {model}'s box is its task's own ([controller] u_min, u_max per input); "
@@ -426,6 +436,7 @@ def make_tasks(
         gain_scale=gain_scale,
         gain_error=gain_error,
         drift=drift,
+        periods=periods,
     )
     check_robot_methods(spec, methods)
     settings = settings or {}
