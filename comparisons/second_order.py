@@ -640,8 +640,8 @@ class DoubleIntegratorMPC:
         st = self.settings
         out = [
             f"double-integrator MPC: N = {self.N}, first interval {self.h[0]:g} s then {self.h[1]:g} s "
-            f"(horizon {self.tau[-1]:g} s), exact ZOH model, {self.solver_name}; |q'| <= {self.v_lim.min():.4g} and "
-            f"|u| <= {self.u_max.min():g} hard; obstacles (p = {st.cover_p:g}) grown by the body "
+            f"(horizon {self.tau[-1]:g} s), exact ZOH model, {self.solver_name}; |q'| <= "
+            f"{self.v_lim.min():.4g} and |u| <= {self.u_max.min():g} hard; obstacles (p = {st.cover_p:g}) grown by the body "
             f"{self.robot.body_radius:g} m + {st.obstacle_margin:g} m + hold {self.hold:.3g} m + r(τ) <= "
             f"{float(self.radius(self.tau[-1])):.3g} m; route {self.route.length:.3g} m at <= "
             f"{self.route.cruise:.3g} m/s, arriving at {self.route.t_arrive:.3g} s"
