@@ -50,22 +50,24 @@ plan's next input is applied.
 **HOCBF-QP** (:class:`DoubleIntegratorCBFQP`). A position barrier h_j(t, p) ≥ 0 per obstacle
 (its cover scaled by its smallest semi-axis, so that h is a length: a ball's is its exact
 distance), relative degree 2 in u; the higher-order CBF of Xiao & Belta (IEEE TAC 2022) with
-ψ₁ = ḣ + α h and the constraint ψ̇₁ + α ψ₁ ≥ κ_h ‖∇h‖₁ w̄ (robust to the acceleration disturbance,
-Hölder). The velocity box as first-order barriers v_lim ∓ q′_i ≥ 0, v_lim = v_max − h w̄/2, with
+ψ₁ = ḣ + α₁ h and the constraint ψ̇₁ + α₂ ψ₁ ≥ κ_h ‖∇h‖₁ w̄ (robust to the acceleration
+disturbance, Hölder). At rest beside an obstacle the robust row needs α₁ α₂ h ≥ κ_h ‖∇h‖₁ w̄: with one
+slow α for both (α₁ = α₂ ≈ 0.3 1/s) the robot is held ~0.6 m off every face and the narrow
+passage's corridors close, so the inner rate α₂ is fast (sampling-bounded) and α₁ slow. The velocity box as first-order barriers v_lim ∓ q′_i ≥ 0, v_lim = v_max − h w̄/2, with
 rate α_v = ``alpha_v_period``/δ (held: h_{k+1} ≥ (1 − α_v δ) h_k). The tracking term is a relaxed
 CLF of the sliding variable σ = (q′ − v_ref) + κ (p − p_ref) (σ → 0 gives p → p_ref at rate κ),
 V = ‖σ‖²: 2σᵀ (u − a_ref + κ (q′ − v_ref)) + m_V ≤ −λ V + δ_V, m_V the robust term
 2 ‖σ‖₁ w̄ in a boundary layer ‖σ‖ < ``clf_layer``. The QP at every sample, in (u, δ_V):
 
     minimise    ‖u‖² + p δ_V²
-    subject to  ∇h_j · u ≥ −L_f²h_j − 2α L_f h_j − α² h_j + κ_h ‖∇h_j‖₁ w̄   (HOCBF, hard)
+    subject to  ∇h_j · u ≥ −L_f²h_j − (α₁ + α₂) L_f h_j − α₁ α₂ h_j + κ_h ‖∇h_j‖₁ w̄   (HOCBF)
                 CLF row                                                  (relaxed)
                 max(−u_max, −α_v (v_lim + q′_i) + w̄) ≤ u_i ≤ min(u_max, α_v (v_lim − q′_i) − w̄)
 
 The time constants are fractions of t_c, bounded by the sampling and by the input box:
-α = min(``alpha_tc``/t_c, ``alpha_period``/δ, ``alpha_brake`` (u_max − w̄)/v_max) (the last: the
-classic HOCBF with an input box is feasible on its boundary only while α v ≤ u_max − w̄, a
-known limitation of the method), κ = 1/max(``tau_p_tc`` t_c, 2δ), λ = 2/max(``tau_v_tc`` t_c, 2δ).
+α₁ = min(``alpha_tc``/t_c, ``alpha_brake`` (u_max − 2w̄)/v_max) (the last: on ψ₁ = 0 the row
+needs ḧ ≥ α₁ v + κ_h w̄, so the HOCBF with an input box is feasible there only while
+α₁ v ≤ u_max − 2w̄, a known limitation of the method), α₂ = ``alpha2_period``/δ, κ = 1/max(``tau_p_tc`` t_c, 2δ), λ = 2/max(``tau_v_tc`` t_c, 2δ).
 OSQP through its Python interface; an infeasible QP is solved again without the CLF row, and if
 that fails too the robot brakes (u = clip(−q′/δ)) for the tick (both counted).
 """
@@ -257,8 +259,8 @@ class DoubleIntegratorMPCSettings:
     slack_l2: float = 1e2
     observer: bool = False
     observer_periods: float = 3.0
-    route_clearance: float = 0.05
-    accel_fraction: float = 0.5
+    route_clearance: float = 0.08
+    accel_fraction: float = 0.8
     speed_fraction: float = 0.9
     arrival: float = 0.8
     solver: str = "fatrop"
@@ -665,9 +667,9 @@ class DoubleIntegratorMPC:
 class DoubleIntegratorCBFSettings:
     """The double integrator's HOCBF-QP (module docstring)."""
 
-    alpha_tc: float = 6.0
-    alpha_period: float = 0.5
+    alpha_tc: float = 8.0
     alpha_brake: float = 0.8
+    alpha2_period: float = 0.5
     alpha_v_period: float = 0.5
     tau_p_tc: float = 0.1
     tau_v_tc: float = 0.03
@@ -678,8 +680,8 @@ class DoubleIntegratorCBFSettings:
     clf_robust: float = 1.0
     clf_layer: float = 0.05
     relax_weight: float = 100.0
-    route_clearance: float = 0.05
-    accel_fraction: float = 0.5
+    route_clearance: float = 0.08
+    accel_fraction: float = 0.8
     speed_fraction: float = 0.9
     arrival: float = 0.8
     period: float | None = None
@@ -689,7 +691,7 @@ class DoubleIntegratorCBFSettings:
         _check_settings(
             self,
             positive=(
-                "alpha_tc", "alpha_period", "alpha_brake", "alpha_v_period", "tau_p_tc", "tau_v_tc",
+                "alpha_tc", "alpha2_period", "alpha_brake", "alpha_v_period", "tau_p_tc", "tau_v_tc",
                 "clf_layer", "relax_weight", "period", "cover_p",
             ),
             nonneg=("margin", "barrier_robust", "clf_robust", "route_clearance"),
@@ -729,7 +731,12 @@ class DoubleIntegratorCBFQP:
             raise SpecError(
                 f"u_max = {self.u_max.min():g} <= w̄ = {w:g}: the disturbance out-pushes every input"
             )
-        self.alpha = min(st.alpha_tc / t_c, st.alpha_period / T, st.alpha_brake * a_bar / float(v_max.max()))
+        # α₁ (the position's rate): a fraction of t_c, capped by braking (module docstring); α₂ the
+        # inner rate of ψ₁, bounded by the sampling.
+        self.alpha = min(st.alpha_tc / t_c, st.alpha_brake * (a_bar - w) / float(v_max.max()))
+        if self.alpha <= 0:
+            raise SpecError(f"u_max = {self.u_max.min():g}: no braking left after 2 w̄ = {2 * w:g}")
+        self.alpha2 = st.alpha2_period / T
         self.alpha_v = st.alpha_v_period / T
         self.kappa = 1.0 / max(st.tau_p_tc * t_c, 2 * T)
         self.lam = 2.0 / max(st.tau_v_tc * t_c, 2 * T)
@@ -768,7 +775,7 @@ class DoubleIntegratorCBFQP:
 
     def _build_terms(self) -> None:
         k, st, w = self.k, self.settings, self.w_max
-        a = self.alpha
+        a1, a2 = self.alpha, self.alpha2
         t, x = ca.SX.sym("t"), ca.SX.sym("x", 2 * k)
         p, qd = x[:k], x[k:]
         hs, a_h, lo_h = [], [], []
@@ -782,7 +789,7 @@ class DoubleIntegratorCBFQP:
             m = st.barrier_robust * w * ca.sum2(ca.fabs(lglf))
             hs.append(h)
             a_h.append(lglf)
-            lo_h.append(m - lf2 - 2 * a * lf - a * a * h)
+            lo_h.append(m - lf2 - (a1 + a2) * lf - a1 * a2 * h)
 
         def cat(xs, shape):
             return ca.vertcat(*xs) if xs else ca.DM.zeros(*shape)
@@ -853,7 +860,8 @@ class DoubleIntegratorCBFQP:
 
     def notes(self) -> list[str]:
         out = [
-            f"double-integrator HOCBF-QP: α = {self.alpha:.3g} 1/s (ψ₁ = ḣ + α h), α_v = "
+            f"double-integrator HOCBF-QP: α₁ = {self.alpha:.3g} 1/s (ψ₁ = ḣ + α₁ h), α₂ = "
+            f"{self.alpha2:.3g} 1/s, α_v = "
             f"{self.alpha_v:.3g} 1/s, κ = {self.kappa:.3g} 1/s, λ = {self.lam:.3g} 1/s; covers "
             f"(p = {self.settings.cover_p:g}) grown by "
             f"{self.grow:.3g} m (hold {self.hold:.3g} m); route {self.route.length:.3g} m at <= "
