@@ -53,7 +53,8 @@ distance), relative degree 2 in u; the higher-order CBF of Xiao & Belta (IEEE TA
 ψ₁ = ḣ + α₁ h and the constraint ψ̇₁ + α₂ ψ₁ ≥ κ_h ‖∇h‖₁ w̄ (robust to the acceleration
 disturbance, Hölder). At rest beside an obstacle the robust row needs α₁ α₂ h ≥ κ_h ‖∇h‖₁ w̄: with one
 slow α for both (α₁ = α₂ ≈ 0.3 1/s) the robot is held ~0.6 m off every face and the narrow
-passage's corridors close, so the inner rate α₂ is fast (sampling-bounded) and α₁ slow. The velocity box as first-order barriers v_lim ∓ q′_i ≥ 0, v_lim = v_max − h w̄/2, with
+passage's corridors close, so the inner rate α₂ is fast (sampling-bounded) and α₁ slow.
+The velocity box as first-order barriers v_lim ∓ q′_i ≥ 0, v_lim = v_max − h w̄/2, with
 rate α_v = ``alpha_v_period``/δ (held: h_{k+1} ≥ (1 − α_v δ) h_k). The tracking term is a relaxed
 CLF of the sliding variable σ = (q′ − v_ref) + κ (p − p_ref) (σ → 0 gives p → p_ref at rate κ),
 V = ‖σ‖²: 2σᵀ (u − a_ref + κ (q′ − v_ref)) + m_V ≤ −λ V + δ_V, m_V the robust term
@@ -67,7 +68,8 @@ V = ‖σ‖²: 2σᵀ (u − a_ref + κ (q′ − v_ref)) + m_V ≤ −λ V + �
 The time constants are fractions of t_c, bounded by the sampling and by the input box:
 α₁ = min(``alpha_tc``/t_c, ``alpha_brake`` (u_max − 2w̄)/v_max) (the last: on ψ₁ = 0 the row
 needs ḧ ≥ α₁ v + κ_h w̄, so the HOCBF with an input box is feasible there only while
-α₁ v ≤ u_max − 2w̄, a known limitation of the method), α₂ = ``alpha2_period``/δ, κ = 1/max(``tau_p_tc`` t_c, 2δ), λ = 2/max(``tau_v_tc`` t_c, 2δ).
+α₁ v ≤ u_max − 2w̄, a known limitation of the method), α₂ = ``alpha2_period``/δ,
+κ = 1/max(``tau_p_tc`` t_c, 2δ), λ = 2/max(``tau_v_tc`` t_c, 2δ).
 OSQP through its Python interface; an infeasible QP is solved again without the CLF row, and if
 that fails too the robot brakes (u = clip(−q′/δ)) for the tick (both counted).
 """
@@ -643,7 +645,8 @@ class DoubleIntegratorMPC:
         out = [
             f"double-integrator MPC: N = {self.N}, first interval {self.h[0]:g} s then {self.h[1]:g} s "
             f"(horizon {self.tau[-1]:g} s), exact ZOH model, {self.solver_name}; |q'| <= "
-            f"{self.v_lim.min():.4g} and |u| <= {self.u_max.min():g} hard; obstacles (p = {st.cover_p:g}) grown by the body "
+            f"{self.v_lim.min():.4g} and |u| <= {self.u_max.min():g} hard; obstacles (p = {st.cover_p:g}) "
+            "grown by the body "
             f"{self.robot.body_radius:g} m + {st.obstacle_margin:g} m + hold {self.hold:.3g} m + r(τ) <= "
             f"{float(self.radius(self.tau[-1])):.3g} m; route {self.route.length:.3g} m at <= "
             f"{self.route.cruise:.3g} m/s, arriving at {self.route.t_arrive:.3g} s"
