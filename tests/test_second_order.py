@@ -183,7 +183,7 @@ def test_cli_refuses_in_one_line(tmp_path, two_entry_x0):
     assert r.returncode == 2 and len(r.stderr.strip().splitlines()) == 1 and "x0: has 2 entries" in r.stderr
     assert not out.exists()
     for cmd in (
-        ("compare", REACH, "--out", out),
+        ("compare", REACH, "--methods", "stt-optimal", "--out", out),  # not at the task's own period
         ("codegen", two_entry_x0, "--out", out),
     ):  # codegen: exported elsewhere
         r = run_cli(*cmd)
