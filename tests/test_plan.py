@@ -139,6 +139,7 @@ def test_the_grid_proves_a_route_only_where_the_certifier_agrees():
     tests/test_certify.py)."""
     from stt_sym.bench.sampled import random_task
     from stt_sym.plan.detours import detour_candidates, grid_proves_clearance
+    from stt_sym.task.options import PlanOptions
 
     rng = np.random.default_rng(11)
     proven = 0
@@ -149,7 +150,8 @@ def test_the_grid_proves_a_route_only_where_the_certifier_agrees():
         if spec is None:
             continue
         system = plan_for(spec).system
-        for k, (cand, hit) in enumerate(detour_candidates(spec, "safe", system, [])):
+        options = PlanOptions.of(spec, rule="safe")
+        for k, (cand, hit) in enumerate(detour_candidates(spec, options, system, [])):
             if k == 3:
                 break
             if grid_proves_clearance(cand):

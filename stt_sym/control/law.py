@@ -357,7 +357,7 @@ class STTController:
 
     @cached_property
     def _z_interpolant(self):
-        t_end = float(self.tube.plan.spec.t_end)
+        t_end = float(self.tube.plan.t_end)
         ts = np.linspace(0.0, t_end, 4001)
         zs = self.tube.integrate_z(ts)
         return [ca.interpolant(f"z{j}", "linear", [ts], zs[:, j]) for j in range(self.tube.nz)]

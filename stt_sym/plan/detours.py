@@ -31,6 +31,7 @@ import numpy as np
 from stt_sym.errors import PlanError
 from stt_sym.task import geometry as geo
 from stt_sym.task.geometry import signed_gap
+from stt_sym.task.options import PlanOptions
 from stt_sym.task.spec import Spec
 from stt_sym.task.systems import ControlAffineSystem
 
@@ -145,10 +146,20 @@ class Plan:
     unplanned: tuple[int, ...] = ()
     #: Why the detour planner left obstacles unplanned (its failure), for the table.
     why: str = ""
+    #: What planning read of the options (``rule`` resolved; default: the spec's): the tubes on the
+    #: plan read the transitions' δt and v, the clearance d_U and the run's horizon from here.
+    options: PlanOptions | None = None
 
     def __post_init__(self):
         if not isinstance(self.system, ControlAffineSystem):
             raise TypeError("Plan: system is required (the task's ControlAffineSystem)")
+        if self.options is None:
+            object.__setattr__(self, "options", PlanOptions.of(self.spec, rule=self.rule))
+
+    @property
+    def t_end(self) -> float:
+        """End of a closed-loop run [s]: the horizon the plan was made for × t_c."""
+        return self.options.horizon * self.spec.t_c
 
     @property
     def n(self) -> int:
@@ -214,7 +225,7 @@ class Plan:
 
         lines = [
             f"task {sp.name!r}: n={self.n}, t_c={sp.t_c:g} s, {len(sp.unsafe)} obstacle(s), "
-            f"rule={self.rule}, Δ={self.delta:g} s, d_U={sp.tube.d_u:g}",
+            f"rule={self.rule}, Δ={self.delta:g} s, d_U={self.options.d_u:g}",
             "dimension   Ŝlo       T̂lo       width",
         ]
         for i in range(self.n):
@@ -285,15 +296,15 @@ def _analyse(spec: Spec, j: int, s_lo, t_lo, w, d_u, delta) -> ObstacleAnalysis:
     return ObstacleAnalysis(j, ivs, window, tuple(holds), tuple(eligible), paper_dim)
 
 
-def _level(spec: Spec, j: int, k: int, side: str, w) -> float:
+def _level(spec: Spec, j: int, k: int, side: str, w, d_u: float) -> float:
     ulo, uhi = spec.obstacle_boxes[j]
     if side == "L":
-        return round(float(uhi[k] + spec.tube.d_u), 12) + 0.0  # no -1e-17 from cancellation
-    return round(float(ulo[k] - w[k] - spec.tube.d_u), 12) + 0.0
+        return round(float(uhi[k] + d_u), 12) + 0.0  # no -1e-17 from cancellation
+    return round(float(ulo[k] - w[k] - d_u), 12) + 0.0
 
 
-def _candidate(spec, a: ObstacleAnalysis, k, side, hold, delta, s_lo, t_lo, w, region):
-    psi = _level(spec, a.index, k, side, w)
+def _candidate(spec, a: ObstacleAnalysis, k, side, hold, delta, s_lo, t_lo, w, region, d_u):
+    psi = _level(spec, a.index, k, side, w, d_u)
     if not np.isfinite(psi) or not (region[0][k] < psi and psi + w[k] < region[1][k]):
         return None
     d = Detour((a.index,), k, side, psi, hold[0] - delta, hold[0], hold[1], hold[1] + delta)
@@ -437,8 +448,13 @@ def grid_proves_clearance(plan: Plan) -> bool:
     return bool(np.all(_lower_bound_between(inside, speed, h).min(axis=0) > tol))
 
 
-def detour_candidates(spec: Spec, rule: str, system: ControlAffineSystem, failures: list[PlanError]):
+def detour_candidates(
+    spec: Spec, options: PlanOptions, system: ControlAffineSystem, failures: list[PlanError]
+):
     """Candidate plans of a task, best first, each with the obstacles its grid clearance meets.
+
+    ``options`` is what planning reads of the options (its ``rule`` the dimension rule); ``spec``
+    states them (its width, margins and obstacle boxes are made with them).
 
     Yields ``(plan, hit)``: the plan of one combination of per-obstacle detours (eligible
     dimensions, sides, a shorter Δ, merged holds; docs/design.md §2.4–2.6) with its clearance on
@@ -461,21 +477,24 @@ def detour_candidates(spec: Spec, rule: str, system: ControlAffineSystem, failur
     region = system.region
     # Plain floats: NumPy scalars would make every CasADi operation of the tubes built on the plan
     # go through NumPy's array conversion (several times slower).
+    rule = options.rule
     base = dict(
         spec=spec,
         rule=rule,
+        options=options,
         s_lo=tuple(map(float, s_lo)),
         t_lo=tuple(map(float, t_lo)),
         width=tuple(map(float, w)),
         system=system,
     )
-    sides_forced = spec.tube.sides or ("auto",) * len(spec.unsafe)
+    sides_forced = options.sides or ("auto",) * len(spec.unsafe)
+    d_u = options.d_u
 
-    deltas = [spec.tube.delta * f for f in (1.0, 0.5, 0.25)]
-    deltas = [d for d in deltas if d > spec.tube.delta_t] or [spec.tube.delta]
+    deltas = [options.delta * f for f in (1.0, 0.5, 0.25)]
+    deltas = [d for d in deltas if d > options.delta_t] or [options.delta]
     tried = 0
     for delta in deltas if rule == "safe" else deltas[:1]:
-        analyses = [_analyse(spec, j, s_lo, t_lo, w, spec.tube.d_u, delta) for j in range(len(spec.unsafe))]
+        analyses = [_analyse(spec, j, s_lo, t_lo, w, d_u, delta) for j in range(len(spec.unsafe))]
         options: list[list[tuple[float, Detour]]] = []
         for a in analyses:
             if not a.needs_detour:
@@ -489,7 +508,7 @@ def detour_candidates(spec: Spec, rule: str, system: ControlAffineSystem, failur
                 c
                 for k in dims
                 for s in sides
-                if (c := _candidate(spec, a, k, s, hold_of(k), delta, s_lo, t_lo, w, region))
+                if (c := _candidate(spec, a, k, s, hold_of(k), delta, s_lo, t_lo, w, region, d_u))
             ]
             if not cands:
                 failures.append(
@@ -529,17 +548,19 @@ def detour_candidates(spec: Spec, rule: str, system: ControlAffineSystem, failur
                 yield dataclasses.replace(candidate, clearance=gap), hit
 
 
-def bare_plan(spec: Spec, rule: str, system: ControlAffineSystem, why: str = "") -> Plan:
+def bare_plan(spec: Spec, options: PlanOptions, system: ControlAffineSystem, why: str = "") -> Plan:
     """The plan without detours: reachability margins and width only, every obstacle ``unplanned``.
 
     For a tube that keeps clear of the obstacles by itself (the minimum-effort tube) when the
     detour planner has no plan for the task; ``why`` (the planner's reason) is kept for the table.
+    ``options`` as for :func:`detour_candidates`.
     """
     system.check_spec(spec)
     return Plan(
         spec=spec,
-        rule=rule,
-        delta=spec.tube.delta,
+        rule=options.rule,
+        options=options,
+        delta=options.delta,
         s_lo=tuple(spec.s_hat_lo),
         t_lo=tuple(spec.t_hat_lo),
         width=tuple(spec.width),
@@ -553,14 +574,19 @@ def bare_plan(spec: Spec, rule: str, system: ControlAffineSystem, why: str = "")
     )
 
 
-def reindexed(plan: Plan, spec: Spec, keep: list[int], unplanned: tuple[int, ...]) -> Plan:
+def reindexed(
+    plan: Plan, spec: Spec, keep: list[int], unplanned: tuple[int, ...], options: PlanOptions
+) -> Plan:
     """A plan made for ``spec`` restricted to the obstacles ``keep`` (in that order), stated for the
-    full ``spec``: obstacle indices mapped back, the others recorded as ``unplanned``."""
+    full ``spec`` and its plan ``options``: obstacle indices mapped back, the others recorded as
+    ``unplanned``."""
     analyses = tuple(dataclasses.replace(a, index=keep[a.index]) for a in plan.analyses)
     detours = tuple(
         dataclasses.replace(d, obstacles=tuple(keep[j] for j in d.obstacles)) for d in plan.detours
     )
-    return dataclasses.replace(plan, spec=spec, analyses=analyses, detours=detours, unplanned=unplanned)
+    return dataclasses.replace(
+        plan, spec=spec, options=options, analyses=analyses, detours=detours, unplanned=unplanned
+    )
 
 
 def _ranked_product(options, limit: int = 4096):

@@ -16,6 +16,7 @@ from collections.abc import Sequence
 import numpy as np
 from matplotlib.patches import Circle, Rectangle
 
+from stt_sym.task.options import SimOptions
 from stt_sym.task.spec import Spec
 
 __all__ = [
@@ -43,7 +44,9 @@ def _finite_box(lo, hi, limits):
     return lo, hi
 
 
-def draw_sets(ax, spec: Spec, dims=(0, 1), *, obstacles: bool = True):
+def draw_sets(ax, spec: Spec, dims=(0, 1), *, obstacles: bool = True, options: SimOptions | None = None):
+    """S, T and the obstacles of ``spec`` in the plane ``dims``; a moving obstacle also at four later
+    times of the run (its horizon from ``options``, default the spec's)."""
     i, j = dims
     xs = [spec.initial.lo[i], spec.initial.hi[i], spec.target.lo[i], spec.target.hi[i]]
     ys = [spec.initial.lo[j], spec.initial.hi[j], spec.target.lo[j], spec.target.hi[j]]
@@ -65,7 +68,7 @@ def draw_sets(ax, spec: Spec, dims=(0, 1), *, obstacles: bool = True):
                 zorder=1,
             )
         )
-    t_end = spec.simulation.horizon * spec.t_c
+    t_end = (options if options is not None else SimOptions.of(spec)).horizon * spec.t_c
     for k, u in enumerate(spec.unsafe if obstacles else ()):
         # A moving obstacle: faded at four later times of the run and along its path, solid at t = 0.
         for t in np.linspace(t_end, 0.0, 5) if u.moving else ():

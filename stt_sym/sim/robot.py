@@ -34,6 +34,7 @@ from stt_sym.ode import first_line, solve_on_grid
 from stt_sym.sim.metrics import evaluate
 from stt_sym.sim.simulate import SimulationResult, Trajectory, check_sample_count
 from stt_sym.task.disturbances import disturbance_for
+from stt_sym.task.options import SimOptions
 from stt_sym.verify.intersample import InterSample
 
 __all__ = ["robot_between", "simulate_robot", "write_robot_trajectory"]
@@ -173,12 +174,19 @@ def robot_between(spec, t, pos, v_fwd, w_bar: float, gain_hi: float) -> InterSam
 
 
 def simulate_robot(
-    task, controller, *, disturbance=None, dt: float | None = None, progress=None
+    task,
+    controller,
+    *,
+    disturbance=None,
+    dt: float | None = None,
+    progress=None,
+    options: SimOptions | None = None,
 ) -> SimulationResult:
     """Simulate ``controller`` (a :class:`~stt_sym.control.robot.RobotController`, or any method
     ``u = method(t, x)`` of the robot's state, held at ``dt``: a baseline) on the robot of ``task``
     (module docstring); the result's trajectory holds the robot's whole state and inputs, its e
-    and tube bounds those of the output (None for a method without a tube)."""
+    and tube bounds those of the output (None for a method without a tube). ``options``: the run's
+    horizon and output step (default: the stated task's, ``SimOptions.of(task.stated_spec)``)."""
     robot, problem = task.robot, task.stated_spec
     dist = disturbance or disturbance_for(problem.disturbance, robot.n, spec=None)
     if dist.state_dependent:
@@ -188,8 +196,9 @@ def simulate_robot(
         )
     tubed = hasattr(controller, "tube") and hasattr(controller, "function")
     held = not tubed or controller.period is not None
-    h = dt or getattr(controller, "period", None) or problem.simulation.dt
-    t_end = problem.t_end
+    options = options if options is not None else SimOptions.of(problem)
+    h = dt or getattr(controller, "period", None) or options.dt
+    t_end = options.horizon * problem.t_c
     n_steps = max(1, round(t_end / h))
     check_sample_count(t_end, h)
     ts = np.linspace(0.0, n_steps * h, n_steps + 1)

@@ -29,6 +29,7 @@ from stt_sym.errors import SpecError
 from stt_sym.ode import first_line, solve_on_grid
 from stt_sym.sim.metrics import Metrics, evaluate
 from stt_sym.task.disturbances import Disturbance, disturbance_of
+from stt_sym.task.options import SimOptions
 from stt_sym.task.spec import Spec
 from stt_sym.task.systems import ControlAffineSystem
 from stt_sym.task.task import Task, as_task
@@ -210,6 +211,7 @@ def simulate(
     progress: Callable | None = None,
     rtol: float = 1e-8,
     atol: float = 1e-10,
+    options: SimOptions | None = None,
 ) -> SimulationResult:
     """Simulate ``controller`` on the task's plant from ``spec.x0`` to ``t_end`` (default horizon·t_c).
 
@@ -220,14 +222,18 @@ def simulate(
         (e.g. model mismatch): the controller is never told.
     sampled : bool, optional
         Force the sampled-data path for an STT controller (default: continuous for STT).
+    options : SimOptions, optional
+        The run's horizon (a multiple of t_c) and output step ``dt`` (default: the spec's,
+        ``SimOptions.of(spec)``); ``t_end`` and ``dt`` override them.
     progress : callable(fraction), optional
         Called as the run advances (for progress bars).
     """
     task = as_task(spec, system)
     spec, system = task.spec, task.system
     disturbance = disturbance or disturbance_of(spec)
-    t_end = t_end if t_end is not None else spec.t_end
-    dt = dt or spec.simulation.dt
+    options = options if options is not None else SimOptions.of(spec)
+    t_end = t_end if t_end is not None else options.horizon * spec.t_c
+    dt = dt or options.dt
     n_steps = max(1, round(t_end / dt))
     check_sample_count(t_end, dt)
     ts = np.linspace(0.0, n_steps * dt, n_steps + 1)
@@ -297,7 +303,7 @@ def _continuous(spec, ctrl: STTController, system, dist, ts, progress, rtol, ato
     notes = []
     # Segments: 20 for the progress bar, cut again at the tube's feature windows. Inside a window
     # the step is bounded by v/2 (a tanh ramp cannot be stepped over); outside it is free.
-    o = spec.tube
+    o = tube.plan.options
     pad = 40 * o.v + o.delta_t
     windows = [(f - pad, f + pad) for f in tube.feature_times()]
     cuts = {float(ts[c[-1]]) for c in np.array_split(np.arange(1, ts.size), 20) if c.size}

@@ -236,7 +236,7 @@ def largest_period(
     with more than :data:`~stt_sym.task.checks.MAX_TICKS` ticks over the run are not scanned (a
     certificate over them would not fit in memory): a long deadline starts the scan there.
     """
-    run = float(t_end if t_end is not None else tube.plan.spec.t_end)
+    run = float(t_end if t_end is not None else tube.plan.t_end)
     h_min = max(h_min, run / MAX_TICKS)
     if not h_min < h_max:
         note = f"every period up to {h_max:g} s has over {MAX_TICKS:.0e} ticks"

@@ -23,6 +23,7 @@ from stt_sym.plan.detours import Plan
 from stt_sym.synthesis.law_design import design_law
 from stt_sym.synthesis.routes import build_tube, plan_for, plan_for_kind, resolve_kind
 from stt_sym.task.checks import check_period, check_u_max
+from stt_sym.task.options import LawOptions, PlanOptions, TubeOptions, spec_with
 from stt_sym.task.spec import Spec
 from stt_sym.task.systems import ControlAffineSystem
 from stt_sym.task.task import Task, as_task
@@ -40,6 +41,9 @@ DELTA_FACTORS = (1.25, 1.5, 1.75, 2.0, 2.5, 3.0)
 
 @dataclass(frozen=True)
 class Synthesis:
+    #: The task as the caller stated it (with the options given to :func:`synthesize` stated in
+    #: it); what a design resolved (a sampled design's width, a longer Δ, a narrower tube) is
+    #: stated by its plan's and tube's specs (``syn.tube.plan.spec``).
     spec: Spec
     plan: Plan
     tube: Tube
@@ -66,7 +70,7 @@ def synthesize(
     kind: str | None = None,
     mode: str | None = None,
     rule: str | None = None,
-    plan: Plan | None = None,
+    plan: Plan | PlanOptions | None = None,
     check: bool = True,
     system: ControlAffineSystem | None = None,
     period: float | None = None,
@@ -74,6 +78,8 @@ def synthesize(
     fit: bool = True,
     u_max: float | None = None,
     wide: bool = True,
+    tube: TubeOptions | None = None,
+    law: LawOptions | None = None,
 ) -> Synthesis:
     """Plan, build, (optionally) certify a tube and wrap it in the STT controller.
 
@@ -81,11 +87,17 @@ def synthesize(
     ----------
     spec : Spec or Task
         The task (a :class:`~stt_sym.task.task.Task` carries its resolved model).
+    plan : Plan or PlanOptions, optional
+        A plan to build on, or the planning options (default: the spec's, ``PlanOptions.of(spec)``).
+    tube, law : TubeOptions, LawOptions, optional
+        The options of the tube and of the law and its design (default: the spec's). Options
+        given are stated in the synthesis's spec (:func:`~stt_sym.task.options.spec_with`): the
+        result is the one of a spec that states them.
     system : ControlAffineSystem, optional
         The plant (default: the task's, or for a spec its built-in model with its ``[system]``
         declarations).
     period : float, optional
-        Control period h (default: ``spec.controller.period``). With a period the law and its gain
+        Control period h (default: the law options' ``period``). With a period the law and its gain
         are designed for (h, w̄) (:func:`stt_sym.synthesis.law_design.design_law`) and the sampled-data
         certificate is attached; without, the paper's law with the task's κ (continuous time).
     w_max : float, optional
@@ -94,7 +106,7 @@ def synthesize(
         When the period does not certify, let the planner lengthen the transitions Δ (slower
         bends, smaller max|ċ|) and keep the first plan that certifies; ``notes`` says what it did.
     u_max : float, optional
-        Input box |u_i| ≤ u_max (default: ``spec.controller.u_max``). With a period, only laws whose
+        Input box |u_i| ≤ u_max (default: the law options' ``u_max``). With a period, only laws whose
         certified peak |u_i| fits the box are admissible (:func:`design_law`), and the
         minimum-effort tube's speed is chosen from the box's budget (:func:`_speed_budget`).
 
@@ -111,7 +123,15 @@ def synthesize(
         smallest certified peak |u| found).
     """
     task = as_task(spec, system)
+    planning = plan if isinstance(plan, PlanOptions) else None
+    plan = None if planning is not None else plan
+    stated = spec_with(task.spec, plan=planning, tube=tube, law=law)
+    if stated is not task.spec:
+        task = dataclasses.replace(task, spec=stated)
     spec, system = task.spec, task.system
+    # The options of every stage, read once: the law's here, the plan's and the tube's of the spec
+    # a design is made on (a given plan's tube keeps the tube options its spec states).
+    c, asked_tube = LawOptions.of(spec), TubeOptions.of(spec)
     if task.robot is not None:  # a robot: its output's loop, told the loop's disturbance bound
         if task.stated_spec.target_heading is not None:
             raise PlanError(
@@ -119,37 +139,42 @@ def synthesize(
                 "it at t_c; expected no target.heading"
             )
         w_max = None if w_max is None else float(w_max) * task.robot.w_gain
-    period = period if period is not None else spec.controller.period
-    c = spec.controller
+    period = period if period is not None else c.period
     u_max = float(c.u_max if u_max is None else check_u_max(u_max))
     if period is None:
         shape = "paper" if c.law in ("auto", "paper") else c.law
-        plan = plan or plan_for_kind(spec, kind, rule=rule, system=system)
-        tube = build_tube(plan, kind, mode=mode)
+        given = plan is not None and tube is None
+        plan = plan or plan_for_kind(task, kind, rule=rule, options=PlanOptions.of(spec))
+        tube = build_tube(plan, kind, mode=mode, options=TubeOptions.of(plan.spec) if given else asked_tube)
         cert = _certificate(tube, system) if check else None
         ctrl = STTController(tube, kappa=c.kappa, e_max=c.e_max, law=shape)
-        return Synthesis(spec, plan, tube, ctrl, cert, system, notes=_kind_note(spec, kind, plan, tube))
+        return Synthesis(spec, plan, tube, ctrl, cert, system, notes=_kind_note(asked_tube, kind, plan, tube))
     check_period(period, "period", t_end=spec.t_end)
     w = spec.disturbance.bound if w_max is None else w_max
-    asked, spec0, plan0 = kind or spec.tube.kind, spec, plan
+    asked, plan0 = kind or asked_tube.kind, plan
     # The minimum-effort tube's width "auto" is constant for a sampled-data design (and, under a
     # disturbance, the wide variable width when its law is weaker: _wide_design).
-    auto_width = spec.tube.width == "auto"
-    plan, tube, spec, width_note = _sampled_tube(spec, plan, kind, mode, rule, system)
-    notes = [*_kind_note(spec, kind, plan, tube), *width_note]
+    auto_width = asked_tube.width == "auto"
+    plan, tube, design, width_note = _sampled_tube(spec, asked_tube, plan, kind, mode, rule, system)
+    notes = [*_kind_note(asked_tube, kind, plan, tube), *width_note]
+    po = PlanOptions.of(design)  # the options of the spec the design is made on (its width resolved)
     kind = tube.kind  # "auto" resolved once: every variant below is of this kind
     if math.isfinite(u_max):
         _hold_condition(tube, system, w, u_max)
     law, scert = design_law(tube, system, period, w, c.law, c.kappa, u_max=u_max)
     if not scert.certified and math.isfinite(u_max) and scert.status != "refused":
-        found = _fit_input_box(spec, plan, tube, kind, mode, rule, system, period, w, u_max)
+        found = _fit_input_box(
+            design, po, TubeOptions.of(design), c, plan, tube, kind, mode, rule, system, period, w, u_max
+        )
         if found is not None:
             plan, tube, law, scert, note = found
             notes.append(note)
     if not scert.certified and fit and scert.status != "refused" and tube.kind != "optimal":
         # (The minimum-effort tube does not follow the plan's transitions: Δ shapes only its
         # fallback routes, and its speed is set by tube.max_speed, which the box fitting lowers.)
-        found = _lengthen_transitions(spec, plan, tube, scert, kind, mode, rule, system, period, w, u_max)
+        found = _lengthen_transitions(
+            design, po, c, plan, tube, scert, kind, mode, rule, system, period, w, u_max
+        )
         if found is not None:
             plan, tube, law, scert, note = found
             notes.append(note)
@@ -158,7 +183,7 @@ def synthesize(
         # at this period (or in this box); the minimum-effort tube, which keeps its own speed, may be.
         try:
             alt = synthesize(
-                spec0,
+                task,
                 kind="optimal",
                 mode=mode,
                 rule=rule,
@@ -188,7 +213,9 @@ def synthesize(
         )
     widened = None
     if auto_width and wide:
-        widened = _wide_design(spec, plan, tube, law, scert, kind, mode, rule, system, period, w, u_max)
+        widened = _wide_design(
+            design, po, c, plan, tube, law, scert, kind, mode, rule, system, period, w, u_max
+        )
     if widened is not None:
         plan, tube, law, scert, note = widened
         notes.append(note)
@@ -199,27 +226,32 @@ def synthesize(
     return Synthesis(spec, plan, tube, ctrl, cert, system, scert, tuple(notes))
 
 
-def _sampled_tube(spec: Spec, plan: Plan | None, kind, mode, rule, system):
-    """The tube a sampled-data design starts from: (plan, tube, spec, notes).
+def _sampled_tube(spec: Spec, asked: TubeOptions, plan: Plan | None, kind, mode, rule, system):
+    """The tube a sampled-data design starts from: (plan, tube, the spec it is designed on, notes).
 
-    ``tube.width = "auto"`` is the constant width w/2 there (:meth:`Spec.for_sampled_design`).
-    Where that width leaves the minimum-effort tube no room (obstacles closer together than w, a
-    crowd of moving disks), the design is made on the variable width, which narrows to pass, and
-    says so; the held-loop certificate covers either width. Any other failure is raised as it is.
+    ``tube.width = "auto"`` (of the tube options ``asked``) is the constant width w/2 there
+    (:meth:`Spec.for_sampled_design`). Where that width leaves the minimum-effort tube no room
+    (obstacles closer together than w, a crowd of moving disks), the design is made on the
+    variable width, which narrows to pass, and says so; the held-loop certificate covers either
+    width. Any other failure is raised as it is.
     """
-    auto_width = spec.tube.width == "auto"
+    auto_width = asked.width == "auto"
     constant = spec.for_sampled_design()
-    if plan is not None and plan.spec.tube.width != constant.tube.width:
-        plan = dataclasses.replace(plan, spec=plan.spec.for_sampled_design())
+    width = TubeOptions.of(constant).width
+    given = TubeOptions.of(plan.spec) if plan is not None else None
+    if given is not None and given.width != width:
+        given = TubeOptions.of(plan.spec.for_sampled_design())
     plan = plan or plan_for_kind(constant, kind, rule=rule, system=system)
+    options = given if given is not None else TubeOptions.of(constant)
     try:
-        return plan, build_tube(plan, kind, mode=mode), constant, ()
+        tube = build_tube(plan, kind, mode=mode, options=options)
+        return tube.plan, tube, constant, ()  # the tube's plan states the options it was built with
     except PlanError:
-        if not auto_width or resolve_kind(plan, kind) != "optimal":
+        if not auto_width or resolve_kind(plan, kind, options) != "optimal":
             raise
     variable = spec.with_options(width="variable")
-    plan = dataclasses.replace(plan, spec=plan.spec.with_options(width="variable"))
-    tube = build_tube(plan, kind, mode=mode)
+    tube = build_tube(plan, kind, mode=mode, options=dataclasses.replace(options, width="variable"))
+    plan = tube.plan
     note = (
         "tube.width auto: the constant width w/2 leaves the minimum-effort tube no room; "
         "designed on the variable width"
@@ -241,7 +273,9 @@ def mean_interior_gain(tube: Tube, law) -> float:
     return float(np.mean(law.interior_gain(0.5 * (kin.r_min + kin.r_max))))
 
 
-def _wide_design(spec, plan, tube0, law0, cert0, kind, mode, rule, system, period, w, u_max):
+def _wide_design(
+    spec, po: PlanOptions, c: LawOptions, plan, tube0, law0, cert0, kind, mode, rule, system, period, w, u_max
+):
     """A wide variable-width minimum-effort tube, when it certifies (inside the box) with a law of
     smaller mean interior gain than the constant-width design's: (plan, tube, law, certificate,
     note), else None.
@@ -259,7 +293,7 @@ def _wide_design(spec, plan, tube0, law0, cert0, kind, mode, rule, system, perio
     caps = tuple(float(half[j]) if j in args else math.inf for j in range(spec.n))
     opts = {"width": "variable", "max_width_factor": WIDE_FACTOR, "width_reward": WIDE_REWARD}
     if args:
-        old = spec.tube.max_half_width
+        old = po.max_half_width
         if old:
             caps = tuple(min(a, b) for a, b in zip(caps, np.broadcast_to(np.asarray(old, float), (spec.n,))))
         opts["max_half_width"] = caps
@@ -269,7 +303,6 @@ def _wide_design(spec, plan, tube0, law0, cert0, kind, mode, rule, system, perio
         tube = build_tube(p, kind, mode=mode)
     except (PlanError, SpecError):
         return None
-    c = spec.controller
     # Under "auto" only the soft law is tried there: the other shapes are designed near their
     # dead-beat gain, about 1/h inside the tube whatever its width, so they never come out weaker.
     shape = "soft" if c.law == "auto" else c.law
@@ -287,9 +320,9 @@ def _wide_design(spec, plan, tube0, law0, cert0, kind, mode, rule, system, perio
     return p, tube, law, scert, note
 
 
-def _kind_note(spec: Spec, kind: str | None, plan: Plan, tube: Tube) -> tuple[str, ...]:
-    """What ``tube.kind = "auto"`` chose, when it is not the smooth tube."""
-    if (kind or spec.tube.kind) != "auto" or tube.kind == "smooth":
+def _kind_note(asked: TubeOptions, kind: str | None, plan: Plan, tube: Tube) -> tuple[str, ...]:
+    """What ``tube.kind = "auto"`` (of the tube options ``asked``) chose, when it is not the smooth tube."""
+    if (kind or asked.kind) != "auto" or tube.kind == "smooth":
         return ()
     why = f" ({plan.why})" if plan.why else ""
     return (f"tube.kind auto: no detour clears every obstacle{why}; took the minimum-effort tube",)
@@ -368,10 +401,26 @@ WIDTH_FRACTIONS = (1.0, 0.5, 0.25, 0.12)
 SPEED_FRACTIONS = (None, 0.8, 0.5, 0.3)
 
 
-def _fit_input_box(spec, plan, tube0, kind, mode, rule, system, period, w, u_max):
+def _fit_input_box(
+    spec,
+    po: PlanOptions,
+    to: TubeOptions,
+    c: LawOptions,
+    plan,
+    tube0,
+    kind,
+    mode,
+    rule,
+    system,
+    period,
+    w,
+    u_max,
+):
     """A tube whose certified law fits the input box: narrower in the dimensions the input gain
     depends on (less coupling, a larger g_min), and for the minimum-effort tube slower (more of the
     box left to the feedback). Variants are tried from the least change on; None: none fits.
+    ``spec`` is the spec the design is made on, ``po`` and ``to`` its plan and tube options,
+    ``c`` the law options.
     """
     args = _gain_arguments(tube0, system)
     half = 0.5 * np.asarray(spec.width, dtype=float)
@@ -386,7 +435,7 @@ def _fit_input_box(spec, plan, tube0, kind, mode, rule, system, period, w, u_max
             budget = None
             if fs is not None:
                 budget = _speed_budget(tube0, system, w, u_max)
-                v = min(fs * budget, spec.tube.max_speed)
+                v = min(fs * budget, to.max_speed)
                 if v <= need * 1.05:
                     continue
                 opts["max_speed"] = v
@@ -395,7 +444,6 @@ def _fit_input_box(spec, plan, tube0, kind, mode, rule, system, period, w, u_max
                 tube = build_tube(p, kind, mode=mode)
             except PlanError:
                 continue
-            c = spec.controller
             law, scert = design_law(tube, system, period, w, c.law, c.kappa, u_max=u_max)
             if scert.certified:
                 what = []
@@ -418,7 +466,21 @@ def _fit_input_box(spec, plan, tube0, kind, mode, rule, system, period, w, u_max
     return None
 
 
-def _lengthen_transitions(spec, plan, tube0, cert0, kind, mode, rule, system, period, w, u_max=math.inf):
+def _lengthen_transitions(
+    spec,
+    po: PlanOptions,
+    c: LawOptions,
+    plan,
+    tube0,
+    cert0,
+    kind,
+    mode,
+    rule,
+    system,
+    period,
+    w,
+    u_max=math.inf,
+):
     """The first longer Δ whose plan's tube certifies at the period (None: none does).
 
     The search stops as soon as a longer Δ leaves the failure where it was (same dimension,
@@ -430,7 +492,7 @@ def _lengthen_transitions(spec, plan, tube0, cert0, kind, mode, rule, system, pe
     tried = {plan.delta}
     where = cert0.extras.get("where")
     for f in DELTA_FACTORS:
-        delta = spec.tube.delta * f
+        delta = po.delta * f
         try:
             longer = plan_for(spec.with_options(delta=delta), rule=rule, system=system)
         except (PlanError, SpecError):  # no plan, or a Δ too long for this task's t_c
@@ -442,7 +504,6 @@ def _lengthen_transitions(spec, plan, tube0, cert0, kind, mode, rule, system, pe
             tube = build_tube(longer, kind, mode=mode)
         except PlanError:
             continue
-        c = spec.controller
         law, scert = design_law(tube, system, period, w, c.law, c.kappa, u_max=u_max)
         if scert.certified:
             before = float(kinematics(tube0).cdot.max())

@@ -29,6 +29,7 @@ import numpy as np
 from stt_sym.control.law import STTController
 from stt_sym.errors import PlanError
 from stt_sym.synthesis.routes import build_tube, plan_for_kind
+from stt_sym.task.options import LawOptions
 from stt_sym.task.planar_arm import ArmBounds, PlanarArm, arm_bounds, planar_arm_for
 from stt_sym.task.second_order import output_task
 from stt_sym.task.spec import Spec
@@ -89,11 +90,12 @@ def _refuse(spec, reason, t0, **kw) -> ArmDesign:
     return ArmDesign(spec, certified=False, reason=reason, time_s=time.perf_counter() - t0, **base)
 
 
-def design_arm(spec: Spec, *, rule: str | None = None) -> ArmDesign:
-    """The arm's design and verdict (module docstring); never certifies what is not proven."""
+def design_arm(spec: Spec, *, rule: str | None = None, law: LawOptions | None = None) -> ArmDesign:
+    """The arm's design and verdict (module docstring); never certifies what is not proven.
+    ``law``: the law options (default: the spec's; their period is the design's)."""
     t0 = time.perf_counter()
     base_robot = planar_arm_for(spec)
-    period = spec.controller.period
+    period = (law if law is not None else LawOptions.of(spec)).period
     y_spec = output_task(spec, base_robot).for_sampled_design()
     v_max = min(base_robot.v_max)
     np.asarray(spec.state0[2:], dtype=float)

@@ -32,7 +32,7 @@ import numpy as np
 from stt_sym.errors import PlanError, SpecError
 from stt_sym.memo import memo
 from stt_sym.plan.detours import Plan, bare_plan, detour_candidates, grid_proves_clearance, reindexed
-from stt_sym.task.options import PlanOptions, Problem
+from stt_sym.task.options import PlanOptions, Problem, TubeOptions, spec_with
 from stt_sym.task.spec import TUBE_KINDS, Spec
 from stt_sym.task.systems import ControlAffineSystem
 from stt_sym.task.task import Task, as_task
@@ -54,8 +54,12 @@ __all__ = ["build_tube", "optimal_tube", "plan_for", "route_alternatives"]
 #: plan is a pure function of them and immutable, and a study asks for the same task's plan once
 #: per method.
 _PLANS = memo("plans", 256, "detour plans by (problem, plan options, system)")
-#: Minimum-effort centres and their certificates, by (spec, rule, system, segments).
-_OPTIMAL = memo("optimal-centres", 16, "minimum-effort tube solutions by (spec, rule, system, segments)")
+#: Minimum-effort centres and their certificates, by what the program reads (:func:`_optimal_key`).
+_OPTIMAL = memo(
+    "optimal-centres",
+    16,
+    "minimum-effort tube solutions by (problem, plan and tube options, system, segments)",
+)
 #: Tubes already built, by (plan, kind, mode): a tube is immutable and builds its CasADi
 #: expressions, certificate and kinematics once, so every run on the same plan shares them.
 _TUBES = memo("tubes", 64, "detour tubes by (plan, kind, mode)")
@@ -67,6 +71,7 @@ def plan_for(
     rule: str | None = None,
     system: ControlAffineSystem | None = None,
     cache: bool = True,
+    options: PlanOptions | None = None,
 ) -> Plan:
     """Plan the detours of a task (docs/design.md §2.3–2.6), memoised per process (``cache``).
 
@@ -74,7 +79,11 @@ def plan_for(
     ----------
     spec : Spec
     rule : {"safe", "paper"}, optional
-        Overrides ``spec.tube.rule``.
+        Overrides the dimension rule of ``options``.
+    options : PlanOptions, optional
+        What planning reads of the options (default: the spec's, ``PlanOptions.of(spec)``). The
+        plan's spec states them (:func:`~stt_sym.task.options.spec_with`; the rule stays a choice
+        of the call).
     system : ControlAffineSystem, optional
         The plant (default: the task's built-in model); its region of Assumption 2 bounds the
         sets and every detour level. The plan carries it to every later stage.
@@ -91,17 +100,28 @@ def plan_for(
         dimension exists for an obstacle, or no combination of detours keeps the tube clear.
     """
     task = as_task(spec, system)
-    spec, system = task.spec, task.system
-    rule = rule or spec.tube.rule
-    key = _plan_key(spec, rule, system)
+    spec, options = _planned(task.spec, rule, options)
+    system = task.system
+    key = (Problem.of(spec), options, system)
     plan = _PLANS.get(key) if cache else None
     if plan is None:
-        plan = _plan_with_moving(spec, rule, system)
+        plan = _plan_with_moving(spec, options, system)
         if cache:
             _PLANS.put(key, plan)
     # The plan of an equal task that differs only in what planning does not read: stated for
     # this spec (its disturbance and controller settings travel with the plan to later stages).
     return plan if plan.spec == spec else dataclasses.replace(plan, spec=spec)
+
+
+def _planned(spec: Spec, rule: str | None, options: PlanOptions | None) -> tuple[Spec, PlanOptions]:
+    """(spec, options) of a planning call: the options (default: the spec's) with ``rule``
+    resolved, and the spec stating them (all but the rule, which stays the call's)."""
+    stated = PlanOptions.of(spec)
+    if options is None:
+        options = stated
+    elif dataclasses.replace(options, rule=stated.rule) != stated:
+        spec = spec_with(spec, plan=dataclasses.replace(options, rule=stated.rule))
+    return spec, options if not rule or rule == options.rule else dataclasses.replace(options, rule=rule)
 
 
 def _plan_key(spec: Spec, rule: str, system: ControlAffineSystem) -> tuple:
@@ -118,52 +138,54 @@ def plan_for_kind(
     *,
     rule: str | None = None,
     system: ControlAffineSystem | None = None,
+    options: PlanOptions | None = None,
 ) -> Plan:
     """The plan a tube of ``kind`` is built on (:func:`plan_for`).
 
     The minimum-effort tube needs no detours: when the planner has none for the task, it is built
     on the bare plan (:func:`stt_sym.plan.detours.bare_plan`) and keeps clear of every obstacle by
     its own program; the detour tubes get the planner's PlanError. Kind ``auto`` takes the bare
-    plan too (:func:`resolve_kind` then builds the minimum-effort tube on it).
+    plan too (:func:`resolve_kind` then builds the minimum-effort tube on it). ``kind`` defaults
+    to the spec's tube kind; ``options`` as for :func:`plan_for`.
     """
     task = as_task(spec, system)
-    spec, system = task.spec, task.system
+    system = task.system
     try:
-        return plan_for(task, rule=rule)
+        return plan_for(task, rule=rule, options=options)
     except PlanError as exc:
-        if (kind or spec.tube.kind) not in ("optimal", "auto"):
+        if (kind or TubeOptions.of(task).kind) not in ("optimal", "auto"):
             if exc.suggests_optimal:
                 raise
             raise PlanError(
                 f"{exc}; --tube optimal needs no detour plan and may still find a tube", suggests_optimal=True
             ) from None
-        return bare_plan(spec, rule or spec.tube.rule, system, str(exc))
+        spec, options = _planned(task.spec, rule, options)
+        return bare_plan(spec, options, system, str(exc))
 
 
-def _plan_with_moving(spec: Spec, rule: str, system: ControlAffineSystem) -> Plan:
+def _plan_with_moving(spec: Spec, options: PlanOptions, system: ControlAffineSystem) -> Plan:
     """The detour plan; for moving obstacles the detours may hold clear of the box an obstacle
     sweeps over the run. When they cannot, the plan covers the static obstacles only and records the
     moving ones as ``unplanned`` (a tube that handles them, ``optimal``, may still be built)."""
     try:
-        return _search_plan(spec, rule, system)
+        return _search_plan(spec, options, system)
     except PlanError:
         if not spec.has_moving_obstacles:
             raise
     keep = [j for j, u in enumerate(spec.unsafe) if not u.moving]
     moving = tuple(j for j, u in enumerate(spec.unsafe) if u.moving)
-    sides = tuple(spec.tube.sides[j] for j in keep) if spec.tube.sides else spec.tube.sides
-    static = dataclasses.replace(
-        spec, unsafe=tuple(spec.unsafe[j] for j in keep), tube=dataclasses.replace(spec.tube, sides=sides)
-    )
-    return reindexed(_search_plan(static, rule, system), spec, keep, moving)
+    sides = tuple(options.sides[j] for j in keep) if options.sides else options.sides
+    static_options = dataclasses.replace(options, sides=sides)
+    static = spec_with(spec, plan=static_options, unsafe=tuple(spec.unsafe[j] for j in keep))
+    return reindexed(_search_plan(static, static_options, system), spec, keep, moving, options)
 
 
-def _search_plan(spec: Spec, rule: str, system: ControlAffineSystem) -> Plan:
+def _search_plan(spec: Spec, options: PlanOptions, system: ControlAffineSystem) -> Plan:
     failures: list[PlanError] = []
     best_gap = -np.inf
-    for candidate, hit in detour_candidates(spec, rule, system, failures):
+    for candidate, hit in detour_candidates(spec, options, system, failures):
         best_gap = max(best_gap, candidate.clearance)
-        if rule == "paper":
+        if options.rule == "paper":
             return candidate  # the paper's rule, reproduced as stated (it is not certified)
         if not hit:
             if grid_proves_clearance(candidate):
@@ -208,7 +230,9 @@ def route_alternatives(spec: Spec, plan: Plan, *, system: ControlAffineSystem | 
         for j, side in zip(detoured, sides):
             forced[j] = side
         try:
-            other = plan_for(spec.with_options(sides=tuple(forced)), rule=plan.rule, system=system)
+            other = plan_for(
+                spec, options=dataclasses.replace(plan.options, sides=tuple(forced)), system=system
+            )
         except PlanError:
             continue
         if key(other) not in seen:
@@ -239,6 +263,7 @@ def optimal_tube(
     progress: Callable[[str], None] | None = None,
     use_cache: bool = True,
     min_half_width: float | tuple[float, ...] | None = None,
+    options: TubeOptions | None = None,
 ) -> OptimalTube:
     """Synthesise and certify the minimum-effort tube of a plan's task (:mod:`stt_sym.tubes.optimal`).
 
@@ -254,12 +279,15 @@ def optimal_tube(
         Receives one line per candidate route when the search goes beyond the first; by default
         such lines go to stderr once the search has taken more than a second.
     use_cache : bool
-        Reuse the result of an identical earlier call (same spec, rule, system and segments); the
-        synthesis is deterministic, so the cached tube is the one a fresh call would build.
+        Reuse the result of an identical earlier call (same problem, plan and tube options,
+        system, detours and segments: :func:`_optimal_key`); the synthesis is deterministic, so
+        the cached tube is the one a fresh call would build.
     min_half_width : float or tuple of float, optional
         The least half-width r_min (one number or one per dimension), e.g. from a sampled-data
-        certificate: replaces ``tube.min_half_width`` of the plan's spec (so it is part of the
-        cache key, and the tube's plan states it). Not for ``tube.width = "constant"``.
+        certificate: replaces ``min_half_width`` of the tube options (so it is part of the cache
+        key, and the tube's plan states it). Not for ``tube.width = "constant"``.
+    options : TubeOptions, optional
+        The tube options (default: the plan's spec's); the tube's plan states them.
 
     Raises
     ------
@@ -271,23 +299,44 @@ def optimal_tube(
         ``tube.max_speed`` is too low to reach T̂ by t_c at all.
     """
     if min_half_width is not None:
-        plan = dataclasses.replace(plan, spec=plan.spec.with_options(min_half_width=min_half_width))
-    spec = plan.spec
-    key = (spec, plan.rule, plan.system, segments)
+        options = options if options is not None else TubeOptions.of(plan.spec)
+        options = dataclasses.replace(options, min_half_width=min_half_width)
+    plan, options = _stated(plan, options)
+    key = _optimal_key(plan, options, segments)
     if use_cache and warm_start is None:
         hit = _OPTIMAL.get(key)
         if hit is not None:
-            return OptimalTube(plan, *hit)
-    need = required_speed(plan)
-    if need > spec.tube.max_speed:
+            return OptimalTube(plan, *hit, options)
+    need = required_speed(plan, options)
+    if need > options.max_speed:
         raise PlanError(
-            f"tube.max_speed={spec.tube.max_speed:g}: the optimal tube cannot reach T̂ by t_c={spec.t_c:g} s; "
-            f"expected at least {need:.4g} (the largest distance per dimension over t_c)"
+            f"tube.max_speed={options.max_speed:g}: the optimal tube cannot reach T̂ by "
+            f"t_c={plan.spec.t_c:g} s; expected at least {need:.4g} (the largest distance per "
+            "dimension over t_c)"
         )
-    best = _search_optimal(plan, segments, warm_start, progress or _stderr_after(1.0))
+    best = _search_optimal(plan, options, segments, warm_start, progress or _stderr_after(1.0))
     if use_cache:
         _OPTIMAL.put(key, best)
-    return OptimalTube(plan, *best)
+    return OptimalTube(plan, *best, options)
+
+
+def _stated(plan: Plan, options: TubeOptions | None) -> tuple[Plan, TubeOptions]:
+    """(plan, options) of a tube: the options (default: the plan's spec's), and the plan with
+    its spec stating them (checked as a task file's tube options are)."""
+    if options is None:
+        return plan, TubeOptions.of(plan.spec)
+    spec = spec_with(plan.spec, tube=options)
+    return (plan if spec is plan.spec else dataclasses.replace(plan, spec=spec)), TubeOptions.of(spec)
+
+
+def _optimal_key(plan: Plan, options: TubeOptions, segments: int | None) -> tuple:
+    """The memo key of a minimum-effort tube: what its program reads, the problem, the plan's
+    options, the tube options, the system (and the model's name, which picks the position plane
+    of the route search), the plan's detours (its fallback routes) and the segments; not the rest
+    of the spec (the disturbance, the law, the name)."""
+    problem = Problem.of(plan.spec)
+    model = plan.spec.system.model
+    return (problem, plan.options, options, plan.system, model, plan.detours, plan.unplanned, segments)
 
 
 def _stderr_after(seconds: float) -> Callable[[str], None]:
@@ -306,7 +355,7 @@ def _stderr_after(seconds: float) -> Callable[[str], None]:
 _TIMINGS = ((0.6, "early"), (1.6, "late"), (0.4, "earlier"), (2.5, "later"))
 
 
-def _optimal_candidates(plan: Plan, segments, warm_start, failures: list[str]):
+def _optimal_candidates(plan: Plan, options: TubeOptions, segments, warm_start, failures: list[str]):
     """(label, K, initial control points, initial radii, fallback, final) of every route worth a
     QP, the cheapest first.
 
@@ -317,43 +366,44 @@ def _optimal_candidates(plan: Plan, segments, warm_start, failures: list[str]):
         c = warm_start.centre if isinstance(warm_start, OptimalTube) else warm_start
         if c.radii.shape == c.points.shape and c.points.shape[1] == plan.spec.n:
             yield "warm start", c.segments, c.points, c.radii, False, True
-    route, why = shortest_route(plan)
+    route, why = shortest_route(plan, options=options)
     if why is not None:
         failures.append(why)
     # The visibility route is the shortest one only among static boxes (balls enter as boxes).
     exact = all(u.is_box and not u.moving for u in plan.spec.unsafe)
     if route is not None:
-        yield "shortest centre path", *route_guess(plan.spec, route, segments), None, False, exact
+        yield "shortest centre path", *route_guess(plan, route, segments, options=options), None, False, exact
     if route is not None and plan.spec.has_moving_obstacles:
         # A space-time search along the route: pass each moving obstacle before or after it crosses.
         for timing, when in _TIMINGS:
-            guess = route_guess(plan.spec, route, segments, timing)
+            guess = route_guess(plan, route, segments, timing, options)
             yield f"shortest centre path, {when}", *guess, None, False, False
     if any(not u.is_box and not u.moving for u in plan.spec.unsafe):
         # Balls as their bounding boxes may close a gap the balls leave open: the route among the
         # boxes only, bent around the balls by their tangent half-spaces.
-        direct, _ = shortest_route(plan, balls=False)
+        direct, _ = shortest_route(plan, balls=False, options=options)
         if direct is not None:
-            yield "route between the balls", *route_guess(plan.spec, direct, segments), None, False, False
+            guess = route_guess(plan, direct, segments, options=options)
+            yield "route between the balls", *guess, None, False, False
     for label, centre in _planner_routes(plan):
-        yield label, *route_guess(plan.spec, centre, segments), None, True, False
+        yield label, *route_guess(plan, centre, segments, options=options), None, True, False
 
 
-def _search_optimal(plan: Plan, segments, warm_start, say: Callable[[str], None]):
+def _search_optimal(plan: Plan, options: TubeOptions, segments, warm_start, say: Callable[[str], None]):
     """(centre, certificate) of the cheapest certified candidate; PlanError naming every failure."""
     failures: list[str] = []
     best = None
-    candidates = _optimal_candidates(plan, segments, warm_start, failures)
+    candidates = _optimal_candidates(plan, options, segments, warm_start, failures)
     for k, (label, K, Q0, R0, fallback, final) in enumerate(candidates):
         if fallback and best is not None:
             break
         if k:
             say(f"route {k + 1} ({label})")
-        centre, status = fit_centre(plan, K, Q0, label, R0)
+        centre, status = fit_centre(plan, K, Q0, label, R0, options)
         if centre is None:
             failures.append(f"{label}: QP {status}")
             continue
-        cert = certify(OptimalTube(plan, centre), system=plan.system)
+        cert = certify(OptimalTube(plan, centre, options=options), system=plan.system)
         if not cert.certified:
             bad = [c for c in cert.conditions if not c.holds]
             failures.append(f"{label}: " + "; ".join(f"{c.name} {c.detail}".strip() for c in bad))
@@ -392,36 +442,47 @@ def moving_suspects(spec) -> list[str]:
     return out
 
 
-def build_tube(plan: Plan, kind: str | None = None, *, mode: str | None = None, cache: bool = True) -> Tube:
-    """The tube of ``kind`` (default: the spec's) on an avoidance plan.
+def build_tube(
+    plan: Plan,
+    kind: str | None = None,
+    *,
+    mode: str | None = None,
+    cache: bool = True,
+    options: TubeOptions | None = None,
+) -> Tube:
+    """The tube of ``kind`` (default: that of the tube ``options``) on an avoidance plan.
 
-    The detour tubes (smooth, closed-form, circumvent) follow from the plan directly; the
-    minimum-effort tube is searched and certified (:func:`optimal_tube`). Memoised per process by
-    (plan, kind, mode) unless ``cache`` is False (e.g. to time the build).
+    ``options``: what the tube reads beyond the plan (default: the plan's spec's,
+    ``TubeOptions.of(plan.spec)``); the tube's plan states them. The detour tubes (smooth,
+    closed-form, circumvent) follow from the plan directly; the minimum-effort tube is searched
+    and certified (:func:`optimal_tube`). Memoised per process by (plan, kind, mode, options)
+    unless ``cache`` is False (e.g. to time the build).
     """
-    kind = resolve_kind(plan, kind)
+    plan, options = _stated(plan, options)
+    kind = resolve_kind(plan, kind, options)
     if not cache:
-        return _new_tube(plan, kind, mode, cache=False)
-    key = (plan, kind, mode)
+        return _new_tube(plan, kind, mode, options, cache=False)
+    key = (plan, kind, mode, options)
     tube = _TUBES.get(key)
     if tube is None:
-        tube = _TUBES.put(key, _new_tube(plan, kind, mode))
+        tube = _TUBES.put(key, _new_tube(plan, kind, mode, options))
     return tube
 
 
-def resolve_kind(plan: Plan, kind: str | None = None) -> str:
-    """The tube kind built on ``plan``: ``kind``, else the task's ``tube.kind``; ``auto`` is the
-    smooth tube on a plan whose detours clear every obstacle and the minimum-effort tube on a plan
-    that leaves some unplanned (no detour plan, or moving obstacles no hold of a detour clears)."""
-    kind = kind or plan.spec.tube.kind
+def resolve_kind(plan: Plan, kind: str | None = None, options: TubeOptions | None = None) -> str:
+    """The tube kind built on ``plan``: ``kind``, else that of the tube ``options`` (default: the
+    plan's spec's); ``auto`` is the smooth tube on a plan whose detours clear every obstacle and
+    the minimum-effort tube on a plan that leaves some unplanned (no detour plan, or moving
+    obstacles no hold of a detour clears)."""
+    kind = kind or (options if options is not None else TubeOptions.of(plan.spec)).kind
     if kind == "auto":
         return "optimal" if plan.unplanned else "smooth"
     return kind
 
 
-def _new_tube(plan: Plan, kind: str, mode: str | None, cache: bool = True) -> Tube:
+def _new_tube(plan: Plan, kind: str, mode: str | None, options: TubeOptions, cache: bool = True) -> Tube:
     if kind == "optimal":
-        return optimal_tube(plan, use_cache=cache)
+        return optimal_tube(plan, use_cache=cache, options=options)
     if kind not in TUBE_KINDS:
         raise SpecError(f"tube.kind={kind!r}: expected one of {', '.join(map(repr, TUBE_KINDS))}")
     if plan.unplanned and plan.why:
@@ -433,4 +494,4 @@ def _new_tube(plan: Plan, kind: str, mode: str | None, cache: bool = True) -> Tu
             "expected --tube optimal, which times its passage of moving obstacles",
             suggests_optimal=True,
         )
-    return detour_tube(plan, kind, mode=mode)
+    return detour_tube(plan, kind, mode=mode, options=options)

@@ -12,8 +12,10 @@ stage never reads share its result. :func:`spec_of` puts the parts together agai
 
 from __future__ import annotations
 
-from dataclasses import dataclass, fields
+from dataclasses import dataclass, fields, replace
 from typing import Any
+
+import numpy as np
 
 from stt_sym.task.obstacles import Obstacle
 from stt_sym.task.spec import (
@@ -23,9 +25,10 @@ from stt_sym.task.spec import (
     Spec,
     SystemSettings,
     TubeSettings,
+    half_width_range,
 )
 
-__all__ = ["LawOptions", "PlanOptions", "Problem", "SimOptions", "TubeOptions", "spec_of"]
+__all__ = ["LawOptions", "PlanOptions", "Problem", "SimOptions", "TubeOptions", "spec_of", "spec_with"]
 
 
 def _spec(spec: Any) -> Spec:
@@ -106,6 +109,11 @@ class TubeOptions:
     def of(cls, spec: Spec) -> TubeOptions:
         return cls(**_values(cls, _spec(spec).tube))
 
+    def half_width_range(self, width, max_half_width: tuple[float, ...]) -> tuple[np.ndarray, np.ndarray]:
+        """(r_min, r_max) per dimension of the minimum-effort tube's half-width on a plan of width
+        ``width`` capped at ``max_half_width`` (:attr:`~stt_sym.task.spec.Spec.half_width_range`)."""
+        return half_width_range(width, self.width, self.min_half_width, self.max_width_factor, max_half_width)
+
 
 @dataclass(frozen=True)
 class LawOptions:
@@ -163,3 +171,42 @@ def spec_of(
         controller=ControllerSettings(**_values(LawOptions, law)),
         simulation=SimulationSettings(**_values(SimOptions, sim)),
     )
+
+
+def spec_with(
+    spec: Spec,
+    *,
+    plan: PlanOptions | None = None,
+    tube: TubeOptions | None = None,
+    law: LawOptions | None = None,
+    sim: SimOptions | None = None,
+    unsafe: tuple[Obstacle, ...] | None = None,
+) -> Spec:
+    """``spec`` with the options of the stages given stated in it (checked as a task file's
+    are), the rest as they are; ``spec`` itself when they are already its own. A stage given
+    options that differ from its spec's states them so: what it carries forward (a plan's spec,
+    its width and margins) then says what it was made with. ``unsafe``: other obstacles (e.g.
+    the static ones only), with the plan options' forced sides stated for them."""
+    tube_values: dict = {}
+    if plan is not None:
+        tube_values.update({f.name: getattr(plan, f.name) for f in fields(plan) if f.name != "horizon"})
+    if tube is not None:
+        tube_values.update(_values(TubeOptions, tube))
+    horizon = {plan.horizon} if plan is not None else set()
+    if sim is not None:
+        horizon.add(sim.horizon)
+    if len(horizon) > 1:
+        raise ValueError(
+            f"spec_with: plan horizon {plan.horizon:g}, run horizon {sim.horizon:g}; expected one"
+        )
+    changes: dict = {} if unsafe is None else {"unsafe": unsafe}
+    if tube_values and any(getattr(spec.tube, k) != v for k, v in tube_values.items()):
+        changes["tube"] = replace(spec.tube, **tube_values)
+    if law is not None and LawOptions.of(spec) != law:
+        changes["controller"] = replace(spec.controller, **_values(LawOptions, law))
+    sim_values = _values(SimOptions, sim) if sim is not None else {}
+    if horizon:
+        sim_values["horizon"] = horizon.pop()
+    if sim_values and any(getattr(spec.simulation, k) != v for k, v in sim_values.items()):
+        changes["simulation"] = replace(spec.simulation, **sim_values)
+    return replace(spec, **changes) if changes else spec

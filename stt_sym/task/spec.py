@@ -733,6 +733,29 @@ DEFAULT_DT = 0.02
 MIN_SAMPLES_TO_T_C = 250
 
 
+def half_width_range(
+    width: np.ndarray,
+    mode: str,
+    min_half_width: float | tuple[float, ...] | None,
+    max_width_factor: float,
+    max_half_width: tuple[float, ...],
+) -> tuple[np.ndarray, np.ndarray]:
+    """(r_min, r_max) per dimension of the minimum-effort tube's half-width on the tube width
+    ``width`` (:attr:`Spec.half_width_range`, from the tube options given one by one)."""
+    half = 0.5 * np.asarray(width, dtype=float)
+    n = half.size
+    if mode == "constant":
+        return half, half.copy()
+    lo = MIN_HALF_WIDTH_FRACTION * half
+    if min_half_width is not None:
+        lo = np.broadcast_to(np.asarray(min_half_width, dtype=float), (n,))
+        lo = np.minimum(lo, half)
+    hi = max_width_factor * half
+    if max_half_width:
+        hi = np.minimum(hi, np.broadcast_to(np.asarray(max_half_width, dtype=float), (n,)))
+    return lo, np.maximum(hi, lo)
+
+
 @dataclass(frozen=True)
 class Spec:
     """A prescribed-time reach-avoid-stay task (paper Definition 1) and its settings.
@@ -943,17 +966,8 @@ class Spec:
         ``tube.width`` is constant; else ``tube.min_half_width`` (default MIN_HALF_WIDTH_FRACTION
         · w/2) and ``tube.max_width_factor`` · w/2, both at most ``tube.max_half_width`` (which caps
         w/2 too)."""
-        half = 0.5 * self.width
-        if self.tube.width == "constant":
-            return half, half.copy()
-        lo = MIN_HALF_WIDTH_FRACTION * half
-        if self.tube.min_half_width is not None:
-            lo = np.broadcast_to(np.asarray(self.tube.min_half_width, dtype=float), (self.n,))
-            lo = np.minimum(lo, half)
-        hi = self.tube.max_width_factor * half
-        if self.tube.max_half_width:
-            hi = np.minimum(hi, np.broadcast_to(np.asarray(self.tube.max_half_width, dtype=float), (self.n,)))
-        return lo, np.maximum(hi, lo)
+        o = self.tube
+        return half_width_range(self.width, o.width, o.min_half_width, o.max_width_factor, o.max_half_width)
 
     def _check_numerics(self) -> None:
         """Refuse parameters whose ratios leave the tube without meaning in double precision."""

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 from stt_sym.errors import SpecError
 from stt_sym.plan.detours import Plan
+from stt_sym.task.options import TubeOptions
 from stt_sym.tubes.base import Tube, TubeSamples
 from stt_sym.tubes.circumvent import CircumventTube
 from stt_sym.tubes.closed_form import ClosedFormTube
@@ -29,10 +30,13 @@ __all__ = [
 DETOUR_KINDS = ("smooth", "closed-form", "circumvent")
 
 
-def detour_tube(plan: Plan, kind: str, *, mode: str | None = None) -> Tube:
-    """The detour tube of ``kind`` (smooth, closed-form or circumvent) on an avoidance plan."""
+def detour_tube(
+    plan: Plan, kind: str, *, mode: str | None = None, options: TubeOptions | None = None
+) -> Tube:
+    """The detour tube of ``kind`` (smooth, closed-form or circumvent) on an avoidance plan; the
+    smooth tube's ``mode`` defaults to that of the tube ``options`` (default: the plan's spec's)."""
     if kind == "smooth":
-        return SmoothTube(plan, mode or plan.spec.tube.mode)
+        return SmoothTube(plan, mode or (options if options is not None else TubeOptions.of(plan.spec)).mode)
     if kind == "closed-form":
         return ClosedFormTube(plan)
     if kind == "circumvent":

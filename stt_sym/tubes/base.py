@@ -142,7 +142,7 @@ class Tube(ABC):
 
         ρ̇ = 0 from t_c on, and every α weight has settled within 40 v (tanh(40) == 1 in double).
         """
-        o = self.plan.spec.tube
+        o = self.plan.options
         ends = [self.t_c] + [d.t2 for d in self.plan.detours]
         return max(ends) + o.delta_t + 40 * o.v
 
@@ -160,7 +160,7 @@ class Tube(ABC):
         The certifier starts its cells there; soundness does not depend on them (every cell is
         bounded over its whole extent), only the work needed to decide the cells does.
         """
-        o = self.plan.spec.tube
+        o = self.plan.options
         times = [0.0, self.t_c]
         for d in self.plan.detours:
             for s in (d.t1, d.t_on, d.t_off, d.t2):
@@ -307,7 +307,7 @@ class Tube(ABC):
         ts = np.asarray(ts, dtype=float)
         if self.nz == 0:
             return np.zeros((ts.size, 0))
-        o = self.plan.spec.tube
+        o = self.plan.options
         pad = 40 * o.v + o.delta_t
         windows = _merge([(f - pad, f + pad) for f in self.feature_times()])
         cuts = sorted({x for w in windows for x in w if ts[0] < x < ts[-1]})

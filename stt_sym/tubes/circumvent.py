@@ -22,7 +22,7 @@ class CircumventTube(Tube):
     kind = "circumvent"
 
     def _lower(self, t, z):
-        p, opts = self.plan, self.plan.spec.tube
+        p, opts = self.plan, self.plan.options
         lower = p.rho(t, geo.CASADI)
         lead = max(opts.delta_t, min(20 * opts.v, 0.5 * p.delta))
         for d in p.detours:
@@ -34,7 +34,7 @@ class CircumventTube(Tube):
         return ca.vertcat(*lower)
 
     def feature_times(self):
-        opts = self.plan.spec.tube
+        opts = self.plan.options
         lead = max(opts.delta_t, min(20 * opts.v, 0.5 * self.plan.delta))
         extra = [x for d in self.plan.detours for x in (d.t_on - lead, d.t_off + lead)]
         return np.unique(np.clip(np.concatenate([super().feature_times(), extra]), 0.0, self.t_c))

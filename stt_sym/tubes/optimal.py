@@ -72,6 +72,7 @@ import scipy.sparse as sp
 from stt_sym.memo import memo
 from stt_sym.plan.bounds import shortest_path_to_box
 from stt_sym.plan.detours import Plan
+from stt_sym.task.options import TubeOptions
 from stt_sym.tubes.base import Pieces, Tube
 
 __all__ = [
@@ -175,10 +176,14 @@ class OptimalTube(Tube):
 
     kind = "optimal"
 
-    def __init__(self, plan: Plan, centre: CentreSpline, certificate=None):
+    def __init__(
+        self, plan: Plan, centre: CentreSpline, certificate=None, options: TubeOptions | None = None
+    ):
         super().__init__(plan)
         self.centre = centre
         self.certificate = certificate
+        #: The tube options it was synthesised with (default: its plan's spec's).
+        self.options = options if options is not None else TubeOptions.of(plan.spec)
         self._built: list = []
 
     def _key_parts(self) -> tuple:
@@ -332,17 +337,20 @@ _WIDTH_GUARD = 1e-9
 _RATE_WEIGHT = 0.1
 
 
-def half_width(spec) -> np.ndarray:
-    """The constant tube's half-width r = (1 - 10⁻⁹) w/2, w = 2 min(d_S, d_T) as every tube."""
-    return 0.5 * spec.width * (1.0 - _WIDTH_GUARD)
+def half_width(width) -> np.ndarray:
+    """The constant tube's half-width r = (1 - 10⁻⁹) w/2 of the tube width w = 2 min(d_S, d_T)
+    (a plan's ``width``), as every tube's."""
+    return 0.5 * np.asarray(width, dtype=float) * (1.0 - _WIDTH_GUARD)
 
 
-def half_width_bounds(spec) -> tuple[np.ndarray, np.ndarray]:
-    """(r_min, r_max) the program keeps r(t) in: ``spec.half_width_range`` with r_min at most
-    the guarded w/2 (:func:`half_width`); both equal it for ``tube.width = "constant"``."""
-    lo, hi = spec.half_width_range
-    lo = np.minimum(lo, half_width(spec))
-    if spec.tube.width == "constant":
+def half_width_bounds(plan: Plan, options: TubeOptions | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """(r_min, r_max) the program keeps r(t) in: the half-width range of the tube ``options``
+    (default: the plan's spec's) on the plan's width and cap, with r_min at most the guarded w/2
+    (:func:`half_width`); both equal it for ``width = "constant"``."""
+    options = options if options is not None else TubeOptions.of(plan.spec)
+    lo, hi = options.half_width_range(plan.width, plan.options.max_half_width)
+    lo = np.minimum(lo, half_width(plan.width))
+    if options.width == "constant":
         return lo, lo.copy()
     return lo, np.maximum(hi, lo)
 
@@ -538,10 +546,13 @@ class _Keepout:
         return self.clo is not None
 
 
-def _problem(plan: Plan, K: int) -> _Problem:
+def _problem(plan: Plan, K: int, options: TubeOptions | None = None) -> _Problem:
+    """The QP's numbers for K segments on ``plan`` with the tube ``options`` (default: the plan's
+    spec's); the clearance d_U and the run's horizon are the plan's."""
+    options = options if options is not None else TubeOptions.of(plan.spec)
     spec, system = plan.spec, plan.system
-    r_min, r_max = half_width_bounds(spec)
-    d_u = spec.tube.d_u
+    r_min, r_max = half_width_bounds(plan, options)
+    d_u = plan.options.d_u
     # Admissible final centres of the narrowest tube: |c - η| ≤ d_T - r_min (≥ 0, since r_min ≤ d_T).
     slack = np.maximum(spec.d_t - r_min, 0.0)
     end_lo, end_hi = spec.eta - slack, spec.eta + slack
@@ -554,7 +565,7 @@ def _problem(plan: Plan, K: int) -> _Problem:
     h = spec.t_c / K
     # Segment i spans [i h, (i+1) h]; the last one also holds the centre after t_c, to the run's end.
     a = np.arange(K) * h
-    b = np.r_[np.arange(1, K) * h, max(spec.simulation.horizon, 1.0) * spec.t_c]
+    b = np.r_[np.arange(1, K) * h, max(plan.options.horizon, 1.0) * spec.t_c]
     keepouts = []
     for u in spec.unsafe:
         slo, shi = u.swept_box(a, b)
@@ -577,7 +588,7 @@ def _problem(plan: Plan, K: int) -> _Problem:
     room = float(np.sum(r_max - r_min))
     to_target = x0 - np.clip(x0, spec.target.lo_array, spec.target.hi_array)
     e_ref = max(float(np.sum(to_target**2)), float(np.sum((0.5 * spec.width) ** 2))) / spec.t_c
-    mu = spec.tube.width_reward * e_ref / (spec.t_c * room) if room > 0 else 0.0
+    mu = options.width_reward * e_ref / (spec.t_c * room) if room > 0 else 0.0
     return _Problem(
         spec.n,
         K,
@@ -592,13 +603,13 @@ def _problem(plan: Plan, K: int) -> _Problem:
         end_hi,
         lo,
         hi,
-        spec.tube.max_speed,
-        spec.tube.max_width_rate,
+        options.max_speed,
+        options.max_width_rate,
         mu,
         tuple(keepouts),
         route_boxes,
-        spec.tube.max_accel,
-        np.array(spec.tube.start_velocity, dtype=float) if spec.tube.start_velocity else None,
+        options.max_accel,
+        np.array(options.start_velocity, dtype=float) if options.start_velocity else None,
     )
 
 
@@ -891,7 +902,7 @@ def _visibility_route(spec, pr: _Problem, balls: bool = True):
     return full
 
 
-def centre_effort_floor(plan: Plan) -> float | None:
+def centre_effort_floor(plan: Plan, options: TubeOptions | None = None) -> float | None:
     """ℓ²/t_c, ℓ the shortest centre path (module docstring): no tube of half-width r(t) ≥ r_min
     (w/2 for a constant width) that keeps d_U from the obstacles has ∫₀^{t_c}‖ċ‖² below it (its
     centre keeps r_min + d_U from them and ends within d_T - r_min of η; Cauchy–Schwarz, as in
@@ -904,46 +915,53 @@ def centre_effort_floor(plan: Plan) -> float | None:
     spec = plan.spec
     if any(u.moving or not u.is_box for u in spec.unsafe):
         return None
-    route = _visibility_route(spec, _problem(plan, 16))
+    route = _visibility_route(spec, _problem(plan, 16, options))
     if route is None:
         return None
     length = float(np.sum(np.linalg.norm(np.diff(route, axis=0), axis=1)))
     return length**2 / spec.t_c
 
 
-def _segments(spec, length: float) -> int:
+def _segments(plan: Plan, options: TubeOptions | None, length: float) -> int:
     """K: the centre moves at most about r_min / 2 per segment, 16 ≤ K ≤ 64.
 
     The per-segment half-spaces are conservative by about the distance travelled in a segment,
     and the expression (certification, C code) grows linearly in K, hence the cap.
     """
-    r_min = float(np.min(half_width_bounds(spec)[0]))
+    r_min = float(np.min(half_width_bounds(plan, options)[0]))
     return int(np.clip(np.ceil(2.0 * length / r_min), 16, 64))
 
 
 def route_guess(
-    spec, waypoints: np.ndarray, segments: int | None = None, timing: float = 1.0
+    plan: Plan,
+    waypoints: np.ndarray,
+    segments: int | None = None,
+    timing: float = 1.0,
+    options: TubeOptions | None = None,
 ) -> tuple[int, np.ndarray]:
     """(K, Q0): the spline size for a route and its control points along it.
 
     ``waypoints`` is the route's centre path as points in all n dimensions (rows); K defaults to
     :func:`_segments` of its length. ``timing`` 1 traverses it at constant speed; below 1 the
     guess is ahead of that schedule early on, above 1 behind it (passing a moving obstacle before
-    or after it crosses the route).
+    or after it crosses the route). ``options``: the tube options (default: the plan's spec's).
     """
     length = float(np.sum(np.linalg.norm(np.diff(waypoints, axis=0), axis=1)))
-    K = segments or _segments(spec, length)
-    return K, _guess_points(_constant_speed(waypoints, spec.t_c, timing), K, spec.t_c)
+    K = segments or _segments(plan, options, length)
+    t_c = plan.spec.t_c
+    return K, _guess_points(_constant_speed(waypoints, t_c, timing), K, t_c)
 
 
-def shortest_route(plan: Plan, *, balls: bool = True) -> tuple[np.ndarray | None, str | None]:
+def shortest_route(
+    plan: Plan, *, balls: bool = True, options: TubeOptions | None = None
+) -> tuple[np.ndarray | None, str | None]:
     """The shortest centre path (module docstring) as waypoints, or (None, why) without one.
 
     ``why`` is None when the task simply has no position plane (other routes may still serve).
     Without ``balls`` static balls are ignored (:func:`_visibility_route`).
     """
     spec = plan.spec
-    route = _visibility_route(spec, _problem(plan, 16), balls)
+    route = _visibility_route(spec, _problem(plan, 16, options), balls)
     if route is None and _plane(spec) is not None:
         return None, (
             "no path for the tube's centre: the obstacles inflated by the least half-width + d_U close every "
@@ -952,18 +970,24 @@ def shortest_route(plan: Plan, *, balls: bool = True) -> tuple[np.ndarray | None
     return route, None
 
 
-def required_speed(plan: Plan) -> float:
+def required_speed(plan: Plan, options: TubeOptions | None = None) -> float:
     """The least max|ċ| that reaches T̂ by t_c: the largest distance per dimension over t_c."""
-    pr = _problem(plan, 16)
+    pr = _problem(plan, 16, options)
     return float(np.max(np.maximum(pr.end_lo - pr.x0, pr.x0 - pr.end_hi).clip(0.0))) / plan.spec.t_c
 
 
 def fit_centre(
-    plan: Plan, K: int, Q0: np.ndarray, label: str, R0: np.ndarray | None = None
+    plan: Plan,
+    K: int,
+    Q0: np.ndarray,
+    label: str,
+    R0: np.ndarray | None = None,
+    options: TubeOptions | None = None,
 ) -> tuple[CentreSpline | None, str]:
     """Solve the program (module docstring) from the guess (Q0, R0): (tube, status); None if it
-    failed. Without R0 the guess is the narrowest tube, r = r_min (the routes are made for it)."""
-    pr = _problem(plan, K)
+    failed. Without R0 the guess is the narrowest tube, r = r_min (the routes are made for it).
+    ``options``: the tube options (default: the plan's spec's)."""
+    pr = _problem(plan, K, options)
     Q0 = np.asarray(Q0, dtype=float)
     R0 = np.tile(pr.r_min, (Q0.shape[0], 1)) if R0 is None else np.asarray(R0, dtype=float)
     Q, R, effort, ok, status, rounds = _optimise(pr, Q0, R0)

@@ -73,7 +73,7 @@ class SmoothTube(Tube):
         return ca.vertcat(*lower)
 
     def _rhs(self, t, z):
-        p, o = self.plan, self.plan.spec.tube
+        p, o = self.plan, self.plan.options
         eps = 1e-6 * p.spec.t_c
         s = lambda x: geo.tanh_step(x, o.v, _G)  # noqa: E731
         dt = o.delta_t

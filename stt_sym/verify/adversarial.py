@@ -81,7 +81,7 @@ def dense_check(tube, points: int = 1_000_000) -> dict:
 
     spec = tube.plan.spec
     t_c = spec.t_c
-    o = spec.tube
+    o = tube.plan.options
     scale = min(o.v, o.delta_t)
     local = [
         np.clip(f + np.linspace(-200 * scale, 200 * scale, 20_000), 0.0, t_c) for f in tube.feature_times()
@@ -91,7 +91,7 @@ def dense_check(tube, points: int = 1_000_000) -> dict:
     f = tube.bounds.map(ts.size)
     lo, up = (np.asarray(a.full()).T for a in f(ts[None, :], zs.T))
     gap = np.inf
-    t_end = max(spec.simulation.horizon, 1.0) * t_c
+    t_end = max(tube.plan.t_end, t_c)
     stay = np.linspace(t_c, t_end, max(points // 10, 2))  # after t_c the tube is Γ(t_c)
     for u in spec.unsafe:
         gap = min(gap, float(u.separation(lo, up, ts, ts).min()))

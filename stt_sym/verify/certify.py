@@ -469,7 +469,7 @@ def _certify(tube, spec, system, enc, samples, max_samples) -> Certificate:
     conds.append(Condition("(i)", "Γ(0) ⊂ S", m0, 0.0, m0 >= 0, f"dimension x{i0 + 1}"))
     m1, i1 = _box_margin(lo_ends[:, 1], up_ends[:, 1], spec.target.lo_array, spec.target.hi_array)
     conds.append(Condition("(ii)", "Γ(t_c) ⊂ T", m1, t_c, m1 >= 0, f"dimension x{i1 + 1}"))
-    _stay_phase(spec, lo_ends[:, 1], up_ends[:, 1], per_obstacle)
+    _stay_phase(spec, tube.plan.t_end, lo_ends[:, 1], up_ends[:, 1], per_obstacle)
     conds.append(_avoidance_condition(per_obstacle, spec.has_moving_obstacles))
     conds.append(_time_condition("(iv)", "γ_L < γ_U", tallies["(iv)"]))
     finite = bool(np.all(np.isfinite(dmax)))
@@ -502,14 +502,15 @@ def _certify(tube, spec, system, enc, samples, max_samples) -> Certificate:
 STAY_CELLS = 512
 
 
-def _stay_phase(spec, lo, up, per_obstacle: list[_Tally]) -> None:
+def _stay_phase(spec, t_end: float, lo, up, per_obstacle: list[_Tally]) -> None:
     """After t_c the tube is Γ(t_c); a moving obstacle must keep off it until the run's end.
 
     Each moving obstacle is enclosed on STAY_CELLS cells of [t_c, simulation.horizon · t_c], cut
     also at its path times, and separated from the box Γ(t_c) like a cell of [0, t_c]; a static
     obstacle keeps off Γ(t_c) if it does at t_c.
     """
-    t_c, t_end = spec.t_c, max(spec.simulation.horizon, 1.0) * spec.t_c
+    t_c = spec.t_c
+    t_end = max(t_end, t_c)  # the run's end (the plan's horizon × t_c), at least t_c
     for u, tal in zip(spec.unsafe, per_obstacle):
         if not u.moving or t_end <= t_c:
             continue

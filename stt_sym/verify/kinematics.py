@@ -224,15 +224,14 @@ def kinematics(tube: Tube, t_end: float | None = None) -> TubeKinematics:
     small cells keep the interval enclosures (:func:`_cell_enclosures`) tight. Every bound holds
     over its whole cell, so a window's bound is the extreme over the cells it touches.
     """
-    spec = tube.plan.spec
-    t_end = float(t_end if t_end is not None else spec.t_end)
+    t_end = float(t_end if t_end is not None else tube.plan.t_end)
     return _KIN.get_or_make((tube, t_end), lambda: _kinematics(tube, t_end))
 
 
 def _kinematics(tube: Tube, t_end: float) -> TubeKinematics:
     spec = tube.plan.spec
     c0 = time.perf_counter()
-    o = spec.tube
+    o = tube.plan.options
     scale = float(getattr(tube, "time_scale", min(o.v, o.delta_t)))
     t_cover = t_end + 1.0  # ticks may end past t_end (n_ticks = round(t_end/h)); beyond, at rest
     n_cells = int(min(max(math.ceil(t_cover / (scale / 8)), math.ceil(t_cover / 0.02)), 400_000))

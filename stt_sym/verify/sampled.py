@@ -412,9 +412,8 @@ def certify_sampled(
         Horizon (default: the task's simulation horizon).
     """
     law = law or Law()
-    spec = tube.plan.spec
     check_period(period)
-    t_end = float(t_end if t_end is not None else spec.t_end)
+    t_end = float(t_end if t_end is not None else tube.plan.t_end)
     check_bound(w_max, "w_max", t_end=t_end)
     # The certificate is a function of its arguments' values (a tube's is its plan and options);
     # designs that try the same candidate twice get it once.

@@ -90,7 +90,7 @@ def check_second_order(
     v_max, u_max = np.asarray(robot.v_max, dtype=float), np.asarray(robot.u_max, dtype=float)
     qd0 = np.asarray(qd0, dtype=float)
     e = np.asarray(sampled.e_bar, dtype=float)
-    t_end = float(t_end if t_end is not None else tube.plan.spec.t_end)
+    t_end = float(t_end if t_end is not None else tube.plan.t_end)
     ticks = max(1, math.ceil(t_end / h - 1e-9)) + 1
     _c_min, _c_max, r_min, r_max, cdot, rdot, cddot, *_ = kinematics(tube, t_end).windows(h, ticks)
     sigma = np.maximum(law.scale(r_min), law.scale(r_max))  # the law's scale on the tick (K, k)
