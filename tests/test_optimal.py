@@ -538,7 +538,7 @@ def test_the_result_cache_tells_systems_and_rules_apart():
         assert tube.plan.system is system
         # The certificate is the one made for this system (its region), not a cached other one.
         assert repr(system.name) in tube.certificate.condition("model").description
-    keys = {(k[1], k[2]) for k in routes._OPTIMAL._d}  # (spec, rule, system, segments)
+    keys = {(k[1].rule, k[3]) for k in routes._OPTIMAL._d}  # (problem, plan options, tube options, system, …)
     assert {("safe", builtin.plan.system), ("safe", mine)} <= keys
     assert optimal_tube(plan_for(spec, system=mine)).certificate is custom.certificate  # a hit
 
@@ -550,7 +550,9 @@ def test_auto_width_is_variable_in_continuous_time_and_constant_for_a_sampled_de
     lo, hi = continuous.tube.centre.half_width_range
     assert np.any(hi > lo)
     sampled = synthesize(paper_spec, kind="optimal", plan=safe_plan, period=0.1, check=False)
-    assert sampled.spec.tube.width == "constant" and sampled.plan.spec.tube.width == "constant"
+    # The synthesis states the task as asked; its plan and tube state the width it resolved.
+    assert sampled.spec == paper_spec and sampled.plan.spec.tube.width == "constant"
+    assert sampled.tube.options.width == "constant" and sampled.tube.plan == sampled.plan
     lo, hi = sampled.tube.centre.half_width_range
     assert np.array_equal(lo, hi) and sampled.sampled.certified
     # An explicit width is kept.

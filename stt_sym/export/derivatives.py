@@ -118,7 +118,7 @@ def check_derivatives(
     spec, tube, ctrl = syn.spec, syn.tube, syn.controller
     n, nz, t_c = spec.n, tube.nz, spec.t_c
     rng = np.random.default_rng(seed)
-    ts = np.sort(rng.uniform(0, spec.simulation.horizon * t_c, points))
+    ts = np.sort(rng.uniform(0, spec.t_end, points))  # over the run: horizon × t_c
     zs = tube.integrate_z(np.concatenate([[0.0], ts]))[1:]
     lo, up = (np.asarray(a.full()).T for a in tube.bounds.map(points)(ts[None, :], zs.T))
     xs = 0.5 * (lo + up) + 0.5 * (up - lo) * rng.uniform(-0.9, 0.9, size=(points, n))

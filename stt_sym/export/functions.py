@@ -316,7 +316,7 @@ def simulate_fixed_step(syn: Synthesis, step: float, functions: dict[str, ca.Fun
     """
     fns = functions or {k[len(_PREFIX) :]: f for k, f in export_functions(syn).items()}
     spec = syn.spec
-    n_steps = round(spec.simulation.horizon * spec.t_c / step)
+    n_steps = round(spec.t_end / step)  # the run: horizon × t_c
     x, z = spec.x0_array.copy(), syn.tube.z0.copy()
     xs, es = [], []
     for k in range(n_steps + 1):

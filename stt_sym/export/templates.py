@@ -384,7 +384,7 @@ def _closed_loop_source(syn: Synthesis, step: float, real: _Real | None = None) 
     real = real or _Real(False)
     precision = "single" if real.single else "double"
     spec = syn.spec
-    t_end = spec.simulation.horizon * spec.t_c
+    t_end = spec.t_end  # horizon × t_c
     n_steps = round(t_end / step)
     return f"""/* stt_closed_loop.c: the built-in model in closed loop with the generated controller.
  * Prints the final state and the task outcome (as JSON); exit code 0 when the task was met.
