@@ -125,6 +125,8 @@ def synthesize(
     task = as_task(spec, system)
     planning = plan if isinstance(plan, PlanOptions) else None
     plan = None if planning is not None else plan
+    if plan is not None and tube is not None:  # a given plan, restated on the tube options given
+        plan = dataclasses.replace(plan, spec=spec_with(plan.spec, tube=tube))
     stated = spec_with(task.spec, plan=planning, tube=tube, law=law)
     if stated is not task.spec:
         task = dataclasses.replace(task, spec=stated)
@@ -143,7 +145,7 @@ def synthesize(
     u_max = float(c.u_max if u_max is None else check_u_max(u_max))
     if period is None:
         shape = "paper" if c.law in ("auto", "paper") else c.law
-        given = plan is not None and tube is None
+        given = plan is not None
         plan = plan or plan_for_kind(task, kind, rule=rule, options=PlanOptions.of(spec))
         tube = build_tube(plan, kind, mode=mode, options=TubeOptions.of(plan.spec) if given else asked_tube)
         cert = _certificate(tube, system) if check else None
