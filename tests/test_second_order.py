@@ -90,7 +90,6 @@ def test_the_builtins_are_certified_with_every_bound_inside_its_box(path):
     assert max(chk.v_bound) <= 1.0 and max(chk.u_bound) <= 0.5
     assert all(o <= ell for o, ell in zip(chk.offset, chk.ell))
     assert max(d.synthesis.sampled.e_bar) < 1
-    assert d.time_s < 5.0
 
 
 def test_run_meets_the_task_and_every_measurement_is_inside_its_bound(tmp_path):

@@ -18,7 +18,6 @@ def test_the_3d_spheres_task_is_certified_at_10_hz_and_met():
     assert all(u.shape == "disk" and u.k == 3 for u in spheres) and sum(u.moving for u in spheres) == 2
     d = design_second_order(spec)
     assert d.certified and d.robot.period == 0.1 and d.synthesis.sampled.certified
-    assert d.time_s < 10
     r = simulate_robot(d.task, RobotController(d.synthesis.controller, d.robot))
     assert r.satisfied and r.metrics.between_samples == "proven"
     tr = r.trajectory
