@@ -170,7 +170,12 @@ on the case study is 1.25 (K = 5) to 2 (K = 10) times u_max (the estimate may mo
 push may turn within the 0.08 s before the next solve), so the NLP would keep 5 % of the box and
 the robot would not move; with one solve per call the share is 0 and the error box is one hold's
 drift. The time constant stays ``observer_periods`` decision periods (0.3 s at 10 Hz, 0.06 s at
-50 Hz).
+50 Hz). The prediction grid's first interval is the period too: the tightening bounds the error
+at the plan's rows only, so the state the next solve measures must be one of them (node 1, its
+rows tightened by r(δ)). With the nominal's 0.1 s first interval at 50 Hz the states at 0.02–0.08 s
+were constrained by no row, the path between node 0 and the interior check at 0.05 s could cut a
+cover's corner, and the next solve's node 0 (the measured state, which no decision moves) then
+lay inside the margin: slacks up to 6e-4 with no disturbance at all.
 
 The corners (Γ, the shares) are evaluated around the previous plan's nodes: a bound for the
 plan the solve is warm-started from, not over every plan the NLP may choose (the second-order
@@ -268,16 +273,17 @@ def offset_free(period: float) -> dict:
     """The settings of the study token ``mpc`` over :class:`MPCSettings`' defaults (which are the
     nominal MPC, ``mpc-nominal``), for the control period ``period``: offset-free MPC (the module
     docstring) re-solved at every call, so that no call falls between two solves and the
-    ancillary law's input share is 0 (u = ū₀); the prediction grid's first interval stays the
-    nominal's (its solve period, or the period if longer), and the ancillary gain is the deadbeat
-    K = 1/δ, the largest the tube bound admits (K δ ≤ 1: the error box is a hold's drift)."""
+    ancillary law's input share is 0 (u = ū₀); the prediction grid's first interval is the
+    period, so that the next call's state is the plan's node 1, whose rows are tightened by the
+    error box r(δ) that one hold can add, and the ancillary gain is the deadbeat K = 1/δ, the
+    largest the tube bound admits (K δ ≤ 1: the error box is a hold's drift)."""
     period = float(period)
     return {
         "observer": True,
         "tighten_gain": True,
         "tighten_inputs": True,
         "solve_period": period,
-        "first_interval": max(MPCSettings.solve_period, period),
+        "first_interval": period,
         "feedback_gain": 1.0 / period,
     }
 

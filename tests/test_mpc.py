@@ -414,7 +414,7 @@ def test_offset_free_settings_and_the_observer_time_constant(paper_spec):
         "first_interval": 0.1,  # the nominal's grid
         "feedback_gain": 10.0,  # deadbeat: K δ = 1
     }
-    assert offset_free(0.02)["solve_period"] == 0.02 and offset_free(0.02)["first_interval"] == 0.1
+    assert offset_free(0.02)["solve_period"] == 0.02 and offset_free(0.02)["first_interval"] == 0.02
     # T is a multiple of the decision period max(solve_period, control period), not a number of seconds
     for solve, call, periods, T in [
         (0.1, 0.1, 3.0, 0.3),
@@ -431,6 +431,37 @@ def test_offset_free_settings_and_the_observer_time_constant(paper_spec):
     b = MPCController(paper_spec, MPCSettings(observer=True, observer_periods=5.0, r=5.0, **FAST))
     assert a._nlp is b._nlp and a._nlp is not MPCController(paper_spec, MPCSettings(**FAST))._nlp
     assert a.name == "MPC, offset-free"
+
+
+@pytest.mark.parametrize("period", [0.1, 0.02])
+def test_the_next_decision_state_is_a_constrained_node_of_the_plan(paper_spec, period):
+    """The tightening holds the state where the next solve measures it only if the plan constrains
+    that state: the next call's time τ = δ must be one of the plan's rows (a node), tightened by
+    r(δ). With a coarser first interval the states at the calls in between are free, and the next
+    solve's node 0 (the measured state, which no decision moves) can lie inside the margin."""
+    st = MPCSettings(**offset_free(period), control_period=period, u_max=1.0, **FAST)
+    mpc = MPCController(paper_spec, st)
+    assert mpc.decision_period == pytest.approx(period)
+    np.testing.assert_allclose(mpc.tau[1], mpc.decision_period, rtol=1e-9)
+    assert np.isclose(mpc._row_times(), mpc.decision_period, rtol=0, atol=1e-12).any()
+
+
+@pytest.mark.slow
+def test_offset_free_mpc_keeps_its_slacks_at_zero_without_a_disturbance_at_50_hz(paper_spec):
+    """No disturbance, nominal gains, 50 Hz: every accepted plan has all slacks zero while the robot
+    passes the first obstacle at its margin (6.3–6.7 s from the task's x0)."""
+    from comparisons.methods import SLACK_TOL
+
+    period = 0.02
+    spec = dataclasses.replace(
+        paper_spec,
+        simulation=dataclasses.replace(paper_spec.simulation, dt=period),
+        disturbance=DisturbanceSettings(kind="none", bound=0.0),
+    )
+    mpc = MPCController(spec, MPCSettings(**offset_free(period), control_period=period, **FAST))
+    simulate(spec, mpc, sampled=True, dt=period, t_end=7.0)
+    assert mpc.failures == 0 and len(mpc.decisions) >= 350
+    assert max(mpc.max_slack) <= SLACK_TOL
 
 
 def test_observer_converges_to_a_constant_bias():
