@@ -149,3 +149,11 @@ def test_the_engine_is_a_facade_of_the_modules_that_define_its_names():
     assert not [n.name for n in tree.body if isinstance(n, (ast.FunctionDef, ast.ClassDef))]
     for name in engine.__all__:
         assert getattr(getattr(engine, name), "__module__", None) != "stt_sym.study.engine", name
+
+
+def test_the_readme_is_a_front_door():
+    """README stays short (at most 250 lines): measured tables go to docs/ and paper/NOTES.md, and
+    its verdict section exists."""
+    text = (ROOT.parent / "README.md").read_text(encoding="utf-8")
+    assert len(text.splitlines()) <= 250
+    assert "## Which method when" in text
