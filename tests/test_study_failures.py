@@ -257,3 +257,16 @@ def test_every_method_reports_its_compiled_time_beside_the_python_call(small_spe
     for r in rows[:2]:  # a generated C call: well under the Python call (~100x on this machine)
         assert 0 < r.compute_native_us < 0.1 * r.decision_time_median_us
     assert rows[2].compute_native_what == "OSQP update + solve"
+
+
+def test_a_state_disturbance_study_times_the_generated_law_too(tmp_path):
+    """Under the worst push (a disturbance of the state, which the exported plant cannot state)
+    the STT row's generated C tick is still timed: the timed call is the law's, generated with a
+    quiet plant; the study exits 0."""
+    out = tmp_path / "worst"
+    argv = ["compare", "paper_case", "--methods", "stt-optimal", "--runs", "1", "--bound", "0.5"]
+    argv += ["--period", "0.1", "--u-max", "1", "--disturbance", "worst", "--out", str(out), "--quiet"]
+    assert main(argv) == 0
+    (row,) = json.loads((out / "results.json").read_text())
+    assert row["disturbance"]["kind"] == "worst" and row["compute_native_us"] > 0
+    assert "generated C stt_tick" in row["compute_native_what"]

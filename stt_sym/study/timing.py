@@ -92,6 +92,12 @@ def _native_job(task: RunTask, syn=None):
 
 def _time_native(job) -> tuple[float | None, str]:
     syn, tick, t, x, z = job
+    # The timed call is the law's (stt_control / stt_tick): the exported plant's disturbance does
+    # not enter it, and a disturbance of the state (push, worst) has no exported form.
+    d = syn.spec.disturbance
+    if d.kind != "none":
+        quiet = dataclasses.replace(d, kind="none")
+        syn = dataclasses.replace(syn, spec=dataclasses.replace(syn.spec, disturbance=quiet))
     try:
         ns = call_times_ns(syn, t, x, z, tick=tick, loops=_NATIVE_LOOPS, calls=_NATIVE_CALLS)
     except (RuntimeError, OSError) as exc:  # no compiler, or it failed: say so, no number
