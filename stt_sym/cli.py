@@ -66,12 +66,20 @@ def resolve_spec(arg: str) -> Spec:
     return load_spec(path)
 
 
+#: What each robot model's tasks take (the refusal of :func:`_no_robot` names them).
+_ROBOT_COMMANDS = {
+    "unicycle": "`check`, `run`, `codegen` or `compare`",
+    "double_integrator": "`check`, `run`, `codegen` or `compare`",
+    "planar_arm": "`check` or `run --force`",
+}
+
+
 def _no_robot(spec: Spec, command: str) -> Spec:
     """``spec``, refused in one line for a command that has no robot path yet."""
     if spec.system.robot:
         raise SpecError(
-            f"system.model={spec.system.model!r}: `stt-sym {command}` does not take robot tasks yet; "
-            "expected `check` or `run`"
+            f"system.model={spec.system.model!r}: `stt-sym {command}` does not take this robot's tasks yet; "
+            f"expected {_ROBOT_COMMANDS.get(spec.system.model, '`check` or `run`')}"
         )
     return spec
 

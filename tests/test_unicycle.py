@@ -172,7 +172,7 @@ def test_the_cli_runs_a_robot_task_and_refuses_it_where_it_has_no_path(tmp_path,
     capsys.readouterr()
     missing = tmp_path / "nothing"
     assert main(["derivatives", str(ARENA)]) == 2
-    assert "does not take robot tasks yet" in capsys.readouterr().err
+    assert "does not take this robot" in capsys.readouterr().err
     assert not missing.exists()
     bad = tmp_path / "bad.toml"
     bad.write_text(ARENA.read_text().replace("x0 = [0.35, 0.35, 0.5236]", "x0 = [0.35, 0.35]"))
