@@ -51,10 +51,12 @@ __all__ = [
 
 #: The default scenario grid: four disturbance classes (random, bias, bang-bang, push; gust and
 #: worst by ``--grid``) × 50 Hz and 10 Hz × the input box |u_i| ≤ 1 × the declared gain range
-#: [0.8, 1.25], at w̄ = 0.5: eight cells. Measured: with the methods stt-optimal, stt-closed-form,
-#: mpc and cbf-qp × 20 seeds the eight cells (640 runs) take 8.2–9.1 min on two free cores, most of it
-#: the per-seed design of the tubes under the box (one per seed and rate: the disturbance classes
-#: share it, :func:`stt_sym.study.methods.design_key`). Widen an axis with ``--grid`` (e.g.
+#: [0.8, 1.25], at w̄ = 0.5: eight cells. Measured on the case study with the default methods (the
+#: three detour tubes, the offset-free mpc and cbf-qp) × 20 seeds: 800 runs in 640 s of study
+#: (10.7 min wall with start-up) on two mostly free cores, 0.80 s a run, as the 640 runs of four
+#: methods before (8.2–9.1 min); much of it the per-seed design of the tubes under the box (one
+#: per seed and rate: the disturbance classes share it, :func:`stt_sym.study.methods.design_key`)
+#: and the offset-free MPC's solve at every 50 Hz call. Widen an axis with ``--grid`` (e.g.
 #: ``u_max=inf,1``, ``gain_scale=1:1,0.8:1.25``).
 DEFAULT_GRID: dict[str, tuple] = {
     "disturbance": ("random", "bias", "bang-bang", "push"),
