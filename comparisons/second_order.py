@@ -79,25 +79,14 @@ from __future__ import annotations
 import dataclasses
 import math
 import os
-import time
 from dataclasses import dataclass, field
 
 import casadi as ca
 import numpy as np
 import scipy.sparse as sp
 
-from comparisons.mpc import (
-    FATROP_OPTIONS,
-    FATROP_WARM_OPTIONS,
-    IPOPT_OPTIONS,
-    Decision,
-    _FastCall,
-    _merge,
-    _nlp_serialized,
-    _nlpsol,
-    _solver_time,
-)
 from comparisons.obstacles import obstacle_covers
+from comparisons.shooting import Layout, Rows, ShootingMPC, cover_symbols, h_cover
 from comparisons.unicycle import _check_settings
 from stt_sym.errors import SpecError
 from stt_sym.memo import memo
@@ -302,10 +291,11 @@ class DoubleIntegratorMPCSettings:
 _DI_NLPS = memo("double-integrator-mpc-nlps", 8, "symbolic double-integrator MPC NLPs by structure")
 
 
-class DoubleIntegratorMPC:
+class DoubleIntegratorMPC(ShootingMPC):
     """MPC ``u = mpc(t, x)`` of a double-integrator task (module docstring)."""
 
     name = "MPC (double integrator)"
+    nlp_name = "di_mpc"
 
     def __init__(
         self, spec: Spec, settings: DoubleIntegratorMPCSettings | None = None, w_max: float | None = None
@@ -313,13 +303,14 @@ class DoubleIntegratorMPC:
         st = settings or DoubleIntegratorMPCSettings()
         self.spec, self.settings = spec, st
         self.robot = r = _robot_of(spec)
-        self.k = r.m
+        self.k = self.n_u = self.n_dhat = r.m
         self.w_max = float(spec.disturbance.bound if w_max is None else w_max)
         self.period = float(st.control_period or spec.controller.period or spec.simulation.dt)
         self.N = N = st.intervals
         self.h = np.array([self.period] + [max(st.dt, self.period)] * (N - 1))
         self.tau = np.concatenate([[0.0], np.cumsum(self.h)])
         self.u_max = np.asarray(r.u_max, dtype=float)
+        self.u_lo, self.u_hi = -self.u_max, self.u_max
         self.v_lim = np.asarray(r.v_max, dtype=float) - (
             2.5 * self.period * self.w_max if st.tighten else 0.0
         )
@@ -337,6 +328,7 @@ class DoubleIntegratorMPC:
         if st.observer:
             self.name = "MPC (double integrator), offset-free"
         self.solver_name = st.solver if (st.solver != "fatrop" or _fatrop_available()) else "ipopt"
+        self._checks = 1 if st.interior_checks else 0
         self._build()
         self.reset()
 
@@ -350,59 +342,23 @@ class DoubleIntegratorMPC:
         d = self.period
         return math.sqrt(self.k) * self.w_max * (np.minimum(tau, d) ** 2 / 2 + d * np.maximum(tau - d, 0.0))
 
-    def _checks(self) -> int:
-        return 1 if self.settings.interior_checks else 0
-
-    def _n_rows(self, j: int) -> int:
-        return (1 if j >= 1 else 0) + (self._checks() if j < self.N else 0)
-
-    def _row_times(self) -> np.ndarray:
-        out = []
-        for j in range(self.N + 1):
-            if j >= 1:
-                out.append(self.tau[j])
-            if j < self.N and self._checks():
-                out.append(self.tau[j] + 0.5 * self.h[j])
-        return np.array(out)
+    def _interior_times(self, j: int) -> list:
+        """The midpoint of interval j."""
+        return [self.tau[j] + 0.5 * self.h[j]] if self._checks else []
 
     def _build(self) -> None:
-        st, N, k = self.settings, self.N, self.k
+        N, k = self.N, self.k
         key = (
             N,
             k,
-            self._checks(),
+            self._checks,
             tuple((c.dims, tuple(c.axes), float(c.p)) for c in self.covers),
             tuple(self.u_max),
         )
-        built = _DI_NLPS.get_or_make(key, lambda: self._symbolic(len(self.covers)))
-        self._nlp, self._lbg, self._ubg, self._eq = built["nlp"], built["lbg"], built["ubg"], built["eq"]
-        self._layout = built["layout"]
-        solver = self.solver_name
-        opts = dict(FATROP_OPTIONS if solver == "fatrop" else IPOPT_OPTIONS)
-        if solver == "fatrop":
-            opts["equality"] = self._eq
-        warm = _merge(opts, FATROP_WARM_OPTIONS) if solver == "fatrop" else opts
-        if built.get("serialized") is None and st.jit:
-            built["serialized"] = _nlp_serialized(self._nlp)
-        c0 = time.perf_counter()
-        cold, how = _nlpsol("di_mpc", solver, self._nlp, opts, st.jit, built.get("serialized"))
-        self._cold = self._fast(cold)
-        self._warm = (
-            self._cold
-            if warm == opts
-            else self._fast(_nlpsol("di_mpc", solver, self._nlp, warm, st.jit, built.get("serialized"))[0])
-        )
-        self.build_note = f"{solver} solver {how} in {time.perf_counter() - c0:.2f} s"
-        self._ipopt = None
-
-    def _fast(self, solver) -> _FastCall:
-        f = _FastCall(solver)
-        f.arg("lbg")[:] = self._lbg
-        f.arg("ubg")[:] = self._ubg
-        return f
+        self._compile(_DI_NLPS.get_or_make(key, lambda: self._symbolic(len(self.covers))))
 
     def _symbolic(self, n_obs: int) -> dict:
-        N, k, checks = self.N, self.k, self._checks()
+        N, k, checks = self.N, self.k, self._checks
         n = 2 * k
         x_init, dhat = ca.SX.sym("x_init", n), ca.SX.sym("dhat", k)
         active = ca.SX.sym("active", N + 1)
@@ -412,40 +368,15 @@ class DoubleIntegratorMPC:
         tlo, thi = ca.SX.sym("tlo", k), ca.SX.sym("thi", k)
         vlim = ca.SX.sym("vlim", k)
         n_rows = [self._n_rows(j) for j in range(N + 1)]
-        cen = [
-            [
-                [ca.SX.sym(f"c{j}_{i}_{o}", len(c.dims)) for o, c in enumerate(self.covers)]
-                for i in range(n_rows[j])
-            ]
-            for j in range(N + 1)
-        ]
-        grow = [[ca.SX.sym(f"g{j}_{i}") for i in range(n_rows[j])] for j in range(N + 1)]
-        flat_c = [c for j in range(N + 1) for i in range(n_rows[j]) for c in cen[j][i]]
-        flat_g = [g for j in range(N + 1) for g in grow[j]]
+        cen, grow, flat_c, flat_g = cover_symbols(self.covers, n_rows)
         P = ca.vertcat(x_init, dhat, active, hs, wts, ca.vec(ref), tlo, thi, vlim, *flat_c, *flat_g)
         q, qv, rr, qf, l1, l2 = (wts[i] for i in range(6))
         n_s = [k + n_obs * n_rows[j] for j in range(N + 1)]
         X = [ca.SX.sym(f"x{j}", n) for j in range(N + 1)]
         U = [ca.SX.sym(f"u{j}", k) for j in range(N)]
         Sl = [ca.SX.sym(f"s{j}", n_s[j]) for j in range(N + 1)]
-        g_parts, lbg, ubg, eq = [], [], [], []
-
-        def add(expr, lo, hi):
-            expr = ca.vec(expr)
-            m = expr.numel()
-            lo = np.broadcast_to(np.asarray(lo, float), (m,))
-            hi = np.broadcast_to(np.asarray(hi, float), (m,))
-            g_parts.append(expr)
-            lbg.extend(lo.tolist())
-            ubg.extend(hi.tolist())
-            eq.extend((lo == hi).tolist())
-
-        def h_cover(cover, p, c, grow_by):
-            acc = 0
-            for jj, i in enumerate(cover.dims):
-                a = float(cover.axes[jj]) + grow_by
-                acc = acc + (((p[i] - c[jj]) / a) ** 2) ** (cover.p / 2)
-            return (acc + 1e-16) ** (1.0 / cover.p) - 1.0
+        rows = Rows()
+        add = rows.add
 
         def step(x, u, h, frac=1.0):
             tt = frac * h
@@ -468,14 +399,10 @@ class DoubleIntegratorMPC:
                 add(xj[k:] + vlim, 0.0, np.inf)
 
         J = 0
-        w_parts, layout = [], {"x": [], "u": [], "s": []}
-        off = 0
+        w_parts, layout = [], Layout()
         for j in range(N):
             w_parts += [X[j], U[j], Sl[j]]
-            layout["x"].append(np.arange(off, off + n))
-            layout["u"].append(np.arange(off + n, off + n + k))
-            layout["s"].append(np.arange(off + n + k, off + n + k + n_s[j]))
-            off += n + k + n_s[j]
+            layout.stage(n, k, n_s[j])
             add(X[j + 1] - step(X[j], U[j], hs[j]), 0.0, 0.0)  # gap closing first (fatrop)
             if j == 0:
                 add(X[0] - x_init, 0.0, 0.0)
@@ -487,43 +414,13 @@ class DoubleIntegratorMPC:
             J += hs[j] * (q * ca.dot(ep, ep) + qv * ca.dot(ev, ev) + rr * ca.dot(du, du))
             J += l1 * ca.sum1(Sl[j]) + l2 * ca.dot(Sl[j], Sl[j])
         w_parts += [X[N], Sl[N]]
-        layout["x"].append(np.arange(off, off + n))
-        layout["s"].append(np.arange(off + n, off + n + n_s[N]))
+        layout.final(n, n_s[N])
         path(N, None)
         ep, ev = X[N][:k] - ref[:k, N], X[N][k:] - ref[k:, N]
         J += qf * (ca.dot(ep, ep) + ca.dot(ev, ev)) + l1 * ca.sum1(Sl[N]) + l2 * ca.dot(Sl[N], Sl[N])
-        nlp = {"x": ca.vertcat(*w_parts), "p": P, "f": J, "g": ca.vertcat(*g_parts)}
-        layout = {key: np.array(v) if key != "s" else np.concatenate(v) for key, v in layout.items()}
-        return {
-            "nlp": nlp,
-            "lbg": np.array(lbg, float),
-            "ubg": np.array(ubg, float),
-            "eq": eq,
-            "layout": layout,
-        }
+        return rows.built(w_parts, P, J, layout)
 
     # --- the loop ---------------------------------------------------------------------------------
-
-    def reset(self) -> None:
-        self._w = None
-        self._t_plan = None
-        self.decisions: list[Decision] = []
-        self.max_slack: list[float] = []
-        self.fallbacks: list[tuple[float, str]] = []
-        self.dhat = np.zeros(self.k)
-        self._prev = None
-
-    @property
-    def failures(self) -> int:
-        return sum(not d.success for d in self.decisions)
-
-    def _unpack(self, w):
-        return w[self._layout["x"]], w[self._layout["u"]]
-
-    def _pack(self, X, U):
-        w = np.zeros(self._nlp["x"].numel())
-        w[self._layout["x"]], w[self._layout["u"]] = X, U
-        return w
 
     def _reference(self, t: float) -> np.ndarray:
         p, v, _ = self.route.at(t + self.tau)
@@ -531,15 +428,11 @@ class DoubleIntegratorMPC:
 
     def _parameters(self, t: float, x: np.ndarray) -> np.ndarray:
         st = self.settings
-        active = ((t + self.tau) >= self.spec.t_c - 1e-9).astype(float)
-        times = t + self._row_times()
-        cen = [c.center_at(tt) for tt in times for c in self.covers]
-        grow = self.radius(self._row_times())
+        active, cen, grow = self._moving(t)
         wts = [st.q, st.q_v, st.r, st.q_terminal, st.slack_l1, st.slack_l2, 0.0]
         ref = self._reference(t).T  # (2k, N + 1), column-major below
         parts = [x, self.dhat, active, self.h, wts, ref.ravel(order="F"), self.t_lo, self.t_hi, self.v_lim]
-        parts += [*cen, grow]
-        return np.concatenate([np.asarray(p, dtype=float).ravel() for p in parts])
+        return self._flat([*parts, *cen, grow])
 
     def cold_guess(self, t: float, x: np.ndarray) -> np.ndarray:
         """The route's reference at the node times (its inputs the reference's accelerations)."""
@@ -547,66 +440,6 @@ class DoubleIntegratorMPC:
         X[0] = x
         _, _, a = self.route.at(t + self.tau[:-1])
         return self._pack(X, np.clip(a, -self.u_max, self.u_max))
-
-    def _shifted(self, t: float, x: np.ndarray) -> np.ndarray:
-        X, U = self._unpack(self._w)
-        old, new = self._t_plan + self.tau, t + self.tau
-        Xn = np.column_stack([np.interp(new, old, X[:, i]) for i in range(X.shape[1])])
-        mid = t + 0.5 * (self.tau[:-1] + self.tau[1:])
-        idx = np.clip(np.searchsorted(old, mid, side="right") - 1, 0, self.N - 1)
-        Xn[0] = x
-        return self._pack(Xn, U[idx])
-
-    def _run(self, fast, w0, p, label):
-        try:
-            if fast is None:
-                if self._ipopt is None:
-                    self._ipopt = ca.nlpsol("di_mpc_ipopt", "ipopt", self._nlp, IPOPT_OPTIONS)
-                res = self._ipopt(x0=w0, p=p, lbg=self._lbg, ubg=self._ubg)
-                stats = self._ipopt.stats()
-                w = np.asarray(res["x"].full()).ravel()
-            else:
-                fast.arg("x0")[:] = w0
-                fast.arg("p")[:] = p
-                fast()
-                stats = fast.stats()
-                w = fast.out("x").copy()
-        except RuntimeError as exc:
-            return False, f"{label}: exception {str(exc).strip().splitlines()[-1][:80]}", None, math.nan
-        ok = bool(stats.get("success", False)) and bool(np.all(np.isfinite(w)))
-        return ok, f"{label}: {stats.get('return_status', '?')}", w, _solver_time(stats)
-
-    def solve(self, t: float, x: np.ndarray) -> bool:
-        st = self.settings
-        have = self._w is not None
-        warm = self._shifted(t, x) if (have and st.warm_start) else None
-        p = self._parameters(t, x)
-        solver = self.solver_name
-        attempts = [(self._warm if warm is not None else self._cold, warm, solver)]
-        if st.retry:
-            if warm is not None:
-                attempts.append((self._cold, None, f"{solver} (cold)"))
-            if solver != "ipopt":
-                attempts.append((None, warm, "ipopt"))
-        c0, p0 = time.perf_counter(), time.process_time()
-        ok, status, native, tries = False, "", 0.0, -1
-        for fast, w0, label in attempts:
-            tries += 1
-            ok, status, w, nat = self._run(fast, self.cold_guess(t, x) if w0 is None else w0, p, label)
-            native += nat
-            if ok:
-                break
-        self.decisions.append(
-            Decision(
-                float(t), status, ok, time.perf_counter() - c0, tries, 0, time.process_time() - p0, native
-            )
-        )
-        if ok:
-            self._w, self._t_plan = w, float(t)
-            self.max_slack.append(float(w[self._layout["s"]].max()))
-            return True
-        self.fallbacks.append((float(t), status))
-        return False
 
     def _observe(self, t: float, x: np.ndarray) -> None:
         """d̂ from the one-tick residual of the exact model on the velocities (the tick's mean w)."""
@@ -620,25 +453,6 @@ class DoubleIntegratorMPC:
         resid = (x[k:] - x0[k:]) / dt - u0
         a = 1.0 - math.exp(-dt / self.observer_time)
         self.dhat = self.dhat + a * (resid - self.dhat)
-
-    def __call__(self, t: float, x) -> np.ndarray:
-        t, x = float(t), np.asarray(x, dtype=float).ravel()
-        if not np.all(np.isfinite(x)):
-            return np.zeros(self.k)
-        if self.settings.observer:
-            self._observe(t, x)
-        self.solve(t, x)
-        if self._w is None:
-            u = np.zeros(self.k)
-        else:
-            _X, U = self._unpack(self._w)
-            j = int(
-                np.clip(np.searchsorted(self._t_plan + self.tau, t + 1e-9, side="right") - 1, 0, self.N - 1)
-            )
-            u = U[j].copy()
-        u = np.clip(u, -self.u_max, self.u_max)
-        self._prev = (t, x.copy(), u.copy())
-        return u
 
     def notes(self) -> list[str]:
         st = self.settings
@@ -656,11 +470,7 @@ class DoubleIntegratorMPC:
                 "offset-free: d̂ on the accelerations, final estimate "
                 f"{np.array2string(self.dhat, precision=3)}"
             )
-        if self.fallbacks:
-            out.append(
-                f"MPC: {len(self.fallbacks)} of {len(self.decisions)} solves failed (previous plan kept)"
-            )
-        return out
+        return out + self._fallback_notes()
 
 
 # --- HOCBF-QP ---------------------------------------------------------------------------------------

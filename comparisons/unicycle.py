@@ -68,25 +68,14 @@ from __future__ import annotations
 import dataclasses
 import math
 import os
-import time
 from dataclasses import dataclass, field
 
 import casadi as ca
 import numpy as np
 import scipy.sparse as sp
 
-from comparisons.mpc import (
-    FATROP_OPTIONS,
-    FATROP_WARM_OPTIONS,
-    IPOPT_OPTIONS,
-    Decision,
-    _FastCall,
-    _merge,
-    _nlp_serialized,
-    _nlpsol,
-    _solver_time,
-)
 from comparisons.obstacles import obstacle_covers
+from comparisons.shooting import Layout, Rows, ShootingMPC, cover_symbols, h_cover
 from stt_sym.errors import SpecError
 from stt_sym.memo import memo
 from stt_sym.task.spec import Spec
@@ -190,10 +179,13 @@ class UnicycleMPCSettings:
 _UNI_NLPS = memo("unicycle-mpc-nlps", 8, "symbolic unicycle MPC NLPs by structure")
 
 
-class UnicycleMPC:
+class UnicycleMPC(ShootingMPC):
     """Nonlinear MPC ``u = mpc(t, x)`` of a unicycle task (module docstring)."""
 
     name = "MPC (unicycle)"
+    nlp_name = "unicycle_mpc"
+    n_u = 2
+    n_dhat = 3
 
     def __init__(self, spec: Spec, settings: UnicycleMPCSettings | None = None, w_max: float | None = None):
         st = settings or UnicycleMPCSettings()
@@ -217,6 +209,7 @@ class UnicycleMPC:
         self.observer_time = st.observer_periods * self.period
         if st.observer:
             self.name = "MPC (unicycle), offset-free"
+        self.solver_name = st.solver
         S = st.rk4_substeps
         self._checks = S - 1 if (st.interior_checks and S > 1) else 0
         self._build()
@@ -231,19 +224,10 @@ class UnicycleMPC:
             return np.zeros_like(tau)
         return math.sqrt(2.0) * self.w_max * np.minimum(tau, self.period)
 
-    def _n_rows(self, k: int) -> int:
-        """Obstacle rows of stage k: its node (k ≥ 1) and the interior RK4 states of its interval (k < N)."""
-        return (1 if k >= 1 else 0) + (self._checks if k < self.N else 0)
-
-    def _row_times(self) -> np.ndarray:
-        """Prediction times of every obstacle row, in the NLP's order."""
-        S, out = self.settings.rk4_substeps, []
-        for k in range(self.N + 1):
-            if k >= 1:
-                out.append(self.tau[k])
-            if k < self.N:
-                out += [self.tau[k] + i * self.h[k] / S for i in range(1, self._checks + 1)]
-        return np.array(out)
+    def _interior_times(self, k: int) -> list:
+        """The interior RK4 states of interval k."""
+        S = self.settings.rk4_substeps
+        return [self.tau[k] + i * self.h[k] / S for i in range(1, self._checks + 1)]
 
     def _build(self) -> None:
         st, N = self.settings, self.N
@@ -257,38 +241,12 @@ class UnicycleMPC:
             tuple(self.u_hi),
         )
         built = _UNI_NLPS.get_or_make(key, lambda: self._symbolic(n_obs))
-        self._nlp, self._lbg, self._ubg, self._eq = built["nlp"], built["lbg"], built["ubg"], built["eq"]
-        self._layout = built["layout"]
         self.n_rows = rows
-        base = FATROP_OPTIONS if st.solver == "fatrop" else IPOPT_OPTIONS
-        opts = dict(base)
-        if st.solver == "fatrop":
-            opts["equality"] = self._eq
-        warm = _merge(opts, FATROP_WARM_OPTIONS) if st.solver == "fatrop" else opts
-        if built.get("serialized") is None and st.jit:
-            built["serialized"] = _nlp_serialized(self._nlp)
-        c0 = time.perf_counter()
-        solver, how = _nlpsol("unicycle_mpc", st.solver, self._nlp, opts, st.jit, built.get("serialized"))
-        self._cold = self._fast(solver)
-        self._warm = (
-            self._cold
-            if warm == opts
-            else self._fast(
-                _nlpsol("unicycle_mpc", st.solver, self._nlp, warm, st.jit, built.get("serialized"))[0]
-            )
-        )
-        self.build_note = f"{st.solver} solver {how} in {time.perf_counter() - c0:.2f} s"
-        self._ipopt = None
+        self._compile(built)
         # the model's one-tick step (the observer) and the static parameters
         x, u, h, d = ca.SX.sym("x", 3), ca.SX.sym("u", 2), ca.SX.sym("h"), ca.SX.sym("d", 3)
         xf = rk4_states(lambda _t, xx: ca.mtimes(_g(xx), u) + d, 0.0, x, h, st.rk4_substeps)[-1]
         self._step = ca.Function("uni_step", [x, u, h, d], [xf])
-
-    def _fast(self, solver) -> _FastCall:
-        f = _FastCall(solver)
-        f.arg("lbg")[:] = self._lbg
-        f.arg("ubg")[:] = self._ubg
-        return f
 
     def _symbolic(self, n_obs: int) -> dict:
         _st, N, S = self.settings, self.N, self.settings.rk4_substeps
@@ -300,16 +258,7 @@ class UnicycleMPC:
         goal = ca.SX.sym("goal", 2)
         tlo, thi = ca.SX.sym("tlo", 2), ca.SX.sym("thi", 2)
         n_rows = [self._n_rows(k) for k in range(N + 1)]
-        cen = [
-            [
-                [ca.SX.sym(f"c{k}_{i}_{o}", len(c.dims)) for o, c in enumerate(self.covers)]
-                for i in range(n_rows[k])
-            ]
-            for k in range(N + 1)
-        ]
-        grow = [[ca.SX.sym(f"g{k}_{i}") for i in range(n_rows[k])] for k in range(N + 1)]
-        flat_c = [c for k in range(N + 1) for i in range(n_rows[k]) for c in cen[k][i]]
-        flat_g = [g for k in range(N + 1) for g in grow[k]]
+        cen, grow, flat_c, flat_g = cover_symbols(self.covers, n_rows)
         P = ca.vertcat(x_init, dhat, active, hs, wts, goal, tlo, thi, *flat_c, *flat_g)
         q, rv, rw, qf, l1, l2 = (wts[i] for i in range(6))
         xs, us, hh = ca.SX.sym("xs", 3), ca.SX.sym("us", 2), ca.SX.sym("hh")
@@ -320,26 +269,8 @@ class UnicycleMPC:
         X = [ca.SX.sym(f"x{k}", 3) for k in range(N + 1)]
         U = [ca.SX.sym(f"u{k}", 2) for k in range(N)]
         Sl = [ca.SX.sym(f"s{k}", n_s[k]) for k in range(N + 1)]
-        g_parts, lbg, ubg, eq = [], [], [], []
-
-        def add(expr, lo, hi):
-            expr = ca.vec(expr)
-            m = expr.numel()
-            lo, hi = (
-                np.broadcast_to(np.asarray(lo, float), (m,)),
-                np.broadcast_to(np.asarray(hi, float), (m,)),
-            )
-            g_parts.append(expr)
-            lbg.extend(lo.tolist())
-            ubg.extend(hi.tolist())
-            eq.extend((lo == hi).tolist())
-
-        def h_cover(cover, p, c, grow_by):
-            acc = 0
-            for j, i in enumerate(cover.dims):
-                a = float(cover.axes[j]) + grow_by
-                acc = acc + (((p[i] - c[j]) / a) ** 2) ** (cover.p / 2)
-            return (acc + 1e-16) ** (1.0 / cover.p) - 1.0
+        rows = Rows()
+        add = rows.add
 
         def path(k, inner):
             xk, sk = X[k], Sl[k]
@@ -355,14 +286,10 @@ class UnicycleMPC:
             add(sk, 0.0, np.inf)
 
         J = 0
-        w_parts, layout = [], {"x": [], "u": [], "s": []}
-        off = 0
+        w_parts, layout = [], Layout()
         for k in range(N):
             w_parts += [X[k], U[k], Sl[k]]
-            layout["x"].append(np.arange(off, off + 3))
-            layout["u"].append(np.arange(off + 3, off + 5))
-            layout["s"].append(np.arange(off + 5, off + 5 + n_s[k]))
-            off += 5 + n_s[k]
+            layout.stage(3, 2, n_s[k])
             xf, inner = F(X[k], U[k], hs[k], dhat)
             add(X[k + 1] - xf, 0.0, 0.0)  # gap closing first (fatrop's structure detection)
             if k == 0:
@@ -376,117 +303,24 @@ class UnicycleMPC:
             J += hs[k] * (q * ca.dot(e, e) + rv * du[0] ** 2 + rw * du[1] ** 2)
             J += l1 * ca.sum1(Sl[k]) + l2 * ca.dot(Sl[k], Sl[k])
         w_parts += [X[N], Sl[N]]
-        layout["x"].append(np.arange(off, off + 3))
-        layout["s"].append(np.arange(off + 3, off + 3 + n_s[N]))
+        layout.final(3, n_s[N])
         path(N, None)
         e = X[N][:2] - goal
         J += qf * ca.dot(e, e) + l1 * ca.sum1(Sl[N]) + l2 * ca.dot(Sl[N], Sl[N])
-        nlp = {"x": ca.vertcat(*w_parts), "p": P, "f": J, "g": ca.vertcat(*g_parts)}
-        layout = {k: np.array(v) if k != "s" else np.concatenate(v) for k, v in layout.items()}
-        return {
-            "nlp": nlp,
-            "lbg": np.array(lbg, float),
-            "ubg": np.array(ubg, float),
-            "eq": eq,
-            "layout": layout,
-        }
+        return rows.built(w_parts, P, J, layout)
 
     # --- the loop ---------------------------------------------------------------------------------
 
-    def reset(self) -> None:
-        self._w = None
-        self._t_plan = None
-        self.decisions: list[Decision] = []
-        self.max_slack: list[float] = []
-        self.fallbacks: list[tuple[float, str]] = []
-        self.dhat = np.zeros(3)
-        self._prev = None
-
-    @property
-    def failures(self) -> int:
-        return sum(not d.success for d in self.decisions)
-
-    def _unpack(self, w):
-        return w[self._layout["x"]], w[self._layout["u"]]
-
-    def _pack(self, X, U):
-        w = np.zeros(self._nlp["x"].numel())
-        w[self._layout["x"]], w[self._layout["u"]] = X, U
-        return w
-
     def _parameters(self, t: float, x: np.ndarray) -> np.ndarray:
         st = self.settings
-        active = ((t + self.tau) >= self.spec.t_c - 1e-9).astype(float)
-        times = t + self._row_times()
-        cen = [c.center_at(tt) for tt in times for c in self.covers]
-        grow = self.radius(self._row_times())
+        active, cen, grow = self._moving(t)
         wts = [st.q, st.r_v, st.r_omega, st.q_terminal, st.slack_l1, st.slack_l2, 0.0]
-        parts = [x, self.dhat, active, self.h, wts, self.centre, self.t_lo, self.t_hi, *cen, grow]
-        return np.concatenate([np.asarray(p, dtype=float).ravel() for p in parts])
+        return self._flat([x, self.dhat, active, self.h, wts, self.centre, self.t_lo, self.t_hi, *cen, grow])
 
     def cold_guess(self, t: float, x: np.ndarray) -> np.ndarray:
         """At rest at the measured state (no guess through an obstacle)."""
         X = np.tile(x, (self.N + 1, 1))
         return self._pack(X, np.zeros((self.N, 2)))
-
-    def _shifted(self, t: float, x: np.ndarray) -> np.ndarray:
-        X, U = self._unpack(self._w)
-        old, new = self._t_plan + self.tau, t + self.tau
-        Xn = np.column_stack([np.interp(new, old, X[:, i]) for i in range(3)])
-        mid = t + 0.5 * (self.tau[:-1] + self.tau[1:])
-        idx = np.clip(np.searchsorted(old, mid, side="right") - 1, 0, self.N - 1)
-        Xn[0] = x
-        return self._pack(Xn, U[idx])
-
-    def _run(self, fast, w0, p, label):
-        try:
-            if fast is None:
-                if self._ipopt is None:
-                    self._ipopt = ca.nlpsol("unicycle_mpc_ipopt", "ipopt", self._nlp, IPOPT_OPTIONS)
-                res = self._ipopt(x0=w0, p=p, lbg=self._lbg, ubg=self._ubg)
-                stats = self._ipopt.stats()
-                w = np.asarray(res["x"].full()).ravel()
-            else:
-                fast.arg("x0")[:] = w0
-                fast.arg("p")[:] = p
-                fast()
-                stats = fast.stats()
-                w = fast.out("x").copy()
-        except RuntimeError as exc:
-            return False, f"{label}: exception {str(exc).strip().splitlines()[-1][:80]}", None, math.nan
-        ok = bool(stats.get("success", False)) and bool(np.all(np.isfinite(w)))
-        return ok, f"{label}: {stats.get('return_status', '?')}", w, _solver_time(stats)
-
-    def solve(self, t: float, x: np.ndarray) -> bool:
-        st = self.settings
-        have = self._w is not None
-        warm = self._shifted(t, x) if (have and st.warm_start) else None
-        p = self._parameters(t, x)
-        attempts = [(self._warm if warm is not None else self._cold, warm, st.solver)]
-        if st.retry:
-            if warm is not None:
-                attempts.append((self._cold, None, f"{st.solver} (cold)"))
-            if st.solver != "ipopt":
-                attempts.append((None, warm, "ipopt"))
-        c0, p0 = time.perf_counter(), time.process_time()
-        ok, status, native, tries = False, "", 0.0, -1
-        for fast, w0, label in attempts:
-            tries += 1
-            ok, status, w, nat = self._run(fast, self.cold_guess(t, x) if w0 is None else w0, p, label)
-            native += nat
-            if ok:
-                break
-        self.decisions.append(
-            Decision(
-                float(t), status, ok, time.perf_counter() - c0, tries, 0, time.process_time() - p0, native
-            )
-        )
-        if ok:
-            self._w, self._t_plan = w, float(t)
-            self.max_slack.append(float(w[self._layout["s"]].max()))
-            return True
-        self.fallbacks.append((float(t), status))
-        return False
 
     def _observe(self, t: float, x: np.ndarray) -> None:
         if self._prev is None:
@@ -499,25 +333,6 @@ class UnicycleMPC:
         resid = (x - pred) / dt
         a = 1.0 - math.exp(-dt / self.observer_time)
         self.dhat = self.dhat + a * (resid - self.dhat)
-
-    def __call__(self, t: float, x) -> np.ndarray:
-        t, x = float(t), np.asarray(x, dtype=float).ravel()
-        if not np.all(np.isfinite(x)):
-            return np.zeros(2)
-        if self.settings.observer:
-            self._observe(t, x)
-        self.solve(t, x)
-        if self._w is None:
-            u = np.zeros(2)
-        else:
-            _X, U = self._unpack(self._w)
-            k = int(
-                np.clip(np.searchsorted(self._t_plan + self.tau, t + 1e-9, side="right") - 1, 0, self.N - 1)
-            )
-            u = U[k].copy()
-        u = np.clip(u, self.u_lo, self.u_hi)
-        self._prev = (t, x.copy(), u.copy())
-        return u
 
     def notes(self) -> list[str]:
         st = self.settings
@@ -532,11 +347,7 @@ class UnicycleMPC:
             out.append(
                 f"offset-free: d̂ on (x, y, θ), final estimate {np.array2string(self.dhat, precision=3)}"
             )
-        if self.fallbacks:
-            out.append(
-                f"MPC: {len(self.fallbacks)} of {len(self.decisions)} solves failed (previous plan kept)"
-            )
-        return out
+        return out + self._fallback_notes()
 
 
 # --- look-ahead CBF-QP -------------------------------------------------------------------------
