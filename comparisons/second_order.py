@@ -86,7 +86,17 @@ import numpy as np
 import scipy.sparse as sp
 
 from comparisons.obstacles import obstacle_covers
-from comparisons.shooting import Layout, Rows, ShootingMPC, cover_symbols, h_cover
+from comparisons.shooting import (
+    Layout,
+    Rows,
+    ShootingMPC,
+    check_integer,
+    check_solver,
+    check_target_margin,
+    cover_symbols,
+    decision_symbols,
+    slack_cost,
+)
 from comparisons.unicycle import _check_settings
 from stt_sym.errors import SpecError
 from stt_sym.memo import memo
@@ -102,8 +112,6 @@ __all__ = [
     "Route",
     "route_for",
 ]
-
-SOLVERS = ("fatrop", "ipopt")
 
 
 def _robot_of(spec: Spec):
@@ -261,27 +269,17 @@ class DoubleIntegratorMPCSettings:
     u_max: float | None = None  # the study's componentwise bound (unused: the robot's box is the task's)
 
     def __post_init__(self) -> None:
-        if isinstance(self.intervals, bool) or not isinstance(self.intervals, int) or self.intervals < 2:
-            raise SpecError(
-                f"DoubleIntegratorMPCSettings.intervals={self.intervals!r}: expected an integer >= 2"
-            )
+        check_integer(self, "intervals", 2)
         _check_settings(
             self,
             positive=("dt", "control_period", "r", "observer_periods", "cover_p"),
             nonneg=("q", "q_v", "q_terminal", "obstacle_margin", "slack_l1", "slack_l2", "route_clearance"),
             fraction=("accel_fraction", "speed_fraction", "arrival"),
         )
-        if not 0 <= self.target_margin < 1:
-            raise SpecError(
-                f"DoubleIntegratorMPCSettings.target_margin={self.target_margin!r}: expected a fraction "
-                "in [0, 1)"
-            )
+        check_target_margin(self)
         if self.cover_p < 2:
             raise SpecError(f"DoubleIntegratorMPCSettings.cover_p={self.cover_p!r}: expected >= 2")
-        if self.solver not in SOLVERS:
-            raise SpecError(
-                f"DoubleIntegratorMPCSettings.solver={self.solver!r}: expected one of {', '.join(SOLVERS)}"
-            )
+        check_solver(self)
 
     def to_dict(self) -> dict:
         return dataclasses.asdict(self)
@@ -301,22 +299,17 @@ class DoubleIntegratorMPC(ShootingMPC):
         self, spec: Spec, settings: DoubleIntegratorMPCSettings | None = None, w_max: float | None = None
     ):
         st = settings or DoubleIntegratorMPCSettings()
-        self.spec, self.settings = spec, st
-        self.robot = r = _robot_of(spec)
+        r = _robot_of(spec)
         self.k = self.n_u = self.n_dhat = r.m
-        self.w_max = float(spec.disturbance.bound if w_max is None else w_max)
-        self.period = float(st.control_period or spec.controller.period or spec.simulation.dt)
-        self.N = N = st.intervals
-        self.h = np.array([self.period] + [max(st.dt, self.period)] * (N - 1))
-        self.tau = np.concatenate([[0.0], np.cumsum(self.h)])
+        self._setup(
+            spec, st, r, w_max, float(st.control_period or spec.controller.period or spec.simulation.dt)
+        )
         self.u_max = np.asarray(r.u_max, dtype=float)
         self.u_lo, self.u_hi = -self.u_max, self.u_max
         self.v_lim = np.asarray(r.v_max, dtype=float) - (
             2.5 * self.period * self.w_max if st.tighten else 0.0
         )
-        half = 0.5 * (spec.target.hi_array - spec.target.lo_array)
-        self.t_lo = spec.target.lo_array + st.target_margin * half
-        self.t_hi = spec.target.hi_array - st.target_margin * half
+        self._target_set()
         self.hold = _hold(r, self.period, self.w_max) if st.hold_margin else 0.0
         self.grow = r.body_radius + st.obstacle_margin + self.hold
         self.covers = obstacle_covers(spec, margin=self.grow, p=st.cover_p)
@@ -324,9 +317,7 @@ class DoubleIntegratorMPC(ShootingMPC):
             spec, r, self.covers, clearance=st.route_clearance, accel_fraction=st.accel_fraction,
             speed_fraction=st.speed_fraction, arrival=st.arrival,
         )  # fmt: skip
-        self.observer_time = st.observer_periods * self.period
-        if st.observer:
-            self.name = "MPC (double integrator), offset-free"
+        self._observer()
         self.solver_name = st.solver if (st.solver != "fatrop" or _fatrop_available()) else "ipopt"
         self._checks = 1 if st.interior_checks else 0
         self._build()
@@ -372,9 +363,7 @@ class DoubleIntegratorMPC(ShootingMPC):
         P = ca.vertcat(x_init, dhat, active, hs, wts, ca.vec(ref), tlo, thi, vlim, *flat_c, *flat_g)
         q, qv, rr, qf, l1, l2 = (wts[i] for i in range(6))
         n_s = [k + n_obs * n_rows[j] for j in range(N + 1)]
-        X = [ca.SX.sym(f"x{j}", n) for j in range(N + 1)]
-        U = [ca.SX.sym(f"u{j}", k) for j in range(N)]
-        Sl = [ca.SX.sym(f"s{j}", n_s[j]) for j in range(N + 1)]
+        X, U, Sl = decision_symbols(N, n, k, n_s)
         rows = Rows()
         add = rows.add
 
@@ -384,16 +373,9 @@ class DoubleIntegratorMPC(ShootingMPC):
 
         def path(j, mid):
             xj, sj = X[j], Sl[j]
-            for i in range(k):  # terminal set from t_c on (one slack per dimension)
-                add(active[j] * (tlo[i] - xj[i]) - sj[i], -np.inf, 0.0)
-                add(active[j] * (xj[i] - thi[i]) - sj[i], -np.inf, 0.0)
+            rows.terminal(active[j], tlo, thi, xj, sj, k)
             pts = ([xj] if j >= 1 else []) + ([mid] if mid is not None else [])
-            m = k
-            for o, cover in enumerate(self.covers):
-                for i, pt in enumerate(pts):
-                    add(h_cover(cover, pt, cen[j][i][o], grow[j][i]) + sj[m], 0.0, np.inf)
-                    m += 1
-            add(sj, 0.0, np.inf)
+            rows.obstacles(self.covers, pts, cen[j], grow[j], sj, k)
             if j >= 1:  # the velocity box, hard
                 add(xj[k:] - vlim, -np.inf, 0.0)
                 add(xj[k:] + vlim, 0.0, np.inf)
@@ -412,7 +394,7 @@ class DoubleIntegratorMPC(ShootingMPC):
             ep, ev = X[j][:k] - ref[:k, j], X[j][k:] - ref[k:, j]
             du = U[j] + dhat
             J += hs[j] * (q * ca.dot(ep, ep) + qv * ca.dot(ev, ev) + rr * ca.dot(du, du))
-            J += l1 * ca.sum1(Sl[j]) + l2 * ca.dot(Sl[j], Sl[j])
+            J += slack_cost(l1, l2, Sl[j])
         w_parts += [X[N], Sl[N]]
         layout.final(n, n_s[N])
         path(N, None)
@@ -441,18 +423,10 @@ class DoubleIntegratorMPC(ShootingMPC):
         _, _, a = self.route.at(t + self.tau[:-1])
         return self._pack(X, np.clip(a, -self.u_max, self.u_max))
 
-    def _observe(self, t: float, x: np.ndarray) -> None:
-        """d̂ from the one-tick residual of the exact model on the velocities (the tick's mean w)."""
-        if self._prev is None:
-            return
-        t0, x0, u0 = self._prev
-        dt = t - t0
-        if dt <= 1e-12:
-            return
+    def _residual(self, dt: float, x0: np.ndarray, u0: np.ndarray, x: np.ndarray) -> np.ndarray:
+        """The one-tick residual of the exact model on the velocities (the tick's mean w)."""
         k = self.k
-        resid = (x[k:] - x0[k:]) / dt - u0
-        a = 1.0 - math.exp(-dt / self.observer_time)
-        self.dhat = self.dhat + a * (resid - self.dhat)
+        return (x[k:] - x0[k:]) / dt - u0
 
     def notes(self) -> list[str]:
         st = self.settings

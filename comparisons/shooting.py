@@ -28,8 +28,45 @@ from comparisons.mpc import (
     _nlpsol,
     _solver_time,
 )
+from stt_sym.errors import SpecError
 
-__all__ = ["Layout", "Rows", "ShootingMPC", "cover_symbols", "h_cover"]
+__all__ = [
+    "SOLVERS",
+    "Layout",
+    "Rows",
+    "ShootingMPC",
+    "check_integer",
+    "check_solver",
+    "check_target_margin",
+    "cover_symbols",
+    "decision_symbols",
+    "h_cover",
+    "slack_cost",
+]
+
+SOLVERS = ("fatrop", "ipopt")
+
+
+# --- the settings ---------------------------------------------------------------------------------
+
+
+def check_integer(obj, key: str, lo: int) -> None:
+    """``obj.key`` an integer (not a bool) >= lo, or a SpecError."""
+    v = getattr(obj, key)
+    if isinstance(v, bool) or not isinstance(v, int) or v < lo:
+        raise SpecError(f"{type(obj).__name__}.{key}={v!r}: expected an integer >= {lo}")
+
+
+def check_target_margin(obj) -> None:
+    if not 0 <= obj.target_margin < 1:
+        raise SpecError(
+            f"{type(obj).__name__}.target_margin={obj.target_margin!r}: expected a fraction in [0, 1)"
+        )
+
+
+def check_solver(obj) -> None:
+    if obj.solver not in SOLVERS:
+        raise SpecError(f"{type(obj).__name__}.solver={obj.solver!r}: expected one of {', '.join(SOLVERS)}")
 
 
 # --- the symbolic NLP -----------------------------------------------------------------------------
@@ -50,6 +87,22 @@ class Rows:
         self.lbg.extend(lo.tolist())
         self.ubg.extend(hi.tolist())
         self.eq.extend((lo == hi).tolist())
+
+    def terminal(self, on, lo, hi, x, s, dims: int) -> None:
+        """The terminal set from t_c on, one slack per dimension: on·(lo − p) ≤ s, on·(p − hi) ≤ s."""
+        for i in range(dims):
+            self.add(on * (lo[i] - x[i]) - s[i], -np.inf, 0.0)
+            self.add(on * (x[i] - hi[i]) - s[i], -np.inf, 0.0)
+
+    def obstacles(self, covers, pts, cen, grow, s, first: int) -> None:
+        """Every cover clear of every point (cen[i][o], grow[i] at the point i), each row with its
+        own slack from s[first] on; then all the slacks s ≥ 0."""
+        j = first
+        for o, cover in enumerate(covers):
+            for i, pt in enumerate(pts):
+                self.add(h_cover(cover, pt, cen[i][o], grow[i]) + s[j], 0.0, np.inf)
+                j += 1
+        self.add(s, 0.0, np.inf)
 
     def built(self, w_parts, P, J, layout: Layout) -> dict:
         """The NLP and what the solvers need of it (what a subclass's ``_symbolic`` returns)."""
@@ -109,20 +162,58 @@ def cover_symbols(covers, n_rows: list[int]):
     return cen, grow, flat_c, flat_g
 
 
+def decision_symbols(N: int, n_x: int, n_u: int, n_s: list[int]):
+    """The states X[0..N], inputs U[0..N−1] and slacks Sl[0..N] of the decision vector."""
+    X = [ca.SX.sym(f"x{k}", n_x) for k in range(N + 1)]
+    U = [ca.SX.sym(f"u{k}", n_u) for k in range(N)]
+    Sl = [ca.SX.sym(f"s{k}", n_s[k]) for k in range(N + 1)]
+    return X, U, Sl
+
+
+def slack_cost(l1, l2, s):
+    """The L1 + L2 penalty of a stage's slacks."""
+    return l1 * ca.sum1(s) + l2 * ca.dot(s, s)
+
+
 # --- the controller -------------------------------------------------------------------------------
 
 
 class ShootingMPC:
     """The loop of a robot's multiple-shooting MPC ``u = mpc(t, x)``.
 
-    A subclass sets ``settings`` (``jit``, ``warm_start``, ``retry``, ``observer``), ``solver_name``,
-    ``N``, ``tau``, ``h``, ``spec``, ``covers``, ``u_lo``, ``u_hi``, ``n_u`` (the inputs) and
-    ``n_dhat`` (the disturbance estimate), calls :meth:`_compile` with its built NLP, and provides
-    ``_interior_times``, ``_parameters``, ``cold_guess`` and ``_observe``.
+    A subclass calls :meth:`_setup`, :meth:`_target_set` and :meth:`_observer`, sets
+    ``solver_name``, ``_checks`` (interior points per interval), ``covers``, ``u_lo``, ``u_hi``,
+    ``n_u`` (the inputs) and ``n_dhat`` (the disturbance estimate), calls :meth:`_compile` with its
+    built NLP, and provides
+    ``_interior_times``, ``_parameters``, ``cold_guess`` and ``_residual`` (the observer's).
     """
 
     #: The prefix of the solvers' names.
     nlp_name = "shooting_mpc"
+
+    def _setup(self, spec, settings, robot, w_max: float | None, period: float) -> None:
+        """The task, the grid (the first interval the control period, the others max(dt, period))
+        and the disturbance bound."""
+        self.spec, self.settings = spec, settings
+        self.robot = robot
+        self.w_max = float(spec.disturbance.bound if w_max is None else w_max)
+        self.period = period
+        self.N = N = settings.intervals
+        self.h = np.array([self.period] + [max(settings.dt, self.period)] * (N - 1))
+        self.tau = np.concatenate([[0.0], np.cumsum(self.h)])
+
+    def _target_set(self) -> None:
+        """T shrunk by ``target_margin`` of its half-widths (the terminal set)."""
+        spec, st = self.spec, self.settings
+        half = 0.5 * (spec.target.hi_array - spec.target.lo_array)
+        self.t_lo = spec.target.lo_array + st.target_margin * half
+        self.t_hi = spec.target.hi_array - st.target_margin * half
+
+    def _observer(self) -> None:
+        st = self.settings
+        self.observer_time = st.observer_periods * self.period
+        if st.observer:
+            self.name = f"{self.name}, offset-free"
 
     # --- the NLP --------------------------------------------------------------------------------
 
@@ -265,6 +356,19 @@ class ShootingMPC:
             return True
         self.fallbacks.append((float(t), status))
         return False
+
+    def _observe(self, t: float, x: np.ndarray) -> None:
+        """d̂ from the one-tick residual of the model with the applied input, filtered with the
+        time constant ``observer_time``."""
+        if self._prev is None:
+            return
+        t0, x0, u0 = self._prev
+        dt = t - t0
+        if dt <= 1e-12:
+            return
+        resid = self._residual(dt, x0, u0, x)
+        a = 1.0 - math.exp(-dt / self.observer_time)
+        self.dhat = self.dhat + a * (resid - self.dhat)
 
     def __call__(self, t: float, x) -> np.ndarray:
         t, x = float(t), np.asarray(x, dtype=float).ravel()

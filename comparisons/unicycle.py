@@ -75,7 +75,17 @@ import numpy as np
 import scipy.sparse as sp
 
 from comparisons.obstacles import obstacle_covers
-from comparisons.shooting import Layout, Rows, ShootingMPC, cover_symbols, h_cover
+from comparisons.shooting import (
+    Layout,
+    Rows,
+    ShootingMPC,
+    check_integer,
+    check_solver,
+    check_target_margin,
+    cover_symbols,
+    decision_symbols,
+    slack_cost,
+)
 from stt_sym.errors import SpecError
 from stt_sym.memo import memo
 from stt_sym.task.spec import Spec
@@ -83,8 +93,6 @@ from stt_sym.task.systems import rk4_states
 from stt_sym.task.task import as_task
 
 __all__ = ["UnicycleCBFQP", "UnicycleCBFSettings", "UnicycleMPC", "UnicycleMPCSettings"]
-
-SOLVERS = ("fatrop", "ipopt")
 
 
 def _check_settings(obj, positive=(), nonneg=(), fraction=()) -> None:
@@ -147,29 +155,15 @@ class UnicycleMPCSettings:
     u_max: float | None = None  # the study's componentwise bound (unused: the robot's box is the task's)
 
     def __post_init__(self) -> None:
-        if isinstance(self.intervals, bool) or not isinstance(self.intervals, int) or self.intervals < 2:
-            raise SpecError(f"UnicycleMPCSettings.intervals={self.intervals!r}: expected an integer >= 2")
-        if (
-            isinstance(self.rk4_substeps, bool)
-            or not isinstance(self.rk4_substeps, int)
-            or self.rk4_substeps < 1
-        ):
-            raise SpecError(
-                f"UnicycleMPCSettings.rk4_substeps={self.rk4_substeps!r}: expected an integer >= 1"
-            )
+        check_integer(self, "intervals", 2)
+        check_integer(self, "rk4_substeps", 1)
         _check_settings(
             self,
             positive=("dt", "control_period", "r_v", "r_omega", "observer_periods"),
             nonneg=("q", "q_terminal", "obstacle_margin", "slack_l1", "slack_l2"),
         )
-        if not 0 <= self.target_margin < 1:
-            raise SpecError(
-                f"UnicycleMPCSettings.target_margin={self.target_margin!r}: expected a fraction in [0, 1)"
-            )
-        if self.solver not in SOLVERS:
-            raise SpecError(
-                f"UnicycleMPCSettings.solver={self.solver!r}: expected one of {', '.join(SOLVERS)}"
-            )
+        check_target_margin(self)
+        check_solver(self)
 
     def to_dict(self) -> dict:
         return dataclasses.asdict(self)
@@ -189,26 +183,17 @@ class UnicycleMPC(ShootingMPC):
 
     def __init__(self, spec: Spec, settings: UnicycleMPCSettings | None = None, w_max: float | None = None):
         st = settings or UnicycleMPCSettings()
-        self.spec, self.settings = spec, st
-        self.robot = r = _robot_of(spec)
-        self.w_max = float(spec.disturbance.bound if w_max is None else w_max)
-        self.period = float(st.control_period or spec.simulation.dt)
-        self.N = N = st.intervals
-        self.h = np.array([self.period] + [max(st.dt, self.period)] * (N - 1))
-        self.tau = np.concatenate([[0.0], np.cumsum(self.h)])
+        r = _robot_of(spec)
+        self._setup(spec, st, r, w_max, float(st.control_period or spec.simulation.dt))
         self.u_lo, self.u_hi = np.array(r.u_lo, dtype=float), np.array(r.u_hi, dtype=float)
         self.centre = spec.target.center
-        half = 0.5 * (spec.target.hi_array - spec.target.lo_array)
-        self.t_lo = spec.target.lo_array + st.target_margin * half
-        self.t_hi = spec.target.hi_array - st.target_margin * half
+        self._target_set()
         v_bar = float(max(abs(self.u_lo[0]), abs(self.u_hi[0])))
         speed = v_bar + math.sqrt(2.0) * self.w_max
         self.hold = 0.5 * speed * self.period if (st.hold_margin and math.isfinite(speed)) else 0.0
         self.grow = r.body_radius + st.obstacle_margin + self.hold
         self.covers = obstacle_covers(spec, margin=self.grow, p=8)
-        self.observer_time = st.observer_periods * self.period
-        if st.observer:
-            self.name = "MPC (unicycle), offset-free"
+        self._observer()
         self.solver_name = st.solver
         S = st.rk4_substeps
         self._checks = S - 1 if (st.interior_checks and S > 1) else 0
@@ -266,24 +251,15 @@ class UnicycleMPC(ShootingMPC):
         states = rk4_states(lambda _t, xx: ca.mtimes(_g(xx), us) + ds, 0.0, xs, hh, S)
         F = ca.Function("F", [xs, us, hh, ds], [states[-1], ca.horzcat(*states[1 : 1 + max(checks, 1)])])
         n_s = [2 + n_obs * n_rows[k] for k in range(N + 1)]
-        X = [ca.SX.sym(f"x{k}", 3) for k in range(N + 1)]
-        U = [ca.SX.sym(f"u{k}", 2) for k in range(N)]
-        Sl = [ca.SX.sym(f"s{k}", n_s[k]) for k in range(N + 1)]
+        X, U, Sl = decision_symbols(N, 3, 2, n_s)
         rows = Rows()
         add = rows.add
 
         def path(k, inner):
             xk, sk = X[k], Sl[k]
-            for i in range(2):  # terminal set from t_c on: active·(lo − p) ≤ s, active·(p − hi) ≤ s
-                add(active[k] * (tlo[i] - xk[i]) - sk[i], -np.inf, 0.0)
-                add(active[k] * (xk[i] - thi[i]) - sk[i], -np.inf, 0.0)
+            rows.terminal(active[k], tlo, thi, xk, sk, 2)
             pts = ([xk] if k >= 1 else []) + ([inner[:, i] for i in range(checks)] if k < N else [])
-            j = 2
-            for o, cover in enumerate(self.covers):
-                for i, pt in enumerate(pts):
-                    add(h_cover(cover, pt, cen[k][i][o], grow[k][i]) + sk[j], 0.0, np.inf)
-                    j += 1
-            add(sk, 0.0, np.inf)
+            rows.obstacles(self.covers, pts, cen[k], grow[k], sk, 2)
 
         J = 0
         w_parts, layout = [], Layout()
@@ -301,7 +277,7 @@ class UnicycleMPC(ShootingMPC):
             du = U[k] - uss
             e = X[k][:2] - goal
             J += hs[k] * (q * ca.dot(e, e) + rv * du[0] ** 2 + rw * du[1] ** 2)
-            J += l1 * ca.sum1(Sl[k]) + l2 * ca.dot(Sl[k], Sl[k])
+            J += slack_cost(l1, l2, Sl[k])
         w_parts += [X[N], Sl[N]]
         layout.final(3, n_s[N])
         path(N, None)
@@ -322,17 +298,10 @@ class UnicycleMPC(ShootingMPC):
         X = np.tile(x, (self.N + 1, 1))
         return self._pack(X, np.zeros((self.N, 2)))
 
-    def _observe(self, t: float, x: np.ndarray) -> None:
-        if self._prev is None:
-            return
-        t0, x0, u0 = self._prev
-        dt = t - t0
-        if dt <= 1e-12:
-            return
+    def _residual(self, dt: float, x0: np.ndarray, u0: np.ndarray, x: np.ndarray) -> np.ndarray:
+        """The one-tick residual of the model's own RK4 step on all three states."""
         pred = np.asarray(self._step(x0, u0, dt, np.zeros(3)).full()).ravel()
-        resid = (x - pred) / dt
-        a = 1.0 - math.exp(-dt / self.observer_time)
-        self.dhat = self.dhat + a * (resid - self.dhat)
+        return (x - pred) / dt
 
     def notes(self) -> list[str]:
         st = self.settings
