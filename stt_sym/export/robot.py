@@ -61,6 +61,9 @@ from stt_sym.export.functions import (
 from stt_sym.export.precision import LIBM_ULPS, SAFETY, rounding_error_bound
 from stt_sym.export.templates import (
     GeneratedCode,
+    _api_declarations,
+    _api_defines,
+    _api_opening,
     _api_source,
     _c_array,
     _cost_comment,
@@ -209,6 +212,125 @@ def robot_export_functions(syn, task, precision: str = "double") -> dict[str, ca
     return _robot_exports(syn, task, precision)[0]
 
 
+# --- the pieces of both robots' stt_closed_loop.c ---------------------------------------------------
+
+
+def _loop_opening(
+    problem, spec, n_steps: int, step: float, dist, obs: float, size, before=(), after=()
+) -> str:
+    """The includes, the run's constants (``before`` and ``after``: more, as pairs of a name and its
+    value, around the disturbance's and the obstacles' bounds) and the start and the target (arrays
+    of ``size`` positions)."""
+    lines = ["#include <math.h>", "#include <stdio.h>", "#include <string.h>", '#include "stt_api.h"', ""]
+    lines += [f"#define N_STEPS {n_steps}L", f"#define PLANT_STEP {step!r}", f"#define T_C {problem.t_c!r}"]
+    lines += [f"#define {name} {value}" for name, value in before]
+    lines += [f"#define W_BAR {float(dist.bound)!r}", f"#define OBSTACLE_SPEED {float(obs)!r}"]
+    lines += [f"#define {name} {value}" for name, value in after]
+    lines += [
+        "",
+        f"static const double x0[STT_NX] = {_c_array(problem.state0)};",
+        f"static const double target_lo[{size}] = {_c_array(spec.target.lo)};",
+        f"static const double target_hi[{size}] = {_c_array(spec.target.hi)};",
+    ]
+    return "\n".join(lines) + "\n"
+
+
+def _target_margin_c(size) -> str:
+    return f"""/* The position's smallest margin to T's faces (< 0: outside T). */
+static double target_margin(const double x[]) {{
+  double m = INFINITY;
+  int i;
+  for (i = 0; i < {size}; ++i) {{
+    if (!(x[i] - target_lo[i] >= m)) m = x[i] - target_lo[i];
+    if (!(target_hi[i] - x[i] >= m)) m = target_hi[i] - x[i];
+  }}
+  return m;
+}}
+"""
+
+
+#: main's locals both loops declare.
+_LOOP_LOCALS = """  stt_real xc[STT_NX], z[STT_NZ_ALLOC], z_used[STT_NZ_ALLOC], u[STT_NU], e[STT_NY];
+  const stt_real h = STT_STEP;
+  const int trace = argc > 1 && strcmp(argv[1], "--trace") == 0;
+  long k, settle = 0, stay_start = 0;
+  int i, violated = 0, finite = 1, collided, between_proven, stay_proven, satisfied;
+"""
+
+#: The tick up to the controller's outputs: the state as the controller sees it, the tick, finiteness
+#: and the largest |e|.
+_TICK_HEAD = """  stt_reset(z);
+  for (k = 0; k <= N_STEPS; ++k) {
+    t = (double)k * PLANT_STEP;
+    for (i = 0; i < STT_NX; ++i) xc[i] = (stt_real)x[i];
+    for (i = 0; i < STT_NZ; ++i) z_used[i] = z[i];
+    violated |= stt_tick((stt_real)t, xc, z, h, u, e) != 0;
+    for (i = 0; i < STT_NU; ++i) {
+      ud[i] = (double)u[i];
+      if (!isfinite(ud[i])) finite = 0;
+    }
+    for (i = 0; i < STT_NX; ++i) if (!isfinite(x[i])) finite = 0;
+    for (i = 0; i < STT_NY; ++i) if (fabs((double)e[i]) > max_e) max_e = fabs((double)e[i]);
+"""
+
+
+def _tick_judgement(speed: str, speed_line: str = "") -> str:
+    """The tick's trace line, clearance and target margin, and the between-sample bounds with the
+    positions' speed ``speed`` on the tick (``speed_line`` declares it)."""
+    return f"""    if (trace) {{
+      printf("%ld %.17g", k, t);
+      for (i = 0; i < STT_NX; ++i) printf(" %.17g", x[i]);
+      for (i = 0; i < STT_NU; ++i) printf(" %.17g", ud[i]);
+      for (i = 0; i < STT_NY; ++i) printf(" %.17g", (double)e[i]);
+      for (i = 0; i < STT_NZ; ++i) printf(" %.17g", (double)z_used[i]);
+      printf("\\n");
+    }}
+    clear = (double)stt_clearance((stt_real)t, xc);
+    if (!(clear >= min_clear)) min_clear = clear;
+    margin = target_margin(x);
+    if (k > 0) {{
+{speed_line}      const double lower = 0.5 * (clear_prev + clear - ({speed} + OBSTACLE_SPEED) * PLANT_STEP);
+      if (!(lower >= min_between)) min_between = lower;
+      if (!(margin >= 0.0)) stay_start = k + 1;
+      else if (!(0.5 * (margin_prev + margin - {speed} * PLANT_STEP) > 0.0)) stay_start = k;
+    }} else if (!(margin >= 0.0)) {{
+      stay_start = 1;
+    }}
+    if (!(margin >= 0.0)) settle = k + 1;
+    if (margin >= 0.0 && reach_time < 0.0 && t <= T_C + 1e-12) reach_time = t;
+    clear_prev = clear;
+    margin_prev = margin;
+"""
+
+
+#: The plant's step to the next tick, closing the loop.
+_TICK_STEP = """    stt_plant_step(t, x, ud, PLANT_STEP, xn);
+    for (i = 0; i < STT_NX; ++i) x[i] = xn[i];
+  }
+"""
+
+#: After the loop: the verdict and the JSON report up to the robot's own entries.
+_VERDICT = """  if (settle <= N_STEPS && (double)settle * PLANT_STEP <= T_C + 1e-12)
+    stay_time = (double)settle * PLANT_STEP;
+  if (stay_start <= N_STEPS && (double)stay_start * PLANT_STEP <= T_C + 1e-12)
+    stay_proven_time = (double)stay_start * PLANT_STEP;
+  collided = !finite || !(min_clear > 0.0);
+  between_proven = !collided && min_between > 0.0;
+  stay_proven = stay_proven_time >= 0.0;
+  satisfied = finite && reach_time >= 0.0 && stay_time >= 0.0 && !collided && between_proven && stay_proven;
+  printf("{\\"final_state\\": [");
+  for (i = 0; i < STT_NX; ++i) printf("%s%.17g", i ? ", " : "", x[i]);
+  printf("], \\"t_end\\": %.17g, \\"satisfied\\": %s, \\"reached\\": %s, \\"reach_time\\": %.17g, ",
+         t, satisfied ? "true" : "false", reach_time >= 0.0 ? "true" : "false", reach_time);
+  printf("\\"stay_time\\": %.17g, \\"stay_proven\\": %s, \\"collided\\": %s, \\"min_clearance\\": %.17g, ",
+         stay_time, stay_proven ? "true" : "false", collided ? "true" : "false", min_clear);
+  printf("\\"between_samples\\": \\"%s\\", \\"clearance_bound\\": %.17g, ",
+         between_proven ? "proven" : collided ? "violated" : "undecided",
+         between_proven ? (min_between < min_clear ? min_between : min_clear) : -1.0);
+  printf("\\"inside_tube\\": %s, \\"max_abs_e\\": %.17g, ", violated ? "false" : "true", max_e);
+"""
+
+
 def _header(syn, task, step: float, costs, real: _Real) -> str:
     robot, problem, tube = task.robot, task.stated_spec, syn.tube
     names, lo_hi = robot.input_names, zip(robot.u_lo, robot.u_hi)
@@ -242,70 +364,34 @@ def _header(syn, task, step: float, costs, real: _Real) -> str:
  * finite for every input (NaN and infinities included).
 """
         apply = "(v, omega) = u"
+    opening = _api_opening(real, "STT_NU", "the point left the tube", apply)
+    sizes = [("STT_NX", robot.n), ("STT_NU", robot.m), ("STT_NY", robot.k)]
+    lookahead = [("STT_LOOKAHEAD", real.lit(robot.offset))]
+    defines = _api_defines(real, sizes, tube.nz, problem.t_c, step, syn.controller.kappa, lookahead)
+    declarations = _api_declarations(
+        control="/* u at (t, x, z); e (STT_NY, may be NULL) receives the output's normalised error.\n",
+        tube="/* The tube bounds (STT_NY each) at (t, z). */",
+        rhs="/* The tube's internal dynamics zdot(t, z) (nothing for static tubes). */",
+        jacobians="/* Exact derivatives: du_dx (STT_NU x STT_NX, column-major), du_dt "
+        "(STT_NU, along the tube's own\n"
+        " * flow) and dgamma_dt (STT_NY). Any output may be NULL. */",
+        plant=f"/* The {robot.description}, with the task's disturbance on every state: "
+        "one RK4 step (4 substeps)\n"
+        " * from t to t + h with u held. For simulation only; in double in either precision. */",
+        clearance="/* Signed distance of the robot's body (a ball of radius "
+        f"{robot.body_radius:g} m around its position) to the\n"
+        " * nearest obstacle at time t: the obstacles grown by the body radius "
+        "(disks exactly, boxes by their\n"
+        " * L-infinity gap). <= 0 is a collision. For simulation and monitoring. */",
+    )
     return f"""/* stt_api.h: STT controller of the {robot.name} for task '{problem.name}'
  * (tube: {tube.label}), generated by stt_sym.
  *
 {about}{_law_comment(syn, step)}{_precision_comment(real)} *
 {dims} *
 {_cost_comment(costs)} *
- * A control loop, one call per tick of length STT_STEP:
- *     stt_real z[STT_NZ_ALLOC], u[STT_NU];
- *     stt_reset(z);
- *     for (;;) {{ read x; if (stt_tick(t, x, z, STT_STEP, u, NULL)) {{ the point left the tube }}
- *               apply {apply}; t += STT_STEP; }}
- */
-#ifndef STT_API_H
-#define STT_API_H
-
-typedef {real.type} stt_real;
-
-#define STT_NX {robot.n}
-#define STT_NU {robot.m}
-#define STT_NY {robot.k}
-#define STT_NZ {tube.nz}
-#define STT_NZ_ALLOC {max(tube.nz, 1)}
-#define STT_T_C {real.lit(problem.t_c)}
-#define STT_STEP {real.lit(step)}
-#define STT_KAPPA {real.lit(syn.controller.kappa)}
-#define STT_LOOKAHEAD {real.lit(robot.offset)}
-/* Longest tick stt_tick accepts: the tick the code was generated for, plus rounding. */
-#define STT_MAX_STEP {real.lit(step * (1 + (2.0**-22 if real.single else 1e-9)))}
-
-/* Reset the tube state to z(0). */
-void stt_reset(stt_real z[]);
-
-/* u at (t, x, z); e (STT_NY, may be NULL) receives the output's normalised error.
- * Returns 1 when some |e_i| >= 1 or an input is not finite (u is still finite), else 0. */
-int stt_control(stt_real t, const stt_real x[], const stt_real z[], stt_real u[], stt_real e[]);
-
-/* The tube bounds (STT_NY each) at (t, z). */
-void stt_tube(stt_real t, const stt_real z[], stt_real gamma_l[], stt_real gamma_u[]);
-
-/* The tube's internal dynamics zdot(t, z) (nothing for static tubes). */
-void stt_tube_rhs(stt_real t, const stt_real z[], stt_real zdot[]);
-
-/* One control tick: u (and e, may be NULL) at (t, x, z), then z advanced in place to t + h with
- * the implicit trapezoidal step of the tube ODE (left unchanged when t is not finite).
- * Returns the violation flag of stt_control (0 or 1), or 2 when h is rejected: not finite,
- * negative or longer than STT_MAX_STEP (u is still computed at t; z is left unchanged). */
-int stt_tick(stt_real t, const stt_real x[], stt_real z[], stt_real h, stt_real u[], stt_real e[]);
-
-/* Exact derivatives: du_dx (STT_NU x STT_NX, column-major), du_dt (STT_NU, along the tube's own
- * flow) and dgamma_dt (STT_NY). Any output may be NULL. */
-void stt_jacobians(stt_real t, const stt_real x[], const stt_real z[], stt_real du_dx[], stt_real du_dt[],
-                   stt_real dgamma_dt[]);
-
-/* The {robot.description}, with the task's disturbance on every state: one RK4 step (4 substeps)
- * from t to t + h with u held. For simulation only; in double in either precision. */
-void stt_plant_step(double t, const double x[], const double u[], double h, double x_next[]);
-
-/* Signed distance of the robot's body (a ball of radius {robot.body_radius:g} m around its position) to the
- * nearest obstacle at time t: the obstacles grown by the body radius (disks exactly, boxes by their
- * L-infinity gap). <= 0 is a collision. For simulation and monitoring. */
-stt_real stt_clearance(stt_real t, const stt_real x[]);
-
-#endif
-"""
+{opening}{defines}
+{declarations}"""
 
 
 def _closed_loop(syn, task, step: float, real: _Real) -> str:
@@ -317,6 +403,10 @@ def _closed_loop(syn, task, step: float, real: _Real) -> str:
     obs = max((_obstacle_speed(u, float(n_steps * step)) for u in spec.unsafe), default=0.0)
     k = robot.k
     precision = "single" if real.single else "double"
+    gain = [("GAIN_HI", repr(float(robot.loop.gain_range[1])))]
+    opening = _loop_opening(problem, spec, n_steps, step, dist, obs, k, before=gain)
+    speed = "      const double speed = GAIN_HI * fabs(v_prev) + sqrt(2.0) * W_BAR;\n"
+    judgement = _tick_judgement("speed", speed)
     return f"""/* stt_closed_loop.c: the {robot.name} in closed loop with the generated controller, judged as
  * `stt-sym run` judges a robot's run (stt_sym.sim.robot): T reached at a sample by t_c and every
  * sample in T from some time <= t_c on; the body clear of every obstacle at the samples and, by the
@@ -327,106 +417,19 @@ def _closed_loop(syn, task, step: float, real: _Real) -> str:
  * The robot's model runs in double; the controller sees the state and the time as stt_real.
  * With --trace, one line per tick before the JSON: k t x[STT_NX] u[STT_NU] e[STT_NY] z[STT_NZ]
  * (z as the tick used it). */
-#include <math.h>
-#include <stdio.h>
-#include <string.h>
-#include "stt_api.h"
-
-#define N_STEPS {n_steps}L
-#define PLANT_STEP {step!r}
-#define T_C {problem.t_c!r}
-#define GAIN_HI {float(robot.loop.gain_range[1])!r}
-#define W_BAR {float(dist.bound)!r}
-#define OBSTACLE_SPEED {float(obs)!r}
-
-static const double x0[STT_NX] = {_c_array(problem.state0)};
-static const double target_lo[{k}] = {_c_array(spec.target.lo)};
-static const double target_hi[{k}] = {_c_array(spec.target.hi)};
-
-/* The position's smallest margin to T's faces (< 0: outside T). */
-static double target_margin(const double x[]) {{
-  double m = INFINITY;
-  int i;
-  for (i = 0; i < {k}; ++i) {{
-    if (!(x[i] - target_lo[i] >= m)) m = x[i] - target_lo[i];
-    if (!(target_hi[i] - x[i] >= m)) m = target_hi[i] - x[i];
-  }}
-  return m;
-}}
-
+{opening}
+{_target_margin_c(k)}
 int main(int argc, char **argv) {{
   double x[STT_NX], ud[STT_NU], xn[STT_NX];
   double t = 0.0, reach_time = -1.0, max_e = 0.0, max_v = 0.0, max_w = 0.0;
   double clear, clear_prev = 0.0, min_clear = INFINITY, min_between = INFINITY;
   double margin, margin_prev = 0.0, v_prev = 0.0, stay_time = -1.0, stay_proven_time = -1.0;
-  stt_real xc[STT_NX], z[STT_NZ_ALLOC], z_used[STT_NZ_ALLOC], u[STT_NU], e[STT_NY];
-  const stt_real h = STT_STEP;
-  const int trace = argc > 1 && strcmp(argv[1], "--trace") == 0;
-  long k, settle = 0, stay_start = 0;
-  int i, violated = 0, finite = 1, collided, between_proven, stay_proven, satisfied;
-  for (i = 0; i < STT_NX; ++i) x[i] = x0[i];
-  stt_reset(z);
-  for (k = 0; k <= N_STEPS; ++k) {{
-    t = (double)k * PLANT_STEP;
-    for (i = 0; i < STT_NX; ++i) xc[i] = (stt_real)x[i];
-    for (i = 0; i < STT_NZ; ++i) z_used[i] = z[i];
-    violated |= stt_tick((stt_real)t, xc, z, h, u, e) != 0;
-    for (i = 0; i < STT_NU; ++i) {{
-      ud[i] = (double)u[i];
-      if (!isfinite(ud[i])) finite = 0;
-    }}
-    for (i = 0; i < STT_NX; ++i) if (!isfinite(x[i])) finite = 0;
-    for (i = 0; i < STT_NY; ++i) if (fabs((double)e[i]) > max_e) max_e = fabs((double)e[i]);
-    if (fabs(ud[0]) > max_v) max_v = fabs(ud[0]);
+{_LOOP_LOCALS}  for (i = 0; i < STT_NX; ++i) x[i] = x0[i];
+{_TICK_HEAD}    if (fabs(ud[0]) > max_v) max_v = fabs(ud[0]);
     if (fabs(ud[1]) > max_w) max_w = fabs(ud[1]);
-    if (trace) {{
-      printf("%ld %.17g", k, t);
-      for (i = 0; i < STT_NX; ++i) printf(" %.17g", x[i]);
-      for (i = 0; i < STT_NU; ++i) printf(" %.17g", ud[i]);
-      for (i = 0; i < STT_NY; ++i) printf(" %.17g", (double)e[i]);
-      for (i = 0; i < STT_NZ; ++i) printf(" %.17g", (double)z_used[i]);
-      printf("\\n");
-    }}
-    clear = (double)stt_clearance((stt_real)t, xc);
-    if (!(clear >= min_clear)) min_clear = clear;
-    margin = target_margin(x);
-    if (k > 0) {{
-      const double speed = GAIN_HI * fabs(v_prev) + sqrt(2.0) * W_BAR;
-      const double lower = 0.5 * (clear_prev + clear - (speed + OBSTACLE_SPEED) * PLANT_STEP);
-      if (!(lower >= min_between)) min_between = lower;
-      if (!(margin >= 0.0)) stay_start = k + 1;
-      else if (!(0.5 * (margin_prev + margin - speed * PLANT_STEP) > 0.0)) stay_start = k;
-    }} else if (!(margin >= 0.0)) {{
-      stay_start = 1;
-    }}
-    if (!(margin >= 0.0)) settle = k + 1;
-    if (margin >= 0.0 && reach_time < 0.0 && t <= T_C + 1e-12) reach_time = t;
-    clear_prev = clear;
-    margin_prev = margin;
-    v_prev = ud[0];
+{judgement}    v_prev = ud[0];
     if (k == N_STEPS) break;
-    stt_plant_step(t, x, ud, PLANT_STEP, xn);
-    for (i = 0; i < STT_NX; ++i) x[i] = xn[i];
-  }}
-  if (settle <= N_STEPS && (double)settle * PLANT_STEP <= T_C + 1e-12)
-    stay_time = (double)settle * PLANT_STEP;
-  if (stay_start <= N_STEPS && (double)stay_start * PLANT_STEP <= T_C + 1e-12)
-    stay_proven_time = (double)stay_start * PLANT_STEP;
-  collided = !finite || !(min_clear > 0.0);
-  between_proven = !collided && min_between > 0.0;
-  stay_proven = stay_proven_time >= 0.0;
-  satisfied = finite && reach_time >= 0.0 && stay_time >= 0.0 && !collided && between_proven && stay_proven;
-  printf("{{\\"final_state\\": [");
-  for (i = 0; i < STT_NX; ++i) printf("%s%.17g", i ? ", " : "", x[i]);
-  printf("], \\"t_end\\": %.17g, \\"satisfied\\": %s, \\"reached\\": %s, \\"reach_time\\": %.17g, ",
-         t, satisfied ? "true" : "false", reach_time >= 0.0 ? "true" : "false", reach_time);
-  printf("\\"stay_time\\": %.17g, \\"stay_proven\\": %s, \\"collided\\": %s, \\"min_clearance\\": %.17g, ",
-         stay_time, stay_proven ? "true" : "false", collided ? "true" : "false", min_clear);
-  printf("\\"between_samples\\": \\"%s\\", \\"clearance_bound\\": %.17g, ",
-         between_proven ? "proven" : collided ? "violated" : "undecided",
-         between_proven ? (min_between < min_clear ? min_between : min_clear) : -1.0);
-  printf("\\"inside_tube\\": %s, \\"max_abs_e\\": %.17g, ", violated ? "false" : "true", max_e);
-  printf("\\"peak_abs_v\\": %.17g, \\"peak_abs_omega\\": %.17g, ", max_v, max_w);
+{_TICK_STEP}{_VERDICT}  printf("\\"peak_abs_v\\": %.17g, \\"peak_abs_omega\\": %.17g, ", max_v, max_w);
   printf("\\"finite\\": %s, \\"precision\\": \\"{precision}\\"}}\\n", finite ? "true" : "false");
   return satisfied && !violated ? 0 : 1;
 }}
@@ -452,6 +455,7 @@ def _closed_loop_second_order(syn, task, step: float, real: _Real, check) -> str
     precision = "single" if real.single else "double"
     v_bound = check.v_bound if check is not None else robot.v_max
     u_bound = check.u_bound if check is not None else robot.u_max
+    opening = _loop_opening(problem, spec, n_steps, step, dist, obs, "NQ", after=[("NQ", k)])
     return f"""/* stt_closed_loop.c: the {robot.name} in closed loop with the generated controller, judged as
  * `stt-sym run` judges a robot's run (stt_sym.sim.robot): T reached at a sample by t_c and every
  * sample in T from some time <= t_c on; the body clear of every obstacle at the samples and, by the
@@ -467,37 +471,12 @@ def _closed_loop_second_order(syn, task, step: float, real: _Real, check) -> str
  * boxes. The robot's model runs in double; the controller sees the state and the time as stt_real.
  * With --trace, one line per tick before the JSON: k t x[STT_NX] u[STT_NU] e[STT_NY] z[STT_NZ]
  * (z as the tick used it). */
-#include <math.h>
-#include <stdio.h>
-#include <string.h>
-#include "stt_api.h"
-
-#define N_STEPS {n_steps}L
-#define PLANT_STEP {step!r}
-#define T_C {problem.t_c!r}
-#define W_BAR {float(dist.bound)!r}
-#define OBSTACLE_SPEED {float(obs)!r}
-#define NQ {k}
-
-static const double x0[STT_NX] = {_c_array(problem.state0)};
-static const double target_lo[NQ] = {_c_array(spec.target.lo)};
-static const double target_hi[NQ] = {_c_array(spec.target.hi)};
-static const double v_max[NQ] = {_c_array(robot.v_max)};
+{opening}static const double v_max[NQ] = {_c_array(robot.v_max)};
 static const double u_max[NQ] = {_c_array(robot.u_max)};
 static const double v_bound[NQ] = {_c_array(v_bound)};
 static const double u_bound[NQ] = {_c_array(u_bound)};
 
-/* The position's smallest margin to T's faces (< 0: outside T). */
-static double target_margin(const double x[]) {{
-  double m = INFINITY;
-  int i;
-  for (i = 0; i < NQ; ++i) {{
-    if (!(x[i] - target_lo[i] >= m)) m = x[i] - target_lo[i];
-    if (!(target_hi[i] - x[i] >= m)) m = target_hi[i] - x[i];
-  }}
-  return m;
-}}
-
+{_target_margin_c("NQ")}
 /* Per position, the bound of |q'_i| on the tick from x with u held (module comment). */
 static double tick_velocity(const double x[], const double u[], int i) {{
   const double a = fabs(x[NQ + i]), b = fabs(x[NQ + i] + PLANT_STEP * u[i]);
@@ -517,55 +496,15 @@ int main(int argc, char **argv) {{
   double max_u[NQ], max_qd[NQ], max_qd_between[NQ];
   double clear, clear_prev = 0.0, min_clear = INFINITY, min_between = INFINITY;
   double margin, margin_prev = 0.0, stay_time = -1.0, stay_proven_time = -1.0;
-  stt_real xc[STT_NX], z[STT_NZ_ALLOC], z_used[STT_NZ_ALLOC], u[STT_NU], e[STT_NY];
-  const stt_real h = STT_STEP;
-  const int trace = argc > 1 && strcmp(argv[1], "--trace") == 0;
-  long k, settle = 0, stay_start = 0;
-  int i, violated = 0, finite = 1, collided, between_proven, stay_proven, satisfied;
-  int v_in_box = 1, v_certified = 1, u_certified = 1, clipped = 0;
+{_LOOP_LOCALS}  int v_in_box = 1, v_certified = 1, u_certified = 1, clipped = 0;
   for (i = 0; i < STT_NX; ++i) x[i] = x0[i];
   for (i = 0; i < NQ; ++i) max_u[i] = max_qd[i] = max_qd_between[i] = 0.0;
-  stt_reset(z);
-  for (k = 0; k <= N_STEPS; ++k) {{
-    t = (double)k * PLANT_STEP;
-    for (i = 0; i < STT_NX; ++i) xc[i] = (stt_real)x[i];
-    for (i = 0; i < STT_NZ; ++i) z_used[i] = z[i];
-    violated |= stt_tick((stt_real)t, xc, z, h, u, e) != 0;
-    for (i = 0; i < STT_NU; ++i) {{
-      ud[i] = (double)u[i];
-      if (!isfinite(ud[i])) finite = 0;
-    }}
-    for (i = 0; i < STT_NX; ++i) if (!isfinite(x[i])) finite = 0;
-    for (i = 0; i < STT_NY; ++i) if (fabs((double)e[i]) > max_e) max_e = fabs((double)e[i]);
-    for (i = 0; i < NQ; ++i) {{
+{_TICK_HEAD}    for (i = 0; i < NQ; ++i) {{
       if (!(fabs(ud[i]) <= max_u[i])) max_u[i] = fabs(ud[i]);
       if (!(fabs(x[NQ + i]) <= max_qd[i])) max_qd[i] = fabs(x[NQ + i]);
       if (!(fabs(ud[i]) < u_max[i])) clipped = 1;
     }}
-    if (trace) {{
-      printf("%ld %.17g", k, t);
-      for (i = 0; i < STT_NX; ++i) printf(" %.17g", x[i]);
-      for (i = 0; i < STT_NU; ++i) printf(" %.17g", ud[i]);
-      for (i = 0; i < STT_NY; ++i) printf(" %.17g", (double)e[i]);
-      for (i = 0; i < STT_NZ; ++i) printf(" %.17g", (double)z_used[i]);
-      printf("\\n");
-    }}
-    clear = (double)stt_clearance((stt_real)t, xc);
-    if (!(clear >= min_clear)) min_clear = clear;
-    margin = target_margin(x);
-    if (k > 0) {{
-      const double lower = 0.5 * (clear_prev + clear - (speed_prev + OBSTACLE_SPEED) * PLANT_STEP);
-      if (!(lower >= min_between)) min_between = lower;
-      if (!(margin >= 0.0)) stay_start = k + 1;
-      else if (!(0.5 * (margin_prev + margin - speed_prev * PLANT_STEP) > 0.0)) stay_start = k;
-    }} else if (!(margin >= 0.0)) {{
-      stay_start = 1;
-    }}
-    if (!(margin >= 0.0)) settle = k + 1;
-    if (margin >= 0.0 && reach_time < 0.0 && t <= T_C + 1e-12) reach_time = t;
-    clear_prev = clear;
-    margin_prev = margin;
-    if (k == N_STEPS) break;
+{_tick_judgement("speed_prev")}    if (k == N_STEPS) break;
     speed_prev = 0.0;
     for (i = 0; i < NQ; ++i) {{
       const double b = tick_velocity(x, ud, i);
@@ -573,33 +512,12 @@ int main(int argc, char **argv) {{
       if (!(b <= max_qd_between[i])) max_qd_between[i] = b;
     }}
     speed_prev = sqrt(speed_prev);
-    stt_plant_step(t, x, ud, PLANT_STEP, xn);
-    for (i = 0; i < STT_NX; ++i) x[i] = xn[i];
-  }}
-  for (i = 0; i < NQ; ++i) {{
+{_TICK_STEP}  for (i = 0; i < NQ; ++i) {{
     if (!(max_qd_between[i] <= v_max[i])) v_in_box = 0;
     if (!(max_qd[i] <= v_bound[i] + 1e-9)) v_certified = 0;
     if (!(max_u[i] <= u_bound[i] + 1e-9)) u_certified = 0;
   }}
-  if (settle <= N_STEPS && (double)settle * PLANT_STEP <= T_C + 1e-12)
-    stay_time = (double)settle * PLANT_STEP;
-  if (stay_start <= N_STEPS && (double)stay_start * PLANT_STEP <= T_C + 1e-12)
-    stay_proven_time = (double)stay_start * PLANT_STEP;
-  collided = !finite || !(min_clear > 0.0);
-  between_proven = !collided && min_between > 0.0;
-  stay_proven = stay_proven_time >= 0.0;
-  satisfied = finite && reach_time >= 0.0 && stay_time >= 0.0 && !collided && between_proven && stay_proven;
-  printf("{{\\"final_state\\": [");
-  for (i = 0; i < STT_NX; ++i) printf("%s%.17g", i ? ", " : "", x[i]);
-  printf("], \\"t_end\\": %.17g, \\"satisfied\\": %s, \\"reached\\": %s, \\"reach_time\\": %.17g, ",
-         t, satisfied ? "true" : "false", reach_time >= 0.0 ? "true" : "false", reach_time);
-  printf("\\"stay_time\\": %.17g, \\"stay_proven\\": %s, \\"collided\\": %s, \\"min_clearance\\": %.17g, ",
-         stay_time, stay_proven ? "true" : "false", collided ? "true" : "false", min_clear);
-  printf("\\"between_samples\\": \\"%s\\", \\"clearance_bound\\": %.17g, ",
-         between_proven ? "proven" : collided ? "violated" : "undecided",
-         between_proven ? (min_between < min_clear ? min_between : min_clear) : -1.0);
-  printf("\\"inside_tube\\": %s, \\"max_abs_e\\": %.17g, ", violated ? "false" : "true", max_e);
-  print_array("peak_abs_u", max_u);
+{_VERDICT}  print_array("peak_abs_u", max_u);
   print_array("peak_abs_qd", max_qd);
   print_array("peak_abs_qd_between", max_qd_between);
   print_array("v_max", v_max);
