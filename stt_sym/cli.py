@@ -989,19 +989,8 @@ def _codegen_robot(args, spec: Spec) -> int:
         code, robot_report = robot_codegen(
             syn, task, tmp, step=args.step, precision=args.precision, build=args.compile
         )
-        report = {
-            "task": spec.name,
-            "tube": syn.label,
-            "tube_certified": syn.certificate.certified,
-            "step": args.step,
-            "precision": args.precision,
-            "law": syn.controller.law,
-            "kappa": syn.controller.kappa,
-            "sampled_certificate": syn.sampled.to_dict(),
-            "forced": bool(args.force and not syn.sampled.certified),
-            "planner_notes": list(syn.notes),
-            **robot_report,
-        }
+        forced = bool(args.force and not syn.sampled.certified)
+        report = _robot_codegen_report(spec, syn, args.step, args.precision, forced, robot_report)
         write_json(tmp / "codegen.json", report)
     print(
         f"wrote {', '.join(report['files'])} to {args.out}/ ({syn.label}, {task.robot.name}, tick "
@@ -1011,13 +1000,46 @@ def _codegen_robot(args, spec: Spec) -> int:
     if not args.compile:
         return EXIT_OK
     loop = report["closed_loop"]
+    _print_robot_loop(code, report, "(v, omega)")
+    if not loop["satisfied"]:
+        print("stt-sym: the compiled closed loop does not meet the task", file=sys.stderr)
+    elif not loop["inside_tube"]:
+        print(
+            f"stt-sym: the compiled closed loop left the tube (max |e| = {loop['max_abs_e']:.4g})",
+            file=sys.stderr,
+        )
+    return EXIT_OK if loop["satisfied"] and loop["inside_tube"] else EXIT_FAILED
+
+
+def _robot_codegen_report(spec, syn, step, precision, forced: bool, robot_report: dict, **extra) -> dict:
+    """``codegen.json`` of a robot's export: the design's entries, ``extra``, then the export's."""
+    return {
+        "task": spec.name,
+        "tube": syn.label,
+        "tube_certified": syn.certificate.certified,
+        "step": step,
+        "precision": precision,
+        "law": syn.controller.law,
+        "kappa": syn.controller.kappa,
+        "sampled_certificate": syn.sampled.to_dict(),
+        "forced": forced,
+        "planner_notes": list(syn.notes),
+        **extra,
+        **robot_report,
+    }
+
+
+def _print_robot_loop(code, report: dict, inputs: str, extra: str = "") -> None:
+    """The lines of a robot's ``codegen --compile``: the build, the compiled closed loop (``extra``
+    ends its summary) and the Python run (double) or the float error in ``inputs`` (single)."""
+    loop = report["closed_loop"]
     print("built libstt_controller.so and stt_closed_loop with: " + " ".join(code.cflags))
     print("stt_closed_loop: " + json.dumps(loop))
     print(
         f"compiled closed loop: task met: {'yes' if loop['satisfied'] else 'no'}; reached T at "
         f"{loop['reach_time']:.4g} s; min clearance of the body {loop['clearance_bound']:.4g} m (between "
         f"samples: {loop['between_samples']}); max |e| {loop['max_abs_e']:.4g}; inside the tube: "
-        f"{'yes' if loop['inside_tube'] else 'no'}"
+        f"{'yes' if loop['inside_tube'] else 'no'}" + extra
     )
     if "vs_python" in report:
         vs = report["vs_python"]
@@ -1033,20 +1055,12 @@ def _codegen_robot(args, spec: Spec) -> int:
             f"max |de| = {vs['max_abs_de']:.3g}, max |dx| = {vs['max_abs_dx']:.3g}"
         )
         print(
-            "float error in (v, omega) at the same state, MEASURED (not proven): "
+            f"float error in {inputs} at the same state, MEASURED (not proven): "
             + ", ".join(f"{a:.2e}" for a in err["du_measured"])
             + "; sampled first-order estimate (not proven): "
             + ", ".join(f"{a:.2e}" for a in err["du_estimate"])
             + f"; no proven bound: {err['why_not_proven']}"
         )
-    if not loop["satisfied"]:
-        print("stt-sym: the compiled closed loop does not meet the task", file=sys.stderr)
-    elif not loop["inside_tube"]:
-        print(
-            f"stt-sym: the compiled closed loop left the tube (max |e| = {loop['max_abs_e']:.4g})",
-            file=sys.stderr,
-        )
-    return EXIT_OK if loop["satisfied"] and loop["inside_tube"] else EXIT_FAILED
 
 
 def _codegen_second_order(args, spec: Spec) -> int:
@@ -1082,20 +1096,9 @@ def _codegen_second_order(args, spec: Spec) -> int:
         code, robot_report = robot_codegen(
             syn, task, tmp, step=step, precision=args.precision, build=args.compile, check=chk
         )
-        report = {
-            "task": spec.name,
-            "tube": syn.label,
-            "tube_certified": syn.certificate.certified,
-            "step": step,
-            "precision": args.precision,
-            "law": syn.controller.law,
-            "kappa": syn.controller.kappa,
-            "sampled_certificate": syn.sampled.to_dict(),
-            "forced": False,
-            "planner_notes": list(syn.notes),
-            "design_time_s": design.time_s,
-            **robot_report,
-        }
+        report = _robot_codegen_report(
+            spec, syn, step, args.precision, False, robot_report, design_time_s=design.time_s
+        )
         write_json(tmp / "codegen.json", report)
     print(
         f"wrote {', '.join(report['files'])} to {args.out}/ ({syn.label}, {robot.name}, tick {step:g} s, "
@@ -1110,37 +1113,13 @@ def _codegen_second_order(args, spec: Spec) -> int:
     def f(xs):
         return "(" + ", ".join(f"{x:.3f}" for x in xs) + ")"
 
-    print("built libstt_controller.so and stt_closed_loop with: " + " ".join(code.cflags))
-    print("stt_closed_loop: " + json.dumps(loop))
-    print(
-        f"compiled closed loop: task met: {'yes' if loop['satisfied'] else 'no'}; reached T at "
-        f"{loop['reach_time']:.4g} s; min clearance of the body {loop['clearance_bound']:.4g} m (between "
-        f"samples: {loop['between_samples']}); max |e| {loop['max_abs_e']:.4g}; inside the tube: "
-        f"{'yes' if loop['inside_tube'] else 'no'}; max |q'| {f(loop['peak_abs_qd_between'])} (between "
+    boxes = (
+        f"; max |q'| {f(loop['peak_abs_qd_between'])} (between "
         f"samples) <= v_max {f(loop['v_max'])}: {'yes' if loop['velocity_in_box'] else 'NO'}; max |u| "
         f"{f(loop['peak_abs_u'])} <= certified {f(loop['u_bound'])} < u_max {f(loop['u_max'])}: "
         f"{'yes' if loop['input_within_certified'] and not loop['input_clipped'] else 'NO'}"
     )
-    if "vs_python" in report:
-        vs = report["vs_python"]
-        print(
-            f"vs the Python run ({vs['ticks']} ticks): max |dx| = {vs['max_abs_dx']:.3g}, max |du| = "
-            f"{vs['max_abs_du']:.3g}, max |de| = {vs['max_abs_de']:.3g}; Python: task met "
-            f"{'yes' if vs['python_satisfied'] else 'no'}, min clearance {vs['python_min_clearance']:.4g} m"
-        )
-    else:
-        vs, err = report["float_vs_double"], report["float_error"]
-        print(
-            f"float vs double closed loop: max |du| = {vs['max_abs_du']:.3g}, "
-            f"max |de| = {vs['max_abs_de']:.3g}, max |dx| = {vs['max_abs_dx']:.3g}"
-        )
-        print(
-            "float error in u at the same state, MEASURED (not proven): "
-            + ", ".join(f"{a:.2e}" for a in err["du_measured"])
-            + "; sampled first-order estimate (not proven): "
-            + ", ".join(f"{a:.2e}" for a in err["du_estimate"])
-            + f"; no proven bound: {err['why_not_proven']}"
-        )
+    _print_robot_loop(code, report, "u", boxes)
     bad = None
     if not loop["satisfied"]:
         bad = "the compiled closed loop does not meet the task"
