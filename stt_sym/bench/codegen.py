@@ -128,22 +128,19 @@ def unicycle_design(period: float = 0.01):
     return task, synthesize(task, period=period, w_max=0.0)
 
 
-def unicycle_main() -> None:
+def _robot_tick_times(whose: str, task, syn, t: float, x: np.ndarray, certified: bool) -> None:
+    """Print the C tick's time of a robot's controller at (t, x), in double and single precision,
+    against the CasADi Function called from Python."""
     from stt_sym.control.robot import RobotController
     from stt_sym.export import robot as rx
 
-    task, syn = unicycle_design()
-    t, theta, ell = 5.0, 0.7, task.robot.offset
-    lo, up = (np.asarray(a).ravel() for a in syn.tube.bounds(t, np.zeros(0)))
-    p = 0.5 * (lo + up) + 0.1 * (up - lo)
-    x = np.array([p[0] - ell * np.cos(theta), p[1] - ell * np.sin(theta), theta])
     z = np.zeros(0)
     f = RobotController(syn.controller, task.robot).function
     ns_py = 1e9 * _median_call(lambda: f(t, x, z))
     print(
-        f"one stt_tick of the unicycle's controller on {task.stated_spec.name} at t = {t:g} s "
+        f"one stt_tick of {whose} controller on {task.stated_spec.name} at t = {t:g} s "
         f"({syn.label} tube, {syn.controller.law} law, h = {syn.period:g} s, "
-        f"held loop {'certified' if syn.sampled.certified else 'NOT certified'})"
+        f"held loop {'certified' if certified else 'NOT certified'})"
     )
     for precision in ("double", "single"):
         times = rx.robot_call_times_ns(syn, task, t, x, z, precision=precision)
@@ -154,6 +151,15 @@ def unicycle_main() -> None:
             + (f"   CasADi from Python {ns_py / 1e3:6.2f} us" if precision == "double" else "")
         )
     print("  target: <= 200 ns per tick")
+
+
+def unicycle_main() -> None:
+    task, syn = unicycle_design()
+    t, theta, ell = 5.0, 0.7, task.robot.offset
+    lo, up = (np.asarray(a).ravel() for a in syn.tube.bounds(t, np.zeros(0)))
+    p = 0.5 * (lo + up) + 0.1 * (up - lo)
+    x = np.array([p[0] - ell * np.cos(theta), p[1] - ell * np.sin(theta), theta])
+    _robot_tick_times("the unicycle's", task, syn, t, x, syn.sampled.certified)
 
 
 def double_integrator_design():
@@ -166,9 +172,6 @@ def double_integrator_design():
 
 
 def double_integrator_main() -> None:
-    from stt_sym.control.robot import RobotController
-    from stt_sym.export import robot as rx
-
     task, design = double_integrator_design()
     syn, robot = design.synthesis, task.robot
     t = 7.0
@@ -176,23 +179,7 @@ def double_integrator_main() -> None:
     y = 0.5 * (lo + up) + 0.1 * (up - lo)
     qd = np.full(robot.m, 0.5)
     x = np.concatenate([y - robot.beta * qd, qd])
-    z = np.zeros(0)
-    f = RobotController(syn.controller, robot).function
-    ns_py = 1e9 * _median_call(lambda: f(t, x, z))
-    print(
-        f"one stt_tick of the double integrator's controller on {task.stated_spec.name} at t = {t:g} s "
-        f"({syn.label} tube, {syn.controller.law} law, h = {syn.period:g} s, "
-        f"held loop {'certified' if design.certified else 'NOT certified'})"
-    )
-    for precision in ("double", "single"):
-        times = rx.robot_call_times_ns(syn, task, t, x, z, precision=precision)
-        ns = float(np.median(times))
-        print(
-            f"  {precision:<7s} C {ns:7.1f} ns median per tick (fastest loop {times.min():6.1f}; thread CPU "
-            f"time, 9 x 10^6 ticks)"
-            + (f"   CasADi from Python {ns_py / 1e3:6.2f} us" if precision == "double" else "")
-        )
-    print("  target: <= 200 ns per tick")
+    _robot_tick_times("the double integrator's", task, syn, t, x, design.certified)
 
 
 if __name__ == "__main__":
