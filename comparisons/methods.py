@@ -217,10 +217,11 @@ def _robot_classes(spec, kind: str):
     return getattr(mod, f"{prefix}CBFQP"), getattr(mod, f"{prefix}CBFSettings")
 
 
-def _unicycle_mpc(token, offset_free, spec, w_max, period, overrides) -> Baseline:
-    cls, settings_cls = _robot_classes(spec, "mpc")
-    fixed = {"observer": True} if offset_free else {}
-    ctrl, settings = _build(
+def _robot_build(kind: str, token, spec, w_max, period, overrides, fixed):
+    """(controller, settings) of the robot baseline ``kind`` ("mpc" or "cbf") on ``spec``; the
+    robot's input box is the task's (no study-wide bound)."""
+    cls, settings_cls = _robot_classes(spec, kind)
+    return _build(
         cls,
         settings_cls,
         token,
@@ -232,6 +233,11 @@ def _unicycle_mpc(token, offset_free, spec, w_max, period, overrides) -> Baselin
         overrides=overrides,
         fixed=fixed,
     )
+
+
+def _unicycle_mpc(token, offset_free, spec, w_max, period, overrides) -> Baseline:
+    fixed = {"observer": True} if offset_free else {}
+    ctrl, settings = _robot_build("mpc", token, spec, w_max, period, overrides, fixed)
     solver = getattr(ctrl, "solver_name", settings.solver)
     what = "fatrop's own time_total" if solver == "fatrop" else "IPOPT t_wall_total"
     return Baseline(
@@ -244,19 +250,7 @@ def _unicycle_mpc(token, offset_free, spec, w_max, period, overrides) -> Baselin
 
 
 def _unicycle_cbf(token, spec, w_max, period, overrides) -> Baseline:
-    cls, settings_cls = _robot_classes(spec, "cbf")
-    ctrl, settings = _build(
-        cls,
-        settings_cls,
-        token,
-        spec,
-        system=None,
-        w_max=w_max,
-        period=period,
-        u_max=math.inf,
-        overrides=overrides,
-        fixed={},
-    )
+    ctrl, settings = _robot_build("cbf", token, spec, w_max, period, overrides, {})
     return Baseline(
         ctrl,
         settings,
