@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import os
 
+import numpy as np
 import pytest
 
 from stt_sym import builtin_spec_path, load_spec, plan_for
@@ -32,6 +33,32 @@ LONGEST_FIRST = (
 def pytest_collection_modifyitems(config, items):
     rank = {name: k for k, name in enumerate(LONGEST_FIRST)}
     items.sort(key=lambda item: rank.get(item.path.name, len(rank)))  # stable: file order kept otherwise
+
+
+def _nonfinite_states(t, x, bads, together=False):
+    """(ts, xs): (t, x) with each entry, t first, replaced by each value of ``bads`` in turn (and,
+    ``together``, every entry at once after each value's single ones)."""
+    ts, xs = [], []
+    for bad in bads:
+        for j in range(1 + len(x)):
+            tj, xj = t, np.array(x, dtype=float)
+            if j == 0:
+                tj = bad
+            else:
+                xj[j - 1] = bad
+            ts.append(tj)
+            xs.append(xj)
+        if together:
+            ts.append(bad)
+            xs.append(np.full(len(x), bad))
+    return np.array(ts), np.array(xs)
+
+
+@pytest.fixture(scope="session")
+def nonfinite_states():
+    """``nonfinite_states(t, x, bads, together=False)``: the non-finite (or huge) states around
+    (t, x) that a generated controller must answer finitely (:func:`_nonfinite_states`)."""
+    return _nonfinite_states
 
 
 @pytest.fixture(scope="session")

@@ -66,25 +66,11 @@ def _states(n, seed, t_end=11.0):
     return ts, xs
 
 
-def _nonfinite_states(seed=3):
-    """Every entry of (t, x, y, θ) NaN, +inf, -inf or huge, alone and all together."""
-    base_t, base_x = 5.0, np.array([1.2, 1.0, 0.4])
-    ts, xs = [], []
-    for bad in (math.nan, math.inf, -math.inf, 1e308, -1e308):
-        for j in range(4):
-            t, x = base_t, base_x.copy()
-            if j == 0:
-                t = bad
-            else:
-                x[j - 1] = bad
-            ts.append(t)
-            xs.append(x)
-        ts.append(bad)
-        xs.append(np.full(3, bad))
-    return np.array(ts), np.array(xs)
+#: Every entry of (t, x, y, θ) NaN, +inf, -inf or huge, alone and all together (``nonfinite_states``).
+NONFINITE = (5.0, [1.2, 1.0, 0.4], (math.nan, math.inf, -math.inf, 1e308, -1e308))
 
 
-def test_c_matches_the_casadi_controller_on_random_and_non_finite_states(design, built):
+def test_c_matches_the_casadi_controller_on_random_and_non_finite_states(design, built, nonfinite_states):
     """u, e, the tick, the tube and the Jacobians of the compiled double library equal the CasADi
     Functions (the run's RobotController.function for u) to DOUBLE_TOLERANCE, on 5000 random states
     and (all but the Jacobians) on non-finite ones, where they are finite."""
@@ -93,7 +79,7 @@ def test_c_matches_the_casadi_controller_on_random_and_non_finite_states(design,
     ref = rx.robot_reference_functions(syn, task)
     run_fn = RobotController(syn.controller, task.robot).function
     ts, xs = _states(5000, seed=0)
-    tn, xn = _nonfinite_states()
+    tn, xn = nonfinite_states(*NONFINITE, together=True)
     ts, xs = np.concatenate([ts, tn]), np.vstack([xs, xn])
     n = ts.size
     z = np.zeros((0, n))
@@ -188,7 +174,9 @@ def test_the_compiled_closed_loop_meets_the_task_and_agrees_with_the_python_run(
     assert report["reach_time"] == pytest.approx(vs["python_reach_time"])
 
 
-def test_float_controller_error_is_small_finite_and_below_its_estimate(design, built, single):
+def test_float_controller_error_is_small_finite_and_below_its_estimate(
+    design, built, single, nonfinite_states
+):
     """The float C against the double expression: measured at the float run's ticks and random
     states of the certified set; below the first-order estimate and below the stated figures
     (|Δv| ≤ 2e-4 m/s, |Δω| ≤ 3e-3 rad/s: about κ · 2⁻²⁴ |p| / ℓ); finite for non-finite inputs;
@@ -203,7 +191,7 @@ def test_float_controller_error_is_small_finite_and_below_its_estimate(design, b
     assert du[0] <= 2e-4 and du[1] <= 3e-3
     assert np.all(du > 0)  # float is not double: the measurement sees the rounding
     assert err["proven"] is None and "not proven" in err["method"]
-    tn, xn = _nonfinite_states()
+    tn, xn = nonfinite_states(*NONFINITE, together=True)
     with np.errstate(over="ignore"):  # ±1e308 is ±inf in float
         u, e = codegen.c_controller(single)(tn, xn, np.zeros((tn.size, 0)))
     assert np.all(np.isfinite(u)) and np.all(np.isfinite(e))

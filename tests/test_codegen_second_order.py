@@ -48,28 +48,18 @@ def _states(n, seed):
     return ts, xs
 
 
-def _nonfinite():
-    ts, xs = [], []
-    for bad in (math.nan, math.inf, -math.inf, 1e308):
-        for j in range(5):
-            t, x = 5.0, np.array([3.0, 3.0, 0.2, 0.1])
-            if j == 0:
-                t = bad
-            else:
-                x[j - 1] = bad
-            ts.append(t)
-            xs.append(x)
-    return np.array(ts), np.array(xs)
+#: Every entry of (t, q, q′) NaN, +inf, -inf or huge, one at a time (``nonfinite_states``).
+NONFINITE = (5.0, [3.0, 3.0, 0.2, 0.1], (math.nan, math.inf, -math.inf, 1e308))
 
 
-def test_c_controller_is_the_casadi_law_and_the_input_map_written_out(design, built):
+def test_c_controller_is_the_casadi_law_and_the_input_map_written_out(design, built, nonfinite_states):
     """u of the compiled library equals the run's RobotController.function to 1e-12 on random and
     non-finite states (finite everywhere), and equals clip((v(t, q + β q′) − q′)/λ) with v the
     output's STT law; the clip binds somewhere and is never exceeded."""
     syn, robot = design.synthesis, design.robot
     ext = codegen.load_library(built.library)
     ts, xs = _states(4000, 0)
-    tn, xn = _nonfinite()
+    tn, xn = nonfinite_states(*NONFINITE)
     ta, xa = np.concatenate([ts, tn]), np.vstack([xs, xn])
     n = ta.size
     z = np.zeros((0, n))
