@@ -361,6 +361,18 @@ def _check_second_order(args, spec: Spec) -> int:
     return EXIT_OK
 
 
+def _print_robot_run(result, errors: str) -> None:
+    """The summary line of a robot's ``run`` (``errors`` from max |e| on) and the run's notes."""
+    m = result.metrics
+    print(
+        f"{result.method}: task met: {'yes' if result.satisfied else 'no'}; reached T at "
+        f"{'-' if m.reach_time is None else f'{m.reach_time:.4g} s'}; min clearance of the body "
+        f"{m.min_clearance:.4g} m (between samples: {m.between_samples}); max |e| {errors}"
+    )
+    for note in result.notes:
+        print(f"note: {note}")
+
+
 def _run_second_order(args, spec: Spec) -> int:
     """``stt-sym run`` on a double-integrator task: the held design, the robot simulated in its own
     state (q, q′) at the period, judged at its position; an independent check that q′ and u stayed
@@ -393,7 +405,7 @@ def _run_second_order(args, spec: Spec) -> int:
     finally:
         if bar:
             bar.close()
-    m, traj = result.metrics, result.trajectory
+    traj = result.trajectory
     k, h = robot.m, robot.period
     q, qd, u = traj.x[:, :k], traj.x[:, k:], traj.u
     # The law's command and the input before the clip, from the samples (independent of the sim).
@@ -458,15 +470,11 @@ def _run_second_order(args, spec: Spec) -> int:
 
     print(_second_order_line(robot, robot.w_bar))
     print(design.check.summary())
-    print(
-        f"{result.method}: task met: {'yes' if result.satisfied else 'no'}; reached T at "
-        f"{'-' if m.reach_time is None else f'{m.reach_time:.4g} s'}; min clearance of the body "
-        f"{m.min_clearance:.4g} m (between samples: {m.between_samples}); max |e| {f(peak['e'])} <= ē "
-        f"{f(syn.sampled.e_bar)}; max |q'| {f(peak['velocity_between_samples'])} (between samples) <= "
-        f"{f(chk.v_bound)}; max |u| {f(peak['input_before_clip'])} <= {f(chk.u_bound)}"
+    _print_robot_run(
+        result,
+        f"{f(peak['e'])} <= ē {f(syn.sampled.e_bar)}; max |q'| {f(peak['velocity_between_samples'])} "
+        f"(between samples) <= {f(chk.v_bound)}; max |u| {f(peak['input_before_clip'])} <= {f(chk.u_bound)}",
     )
-    for note in result.notes:
-        print(f"note: {note}")
     if violated:
         print(f"stt-sym: certificate violated: {violated}", file=sys.stderr)
         return EXIT_FAILED
@@ -615,15 +623,11 @@ def _run_robot(args, spec: Spec) -> int:
         if args.animate:
             plotting.animate_run(spec, result, tmp / "animation.gif", robot=task.robot)
     print(_robot_line(task.robot, w))
-    print(
-        f"{result.method}: task met: {'yes' if result.satisfied else 'no'}; reached T at "
-        f"{'-' if m.reach_time is None else f'{m.reach_time:.4g} s'}; min clearance of the body "
-        f"{m.min_clearance:.4g} m (between samples: {m.between_samples}); max |e| {m.max_abs_e:.4g}; "
-        f"peak |v| {peak[0]:.4g}, |ω| {peak[1]:.4g}; "
-        f"held loop: {'-' if sampled is None else sampled.status}"
+    _print_robot_run(
+        result,
+        f"{m.max_abs_e:.4g}; peak |v| {peak[0]:.4g}, |ω| {peak[1]:.4g}; "
+        f"held loop: {'-' if sampled is None else sampled.status}",
     )
-    for note in result.notes:
-        print(f"note: {note}")
     if violated:
         print(f"stt-sym: {violated}", file=sys.stderr)
         return EXIT_FAILED
