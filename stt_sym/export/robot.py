@@ -71,6 +71,7 @@ from stt_sym.export.templates import (
     _plant_source,
     _precision_comment,
     _Real,
+    _trace_c,
     write_casadi_sources,
 )
 from stt_sym.sim.robot import _obstacle_speed
@@ -277,15 +278,7 @@ _TICK_HEAD = """  stt_reset(z);
 def _tick_judgement(speed: str, speed_line: str = "") -> str:
     """The tick's trace line, clearance and target margin, and the between-sample bounds with the
     positions' speed ``speed`` on the tick (``speed_line`` declares it)."""
-    return f"""    if (trace) {{
-      printf("%ld %.17g", k, t);
-      for (i = 0; i < STT_NX; ++i) printf(" %.17g", x[i]);
-      for (i = 0; i < STT_NU; ++i) printf(" %.17g", ud[i]);
-      for (i = 0; i < STT_NY; ++i) printf(" %.17g", (double)e[i]);
-      for (i = 0; i < STT_NZ; ++i) printf(" %.17g", (double)z_used[i]);
-      printf("\\n");
-    }}
-    clear = (double)stt_clearance((stt_real)t, xc);
+    return f"""{_trace_c("STT_NU", "STT_NY")}    clear = (double)stt_clearance((stt_real)t, xc);
     if (!(clear >= min_clear)) min_clear = clear;
     margin = target_margin(x);
     if (k > 0) {{
@@ -692,11 +685,7 @@ def robot_float_error(
         return _second_order_float_error(task.robot, trace_s, samples, measured, du_run, du_set, estimate, dz)
     ell, s_hi = task.robot.offset, float(task.robot.loop.gain_range[1])
     return {
-        "du_measured": measured.tolist(),
-        "du_measured_run": du_run.tolist(),
-        "du_measured_set": du_set.tolist(),
-        "du_estimate": estimate.tolist(),
-        "estimate_holds": bool(np.all(measured <= estimate)),
+        **_measured_and_estimated(measured, du_run, du_set, estimate),
         # The loop sees G(θ) diag(s) Δu: |Δp̂_i| ≤ s̄ (|Δv| + ℓ |Δω|).
         "dp_estimate": float(s_hi * (estimate[0] + ell * estimate[1])),
         "method": (
@@ -715,17 +704,24 @@ def robot_float_error(
     }
 
 
-def _second_order_float_error(robot, trace_s, samples, measured, du_run, du_set, estimate, dz) -> dict:
-    """:func:`robot_float_error`'s report for a double integrator: an input error Δu held on a tick
-    moves q′ by at most h |Δu| and y = q + β q′ by at most (h + β) |Δu| per unit time, an extra
-    drift of the output loop of (h + β) |Δu| (the estimate's, not proven)."""
-    h = float(robot.period)
+def _measured_and_estimated(measured, du_run, du_set, estimate) -> dict:
+    """The float error report's measured Δu (the larger of the run's and the set's) and estimate."""
     return {
         "du_measured": measured.tolist(),
         "du_measured_run": du_run.tolist(),
         "du_measured_set": du_set.tolist(),
         "du_estimate": estimate.tolist(),
         "estimate_holds": bool(np.all(measured <= estimate)),
+    }
+
+
+def _second_order_float_error(robot, trace_s, samples, measured, du_run, du_set, estimate, dz) -> dict:
+    """:func:`robot_float_error`'s report for a double integrator: an input error Δu held on a tick
+    moves q′ by at most h |Δu| and y = q + β q′ by at most (h + β) |Δu| per unit time, an extra
+    drift of the output loop of (h + β) |Δu| (the estimate's, not proven)."""
+    h = float(robot.period)
+    return {
+        **_measured_and_estimated(measured, du_run, du_set, estimate),
         "dy_drift_estimate": float((h + robot.beta) * np.max(estimate)),
         "drift": float(robot.drift),
         "method": (

@@ -414,6 +414,19 @@ def _plant_source() -> str:
 {_plant_wrapper()}"""
 
 
+def _trace_c(n_u: str = "STT_NX", n_y: str = "STT_NX") -> str:
+    """A closed loop's ``--trace`` line of a tick: k t x[STT_NX] u[n_u] e[n_y] z[STT_NZ]."""
+    return f"""    if (trace) {{
+      printf("%ld %.17g", k, t);
+      for (i = 0; i < STT_NX; ++i) printf(" %.17g", x[i]);
+      for (i = 0; i < {n_u}; ++i) printf(" %.17g", ud[i]);
+      for (i = 0; i < {n_y}; ++i) printf(" %.17g", (double)e[i]);
+      for (i = 0; i < STT_NZ; ++i) printf(" %.17g", (double)z_used[i]);
+      printf("\\n");
+    }}
+"""
+
+
 def _closed_loop_source(syn: Synthesis, step: float, real: _Real | None = None) -> str:
     real = real or _Real(False)
     precision = "single" if real.single else "double"
@@ -466,15 +479,7 @@ int main(int argc, char **argv) {{
       if (fabs((double)e[i]) > max_e) max_e = fabs((double)e[i]);
       if (!isfinite(x[i]) || !isfinite(ud[i])) finite = 0;
     }}
-    if (trace) {{
-      printf("%ld %.17g", k, t);
-      for (i = 0; i < STT_NX; ++i) printf(" %.17g", x[i]);
-      for (i = 0; i < STT_NX; ++i) printf(" %.17g", ud[i]);
-      for (i = 0; i < STT_NX; ++i) printf(" %.17g", (double)e[i]);
-      for (i = 0; i < STT_NZ; ++i) printf(" %.17g", (double)z_used[i]);
-      printf("\\n");
-    }}
-    if ((double)stt_clearance((stt_real)t, xc) <= 0.0) collided = 1;
+{_trace_c()}    if ((double)stt_clearance((stt_real)t, xc) <= 0.0) collided = 1;
     if (in_box(x, target_lo, target_hi)) {{
       if (reach_time < 0.0 && t <= T_C) reach_time = t;
       if (!was_in) stay_time = t;
