@@ -361,6 +361,21 @@ def _check_second_order(args, spec: Spec) -> int:
     return EXIT_OK
 
 
+def _simulate_robot(task, ctrl, label: str, quiet: bool):
+    """The robot's held loop (:func:`stt_sym.sim.robot.simulate_robot`), with a progress bar unless
+    ``quiet``."""
+    from stt_sym.sim.robot import simulate_robot
+
+    bar = _progress_bar(f"simulating {label}", not quiet)
+    try:
+        return simulate_robot(
+            task, ctrl, progress=(lambda f: bar.update(round(100 * f) - bar.n)) if bar else None
+        )
+    finally:
+        if bar:
+            bar.close()
+
+
 def _print_robot_run(result, errors: str) -> None:
     """The summary line of a robot's ``run`` (``errors`` from max |e| on) and the run's notes."""
     m = result.metrics
@@ -380,7 +395,7 @@ def _run_second_order(args, spec: Spec) -> int:
     import numpy as np
 
     from stt_sym.control.robot import RobotController
-    from stt_sym.sim.robot import simulate_robot, write_robot_trajectory
+    from stt_sym.sim.robot import write_robot_trajectory
     from stt_sym.sim.simulate import check_sample_count
 
     if args.continuous:
@@ -397,14 +412,7 @@ def _run_second_order(args, spec: Spec) -> int:
     syn, chk = design.synthesis, design.check
     task = design.task
     ctrl = RobotController(syn.controller, robot)
-    bar = _progress_bar(f"simulating {syn.label} ({robot.name})", not args.quiet)
-    try:
-        result = simulate_robot(
-            task, ctrl, progress=(lambda f: bar.update(round(100 * f) - bar.n)) if bar else None
-        )
-    finally:
-        if bar:
-            bar.close()
+    result = _simulate_robot(task, ctrl, f"{syn.label} ({robot.name})", args.quiet)
     traj = result.trajectory
     k, h = robot.m, robot.period
     q, qd, u = traj.x[:, :k], traj.x[:, k:], traj.u
@@ -569,7 +577,7 @@ def _run_robot(args, spec: Spec) -> int:
     import numpy as np
 
     from stt_sym.control.robot import RobotController
-    from stt_sym.sim.robot import simulate_robot, write_robot_trajectory
+    from stt_sym.sim.robot import write_robot_trajectory
     from stt_sym.sim.simulate import check_sample_count
     from stt_sym.synthesis.pipeline import synthesize
     from stt_sym.task.task import as_task
@@ -582,14 +590,7 @@ def _run_robot(args, spec: Spec) -> int:
     syn = synthesize(task, kind=args.tube, mode=args.mode, rule=args.rule, period=period, w_max=w)
     stt = syn.controller if not args.continuous else dataclasses.replace(syn.controller, period=None)
     ctrl = RobotController(stt, task.robot)
-    bar = _progress_bar(f"simulating {syn.label} ({task.robot.name})", not args.quiet)
-    try:
-        result = simulate_robot(
-            task, ctrl, progress=(lambda f: bar.update(round(100 * f) - bar.n)) if bar else None
-        )
-    finally:
-        if bar:
-            bar.close()
+    result = _simulate_robot(task, ctrl, f"{syn.label} ({task.robot.name})", args.quiet)
     cert, sampled = syn.certificate, syn.sampled
     m = result.metrics
     peak = np.nanmax(np.abs(result.trajectory.u), axis=0)

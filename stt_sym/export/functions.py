@@ -168,7 +168,12 @@ def _size(f) -> int:
 
 
 def _piecewise_functions(syn: Synthesis, pieces: Pieces) -> dict[str, Piecewise]:
-    ctrl, n = syn.controller, syn.tube.n
+    return _piecewise_law(syn.controller, syn.tube.n, pieces)
+
+
+def _piecewise_law(ctrl, n: int, pieces) -> dict[str, Piecewise]:
+    """The controller, tube, tick and Jacobians of a static tube's law ``ctrl`` (any object with
+    ``law_on``: an STT controller, a robot's) on state dimension n, one form per piece."""
     t, x, z = ca.SX.sym("t"), ca.SX.sym("x", n), ca.SX.sym("z", 0)
     zdot = ca.SX.zeros(0, 1)
 

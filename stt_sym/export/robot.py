@@ -53,6 +53,7 @@ from stt_sym.export.functions import (
     CallCost,
     _fn,
     _piecewise_cost,
+    _piecewise_law,
     _size,
     check_precision,
     for_precision,
@@ -76,7 +77,7 @@ from stt_sym.export.templates import (
 )
 from stt_sym.sim.robot import _obstacle_speed
 from stt_sym.task.disturbances import disturbance_for
-from stt_sym.tubes.base import Piecewise, piecewise_function
+from stt_sym.tubes.base import Piecewise
 
 __all__ = [
     "robot_call_times_ns",
@@ -153,34 +154,7 @@ def robot_reference_functions(syn, task, precision: str = "double") -> dict[str,
 
 
 def _piecewise(rc: RobotController, pieces) -> dict[str, Piecewise]:
-    robot = rc.robot
-    t, x, z = ca.SX.sym("t"), ca.SX.sym("x", robot.n), ca.SX.sym("z", 0)
-    zdot = ca.SX.zeros(0, 1)
-
-    def law(lo, up):
-        return list(rc.law_on(t, x, z, lo, up, zdot))
-
-    def jacobians(lo, up):
-        u = law(lo, up)[0]
-        return [ca.jacobian(u, x), ca.jacobian(u, t), ca.jacobian(lo, t)]
-
-    def pw(name, ins, build, names_in, names_out):
-        return piecewise_function(f"{_PREFIX}{name}", pieces, ins, build, names_in, names_out)
-
-    controller = pw("controller", [t, x, z], law, ["t", "x", "z"], ["u", "e", "violation"])
-    T, X, Z, H = ca.MX.sym("t"), ca.MX.sym("x", robot.n), ca.MX.sym("z", 0), ca.MX.sym("h")
-    step = ca.Function(
-        f"{_PREFIX}step", [T, X, Z, H], [*controller.function(T, X, Z), Z], ["t", "x", "z", "h"],
-        ["u", "e", "violation", "z_next"],
-    )  # fmt: skip
-    return {
-        f"{_PREFIX}controller": controller,
-        f"{_PREFIX}tube": pw("tube", [t, z], lambda lo, up: [lo, up], ["t", "z"], ["gamma_l", "gamma_u"]),
-        f"{_PREFIX}step": Piecewise(step, controller.forms, pieces),
-        f"{_PREFIX}jacobians": pw(
-            "jacobians", [t, x, z], jacobians, ["t", "x", "z"], ["du_dx", "du_dt", "dgamma_dt"]
-        ),
-    }
+    return _piecewise_law(rc, rc.robot.n, pieces)
 
 
 def _robot_exports(syn, task, precision: str = "double"):
