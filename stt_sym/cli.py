@@ -361,6 +361,33 @@ def _check_second_order(args, spec: Spec) -> int:
     return EXIT_OK
 
 
+def _simulate_robot(task, ctrl, label: str, quiet: bool):
+    """The robot's held loop (:func:`stt_sym.sim.robot.simulate_robot`), with a progress bar unless
+    ``quiet``."""
+    from stt_sym.sim.robot import simulate_robot
+
+    bar = _progress_bar(f"simulating {label}", not quiet)
+    try:
+        return simulate_robot(
+            task, ctrl, progress=(lambda f: bar.update(round(100 * f) - bar.n)) if bar else None
+        )
+    finally:
+        if bar:
+            bar.close()
+
+
+def _print_robot_run(result, errors: str) -> None:
+    """The summary line of a robot's ``run`` (``errors`` from max |e| on) and the run's notes."""
+    m = result.metrics
+    print(
+        f"{result.method}: task met: {'yes' if result.satisfied else 'no'}; reached T at "
+        f"{'-' if m.reach_time is None else f'{m.reach_time:.4g} s'}; min clearance of the body "
+        f"{m.min_clearance:.4g} m (between samples: {m.between_samples}); max |e| {errors}"
+    )
+    for note in result.notes:
+        print(f"note: {note}")
+
+
 def _run_second_order(args, spec: Spec) -> int:
     """``stt-sym run`` on a double-integrator task: the held design, the robot simulated in its own
     state (q, q′) at the period, judged at its position; an independent check that q′ and u stayed
@@ -368,7 +395,7 @@ def _run_second_order(args, spec: Spec) -> int:
     import numpy as np
 
     from stt_sym.control.robot import RobotController
-    from stt_sym.sim.robot import simulate_robot, write_robot_trajectory
+    from stt_sym.sim.robot import write_robot_trajectory
     from stt_sym.sim.simulate import check_sample_count
 
     if args.continuous:
@@ -385,15 +412,8 @@ def _run_second_order(args, spec: Spec) -> int:
     syn, chk = design.synthesis, design.check
     task = design.task
     ctrl = RobotController(syn.controller, robot)
-    bar = _progress_bar(f"simulating {syn.label} ({robot.name})", not args.quiet)
-    try:
-        result = simulate_robot(
-            task, ctrl, progress=(lambda f: bar.update(round(100 * f) - bar.n)) if bar else None
-        )
-    finally:
-        if bar:
-            bar.close()
-    m, traj = result.metrics, result.trajectory
+    result = _simulate_robot(task, ctrl, f"{syn.label} ({robot.name})", args.quiet)
+    traj = result.trajectory
     k, h = robot.m, robot.period
     q, qd, u = traj.x[:, :k], traj.x[:, k:], traj.u
     # The law's command and the input before the clip, from the samples (independent of the sim).
@@ -458,15 +478,11 @@ def _run_second_order(args, spec: Spec) -> int:
 
     print(_second_order_line(robot, robot.w_bar))
     print(design.check.summary())
-    print(
-        f"{result.method}: task met: {'yes' if result.satisfied else 'no'}; reached T at "
-        f"{'-' if m.reach_time is None else f'{m.reach_time:.4g} s'}; min clearance of the body "
-        f"{m.min_clearance:.4g} m (between samples: {m.between_samples}); max |e| {f(peak['e'])} <= ē "
-        f"{f(syn.sampled.e_bar)}; max |q'| {f(peak['velocity_between_samples'])} (between samples) <= "
-        f"{f(chk.v_bound)}; max |u| {f(peak['input_before_clip'])} <= {f(chk.u_bound)}"
+    _print_robot_run(
+        result,
+        f"{f(peak['e'])} <= ē {f(syn.sampled.e_bar)}; max |q'| {f(peak['velocity_between_samples'])} "
+        f"(between samples) <= {f(chk.v_bound)}; max |u| {f(peak['input_before_clip'])} <= {f(chk.u_bound)}",
     )
-    for note in result.notes:
-        print(f"note: {note}")
     if violated:
         print(f"stt-sym: certificate violated: {violated}", file=sys.stderr)
         return EXIT_FAILED
@@ -561,7 +577,7 @@ def _run_robot(args, spec: Spec) -> int:
     import numpy as np
 
     from stt_sym.control.robot import RobotController
-    from stt_sym.sim.robot import simulate_robot, write_robot_trajectory
+    from stt_sym.sim.robot import write_robot_trajectory
     from stt_sym.sim.simulate import check_sample_count
     from stt_sym.synthesis.pipeline import synthesize
     from stt_sym.task.task import as_task
@@ -574,14 +590,7 @@ def _run_robot(args, spec: Spec) -> int:
     syn = synthesize(task, kind=args.tube, mode=args.mode, rule=args.rule, period=period, w_max=w)
     stt = syn.controller if not args.continuous else dataclasses.replace(syn.controller, period=None)
     ctrl = RobotController(stt, task.robot)
-    bar = _progress_bar(f"simulating {syn.label} ({task.robot.name})", not args.quiet)
-    try:
-        result = simulate_robot(
-            task, ctrl, progress=(lambda f: bar.update(round(100 * f) - bar.n)) if bar else None
-        )
-    finally:
-        if bar:
-            bar.close()
+    result = _simulate_robot(task, ctrl, f"{syn.label} ({task.robot.name})", args.quiet)
     cert, sampled = syn.certificate, syn.sampled
     m = result.metrics
     peak = np.nanmax(np.abs(result.trajectory.u), axis=0)
@@ -615,15 +624,11 @@ def _run_robot(args, spec: Spec) -> int:
         if args.animate:
             plotting.animate_run(spec, result, tmp / "animation.gif", robot=task.robot)
     print(_robot_line(task.robot, w))
-    print(
-        f"{result.method}: task met: {'yes' if result.satisfied else 'no'}; reached T at "
-        f"{'-' if m.reach_time is None else f'{m.reach_time:.4g} s'}; min clearance of the body "
-        f"{m.min_clearance:.4g} m (between samples: {m.between_samples}); max |e| {m.max_abs_e:.4g}; "
-        f"peak |v| {peak[0]:.4g}, |ω| {peak[1]:.4g}; "
-        f"held loop: {'-' if sampled is None else sampled.status}"
+    _print_robot_run(
+        result,
+        f"{m.max_abs_e:.4g}; peak |v| {peak[0]:.4g}, |ω| {peak[1]:.4g}; "
+        f"held loop: {'-' if sampled is None else sampled.status}",
     )
-    for note in result.notes:
-        print(f"note: {note}")
     if violated:
         print(f"stt-sym: {violated}", file=sys.stderr)
         return EXIT_FAILED
@@ -989,19 +994,8 @@ def _codegen_robot(args, spec: Spec) -> int:
         code, robot_report = robot_codegen(
             syn, task, tmp, step=args.step, precision=args.precision, build=args.compile
         )
-        report = {
-            "task": spec.name,
-            "tube": syn.label,
-            "tube_certified": syn.certificate.certified,
-            "step": args.step,
-            "precision": args.precision,
-            "law": syn.controller.law,
-            "kappa": syn.controller.kappa,
-            "sampled_certificate": syn.sampled.to_dict(),
-            "forced": bool(args.force and not syn.sampled.certified),
-            "planner_notes": list(syn.notes),
-            **robot_report,
-        }
+        forced = bool(args.force and not syn.sampled.certified)
+        report = _robot_codegen_report(spec, syn, args.step, args.precision, forced, robot_report)
         write_json(tmp / "codegen.json", report)
     print(
         f"wrote {', '.join(report['files'])} to {args.out}/ ({syn.label}, {task.robot.name}, tick "
@@ -1011,13 +1005,46 @@ def _codegen_robot(args, spec: Spec) -> int:
     if not args.compile:
         return EXIT_OK
     loop = report["closed_loop"]
+    _print_robot_loop(code, report, "(v, omega)")
+    if not loop["satisfied"]:
+        print("stt-sym: the compiled closed loop does not meet the task", file=sys.stderr)
+    elif not loop["inside_tube"]:
+        print(
+            f"stt-sym: the compiled closed loop left the tube (max |e| = {loop['max_abs_e']:.4g})",
+            file=sys.stderr,
+        )
+    return EXIT_OK if loop["satisfied"] and loop["inside_tube"] else EXIT_FAILED
+
+
+def _robot_codegen_report(spec, syn, step, precision, forced: bool, robot_report: dict, **extra) -> dict:
+    """``codegen.json`` of a robot's export: the design's entries, ``extra``, then the export's."""
+    return {
+        "task": spec.name,
+        "tube": syn.label,
+        "tube_certified": syn.certificate.certified,
+        "step": step,
+        "precision": precision,
+        "law": syn.controller.law,
+        "kappa": syn.controller.kappa,
+        "sampled_certificate": syn.sampled.to_dict(),
+        "forced": forced,
+        "planner_notes": list(syn.notes),
+        **extra,
+        **robot_report,
+    }
+
+
+def _print_robot_loop(code, report: dict, inputs: str, extra: str = "") -> None:
+    """The lines of a robot's ``codegen --compile``: the build, the compiled closed loop (``extra``
+    ends its summary) and the Python run (double) or the float error in ``inputs`` (single)."""
+    loop = report["closed_loop"]
     print("built libstt_controller.so and stt_closed_loop with: " + " ".join(code.cflags))
     print("stt_closed_loop: " + json.dumps(loop))
     print(
         f"compiled closed loop: task met: {'yes' if loop['satisfied'] else 'no'}; reached T at "
         f"{loop['reach_time']:.4g} s; min clearance of the body {loop['clearance_bound']:.4g} m (between "
         f"samples: {loop['between_samples']}); max |e| {loop['max_abs_e']:.4g}; inside the tube: "
-        f"{'yes' if loop['inside_tube'] else 'no'}"
+        f"{'yes' if loop['inside_tube'] else 'no'}" + extra
     )
     if "vs_python" in report:
         vs = report["vs_python"]
@@ -1033,20 +1060,12 @@ def _codegen_robot(args, spec: Spec) -> int:
             f"max |de| = {vs['max_abs_de']:.3g}, max |dx| = {vs['max_abs_dx']:.3g}"
         )
         print(
-            "float error in (v, omega) at the same state, MEASURED (not proven): "
+            f"float error in {inputs} at the same state, MEASURED (not proven): "
             + ", ".join(f"{a:.2e}" for a in err["du_measured"])
             + "; sampled first-order estimate (not proven): "
             + ", ".join(f"{a:.2e}" for a in err["du_estimate"])
             + f"; no proven bound: {err['why_not_proven']}"
         )
-    if not loop["satisfied"]:
-        print("stt-sym: the compiled closed loop does not meet the task", file=sys.stderr)
-    elif not loop["inside_tube"]:
-        print(
-            f"stt-sym: the compiled closed loop left the tube (max |e| = {loop['max_abs_e']:.4g})",
-            file=sys.stderr,
-        )
-    return EXIT_OK if loop["satisfied"] and loop["inside_tube"] else EXIT_FAILED
 
 
 def _codegen_second_order(args, spec: Spec) -> int:
@@ -1082,20 +1101,9 @@ def _codegen_second_order(args, spec: Spec) -> int:
         code, robot_report = robot_codegen(
             syn, task, tmp, step=step, precision=args.precision, build=args.compile, check=chk
         )
-        report = {
-            "task": spec.name,
-            "tube": syn.label,
-            "tube_certified": syn.certificate.certified,
-            "step": step,
-            "precision": args.precision,
-            "law": syn.controller.law,
-            "kappa": syn.controller.kappa,
-            "sampled_certificate": syn.sampled.to_dict(),
-            "forced": False,
-            "planner_notes": list(syn.notes),
-            "design_time_s": design.time_s,
-            **robot_report,
-        }
+        report = _robot_codegen_report(
+            spec, syn, step, args.precision, False, robot_report, design_time_s=design.time_s
+        )
         write_json(tmp / "codegen.json", report)
     print(
         f"wrote {', '.join(report['files'])} to {args.out}/ ({syn.label}, {robot.name}, tick {step:g} s, "
@@ -1110,37 +1118,13 @@ def _codegen_second_order(args, spec: Spec) -> int:
     def f(xs):
         return "(" + ", ".join(f"{x:.3f}" for x in xs) + ")"
 
-    print("built libstt_controller.so and stt_closed_loop with: " + " ".join(code.cflags))
-    print("stt_closed_loop: " + json.dumps(loop))
-    print(
-        f"compiled closed loop: task met: {'yes' if loop['satisfied'] else 'no'}; reached T at "
-        f"{loop['reach_time']:.4g} s; min clearance of the body {loop['clearance_bound']:.4g} m (between "
-        f"samples: {loop['between_samples']}); max |e| {loop['max_abs_e']:.4g}; inside the tube: "
-        f"{'yes' if loop['inside_tube'] else 'no'}; max |q'| {f(loop['peak_abs_qd_between'])} (between "
+    boxes = (
+        f"; max |q'| {f(loop['peak_abs_qd_between'])} (between "
         f"samples) <= v_max {f(loop['v_max'])}: {'yes' if loop['velocity_in_box'] else 'NO'}; max |u| "
         f"{f(loop['peak_abs_u'])} <= certified {f(loop['u_bound'])} < u_max {f(loop['u_max'])}: "
         f"{'yes' if loop['input_within_certified'] and not loop['input_clipped'] else 'NO'}"
     )
-    if "vs_python" in report:
-        vs = report["vs_python"]
-        print(
-            f"vs the Python run ({vs['ticks']} ticks): max |dx| = {vs['max_abs_dx']:.3g}, max |du| = "
-            f"{vs['max_abs_du']:.3g}, max |de| = {vs['max_abs_de']:.3g}; Python: task met "
-            f"{'yes' if vs['python_satisfied'] else 'no'}, min clearance {vs['python_min_clearance']:.4g} m"
-        )
-    else:
-        vs, err = report["float_vs_double"], report["float_error"]
-        print(
-            f"float vs double closed loop: max |du| = {vs['max_abs_du']:.3g}, "
-            f"max |de| = {vs['max_abs_de']:.3g}, max |dx| = {vs['max_abs_dx']:.3g}"
-        )
-        print(
-            "float error in u at the same state, MEASURED (not proven): "
-            + ", ".join(f"{a:.2e}" for a in err["du_measured"])
-            + "; sampled first-order estimate (not proven): "
-            + ", ".join(f"{a:.2e}" for a in err["du_estimate"])
-            + f"; no proven bound: {err['why_not_proven']}"
-        )
+    _print_robot_loop(code, report, "u", boxes)
     bad = None
     if not loop["satisfied"]:
         bad = "the compiled closed loop does not meet the task"
