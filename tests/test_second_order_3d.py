@@ -4,6 +4,7 @@ body's distance to every sphere checked on the run's samples independently of th
 from __future__ import annotations
 
 import numpy as np
+import pytest
 
 from stt_sym.control.robot import RobotController
 from stt_sym.sim.robot import simulate_robot
@@ -11,6 +12,7 @@ from stt_sym.synthesis.second_order import design_second_order
 from stt_sym.task.spec import builtin_spec_path, load_spec
 
 
+@pytest.mark.slow  # the whole 3-D design and run
 def test_the_3d_spheres_task_is_certified_at_10_hz_and_met():
     spec = load_spec(builtin_spec_path("double_integrator_3d_spheres"))
     assert spec.n == 3 and len(spec.state0) == 6

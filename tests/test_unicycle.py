@@ -159,6 +159,7 @@ def test_a_robot_that_cannot_reverse_is_refused_in_one_line():
         as_task(spec)
 
 
+@pytest.mark.slow  # the whole pipeline from the command line, with its animation
 def test_the_cli_runs_a_robot_task_and_refuses_it_where_it_has_no_path(tmp_path, capsys):
     out = tmp_path / "run"
     assert main(["run", str(ARENA), "--out", str(out), "--quiet", "--animate"]) == 0
