@@ -1417,8 +1417,10 @@ def cmd_methods(args) -> int:
 
 
 def cmd_specs(args) -> int:
-    for name in builtin_specs():
-        print(f"{name:<20s} {builtin_spec_path(name)}")
+    names = builtin_specs()
+    width = max((len(n) for n in names), default=0)
+    for name in names:
+        print(f"{name:<{width}s}  {builtin_spec_path(name)}")
     return EXIT_OK
 
 
@@ -1646,6 +1648,9 @@ def main(argv: list[str] | None = None) -> int:
     except SpecError as exc:
         print(f"stt-sym: error: {exc}", file=sys.stderr)
         return EXIT_INVALID
+    except BrokenPipeError:  # the reader of stdout went away (`stt-sym specs | head`): nothing to say
+        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+        return EXIT_OK
     except OSError as exc:  # e.g. --out names a file, or a folder that cannot be written
         where = f"{exc.filename}: " if exc.filename else ""
         print(f"stt-sym: error: {where}{exc.strerror or exc}", file=sys.stderr)
