@@ -13,6 +13,7 @@ from stt_sym import builtin_spec_path
 from stt_sym.cli import main
 from stt_sym.sim.robot import simulate_robot
 from stt_sym.study.execution import run_one
+from stt_sym.study.timing import mark_native
 from stt_sym.study.tasks import make_tasks, seeded_spec
 from stt_sym.task.spec import load_spec
 from stt_sym.task.task import as_task
@@ -84,6 +85,7 @@ def test_a_study_on_the_robot_gives_a_row_for_each_method(arena):
     tasks = make_tasks(
         arena, ["stt-optimal", "mpc", "cbf-qp"], 1, period=PERIOD, bound=0.1, disturbance="random"
     )
+    tasks = mark_native(tasks)
     rows = [run_one(t)[1].row for t in tasks]
     assert [r.method for r in rows] == ["stt-optimal", "mpc", "cbf-qp"]
     for r in rows:
@@ -92,6 +94,8 @@ def test_a_study_on_the_robot_gives_a_row_for_each_method(arena):
     mpc, cbf = rows[1], rows[2]
     assert mpc.guarantee_kept and cbf.guarantee_kept
     assert mpc.compute_native_us is not None and cbf.compute_native_us is not None
+    stt = rows[0]  # the robot's exported tick, timed by the run that made it
+    assert stt.compute_native_us > 0 and "stt_tick (h = 0.1 s) of the robot" in stt.compute_native_what
 
 
 def test_compare_on_the_arena_writes_a_row_per_method(tmp_path, capsys):

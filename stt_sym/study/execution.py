@@ -33,7 +33,7 @@ from stt_sym.study.report import Row
 from stt_sym.study.rows import RunOutput, error_row, make_row, plane_points, row_certified
 from stt_sym.study.stats import summarise
 from stt_sym.study.tasks import RunTask, design_info, task_model, task_plant, task_spec
-from stt_sym.study.timing import mark_native, time_native_stt, timed_row
+from stt_sym.study.timing import mark_native, native_timed, time_native_stt, timed_row
 from stt_sym.task.disturbances import worst_for
 from stt_sym.task.spec import Spec
 from stt_sym.task.systems import ControlAffineSystem
@@ -74,7 +74,7 @@ def _output(task: RunTask, spec: Spec, method: Method, result, wall: float, desi
     report = method.report()
     row = make_row(task, spec, result, report, wall_time_s=wall, certified=row_certified(task, report))
     row = dataclasses.replace(row, design_s=float(design_s))
-    if task.native and is_stt_token(task.method) and not spec.system.robot:  # the run's own synthesis
+    if task.native and is_stt_token(task.method) and native_timed(spec):  # the run's own synthesis
         row = timed_row(task, row, method.synthesis if isinstance(method, STTMethod) else None)
     xy = plane_points(result.trajectory, max(1, round(0.5 / task.period)))
     return RunOutput(row, xy, result if task.keep else None)

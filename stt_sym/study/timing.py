@@ -1,6 +1,8 @@
 """The compute of the generated C code of a study's STT rows: the C call of the law each ran, timed
 once per method, settings, period and w̄ (:func:`time_native_stt`), by the worker that ran the
-first task of each (:func:`mark_native`) or afterwards in the parent."""
+first task of each (:func:`mark_native`) or afterwards in the parent. A unicycle's row times the
+robot's exported tick ((v, ω) from (x, y, θ), :func:`stt_sym.export.robot.robot_call_times_ns`);
+the other robots' rows are not timed yet."""
 
 from __future__ import annotations
 
@@ -12,11 +14,13 @@ from concurrent.futures import ThreadPoolExecutor
 import numpy as np
 
 from stt_sym.export.codegen import call_times_ns
+from stt_sym.export.robot import robot_call_times_ns
 from stt_sym.study.methods import is_stt_token, method_info
 from stt_sym.study.report import Row
-from stt_sym.study.tasks import RunTask, task_synthesis
+from stt_sym.study.tasks import RunTask, task_spec, task_synthesis
+from stt_sym.task.task import as_task
 
-__all__ = ["mark_native", "time_native_stt", "timed_row"]
+__all__ = ["mark_native", "native_timed", "time_native_stt", "timed_row"]
 
 #: Loops × calls of the generated C code per STT method and sweep point of a study.
 _NATIVE_LOOPS, _NATIVE_CALLS = 5, 200_000
@@ -50,7 +54,7 @@ def time_native_stt(tasks: Sequence[RunTask], rows: Sequence[Row], *, workers: i
             us, what = timed.compute_native_us, timed.compute_native_what
             for k in idx:
                 out[k] = dataclasses.replace(out[k], compute_native_us=us, compute_native_what=what)
-        else:
+        elif not tasks[idx[0]].spec.system.robot:  # a robot's is timed by its worker only
             todo.append(idx)
     jobs = [_native_job(tasks[idx[0]]) for idx in todo]
     with ThreadPoolExecutor(max_workers=max(1, workers)) as pool:  # the compiler runs outside the GIL
@@ -67,9 +71,15 @@ def _native_groups(tasks: Sequence[RunTask], ok: Sequence[bool]) -> dict[tuple, 
     each."""
     groups: dict[tuple, list[int]] = {}
     for k, (t, good) in enumerate(zip(tasks, ok)):
-        if good and is_stt_token(t.method) and not t.spec.system.robot:  # a robot's C code: not yet
+        if good and is_stt_token(t.method) and native_timed(t.spec):
             groups.setdefault((t.method, t.settings, t.period, t.bound, t.w_max, t.u_max), []).append(k)
     return groups
+
+
+def native_timed(spec) -> bool:
+    """Whether an STT row of this task has its generated C timed: a plant of ẋ = f + g u + w, or the
+    unicycle (its robot export); not yet the second-order robots."""
+    return not spec.system.robot or spec.system.model == "unicycle"
 
 
 def mark_native(tasks: Sequence[RunTask]) -> list[RunTask]:
@@ -87,11 +97,24 @@ def _native_job(task: RunTask, syn=None):
     if syn is None:
         syn = task_synthesis(task)
     tick = None if method_info(task.method).continuous else float(task.period)
-    return (syn, tick, *_native_point(syn))
+    t, x, z = _native_point(syn)
+    if task.spec.system.robot:  # the robot's tick, at its (seeded) initial state
+        robot_task = as_task(task_spec(task))
+        return (syn, tick, t, np.asarray(robot_task.stated_spec.state0, dtype=float), z, robot_task)
+    return (syn, tick, t, x, z, None)
 
 
 def _time_native(job) -> tuple[float | None, str]:
-    syn, tick, t, x, z = job
+    syn, tick, t, x, z, robot_task = job
+    if robot_task is not None:
+        try:
+            ns = robot_call_times_ns(
+                syn, robot_task, t, x, z, tick=tick is not None, loops=_NATIVE_LOOPS, calls=_NATIVE_CALLS
+            )
+        except (RuntimeError, OSError) as exc:
+            return None, f"generated C: not timed ({str(exc).splitlines()[0][:120]})"
+        call = "stt_control" if tick is None else f"stt_tick (h = {tick:g} s)"
+        return float(np.median(ns)) / 1e3, f"generated C {call} of the robot, once per study point"
     # The timed call is the law's (stt_control / stt_tick): the exported plant's disturbance does
     # not enter it, and a disturbance of the state (push, worst) has no exported form.
     d = syn.spec.disturbance
