@@ -13,8 +13,8 @@ from stt_sym import builtin_spec_path
 from stt_sym.cli import main
 from stt_sym.sim.robot import simulate_robot
 from stt_sym.study.execution import run_one
-from stt_sym.study.timing import mark_native
 from stt_sym.study.tasks import make_tasks, seeded_spec
+from stt_sym.study.timing import mark_native
 from stt_sym.task.spec import load_spec
 from stt_sym.task.task import as_task
 
