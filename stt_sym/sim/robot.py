@@ -21,7 +21,6 @@ against it).
 
 from __future__ import annotations
 
-import itertools
 import math
 import time
 from pathlib import Path
@@ -30,9 +29,8 @@ import casadi as ca
 import numpy as np
 
 from stt_sym.errors import SpecError
-from stt_sym.ode import first_line, solve_on_grid
 from stt_sym.sim.metrics import evaluate
-from stt_sym.sim.simulate import SimulationResult, Trajectory, check_sample_count
+from stt_sym.sim.simulate import SimulationResult, Trajectory, check_sample_count, integrate_segments
 from stt_sym.task.disturbances import disturbance_for
 from stt_sym.task.options import SimOptions
 from stt_sym.verify.intersample import InterSample
@@ -154,26 +152,10 @@ def _continuous(robot, controller, dist, ts, x0, progress):
     ode = ca.vertcat(robot.xdot(x, u, dist.expr(t)), tube.rhs_expr(t, z))
     dae = {"x": ca.vertcat(x, z), "t": t, "ode": ode}
     X0 = np.concatenate([np.asarray(x0, dtype=float), tube.z0])
-    out = np.full((ts.size, X0.size), np.nan)
-    out[0] = X0
-    cur, notes = X0, []
     cuts = {float(ts[c[-1]]) for c in np.array_split(np.arange(1, ts.size), 20) if c.size}
     edges = sorted(cuts | {0.0})
     opts = {"reltol": 1e-8, "abstol": 1e-10, "max_num_steps": 500000, "disable_internal_warnings": True}
-    for lo, hi in itertools.pairwise(edges):
-        idx = np.flatnonzero((ts > lo) & (ts <= hi))
-        try:
-            res = solve_on_grid(dae, lo, ts[idx].tolist(), cur, opts, "robot_closed_loop")
-        except RuntimeError as exc:
-            notes.append(f"integration failed after t={lo:.6g} s: {first_line(exc)}")
-            break
-        if not np.all(np.isfinite(res)):
-            notes.append(f"integration produced non-finite states after t={lo:.6g} s")
-            break
-        out[idx] = res[: idx.size]
-        cur = res[-1]
-        if progress:
-            progress(hi / ts[-1])
+    out, notes = integrate_segments(dae, ts, X0, edges, lambda lo, hi: opts, "robot_closed_loop", progress)
     return out[:, : robot.n], out[:, robot.n :], notes
 
 

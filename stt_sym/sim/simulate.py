@@ -295,38 +295,20 @@ def _tube_fields(controller: STTController, ts, zs):
     return lo, up
 
 
-def _continuous(spec, ctrl: STTController, system, dist, ts, progress, rtol, atol):
-    t, x, z, u, *_ = ctrl.symbols
-    tube = ctrl.tube
-    xdot = system.xdot(x, u, dist.expr(t, x))
-    zdot = tube.rhs_expr(t, z)
-    X = ca.vertcat(x, z)
-    dae = {"x": X, "t": t, "ode": ca.vertcat(xdot, zdot)}
-    X0 = np.concatenate([spec.x0_array, tube.z0])
-    n = spec.n
-    notes = []
-    # Segments: 20 for the progress bar, cut again at the tube's feature windows. Inside a window
-    # the step is bounded by v/2 (a tanh ramp cannot be stepped over); outside it is free.
-    o = tube.plan.options
-    pad = 40 * o.v + o.delta_t
-    windows = [(f - pad, f + pad) for f in tube.feature_times()]
-    cuts = {float(ts[c[-1]]) for c in np.array_split(np.arange(1, ts.size), 20) if c.size}
-    cuts |= {w for win in windows for w in win if ts[0] < w < ts[-1]}
-    edges = sorted(cuts | {float(ts[0]), float(ts[-1])})
+def integrate_segments(dae: dict, ts: np.ndarray, X0: np.ndarray, edges, opts_of, name: str, progress=None):
+    """(states at the samples ``ts``, notes): ``dae`` from X0 at ts[0] by CVODES, segment by segment
+    between consecutive ``edges`` (options ``opts_of(lo, hi)``); after a failure or a non-finite
+    state the rest stays NaN and a note says where. The closed loops of plants and robots."""
     out = np.full((ts.size, X0.size), np.nan)
     out[0] = X0
-    cur = X0
+    cur, notes = X0, []
     for lo, hi in itertools.pairwise(edges):
         idx = np.flatnonzero((ts > lo) & (ts <= hi))
         grid = ts[idx].tolist()
         if not grid or grid[-1] < hi:
             grid.append(hi)
-        stiff = any(a <= 0.5 * (lo + hi) <= b for a, b in windows)
-        opts = {"reltol": rtol, "abstol": atol, "max_num_steps": 500000, "disable_internal_warnings": True}
-        if stiff:
-            opts["max_step_size"] = 0.5 * o.v
         try:
-            res = solve_on_grid(dae, lo, grid, cur, opts, "closed_loop")
+            res = solve_on_grid(dae, lo, grid, cur, opts_of(lo, hi), name)
         except RuntimeError as exc:  # the integrator gave up: record it; the rest stays NaN
             notes.append(f"integration failed after t={lo:.6g} s: {first_line(exc)}")
             break
@@ -337,6 +319,34 @@ def _continuous(spec, ctrl: STTController, system, dist, ts, progress, rtol, ato
         cur = res[-1]
         if progress:
             progress(hi / ts[-1])
+    return out, notes
+
+
+def _continuous(spec, ctrl: STTController, system, dist, ts, progress, rtol, atol):
+    t, x, z, u, *_ = ctrl.symbols
+    tube = ctrl.tube
+    xdot = system.xdot(x, u, dist.expr(t, x))
+    zdot = tube.rhs_expr(t, z)
+    X = ca.vertcat(x, z)
+    dae = {"x": X, "t": t, "ode": ca.vertcat(xdot, zdot)}
+    X0 = np.concatenate([spec.x0_array, tube.z0])
+    n = spec.n
+    # Segments: 20 for the progress bar, cut again at the tube's feature windows. Inside a window
+    # the step is bounded by v/2 (a tanh ramp cannot be stepped over); outside it is free.
+    o = tube.plan.options
+    pad = 40 * o.v + o.delta_t
+    windows = [(f - pad, f + pad) for f in tube.feature_times()]
+    cuts = {float(ts[c[-1]]) for c in np.array_split(np.arange(1, ts.size), 20) if c.size}
+    cuts |= {w for win in windows for w in win if ts[0] < w < ts[-1]}
+    edges = sorted(cuts | {float(ts[0]), float(ts[-1])})
+
+    def opts_of(lo, hi):
+        opts = {"reltol": rtol, "abstol": atol, "max_num_steps": 500000, "disable_internal_warnings": True}
+        if any(a <= 0.5 * (lo + hi) <= b for a, b in windows):  # stiff: a feature window
+            opts["max_step_size"] = 0.5 * o.v
+        return opts
+
+    out, notes = integrate_segments(dae, ts, X0, edges, opts_of, "closed_loop", progress)
     xs, zs = out[:, :n], out[:, n:]
     F = ctrl.function
     # u and e at every sample in one mapped call (the same Function, column by column); the law's
