@@ -40,7 +40,13 @@ def _plant_step(syn: Synthesis) -> ca.Function:
     spec = syn.spec
     system = syn.system
     step = system.step_function(disturbance_for(spec.disturbance, spec.n, spec=spec).expr)
-    t, x, u, h = (ca.SX.sym(k, m) for k, m in (("t", 1), ("x", spec.n), ("u", spec.n), ("h", 1)))
+    return plant_step_function(step, spec.n, spec.n)
+
+
+def plant_step_function(step: ca.Function, n: int, m: int) -> ca.Function:
+    """``plant_step(t, x, u, h)``: the held-input step ``step`` of a model with n states and m
+    inputs, under the exported name."""
+    t, x, u, h = (ca.SX.sym(k, d) for k, d in (("t", 1), ("x", n), ("u", m), ("h", 1)))
     return _fn(f"{_PREFIX}plant_step", [t, x, u, h], [step(t, x, u, h)], ["t", "x", "u", "h"], ["x_next"])
 
 
@@ -52,12 +58,20 @@ def reference_functions(syn: Synthesis) -> dict[str, ca.Function]:
     the same numbers (the tests compare the two at many points, to 1e-15 relative).
     """
     ctrl, tube = syn.controller, syn.tube
-    t, x, z, u, e, viol, lo, up = ctrl.symbols
+    fns = [*law_functions(tube, *ctrl.symbols), _plant_step(syn), _clearance(syn)]
+    return {f.name(): f for f in fns}
+
+
+def law_functions(tube, t, x, z, u, e, viol, lo, up) -> list[ca.Function]:
+    """The law's and the tube's exported Functions from the law's symbols (t, x, z), its
+    expressions (u, e, violation) and the tube's bounds (lo, up): ``controller``, ``tube``,
+    ``tube_rhs``, ``step`` (u, e, violation and z advanced by h) and ``jacobians`` (∂u/∂x, du/dt
+    along the tube's state, dγ/dt) — for a plant's law and a robot's composed law alike."""
     h = ca.SX.sym("h")
     z_next = tube.stepper(t, z, h)
     dgamma = tube.derivatives(t, z)[1]
     du_dt = ca.jacobian(u, t) + (ca.jtimes(u, z, tube.rhs_expr(t, z)) if tube.nz else 0)
-    fns = [
+    return [
         ca.Function(
             f"{_PREFIX}controller", [t, x, z], [u, e, viol], ["t", "x", "z"], ["u", "e", "violation"]
         ),
@@ -77,20 +91,22 @@ def reference_functions(syn: Synthesis) -> dict[str, ca.Function]:
             ["t", "x", "z"],
             ["du_dx", "du_dt", "dgamma_dt"],
         ),
-        _plant_step(syn),
-        _clearance(syn),
     ]
-    return {f.name(): f for f in fns}
+
+
+def clearance_function(unsafe, n: int, k: int | None = None) -> ca.Function:
+    """``clearance(t, x)``: the signed distance of x (n entries; the obstacles over its first
+    ``k``, default all) to the nearest obstacle at time t (the task's one obstacle model,
+    :meth:`stt_sym.task.obstacles.Obstacle.distance_expr`; 1e300 without any)."""
+    t, x = ca.SX.sym("t"), ca.SX.sym("x", n)
+    dist = ca.SX(1e300)
+    for u in unsafe:
+        dist = ca.fmin(dist, u.distance_expr(x if k is None else x[:k], t))
+    return _fn(f"{_PREFIX}clearance", [t, x], [dist], ["t", "x"], ["clearance"])
 
 
 def _clearance(syn: Synthesis) -> ca.Function:
-    """``clearance(t, x)``: the signed distance of x to the nearest obstacle at time t (the task's
-    one obstacle model, :meth:`stt_sym.task.obstacles.Obstacle.distance_expr`; 1e300 without any)."""
-    t, x = ca.SX.sym("t"), ca.SX.sym("x", syn.spec.n)
-    dist = ca.SX(1e300)
-    for u in syn.spec.unsafe:
-        dist = ca.fmin(dist, u.distance_expr(x, t))
-    return _fn(f"{_PREFIX}clearance", [t, x], [dist], ["t", "x"], ["clearance"])
+    return clearance_function(syn.spec.unsafe, syn.spec.n)
 
 
 def export_functions(syn: Synthesis) -> dict[str, ca.Function]:

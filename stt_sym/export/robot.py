@@ -51,13 +51,15 @@ from stt_sym.export.functions import (
     _PREFIX,
     PIECES_GAIN,
     CallCost,
-    _fn,
     _piecewise_cost,
     _piecewise_law,
     _size,
     check_precision,
+    clearance_function,
     for_precision,
+    law_functions,
     operation_counts,
+    plant_step_function,
 )
 from stt_sym.export.precision import LIBM_ULPS, SAFETY, rounding_error_bound
 from stt_sym.export.templates import (
@@ -121,35 +123,12 @@ def robot_reference_functions(syn, task, precision: str = "double") -> dict[str,
     rc = robot_controller(syn, task, precision)
     robot, tube = task.robot, syn.tube
     t, x, z, u, e, viol = rc.symbols
-    h = ca.SX.sym("h")
-    lo, up = tube.lower_expr(t, z), tube.upper_expr(t, z)
-    du_dt = ca.jacobian(u, t) + (ca.jtimes(u, z, tube.rhs_expr(t, z)) if tube.nz else 0)
-    step = robot.step_function(robot_disturbance(task).expr)
-    ts, xs, us, hs = ca.SX.sym("t"), ca.SX.sym("x", robot.n), ca.SX.sym("u", robot.m), ca.SX.sym("h")
-    pos = ca.SX.sym("x", robot.n)
-    clear = ca.SX(1e300)
-    for obstacle in task.metrics_spec.unsafe:
-        clear = ca.fmin(clear, obstacle.distance_expr(pos[: robot.k], ts))
+    plant = plant_step_function(robot.step_function(robot_disturbance(task).expr), robot.n, robot.m)
     fns = [
-        ca.Function(
-            f"{_PREFIX}controller", [t, x, z], [u, e, viol], ["t", "x", "z"], ["u", "e", "violation"]
-        ),
-        _fn(f"{_PREFIX}tube", [t, z], [lo, up], ["t", "z"], ["gamma_l", "gamma_u"]),
-        _fn(f"{_PREFIX}tube_rhs", [t, z], [tube.rhs_expr(t, z)], ["t", "z"], ["zdot"]),
-        ca.Function(
-            f"{_PREFIX}step", [t, x, z, h], [u, e, viol, tube.stepper(t, z, h)], ["t", "x", "z", "h"],
-            ["u", "e", "violation", "z_next"],
-        ),
-        ca.Function(
-            f"{_PREFIX}jacobians", [t, x, z], [ca.jacobian(u, x), du_dt, tube.derivatives(t, z)[1]],
-            ["t", "x", "z"], ["du_dx", "du_dt", "dgamma_dt"],
-        ),
-        _fn(
-            f"{_PREFIX}plant_step", [ts, xs, us, hs], [step(ts, xs, us, hs)], ["t", "x", "u", "h"],
-            ["x_next"],
-        ),
-        _fn(f"{_PREFIX}clearance", [ts, pos], [clear], ["t", "x"], ["clearance"]),
-    ]  # fmt: skip
+        *law_functions(tube, t, x, z, u, e, viol, tube.lower_expr(t, z), tube.upper_expr(t, z)),
+        plant,
+        clearance_function(task.metrics_spec.unsafe, robot.n, robot.k),
+    ]
     return {f.name(): f for f in fns}
 
 
