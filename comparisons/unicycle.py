@@ -86,11 +86,13 @@ from comparisons.shooting import (
     decision_symbols,
     slack_cost,
 )
-from stt_sym.errors import SpecError
+from stt_sym.errors import PlanError, SpecError
 from stt_sym.memo import memo
+from stt_sym.synthesis.routes import plan_for_kind
 from stt_sym.task.spec import Spec
 from stt_sym.task.systems import rk4_states
 from stt_sym.task.task import as_task
+from stt_sym.tubes.optimal import shortest_route
 
 __all__ = ["UnicycleCBFQP", "UnicycleCBFSettings", "UnicycleMPC", "UnicycleMPCSettings"]
 
@@ -461,13 +463,10 @@ class UnicycleCBFQP:
         goals, radii, deadlines = [centre], [self.rho], [self.deadline]
         if self.settings.waypoints == "none" or not self.spec.unsafe:
             return goals, radii, deadlines
-        from stt_sym.synthesis.routes import plan_for_kind
-        from stt_sym.tubes.optimal import shortest_route
-
         task = as_task(self.spec)
         try:
             route, _ = shortest_route(plan_for_kind(task.spec.with_options(kind="optimal"), "optimal"))
-        except Exception:  # no route: the textbook CLF toward T
+        except PlanError:  # no plan for the look-ahead point: the textbook CLF toward T
             route = None
         if route is None or len(route) < 3:
             return goals, radii, deadlines
