@@ -219,3 +219,16 @@ def test_a_refusal_names_the_moving_disk_that_sweeps_the_target_after_the_deadli
     )
     with pytest.raises(PlanError, match=r"U1 meets T from t ≈ 20\.2 s, where the tube must stay"):
         synthesize(spec, kind="optimal", check=False)
+
+
+def test_the_moving_arena_task_file_is_the_benchmark_arena():
+    """docs/four_moving_disks.toml, the file the verdict's moving-arena table is run on, states the
+    same task as the benchmark's arena (sets, deadline, disks and their motion, tube timing)."""
+    from pathlib import Path
+
+    from stt_sym.bench.moving import arena
+
+    path = Path(__file__).resolve().parents[1] / "docs" / "four_moving_disks.toml"
+    a, b = load_spec(path), arena()
+    assert (a.t_c, a.x0, a.initial, a.target, a.unsafe) == (b.t_c, b.x0, b.initial, b.target, b.unsafe)
+    assert (a.system.model, a.tube.delta, a.tube.delta_t) == (b.system.model, b.tube.delta, b.tube.delta_t)
