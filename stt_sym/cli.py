@@ -514,7 +514,8 @@ def _check_arm(args, spec: Spec) -> int:
     if not design.certified:
         print(f"stt-sym: not certified: {design.reason}", file=sys.stderr)
         return EXIT_FAILED
-    return EXIT_OK  # pragma: no cover - design_arm certifies nothing yet
+    print(f"certified: {design.robot.loop_note()}")
+    return EXIT_OK
 
 
 def _run_arm(args, spec: Spec) -> int:
@@ -541,22 +542,31 @@ def _run_arm(args, spec: Spec) -> int:
             f"--mass-scale={scale:g}: outside the declared mass range [{lo:g}, {hi:g}] (system.gain_range)"
         )
     out = simulate_arm(design, scale=scale, dt=spec.simulation.dt)
-    data = {"task": spec.name, "certified": design.certified, "forced": True, "refusal": design.reason,
-            "design": design.summary(), **out}  # fmt: skip
+    data = {"task": spec.name, "certified": design.certified, "forced": not design.certified,
+            "refusal": design.reason, "design": design.summary(),
+            "certificate": None if design.check is None else design.check.to_dict(), **out}  # fmt: skip
     with staged_output(Path(args.out)) as tmp:
         write_json(tmp / "result.json", data)
     print(design.summary())
     reach = "-" if out["reach_time"] is None else f"{out['reach_time']:.4g} s"
+    what = "certified run" if design.certified else "UNCERTIFIED run (--force)"
     print(
-        f"UNCERTIFIED run (--force), masses x{scale:g}, {out['disturbance']}: task met at the samples (every "
+        f"{what}, masses x{scale:g}, {out['disturbance']}: task met at the samples (every "
         f"{out['dt']:g} s): {'yes' if out['met_at_samples'] else 'no'}; reached T at "
         f"{reach}; min clearance "
-        f"{out['min_clearance_at_samples']:.4g} rad (at the samples; not proven between them); max |tau| "
+        f"{out['min_clearance_at_samples']:.4g} rad (at the samples; "
+        + (
+            "the certificate keeps the joint tube between them"
+            if design.certified
+            else "not proven between them"
+        )
+        + "); max |tau| "
         f"({', '.join(f'{a:.3g}' for a in out['max_abs_tau'])}) N m; max |q'| "
         f"({', '.join(f'{a:.3g}' for a in out['max_abs_qd'])}) rad/s; max |v - q'| "
         f"({', '.join(f'{a:.3g}' for a in out['max_abs_s_after_0_05s'])}) rad/s after 0.05 s"
     )
-    print(f"stt-sym: not certified: {design.reason}", file=sys.stderr)
+    if not design.certified:
+        print(f"stt-sym: not certified: {design.reason}", file=sys.stderr)
     return EXIT_OK if out["met_at_samples"] else EXIT_FAILED
 
 

@@ -1,5 +1,6 @@
-"""An uncertified run of the planar arm's model-free law (``stt-sym run --force``): the design of
-:func:`stt_sym.synthesis.planar_arm.design_arm` on an arm whose masses are the model's scaled."""
+"""A run of the planar arm's model-free law (``stt-sym run``; ``--force`` where the design is not
+certified): the design of :func:`stt_sym.synthesis.planar_arm.design_arm` on an arm whose masses
+are the model's scaled."""
 
 from __future__ import annotations
 
@@ -17,10 +18,10 @@ __all__ = ["simulate_arm"]
 
 
 def simulate_arm(design, *, scale: float = 1.0, kind: str | None = None, dt: float = 0.002) -> dict:
-    """Run the design's law (uncertified) on the arm whose masses are the model's × ``scale``, in
-    continuous time (CVODES), sampled every ``dt``, with the task's disturbance settings (``kind``:
-    another kind at the same bound): the run's verdict at the samples (T reached
-    by t_c and stayed in, no obstacle entered; nothing is proven between samples) and the peaks."""
+    """Run the design's law (certified or not, as the design says) on the arm whose masses are the
+    model's × ``scale``, in continuous time (CVODES), sampled every ``dt``, with the task's
+    disturbance settings (``kind``: another kind at the same bound): the run's verdict at the
+    samples (T reached by t_c and stayed in, no obstacle entered) and the peaks."""
     spec = design.spec
     robot = design.robot.with_plant(scale)
     ctrl = RobotController(design.controller, robot)
@@ -49,7 +50,11 @@ def simulate_arm(design, *, scale: float = 1.0, kind: str | None = None, dt: flo
         "reach_time": m.reach_time,
         "collided_at_samples": bool(m.collided),
         "min_clearance_at_samples": float(m.min_clearance),
-        "between_samples": "not proven (continuous run, sampled every dt)",
+        "between_samples": (
+            "the continuous-time certificate keeps the joint tube (the run is judged at the samples)"
+            if design.certified
+            else "not proven (continuous run, sampled every dt)"
+        ),
         "max_abs_tau": np.abs(u).max(axis=0).tolist(),
         "tau_clipped": bool(np.any(np.abs(u) >= np.asarray(robot.u_max) * (1 - 1e-12))),
         "max_abs_qd": np.abs(xs[:, 2:]).max(axis=0).tolist(),

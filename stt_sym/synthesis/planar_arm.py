@@ -1,20 +1,17 @@
-"""The planar arm's model-free design and its certificate's verdict (docs/design.md §13).
+"""The planar arm's model-free design and its certificate (docs/design.md §13).
 
 :func:`design_arm` makes the output's task (y = q, the sets unchanged: β = 0), builds the
 minimum-effort tube on it (started at the arm's joint rates, its speed and acceleration capped),
 certifies the tube's continuous conditions, and bounds the model over the joint box the tube
 allows (the hull of its proven per-window kinematics, every |e_i| < 1) and the declared mass
-range (:func:`stt_sym.task.planar_arm.arm_bounds`). The certificate of the model-free torque loop
-(:mod:`stt_sym.task.planar_arm`) states |τ_i| ≤ K_v S with K_v S ≥ √(λ_max/λ_min) (‖Ḡ‖ + ‖w̄‖)
-for every gain: where that exceeds u_max the design is refused in one line with the numbers.
-
-Where it does not, the rest of the certificate (ē of the output loop with the disturbance S, the
-bound of v̇ along the loop, the fixed point S = √cond Φ(S)/(K_v − √3 c_C v̄(S))) is not built: the
-design says so and certifies nothing. A held (sampled) torque loop has no certificate here.
-
-The design still chooses a gain, K_v = √3 c_C v̄ + √cond Φ/S* for |s| ≤ S* = 0.2 rad/s with
-Φ from the tube's acceleration and the law's feedback (not a proof), so the law can be run
-uncertified (``stt-sym run --force``, :func:`stt_sym.sim.arm.simulate_arm`).
+range (:func:`stt_sym.task.planar_arm.arm_bounds`). The law is the first-order feedforward law
+on the joint tube and τ = K_v (v − q′), no M, C, G; :func:`stt_sym.verify.arm.check_arm` proves,
+in continuous time, the joint tube, the joint-rate box and the torque box for a pair (κ, K_v).
+The design takes the gentlest torque gain K_v of a geometric ladder that some κ certifies (the
+stiffest loop a digital implementation must then sample), and among the κ that certify at that
+K_v the one with the smallest torque bound relative to the box. Where none does, the refusal is
+one line with the bounds of the best pair tried. A held (sampled) torque loop is refused: its
+inner loop is stable only for K_v h / λ_min(M) < 2.
 """
 
 from __future__ import annotations
@@ -34,15 +31,16 @@ from stt_sym.task.planar_arm import ArmBounds, PlanarArm, arm_bounds, planar_arm
 from stt_sym.task.second_order import output_task
 from stt_sym.task.spec import Spec
 from stt_sym.task.task import Task
+from stt_sym.verify.arm import ArmCheck, check_arm
 from stt_sym.verify.certify import certify
 from stt_sym.verify.kinematics import kinematics
 
 __all__ = ["ArmDesign", "design_arm"]
 
-#: The inner loop's target |s| ≤ S* [rad/s] the run's gain is chosen for.
-S_TARGET = 0.2
-#: The output law (feedforward, κ [1/s]) of the run.
-KAPPA = 2.0
+#: The feedforward law's gains κ [1/s] tried.
+KAPPAS = (0.5, 1.0, 2.0, 3.0, 5.0, 8.0)
+#: The torque gains K_v [N m s/rad] tried, gentlest first.
+K_VS = tuple(float(v) for v in np.geomspace(10.0, 3.0e4, 29))
 #: Tube caps as fractions of v_max (speed) and of v_max per second (acceleration), tried in turn.
 RUNGS = ((0.3, 0.3), (0.5, 0.5), (0.8, 1.0))
 
@@ -50,7 +48,7 @@ RUNGS = ((0.3, 0.3), (0.5, 0.5), (0.8, 1.0))
 @dataclass(frozen=True)
 class ArmDesign:
     """The arm's design: its tube and law (when a tube was built), the model's bounds over the
-    tube's joint box, the certificate's least torque bound, and the verdict."""
+    tube's joint box, the certificate (:class:`~stt_sym.verify.arm.ArmCheck`) and the verdict."""
 
     spec: Spec
     robot: PlanarArm | None
@@ -58,26 +56,25 @@ class ArmDesign:
     controller: STTController | None
     bounds: ArmBounds | None
     box: tuple[tuple[float, ...], tuple[float, ...]] | None
-    torque_floor: float  # √cond (‖Ḡ‖ + ‖w̄‖): no gain gives the certificate a smaller |τ| bound
+    check: ArmCheck | None
     certified: bool
     reason: str
     time_s: float
+    tried: int = 0
 
     def summary(self) -> str:
         b = self.bounds
         if b is None:
             return f"planar arm: no tube ({self.reason})"
         lo, hi = self.box
-        return (
+        head = (
             f"planar arm over the tube's joint box [{lo[0]:.3f}, {hi[0]:.3f}] x [{lo[1]:.3f}, "
             f"{hi[1]:.3f}] rad, "
             f"masses x[{self.spec.system.gain_range[0]:g}, {self.spec.system.gain_range[1]:g}]: eig M in "
-            f"[{b.lam_min:.4g}, {b.lam_max:.4g}] kg m^2 (cond {b.cond:.4g}), |G| <= ({b.gravity[0]:.4g}, "
-            f"{b.gravity[1]:.4g}) N m, |C| <= {math.sqrt(3) * b.coriolis:.4g} |q'|; the model-free "
-            "certificate's "
-            f"torque bound is at least sqrt(cond) (|G| + |w|) = {self.torque_floor:.4g} N m for every gain; "
-            f"run gain K_v = {self.robot.k_v:.4g} N m s/rad (for |s| <= {S_TARGET:g} rad/s, not proven)"
+            f"[{b.lam_min:.4g}, {b.lam_max:.4g}] kg m^2, |G| <= ({b.gravity[0]:.4g}, "
+            f"{b.gravity[1]:.4g}) N m, |C| <= {math.sqrt(3) * b.coriolis:.4g} |q'|"
         )
+        return head + ("" if self.check is None else f"\n{self.check.summary()}")
 
     @property
     def task(self) -> Task:
@@ -85,9 +82,30 @@ class ArmDesign:
 
 
 def _refuse(spec, reason, t0, **kw) -> ArmDesign:
-    base = dict(robot=None, tube=None, controller=None, bounds=None, box=None, torque_floor=math.nan)
+    base = dict(robot=None, tube=None, controller=None, bounds=None, box=None, check=None)
     base.update(kw)
     return ArmDesign(spec, certified=False, reason=reason, time_s=time.perf_counter() - t0, **base)
+
+
+def _choose(tube, arm, box, x0, t_end) -> tuple[ArmCheck, int]:
+    """The certified (κ, K_v) of the module docstring, or the best refusal (the smallest largest
+    |τ_i|/u_max,i among the pairs whose bounds close); and the number of pairs checked."""
+    u_max = np.asarray(arm.u_max, dtype=float)
+    best, best_score, tried = None, math.inf, 0
+    for k_v in K_VS:
+        passed = []
+        for kappa in KAPPAS:
+            chk = check_arm(tube, arm, box, kappa, k_v, x0, t_end)
+            tried += 1
+            tau = np.asarray(chk.tau_bound, dtype=float)
+            score = float(np.max(tau / u_max)) if np.all(np.isfinite(tau)) else math.inf
+            if chk.certified:
+                passed.append((score, kappa, chk))
+            elif score < best_score or best is None:
+                best, best_score = chk, score
+        if passed:
+            return min(passed, key=lambda p: (p[0], p[1]))[2], tried
+    return best, tried
 
 
 def design_arm(spec: Spec, *, rule: str | None = None, law: LawOptions | None = None) -> ArmDesign:
@@ -98,7 +116,6 @@ def design_arm(spec: Spec, *, rule: str | None = None, law: LawOptions | None = 
     period = (law if law is not None else LawOptions.of(spec)).period
     y_spec = output_task(spec, base_robot).for_sampled_design()
     v_max = min(base_robot.v_max)
-    np.asarray(spec.state0[2:], dtype=float)
     tube, plan, why = None, None, "no tube"
     for fv, fa in RUNGS:
         try:
@@ -116,49 +133,29 @@ def design_arm(spec: Spec, *, rule: str | None = None, law: LawOptions | None = 
         return _refuse(spec, f"planar_arm: {why}", t0)
     t_end = spec.t_end
     kin = kinematics(tube, t_end)
-    c_min, c_max, _r_min, r_max, cdot, _rdot, cddot, *_ = kin.windows(t_end / 64, 64)
-    lo = tuple((c_min - r_max).min(axis=0).tolist())
-    hi = tuple((c_max + r_max).max(axis=0).tolist())
+    lo = tuple((kin.c_min - kin.r_max).min(axis=0).tolist())
+    hi = tuple((kin.c_max + kin.r_max).max(axis=0).tolist())
     arm = base_robot
     b = arm_bounds(lo, hi, arm.lengths, arm.masses, arm.gravity, arm.mass_range)
-    w = arm.w_bar
-    g_norm = math.hypot(*b.gravity)
-    floor = math.sqrt(b.cond) * (g_norm + math.sqrt(2.0) * w)
-    # The run's gain (not a proof): v̄ = max|ċ| + κ r, |v̇| ≤ c̈ + κ (κ r + S*).
-    r = float(r_max.max())
-    v_bar = cdot.max(axis=0) + KAPPA * r + S_TARGET
-    vdot = float(cddot.max()) + KAPPA * (KAPPA * r + S_TARGET)
-    phi = b.lam_max * vdot + math.hypot(*b.coriolis_torque(v_bar)) + g_norm + math.sqrt(2.0) * w
-    c_c = math.sqrt(3.0) * b.coriolis * float(np.linalg.norm(v_bar))
-    k_v = float(c_c + math.sqrt(b.cond) * phi / S_TARGET)
+    chk, tried = _choose(tube, arm, (lo, hi), spec.state0, t_end)
+    k_v, kappa = chk.k_v, chk.kappa
     arm = dataclasses.replace(arm, k_v=k_v, to_input=lambda x, vv, k=k_v: k * (vv - x[2:]),
                               key=(*arm.key, "k_v", k_v))  # fmt: skip
-    ctrl = STTController(tube, kappa=KAPPA, law="feedforward", period=None)
-    u_max = min(arm.u_max)
-    kw = dict(robot=arm, tube=tube, controller=ctrl, bounds=b, box=(lo, hi), torque_floor=floor)
+    ctrl = STTController(tube, kappa=kappa, law="feedforward", period=None)
+    kw = dict(robot=arm, tube=tube, controller=ctrl, bounds=b, box=(lo, hi), check=chk, tried=tried)
     if period is not None:
         return _refuse(
             spec,
             f"planar_arm at h = {period:g} s: a held model-free torque loop has no certificate here (its "
             f"inner loop is stable only for K_v h / lambda_min(M) < 2, K_v < {2 * b.lam_min / period:.3g} "
-            f"N m s/rad, against K_v = {k_v:.4g} for |s| <= {S_TARGET:g} rad/s); expected no "
-            "[controller] period",
+            f"N m s/rad, against the continuous design's K_v = {k_v:.4g}); expected no [controller] period",
             t0, **kw,
         )  # fmt: skip
-    if floor > u_max:
+    if not chk.certified:
         return _refuse(
             spec,
-            f"planar_arm: the model-free certificate's torque bound is at least sqrt(cond M) (|G| + |w|) = "
-            f"{floor:.4g} N m for every gain > u_max = {u_max:g} N m (cond M = {b.cond:.4g} over the tube's "
-            f"joint box and masses x[{arm.mass_range[0]:g}, {arm.mass_range[1]:g}], |G| <= "
-            f"({b.gravity[0]:.3g}, "
-            f"{b.gravity[1]:.3g}) N m)",
+            f"planar_arm: no gain pair certifies the model-free law ({tried} tried, K_v up to {K_VS[-1]:.3g} "
+            f"N m s/rad); the closest, κ = {kappa:g}, K_v = {k_v:.4g}: {chk.reason}",
             t0, **kw,
         )  # fmt: skip
-    return _refuse(
-        spec,
-        f"planar_arm: the torque floor {floor:.4g} N m fits u_max = {u_max:g} N m, but the rest of the "
-        "model-free certificate (the output loop's e-bound with |s| <= S, the bound of v' along the loop, "
-        "the fixed point of S) is not built; nothing is certified",
-        t0, **kw,
-    )  # fmt: skip
+    return ArmDesign(spec, certified=True, reason="", time_s=time.perf_counter() - t0, **kw)
