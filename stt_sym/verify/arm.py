@@ -17,7 +17,9 @@ M q″ + C q′ + G = τ + w, inside the tube (|e_i| < 1, so sat(e) = e):
   q″ = v̇ − σ̇ bound Ḋ_s = Ṁ v̇ + M v̈ + d(C q′)/dt + Ġ.
 * **start.** z(0) = K σ(0) − s X with X = M₁(q₀) v̇(0) + C₁ q₀′ + G₁(q₀) of the model's masses
   (exactly, v̇(0) known): |z(0)| is convex in the plant's mass scale s, so it is largest at an end
-  of the declared range.
+  of the declared range. Where the tube comes to rest, c̈ steps to 0 (by at most its last piece's
+  end value, zero up to rounding for the minimum-effort tube): z steps once by ≤ λ_max |Δc̈|,
+  added to Z.
 
 The bounds are coupled (S through ē, v̄, v̇ into D̄_s and Ḋ̄_s, back to S); :func:`check_arm`
 iterates them from zero and then verifies the fixed point with a margin: assuming |σ_i| ≤ S_i*,
@@ -97,6 +99,14 @@ def tube_jerk(tube) -> np.ndarray:
     return 6.0 * np.abs(c.coefficients("centre")[:, 3, :]).max(axis=0) / h**3
 
 
+def _end_acceleration(tube) -> np.ndarray:
+    """c̈ at the end of the centre's last piece (the tube is at rest after it: c̈ = 0)."""
+    c = tube.centre
+    h = c.t_c / c.segments
+    a = c.coefficients("centre")[-1]
+    return (2.0 * a[2] + 6.0 * a[3]) / h**2
+
+
 def _start(tube, arm, x0, kappa: float, k_v: float):
     """(σ(0), X) of module docstring: the law's rate error at the start and the model's D_s(0)."""
     c = tube.centre
@@ -144,6 +154,9 @@ def check_arm(tube, arm, box, kappa: float, k_v: float, x0, t_end: float | None 
     denom = kappa * r_min - rdot
     sigma0, X, e0 = _start(tube, arm, x0, kappa, k_v)
     z0 = max(float(np.linalg.norm(k_v * sigma0 - s * X)) for s in (s_lo, s_hi))
+    # Where the tube comes to rest its c̈ may step (by rounding, or a spline that ends moving): D_s
+    # steps by M Δc̈ and z by as much, once; added to the level z had before the step.
+    z_step = b.lam_max * float(np.linalg.norm(_end_acceleration(tube)))
     grav = np.asarray(b.gravity, dtype=float)
 
     def bounds(S: np.ndarray, Z: float):
@@ -171,7 +184,7 @@ def check_arm(tube, arm, box, kappa: float, k_v: float, x0, t_end: float | None 
         d_dot = m_dot_vd + b.lam_max * float(np.linalg.norm(v_dd)) + float(np.linalg.norm(dc))
         d_dot += float(np.linalg.norm(dg))
         z_inf = math.sqrt(cond) * w2 + b.lam_max * d_dot / k_v
-        z_new = max(z0, z_inf)
+        z_new = max(z0, z_inf) + z_step
         tau = d_bar + z_new
         return dict(e_bar=e_bar, V=V, qd=qd, A=A, d_bar=d_bar, d_dot=d_dot, z_inf=z_inf, z=z_new, tau=tau,
                     S=tau / k_v)  # fmt: skip
