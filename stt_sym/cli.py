@@ -208,8 +208,12 @@ def _period_args(args, spec: Spec) -> tuple[float | None, float]:
 
 
 def _controller_args(args, spec: Spec) -> Spec:
-    """The spec with --u-max / --law / --input-map applied to its [controller] section."""
+    """The spec with --u-max / --law / --input-map / --no-period applied to its [controller] section."""
     changes = {}
+    if getattr(args, "no_period", False):
+        if getattr(args, "period", None) is not None:
+            raise SpecError(f"--no-period with --period={args.period:g}: expected one of them")
+        changes["period"] = None
     if getattr(args, "u_max", None) is not None:
         changes["u_max"] = check_u_max(args.u_max, "--u-max")
     if getattr(args, "law", None) is not None:
@@ -247,10 +251,10 @@ def cmd_check(args) -> int:
     from stt_sym.synthesis.pipeline import synthesize
 
     spec = _controller_args(args, resolve_spec(args.spec))
-    if spec.system.model == "double_integrator":
+    if spec.system.model == "double_integrator" and _period_args(args, spec)[0] is not None:
         return _check_second_order(args, spec)
-    if spec.system.model == "planar_arm":
-        return _check_arm(args, spec)
+    if spec.system.model in ("planar_arm", "double_integrator"):
+        return _check_rate_loop(args, spec)
     period, w = _period_args(args, spec)
     _box_needs_period(spec, period)
     syn = synthesize(spec, kind=args.tube, mode=args.mode, rule=args.rule, period=period, w_max=w)
@@ -491,25 +495,32 @@ def _run_second_order(args, spec: Spec) -> int:
     return EXIT_OK if result.satisfied else EXIT_FAILED
 
 
-def _arm_design(args, spec: Spec):
-    """(spec, design) of a planar-arm task with --period / --w-max applied."""
-    from stt_sym.synthesis.planar_arm import design_arm
+def _rate_loop_design(args, spec: Spec):
+    """(spec, design) of a continuous-time rate-loop task (a planar arm; a double integrator without
+    a period) with --period / --w-max applied (docs/design.md §13)."""
     from stt_sym.synthesis.second_order import second_order_spec
 
     if getattr(args, "tube", None) not in (None, "auto", "optimal"):
         raise SpecError(
-            f"--tube={args.tube}: a planar arm's tube is the minimum-effort tube; expected optimal or auto"
+            f"--tube={args.tube}: a second-order robot's tube is the minimum-effort tube; expected optimal "
+            "or auto"
         )
-    _period, _w = _period_args(args, spec)
+    _period_args(args, spec)
     spec = second_order_spec(spec, getattr(args, "period", None), getattr(args, "w_max", None))
-    return spec, design_arm(spec, rule=getattr(args, "rule", None))
+    if spec.system.model == "planar_arm":
+        from stt_sym.synthesis.planar_arm import design_arm
+
+        return spec, design_arm(spec, rule=getattr(args, "rule", None))
+    from stt_sym.synthesis.second_order import design_continuous
+
+    return spec, design_continuous(spec, rule=getattr(args, "rule", None))
 
 
-def _check_arm(args, spec: Spec) -> int:
-    """``stt-sym check`` on a planar-arm task: the model's bounds over the tube's joint box and
+def _check_rate_loop(args, spec: Spec) -> int:
+    """``stt-sym check`` on a rate-loop task: the model's bounds over the tube's joint box and
     the model-free certificate's verdict; a refusal is one line on stderr (exit 1)."""
-    spec, design = _arm_design(args, spec)
-    if design.bounds is not None:
+    spec, design = _rate_loop_design(args, spec)
+    if design.box is not None:
         print(design.summary())
     if not design.certified:
         print(f"stt-sym: not certified: {design.reason}", file=sys.stderr)
@@ -518,14 +529,14 @@ def _check_arm(args, spec: Spec) -> int:
     return EXIT_OK
 
 
-def _run_arm(args, spec: Spec) -> int:
-    """``stt-sym run`` on a planar-arm task: refused as ``check`` refuses, unless ``--force``; then
-    the design's law, uncertified, on the arm with masses × ``--mass-scale``, in continuous time,
-    judged at the samples (nothing proven between them)."""
+def _run_rate_loop(args, spec: Spec) -> int:
+    """``stt-sym run`` on a rate-loop task: refused as ``check`` refuses, unless ``--force``; then
+    the design's law on the robot (an arm: masses × ``--mass-scale``) in continuous time, judged
+    at the samples (between them the certificate, where there is one, keeps the tube)."""
     if getattr(args, "mass_scale", None) is not None:
         check_bound(args.mass_scale, "--mass-scale", t_end=spec.t_end)
     _check_out(Path(args.out))
-    spec, design = _arm_design(args, spec)
+    spec, design = _rate_loop_design(args, spec)
     if design.robot is None or (not design.certified and not args.force):
         print(
             f"stt-sym: not certified: {design.reason}"
@@ -536,6 +547,10 @@ def _run_arm(args, spec: Spec) -> int:
     from stt_sym.sim.arm import simulate_arm
 
     scale = 1.0 if args.mass_scale is None else float(args.mass_scale)
+    if spec.system.model != "planar_arm" and scale != 1.0:
+        raise SpecError(
+            f"--mass-scale={scale:g}: only a planar arm has a mass range; expected no --mass-scale"
+        )
     lo, hi = spec.system.gain_range
     if not lo <= scale <= hi:
         raise SpecError(
@@ -550,20 +565,17 @@ def _run_arm(args, spec: Spec) -> int:
     print(design.summary())
     reach = "-" if out["reach_time"] is None else f"{out['reach_time']:.4g} s"
     what = "certified run" if design.certified else "UNCERTIFIED run (--force)"
+    u, unit, rate, _gain = design.check.units
+    pos = rate.removesuffix("/s")
+    plant = f", masses x{scale:g}" if spec.system.model == "planar_arm" else ""
+    between = "the certificate keeps the tube between them" if design.certified else "not proven between them"
     print(
-        f"{what}, masses x{scale:g}, {out['disturbance']}: task met at the samples (every "
-        f"{out['dt']:g} s): {'yes' if out['met_at_samples'] else 'no'}; reached T at "
-        f"{reach}; min clearance "
-        f"{out['min_clearance_at_samples']:.4g} rad (at the samples; "
-        + (
-            "the certificate keeps the joint tube between them"
-            if design.certified
-            else "not proven between them"
-        )
-        + "); max |tau| "
-        f"({', '.join(f'{a:.3g}' for a in out['max_abs_tau'])}) N m; max |q'| "
-        f"({', '.join(f'{a:.3g}' for a in out['max_abs_qd'])}) rad/s; max |v - q'| "
-        f"({', '.join(f'{a:.3g}' for a in out['max_abs_s_after_0_05s'])}) rad/s after 0.05 s"
+        f"{what}{plant}, {out['disturbance']}: task met at the samples (every "
+        f"{out['dt']:g} s): {'yes' if out['met_at_samples'] else 'no'}; reached T at {reach}; min clearance "
+        f"{out['min_clearance_at_samples']:.4g} {pos} (at the samples; {between}); max |{u}| "
+        f"({', '.join(f'{a:.3g}' for a in out['max_abs_tau'])}) {unit}; max |q'| "
+        f"({', '.join(f'{a:.3g}' for a in out['max_abs_qd'])}) {rate}; max |v - q'| "
+        f"({', '.join(f'{a:.3g}' for a in out['max_abs_s_after_0_05s'])}) {rate} after 0.05 s"
     )
     if not design.certified:
         print(f"stt-sym: not certified: {design.reason}", file=sys.stderr)
@@ -661,10 +673,10 @@ def cmd_run(args) -> int:
     if spec.system.robot:
         if args.rule:
             spec = spec.with_options(rule=args.rule)
-        if spec.system.model == "double_integrator":
+        if spec.system.model == "double_integrator" and _period_args(args, spec)[0] is not None:
             return _run_second_order(args, spec)
-        if spec.system.model == "planar_arm":
-            return _run_arm(args, spec)
+        if spec.system.model in ("planar_arm", "double_integrator"):
+            return _run_rate_loop(args, spec)
         return _run_robot(args, spec)
     if args.rule:
         spec = spec.with_options(rule=args.rule)
@@ -1446,6 +1458,11 @@ def build_parser() -> argparse.ArgumentParser:
     def period_opts(q, *, period: bool = True):
         if period:
             q.add_argument("--period", type=float, metavar="H", help="control period h [s] (held input)")
+            q.add_argument(
+                "--no-period",
+                action="store_true",
+                help="design for continuous time: ignore the task's [controller] period",
+            )
         q.add_argument(
             "--w-max", type=float, metavar="W", help="disturbance bound w̄ (default: [disturbance] bound)"
         )

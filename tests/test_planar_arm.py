@@ -17,9 +17,9 @@ import pytest
 
 from stt_sym.sim.arm import simulate_arm
 from stt_sym.synthesis.planar_arm import design_arm
-from stt_sym.task.planar_arm import arm_bounds, cos_range, planar_arm_for
+from stt_sym.task.planar_arm import arm_bounds, arm_rate_model, cos_range, planar_arm_for
 from stt_sym.task.spec import builtin_spec_path, load_spec
-from stt_sym.verify.arm import check_arm
+from stt_sym.verify.rate_loop import check_rate_loop
 
 ARM = builtin_spec_path("planar_arm")
 LOADED = builtin_spec_path("planar_arm_loaded")
@@ -99,12 +99,12 @@ def test_the_certificate_tightens_and_refuses_as_its_inputs_say(design):
     tube, box, x0 = design.tube, design.box, design.spec.state0
     c = design.check
     heavier = dataclasses.replace(design.robot, w_bar=2.0)
-    c2 = check_arm(tube, heavier, box, c.kappa, c.k_v, x0)
+    c2 = check_rate_loop(tube, arm_rate_model(heavier, box), c.kappa, c.k_v, x0)
     assert c2.z_inf >= c.z_inf + math.sqrt(c.cond) * math.sqrt(2.0) * (1 - 1e-9)
     small = dataclasses.replace(design.robot, u_max=(20.0, 20.0))
-    c3 = check_arm(tube, small, box, c.kappa, c.k_v, x0)
+    c3 = check_rate_loop(tube, arm_rate_model(small, box), c.kappa, c.k_v, x0)
     assert not c3.certified and "u_max = 20 N m cannot hold" in c3.reason and "\n" not in c3.reason
-    weak = check_arm(tube, design.robot, box, c.kappa, 1.0, x0)
+    weak = check_rate_loop(tube, arm_rate_model(design.robot, box), c.kappa, 1.0, x0)
     assert not weak.certified and weak.reason and "\n" not in weak.reason
 
 
@@ -136,7 +136,7 @@ def test_check_refuses_the_loaded_posture_in_one_line_with_its_bounds(loaded):
 
 def test_a_held_arm_loop_is_refused_and_an_uncertified_run_needs_force(tmp_path):
     r = run_cli("check", ARM, "--period", "0.1")
-    assert r.returncode == 1 and r.stderr.count("\n") == 1 and "held model-free torque loop" in r.stderr
+    assert r.returncode == 1 and r.stderr.count("\n") == 1 and "held model-free rate loop" in r.stderr
     out = tmp_path / "o"
     r = run_cli("run", LOADED, "--out", out)
     assert r.returncode == 1 and "--force" in r.stderr and r.stderr.count("\n") == 1 and not out.exists()

@@ -13,6 +13,7 @@ from stt_sym.control.robot import RobotController
 from stt_sym.sim.metrics import evaluate
 from stt_sym.sim.robot import _continuous
 from stt_sym.task.disturbances import disturbance_for
+from stt_sym.task.robots import metric_spec
 
 __all__ = ["simulate_arm"]
 
@@ -23,7 +24,8 @@ def simulate_arm(design, *, scale: float = 1.0, kind: str | None = None, dt: flo
     disturbance settings (``kind``: another kind at the same bound): the run's verdict at the
     samples (T reached by t_c and stayed in, no obstacle entered) and the peaks."""
     spec = design.spec
-    robot = design.robot.with_plant(scale)
+    robot = design.robot if scale == 1.0 else design.robot.with_plant(scale)
+    k = robot.m
     ctrl = RobotController(design.controller, robot)
     settings = spec.disturbance if kind is None else dataclasses.replace(spec.disturbance, kind=kind)
     dist = disturbance_for(settings, robot.n, spec=None)
@@ -37,14 +39,16 @@ def simulate_arm(design, *, scale: float = 1.0, kind: str | None = None, dt: flo
     good = np.all(np.isfinite(xs), axis=1)
     u, e, _ = F(ts[None, :], np.nan_to_num(xs).T, np.nan_to_num(zs).T)
     u, e = np.asarray(u.full()).T, np.asarray(e.full()).T
-    v = np.asarray(design.controller.function.map(ts.size)(ts[None, :], np.nan_to_num(xs[:, :2]).T,
+    v = np.asarray(design.controller.function.map(ts.size)(ts[None, :], np.nan_to_num(xs[:, :k]).T,
                                                             np.nan_to_num(zs).T)[0].full()).T  # fmt: skip
-    s = v - xs[:, 2:]
-    m = evaluate(spec, ts, xs[:, :2], u, e, np.zeros(ts.size))
+    s = v - xs[:, k:]
+    metric = metric_spec(spec, robot) if robot.body_radius > 0 else spec  # the body against U
+    m = evaluate(metric, ts, xs[:, :k], u, e, np.zeros(ts.size))
     late = ts > 0.05
     return {
         "mass_scale": float(scale),
-        "disturbance": f"{settings.kind}, |w| <= {settings.bound:g} N m",
+        "disturbance": f"{settings.kind}, |w| <= {settings.bound:g} "
+        + (design.check.units[1] if design.check is not None else ""),
         "met_at_samples": bool(m.satisfied and good.all()),
         "reached": bool(m.reached),
         "reach_time": m.reach_time,
@@ -57,10 +61,10 @@ def simulate_arm(design, *, scale: float = 1.0, kind: str | None = None, dt: flo
         ),
         "max_abs_tau": np.abs(u).max(axis=0).tolist(),
         "tau_clipped": bool(np.any(np.abs(u) >= np.asarray(robot.u_max) * (1 - 1e-12))),
-        "max_abs_qd": np.abs(xs[:, 2:]).max(axis=0).tolist(),
+        "max_abs_qd": np.abs(xs[:, k:]).max(axis=0).tolist(),
         "max_abs_s_after_0_05s": np.abs(s[late]).max(axis=0).tolist(),
         "max_abs_e": np.abs(e).max(axis=0).tolist(),
-        "final_q": xs[-1, :2].tolist(),
+        "final_q": xs[-1, :k].tolist(),
         "k_v": float(robot.k_v),
         "dt": dt,
         "notes": list(notes),

@@ -95,6 +95,52 @@ def _refuse_early(spec: Spec, robot) -> None:
             )
 
 
+#: The continuous design's tube caps: fractions of v_max (speed, at least 1.02 times what the
+#: distance needs) and of u_max − w̄ (acceleration: |u_i| ≤ max(|u_i(0)|, |v̇_i| + w̄)), tried in turn.
+CONTINUOUS_RUNGS = ((0.9, 0.9), (0.75, 0.7), (0.6, 0.5), (0.95, 0.95))
+
+
+def design_continuous(spec: Spec, *, rule: str | None = None):
+    """The continuous-time design of a double-integrator task (no period): the model-free rate
+    loop u = K_v (v − q′) on the tube over y = q (:func:`stt_sym.synthesis.rate_loop.design_rate_loop`,
+    M = I). Raises PlanError when the distance cannot be crossed within v_max by t_c."""
+    from stt_sym.synthesis.rate_loop import design_rate_loop
+    from stt_sym.task.second_order import double_integrator_rate_model, rate_loop_robot
+
+    task = as_task(spec)
+    robot = rate_loop_robot(task.robot)
+    k, w = robot.m, robot.w_bar
+    v_max = min(robot.v_max)
+    from stt_sym.task.second_order import output_task
+
+    probe = plan_for_kind(
+        output_task(spec, robot).for_sampled_design(), "optimal", rule=rule, system=robot.loop
+    )
+    need = required_speed(probe)
+    if need >= v_max:
+        raise PlanError(
+            f"v_max = {v_max:g} cannot cross {need * spec.t_c:.3g} m by t_c = {spec.t_c:g} s (needs a tube "
+            f"speed of {need:.3g} >= v_max)"
+        )
+    a_budget = min(robot.u_max) - w
+    if not a_budget > 0:
+        raise PlanError(
+            f"u_max = {min(robot.u_max):g} <= w̄ = {w:g}: the disturbance can out-push every input"
+        )
+    user_v, user_a = spec.tube.max_speed, spec.tube.max_accel
+    rungs = tuple(
+        (min(user_v, max(fv * v_max, 1.02 * need)), min(user_a, fa * a_budget)) for fv, fa in CONTINUOUS_RUNGS
+    )
+    model = double_integrator_rate_model(robot)
+    return design_rate_loop(
+        spec, robot, lambda lo, hi: model, rungs, rule=rule,
+        head_for_box=lambda lo, hi: (
+            f"double integrator over {k} positions in continuous time: the tube over y = q, u = K_v (v - q') "
+            f"(no model), |w| <= {w:g} on the accelerations"
+        ),
+    )  # fmt: skip
+
+
 def design_second_order(spec: Spec, *, rule: str | None = None) -> SecondOrderDesign:
     """The held-loop design of a double-integrator task (module docstring); the task's period and
     w̄ are its ``[controller] period`` and ``[disturbance] bound`` (:func:`second_order_spec`).

@@ -38,7 +38,15 @@ from stt_sym.task.second_order import SecondOrderRobot
 from stt_sym.task.spec import GRAVITY, Spec
 from stt_sym.task.systems import constant_bounds, make_system
 
-__all__ = ["ArmBounds", "PlanarArm", "arm_bounds", "cos_range", "planar_arm", "planar_arm_for"]
+__all__ = [
+    "ArmBounds",
+    "PlanarArm",
+    "arm_bounds",
+    "arm_rate_model",
+    "cos_range",
+    "planar_arm",
+    "planar_arm_for",
+]
 
 #: Relative pad of the stated bounds against the rounding of their own evaluation.
 PAD = 1e-12
@@ -103,6 +111,55 @@ def arm_bounds(lo, hi, lengths, masses, gravity: float, mass_range) -> ArmBounds
     return ArmBounds(
         lam_min * (1 - PAD), lam_max * (1 + PAD), (g1 * (1 + PAD), g2 * (1 + PAD)), h * (1 + PAD)
     )
+
+
+def arm_rate_model(arm, box):
+    """The :class:`~stt_sym.verify.rate_loop.RateLoopModel` of ``arm`` over the joint ``box`` =
+    (lo, hi) and its declared mass range: |M_ij| at the heaviest masses (M11 ≥ 0 because
+    (m1 + m2) l1² + m2 l2² ≥ 2 m2 l1 l2), the eigenvalue range, the model's condition number (the
+    masses scale M), |C q′ + G|, and |Ṁ v̇ + d(C q′)/dt + Ġ| with Ṁ = −s m2 l1 l2 sin q2 q2′
+    [[2, 1], [1, 0]] (norm 1 + √2), (C q′) = h (2 q1′ q2′ + q2′², −q1′²), |ḣ| ≤ s m2 l1 l2 |q2′|."""
+    from stt_sym.verify.rate_loop import RateLoopModel
+
+    lo, hi = (np.asarray(v, dtype=float) for v in box)
+    b = arm_bounds(lo, hi, arm.lengths, arm.masses, arm.gravity, arm.mass_range)
+    model = arm_bounds(lo, hi, arm.lengths, arm.masses, arm.gravity, (1.0, 1.0))
+    (l1, l2), (m1, m2) = arm.lengths, arm.masses
+    s_hi = float(arm.mass_range[1])
+    g = float(arm.gravity)
+    c2_lo, c2_hi = cos_range(lo[1], hi[1])
+    m11 = s_hi * ((m1 + m2) * l1**2 + m2 * l2**2 + 2 * m2 * l1 * l2 * c2_hi)
+    m12 = s_hi * (m2 * l2**2 + m2 * l1 * l2 * max(abs(c2_lo), abs(c2_hi)))
+    m_abs = np.array([[m11, m12], [m12, s_hi * m2 * l2**2]]) * (1 + PAD)
+    hc = s_hi * m2 * l1 * l2 * (1 + PAD)
+    h_abs = b.coriolis
+    sn1 = _abs_max(sin_range(lo[0], hi[0]))
+    sn12 = _abs_max(sin_range(lo[0] + lo[1], hi[0] + hi[1]))
+    grav = np.asarray(b.gravity, dtype=float)
+
+    def bias(qd):
+        return np.asarray(b.coriolis_torque(qd)) + grav
+
+    def bias_rate(qd, vdot, qdd):
+        m_dot = hc * qd[1] * (1 + math.sqrt(2.0)) * vdot
+        dc = np.array([
+            hc * qd[1] * (2 * qd[0] * qd[1] + qd[1] ** 2) + h_abs * 2 * qdd * (qd[0] + 2 * qd[1]),
+            hc * qd[1] * qd[0] ** 2 + h_abs * 2 * qd[0] * qdd,
+        ])  # fmt: skip
+        dg = g * s_hi * np.array([
+            (m1 + m2) * l1 * sn1 * qd[0] + m2 * l2 * sn12 * (qd[0] + qd[1]),
+            m2 * l2 * sn12 * (qd[0] + qd[1]),
+        ])  # fmt: skip
+        return (m_dot + float(np.linalg.norm(dc)) + float(np.linalg.norm(dg))) * (1 + PAD)
+
+    def start(q0, qd0, vdot0):
+        M, cq, G = (np.asarray(ca.DM(v)).ravel() for v in arm.dynamics(ca.DM(q0), ca.DM(qd0), 1.0))
+        return M.reshape(2, 2) @ np.asarray(vdot0) + cq + G
+
+    return RateLoopModel(
+        2, m_abs, b.lam_min, b.lam_max, model.cond * (1 + PAD), bias, bias_rate, start,
+        tuple(float(v) for v in arm.mass_range), float(arm.w_bar), tuple(arm.v_max), tuple(arm.u_max),
+    )  # fmt: skip
 
 
 @dataclass(frozen=True, eq=False)

@@ -38,7 +38,15 @@ from stt_sym.task.robots import Robot, _rebuilt, _start_box
 from stt_sym.task.spec import Box, Spec, robot_inputs
 from stt_sym.task.systems import constant_bounds, make_system
 
-__all__ = ["CONTINUOUS_LAMBDA", "SecondOrderRobot", "double_integrator", "output_task", "second_order_for"]
+__all__ = [
+    "CONTINUOUS_LAMBDA",
+    "SecondOrderRobot",
+    "double_integrator",
+    "double_integrator_rate_model",
+    "output_task",
+    "rate_loop_robot",
+    "second_order_for",
+]
 
 #: λ of a design without a period (the look-ahead β = λ) [s]; only the model, never certified.
 CONTINUOUS_LAMBDA = 0.1
@@ -56,6 +64,7 @@ class SecondOrderRobot(Robot):
     v_max: tuple[float, ...] = ()
     u_max: tuple[float, ...] = ()
     drift: float = 0.0
+    k_v: float = 0.0  # the rate loop's gain u = K_v (v − q′) of a continuous design (0: u = (v − q′)/λ)
 
     def xdot(self, x, u, w=None):
         """q̇ = q′, q̈ = u + w (w of the 2k states: its velocity half acts, its position half not)."""
@@ -80,6 +89,11 @@ class SecondOrderRobot(Robot):
         return output_task(spec, self)
 
     def loop_note(self) -> str:
+        if self.k_v > 0:
+            return (
+                f"{self.name}: tube over y = q, u = K_v (v − q′) with K_v = {self.k_v:.4g} 1/s (continuous "
+                f"time), clipped to |u_i| ≤ {', '.join(f'{b:g}' for b in self.u_max)}"
+            )
         return (
             f"{self.name}: tube over y = q + β q′ (β = {self.beta:.4g} s), u = (v − q′)/λ "
             f"(λ = {self.lam:.4g} s), clipped to |u_i| ≤ {', '.join(f'{b:g}' for b in self.u_max)}"
@@ -190,6 +204,34 @@ def second_order_for(spec: Spec):
         tuple(hi.tolist()),
         spec.system.body_radius,
     )
+
+
+def rate_loop_robot(robot: SecondOrderRobot) -> SecondOrderRobot:
+    """The double integrator ``robot`` (no period) as the continuous rate-loop design takes it:
+    the tube over y = q (β = λ = 0, no offset), the loop ẏ = v − σ an integrator with no drift,
+    u = K_v (v − q′) once the design has chosen K_v (:mod:`stt_sym.synthesis.rate_loop`)."""
+    k = robot.m
+
+    def output(x):
+        return x[:k]
+
+    return replace(
+        robot, output=output, offset=0.0, w_gain=1.0, beta=0.0, lam=0.0, drift=0.0,
+        key=(*robot.key, "rate loop"), description=robot.description + "; tube over y = q, u = K_v (v - q')",
+    )  # fmt: skip
+
+
+def double_integrator_rate_model(robot: SecondOrderRobot):
+    """The :class:`~stt_sym.verify.rate_loop.RateLoopModel` of the double integrator: M = I,
+    C = G = 0, no scale range (cond 1, the model's D_s(0) is v̇(0)), decoupled (a filter per input)."""
+    from stt_sym.verify.rate_loop import RateLoopModel
+
+    k = robot.m
+    return RateLoopModel(
+        k, np.eye(k), 1.0, 1.0, 1.0, lambda qd: np.zeros(k), lambda qd, vdot, qdd: 0.0,
+        lambda q0, qd0, vdot0: np.asarray(vdot0, dtype=float), (1.0, 1.0), float(robot.w_bar),
+        tuple(robot.v_max), tuple(robot.u_max), "u", "m/s^2", "m/s", "1/s", decoupled=True,
+    )  # fmt: skip
 
 
 def _grown(u, ell: np.ndarray, body: float):
