@@ -322,8 +322,8 @@ def _second_order_design(args, spec: Spec):
     spec = second_order_spec(spec, period, w)
     if spec.controller.period is None:
         raise SpecError(
-            "system.model='double_integrator': its velocity and input bounds are proven for the held loop "
-            "(continuous time has no certified bound of v'); expected [controller] period or --period H"
+            "system.model='double_integrator': this command takes the held design; expected [controller] "
+            "period or --period H (`check` and `run` take the continuous rate-loop design without one)"
         )
     return spec, design_second_order(spec, rule=getattr(args, "rule", None))
 

@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 
 from stt_sym.errors import PlanError, SpecError
-from stt_sym.synthesis.second_order import design_second_order
+from stt_sym.synthesis.second_order import design_continuous, design_second_order
 from stt_sym.task.spec import builtin_spec_path, load_spec, spec_from_dict
 from stt_sym.task.task import as_task
 
@@ -142,8 +142,17 @@ def test_refusals_are_one_line():
     d = task_dict()
     del d["controller"]["period"]
     continuous = spec_from_dict(d)
-    with pytest.raises(SpecError, match=r"held loop"):
+    with pytest.raises(SpecError, match=r"the held design needs a period"):
         design_second_order(continuous)
+    # Without a period the continuous rate-loop design refuses the same reasons in one line.
+    fast_c = dict(task_dict(t_c=5.0))
+    del fast_c["controller"]["period"]
+    with pytest.raises(PlanError, match=r"v_max = 1 cannot cross 6.5 m by t_c = 5 s"):
+        design_continuous(spec_from_dict(fast_c))
+    weak_c = task_dict(controller={"u_max": 0.04})
+    weak_c["controller"].pop("period", None)
+    with pytest.raises(PlanError, match=r"u_max = 0.04 <= w̄ = 0.05"):
+        design_continuous(spec_from_dict(weak_c))
 
 
 @pytest.mark.parametrize(

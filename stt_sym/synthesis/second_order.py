@@ -78,8 +78,8 @@ def _refuse_early(spec: Spec, robot) -> None:
     period = spec.controller.period
     if period is None:
         raise SpecError(
-            "system.model='double_integrator': its velocity and input bounds are proven for the held "
-            "loop (continuous time has no certified bound of v'); expected [controller] period or --period H"
+            "system.model='double_integrator': the held design needs a period; expected [controller] period "
+            "or --period H (without one: the continuous rate-loop design, design_continuous)"
         )
     law = spec.controller.law
     if law not in ("auto", "feedforward", "soft"):

@@ -19,9 +19,10 @@ in dimension i, a box obstacle grown by ℓ_i + body radius in dimension i, a di
 radius. The speed, input and offset bounds that make these statements true are proven from the
 held-loop certificate in :mod:`stt_sym.verify.second_order`.
 
-Without a period (continuous time) the output is the look-ahead point β = λ and the loop is exact,
-ẏ = v + λ w; λ is :data:`CONTINUOUS_LAMBDA` there. No certificate bounds v̇ in continuous time, so
-the design refuses it (:func:`stt_sym.synthesis.second_order.design_second_order`).
+Without a period (continuous time) :func:`double_integrator` states the look-ahead output β = λ
+(:data:`CONTINUOUS_LAMBDA`, the exact loop ẏ = v + λ w), which no certificate uses; the continuous
+design takes :func:`rate_loop_robot` instead (y = q, u = K_v (v − q′), certified by
+:mod:`stt_sym.verify.rate_loop` with :func:`double_integrator_rate_model`).
 """
 
 from __future__ import annotations
