@@ -32,6 +32,7 @@ _CLEAN_FILES = (
     "synthesis/routes.py",
     "synthesis/law_design.py",
     "synthesis/planar_arm.py",
+    "synthesis/rate_loop.py",
 )
 
 

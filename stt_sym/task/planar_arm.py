@@ -119,7 +119,7 @@ def arm_rate_model(arm, box):
     (m1 + m2) l1² + m2 l2² ≥ 2 m2 l1 l2), the eigenvalue range, the model's condition number (the
     masses scale M), |C q′ + G|, and |Ṁ v̇ + d(C q′)/dt + Ġ| with Ṁ = −s m2 l1 l2 sin q2 q2′
     [[2, 1], [1, 0]] (norm 1 + √2), (C q′) = h (2 q1′ q2′ + q2′², −q1′²), |ḣ| ≤ s m2 l1 l2 |q2′|."""
-    from stt_sym.verify.rate_loop import RateLoopModel
+    from stt_sym.task.rate_model import RateLoopModel
 
     lo, hi = (np.asarray(v, dtype=float) for v in box)
     b = arm_bounds(lo, hi, arm.lengths, arm.masses, arm.gravity, arm.mass_range)

@@ -225,7 +225,7 @@ def rate_loop_robot(robot: SecondOrderRobot) -> SecondOrderRobot:
 def double_integrator_rate_model(robot: SecondOrderRobot):
     """The :class:`~stt_sym.verify.rate_loop.RateLoopModel` of the double integrator: M = I,
     C = G = 0, no scale range (cond 1, the model's D_s(0) is v̇(0)), decoupled (a filter per input)."""
-    from stt_sym.verify.rate_loop import RateLoopModel
+    from stt_sym.task.rate_model import RateLoopModel
 
     k = robot.m
     return RateLoopModel(
