@@ -367,6 +367,7 @@ def register() -> None:
         "robots: offset-free nonlinear MPC of the unicycle (comparisons.unicycle), offset-free MPC of the "
         "double integrator (comparisons.second_order)",
         robot=("unicycle", "double_integrator"),
+        robot_worst=("unicycle", "double_integrator"),
     )
     register_method(
         "mpc-nominal",
@@ -374,6 +375,7 @@ def register() -> None:
         description="receding-horizon NLP on the nominal model, no disturbance model (comparisons.mpc); "
         "robots: the unicycle's and the double integrator's MPC without the estimate",
         robot=("unicycle", "double_integrator"),
+        robot_worst=("unicycle", "double_integrator"),
     )
     register_method(
         "cbf-qp",
@@ -382,6 +384,7 @@ def register() -> None:
         "CBF-QP of the unicycle (comparisons.unicycle), the HOCBF-QP of the double integrator "
         "(comparisons.second_order)",
         robot=("unicycle", "double_integrator"),
+        robot_worst=("unicycle", "double_integrator"),
     )
     register_method(
         "cbf-qp-cvxpy",

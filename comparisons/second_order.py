@@ -228,6 +228,23 @@ def route_for(
     return Route(points, lengths, a, v, t_arr)
 
 
+def route_expr(route: Route, t, samples: int = 2001):
+    """(p_ref(t), v_ref(t)) of ``route`` as CasADi expressions of t: linear between ``samples``
+    times over [0, t_arrive + 1] (at rest at T's centre after), t clamped to that range."""
+    end = float(route.t_arrive) + 1.0
+    times = np.linspace(0.0, end, samples)
+    p, v, _ = route.at(times)
+    s = ca.fmin(ca.fmax(t, 0.0), end)
+    k = p.shape[1]
+    pe = ca.vertcat(*[ca.interpolant(f"route_p{i}", "linear", [times], p[:, i])(s) for i in range(k)])
+    ve = ca.vertcat(*[ca.interpolant(f"route_v{i}", "linear", [times], v[:, i])(s) for i in range(k)])
+    return pe, ve
+
+
+def _route_key(route: Route) -> tuple:
+    return (route.points.tobytes(), float(route.accel), float(route.cruise), float(route.t_arrive))
+
+
 def _hold(robot, period: float, w_bar: float) -> float:
     """The hold margin (√k v̄ + √k h w̄) h/2 (module docstring)."""
     rk = math.sqrt(robot.m)
@@ -428,6 +445,27 @@ class DoubleIntegratorMPC(ShootingMPC):
         k = self.k
         return (x[k:] - x0[k:]) / dt - u0
 
+    # --- its worst push (ShootingMPC.worst_push) ------------------------------------------------
+
+    def _worst_lift(self, x, v_pos):
+        return ca.vertcat(0 * x[: self.k], v_pos)  # w acts on the accelerations
+
+    def _worst_cost(self, t, x):
+        """+∂/∂w of its stage cost at node 1 with the free motion, p₁ ≈ q + δ q′ + δ²/2 w,
+        q′₁ ≈ q′ + δ w: q δ² (p₁ − p_ref) + 2 q_v δ (q′₁ − v_ref) at t + δ (the route's reference),
+        the acceleration that undoes the plan's progress fastest."""
+        k, d, st = self.k, float(self.h[0]), self.settings
+        pr, vr = route_expr(self.route, t + d)
+        q, qd = x[:k], x[k:]
+        return self._worst_lift(x, st.q * d**2 * (q + d * qd - pr) + 2.0 * st.q_v * d * (qd - vr))
+
+    def _worst_drift(self) -> float:
+        return math.sqrt(self.k) * self.w_max * self.period**2 / 2.0
+
+    def _worst_cost_key(self) -> tuple:
+        st = self.settings
+        return ("node-1 tracking cost", st.q, st.q_v, float(self.h[0]), _route_key(self.route))
+
     def notes(self) -> list[str]:
         st = self.settings
         out = [
@@ -561,9 +599,22 @@ class DoubleIntegratorCBFQP:
         self.reset()
 
     def _build_terms(self) -> None:
+        k = self.k
+        t, x = ca.SX.sym("t"), ca.SX.sym("x", 2 * k)
+        hs, a_h, lo_h = self._barrier_rows(t, x)
+
+        def cat(xs, shape):
+            return ca.vertcat(*xs) if xs else ca.DM.zeros(*shape)
+
+        self._terms = ca.Function(
+            "di_cbf_terms", [t, x], [cat(hs, (0, 1)), cat(a_h, (0, k)), cat(lo_h, (0, 1))]
+        )
+
+    def _barrier_rows(self, t, x):
+        """Per cover: h (a length), ∇_p h (the row's input coefficients) and the row's lower bound
+        on ∇h · u (module docstring), as expressions of t and x."""
         k, st, w = self.k, self.settings, self.w_max
         a1, a2 = self.alpha, self.alpha2
-        t, x = ca.SX.sym("t"), ca.SX.sym("x", 2 * k)
         p, qd = x[:k], x[k:]
         hs, a_h, lo_h = [], [], []
         for cover in self.covers:
@@ -577,12 +628,64 @@ class DoubleIntegratorCBFQP:
             hs.append(h)
             a_h.append(lglf)
             lo_h.append(m - lf2 - (a1 + a2) * lf - a1 * a2 * h)
+        return hs, a_h, lo_h
 
-        def cat(xs, shape):
-            return ca.vertcat(*xs) if xs else ca.DM.zeros(*shape)
+    # --- the worst-case disturbance for this method (stt_sym.task.disturbances.Worst) --------
 
-        self._terms = ca.Function(
-            "di_cbf_terms", [t, x], [cat(hs, (0, 1)), cat(a_h, (0, k)), cat(lo_h, (0, 1))]
+    def worst_push(self, t, x):
+        """The HOCBF-QP's hardest push on (q, q′), as a CasADi expression of symbolic t and x: down
+        the gradient of its nearest barrier where that barrier's row can bind, up its CLF elsewhere.
+
+        j* is the barrier with the smallest h_j(t, q) (its own covers and margins, a moving
+        obstacle's at t). Its row ∇h · u ≥ ℓ_j (the HOCBF's lower bound, module docstring) can
+        bind for some input of the box only where β = −ℓ_j − Σ_i u_max,i |∂h/∂q_i| < 0; there
+        v = (0, −∇h) and w = w̄ sign(v) on the accelerations lowers ψ̇₁ (and so h) fastest, by
+        w̄ ‖∇h‖₁, the whole margin κ_h ‖∇h‖₁ w̄ the robust row budgets. Elsewhere v = (0, σ),
+        σ = (q′ − v_ref) + κ (q − p_ref) its sliding variable: ∂V/∂q′ = 2σ, the w that raises its
+        CLF V = ‖σ‖² fastest (the robust CLF's worst case)."""
+        fn = getattr(self, "_worst_fn", None)
+        if fn is None:
+            ts, xs = ca.SX.sym("t"), ca.SX.sym("x", 2 * self.k)
+            fn = self._worst_fn = ca.Function("di_cbf_worst_push", [ts, xs], [self._worst_push(ts, xs)])
+        return fn(t, x)
+
+    def _worst_push(self, t, x):
+        k = self.k
+        q, qd = x[:k], x[k:]
+        pr, vr = route_expr(self.route, t)
+        sigma = (qd - vr) + self.kappa * (q - pr)
+        zero = 0 * q
+        away = ca.vertcat(zero, sigma)
+        hs, a_h, lo_h = self._barrier_rows(t, x)
+        if not hs:
+            return away
+        u_max = ca.DM(self.u_max)
+        best_h = best_dh = best_beta = None
+        for h, dh, lo in zip(hs, a_h, lo_h):
+            dh = dh.T  # (k, 1): ∇_p h
+            beta = -lo - ca.dot(u_max, ca.fabs(dh))
+            if best_h is None:
+                best_h, best_dh, best_beta = h, dh, beta
+                continue
+            lower = h < best_h
+            best_h = ca.if_else(lower, h, best_h)
+            best_dh = ca.if_else(lower, dh, best_dh)
+            best_beta = ca.if_else(lower, beta, best_beta)
+        return ca.if_else(best_beta < 0, ca.vertcat(zero, -best_dh), away)
+
+    def worst_key(self) -> tuple:
+        covers = tuple(
+            (c.name, c.dims, c.center.tobytes(), c.axes.tobytes(), float(c.p), c.obstacle)
+            for c in self.covers
+        )
+        constants = (self.alpha, self.alpha2, self.kappa, self.settings.barrier_robust, self.w_max)
+        return (
+            "double-integrator hocbf-qp barrier level set, else its CLF",
+            self.robot.key,
+            covers,
+            constants,
+            self.u_max.tobytes(),
+            _route_key(self.route),
         )
 
     def reset(self) -> None:

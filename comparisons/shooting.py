@@ -389,6 +389,74 @@ class ShootingMPC:
         self._prev = (t, x.copy(), u.copy())
         return u
 
+    # --- the worst-case disturbance for this method (stt_sym.task.disturbances.Worst) ----------
+    # A subclass provides ``_worst_lift(x, v_pos)`` (a direction of the position as a direction of
+    # w on the state), ``_worst_cost(t, x)`` (up its cost-to-go), ``_worst_drift()`` (the
+    # position's drift under w̄ over one decision period) and ``_worst_cost_key()``.
+
+    @property
+    def worst_near(self) -> float:
+        """ν = r̄ + the drift of one decision period: the margin within which the worst push goes
+        for a row (r̄ = r(τ_N) the largest position tightening)."""
+        return float(self.radius(self.tau[-1])) + self._worst_drift()
+
+    def worst_push(self, t, x):
+        """The robot MPC's hardest push, as a CasADi expression of symbolic t and x (its plant
+        analogue: :meth:`comparisons.mpc.MPCController.worst_push`): down the gradient of its
+        nearest soft row where the error can reach it before the next decision, up its cost-to-go
+        elsewhere. The rows are those of the plan's first node on the position p: every obstacle
+        cover grown by the hold and body margins and r(τ₁) (a moving one's where it is at t),
+        h_j(t, p) ≥ 0, and from t_c on T's shrunk faces (the terminal set). Each margin in w's box
+        norm on the position, μ_j = h_j / ‖∂h_j/∂p‖₁ (a face's is its distance); where the
+        smallest is below ν (:attr:`worst_near`), v is −∂h_{j*}/∂p carried to the state by
+        ``_worst_lift`` (the unicycle: on x, y, the heading 0 as no row depends on it to first
+        order; the double integrator: on the accelerations, where ḧ_j gains ∂h_j/∂p · w), and
+        w = w̄ sign(v) lowers h_{j*} fastest. Finite everywhere: μ's denominator is floored."""
+        fn = getattr(self, "_worst_fn", None)
+        if fn is None:
+            ts, xs = ca.SX.sym("t"), ca.SX.sym("x", self.robot.n)
+            fn = ca.Function(f"{self.nlp_name}_worst_push", [ts, xs], [self._worst_push(ts, xs)])
+            self._worst_fn = fn
+        return fn(t, x)
+
+    def _worst_push(self, t, x):
+        k = self.robot.k
+        p = x[:k]
+        r1 = float(self.radius(self.tau[1]))
+        rows = []
+        for c in self.covers:
+            h = h_cover(c, p, c.center_expr(t), r1)
+            dh = ca.gradient(h, p)
+            rows.append((h / ca.fmax(ca.sum1(ca.fabs(dh)), 1e-12), -dh))
+        late = t >= self.spec.t_c - 1e-9  # the terminal rows hold from t_c on
+        eye = np.eye(k)
+        for i in range(k):
+            for bound, side in ((float(self.t_lo[i]), -1.0), (float(self.t_hi[i]), 1.0)):
+                rows.append((ca.if_else(late, side * (bound - p[i]), 1e30), ca.DM(side * eye[i])))
+        best_m, best_v = rows[0]
+        for m, v in rows[1:]:
+            lower = m < best_m
+            best_m = ca.if_else(lower, m, best_m)
+            best_v = ca.if_else(lower, v, best_v)
+        return ca.if_else(best_m < self.worst_near, self._worst_lift(x, best_v), self._worst_cost(t, x))
+
+    def worst_key(self) -> tuple:
+        """The push's numbers: the covers and their growth at the first node, ν, T's rows, t_c,
+        the cost-to-go's."""
+        covers = tuple(
+            (c.name, c.dims, c.center.tobytes(), c.axes.tobytes(), float(c.p), c.obstacle)
+            for c in self.covers
+        )
+        return (
+            f"{self.nlp_name} nearest soft row, else its cost-to-go",
+            self.robot.key,
+            covers,
+            (float(self.radius(self.tau[1])), self.worst_near, float(self.spec.t_c)),
+            self.t_lo.tobytes(),
+            self.t_hi.tobytes(),
+            self._worst_cost_key(),
+        )
+
     def _fallback_notes(self) -> list[str]:
         if not self.fallbacks:
             return []

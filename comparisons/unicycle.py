@@ -305,6 +305,21 @@ class UnicycleMPC(ShootingMPC):
         pred = np.asarray(self._step(x0, u0, dt, np.zeros(3)).full()).ravel()
         return (x - pred) / dt
 
+    # --- its worst push (ShootingMPC.worst_push) ------------------------------------------------
+
+    def _worst_lift(self, x, v_pos):
+        return ca.vertcat(v_pos, 0 * x[2])
+
+    def _worst_cost(self, t, x):
+        """+∂/∂x of its cost q ‖p − c_T‖²: away from T's centre on x, y (the heading is not in it)."""
+        return ca.vertcat(x[:2] - ca.DM(self.centre), 0 * x[2])
+
+    def _worst_drift(self) -> float:
+        return self.w_max * self.period
+
+    def _worst_cost_key(self) -> tuple:
+        return ("toward T's centre", np.asarray(self.centre, dtype=float).tobytes())
+
     def notes(self) -> list[str]:
         st = self.settings
         out = [
@@ -587,6 +602,77 @@ class UnicycleCBFQP:
             self.stops += 1
             u = np.zeros(2)
         return np.clip(u, self.u_lo, self.u_hi)
+
+    # --- the worst-case disturbance for this method (stt_sym.task.disturbances.Worst) --------
+
+    def worst_push(self, t, x):
+        """The look-ahead CBF-QP's hardest push on (x, y, θ), as a CasADi expression of symbolic
+        t and x (its plant analogue: :meth:`comparisons.cbf_qp.CBFQPController.worst_push`): down
+        the gradient of its nearest barrier where that barrier's row can bind, up its CLF elsewhere.
+
+        j* is the barrier of the look-ahead point p(x) with the smallest h_j(t, p) (the QP's own
+        covers, grown by r_b + ℓ, the margin and the hold margin; a moving obstacle's at t). Its
+        row ∇h G u + ∂h/∂t ≥ −α h + κ_h ‖Dᵀ∇h‖₁ w̄ can bind for some input of the box (‖G u‖₂ ≤
+        v̄_p = ‖(v̄, ℓ ω̄)‖) only where β = α h + ∂h/∂t − v̄_p ‖∇h‖₂ − κ_h w̄ ‖Dᵀ∇h‖₁ < 0; there
+        v = −Dᵀ∇h = −∂h/∂x (D = ∂p/∂x, w enters every state), and w = w̄ sign(v) lowers h fastest
+        (ḣ falls by w̄ ‖Dᵀ∇h‖₁, the whole margin the robust row budgets; the heading row turns the
+        point toward the obstacle). Elsewhere v = +∂V/∂x = Dᵀ 2 (p − g(t))/ρ², the w that raises
+        its CLF fastest, g(t) the goal of the leg it is on at t at the latest (legs by deadline)."""
+        fn = getattr(self, "_worst_fn", None)
+        if fn is None:
+            ts, xs = ca.SX.sym("t"), ca.SX.sym("x", 3)
+            fn = self._worst_fn = ca.Function("uni_cbf_worst_push", [ts, xs], [self._worst_push(ts, xs)])
+        return fn(t, x)
+
+    def _worst_speed(self) -> float:
+        v_bar = float(max(abs(self.u_lo[0]), abs(self.u_hi[0])))
+        w_bar = float(max(abs(self.u_lo[1]), abs(self.u_hi[1])))
+        speed = math.hypot(v_bar, self.ell * w_bar)
+        return speed if math.isfinite(speed) else 1e12
+
+    def _worst_push(self, t, x):
+        ell, st = self.ell, self.settings
+        ps = ca.SX.sym("p", 2)
+        p = ca.vertcat(x[0] + ell * ca.cos(x[2]), x[1] + ell * ca.sin(x[2]))
+        goal = ca.DM(np.asarray(self.goals[0], dtype=float))
+        for a, b, deadline in zip(self.goals[:-1], self.goals[1:], self.deadlines[:-1]):
+            step = ca.DM(np.asarray(b, dtype=float) - np.asarray(a, dtype=float))
+            goal = goal + ca.if_else(t >= float(deadline), 1.0, 0.0) * step
+        away = ca.gradient(ca.sumsqr(p - goal), x)  # ∝ ∂V/∂x (ρ > 0 scales it)
+        if not self.covers:
+            return away
+        speed = self._worst_speed()
+        best_h = best_dh = best_beta = None
+        for cover in self.covers:
+            hp = cover.expr(ps, t)
+            grad_p = ca.substitute(ca.gradient(hp, ps), ps, p)
+            h = ca.substitute(hp, ps, p)
+            dh = ca.gradient(h, x)  # Dᵀ ∇h
+            beta = (
+                self.alpha * h
+                + ca.jacobian(h, t)
+                - speed * ca.norm_2(grad_p)
+                - st.barrier_robust * self.w_max * ca.sum1(ca.fabs(dh))
+            )
+            if best_h is None:
+                best_h, best_dh, best_beta = h, dh, beta
+                continue
+            lower = h < best_h
+            best_h = ca.if_else(lower, h, best_h)
+            best_dh = ca.if_else(lower, dh, best_dh)
+            best_beta = ca.if_else(lower, beta, best_beta)
+        return ca.if_else(best_beta < 0, -best_dh, away)
+
+    def worst_key(self) -> tuple:
+        covers = tuple(
+            (c.name, c.dims, c.center.tobytes(), c.axes.tobytes(), float(c.p), c.obstacle)
+            for c in self.covers
+        )
+        legs = tuple(
+            (np.asarray(g, dtype=float).tobytes(), float(d)) for g, d in zip(self.goals, self.deadlines)
+        )
+        constants = (self.ell, self.alpha, self._worst_speed(), self.settings.barrier_robust, self.w_max)
+        return ("unicycle cbf-qp barrier level set, else its CLF", self.robot.key, covers, legs, constants)
 
     def _solve_soft(self, a_h, lo_h):
         """The barrier rows with one slack s ≥ 0 (module docstring), or None if even that fails."""

@@ -1287,7 +1287,7 @@ def cmd_compare(args) -> int:
         from stt_sym.study.methods import check_robot_methods
         from stt_sym.study.tasks import check_robot_study
 
-        check_robot_methods(spec, methods)
+        check_robot_methods(spec, methods, None if args.matrix else args.disturbance)
         if not args.matrix:
             check_robot_study(
                 spec, u_maxes=(args.u_max,), disturbance=args.disturbance, gain_scale=args.gain_scale,

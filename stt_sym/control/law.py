@@ -345,12 +345,13 @@ class STTController:
         sign(e_i)), the push of the held-loop certificate's own worst case. A tube with a state z
         (the smooth tube) reads z(t) from its own solution on a fine grid (linear between grid
         points; the push stays a corner of the box whatever the interpolation)."""
-        if self.tube.nz:
-            z = self._z_of_t(t)
-        else:
-            z = ca.SX(0, 1)
-        lo, up = self.tube.lower_expr(t, z), self.tube.upper_expr(t, z)
+        lo, up = self.tube_bounds_at(t)
         return x - 0.5 * (lo + up)
+
+    def tube_bounds_at(self, t):
+        """(γ_L(t), γ_U(t)) as expressions of t alone (z(t) from :meth:`worst_push`'s grid)."""
+        z = self._z_of_t(t) if self.tube.nz else ca.SX(0, 1)
+        return self.tube.lower_expr(t, z), self.tube.upper_expr(t, z)
 
     def worst_key(self) -> tuple:
         return ("stt tube wall", self.tube)

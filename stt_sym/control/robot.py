@@ -88,6 +88,32 @@ class RobotController:
             "stt_robot_controller", [t, x, z], [u, e, viol], ["t", "x", "z"], ["u", "e", "violation"]
         )
 
+    # --- the worst-case disturbance for this method (stt_sym.task.disturbances.Worst) ----------
+
+    def worst_push(self, t, x):
+        """The STT's hardest push on the robot's state: the w that drives the output's normalised
+        error e = (y − c)/r outward fastest, v = B_wᵀ (∂y/∂x)ᵀ (sign(e_i)/r_i)_i — the held-loop
+        certificate's worst case (outward in every output dimension) carried through the output
+        map and the way w enters the state (B_w, :meth:`~stt_sym.task.robots.Robot.disturbance_map`).
+        The unicycle: sign(e) on x, y and the heading's turn that moves the look-ahead point
+        outward, ℓ (−sin θ, cos θ)·(sign(e_i)/r_i); the double integrator: sign(e) on the
+        accelerations (ẏ gains β w), 0 on the positions (where w does not act). The plant's
+        :meth:`~stt_sym.control.law.STTController.worst_push` is the case y = x, B_w = I."""
+        return self._worst_function(t, x)
+
+    @cached_property
+    def _worst_function(self) -> ca.Function:
+        r = self.robot
+        ts, xs = ca.SX.sym("t"), ca.SX.sym("x", r.n)
+        y = r.output(xs)
+        lo, up = self.stt.tube_bounds_at(ts)
+        rate = ca.sign(y - 0.5 * (lo + up)) / ca.fmax(0.5 * (up - lo), 1e-12)
+        v = ca.mtimes(ca.mtimes(r.disturbance_map(xs).T, ca.jacobian(y, xs).T), rate)
+        return ca.Function("stt_robot_worst_push", [ts, xs], [v])
+
+    def worst_key(self) -> tuple:
+        return ("stt robot tube wall", self.stt.tube, self.robot.key or id(self.robot))
+
     def reset(self) -> None:
         self.decisions = []
         self.stt.reset()

@@ -28,10 +28,9 @@ from pathlib import Path
 import casadi as ca
 import numpy as np
 
-from stt_sym.errors import SpecError
 from stt_sym.sim.metrics import evaluate
 from stt_sym.sim.simulate import SimulationResult, Trajectory, check_sample_count, integrate_segments
-from stt_sym.task.disturbances import disturbance_for
+from stt_sym.task.disturbances import robot_disturbance_of
 from stt_sym.task.options import SimOptions
 from stt_sym.verify.intersample import InterSample
 
@@ -149,7 +148,7 @@ def _continuous(robot, controller, dist, ts, x0, progress):
     """The closed loop (x, z) by CVODES on 20 segments (the progress bar's)."""
     t, x, z, u, *_ = controller.symbols
     tube = controller.tube
-    ode = ca.vertcat(robot.xdot(x, u, dist.expr(t)), tube.rhs_expr(t, z))
+    ode = ca.vertcat(robot.xdot(x, u, dist.expr(t, x)), tube.rhs_expr(t, z))
     dae = {"x": ca.vertcat(x, z), "t": t, "ode": ode}
     X0 = np.concatenate([np.asarray(x0, dtype=float), tube.z0])
     cuts = {float(ts[c[-1]]) for c in np.array_split(np.arange(1, ts.size), 20) if c.size}
@@ -216,12 +215,7 @@ def simulate_robot(
     and tube bounds those of the output (None for a method without a tube). ``options``: the run's
     horizon and output step (default: the stated task's, ``SimOptions.of(task.stated_spec)``)."""
     robot, problem = task.robot, task.stated_spec
-    dist = disturbance or disturbance_for(problem.disturbance, robot.n, spec=None)
-    if dist.state_dependent:
-        raise SpecError(
-            f"disturbance.kind={problem.disturbance.kind!r}: a robot run takes a disturbance of time only "
-            "(none, sinusoidal, random, bias, gust, bang-bang)"
-        )
+    dist = disturbance or robot_disturbance_of(task)
     tubed = hasattr(controller, "tube") and hasattr(controller, "function")
     held = not tubed or controller.period is not None
     options = options if options is not None else SimOptions.of(problem)
@@ -235,7 +229,7 @@ def simulate_robot(
     notes: list[str] = []
     if not tubed:
         xs, us, times, raw = _held_method(robot, controller, dist, ts, problem.state0, progress)
-        w = np.asarray(dist(ts), dtype=float).reshape(xs.shape)
+        w = _realised(dist, ts, xs)
         return _robot_result(
             task, controller, ts, xs, us, None, None, None, None, w, times, held, h, notes, t0, dist.bound,
             raw,
@@ -257,10 +251,21 @@ def simulate_robot(
         times = times[::25]
     f = controller.tube.bounds.map(ts.size)
     lo, up = (np.asarray(a.full()).T for a in f(ts[None, :], zs.T))
-    w = np.asarray(dist(ts), dtype=float).reshape(xs.shape)
+    w = _realised(dist, ts, xs)
     return _robot_result(
         task, controller, ts, xs, us, lo, up, es, zs, w, times, held, h, notes, t0, dist.bound
     )
+
+
+def _realised(dist, ts, xs) -> np.ndarray:
+    """w(t_k, x_k) at every sample (a state-feedback kind: NaN where x is not finite)."""
+    if not dist.state_dependent:
+        return np.asarray(dist(ts), dtype=float).reshape(xs.shape)
+    good = np.all(np.isfinite(xs), axis=1)
+    w = np.full(xs.shape, np.nan)
+    if good.any():
+        w[good] = dist(ts[good], xs[good])
+    return w
 
 
 def _robot_result(

@@ -34,7 +34,7 @@ from stt_sym.study.rows import RunOutput, error_row, make_row, plane_points, row
 from stt_sym.study.stats import summarise
 from stt_sym.study.tasks import RunTask, design_info, task_model, task_plant, task_spec
 from stt_sym.study.timing import mark_native, native_timed, time_native_stt, timed_row
-from stt_sym.task.disturbances import worst_for
+from stt_sym.task.disturbances import robot_disturbance_of, worst_for
 from stt_sym.task.spec import Spec
 from stt_sym.task.systems import ControlAffineSystem
 
@@ -110,7 +110,9 @@ def _robot_run(task: RunTask, spec: Spec, method: Method, progress: Callable | N
     """A robot task's run (:func:`stt_sym.sim.robot.simulate_robot`): an STT method drives the
     robot's output loop through its input map (:class:`~stt_sym.control.robot.RobotController`),
     a baseline the robot's own inputs; both held at the task's period (an ``-ideal`` STT token in
-    continuous time), under the same disturbance on every state, judged at the body."""
+    continuous time), under the same disturbance on every state (the state-feedback kinds: the
+    push of :func:`~stt_sym.task.disturbances.robot_disturbance_of`, the same rule for all, or
+    the method's own worst push), judged at the body."""
     from stt_sym.control.robot import RobotController
     from stt_sym.sim.robot import simulate_robot
     from stt_sym.task.task import as_task
@@ -120,13 +122,16 @@ def _robot_run(task: RunTask, spec: Spec, method: Method, progress: Callable | N
 
         spec = second_order_spec(spec, task.period, None)
     robot_task = as_task(spec)
+    ctrl = method
     if isinstance(method, STTMethod):
         design = getattr(method, "second_order", None)  # the held design's own robot (its β, λ, w̄)
         ctrl = RobotController(method, robot_task.robot if design is None else design.robot)
-        if method_info(task.method).continuous:
-            return simulate_robot(robot_task, ctrl, dt=task.period, progress=progress)
-        return simulate_robot(robot_task, ctrl, progress=progress)
-    return simulate_robot(robot_task, method, dt=task.period, progress=progress)
+    # push: one rule on the position for every method; worst: the method's own push on the state
+    worst = spec.disturbance.kind == "worst"
+    dist = worst_for(ctrl, spec, robot_task.robot.n) if worst else robot_disturbance_of(robot_task)
+    if isinstance(method, STTMethod) and not method_info(task.method).continuous:
+        return simulate_robot(robot_task, ctrl, disturbance=dist, progress=progress)
+    return simulate_robot(robot_task, ctrl, disturbance=dist, dt=task.period, progress=progress)
 
 
 def run_task(task: RunTask) -> RunOutput:

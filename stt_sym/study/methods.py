@@ -147,7 +147,9 @@ class MethodInfo:
     ("auto": the one ``tube.kind = "auto"`` takes for the task; None for every other method).
     ``robot``: the robot models (``system.model``) the token has a design for
     (:mod:`stt_sym.task.robots`): the STT on the robot's output loop, or a baseline of the robot's
-    own model (:mod:`comparisons.unicycle`); empty: none.
+    own model (:mod:`comparisons.unicycle`); empty: none. ``robot_worst``: the robot models on
+    which the method states its own worst push (``worst_push``, the ``worst`` class); a robot
+    study under ``worst`` refuses any other in one line.
     """
 
     token: str
@@ -158,6 +160,7 @@ class MethodInfo:
     family: str | None = None
     tube_kind: str | None = None
     robot: tuple[str, ...] = ()
+    robot_worst: tuple[str, ...] = ()
 
 
 _REGISTRY: dict[str, MethodInfo] = {}
@@ -174,23 +177,33 @@ def register_method(
     family: str | None = None,
     tube_kind: str | None = None,
     robot: tuple[str, ...] = (),
+    robot_worst: tuple[str, ...] = (),
 ) -> None:
     """Register (or replace) the method ``token`` (flags: :class:`MethodInfo`)."""
     if not token or token != token.strip().lower() or "," in token or " " in token:
         raise ValueError(f"token={token!r}: expected a lower-case name without commas or spaces")
     robot = (robot,) if isinstance(robot, str) else tuple(robot)
+    robot_worst = (robot_worst,) if isinstance(robot_worst, str) else tuple(robot_worst)
     _REGISTRY[token] = MethodInfo(
-        token, factory, description, continuous, saturates, family, tube_kind, robot
+        token, factory, description, continuous, saturates, family, tube_kind, robot, robot_worst
     )
 
 
-def check_robot_methods(spec: Spec, methods) -> None:
+def check_robot_methods(spec: Spec, methods, disturbance: str | None = None) -> None:
     """On a robot task, refuse in one line a method with no design for the task's robot model
-    (:attr:`MethodInfo.robot`)."""
+    (:attr:`MethodInfo.robot`) and, under ``disturbance = "worst"``, one that states no worst
+    push on it (:attr:`MethodInfo.robot_worst`)."""
     if not spec.system.robot:
         return
     model = spec.system.model
     for token in methods:
+        if disturbance == "worst" and model in method_info(token).robot:
+            if model not in method_info(token).robot_worst:
+                ok = ", ".join(t for t in method_tokens() if model in _REGISTRY[t].robot_worst)
+                raise SpecError(
+                    f"method {token!r}: states no worst-case push (worst_push) on a {model}; expected "
+                    f"one of {ok or 'none'}, or another disturbance kind"
+                )
         if model not in method_info(token).robot:
             ok = ", ".join(t for t in method_tokens() if model in _REGISTRY[t].robot)
             expected = (
@@ -606,6 +619,7 @@ for _kind in (*_STT_KINDS, "auto"):
         family="stt",
         tube_kind=_kind,
         robot=("unicycle", "double_integrator") if _kind in ("optimal", "auto") else ("unicycle",),
+        robot_worst=("unicycle", "double_integrator"),  # RobotController.worst_push
     )
 for _kind in (*_STT_KINDS, "auto"):
     register_method(
@@ -616,4 +630,5 @@ for _kind in (*_STT_KINDS, "auto"):
         saturates=True,
         tube_kind=_kind,
         robot=("unicycle",),
+        robot_worst=("unicycle",),
     )

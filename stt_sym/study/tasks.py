@@ -95,8 +95,14 @@ def default_methods(spec: Spec) -> tuple[tuple[str, ...], str | None]:
 #: The methods of ``compare`` on a robot task by default (:mod:`stt_sym.task.robots`): the STT
 #: on the robot's output loop (its minimum-effort tube) and the baselines on the robot's own model.
 DEFAULT_ROBOT_METHODS = ("stt-optimal", "mpc", "cbf-qp")
-#: The disturbance classes a robot run takes (functions of time only, on every state).
-ROBOT_DISTURBANCES = ("random", "bias", "gust", "bang-bang")
+#: The disturbance classes a robot run takes: functions of time on every state, and the
+#: state-feedback push (the position's, :class:`~stt_sym.task.disturbances.RobotPush`) and worst
+#: (each method's own on the robot's state) on the unicycle and the double integrator.
+ROBOT_DISTURBANCES = ("random", "bias", "gust", "bang-bang", "push", "worst")
+#: The classes of time only (every robot model).
+ROBOT_TIME_DISTURBANCES = ("random", "bias", "gust", "bang-bang")
+#: The robot models that take the state-feedback classes (push, worst).
+ROBOT_PUSH_MODELS = ("unicycle", "double_integrator")
 
 
 def check_robot_study(
@@ -111,7 +117,8 @@ def check_robot_study(
 ) -> None:
     """On a robot task, refuse in one line what a robot study does not take: a study-wide input
     bound (the robot's box is its task's, per input), a gain range or mismatch of the plant, a
-    disturbance that depends on the state (push, worst), and for a double integrator that states
+    disturbance that depends on the state (push, worst) on a model other than
+    :data:`ROBOT_PUSH_MODELS`, and for a double integrator that states
     its ``[controller] period`` another period (its design is certified at its own)."""
     if not spec.system.robot:
         return
@@ -129,10 +136,11 @@ def check_robot_study(
             f"--u-max: a {model}'s box is its task's own ([controller] u_min, u_max per input); "
             "expected no --u-max"
         )
-    if disturbance not in ROBOT_DISTURBANCES:
+    classes = ROBOT_DISTURBANCES if model in ROBOT_PUSH_MODELS else ROBOT_TIME_DISTURBANCES
+    if disturbance not in classes:
+        what = "a disturbance of time only" if model not in ROBOT_PUSH_MODELS else "one of its classes"
         raise SpecError(
-            f"--disturbance={disturbance!r}: a {model} run takes a disturbance of time only; expected one of "
-            f"{', '.join(ROBOT_DISTURBANCES)}"
+            f"--disturbance={disturbance!r}: a {model} run takes {what}; expected one of {', '.join(classes)}"
         )
     if parse_gain_scale(gain_scale) != (1.0, 1.0) or gain_error or drift:
         raise SpecError(
@@ -438,7 +446,7 @@ def make_tasks(
         drift=drift,
         periods=periods,
     )
-    check_robot_methods(spec, methods)
+    check_robot_methods(spec, methods, disturbance)
     settings = settings or {}
     return [
         RunTask(

@@ -99,7 +99,10 @@ def _native_job(task: RunTask, syn=None):
     tick = None if method_info(task.method).continuous else float(task.period)
     t, x, z = _native_point(syn)
     if task.spec.system.robot:  # the robot's tick, at its (seeded) initial state
-        robot_task = as_task(task_spec(task))
+        spec = task_spec(task)
+        if spec.disturbance.kind in ("push", "worst"):  # the timed tick is the law's: w does not enter it
+            spec = dataclasses.replace(spec, disturbance=dataclasses.replace(spec.disturbance, kind="none"))
+        robot_task = as_task(spec)
         return (syn, tick, t, np.asarray(robot_task.stated_spec.state0, dtype=float), z, robot_task)
     return (syn, tick, t, x, z, None)
 

@@ -43,10 +43,12 @@ __all__ = [
     "Disturbance",
     "Fourier",
     "Push",
+    "RobotPush",
     "Steps",
     "Worst",
     "disturbance_for",
     "disturbance_of",
+    "robot_disturbance_of",
     "worst_for",
 ]
 
@@ -232,6 +234,34 @@ class Push(Disturbance):
 
 
 @dataclass(frozen=True, eq=False)
+class RobotPush(Disturbance):
+    """A robot's ``push``: the :class:`Push` ``base`` of its position (the first k states),
+    lifted to its state by the robot's own rule (:meth:`stt_sym.task.robots.Robot.lift_push`:
+    the unicycle's x, y rows and a heading turn toward the push, the double integrator's
+    accelerations)."""
+
+    kind: str
+    bound: float
+    base: Push
+    robot: object
+    state_dependent: bool = field(default=True, init=False)
+    exact_enclosure: bool = field(default=False, init=False)
+
+    @property
+    def n(self) -> int:
+        return self.robot.n
+
+    def key(self) -> tuple:
+        return ("robot", self.robot.key or id(self.robot), self.base.key())
+
+    def expr(self, t, x=None):
+        if x is None:
+            raise ValueError("the push disturbance depends on the state: pass x")
+        k = self.base.n
+        return self.robot.lift_push(x, self.base.expr(t, x[:k]), self.bound)
+
+
+@dataclass(frozen=True, eq=False)
 class Worst(Disturbance):
     """w(t, x) = bound · sign(v(t, x)), v = ``push(t, x)`` the method's own hardest direction.
 
@@ -261,9 +291,9 @@ class Worst(Disturbance):
         return self.bound * ca.sign(self.push(t, x))
 
 
-def worst_for(method, spec) -> Worst:
+def worst_for(method, spec, dim: int | None = None) -> Worst:
     """The ``worst`` disturbance of ``spec`` against ``method`` (its stated push), one line when
-    the method states none."""
+    the method states none; ``dim``: the state's dimension (a robot's own, default ``spec.n``)."""
     push = getattr(method, "worst_push", None)
     if push is None:
         name = getattr(method, "name", type(method).__name__)
@@ -271,7 +301,24 @@ def worst_for(method, spec) -> Worst:
             f"disturbance.kind='worst': method {name!r} states no worst-case push (worst_push); "
             "expected a method that names its own constraint, or another disturbance kind"
         )
-    return Worst("worst", float(spec.disturbance.bound), spec.n, push, tuple(method.worst_key()))
+    n = spec.n if dim is None else int(dim)
+    return Worst("worst", float(spec.disturbance.bound), n, push, tuple(method.worst_key()))
+
+
+def robot_disturbance_of(task) -> Disturbance:
+    """The disturbance of a robot run of ``task`` (a robot :class:`~stt_sym.task.task.Task`) on
+    the robot's whole state: the kinds of time as :func:`disturbance_for` makes them (drawn up
+    to :data:`DEFAULT_HORIZON`), ``push`` as :class:`RobotPush` (the nearest obstacle grown by
+    the body radius, so ``near`` is the body's clearance; the stated target's centre); ``worst``
+    is made for a method (:func:`worst_for`), not here."""
+    robot, problem = task.robot, task.stated_spec
+    settings = problem.disturbance
+    if settings.kind != "push":
+        return disturbance_for(settings, robot.n, spec=None)
+    centre = tuple(0.5 * (problem.target.lo_array + problem.target.hi_array))
+    unsafe = tuple(task.metrics_spec.unsafe)
+    base = Push("push", float(settings.bound), robot.k, unsafe, centre, float(settings.near))
+    return RobotPush("push", float(settings.bound), base, robot)
 
 
 def _toward(u, x, t, n: int):

@@ -93,6 +93,19 @@ class Robot:
         out = self.f(x) + ca.mtimes(self.g(x), u)
         return out if w is None else out + w
 
+    def disturbance_map(self, x):
+        """B_w(x) (n, n): how w enters ẋ = f + g u + B_w w (every state, for the unicycle)."""
+        return ca.DM.eye(self.n) + 0 * x[0]
+
+    def lift_push(self, x, w_pos, bound: float):
+        """The state disturbance (n, 1) of a push ``w_pos`` on the position (‖w_pos‖∞ = w̄): the
+        unicycle's x, y rows take it as it is, its heading row w̄ sign(cos θ w₂ − sin θ w₁), the
+        turn that brings the heading toward the push's direction (so that the robot's own forward
+        speed, and the look-ahead point ℓ ahead of it, are carried the push's way too:
+        ṗ gains ℓ θ̇ (−sin θ, cos θ), whose component along w_pos is then ≥ 0). docs/design.md §12."""
+        cross = ca.cos(x[2]) * w_pos[1] - ca.sin(x[2]) * w_pos[0]
+        return ca.vertcat(w_pos, float(bound) * ca.sign(cross))
+
     def step_function(self, w: Callable | None = None, substeps: int = 4) -> ca.Function:
         """``robot_step(t, x, u, h) -> x_next``: RK4 with u held and w(t, x) added (the simulator's)."""
         return held_step_function(self.xdot, self.n, self.m, w, substeps, "robot_step")

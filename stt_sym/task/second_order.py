@@ -65,6 +65,17 @@ class SecondOrderRobot(Robot):
             return out
         return out + ca.vertcat(ca.DM.zeros(k, 1), w[k:])
 
+    def disturbance_map(self, x):
+        """B_w = diag(0, I): w acts on the accelerations only (its position half is ignored)."""
+        k = self.m
+        out = ca.DM.zeros(2 * k, 2 * k)
+        out[k:, k:] = ca.DM.eye(k)
+        return out + 0 * x[0]
+
+    def lift_push(self, x, w_pos, bound: float):
+        """A push on the position enters as the acceleration toward it: (0, w_pos)."""
+        return ca.vertcat(ca.DM.zeros(self.m, 1) + 0 * x[0], w_pos)
+
     @property
     def loop_u_max(self) -> float:
         """The loop's box |v_i| ≤ min_i v_max,i − λ w̄: a certified peak |v| inside it keeps
