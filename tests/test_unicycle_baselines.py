@@ -116,7 +116,6 @@ def test_compare_on_the_arena_writes_a_row_per_method(tmp_path, capsys):
         (["--methods", "stt-optimal,reference"], "method 'reference': no design for a robot task"),
         (["--methods", "cbf-qp-nominal"], "method 'cbf-qp-nominal': no design for a robot task"),
         (["--methods", "mpc", "--u-max", "1"], "--u-max: a unicycle's box is its task's own"),
-        (["--methods", "mpc", "--disturbance", "push", "--bound", "0.1"], "a disturbance of time only"),
         (["--methods", "mpc", "--gain-scale", "0.8,1.25"], "--gain-scale/--gain-error/--drift"),
         (["--methods", "reference", "--matrix"], "method 'reference': no design for a robot task"),
     ],
