@@ -3,7 +3,9 @@
 The robot (:mod:`stt_sym.task.robots`) is simulated in its own coordinates (the unicycle's x, y, θ
 with inputs v, ω): held on every tick at the controller's period, or in continuous time (CVODES)
 for a continuous-time design, sampled every ``simulation.dt``. The
-disturbance acts on every state (‖w‖∞ ≤ w̄). The run is judged as every run is
+disturbance acts on every state (‖w‖∞ ≤ w̄); a state-feedback one (push, worst) is evaluated at
+every RK4 stage of the tick, as the plant loop does (continuous in x, u held), and inside the
+right-hand side in continuous time; w(t_k, x_k) is recorded. The run is judged as every run is
 (:func:`stt_sym.sim.metrics.evaluate`), at the robot's *position* against the task's sets, every
 obstacle grown by the body radius (:func:`stt_sym.task.robots.metric_spec`).
 

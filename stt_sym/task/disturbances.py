@@ -17,11 +17,15 @@ w(t_k, x_k) of every run). The kinds (docs/design.md §3, "Disturbance classes")
 * ``push``: state feedback, w(t, x) = w̄ v / ‖v‖∞ with v the direction from x to the nearest
   point of the nearest obstacle while that obstacle's signed distance is below ``near``, and
   v = x − c_T (away from the target's centre) otherwise; the same rule for every method (a
-  heuristic push, not a worst case for anyone);
+  heuristic push, not a worst case for anyone); on a robot (:class:`RobotPush`,
+  :func:`robot_disturbance_of`) the rule of its position, lifted to its state by the robot
+  (the unicycle's x, y rows and a heading turn toward the push, the double integrator's
+  accelerations);
 * ``worst``: state feedback, w(t, x) = w̄ sign(v(t, x)) with v the method's *own* hardest push
   (:class:`Worst`): a corner of the box ‖w‖∞ ≤ w̄, so each method meets the push its own
   guarantee is weakest against — the STT its tube wall, MPC its tightened set, the CBF-QP its
-  barrier's level set.
+  barrier's level set; on a robot each states it on the robot's own state (:func:`worst_for`
+  with the robot's dimension).
 
 The time-driven kinds (all but ``push`` and ``worst``) are the same function of t for every method
 of a seed; ``push`` is the same function of (t, x) for every method, ``worst`` each method's own.
