@@ -70,7 +70,7 @@ def resolve_spec(arg: str) -> Spec:
 _ROBOT_COMMANDS = {
     "unicycle": "`check`, `run`, `codegen` or `compare`",
     "double_integrator": "`check`, `run`, `codegen` or `compare`",
-    "planar_arm": "`check` or `run --force`",
+    "planar_arm": "`check`, `run --force` or `codegen --force`",
 }
 
 
@@ -529,6 +529,20 @@ def _check_rate_loop(args, spec: Spec) -> int:
     return EXIT_OK
 
 
+def _mass_scale(args, spec: Spec) -> float:
+    """``--mass-scale`` of a planar-arm task (default 1), inside the declared mass range."""
+    scale = getattr(args, "mass_scale", None)
+    if scale is None:
+        return 1.0
+    check_bound(scale, "--mass-scale", t_end=spec.t_end)
+    lo, hi = spec.system.gain_range
+    if not lo <= scale <= hi:
+        raise SpecError(
+            f"--mass-scale={scale:g}: outside the declared mass range [{lo:g}, {hi:g}] (system.gain_range)"
+        )
+    return float(scale)
+
+
 def _run_rate_loop(args, spec: Spec) -> int:
     """``stt-sym run`` on a rate-loop task: refused as ``check`` refuses, unless ``--force``; then
     the design's law on the robot (an arm: masses × ``--mass-scale``) in continuous time, judged
@@ -913,6 +927,13 @@ def cmd_codegen(args) -> int:
     from stt_sym.synthesis.pipeline import synthesize
 
     spec = _controller_args(args, resolve_spec(args.spec))
+    if spec.system.model == "planar_arm":
+        return _codegen_arm(args, spec)
+    if args.mass_scale is not None:
+        raise SpecError(
+            f"--mass-scale={args.mass_scale:g}: only a planar arm's plant has a mass scale; expected no "
+            "--mass-scale"
+        )
     if spec.system.model == "double_integrator":
         return _codegen_second_order(args, spec)
     if args.step is None:
@@ -1088,6 +1109,112 @@ def _print_robot_loop(code, report: dict, inputs: str, extra: str = "") -> None:
             + ", ".join(f"{a:.2e}" for a in err["du_estimate"])
             + f"; no proven bound: {err['why_not_proven']}"
         )
+
+
+def _codegen_arm(args, spec: Spec) -> int:
+    """``stt-sym codegen`` on a planar-arm task: the design's model-free law τ = K_v (v − q′)
+    (clipped to the torque box) in C, with the arm's model (masses × ``--mass-scale``) at the tick
+    ``--step`` (default: :func:`~stt_sym.export.robot.arm_default_step`). The design certifies
+    nothing, so the export needs ``--force`` (without it: the reason in one line, exit 2, nothing
+    written) and says it is uncertified; ``--compile`` runs the compiled loop, judged at the samples,
+    against the held loop in Python and the continuous run of ``run --force`` (double) or measures
+    the float error (single)."""
+    from stt_sym.export.robot import (
+        arm_default_step,
+        arm_export,
+        arm_held_ratio,
+        robot_codegen,
+        robot_disturbance,
+    )
+
+    if args.step is not None:
+        check_period(args.step, "--step")
+    scale = _mass_scale(args, spec)
+    _check_out(Path(args.out))
+    spec, design = _rate_loop_design(args, spec)
+    if design.robot is None:
+        print(f"stt-sym: not certified: {design.reason}; nothing exported (no law)", file=sys.stderr)
+        return EXIT_FAILED
+    line = f"stt-sym: the exported law is UNCERTIFIED: {design.reason}"
+    if not design.certified and not args.force:
+        print(f"{line} (--force to export anyway); nothing written", file=sys.stderr)
+        return EXIT_INVALID
+    syn, task = arm_export(design, scale)
+    robot_disturbance(task)  # a disturbance of time only, refused before any work
+    step = float(args.step) if args.step is not None else arm_default_step(design)
+    with staged_output(Path(args.out)) as tmp:
+        code, robot_report = robot_codegen(
+            syn, task, tmp, step=step, precision=args.precision, build=args.compile, check=design
+        )
+        ratio = arm_held_ratio(design, step)
+        report = {
+            "task": spec.name,
+            "tube": syn.label,
+            "tube_certified": bool(syn.certificate is not None and syn.certificate.certified),
+            "step": step,
+            "precision": args.precision,
+            "law": syn.controller.law,
+            "kappa": syn.controller.kappa,
+            "sampled_certificate": None,
+            "forced": not design.certified,
+            "design": design.summary(),
+            "held_ratio": ratio,
+            **robot_report,
+        }
+        write_json(tmp / "codegen.json", report)
+    if not design.certified:
+        print(line, file=sys.stderr)
+    robot = task.robot
+    print(
+        f"wrote {', '.join(report['files'])} to {args.out}/ ({syn.label}, {robot.name}, tick {step:g} s, "
+        f"{args.precision} precision; UNCERTIFIED)"
+    )
+    print(
+        f"planar arm: tau = K_v (v - q'), K_v = {robot.k_v:.4g} N m s/rad, clipped to |tau_i| <= "
+        f"{', '.join(f'{b:g}' for b in robot.u_max)} N m; plant masses x{scale:g}; at h = {step:g} s "
+        f"the held torque loop has K_v h / lambda_min(M) = {ratio:.3g} "
+        f"({'< 2' if ratio < 2 else '>= 2: its linear part is unstable'}; not a certificate)"
+    )
+    if not args.compile:
+        return EXIT_OK
+    loop = report["closed_loop"]
+
+    def f(xs):
+        return "(" + ", ".join(f"{x:.3g}" for x in xs) + ")"
+
+    print("built libstt_controller.so and stt_closed_loop with: " + " ".join(code.cflags))
+    print("stt_closed_loop: " + json.dumps(loop))
+    reach = f"{loop['reach_time']:.4g} s" if loop["reached"] else "-"
+    print(
+        "compiled closed loop (UNCERTIFIED): task met at the samples: "
+        f"{'yes' if loop['satisfied'] else 'no'}; reached T at {reach}; min clearance "
+        f"{loop['min_clearance']:.4g} rad at the samples (not proven between them); max |e| "
+        f"{loop['max_abs_e']:.4g}; max |tau| {f(loop['peak_abs_tau'])} N m, clipped on "
+        f"{loop['clipped_ticks']} of {loop['ticks']} ticks; max |q'| {f(loop['peak_abs_qd'])} rad/s"
+    )
+    if "vs_python" in report:
+        vs = report["vs_python"]
+        c = vs["continuous"]
+        print(
+            f"vs the held loop in Python ({vs['ticks']} ticks): max |dx| = {vs['max_abs_dx']:.3g}, "
+            f"max |du| = {vs['max_abs_du']:.3g}, max |de| = {vs['max_abs_de']:.3g}; vs the continuous run "
+            f"(run --force): max |dq| = {c['max_abs_dq']:.3g} rad, max |dq'| = {c['max_abs_dqd']:.3g} rad/s"
+        )
+    else:
+        vs, err = report["float_vs_double"], report["float_error"]
+        print(
+            f"float vs double closed loop: max |du| = {vs['max_abs_du']:.3g}, "
+            f"max |de| = {vs['max_abs_de']:.3g}, max |dx| = {vs['max_abs_dx']:.3g}"
+        )
+        print(
+            "float error in tau at the same state, MEASURED (not proven): "
+            + ", ".join(f"{a:.2e}" for a in err["du_measured"])
+            + "; sampled first-order estimate (not proven): "
+            + ", ".join(f"{a:.2e}" for a in err["du_estimate"])
+        )
+    if not loop["satisfied"]:
+        print("stt-sym: the compiled closed loop does not meet the task at the samples", file=sys.stderr)
+    return EXIT_OK if loop["satisfied"] else EXIT_FAILED
 
 
 def _codegen_second_order(args, spec: Spec) -> int:
@@ -1535,7 +1662,17 @@ def build_parser() -> argparse.ArgumentParser:
         action="store_true",
         help="build the shared library and the closed-loop program, and run it",
     )
-    q.add_argument("--force", action="store_true", help="export even when the tick is not certified")
+    q.add_argument(
+        "--force",
+        action="store_true",
+        help="export even when the tick is not certified (a planar arm: its uncertified law)",
+    )
+    q.add_argument(
+        "--mass-scale",
+        type=float,
+        default=None,
+        help="planar arm: the exported plant's masses x this (in system.gain_range; default 1)",
+    )
     q.add_argument(
         "--precision",
         choices=("double", "single"),

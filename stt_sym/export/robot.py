@@ -37,6 +37,7 @@ controller's inputs, and the certificate bounds the output p, not the heading θ
 
 from __future__ import annotations
 
+import math
 import subprocess
 import tempfile
 from pathlib import Path
@@ -82,6 +83,10 @@ from stt_sym.task.disturbances import disturbance_for
 from stt_sym.tubes.base import Piecewise
 
 __all__ = [
+    "arm_default_step",
+    "arm_export",
+    "arm_held_python",
+    "arm_vs_python",
     "robot_call_times_ns",
     "robot_controller",
     "robot_export_functions",
@@ -277,11 +282,26 @@ _VERDICT = """  if (settle <= N_STEPS && (double)settle * PLANT_STEP <= T_C + 1e
 """
 
 
-def _header(syn, task, step: float, costs, real: _Real) -> str:
+def _header(syn, task, step: float, costs, real: _Real, check=None) -> str:
     robot, problem, tube = task.robot, task.stated_spec, syn.tube
     names, lo_hi = robot.input_names, zip(robot.u_lo, robot.u_hi)
     box = ", ".join(f"{n} in [{lo:g}, {hi:g}]" for n, (lo, hi) in zip(names, lo_hi))
-    if _second_order(robot):
+    if _arm(robot):
+        about = _comment_lines(
+            f"The tube Gamma(t) = [gamma_l(t), gamma_u(t)] is over the joint angles y = q of the "
+            f"{robot.description}. The output's law gives the joint-rate command v; the torque is the "
+            f"model-free tau = K_v (v - q'), K_v = {robot.k_v!r} N m s/rad (no M, C, G), clipped to the "
+            f"torque box ({box}). The plant model (stt_plant_step) has the model's masses x "
+            f"{robot.plant_scale:g}."
+        ) + _comment_lines("UNCERTIFIED (exported with --force): " + _arm_reason(check))
+        dims = """ * Dimensions: the state x = (q1, q2, q1', q2') has STT_NX entries (joint angles, then
+ * rates), the input u (joint torques) STT_NU, e, gamma_l, gamma_u (the joint angles') STT_NY; the tube
+ * state z has STT_NZ (0 for static tubes: pass NULL). Times in seconds, angles in radians. No function
+ * allocates memory; all are reentrant apart from sharing read-only constants. Every output is finite
+ * for every input (NaN and infinities included).
+"""
+        apply = "tau = u"
+    elif _second_order(robot):
         k = robot.k
         about = f""" * The tube Gamma(t) = [gamma_l(t), gamma_u(t)] is over the output y = q + beta q' of the
  * double integrator q'' = u + w ({k} positions), beta = h/2 = {robot.beta!r} s. The output's law
@@ -480,6 +500,228 @@ int main(int argc, char **argv) {{
 """
 
 
+# --- the planar arm (uncertified: exported only with --force) ----------------------------------------
+
+
+def _arm(robot) -> bool:
+    """The planar arm (:class:`~stt_sym.task.planar_arm.PlanarArm`): τ = K_v (v − q′), no model."""
+    return hasattr(robot, "k_v") and hasattr(robot, "plant_scale")
+
+
+def _arm_reason(check) -> str:
+    """The arm design's reason it is not certified (``check``: the
+    :class:`~stt_sym.synthesis.planar_arm.ArmDesign`)."""
+    return getattr(check, "reason", None) or "the planar arm's design certifies nothing"
+
+
+def _comment_lines(text: str, width: int = 96) -> str:
+    """``text`` as lines of a C block comment (" * ...")."""
+    import textwrap
+
+    text = text.replace("*/", "* /")
+    return "".join(f" * {line}\n" for line in textwrap.wrap(text, width, break_on_hyphens=False))
+
+
+def arm_export(design, scale: float = 1.0):
+    """(synthesis, task) of the planar arm's export from its design
+    (:func:`stt_sym.synthesis.planar_arm.design_arm`): the design's tube and output law
+    (continuous time: no sampled certificate), the design's robot (its K_v) on the plant whose
+    masses are the model's × ``scale`` (:meth:`PlanarArm.with_plant`). Requires a design with a
+    law (``design.robot`` not None)."""
+    from stt_sym.synthesis.pipeline import Synthesis
+    from stt_sym.task.second_order import output_task
+    from stt_sym.task.task import Task
+
+    if design.robot is None or design.controller is None:
+        raise SpecError(f"planar arm: no law to export ({design.reason})")
+    robot = design.robot.with_plant(float(scale))
+    tube = design.tube
+    y_spec = output_task(design.spec, robot)
+    syn = Synthesis(tube.plan.spec, tube.plan, tube, design.controller, getattr(tube, "certificate", None),
+                    robot.loop, None, (design.reason,))  # fmt: skip
+    return syn, Task(y_spec, robot.loop, robot, design.spec)
+
+
+def arm_default_step(design) -> float:
+    """The arm's default tick: the largest h of 1, 2 or 5 × 10^k at which the held torque loop's
+    linear part is stable over the design's mass range, K_v h / λ_min(M) < 2 (λ_min over the tube's
+    joint box and the declared masses, :class:`~stt_sym.task.planar_arm.ArmBounds`). Not a
+    certificate: the clip, the Coriolis and gravity torques and the tube's motion are left out."""
+    limit = 2.0 * design.bounds.lam_min / design.robot.k_v
+    k = math.floor(math.log10(limit))
+    for mant in (5.0, 2.0, 1.0):
+        h = float(f"{mant:g}e{k}")
+        if h < limit:
+            return h
+    return float(f"5e{k - 1}")
+
+
+def arm_held_ratio(design, step: float) -> float:
+    """K_v h / λ_min(M) of the held torque loop at tick ``step`` (< 2: its linear part is stable)."""
+    return float(design.robot.k_v * step / design.bounds.lam_min)
+
+
+def _closed_loop_arm(syn, task, step: float, real: _Real, check) -> str:
+    """``stt_closed_loop.c`` of the planar arm: the arm's model (masses × the plant's scale, RK4,
+    τ held on the tick) with the exported law, judged as ``stt-sym run --force`` judges the arm's
+    run (:func:`stt_sym.sim.arm.simulate_arm`): at the samples, nothing proven between them."""
+    robot, problem = task.robot, task.stated_spec
+    spec = task.metrics_spec
+    n_steps = max(1, round(problem.t_end / step))
+    dist = robot_disturbance(task)
+    k = robot.k
+    precision = "single" if real.single else "double"
+    opening = _loop_opening(problem, spec, n_steps, step, dist, 0.0, "NQ", after=[("NQ", k)])
+    return f"""/* stt_closed_loop.c: the {robot.name} in closed loop with the generated controller
+ * (UNCERTIFIED: the arm's design certifies nothing; exported with --force), judged as
+ * `stt-sym run --force` judges the arm's run (stt_sym.sim.arm): at the samples only, T reached at a
+ * sample by t_c and every sample in T from some time <= t_c on, no sample inside an obstacle, every
+ * value finite; nothing is proven between samples. inside_tube: every sample strictly inside the tube
+ * (|e_i| < 1). The plant is the arm's model with the model's masses x {robot.plant_scale:g}, tau held
+ * on each tick (RK4, 4 substeps). Prints the outcome as JSON; exit code 0 when the task was met at
+ * the samples. The arm's model runs in double; the controller sees the state and the time as
+ * stt_real. With --trace, one line per tick before the JSON: k t x[STT_NX] u[STT_NU] e[STT_NY]
+ * z[STT_NZ] (z as the tick used it). */
+{opening}static const double v_max[NQ] = {_c_array(robot.v_max)};
+static const double u_max[NQ] = {_c_array(robot.u_max)};
+
+{_target_margin_c("NQ")}
+static void print_array(const char *name, const double a[]) {{
+  int i;
+  printf("\\"%s\\": [", name);
+  for (i = 0; i < NQ; ++i) printf("%s%.17g", i ? ", " : "", a[i]);
+  printf("], ");
+}}
+
+int main(int argc, char **argv) {{
+  double x[STT_NX], ud[STT_NU], xn[STT_NX];
+  double t = 0.0, reach_time = -1.0, max_e = 0.0, stay_time = -1.0;
+  double max_u[NQ], max_qd[NQ];
+  double clear, min_clear = INFINITY, margin;
+  stt_real xc[STT_NX], z[STT_NZ_ALLOC], z_used[STT_NZ_ALLOC], u[STT_NU], e[STT_NY];
+  const stt_real h = STT_STEP;
+  const int trace = argc > 1 && strcmp(argv[1], "--trace") == 0;
+  long k, settle = 0, clipped = 0;
+  int i, violated = 0, finite = 1, collided, satisfied, v_in_box = 1;
+  for (i = 0; i < STT_NX; ++i) x[i] = x0[i];
+  for (i = 0; i < NQ; ++i) max_u[i] = max_qd[i] = 0.0;
+{_TICK_HEAD}    for (i = 0; i < NQ; ++i) {{
+      if (!(fabs(ud[i]) <= max_u[i])) max_u[i] = fabs(ud[i]);
+      if (!(fabs(x[NQ + i]) <= max_qd[i])) max_qd[i] = fabs(x[NQ + i]);
+    }}
+    for (i = 0; i < NQ; ++i) {{
+      if (!(fabs(ud[i]) < u_max[i] * (1.0 - 1e-12))) {{
+        ++clipped;
+        break;
+      }}
+    }}
+{_trace_c("STT_NU", "STT_NY")}    clear = (double)stt_clearance((stt_real)t, xc);
+    if (!(clear >= min_clear)) min_clear = clear;
+    margin = target_margin(x);
+    if (!(margin >= 0.0)) settle = k + 1;
+    if (margin >= 0.0 && reach_time < 0.0 && t <= T_C + 1e-12) reach_time = t;
+    if (k == N_STEPS) break;
+{_TICK_STEP}  for (i = 0; i < NQ; ++i)
+    if (!(max_qd[i] <= v_max[i])) v_in_box = 0;
+  if (settle <= N_STEPS && (double)settle * PLANT_STEP <= T_C + 1e-12)
+    stay_time = (double)settle * PLANT_STEP;
+  collided = !finite || !(min_clear > 0.0);
+  satisfied = finite && reach_time >= 0.0 && stay_time >= 0.0 && !collided;
+  printf("{{\\"final_state\\": [");
+  for (i = 0; i < STT_NX; ++i) printf("%s%.17g", i ? ", " : "", x[i]);
+  printf("], \\"t_end\\": %.17g, \\"satisfied\\": %s, \\"reached\\": %s, \\"reach_time\\": %.17g, ",
+         t, satisfied ? "true" : "false", reach_time >= 0.0 ? "true" : "false", reach_time);
+  printf("\\"stay_time\\": %.17g, \\"collided\\": %s, \\"min_clearance\\": %.17g, ", stay_time,
+         collided ? "true" : "false", min_clear);
+  printf("\\"between_samples\\": \\"not proven\\", \\"certified\\": false, ");
+  printf("\\"inside_tube\\": %s, \\"max_abs_e\\": %.17g, ", violated ? "false" : "true", max_e);
+  print_array("peak_abs_tau", max_u);
+  print_array("peak_abs_qd", max_qd);
+  print_array("v_max", v_max);
+  print_array("u_max", u_max);
+  printf("\\"velocity_in_box\\": %s, \\"clipped_ticks\\": %ld, \\"ticks\\": %ld, ",
+         v_in_box ? "true" : "false", clipped, (long)N_STEPS + 1L);
+  printf("\\"mass_scale\\": %.17g, ", {float(robot.plant_scale)!r});
+  printf("\\"finite\\": %s, \\"precision\\": \\"{precision}\\"}}\\n", finite ? "true" : "false");
+  return satisfied ? 0 : 1;
+}}
+"""
+
+
+def arm_held_python(task, syn, step: float) -> dict[str, np.ndarray]:
+    """The arm's held loop in Python, tick by tick as ``stt_closed_loop.c`` runs it: the run's
+    controller Function (:class:`RobotController`) and the robot's step Function (RK4, τ held, the
+    task's disturbance) composed into one tick and accumulated (``mapaccum``), so a run of 10⁵ ticks
+    takes a fraction of a second. Returns ``t``, ``x`` (N, 4), ``u``, ``e`` per tick."""
+    robot, problem = task.robot, task.stated_spec
+    if syn.tube.nz:
+        raise SpecError("planar arm: a tube with a state has no accumulated Python loop here")
+    n_steps = max(1, round(problem.t_end / step))
+    F = RobotController(syn.controller, robot).function
+    plant = robot.step_function(robot_disturbance(task).expr)
+    t, x = ca.SX.sym("t"), ca.SX.sym("x", robot.n)
+    z0 = ca.DM.zeros(0, 1)
+    u, e, _ = F(t, x, z0)
+    tick = ca.Function("tick", [x, t], [plant(t, x, u, step), ca.vertcat(x, u, e)])
+    ts = np.arange(n_steps + 1) * step
+    _, rows = tick.mapaccum("loop", n_steps + 1)(np.asarray(problem.state0, dtype=float), ts[None, :])
+    rows = np.asarray(rows.full()).T
+    n, m = robot.n, robot.m
+    return {"t": ts, "x": rows[:, :n], "u": rows[:, n : n + m], "e": rows[:, n + m :]}
+
+
+def arm_vs_python(design, task, syn, step: float, trace: dict[str, np.ndarray]) -> dict:
+    """The compiled arm loop against Python: tick by tick against the held loop in Python
+    (:func:`arm_held_python`: the same Functions), and at the ticks against the continuous-time
+    run of ``stt-sym run --force`` (:func:`stt_sym.sim.arm.simulate_arm`, CVODES, sampled at the
+    ticks), whose difference is the hold's."""
+    from stt_sym.sim.arm import simulate_arm
+
+    py = arm_held_python(task, syn, step)
+    n = min(py["t"].size, trace["t"].size)
+
+    def worst(a, b, k=n):
+        return float(np.max(np.abs(np.asarray(a)[:k] - np.asarray(b)[:k]))) if k else 0.0
+
+    cont = simulate_arm(design, scale=task.robot.plant_scale, dt=step, states=True)
+    nc = min(cont["states"].shape[0], trace["t"].size)
+    return {
+        "ticks": int(n),
+        "same_ticks": bool(py["t"].size == trace["t"].size),
+        "max_abs_dx": worst(trace["x"], py["x"]),
+        "max_abs_du": worst(trace["u"], py["u"]),
+        "max_abs_de": worst(trace["e"], py["e"]),
+        "continuous": {
+            "max_abs_dq": worst(trace["x"][:, :2], cont["states"][:, :2], nc),
+            "max_abs_dqd": worst(trace["x"][:, 2:], cont["states"][:, 2:], nc),
+            "met_at_samples": cont["met_at_samples"],
+            "reach_time": cont["reach_time"],
+            "min_clearance_at_samples": cont["min_clearance_at_samples"],
+            "max_abs_tau": cont["max_abs_tau"],
+        },
+    }
+
+
+def _arm_float_error(robot, trace_s, samples, measured, du_run, du_set, estimate, dz, reason) -> dict:
+    """:func:`robot_float_error`'s report for the planar arm: the torque error, measured and
+    estimated; no certified set, so the random states are over the tube at |e_i| <= 1/2."""
+    return {
+        **_measured_and_estimated(measured, du_run, du_set, estimate),
+        "method": (
+            f"measured: the compiled float stt_control against the double expression at {trace_s['t'].size} "
+            f"ticks of the float run and {samples} random states (q in the tube at |e_i| <= 0.5, "
+            f"|q'_i| <= v_max,i); estimate: {SAFETY:g} x the first-order rounding bound (u = 2^-24, libm "
+            f"{LIBM_ULPS:g} ulp) of the code the C runs at the same points. Measured and estimated, "
+            "not proven"
+        ),
+        "proven": None,
+        "why_not_proven": (
+            f"the arm's design is not certified ({reason}); there is no certified set to bound over"
+        ),
+        "z_drift": dz.tolist(),
+    }
+
+
 def robot_generate(
     syn, task, out_dir, *, step: float, precision: str = "double", check=None
 ) -> GeneratedCode:
@@ -499,9 +741,11 @@ def robot_generate(
         (out / "stt_plant.c").write_text(_plant_source())
         names += ["sttplant.c", "sttplant.h", "stt_plant.c"]
     write_casadi_sources(fns.values(), out, _cost_comment(costs), precision=precision)
-    (out / "stt_api.h").write_text(_header(syn, task, step, costs, real))
+    (out / "stt_api.h").write_text(_header(syn, task, step, costs, real, check))
     (out / "stt_api.c").write_text(_api_source(syn, real))
-    if _second_order(task.robot):
+    if _arm(task.robot):
+        loop = _closed_loop_arm(syn, task, step, real, check)
+    elif _second_order(task.robot):
         loop = _closed_loop_second_order(syn, task, step, real, check)
     else:
         loop = _closed_loop(syn, task, step, real)
@@ -634,6 +878,9 @@ def robot_float_error(
     b_set = bound_of(ts_s, xs_s, zs_s).max(axis=0)
     estimate = SAFETY * np.maximum(b_run, b_set)
     measured = np.maximum(du_run, du_set)
+    if _arm(task.robot):
+        reason = syn.notes[0] if syn.notes else "not certified"
+        return _arm_float_error(task.robot, trace_s, samples, measured, du_run, du_set, estimate, dz, reason)
     if _second_order(task.robot):
         return _second_order_float_error(task.robot, trace_s, samples, measured, du_run, du_set, estimate, dz)
     ell, s_hi = task.robot.offset, float(task.robot.loop.gain_range[1])
@@ -706,13 +953,16 @@ def robot_call_times_ns(
     calls: int = 1_000_000,
     cc: str | None = None,
     precision: str = "double",
+    step: float | None = None,
 ) -> np.ndarray:
     """Nanoseconds per call (thread CPU time) of the robot's ``stt_tick`` (or ``stt_control``)
     at (t, x, z) in each of ``loops`` compiled loops of ``calls`` calls
-    (:func:`stt_sym.export.compile.time_calls`); the code is generated at the design's period."""
+    (:func:`stt_sym.export.compile.time_calls`); the code is generated at ``step`` (default: the
+    design's period, else 0.01 s)."""
     cc = find_compiler(cc)
     with tempfile.TemporaryDirectory() as d:
-        step = float(syn.period if syn.period is not None else 0.01)
+        if step is None:
+            step = float(syn.period if syn.period is not None else 0.01)
         code = robot_generate(syn, task, d, step=step, precision=precision)
         return time_calls(code, t, x, z, tick=tick, loops=loops, calls=calls, cc=cc)
 
@@ -732,7 +982,10 @@ def robot_codegen(
         "input_box": [list(robot.u_lo), list(robot.u_hi)],
         "files": [f.name for f in code.files],
     }
-    if _second_order(robot):
+    if _arm(robot):
+        report.update(v_max=list(robot.v_max), u_max=list(robot.u_max), k_v=robot.k_v, certified=False,
+                      mass_scale=robot.plant_scale, uncertified_because=_arm_reason(check))  # fmt: skip
+    elif _second_order(robot):
         report.update(beta=robot.beta, lam=robot.lam, v_max=list(robot.v_max), u_max=list(robot.u_max))
         if check is not None:
             report["second_order"] = check.to_dict()
@@ -742,7 +995,10 @@ def robot_codegen(
     _rc, outcome, trace = robot_run_trace(code, robot)
     report.update(compiled=[" ".join(c) for c in code.compile_commands], closed_loop=outcome)
     if precision == "double":
-        report["vs_python"] = robot_vs_python(task, syn, trace)
+        if _arm(robot):
+            report["vs_python"] = arm_vs_python(check, task, syn, step, trace)
+        else:
+            report["vs_python"] = robot_vs_python(task, syn, trace)
     else:
         with tempfile.TemporaryDirectory() as d:
             double = compile_code(robot_generate(syn, task, d, step=step, precision="double", check=check))

@@ -18,11 +18,14 @@ from stt_sym.task.robots import metric_spec
 __all__ = ["simulate_arm"]
 
 
-def simulate_arm(design, *, scale: float = 1.0, kind: str | None = None, dt: float = 0.002) -> dict:
+def simulate_arm(
+    design, *, scale: float = 1.0, kind: str | None = None, dt: float = 0.002, states: bool = False
+) -> dict:
     """Run the design's law (certified or not, as the design says) on the arm whose masses are the
     model's × ``scale``, in continuous time (CVODES), sampled every ``dt``, with the task's
     disturbance settings (``kind``: another kind at the same bound): the run's verdict at the
-    samples (T reached by t_c and stayed in, no obstacle entered) and the peaks."""
+    samples (T reached by t_c and stayed in, no obstacle entered) and the peaks; with ``states``
+    also the sampled states (``states``, an (N, 4) array, not JSON)."""
     spec = design.spec
     robot = design.robot if scale == 1.0 else design.robot.with_plant(scale)
     k = robot.m
@@ -45,7 +48,7 @@ def simulate_arm(design, *, scale: float = 1.0, kind: str | None = None, dt: flo
     metric = metric_spec(spec, robot) if robot.body_radius > 0 else spec  # the body against U
     m = evaluate(metric, ts, xs[:, :k], u, e, np.zeros(ts.size))
     late = ts > 0.05
-    return {
+    out = {
         "mass_scale": float(scale),
         "disturbance": f"{settings.kind}, |w| <= {settings.bound:g} "
         + (design.check.units[1] if design.check is not None else ""),
@@ -70,3 +73,6 @@ def simulate_arm(design, *, scale: float = 1.0, kind: str | None = None, dt: flo
         "notes": list(notes),
         "time_s": time.perf_counter() - t0,
     }
+    if states:
+        out["states"] = xs
+    return out
