@@ -23,6 +23,11 @@ t = 5 s, the look-ahead point inside the tube, in double and in single precision
 The double integrator (``python -m stt_sym.bench.codegen double_integrator``): the built-in
 reach-avoid task held at 10 Hz, one ``stt_tick`` of the exported controller (y = q + β q′, the
 output's law, u = (v − q′)/λ, the clip) at t = 7 s, the output inside the tube, timed as above.
+
+The planar arm (``python -m stt_sym.bench.codegen planar_arm``): the built-in task's uncertified
+model-free law (τ = K_v (v − q′), clipped to the torque box, ``codegen --force``) at its default
+tick (:func:`stt_sym.export.robot.arm_default_step`), one ``stt_tick`` at t = 2 s, the joint angles
+inside the tube, joint rates 0.2 rad/s, timed as above.
 """
 
 from __future__ import annotations
@@ -128,22 +133,25 @@ def unicycle_design(period: float = 0.01):
     return task, synthesize(task, period=period, w_max=0.0)
 
 
-def _robot_tick_times(whose: str, task, syn, t: float, x: np.ndarray, certified: bool) -> None:
+def _robot_tick_times(
+    whose: str, task, syn, t: float, x: np.ndarray, certified: bool, step: float | None = None
+) -> None:
     """Print the C tick's time of a robot's controller at (t, x), in double and single precision,
-    against the CasADi Function called from Python."""
+    against the CasADi Function called from Python (``step``: the tick, default the design's period)."""
     from stt_sym.control.robot import RobotController
     from stt_sym.export import robot as rx
 
     z = np.zeros(0)
+    step = syn.period if step is None else step
     f = RobotController(syn.controller, task.robot).function
     ns_py = 1e9 * _median_call(lambda: f(t, x, z))
     print(
         f"one stt_tick of {whose} controller on {task.stated_spec.name} at t = {t:g} s "
-        f"({syn.label} tube, {syn.controller.law} law, h = {syn.period:g} s, "
+        f"({syn.label} tube, {syn.controller.law} law, h = {step:g} s, "
         f"held loop {'certified' if certified else 'NOT certified'})"
     )
     for precision in ("double", "single"):
-        times = rx.robot_call_times_ns(syn, task, t, x, z, precision=precision)
+        times = rx.robot_call_times_ns(syn, task, t, x, z, precision=precision, step=step)
         ns = float(np.median(times))
         print(
             f"  {precision:<7s} C {ns:7.1f} ns median per tick (fastest loop {times.min():6.1f}; thread CPU "
@@ -182,11 +190,30 @@ def double_integrator_main() -> None:
     _robot_tick_times("the double integrator's", task, syn, t, x, design.certified)
 
 
+def planar_arm_main() -> None:
+    from stt_sym.export import robot as rx
+    from stt_sym.synthesis.planar_arm import design_arm
+
+    design = design_arm(load_spec(builtin_spec_path("planar_arm")))
+    syn, task = rx.arm_export(design)
+    t = 2.0
+    lo, up = (np.asarray(a).ravel() for a in syn.tube.bounds(t, np.zeros(0)))
+    q = 0.5 * (lo + up) + 0.1 * (up - lo)
+    x = np.concatenate([q, np.full(2, 0.2)])
+    _robot_tick_times("the planar arm's", task, syn, t, x, False, step=rx.arm_default_step(design))
+
+
+PARTS = {
+    "unicycle": unicycle_main,
+    "double_integrator": double_integrator_main,
+    "planar_arm": planar_arm_main,
+}
+
 if __name__ == "__main__":
     part = sys.argv[1:]
-    if part not in (["unicycle"], ["double_integrator"]):
+    if len(part) == 1 and part[0] in PARTS:
+        PARTS[part[0]]()
+    else:
         main()
-    if part != ["double_integrator"]:
-        unicycle_main()
-    if part != ["unicycle"]:
-        double_integrator_main()
+        for run in PARTS.values():
+            run()

@@ -1,8 +1,9 @@
 """The compute of the generated C code of a study's STT rows: the C call of the law each ran, timed
 once per method, settings, period and w̄ (:func:`time_native_stt`), by the worker that ran the
 first task of each (:func:`mark_native`) or afterwards in the parent. A unicycle's row times the
-robot's exported tick ((v, ω) from (x, y, θ), :func:`stt_sym.export.robot.robot_call_times_ns`);
-the other robots' rows are not timed yet."""
+robot's exported tick ((v, ω) from (x, y, θ), :func:`stt_sym.export.robot.robot_call_times_ns`), a
+double integrator's its held design's (u from (q, q′) at the study's period); the planar arm has no
+STT design at a period (a study gives its STT rows no design), so its rows are not timed."""
 
 from __future__ import annotations
 
@@ -17,7 +18,8 @@ from stt_sym.export.codegen import call_times_ns
 from stt_sym.export.robot import robot_call_times_ns
 from stt_sym.study.methods import is_stt_token, method_info
 from stt_sym.study.report import Row
-from stt_sym.study.tasks import RunTask, task_spec, task_synthesis
+from stt_sym.study.tasks import RunTask, design_info, task_spec, task_synthesis
+from stt_sym.synthesis.second_order import second_order_spec
 from stt_sym.task.task import as_task
 
 __all__ = ["mark_native", "native_timed", "time_native_stt", "timed_row"]
@@ -77,9 +79,9 @@ def _native_groups(tasks: Sequence[RunTask], ok: Sequence[bool]) -> dict[tuple, 
 
 
 def native_timed(spec) -> bool:
-    """Whether an STT row of this task has its generated C timed: a plant of ẋ = f + g u + w, or the
-    unicycle (its robot export); not yet the second-order robots."""
-    return not spec.system.robot or spec.system.model == "unicycle"
+    """Whether an STT row of this task has its generated C timed: a plant of ẋ = f + g u + w, the
+    unicycle or the double integrator (their robot export); not the planar arm (no held design)."""
+    return not spec.system.robot or spec.system.model in ("unicycle", "double_integrator")
 
 
 def mark_native(tasks: Sequence[RunTask]) -> list[RunTask]:
@@ -99,7 +101,10 @@ def _native_job(task: RunTask, syn=None):
     tick = None if method_info(task.method).continuous else float(task.period)
     t, x, z = _native_point(syn)
     if task.spec.system.robot:  # the robot's tick, at its (seeded) initial state
-        robot_task = as_task(task_spec(task))
+        spec = task_spec(task)
+        if spec.system.model == "double_integrator":  # the held design's robot (its β, λ at the period)
+            spec = second_order_spec(spec, task.period, design_info(task, spec)["w_max"])
+        robot_task = as_task(spec)
         return (syn, tick, t, np.asarray(robot_task.stated_spec.state0, dtype=float), z, robot_task)
     return (syn, tick, t, x, z, None)
 
