@@ -164,3 +164,24 @@ def test_the_tick_benchmark_times_the_double_integrator_tick(design):
     times = rx.robot_call_times_ns(syn, design.task, 7.0, x, np.zeros(0), loops=3, calls=20_000)
     assert times.shape == (3,) and np.all(np.isfinite(times)) and np.all(times > 0)
     assert robot.period == 0.1
+
+
+def test_a_study_row_of_the_double_integrator_carries_its_c_tick():
+    """The STT row of a double-integrator study times the held design's exported stt_tick at the
+    study's period, once per study point, on the run that made it; the row of another seed at the
+    same point gets the same number in the parent; a planar-arm task is not timed (no held design)."""
+    from stt_sym.study.execution import run_one
+    from stt_sym.study.tasks import make_tasks
+    from stt_sym.study.timing import mark_native, native_timed, time_native_stt
+
+    tasks = mark_native(make_tasks(load_spec(REACH), ["stt-optimal"], 2, period=0.1, bound=0.05))
+    assert [t.native for t in tasks] == [True, False]
+    rows = [run_one(t)[1].row for t in tasks]
+    first = rows[0]
+    assert first.status == "ok" and first.satisfied
+    assert first.compute_native_us is not None and 0 < first.compute_native_us < first.decision_time_median_us
+    assert "stt_tick (h = 0.1 s) of the robot" in first.compute_native_what
+    assert rows[1].compute_native_us is None
+    timed = time_native_stt(tasks, rows)
+    assert timed[1].compute_native_us == first.compute_native_us
+    assert not native_timed(load_spec(builtin_spec_path("planar_arm")))
