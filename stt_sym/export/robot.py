@@ -33,6 +33,13 @@ times :data:`~stt_sym.export.precision.SAFETY`). Neither is a proof: the proven 
 first-order export (:func:`~stt_sym.export.precision.proven_float_error`) needs a box of the
 controller's inputs, and the certificate bounds the output p, not the heading θ, whose rounding
 (≤ 2⁻²⁴ |θ|) grows with the turns the robot has made.
+
+The double integrator (x = (q, q′), u = clip((v(t, q + β q′) − q′)/λ)) and the planar arm go the
+same way. The arm's law τ = clip(K_v (v(t, q) − q′)) is its design's
+(:func:`stt_sym.synthesis.planar_arm.design_arm`), which certifies nothing: :func:`arm_export`
+makes its synthesis and task (the plant's masses scaled, :meth:`PlanarArm.with_plant`), the header
+and the closed loop say the law is uncertified and why, and the loop is judged at the samples only,
+as ``run --force`` judges the arm (docs/design.md §13).
 """
 
 from __future__ import annotations
