@@ -70,7 +70,7 @@ def resolve_spec(arg: str) -> Spec:
 _ROBOT_COMMANDS = {
     "unicycle": "`check`, `run`, `codegen` or `compare`",
     "double_integrator": "`check`, `run`, `codegen` or `compare`",
-    "planar_arm": "`check`, `run --force` or `codegen --force`",
+    "planar_arm": "`check`, `run` or `codegen --force`",
 }
 
 
@@ -1114,15 +1114,16 @@ def _print_robot_loop(code, report: dict, inputs: str, extra: str = "") -> None:
 def _codegen_arm(args, spec: Spec) -> int:
     """``stt-sym codegen`` on a planar-arm task: the design's model-free law τ = K_v (v − q′)
     (clipped to the torque box) in C, with the arm's model (masses × ``--mass-scale``) at the tick
-    ``--step`` (default: :func:`~stt_sym.export.robot.arm_default_step`). The design certifies
-    nothing, so the export needs ``--force`` (without it: the reason in one line, exit 2, nothing
-    written) and says it is uncertified; ``--compile`` runs the compiled loop, judged at the samples,
-    against the held loop in Python and the continuous run of ``run --force`` (double) or measures
-    the float error (single)."""
+    ``--step`` (default: :func:`~stt_sym.export.robot.arm_default_step`). No certificate covers the
+    held torque loop (the design's, where there is one, is of the continuous-time loop), so the export
+    needs ``--force`` (without it: why, in one line, exit 2, nothing written) and says it is
+    uncertified; ``--compile`` runs the compiled loop, judged at the samples, against the held loop in
+    Python and the continuous run of ``run`` (double) or measures the float error (single)."""
     from stt_sym.export.robot import (
         arm_default_step,
         arm_export,
         arm_held_ratio,
+        arm_uncertified_reason,
         robot_codegen,
         robot_disturbance,
     )
@@ -1135,13 +1136,13 @@ def _codegen_arm(args, spec: Spec) -> int:
     if design.robot is None:
         print(f"stt-sym: not certified: {design.reason}; nothing exported (no law)", file=sys.stderr)
         return EXIT_FAILED
-    line = f"stt-sym: the exported law is UNCERTIFIED: {design.reason}"
-    if not design.certified and not args.force:
+    step = float(args.step) if args.step is not None else arm_default_step(design)
+    line = f"stt-sym: the exported law is UNCERTIFIED: {arm_uncertified_reason(design, step)}"
+    if not args.force:  # no certificate covers a held torque loop
         print(f"{line} (--force to export anyway); nothing written", file=sys.stderr)
         return EXIT_INVALID
     syn, task = arm_export(design, scale)
     robot_disturbance(task)  # a disturbance of time only, refused before any work
-    step = float(args.step) if args.step is not None else arm_default_step(design)
     with staged_output(Path(args.out)) as tmp:
         code, robot_report = robot_codegen(
             syn, task, tmp, step=step, precision=args.precision, build=args.compile, check=design
@@ -1156,14 +1157,13 @@ def _codegen_arm(args, spec: Spec) -> int:
             "law": syn.controller.law,
             "kappa": syn.controller.kappa,
             "sampled_certificate": None,
-            "forced": not design.certified,
+            "forced": True,
             "design": design.summary(),
             "held_ratio": ratio,
             **robot_report,
         }
         write_json(tmp / "codegen.json", report)
-    if not design.certified:
-        print(line, file=sys.stderr)
+    print(line, file=sys.stderr)
     robot = task.robot
     print(
         f"wrote {', '.join(report['files'])} to {args.out}/ ({syn.label}, {robot.name}, tick {step:g} s, "
@@ -1198,7 +1198,7 @@ def _codegen_arm(args, spec: Spec) -> int:
         print(
             f"vs the held loop in Python ({vs['ticks']} ticks): max |dx| = {vs['max_abs_dx']:.3g}, "
             f"max |du| = {vs['max_abs_du']:.3g}, max |de| = {vs['max_abs_de']:.3g}; vs the continuous run "
-            f"(run --force): max |dq| = {c['max_abs_dq']:.3g} rad, max |dq'| = {c['max_abs_dqd']:.3g} rad/s"
+            f"(run): max |dq| = {c['max_abs_dq']:.3g} rad, max |dq'| = {c['max_abs_dqd']:.3g} rad/s"
         )
     else:
         vs, err = report["float_vs_double"], report["float_error"]

@@ -1,6 +1,7 @@
-"""C export of the planar arm's uncertified model-free law: refused without --force (exit 2, one line,
-nothing written), the generated C against the CasADi Function and the law written out, the compiled
-closed loop against the held loop in Python and the continuous run, single precision, the tick timer."""
+"""C export of the planar arm's model-free law, held at a tick no certificate covers: refused without
+--force (exit 2, one line saying why, nothing written), the generated C against the CasADi Function and
+the law written out, the compiled closed loop against the held loop in Python and the continuous run,
+single precision, the tick timer."""
 
 from __future__ import annotations
 
@@ -20,14 +21,15 @@ from stt_sym.task.spec import builtin_spec_path, load_spec
 pytestmark = pytest.mark.skipif(codegen.compiler_on_path() is None, reason="no C compiler")
 
 ARM = builtin_spec_path("planar_arm")
+LOADED = builtin_spec_path("planar_arm_loaded")
 #: A tick at which the held torque loop of the built-in arm is stable at the model's masses x 2.
 STEP = 1e-4
 
 
 @pytest.fixture(scope="module")
 def design():
-    d = design_arm(load_spec(ARM))
-    assert not d.certified and d.robot is not None and d.tube.nz == 0
+    d = design_arm(load_spec(ARM))  # certified in continuous time; no certificate of a held loop
+    assert d.certified and d.robot is not None and d.tube.nz == 0
     return d
 
 
@@ -40,10 +42,20 @@ def heavy(design, tmp_path_factory):
 
 
 def test_codegen_without_force_is_refused_in_one_line_exit_2_nothing_written(design, tmp_path, capsys):
+    """The continuously certified design: its held law is not certified (why: the tick's ratio); the
+    loaded task's design certifies nothing (why: the design's own reason)."""
     out = tmp_path / "c"
     assert main(["codegen", str(ARM), "--out", str(out), "--compile"]) == 2
     err = capsys.readouterr().err
-    assert err.count("\n") == 1 and "UNCERTIFIED" in err and design.reason in err and "--force" in err
+    assert err.count("\n") == 1 and "UNCERTIFIED" in err and "--force" in err
+    assert rx.arm_uncertified_reason(design, rx.arm_default_step(design)) in err
+    assert "certified in continuous time only" in err and "K_v h / lambda_min(M) = 1.78" in err
+    loaded = design_arm(load_spec(LOADED))
+    assert not loaded.certified and loaded.robot is not None
+    assert main(["codegen", str(LOADED), "--out", str(out), "--step", "1e-5"]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "UNCERTIFIED" in err and loaded.reason in err
+    assert rx.arm_uncertified_reason(loaded, 1e-5) == loaded.reason
     assert not out.exists() and not list(tmp_path.iterdir())
 
 
@@ -87,7 +99,7 @@ def test_the_header_says_the_law_is_uncertified_and_why(design, heavy):
     text = (heavy[2].out_dir / "stt_api.h").read_text()
     flat = " ".join(line.lstrip(" *") for line in text.splitlines())
     for needle in ("#define STT_NX 4", "#define STT_NU 2", "#define STT_NY 2", "tau = K_v (v - q')",
-                   "UNCERTIFIED", "masses x 2", design.reason[:60]):  # fmt: skip
+                   "UNCERTIFIED at this tick", "masses x 2", "in continuous time only"):  # fmt: skip
         assert needle in flat, needle
     assert "theta" not in text and "lambda = h" not in text
 
@@ -142,11 +154,14 @@ def test_cli_forced_export_compiles_and_runs_at_the_default_tick(design, tmp_pat
     out = tmp_path / "c"
     assert main(["codegen", str(ARM), "--out", str(out), "--force", "--compile"]) == 0
     cap = capsys.readouterr()
-    assert cap.err.count("\n") == 1 and "UNCERTIFIED" in cap.err and design.reason in cap.err
+    assert cap.err.count("\n") == 1 and "UNCERTIFIED" in cap.err
     assert "vs the held loop in Python" in cap.out and "not proven between them" in cap.out
     rep = json.loads((out / "codegen.json").read_text())
+    step = rx.arm_default_step(design)
     assert rep["robot"] == "planar_arm" and rep["forced"] and rep["certified"] is False
-    assert rep["uncertified_because"] == design.reason and rep["step"] == rx.arm_default_step(design)
+    assert rep["certified_continuous"] and rep["step"] == step
+    assert rep["uncertified_because"] == rx.arm_uncertified_reason(design, step)
+    assert cap.err.strip().endswith(rep["uncertified_because"])
     assert rep["held_ratio"] < 2 and rep["closed_loop"]["satisfied"]
     assert rep["vs_python"]["max_abs_dx"] <= 1e-10 and rep["vs_python"]["continuous"]["max_abs_dq"] <= 1e-5
 

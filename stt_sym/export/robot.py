@@ -93,6 +93,7 @@ __all__ = [
     "arm_default_step",
     "arm_export",
     "arm_held_python",
+    "arm_uncertified_reason",
     "arm_vs_python",
     "robot_call_times_ns",
     "robot_controller",
@@ -300,7 +301,7 @@ def _header(syn, task, step: float, costs, real: _Real, check=None) -> str:
             f"model-free tau = K_v (v - q'), K_v = {robot.k_v!r} N m s/rad (no M, C, G), clipped to the "
             f"torque box ({box}). The plant model (stt_plant_step) has the model's masses x "
             f"{robot.plant_scale:g}."
-        ) + _comment_lines("UNCERTIFIED (exported with --force): " + _arm_reason(check))
+        ) + _comment_lines("UNCERTIFIED at this tick (exported with --force): " + _arm_reason(check, step))
         dims = """ * Dimensions: the state x = (q1, q2, q1', q2') has STT_NX entries (joint angles, then
  * rates), the input u (joint torques) STT_NU, e, gamma_l, gamma_u (the joint angles') STT_NY; the tube
  * state z has STT_NZ (0 for static tubes: pass NULL). Times in seconds, angles in radians. No function
@@ -515,10 +516,27 @@ def _arm(robot) -> bool:
     return hasattr(robot, "k_v") and hasattr(robot, "plant_scale")
 
 
-def _arm_reason(check) -> str:
-    """The arm design's reason it is not certified (``check``: the
-    :class:`~stt_sym.synthesis.planar_arm.ArmDesign`)."""
-    return getattr(check, "reason", None) or "the planar arm's design certifies nothing"
+def _arm_reason(check, step: float) -> str:
+    """Why the arm's exported law is not certified at tick ``step`` (``check``: the
+    :class:`~stt_sym.synthesis.planar_arm.ArmDesign`; :func:`arm_uncertified_reason`)."""
+    if check is None:
+        return "the planar arm's held torque loop has no certificate"
+    return arm_uncertified_reason(check, step)
+
+
+def arm_uncertified_reason(design, step: float) -> str:
+    """Why the arm's law held at tick ``step`` is not certified, in one line: the design's own
+    reason when it certifies nothing; else its certificate is of the continuous-time loop and a held
+    torque loop has none (its inner loop is stable only for K_v h / λ_min(M) < 2, the ratio at h)."""
+    if not design.certified:
+        return design.reason
+    r = arm_held_ratio(design, step)
+    return (
+        f"planar_arm: the design is certified in continuous time only; held at h = {step:g} s the torque "
+        f"loop has no certificate (K_v h / lambda_min(M) = {r:.3g}"
+        + (": its inner loop is unstable" if r >= 2 else "")
+        + ")"
+    )
 
 
 def _comment_lines(text: str, width: int = 96) -> str:
@@ -532,7 +550,7 @@ def _comment_lines(text: str, width: int = 96) -> str:
 def arm_export(design, scale: float = 1.0):
     """(synthesis, task) of the planar arm's export from its design
     (:func:`stt_sym.synthesis.planar_arm.design_arm`): the design's tube and output law
-    (continuous time: no sampled certificate), the design's robot (its K_v) on the plant whose
+    (its certificate, if any, is of the continuous-time loop), the design's robot (its K_v) on the plant whose
     masses are the model's × ``scale`` (:meth:`PlanarArm.with_plant`). Requires a design with a
     law (``design.robot`` not None)."""
     from stt_sym.synthesis.pipeline import Synthesis
@@ -580,7 +598,7 @@ def _closed_loop_arm(syn, task, step: float, real: _Real, check) -> str:
     precision = "single" if real.single else "double"
     opening = _loop_opening(problem, spec, n_steps, step, dist, 0.0, "NQ", after=[("NQ", k)])
     return f"""/* stt_closed_loop.c: the {robot.name} in closed loop with the generated controller
- * (UNCERTIFIED: the arm's design certifies nothing; exported with --force), judged as
+ * (UNCERTIFIED at this tick, exported with --force: stt_api.h says why), judged as
  * `stt-sym run --force` judges the arm's run (stt_sym.sim.arm): at the samples only, T reached at a
  * sample by t_c and every sample in T from some time <= t_c on, no sample inside an obstacle, every
  * value finite; nothing is proven between samples. inside_tube: every sample strictly inside the tube
@@ -709,7 +727,7 @@ def arm_vs_python(design, task, syn, step: float, trace: dict[str, np.ndarray]) 
     }
 
 
-def _arm_float_error(robot, trace_s, samples, measured, du_run, du_set, estimate, dz, reason) -> dict:
+def _arm_float_error(trace_s, samples, measured, du_run, du_set, estimate, dz) -> dict:
     """:func:`robot_float_error`'s report for the planar arm: the torque error, measured and
     estimated; no certified set, so the random states are over the tube at |e_i| <= 1/2."""
     return {
@@ -722,9 +740,7 @@ def _arm_float_error(robot, trace_s, samples, measured, du_run, du_set, estimate
             "not proven"
         ),
         "proven": None,
-        "why_not_proven": (
-            f"the arm's design is not certified ({reason}); there is no certified set to bound over"
-        ),
+        "why_not_proven": "the arm's held loop is not certified; there is no certified set to bound over",
         "z_drift": dz.tolist(),
     }
 
@@ -886,8 +902,7 @@ def robot_float_error(
     estimate = SAFETY * np.maximum(b_run, b_set)
     measured = np.maximum(du_run, du_set)
     if _arm(task.robot):
-        reason = syn.notes[0] if syn.notes else "not certified"
-        return _arm_float_error(task.robot, trace_s, samples, measured, du_run, du_set, estimate, dz, reason)
+        return _arm_float_error(trace_s, samples, measured, du_run, du_set, estimate, dz)
     if _second_order(task.robot):
         return _second_order_float_error(task.robot, trace_s, samples, measured, du_run, du_set, estimate, dz)
     ell, s_hi = task.robot.offset, float(task.robot.loop.gain_range[1])
@@ -991,7 +1006,8 @@ def robot_codegen(
     }
     if _arm(robot):
         report.update(v_max=list(robot.v_max), u_max=list(robot.u_max), k_v=robot.k_v, certified=False,
-                      mass_scale=robot.plant_scale, uncertified_because=_arm_reason(check))  # fmt: skip
+                      mass_scale=robot.plant_scale, uncertified_because=_arm_reason(check, step),
+                      certified_continuous=bool(getattr(check, "certified", False)))  # fmt: skip
     elif _second_order(robot):
         report.update(beta=robot.beta, lam=robot.lam, v_max=list(robot.v_max), u_max=list(robot.u_max))
         if check is not None:
