@@ -36,10 +36,11 @@ controller's inputs, and the certificate bounds the output p, not the heading θ
 
 The double integrator (x = (q, q′), u = clip((v(t, q + β q′) − q′)/λ)) and the planar arm go the
 same way. The arm's law τ = clip(K_v (v(t, q) − q′)) is its design's
-(:func:`stt_sym.synthesis.planar_arm.design_arm`), which certifies nothing: :func:`arm_export`
-makes its synthesis and task (the plant's masses scaled, :meth:`PlanarArm.with_plant`), the header
-and the closed loop say the law is uncertified and why, and the loop is judged at the samples only,
-as ``run --force`` judges the arm (docs/design.md §13).
+(:func:`stt_sym.synthesis.planar_arm.design_arm`), whose certificate, where it has one, is of the
+continuous-time loop; no certificate covers the held loop the C runs. :func:`arm_export` makes its
+synthesis and task (the plant's masses scaled, :meth:`PlanarArm.with_plant`), the header and the
+closed loop say the law is uncertified at the tick and why (:func:`arm_uncertified_reason`), and the
+loop is judged at the samples only, as the arm's ``run`` judges it (docs/design.md §13).
 """
 
 from __future__ import annotations
