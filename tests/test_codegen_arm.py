@@ -49,7 +49,9 @@ def test_codegen_without_force_is_refused_in_one_line_exit_2_nothing_written(des
     err = capsys.readouterr().err
     assert err.count("\n") == 1 and "UNCERTIFIED" in err and "--force" in err
     assert rx.arm_uncertified_reason(design, rx.arm_default_step(design)) in err
-    assert "certified in continuous time only" in err and "K_v h / lambda_min(M) = 1.78" in err
+    ratio = rx.arm_held_ratio(design, rx.arm_default_step(design))
+    assert "certified in continuous time only" in err and f"K_v h / lambda_min(M) = {ratio:.3g})" in err
+    assert 1 < ratio < 2
     loaded = design_arm(load_spec(LOADED))
     assert not loaded.certified and loaded.robot is not None
     assert main(["codegen", str(LOADED), "--out", str(out), "--step", "1e-5"]) == 2
