@@ -58,9 +58,11 @@ def test_the_look_ahead_point_moves_as_the_loop_command_exactly():
         assert np.allclose(np.asarray(f(xs, vs)).ravel(), vs, atol=1e-12)
 
 
-def test_the_held_turn_bounds_the_loop_matrix_over_a_tick():
-    """M(t) = R(θ(t) − θ_k) for the nominal robot: its entries lie in the stated bounds for every
-    turn up to the loop's held step, and the step is at least the heading's actual turn."""
+def test_the_held_turn_bounds_the_loop_matrix_averaged_over_a_tick():
+    """M(t) = R(θ(t) − θ_k) for the nominal robot: the step is the heading's worst turn over the
+    tick, and for turns δ(τ) whose rate stays within it (straight, reversing, random) the average
+    of M over every [0, s], s ≤ h, lies in the stated bounds, which are tighter than the bounds
+    of M at the tick's worst turn (what the held certificate integrates: docs/design.md §12)."""
     ell, h, w = 0.07, 0.05, 0.02
     r = unicycle(ell)
     loop = r.loop
@@ -69,10 +71,21 @@ def test_the_held_turn_bounds_the_loop_matrix_over_a_tick():
     worst = h * (np.hypot(*u_abs) / ell + w)
     assert np.allclose(step, worst)
     mb = loop.model_bounds(np.zeros(2), np.ones(2), step=step)
-    for d in np.linspace(-worst, worst, 41):
-        m = np.array([[math.cos(d), -math.sin(d)], [math.sin(d), math.cos(d)]])
-        assert np.all(np.diag(m) >= mb.g_diag_lo - 1e-12) and np.all(np.diag(m) <= mb.g_diag_hi + 1e-12)
-        assert abs(m[0, 1]) <= mb.g_off[0, 1] + 1e-12
+    assert mb.g_off[0, 1] < 0.55 * math.sin(worst) and mb.g_diag_lo[0] > math.cos(worst)
+    rng = np.random.default_rng(3)
+    n = 400
+    rates = [np.full(n, worst), np.full(n, -worst), np.r_[np.full(n // 2, worst), np.full(n // 2, -worst)]]
+    rates += [rng.uniform(-worst, worst, n) for _ in range(20)]
+    for scale in (1.0, 3.0, 0.3):  # turns of a quarter, a half and a tenth of a turn and more
+        step_k = step * scale
+        mb_k = loop.model_bounds(np.zeros(2), np.ones(2), step=step_k)
+        for rate in rates:
+            delta = np.r_[0.0, np.cumsum(rate * scale) / n]
+            for m in (n // 5, n // 2, n):
+                c = np.trapezoid(np.cos(delta[: m + 1])) / m
+                sn = np.trapezoid(np.abs(np.sin(delta[: m + 1]))) / m
+                assert mb_k.g_diag_lo[0] - 1e-6 <= c <= mb_k.g_diag_hi[0] + 1e-6  # the quadrature: O(n⁻²)
+                assert sn <= mb_k.g_off[0, 1] + 1e-6
     at_rest = loop.model_bounds(np.zeros(2), np.ones(2))  # continuous time: M = I
     assert np.allclose(at_rest.g_diag_lo, 1) and np.allclose(at_rest.g_off, 0)
 
@@ -121,6 +134,29 @@ def test_the_held_loop_is_certified_and_its_run_stays_inside_its_levels():
     result = simulate_robot(task, RobotController(syn.controller, task.robot))
     assert result.satisfied
     assert np.all(np.array(result.metrics.max_abs_e_dims) <= np.array(syn.sampled.e_bar) + 1e-6)
+
+
+def test_the_held_loop_at_100_hz_is_certified_against_four_times_the_disturbance():
+    """At 100 Hz, no box, ‖w‖∞ ≤ 0.4 on all three states (the tick-averaged held turn; the worst
+    turn at every instant certified at most 0.12): certified, and bang-bang and bias runs meet
+    the task with every sample inside the certified ē and the body's clearance proven between
+    samples."""
+    data = _data(
+        controller={},
+        unsafe=[
+            {"shape": "disk", "center": c, "radius": 0.25}
+            for c in ([0.75, 0.75], [1.75, 1.75], [0.25, 1.75], [2.25, 0.75])
+        ],
+    )
+    for kind, seed in (("bang-bang", 1), ("bias", 0)):
+        spec = spec_from_dict({**data, "disturbance": {"kind": kind, "bound": 0.4, "seed": seed}}, name="uni")
+        task = as_task(spec)
+        syn = synthesize(task, period=0.01, w_max=0.4)
+        assert syn.sampled.certified
+        result = simulate_robot(task, RobotController(syn.controller, task.robot))
+        assert result.satisfied and result.metrics.between_samples == "proven"
+        e = np.abs(np.asarray(result.trajectory.e, dtype=float))
+        assert np.all(e <= np.array(syn.sampled.e_bar) + 1e-6)
 
 
 @pytest.mark.parametrize(
@@ -245,3 +281,22 @@ def test_a_start_facing_a_close_obstacle_gets_a_shorter_look_ahead():
     assert all(float(u.distance(p0, 0.0)) > 0 for u in task.spec.unsafe)
     assert synthesize(task).certificate.certified
     assert as_task(load_spec(ARENA)).robot.offset == pytest.approx(0.075)
+
+
+def test_the_robotarium_task_is_certified_at_a_period_of_90_ms_inside_its_limits():
+    """With the tick-averaged held turn the Robotarium-sized task is certified at h = 0.09 s (its
+    largest certified period at ‖w‖∞ ≤ 0.02 was 0.061 s) with the certified peak inside the loop's
+    box; a bang-bang run stays inside the certified ē, (v, ω) inside the box."""
+    base = load_spec(builtin_spec_path("robotarium"))
+    dist = dataclasses.replace(base.disturbance, kind="bang-bang", seed=1)
+    spec = dataclasses.replace(base, disturbance=dist)
+    task = as_task(spec)
+    syn = synthesize(task, period=0.09, w_max=spec.disturbance.bound)
+    assert syn.sampled.certified
+    assert max(syn.sampled.u_peak) <= task.robot.loop_u_max
+    result = simulate_robot(task, RobotController(syn.controller, task.robot))
+    assert result.satisfied and result.metrics.between_samples == "proven"
+    u = np.asarray(result.trajectory.u)
+    assert np.all(np.abs(u[:, 0]) <= 0.2 + 1e-12) and np.all(np.abs(u[:, 1]) <= 3.6 + 1e-12)
+    e = np.abs(np.asarray(result.trajectory.e, dtype=float))
+    assert np.all(e <= np.array(syn.sampled.e_bar) + 1e-6)

@@ -156,8 +156,32 @@ def _lookahead_turn(ell: float, s_hi: float):
     return turn
 
 
+def _tick_averages(turn: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Bounds of cos δ and |sin δ| averaged over a held tick whose turn grows at most linearly,
+    |δ(τ)| ≤ T τ/h (the heading's rate is bounded on the tick; T = ``turn``, the turn at τ = h).
+
+    Returns (P, Q, S) with, for every s ∈ (0, h], (1/s)∫₀ˢ max(cos δ, 0) ≥ P,
+    (1/s)∫₀ˢ max(−cos δ, 0) ≤ Q and (1/s)∫₀ˢ |sin δ| ≤ S: pointwise cos δ ≥ cos min(|δ|, π) and
+    |sin δ| ≤ sin min(|δ|, π/2), functions of |δ| ≤ Tτ/h that are monotone in τ, so their running
+    averages are monotone in s and their values at s = h bound every shorter s (docs/design.md §12).
+    T = 0 gives (1, 0, 0); an unbounded or NaN turn (0, 1, 1)."""
+    t = np.where(np.isnan(turn), np.inf, np.maximum(turn, 0.0))
+    small = t < 1e-6
+    tt = np.where(small | ~np.isfinite(t), 1.0, t)
+    pos = np.sin(np.minimum(tt, np.pi / 2))  # ∫ max(cos, 0)
+    neg = np.where(tt > np.pi / 2, 1.0 - np.sin(np.minimum(tt, np.pi)), 0.0) + np.maximum(tt - np.pi, 0.0)
+    sin_int = 1.0 - np.cos(np.minimum(tt, np.pi / 2)) + np.maximum(tt - np.pi / 2, 0.0)
+    p, q, s = pos / tt, neg / tt, sin_int / tt
+    p = np.where(small, 1.0, np.where(np.isfinite(t), p, 0.0))
+    q = np.where(small, 0.0, np.where(np.isfinite(t), q, 1.0))
+    s = np.where(small, 0.5 * t, np.where(np.isfinite(t), s, 1.0))
+    return p, q, s
+
+
 def _lookahead_held_bounds(ell: float):
-    """M(t) = N R(δ), N = R(θ) diag(s) R(θ)ᵀ with θ unknown, |δ| ≤ the turn (module docstring)."""
+    """M(t) = N R(δ), N = R(θ) diag(s) R(θ)ᵀ with θ unknown, |δ(τ)| ≤ the turn times τ/h (module
+    docstring): the bounds of M averaged over the tick (:func:`_tick_averages`), which is what
+    the held certificate's integral ∫ M over [t_k, t_k + s] needs."""
 
     def bounds(lo, hi, s_lo, s_hi, step) -> ModelBounds:
         shape = np.broadcast_shapes(np.shape(lo), np.shape(hi))[:-1]
@@ -165,15 +189,14 @@ def _lookahead_held_bounds(ell: float):
         n12 = 0.5 * max(s_hi[0] - s_lo[1], s_hi[1] - s_lo[0], 0.0)  # |sin 2θ| ≤ 1: the heading is free
         step = np.broadcast_to(np.asarray(step, dtype=float), (*shape, 2))
         turn = np.min(step, axis=-1)  # the heading's turn (_lookahead_turn)
-        turn = np.where(np.isnan(turn), np.inf, np.maximum(turn, 0.0))
-        cos_t = np.where(turn < np.pi, np.cos(np.minimum(turn, np.pi)), -1.0)
-        sin_t = np.sin(np.minimum(turn, np.pi / 2))
+        cos_pos, cos_neg, sin_avg = _tick_averages(turn)
         g_lo = np.empty((*shape, 2))
         g_hi = np.empty((*shape, 2))
-        g_lo[...] = (np.minimum(d_lo * cos_t, d_hi * cos_t) - n12 * sin_t)[..., None]
-        g_hi[...] = (d_hi + n12 * sin_t)[..., None]
+        # M₁₁ = N₁₁ cos δ + N₁₂ sin δ with N₁₁ ∈ [d_lo, d_hi], |N₁₂| ≤ n12, pointwise in τ.
+        g_lo[...] = (d_lo * cos_pos - d_hi * cos_neg - n12 * sin_avg)[..., None]
+        g_hi[...] = (d_hi + n12 * sin_avg)[..., None]
         off = np.zeros((*shape, 2, 2))
-        off[..., 0, 1] = off[..., 1, 0] = d_hi * sin_t + n12
+        off[..., 0, 1] = off[..., 1, 0] = d_hi * sin_avg + n12
         u_of_v = np.zeros((*shape, 2, 2))
         u_of_v[..., 0, 0] = u_of_v[..., 1, 1] = 1.0
         return ModelBounds(g_lo, g_hi, off, np.zeros((*shape, 2)), u_of_v)

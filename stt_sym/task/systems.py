@@ -153,7 +153,10 @@ class ControlAffineSystem:
         [lo, hi] with |x_l - x'_l| ≤ ``step[..., l]`` (the input is computed at x' = x(t_k) and
         held while the state moves to x = x(t) inside a tick; ``step`` = 0 is the continuous-time
         loop, x = x') and every s with s_lo ≤ s ≤ s_hi (arrays (n,): the plant's per-input gain
-        factors); of the drift, and of |ĝ⁻¹| (``u_of_v``).
+        factors); of the drift, and of |ĝ⁻¹| (``u_of_v``). A loop with a :attr:`held_step` may
+        state, for a positive step, the bounds of M averaged over [t_k, t_k + s] for every s ≤ h
+        instead (its step then bounds a motion that grows at most linearly over the tick): the
+        held certificate uses M only through ∫ M (the unicycle, docs/design.md §12).
     inverse_region : (tuple, tuple), optional
         The open box on which M's symmetric part is positive definite (Assumption 2 for the mapped
         loop; default: :attr:`region_lo`, :attr:`region_hi`).

@@ -378,8 +378,9 @@ def _search(e_start: np.ndarray, win: _Window, system, law, h, w_max):
             fine = cands[max(0, p - 15) : p + 1]
             ev = _trial(e_bar, i, fine, win, system, law, h, w_max)
             passing = np.flatnonzero(ev.ok[:, i])
-            cands = fine
-            e_bar[i] = cands[passing[0]]
+            # The coarse pass's level when the fine pass decides its candidates on another table
+            # of gains (_phi_windows) and none passes there; the final verification decides.
+            e_bar[i] = fine[passing[0]] if passing.size else cands[p]
         if np.array_equal(e_bar, prev):
             return e_bar, None, ""
     return None, (0, 0, "A", -np.inf), ""  # pragma: no cover - monotone on a finite grid
