@@ -105,6 +105,9 @@ class Baseline:
         )
 
 
+#: The robot models the robot baselines (``mpc``, ``mpc-nominal``, ``cbf-qp``) have designs for.
+ROBOTS = ("unicycle", "double_integrator", "planar_arm")
+
 #: Settings fields that mean "the control period the method is sampled at".
 _PERIOD_FIELDS = ("control_period", "period")
 
@@ -203,11 +206,16 @@ def _unicycle_mpc_guarantee(c) -> tuple[str, bool, int]:
 
 def _robot_classes(spec, kind: str):
     """The baseline classes of the robot model a task names: the unicycle's
-    (:mod:`comparisons.unicycle`) or the double integrator's (:mod:`comparisons.second_order`)."""
+    (:mod:`comparisons.unicycle`), the double integrator's (:mod:`comparisons.second_order`) or the
+    planar arm's (:mod:`comparisons.planar_arm`)."""
     if spec.system.model == "double_integrator":
         from comparisons import second_order as mod
 
         prefix = "DoubleIntegrator"
+    elif spec.system.model == "planar_arm":
+        from comparisons import planar_arm as mod
+
+        prefix = "Arm"
     else:
         from comparisons import unicycle as mod
 
@@ -365,23 +373,24 @@ def register() -> None:
         _mpc("mpc", True),
         description="offset-free tube MPC: disturbance observer, gain range, input share (comparisons.mpc); "
         "robots: offset-free nonlinear MPC of the unicycle (comparisons.unicycle), offset-free MPC of the "
-        "double integrator (comparisons.second_order)",
-        robot=("unicycle", "double_integrator"),
+        "double integrator (comparisons.second_order), nonlinear offset-free MPC of the planar arm "
+        "(comparisons.planar_arm)",
+        robot=ROBOTS,
     )
     register_method(
         "mpc-nominal",
         _mpc("mpc-nominal", False),
         description="receding-horizon NLP on the nominal model, no disturbance model (comparisons.mpc); "
-        "robots: the unicycle's and the double integrator's MPC without the estimate",
-        robot=("unicycle", "double_integrator"),
+        "robots: the unicycle's, the double integrator's and the planar arm's MPC without the estimate",
+        robot=ROBOTS,
     )
     register_method(
         "cbf-qp",
         _cbf("osqp", "cbf-qp"),
         description="CLF-CBF-QP on the nominal model, OSQP (comparisons.cbf_qp); robots: the look-ahead "
-        "CBF-QP of the unicycle (comparisons.unicycle), the HOCBF-QP of the double integrator "
-        "(comparisons.second_order)",
-        robot=("unicycle", "double_integrator"),
+        "CBF-QP of the unicycle (comparisons.unicycle), the HOCBF-QPs of the double integrator "
+        "(comparisons.second_order) and of the planar arm (comparisons.planar_arm)",
+        robot=ROBOTS,
     )
     register_method(
         "cbf-qp-cvxpy",

@@ -195,8 +195,11 @@ def route_for(
     accel_fraction: float,
     speed_fraction: float,
     arrival: float,
+    accel: float | None = None,
 ) -> Route:
-    """The route of module docstring, from the task's start position to T's centre."""
+    """The route of module docstring, from the task's start position to T's centre; ``accel``: the
+    trapezoid's acceleration itself (default ``accel_fraction`` (u_max − w̄), an input that is an
+    acceleration)."""
     k = robot.m
     x0 = np.asarray(spec.state0[:k], dtype=float)
     goal = np.asarray(spec.target.center, dtype=float)
@@ -218,7 +221,7 @@ def route_for(
     points = points[keep] if len(keep) > 1 else np.vstack([points[0], points[0]])
     lengths = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(points, axis=0), axis=1))])
     L = float(lengths[-1])
-    a = accel_fraction * (min(robot.u_max) - robot.w_bar)
+    a = accel_fraction * (min(robot.u_max) - robot.w_bar) if accel is None else accel_fraction * accel
     v_cap = speed_fraction * min(robot.v_max)
     T = arrival * spec.t_c
     disc = (a * T) ** 2 - 4 * a * L

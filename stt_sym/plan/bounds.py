@@ -73,6 +73,9 @@ class EffortBound:
         Vertices of the shortest path in ``dims`` (x0 first, the point reached in T last).
     dims : tuple of int
         The position block P.
+    yardstick : bool
+        ``effort`` is not a lower bound but a stated yardstick the effort is divided by (the planar
+        arm's 12 L*²/t_c³ in joint space).
     """
 
     length: float
@@ -81,6 +84,7 @@ class EffortBound:
     reason: str
     path: tuple[tuple[float, ...], ...]
     dims: tuple[int, ...]
+    yardstick: bool = False
 
 
 def segment_blocked(p: np.ndarray, q: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> bool:
@@ -249,7 +253,7 @@ def effort_lower_bound(spec: Spec, system=None) -> EffortBound:
             "obstacles unbounded in the others, plus their straight distances"
         )
     effort = (length**2 + rest) / t_c
-    second = spec.system.model == "double_integrator"
+    second = spec.system.model in ("double_integrator", "planar_arm")
     if second:  # q'' = u: the rest-to-rest bound 12 L²/t_c³ (module docstring)
         effort = 12.0 * (length**2 + rest) / t_c**3
         qd0 = np.asarray(spec.state0[n:], dtype=float) if spec.state0 is not None else np.zeros(0)
@@ -257,6 +261,13 @@ def effort_lower_bound(spec: Spec, system=None) -> EffortBound:
         valid = False
         reason = (
             "double_integrator: the robot starts moving (q'(0) != 0); the rest-to-rest bound does not apply"
+        )
+    elif second and spec.system.model == "planar_arm":
+        valid = False
+        reason = (
+            "planar_arm: the double integrator's 12 L*²/t_c³ over the joint angles as a yardstick, not a "
+            "lower bound of ∫‖τ‖² (τ = M q″ + C q′ + G: holding against gravity costs ‖G‖² per second, "
+            f"and M is not the identity); {how}"
         )
     elif second:
         valid = True
@@ -284,6 +295,7 @@ def effort_lower_bound(spec: Spec, system=None) -> EffortBound:
         length=float(length),
         effort=float(effort),
         valid=valid,
+        yardstick=spec.system.model == "planar_arm",
         reason=reason,
         path=tuple(tuple(float(v) for v in p) for p in path),
         dims=tuple(dims),

@@ -34,8 +34,15 @@ from stt_sym.sim.simulate import SimulationResult, Trajectory, check_sample_coun
 from stt_sym.task.disturbances import disturbance_for
 from stt_sym.task.options import SimOptions
 from stt_sym.verify.intersample import InterSample
+from stt_sym.verify.intervals import IntervalFunction, mul_rows, point, widen
 
-__all__ = ["robot_between", "second_order_limits", "simulate_robot", "write_robot_trajectory"]
+__all__ = [
+    "arm_tick_rates",
+    "robot_between",
+    "second_order_limits",
+    "simulate_robot",
+    "write_robot_trajectory",
+]
 
 
 def _obstacle_speed(u, t_end: float) -> float:
@@ -101,21 +108,145 @@ def _held_method(robot, method, dist, ts, x0, progress):
     return xs, us, times, raw
 
 
-def second_order_limits(robot, ts, xs, us_raw, w_bar: float, held: bool) -> dict | None:
+def _imul(a, b):
+    """The interval product of [a] and [b] elementwise (widened outward by one ulp)."""
+    p = np.stack([a[0] * b[0], a[0] * b[1], a[1] * b[0], a[1] * b[1]])
+    p = np.where(np.isnan(p), 0.0, p)  # 0 · inf: the exact product of a zero end is 0
+    return widen(p.min(axis=0), p.max(axis=0))
+
+
+class _ArmRHS:
+    """An enclosure of the arm's (q′, q″) over a box of states and the torque disturbance: the
+    intersection of the natural interval extension with the mean-value form
+    F(ŷ, τ, 0) + J_y(B) (B − ŷ) + J_w(B) W (ŷ the box's centre), which stays tight on a tick's small
+    box where the natural extension overestimates the gravity and inertia terms many times."""
+
+    def __init__(self, robot):
+        t, y, tau, w = ca.SX.sym("t"), ca.SX.sym("y", 4), ca.SX.sym("tau", 2), ca.SX.sym("w", 2)
+        M, cq, G = robot.dynamics(y[:2], y[2:])  # the plant's (its masses); M⁻¹ in closed form
+        r = tau + w - cq - G
+        det = M[0, 0] * M[1, 1] - M[0, 1] ** 2
+        qdd = ca.vertcat(M[1, 1] * r[0] - M[0, 1] * r[1], M[0, 0] * r[1] - M[0, 1] * r[0]) / det
+        f = ca.vertcat(y[2:], qdd) + 0 * t
+        self.F = IntervalFunction(ca.Function("arm_rhs", [t, y, tau, w], [f]))
+        jac = ca.Function("arm_rhs_jac", [t, y, tau, w], [ca.jacobian(f, y), ca.jacobian(f, w)])
+        self.J = IntervalFunction(jac)
+
+    def __call__(self, tb, box, taus, wb):
+        (nat,) = self.F(tb, box, taus, wb)
+        mid = 0.5 * (box[0] + box[1])
+        zero = np.zeros_like(wb[0])
+        (f0,) = self.F(tb, point(mid), taus, point(zero))
+        jy, jw = self.J(tb, box, taus, wb)
+        n = box[0].shape[1]
+        lo, hi = f0[0].copy(), f0[1].copy()
+        dy = (box[0] - mid, box[1] - mid)
+        for j in range(4):  # column j of ∂f/∂y (CasADi's column-major entries)
+            term = _imul((jy[0].reshape(4, 4, n)[j], jy[1].reshape(4, 4, n)[j]), (dy[0][j], dy[1][j]))
+            lo, hi = widen(lo + term[0], hi + term[1])
+        for j in range(2):
+            term = _imul((jw[0].reshape(2, 4, n)[j], jw[1].reshape(2, 4, n)[j]), (wb[0][j], wb[1][j]))
+            lo, hi = widen(lo + term[0], hi + term[1])
+        return (np.maximum(lo, nat[0]), np.minimum(hi, nat[1]))
+
+
+def _a_priori(F, tb, start, taus, wb, hs: float, sign: float, iterations: int = 30):
+    """A box that holds the solution on a sub-step of length ``hs`` from ``start`` (forward in
+    time, ``sign`` = −1: backward): the a-priori enclosure theorem of
+    :func:`stt_sym.verify.intervals.picard` (start ± [0, hs] F(B) ⊆ B), iterated from ``start``
+    widened by 10 % and 1e-9 each round. Returns (box, ok) per column."""
+    n = start[0].shape[1]
+    box = start
+    ok = np.zeros(n, dtype=bool)
+    out = (np.full_like(start[0], -np.inf), np.full_like(start[1], np.inf))
+    step = (np.zeros(n), np.full(n, hs)) if sign > 0 else (np.full(n, -hs), np.zeros(n))
+    for _ in range(iterations):
+        inc = mul_rows(F(tb, box, taus, wb), step)
+        new = widen(start[0] + inc[0], start[1] + inc[1])
+        fin = np.all(np.isfinite(new[0]) & np.isfinite(new[1]), axis=0)
+        inside = np.all((new[0] >= box[0]) & (new[1] <= box[1]), axis=0) & fin & ~ok
+        out[0][:, inside], out[1][:, inside] = new[0][:, inside], new[1][:, inside]
+        ok |= inside
+        if ok.all():
+            break
+        pad = 0.1 * (new[1] - new[0]) + 1e-9
+        grown = (np.where(fin, new[0] - pad, -np.inf), np.where(fin, new[1] + pad, np.inf))
+        box = (np.where(ok, out[0], grown[0]), np.where(ok, out[1], grown[1]))
+    return out, ok
+
+
+def _arm_chain(F, a, b, start, taus, wb, substeps: int, sign: float):
+    """Enclosures of the state on each of ``substeps`` equal sub-steps of every tick, chained from
+    ``start`` (x_k forward, or x_{k+1} backward: ``sign`` = −1): on a sub-step the state lies in the
+    a-priori box E_j, and at its far end in X ± hs F(E_j) (the mean value of f over the path lies in
+    the hull of its values). Returns the list of E_j in time order and the columns proven."""
+    hs = float((b - a)[0]) / substeps
+    X, boxes = point(start), []
+    ok = np.ones(start.shape[1], dtype=bool)
+    for _ in range(substeps):
+        E, good = _a_priori(F, (a, b), X, taus, wb, hs, sign)
+        ok &= good
+        E = (np.where(good, E[0], -np.inf), np.where(good, E[1], np.inf))
+        boxes.append(E)
+        d = F((a, b), (np.where(good, E[0], 0.0), np.where(good, E[1], 0.0)), taus, wb)
+        X = widen(
+            X[0] + sign * hs * (d[0] if sign > 0 else d[1]), X[1] + sign * hs * (d[1] if sign > 0 else d[0])
+        )
+    return (boxes if sign > 0 else boxes[::-1]), ok
+
+
+def arm_tick_rates(robot, ts, xs, us, w_bar: float, substeps: int = 8) -> np.ndarray:
+    """Per tick of a held planar-arm run, proven bounds of |q′_i| on it, shape (N − 1, 2) (inf
+    where nothing is proven). The plant's own model (its masses) with τ_k held and every
+    |w_i| ≤ w̄ on the torques: the tick is cut into ``substeps`` equal sub-steps, the state
+    enclosed on each by a validated chain forward from x_k and another backward from x_{k+1}
+    (:func:`_arm_chain`, :class:`_ArmRHS`); the true solution lies in both, so in their
+    intersection, whose largest |q′_i| over the sub-steps is the tick's bound. (One box over the
+    whole tick does not close at w̄ = 1 N m: the light distal link's q″ spans ±6 rad/s².)"""
+    n = xs.shape[0] - 1
+    if n < 1:
+        return np.zeros((0, 2))
+    h = np.diff(np.asarray(ts, dtype=float))
+    if not np.allclose(h, h[0], rtol=1e-9):
+        raise ValueError("arm_tick_rates: expected equal ticks")
+    F = _ArmRHS(robot)
+    a, b = np.asarray(ts[:-1], dtype=float), np.asarray(ts[1:], dtype=float)
+    x0, x1 = np.asarray(xs[:-1], dtype=float).T, np.asarray(xs[1:], dtype=float).T
+    good = np.all(np.isfinite(x0), axis=0) & np.all(np.isfinite(x1), axis=0)
+    x0, x1 = np.where(good, x0, 0.0), np.where(good, x1, 0.0)
+    taus = point(np.where(np.isfinite(us[:-1]), us[:-1], 0.0).T)
+    wb = (np.full((2, n), -w_bar), np.full((2, n), w_bar))
+    fwd, ok_f = _arm_chain(F, a, b, x0, taus, wb, substeps, 1.0)
+    bwd, ok_b = _arm_chain(F, a, b, x1, taus, wb, substeps, -1.0)
+    out = np.zeros((2, n))
+    for (flo, fhi), (blo, bhi) in zip(fwd, bwd):
+        lo, hi = np.maximum(flo[2:], blo[2:]), np.minimum(fhi[2:], bhi[2:])
+        out = np.maximum(out, np.maximum(np.abs(lo), np.abs(hi)))
+    out = out.T
+    out[~((ok_f | ok_b) & good)] = np.inf
+    return out * (1 + 1e-12)
+
+
+def second_order_limits(robot, ts, xs, us_raw, w_bar: float, held: bool, us=None) -> dict | None:
     """A second-order robot's limits as run, the same count for every method (None for another
     robot or a run in continuous time). On a held tick q′(t_k + τ) = q′_k + τ u_k + ∫₀^τ w, which
     departs from the straight line between its two samples by at most h w̄/2 (2τ(1 − τ/h) w̄), so
     max_tick |q′_i| ≤ max(|q′_k,i|, |q′_k+1,i|) + h w̄/2: a tick counts as a *velocity violation*
     when that proven bound exceeds v_max,i for some i (it may count a tick that stayed inside by
     less than h w̄/2; never misses one). An *input violation* is a tick whose commanded input
-    (the method's output, before the actuator's clip to the box) has some |u_i| > u_max,i."""
+    (the method's output, before the actuator's clip to the box) has some |u_i| > u_max,i. The
+    planar arm's rates on a tick are bounded by :func:`arm_tick_rates` (from the applied torques
+    ``us``) instead."""
     if not held or not hasattr(robot, "v_max") or not robot.v_max:
         return None
     k = robot.m
     qd = np.abs(xs[:, k:])
     h = np.diff(ts)[:, None]
     v_max, u_max = np.asarray(robot.v_max, dtype=float), np.asarray(robot.u_max, dtype=float)
-    tick = np.maximum(qd[:-1], qd[1:]) + 0.5 * h * w_bar
+    if robot.name == "planar_arm" and us is not None:
+        tick = arm_tick_rates(robot, ts, xs, np.asarray(us, dtype=float), w_bar)
+    else:
+        tick = np.maximum(qd[:-1], qd[1:]) + 0.5 * h * w_bar
     tol = 1 + 1e-9
     vel = np.any(tick > v_max * tol, axis=1) | ~np.all(np.isfinite(tick), axis=1)
     raw = np.abs(np.asarray(us_raw, dtype=float)[:-1])
@@ -271,12 +402,18 @@ def _robot_result(
     limits = None
     if held and hasattr(robot, "v_max"):
         commanded = raw if raw is not None else _commanded(controller, ts, xs, zs)
-        limits = second_order_limits(robot, ts, xs, us if commanded is None else commanded, dist_bound, held)
+        limits = second_order_limits(
+            robot, ts, xs, us if commanded is None else commanded, dist_bound, held, us=us
+        )
     traj = Trajectory(ts, xs, us, lo, up, es, zs, w)
     spec = task.metrics_spec
     pos = xs[:, : robot.k]
     w_between = dist_bound
-    if held and hasattr(robot, "tick_speed"):  # a robot that bounds its positions' speed itself
+    if held and robot.name == "planar_arm":  # the joints' rates by a validated enclosure of the tick
+        rates = arm_tick_rates(robot, ts, xs, us, dist_bound)
+        euc = np.linalg.norm(rates, axis=1)
+        v_fwd, w_between = np.append(euc, euc[-1] if euc.size else 0.0), 0.0
+    elif held and hasattr(robot, "tick_speed"):  # a robot that bounds its positions' speed itself
         v_fwd, w_between = robot.tick_speed(xs, us, dist_bound, h), 0.0
     elif held:
         v_fwd = us[:, 0]

@@ -120,6 +120,12 @@ def _robot_run(task: RunTask, spec: Spec, method: Method, progress: Callable | N
 
         spec = second_order_spec(spec, task.period, None)
     robot_task = as_task(spec)
+    if spec.system.model == "planar_arm":  # the plant's masses: the model's × the run's scale
+        from stt_sym.study.tasks import mass_scale
+
+        scale = mass_scale(task)
+        if scale != 1.0:
+            robot_task = dataclasses.replace(robot_task, robot=robot_task.robot.with_plant(scale))
     if isinstance(method, STTMethod):
         design = getattr(method, "second_order", None)  # the held design's own robot (its β, λ, w̄)
         ctrl = RobotController(method, robot_task.robot if design is None else design.robot)

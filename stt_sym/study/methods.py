@@ -503,6 +503,8 @@ def _stt_factory(kind: str, continuous: bool) -> Factory:
     def factory(spec, *, system, w_max, period, u_max, overrides) -> STTMethod:
         if spec.system.model == "double_integrator":
             return _second_order_stt(token, spec, w_max, period, overrides)
+        if spec.system.model == "planar_arm":
+            return _arm_stt(token, spec, period, overrides)
         syn = stt_synthesis(
             token, spec, system=system, w_max=w_max, period=period, u_max=u_max, overrides=overrides
         )
@@ -570,6 +572,32 @@ def _second_order_stt(token: str, spec: Spec, w_max: float, period: float, overr
     return ctrl
 
 
+#: Planar-arm designs of a study by (design key, period, rule).
+_ARM_DESIGNS = memo("arm-study-designs", 16, "planar-arm designs of a study")
+
+
+def _arm_stt(token: str, spec: Spec, period: float, overrides: Mapping) -> STTMethod:
+    """The STT of a planar-arm task in a study: :func:`stt_sym.synthesis.planar_arm.design_arm` at
+    the study's period. It certifies nothing (a held model-free torque loop has no certificate,
+    docs/design.md §13), so its refusal is the row's one-line "no design" (a :class:`PlanError`);
+    the other methods of the study run on."""
+    from stt_sym.synthesis.planar_arm import design_arm
+
+    info = method_info(token)
+    if info.continuous or info.tube_kind not in ("optimal", "auto"):
+        raise SpecError(
+            f"method {token!r}: a planar arm's tube is the minimum-effort tube; expected stt-optimal or stt-auto"
+        )
+    unknown_settings(token, overrides, ("rule",))
+    rule = overrides.get("rule")
+    s = dataclasses.replace(spec, controller=dataclasses.replace(spec.controller, period=float(period)))
+    key = (design_key(s), float(period), rule)
+    design = _ARM_DESIGNS.get_or_make(key, lambda: design_arm(s, rule=rule))
+    if not design.certified:
+        raise PlanError(design.reason)
+    raise AssertionError("a planar-arm design is never certified here")  # pragma: no cover
+
+
 def _within_input_box(cert, u_max: float, why: str | None = None):
     """The held-loop certificate of the law as run under the input box |u_i| <= u_max.
 
@@ -605,7 +633,9 @@ for _kind in (*_STT_KINDS, "auto"):
         saturates=True,
         family="stt",
         tube_kind=_kind,
-        robot=("unicycle", "double_integrator") if _kind in ("optimal", "auto") else ("unicycle",),
+        robot=("unicycle", "double_integrator", "planar_arm")
+        if _kind in ("optimal", "auto")
+        else ("unicycle",),
     )
 for _kind in (*_STT_KINDS, "auto"):
     register_method(

@@ -25,7 +25,14 @@ from stt_sym.sim.metrics import time_histogram
 from stt_sym.sim.simulate import SimulationResult
 from stt_sym.study.methods import MethodReport, method_info
 from stt_sym.study.report import Row
-from stt_sym.study.tasks import RunTask, gain_factors, mismatched_plant, task_case, task_model, task_spec
+from stt_sym.study.tasks import (
+    RunTask,
+    mismatched_plant,
+    task_case,
+    task_gain_factors,
+    task_model,
+    task_spec,
+)
 from stt_sym.task.disturbances import disturbance_of
 from stt_sym.task.spec import Spec
 from stt_sym.task.systems import ControlAffineSystem
@@ -114,6 +121,8 @@ def _new_effort_bound(spec, model, gain_error, drift, factors) -> tuple[float | 
     ‖ẋ‖ ≤ ‖g‖ ‖diag(s) u‖ ≤ max(s) ‖u‖, hence ∫‖u‖² ≥ L*²/(max(s)² t_c)."""
     plant = mismatched_plant(model, gain_error, drift)
     b = effort_lower_bound(spec, system=plant)
+    if b.yardstick:  # stated as such (the planar arm): the ratio is a yardstick, not a floor
+        return float(b.effort), f"effort ratio: {b.reason}"
     if not b.valid:
         return None, f"effort bound: {b.reason}"
     scale = 1.0 if factors is None else max(factors) ** 2
@@ -165,13 +174,13 @@ def make_row(
     u_max = float(task.u_max)
     n_dec, dec_med, dec_p99, dec_hist = _decision_times(report, result)
     native = [d.native_s for d in report.decisions if getattr(d, "native_s", None) is not None]
-    factors = gain_factors(task.seed, spec.n, task.gain_scale)
+    factors = task_gain_factors(task, spec)
     bound_value, bound_note = _effort_bound(
         spec,
         task_model(task, spec),
         float(task.gain_error),
         float(task.drift),
-        None if all(f == 1 for f in factors) else factors,
+        None if all(f == 1 for f in factors) or spec.system.model == "planar_arm" else factors,
     )
     tr = result.trajectory
     if math.isfinite(u_max) and tr.u.shape[0] > 1:

@@ -49,6 +49,7 @@ __all__ = [
     "design_info",
     "gain_factors",
     "make_tasks",
+    "mass_scale",
     "mismatched_plant",
     "parse_gain_scale",
     "parse_key_values",
@@ -56,6 +57,7 @@ __all__ = [
     "quantity_value",
     "seeded_spec",
     "task_case",
+    "task_gain_factors",
     "task_model",
     "task_plant",
     "task_spec",
@@ -110,9 +112,11 @@ def check_robot_study(
     periods=(),
 ) -> None:
     """On a robot task, refuse in one line what a robot study does not take: a study-wide input
-    bound (the robot's box is its task's, per input), a gain range or mismatch of the plant, a
-    disturbance that depends on the state (push, worst), and for a double integrator that states
-    its ``[controller] period`` another period (its design is certified at its own)."""
+    bound (the robot's box is its task's, per input), a gain range or mismatch of the plant (a
+    planar arm takes a mass range ``gain_scale`` inside its declared ``gain_range``: its plant's
+    masses, :func:`mass_scale`), a disturbance that depends on the state (push, worst), and for a
+    double integrator that states its ``[controller] period`` another period (its design is
+    certified at its own)."""
     if not spec.system.robot:
         return
     model = spec.system.model
@@ -134,7 +138,16 @@ def check_robot_study(
             f"--disturbance={disturbance!r}: a {model} run takes a disturbance of time only; expected one of "
             f"{', '.join(ROBOT_DISTURBANCES)}"
         )
-    if parse_gain_scale(gain_scale) != (1.0, 1.0) or gain_error or drift:
+    scale = parse_gain_scale(gain_scale)
+    if model == "planar_arm" and scale != (1.0, 1.0) and not (gain_error or drift):
+        lo, hi = (float(v) for v in spec.system.gain_range)
+        if not (lo * (1 - 1e-12) <= scale[0] and scale[1] <= hi * (1 + 1e-12)):
+            raise SpecError(
+                f"--gain-scale={scale[0]:g},{scale[1]:g}: a planar arm's plant masses are drawn inside its "
+                f"declared mass range [system] gain_range = [{lo:g}, {hi:g}]; expected LO,HI inside it"
+            )
+        return
+    if scale != (1.0, 1.0) or gain_error or drift:
         raise SpecError(
             f"--gain-scale/--gain-error/--drift: the {model} plant is simulated on its stated model; "
             "expected none of them on a robot task"
@@ -269,6 +282,21 @@ def gain_factors(seed: int | None, n: int, gain_scale: tuple[float, float]) -> t
     return tuple(rng.uniform(lo, hi, size=n).tolist())
 
 
+def task_gain_factors(task: RunTask, spec: Spec) -> tuple[float, ...]:
+    """The plant's gain factors of a task: per input (:func:`gain_factors`), or for a planar arm
+    the one factor of its masses (:func:`mass_scale`)."""
+    if spec.system.model == "planar_arm":
+        return (mass_scale(task),)
+    return gain_factors(task.seed, spec.n, task.gain_scale)
+
+
+def mass_scale(task: RunTask) -> float:
+    """A planar-arm run's plant masses ÷ the model's: uniform in the study's ``gain_scale`` range
+    (LO = HI: that factor), drawn from the seed's own stream as :func:`gain_factors` draws a gain;
+    1 without a range."""
+    return gain_factors(task.seed, 1, task.gain_scale)[0] if task.seed is not None else 1.0
+
+
 def seeded_spec(
     spec: Spec,
     seed: int,
@@ -295,7 +323,8 @@ def seeded_spec(
         out = dataclasses.replace(spec, x0=tuple(x0.tolist()), state0=state, disturbance=dist)
     else:
         out = dataclasses.replace(spec, x0=tuple(x0.tolist()), disturbance=dist)
-    if tuple(map(float, gain_scale)) != (1.0, 1.0):
+    if tuple(map(float, gain_scale)) != (1.0, 1.0) and spec.system.model != "planar_arm":
+        # (a planar arm's declared mass range stays the task's: the drawn range lies inside it)
         system = dataclasses.replace(spec.system, gain_range=tuple(map(float, gain_scale)))
         out = dataclasses.replace(out, system=system)
     return out

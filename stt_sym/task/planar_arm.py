@@ -159,8 +159,10 @@ class PlanarArm(SecondOrderRobot):
             f"clipped to |τ_i| ≤ {', '.join(f'{b:g}' for b in self.u_max)}"
         )
 
-    def tick_speed(self, xs, us, w_bar, h):  # pragma: no cover - the arm's runs are continuous
-        raise NotImplementedError("the planar arm's runs are continuous; no held-tick speed bound")
+    def tick_speed(self, xs, us, w_bar, h):
+        """The arm's held ticks are bounded in the simulator, by a validated enclosure
+        (:func:`stt_sym.sim.robot.arm_tick_rates`), not by a closed form."""
+        raise NotImplementedError("the planar arm's tick bound is stt_sym.sim.robot.arm_tick_rates")
 
 
 @memoised("planar arms", 16, "planar arms by their parameters")
