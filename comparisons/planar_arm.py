@@ -1,4 +1,4 @@
-"""The baselines on the planar arm: nonlinear MPC and an HOCBF-QP of its own model, as their communities run them.
+"""The planar arm's baselines: nonlinear MPC and an HOCBF-QP of its own model, as their communities run them.
 
 A planar-arm task (:mod:`stt_sym.task.planar_arm`) states M(q) q″ + C(q, q′) q′ + G(q) = τ + w,
 state (q1, q2, q1′, q2′), |w_i| ≤ w̄ on the torques, the joint-rate box |q′_i| ≤ v_max, the torque
@@ -372,7 +372,8 @@ class ArmMPC(ShootingMPC):
             f"{self.tau[-1]:g} s), {st.rk4_substeps} RK4 steps per interval of the nominal model, "
             f"{self.solver_name}; |q'| <= {np.array2string(self.v_lim, precision=3)} rad/s and |tau| <= "
             f"{self.u_max.min():g} N m hard; a_w = {np.array2string(self.a_w, precision=3)} rad/s^2; "
-            f"obstacles (p = {st.cover_p:g}) grown by {st.obstacle_margin:g} + hold {self.hold:.3g} + r(τ) <= "
+            f"obstacles (p = {st.cover_p:g}) grown by {st.obstacle_margin:g} + hold {self.hold:.3g} + "
+            "r(τ) <= "
             f"{float(self.radius(self.tau[-1])):.3g} rad; route {self.route.length:.3g} rad at <= "
             f"{self.route.cruise:.3g} rad/s, arriving at {self.route.t_arrive:.3g} s"
         ]
@@ -400,7 +401,8 @@ class ArmCBFSettings:
     cover_p: float = 20.0
     rate_cap: float = 0.6
     hold_margin: bool = True
-    barrier_robust: float = 1.0
+    barrier_robust: float = 0.0
+    rate_robust: float = 0.0
     clf_robust: float = 1.0
     clf_layer: float = 0.05
     relax_weight: float = 100.0
@@ -421,7 +423,7 @@ class ArmCBFSettings:
                 "clf_layer", "relax_weight", "barrier_slack_weight", "period", "cover_p", "rate_cap",
                 "route_accel",
             ),
-            nonneg=("margin", "barrier_robust", "clf_robust", "route_clearance"),
+            nonneg=("margin", "barrier_robust", "rate_robust", "clf_robust", "route_clearance"),
             fraction=("accel_fraction", "speed_fraction", "arrival"),
         )  # fmt: skip
         if self.alpha_v_period > 1:
@@ -576,7 +578,7 @@ class ArmCBFQP:
             d[1 : 1 + J, :2] = a_h.reshape(-1, 2)
             self.l[1 : 1 + J] = np.clip(lo_h.ravel(), -self.inf, self.inf)
         # the joint-rate barriers: (M⁻¹ τ)_i between lo and hi
-        rob = w * np.abs(Minv).sum(axis=1)
+        rob = st.rate_robust * w * np.abs(Minv).sum(axis=1)
         hi_v = self.alpha_v * (self.v_lim - qd) - drift - rob
         lo_v = -self.alpha_v * (self.v_lim + qd) - drift + rob
         bad = lo_v > hi_v

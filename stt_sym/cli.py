@@ -1397,15 +1397,25 @@ def cmd_compare(args) -> int:
     again = f", {len(journal.finished)} of them from the journal" if resume else ""
     print(f"{len(tasks)} runs{again} in {result.wall_time_s:.1f} s on {result.executor}; results in {out}/")
     errors = [r for r in result.rows if r.status == "error"]
-    if errors:
-        e = errors[0]
+    refused = [r for r in errors if str(r.error).startswith("no design:")]
+    failed = [r for r in errors if r not in refused]
+    by_method: dict[str, list] = {}
+    for r in refused:  # a method with no design for the task: one line per method, the others ran
+        by_method.setdefault(r.method, []).append(r)
+    for method, rs in by_method.items():
         print(
-            f"stt-sym: {len(errors)} of {len(tasks)} runs ended in error (first: {e.method}, seed {e.seed}: "
+            f"stt-sym: {method}: no design for {len(rs)} of its runs (first, seed {rs[0].seed}: "
+            f"{str(rs[0].error).removeprefix('no design: ')}); their rows have status error",
+            file=sys.stderr,
+        )
+    if failed:
+        e = failed[0]
+        print(
+            f"stt-sym: {len(failed)} of {len(tasks)} runs ended in error (first: {e.method}, seed {e.seed}: "
             f"{e.error}); their rows have status error (--resume {out} runs them again)",
             file=sys.stderr,
         )
-        return EXIT_FAILED
-    return EXIT_OK
+    return EXIT_FAILED if errors else EXIT_OK
 
 
 def cmd_methods(args) -> int:

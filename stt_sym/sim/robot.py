@@ -133,6 +133,10 @@ class _ArmRHS:
         self.J = IntervalFunction(jac)
 
     def __call__(self, tb, box, taus, wb):
+        with np.errstate(invalid="ignore", over="ignore"):  # a column not closed is ±inf
+            return self._enclose(tb, box, taus, wb)
+
+    def _enclose(self, tb, box, taus, wb):
         (nat,) = self.F(tb, box, taus, wb)
         mid = 0.5 * (box[0] + box[1])
         zero = np.zeros_like(wb[0])

@@ -586,7 +586,8 @@ def _arm_stt(token: str, spec: Spec, period: float, overrides: Mapping) -> STTMe
     info = method_info(token)
     if info.continuous or info.tube_kind not in ("optimal", "auto"):
         raise SpecError(
-            f"method {token!r}: a planar arm's tube is the minimum-effort tube; expected stt-optimal or stt-auto"
+            f"method {token!r}: a planar arm's tube is the minimum-effort tube; expected stt-optimal or "
+            "stt-auto"
         )
     unknown_settings(token, overrides, ("rule",))
     rule = overrides.get("rule")
