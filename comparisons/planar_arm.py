@@ -191,6 +191,10 @@ class ArmMPCSettings:
     jit: bool = field(default_factory=lambda: os.environ.get("STT_SYM_MPC_JIT", "1") != "0")
     warm_start: bool = True
     retry: bool = True
+    #: IPOPT after fatrop's warm and cold attempts fail: off, as on the arm's NLP (RK4 of M⁻¹ at
+    #: 80 stages) an IPOPT solve not JIT-compiled takes minutes, and it does not recover what
+    #: fatrop could not (measured on the 0.5× plant); the previous plan's next input is applied.
+    ipopt_retry: bool = False
     u_max: float | None = None  # the study's componentwise bound (unused: the robot's box is the task's)
 
     def __post_init__(self) -> None:

@@ -335,7 +335,7 @@ class ShootingMPC:
         if st.retry:
             if warm is not None:
                 attempts.append((self._cold, None, f"{solver} (cold)"))
-            if solver != "ipopt":
+            if solver != "ipopt" and getattr(st, "ipopt_retry", True):
                 attempts.append((None, warm, "ipopt"))
         c0, p0 = time.perf_counter(), time.process_time()
         ok, status, native, tries = False, "", 0.0, -1

@@ -70,7 +70,7 @@ def resolve_spec(arg: str) -> Spec:
 _ROBOT_COMMANDS = {
     "unicycle": "`check`, `run`, `codegen` or `compare`",
     "double_integrator": "`check`, `run`, `codegen` or `compare`",
-    "planar_arm": "`check` or `run --force`",
+    "planar_arm": "`check`, `run --force` or `compare`",
 }
 
 

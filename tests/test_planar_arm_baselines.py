@@ -53,7 +53,7 @@ def test_cbf_qp_keeps_out_of_the_forbidden_box_and_inside_the_torque_box(spec, b
 
 def test_the_torque_box_is_never_exceeded_by_any_baseline_command(spec):
     """The commands themselves (before the actuator's clip) stay in |τ_i| <= 40 under w̄ = 1."""
-    for method in ("mpc-nominal", "cbf-qp"):
+    for method in ("mpc", "cbf-qp"):
         _, out = _run(spec, method, bound=1.0, kind="bias", seed=2)
         assert out.row.input_violations == 0, method
 
