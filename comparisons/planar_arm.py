@@ -399,7 +399,7 @@ class ArmCBFSettings:
     alpha_brake: float = 0.8
     alpha2_period: float = 0.5
     alpha_v_period: float = 0.5
-    tau_p_tc: float = 0.1
+    tau_p_tc: float = 0.05  # chosen on tuning seeds 1000+ of the upright arm (docs/design.md §13)
     tau_v_tc: float = 0.03
     margin: float = 0.01
     cover_p: float = 20.0
@@ -416,6 +416,11 @@ class ArmCBFSettings:
     accel_fraction: float = 0.8
     speed_fraction: float = 0.9
     arrival: float = 0.8
+    #: A disturbance observer (DOB-CBF): the torque bias d̂ from the one-tick residual
+    #: M (q′_k − q′_{k−1})/h − (τ_{k−1} − C q′ − G), low-passed over ``observer_periods`` ticks,
+    #: enters the barrier, rate and CLF rows and the cost's holding torque as M q″ = τ + d̂ − C q′ − G.
+    observer: bool = True
+    observer_periods: float = 3.0
     period: float | None = None
     u_max: float | None = None  # the study's componentwise bound (unused: the robot's box is the task's)
 
@@ -425,7 +430,7 @@ class ArmCBFSettings:
             positive=(
                 "alpha_tc", "alpha2_period", "alpha_brake", "alpha_v_period", "tau_p_tc", "tau_v_tc",
                 "clf_layer", "relax_weight", "barrier_slack_weight", "period", "cover_p", "rate_cap",
-                "route_accel",
+                "route_accel", "observer_periods",
             ),
             nonneg=("margin", "barrier_robust", "rate_robust", "clf_robust", "route_clearance"),
             fraction=("accel_fraction", "speed_fraction", "arrival"),
@@ -542,6 +547,21 @@ class ArmCBFQP:
         self.soft = 0
         self.stops = 0
         self.qp_time = math.nan
+        self.dhat = np.zeros(2)
+        self._last = None  # (t, q′, τ) of the previous tick, for the observer
+
+    def _observe(self, t: float, x: np.ndarray, M: np.ndarray, tau0: np.ndarray) -> None:
+        """The observer's update from the tick just ended (ArmCBFSettings.observer)."""
+        last = self._last
+        if last is None or not self.settings.observer:
+            return
+        t1, qd1, tau1 = last
+        dt = t - t1
+        if not dt > 0:
+            return
+        raw = M @ ((x[2:] - qd1) / dt) - (tau1 - tau0)
+        if np.all(np.isfinite(raw)):
+            self.dhat = self.dhat + (raw - self.dhat) / max(1.0, self.settings.observer_periods)
 
     @property
     def deadlocked(self) -> bool:
@@ -566,6 +586,11 @@ class ArmCBFQP:
             return np.zeros(2)
         h, a_h, lo_h, Minv, drift, tau0 = (np.asarray(v.full(), dtype=float) for v in self._terms(x))
         h, Minv, drift, tau0 = h.ravel(), Minv.reshape(2, 2), drift.ravel(), tau0.ravel()
+        self._observe(t, x, np.linalg.inv(Minv), tau0)
+        dh = self.dhat
+        drift = drift + Minv @ dh  # q″ at τ = 0 with the estimate
+        lo_h = lo_h.ravel() - (a_h.reshape(-1, 2) @ dh if a_h.size else 0.0)
+        tau0 = tau0 - dh  # the torque that holds the arm, the estimate taken off
         if h.size:
             self.min_h = min(self.min_h, float(h.min()))
         q, qd = x[:2], x[2:]
@@ -580,7 +605,7 @@ class ArmCBFQP:
         self._b_V = -self.lam * V - 2.0 * float(sigma @ (drift - ar + self.kappa * (qd - vr))) - m_V
         if J:
             d[1 : 1 + J, :2] = a_h.reshape(-1, 2)
-            self.l[1 : 1 + J] = np.clip(lo_h.ravel(), -self.inf, self.inf)
+            self.l[1 : 1 + J] = np.clip(lo_h, -self.inf, self.inf)
         # the joint-rate barriers: (M⁻¹ τ)_i between lo and hi
         rob = st.rate_robust * w * np.abs(Minv).sum(axis=1)
         hi_v = self.alpha_v * (self.v_lim - qd) - drift - rob
@@ -604,7 +629,9 @@ class ArmCBFQP:
             tau = tau0 - np.linalg.solve(Minv, qd / self.period)
         else:
             tau = out[0]
-        return np.clip(tau, -self.u_max, self.u_max)
+        tau = np.clip(tau, -self.u_max, self.u_max)
+        self._last = (t, qd.copy(), tau.copy())
+        return tau
 
     def notes(self) -> list[str]:
         out = [
@@ -615,6 +642,11 @@ class ArmCBFQP:
             f"{self.route.cruise:.3g} rad/s, arriving at {self.route.t_arrive:.3g} s; min h at the samples "
             f"{self.min_h:.3g} rad"
         ]
+        if self.settings.observer:
+            out.append(
+                "disturbance observer: final torque-bias estimate "
+                f"{np.array2string(self.dhat, precision=3)} N m"
+            )
         if self.qp_failures:
             out.append(
                 f"CBF-QP: {self.qp_failures} QPs infeasible with the CLF row, {self.soft} with a barrier "

@@ -62,7 +62,7 @@ def test_the_stt_at_a_period_is_a_one_line_no_design_row_and_the_others_run(spec
     rows = [run_task(RunTask(spec, m, 0, bound=0.0, period=0.1)).row for m in ("stt-optimal", "cbf-qp")]
     stt, cbf = rows
     assert stt.status == "error" and stt.error.startswith("no design: planar_arm at h = 0.1 s")
-    assert "held model-free torque loop" in stt.error and "\n" not in stt.error
+    assert "held model-free rate loop" in stt.error and "\n" not in stt.error
     assert cbf.status == "ok" and cbf.satisfied
 
 
@@ -146,7 +146,7 @@ def test_compare_on_the_arm_reports_the_stt_refusal_in_one_line_and_runs_the_res
     )  # fmt: skip
     assert r.returncode == 1 and r.stderr.count("\n") == 1
     assert r.stderr.startswith("stt-sym: stt-optimal: no design for 1 of its runs")
-    assert "held model-free torque loop" in r.stderr and "ended in error" not in r.stderr
+    assert "held model-free rate loop" in r.stderr and "ended in error" not in r.stderr
     rows = {row["method"]: row for row in json.loads((out / "results.json").read_text())}
     assert rows["stt-optimal"]["status"] == "error" and rows["cbf-qp"]["status"] == "ok"
     assert rows["cbf-qp"]["satisfied"]
