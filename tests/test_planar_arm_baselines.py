@@ -150,3 +150,43 @@ def test_compare_on_the_arm_reports_the_stt_refusal_in_one_line_and_runs_the_res
     rows = {row["method"]: row for row in json.loads((out / "results.json").read_text())}
     assert rows["stt-optimal"]["status"] == "error" and rows["cbf-qp"]["status"] == "ok"
     assert rows["cbf-qp"]["satisfied"]
+
+
+def test_the_cbf_qp_observer_finds_a_constant_torque_bias(spec):
+    """Held at 10 Hz on the model's own plant with a constant bias b on the torques, the
+    observer's estimate d̂ settles near b once the arm is at rest (the residual's Euler error is
+    gone there), and the run with the observer holds the arm closer to its route than without."""
+    from comparisons.planar_arm import ArmCBFQP, ArmCBFSettings
+    from stt_sym.task.planar_arm import planar_arm_for
+
+    arm = planar_arm_for(spec)
+    x, tau = ca.SX.sym("x", 4), ca.SX.sym("tau", 2)
+    f = ca.Function("f", [x, tau], [arm.xdot(x, tau)])
+    bias = np.array([0.8, -0.6])
+
+    def step(xk, tk, h=0.1, n=50):
+        for _ in range(n):
+            dt = h / n
+            k1 = np.asarray(f(xk, tk + bias)).ravel()
+            k2 = np.asarray(f(xk + dt / 2 * k1, tk + bias)).ravel()
+            k3 = np.asarray(f(xk + dt / 2 * k2, tk + bias)).ravel()
+            k4 = np.asarray(f(xk + dt * k3, tk + bias)).ravel()
+            xk = xk + dt / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
+        return xk
+
+    err = {}
+    for observer in (True, False):
+        cbf = ArmCBFQP(spec, ArmCBFSettings(observer=observer, period=0.1), w_max=1.0)
+        xk = np.asarray(spec.state0, dtype=float)
+        dev = []
+        for k in range(40):
+            t = 0.1 * k
+            tk = cbf(t, xk)
+            dev.append(float(np.linalg.norm(xk[:2] - cbf.route.at(t)[0][0])))
+            xk = step(xk, tk)
+        err[observer] = max(dev[10:])
+        if observer:
+            assert np.all(np.abs(cbf.dhat - bias) <= 0.1 * np.abs(bias)), cbf.dhat
+        else:
+            assert np.all(cbf.dhat == 0)
+    assert err[True] < err[False]
