@@ -171,6 +171,17 @@ class UnicycleMPCSettings:
         return dataclasses.asdict(self)
 
 
+def interval_states(substeps: int, checks: int) -> ca.Function:
+    """F(x, u, h, d) = (the state after one interval of h, its interior states as columns): RK4
+    of the unicycle with ``substeps`` sub-steps. :func:`rk4_states` gives the states after each
+    sub-step, so the interior ones, at i h/S for i = 1 … ``checks`` (≤ S − 1), are its first
+    ``checks`` entries, in the order of the obstacle rows' prediction times."""
+    xs, us, hh = ca.SX.sym("xs", 3), ca.SX.sym("us", 2), ca.SX.sym("hh")
+    ds = ca.SX.sym("ds", 3)
+    states = rk4_states(lambda _t, xx: ca.mtimes(_g(xx), us) + ds, 0.0, xs, hh, substeps)
+    return ca.Function("F", [xs, us, hh, ds], [states[-1], ca.horzcat(*states[: max(checks, 1)])])
+
+
 #: Symbolic NLPs by structure (one per arena and grid in a process).
 _UNI_NLPS = memo("unicycle-mpc-nlps", 8, "symbolic unicycle MPC NLPs by structure")
 
@@ -248,10 +259,7 @@ class UnicycleMPC(ShootingMPC):
         cen, grow, flat_c, flat_g = cover_symbols(self.covers, n_rows)
         P = ca.vertcat(x_init, dhat, active, hs, wts, goal, tlo, thi, *flat_c, *flat_g)
         q, rv, rw, qf, l1, l2 = (wts[i] for i in range(6))
-        xs, us, hh = ca.SX.sym("xs", 3), ca.SX.sym("us", 2), ca.SX.sym("hh")
-        ds = ca.SX.sym("ds", 3)
-        states = rk4_states(lambda _t, xx: ca.mtimes(_g(xx), us) + ds, 0.0, xs, hh, S)
-        F = ca.Function("F", [xs, us, hh, ds], [states[-1], ca.horzcat(*states[1 : 1 + max(checks, 1)])])
+        F = interval_states(S, checks)
         n_s = [2 + n_obs * n_rows[k] for k in range(N + 1)]
         X, U, Sl = decision_symbols(N, 3, 2, n_s)
         rows = Rows()

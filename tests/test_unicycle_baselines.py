@@ -159,3 +159,24 @@ def test_the_cbf_qp_follows_the_route_past_moving_disks():
         met[name] = (result.satisfied, result.metrics.collided)
     assert met["route"] == (True, False)
     assert met["none"] != (True, False)
+
+
+def test_the_mpc_checks_its_interior_states_at_the_rows_times():
+    """The obstacle rows of an interval sit at τ_k + i h/S (i = 1 … S − 1): the states they check
+    are the sub-steps' own, not shifted by one (the last interior column is not the interval's end)."""
+    import casadi as ca
+
+    from comparisons.unicycle import interval_states
+    from stt_sym.task.systems import rk4_states
+
+    S, h = 4, 0.2
+    F = interval_states(S, S - 1)
+    x0, u, d = np.array([0.1, 0.2, 0.3]), np.array([0.7, 1.5]), np.zeros(3)
+    end, inner = (np.asarray(v) for v in F(x0, u, h, d))
+    xs = ca.SX.sym("x", 3)
+    for i in range(1, S):
+        ref = rk4_states(lambda _t, xx: ca.vertcat(u[0] * ca.cos(xx[2]), u[0] * ca.sin(xx[2]), u[1]),
+                         0.0, xs, i * h / S, i)[-1]  # fmt: skip
+        expected = np.asarray(ca.Function("r", [xs], [ref])(x0)).ravel()
+        assert np.allclose(inner[:, i - 1], expected, atol=1e-12)
+    assert not np.allclose(inner[:, -1], end.ravel())
