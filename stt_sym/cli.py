@@ -935,7 +935,11 @@ def cmd_codegen(args) -> int:
             "--mass-scale"
         )
     if spec.system.model == "double_integrator":
+        if args.no_period or (spec.controller.period is None and args.step is None):
+            return _codegen_arm(args, spec)  # the continuous rate-loop design, held at the tick
         return _codegen_second_order(args, spec)
+    if args.no_period:
+        raise SpecError("--no-period: only a double integrator's codegen takes it (its continuous design)")
     if args.step is None:
         args.step = 0.01
     if spec.system.robot:
@@ -1112,8 +1116,9 @@ def _print_robot_loop(code, report: dict, inputs: str, extra: str = "") -> None:
 
 
 def _codegen_arm(args, spec: Spec) -> int:
-    """``stt-sym codegen`` on a planar-arm task: the design's model-free law τ = K_v (v − q′)
-    (clipped to the torque box) in C, with the arm's model (masses × ``--mass-scale``) at the tick
+    """``stt-sym codegen`` on a rate-loop task (a planar arm; a double integrator's continuous
+    design): the design's model-free law u = K_v (v − q′) (clipped to the input box) in C, with the
+    robot's model (an arm's masses × ``--mass-scale``) at the tick
     ``--step`` (default: :func:`~stt_sym.export.robot.arm_default_step`). No certificate covers the
     held torque loop (the design's, where there is one, is of the continuous-time loop), so the export
     needs ``--force`` (without it: why, in one line, exit 2, nothing written) and says it is
@@ -1169,10 +1174,12 @@ def _codegen_arm(args, spec: Spec) -> int:
         f"wrote {', '.join(report['files'])} to {args.out}/ ({syn.label}, {robot.name}, tick {step:g} s, "
         f"{args.precision} precision; UNCERTIFIED)"
     )
+    u, unit, rate, gain = design.check.units
+    pos = rate.removesuffix("/s")
     print(
-        f"planar arm: tau = K_v (v - q'), K_v = {robot.k_v:.4g} N m s/rad, clipped to |tau_i| <= "
-        f"{', '.join(f'{b:g}' for b in robot.u_max)} N m; plant masses x{scale:g}; at h = {step:g} s "
-        f"the held torque loop has K_v h / lambda_min(M) = {ratio:.3g} "
+        f"{spec.system.model}: {u} = K_v (v - q'), K_v = {robot.k_v:.4g} {gain}, clipped to |{u}_i| <= "
+        f"{', '.join(f'{b:g}' for b in robot.u_max)} {unit}; plant masses x{scale:g}; at h = {step:g} s "
+        f"the held rate loop has K_v h / lambda_min(M) = {ratio:.3g} "
         f"({'< 2' if ratio < 2 else '>= 2: its linear part is unstable'}; not a certificate)"
     )
     if not args.compile:
@@ -1188,9 +1195,9 @@ def _codegen_arm(args, spec: Spec) -> int:
     print(
         "compiled closed loop (UNCERTIFIED): task met at the samples: "
         f"{'yes' if loop['satisfied'] else 'no'}; reached T at {reach}; min clearance "
-        f"{loop['min_clearance']:.4g} rad at the samples (not proven between them); max |e| "
-        f"{loop['max_abs_e']:.4g}; max |tau| {f(loop['peak_abs_tau'])} N m, clipped on "
-        f"{loop['clipped_ticks']} of {loop['ticks']} ticks; max |q'| {f(loop['peak_abs_qd'])} rad/s"
+        f"{loop['min_clearance']:.4g} {pos} at the samples (not proven between them); max |e| "
+        f"{loop['max_abs_e']:.4g}; max |{u}| {f(loop['peak_abs_tau'])} {unit}, clipped on "
+        f"{loop['clipped_ticks']} of {loop['ticks']} ticks; max |q'| {f(loop['peak_abs_qd'])} {rate}"
     )
     if "vs_python" in report:
         vs = report["vs_python"]
@@ -1198,7 +1205,7 @@ def _codegen_arm(args, spec: Spec) -> int:
         print(
             f"vs the held loop in Python ({vs['ticks']} ticks): max |dx| = {vs['max_abs_dx']:.3g}, "
             f"max |du| = {vs['max_abs_du']:.3g}, max |de| = {vs['max_abs_de']:.3g}; vs the continuous run "
-            f"(run): max |dq| = {c['max_abs_dq']:.3g} rad, max |dq'| = {c['max_abs_dqd']:.3g} rad/s"
+            f"(run): max |dq| = {c['max_abs_dq']:.3g} {pos}, max |dq'| = {c['max_abs_dqd']:.3g} {rate}"
         )
     else:
         vs, err = report["float_vs_double"], report["float_error"]
@@ -1207,7 +1214,7 @@ def _codegen_arm(args, spec: Spec) -> int:
             f"max |de| = {vs['max_abs_de']:.3g}, max |dx| = {vs['max_abs_dx']:.3g}"
         )
         print(
-            "float error in tau at the same state, MEASURED (not proven): "
+            f"float error in {u} at the same state, MEASURED (not proven): "
             + ", ".join(f"{a:.2e}" for a in err["du_measured"])
             + "; sampled first-order estimate (not proven): "
             + ", ".join(f"{a:.2e}" for a in err["du_estimate"])
@@ -1659,6 +1666,12 @@ def build_parser() -> argparse.ArgumentParser:
     q = sub.add_parser("codegen", help="export the controller, tube and model as C99")
     q.add_argument("spec")
     q.add_argument("--out", required=True, help="output folder")
+    q.add_argument(
+        "--no-period",
+        action="store_true",
+        help="a double integrator: export its continuous-time rate-loop design, held at --step (uncertified "
+        "there: needs --force)",
+    )
     q.add_argument(
         "--step",
         "--period",

@@ -82,3 +82,26 @@ def test_cli_check_and_run_without_the_period(tmp_path):
     assert r.returncode == 2 and r.stderr.count("\n") == 1 and "--no-period" in r.stderr
     r = run_cli("run", REACH, "--no-period", "--mass-scale", "2", "--out", tmp_path / "m")
     assert r.returncode == 2 and "mass range" in r.stderr and not (tmp_path / "m").exists()
+
+
+def test_codegen_exports_the_continuous_design_only_with_force(tmp_path):
+    """The continuous design held at a tick has no certificate: without --force one line, exit 2,
+    nothing written; with it the C law, and --no-period is refused on a model without the design."""
+    out = tmp_path / "c"
+    r = run_cli("codegen", REACH, "--no-period", "--out", out)
+    assert r.returncode == 2 and r.stderr.count("\n") == 1 and "UNCERTIFIED" in r.stderr and not out.exists()
+    r = run_cli("codegen", REACH, "--no-period", "--force", "--step", "0.01", "--out", out)
+    assert r.returncode == 0 and (out / "sttgen.c").exists()
+    report = json.loads((out / "codegen.json").read_text())
+    assert report["forced"] and report["step"] == 0.01 and report["k_v"] > 0
+    r = run_cli("codegen", "paper_case", "--no-period", "--out", tmp_path / "p")
+    assert r.returncode == 2 and "--no-period" in r.stderr and not (tmp_path / "p").exists()
+
+
+@pytest.mark.slow
+def test_the_compiled_continuous_design_follows_the_python_held_loop(tmp_path):
+    out = tmp_path / "c"
+    r = run_cli("codegen", REACH, "--no-period", "--force", "--compile", "--out", out)
+    assert r.returncode == 0, r.stderr
+    vs = json.loads((out / "codegen.json").read_text())["vs_python"]
+    assert vs["max_abs_dx"] <= 1e-12 and vs["same_ticks"]

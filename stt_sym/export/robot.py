@@ -297,16 +297,18 @@ def _header(syn, task, step: float, costs, real: _Real, check=None) -> str:
     box = ", ".join(f"{n} in [{lo:g}, {hi:g}]" for n, (lo, hi) in zip(names, lo_hi))
     if _arm(robot):
         about = _comment_lines(
-            f"The tube Gamma(t) = [gamma_l(t), gamma_u(t)] is over the joint angles y = q of the "
-            f"{robot.description}. The output's law gives the joint-rate command v; the torque is the "
-            f"model-free tau = K_v (v - q'), K_v = {robot.k_v!r} N m s/rad (no M, C, G), clipped to the "
-            f"torque box ({box}). The plant model (stt_plant_step) has the model's masses x "
-            f"{robot.plant_scale:g}."
+            f"The tube Gamma(t) = [gamma_l(t), gamma_u(t)] is over the positions y = q of the "
+            f"{robot.description}. The output's law gives the rate command v; the input is the "
+            f"model-free {robot.input_names[0].rstrip('0123456789')} = K_v (v - q'), K_v = {robot.k_v!r} "
+            f"(no model terms), clipped to the input box ({box}). The plant model (stt_plant_step) has "
+            "the model's masses x "
+            f"{_plant_scale(robot):g}."
         ) + _comment_lines("UNCERTIFIED at this tick (exported with --force): " + _arm_reason(check, step))
-        dims = """ * Dimensions: the state x = (q1, q2, q1', q2') has STT_NX entries (joint angles, then
- * rates), the input u (joint torques) STT_NU, e, gamma_l, gamma_u (the joint angles') STT_NY; the tube
- * state z has STT_NZ (0 for static tubes: pass NULL). Times in seconds, angles in radians. No function
- * allocates memory; all are reentrant apart from sharing read-only constants. Every output is finite
+        dims = """ * Dimensions: the state x = (q, q') has STT_NX entries (positions or joint angles, then
+ * rates), the input u (torques or accelerations) STT_NU, e, gamma_l, gamma_u (the positions')
+ * STT_NY; the tube state z has STT_NZ (0 for static tubes: pass NULL). Times in seconds, angles in
+ * radians. No function allocates memory; all are reentrant apart from sharing read-only constants.
+ * Every output is finite
  * for every input (NaN and infinities included).
 """
         apply = "tau = u"
@@ -513,15 +515,26 @@ int main(int argc, char **argv) {{
 
 
 def _arm(robot) -> bool:
-    """The planar arm (:class:`~stt_sym.task.planar_arm.PlanarArm`): τ = K_v (v − q′), no model."""
-    return hasattr(robot, "k_v") and hasattr(robot, "plant_scale")
+    """A rate-loop robot (the planar arm, :class:`~stt_sym.task.planar_arm.PlanarArm`; a double
+    integrator of the continuous design): u = K_v (v − q′), no model."""
+    return float(getattr(robot, "k_v", 0.0) or 0.0) > 0.0
+
+
+def _plant_scale(robot) -> float:
+    """The plant's mass scale of a rate-loop robot (1: the model's; a double integrator has none)."""
+    return float(getattr(robot, "plant_scale", 1.0))
+
+
+def _lam_min(design) -> float:
+    """λ_min(M) over the design's joint box and declared masses (M = I for a double integrator)."""
+    return float(design.bounds.lam_min) if design.bounds is not None else 1.0
 
 
 def _arm_reason(check, step: float) -> str:
     """Why the arm's exported law is not certified at tick ``step`` (``check``: the
     :class:`~stt_sym.synthesis.planar_arm.ArmDesign`; :func:`arm_uncertified_reason`)."""
     if check is None:
-        return "the planar arm's held torque loop has no certificate"
+        return "the held rate loop has no certificate"
     return arm_uncertified_reason(check, step)
 
 
@@ -533,8 +546,8 @@ def arm_uncertified_reason(design, step: float) -> str:
         return design.reason
     r = arm_held_ratio(design, step)
     return (
-        f"planar_arm: the design is certified in continuous time only; held at h = {step:g} s the torque "
-        f"loop has no certificate (K_v h / lambda_min(M) = {r:.3g}"
+        f"{design.spec.system.model}: the design is certified in continuous time only; held at "
+        f"h = {step:g} s the rate loop has no certificate (K_v h / lambda_min(M) = {r:.3g}"
         + (": its inner loop is unstable" if r >= 2 else "")
         + ")"
     )
@@ -559,8 +572,8 @@ def arm_export(design, scale: float = 1.0):
     from stt_sym.task.task import Task
 
     if design.robot is None or design.controller is None:
-        raise SpecError(f"planar arm: no law to export ({design.reason})")
-    robot = design.robot.with_plant(float(scale))
+        raise SpecError(f"{design.spec.system.model}: no law to export ({design.reason})")
+    robot = design.robot if float(scale) == 1.0 else design.robot.with_plant(float(scale))
     tube = design.tube
     y_spec = output_task(design.spec, robot)
     syn = Synthesis(tube.plan.spec, tube.plan, tube, design.controller, getattr(tube, "certificate", None),
@@ -573,7 +586,7 @@ def arm_default_step(design) -> float:
     linear part is stable over the design's mass range, K_v h / λ_min(M) < 2 (λ_min over the tube's
     joint box and the declared masses, :class:`~stt_sym.task.planar_arm.ArmBounds`). Not a
     certificate: the clip, the Coriolis and gravity torques and the tube's motion are left out."""
-    limit = 2.0 * design.bounds.lam_min / design.robot.k_v
+    limit = 2.0 * _lam_min(design) / design.robot.k_v
     k = math.floor(math.log10(limit))
     for mant in (5.0, 2.0, 1.0):
         h = float(f"{mant:g}e{k}")
@@ -584,7 +597,7 @@ def arm_default_step(design) -> float:
 
 def arm_held_ratio(design, step: float) -> float:
     """K_v h / λ_min(M) of the held torque loop at tick ``step`` (< 2: its linear part is stable)."""
-    return float(design.robot.k_v * step / design.bounds.lam_min)
+    return float(design.robot.k_v * step / _lam_min(design))
 
 
 def _closed_loop_arm(syn, task, step: float, real: _Real, check) -> str:
@@ -603,7 +616,7 @@ def _closed_loop_arm(syn, task, step: float, real: _Real, check) -> str:
  * `stt-sym run --force` judges the arm's run (stt_sym.sim.arm): at the samples only, T reached at a
  * sample by t_c and every sample in T from some time <= t_c on, no sample inside an obstacle, every
  * value finite; nothing is proven between samples. inside_tube: every sample strictly inside the tube
- * (|e_i| < 1). The plant is the arm's model with the model's masses x {robot.plant_scale:g}, tau held
+ * (|e_i| < 1). The plant is the robot's model (masses x {_plant_scale(robot):g} of the model's), u held
  * on each tick (RK4, 4 substeps). Prints the outcome as JSON; exit code 0 when the task was met at
  * the samples. The arm's model runs in double; the controller sees the state and the time as
  * stt_real. With --trace, one line per tick before the JSON: k t x[STT_NX] u[STT_NU] e[STT_NY]
@@ -667,7 +680,7 @@ int main(int argc, char **argv) {{
   print_array("u_max", u_max);
   printf("\\"velocity_in_box\\": %s, \\"clipped_ticks\\": %ld, \\"ticks\\": %ld, ",
          v_in_box ? "true" : "false", clipped, (long)N_STEPS + 1L);
-  printf("\\"mass_scale\\": %.17g, ", {float(robot.plant_scale)!r});
+  printf("\\"mass_scale\\": %.17g, ", {_plant_scale(robot)!r});
   printf("\\"finite\\": %s, \\"precision\\": \\"{precision}\\"}}\\n", finite ? "true" : "false");
   return satisfied ? 0 : 1;
 }}
@@ -681,7 +694,7 @@ def arm_held_python(task, syn, step: float) -> dict[str, np.ndarray]:
     takes a fraction of a second. Returns ``t``, ``x`` (N, 4), ``u``, ``e`` per tick."""
     robot, problem = task.robot, task.stated_spec
     if syn.tube.nz:
-        raise SpecError("planar arm: a tube with a state has no accumulated Python loop here")
+        raise SpecError(f"{robot.name}: a tube with a state has no accumulated Python loop here")
     n_steps = max(1, round(problem.t_end / step))
     F = RobotController(syn.controller, robot).function
     plant = robot.step_function(robot_disturbance(task).expr)
@@ -709,7 +722,8 @@ def arm_vs_python(design, task, syn, step: float, trace: dict[str, np.ndarray]) 
     def worst(a, b, k=n):
         return float(np.max(np.abs(np.asarray(a)[:k] - np.asarray(b)[:k]))) if k else 0.0
 
-    cont = simulate_arm(design, scale=task.robot.plant_scale, dt=step, states=True)
+    cont = simulate_arm(design, scale=_plant_scale(task.robot), dt=step, states=True)
+    k = task.robot.m
     nc = min(cont["states"].shape[0], trace["t"].size)
     return {
         "ticks": int(n),
@@ -718,8 +732,8 @@ def arm_vs_python(design, task, syn, step: float, trace: dict[str, np.ndarray]) 
         "max_abs_du": worst(trace["u"], py["u"]),
         "max_abs_de": worst(trace["e"], py["e"]),
         "continuous": {
-            "max_abs_dq": worst(trace["x"][:, :2], cont["states"][:, :2], nc),
-            "max_abs_dqd": worst(trace["x"][:, 2:], cont["states"][:, 2:], nc),
+            "max_abs_dq": worst(trace["x"][:, :k], cont["states"][:, :k], nc),
+            "max_abs_dqd": worst(trace["x"][:, k:], cont["states"][:, k:], nc),
             "met_at_samples": cont["met_at_samples"],
             "reach_time": cont["reach_time"],
             "min_clearance_at_samples": cont["min_clearance_at_samples"],
@@ -1007,7 +1021,7 @@ def robot_codegen(
     }
     if _arm(robot):
         report.update(v_max=list(robot.v_max), u_max=list(robot.u_max), k_v=robot.k_v, certified=False,
-                      mass_scale=robot.plant_scale, uncertified_because=_arm_reason(check, step),
+                      mass_scale=_plant_scale(robot), uncertified_because=_arm_reason(check, step),
                       certified_continuous=bool(getattr(check, "certified", False)))  # fmt: skip
     elif _second_order(robot):
         report.update(beta=robot.beta, lam=robot.lam, v_max=list(robot.v_max), u_max=list(robot.u_max))
