@@ -105,3 +105,13 @@ def test_the_compiled_continuous_design_follows_the_python_held_loop(tmp_path):
     assert r.returncode == 0, r.stderr
     vs = json.loads((out / "codegen.json").read_text())["vs_python"]
     assert vs["max_abs_dx"] <= 1e-12 and vs["same_ticks"]
+
+
+def test_the_seeded_starts_benchmark_counts_what_it_ran():
+    from stt_sym.bench.rate_loop import rate_loop_cells
+
+    cells = rate_loop_cells(load_spec(REACH), 2, 0.05, kinds=("bias",))
+    (c,) = cells
+    assert c["kind"] == "bias" and c["seeds"] == 2
+    assert c["certified"] == 2 and c["met"] == 2 and c["kept"] == 2
+    assert 0 < c["peak_u_median"] <= c["peak_u_max"] <= 0.5
