@@ -186,7 +186,7 @@ import casadi as ca
 import numpy as np
 import scipy.sparse as sp
 
-from comparisons.obstacles import Superellipse, obstacle_covers, superellipse_extension
+from comparisons.obstacles import Superellipse, nearest_row, obstacle_covers, superellipse_extension
 from comparisons.waypoints import DEADLINE_POLICIES, Waypoint, plan_waypoints, position_dims
 from stt_sym.errors import PlanError, SpecError
 from stt_sym.task.spec import Spec
@@ -1139,7 +1139,7 @@ class CBFQPController:
             return away
         f = self.system.f(x)
         f = ca.DM.zeros(n, 1) + f
-        best_h = best_dh = best_beta = None
+        rows = []
         for bar in self.barriers:
             h = bar.expr(x, t)
             dh = ca.gradient(h, x)
@@ -1149,13 +1149,8 @@ class CBFQPController:
                 + ca.dot(dh, f)
                 - (self.hold_v + s.barrier_robust * self.w_max) * ca.sum1(ca.fabs(dh))
             )
-            if best_h is None:
-                best_h, best_dh, best_beta = h, dh, beta
-                continue
-            lower = h < best_h
-            best_h = ca.if_else(lower, h, best_h)
-            best_dh = ca.if_else(lower, dh, best_dh)
-            best_beta = ca.if_else(lower, beta, best_beta)
+            rows.append((h, dh, beta))
+        _best_h, best_dh, best_beta = nearest_row(rows)
         return ca.if_else(best_beta < 0, -best_dh, away)
 
     def worst_key(self) -> tuple:

@@ -21,6 +21,7 @@ from __future__ import annotations
 import dataclasses
 from dataclasses import dataclass, field
 
+import casadi as ca
 import numpy as np
 
 from stt_sym.task.obstacles import Obstacle
@@ -148,3 +149,17 @@ def obstacle_covers(spec: Spec, *, margin: float, p: float = 8) -> list[Superell
         e = superellipse_extension(half, p)
         out.append(Superellipse(f"U{j + 1}", dims, centre, half + e + margin, p, lo, hi, moving))
     return out
+
+
+def nearest_row(rows):
+    """(h, ∇h, β) of the candidate row with the smallest h, as symbolic CasADi expressions (a fold
+    of ``if_else``): the barrier a state-feedback worst push acts on. ``rows``: (h, ∇h, β) triples,
+    at least one."""
+    best = None
+    for row in rows:
+        if best is None:
+            best = row
+            continue
+        lower = row[0] < best[0]
+        best = tuple(ca.if_else(lower, a, b) for a, b in zip(row, best))
+    return best

@@ -85,7 +85,7 @@ import casadi as ca
 import numpy as np
 import scipy.sparse as sp
 
-from comparisons.obstacles import obstacle_covers
+from comparisons.obstacles import nearest_row, obstacle_covers
 from comparisons.shooting import (
     Layout,
     Rows,
@@ -663,17 +663,12 @@ class DoubleIntegratorCBFQP:
         if not hs:
             return away
         u_max = ca.DM(self.u_max)
-        best_h = best_dh = best_beta = None
+        rows = []
         for h, dh, lo in zip(hs, a_h, lo_h):
             dh = dh.T  # (k, 1): ∇_p h
             beta = -lo - ca.dot(u_max, ca.fabs(dh))
-            if best_h is None:
-                best_h, best_dh, best_beta = h, dh, beta
-                continue
-            lower = h < best_h
-            best_h = ca.if_else(lower, h, best_h)
-            best_dh = ca.if_else(lower, dh, best_dh)
-            best_beta = ca.if_else(lower, beta, best_beta)
+            rows.append((h, dh, beta))
+        _best_h, best_dh, best_beta = nearest_row(rows)
         return ca.if_else(best_beta < 0, ca.vertcat(zero, -best_dh), away)
 
     def worst_key(self) -> tuple:

@@ -74,7 +74,7 @@ import casadi as ca
 import numpy as np
 import scipy.sparse as sp
 
-from comparisons.obstacles import obstacle_covers
+from comparisons.obstacles import nearest_row, obstacle_covers
 from comparisons.shooting import (
     Layout,
     Rows,
@@ -650,7 +650,7 @@ class UnicycleCBFQP:
         if not self.covers:
             return away
         speed = self._worst_speed()
-        best_h = best_dh = best_beta = None
+        rows = []
         for cover in self.covers:
             hp = cover.expr(ps, t)
             grad_p = ca.substitute(ca.gradient(hp, ps), ps, p)
@@ -662,13 +662,8 @@ class UnicycleCBFQP:
                 - speed * ca.norm_2(grad_p)
                 - st.barrier_robust * self.w_max * ca.sum1(ca.fabs(dh))
             )
-            if best_h is None:
-                best_h, best_dh, best_beta = h, dh, beta
-                continue
-            lower = h < best_h
-            best_h = ca.if_else(lower, h, best_h)
-            best_dh = ca.if_else(lower, dh, best_dh)
-            best_beta = ca.if_else(lower, beta, best_beta)
+            rows.append((h, dh, beta))
+        _best_h, best_dh, best_beta = nearest_row(rows)
         return ca.if_else(best_beta < 0, -best_dh, away)
 
     def worst_key(self) -> tuple:
