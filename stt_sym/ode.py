@@ -16,7 +16,10 @@ from __future__ import annotations
 import casadi as ca
 import numpy as np
 
-__all__ = ["MIN_GAP", "first_line", "solve_on_grid"]
+__all__ = ["FALLBACK_SUBSTEPS", "MIN_GAP", "first_line", "rk4_on_grid", "solve_on_grid"]
+
+#: Classical RK4 sub-steps per output interval of :func:`rk4_on_grid`.
+FALLBACK_SUBSTEPS = 64
 
 #: The smallest gap between output times, in normalised time, handed to the integrator.
 MIN_GAP = 1e-8
@@ -91,3 +94,34 @@ def first_line(exc: BaseException) -> str:
     lines = [ln.strip() for ln in str(exc).splitlines() if ln.strip()]
     tail = [ln[ln.index("CVode returned") :] if "CVode returned" in ln else ln for ln in lines if "CV_" in ln]
     return (tail[-1] if tail else lines[-1] if lines else type(exc).__name__).strip()[:200]
+
+
+def rk4_on_grid(dae: dict, t0: float, grid, x0, substeps: int = FALLBACK_SUBSTEPS) -> np.ndarray:
+    """x(t) at every time of the sorted ``grid`` (all > ``t0``) by classical RK4 with ``substeps``
+    fixed steps per output interval: the fallback where CVODES gives up (a closed loop whose
+    bounded but steep vector field, e.g. a barrier law at its clip, it cannot step through). Its
+    error is not controlled; a caller says the run was integrated so. Rows after the first
+    non-finite state are NaN."""
+    x, t, ode = dae["x"], dae["t"], dae["ode"]
+    f = ca.Function("rk4_rhs", [t, x], [ode])
+    ta, xa, h = type(t).sym("ta"), type(x).sym("xa", x.numel()), type(t).sym("h")
+    xk, hs = xa, h / substeps
+    for i in range(substeps):
+        tk = ta + i * hs
+        k1 = f(tk, xk)
+        k2 = f(tk + hs / 2, xk + hs / 2 * k1)
+        k3 = f(tk + hs / 2, xk + hs / 2 * k2)
+        k4 = f(tk + hs, xk + hs * k3)
+        xk = xk + hs / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
+    step = ca.Function("rk4_interval", [ta, xa, h], [xk])
+    grid = np.asarray(grid, dtype=float)
+    out = np.full((grid.size, x.numel()), np.nan)
+    cur, t_cur = np.asarray(x0, dtype=float).ravel(), float(t0)
+    for k, tg in enumerate(grid):
+        if tg > t_cur:
+            cur = np.asarray(step(t_cur, cur, tg - t_cur).full()).ravel()
+            t_cur = float(tg)
+        if not np.all(np.isfinite(cur)):
+            break
+        out[k] = cur
+    return out

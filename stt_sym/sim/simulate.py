@@ -26,7 +26,7 @@ import numpy as np
 
 from stt_sym.control.law import STTController
 from stt_sym.errors import SpecError
-from stt_sym.ode import first_line, solve_on_grid
+from stt_sym.ode import FALLBACK_SUBSTEPS, first_line, rk4_on_grid, solve_on_grid
 from stt_sym.sim.metrics import Metrics, evaluate
 from stt_sym.task.disturbances import Disturbance, disturbance_of
 from stt_sym.task.options import SimOptions
@@ -297,21 +297,29 @@ def _tube_fields(controller: STTController, ts, zs):
 
 def integrate_segments(dae: dict, ts: np.ndarray, X0: np.ndarray, edges, opts_of, name: str, progress=None):
     """(states at the samples ``ts``, notes): ``dae`` from X0 at ts[0] by CVODES, segment by segment
-    between consecutive ``edges`` (options ``opts_of(lo, hi)``); after a failure or a non-finite
+    between consecutive ``edges`` (options ``opts_of(lo, hi)``); where CVODES gives up, fixed-step
+    RK4 (:func:`stt_sym.ode.rk4_on_grid`) from there on, and a note says where; after a non-finite
     state the rest stays NaN and a note says where. The closed loops of plants and robots."""
     out = np.full((ts.size, X0.size), np.nan)
     out[0] = X0
-    cur, notes = X0, []
+    cur, notes, fixed = X0, [], False
     for lo, hi in itertools.pairwise(edges):
         idx = np.flatnonzero((ts > lo) & (ts <= hi))
         grid = ts[idx].tolist()
         if not grid or grid[-1] < hi:
             grid.append(hi)
         try:
+            if fixed:
+                raise RuntimeError("CVODES gave up before")
             res = solve_on_grid(dae, lo, grid, cur, opts_of(lo, hi), name)
-        except RuntimeError as exc:  # the integrator gave up: record it; the rest stays NaN
-            notes.append(f"integration failed after t={lo:.6g} s: {first_line(exc)}")
-            break
+        except RuntimeError as exc:  # CVODES gave up: fixed-step RK4 from here on, and said so
+            if not fixed:
+                notes.append(
+                    f"integration failed after t={lo:.6g} s ({first_line(exc)}); the rest is fixed-step "
+                    f"RK4 ({FALLBACK_SUBSTEPS} steps per sample interval, error not controlled)"
+                )
+                fixed = True
+            res = rk4_on_grid(dae, lo, grid, cur)
         if not np.all(np.isfinite(res)):
             notes.append(f"integration produced non-finite states after t={lo:.6g} s")
             break
