@@ -19,7 +19,7 @@ import numpy as np
 __all__ = ["FALLBACK_SUBSTEPS", "MIN_GAP", "first_line", "rk4_on_grid", "solve_on_grid"]
 
 #: Classical RK4 sub-steps per output interval of :func:`rk4_on_grid`.
-FALLBACK_SUBSTEPS = 64
+FALLBACK_SUBSTEPS = 8
 
 #: The smallest gap between output times, in normalised time, handed to the integrator.
 MIN_GAP = 1e-8
@@ -113,15 +113,15 @@ def rk4_on_grid(dae: dict, t0: float, grid, x0, substeps: int = FALLBACK_SUBSTEP
         k3 = f(tk + hs / 2, xk + hs / 2 * k2)
         k4 = f(tk + hs, xk + hs * k3)
         xk = xk + hs / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
-    step = ca.Function("rk4_interval", [ta, xa, h], [xk])
+    step = ca.Function("rk4_interval", [xa, ta, h], [xk])
     grid = np.asarray(grid, dtype=float)
-    out = np.full((grid.size, x.numel()), np.nan)
-    cur, t_cur = np.asarray(x0, dtype=float).ravel(), float(t0)
-    for k, tg in enumerate(grid):
-        if tg > t_cur:
-            cur = np.asarray(step(t_cur, cur, tg - t_cur).full()).ravel()
-            t_cur = float(tg)
-        if not np.all(np.isfinite(cur)):
-            break
-        out[k] = cur
+    starts = np.r_[float(t0), grid[:-1]]
+    # One accumulated call over every interval (the state carried from one to the next).
+    acc = step.mapaccum("rk4_grid", grid.size)
+    out = np.asarray(
+        acc(np.asarray(x0, dtype=float).ravel(), starts[None, :], (grid - starts)[None, :]).full()
+    ).T
+    bad = np.flatnonzero(~np.all(np.isfinite(out), axis=1))
+    if bad.size:
+        out[bad[0] :] = np.nan
     return out
