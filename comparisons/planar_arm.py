@@ -538,7 +538,7 @@ class ArmCBFQP:
         drift = -ca.mtimes(Minv, cq + G)  # q″ at τ = 0
         self._terms = ca.Function(
             "arm_cbf_terms", [x],
-            [cat(hs, (0, 1)), cat(a_h, (0, 2)), cat(lo_h, (0, 1)), Minv, drift, cq + G],
+            [cat(hs, (0, 1)), cat(a_h, (0, 2)), cat(lo_h, (0, 1)), Minv, drift, cq + G, M],
         )  # fmt: skip
 
     def reset(self) -> None:
@@ -584,9 +584,9 @@ class ArmCBFQP:
         self.qp_time = 0.0
         if not np.all(np.isfinite(x)):
             return np.zeros(2)
-        h, a_h, lo_h, Minv, drift, tau0 = (np.asarray(v.full(), dtype=float) for v in self._terms(x))
+        h, a_h, lo_h, Minv, drift, tau0, M = (np.asarray(v.full(), dtype=float) for v in self._terms(x))
         h, Minv, drift, tau0 = h.ravel(), Minv.reshape(2, 2), drift.ravel(), tau0.ravel()
-        self._observe(t, x, np.linalg.inv(Minv), tau0)
+        self._observe(t, x, M.reshape(2, 2), tau0)
         dh = self.dhat
         drift = drift + Minv @ dh  # q″ at τ = 0 with the estimate
         lo_h = lo_h.ravel() - (a_h.reshape(-1, 2) @ dh if a_h.size else 0.0)

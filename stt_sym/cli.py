@@ -1101,18 +1101,24 @@ def _print_robot_loop(code, report: dict, inputs: str, extra: str = "") -> None:
             f"{'yes' if vs['python_satisfied'] else 'no'}, min clearance {vs['python_min_clearance']:.4g} m"
         )
     else:
-        vs, err = report["float_vs_double"], report["float_error"]
-        print(
-            f"float vs double closed loop: max |du| = {vs['max_abs_du']:.3g}, "
-            f"max |de| = {vs['max_abs_de']:.3g}, max |dx| = {vs['max_abs_dx']:.3g}"
-        )
-        print(
-            f"float error in {inputs} at the same state, MEASURED (not proven): "
-            + ", ".join(f"{a:.2e}" for a in err["du_measured"])
-            + "; sampled first-order estimate (not proven): "
-            + ", ".join(f"{a:.2e}" for a in err["du_estimate"])
-            + f"; no proven bound: {err['why_not_proven']}"
-        )
+        _print_float_report(report, inputs, why=True)
+
+
+def _print_float_report(report: dict, inputs: str, *, why: bool) -> None:
+    """The float-vs-double lines of a robot's single-precision export (``why``: say why no bound is
+    proven)."""
+    vs, err = report["float_vs_double"], report["float_error"]
+    print(
+        f"float vs double closed loop: max |du| = {vs['max_abs_du']:.3g}, "
+        f"max |de| = {vs['max_abs_de']:.3g}, max |dx| = {vs['max_abs_dx']:.3g}"
+    )
+    print(
+        f"float error in {inputs} at the same state, MEASURED (not proven): "
+        + ", ".join(f"{a:.2e}" for a in err["du_measured"])
+        + "; sampled first-order estimate (not proven): "
+        + ", ".join(f"{a:.2e}" for a in err["du_estimate"])
+        + (f"; no proven bound: {err['why_not_proven']}" if why else "")
+    )
 
 
 def _codegen_arm(args, spec: Spec) -> int:
@@ -1208,17 +1214,7 @@ def _codegen_arm(args, spec: Spec) -> int:
             f"(run): max |dq| = {c['max_abs_dq']:.3g} {pos}, max |dq'| = {c['max_abs_dqd']:.3g} {rate}"
         )
     else:
-        vs, err = report["float_vs_double"], report["float_error"]
-        print(
-            f"float vs double closed loop: max |du| = {vs['max_abs_du']:.3g}, "
-            f"max |de| = {vs['max_abs_de']:.3g}, max |dx| = {vs['max_abs_dx']:.3g}"
-        )
-        print(
-            f"float error in {u} at the same state, MEASURED (not proven): "
-            + ", ".join(f"{a:.2e}" for a in err["du_measured"])
-            + "; sampled first-order estimate (not proven): "
-            + ", ".join(f"{a:.2e}" for a in err["du_estimate"])
-        )
+        _print_float_report(report, u, why=False)
     if not loop["satisfied"]:
         print("stt-sym: the compiled closed loop does not meet the task at the samples", file=sys.stderr)
     return EXIT_OK if loop["satisfied"] else EXIT_FAILED

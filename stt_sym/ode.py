@@ -13,10 +13,12 @@ from it, whose error ½|ẍ| Δt² is far below the integration tolerance for su
 
 from __future__ import annotations
 
+from collections.abc import Callable
+
 import casadi as ca
 import numpy as np
 
-__all__ = ["FALLBACK_SUBSTEPS", "MIN_GAP", "first_line", "rk4_on_grid", "solve_on_grid"]
+__all__ = ["FALLBACK_SUBSTEPS", "MIN_GAP", "first_line", "rk4_on_grid", "rk4_states", "solve_on_grid"]
 
 #: Classical RK4 sub-steps per output interval of :func:`rk4_on_grid`.
 FALLBACK_SUBSTEPS = 8
@@ -96,6 +98,25 @@ def first_line(exc: BaseException) -> str:
     return (tail[-1] if tail else lines[-1] if lines else type(exc).__name__).strip()[:200]
 
 
+def rk4_states(f: Callable, t, x, h, substeps: int) -> list:
+    """States after each of ``substeps`` classical RK4 steps of h/substeps for ẋ = f(t, x).
+
+    The one fixed-step scheme of the project: the sampled-data plant, its C export, the MPC's
+    prediction and the reference's shooting intervals all use it.
+    """
+    hs = h / substeps
+    xk, out = x, []
+    for i in range(substeps):
+        tk = t + i * hs
+        k1 = f(tk, xk)
+        k2 = f(tk + hs / 2, xk + hs / 2 * k1)
+        k3 = f(tk + hs / 2, xk + hs / 2 * k2)
+        k4 = f(tk + hs, xk + hs * k3)
+        xk = xk + hs / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
+        out.append(xk)
+    return out
+
+
 def rk4_on_grid(dae: dict, t0: float, grid, x0, substeps: int = FALLBACK_SUBSTEPS) -> np.ndarray:
     """x(t) at every time of the sorted ``grid`` (all > ``t0``) by classical RK4 with ``substeps``
     fixed steps per output interval: the fallback where CVODES gives up (a closed loop whose
@@ -105,14 +126,7 @@ def rk4_on_grid(dae: dict, t0: float, grid, x0, substeps: int = FALLBACK_SUBSTEP
     x, t, ode = dae["x"], dae["t"], dae["ode"]
     f = ca.Function("rk4_rhs", [t, x], [ode])
     ta, xa, h = type(t).sym("ta"), type(x).sym("xa", x.numel()), type(t).sym("h")
-    xk, hs = xa, h / substeps
-    for i in range(substeps):
-        tk = ta + i * hs
-        k1 = f(tk, xk)
-        k2 = f(tk + hs / 2, xk + hs / 2 * k1)
-        k3 = f(tk + hs / 2, xk + hs / 2 * k2)
-        k4 = f(tk + hs, xk + hs * k3)
-        xk = xk + hs / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
+    xk = rk4_states(f, ta, xa, h, substeps)[-1]
     step = ca.Function("rk4_interval", [xa, ta, h], [xk])
     grid = np.asarray(grid, dtype=float)
     starts = np.r_[float(t0), grid[:-1]]

@@ -308,17 +308,17 @@ def integrate_segments(dae: dict, ts: np.ndarray, X0: np.ndarray, edges, opts_of
         grid = ts[idx].tolist()
         if not grid or grid[-1] < hi:
             grid.append(hi)
-        try:
-            if fixed:
-                raise RuntimeError("CVODES gave up before")
-            res = solve_on_grid(dae, lo, grid, cur, opts_of(lo, hi), name)
-        except RuntimeError as exc:  # CVODES gave up: fixed-step RK4 from here on, and said so
-            if not fixed:
+        res = None
+        if not fixed:
+            try:
+                res = solve_on_grid(dae, lo, grid, cur, opts_of(lo, hi), name)
+            except RuntimeError as exc:  # CVODES gave up: fixed-step RK4 from here on, and said so
                 notes.append(
                     f"integration failed after t={lo:.6g} s ({first_line(exc)}); the rest is fixed-step "
                     f"RK4 ({FALLBACK_SUBSTEPS} steps per sample interval, error not controlled)"
                 )
                 fixed = True
+        if res is None:
             res = rk4_on_grid(dae, lo, grid, cur)
         if not np.all(np.isfinite(res)):
             notes.append(f"integration produced non-finite states after t={lo:.6g} s")

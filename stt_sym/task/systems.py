@@ -21,6 +21,7 @@ import casadi as ca
 import numpy as np
 
 from stt_sym.errors import SpecError
+from stt_sym.ode import rk4_states
 from stt_sym.task.spec import INPUT_MAPS, SYSTEM_NAMES
 
 if TYPE_CHECKING:
@@ -75,25 +76,6 @@ def constant_bounds(
         )
 
     return bounds
-
-
-def rk4_states(f: Callable, t, x, h, substeps: int) -> list:
-    """States after each of ``substeps`` classical RK4 steps of h/substeps for ẋ = f(t, x).
-
-    The one fixed-step scheme of the project: the sampled-data plant, its C export, the MPC's
-    prediction and the reference's shooting intervals all use it.
-    """
-    hs = h / substeps
-    xk, out = x, []
-    for i in range(substeps):
-        tk = t + i * hs
-        k1 = f(tk, xk)
-        k2 = f(tk + hs / 2, xk + hs / 2 * k1)
-        k3 = f(tk + hs / 2, xk + hs / 2 * k2)
-        k4 = f(tk + hs, xk + hs * k3)
-        xk = xk + hs / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
-        out.append(xk)
-    return out
 
 
 def held_step_function(
